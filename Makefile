@@ -1,0 +1,48 @@
+# rsdfm — one-command setup. `make demo` and `make test` build everything they need on first use.
+SHELL := /bin/bash
+VENV  := .venv
+PY    := $(VENV)/bin/python
+STAMP := .make
+RUST_SOURCES := Cargo.toml Cargo.lock $(shell find crates -name '*.rs' -o -name Cargo.toml 2>/dev/null)
+
+.PHONY: all setup build demo test test-rust test-python lint bench clean
+
+all: build
+
+$(STAMP)/venv: requirements/dev.txt
+	@mkdir -p $(STAMP)
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements/dev.txt
+	@touch $@
+
+setup: $(STAMP)/venv
+
+# The extension (rsdfm._codec) and the editable package, built by maturin into .venv.
+$(STAMP)/build: $(STAMP)/venv pyproject.toml $(RUST_SOURCES)
+	VIRTUAL_ENV=$(abspath $(VENV)) PATH=$(abspath $(VENV))/bin:$$PATH $(VENV)/bin/maturin develop --release -q
+	@touch $@
+
+build: $(STAMP)/build
+
+demo: build
+	$(VENV)/bin/rsdfm demo
+
+test-rust:
+	cargo test -p rsdfm-codec --release
+
+test-python: build
+	$(PY) -m pytest -q
+
+test: test-rust test-python
+
+lint: build
+	$(VENV)/bin/ruff check python tests bench
+	$(VENV)/bin/ruff format --check python tests bench
+	cargo clippy --workspace --all-targets -- -D warnings
+
+bench: build
+	$(VENV)/bin/rsdfm bench codec
+
+clean:
+	rm -rf $(STAMP) target

@@ -1,0 +1,69 @@
+"""The `rsdfm` command: one entry point, one subcommand per job.
+
+Each stage of the data flow owns its subcommands in a `commands` module that exposes
+``register(subparsers)``. Those modules import only the standard library at import time, so that
+`rsdfm decode` does not pay for importing torch; heavy imports happen inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from rsdfm import __version__
+from rsdfm.errors import RsdfmError
+
+# Modules that register subcommands, in the order they appear in `rsdfm --help`.
+COMMAND_MODULES = (
+    "rsdfm.codec.commands",
+    "rsdfm.sim.commands",
+    "rsdfm.data.commands",
+    "rsdfm.train.commands",
+    "rsdfm.session.commands",
+    "rsdfm.bench.commands",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's exit status for usage mistakes (2) and one-line messages."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="rsdfm", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"rsdfm {__version__}")
+    subparsers = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:  # a real import error inside an existing module must surface
+                raise
+            continue
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one subcommand; user mistakes become one line on stderr and exit 2 or 3."""
+    args = build_parser().parse_args(argv)
+    try:
+        status = args.handler(args)
+    except RsdfmError as exc:
+        print(f"rsdfm {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except BrokenPipeError:
+        # A downstream `head` closed the pipe: not an error of ours.
+        return 0
+    except KeyboardInterrupt:
+        print(f"rsdfm {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(status or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

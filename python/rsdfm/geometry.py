@@ -1,0 +1,158 @@
+"""Frames, grids and the ground-plane depth bound shared by the simulator, the loader and the model.
+
+Conventions (DESIGN.md §3–§4):
+- World: right-handed, z up, metres; the ground is the plane z = 0.
+- Camera: OpenCV (x right, y down, z forward); ``cam_to_world`` is a 4×4 rigid transform.
+- UAV ground frame G_i: origin at the ground point under the camera, x = camera heading projected on the
+  ground, z up. Its pose in the world is SE(2) ``(x, y, yaw)``.
+- BEV tensors are ``[C, Y, X]``; row r ↔ y = y_min + (r + ½)·res, column c ↔ x = x_min + (c + ½)·res.
+
+Functions accept numpy arrays or torch tensors (they use only operators both support), so the simulator's
+numpy code and the model's autograd code share one implementation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+
+Array = TypeVar("Array", Any, np.ndarray)  # numpy array or torch tensor
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    """An axis-aligned BEV grid in a UAV ground frame (metres)."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    resolution: float
+
+    @classmethod
+    def square(cls, half_extent: float, resolution: float) -> BevGrid:
+        """The grid [-half_extent, half_extent]² (the paper's long range is ``square(75, 0.75)``)."""
+        return cls(-half_extent, half_extent, -half_extent, half_extent, resolution)
+
+    @property
+    def width(self) -> int:
+        """Number of columns X."""
+        return round((self.x_max - self.x_min) / self.resolution)
+
+    @property
+    def height(self) -> int:
+        """Number of rows Y."""
+        return round((self.y_max - self.y_min) / self.resolution)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(Y, X)``."""
+        return self.height, self.width
+
+    def as_tuple(self) -> tuple[float, float, float, float, float]:
+        """``(x_min, x_max, y_min, y_max, resolution)``, the form the wire format carries."""
+        return (self.x_min, self.x_max, self.y_min, self.y_max, self.resolution)
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centre coordinates ``(xs [X], ys [Y])`` of the columns and rows."""
+        xs = self.x_min + (np.arange(self.width) + 0.5) * self.resolution
+        ys = self.y_min + (np.arange(self.height) + 0.5) * self.resolution
+        return xs, ys
+
+    def central_crop(self, half_extent: float) -> tuple[slice, slice]:
+        """``(rows, cols)`` slices of the central [-half_extent, half_extent]² window (the short range)."""
+        col0 = round((-half_extent - self.x_min) / self.resolution)
+        row0 = round((-half_extent - self.y_min) / self.resolution)
+        n = round(2 * half_extent / self.resolution)
+        return slice(row0, row0 + n), slice(col0, col0 + n)
+
+    def to_cell(self, x: Array, y: Array) -> tuple[Array, Array]:
+        """Continuous ``(col, row)`` coordinates of metric points; cell centres sit at integers."""
+        return (x - self.x_min) / self.resolution - 0.5, (y - self.y_min) / self.resolution - 0.5
+
+
+# --- SE(2) ---------------------------------------------------------------------------------------
+
+
+def se2_matrix(pose: Any) -> np.ndarray:
+    """3×3 homogeneous matrix of an SE(2) pose ``(x, y, yaw)``."""
+    x, y, yaw = (float(v) for v in pose)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def relative_se2(src_pose: Any, dst_pose: Any) -> np.ndarray:
+    """T_src→dst = G_dst⁻¹ ∘ G_src: maps points of the sender's ground frame into the receiver's."""
+    return np.linalg.inv(se2_matrix(dst_pose)) @ se2_matrix(src_pose)
+
+
+def wrap_angle(angle: Array) -> Array:
+    """Angles wrapped into [-π, π)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+# --- Camera poses and ground frames ------------------------------------------------------------------
+
+
+def ground_pose_from_camera(cam_to_world: np.ndarray) -> tuple[np.ndarray, float]:
+    """SE(2) pose ``(x, y, yaw)`` of the UAV ground frame and the altitude, from a camera pose.
+
+    The heading is the camera's optical axis (OpenCV +z) projected on the ground; for a camera looking
+    straight down the image "up" direction (−y) is used instead.
+    """
+    rotation, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    forward = rotation[:, 2]
+    if math.hypot(forward[0], forward[1]) < 1e-6:
+        forward = -rotation[:, 1]
+    yaw = math.atan2(forward[1], forward[0])
+    return np.array([centre[0], centre[1], yaw]), float(centre[2])
+
+
+def world_to_ground_points(points_xy: Array, ground_pose: Any) -> Array:
+    """World ``[..., 2]`` points expressed in a UAV ground frame ``(x, y, yaw)``."""
+    gx, gy, yaw = (float(v) for v in ground_pose)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = points_xy[..., 0] - gx, points_xy[..., 1] - gy
+    out = points_xy * 0
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = -s * dx + c * dy
+    return out
+
+
+# --- Ground-plane depth bound (paper eq. 3) ------------------------------------------------------
+
+
+def depth_upper_bound(
+    pixels_uv: Array, intrinsics: Array, cam_to_world: Array, max_depth: float, ground_z: float = 0.0
+) -> Array:
+    """Depth (along the optical axis) at which each pixel's ray meets the ground plane.
+
+    Args:
+        pixels_uv: ``[..., P, 2]`` pixel coordinates in the stored image.
+        intrinsics: ``[..., 3, 3]`` K.
+        cam_to_world: ``[..., 4, 4]`` camera pose.
+        max_depth: depth given to pixels at or above the horizon, and the cap for grazing rays.
+        ground_z: height of the ground plane in the world.
+
+    Returns:
+        ``[..., P]`` D(u, v) in metres, in (0, max_depth]. The ray r = R K⁻¹ [u, v, 1]ᵀ has unit
+        optical-axis component, so the ray parameter where it meets z = ground_z is the camera depth.
+    """
+    u, v = pixels_uv[..., 0], pixels_uv[..., 1]
+    fx, fy = intrinsics[..., 0, 0, None], intrinsics[..., 1, 1, None]
+    cx, cy = intrinsics[..., 0, 2, None], intrinsics[..., 1, 2, None]
+    # z-component (world) of R K⁻¹ [u, v, 1]ᵀ.
+    r_z = (
+        cam_to_world[..., 2, 0, None] * (u - cx) / fx
+        + cam_to_world[..., 2, 1, None] * (v - cy) / fy
+        + cam_to_world[..., 2, 2, None]
+    )
+    height = cam_to_world[..., 2, 3, None] - ground_z
+    below_horizon = r_z < -1e-9
+    safe_rz = r_z * below_horizon + (-1.0) * ~below_horizon  # avoid dividing by ~0 above the horizon
+    depth = height / -safe_rz
+    depth = depth * below_horizon + max_depth * ~below_horizon
+    return depth.clip(1e-3, max_depth)
