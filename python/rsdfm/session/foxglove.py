@@ -1,0 +1,265 @@
+"""Foxglove-viewable channels of a session recording (DESIGN.md §7).
+
+Messages are JSON with the field names of Foxglove's well-known schemas (`foxglove.Grid`,
+`foxglove.SceneUpdate`, `foxglove.FrameTransform`, `foxglove.CompressedImage`), so Foxglove's 3D and
+image panels show them without configuration. The JSON schemas below are our own minimal statements of
+those messages (the fields we write, with their types); the schema *names* are what Foxglove keys on.
+
+Frames: ``world`` is the shared world frame; ``uav_<id>`` is UAV ``id``'s ground frame G_i (DESIGN.md §3);
+``uav_<id>/camera`` is its OpenCV camera.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from rsdfm.geometry import BevGrid
+
+_NUMBER = {"type": "number"}
+_STRING = {"type": "string"}
+_INTEGER = {"type": "integer", "minimum": 0}
+_TIME = {
+    "type": "object",
+    "properties": {"sec": _INTEGER, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
+    "required": ["sec", "nsec"],
+}
+_VECTOR3 = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER}, "required": ["x", "y", "z"]}
+_VECTOR2 = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER}, "required": ["x", "y"]}
+_QUATERNION = {
+    "type": "object",
+    "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER, "w": _NUMBER},
+    "required": ["x", "y", "z", "w"],
+}
+_POSE = {
+    "type": "object",
+    "properties": {"position": _VECTOR3, "orientation": _QUATERNION},
+    "required": ["position", "orientation"],
+}
+_COLOR = {
+    "type": "object",
+    "properties": {"r": _NUMBER, "g": _NUMBER, "b": _NUMBER, "a": _NUMBER},
+    "required": ["r", "g", "b", "a"],
+}
+_BASE64 = {"type": "string", "contentEncoding": "base64"}
+
+
+def _message_schema(title: str, properties: dict[str, Any]) -> dict[str, Any]:
+    return {"title": title, "type": "object", "properties": properties, "required": list(properties)}
+
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.Grid": _message_schema(
+        "foxglove.Grid",
+        {
+            "timestamp": _TIME,
+            "frame_id": _STRING,
+            "pose": _POSE,
+            "column_count": _INTEGER,
+            "cell_size": _VECTOR2,
+            "row_stride": _INTEGER,
+            "cell_stride": _INTEGER,
+            "fields": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {"name": _STRING, "offset": _INTEGER, "type": {"type": "integer", "enum": [7]}},
+                    "required": ["name", "offset", "type"],
+                },
+            },
+            "data": _BASE64,
+        },
+    ),
+    "foxglove.SceneUpdate": _message_schema(
+        "foxglove.SceneUpdate",
+        {
+            "deletions": {"type": "array"},
+            "entities": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "timestamp": _TIME,
+                        "frame_id": _STRING,
+                        "id": _STRING,
+                        "lifetime": {
+                            "type": "object",
+                            "properties": {"sec": {"type": "integer"}, "nsec": _INTEGER},
+                            "required": ["sec", "nsec"],
+                        },
+                        "frame_locked": {"type": "boolean"},
+                        "metadata": {
+                            "type": "array",
+                            "items": {
+                                "type": "object",
+                                "properties": {"key": _STRING, "value": _STRING},
+                                "required": ["key", "value"],
+                            },
+                        },
+                        "cubes": {
+                            "type": "array",
+                            "items": {
+                                "type": "object",
+                                "properties": {"pose": _POSE, "size": _VECTOR3, "color": _COLOR},
+                                "required": ["pose", "size", "color"],
+                            },
+                        },
+                    },
+                    "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "cubes"],
+                },
+            },
+        },
+    ),
+    "foxglove.FrameTransform": _message_schema(
+        "foxglove.FrameTransform",
+        {
+            "timestamp": _TIME,
+            "parent_frame_id": _STRING,
+            "child_frame_id": _STRING,
+            "translation": _VECTOR3,
+            "rotation": _QUATERNION,
+        },
+    ),
+    "foxglove.CompressedImage": _message_schema(
+        "foxglove.CompressedImage",
+        {"timestamp": _TIME, "frame_id": _STRING, "data": _BASE64, "format": _STRING},
+    ),
+}
+
+
+def schema_json(name: str) -> str:
+    """The JSON text of a schema, as stored in the recording's schema record."""
+    return json.dumps(SCHEMAS[name], separators=(",", ":"), sort_keys=True)
+
+
+def encode(message: dict[str, Any]) -> bytes:
+    """Compact UTF-8 JSON of one message."""
+    return json.dumps(message, separators=(",", ":")).encode()
+
+
+def uav_frame(uav_id: int) -> str:
+    """Frame id of UAV ``uav_id``'s ground frame."""
+    return f"uav_{uav_id}"
+
+
+def _time(stamp_ns: int) -> dict[str, int]:
+    return {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000}
+
+
+def _yaw_quaternion(yaw: float) -> dict[str, float]:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+
+
+def _matrix_quaternion(rotation: np.ndarray) -> dict[str, float]:
+    """Unit quaternion of a 3×3 rotation (Shepperd's method, stable for every rotation)."""
+    m = rotation
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+def ground_frame_transform(uav_id: int, ground_pose: Sequence[float], stamp_ns: int) -> dict[str, Any]:
+    """`foxglove.FrameTransform` placing UAV ``uav_id``'s ground frame in the world."""
+    x, y, yaw = (float(v) for v in ground_pose)
+    return {
+        "timestamp": _time(stamp_ns),
+        "parent_frame_id": "world",
+        "child_frame_id": uav_frame(uav_id),
+        "translation": {"x": x, "y": y, "z": 0.0},
+        "rotation": _yaw_quaternion(yaw),
+    }
+
+
+def camera_frame_transform(uav_id: int, cam_to_world: np.ndarray, stamp_ns: int) -> dict[str, Any]:
+    """`foxglove.FrameTransform` placing UAV ``uav_id``'s camera (OpenCV axes) in the world."""
+    t = cam_to_world[:3, 3]
+    return {
+        "timestamp": _time(stamp_ns),
+        "parent_frame_id": "world",
+        "child_frame_id": f"{uav_frame(uav_id)}/camera",
+        "translation": {"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
+        "rotation": _matrix_quaternion(cam_to_world[:3, :3]),
+    }
+
+
+def bev_grid(values: np.ndarray, grid: BevGrid, frame_id: str, stamp_ns: int) -> dict[str, Any]:
+    """`foxglove.Grid` of a ``[Y, X]`` map in ``frame_id``; row 0 is y_min, as Foxglove's grid origin."""
+    cells = np.ascontiguousarray(values, dtype="<f4")
+    rows, cols = cells.shape
+    return {
+        "timestamp": _time(stamp_ns),
+        "frame_id": frame_id,
+        "pose": {
+            "position": {"x": grid.x_min, "y": grid.y_min, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        },
+        "column_count": cols,
+        "cell_size": {"x": grid.resolution, "y": grid.resolution},
+        "row_stride": cols * 4,
+        "cell_stride": 4,
+        "fields": [{"name": "value", "offset": 0, "type": 7}],
+        "data": base64.b64encode(cells.tobytes()).decode(),
+    }
+
+
+def box_scene(
+    boxes: Iterable[Sequence[float]],
+    labels: Iterable[str],
+    frame_id: str,
+    stamp_ns: int,
+    color: tuple[float, float, float, float],
+    id_prefix: str,
+    lifetime_ns: int,
+) -> dict[str, Any]:
+    """`foxglove.SceneUpdate` with one cube per box ``(x, y, z, w, l, h, yaw, ...)`` in ``frame_id``.
+
+    The cube's x axis is the box heading, so its size is ``(l, w, h)``.
+    """
+    r, g, b, a = color
+    entities = []
+    for index, (box, label) in enumerate(zip(boxes, labels, strict=True)):
+        x, y, z, w, length, h, yaw = (float(v) for v in box[:7])
+        entities.append(
+            {
+                "timestamp": _time(stamp_ns),
+                "frame_id": frame_id,
+                "id": f"{id_prefix}{index}",
+                "lifetime": {"sec": lifetime_ns // 1_000_000_000, "nsec": lifetime_ns % 1_000_000_000},
+                "frame_locked": False,
+                "metadata": [{"key": "label", "value": label}],
+                "cubes": [
+                    {
+                        "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": _yaw_quaternion(yaw)},
+                        "size": {"x": length, "y": w, "z": h},
+                        "color": {"r": r, "g": g, "b": b, "a": a},
+                    }
+                ],
+            }
+        )
+    return {"deletions": [], "entities": entities}
+
+
+def compressed_image(jpeg: bytes, frame_id: str, stamp_ns: int) -> dict[str, Any]:
+    """`foxglove.CompressedImage` of JPEG bytes."""
+    return {
+        "timestamp": _time(stamp_ns),
+        "frame_id": frame_id,
+        "data": base64.b64encode(jpeg).decode(),
+        "format": "jpeg",
+    }

@@ -1,0 +1,121 @@
+"""Links between UAVs: what arrives, when, and what is lost.
+
+A link carries encoded messages (bytes from `rsdfm.codec.encode`) from one sender to every peer. The
+in-process implementation models, per directed link, a bandwidth budget, a fixed latency and random
+loss. A message that does not arrive before the receiver's fusion deadline is absent for that frame:
+the receiver fuses what it has (late messages are not used for later frames either, since they describe
+a scene that has moved on).
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Protocol
+
+
+class DeliveryStatus(str, Enum):
+    """Fate of one message on one directed link."""
+
+    DELIVERED = "delivered"
+    LATE = "late"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Per-link channel model.
+
+    Attributes:
+        bandwidth_bytes_per_s: link throughput; ``None`` for an unlimited link.
+        latency_s: fixed one-way delay added to every message.
+        loss_probability: chance that a message is lost outright, independently per directed link.
+        deadline_s: time after capture at which a receiver fuses whatever has arrived.
+        seed: seed of the loss process, so that a session is reproducible.
+    """
+
+    bandwidth_bytes_per_s: float | None = None
+    latency_s: float = 0.0
+    loss_probability: float = 0.0
+    deadline_s: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.bandwidth_bytes_per_s is not None and self.bandwidth_bytes_per_s <= 0:
+            raise ValueError(f"bandwidth_bytes_per_s must be positive, got {self.bandwidth_bytes_per_s}")
+        if not 0.0 <= self.loss_probability <= 1.0:
+            raise ValueError(f"loss_probability must be in [0, 1], got {self.loss_probability}")
+        if self.latency_s < 0 or self.deadline_s < 0:
+            raise ValueError("latency_s and deadline_s must be non-negative")
+
+    def arrival_delay_s(self, nbytes: int) -> float:
+        """Seconds from send to complete arrival of an ``nbytes`` message."""
+        transfer = 0.0 if self.bandwidth_bytes_per_s is None else nbytes / self.bandwidth_bytes_per_s
+        return self.latency_s + transfer
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """One message as seen by one receiver."""
+
+    sender: int
+    receiver: int
+    frame: int
+    nbytes: int
+    status: DeliveryStatus
+    delay_s: float
+    data: bytes | None  # None unless delivered
+
+
+class Link(Protocol):
+    """What a UAV agent needs from the network."""
+
+    def publish(self, sender: int, frame: int, data: bytes) -> None:
+        """Send ``data`` from ``sender`` to every peer for ``frame``."""
+        ...
+
+    def collect(self, receiver: int, frame: int) -> list[Delivery]:
+        """Every peer message of ``frame`` addressed to ``receiver``, delivered or not, in sender order."""
+        ...
+
+
+@dataclass
+class InProcessLink:
+    """All UAVs in one process; deliveries are decided when a message is published."""
+
+    uav_ids: list[int]
+    config: LinkConfig = field(default_factory=LinkConfig)
+
+    def __post_init__(self) -> None:
+        self._rng = random.Random(self.config.seed)
+        self._inbox: dict[tuple[int, int], list[Delivery]] = {}
+
+    def publish(self, sender: int, frame: int, data: bytes) -> None:
+        delay = self.config.arrival_delay_s(len(data))
+        for receiver in self.uav_ids:
+            if receiver == sender:
+                continue
+            # Draw for every link even when the message is late anyway, so the loss process does not
+            # depend on message sizes and sessions stay comparable across codecs.
+            lost = self._rng.random() < self.config.loss_probability
+            if lost:
+                status = DeliveryStatus.LOST
+            elif delay > self.config.deadline_s:
+                status = DeliveryStatus.LATE
+            else:
+                status = DeliveryStatus.DELIVERED
+            delivery = Delivery(
+                sender=sender,
+                receiver=receiver,
+                frame=frame,
+                nbytes=len(data),
+                status=status,
+                delay_s=delay,
+                data=data if status is DeliveryStatus.DELIVERED else None,
+            )
+            self._inbox.setdefault((receiver, frame), []).append(delivery)
+
+    def collect(self, receiver: int, frame: int) -> list[Delivery]:
+        deliveries = self._inbox.pop((receiver, frame), [])
+        return sorted(deliveries, key=lambda d: d.sender)
