@@ -156,3 +156,73 @@ def depth_upper_bound(
     depth = height / -safe_rz
     depth = depth * below_horizon + max_depth * ~below_horizon
     return depth.clip(1e-3, max_depth)
+
+
+# --- Rotations (nuScenes stores quaternions as w, x, y, z) ------------------------------------------
+
+
+def quaternion_to_matrix(quaternion: Any) -> np.ndarray:
+    """3×3 rotation matrix of a quaternion ``(w, x, y, z)`` (normalised first)."""
+    w, x, y, z = np.asarray(quaternion, dtype=np.float64) / np.linalg.norm(quaternion)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """Quaternion ``(w, x, y, z)`` with w ≥ 0 of a 3×3 rotation matrix (Shepperd's method)."""
+    m = np.asarray(rotation, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    quaternion = np.array(q)
+    return quaternion if quaternion[0] >= 0 else -quaternion
+
+
+def yaw_to_quaternion(yaw: float) -> np.ndarray:
+    """Quaternion ``(w, x, y, z)`` of a rotation by ``yaw`` about the world z axis."""
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def quaternion_yaw(quaternion: Any) -> float:
+    """Heading (rotation about z) of a quaternion ``(w, x, y, z)``: the rotated x axis projected on the ground."""
+    w, x, y, z = (float(v) for v in quaternion)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def rigid_transform(rotation: np.ndarray, translation: Any) -> np.ndarray:
+    """4×4 homogeneous transform from a 3×3 rotation and a translation."""
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return transform
+
+
+def camera_rotation(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """OpenCV camera → world rotation of a camera whose optical axis has heading ``yaw`` and looks
+    ``pitch`` radians below the horizon, rolled by ``roll`` about the optical axis.
+
+    Columns are the camera axes in the world: x right, y down, z forward (all right-handed, z up world).
+    """
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    forward = np.array([cp * cy, cp * sy, -sp])
+    right = np.array([sy, -cy, 0.0])
+    down = np.cross(forward, right)
+    if roll:
+        cr, sr = math.cos(roll), math.sin(roll)
+        right, down = cr * right + sr * down, -sr * right + cr * down
+    return np.stack([right, down, forward], axis=1)

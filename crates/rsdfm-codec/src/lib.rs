@@ -1,0 +1,25 @@
+//! rsdfm-codec: the only path between UAVs in RS-DFM.
+//!
+//! - [`wire`]: the versioned collaboration message (header, tensor table, payload, CRC-32), see
+//!   `docs/wire-format.md`;
+//! - [`quant`]: f32 / f16 / per-channel affine int8 tensor encodings;
+//! - [`warp`]: the SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame and its
+//!   exact adjoint;
+//! - [`recording`]: MCAP session recordings (writer and a truncation-tolerant linear reader).
+//!
+//! The crate knows nothing of Python; `rsdfm-codec-py` wraps it as `rsdfm._codec`.
+
+pub mod error;
+pub mod grid;
+pub mod quant;
+pub mod recording;
+pub mod warp;
+pub mod wire;
+
+pub use error::{CodecError, Result};
+pub use grid::{Grid, Pose};
+pub use quant::Dtype;
+pub use wire::{
+    decode, decode_header, decode_with_limits, encode, DecodeLimits, DecodedMessage, DecodedTensor,
+    EncodeOptions, Header, MessageInfo, TensorSpec, TensorView, FORMAT_VERSION, MAGIC, MESSAGE_ENCODING,
+};

@@ -1,0 +1,225 @@
+//! Tensor encodings of the wire format (docs/wire-format.md §4).
+//!
+//! A tensor of shape `[C, ...]` (channel axis first) with `N` values per channel is stored as:
+//! - [`Dtype::F32`]: `C·N` IEEE binary32 values, little-endian (lossless);
+//! - [`Dtype::F16`]: `C·N` IEEE binary16 values, little-endian, rounded to nearest-even;
+//! - [`Dtype::Int8`]: per channel affine, `C` f32 scales, then `C` i8 zero points, then `C·N` i8 codes;
+//!   `x̂ = scale · (q − zero_point)`.
+//!
+//! Int8 scheme, for channel values with `lo = min(min x, 0)` and `hi = max(max x, 0)` (the range is
+//! widened to contain 0 so that zero — common in BEV features — is exact):
+//! `scale = (hi − lo) / 255` rounded up to the next f32 (1 when `hi = lo = 0`),
+//! `zero_point = −128 − round(lo / scale)`, `q = clamp(floor(x / scale + ½) + zero_point, −128, 127)`.
+//! Every value then satisfies `|x − x̂| ≤ scale / 2` (up to f32 rounding of the product).
+
+use crate::error::{CodecError, Result};
+use half::f16;
+use rayon::prelude::*;
+
+/// The storage type of one tensor on the wire; the discriminant is the wire code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Dtype {
+    F32 = 0,
+    F16 = 1,
+    Int8 = 2,
+}
+
+impl Dtype {
+    /// The dtype with wire code `code`.
+    pub fn from_code(code: u8) -> Option<Self> {
+        match code {
+            0 => Some(Dtype::F32),
+            1 => Some(Dtype::F16),
+            2 => Some(Dtype::Int8),
+            _ => None,
+        }
+    }
+
+    /// The dtype named `name` (`"f32"`, `"f16"` or `"int8"`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "f32" => Some(Dtype::F32),
+            "f16" => Some(Dtype::F16),
+            "int8" => Some(Dtype::Int8),
+            _ => None,
+        }
+    }
+
+    /// `"f32"`, `"f16"` or `"int8"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Dtype::F32 => "f32",
+            Dtype::F16 => "f16",
+            Dtype::Int8 => "int8",
+        }
+    }
+
+    /// Bytes the encoding of a tensor with `channels` channels and `elements` values takes, or `None`
+    /// on overflow.
+    pub fn encoded_len(self, channels: usize, elements: usize) -> Option<usize> {
+        match self {
+            Dtype::F32 => elements.checked_mul(4),
+            Dtype::F16 => elements.checked_mul(2),
+            Dtype::Int8 => channels.checked_mul(5)?.checked_add(elements),
+        }
+    }
+}
+
+/// Appends the encoding of `values` (`channels` equal-length channels, channel-major) to `out`.
+///
+/// Fails with [`CodecError::Encode`] on a non-finite value, or an f16 value outside the f16 range.
+pub fn encode_into(dtype: Dtype, channels: usize, values: &[f32], name: &str, out: &mut Vec<u8>) -> Result<()> {
+    if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+        return Err(CodecError::Encode(format!(
+            "tensor '{name}' has a non-finite value {} at flat index {index}",
+            values[index]
+        )));
+    }
+    let start = out.len();
+    let len = dtype
+        .encoded_len(channels, values.len())
+        .ok_or_else(|| CodecError::Encode(format!("tensor '{name}' is too large")))?;
+    out.resize(start + len, 0);
+    let dst = &mut out[start..];
+    match dtype {
+        Dtype::F32 => {
+            dst.par_chunks_mut(4 * 4096).zip(values.par_chunks(4096)).for_each(|(d, v)| {
+                for (b, x) in d.chunks_exact_mut(4).zip(v) {
+                    b.copy_from_slice(&x.to_le_bytes());
+                }
+            });
+        }
+        Dtype::F16 => {
+            let overflow = dst
+                .par_chunks_mut(2 * 4096)
+                .zip(values.par_chunks(4096))
+                .map(|(d, v)| {
+                    let mut overflow = None;
+                    for (b, &x) in d.chunks_exact_mut(2).zip(v) {
+                        let h = f16::from_f32(x);
+                        if h.is_infinite() && overflow.is_none() {
+                            overflow = Some(x);
+                        }
+                        b.copy_from_slice(&h.to_le_bytes());
+                    }
+                    overflow
+                })
+                .find_any(|o| o.is_some())
+                .flatten();
+            if let Some(x) = overflow {
+                out.truncate(start);
+                return Err(CodecError::Encode(format!(
+                    "tensor '{name}' has a value {x} outside the f16 range (|x| < 65520)"
+                )));
+            }
+        }
+        Dtype::Int8 => encode_int8(channels, values, dst),
+    }
+    Ok(())
+}
+
+/// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for one channel's values.
+pub fn int8_params(values: &[f32]) -> (f32, i8) {
+    let (mut lo, mut hi) = (0.0f32, 0.0f32);
+    for &x in values {
+        lo = lo.min(x);
+        hi = hi.max(x);
+    }
+    let range = f64::from(hi) - f64::from(lo);
+    if range == 0.0 {
+        return (1.0, -128);
+    }
+    let mut scale = (range / 255.0) as f32;
+    if f64::from(scale) * 255.0 < range {
+        // Round up to the next f32 so that 255 steps cover [lo, hi]; scale is positive and finite.
+        scale = f32::from_bits(scale.to_bits() + 1);
+    }
+    // lo / scale ∈ [−255, 0], so the zero point lies in [−128, 127].
+    let zero_point = -128.0 - (f64::from(lo) / f64::from(scale)).round();
+    (scale, zero_point as i8)
+}
+
+/// The int8 code of `x`: `clamp(floor(x / scale + ½) + zero_point, −128, 127)`.
+#[inline]
+fn quantise_int8(x: f32, inv_scale: f64, zero_point: f64) -> i8 {
+    // x / scale lies in [−256, 256]; the +512 offset makes the truncating cast a floor.
+    let shifted = (f64::from(x) * inv_scale + 0.5 + zero_point + 512.0) as i32 - 512;
+    shifted.clamp(-128, 127) as i8
+}
+
+fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) {
+    if channels == 0 {
+        return;
+    }
+    let per_channel = values.len() / channels;
+    let (params_bytes, codes) = dst.split_at_mut(5 * channels);
+    let params: Vec<(f32, i8)> = values.par_chunks(per_channel.max(1)).map(int8_params).collect();
+    let (scale_bytes, zero_bytes) = params_bytes.split_at_mut(4 * channels);
+    for (i, &(scale, zero_point)) in params.iter().enumerate() {
+        scale_bytes[4 * i..4 * i + 4].copy_from_slice(&scale.to_le_bytes());
+        zero_bytes[i] = zero_point as u8;
+    }
+    if per_channel == 0 {
+        return;
+    }
+    codes.par_chunks_mut(per_channel).zip(values.par_chunks(per_channel)).zip(params.par_iter()).for_each(
+        |((q, x), &(scale, zero_point))| {
+            let inv_scale = 1.0 / f64::from(scale);
+            let zero_point = f64::from(zero_point);
+            for (q, &x) in q.iter_mut().zip(x) {
+                *q = quantise_int8(x, inv_scale, zero_point) as u8;
+            }
+        },
+    );
+}
+
+/// Decodes `bytes` (exactly [`Dtype::encoded_len`] long) of a tensor with `channels` channels and
+/// `elements` values into f32.
+///
+/// Fails with [`CodecError::InvalidMessage`] when an int8 scale is not finite and positive.
+pub fn decode(dtype: Dtype, channels: usize, elements: usize, bytes: &[u8], name: &str) -> Result<Vec<f32>> {
+    debug_assert_eq!(Some(bytes.len()), dtype.encoded_len(channels, elements));
+    let mut out = vec![0.0f32; elements];
+    match dtype {
+        Dtype::F32 => {
+            out.par_chunks_mut(4096).zip(bytes.par_chunks(4 * 4096)).for_each(|(o, b)| {
+                for (o, b) in o.iter_mut().zip(b.chunks_exact(4)) {
+                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            });
+        }
+        Dtype::F16 => {
+            out.par_chunks_mut(4096).zip(bytes.par_chunks(2 * 4096)).for_each(|(o, b)| {
+                for (o, b) in o.iter_mut().zip(b.chunks_exact(2)) {
+                    *o = f16::from_le_bytes([b[0], b[1]]).to_f32();
+                }
+            });
+        }
+        Dtype::Int8 => {
+            if channels == 0 || elements == 0 {
+                return Ok(out);
+            }
+            let per_channel = elements / channels;
+            let (params, codes) = bytes.split_at(5 * channels);
+            let (scales, zero_points) = params.split_at(4 * channels);
+            let scales: Vec<f32> =
+                scales.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            if let Some((c, s)) = scales.iter().enumerate().find(|(_, s)| !(s.is_finite() && **s > 0.0)) {
+                return Err(CodecError::InvalidMessage(format!(
+                    "tensor '{name}' channel {c} has int8 scale {s} (must be finite and positive)"
+                )));
+            }
+            out.par_chunks_mut(per_channel).zip(codes.par_chunks(per_channel)).enumerate().for_each(
+                |(c, (o, q))| {
+                    let scale = scales[c];
+                    let zero_point = i32::from(zero_points[c] as i8);
+                    for (o, &q) in o.iter_mut().zip(q) {
+                        *o = scale * (i32::from(q as i8) - zero_point) as f32;
+                    }
+                },
+            );
+        }
+    }
+    Ok(out)
+}

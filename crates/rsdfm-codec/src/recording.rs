@@ -1,0 +1,333 @@
+//! MCAP session recordings (DESIGN.md §7).
+//!
+//! [`Recorder`] writes a chunked, zstd-compressed MCAP file: one channel per sender
+//! (`/uav/<id>/collab`, message encoding [`MESSAGE_ENCODING`], a schema naming the wire format), JSON
+//! channels (`jsonschema` schemas, e.g. Foxglove's `foxglove.Grid`), and metadata records.
+//!
+//! [`Recording::read`] scans a file linearly from the start and never relies on the summary section:
+//! a chunk's messages are kept only once the whole chunk has been read and its CRC verified, so a file
+//! cut at any byte yields every message of every complete chunk, then reports `truncated`.
+
+use crate::error::{CodecError, Result};
+use crate::wire::{self, FORMAT_VERSION, MESSAGE_ENCODING};
+use mcap::records::{MessageHeader, Metadata, Record};
+use mcap::{McapError, WriteOptions, Writer};
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+/// Schema name of the collaboration channels.
+pub const COLLAB_SCHEMA_NAME: &str = "rsdfm.CollabMessage";
+/// Schema encoding of the collaboration channels: the schema data names the spec.
+pub const COLLAB_SCHEMA_ENCODING: &str = "rsdfm-wire-spec";
+/// Message encoding of JSON channels.
+pub const JSON_ENCODING: &str = "json";
+/// Schema encoding of JSON channels.
+pub const JSONSCHEMA_ENCODING: &str = "jsonschema";
+
+/// The topic of sender `sender`'s collaboration messages.
+pub fn collab_topic(sender: u32) -> String {
+    format!("/uav/{sender}/collab")
+}
+
+fn collab_schema_data() -> String {
+    format!(
+        "rsdfm collaboration message, wire format version {FORMAT_VERSION} ({MESSAGE_ENCODING}); \
+         specification: docs/wire-format.md"
+    )
+}
+
+fn recording_error(context: &str, e: impl std::fmt::Display) -> CodecError {
+    CodecError::Recording(format!("{context}: {e}"))
+}
+
+/// Writer settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecorderOptions {
+    /// Uncompressed bytes after which a chunk is closed (smaller chunks lose less when a process dies).
+    pub chunk_size: u64,
+    /// zstd level of the chunks.
+    pub zstd_level: u32,
+}
+
+impl Default for RecorderOptions {
+    fn default() -> Self {
+        RecorderOptions { chunk_size: 1 << 20, zstd_level: 3 }
+    }
+}
+
+/// Writes one session's MCAP file.
+pub struct Recorder {
+    /// `None` once closed.
+    writer: Option<Writer<BufWriter<File>>>,
+    /// Channel id and schema (name, data) of each topic written so far.
+    channels: HashMap<String, (u16, String, String)>,
+    /// MCAP sequence number of the next message of each channel.
+    sequences: HashMap<u16, u32>,
+}
+
+impl Recorder {
+    /// Creates `path` and writes a metadata record `name` holding `metadata` (the session's config).
+    pub fn create(
+        path: &Path,
+        metadata: &BTreeMap<String, String>,
+        name: &str,
+        options: RecorderOptions,
+    ) -> Result<Self> {
+        let file = File::create(path).map_err(|e| recording_error(&format!("cannot create {}", path.display()), e))?;
+        let writer = WriteOptions::new()
+            .profile("")
+            .library(format!("rsdfm-codec {}", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(options.zstd_level)
+            .chunk_size(Some(options.chunk_size))
+            .create(BufWriter::new(file))
+            .map_err(|e| recording_error("cannot start the MCAP file", e))?;
+        let mut recorder = Recorder { writer: Some(writer), channels: HashMap::new(), sequences: HashMap::new() };
+        recorder.add_metadata(name, metadata)?;
+        Ok(recorder)
+    }
+
+    fn writer(&mut self) -> Result<&mut Writer<BufWriter<File>>> {
+        self.writer.as_mut().ok_or_else(|| CodecError::Recording("the recorder is closed".to_string()))
+    }
+
+    /// The channel of `topic`, created on first use; a topic keeps the schema it was created with.
+    fn channel(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema_encoding: &str,
+        schema_data: &str,
+        message_encoding: &str,
+        channel_metadata: BTreeMap<String, String>,
+    ) -> Result<u16> {
+        if let Some((id, name, data)) = self.channels.get(topic) {
+            if name != schema_name || data != schema_data {
+                return Err(CodecError::Recording(format!(
+                    "topic {topic} was created with schema '{name}', cannot write schema '{schema_name}' to it"
+                )));
+            }
+            return Ok(*id);
+        }
+        let writer = self.writer()?;
+        let schema_id = writer
+            .add_schema(schema_name, schema_encoding, schema_data.as_bytes())
+            .map_err(|e| recording_error("cannot add a schema", e))?;
+        let id = writer
+            .add_channel(schema_id, topic, message_encoding, &channel_metadata)
+            .map_err(|e| recording_error("cannot add a channel", e))?;
+        self.channels.insert(topic.to_string(), (id, schema_name.to_string(), schema_data.to_string()));
+        Ok(id)
+    }
+
+    fn write_to(&mut self, channel_id: u16, data: &[u8], log_time_ns: u64) -> Result<()> {
+        let sequence = self.sequences.entry(channel_id).or_insert(0);
+        let header = MessageHeader { channel_id, sequence: *sequence, log_time: log_time_ns, publish_time: log_time_ns };
+        *sequence = sequence.wrapping_add(1);
+        self.writer()?.write_to_known_channel(&header, data).map_err(|e| recording_error("cannot write a message", e))
+    }
+
+    /// Records a wire message (verified first) on its sender's `/uav/<id>/collab` channel.
+    pub fn write_message(&mut self, data: &[u8], log_time_ns: u64) -> Result<()> {
+        let info = wire::decode_header(data)?;
+        let sender = info.header.sender;
+        let channel_metadata = BTreeMap::from([("sender".to_string(), sender.to_string())]);
+        let id = self.channel(
+            &collab_topic(sender),
+            COLLAB_SCHEMA_NAME,
+            COLLAB_SCHEMA_ENCODING,
+            &collab_schema_data(),
+            MESSAGE_ENCODING,
+            channel_metadata,
+        )?;
+        self.write_to(id, data, log_time_ns)
+    }
+
+    /// Records a JSON message on `topic`, whose schema is the JSON Schema `schema_json` named `schema_name`.
+    pub fn write_json(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema_json: &str,
+        message_json: &[u8],
+        log_time_ns: u64,
+    ) -> Result<()> {
+        if topic.is_empty() || schema_name.is_empty() {
+            return Err(CodecError::Recording("a JSON channel needs a topic and a schema name".to_string()));
+        }
+        if std::str::from_utf8(message_json).is_err() {
+            return Err(CodecError::Recording(format!("message on {topic} is not UTF-8 JSON")));
+        }
+        let id =
+            self.channel(topic, schema_name, JSONSCHEMA_ENCODING, schema_json, JSON_ENCODING, BTreeMap::new())?;
+        self.write_to(id, message_json, log_time_ns)
+    }
+
+    /// Writes a metadata record.
+    pub fn add_metadata(&mut self, name: &str, values: &BTreeMap<String, String>) -> Result<()> {
+        let record = Metadata { name: name.to_string(), metadata: values.clone() };
+        self.writer()?.write_metadata(&record).map_err(|e| recording_error("cannot write metadata", e))
+    }
+
+    /// Finishes the file (last chunk, summary, footer) and closes it; later calls do nothing.
+    pub fn close(&mut self) -> Result<()> {
+        if let Some(mut writer) = self.writer.take() {
+            writer.finish().map_err(|e| recording_error("cannot finish the MCAP file", e))?;
+            let buffered = writer.into_inner();
+            buffered.into_inner().map_err(|e| recording_error("cannot flush the MCAP file", e.error()))?;
+        }
+        Ok(())
+    }
+
+    /// Whether [`Self::close`] has been called.
+    pub fn is_closed(&self) -> bool {
+        self.writer.is_none()
+    }
+}
+
+/// One channel of a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChannelInfo {
+    pub topic: String,
+    pub schema_name: String,
+    pub message_encoding: String,
+    /// Messages read on this channel.
+    pub count: usize,
+}
+
+/// One message of a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordedMessage {
+    /// Index into [`Recording::channels`].
+    pub channel: usize,
+    pub log_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// Everything readable from a recording.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Recording {
+    pub channels: Vec<ChannelInfo>,
+    /// Metadata records by name (records sharing a name are merged, later keys winning).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Messages in log-time order (ties in file order).
+    pub messages: Vec<RecordedMessage>,
+    /// Whether the file ended (or broke) before its end magic.
+    pub truncated: bool,
+    /// What was skipped or where reading stopped, human-readable.
+    pub warnings: Vec<String>,
+}
+
+/// Schemas and channels seen so far, and the messages read, keyed by MCAP ids.
+#[derive(Default)]
+struct ScanState {
+    schemas: HashMap<u16, String>,
+    channel_index: HashMap<u16, usize>,
+    recording: Recording,
+}
+
+impl ScanState {
+    /// Applies one record; chunks are handled by the caller.
+    fn apply(&mut self, record: Record<'_>) {
+        match record {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, header.name);
+            }
+            Record::Channel(channel) => {
+                if self.channel_index.contains_key(&channel.id) {
+                    return;
+                }
+                let schema_name = self.schemas.get(&channel.schema_id).cloned().unwrap_or_default();
+                self.channel_index.insert(channel.id, self.recording.channels.len());
+                self.recording.channels.push(ChannelInfo {
+                    topic: channel.topic,
+                    schema_name,
+                    message_encoding: channel.message_encoding,
+                    count: 0,
+                });
+            }
+            Record::Message { header, data } => match self.channel_index.get(&header.channel_id) {
+                Some(&channel) => {
+                    self.recording.channels[channel].count += 1;
+                    self.recording.messages.push(RecordedMessage {
+                        channel,
+                        log_time_ns: header.log_time,
+                        data: data.into_owned(),
+                    });
+                }
+                None => self
+                    .recording
+                    .warnings
+                    .push(format!("skipped a message on unknown channel id {}", header.channel_id)),
+            },
+            Record::Metadata(metadata) => {
+                self.recording.metadata.entry(metadata.name).or_default().extend(metadata.metadata);
+            }
+            _ => {}
+        }
+    }
+}
+
+impl Recording {
+    /// Reads the recording at `path` (see [`Self::from_bytes`]).
+    pub fn read(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| recording_error(&format!("cannot read {}", path.display()), e))?;
+        Self::from_bytes(&bytes)
+    }
+
+    /// Reads a recording from its bytes, tolerating a cut at any byte.
+    ///
+    /// Fails with [`CodecError::Recording`] only when the bytes are not an MCAP file at all; a file that
+    /// stops early or is damaged part-way yields what came before and sets `truncated` with a warning.
+    /// A damaged chunk inside an otherwise intact file is skipped with a warning.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let magic_len = mcap::MAGIC.len().min(bytes.len());
+        if bytes[..magic_len] != mcap::MAGIC[..magic_len] {
+            return Err(CodecError::Recording("not an MCAP file (bad magic)".to_string()));
+        }
+        let mut state = ScanState::default();
+        let reader = mcap::read::LinearReader::new(bytes).map_err(|e| recording_error("cannot read", e))?;
+        let mut finished = false;
+        for record in reader {
+            match record {
+                Ok(Record::Chunk { header, data }) => {
+                    let start_time = header.message_start_time;
+                    let inner: std::result::Result<Vec<Record<'_>>, McapError> =
+                        match mcap::read::ChunkReader::new(header, &data) {
+                            Ok(chunk) => chunk.collect(),
+                            Err(e) => Err(e),
+                        };
+                    match inner {
+                        Ok(records) => records.into_iter().for_each(|r| state.apply(r)),
+                        Err(e) => state
+                            .recording
+                            .warnings
+                            .push(format!("skipped a damaged chunk (first message at {start_time} ns): {e}")),
+                    }
+                }
+                Ok(Record::Footer(_)) => finished = true,
+                Ok(record) => state.apply(record),
+                Err(e) => {
+                    let n = state.recording.messages.len();
+                    let why = match e {
+                        McapError::UnexpectedEof => "the file ends early".to_string(),
+                        other => format!("the file is damaged ({other})"),
+                    };
+                    state.recording.truncated = true;
+                    state.recording.warnings.push(format!(
+                        "recording is incomplete: {why}; read {n} messages from the complete chunks before it"
+                    ));
+                    break;
+                }
+            }
+        }
+        if !finished && !state.recording.truncated {
+            state.recording.truncated = true;
+            state.recording.warnings.push("recording has no footer".to_string());
+        }
+        state.recording.messages.sort_by_key(|m| m.log_time_ns);
+        Ok(state.recording)
+    }
+}

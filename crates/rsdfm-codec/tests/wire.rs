@@ -1,0 +1,298 @@
+//! Wire format: round trips, quantisation bounds, and bad input of every kind.
+
+mod common;
+
+use common::{sample_header, sample_message, sample_tensors, Rng};
+use proptest::prelude::*;
+use rsdfm_codec::wire::{HEADER_LEN, MAX_NDIM};
+use rsdfm_codec::{decode, decode_header, decode_with_limits, encode, CodecError, DecodeLimits, Dtype, EncodeOptions};
+
+const DTYPES: [Dtype; 3] = [Dtype::F32, Dtype::F16, Dtype::Int8];
+
+/// Rewrites the CRC trailer after a deliberate edit, so the edit itself is what the decoder sees.
+fn reseal(message: &mut [u8]) {
+    let n = message.len();
+    let crc = crc32fast::hash(&message[..n - 4]);
+    message[n - 4..].copy_from_slice(&crc.to_le_bytes());
+}
+
+#[test]
+fn round_trip_every_dtype_with_and_without_zstd() {
+    let tensors = sample_tensors();
+    for dtype in DTYPES {
+        for zstd_level in [0, 3] {
+            let bytes = sample_message(dtype, zstd_level);
+            let message = decode(&bytes).unwrap();
+            assert_eq!(message.info.header, sample_header());
+            assert_eq!(message.info.compressed, zstd_level > 0);
+            assert_eq!(message.info.nbytes, bytes.len());
+            assert_eq!(message.info.version, 1);
+            assert_eq!(message.tensors.len(), 2);
+            for ((name, shape, values), decoded) in tensors.iter().zip(&message.tensors) {
+                assert_eq!(&decoded.name, name);
+                assert_eq!(&decoded.shape, shape);
+                let max_error =
+                    values.iter().zip(&decoded.values).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                match dtype {
+                    Dtype::F32 => assert_eq!(&decoded.values, values),
+                    Dtype::F16 => assert!(max_error < 4e-3, "{max_error}"),
+                    Dtype::Int8 => assert!(max_error < 0.05, "{max_error}"),
+                }
+            }
+            let header_only = decode_header(&bytes).unwrap();
+            assert_eq!(header_only, message.info);
+        }
+    }
+}
+
+#[test]
+fn zstd_shrinks_sparse_payloads() {
+    for dtype in DTYPES {
+        assert!(sample_message(dtype, 3).len() < sample_message(dtype, 0).len());
+    }
+}
+
+#[test]
+fn int8_error_is_at_most_half_a_step_per_channel() {
+    let mut rng = Rng::new(7);
+    let (channels, per_channel) = (6, 500);
+    let values: Vec<f32> = (0..channels * per_channel)
+        .map(|i| {
+            let c = i / per_channel;
+            // Channels with very different ranges: all positive, all negative, mixed, tiny, huge, constant.
+            match c {
+                0 => rng.range(0.5, 2.0) as f32,
+                1 => rng.range(-7.0, -3.0) as f32,
+                2 => rng.range(-1.0, 1.0) as f32,
+                3 => rng.range(-1e-6, 1e-6) as f32,
+                4 => rng.range(-3e30, 1e30) as f32,
+                _ => 2.5,
+            }
+        })
+        .collect();
+    let shape = [channels, 20, 25];
+    let tensors = [rsdfm_codec::TensorView { name: "x", shape: &shape, values: &values }];
+    let bytes =
+        encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap();
+    let decoded = &decode(&bytes).unwrap().tensors[0].values;
+    let scales_at = HEADER_LEN + 1 + 1 + 1 + 1 + 4 * 3 + 8;
+    for c in 0..channels {
+        let s = &bytes[scales_at + 4 * c..scales_at + 4 * c + 4];
+        let scale = f32::from_le_bytes([s[0], s[1], s[2], s[3]]);
+        let channel = &values[c * per_channel..(c + 1) * per_channel];
+        let lo = channel.iter().fold(0.0f32, |a, &b| a.min(b));
+        let hi = channel.iter().fold(0.0f32, |a, &b| a.max(b));
+        assert!(f64::from(scale) * 255.0 >= f64::from(hi) - f64::from(lo), "channel {c}: scale too small");
+        for (x, y) in channel.iter().zip(&decoded[c * per_channel..(c + 1) * per_channel]) {
+            let bound = f64::from(scale) / 2.0 * (1.0 + 1e-6) + f64::from(x.abs()) * 1e-7;
+            assert!((f64::from(*x) - f64::from(*y)).abs() <= bound, "channel {c}: {x} -> {y}, scale {scale}");
+        }
+    }
+    // Zero is exact, whatever the channel's range.
+    let zeros = [0.0f32, -1.0, 5.0, 0.0];
+    let shape = [1, 4];
+    let tensors = [rsdfm_codec::TensorView { name: "z", shape: &shape, values: &zeros }];
+    let bytes = encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap();
+    let decoded = &decode(&bytes).unwrap().tensors[0].values;
+    assert_eq!((decoded[0], decoded[3]), (0.0, 0.0));
+}
+
+#[test]
+fn f16_values_are_ieee_half_round_to_nearest_even() {
+    // 1 + 2⁻¹¹ is halfway between 1 and the next half (1 + 2⁻¹⁰): ties go to the even mantissa (1).
+    let values = [1.0f32, 1.0 + 2f32.powi(-11), 1.0 + 3.0 * 2f32.powi(-11), 65504.0, -2f32.powi(-24), 0.1];
+    let shape = [1, values.len()];
+    let tensors = [rsdfm_codec::TensorView { name: "h", shape: &shape, values: &values }];
+    let bytes = encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::F16, zstd_level: 0 }).unwrap();
+    let decoded = &decode(&bytes).unwrap().tensors[0].values;
+    let expected = [1.0f32, 1.0, 1.0 + 2.0 * 2f32.powi(-10), 65504.0, -2f32.powi(-24), 0.099975586];
+    assert_eq!(decoded.as_slice(), expected.as_slice());
+    for (x, y) in values.iter().zip(decoded) {
+        assert_eq!(half::f16::from_f32(*x).to_f32(), *y);
+    }
+}
+
+#[test]
+fn encode_rejects_bad_input() {
+    let header = sample_header();
+    let options = EncodeOptions::default();
+    let ok = vec![1.0f32; 4];
+    let shape = [1usize, 2, 2];
+    let view = |values: &'static [f32]| rsdfm_codec::TensorView { name: "t", shape: &[1, 2, 2], values };
+    let is_encode_error = |r: Result<Vec<u8>, CodecError>| matches!(r, Err(CodecError::Encode(_)));
+    assert!(is_encode_error(encode(&header, &[view(&[1.0, f32::NAN, 0.0, 0.0])], options)));
+    assert!(is_encode_error(encode(&header, &[view(&[1.0, f32::INFINITY, 0.0, 0.0])], options)));
+    let f16 = EncodeOptions { dtype: Dtype::F16, zstd_level: 0 };
+    assert!(is_encode_error(encode(&header, &[view(&[1e6, 0.0, 0.0, 0.0])], f16)));
+    let wrong_len = rsdfm_codec::TensorView { name: "t", shape: &shape, values: &ok[..3] };
+    assert!(is_encode_error(encode(&header, &[wrong_len], options)));
+    let good = rsdfm_codec::TensorView { name: "t", shape: &shape, values: &ok };
+    assert!(is_encode_error(encode(&header, &[good, good], options)));
+    let unnamed = rsdfm_codec::TensorView { name: "", shape: &shape, values: &ok };
+    assert!(is_encode_error(encode(&header, &[unnamed], options)));
+    let too_many_dims = [1usize; MAX_NDIM + 1];
+    let deep = rsdfm_codec::TensorView { name: "t", shape: &too_many_dims, values: &ok[..1] };
+    assert!(is_encode_error(encode(&header, &[deep], options)));
+    for zstd_level in [-1, 23] {
+        assert!(is_encode_error(encode(&header, &[good], EncodeOptions { dtype: Dtype::F32, zstd_level })));
+    }
+    let mut bad = header;
+    bad.pose.yaw = f64::NAN;
+    assert!(is_encode_error(encode(&bad, &[good], options)));
+    let mut bad = header;
+    bad.grid.resolution = 0.0;
+    assert!(is_encode_error(encode(&bad, &[good], options)));
+    let mut bad = header;
+    bad.window = 0;
+    assert!(is_encode_error(encode(&bad, &[good], options)));
+}
+
+#[test]
+fn every_truncation_is_a_truncated_error() {
+    for dtype in DTYPES {
+        for zstd_level in [0, 3] {
+            let bytes = sample_message(dtype, zstd_level);
+            for n in 0..bytes.len() {
+                match decode(&bytes[..n]) {
+                    Err(CodecError::Truncated(_)) => {}
+                    other => panic!("{dtype:?} zstd {zstd_level}, {n} of {} bytes: {other:?}", bytes.len()),
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn trailing_bytes_are_invalid() {
+    let mut bytes = sample_message(Dtype::F32, 0);
+    bytes.push(0);
+    assert!(matches!(decode(&bytes), Err(CodecError::InvalidMessage(_))));
+}
+
+#[test]
+fn wrong_magic_and_unknown_version() {
+    let mut bytes = sample_message(Dtype::Int8, 0);
+    bytes[0] = b'X';
+    assert!(matches!(decode(&bytes), Err(CodecError::BadMagic { .. })));
+    assert!(matches!(decode(b"PK\x03"), Err(CodecError::BadMagic { .. })));
+    let mut bytes = sample_message(Dtype::Int8, 0);
+    bytes[4..6].copy_from_slice(&2u16.to_le_bytes());
+    reseal(&mut bytes);
+    assert!(matches!(decode(&bytes), Err(CodecError::UnsupportedVersion { found: 2, supported: 1 })));
+}
+
+#[test]
+fn huge_tensor_claims_exceed_limits_without_allocating() {
+    // First tensor's first dimension sits after the header, the name length byte, "high", dtype and ndim.
+    let dim_at = HEADER_LEN + 1 + 4 + 1 + 1;
+    let mut bytes = sample_message(Dtype::F32, 0);
+    for d in 0..3 {
+        bytes[dim_at + 4 * d..dim_at + 4 * d + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    }
+    // ~8·10²⁸ values: any attempt to allocate them would abort the test process.
+    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded(_))));
+    assert!(matches!(decode(&bytes[..dim_at + 12]), Err(CodecError::LimitExceeded(_))));
+
+    let mut bytes = sample_message(Dtype::F32, 0);
+    bytes[108..116].copy_from_slice(&(u64::MAX / 2).to_le_bytes());
+    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded(_))));
+
+    let tight = DecodeLimits { max_tensor_elements: 100, ..DecodeLimits::default() };
+    let bytes = sample_message(Dtype::F32, 0);
+    assert!(matches!(decode_with_limits(&bytes, &tight), Err(CodecError::LimitExceeded(_))));
+    let few = DecodeLimits { max_tensors: 1, ..DecodeLimits::default() };
+    assert!(matches!(decode_with_limits(&bytes, &few), Err(CodecError::LimitExceeded(_))));
+}
+
+#[test]
+fn structural_errors_are_invalid_message() {
+    let cases: [(usize, u8); 4] = [
+        (6, 0x02),                       // unknown flag bit
+        (HEADER_LEN + 1 + 4, 9),         // unknown dtype code
+        (HEADER_LEN + 1 + 4 + 1, 0),     // zero dimensions
+        (HEADER_LEN + 1 + 4 + 1 + 1, 0), // a zero-sized dimension
+    ];
+    for (offset, value) in cases {
+        let mut bytes = sample_message(Dtype::F32, 0);
+        bytes[offset] = value;
+        reseal(&mut bytes);
+        assert!(matches!(decode(&bytes), Err(CodecError::InvalidMessage(_))), "offset {offset}");
+    }
+    // A non-finite grid behind a valid checksum.
+    let mut bytes = sample_message(Dtype::F32, 0);
+    bytes[92..100].copy_from_slice(&f64::NAN.to_le_bytes());
+    reseal(&mut bytes);
+    assert!(matches!(decode(&bytes), Err(CodecError::InvalidMessage(_))));
+    // An int8 scale of zero behind a valid checksum.
+    let mut bytes = sample_message(Dtype::Int8, 0);
+    let scales_at = HEADER_LEN + (1 + 4 + 1 + 1 + 12 + 8) + (1 + 3 + 1 + 1 + 12 + 8);
+    bytes[scales_at..scales_at + 4].copy_from_slice(&0f32.to_le_bytes());
+    reseal(&mut bytes);
+    assert!(matches!(decode(&bytes), Err(CodecError::InvalidMessage(_))));
+}
+
+#[test]
+fn ten_thousand_single_byte_flips_give_typed_errors() {
+    let mut rng = Rng::new(11);
+    let messages: Vec<Vec<u8>> =
+        DTYPES.iter().flat_map(|&d| [sample_message(d, 0), sample_message(d, 3)]).collect();
+    let mut checksum_errors = 0;
+    for i in 0..10_000 {
+        let mut bytes = messages[i % messages.len()].clone();
+        let at = rng.below(bytes.len());
+        bytes[at] ^= 1 + rng.below(255) as u8;
+        match decode(&bytes) {
+            Ok(_) => panic!("flip at {at} decoded"),
+            Err(CodecError::ChecksumMismatch { .. }) => checksum_errors += 1,
+            Err(
+                CodecError::Truncated(_)
+                | CodecError::BadMagic { .. }
+                | CodecError::UnsupportedVersion { .. }
+                | CodecError::LimitExceeded(_)
+                | CodecError::InvalidMessage(_),
+            ) => {}
+            Err(other) => panic!("flip at {at}: unexpected {other:?}"),
+        }
+    }
+    assert!(checksum_errors > 8_000, "{checksum_errors}");
+}
+
+#[test]
+fn header_only_decode_skips_the_payload() {
+    let bytes = sample_message(Dtype::Int8, 3);
+    let info = decode_header(&bytes).unwrap();
+    let names: Vec<_> = info.tensors.iter().map(|t| (t.name.as_str(), t.dtype, t.shape.clone())).collect();
+    assert_eq!(names, [("high", Dtype::Int8, vec![4, 8, 8]), ("low", Dtype::Int8, vec![4, 2, 2])]);
+    assert_eq!(info.tensors[0].payload_bytes, 4 * 5 + 256);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(4096))]
+
+    #[test]
+    fn decode_of_arbitrary_bytes_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
+        prop_assert!(decode(&bytes).is_err());
+    }
+
+    #[test]
+    fn decode_of_damaged_messages_never_panics(
+        dtype in 0u8..3,
+        zstd in any::<bool>(),
+        edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8),
+        cut in any::<prop::sample::Index>(),
+        reseal_crc in any::<bool>(),
+    ) {
+        let mut bytes = sample_message(Dtype::from_code(dtype).unwrap(), if zstd { 3 } else { 0 });
+        for (at, value) in &edits {
+            let i = at.index(bytes.len());
+            bytes[i] = *value;
+        }
+        if reseal_crc {
+            reseal(&mut bytes);
+        }
+        let n = cut.index(bytes.len() + 1);
+        // Either a typed error or, if the edits were no-ops or only touched free values, a message.
+        let _ = decode(&bytes[..n]);
+        let _ = decode(&bytes);
+    }
+}

@@ -1,0 +1,166 @@
+"""Torch glue for the codec: the exchange path the model trains and runs through.
+
+Nothing here computes a warp or a quantisation itself: :func:`warp_tensor` calls the crate's warp forward
+and its exact adjoint backward, and :func:`transmit` round-trips tensors through real wire bytes, so that
+training, evaluation and a live session exchange features by the same code (DESIGN.md §1).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from rsdfm import codec
+from rsdfm.geometry import BevGrid, relative_se2
+
+PoseLike = Sequence[float] | np.ndarray | torch.Tensor
+
+
+def _poses(name: str, pose: PoseLike, batch: int | None) -> list[tuple[float, float, float]]:
+    """One ``(x, y, yaw)`` per batch element from a pose ``[3]`` or per-element poses ``[B, 3]``."""
+    array = (
+        pose.detach().cpu().double().numpy() if isinstance(pose, torch.Tensor) else np.asarray(pose, float)
+    )
+    if array.shape == (3,):
+        return [tuple(array.tolist())] * (batch or 1)
+    if batch is not None and array.shape == (batch, 3):
+        return [tuple(row) for row in array.tolist()]
+    expected = "[3]" if batch is None else f"[3] or [{batch}, 3]"
+    raise ValueError(f"{name} must have shape {expected}, got {list(array.shape)}")
+
+
+def _apply(op: Any, maps: torch.Tensor, src: list, dst: list, grid: Sequence[float]) -> torch.Tensor:
+    """Run a crate warp (or adjoint) over ``[B, C, Y, X]`` with one pose pair per batch element."""
+    device, dtype = maps.device, maps.dtype
+    array = maps.detach().cpu().numpy()
+    if len(set(zip(src, dst, strict=True))) == 1:
+        # One pose pair for the whole batch: a single call over B·C channels shares the weights.
+        flat = op(array.reshape(-1, *array.shape[2:]), src[0], dst[0], grid)
+        out = flat.reshape(array.shape)
+    else:
+        out = np.stack([op(array[b], src[b], dst[b], grid) for b in range(array.shape[0])])
+    return torch.from_numpy(out).to(device=device, dtype=dtype)
+
+
+class _WarpFunction(torch.autograd.Function):
+    """Forward: the crate's bilinear SE(2) warp; backward: the crate's exact adjoint of it."""
+
+    @staticmethod
+    def forward(ctx: Any, features: torch.Tensor, src: list, dst: list, grid: tuple) -> torch.Tensor:
+        ctx.warp_args = (src, dst, grid)
+        return _apply(codec.warp, features, src, dst, grid)
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, None, None, None]:
+        if not ctx.needs_input_grad[0]:
+            return None, None, None, None
+        src, dst, grid = ctx.warp_args
+        return _apply(codec.warp_adjoint, grad_out.contiguous(), src, dst, grid), None, None, None
+
+
+def warp_tensor(
+    features: torch.Tensor, src_pose: PoseLike, dst_pose: PoseLike, grid: Sequence[float]
+) -> torch.Tensor:
+    """Differentiable SE(2) warp of BEV maps from the sender's ground frame into the receiver's.
+
+    Args:
+        features: ``[C, Y, X]`` or ``[B, C, Y, X]`` on ``grid`` in the sender's ground frame,
+            float32 or float64, on any device (computed on the CPU by the crate).
+        src_pose, dst_pose: sender / receiver ground poses ``(x, y, yaw)`` in the world, ``[3]``, or
+            ``[B, 3]`` for a batch whose elements come from different frames.
+        grid: ``(x_min, x_max, y_min, y_max, resolution)``.
+
+    Returns:
+        The maps in the receiver's ground frame, same shape, dtype and device as ``features``.
+        Gradients flow to ``features`` (through the crate's adjoint), not to the poses.
+    """
+    if features.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"warp_tensor takes float32 or float64 features, got {features.dtype}")
+    if features.dim() not in (3, 4):
+        raise ValueError(f"features must be [C, Y, X] or [B, C, Y, X], got {list(features.shape)}")
+    batched = features.dim() == 4
+    batch = features.shape[0] if batched else None
+    src, dst = _poses("src_pose", src_pose, batch), _poses("dst_pose", dst_pose, batch)
+    maps = features if batched else features.unsqueeze(0)
+    out = _WarpFunction.apply(maps, src, dst, tuple(float(v) for v in grid))
+    return out if batched else out.squeeze(0)
+
+
+def grid_sample_theta(
+    src_pose: Sequence[float], dst_pose: Sequence[float], grid: Sequence[float]
+) -> np.ndarray:
+    """The ``[2, 3]`` matrix under which torch computes the same warp as the crate.
+
+    ``F.grid_sample(maps, F.affine_grid(theta, size, align_corners=False), padding_mode="zeros",
+    align_corners=False)`` samples the sender map at T_src→dst⁻¹ p for every receiver cell centre p, as
+    :func:`rsdfm.codec.warp` does. With align_corners=False the normalised coordinate u ∈ [-1, 1] of an axis
+    spans the outer cell edges, so metric x = a·u + b with a = X·res / 2, b = x_min + a (and so for y);
+    theta is that map, conjugating T⁻¹. The test suite uses it as the oracle and the benchmark as the
+    baseline.
+    """
+    bev = BevGrid(*grid)
+    rows, cols = bev.shape
+    ax, ay = cols * bev.resolution / 2, rows * bev.resolution / 2
+    to_metric = np.array([[ax, 0.0, bev.x_min + ax], [0.0, ay, bev.y_min + ay], [0.0, 0.0, 1.0]])
+    receiver_to_sender = relative_se2(dst_pose, src_pose)  # T_src→dst⁻¹ = T_dst→src
+    return (np.linalg.inv(to_metric) @ receiver_to_sender @ to_metric)[:2]
+
+
+class _StraightThrough(torch.autograd.Function):
+    """Value of the decoded tensor, gradient of the identity to the tensor that was encoded."""
+
+    @staticmethod
+    def forward(ctx: Any, sent: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
+        return received
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return grad_out, None
+
+
+def transmit(
+    tensors: Mapping[str, torch.Tensor],
+    *,
+    sender: int,
+    seq: int,
+    stamp_ns: int,
+    pose: Sequence[float],
+    altitude: float,
+    grid: Sequence[float],
+    window: int,
+    quant: str = "f32",
+    zstd_level: int = 0,
+) -> tuple[bytes, dict[str, torch.Tensor]]:
+    """Send tensors through the wire format and back: encode with the crate, decode the bytes.
+
+    Args:
+        tensors: named maps ``[C_k, Y_k, X_k]`` in the sender's ground frame (``high``, ``low``, ...).
+        sender, seq, stamp_ns, pose, altitude, grid, window, quant, zstd_level: as :func:`rsdfm.codec.encode`.
+
+    Returns:
+        ``(message bytes, decoded tensors)``. Each decoded tensor has the value the receiver sees (exact for
+        ``f32``, quantised for ``f16`` / ``int8``), the input's dtype and device, and a straight-through
+        gradient: the identity to the input.
+    """
+    arrays = {name: tensor.detach().cpu().float().numpy() for name, tensor in tensors.items()}
+    data = codec.encode(
+        arrays,
+        sender=sender,
+        seq=seq,
+        stamp_ns=stamp_ns,
+        pose=pose,
+        altitude=altitude,
+        grid=grid,
+        window=window,
+        quant=quant,
+        zstd_level=zstd_level,
+    )
+    decoded = codec.decode(data).tensors
+    received = {}
+    for name, sent in tensors.items():
+        value = torch.from_numpy(decoded[name]).to(device=sent.device, dtype=sent.dtype)
+        received[name] = _StraightThrough.apply(sent, value) if sent.requires_grad else value
+    return data, received

@@ -1,0 +1,22 @@
+# Sized for a 2-core CPU (the shipped checkpoint): images 144×256, a 1.5 M-parameter Swin (embed 40,
+# depths 2-2-4), C = 32, 48 relative depth bins, BEV [-75, 75]² m at 1.5 m (100×100), HLFDC M = 4.
+base: paper
+model:
+  channels: 32
+  bev: {resolution: 1.5}
+  encoder:
+    image_height: 144
+    image_width: 256
+    embed_dim: 40
+    depths: [2, 2, 4]
+    num_heads: [2, 4, 8]
+    drop_path: 0.05
+    neck_stages: [1, 2]
+    neck_channels: 64
+  gbg: {num_bins: 48}
+  head: {head_channels: 32}
+train:
+  epochs: 12
+  batch_size: 1
+  warmup_steps: 50
+  time_budget_minutes: 40

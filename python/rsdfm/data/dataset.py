@@ -1,0 +1,346 @@
+"""The multi-UAV dataset: one sample = one keyframe seen by every UAV camera.
+
+:class:`AirCoDataset` reads a nuScenes-layout root (``rsdfm simulate`` output, or Air-Co-Pred's layout
+where the UAVs are the cameras of one sample). Everything static is read once in ``__init__`` into plain
+numpy arrays per scene (poses, intrinsics, image paths, annotations per frame), so ``__getitem__`` only
+decodes images and rasterises targets, and the object pickles cheaply into DataLoader workers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rsdfm.data.config import CLASSES, DataConfig, label_of_category
+from rsdfm.data.tables import NuScenesTables
+from rsdfm.data.targets import bev_targets, boxes_in_ground_frame
+from rsdfm.errors import InputError, UsageError
+from rsdfm.geometry import ground_pose_from_camera, quaternion_to_matrix, quaternion_yaw, rigid_transform
+
+SPLITS_FILE = "splits.json"
+
+
+@dataclass
+class FrameAnnotations:
+    """Annotations of one keyframe: ``track`` [K] (scene-local track index), ``boxes`` [K, 9] world,
+    ``labels`` [K], ``num_views`` [K]."""
+
+    track: np.ndarray
+    boxes: np.ndarray
+    labels: np.ndarray
+    num_views: np.ndarray
+
+
+@dataclass
+class SceneRecord:
+    """Static data of one scene: per frame F and camera N."""
+
+    name: str
+    token: str
+    sample_tokens: list[str]
+    timestamps_us: np.ndarray  # [F]
+    image_paths: list[list[Path]]  # [F][N]
+    intrinsics: np.ndarray  # [F, N, 3, 3] of the stored images
+    image_sizes: np.ndarray  # [F, N, 2] stored (W, H)
+    cam_to_world: np.ndarray  # [F, N, 4, 4]
+    annotations: list[FrameAnnotations]
+
+
+def _pose(row: dict[str, Any]) -> np.ndarray:
+    return rigid_transform(quaternion_to_matrix(row["rotation"]), row["translation"])
+
+
+def read_splits(root: Path) -> dict[str, list[str]]:
+    """Scene names per split from ``root/splits.json``."""
+    path = root / SPLITS_FILE
+    if not path.is_file():
+        raise InputError(f"{path}: missing split file (use split='all' to read every scene)")
+    try:
+        with open(path) as f:
+            splits = json.load(f)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc.msg})") from None
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+        raise InputError(f"{path}: expected {{split: [scene names]}}")
+    return splits
+
+
+class AirCoDataset:
+    """``dataset[i]`` → the sample dict of the team contract (see ``rsdfm.data`` docs).
+
+    Args:
+        root: dataset root holding ``v1.0-*/`` tables and the image folders.
+        split: "train", "val" (scene lists from ``splits.json``) or "all".
+        config: image size, grids, horizons and target classes.
+    """
+
+    def __init__(self, root: Path | str, split: str = "train", config: DataConfig | None = None) -> None:
+        self.root = Path(root)
+        self.config = config or DataConfig()
+        self.segmentation_labels = self.config.segmentation_labels
+        tables = NuScenesTables(self.root, self.config.version)
+        scenes = tables.tables["scene"]
+        if split != "all":
+            splits = read_splits(self.root)
+            if split not in splits:
+                raise UsageError(f"{self.root / SPLITS_FILE}: no split '{split}' (have {sorted(splits)})")
+            by_name = {s["name"]: s for s in scenes}
+            missing = [n for n in splits[split] if n not in by_name]
+            if missing:
+                raise InputError(f"{self.root / SPLITS_FILE}: split '{split}' names unknown scene {missing[0]}")
+            scenes = [by_name[n] for n in splits[split]]
+        self.cameras = self._camera_channels(tables)
+        self.scenes = [self._read_scene(tables, scene) for scene in scenes]
+        self.index = [(s, f) for s, scene in enumerate(self.scenes) for f in range(len(scene.sample_tokens))]
+
+    # --- static data ------------------------------------------------------------------------------
+
+    def _camera_channels(self, tables: NuScenesTables) -> tuple[str, ...]:
+        channels = sorted(
+            {row["channel"] for row in tables.tables["sensor"] if row.get("modality", "camera") == "camera"},
+            key=lambda c: (len(c), c),  # UAV_2 before UAV_10
+        )
+        if self.config.cameras is None:
+            if not channels:
+                raise InputError(f"{tables.table_dir / 'sensor.json'}: no camera sensors")
+            return tuple(channels)
+        unknown = [c for c in self.config.cameras if c not in channels]
+        if unknown:
+            raise UsageError(f"camera {unknown[0]} not in {tables.table_dir / 'sensor.json'} (have {channels})")
+        return tuple(self.config.cameras)
+
+    def _read_scene(self, tables: NuScenesTables, scene: dict[str, Any]) -> SceneRecord:
+        samples = tables.scene_samples(scene)
+        sample_index = {s["token"]: i for i, s in enumerate(samples)}
+        n_frames, n_cams = len(samples), len(self.cameras)
+        views: list[dict[str, dict]] = [{} for _ in samples]
+        for row in tables.tables["sample_data"]:
+            i = sample_index.get(row["sample_token"])
+            if i is None or not row.get("is_key_frame", True):
+                continue
+            sensor = tables.get("sensor", tables.get("calibrated_sensor", row["calibrated_sensor_token"])["sensor_token"])
+            if sensor["channel"] in self.cameras:
+                views[i][sensor["channel"]] = row
+        intrinsics = np.zeros((n_frames, n_cams, 3, 3))
+        cam_to_world = np.zeros((n_frames, n_cams, 4, 4))
+        sizes = np.zeros((n_frames, n_cams, 2), np.int64)
+        paths: list[list[Path]] = []
+        for i, sample in enumerate(samples):
+            frame_paths = []
+            for k, channel in enumerate(self.cameras):
+                row = views[i].get(channel)
+                if row is None:
+                    raise InputError(
+                        f"{tables.table_dir / 'sample_data.json'}: sample {sample['token']} has no {channel} image"
+                    )
+                path = self.root / row["filename"]
+                if not path.is_file():
+                    raise InputError(f"{path}: missing image of sample_data {row['token']}")
+                frame_paths.append(path)
+                calib = tables.get("calibrated_sensor", row["calibrated_sensor_token"])
+                ego = tables.get("ego_pose", row["ego_pose_token"])
+                intrinsics[i, k] = np.asarray(calib["camera_intrinsic"], dtype=np.float64)
+                cam_to_world[i, k] = _pose(ego) @ _pose(calib)
+                sizes[i, k] = (row.get("width", 0), row.get("height", 0))
+            paths.append(frame_paths)
+        annotations = self._read_annotations(tables, samples, sample_index)
+        return SceneRecord(
+            name=scene["name"], token=scene["token"], sample_tokens=[s["token"] for s in samples],
+            timestamps_us=np.array([s["timestamp"] for s in samples], np.int64), image_paths=paths,
+            intrinsics=intrinsics, image_sizes=sizes, cam_to_world=cam_to_world, annotations=annotations,
+        )  # fmt: skip
+
+    def _read_annotations(self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]):
+        per_frame: list[list[tuple[int, np.ndarray, int, int]]] = [[] for _ in samples]
+        tracks: dict[str, int] = {}
+        label_cache: dict[str, int | None] = {}
+        timestamps = [s["timestamp"] for s in samples]
+        for row in tables.tables["sample_annotation"]:
+            i = sample_index.get(row["sample_token"])
+            if i is None:
+                continue
+            instance = tables.get("instance", row["instance_token"])
+            category = instance["category_token"]
+            if category not in label_cache:
+                label_cache[category] = label_of_category(tables.get("category", category)["name"])
+            label = label_cache[category]
+            if label is None:
+                continue
+            track = tracks.setdefault(row["instance_token"], len(tracks))
+            velocity = row.get("velocity")
+            if velocity is None or any(v is None or not math.isfinite(v) for v in velocity[:2]):
+                velocity = self._finite_difference_velocity(tables, row, timestamps[i])
+            w, length, h = row["size"]
+            box = np.array([*row["translation"], w, length, h, quaternion_yaw(row["rotation"]), *velocity[:2]])
+            views = row.get("num_views_visible")
+            if views is None:  # datasets without our field: count the UAVs whose image the centre falls in
+                views = -1
+            per_frame[i].append((track, box, label, int(views)))
+        out = []
+        for rows in per_frame:
+            if rows:
+                track, boxes, labels, views = zip(*rows, strict=True)
+                out.append(FrameAnnotations(np.array(track), np.stack(boxes), np.array(labels), np.array(views)))
+            else:
+                out.append(FrameAnnotations(np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64),
+                                            np.zeros(0, np.int64)))  # fmt: skip
+        return out
+
+    @staticmethod
+    def _finite_difference_velocity(tables: NuScenesTables, row: dict, timestamp_us: int) -> list[float]:
+        """Velocity from the neighbouring annotations of the track (as the nuScenes devkit computes it)."""
+        prev = tables.get("sample_annotation", row["prev"]) if row.get("prev") else row
+        nxt = tables.get("sample_annotation", row["next"]) if row.get("next") else row
+        if prev is nxt:
+            return [0.0, 0.0]
+        t0 = tables.get("sample", prev["sample_token"])["timestamp"]
+        t1 = tables.get("sample", nxt["sample_token"])["timestamp"]
+        dt = (t1 - t0) * 1e-6
+        if dt <= 0 or dt > 1.5:
+            return [0.0, 0.0]
+        return [(nxt["translation"][0] - prev["translation"][0]) / dt, (nxt["translation"][1] - prev["translation"][1]) / dt]
+
+    # --- samples ----------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _visible(self, frame: FrameAnnotations, scene: SceneRecord, f: int) -> np.ndarray:
+        """Mask of the annotations kept by ``min_views_visible``."""
+        views = frame.num_views.copy()
+        unknown = views < 0
+        if unknown.any():
+            views[unknown] = self._centre_in_views(frame.boxes[unknown], scene, f)
+        return views >= self.config.min_views_visible, views
+
+    @staticmethod
+    def _centre_in_views(boxes: np.ndarray, scene: SceneRecord, f: int) -> np.ndarray:
+        """Number of cameras whose image contains each box centre (for datasets without visibility)."""
+        count = np.zeros(len(boxes), np.int64)
+        centres = np.concatenate([boxes[:, :3], np.ones((len(boxes), 1))], axis=1)
+        for k in range(scene.cam_to_world.shape[1]):
+            cam = centres @ np.linalg.inv(scene.cam_to_world[f, k]).T
+            z = cam[:, 2]
+            uv = cam[:, :2] / np.maximum(z[:, None], 1e-6) @ scene.intrinsics[f, k][:2, :2].T + scene.intrinsics[f, k][:2, 2]
+            width, height = scene.image_sizes[f, k]
+            count += (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+        return count
+
+    def _load_image(self, path: Path) -> tuple[np.ndarray, np.ndarray]:
+        """``([3, H, W] float32 in [0, 1], A [3, 3])`` with A mapping stored pixels to output pixels."""
+        from PIL import Image
+
+        out_w, out_h = self.config.image_size
+        try:
+            with Image.open(path) as image:
+                image = image.convert("RGB")
+                width, height = image.size
+                scale = max(out_w / width, out_h / height)  # cover, then centre-crop
+                new_w, new_h = max(out_w, round(width * scale)), max(out_h, round(height * scale))
+                if (new_w, new_h) != (width, height):
+                    image = image.resize((new_w, new_h), Image.Resampling.BILINEAR)
+                left, top = (new_w - out_w) // 2, (new_h - out_h) // 2
+                if (left, top, new_w, new_h) != (0, 0, out_w, out_h):
+                    image = image.crop((left, top, left + out_w, top + out_h))
+                array = np.asarray(image, dtype=np.float32) / 255.0
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read image ({exc})") from None
+        adjust = np.array([[new_w / width, 0, -left], [0, new_h / height, -top], [0, 0, 1.0]])
+        return np.ascontiguousarray(array.transpose(2, 0, 1)), adjust
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        import torch
+
+        s, f = self.index[i]
+        scene = self.scenes[s]
+        cfg = self.config
+        images, intrinsics = [], []
+        for k, path in enumerate(scene.image_paths[f]):
+            image, adjust = self._load_image(path)
+            images.append(image)
+            intrinsics.append(adjust @ scene.intrinsics[f, k])
+        cam_to_world = scene.cam_to_world[f]
+        poses, altitudes = zip(*(ground_pose_from_camera(c) for c in cam_to_world), strict=True)
+        ground_pose = np.stack(poses)
+
+        # Present boxes, and the tracks of the temporal window for the BEV targets.
+        frame = scene.annotations[f]
+        keep, views = self._visible(frame, scene, f)
+        boxes, labels = frame.boxes[keep], frame.labels[keep]
+        frames = list(range(f - cfg.past_frames, f + cfg.future_frames + 1))
+        time_valid = np.array([0 <= t < len(scene.sample_tokens) for t in frames])
+        window = []
+        for t, valid in zip(frames, time_valid, strict=True):
+            if not valid:
+                window.append((np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64)))
+                continue
+            ann = scene.annotations[t]
+            keep_t, _ = self._visible(ann, scene, t)
+            keep_t &= np.isin(ann.labels, self.segmentation_labels)
+            window.append((ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t]))
+        # Sample-local instance ids 1..K (same id for a track at every time and in every UAV).
+        tracks = np.unique(np.concatenate([w[0] for w in window])) if window else np.zeros(0, np.int64)
+        id_of_track = {int(t): n + 1 for n, t in enumerate(tracks)}
+        semantic_of_id = np.zeros(len(tracks) + 1, np.int64)
+        for track_ids, _, track_labels in window:
+            for t, lab in zip(track_ids, track_labels, strict=True):
+                semantic_of_id[id_of_track[int(t)]] = self.segmentation_labels.index(int(lab)) + 1
+        box_instance = np.array([id_of_track.get(int(t), 0) for t in frame.track[keep]], np.int64)
+
+        grid = cfg.grid
+        per_uav = []
+        boxes_ground = []
+        for pose in ground_pose:
+            local = [
+                (np.array([id_of_track[int(t)] for t in ids], np.int64), boxes_in_ground_frame(b, pose))
+                for ids, b, _ in window
+            ]
+            per_uav.append(bev_targets(grid, local, cfg.past_frames, cfg.centerness_sigma, semantic_of_id))
+            boxes_ground.append(boxes_in_ground_frame(boxes, pose))
+        bev = {key: torch.from_numpy(np.stack([t[key] for t in per_uav])) for key in per_uav[0]}
+        bev["time_valid"] = torch.from_numpy(np.repeat(time_valid[None], len(ground_pose), axis=0))
+        return {
+            "images": torch.from_numpy(np.stack(images)),
+            "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
+            "cam_to_world": torch.from_numpy(cam_to_world.astype(np.float32)),
+            "ground_pose": torch.from_numpy(ground_pose.astype(np.float32)),
+            "altitude": torch.tensor(altitudes, dtype=torch.float32),
+            "boxes": torch.from_numpy(boxes.astype(np.float32)),
+            "boxes_ground": torch.from_numpy(np.stack(boxes_ground).astype(np.float32)),
+            "labels": torch.from_numpy(labels.astype(np.int64)),
+            "num_views_visible": torch.from_numpy(views[keep].astype(np.int64)),
+            "box_instance": torch.from_numpy(box_instance),
+            "bev": bev,
+            "sample_token": scene.sample_tokens[f],
+            "scene_token": scene.token,
+            "timestamp_us": int(scene.timestamps_us[f]),
+        }
+
+
+# Keys whose length differs between samples: collate keeps them as lists.
+LIST_KEYS = ("boxes", "boxes_ground", "labels", "num_views_visible", "box_instance")
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack a list of samples into a batch: tensors gain a leading batch dimension (the ``bev`` dict too);
+    per-sample box lists and the string/int identifiers become lists."""
+    import torch
+
+    batch: dict[str, Any] = {}
+    for key, value in samples[0].items():
+        values = [s[key] for s in samples]
+        if key in LIST_KEYS or not isinstance(value, (torch.Tensor, dict)):
+            batch[key] = values
+        elif isinstance(value, dict):
+            batch[key] = {k: torch.stack([v[k] for v in values]) for k in value}
+        else:
+            batch[key] = torch.stack(values)
+    return batch
+
+
+__all__ = ["CLASSES", "AirCoDataset", "collate"]

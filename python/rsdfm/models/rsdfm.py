@@ -1,0 +1,169 @@
+"""RS-DFM: the stages composed, one UAV at a time (a live session) or a batch of frames (training, eval).
+
+Per UAV: ``encode_view`` (Swin + neck → GBG → F_bev in its ground frame) → ``compress`` (HLFDC) →
+the crate (:mod:`rsdfm.models.exchange`) → every peer warps the message into its own frame → ``fuse``
+(ego F_bev with each peer's F_col) → ``heads`` → ``decode_detections``. Every UAV is an ego in turn;
+``no_collab`` is the same network with the peers' messages withheld.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from rsdfm.config import ModelConfig, RunConfig
+from rsdfm.geometry import BevGrid
+from rsdfm.models import exchange
+from rsdfm.models.encoder import ImageEncoder
+from rsdfm.models.fusion import PixelWeightedFusion
+from rsdfm.models.gbg import GeneralizedBevGeneration
+from rsdfm.models.heads.detection import CenterHead, decode_detections
+from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler, collaborative_features
+
+MODES = ("no_collab", "rsdfm")
+
+
+@dataclass
+class FrameOutputs:
+    """Head outputs of every ego ``[B·N, ·, Y, X]`` per mode, and what went over the wire."""
+
+    heads: dict[str, dict[str, Tensor]]
+    message_bytes: list[int]
+    floats_sent_per_message: int
+    floats_full_bev: int
+
+    @property
+    def transmission_ratio(self) -> float:
+        return self.floats_sent_per_message / self.floats_full_bev
+
+
+class RSDFM(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.grid = BevGrid.square(config.bev.half_extent, config.bev.resolution)
+        self.encoder = ImageEncoder(config.encoder)
+        self.gbg = GeneralizedBevGeneration(
+            config.encoder.neck_channels, config.channels, config.gbg, config.bev, self.encoder.stride
+        )
+        half = config.channels // 2
+        self.hlfdc = HlfdcEncoder(config.channels, config.hlfdc) if config.hlfdc.enabled else None
+        self.upsampler = LowFrequencyUpsampler(half, config.hlfdc.window) if config.hlfdc.enabled else None
+        self.fusion = PixelWeightedFusion(config.channels)
+        self.head = CenterHead(config.channels, len(config.classes), config.head)
+
+    @property
+    def window(self) -> int:
+        """The HLFDC window M written into each message (1 when the full BEV is sent)."""
+        return self.config.hlfdc.window if self.hlfdc is not None else 1
+
+    def tensor_grids(self) -> dict[str, BevGrid]:
+        """The grid (in the sender's ground frame) of each tensor :meth:`compress` returns."""
+        names = ("high", "low") if self.hlfdc is not None else ("full",)
+        return {name: exchange.tensor_grid(name, self.grid, self.window) for name in names}
+
+    # --- the stages, one call per UAV in a session ---------------------------------------------------
+
+    def encode_view(
+        self, images: Tensor, intrinsics: Tensor, cam_to_world: Tensor, ground_pose: Tensor
+    ) -> Tensor:
+        """``images [B, 3, H, W]`` in [0, 1], K ``[B, 3, 3]``, pose ``[B, 4, 4]``, ground pose ``[B, 3]``
+        → ``F_bev [B, C, Y, X]`` in each UAV's ground frame."""
+        features = self.encoder(images)
+        return self.gbg(features, intrinsics, cam_to_world, ground_pose)
+
+    def compress(self, bev: Tensor) -> dict[str, Tensor]:
+        """``F_bev [B, C, Y, X]`` → the maps to send: ``high [B, C/2, Y, X]`` and ``low [B, C/2, Y/M, X/M]``
+        (or ``full [B, C, Y, X]`` with HLFDC off)."""
+        return self.hlfdc(bev) if self.hlfdc is not None else {"full": bev}
+
+    def fuse(self, bev_ego: Tensor, received: list[dict[str, Tensor]]) -> Tensor:
+        """``F_bev_ego [B, C, Y, X]`` and peers' messages already warped into the ego frame → ``F_fused``."""
+        collaborators = [collaborative_features(message, self.upsampler) for message in received]
+        return self.fusion(bev_ego, collaborators)
+
+    def heads(self, fused: Tensor) -> dict[str, Tensor]:
+        return self.head(fused)
+
+    def decode_detections(
+        self, outputs: dict[str, Tensor], score_threshold: float | None = None
+    ) -> list[dict[str, Tensor]]:
+        """Per batch item ``boxes [K, 9]`` in the ego ground frame, ``scores [K]``, ``labels [K]``."""
+        return decode_detections(outputs, self.grid, self.config.head, score_threshold)
+
+    # --- a batch of frames, every UAV an ego in turn ----------------------------------------------
+
+    def forward(
+        self,
+        images: Tensor,
+        intrinsics: Tensor,
+        cam_to_world: Tensor,
+        ground_pose: Tensor,
+        altitude: Tensor,
+        modes: tuple[str, ...] = ("rsdfm",),
+        quant: str = "f32",
+        seq: int = 0,
+        stamp_ns: int = 0,
+    ) -> FrameOutputs:
+        """Run B frames of N UAVs: ``images [B, N, 3, H, W]``, ``intrinsics [B, N, 3, 3]``,
+        ``cam_to_world [B, N, 4, 4]``, ``ground_pose [B, N, 3]``, ``altitude [B, N]``.
+
+        Ego e = b·N + i receives the messages of the N − 1 other UAVs of frame b. Outputs are in
+        ego order, each in that ego's ground frame.
+        """
+        batch, uavs = images.shape[:2]
+        flat_pose = ground_pose.reshape(-1, 3)
+        bev = self.encode_view(
+            images.flatten(0, 1), intrinsics.flatten(0, 1), cam_to_world.flatten(0, 1), flat_pose
+        )
+        heads: dict[str, dict[str, Tensor]] = {}
+        message_bytes: list[int] = []
+        floats_sent = 0
+        if "rsdfm" in modes and uavs > 1:
+            compressed = self.compress(bev)
+            floats_sent = sum(t[0].numel() for t in compressed.values())
+            sent = exchange.send(
+                compressed,
+                senders=[i for _ in range(batch) for i in range(uavs)],
+                ground_pose=flat_pose,
+                altitude=altitude.reshape(-1),
+                grid=self.grid,
+                window=self.window,
+                seq=seq,
+                stamp_ns=stamp_ns,
+                quant=quant,
+            )
+            message_bytes = [len(m) for m in sent.messages]
+            received = []
+            for shift in range(1, uavs):
+                # Peer `shift` of ego (b, i) is UAV (i + shift) mod N of the same frame.
+                peer = torch.tensor(
+                    [b * uavs + (i + shift) % uavs for b in range(batch) for i in range(uavs)]
+                )
+                received.append(
+                    exchange.warp_to_receivers(
+                        {name: maps[peer] for name, maps in sent.decoded.items()},
+                        flat_pose[peer],
+                        flat_pose,
+                        self.grid,
+                        self.window,
+                    )
+                )
+            heads["rsdfm"] = self.heads(self.fuse(bev, received))
+        elif "rsdfm" in modes:
+            heads["rsdfm"] = self.heads(self.fuse(bev, []))
+        if "no_collab" in modes:
+            heads["no_collab"] = self.heads(self.fuse(bev, []))
+        return FrameOutputs(
+            heads=heads,
+            message_bytes=message_bytes,
+            floats_sent_per_message=floats_sent,
+            floats_full_bev=bev[0].numel(),
+        )
+
+
+def build_model(config: ModelConfig | RunConfig) -> RSDFM:
+    """The RS-DFM network for a run or model config (weights initialised, none loaded)."""
+    return RSDFM(config.model if isinstance(config, RunConfig) else config)

@@ -1,0 +1,162 @@
+"""One MCAP transcript per collaboration session (DESIGN.md §7).
+
+Channels:
+- ``/uav/<id>/collab``: every message UAV ``id`` sent, as wire bytes (the codec picks the channel).
+- ``/uav/<id>/local``: the UAV's own BEV ``[C, Y, X]`` as a lossless f32 wire message. It never crosses a
+  link; it is recorded so that a replay can rebuild the receiver's fusion from the recording alone.
+- ``/uav/<id>/link``: which peer messages reached UAV ``id`` for each frame (delivered / late / lost).
+- Foxglove channels: ``/uav/<id>/camera`` (`foxglove.CompressedImage`), ``/tf`` (`foxglove.FrameTransform`),
+  ``/uav/<id>/bev`` (`foxglove.Grid` of the fused heat map), ``/uav/<id>/detections`` and ``/gt``
+  (`foxglove.SceneUpdate`).
+- Metadata ``rsdfm.session``: the run config (JSON), the checkpoint path and its SHA-256.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from rsdfm import codec
+from rsdfm.geometry import BevGrid
+from rsdfm.session import foxglove
+from rsdfm.session.link import Delivery
+
+SESSION_METADATA = "rsdfm.session"
+LINK_SCHEMA_NAME = "rsdfm.LinkEvents"
+LINK_SCHEMA: dict[str, Any] = {
+    "title": LINK_SCHEMA_NAME,
+    "type": "object",
+    "properties": {
+        "receiver": {"type": "integer"},
+        "frame": {"type": "integer"},
+        "deliveries": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "sender": {"type": "integer"},
+                    "status": {"type": "string", "enum": ["delivered", "late", "lost"]},
+                    "nbytes": {"type": "integer"},
+                    "delay_s": {"type": "number"},
+                },
+                "required": ["sender", "status", "nbytes", "delay_s"],
+            },
+        },
+    },
+    "required": ["receiver", "frame", "deliveries"],
+}
+GT_COLOR = (0.1, 0.8, 0.2, 0.35)
+PREDICTION_COLOR = (0.9, 0.2, 0.1, 0.6)
+
+
+def collab_topic(uav_id: int) -> str:
+    return f"/uav/{uav_id}/collab"
+
+
+def local_topic(uav_id: int) -> str:
+    return f"/uav/{uav_id}/local"
+
+
+def link_topic(uav_id: int) -> str:
+    return f"/uav/{uav_id}/link"
+
+
+class SessionRecorder:
+    """Writes a session's transcript; a context manager that closes the file on exit."""
+
+    def __init__(self, path: Path, config: dict[str, Any], checkpoint: Path, checkpoint_sha256: str) -> None:
+        self._recorder = codec.Recorder(
+            str(path),
+            {
+                "config": json.dumps(config, sort_keys=True),
+                "checkpoint": str(checkpoint),
+                "checkpoint_sha256": checkpoint_sha256,
+                "format_version": str(codec.FORMAT_VERSION),
+            },
+            name=SESSION_METADATA,
+        )
+
+    def __enter__(self) -> SessionRecorder:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._recorder.close()
+
+    def _json(self, topic: str, schema_name: str, schema: str, message: dict[str, Any], stamp_ns: int) -> None:
+        self._recorder.write_json(topic, schema_name, schema, foxglove.encode(message), stamp_ns)
+
+    def sent_message(self, data: bytes, stamp_ns: int) -> None:
+        """A wire message as it left its sender."""
+        self._recorder.write(data, stamp_ns)
+
+    def local_bev(self, data: bytes, uav_id: int, stamp_ns: int) -> None:
+        """The receiver-side state (own BEV) as a wire message, on the UAV's local channel."""
+        self._recorder.write(data, stamp_ns, topic=local_topic(uav_id))
+
+    def deliveries(self, receiver: int, frame: int, deliveries: Sequence[Delivery], stamp_ns: int) -> None:
+        message = {
+            "receiver": receiver,
+            "frame": frame,
+            "deliveries": [
+                {"sender": d.sender, "status": d.status.value, "nbytes": d.nbytes, "delay_s": d.delay_s}
+                for d in deliveries
+            ],
+        }
+        self._json(link_topic(receiver), LINK_SCHEMA_NAME, json.dumps(LINK_SCHEMA), message, stamp_ns)
+
+    def camera(self, uav_id: int, image: np.ndarray, cam_to_world: np.ndarray, stamp_ns: int) -> None:
+        """The UAV's camera image ``[H, W, 3]`` uint8 and the camera's pose in the world."""
+        buffer = io.BytesIO()
+        Image.fromarray(image).save(buffer, format="JPEG", quality=85)
+        frame_id = f"{foxglove.uav_frame(uav_id)}/camera"
+        name = "foxglove.CompressedImage"
+        self._json(
+            f"/uav/{uav_id}/camera",
+            name,
+            foxglove.schema_json(name),
+            foxglove.compressed_image(buffer.getvalue(), frame_id, stamp_ns),
+            stamp_ns,
+        )
+        name = "foxglove.FrameTransform"
+        self._json("/tf", name, foxglove.schema_json(name), foxglove.camera_frame_transform(uav_id, cam_to_world, stamp_ns), stamp_ns)
+
+    def ground_frame(self, uav_id: int, ground_pose: Sequence[float], stamp_ns: int) -> None:
+        name = "foxglove.FrameTransform"
+        self._json("/tf", name, foxglove.schema_json(name), foxglove.ground_frame_transform(uav_id, ground_pose, stamp_ns), stamp_ns)
+
+    def bev_heatmap(self, uav_id: int, heat: np.ndarray, grid: BevGrid, stamp_ns: int) -> None:
+        name = "foxglove.Grid"
+        message = foxglove.bev_grid(heat, grid, foxglove.uav_frame(uav_id), stamp_ns)
+        self._json(f"/uav/{uav_id}/bev", name, foxglove.schema_json(name), message, stamp_ns)
+
+    def boxes(
+        self,
+        topic: str,
+        frame_id: str,
+        boxes: np.ndarray,
+        labels: Sequence[str],
+        stamp_ns: int,
+        *,
+        ground_truth: bool,
+        lifetime_ns: int,
+    ) -> None:
+        name = "foxglove.SceneUpdate"
+        message = foxglove.box_scene(
+            boxes,
+            labels,
+            frame_id,
+            stamp_ns,
+            GT_COLOR if ground_truth else PREDICTION_COLOR,
+            "gt_" if ground_truth else "det_",
+            lifetime_ns,
+        )
+        self._json(topic, name, foxglove.schema_json(name), message, stamp_ns)

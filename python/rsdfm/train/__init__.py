@@ -1,0 +1,1 @@
+"""Training and evaluation of RS-DFM (`rsdfm train`, `rsdfm eval`)."""

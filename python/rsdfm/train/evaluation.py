@@ -1,0 +1,158 @@
+"""Batched evaluation: every UAV an ego in turn, with and without its peers' messages.
+
+GT of an ego: the boxes seen by at least one UAV (``num_views_visible ≥ 1``), in the ego's ground frame,
+inside its long-range grid. The same GT serves both methods, so their difference is what collaboration
+adds. Metrics follow :mod:`rsdfm.metrics.detection` in the long and short scopes.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rsdfm.config import RunConfig
+from rsdfm.geometry import BevGrid
+from rsdfm.metrics.detection import EgoFrame, evaluate_detections
+from rsdfm.models import MODES, RSDFM
+
+# Decoding threshold for evaluation: low, so that the precision/recall curve covers low-score detections.
+EVAL_SCORE_THRESHOLD = 0.05
+
+
+def frame_inputs(batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The camera inputs of a collated batch: images, intrinsics, cam_to_world, ground_pose, altitude."""
+    return (
+        batch["images"],
+        batch["intrinsics"],
+        batch["cam_to_world"],
+        batch["ground_pose"],
+        batch["altitude"],
+    )
+
+
+def ego_ground_truth(batch: dict[str, Any], grid: BevGrid) -> tuple[list[Tensor], list[Tensor]]:
+    """GT boxes ``[M, 9]`` and labels ``[M]`` of every ego of a collated batch, in ego order (b·N + i)."""
+    from rsdfm.data import boxes_in_ground_frame
+
+    boxes, labels = [], []
+    poses = batch["ground_pose"]
+    for b in range(poses.shape[0]):
+        world = torch.as_tensor(batch["boxes"][b]).reshape(-1, 9)
+        visible = torch.as_tensor(batch["num_views_visible"][b]) >= 1
+        for i in range(poses.shape[1]):
+            ego = torch.as_tensor(boxes_in_ground_frame(world, poses[b, i])).float().reshape(-1, 9)
+            inside = (
+                visible
+                & (ego[:, 0] >= grid.x_min)
+                & (ego[:, 0] < grid.x_max)
+                & (ego[:, 1] >= grid.y_min)
+                & (ego[:, 1] < grid.y_max)
+            )
+            boxes.append(ego[inside])
+            labels.append(torch.as_tensor(batch["labels"][b])[inside])
+    return boxes, labels
+
+
+def _to_numpy(detection: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return (
+        detection["boxes"].detach().cpu().double().numpy(),
+        detection["scores"].detach().cpu().double().numpy(),
+        detection["labels"].detach().cpu().numpy(),
+    )
+
+
+@torch.no_grad()
+def evaluate(
+    model: RSDFM, loader: Any, config: RunConfig, progress: bool = True, max_batches: int | None = None
+) -> dict[str, Any]:
+    """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape)."""
+    from tqdm import tqdm
+
+    was_training = model.training
+    model.eval()
+    frames: dict[str, list[EgoFrame]] = {mode: [] for mode in MODES}
+    message_bytes: list[int] = []
+    ratios: list[float] = []
+    total = len(loader) if max_batches is None else min(max_batches, len(loader))
+    for k, batch in enumerate(tqdm(loader, total=total, desc="eval", disable=not progress, leave=False)):
+        if max_batches is not None and k >= max_batches:
+            break
+        outputs = model(*frame_inputs(batch), modes=MODES)
+        message_bytes += outputs.message_bytes
+        if outputs.message_bytes:
+            ratios.append(outputs.transmission_ratio)
+        gt_boxes, gt_labels = ego_ground_truth(batch, model.grid)
+        for mode in MODES:
+            detections = model.decode_detections(outputs.heads[mode], EVAL_SCORE_THRESHOLD)
+            for det, boxes, labels in zip(detections, gt_boxes, gt_labels, strict=True):
+                pred_boxes, scores, pred_labels = _to_numpy(det)
+                frames[mode].append(
+                    EgoFrame(pred_boxes, scores, pred_labels, boxes.double().numpy(), labels.numpy())
+                )
+    model.train(was_training)
+    bev = config.model.bev
+    methods = {
+        mode: {
+            "long": evaluate_detections(frames[mode], config.model.classes, bev.half_extent),
+            "short": evaluate_detections(frames[mode], config.model.classes, bev.short_half_extent),
+        }
+        for mode in MODES
+    }
+    return {
+        "methods": methods,
+        "transmission_ratio": statistics.fmean(ratios) if ratios else None,
+        "wire_bytes_per_message": statistics.fmean(message_bytes) if message_bytes else None,
+        "full_bev_fp32_bytes": 4 * config.model.channels * model.grid.height * model.grid.width,
+        "num_ego_frames": len(frames["rsdfm"]),
+    }
+
+
+@torch.no_grad()
+def time_inference(model: RSDFM, batch: dict[str, Any], repeats: int = 5) -> dict[str, float]:
+    """Median seconds for one frame of every UAV (encode, compress, crate exchange, fuse, heads, decode).
+
+    Uses the first frame of ``batch``; the first run warms up and is not counted.
+    """
+    was_training = model.training
+    model.eval()
+    inputs = tuple(t[:1] for t in frame_inputs(batch))
+    timings: dict[str, list[float]] = {mode: [] for mode in MODES}
+    for run in range(repeats + 1):
+        for mode in MODES:
+            start = time.perf_counter()
+            outputs = model(*inputs, modes=(mode,))
+            model.decode_detections(outputs.heads[mode])
+            if run:
+                timings[mode].append(time.perf_counter() - start)
+    model.train(was_training)
+    return {
+        "uavs": int(inputs[0].shape[1]),
+        "threads": torch.get_num_threads(),
+        **{f"{mode}_seconds_per_frame": statistics.median(values) for mode, values in timings.items()},
+    }
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A human table of the eval JSON: one row per method and scope."""
+    lines = [f"{'method':<10} {'scope':<6} {'mAP':>7} {'mATE':>7} {'mASE':>7} {'mAOE':>7}"]
+    for mode, scopes in result["methods"].items():
+        for scope, metrics in scopes.items():
+            cells = [
+                f"{metrics[k]:7.4f}" if metrics[k] is not None else f"{'n/a':>7}"
+                for k in ("mAP", "mATE", "mASE", "mAOE")
+            ]
+            lines.append(f"{mode:<10} {scope:<6} {' '.join(cells)}")
+            if metrics["excluded_classes"]:
+                lines.append(f"{'':<17} (no GT, excluded: {', '.join(metrics['excluded_classes'])})")
+    if result.get("transmission_ratio") is not None:
+        lines.append(
+            f"transmission ratio {result['transmission_ratio']:.3f} of the fp32 BEV floats; "
+            f"{result['wire_bytes_per_message']:.0f} wire bytes per message "
+            f"(full fp32 BEV: {result['full_bev_fp32_bytes']} bytes)"
+        )
+    return "\n".join(lines)

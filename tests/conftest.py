@@ -1,0 +1,91 @@
+"""Shared fixtures: a seeded generator, small BEV messages, and a runner for the `rsdfm` command."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+# A small grid with X ≠ Y and an off-centre origin, so that a swapped axis or sign cannot pass unnoticed.
+SMALL_GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)  # 24 rows × 32 columns
+SMALL_WINDOW = 4
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20261212)
+
+
+@pytest.fixture
+def small_grid() -> tuple[float, float, float, float, float]:
+    return SMALL_GRID
+
+
+def _header(**overrides: Any) -> dict[str, Any]:
+    header = dict(
+        sender=3,
+        seq=41,
+        stamp_ns=1_765_000_000_123_456_789,
+        pose=(12.5, -4.25, 0.7),
+        altitude=61.5,
+        grid=SMALL_GRID,
+        window=SMALL_WINDOW,
+    )
+    header.update(overrides)
+    return header
+
+
+def _tensors(rng: np.random.Generator, channels: int = 4) -> dict[str, np.ndarray]:
+    spread = np.exp(rng.uniform(-3, 3, size=(channels, 1, 1))).astype(np.float32)
+    offset = rng.uniform(-2, 2, size=(channels, 1, 1)).astype(np.float32)
+    high = (rng.standard_normal((channels, 24, 32)).astype(np.float32) * spread + offset).astype(np.float32)
+    low = (rng.standard_normal((channels, 6, 8)).astype(np.float32) * spread + offset).astype(np.float32)
+    return {"high": high, "low": low}
+
+
+@pytest.fixture
+def message_header() -> dict[str, Any]:
+    """Header keyword arguments of `rsdfm.codec.encode` for a message on SMALL_GRID."""
+    return _header()
+
+
+@pytest.fixture
+def bev_tensors(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """``high`` [4, 24, 32] and ``low`` [4, 6, 8] float32 maps with varied per-channel ranges."""
+    return _tensors(rng)
+
+
+@pytest.fixture
+def make_message(
+    rng: np.random.Generator,
+) -> Callable[..., tuple[bytes, dict[str, np.ndarray], dict[str, Any]]]:
+    """``make_message(quant=..., zstd_level=..., **header) -> (bytes, tensors, header)``."""
+    from rsdfm import codec
+
+    def make(quant: str = "f32", zstd_level: int = 0, **overrides: Any):
+        tensors = _tensors(rng)
+        header = _header(**overrides)
+        return codec.encode(tensors, **header, quant=quant, zstd_level=zstd_level), tensors, header
+
+    return make
+
+
+@pytest.fixture
+def run_rsdfm() -> Callable[..., subprocess.CompletedProcess[bytes]]:
+    """Run ``python -m rsdfm.cli ARGS`` in a subprocess: ``run_rsdfm(*args, stdin=b"", cwd=None)``."""
+
+    def run(*args: str, stdin: bytes = b"", cwd: Any = None) -> subprocess.CompletedProcess[bytes]:
+        return subprocess.run(
+            [sys.executable, "-m", "rsdfm.cli", *map(str, args)],
+            input=stdin,
+            capture_output=True,
+            cwd=cwd,
+            timeout=120,
+            check=False,
+        )
+
+    return run

@@ -1,0 +1,55 @@
+"""Synthetic camera rigs for the model tests: UAVs around a shared area, each looking at a ground point."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from rsdfm.geometry import ground_pose_from_camera
+
+
+def look_at(camera: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4×4 OpenCV camera→world pose of a camera at ``camera`` looking at ``target`` (world, z up)."""
+    forward = (target - camera) / np.linalg.norm(target - camera)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, down, forward], axis=1)
+    pose[:3, 3] = camera
+    return pose
+
+
+def intrinsics_for(width: int, height: int, hfov_deg: float = 70.0) -> np.ndarray:
+    focal = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def uav_rig(
+    width: int, height: int, altitudes: tuple[float, ...] = (30.0, 30.0, 30.0, 50.0, 70.0), seed: int = 0
+) -> dict[str, torch.Tensor]:
+    """N UAVs on a ring around the origin, each looking at a ground point near the centre.
+
+    Returns float32 ``intrinsics [N, 3, 3]``, ``cam_to_world [N, 4, 4]``, ``ground_pose [N, 3]``,
+    ``altitude [N]``.
+    """
+    rng = np.random.default_rng(seed)
+    poses, grounds, heights = [], [], []
+    for k, altitude in enumerate(altitudes):
+        angle = 2 * math.pi * k / len(altitudes) + rng.uniform(-0.2, 0.2)
+        camera = np.array([40 * math.cos(angle), 40 * math.sin(angle), altitude])
+        target = np.array([rng.uniform(-10, 10), rng.uniform(-10, 10), 0.0])
+        pose = look_at(camera, target)
+        ground, h = ground_pose_from_camera(pose)
+        poses.append(pose)
+        grounds.append(ground)
+        heights.append(h)
+    count = len(altitudes)
+    return {
+        "intrinsics": torch.tensor(np.stack([intrinsics_for(width, height)] * count), dtype=torch.float32),
+        "cam_to_world": torch.tensor(np.stack(poses), dtype=torch.float32),
+        "ground_pose": torch.tensor(np.stack(grounds), dtype=torch.float32),
+        "altitude": torch.tensor(heights, dtype=torch.float32),
+    }

@@ -1,0 +1,163 @@
+"""`rsdfm encode | decode | inspect` as a user runs them: pipelines, JSON, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rsdfm import codec
+
+
+@pytest.fixture
+def npz_path(tmp_path: Path, bev_tensors, message_header) -> Path:
+    """An .npz with every key `rsdfm encode` reads."""
+    path = tmp_path / "f.npz"
+    np.savez(path, **bev_tensors, **{key: np.asarray(value) for key, value in message_header.items()})
+    return path
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess[bytes], status: int) -> str:
+    stderr = result.stderr.decode()
+    assert result.returncode == status, stderr
+    assert len(stderr.strip().splitlines()) == 1 and "Traceback" not in stderr, stderr
+    assert not result.stdout
+    return stderr
+
+
+def test_encode_decode_shell_pipeline(tmp_path: Path, npz_path: Path, bev_tensors, message_header) -> None:
+    rsdfm = f"{shlex.quote(sys.executable)} -m rsdfm.cli"
+    out = tmp_path / "g.npz"
+    command = f"{rsdfm} encode {npz_path} --quant int8 | {rsdfm} decode - -o {out}"
+    result = subprocess.run(command, shell=True, capture_output=True, timeout=120, check=False)
+    assert result.returncode == 0, result.stderr.decode()
+    with np.load(out) as decoded:
+        assert set(decoded.files) == {"high", "low", *message_header}
+        for name, array in bev_tensors.items():
+            step = (np.maximum(array.max(axis=(1, 2)), 0) - np.minimum(array.min(axis=(1, 2)), 0)) / 255
+            assert (np.abs(decoded[name] - array) <= step[:, None, None] * 0.5001 + 1e-6).all()
+        for key, value in message_header.items():
+            assert np.array_equal(decoded[key], np.asarray(value)), key
+
+
+def test_f32_round_trip_reproduces_the_same_bytes(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:
+    first = run_rsdfm("encode", npz_path, "--zstd", "5")
+    assert first.returncode == 0, first.stderr.decode()
+    assert codec.decode(first.stdout).compressed
+    decoded = run_rsdfm("decode", "-", "-o", tmp_path / "g.npz", stdin=first.stdout)
+    assert decoded.returncode == 0, decoded.stderr.decode()
+    again = run_rsdfm("encode", tmp_path / "g.npz", "-o", tmp_path / "again.bin", "--zstd", "5")
+    assert again.returncode == 0 and (tmp_path / "again.bin").read_bytes() == first.stdout
+
+
+def test_encode_fills_in_defaults(run_rsdfm, tmp_path: Path, bev_tensors) -> None:
+    path = tmp_path / "maps.npz"
+    np.savez(path, **bev_tensors)
+    result = run_rsdfm("encode", path)
+    assert result.returncode == 0, result.stderr.decode()
+    message = codec.decode(result.stdout)
+    assert message.window == 4
+    assert message.grid == (-12.0, 12.0, -9.0, 9.0, 0.75)
+    assert (message.sender, message.seq, message.stamp_ns, message.pose) == (0, 0, 0, (0.0, 0.0, 0.0))
+
+
+def test_inspect_message_json(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:
+    message = tmp_path / "m.bin"
+    assert run_rsdfm("encode", npz_path, "-o", message, "--quant", "int8").returncode == 0
+    result = run_rsdfm("inspect", message, "--json")
+    assert result.returncode == 0, result.stderr.decode()
+    info = json.loads(result.stdout)
+    size = message.stat().st_size
+    assert info["kind"] == "message" and info["wire_bytes"] == size and info["sender"] == 3
+    assert [(t["name"], t["dtype"], t["shape"]) for t in info["tensors"]] == [
+        ("high", "int8", [4, 24, 32]),
+        ("low", "int8", [4, 6, 8]),
+    ]
+    assert info["ratio_to_fp32_full_bev"] == pytest.approx(size / (2 * 4 * 24 * 32 * 4))
+    table = run_rsdfm("inspect", message)
+    assert table.returncode == 0 and b"ratio to fp32 full BEV" in table.stdout
+
+
+def test_inspect_recording_json_complete_and_truncated(run_rsdfm, tmp_path: Path, make_message) -> None:
+    path = tmp_path / "s.mcap"
+    sizes = {0: 0, 2: 0}
+    with codec.Recorder(str(path), {"config": "{}"}) as recorder:
+        for frame in range(4):
+            for sender in sizes:
+                data, _, _ = make_message(sender=sender, seq=frame)
+                recorder.write(data, 5_000 + 1_000 * frame + sender)
+                sizes[sender] += len(data)
+    info = json.loads(run_rsdfm("inspect", path, "--json").stdout)
+    assert info["kind"] == "recording" and not info["truncated"]
+    assert info["senders"] == {str(s): {"messages": 4, "bytes": n} for s, n in sizes.items()}
+    assert info["time_range_ns"] == [5_000, 8_002]
+    assert {c["topic"]: c["count"] for c in info["channels"]} == {"/uav/0/collab": 4, "/uav/2/collab": 4}
+
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:-30])
+    result = run_rsdfm("inspect", cut)
+    assert result.returncode == 0, result.stderr.decode()
+    assert b"TRUNCATED" in result.stdout
+
+
+def test_corrupt_message_is_one_line_and_exit_3(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:
+    message = tmp_path / "m.bin"
+    assert run_rsdfm("encode", npz_path, "-o", message).returncode == 0
+    data = bytearray(message.read_bytes())
+    data[200] ^= 0x10
+    message.write_bytes(bytes(data))
+    for command in ("decode", "inspect"):
+        stderr = assert_one_line_error(run_rsdfm(command, message), 3)
+        assert "checksum" in stderr
+    assert "truncated" in assert_one_line_error(run_rsdfm("decode", "-", stdin=bytes(data[:50])), 3)
+
+
+@pytest.mark.parametrize("command", ["encode", "decode", "inspect"])
+def test_missing_file_is_exit_3(run_rsdfm, tmp_path: Path, command: str) -> None:
+    stderr = assert_one_line_error(run_rsdfm(command, tmp_path / "nope"), 3)
+    assert "nope" in stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["encode", "f.npz", "--quant", "int4"],
+        ["decode"],
+        ["inspect", "x", "--bogus"],
+        ["encode", "f.npz", "--zstd", "x"],
+    ],
+)
+def test_bad_flags_are_exit_2(run_rsdfm, args: list[str]) -> None:
+    result = run_rsdfm(*args)
+    assert result.returncode == 2 and "Traceback" not in result.stderr.decode()
+
+
+def test_bad_npz_is_exit_3(run_rsdfm, tmp_path: Path, bev_tensors) -> None:
+    path = tmp_path / "bad.npz"
+    np.savez(path, high=bev_tensors["high"], low=bev_tensors["low"][:, :5])
+    assert "'low' must be high's grid / window" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    np.savez(path, high=bev_tensors["high"])
+    assert "missing array 'low'" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    np.savez(path, **bev_tensors, pose=np.zeros(2))
+    assert "'pose' must be 3 numbers" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    bad = dict(bev_tensors)
+    bad["high"] = bad["high"].copy()
+    bad["high"][0, 0, 0] = np.nan
+    np.savez(path, **bad)
+    assert "non-finite" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    assert "not a readable .npz" in assert_one_line_error(run_rsdfm("encode", "-", stdin=b"garbage"), 3)
+
+
+def test_failed_run_does_not_clobber_the_output(run_rsdfm, tmp_path: Path) -> None:
+    out = tmp_path / "keep.npz"
+    out.write_bytes(b"precious")
+    corrupt = tmp_path / "corrupt.bin"
+    corrupt.write_bytes(b"RSDF" + bytes(300))
+    assert_one_line_error(run_rsdfm("decode", corrupt, "-o", out), 3)
+    assert out.read_bytes() == b"precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["corrupt.bin", "keep.npz"]

@@ -1,0 +1,56 @@
+"""The committed golden vectors (fixtures/wire/) through the Python surface, so the format cannot drift.
+
+The crate's own tests hold the same vectors; here they also pin the bindings and the benchmark's
+independent numpy encoder to the committed bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from rsdfm import codec
+from rsdfm.bench.codec import numpy_encode
+
+WIRE = Path(__file__).resolve().parent.parent / "fixtures" / "wire"
+MANIFEST = json.loads((WIRE / "manifest.json").read_text())
+
+
+def manifest_header() -> dict[str, Any]:
+    header = dict(MANIFEST["header"])
+    header["pose"], header["grid"] = tuple(header["pose"]), tuple(header["grid"])
+    return header
+
+
+def inputs() -> dict[str, np.ndarray]:
+    return {
+        name: np.load(WIRE / MANIFEST["inputs"].replace("<tensor>", name)) for name in MANIFEST["tensors"]
+    }
+
+
+@pytest.mark.parametrize("vector", MANIFEST["vectors"], ids=lambda v: v["file"])
+def test_golden_vector_decodes_to_its_arrays(vector: dict[str, Any]) -> None:
+    data = (WIRE / vector["file"]).read_bytes()
+    message = codec.decode(data)
+    assert message.version == MANIFEST["format_version"] == codec.FORMAT_VERSION
+    assert message.compressed == (vector["zstd_level"] > 0)
+    for key, value in manifest_header().items():
+        assert getattr(message, key) == value, key
+    stem = vector["file"].removesuffix(".bin")
+    for name in MANIFEST["tensors"]:
+        expected = np.load(WIRE / MANIFEST["decoded"].replace("<stem>", stem).replace("<tensor>", name))
+        assert np.array_equal(message.tensors[name], expected), name
+    assert {spec[1] for spec in message.tensor_specs} == {vector["quant"]}
+
+
+@pytest.mark.parametrize("vector", MANIFEST["vectors"], ids=lambda v: v["file"])
+def test_golden_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> None:
+    data = (WIRE / vector["file"]).read_bytes()
+    header = manifest_header()
+    assert codec.encode(inputs(), **header, quant=vector["quant"], zstd_level=vector["zstd_level"]) == data
+    if vector["zstd_level"] == 0:
+        assert numpy_encode(inputs(), **header, quant=vector["quant"]) == data

@@ -1,0 +1,146 @@
+"""Messages through the Python surface: header round trip, quantisation error bounds, encode errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rsdfm import codec
+
+
+def int8_scales(data: bytes, name: str) -> np.ndarray:
+    """The per-channel scales of an int8 tensor, read from an uncompressed message's payload."""
+    specs = codec.decode_header(data).tensor_specs
+    offset = len(data) - 4 - sum(payload for _, _, _, payload in specs)
+    for spec_name, dtype, shape, payload in specs:
+        if spec_name == name:
+            assert dtype == "int8"
+            return np.frombuffer(data, "<f4", count=shape[0], offset=offset)
+        offset += payload
+    raise KeyError(name)
+
+
+def test_header_and_tensor_table_round_trip(make_message) -> None:
+    data, tensors, header = make_message(quant="f16")
+    message = codec.decode(data)
+    for key, value in header.items():
+        assert getattr(message, key) == (tuple(value) if isinstance(value, tuple) else value), key
+    assert message.version == codec.FORMAT_VERSION
+    assert message.nbytes == len(data) and not message.compressed
+    assert [(n, d, tuple(s)) for n, d, s, _ in message.tensor_specs] == [
+        ("high", "f16", (4, 24, 32)),
+        ("low", "f16", (4, 6, 8)),
+    ]
+    assert [p for *_, p in message.tensor_specs] == [4 * 24 * 32 * 2, 4 * 6 * 8 * 2]
+    assert {name: t.shape for name, t in message.tensors.items()} == {n: t.shape for n, t in tensors.items()}
+
+    head = codec.decode_header(bytearray(data))
+    assert (
+        head.tensors == {} and head.tensor_specs == message.tensor_specs and head.sender == header["sender"]
+    )
+
+
+def test_f32_is_lossless_and_zstd_changes_only_the_size(make_message) -> None:
+    data, tensors, header = make_message(quant="f32")
+    packed = codec.encode(tensors, **header, zstd_level=19)
+    assert codec.decode(packed).compressed
+    for message in (codec.decode(data), codec.decode(packed)):
+        for name, array in tensors.items():
+            assert message.tensors[name].dtype == np.float32
+            assert np.array_equal(message.tensors[name], array)
+
+
+def test_f16_is_ieee_half_rounding(bev_tensors, message_header) -> None:
+    # Include f16 subnormals (|x| < 6.1e-5), values near the top of the range, and exact halves.
+    bev_tensors["high"][0, 0, :4] = [1e-6, -3e-7, 65504.0, 1.0 + 2**-11]
+    decoded = codec.decode(codec.encode(bev_tensors, **message_header, quant="f16")).tensors
+    for name, array in bev_tensors.items():
+        assert np.array_equal(decoded[name], array.astype(np.float16).astype(np.float32))
+
+
+def test_f16_rejects_values_beyond_its_range(bev_tensors, message_header) -> None:
+    bev_tensors["low"][1, 2, 3] = 70000.0
+    with pytest.raises(codec.EncodeError, match="f16"):
+        codec.encode(bev_tensors, **message_header, quant="f16")
+
+
+@pytest.mark.parametrize("zstd_level", [0, 3])
+def test_int8_error_is_at_most_half_a_step_per_channel(bev_tensors, message_header, zstd_level: int) -> None:
+    high = bev_tensors["high"]
+    high[1] = 5.0  # a constant channel
+    high[2] = np.maximum(high[2], 0)  # ReLU-like: many exact zeros
+    high[3] = -np.abs(high[3])  # all non-positive
+    data = codec.encode(bev_tensors, **message_header, quant="int8", zstd_level=zstd_level)
+    decoded = codec.decode(data).tensors
+    scales_by_name = {
+        name: int8_scales(codec.encode(bev_tensors, **message_header, quant="int8"), name)
+        for name in bev_tensors
+    }
+    for name, array in bev_tensors.items():
+        scales = scales_by_name[name].astype(np.float64)
+        flat = array.reshape(array.shape[0], -1).astype(np.float64)
+        span = np.maximum(flat.max(axis=1), 0) - np.minimum(flat.min(axis=1), 0)
+        # The step is the range over 255 levels (rounded up to a float32), not something coarser.
+        np.testing.assert_allclose(scales, span / 255, rtol=1e-6)
+        error = np.abs(decoded[name].reshape(flat.shape) - flat)
+        bound = scales[:, None] / 2 * (1 + 1e-6) + np.spacing(np.abs(flat).astype(np.float32))
+        assert (error <= bound).all(), name
+    assert (decoded["high"][2][high[2] == 0] == 0).all()
+
+
+def test_int8_all_zero_channel_is_exact(bev_tensors, message_header) -> None:
+    bev_tensors["low"][0] = 0.0
+    decoded = codec.decode(codec.encode(bev_tensors, **message_header, quant="int8")).tensors
+    assert not decoded["low"][0].any()
+
+
+@pytest.mark.parametrize("quant", codec.QUANTS)
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_input_is_rejected(bev_tensors, message_header, quant: str, bad: float) -> None:
+    bev_tensors["low"][3, 5, 7] = bad
+    with pytest.raises(codec.EncodeError, match="non-finite"):
+        codec.encode(bev_tensors, **message_header, quant=quant)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        ({"quant": "int4"}, "unknown quant"),
+        ({"pose": (1.0, 2.0)}, "pose must be 3 numbers"),
+        ({"grid": (0.0, 1.0, 0.0, 1.0)}, "grid must be 5 numbers"),
+        ({"grid": (0.0, -1.0, 0.0, 1.0, 0.5)}, "x_max > x_min"),
+        ({"sender": -1}, "sender must be in"),
+        ({"seq": 1.5}, "seq must be an integer"),
+        ({"altitude": float("nan")}, "altitude must be finite"),
+        ({"window": 0}, "window"),
+        ({"zstd_level": 23}, "zstd level"),
+    ],
+)
+def test_bad_encode_arguments_raise_encode_error(bev_tensors, message_header, overrides, match) -> None:
+    kwargs = {**message_header, **overrides}
+    with pytest.raises(codec.EncodeError, match=match):
+        codec.encode(bev_tensors, **kwargs)
+
+
+def test_bad_tensors_raise_encode_error(bev_tensors, message_header) -> None:
+    with pytest.raises(codec.EncodeError, match="non-empty mapping"):
+        codec.encode({}, **message_header)
+    with pytest.raises(codec.EncodeError, match="3-D"):
+        codec.encode({**bev_tensors, "extra": np.zeros(5, np.float32)}, **message_header)
+    with pytest.raises(TypeError, match="bytes"):
+        codec.decode("not bytes")  # type: ignore[arg-type]
+
+
+def test_every_error_kind_is_a_codec_error() -> None:
+    kinds = [
+        codec.TruncatedError,
+        codec.BadMagicError,
+        codec.UnsupportedVersionError,
+        codec.ChecksumError,
+        codec.LimitExceededError,
+        codec.InvalidMessageError,
+        codec.EncodeError,
+        codec.RecordingError,
+    ]
+    assert all(issubclass(kind, codec.CodecError) and kind is not codec.CodecError for kind in kinds)
+    assert len(set(kinds)) == len(kinds)

@@ -1,0 +1,125 @@
+"""The crate's SE(2) warp (DESIGN.md §5): the torch oracle, exact cases, and its adjoint."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from rsdfm import codec
+from rsdfm.codec.torch_ops import grid_sample_theta
+
+
+def torch_warp(features: np.ndarray, src_pose, dst_pose, grid) -> np.ndarray:
+    """The oracle: affine_grid + grid_sample(align_corners=False, zeros) in float64."""
+    maps = torch.from_numpy(features.astype(np.float64))[None]
+    theta = torch.from_numpy(grid_sample_theta(src_pose, dst_pose, grid))[None]
+    sampling = F.affine_grid(theta, list(maps.shape), align_corners=False)
+    out = F.grid_sample(maps, sampling, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out[0].numpy()
+
+
+def random_case(rng: np.random.Generator):
+    """A random grid (rows ≠ cols, off-centre), features on it, and two poses a few cells to a grid apart."""
+    resolution = float(rng.uniform(0.25, 1.5))
+    rows, cols = (int(n) for n in rng.integers(5, 40, size=2))
+    x_min, y_min = (float(v) for v in rng.uniform(-30, 0, size=2))
+    grid = (x_min, x_min + cols * resolution, y_min, y_min + rows * resolution, resolution)
+    extent = max(rows, cols) * resolution
+    dst = (*rng.uniform(-50, 50, size=2), rng.uniform(-np.pi, np.pi))
+    src = (
+        dst[0] + rng.uniform(-0.5, 0.5) * extent,
+        dst[1] + rng.uniform(-0.5, 0.5) * extent,
+        rng.uniform(-4, 4),
+    )
+    features = rng.standard_normal((int(rng.integers(1, 6)), rows, cols))
+    return features, tuple(map(float, src)), tuple(map(float, dst)), grid
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_warp_matches_grid_sample_for_random_poses(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    features, src, dst, grid = random_case(rng)
+    expected = torch_warp(features, src, dst, grid)
+
+    out32 = codec.warp(features.astype(np.float32), src, dst, grid)
+    assert out32.dtype == np.float32 and out32.shape == features.shape
+    assert np.abs(out32 - expected).max() <= 1e-5
+
+    out64 = codec.warp(features, src, dst, grid)
+    assert out64.dtype == np.float64
+    assert np.abs(out64 - expected).max() <= 1e-10
+
+
+def test_warp_of_the_same_pose_is_the_identity(rng: np.random.Generator, small_grid) -> None:
+    features = rng.standard_normal((3, 24, 32)).astype(np.float32)
+    assert np.array_equal(codec.warp(features, (0, 0, 0), (0, 0, 0), small_grid), features)
+    pose = (31.7, -8.2, 2.4)
+    np.testing.assert_allclose(codec.warp(features, pose, pose, small_grid), features, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_one_cell_translation_is_an_exact_shift(rng: np.random.Generator, small_grid, axis: str) -> None:
+    features = rng.standard_normal((2, 24, 32)).astype(np.float32)
+    res = small_grid[4]
+    dst = (5.0, -3.0, 0.0)
+    # The sender stands one cell further along +x (or +y): its cell k is the receiver's cell k + 1.
+    src = (dst[0] + res, dst[1], 0.0) if axis == "x" else (dst[0], dst[1] + res, 0.0)
+    out = codec.warp(features, src, dst, small_grid)
+    if axis == "x":
+        assert np.array_equal(out[:, :, 1:], features[:, :, :-1])
+        assert not out[:, :, 0].any()
+    else:
+        assert np.array_equal(out[:, 1:, :], features[:, :-1, :])
+        assert not out[:, 0, :].any()
+
+
+def test_far_away_sender_gives_zeros(rng: np.random.Generator, small_grid) -> None:
+    features = rng.standard_normal((2, 24, 32)).astype(np.float32)
+    assert not codec.warp(features, (500.0, 0.0, 0.3), (0.0, 0.0, 0.0), small_grid).any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_adjoint_passes_the_dot_product_test(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    features, src, dst, grid = random_case(rng)
+    other = rng.standard_normal(features.shape)
+    lhs = np.vdot(codec.warp(features, src, dst, grid), other)
+    rhs = np.vdot(features, codec.warp_adjoint(other, src, dst, grid))
+    assert lhs == pytest.approx(rhs, rel=1e-12, abs=1e-12)
+
+
+def test_adjoint_is_the_transpose_of_the_warp_matrix() -> None:
+    grid = (-3.0, 3.0, -2.0, 2.5, 0.75)  # 6 rows × 8 columns
+    src, dst = (0.4, -0.9, 0.6), (-0.3, 0.2, -0.2)
+    cells = 6 * 8
+    basis = np.eye(cells).reshape(cells, 6, 8)
+    # Every basis map is one channel: column k of the matrix is warp(e_k).
+    forward = codec.warp(basis, src, dst, grid).reshape(cells, cells).T
+    adjoint = codec.warp_adjoint(basis, src, dst, grid).reshape(cells, cells).T
+    assert np.abs(forward).sum() > 0
+    np.testing.assert_allclose(adjoint, forward.T, rtol=0, atol=1e-14)
+
+
+def test_warp_rejects_bad_arguments(small_grid) -> None:
+    features = np.zeros((2, 24, 32), np.float32)
+    with pytest.raises(ValueError, match="3-D"):
+        codec.warp(features[0], (0, 0, 0), (0, 0, 0), small_grid)
+    with pytest.raises(ValueError, match="grid"):
+        codec.warp(features[:, :-1], (0, 0, 0), (0, 0, 0), small_grid)
+    with pytest.raises(ValueError, match="src_pose must be 3 numbers"):
+        codec.warp(features, (0, 0), (0, 0, 0), small_grid)
+    with pytest.raises(ValueError, match="grid must be 5 numbers"):
+        codec.warp_adjoint(features, (0, 0, 0), (0, 0, 0), small_grid[:4])
+    with pytest.raises(ValueError, match="finite"):
+        codec.warp(features, (0, np.nan, 0), (0, 0, 0), small_grid)
+
+
+def test_warp_takes_non_contiguous_and_integer_input(rng: np.random.Generator, small_grid) -> None:
+    features = rng.standard_normal((24, 32, 3)).astype(np.float32).transpose(2, 0, 1)
+    src, dst = (1.0, 2.0, 0.3), (0.0, 0.5, -0.1)
+    expected = codec.warp(np.ascontiguousarray(features), src, dst, small_grid)
+    assert np.array_equal(codec.warp(features, src, dst, small_grid), expected)
+    ints = np.ones((1, 24, 32), np.int64)
+    assert codec.warp(ints, src, dst, small_grid).dtype == np.float32
