@@ -20,7 +20,10 @@ def test_numpy_baseline_writes_the_crates_bytes(bev_tensors, message_header, qua
 
 
 def test_numpy_baseline_on_bev_like_maps(rng, message_header) -> None:
-    tensors = {"high": bev_features(rng, 3, 24, 32), "low": bev_features(rng, 3, 6, 8)}
+    # ~200 k values: enough that a change in the codes' rounding arithmetic (f32 vs f64, ties) shows up.
+    tensors = {"high": bev_features(rng, 16, 96, 128), "low": bev_features(rng, 16, 24, 32)}
     assert (tensors["high"] == 0).mean() > 0.2
-    expected = codec.encode(tensors, **message_header, quant="int8")
-    assert numpy_encode(tensors, **message_header, quant="int8") == expected
+    grid = (-48.0, 48.0, -36.0, 36.0, 0.75)
+    header = {**message_header, "grid": grid}
+    expected = codec.encode(tensors, **header, quant="int8")
+    assert numpy_encode(tensors, **header, quant="int8") == expected

@@ -98,6 +98,9 @@ def test_inspect_recording_json_complete_and_truncated(run_rsdfm, tmp_path: Path
     assert info["time_range_ns"] == [5_000, 8_002]
     assert {c["topic"]: c["count"] for c in info["channels"]} == {"/uav/0/collab": 4, "/uav/2/collab": 4}
 
+    piped = json.loads(run_rsdfm("inspect", "-", "--json", stdin=path.read_bytes()).stdout)
+    assert piped["senders"] == info["senders"] and piped["file"] == "<stdin>"
+
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:-30])
     result = run_rsdfm("inspect", cut)

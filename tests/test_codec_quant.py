@@ -24,7 +24,7 @@ def test_header_and_tensor_table_round_trip(make_message) -> None:
     data, tensors, header = make_message(quant="f16")
     message = codec.decode(data)
     for key, value in header.items():
-        assert getattr(message, key) == (tuple(value) if isinstance(value, tuple) else value), key
+        assert getattr(message, key) == value, key
     assert message.version == codec.FORMAT_VERSION
     assert message.nbytes == len(data) and not message.compressed
     assert [(n, d, tuple(s)) for n, d, s, _ in message.tensor_specs] == [
@@ -83,7 +83,8 @@ def test_int8_error_is_at_most_half_a_step_per_channel(bev_tensors, message_head
         # The step is the range over 255 levels (rounded up to a float32), not something coarser.
         np.testing.assert_allclose(scales, span / 255, rtol=1e-6)
         error = np.abs(decoded[name].reshape(flat.shape) - flat)
-        bound = scales[:, None] / 2 * (1 + 1e-6) + np.spacing(np.abs(flat).astype(np.float32))
+        # Half a step, plus the codes' float32 arithmetic (documented: below 1e-4 of a step).
+        bound = scales[:, None] * (0.5 + 1e-4) + np.spacing(np.abs(flat).astype(np.float32))
         assert (error <= bound).all(), name
     assert (decoded["high"][2][high[2] == 0] == 0).all()
 

@@ -77,8 +77,7 @@ def test_pypi_mcap_reads_every_message_channel_and_metadata(tmp_path: Path) -> N
     assert pose_messages == [{"x": frame} for frame in range(5)]
     assert summary.chunk_indexes and all(index.compression == "zstd" for index in summary.chunk_indexes)
 
-    assert metadata["run"] == {"purpose": "test"}
-    assert any(values == METADATA for values in metadata.values())
+    assert metadata == {"test-session": METADATA, "run": {"purpose": "test"}}
 
 
 def test_our_reader_agrees_and_skips_other_channels(tmp_path: Path) -> None:
@@ -91,7 +90,7 @@ def test_our_reader_agrees_and_skips_other_channels(tmp_path: Path) -> None:
     counts = {channel["topic"]: channel["count"] for channel in reader.channels}
     assert counts == {**{codec.collab_topic(s): 3 for s in SENDERS}, "/uav/poses": 3}
     assert not reader.truncated
-    assert reader.metadata["run"] == {"purpose": "test"}
+    assert reader.metadata == {"test-session": METADATA, "run": {"purpose": "test"}}
     for _, _, data in written:
         assert codec.decode(data).grid == GRID
 

@@ -87,7 +87,7 @@ def test_gradients_reach_the_sender_through_the_crate(setup: tuple) -> None:
         out.heads["rsdfm"]["heatmap"][0].sum().backward()
         sender_params = model.hlfdc.parameters() if model.hlfdc is not None else model.gbg.parameters()
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in sender_params)
-        assert model.fusion.score[0].weight.grad.abs().sum() > 0
+        assert model.fusion.candidate_conv.weight.grad.abs().sum() > 0
     finally:
         model.zero_grad(set_to_none=True)
         model.eval()

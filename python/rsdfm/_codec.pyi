@@ -104,9 +104,7 @@ def decode(data: bytes) -> Message:
 def decode_header(data: bytes) -> Message:
     """Verifies a message (structure, limits, checksum) without dequantising its tensors."""
 
-def warp(
-    features: npt.NDArray[_Float], src_pose: Pose, dst_pose: Pose, grid: Grid
-) -> npt.NDArray[_Float]:
+def warp(features: npt.NDArray[_Float], src_pose: Pose, dst_pose: Pose, grid: Grid) -> npt.NDArray[_Float]:
     """``[C, Y, X]`` map of the sender (``src_pose``) resampled in the receiver's frame (``dst_pose``).
 
     Bilinear, cell-centre convention, zeros outside; ``features``' ``(Y, X)`` must match ``grid``.
@@ -120,7 +118,9 @@ def warp_adjoint(
 class Recorder:
     """Writes a chunked, zstd-compressed MCAP recording; writes a metadata record ``name`` on creation."""
 
-    def __init__(self, path: str | PathLike[str], metadata: dict[str, str], *, name: str = "session") -> None: ...
+    def __init__(
+        self, path: str | PathLike[str], metadata: dict[str, str], *, name: str = "session"
+    ) -> None: ...
     def write(self, data: bytes, log_time_ns: int) -> None:
         """Records a wire message on ``/uav/<sender>/collab`` (the header is verified first)."""
     def write_json(

@@ -199,7 +199,7 @@ def yaw_to_quaternion(yaw: float) -> np.ndarray:
 
 
 def quaternion_yaw(quaternion: Any) -> float:
-    """Heading (rotation about z) of a quaternion ``(w, x, y, z)``: the rotated x axis projected on the ground."""
+    """Heading of a quaternion ``(w, x, y, z)``: its rotated x axis projected on the ground."""
     w, x, y, z = (float(v) for v in quaternion)
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 

@@ -18,11 +18,31 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 create_exception!(rsdfm._codec, CodecError, PyException, "Base class of every rsdfm codec error.");
-create_exception!(rsdfm._codec, TruncatedError, CodecError, "The input ended before the message was complete.");
-create_exception!(rsdfm._codec, BadMagicError, CodecError, "The input does not start with the message magic.");
-create_exception!(rsdfm._codec, UnsupportedVersionError, CodecError, "A wire format version this build cannot read.");
+create_exception!(
+    rsdfm._codec,
+    TruncatedError,
+    CodecError,
+    "The input ended before the message was complete."
+);
+create_exception!(
+    rsdfm._codec,
+    BadMagicError,
+    CodecError,
+    "The input does not start with the message magic."
+);
+create_exception!(
+    rsdfm._codec,
+    UnsupportedVersionError,
+    CodecError,
+    "A wire format version this build cannot read."
+);
 create_exception!(rsdfm._codec, ChecksumError, CodecError, "The CRC-32 trailer does not match the message.");
-create_exception!(rsdfm._codec, LimitExceededError, CodecError, "A length or count is over the decoder's limits.");
+create_exception!(
+    rsdfm._codec,
+    LimitExceededError,
+    CodecError,
+    "A length or count is over the decoder's limits."
+);
 create_exception!(rsdfm._codec, InvalidMessageError, CodecError, "The message is structurally malformed.");
 create_exception!(rsdfm._codec, EncodeError, CodecError, "encode() was given input it cannot represent.");
 create_exception!(rsdfm._codec, RecordingError, CodecError, "MCAP I/O failed or a recording is malformed.");
@@ -158,8 +178,9 @@ fn encode<'py>(
     quant: &str,
     zstd_level: i32,
 ) -> PyResult<Bound<'py, PyBytes>> {
-    let dtype = Dtype::from_name(quant)
-        .ok_or_else(|| EncodeError::new_err(format!("unknown quant '{quant}' (expected f32, f16 or int8)")))?;
+    let dtype = Dtype::from_name(quant).ok_or_else(|| {
+        EncodeError::new_err(format!("unknown quant '{quant}' (expected f32, f16 or int8)"))
+    })?;
     let mut names = Vec::with_capacity(tensors.len());
     let mut arrays = Vec::with_capacity(tensors.len());
     for (key, value) in tensors.iter() {
@@ -171,9 +192,17 @@ fn encode<'py>(
         arrays.push(array.readonly());
     }
     // Contiguous arrays are read in place; others are copied once into C order.
-    let copies: Vec<Option<Vec<f32>>> =
-        arrays.iter().map(|a| if a.is_c_contiguous() { None } else { Some(a.as_array().iter().copied().collect()) }).collect();
-    let shapes: Vec<[usize; 3]> = arrays.iter().map(|a| { let s = a.shape(); [s[0], s[1], s[2]] }).collect();
+    let copies: Vec<Option<Vec<f32>>> = arrays
+        .iter()
+        .map(|a| if a.is_c_contiguous() { None } else { Some(a.as_array().iter().copied().collect()) })
+        .collect();
+    let shapes: Vec<[usize; 3]> = arrays
+        .iter()
+        .map(|a| {
+            let s = a.shape();
+            [s[0], s[1], s[2]]
+        })
+        .collect();
     let mut views = Vec::with_capacity(arrays.len());
     for (i, array) in arrays.iter().enumerate() {
         let values = match &copies[i] {
@@ -183,7 +212,8 @@ fn encode<'py>(
         views.push(TensorView { name: &names[i], shape: &shapes[i], values });
     }
     let header = Header { sender, seq, stamp_ns, pose: pose_of(pose), altitude, grid: grid_of(grid), window };
-    let bytes = py.detach(|| wire::encode(&header, &views, EncodeOptions { dtype, zstd_level })).map_err(to_py)?;
+    let bytes =
+        py.detach(|| wire::encode(&header, &views, EncodeOptions { dtype, zstd_level })).map_err(to_py)?;
     Ok(PyBytes::new(py, &bytes))
 }
 
@@ -220,7 +250,8 @@ fn warp_typed<'py, T: Sample + Element>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let readonly = features.readonly();
     let shape = readonly.shape().to_vec();
-    let copy: Option<Vec<T>> = if readonly.is_c_contiguous() { None } else { Some(readonly.as_array().iter().copied().collect()) };
+    let copy: Option<Vec<T>> =
+        if readonly.is_c_contiguous() { None } else { Some(readonly.as_array().iter().copied().collect()) };
     let values = match &copy {
         Some(copy) => copy.as_slice(),
         None => readonly.as_slice().map_err(|e| CodecError::new_err(e.to_string()))?,
@@ -295,9 +326,14 @@ struct PyRecorder {
 }
 
 impl PyRecorder {
-    fn with<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut Recorder) -> Result<T, Error> + Send) -> PyResult<T> {
+    fn with<T: Send>(
+        &self,
+        py: Python<'_>,
+        f: impl FnOnce(&mut Recorder) -> Result<T, Error> + Send,
+    ) -> PyResult<T> {
         py.detach(|| {
-            let mut recorder = self.inner.lock().map_err(|_| Error::Recording("recorder lock poisoned".into()))?;
+            let mut recorder =
+                self.inner.lock().map_err(|_| Error::Recording("recorder lock poisoned".into()))?;
             f(&mut recorder)
         })
         .map_err(to_py)
@@ -309,8 +345,9 @@ impl PyRecorder {
     #[new]
     #[pyo3(signature = (path, metadata, *, name = "session"))]
     fn new(py: Python<'_>, path: PathBuf, metadata: BTreeMap<String, String>, name: &str) -> PyResult<Self> {
-        let recorder =
-            py.detach(|| Recorder::create(&path, &metadata, name, RecorderOptions::default())).map_err(to_py)?;
+        let recorder = py
+            .detach(|| Recorder::create(&path, &metadata, name, RecorderOptions::default()))
+            .map_err(to_py)?;
         Ok(PyRecorder { inner: Mutex::new(recorder) })
     }
 

@@ -9,8 +9,9 @@
 //! Int8 scheme, for channel values with `lo = min(min x, 0)` and `hi = max(max x, 0)` (the range is
 //! widened to contain 0 so that zero — common in BEV features — is exact):
 //! `scale = (hi − lo) / 255` rounded up to the next f32 (1 when `hi = lo = 0`),
-//! `zero_point = −128 − round(lo / scale)`, `q = clamp(floor(x / scale + ½) + zero_point, −128, 127)`.
-//! Every value then satisfies `|x − x̂| ≤ scale / 2` (up to f32 rounding of the product).
+//! `zero_point = −128 − round(lo / scale)` (f64, half away from zero),
+//! `q = clamp(round_half_even(x · (1 / scale) + zero_point), −128, 127)` evaluated in f32.
+//! Every value then satisfies `|x − x̂| ≤ scale / 2` up to f32 rounding (below `10⁻⁴ · scale`).
 
 use crate::error::{CodecError, Result};
 use half::f16;
@@ -69,8 +70,14 @@ impl Dtype {
 /// Appends the encoding of `values` (`channels` equal-length channels, channel-major) to `out`.
 ///
 /// Fails with [`CodecError::Encode`] on a non-finite value, or an f16 value outside the f16 range.
-pub fn encode_into(dtype: Dtype, channels: usize, values: &[f32], name: &str, out: &mut Vec<u8>) -> Result<()> {
-    if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+pub fn encode_into(
+    dtype: Dtype,
+    channels: usize,
+    values: &[f32],
+    name: &str,
+    out: &mut Vec<u8>,
+) -> Result<()> {
+    if let Some(index) = first_non_finite(values) {
         return Err(CodecError::Encode(format!(
             "tensor '{name}' has a non-finite value {} at flat index {index}",
             values[index]
@@ -119,18 +126,38 @@ pub fn encode_into(dtype: Dtype, channels: usize, values: &[f32], name: &str, ou
     Ok(())
 }
 
+/// Index of the first NaN or infinity, if any.
+fn first_non_finite(values: &[f32]) -> Option<usize> {
+    const LANES: usize = 16;
+    // x · 0 is ±0 for finite x and NaN otherwise; independent lanes let the scan vectorise.
+    let has_non_finite = values.par_chunks(1 << 14).any(|block| {
+        let mut acc = [0.0f32; LANES];
+        let chunks = block.chunks_exact(LANES);
+        let rest = chunks.remainder();
+        for chunk in chunks {
+            let chunk: &[f32; LANES] = chunk.try_into().expect("chunks_exact yields LANES values");
+            for i in 0..LANES {
+                acc[i] += chunk[i] * 0.0;
+            }
+        }
+        acc.iter().chain(rest).any(|v| !(v * 0.0 == 0.0))
+    });
+    if has_non_finite {
+        values.iter().position(|v| !v.is_finite())
+    } else {
+        None
+    }
+}
+
 /// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for one channel's values.
 pub fn int8_params(values: &[f32]) -> (f32, i8) {
-    let (mut lo, mut hi) = (0.0f32, 0.0f32);
-    for &x in values {
-        lo = lo.min(x);
-        hi = hi.max(x);
-    }
+    let (lo, hi) = range_with_zero(values);
     let range = f64::from(hi) - f64::from(lo);
     if range == 0.0 {
         return (1.0, -128);
     }
-    let mut scale = (range / 255.0) as f32;
+    // At least the smallest normal f32, so that 1 / scale stays finite for subnormal ranges.
+    let mut scale = ((range / 255.0) as f32).max(f32::MIN_POSITIVE);
     if f64::from(scale) * 255.0 < range {
         // Round up to the next f32 so that 255 steps cover [lo, hi]; scale is positive and finite.
         scale = f32::from_bits(scale.to_bits() + 1);
@@ -140,12 +167,35 @@ pub fn int8_params(values: &[f32]) -> (f32, i8) {
     (scale, zero_point as i8)
 }
 
-/// The int8 code of `x`: `clamp(floor(x / scale + ½) + zero_point, −128, 127)`.
+/// `(min(min x, 0), max(max x, 0))` of finite values; 16 independent lanes so that it vectorises.
+fn range_with_zero(values: &[f32]) -> (f32, f32) {
+    const LANES: usize = 16;
+    let (mut lo, mut hi) = ([0.0f32; LANES], [0.0f32; LANES]);
+    let chunks = values.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        let chunk: &[f32; LANES] = chunk.try_into().expect("chunks_exact yields LANES values");
+        for i in 0..LANES {
+            lo[i] = lo[i].min(chunk[i]);
+            hi[i] = hi[i].max(chunk[i]);
+        }
+    }
+    let fold =
+        |lanes: &[f32], pick: fn(f32, f32) -> f32| lanes.iter().chain(rest).fold(0.0f32, |a, &b| pick(a, b));
+    (fold(&lo, f32::min), fold(&hi, f32::max))
+}
+
+/// 2²³: adding it to a float in [0, 2²²) rounds it to an integer (half to even) held in the low
+/// mantissa bits.
+const ROUNDING_BIAS: f32 = 8_388_608.0;
+
+/// The int8 code of `x`: `clamp(round_half_even(x · inv_scale + zero_point), −128, 127)` in f32.
 #[inline]
-fn quantise_int8(x: f32, inv_scale: f64, zero_point: f64) -> i8 {
-    // x / scale lies in [−256, 256]; the +512 offset makes the truncating cast a floor.
-    let shifted = (f64::from(x) * inv_scale + 0.5 + zero_point + 512.0) as i32 - 512;
-    shifted.clamp(-128, 127) as i8
+fn quantise_int8(x: f32, inv_scale: f32, offset: f32) -> i8 {
+    // offset = zero_point + 512 puts the code range at [384, 639]; clamping there and adding 2²³ leaves
+    // the rounded code + 512 in the low 10 mantissa bits (a form that vectorises).
+    let biased = (x * inv_scale + offset).clamp(384.0, 639.0) + ROUNDING_BIAS;
+    ((biased.to_bits() & 0x3FF) as i32 - 512) as i8
 }
 
 fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) {
@@ -165,10 +215,10 @@ fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) {
     }
     codes.par_chunks_mut(per_channel).zip(values.par_chunks(per_channel)).zip(params.par_iter()).for_each(
         |((q, x), &(scale, zero_point))| {
-            let inv_scale = 1.0 / f64::from(scale);
-            let zero_point = f64::from(zero_point);
+            let inv_scale = 1.0 / scale;
+            let offset = f32::from(zero_point) + 512.0;
             for (q, &x) in q.iter_mut().zip(x) {
-                *q = quantise_int8(x, inv_scale, zero_point) as u8;
+                *q = quantise_int8(x, inv_scale, offset) as u8;
             }
         },
     );

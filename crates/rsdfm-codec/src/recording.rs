@@ -75,7 +75,8 @@ impl Recorder {
         name: &str,
         options: RecorderOptions,
     ) -> Result<Self> {
-        let file = File::create(path).map_err(|e| recording_error(&format!("cannot create {}", path.display()), e))?;
+        let file = File::create(path)
+            .map_err(|e| recording_error(&format!("cannot create {}", path.display()), e))?;
         let writer = WriteOptions::new()
             .profile("")
             .library(format!("rsdfm-codec {}", env!("CARGO_PKG_VERSION")))
@@ -84,7 +85,8 @@ impl Recorder {
             .chunk_size(Some(options.chunk_size))
             .create(BufWriter::new(file))
             .map_err(|e| recording_error("cannot start the MCAP file", e))?;
-        let mut recorder = Recorder { writer: Some(writer), channels: HashMap::new(), sequences: HashMap::new() };
+        let mut recorder =
+            Recorder { writer: Some(writer), channels: HashMap::new(), sequences: HashMap::new() };
         recorder.add_metadata(name, metadata)?;
         Ok(recorder)
     }
@@ -124,9 +126,16 @@ impl Recorder {
 
     fn write_to(&mut self, channel_id: u16, data: &[u8], log_time_ns: u64) -> Result<()> {
         let sequence = self.sequences.entry(channel_id).or_insert(0);
-        let header = MessageHeader { channel_id, sequence: *sequence, log_time: log_time_ns, publish_time: log_time_ns };
+        let header = MessageHeader {
+            channel_id,
+            sequence: *sequence,
+            log_time: log_time_ns,
+            publish_time: log_time_ns,
+        };
         *sequence = sequence.wrapping_add(1);
-        self.writer()?.write_to_known_channel(&header, data).map_err(|e| recording_error("cannot write a message", e))
+        self.writer()?
+            .write_to_known_channel(&header, data)
+            .map_err(|e| recording_error("cannot write a message", e))
     }
 
     /// Records a wire message (verified first) on its sender's `/uav/<id>/collab` channel.
@@ -160,8 +169,14 @@ impl Recorder {
         if std::str::from_utf8(message_json).is_err() {
             return Err(CodecError::Recording(format!("message on {topic} is not UTF-8 JSON")));
         }
-        let id =
-            self.channel(topic, schema_name, JSONSCHEMA_ENCODING, schema_json, JSON_ENCODING, BTreeMap::new())?;
+        let id = self.channel(
+            topic,
+            schema_name,
+            JSONSCHEMA_ENCODING,
+            schema_json,
+            JSON_ENCODING,
+            BTreeMap::new(),
+        )?;
         self.write_to(id, message_json, log_time_ns)
     }
 
@@ -273,7 +288,8 @@ impl ScanState {
 impl Recording {
     /// Reads the recording at `path` (see [`Self::from_bytes`]).
     pub fn read(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| recording_error(&format!("cannot read {}", path.display()), e))?;
+        let bytes = std::fs::read(path)
+            .map_err(|e| recording_error(&format!("cannot read {}", path.display()), e))?;
         Self::from_bytes(&bytes)
     }
 

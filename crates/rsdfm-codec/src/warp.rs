@@ -12,13 +12,20 @@
 
 use crate::error::{CodecError, Result};
 use crate::grid::{Grid, Pose};
-use nalgebra::Point2;
 use rayon::prelude::*;
 use std::ops::{Add, AddAssign, Mul, Sub};
 
 /// Scalar types the warp runs in (f32 and f64).
 pub trait Sample:
-    Copy + Send + Sync + Default + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + AddAssign + 'static
+    Copy
+    + Send
+    + Sync
+    + Default
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + AddAssign
+    + 'static
 {
     /// 1.
     const ONE: Self;
@@ -53,6 +60,18 @@ struct Tap<T> {
     fy: T,
 }
 
+impl<T: Sample> Tap<T> {
+    /// Weights of the taps at `base`, `base + 1`, `base + X + 2` and `base + X + 3`.
+    #[inline]
+    fn weights(&self) -> [T; 4] {
+        let (gx, gy) = (T::ONE - self.fx, T::ONE - self.fy);
+        [gx * gy, self.fx * gy, gx * self.fy, self.fx * self.fy]
+    }
+}
+
+/// Channels warped together by one task (each tap is read once per block).
+const CHANNEL_BLOCK: usize = 4;
+
 /// Sampling taps for one (sender pose, receiver pose, grid), reusable across channels and calls.
 ///
 /// The sender plane is addressed with one cell of zero padding on every side (`(Y+2) × (X+2)`), so each
@@ -64,17 +83,20 @@ pub struct WarpPlan<T> {
     cols: usize,
     /// `(receiver cell index, taps)` for every receiver cell that sees the sender grid, row-major.
     taps: Vec<(u32, Tap<T>)>,
-    /// Start of each receiver row's entries in `taps` (`rows + 1` offsets).
-    row_starts: Vec<usize>,
 }
 
-fn snap(v: f64) -> f64 {
-    let r = v.round();
-    if (v - r).abs() < SNAP {
-        r
-    } else {
-        v
+/// `(floor, fraction)` of a continuous cell coordinate `u` (snapped to an integer within [`SNAP`]) when
+/// its two taps `floor(u)`, `floor(u) + 1` touch a grid of `n` cells, i.e. `−1 ≤ floor(u) ≤ n − 1`.
+fn cell_taps(u: f64, n: usize) -> Option<(i64, f64)> {
+    // Also rejects NaN. The range check keeps every sum below positive, so truncating casts are floors
+    // (and cheaper than libm's floor/round on baseline x86-64).
+    if !(u > -1.0 - SNAP && u < n as f64 + SNAP) {
+        return None;
     }
+    let nearest = (u + 1.5) as i64 - 1;
+    let u = if (u - nearest as f64).abs() < SNAP { nearest as f64 } else { u };
+    let floor = (u + 1.0) as i64 - 1;
+    (floor < n as i64).then(|| (floor, u - floor as f64))
 }
 
 impl<T: Sample> WarpPlan<T> {
@@ -89,32 +111,33 @@ impl<T: Sample> WarpPlan<T> {
             )));
         }
         // T⁻¹ = G_src⁻¹ ∘ G_dst: receiver point → sender point.
-        let receiver_to_sender = src.isometry().inverse() * dst.isometry();
+        let m = (src.isometry().inverse() * dst.isometry()).to_homogeneous();
         let padded_cols = cols + 2;
-        let mut taps = Vec::with_capacity(rows * cols);
-        let mut row_starts = Vec::with_capacity(rows + 1);
-        for r in 0..rows {
-            row_starts.push(taps.len());
-            let y = grid.y_min + (r as f64 + 0.5) * grid.resolution;
-            for c in 0..cols {
-                let x = grid.x_min + (c as f64 + 0.5) * grid.resolution;
-                let q = receiver_to_sender * Point2::new(x, y);
-                let u = snap((q.x - grid.x_min) / grid.resolution - 0.5);
-                let v = snap((q.y - grid.y_min) / grid.resolution - 0.5);
-                let (x0, y0) = (u.floor(), v.floor());
-                // Taps x0, x0 + 1 (y0, y0 + 1) touch the grid iff −1 ≤ x0 ≤ X − 1.
-                if !(x0 >= -1.0 && x0 <= (cols - 1) as f64 && y0 >= -1.0 && y0 <= (rows - 1) as f64) {
-                    continue;
+        let row_taps: Vec<Vec<(u32, Tap<T>)>> = (0..rows)
+            .into_par_iter()
+            .map(|r| {
+                let y = grid.y_min + (r as f64 + 0.5) * grid.resolution;
+                let mut taps = Vec::with_capacity(cols);
+                for c in 0..cols {
+                    let x = grid.x_min + (c as f64 + 0.5) * grid.resolution;
+                    let (qx, qy) = (
+                        m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)],
+                        m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)],
+                    );
+                    let u = (qx - grid.x_min) / grid.resolution - 0.5;
+                    let v = (qy - grid.y_min) / grid.resolution - 0.5;
+                    let (Some((x0, fx)), Some((y0, fy))) = (cell_taps(u, cols), cell_taps(v, rows)) else {
+                        continue;
+                    };
+                    let base = (y0 + 1) as usize * padded_cols + (x0 + 1) as usize;
+                    let tap = Tap { base: base as u32, fx: T::from_f64(fx), fy: T::from_f64(fy) };
+                    taps.push(((r * cols + c) as u32, tap));
                 }
-                let base = (y0 as i64 + 1) as usize * padded_cols + (x0 as i64 + 1) as usize;
-                taps.push((
-                    (r * cols + c) as u32,
-                    Tap { base: base as u32, fx: T::from_f64(u - x0), fy: T::from_f64(v - y0) },
-                ));
-            }
-        }
-        row_starts.push(taps.len());
-        Ok(WarpPlan { rows, cols, taps, row_starts })
+                taps
+            })
+            .collect();
+        let taps: Vec<(u32, Tap<T>)> = row_taps.into_iter().flatten().collect();
+        Ok(WarpPlan { rows, cols, taps })
     }
 
     /// `(Y, X)` of the maps this plan warps.
@@ -132,32 +155,44 @@ impl<T: Sample> WarpPlan<T> {
         Ok(())
     }
 
+    /// Copies one `[Y, X]` plane into the interior of a zero-bordered `[Y + 2, X + 2]` plane.
+    fn pad_into(&self, plane: &[T], padded: &mut [T]) {
+        let padded_cols = self.cols + 2;
+        for (r, row) in plane.chunks_exact(self.cols).enumerate() {
+            let start = (r + 1) * padded_cols + 1;
+            padded[start..start + self.cols].copy_from_slice(row);
+        }
+    }
+
     /// Warps `features` (`[channels, Y, X]`, row-major, sender frame) into the receiver frame.
     pub fn apply(&self, features: &[T], channels: usize) -> Result<Vec<T>> {
         self.check_len(features.len(), channels, "features")?;
         let plane = self.rows * self.cols;
         let padded_cols = self.cols + 2;
         let padded_plane = (self.rows + 2) * padded_cols;
-        let mut padded = vec![T::default(); channels * padded_plane];
-        padded.par_chunks_mut(padded_plane).zip(features.par_chunks(plane)).for_each(|(dst, src)| {
-            for (r, row) in src.chunks_exact(self.cols).enumerate() {
-                let start = (r + 1) * padded_cols + 1;
-                dst[start..start + self.cols].copy_from_slice(row);
-            }
-        });
         let mut out = vec![T::default(); channels * plane];
-        out.par_chunks_mut(self.cols).enumerate().for_each(|(row_index, out_row)| {
-            let (channel, r) = (row_index / self.rows, row_index % self.rows);
-            let src = &padded[channel * padded_plane..(channel + 1) * padded_plane];
-            let row_offset = r * self.cols;
-            for &(cell, tap) in &self.taps[self.row_starts[r]..self.row_starts[r + 1]] {
-                let b = tap.base as usize;
-                let (gx, gy) = (T::ONE - tap.fx, T::ONE - tap.fy);
-                let top = src[b] * gx + src[b + 1] * tap.fx;
-                let bottom = src[b + padded_cols] * gx + src[b + padded_cols + 1] * tap.fx;
-                out_row[cell as usize - row_offset] = top * gy + bottom * tap.fy;
-            }
-        });
+        let block = CHANNEL_BLOCK * plane;
+        // Each task warps a block of channels through a per-thread padded copy (hot in cache), reading
+        // each tap once per block; the padding border is never written, so it stays zero.
+        out.par_chunks_mut(block).zip(features.par_chunks(block)).for_each_init(
+            || vec![T::default(); CHANNEL_BLOCK * padded_plane],
+            |padded, (out_block, in_block)| {
+                let count = in_block.len() / plane;
+                for (src, dst) in in_block.chunks_exact(plane).zip(padded.chunks_exact_mut(padded_plane)) {
+                    self.pad_into(src, dst);
+                }
+                for &(cell, tap) in &self.taps {
+                    let b = tap.base as usize;
+                    let w = tap.weights();
+                    for k in 0..count {
+                        // The 2 × 2 window ends at most at the padded plane's last cell.
+                        let p = &padded[k * padded_plane + b..k * padded_plane + b + padded_cols + 2];
+                        out_block[k * plane + cell as usize] =
+                            p[0] * w[0] + p[1] * w[1] + p[padded_cols] * w[2] + p[padded_cols + 1] * w[3];
+                    }
+                }
+            },
+        );
         Ok(out)
     }
 
@@ -169,24 +204,33 @@ impl<T: Sample> WarpPlan<T> {
         let padded_cols = self.cols + 2;
         let padded_plane = (self.rows + 2) * padded_cols;
         let mut out = vec![T::default(); channels * plane];
-        out.par_chunks_mut(plane).zip(grad.par_chunks(plane)).for_each(|(out_plane, g)| {
-            let mut acc = vec![T::default(); padded_plane];
-            for &(cell, tap) in &self.taps {
-                let b = tap.base as usize;
-                let v = g[cell as usize];
-                let (gx, gy) = (T::ONE - tap.fx, T::ONE - tap.fy);
-                let (top, bottom) = (v * gy, v * tap.fy);
-                acc[b] += top * gx;
-                acc[b + 1] += top * tap.fx;
-                acc[b + padded_cols] += bottom * gx;
-                acc[b + padded_cols + 1] += bottom * tap.fx;
-            }
-            // Padding cells are zeros in the forward map, so their gradient is dropped.
-            for (r, row) in out_plane.chunks_exact_mut(self.cols).enumerate() {
-                let start = (r + 1) * padded_cols + 1;
-                row.copy_from_slice(&acc[start..start + self.cols]);
-            }
-        });
+        let block = CHANNEL_BLOCK * plane;
+        out.par_chunks_mut(block).zip(grad.par_chunks(block)).for_each_init(
+            || vec![T::default(); CHANNEL_BLOCK * padded_plane],
+            |acc, (out_block, g)| {
+                let count = g.len() / plane;
+                acc.fill(T::default());
+                for &(cell, tap) in &self.taps {
+                    let b = tap.base as usize;
+                    let w = tap.weights();
+                    for k in 0..count {
+                        let v = g[k * plane + cell as usize];
+                        let a = &mut acc[k * padded_plane + b..k * padded_plane + b + padded_cols + 2];
+                        a[0] += v * w[0];
+                        a[1] += v * w[1];
+                        a[padded_cols] += v * w[2];
+                        a[padded_cols + 1] += v * w[3];
+                    }
+                }
+                // Padding cells are zeros in the forward map, so their gradient is dropped.
+                for (dst, a) in out_block.chunks_exact_mut(plane).zip(acc.chunks_exact(padded_plane)) {
+                    for (r, row) in dst.chunks_exact_mut(self.cols).enumerate() {
+                        let start = (r + 1) * padded_cols + 1;
+                        row.copy_from_slice(&a[start..start + self.cols]);
+                    }
+                }
+            },
+        );
         Ok(out)
     }
 }
@@ -197,6 +241,12 @@ pub fn warp<T: Sample>(features: &[T], channels: usize, src: Pose, dst: Pose, gr
 }
 
 /// The exact adjoint of [`warp`] for the same poses and grid.
-pub fn warp_adjoint<T: Sample>(grad: &[T], channels: usize, src: Pose, dst: Pose, grid: &Grid) -> Result<Vec<T>> {
+pub fn warp_adjoint<T: Sample>(
+    grad: &[T],
+    channels: usize,
+    src: Pose,
+    dst: Pose,
+    grid: &Grid,
+) -> Result<Vec<T>> {
     WarpPlan::new(src, dst, grid)?.apply_adjoint(grad, channels)
 }

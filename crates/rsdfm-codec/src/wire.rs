@@ -177,7 +177,7 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
     }
     let mut names = HashSet::new();
     let mut table = Vec::new();
-    let mut payload = Vec::new();
+    let mut raw_len = 0usize;
     for tensor in tensors {
         let name = tensor.name;
         if name.is_empty() || name.len() > MAX_NAME_LEN {
@@ -215,8 +215,11 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
                 limits.max_tensor_elements
             )));
         }
-        let before = payload.len();
-        quant::encode_into(options.dtype, tensor.shape[0], tensor.values, name, &mut payload)?;
+        let payload_bytes = options
+            .dtype
+            .encoded_len(tensor.shape[0], tensor.values.len())
+            .ok_or_else(|| CodecError::Encode(format!("tensor '{name}' is too large")))?;
+        raw_len += payload_bytes;
         table.push(name.len() as u8);
         table.extend_from_slice(name.as_bytes());
         table.push(options.dtype as u8);
@@ -224,25 +227,17 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
         for &d in tensor.shape {
             table.extend_from_slice(&(d as u32).to_le_bytes());
         }
-        table.extend_from_slice(&((payload.len() - before) as u64).to_le_bytes());
+        table.extend_from_slice(&(payload_bytes as u64).to_le_bytes());
     }
-    if payload.len() > limits.max_payload_bytes {
+    if raw_len > limits.max_payload_bytes {
         return Err(CodecError::Encode(format!(
-            "payload of {} bytes is more than the decoder's limit of {}",
-            payload.len(),
+            "payload of {raw_len} bytes is more than the decoder's limit of {}",
             limits.max_payload_bytes
         )));
     }
-    let raw_len = payload.len();
-    let (flags, stored) = if options.zstd_level > 0 {
-        let compressed = zstd::bulk::compress(&payload, options.zstd_level)
-            .map_err(|e| CodecError::Encode(format!("zstd compression failed: {e}")))?;
-        (FLAG_ZSTD, compressed)
-    } else {
-        (0, payload)
-    };
-
-    let mut out = Vec::with_capacity(HEADER_LEN + table.len() + stored.len() + CHECKSUM_LEN);
+    let compress = options.zstd_level > 0;
+    let flags = if compress { FLAG_ZSTD } else { 0 };
+    let mut out = Vec::with_capacity(HEADER_LEN + table.len() + raw_len + CHECKSUM_LEN);
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
     out.extend_from_slice(&flags.to_le_bytes());
@@ -260,10 +255,27 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
     out.extend_from_slice(&(tensors.len() as u16).to_le_bytes());
     out.extend_from_slice(&0u16.to_le_bytes());
     out.extend_from_slice(&(raw_len as u64).to_le_bytes());
-    out.extend_from_slice(&(stored.len() as u64).to_le_bytes());
+    // The stored payload length, patched below once known.
+    out.extend_from_slice(&0u64.to_le_bytes());
     debug_assert_eq!(out.len(), HEADER_LEN);
     out.extend_from_slice(&table);
-    out.extend_from_slice(&stored);
+    let payload_start = out.len();
+    if compress {
+        let mut payload = Vec::with_capacity(raw_len);
+        for tensor in tensors {
+            quant::encode_into(options.dtype, tensor.shape[0], tensor.values, tensor.name, &mut payload)?;
+        }
+        let compressed = zstd::bulk::compress(&payload, options.zstd_level)
+            .map_err(|e| CodecError::Encode(format!("zstd compression failed: {e}")))?;
+        out.extend_from_slice(&compressed);
+    } else {
+        // Raw payloads are written straight into the message.
+        for tensor in tensors {
+            quant::encode_into(options.dtype, tensor.shape[0], tensor.values, tensor.name, &mut out)?;
+        }
+    }
+    let stored_len = (out.len() - payload_start) as u64;
+    out[HEADER_LEN - 8..HEADER_LEN].copy_from_slice(&stored_len.to_le_bytes());
     let crc = crc32fast::hash(&out);
     out.extend_from_slice(&crc.to_le_bytes());
     Ok(out)
@@ -368,7 +380,8 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     let window = r.u32("window")?;
     let tensor_count = usize::from(r.u16("tensor count")?);
     let reserved = r.u16("reserved")?;
-    let raw_payload_len = limit(r.u64("raw payload length")?, limits.max_payload_bytes, "raw payload length")?;
+    let raw_payload_len =
+        limit(r.u64("raw payload length")?, limits.max_payload_bytes, "raw payload length")?;
     let stored_len = limit(r.u64("payload length")?, limits.max_payload_bytes, "payload length")?;
     if reserved != 0 {
         return Err(CodecError::InvalidMessage(format!("reserved header field is {reserved}, must be 0")));
@@ -400,8 +413,9 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
             return Err(CodecError::InvalidMessage(format!("duplicate tensor name '{name}'")));
         }
         let code = r.u8("tensor dtype")?;
-        let dtype = Dtype::from_code(code)
-            .ok_or_else(|| CodecError::InvalidMessage(format!("tensor '{name}' has unknown dtype code {code}")))?;
+        let dtype = Dtype::from_code(code).ok_or_else(|| {
+            CodecError::InvalidMessage(format!("tensor '{name}' has unknown dtype code {code}"))
+        })?;
         let ndim = usize::from(r.u8("tensor ndim")?);
         if ndim == 0 || ndim > MAX_NDIM {
             return Err(CodecError::InvalidMessage(format!(
@@ -413,7 +427,9 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
             shape.push(r.u32("tensor dimension")? as usize);
         }
         if shape.contains(&0) {
-            return Err(CodecError::InvalidMessage(format!("tensor '{name}' has shape {shape:?} with a zero")));
+            return Err(CodecError::InvalidMessage(format!(
+                "tensor '{name}' has shape {shape:?} with a zero"
+            )));
         }
         let elements = shape
             .iter()

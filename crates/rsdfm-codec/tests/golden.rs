@@ -29,7 +29,10 @@ fn manifest() -> String {
     let cases: Vec<String> = CASES
         .iter()
         .map(|(stem, dtype, level)| {
-            format!("    {{\"file\": \"{stem}.bin\", \"quant\": \"{}\", \"zstd_level\": {level}}}", dtype.name())
+            format!(
+                "    {{\"file\": \"{stem}.bin\", \"quant\": \"{}\", \"zstd_level\": {level}}}",
+                dtype.name()
+            )
         })
         .collect();
     let tensors: Vec<String> = sample_tensors().iter().map(|(name, _, _)| format!("\"{name}\"")).collect();
@@ -60,8 +63,11 @@ fn regenerate() {
     for (stem, dtype, zstd_level) in CASES {
         let bytes = encode(&sample_header(), &views(&tensors), EncodeOptions { dtype, zstd_level }).unwrap();
         for tensor in decode(&bytes).unwrap().tensors {
-            std::fs::write(dir.join(format!("{stem}.{}.npy", tensor.name)), npy_bytes(&tensor.shape, &tensor.values))
-                .unwrap();
+            std::fs::write(
+                dir.join(format!("{stem}.{}.npy", tensor.name)),
+                npy_bytes(&tensor.shape, &tensor.values),
+            )
+            .unwrap();
         }
         std::fs::write(dir.join(format!("{stem}.bin")), bytes).unwrap();
     }

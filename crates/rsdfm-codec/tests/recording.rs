@@ -64,8 +64,16 @@ fn round_trip_channels_metadata_and_messages() {
     assert!(!recording.truncated, "{:?}", recording.warnings);
     assert!(recording.warnings.is_empty());
     assert_eq!(messages(&recording), expected);
-    let topics: Vec<_> = recording.channels.iter().map(|c| (c.topic.as_str(), c.message_encoding.as_str(), c.count)).collect();
-    assert_eq!(topics, [("/uav/0/collab", MESSAGE_ENCODING, 6), ("/uav/7/collab", MESSAGE_ENCODING, 6), ("/poses", "json", 6)]);
+    let topics: Vec<_> =
+        recording.channels.iter().map(|c| (c.topic.as_str(), c.message_encoding.as_str(), c.count)).collect();
+    assert_eq!(
+        topics,
+        [
+            ("/uav/0/collab", MESSAGE_ENCODING, 6),
+            ("/uav/7/collab", MESSAGE_ENCODING, 6),
+            ("/poses", "json", 6)
+        ]
+    );
     assert_eq!(recording.channels[0].schema_name, "rsdfm.CollabMessage");
     assert_eq!(recording.channels[2].schema_name, "foxglove.FrameTransform");
     assert_eq!(recording.metadata["session"]["config"], "{\"uavs\": 2}");
@@ -106,7 +114,8 @@ fn a_file_cut_at_any_byte_yields_the_complete_chunks() {
 #[test]
 fn misuse_is_a_recording_error() {
     let path = temp_path("misuse");
-    let mut recorder = Recorder::create(&path, &BTreeMap::new(), "session", RecorderOptions::default()).unwrap();
+    let mut recorder =
+        Recorder::create(&path, &BTreeMap::new(), "session", RecorderOptions::default()).unwrap();
     recorder.write_json("/t", "a", "{}", b"{}", 1).unwrap();
     assert!(matches!(recorder.write_json("/t", "b", "{}", b"{}", 2), Err(CodecError::Recording(_))));
     assert!(matches!(recorder.write_message(b"RSDF", 3), Err(CodecError::Truncated(_))));

@@ -7,7 +7,8 @@ use rsdfm_codec::warp::{warp, warp_adjoint, WarpPlan};
 use rsdfm_codec::{CodecError, Grid, Pose};
 
 fn grid() -> Grid {
-    Grid { x_min: -10.0, x_max: 14.0, y_min: -8.0, y_max: 10.0, resolution: 1.0 } // 18 × 24 cells
+    Grid { x_min: -10.0, x_max: 14.0, y_min: -8.0, y_max: 10.0, resolution: 1.0 }
+    // 18 × 24 cells
 }
 
 fn random_map(channels: usize, grid: &Grid, seed: u64) -> Vec<f64> {
@@ -116,7 +117,8 @@ fn one_cell_translations_shift_exactly() {
 fn far_away_senders_give_zeros() {
     let g = grid();
     let features = random_map(1, &g, 4);
-    let out = warp(&features, 1, Pose { x: 100.0, y: 0.0, yaw: 0.3 }, Pose { x: 0.0, y: 0.0, yaw: 0.0 }, &g).unwrap();
+    let out = warp(&features, 1, Pose { x: 100.0, y: 0.0, yaw: 0.3 }, Pose { x: 0.0, y: 0.0, yaw: 0.0 }, &g)
+        .unwrap();
     assert!(out.iter().all(|v| *v == 0.0));
 }
 
@@ -142,7 +144,9 @@ fn adjoint_satisfies_the_dot_product_identity() {
 fn adjoint_is_the_transpose_entry_by_entry() {
     // Columns of the warp matrix (warps of unit maps) against rows of the adjoint (adjoints of unit maps).
     let g = Grid { x_min: 0.0, x_max: 5.0, y_min: 0.0, y_max: 4.0, resolution: 1.0 };
-    let plan = WarpPlan::<f64>::new(Pose { x: 0.4, y: -0.3, yaw: 0.5 }, Pose { x: 0.0, y: 0.2, yaw: 0.1 }, &g).unwrap();
+    let plan =
+        WarpPlan::<f64>::new(Pose { x: 0.4, y: -0.3, yaw: 0.5 }, Pose { x: 0.0, y: 0.2, yaw: 0.1 }, &g)
+            .unwrap();
     let n = 20;
     let unit = |i: usize| (0..n).map(|j| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f64>>();
     let forward: Vec<Vec<f64>> = (0..n).map(|i| plan.apply(&unit(i), 1).unwrap()).collect();

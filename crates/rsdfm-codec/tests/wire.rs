@@ -5,7 +5,9 @@ mod common;
 use common::{sample_header, sample_message, sample_tensors, Rng};
 use proptest::prelude::*;
 use rsdfm_codec::wire::{HEADER_LEN, MAX_NDIM};
-use rsdfm_codec::{decode, decode_header, decode_with_limits, encode, CodecError, DecodeLimits, Dtype, EncodeOptions};
+use rsdfm_codec::{
+    decode, decode_header, decode_with_limits, encode, CodecError, DecodeLimits, Dtype, EncodeOptions,
+};
 
 const DTYPES: [Dtype; 3] = [Dtype::F32, Dtype::F16, Dtype::Int8];
 
@@ -55,7 +57,7 @@ fn zstd_shrinks_sparse_payloads() {
 #[test]
 fn int8_error_is_at_most_half_a_step_per_channel() {
     let mut rng = Rng::new(7);
-    let (channels, per_channel) = (6, 500);
+    let (channels, per_channel) = (7, 500);
     let values: Vec<f32> = (0..channels * per_channel)
         .map(|i| {
             let c = i / per_channel;
@@ -66,6 +68,7 @@ fn int8_error_is_at_most_half_a_step_per_channel() {
                 2 => rng.range(-1.0, 1.0) as f32,
                 3 => rng.range(-1e-6, 1e-6) as f32,
                 4 => rng.range(-3e30, 1e30) as f32,
+                5 => rng.range(-1e-39, 1e-39) as f32,
                 _ => 2.5,
             }
         })
@@ -84,7 +87,8 @@ fn int8_error_is_at_most_half_a_step_per_channel() {
         let hi = channel.iter().fold(0.0f32, |a, &b| a.max(b));
         assert!(f64::from(scale) * 255.0 >= f64::from(hi) - f64::from(lo), "channel {c}: scale too small");
         for (x, y) in channel.iter().zip(&decoded[c * per_channel..(c + 1) * per_channel]) {
-            let bound = f64::from(scale) / 2.0 * (1.0 + 1e-6) + f64::from(x.abs()) * 1e-7;
+            // Half a step, plus f32 rounding in the quantiser and the dequantiser (documented: < 1e-4 step).
+            let bound = f64::from(scale) * (0.5 + 1e-4);
             assert!((f64::from(*x) - f64::from(*y)).abs() <= bound, "channel {c}: {x} -> {y}, scale {scale}");
         }
     }
@@ -92,7 +96,8 @@ fn int8_error_is_at_most_half_a_step_per_channel() {
     let zeros = [0.0f32, -1.0, 5.0, 0.0];
     let shape = [1, 4];
     let tensors = [rsdfm_codec::TensorView { name: "z", shape: &shape, values: &zeros }];
-    let bytes = encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap();
+    let bytes =
+        encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap();
     let decoded = &decode(&bytes).unwrap().tensors[0].values;
     assert_eq!((decoded[0], decoded[3]), (0.0, 0.0));
 }
@@ -103,7 +108,8 @@ fn f16_values_are_ieee_half_round_to_nearest_even() {
     let values = [1.0f32, 1.0 + 2f32.powi(-11), 1.0 + 3.0 * 2f32.powi(-11), 65504.0, -2f32.powi(-24), 0.1];
     let shape = [1, values.len()];
     let tensors = [rsdfm_codec::TensorView { name: "h", shape: &shape, values: &values }];
-    let bytes = encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::F16, zstd_level: 0 }).unwrap();
+    let bytes =
+        encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::F16, zstd_level: 0 }).unwrap();
     let decoded = &decode(&bytes).unwrap().tensors[0].values;
     let expected = [1.0f32, 1.0, 1.0 + 2.0 * 2f32.powi(-10), 65504.0, -2f32.powi(-24), 0.099975586];
     assert_eq!(decoded.as_slice(), expected.as_slice());

@@ -7,7 +7,8 @@ Workloads are the paper's sizes (C = 64 on the 200 × 200 long-range grid):
 Baselines: torch ``affine_grid`` + ``grid_sample`` on the matching normalised matrix (the warp's test
 oracle); :func:`numpy_encode`, a plain numpy implementation of the same quantise + pack that produces the
 very same bytes; and a memcpy (``np.copyto``) of the message's float32 input. Every figure is the median of
-``repeats`` timed runs after one warm-up; torch and the crate's rayon pool use the same number of threads.
+``repeats`` timed rounds (each round runs every workload once) after one warm-up; torch and the crate's
+rayon pool use the same number of threads.
 """
 
 from __future__ import annotations
@@ -52,8 +53,9 @@ def numpy_quantise_int8(values: np.ndarray) -> bytes:
     """The int8 encoding of ``[C, ...]`` float32: C f32 scales, C i8 zero points, then the i8 codes.
 
     Per channel, with lo = min(min x, 0) and hi = max(max x, 0): scale = (hi − lo) / 255 rounded up to
-    the next float32 (1 for an all-zero channel), zero_point = −128 − round(lo / scale),
-    q = clamp(floor(x / scale + ½) + zero_point, −128, 127), in float64 as the crate computes it.
+    the next float32 (1 for an all-zero channel), zero_point = −128 − round(lo / scale) (float64, ties
+    away from zero), q = clamp(round_half_even(x · (1 / scale) + zero_point), −128, 127) in float32, each
+    step rounded as the crate rounds it (bit-exact codes).
     """
     flat = values.reshape(values.shape[0], -1)
     lo = np.minimum(flat.min(axis=1), 0).astype(np.float64)
@@ -65,12 +67,11 @@ def numpy_quantise_int8(values: np.ndarray) -> bytes:
     empty = span == 0
     scale[empty] = 1
     zero_point = np.where(empty, -128.0, -128.0 - _round_half_away(lo / scale.astype(np.float64)))
-    inv_scale = 1.0 / scale.astype(np.float64)
-    # ((x / scale + ½) + zero_point) + 512, floored by truncation, as the crate does (bit-exact codes).
-    shifted = flat * inv_scale[:, None] + 0.5
-    shifted += zero_point[:, None]
-    shifted += 512.0
-    codes = np.clip(np.trunc(shifted) - 512, -128, 127).astype(np.int8)
+    inv_scale = np.float32(1) / scale
+    # (x · inv_scale) + (zero_point + 512), each rounded to float32; the codes sit in [384, 639] + 512.
+    shifted = flat * inv_scale[:, None]
+    shifted += (zero_point + 512).astype(np.float32)[:, None]
+    codes = (np.rint(np.clip(shifted, 384, 639, out=shifted)) - 512).astype(np.int8)
     return scale.astype("<f4").tobytes() + zero_point.astype(np.int8).tobytes() + codes.tobytes()
 
 
@@ -130,15 +131,25 @@ def numpy_encode(
 # --- measurement ----------------------------------------------------------------------------------
 
 
-def median_seconds(fn: Callable[[], Any], repeats: int) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` runs after one untimed warm-up."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def median_times(
+    workloads: Mapping[str, Callable[[], Any]], repeats: int, progress: bool = True
+) -> dict[str, float]:
+    """Median wall time of each workload over ``repeats`` rounds, after one untimed warm-up each.
+
+    Every round runs every workload once, so a change in machine load (the host may be shared) hits the
+    crate and its baselines alike instead of skewing their ratio.
+    """
+    from tqdm import tqdm
+
+    for fn in workloads.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    samples: dict[str, list[float]] = {name: [] for name in workloads}
+    for _ in tqdm(range(repeats), desc="bench codec", unit="round", disable=not progress):
+        for name, fn in workloads.items():
+            start = time.perf_counter()
+            fn()
+            samples[name].append(time.perf_counter() - start)
+    return {name: statistics.median(times) for name, times in samples.items()}
 
 
 def bev_features(rng: np.random.Generator, channels: int, rows: int, cols: int) -> np.ndarray:
@@ -157,12 +168,12 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
     os.environ["RAYON_NUM_THREADS"] = str(threads)
     import torch
     import torch.nn.functional as F
-    from tqdm import tqdm
 
     from rsdfm import codec
     from rsdfm.codec.torch_ops import grid_sample_theta
 
     torch.set_num_threads(threads)
+    load_before = os.getloadavg()[0]
     rng = np.random.default_rng(0)
     rows, cols = codec.grid_shape(PAPER_GRID)
     half = CHANNELS // 2
@@ -203,10 +214,8 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
     )
     workloads["decode_int8_zstd"] = lambda: codec.decode(messages["int8+zstd"]).tensors
 
-    times = {
-        name: median_seconds(fn, repeats)
-        for name, fn in tqdm(workloads.items(), desc="bench codec", disable=not progress)
-    }
+    times = median_times(workloads, repeats, progress)
+    load_after = os.getloadavg()[0]
 
     full_bev_bytes = CHANNELS * rows * cols * 4
     warp_error = float(np.abs(workloads["warp_crate"]() - torch_warp()[0].numpy()).max())
@@ -232,11 +241,17 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
             "zstd_level": ZSTD_LEVEL,
             "features": "ReLU of 9x9 box-blurred Gaussian noise (synthetic; zstd gains on real maps differ)",
         },
-        "threads": {"torch": torch.get_num_threads(), "rayon (RAYON_NUM_THREADS)": threads, "numpy": 1},
+        "threads": {
+            "torch": torch.get_num_threads(),
+            "rayon": threads,
+            "numpy": 1,
+            "set_by": "torch.set_num_threads and RAYON_NUM_THREADS",
+        },
         "repeats": repeats,
         "machine": {
             "cpu": platform.processor() or platform.machine(),
             "cpus_available": len(os.sched_getaffinity(0)),
+            "load_average_1min": [load_before, load_after],
         },
         "versions": {
             "torch": torch.__version__,
@@ -304,7 +319,8 @@ def format_table(results: Mapping[str, Any]) -> str:
         f"warp max |crate − torch| = {checks['warp_max_abs_diff_vs_torch']:.2e}"
     )
     lines.append(
-        f"threads: torch {threads['torch']}, rayon {threads['rayon (RAYON_NUM_THREADS)']}, numpy 1; "
-        f"median of {results['repeats']} runs"
+        f"threads: torch {threads['torch']}, rayon {threads['rayon']}, numpy 1; "
+        f"median of {results['repeats']} rounds; 1-min load average "
+        f"{results['machine']['load_average_1min'][0]:.2f} → {results['machine']['load_average_1min'][1]:.2f}"
     )
     return "\n".join(lines)

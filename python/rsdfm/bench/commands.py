@@ -14,7 +14,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench = subparsers.add_parser(
         "bench", help="benchmarks: ratios against baselines measured in the same run"
     )
-    benches = bench.add_subparsers(dest="bench", required=True, parser_class=type(bench))
+    benches = bench.add_subparsers(
+        dest="benchmark", metavar="BENCHMARK", required=True, parser_class=type(bench)
+    )
     codec = benches.add_parser(
         "codec",
         help="the crate's warp, encode and decode against torch, numpy and memcpy",
@@ -22,7 +24,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "measured side by side; torch and the crate's rayon pool run on the same number of threads.",
     )
     codec.add_argument("--json", metavar="OUT", type=Path, help="also write the results to this JSON file")
-    codec.add_argument("--repeats", type=int, default=20, metavar="N", help="timed runs per figure (median)")
+    codec.add_argument(
+        "--repeats",
+        type=int,
+        default=20,
+        metavar="N",
+        help="timed rounds, each running every workload once (median)",
+    )
     codec.add_argument(
         "--threads",
         type=int,

@@ -17,9 +17,10 @@ from rsdfm import codec
 from rsdfm.geometry import BevGrid, relative_se2
 
 PoseLike = Sequence[float] | np.ndarray | torch.Tensor
+Poses = list[tuple[float, float, float]]  # one (x, y, yaw) per batch element
 
 
-def _poses(name: str, pose: PoseLike, batch: int | None) -> list[tuple[float, float, float]]:
+def _poses(name: str, pose: PoseLike, batch: int | None) -> Poses:
     """One ``(x, y, yaw)`` per batch element from a pose ``[3]`` or per-element poses ``[B, 3]``."""
     array = (
         pose.detach().cpu().double().numpy() if isinstance(pose, torch.Tensor) else np.asarray(pose, float)
@@ -32,7 +33,7 @@ def _poses(name: str, pose: PoseLike, batch: int | None) -> list[tuple[float, fl
     raise ValueError(f"{name} must have shape {expected}, got {list(array.shape)}")
 
 
-def _apply(op: Any, maps: torch.Tensor, src: list, dst: list, grid: Sequence[float]) -> torch.Tensor:
+def _apply(op: Any, maps: torch.Tensor, src: Poses, dst: Poses, grid: tuple[float, ...]) -> torch.Tensor:
     """Run a crate warp (or adjoint) over ``[B, C, Y, X]`` with one pose pair per batch element."""
     device, dtype = maps.device, maps.dtype
     array = maps.detach().cpu().numpy()
@@ -49,7 +50,9 @@ class _WarpFunction(torch.autograd.Function):
     """Forward: the crate's bilinear SE(2) warp; backward: the crate's exact adjoint of it."""
 
     @staticmethod
-    def forward(ctx: Any, features: torch.Tensor, src: list, dst: list, grid: tuple) -> torch.Tensor:
+    def forward(
+        ctx: Any, features: torch.Tensor, src: Poses, dst: Poses, grid: tuple[float, ...]
+    ) -> torch.Tensor:
         ctx.warp_args = (src, dst, grid)
         return _apply(codec.warp, features, src, dst, grid)
 

@@ -15,8 +15,10 @@ model:
     neck_channels: 64
   gbg: {num_bins: 48}
   head: {head_channels: 32}
+# Training stops after 30 min of step time (the schedule decays over that budget) or 10 epochs.
 train:
-  epochs: 12
+  epochs: 10
   batch_size: 1
   warmup_steps: 50
-  time_budget_minutes: 40
+  val_every_epochs: 2
+  time_budget_minutes: 30

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from rsdfm.data.config import CLASSES, DataConfig, label_of_category
-from rsdfm.data.tables import NuScenesTables
+from rsdfm.data.tables import NuScenesTables, channel_sort_key
 from rsdfm.data.targets import bev_targets, boxes_in_ground_frame
 from rsdfm.errors import InputError, UsageError
 from rsdfm.geometry import ground_pose_from_camera, quaternion_to_matrix, quaternion_yaw, rigid_transform
@@ -92,7 +92,9 @@ class AirCoDataset:
             by_name = {s["name"]: s for s in scenes}
             missing = [n for n in splits[split] if n not in by_name]
             if missing:
-                raise InputError(f"{self.root / SPLITS_FILE}: split '{split}' names unknown scene {missing[0]}")
+                raise InputError(
+                    f"{self.root / SPLITS_FILE}: split '{split}' names unknown scene {missing[0]}"
+                )
             scenes = [by_name[n] for n in splits[split]]
         self.cameras = self._camera_channels(tables)
         self.scenes = [self._read_scene(tables, scene) for scene in scenes]
@@ -103,7 +105,7 @@ class AirCoDataset:
     def _camera_channels(self, tables: NuScenesTables) -> tuple[str, ...]:
         channels = sorted(
             {row["channel"] for row in tables.tables["sensor"] if row.get("modality", "camera") == "camera"},
-            key=lambda c: (len(c), c),  # UAV_2 before UAV_10
+            key=channel_sort_key,
         )
         if self.config.cameras is None:
             if not channels:
@@ -111,7 +113,9 @@ class AirCoDataset:
             return tuple(channels)
         unknown = [c for c in self.config.cameras if c not in channels]
         if unknown:
-            raise UsageError(f"camera {unknown[0]} not in {tables.table_dir / 'sensor.json'} (have {channels})")
+            raise UsageError(
+                f"camera {unknown[0]} not in {tables.table_dir / 'sensor.json'} (have {channels})"
+            )
         return tuple(self.config.cameras)
 
     def _read_scene(self, tables: NuScenesTables, scene: dict[str, Any]) -> SceneRecord:
@@ -123,7 +127,9 @@ class AirCoDataset:
             i = sample_index.get(row["sample_token"])
             if i is None or not row.get("is_key_frame", True):
                 continue
-            sensor = tables.get("sensor", tables.get("calibrated_sensor", row["calibrated_sensor_token"])["sensor_token"])
+            sensor = tables.get(
+                "sensor", tables.get("calibrated_sensor", row["calibrated_sensor_token"])["sensor_token"]
+            )
             if sensor["channel"] in self.cameras:
                 views[i][sensor["channel"]] = row
         intrinsics = np.zeros((n_frames, n_cams, 3, 3))
@@ -136,7 +142,8 @@ class AirCoDataset:
                 row = views[i].get(channel)
                 if row is None:
                     raise InputError(
-                        f"{tables.table_dir / 'sample_data.json'}: sample {sample['token']} has no {channel} image"
+                        f"{tables.table_dir / 'sample_data.json'}: sample {sample['token']} "
+                        f"has no {channel} image"
                     )
                 path = self.root / row["filename"]
                 if not path.is_file():
@@ -150,10 +157,16 @@ class AirCoDataset:
             paths.append(frame_paths)
         annotations = self._read_annotations(tables, samples, sample_index)
         return SceneRecord(
-            name=scene["name"], token=scene["token"], sample_tokens=[s["token"] for s in samples],
-            timestamps_us=np.array([s["timestamp"] for s in samples], np.int64), image_paths=paths,
-            intrinsics=intrinsics, image_sizes=sizes, cam_to_world=cam_to_world, annotations=annotations,
-        )  # fmt: skip
+            name=scene["name"],
+            token=scene["token"],
+            sample_tokens=[s["token"] for s in samples],
+            timestamps_us=np.array([s["timestamp"] for s in samples], np.int64),
+            image_paths=paths,
+            intrinsics=intrinsics,
+            image_sizes=sizes,
+            cam_to_world=cam_to_world,
+            annotations=annotations,
+        )
 
     def _read_annotations(self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]):
         per_frame: list[list[tuple[int, np.ndarray, int, int]]] = [[] for _ in samples]
@@ -176,7 +189,9 @@ class AirCoDataset:
             if velocity is None or any(v is None or not math.isfinite(v) for v in velocity[:2]):
                 velocity = self._finite_difference_velocity(tables, row, timestamps[i])
             w, length, h = row["size"]
-            box = np.array([*row["translation"], w, length, h, quaternion_yaw(row["rotation"]), *velocity[:2]])
+            box = np.array(
+                [*row["translation"], w, length, h, quaternion_yaw(row["rotation"]), *velocity[:2]]
+            )
             views = row.get("num_views_visible")
             if views is None:  # datasets without our field: count the UAVs whose image the centre falls in
                 views = -1
@@ -185,10 +200,15 @@ class AirCoDataset:
         for rows in per_frame:
             if rows:
                 track, boxes, labels, views = zip(*rows, strict=True)
-                out.append(FrameAnnotations(np.array(track), np.stack(boxes), np.array(labels), np.array(views)))
+                out.append(
+                    FrameAnnotations(np.array(track), np.stack(boxes), np.array(labels), np.array(views))
+                )
             else:
-                out.append(FrameAnnotations(np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64),
-                                            np.zeros(0, np.int64)))  # fmt: skip
+                out.append(
+                    FrameAnnotations(
+                        np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+                    )
+                )
         return out
 
     @staticmethod
@@ -203,7 +223,10 @@ class AirCoDataset:
         dt = (t1 - t0) * 1e-6
         if dt <= 0 or dt > 1.5:
             return [0.0, 0.0]
-        return [(nxt["translation"][0] - prev["translation"][0]) / dt, (nxt["translation"][1] - prev["translation"][1]) / dt]
+        return [
+            (nxt["translation"][0] - prev["translation"][0]) / dt,
+            (nxt["translation"][1] - prev["translation"][1]) / dt,
+        ]
 
     # --- samples ----------------------------------------------------------------------------------
 
@@ -226,7 +249,10 @@ class AirCoDataset:
         for k in range(scene.cam_to_world.shape[1]):
             cam = centres @ np.linalg.inv(scene.cam_to_world[f, k]).T
             z = cam[:, 2]
-            uv = cam[:, :2] / np.maximum(z[:, None], 1e-6) @ scene.intrinsics[f, k][:2, :2].T + scene.intrinsics[f, k][:2, 2]
+            uv = (
+                cam[:, :2] / np.maximum(z[:, None], 1e-6) @ scene.intrinsics[f, k][:2, :2].T
+                + scene.intrinsics[f, k][:2, 2]
+            )
             width, height = scene.image_sizes[f, k]
             count += (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         return count

@@ -8,15 +8,23 @@ resolves, so a broken dataset fails at load time with the file and token named, 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
 from rsdfm.errors import InputError
 
 REQUIRED_TABLES = (
-    "scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "sample_annotation", "instance",
+    "scene",
+    "sample",
+    "sample_data",
+    "calibrated_sensor",
+    "ego_pose",
+    "sensor",
+    "sample_annotation",
+    "instance",
     "category",
-)  # fmt: skip
+)
 OPTIONAL_TABLES = ("attribute", "visibility", "log", "map")
 
 # Foreign keys checked at load: (table, field, referenced table). Empty strings mean "none" (prev/next).
@@ -40,6 +48,11 @@ _REFERENCES = (
     ("instance", "first_annotation_token", "sample_annotation"),
     ("instance", "last_annotation_token", "sample_annotation"),
 )
+
+
+def channel_sort_key(channel: str) -> tuple:
+    """Natural order of channel names: UAV_2 before UAV_10, UAV_1_2 before UAV_2 (Air-Co-Pred's names)."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", channel))
 
 
 def find_version_dir(root: Path, version: str | None = None) -> Path:
@@ -103,7 +116,9 @@ class NuScenesTables:
                 if ref == "" or ref is None:
                     if field in ("prev", "next"):
                         continue
-                    raise InputError(f"{self.table_dir / (table + '.json')}: {table} {row['token']} has no {field}")
+                    raise InputError(
+                        f"{self.table_dir / (table + '.json')}: {table} {row['token']} has no {field}"
+                    )
                 if ref not in index:
                     raise InputError(
                         f"{self.table_dir / (table + '.json')}: {table} {row['token']} refers to "
@@ -122,7 +137,9 @@ class NuScenesTables:
         samples, tok, seen = [], scene["first_sample_token"], set()
         while tok:
             if tok in seen:
-                raise InputError(f"{self.table_dir / 'sample.json'}: sample chain of scene {scene['token']} loops at {tok}")
+                raise InputError(
+                    f"{self.table_dir / 'sample.json'}: sample chain of scene {scene['token']} loops at {tok}"
+                )
             seen.add(tok)
             sample = self.get("sample", tok)
             samples.append(sample)

@@ -47,7 +47,7 @@ def rasterise_boxes(grid: BevGrid, boxes: np.ndarray, values: np.ndarray) -> np.
     cx, cy, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 6]
     half_w, half_l = boxes[:, 3] / 2, boxes[:, 4] / 2
     radius = np.hypot(half_w, half_l)
-    n = int(math.ceil(2 * radius.max() / res)) + 2
+    n = math.ceil(2 * radius.max() / res) + 2
     col0 = np.floor((cx - radius - grid.x_min) / res).astype(np.int64)
     row0 = np.floor((cy - radius - grid.y_min) / res).astype(np.int64)
     offsets = np.arange(n)
@@ -56,10 +56,17 @@ def rasterise_boxes(grid: BevGrid, boxes: np.ndarray, values: np.ndarray) -> np.
     dx = (grid.x_min + (cols + 0.5) * res - cx[:, None])[:, None, :]  # [K, 1, n]
     dy = (grid.y_min + (rows + 0.5) * res - cy[:, None])[:, :, None]  # [K, n, 1]
     c, s = np.cos(yaw)[:, None, None], np.sin(yaw)[:, None, None]
-    inside = (np.abs(c * dx + s * dy) <= half_l[:, None, None]) & (np.abs(-s * dx + c * dy) <= half_w[:, None, None])
+    inside = (np.abs(c * dx + s * dy) <= half_l[:, None, None]) & (
+        np.abs(-s * dx + c * dy) <= half_w[:, None, None]
+    )
     # Boxes smaller than a cell: always mark the cell holding the centre.
-    centre_col, centre_row = np.floor((cx - grid.x_min) / res).astype(np.int64), np.floor((cy - grid.y_min) / res).astype(np.int64)
-    inside |= (rows[:, :, None] == centre_row[:, None, None]) & (cols[:, None, :] == centre_col[:, None, None])
+    centre_col, centre_row = (
+        np.floor((cx - grid.x_min) / res).astype(np.int64),
+        np.floor((cy - grid.y_min) / res).astype(np.int64),
+    )
+    inside |= (rows[:, :, None] == centre_row[:, None, None]) & (
+        cols[:, None, :] == centre_col[:, None, None]
+    )
     rr = np.broadcast_to(rows[:, :, None], inside.shape)
     cc = np.broadcast_to(cols[:, None, :], inside.shape)
     inside &= (rr >= 0) & (rr < height) & (cc >= 0) & (cc < width)
@@ -74,7 +81,7 @@ def centerness_map(grid: BevGrid, centres_cell: np.ndarray, sigma: float) -> np.
     out = np.zeros(height * width, np.float32)
     if len(centres_cell) == 0:
         return out.reshape(height, width)
-    r = int(math.ceil(3 * sigma))
+    r = math.ceil(3 * sigma)
     offsets = np.arange(-r, r + 1)
     cols = np.round(centres_cell[:, 0]).astype(np.int64)[:, None, None] + offsets[None, None, :]
     rows = np.round(centres_cell[:, 1]).astype(np.int64)[:, None, None] + offsets[None, :, None]
@@ -87,9 +94,12 @@ def centerness_map(grid: BevGrid, centres_cell: np.ndarray, sigma: float) -> np.
 
 
 def bev_targets(
-    grid: BevGrid, frames: list[tuple[np.ndarray, np.ndarray]], present: int, sigma: float,
+    grid: BevGrid,
+    frames: list[tuple[np.ndarray, np.ndarray]],
+    present: int,
+    sigma: float,
     semantic_of_id: np.ndarray,
-) -> dict[str, np.ndarray]:  # fmt: skip
+) -> dict[str, np.ndarray]:
     """Targets of one UAV.
 
     Args:

@@ -22,17 +22,19 @@ class PixelWeightedFusion(nn.Module):
 
     def __init__(self, channels: int) -> None:
         super().__init__()
-        self.score = nn.Sequential(
-            nn.Conv2d(2 * channels, channels, 3, padding=1, bias=False),
-            nn.BatchNorm2d(channels),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(channels, 1, 1),
-        )
+        hidden = channels // 2
+        # The first convolution of φ over the concatenation [F_bev; F_j] is the sum of one convolution of
+        # F_bev and one of F_j: the ego half is computed once per ego instead of once per candidate.
+        self.ego_conv = nn.Conv2d(channels, hidden, 3, padding=1, bias=False)
+        self.candidate_conv = nn.Conv2d(channels, hidden, 3, padding=1, bias=False)
+        self.score = nn.Sequential(nn.BatchNorm2d(hidden), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1))
 
     def weights(self, ego: Tensor, collaborators: list[Tensor]) -> Tensor:
         """``[B, 1 + len(collaborators), Y, X]`` per-pixel weights; index 0 is the ego."""
-        candidates = [ego, *collaborators]
-        logits = torch.cat([self.score(torch.cat([ego, f], dim=1)) for f in candidates], dim=1)
+        ego_term = self.ego_conv(ego)
+        logits = torch.cat(
+            [self.score(ego_term + self.candidate_conv(f)) for f in [ego, *collaborators]], dim=1
+        )
         return logits.softmax(dim=1)
 
     def forward(self, ego: Tensor, collaborators: list[Tensor]) -> Tensor:

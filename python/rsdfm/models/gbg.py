@@ -160,6 +160,8 @@ def bev_pool(features: Tensor, depth_probs: Tensor, index: PoolingIndex, grid: B
 
 
 class _ResidualBlock(nn.Module):
+    """Two 3×3 convolutions with an identity shortcut."""
+
     def __init__(self, channels: int) -> None:
         super().__init__()
         self.body = nn.Sequential(
@@ -200,7 +202,7 @@ class GeneralizedBevGeneration(nn.Module):
             nn.Conv2d(in_channels, config.num_bins + channels, 1),
         )
         # The "reduction" after sum pooling: a small BEV encoder that turns pooled pillars into features.
-        self.bev_encoder = nn.Sequential(_ResidualBlock(channels), _ResidualBlock(channels))
+        self.bev_encoder = _ResidualBlock(channels)
         self._cache: OrderedDict[str, PoolingIndex] = OrderedDict()
         self._cache_size = cache_size
 

@@ -29,7 +29,11 @@ _TIME = {
     "properties": {"sec": _INTEGER, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
     "required": ["sec", "nsec"],
 }
-_VECTOR3 = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER}, "required": ["x", "y", "z"]}
+_VECTOR3 = {
+    "type": "object",
+    "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER},
+    "required": ["x", "y", "z"],
+}
 _VECTOR2 = {"type": "object", "properties": {"x": _NUMBER, "y": _NUMBER}, "required": ["x", "y"]}
 _QUATERNION = {
     "type": "object",
@@ -68,7 +72,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                 "type": "array",
                 "items": {
                     "type": "object",
-                    "properties": {"name": _STRING, "offset": _INTEGER, "type": {"type": "integer", "enum": [7]}},
+                    "properties": {
+                        "name": _STRING,
+                        "offset": _INTEGER,
+                        "type": {"type": "integer", "enum": [7]},
+                    },
                     "required": ["name", "offset", "type"],
                 },
             },

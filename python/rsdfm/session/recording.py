@@ -91,7 +91,9 @@ class SessionRecorder:
     def close(self) -> None:
         self._recorder.close()
 
-    def _json(self, topic: str, schema_name: str, schema: str, message: dict[str, Any], stamp_ns: int) -> None:
+    def _json(
+        self, topic: str, schema_name: str, schema: str, message: dict[str, Any], stamp_ns: int
+    ) -> None:
         self._recorder.write_json(topic, schema_name, schema, foxglove.encode(message), stamp_ns)
 
     def sent_message(self, data: bytes, stamp_ns: int) -> None:
@@ -127,11 +129,23 @@ class SessionRecorder:
             stamp_ns,
         )
         name = "foxglove.FrameTransform"
-        self._json("/tf", name, foxglove.schema_json(name), foxglove.camera_frame_transform(uav_id, cam_to_world, stamp_ns), stamp_ns)
+        self._json(
+            "/tf",
+            name,
+            foxglove.schema_json(name),
+            foxglove.camera_frame_transform(uav_id, cam_to_world, stamp_ns),
+            stamp_ns,
+        )
 
     def ground_frame(self, uav_id: int, ground_pose: Sequence[float], stamp_ns: int) -> None:
         name = "foxglove.FrameTransform"
-        self._json("/tf", name, foxglove.schema_json(name), foxglove.ground_frame_transform(uav_id, ground_pose, stamp_ns), stamp_ns)
+        self._json(
+            "/tf",
+            name,
+            foxglove.schema_json(name),
+            foxglove.ground_frame_transform(uav_id, ground_pose, stamp_ns),
+            stamp_ns,
+        )
 
     def bev_heatmap(self, uav_id: int, heat: np.ndarray, grid: BevGrid, stamp_ns: int) -> None:
         name = "foxglove.Grid"

@@ -24,7 +24,9 @@ def _heights(text: str) -> tuple[float, ...]:
     try:
         heights = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated heights in metres, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated heights in metres, got {text!r}"
+        ) from None
     if not heights or any(not 10.0 <= h <= 300.0 for h in heights):
         raise argparse.ArgumentTypeError(f"UAV heights must be between 10 and 300 m, got {text!r}")
     return heights
@@ -37,37 +39,72 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Simulate town scenes with traffic seen by a UAV swarm and write nuScenes-layout tables, "
         "images and a train/val split file.",
     )
-    parser.add_argument("--out", required=True, type=Path, help="output directory (created)")
+    parser.add_argument("--out", type=Path, help="output directory (created; required unless --benchmark)")
     parser.add_argument("--scenes", type=int, default=2, help="number of scenes (default 2)")
     parser.add_argument("--frames", type=int, default=10, help="2 Hz keyframes per scene (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed; the output is deterministic for it")
-    parser.add_argument("--image-size", type=_image_size, default=(1600, 900), metavar="WxH",
-                        help="image size (default 1600x900)")  # fmt: skip
-    parser.add_argument("--uav-heights", type=_heights, default=(30.0, 30.0, 30.0, 50.0, 70.0), metavar="H,H,...",
-                        help="flight height of each UAV in metres (default 30,30,30,50,70)")  # fmt: skip
-    parser.add_argument("--val-fraction", type=float, default=0.15, help="fraction of scenes in val (default 0.15)")
+    parser.add_argument(
+        "--image-size",
+        type=_image_size,
+        default=(1600, 900),
+        metavar="WxH",
+        help="image size (default 1600x900)",
+    )
+    parser.add_argument(
+        "--uav-heights",
+        type=_heights,
+        default=(30.0, 30.0, 30.0, 50.0, 70.0),
+        metavar="H,H,...",
+        help="flight height of each UAV in metres (default 30,30,30,50,70)",
+    )
+    parser.add_argument(
+        "--val-fraction", type=float, default=0.15, help="fraction of scenes in val (default 0.15)"
+    )
     parser.add_argument("--write-depth", action="store_true", help="also write depth maps (uint16 cm PNG)")
-    parser.add_argument("--jpeg-quality", type=int, default=92, help="JPEG quality of the images (default 92)")
+    parser.add_argument(
+        "--jpeg-quality", type=int, default=92, help="JPEG quality of the images (default 92)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--benchmark",
+        type=int,
+        default=0,
+        metavar="N",
+        help="write nothing: time N frames of one scene at --image-size and print JSON",
+    )
     parser.set_defaults(handler=run_simulate)
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from rsdfm.sim.simulate import SimConfig, simulate_dataset
+    from rsdfm.sim.simulate import SimConfig, benchmark_frames, simulate_dataset
 
+    if args.benchmark < 0:
+        raise UsageError("--benchmark must be a positive number of frames")
+    if args.out is None and not args.benchmark:
+        raise UsageError("--out is required (or --benchmark N to time the renderer)")
     if args.scenes < 1 or args.frames < 1:
         raise UsageError("--scenes and --frames must be at least 1")
     if not 0.0 <= args.val_fraction < 1.0:
         raise UsageError("--val-fraction must be in [0, 1)")
     if not 1 <= args.jpeg_quality <= 100:
         raise UsageError("--jpeg-quality must be in 1..100")
-    if args.out.exists() and any(args.out.iterdir()):
-        raise UsageError(f"output directory {args.out} exists and is not empty")
     config = SimConfig(
-        scenes=args.scenes, frames=args.frames, seed=args.seed, image_size=args.image_size,
-        heights=args.uav_heights, val_fraction=args.val_fraction, write_depth=args.write_depth,
+        scenes=args.scenes,
+        frames=args.frames,
+        seed=args.seed,
+        image_size=args.image_size,
+        heights=args.uav_heights,
+        val_fraction=args.val_fraction,
+        write_depth=args.write_depth,
         jpeg_quality=args.jpeg_quality,
-    )  # fmt: skip
+    )
+    if args.benchmark:
+        json.dump(benchmark_frames(config, args.benchmark), sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return 0
+    existing = [name for name in ("v1.0-trainval", "samples") if (args.out / name).exists()]
+    if existing:
+        raise UsageError(f"{args.out / existing[0]} exists: will not overwrite a dataset")
     args.out.mkdir(parents=True, exist_ok=True)
     summary = simulate_dataset(args.out, config, progress=not args.quiet)
     json.dump(summary, sys.stdout, indent=1)

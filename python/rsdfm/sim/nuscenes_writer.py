@@ -22,6 +22,7 @@ points drop the unseen ones).
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 from pathlib import Path
 from typing import Any
@@ -30,9 +31,20 @@ import numpy as np
 from PIL import Image
 
 TABLES = (
-    "scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "sample_annotation", "instance",
-    "category", "attribute", "visibility", "log", "map",
-)  # fmt: skip
+    "scene",
+    "sample",
+    "sample_data",
+    "calibrated_sensor",
+    "ego_pose",
+    "sensor",
+    "sample_annotation",
+    "instance",
+    "category",
+    "attribute",
+    "visibility",
+    "log",
+    "map",
+)
 VERSION = "v1.0-trainval"
 
 CATEGORIES = {
@@ -87,31 +99,49 @@ class NuScenesWriter:
                 {"token": token(namespace, "sensor", k), "channel": camera_channel(k), "modality": "camera"}
             )
         for name, description in CATEGORIES.items():
-            self.tables["category"].append({"token": token("category", name), "name": name, "description": description})
+            self.tables["category"].append(
+                {"token": token("category", name), "name": name, "description": description}
+            )
         for name, description in ATTRIBUTES.items():
-            self.tables["attribute"].append({"token": token("attribute", name), "name": name, "description": description})
+            self.tables["attribute"].append(
+                {"token": token("attribute", name), "name": name, "description": description}
+            )
         for tok, level, lower in VISIBILITY_LEVELS:
             upper = {"1": 40, "2": 60, "3": 80, "4": 100}[tok]
             self.tables["visibility"].append(
-                {"token": tok, "level": level,
-                 "description": f"visibility of whole object is between {round(lower * 100)} and {upper}%"}
-            )  # fmt: skip
+                {
+                    "token": tok,
+                    "level": level,
+                    "description": f"visibility of whole object is between {round(lower * 100)} and {upper}%",
+                }
+            )
 
     # --- per scene ------------------------------------------------------------------------------------
 
-    def begin_scene(self, name: str, description: str, location: str, ground_preview: np.ndarray, split: str) -> None:
+    def begin_scene(
+        self, name: str, description: str, location: str, ground_preview: np.ndarray, split: str
+    ) -> None:
         self.scene_name = name
         self.log_token = token(self.namespace, "log", name)
         self.tables["log"].append(
-            {"token": self.log_token, "logfile": name, "vehicle": "uav-swarm", "date_captured": "2026-01-01",
-             "location": location}
-        )  # fmt: skip
+            {
+                "token": self.log_token,
+                "logfile": name,
+                "vehicle": "uav-swarm",
+                "date_captured": "2026-01-01",
+                "location": location,
+            }
+        )
         map_file = f"maps/{self.log_token}.png"
         Image.fromarray(ground_preview[::-1]).save(self.root / map_file)
         self.tables["map"].append(
-            {"token": token(self.namespace, "map", name), "log_tokens": [self.log_token], "category": "semantic_prior",
-             "filename": map_file}
-        )  # fmt: skip
+            {
+                "token": token(self.namespace, "map", name),
+                "log_tokens": [self.log_token],
+                "category": "semantic_prior",
+                "filename": map_file,
+            }
+        )
         self.samples: list[dict] = []
         self.prev_sample_data: dict[int, dict] = {}
         self.annotations: dict[int, list[dict]] = {}  # agent id → its annotations in order
@@ -126,25 +156,41 @@ class NuScenesWriter:
         tok = token(self.namespace, "calibrated_sensor", self.scene_name, camera)
         self.calibrated[camera] = tok
         self.tables["calibrated_sensor"].append(
-            {"token": tok, "sensor_token": token(self.namespace, "sensor", camera),
-             "translation": camera_to_body[:3, 3].tolist(), "rotation": matrix_to_quaternion(camera_to_body[:3, :3]).tolist(),
-             "camera_intrinsic": intrinsics.tolist()}
-        )  # fmt: skip
+            {
+                "token": tok,
+                "sensor_token": token(self.namespace, "sensor", camera),
+                "translation": camera_to_body[:3, 3].tolist(),
+                "rotation": matrix_to_quaternion(camera_to_body[:3, :3]).tolist(),
+                "camera_intrinsic": intrinsics.tolist(),
+            }
+        )
 
     def add_sample(self, frame: int, timestamp_us: int) -> str:
         tok = token(self.namespace, "sample", self.scene_name, frame)
         if self.samples:
             self.samples[-1]["next"] = tok
         self.samples.append(
-            {"token": tok, "timestamp": timestamp_us, "prev": self.samples[-1]["token"] if self.samples else "",
-             "next": "", "scene_token": token(self.namespace, "scene", self.scene_name)}
-        )  # fmt: skip
+            {
+                "token": tok,
+                "timestamp": timestamp_us,
+                "prev": self.samples[-1]["token"] if self.samples else "",
+                "next": "",
+                "scene_token": token(self.namespace, "scene", self.scene_name),
+            }
+        )
         return tok
 
     def add_view(
-        self, sample_token: str, frame: int, camera: int, timestamp_us: int, body_to_world: np.ndarray,
-        image: np.ndarray, depth: np.ndarray | None, jpeg_quality: int,
-    ) -> None:  # fmt: skip
+        self,
+        sample_token: str,
+        frame: int,
+        camera: int,
+        timestamp_us: int,
+        body_to_world: np.ndarray,
+        image: np.ndarray,
+        depth: np.ndarray | None,
+        jpeg_quality: int,
+    ) -> None:
         from rsdfm.geometry import matrix_to_quaternion
 
         channel = camera_channel(camera)
@@ -158,15 +204,27 @@ class NuScenesWriter:
             Image.fromarray(centimetres).save(depth_dir / f"{stem}.png")
         ego_token = token(self.namespace, "ego_pose", self.scene_name, frame, camera)
         self.tables["ego_pose"].append(
-            {"token": ego_token, "timestamp": timestamp_us, "translation": body_to_world[:3, 3].tolist(),
-             "rotation": matrix_to_quaternion(body_to_world[:3, :3]).tolist()}
-        )  # fmt: skip
+            {
+                "token": ego_token,
+                "timestamp": timestamp_us,
+                "translation": body_to_world[:3, 3].tolist(),
+                "rotation": matrix_to_quaternion(body_to_world[:3, :3]).tolist(),
+            }
+        )
         row = {
-            "token": token(self.namespace, "sample_data", self.scene_name, frame, camera), "sample_token": sample_token,
-            "ego_pose_token": ego_token, "calibrated_sensor_token": self.calibrated[camera], "timestamp": timestamp_us,
-            "fileformat": "jpg", "is_key_frame": True, "height": int(image.shape[0]), "width": int(image.shape[1]),
-            "filename": filename, "prev": "", "next": "",
-        }  # fmt: skip
+            "token": token(self.namespace, "sample_data", self.scene_name, frame, camera),
+            "sample_token": sample_token,
+            "ego_pose_token": ego_token,
+            "calibrated_sensor_token": self.calibrated[camera],
+            "timestamp": timestamp_us,
+            "fileformat": "jpg",
+            "is_key_frame": True,
+            "height": int(image.shape[0]),
+            "width": int(image.shape[1]),
+            "filename": filename,
+            "prev": "",
+            "next": "",
+        }
         previous = self.prev_sample_data.get(camera)
         if previous is not None:
             previous["next"], row["prev"] = row["token"], previous["token"]
@@ -174,9 +232,16 @@ class NuScenesWriter:
         self.tables["sample_data"].append(row)
 
     def add_annotation(
-        self, sample_token: str, agent_id: int, category: str, attribute: str, box: np.ndarray,
-        view_visibility: list[float | None], num_views_visible: int, visible_pixels: int,
-    ) -> None:  # fmt: skip
+        self,
+        sample_token: str,
+        agent_id: int,
+        category: str,
+        attribute: str,
+        box: np.ndarray,
+        view_visibility: list[float | None],
+        num_views_visible: int,
+        visible_pixels: int,
+    ) -> None:
         """``box``: x, y, z (centre), w, l, h, yaw, vx, vy in the world."""
         from rsdfm.geometry import yaw_to_quaternion
 
@@ -184,34 +249,53 @@ class NuScenesWriter:
         tok = token(self.namespace, "sample_annotation", sample_token, agent_id)
         self.agent_category[agent_id] = category
         self.annotations.setdefault(agent_id, []).append(
-            {"token": tok, "sample_token": sample_token,
-             "instance_token": token(self.namespace, "instance", self.scene_name, agent_id),
-             "visibility_token": visibility_token(max(seen) if seen else 0.0),
-             "attribute_tokens": [token("attribute", attribute)], "translation": box[0:3].tolist(),
-             "size": box[3:6].tolist(), "rotation": yaw_to_quaternion(float(box[6])).tolist(),
-             "velocity": box[7:9].tolist(), "prev": "", "next": "", "num_lidar_pts": int(visible_pixels),
-             "num_radar_pts": 0, "num_views_visible": int(num_views_visible),
-             "view_visibility": [None if f is None else round(float(f), 4) for f in view_visibility]}
-        )  # fmt: skip
+            {
+                "token": tok,
+                "sample_token": sample_token,
+                "instance_token": token(self.namespace, "instance", self.scene_name, agent_id),
+                "visibility_token": visibility_token(max(seen) if seen else 0.0),
+                "attribute_tokens": [token("attribute", attribute)],
+                "translation": box[0:3].tolist(),
+                "size": box[3:6].tolist(),
+                "rotation": yaw_to_quaternion(float(box[6])).tolist(),
+                "velocity": box[7:9].tolist(),
+                "prev": "",
+                "next": "",
+                "num_lidar_pts": int(visible_pixels),
+                "num_radar_pts": 0,
+                "num_views_visible": int(num_views_visible),
+                "view_visibility": [None if f is None else round(float(f), 4) for f in view_visibility],
+            }
+        )
 
     def end_scene(self) -> None:
         scene_token = token(self.namespace, "scene", self.scene_name)
         self.tables["sample"].extend(self.samples)
         self.tables["scene"].append(
-            {"token": scene_token, "log_token": self.log_token, "nbr_samples": len(self.samples),
-             "first_sample_token": self.samples[0]["token"], "last_sample_token": self.samples[-1]["token"],
-             "name": self.scene_name, "description": self.scene_description}
-        )  # fmt: skip
+            {
+                "token": scene_token,
+                "log_token": self.log_token,
+                "nbr_samples": len(self.samples),
+                "first_sample_token": self.samples[0]["token"],
+                "last_sample_token": self.samples[-1]["token"],
+                "name": self.scene_name,
+                "description": self.scene_description,
+            }
+        )
         for agent_id, rows in self.annotations.items():
             # A track is continuous by construction (an agent exists from spawn until it leaves).
-            for a, b in zip(rows[:-1], rows[1:], strict=True):
+            for a, b in itertools.pairwise(rows):
                 a["next"], b["prev"] = b["token"], a["token"]
             self.tables["sample_annotation"].extend(rows)
             self.tables["instance"].append(
-                {"token": rows[0]["instance_token"], "category_token": token("category", self.agent_category[agent_id]),
-                 "nbr_annotations": len(rows), "first_annotation_token": rows[0]["token"],
-                 "last_annotation_token": rows[-1]["token"]}
-            )  # fmt: skip
+                {
+                    "token": rows[0]["instance_token"],
+                    "category_token": token("category", self.agent_category[agent_id]),
+                    "nbr_annotations": len(rows),
+                    "first_annotation_token": rows[0]["token"],
+                    "last_annotation_token": rows[-1]["token"],
+                }
+            )
 
     def close(self) -> None:
         for name, rows in self.tables.items():

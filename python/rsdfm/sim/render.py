@@ -52,18 +52,35 @@ class Lighting:
     def random(cls, rng: np.random.Generator, sun_direction: np.ndarray) -> Lighting:
         """Weather and light drawn per scene: clear, overcast, hazy or dusk."""
         kind = rng.choice(["clear", "overcast", "hazy", "dusk"], p=[0.45, 0.25, 0.2, 0.1])
-        brightness = {"clear": 1.05, "overcast": 0.85, "hazy": 0.95, "dusk": 0.62}[kind] * rng.uniform(0.9, 1.1)
+        brightness = {"clear": 1.05, "overcast": 0.85, "hazy": 0.95, "dusk": 0.62}[kind] * rng.uniform(
+            0.9, 1.1
+        )
         ambient = {"clear": 0.45, "overcast": 0.75, "hazy": 0.65, "dusk": 0.55}[kind]
         haze = {"clear": 900.0, "overcast": 450.0, "hazy": 160.0, "dusk": 500.0}[kind] * rng.uniform(0.7, 1.3)
-        tint = {"clear": [1.0, 1.0, 1.0], "overcast": [0.96, 0.98, 1.02], "hazy": [1.0, 0.99, 0.96],
-                "dusk": [1.08, 0.92, 0.80]}[kind]  # fmt: skip
-        haze_colour = np.array({"clear": [0.72, 0.80, 0.90], "overcast": [0.75, 0.76, 0.78],
-                                "hazy": [0.80, 0.80, 0.76], "dusk": [0.70, 0.55, 0.50]}[kind])  # fmt: skip
+        tint = {
+            "clear": [1.0, 1.0, 1.0],
+            "overcast": [0.96, 0.98, 1.02],
+            "hazy": [1.0, 0.99, 0.96],
+            "dusk": [1.08, 0.92, 0.80],
+        }[kind]
+        haze_colour = np.array(
+            {
+                "clear": [0.72, 0.80, 0.90],
+                "overcast": [0.75, 0.76, 0.78],
+                "hazy": [0.80, 0.80, 0.76],
+                "dusk": [0.70, 0.55, 0.50],
+            }[kind]
+        )
         return cls(
-            sun_direction=sun_direction, ambient=ambient, brightness=float(brightness),
-            tint=np.array(tint) * rng.uniform(0.97, 1.03, 3), haze_colour=haze_colour, haze_distance=float(haze),
-            noise_sigma=float(rng.uniform(0.004, 0.025)), sky_colour=haze_colour * 1.05,
-        )  # fmt: skip
+            sun_direction=sun_direction,
+            ambient=ambient,
+            brightness=float(brightness),
+            tint=np.array(tint) * rng.uniform(0.97, 1.03, 3),
+            haze_colour=haze_colour,
+            haze_distance=float(haze),
+            noise_sigma=float(rng.uniform(0.004, 0.025)),
+            sky_colour=haze_colour * 1.05,
+        )
 
     @property
     def sun_strength(self) -> float:
@@ -81,6 +98,31 @@ class RenderedView:
     instance: np.ndarray
     visible: dict[int, int]
     unoccluded: dict[int, int]
+
+
+@dataclass
+class FaceBatch:
+    """The visible faces of one view (F of them): screen polygons ``polys`` [F, 5, 2] with ``counts``
+    [F] real vertices, inverse-depth planes ``inv_depth`` [F, 3] (1/z = A u + B v + C), shaded
+    ``colour`` [F, 3], instance value ``object_id`` [F], and for window patterns: ``windowed`` [F],
+    the face's first bottom corner ``origin`` [F, 3] (world), its horizontal direction ``along`` [F, 2]
+    and the box top ``top`` [F]."""
+
+    polys: np.ndarray
+    counts: np.ndarray
+    inv_depth: np.ndarray
+    colour: np.ndarray
+    object_id: np.ndarray
+    windowed: np.ndarray
+    origin: np.ndarray
+    along: np.ndarray
+    top: np.ndarray
+
+
+# Facade pattern: storeys of FLOOR_HEIGHT with a window from WINDOW_ROWS in each, bays of BAY_WIDTH.
+FLOOR_HEIGHT, WINDOW_ROWS = 3.2, (1.0, 2.4)
+BAY_WIDTH, WINDOW_COLS = 3.0, (0.6, 2.3)
+WINDOW_GLASS = np.array([0.42, 0.47, 0.55], dtype=np.float32)  # multiplies the wall colour
 
 
 @dataclass
@@ -115,7 +157,9 @@ def _clip_near(polygon: np.ndarray) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
-def _scan_convert(polys: np.ndarray, counts: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+def _scan_convert(
+    polys: np.ndarray, counts: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels whose centres lie inside convex screen polygons.
 
     Args:
@@ -159,17 +203,95 @@ def _scan_convert(polys: np.ndarray, counts: np.ndarray, width: int, height: int
     return face_of_row[span_of_pixel], rows[span_of_pixel] * width + cols
 
 
+def _draw_faces(
+    faces: FaceBatch,
+    width: int,
+    height: int,
+    centre: np.ndarray,
+    rays: tuple[np.ndarray, ...],
+    depth: np.ndarray,
+    colour: np.ndarray,
+    instance: np.ndarray,
+) -> tuple[dict[int, int], dict[int, int]]:
+    """Z-buffer ``faces`` into the flat ``depth`` [P], ``colour`` [P, 3] and ``instance`` [P] buffers (in
+    place) over what is there (the ground). ``rays`` are the x, y, z components [P] of the world pixel
+    rays, scaled to unit camera-z component. Returns, per agent id, its visible pixels and the pixels it
+    would cover without occluders."""
+    face, pixel = _scan_convert(faces.polys, faces.counts, width, height)
+    if face.size == 0:
+        return {}, {}
+    plane = faces.inv_depth
+    u = (pixel % width).astype(np.float64) + 0.5
+    v = (pixel // width).astype(np.float64) + 0.5
+    z = 1.0 / (plane[face, 0] * u + plane[face, 1] * v + plane[face, 2])
+    # One key per fragment packs quantised depth above the face index: a single minimum resolves both.
+    keys = (np.minimum(depth, MAX_DEPTH) * 1024).astype(np.int64) << _FACE_BITS | _GROUND
+    np.minimum.at(keys, pixel, (np.clip(z, 0, MAX_DEPTH) * 1024).astype(np.int64) << _FACE_BITS | face)
+    winner = keys & _GROUND
+    on_box = np.nonzero(winner != _GROUND)[0]
+    w_face = winner[on_box]
+    u_w, v_w = (on_box % width) + 0.5, (on_box // width) + 0.5
+    depth[on_box] = 1.0 / (plane[w_face, 0] * u_w + plane[w_face, 1] * v_w + plane[w_face, 2])
+    colour[on_box] = faces.colour[w_face]
+    instance[on_box] = faces.object_id[w_face]
+
+    # Facades: glass where the wall point falls in a window of its storey and bay.
+    walls = faces.windowed[w_face]
+    if walls.any():
+        pix, wf = on_box[walls], w_face[walls]
+        point = centre + depth[pix, None] * np.stack([r[pix] for r in rays], axis=1)
+        rise = point[:, 2] - faces.origin[wf, 2]
+        run = np.einsum("pk,pk->p", point[:, :2] - faces.origin[wf, :2], faces.along[wf])
+        storey, bay = rise % FLOOR_HEIGHT, run % BAY_WIDTH
+        glass = (
+            (storey > WINDOW_ROWS[0])
+            & (storey < WINDOW_ROWS[1])
+            & (bay > WINDOW_COLS[0])
+            & (bay < WINDOW_COLS[1])
+            & (point[:, 2] < faces.top[wf] - 0.8)
+        )
+        colour[pix[glass]] *= WINDOW_GLASS
+
+    agent_frag = faces.object_id[face] > 0
+    if not agent_frag.any():
+        return {}, {}
+    n_pix = width * height
+    covered = np.unique(faces.object_id[face[agent_frag]].astype(np.int64) * n_pix + pixel[agent_frag])
+    ids, counts = np.unique(covered // n_pix, return_counts=True)
+    unoccluded = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+    ids, counts = np.unique(instance[instance > 0], return_counts=True)
+    return dict(zip(ids.tolist(), counts.tolist(), strict=True)), unoccluded
+
+
 class Renderer:
     """Renders a town with its agents from a camera; one instance per scene holds the ground texture."""
 
     def __init__(self, ground: np.ndarray, lighting: Lighting) -> None:
         self.texture = GroundTexture.from_raster(ground)
         self.lighting = lighting
+        self._noise_field: np.ndarray | None = None
+
+    def _noise(self, width: int, height: int, rng: np.random.Generator) -> np.ndarray:
+        """``[H, W, 3]`` sensor noise: a window at a random offset of one Gaussian field drawn per scene
+        (drawing fresh normals for every view would cost more than the rest of the shading)."""
+        margin = 64
+        field = self._noise_field
+        if field is None or field.shape[0] < height + margin or field.shape[1] < width + margin:
+            field = rng.standard_normal((height + margin, width + margin, 3), dtype=np.float32)
+            self._noise_field = field = field * np.float32(self.lighting.noise_sigma)
+        oy, ox = rng.integers(0, margin, size=2)
+        return field[oy : oy + height, ox : ox + width]
 
     def render(
-        self, intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int, meshes: BoxMeshes,
-        shadow: np.ndarray, rng: np.random.Generator,
-    ) -> RenderedView:  # fmt: skip
+        self,
+        intrinsics: np.ndarray,
+        cam_to_world: np.ndarray,
+        width: int,
+        height: int,
+        meshes: BoxMeshes,
+        shadow: np.ndarray,
+        rng: np.random.Generator,
+    ) -> RenderedView:
         """Render ``meshes`` over the ground; ``shadow`` is the [R, R] uint8 shadow mask (255 = lit)."""
         light = self.lighting
         rotation, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
@@ -177,7 +299,9 @@ class Renderer:
         xn = ((np.arange(width) + 0.5 - cx) / fx).astype(np.float32)
         yn = ((np.arange(height) + 0.5 - cy) / fy).astype(np.float32)
         rot = rotation.astype(np.float32)
-        ray = [rot[k, 0] * xn[None, :] + rot[k, 1] * yn[:, None] + rot[k, 2] for k in range(3)]  # world dirs [H, W]
+        ray = [
+            rot[k, 0] * xn[None, :] + rot[k, 1] * yn[:, None] + rot[k, 2] for k in range(3)
+        ]  # world dirs [H, W]
 
         # --- ground ---------------------------------------------------------------------------------
         below = ray[2] < -1e-6
@@ -187,75 +311,66 @@ class Renderer:
         gy = centre[1] + t * ray[1]
         # Mip level from the footprint of a pixel at the median ground depth (one level per view).
         footprint = float(np.median(t[below])) / fx if below.any() else RASTER_RESOLUTION
-        level = int(np.clip(math.floor(math.log2(max(footprint / RASTER_RESOLUTION, 1.0))), 0,
-                            len(self.texture.levels) - 1))  # fmt: skip
+        level = int(
+            np.clip(
+                math.floor(math.log2(max(footprint / RASTER_RESOLUTION, 1.0))),
+                0,
+                len(self.texture.levels) - 1,
+            )
+        )
         texels = self.texture.levels[level]
         res = RASTER_RESOLUTION * 2**level
         n_tex = texels.shape[0]
-        col = ((gx + RASTER_HALF_EXTENT) / res).astype(np.int64)
-        row = ((gy + RASTER_HALF_EXTENT) / res).astype(np.int64)
+        col = ((gx + RASTER_HALF_EXTENT) * (1.0 / res)).astype(np.int32)
+        row = ((gy + RASTER_HALF_EXTENT) * (1.0 / res)).astype(np.int32)
         inside = below & (col >= 0) & (col < n_tex) & (row >= 0) & (row < n_tex)
-        col_c, row_c = np.clip(col, 0, n_tex - 1), np.clip(row, 0, n_tex - 1)
-        ground_colour = texels[row_c, col_c]
-        ground_colour[~inside] = texels[0, 0]  # far outside the raster: the corner material (grass/plaza)
-        s_col = np.clip(((gx + RASTER_HALF_EXTENT) / RASTER_RESOLUTION).astype(np.int64), 0, shadow.shape[1] - 1)
-        s_row = np.clip(((gy + RASTER_HALF_EXTENT) / RASTER_RESOLUTION).astype(np.int64), 0, shadow.shape[0] - 1)
-        lit = shadow[s_row, s_col].astype(np.float32) / 255.0
+        # Far outside the raster: texel (0, 0), the corner material (grass or a plaza).
+        flat = np.where(inside, row * n_tex + col, 0).reshape(-1)
+        ground_colour = np.take(texels.reshape(-1, 3), flat, axis=0)
+        n_shadow = shadow.shape[0]
+        s_col = np.clip(
+            ((gx + RASTER_HALF_EXTENT) * (1.0 / RASTER_RESOLUTION)).astype(np.int32), 0, n_shadow - 1
+        )
+        s_row = np.clip(
+            ((gy + RASTER_HALF_EXTENT) * (1.0 / RASTER_RESOLUTION)).astype(np.int32), 0, n_shadow - 1
+        )
+        lit = np.take(shadow.reshape(-1), (s_row * n_shadow + s_col).reshape(-1)).astype(np.float32)
         sun_on_ground = max(light.sun_direction[2], 0.0)
-        ground_shade = light.ambient + light.sun_strength * sun_on_ground * lit
+        ground_shade = (
+            np.float32(light.ambient) + np.float32(light.sun_strength * sun_on_ground / 255.0) * lit
+        )
 
         depth = t.reshape(-1).copy()
-        colour = (ground_colour * ground_shade[..., None]).reshape(-1, 3)
+        colour = ground_colour * ground_shade[:, None]
         colour[~below.reshape(-1)] = light.sky_colour
         instance = np.zeros(width * height, np.int32)
         visible: dict[int, int] = {}
         unoccluded: dict[int, int] = {}
 
         # --- boxes ----------------------------------------------------------------------------------
-        if len(meshes):
-            face_data = self._faces(meshes, intrinsics, cam_to_world, width, height)
-            if face_data is not None:
-                polys, counts, inv_depth, face_colour, face_object = face_data
-                face, pixel = _scan_convert(polys, counts, width, height)
-                if face.size:
-                    u = (pixel % width).astype(np.float64) + 0.5
-                    v = (pixel // width).astype(np.float64) + 0.5
-                    z = 1.0 / (inv_depth[face, 0] * u + inv_depth[face, 1] * v + inv_depth[face, 2])
-                    keys = np.full(width * height, 0, np.int64)
-                    keys[:] = (np.minimum(depth, MAX_DEPTH) * 1024).astype(np.int64) << _FACE_BITS | _GROUND
-                    frag_keys = (np.clip(z, 0, MAX_DEPTH) * 1024).astype(np.int64) << _FACE_BITS | face
-                    np.minimum.at(keys, pixel, frag_keys)
-                    winner = keys & _GROUND
-                    on_box = winner != _GROUND
-                    w_face = winner[on_box]
-                    w_pix = np.nonzero(on_box)[0]
-                    u_w, v_w = (w_pix % width) + 0.5, (w_pix // width) + 0.5
-                    depth[on_box] = 1.0 / (inv_depth[w_face, 0] * u_w + inv_depth[w_face, 1] * v_w + inv_depth[w_face, 2])
-                    colour[on_box] = face_colour[w_face]
-                    instance[on_box] = face_object[w_face]
-                    # Visibility bookkeeping for agents (object id > 0).
-                    agent_frag = face_object[face] > 0
-                    if agent_frag.any():
-                        ids = face_object[face[agent_frag]].astype(np.int64)
-                        unique = np.unique(ids * (width * height) + pixel[agent_frag])
-                        obj, n = np.unique(unique // (width * height), return_counts=True)
-                        unoccluded = dict(zip(obj.tolist(), n.tolist(), strict=True))
-                        vis_obj, vis_n = np.unique(instance[instance > 0], return_counts=True)
-                        visible = dict(zip(vis_obj.tolist(), vis_n.tolist(), strict=True))
+        faces = self._faces(meshes, intrinsics, cam_to_world, width, height) if len(meshes) else None
+        if faces is not None:
+            rays = tuple(r.reshape(-1) for r in ray)
+            visible, unoccluded = _draw_faces(faces, width, height, centre, rays, depth, colour, instance)
 
         # --- atmosphere and sensor ------------------------------------------------------------------
-        haze = 1.0 - np.exp(-depth / light.haze_distance)
-        colour = colour * (1 - haze[:, None]) + light.haze_colour[None, :] * haze[:, None]
-        colour = colour * (light.brightness * light.tint)[None, :]
+        keep = np.exp(depth * np.float32(-1.0 / light.haze_distance))[:, None]  # haze transmittance
+        gain = (light.brightness * light.tint).astype(np.float32)
+        colour = (colour * keep + light.haze_colour.astype(np.float32) * (1 - keep)) * gain
         colour = colour.reshape(height, width, 3)
-        colour += rng.normal(0.0, light.noise_sigma, size=colour.shape).astype(np.float32)
-        image = (np.clip(colour, 0, 1) * 255 + 0.5).astype(np.uint8)
+        colour += self._noise(width, height, rng)
+        image = (np.clip(colour, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
         return RenderedView(
-            image=image, depth=depth.reshape(height, width).astype(np.float32),
-            instance=instance.reshape(height, width), visible=visible, unoccluded=unoccluded,
-        )  # fmt: skip
+            image=image,
+            depth=depth.reshape(height, width).astype(np.float32),
+            instance=instance.reshape(height, width),
+            visible=visible,
+            unoccluded=unoccluded,
+        )
 
-    def _faces(self, meshes: BoxMeshes, intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int):
+    def _faces(
+        self, meshes: BoxMeshes, intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int
+    ):
         """Visible faces as screen polygons with inverse-depth planes, shaded colours and object ids."""
         light = self.lighting
         corners = meshes.corners()  # [B, 8, 3]
@@ -309,13 +424,33 @@ class Renderer:
         normal_cam = normals[b_idx, f_idx] @ world_to_cam[:3, :3].T
         d = np.einsum("fk,fk->f", normal_cam, face_cam[b_idx, f_idx, 0])
         fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
-        inv_depth = np.stack(
-            [normal_cam[:, 0] / fx, normal_cam[:, 1] / fy,
-             normal_cam[:, 2] - normal_cam[:, 0] * cx / fx - normal_cam[:, 1] * cy / fy], axis=1,
-        ) / d[:, None]  # fmt: skip
+        inv_depth = (
+            np.stack(
+                [
+                    normal_cam[:, 0] / fx,
+                    normal_cam[:, 1] / fy,
+                    normal_cam[:, 2] - normal_cam[:, 0] * cx / fx - normal_cam[:, 1] * cy / fy,
+                ],
+                axis=1,
+            )
+            / d[:, None]
+        )
         base = np.where((f_idx == 0)[:, None], meshes.top_colour[b_idx], meshes.side_colour[b_idx])
         lambert = np.clip(normals[b_idx, f_idx] @ light.sun_direction, 0.0, 1.0)
         shade = light.ambient + light.sun_strength * lambert
         face_colour = (base * shade[:, None]).astype(np.float32)
-        face_object = meshes.object_id[b_idx].astype(np.int32)
-        return polys, counts, inv_depth, face_colour, face_object
+        # Instance buffer value: the agent id, or −1 for static scenery (0 is the ground).
+        face_object = np.where(meshes.object_id[b_idx] > 0, meshes.object_id[b_idx], -1).astype(np.int32)
+        corners_world = face_corners_world[b_idx, f_idx]  # [F, 4, 3]; side faces start with a bottom edge
+        along = corners_world[:, 1, :2] - corners_world[:, 0, :2]
+        return FaceBatch(
+            polys=polys,
+            counts=counts,
+            inv_depth=inv_depth,
+            colour=face_colour,
+            object_id=face_object,
+            windowed=meshes.windowed[b_idx] & (f_idx != 0),
+            origin=corners_world[:, 0],
+            along=along / np.maximum(np.linalg.norm(along, axis=1, keepdims=True), 1e-9),
+            top=meshes.z_range[b_idx, 1],
+        )

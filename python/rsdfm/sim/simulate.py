@@ -108,7 +108,11 @@ class Scene:
             for plan, offset, cam_to_body in zip(self.plans, offsets, self.camera_to_body, strict=True):
                 body, _ = camera_pose(plan, offset)
                 cam_to_world = body @ cam_to_body
-                views.append(self.renderer.render(self.intrinsics, cam_to_world, width, height, meshes, shadow, self.rng))
+                views.append(
+                    self.renderer.render(
+                        self.intrinsics, cam_to_world, width, height, meshes, shadow, self.rng
+                    )
+                )
                 bodies.append(body)
                 cameras.append(cam_to_world)
             timestamp = FIRST_TIMESTAMP_US + self.index * 3_600_000_000 + round(f * KEYFRAME_DT * 1e6)
@@ -117,8 +121,19 @@ class Scene:
 
 def agent_box(agent: Agent) -> np.ndarray:
     """World box ``x, y, z (centre), w, l, h, yaw, vx, vy`` of an agent."""
-    return np.array([agent.x, agent.y, agent.height / 2, agent.width, agent.length, agent.height, agent.yaw,
-                     agent.vx, agent.vy])  # fmt: skip
+    return np.array(
+        [
+            agent.x,
+            agent.y,
+            agent.height / 2,
+            agent.width,
+            agent.length,
+            agent.height,
+            agent.yaw,
+            agent.vx,
+            agent.vy,
+        ]
+    )
 
 
 def agent_attribute(agent: Agent) -> str:
@@ -158,12 +173,28 @@ def write_scene(scene: Scene, writer: NuScenesWriter, split: str, on_frame=None)
         sample = writer.add_sample(frame.index, frame.timestamp_us)
         for k, view in enumerate(frame.views):
             depth = view.depth if scene.config.write_depth else None
-            writer.add_view(sample, frame.index, k, frame.timestamp_us, frame.bodies[k], view.image, depth,
-                            scene.config.jpeg_quality)  # fmt: skip
+            writer.add_view(
+                sample,
+                frame.index,
+                k,
+                frame.timestamp_us,
+                frame.bodies[k],
+                view.image,
+                depth,
+                scene.config.jpeg_quality,
+            )
         for agent in frame.agents:
             fractions, seeing, pixels = view_visibility(frame.views, agent.agent_id)
-            writer.add_annotation(sample, agent.agent_id, agent.category, agent_attribute(agent), agent_box(agent),
-                                  fractions, seeing, pixels)  # fmt: skip
+            writer.add_annotation(
+                sample,
+                agent.agent_id,
+                agent.category,
+                agent_attribute(agent),
+                agent_box(agent),
+                fractions,
+                seeing,
+                pixels,
+            )
         if on_frame is not None:
             on_frame()
     writer.end_scene()
@@ -182,7 +213,37 @@ def simulate_dataset(out: Path, config: SimConfig, progress: bool = True) -> dic
     bar.close()
     writer.close()
     return {
-        "scenes": config.scenes, "frames": config.frames, "samples": len(writer.tables["sample"]),
-        "annotations": len(writer.tables["sample_annotation"]), "instances": len(writer.tables["instance"]),
-        "train_scenes": len(writer.splits["train"]), "val_scenes": len(writer.splits["val"]),
-    }  # fmt: skip
+        "scenes": config.scenes,
+        "frames": config.frames,
+        "samples": len(writer.tables["sample"]),
+        "annotations": len(writer.tables["sample_annotation"]),
+        "instances": len(writer.tables["instance"]),
+        "train_scenes": len(writer.splits["train"]),
+        "val_scenes": len(writer.splits["val"]),
+    }
+
+
+def benchmark_frames(config: SimConfig, frames: int) -> dict:
+    """Time the simulation of ``frames`` keyframes of one scene (traffic, shadows and every UAV's render;
+    no file writing). Returns seconds per frame, wall clock and process CPU, and the scene build time."""
+    import time
+
+    start = time.perf_counter()
+    scene = Scene(SimConfig(**{**config.__dict__, "frames": frames + 1}), 0)
+    build = time.perf_counter() - start
+    iterator = scene.frames()
+    next(iterator)  # the first keyframe also pays for the warm-up traffic
+    wall, cpu = [], []
+    for _ in range(frames):
+        w0, c0 = time.perf_counter(), time.process_time()
+        next(iterator)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+    return {
+        "image_size": list(config.image_size),
+        "uavs": len(config.heights),
+        "frames_timed": frames,
+        "scene_build_s": round(build, 3),
+        "frame_wall_s": {"median": round(float(np.median(wall)), 4), "min": round(min(wall), 4)},
+        "frame_cpu_s": {"median": round(float(np.median(cpu)), 4), "min": round(min(cpu), 4)},
+    }

@@ -34,7 +34,8 @@ class BoxMeshes:
 
     Every array has a leading box dimension B: ``centre_xy`` [B, 2], ``z_range`` [B, 2] (bottom, top),
     ``size_lw`` [B, 2] (length along ``yaw``, width), ``yaw`` [B], ``top_colour`` and ``side_colour``
-    [B, 3] in [0, 1], ``object_id`` [B] (0 for static scenery, the agent's id ≥ 1 otherwise).
+    [B, 3] in [0, 1], ``object_id`` [B] (0 for static scenery, the agent's id ≥ 1 otherwise),
+    ``windowed`` [B] bool (walls drawn with rows of windows: buildings).
     """
 
     centre_xy: np.ndarray
@@ -44,13 +45,20 @@ class BoxMeshes:
     top_colour: np.ndarray
     side_colour: np.ndarray
     object_id: np.ndarray
+    windowed: np.ndarray
 
     @classmethod
     def empty(cls) -> BoxMeshes:
         return cls(
-            np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 3)),
-            np.zeros((0, 3)), np.zeros(0, dtype=np.int64),
-        )  # fmt: skip
+            np.zeros((0, 2)),
+            np.zeros((0, 2)),
+            np.zeros((0, 2)),
+            np.zeros(0),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0, dtype=np.int64),
+            np.zeros(0, dtype=bool),
+        )
 
     @classmethod
     def concatenate(cls, parts: list[BoxMeshes]) -> BoxMeshes:
@@ -140,7 +148,9 @@ class _RasterCanvas:
         self.draw.polygon([self.to_px(float(x), float(y)) for x, y in points_xy], fill=fill)
 
 
-def _road_rectangles(town_layout: str, half_ew: float, half_ns: float) -> list[tuple[float, float, float, float]]:
+def _road_rectangles(
+    town_layout: str, half_ew: float, half_ns: float
+) -> list[tuple[float, float, float, float]]:
     """Carriageway rectangles ``(x0, y0, x1, y1)``."""
     rects = [(-ROAD_HALF_LENGTH, -half_ew, ROAD_HALF_LENGTH, half_ew)]
     if town_layout == "cross":
@@ -151,9 +161,14 @@ def _road_rectangles(town_layout: str, half_ew: float, half_ns: float) -> list[t
 
 
 def _paint_ground(
-    rng: np.random.Generator, layout: str, half_ew: float, half_ns: float, sidewalk: float, lanes_ew: int,
+    rng: np.random.Generator,
+    layout: str,
+    half_ew: float,
+    half_ns: float,
+    sidewalk: float,
+    lanes_ew: int,
     lanes_ns: int,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """The ground colour raster ``[R, R, 3]`` uint8."""
     size = round(2 * RASTER_HALF_EXTENT / RASTER_RESOLUTION)
     # Material map: 0 grass, 1 plaza/concrete, 2 sidewalk, 3 curb, 4 asphalt, 5 white paint, 6 yellow paint.
@@ -187,7 +202,7 @@ def _paint_ground(
     def road_marks(axis_x: bool, lanes: int, half: float, stop: float, arms: tuple[bool, bool]) -> None:
         # Segments of the road outside the junction: (start, end) along its axis.
         segments = []
-        if not junction or not axis_x and layout == "straight":
+        if not junction:
             segments = [(-ROAD_HALF_LENGTH, ROAD_HALF_LENGTH)]
         else:
             if arms[0]:
@@ -220,11 +235,15 @@ def _paint_ground(
             if axis_x:
                 canvas.rect(s - 0.25, incoming[0], s + 0.25, incoming[1], 5)
                 for y in np.arange(-half + 0.3, half - 0.3, 1.0):
-                    canvas.rect(zebra_mid - CROSSWALK_WIDTH / 2, y, zebra_mid + CROSSWALK_WIDTH / 2, y + 0.5, 5)
+                    canvas.rect(
+                        zebra_mid - CROSSWALK_WIDTH / 2, y, zebra_mid + CROSSWALK_WIDTH / 2, y + 0.5, 5
+                    )
             else:
                 canvas.rect(incoming[0], s - 0.25, incoming[1], s + 0.25, 5)
                 for x in np.arange(-half + 0.3, half - 0.3, 1.0):
-                    canvas.rect(x, zebra_mid - CROSSWALK_WIDTH / 2, x + 0.5, zebra_mid + CROSSWALK_WIDTH / 2, 5)
+                    canvas.rect(
+                        x, zebra_mid - CROSSWALK_WIDTH / 2, x + 0.5, zebra_mid + CROSSWALK_WIDTH / 2, 5
+                    )
 
     road_marks(True, lanes_ew, half_ew, stop_ew, (True, True))
     if layout != "straight":
@@ -233,7 +252,9 @@ def _paint_ground(
 
     def shade_between(low: list[float], high: list[float]) -> np.ndarray:
         # One scalar blend keeps the material's hue (per-channel draws would tint sidewalks pink).
-        return np.array(low) + rng.uniform() * (np.array(high) - np.array(low)) + rng.uniform(-0.015, 0.015, 3)
+        return (
+            np.array(low) + rng.uniform() * (np.array(high) - np.array(low)) + rng.uniform(-0.015, 0.015, 3)
+        )
 
     palette = np.array(
         [
@@ -263,7 +284,7 @@ def _paint_ground(
     return (np.clip(colour, 0, 1) * 255).astype(np.uint8)
 
 
-def _convex_hull(points: np.ndarray) -> np.ndarray:
+def convex_hull(points: np.ndarray) -> np.ndarray:
     """Counter-clockwise convex hull of ``[P, 2]`` points (Andrew's monotone chain)."""
     pts = sorted(map(tuple, points))
 
@@ -288,7 +309,7 @@ def shadow_polygons(meshes: BoxMeshes, sun_direction: np.ndarray) -> list[np.nda
     corners = meshes.corners()
     shift = sun_direction[:2] / sun_direction[2]
     ground = corners[..., :2] - corners[..., 2:3] * shift
-    return [_convex_hull(g) for g in ground]
+    return [convex_hull(g) for g in ground]
 
 
 def draw_shadows(mask: Image.Image, meshes: BoxMeshes, sun_direction: np.ndarray, darkness: int) -> None:
@@ -298,41 +319,84 @@ def draw_shadows(mask: Image.Image, meshes: BoxMeshes, sun_direction: np.ndarray
         canvas.polygon(polygon, darkness)
 
 
-def _building_meshes(rng: np.random.Generator, town: Town, keep_clear: np.ndarray) -> BoxMeshes:
-    """Buildings filling the blocks beside the roads, with rooftop structures."""
-    half_ew, half_ns = town.half_ew, town.half_ns
+WALL_PALETTE = np.array(
+    [
+        [0.78, 0.74, 0.66],
+        [0.62, 0.60, 0.58],
+        [0.62, 0.36, 0.30],
+        [0.86, 0.85, 0.82],
+        [0.45, 0.55, 0.64],
+        [0.70, 0.62, 0.48],
+        [0.52, 0.50, 0.46],
+    ]
+)
+
+
+def _building_lots(rng: np.random.Generator, town: Town) -> list[tuple[float, float, float, float]]:
+    """Footprints ``(x0, x1, y0, y1)``: a row fronting every road just past its sidewalk (the buildings
+    that occlude the street), then a jittered lattice filling the blocks behind."""
     reach = 105.0
-    rows: list[list[float]] = []
-    wall_palette = np.array(
-        [[0.78, 0.74, 0.66], [0.62, 0.60, 0.58], [0.62, 0.36, 0.30], [0.86, 0.85, 0.82], [0.45, 0.55, 0.64],
-         [0.70, 0.62, 0.48], [0.52, 0.50, 0.46]]
-    )  # fmt: skip
-    # Candidate footprints on a jittered lattice; blocks start past the sidewalk and a setback.
-    setback = town.sidewalk + 2.5
-    lattice = np.arange(-reach, reach, 18.0)
-    for gx in lattice:
-        for gy in lattice:
+    lots: list[tuple[float, float, float, float]] = []
+
+    def free(x0: float, x1: float, y0: float, y1: float, margin: float) -> bool:
+        if _overlaps_roads(town, x0, x1, y0, y1, margin):
+            return False
+        return not any(
+            x0 < b1 + 1.5 and x1 > b0 - 1.5 and y0 < c1 + 1.5 and y1 > c0 - 1.5 for b0, b1, c0, c1 in lots
+        )
+
+    setback = town.sidewalk + float(rng.uniform(0.8, 3.0))
+    roads = [(True, town.half_ew)] + ([(False, town.half_ns)] if town.has_junction else [])
+    for along_x, half in roads:
+        for side in (-1.0, 1.0):
+            position = -reach + rng.uniform(0, 6)
+            while position < reach:
+                frontage, depth = rng.uniform(8, 22), rng.uniform(8, 18)
+                near, far = side * (half + setback), side * (half + setback + depth)
+                a, b = position, position + frontage
+                lot = (
+                    (a, b, min(near, far), max(near, far))
+                    if along_x
+                    else (min(near, far), max(near, far), a, b)
+                )
+                if rng.random() < 0.8 and free(*lot, margin=setback - 0.1):
+                    lots.append(lot)
+                position = b + rng.uniform(1.5, 7)
+    for gx in np.arange(-reach, reach, 18.0):
+        for gy in np.arange(-reach, reach, 18.0):
             if rng.random() < 0.15:  # gaps: yards, parks
                 continue
             length, width = rng.uniform(8, 17, size=2)
             cx, cy = gx + 9 + rng.uniform(-2, 2), gy + 9 + rng.uniform(-2, 2)
-            x0, x1, y0, y1 = cx - length / 2, cx + length / 2, cy - width / 2, cy + width / 2
-            if _overlaps_roads(town, x0, x1, y0, y1, setback):
-                continue
-            if keep_clear.size and np.any(
-                (keep_clear[:, 0] > x0 - 6) & (keep_clear[:, 0] < x1 + 6)
-                & (keep_clear[:, 1] > y0 - 6) & (keep_clear[:, 1] < y1 + 6)
-            ):  # fmt: skip
-                continue
-            height = float(np.clip(rng.lognormal(math.log(11), 0.45), 4, 24))
-            wall = wall_palette[rng.integers(len(wall_palette))] * rng.uniform(0.85, 1.1)
-            roof = np.clip(rng.uniform(0.30, 0.55) * np.ones(3) + rng.uniform(-0.04, 0.04, 3), 0, 1)
-            rows.append([cx, cy, 0.0, height, length, width, 0.0, *roof, *np.clip(wall, 0, 1)])
-            if rng.random() < 0.6:  # stairwell / AC unit on the roof
-                sl, sw = rng.uniform(2, 4, size=2)
-                ox, oy = rng.uniform(-(length - sl) / 2, (length - sl) / 2), rng.uniform(-(width - sw) / 2, (width - sw) / 2)
-                top = height + rng.uniform(1.2, 3.0)
-                rows.append([cx + ox, cy + oy, height, top, sl, sw, 0.0, *(roof * 0.85), *(wall * 0.9)])
+            lot = (cx - length / 2, cx + length / 2, cy - width / 2, cy + width / 2)
+            if free(*lot, margin=setback):
+                lots.append(lot)
+    return lots
+
+
+def _building_meshes(rng: np.random.Generator, town: Town, keep_clear: np.ndarray) -> BoxMeshes:
+    """Buildings with rooftop structures on the lots of :func:`_building_lots`; none within 6 m of a point
+    of ``keep_clear`` [N, 2] (the UAVs' ground points) and none taller than 18 m within 15 m of one."""
+    rows: list[list[float]] = []
+    for x0, x1, y0, y1 in _building_lots(rng, town):
+        cx, cy, length, width = (x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0
+        gap = np.hypot(
+            np.maximum(np.abs(keep_clear[:, 0] - cx) - length / 2, 0),
+            np.maximum(np.abs(keep_clear[:, 1] - cy) - width / 2, 0),
+        )
+        if gap.size and gap.min() < 6.0:
+            continue
+        cap = 18.0 if gap.size and gap.min() < 15.0 else 26.0
+        height = float(np.clip(rng.lognormal(math.log(11), 0.5), 4, cap))
+        wall = np.clip(WALL_PALETTE[rng.integers(len(WALL_PALETTE))] * rng.uniform(0.85, 1.1), 0, 1)
+        roof = np.clip(rng.uniform(0.30, 0.55) * np.ones(3) + rng.uniform(-0.04, 0.04, 3), 0, 1)
+        rows.append([cx, cy, 0.0, height, length, width, 0.0, *roof, *wall, 1.0])
+        if rng.random() < 0.6:  # stairwell / AC unit on the roof
+            sl, sw = rng.uniform(2, 4, size=2)
+            ox = rng.uniform(-(length - sl) / 2, (length - sl) / 2)
+            oy = rng.uniform(-(width - sw) / 2, (width - sw) / 2)
+            top = height + rng.uniform(1.2, 3.0)
+            rows.append([cx + ox, cy + oy, height, top, sl, sw, 0.0, *(roof * 0.85), *(wall * 0.9), 0.0])
     return _meshes_from_rows(rows)
 
 
@@ -370,29 +434,54 @@ def _tree_meshes(rng: np.random.Generator, town: Town, buildings: BoxMeshes) -> 
     corners = buildings.corners()[:, :4, :2] if len(buildings) else np.zeros((0, 4, 2))
     for x, y in positions:
         if len(corners) and np.any(
-            (corners[:, :, 0].min(1) - 2 < x) & (corners[:, :, 0].max(1) + 2 > x)
-            & (corners[:, :, 1].min(1) - 2 < y) & (corners[:, :, 1].max(1) + 2 > y)
-        ):  # fmt: skip
+            (corners[:, :, 0].min(1) - 2 < x)
+            & (corners[:, :, 0].max(1) + 2 > x)
+            & (corners[:, :, 1].min(1) - 2 < y)
+            & (corners[:, :, 1].max(1) + 2 > y)
+        ):
             continue
         trunk_h = rng.uniform(1.8, 3.5)
         crown = rng.uniform(2.8, 6.0)
         crown_h = rng.uniform(2.5, 5.5)
-        green = np.clip(np.array([0.16, 0.34, 0.12]) * rng.uniform(0.7, 1.3) + rng.uniform(-0.04, 0.04, 3), 0, 1)
+        green = np.clip(
+            np.array([0.16, 0.34, 0.12]) * rng.uniform(0.7, 1.3) + rng.uniform(-0.04, 0.04, 3), 0, 1
+        )
         bark = np.array([0.36, 0.26, 0.18]) * rng.uniform(0.8, 1.2)
         yaw = rng.uniform(0, math.pi / 2)
-        rows.append([x, y, 0.0, trunk_h + 0.3, 0.35, 0.35, yaw, *bark, *bark])
-        rows.append([x, y, trunk_h, trunk_h + crown_h, crown, crown, yaw, *(green * 1.15), *green])
-        rows.append([x, y, trunk_h + 0.4, trunk_h + crown_h * 0.85, crown * 1.05, crown * 1.05, yaw + math.pi / 4,
-                     *(green * 1.05), *(green * 0.92)])  # fmt: skip
+        rows.append([x, y, 0.0, trunk_h + 0.3, 0.35, 0.35, yaw, *bark, *bark, 0.0])
+        rows.append([x, y, trunk_h, trunk_h + crown_h, crown, crown, yaw, *(green * 1.15), *green, 0.0])
+        rows.append(
+            [
+                x,
+                y,
+                trunk_h + 0.4,
+                trunk_h + crown_h * 0.85,
+                crown * 1.05,
+                crown * 1.05,
+                yaw + math.pi / 4,
+                *(green * 1.05),
+                *(green * 0.92),
+                0.0,
+            ]
+        )
     return _meshes_from_rows(rows)
 
 
 def _meshes_from_rows(rows: list[list[float]]) -> BoxMeshes:
-    """Rows of ``cx, cy, z0, z1, length, width, yaw, top rgb, side rgb`` (static scenery)."""
+    """Rows of ``cx, cy, z0, z1, length, width, yaw, top rgb, side rgb, windowed`` (static scenery)."""
     if not rows:
         return BoxMeshes.empty()
     a = np.asarray(rows, dtype=np.float64)
-    return BoxMeshes(a[:, 0:2], a[:, 2:4], a[:, 4:6], a[:, 6], a[:, 7:10], a[:, 10:13], np.zeros(len(a), np.int64))
+    return BoxMeshes(
+        a[:, 0:2],
+        a[:, 2:4],
+        a[:, 4:6],
+        a[:, 6],
+        a[:, 7:10],
+        a[:, 10:13],
+        np.zeros(len(a), np.int64),
+        a[:, 13] > 0,
+    )
 
 
 def build_town(rng: np.random.Generator, uav_ground_xy: np.ndarray) -> Town:
@@ -403,13 +492,24 @@ def build_town(rng: np.random.Generator, uav_ground_xy: np.ndarray) -> Town:
     sidewalk = float(rng.uniform(2.5, 4.5))
     elevation = math.radians(rng.uniform(35, 70))
     azimuth = rng.uniform(-math.pi, math.pi)
-    sun = np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth),
-                    math.sin(elevation)])  # fmt: skip
+    sun = np.array(
+        [
+            math.cos(elevation) * math.cos(azimuth),
+            math.cos(elevation) * math.sin(azimuth),
+            math.sin(elevation),
+        ]
+    )
     town = Town(
-        layout=layout, lanes_ew=lanes_ew, lanes_ns=lanes_ns, sidewalk=sidewalk, static_meshes=BoxMeshes.empty(),
-        ground=np.zeros((0, 0, 3), np.uint8), static_shadow=np.zeros((0, 0), np.uint8), sun_direction=sun,
+        layout=layout,
+        lanes_ew=lanes_ew,
+        lanes_ns=lanes_ns,
+        sidewalk=sidewalk,
+        static_meshes=BoxMeshes.empty(),
+        ground=np.zeros((0, 0, 3), np.uint8),
+        static_shadow=np.zeros((0, 0), np.uint8),
+        sun_direction=sun,
         ns_arms=(layout == "cross", layout != "straight"),
-    )  # fmt: skip
+    )
     buildings = _building_meshes(rng, town, uav_ground_xy)
     trees = _tree_meshes(rng, town, buildings)
     town.static_meshes = BoxMeshes.concatenate([buildings, trees])

@@ -29,9 +29,19 @@ VEHICLE_TYPES = (
     ("vehicle.bus.rigid", (10.5, 12.5), (2.5, 2.6), (3.0, 3.3), 0.06),
 )
 CAR_COLOURS = np.array(
-    [[0.92, 0.92, 0.92], [0.08, 0.08, 0.09], [0.55, 0.56, 0.58], [0.72, 0.10, 0.10], [0.10, 0.22, 0.55],
-     [0.80, 0.75, 0.70], [0.15, 0.40, 0.22], [0.90, 0.72, 0.10], [0.30, 0.32, 0.36], [0.95, 0.45, 0.10]]
-)  # fmt: skip
+    [
+        [0.92, 0.92, 0.92],
+        [0.08, 0.08, 0.09],
+        [0.55, 0.56, 0.58],
+        [0.72, 0.10, 0.10],
+        [0.10, 0.22, 0.55],
+        [0.80, 0.75, 0.70],
+        [0.15, 0.40, 0.22],
+        [0.90, 0.72, 0.10],
+        [0.30, 0.32, 0.36],
+        [0.95, 0.45, 0.10],
+    ]
+)
 GLASS = np.array([0.10, 0.12, 0.16])
 
 
@@ -107,7 +117,9 @@ class Approach:
     turns: tuple[str, ...]  # movements allowed: "straight", "right", "left"
 
 
-def lane_paths(town: Town, lateral_offset: float = 0.0, lane: str = "any") -> dict[tuple[int, int, str], Path]:
+def lane_paths(
+    town: Town, lateral_offset: float = 0.0, lane: str = "any"
+) -> dict[tuple[int, int, str], Path]:
     """Every (approach, lane, movement) path of a town.
 
     ``lateral_offset`` shifts the path towards the curb (bicycles ride there); ``lane`` picks
@@ -123,10 +135,19 @@ def lane_paths(town: Town, lateral_offset: float = 0.0, lane: str = "any") -> di
     approaches.append(Approach(0.0, town.lanes_ew, town.half_ns if junction else 0.0, 0, ew_turns_w))
     approaches.append(Approach(math.pi, town.lanes_ew, town.half_ns if junction else 0.0, 0, ew_turns_e))
     if town.layout == "cross":
-        approaches.append(Approach(math.pi / 2, town.lanes_ns, town.half_ew, 1, ("straight", "left", "right")))
+        approaches.append(
+            Approach(math.pi / 2, town.lanes_ns, town.half_ew, 1, ("straight", "left", "right"))
+        )
     if junction:
-        approaches.append(Approach(-math.pi / 2, town.lanes_ns, town.half_ew, 1,
-                                   ("straight", "left", "right") if town.layout == "cross" else ("left", "right")))  # fmt: skip
+        approaches.append(
+            Approach(
+                -math.pi / 2,
+                town.lanes_ns,
+                town.half_ew,
+                1,
+                ("straight", "left", "right") if town.layout == "cross" else ("left", "right"),
+            )
+        )
     paths = {}
     for a_index, approach in enumerate(approaches):
         rotation = _rot(approach.angle)
@@ -147,12 +168,16 @@ def lane_paths(town: Town, lateral_offset: float = 0.0, lane: str = "any") -> di
                     x_exit = -(exit_lanes - 0.5) * LANE_WIDTH - lateral_offset
                     p0, p1 = np.array([entry_x, y_lane]), np.array([x_exit, -(own_half + 0.5)])
                     curve = _bezier(p0, np.array([1.0, 0]), p1, np.array([0, -1.0]), 24)
-                    pts = np.concatenate([_line(start, p0)[:-1], curve, _line(p1, np.array([x_exit, -ROAD_HALF_LENGTH]))[1:]])
+                    pts = np.concatenate(
+                        [_line(start, p0)[:-1], curve, _line(p1, np.array([x_exit, -ROAD_HALF_LENGTH]))[1:]]
+                    )
                 elif turn == "left" and k == 0:
                     x_exit = 0.5 * LANE_WIDTH
                     p0, p1 = np.array([entry_x, y_lane]), np.array([x_exit, own_half + 0.5])
                     curve = _bezier(p0, np.array([1.0, 0]), p1, np.array([0, 1.0]), 32)
-                    pts = np.concatenate([_line(start, p0)[:-1], curve, _line(p1, np.array([x_exit, ROAD_HALF_LENGTH]))[1:]])
+                    pts = np.concatenate(
+                        [_line(start, p0)[:-1], curve, _line(p1, np.array([x_exit, ROAD_HALF_LENGTH]))[1:]]
+                    )
                 else:
                     continue
                 world = pts @ rotation.T
@@ -217,13 +242,13 @@ class Traffic:
         self.lights = TrafficLights(rng)
         self.vehicle_paths = lane_paths(town)
         self.bicycle_paths = lane_paths(town, lateral_offset=1.1, lane="curb")
-        self.vehicle_rate = float(rng.uniform(0.08, 0.22))  # arrivals per second per start lane
+        self.vehicle_rate = float(rng.uniform(0.10, 0.25))  # arrivals per second per start lane
         self.bicycle_rate = float(rng.uniform(0.02, 0.06))
-        self.pedestrian_rate = float(rng.uniform(0.3, 0.9))
+        self.pedestrian_rate = float(rng.uniform(0.12, 0.4))
         self.t = -WARMUP_S
         self.agents: list[Agent] = []
         self.next_id = 1
-        for _ in range(int(rng.integers(30, 70))):  # people already on the sidewalks
+        for _ in range(int(rng.integers(15, 40))):  # people already on the sidewalks
             self._spawn_pedestrian(anywhere=True)
 
     # --- spawning -----------------------------------------------------------------------------------
@@ -236,9 +261,7 @@ class Traffic:
 
     def _entry_clear(self, path: Path, gap: float) -> bool:
         x0, y0 = path.points[0]
-        return all(
-            (a.x - x0) ** 2 + (a.y - y0) ** 2 > gap**2 for a in self.agents if a.label != "pedestrian"
-        )
+        return all((a.x - x0) ** 2 + (a.y - y0) ** 2 > gap**2 for a in self.agents if a.label != "pedestrian")
 
     def _spawn_on_path(self, label: str, paths: dict, rate: float) -> None:
         rng = self.rng
@@ -263,18 +286,37 @@ class Traffic:
         cargo = np.array([0.85, 0.85, 0.83]) * rng.uniform(0.7, 1.05)
         colours = np.clip(np.stack([body, GLASS * rng.uniform(0.8, 1.3), cargo]), 0, 1)
         speed = rng.uniform(8.0, 13.0) * (0.85 if category != "vehicle.car" else 1.0)
-        return self._agent("vehicle", category, rng.uniform(*lr), rng.uniform(*wr), rng.uniform(*hr), colours, speed)
+        return self._agent(
+            "vehicle", category, rng.uniform(*lr), rng.uniform(*wr), rng.uniform(*hr), colours, speed
+        )
 
     def _new_bicycle(self) -> Agent:
         rng = self.rng
         shirt = rng.uniform(0.1, 0.95, size=3)
-        colours = np.stack([np.array([0.12, 0.12, 0.14]), shirt, np.array([0.85, 0.68, 0.55]) * rng.uniform(0.5, 1.1)])
-        return self._agent("bicycle", "vehicle.bicycle", rng.uniform(1.6, 1.9), rng.uniform(0.55, 0.7),
-                           rng.uniform(1.6, 1.85), np.clip(colours, 0, 1), rng.uniform(3.5, 6.0))  # fmt: skip
+        colours = np.stack(
+            [np.array([0.12, 0.12, 0.14]), shirt, np.array([0.85, 0.68, 0.55]) * rng.uniform(0.5, 1.1)]
+        )
+        return self._agent(
+            "bicycle",
+            "vehicle.bicycle",
+            rng.uniform(1.6, 1.9),
+            rng.uniform(0.55, 0.7),
+            rng.uniform(1.6, 1.85),
+            np.clip(colours, 0, 1),
+            rng.uniform(3.5, 6.0),
+        )
 
     def _agent(self, label, category, length, width, height, colours, speed) -> Agent:
-        agent = Agent(self.next_id, label, category, float(length), float(width), float(height), colours,
-                      desired_speed=float(speed))  # fmt: skip
+        agent = Agent(
+            self.next_id,
+            label,
+            category,
+            float(length),
+            float(width),
+            float(height),
+            colours,
+            desired_speed=float(speed),
+        )
         self.next_id += 1
         return agent
 
@@ -284,12 +326,16 @@ class Traffic:
         off_ew = town.half_ew + town.sidewalk / 2
         lines = []
         for side in (-1, 1):
-            lines.append((np.array([-ROAD_HALF_LENGTH, side * off_ew]), np.array([ROAD_HALF_LENGTH, side * off_ew])))
+            lines.append(
+                (np.array([-ROAD_HALF_LENGTH, side * off_ew]), np.array([ROAD_HALF_LENGTH, side * off_ew]))
+            )
         if town.has_junction:
             off_ns = town.half_ns + town.sidewalk / 2
             y_start = -ROAD_HALF_LENGTH if town.layout == "cross" else off_ew
             for side in (-1, 1):
-                lines.append((np.array([side * off_ns, y_start]), np.array([side * off_ns, ROAD_HALF_LENGTH])))
+                lines.append(
+                    (np.array([side * off_ns, y_start]), np.array([side * off_ns, ROAD_HALF_LENGTH]))
+                )
         return lines
 
     def _spawn_pedestrian(self, anywhere: bool) -> None:
@@ -298,10 +344,8 @@ class Traffic:
         a, b = lines[rng.integers(len(lines))]
         if rng.random() < 0.5:
             a, b = b, a
-        if anywhere:
-            start = a + (b - a) * rng.uniform(0.05, 0.95)
-        else:
-            start = a + (b - a) * rng.uniform(0.0, 0.05)
+        # Initial crowds stand anywhere along the strip; later arrivals walk in from the map edge.
+        start = a + (b - a) * (rng.uniform(0.05, 0.95) if anywhere else rng.uniform(0.0, 0.05))
         start = start + rng.uniform(-0.4, 0.4, 2) * np.abs((b - a)[::-1] / np.linalg.norm(b - a))
         direction = (b - a) / np.linalg.norm(b - a)
         along_x = abs(direction[0]) > 0.5
@@ -322,13 +366,24 @@ class Traffic:
                 crossings[len(waypoints)] = 1 if along_x else 0
                 waypoints += [p_corner, p_far]
                 if town.layout == "tee" and not along_x and direction[1] < 0:
-                    direction = np.array([rng.choice([-1.0, 1.0]), 0.0])  # no sidewalk south: turn along the road
+                    direction = np.array(
+                        [rng.choice([-1.0, 1.0]), 0.0]
+                    )  # no sidewalk south: turn along the road
                 start = p_far
         end = start.copy()
-        end[0 if abs(direction[0]) > 0.5 else 1] = np.sign(direction[0 if abs(direction[0]) > 0.5 else 1]) * ROAD_HALF_LENGTH
+        end[0 if abs(direction[0]) > 0.5 else 1] = (
+            np.sign(direction[0 if abs(direction[0]) > 0.5 else 1]) * ROAD_HALF_LENGTH
+        )
         waypoints.append(end)
-        agent = self._agent("pedestrian", "human.pedestrian.adult", rng.uniform(0.5, 0.7), rng.uniform(0.5, 0.7),
-                            rng.uniform(1.55, 1.9), self._person_colours(), rng.uniform(1.0, 1.6))  # fmt: skip
+        agent = self._agent(
+            "pedestrian",
+            "human.pedestrian.adult",
+            rng.uniform(0.5, 0.7),
+            rng.uniform(0.5, 0.7),
+            rng.uniform(1.55, 1.9),
+            self._person_colours(),
+            rng.uniform(1.0, 1.6),
+        )
         if rng.random() < 0.08:
             agent.category, agent.height = "human.pedestrian.child", rng.uniform(1.1, 1.4)
             agent.length = agent.width = rng.uniform(0.4, 0.5)
@@ -424,11 +479,11 @@ class Traffic:
         target = waypoints[agent.segment + 1]
         phase = agent.crossings.get(agent.segment)
         position = np.array([agent.x, agent.y])
-        if phase is not None and np.linalg.norm(position - waypoints[agent.segment]) < 0.3:
-            # At the curb: step onto the zebra only while the crossed traffic has red.
-            if self.lights.state(phase, self.t) != "red":
-                agent.vx = agent.vy = 0.0
-                return
+        at_curb = phase is not None and np.linalg.norm(position - waypoints[agent.segment]) < 0.3
+        if at_curb and self.lights.state(phase, self.t) != "red":
+            # Step onto the zebra only while the crossed traffic has red.
+            agent.vx = agent.vy = 0.0
+            return
         delta = target - position
         distance = float(np.linalg.norm(delta))
         step = agent.desired_speed * SIM_DT
@@ -451,8 +506,20 @@ def agent_meshes(agents: list[Agent]) -> BoxMeshes:
         c, s = math.cos(a.yaw), math.sin(a.yaw)
 
         def part(dx, dz0, dz1, length, width, top, side, agent=a, c=c, s=s):
-            rows.append([agent.x + c * dx, agent.y + s * dx, dz0, dz1, length, width, agent.yaw, *top, *side,
-                         agent.agent_id])  # fmt: skip
+            rows.append(
+                [
+                    agent.x + c * dx,
+                    agent.y + s * dx,
+                    dz0,
+                    dz1,
+                    length,
+                    width,
+                    agent.yaw,
+                    *top,
+                    *side,
+                    agent.agent_id,
+                ]
+            )
 
         main, second, detail = a.colours
         L, W, H = a.length, a.width, a.height
@@ -478,5 +545,13 @@ def agent_meshes(agents: list[Agent]) -> BoxMeshes:
     if not rows:
         return BoxMeshes.empty()
     arr = np.asarray(rows, dtype=np.float64)
-    return BoxMeshes(arr[:, 0:2], arr[:, 2:4], arr[:, 4:6], arr[:, 6], arr[:, 7:10], arr[:, 10:13],
-                     arr[:, 13].astype(np.int64))  # fmt: skip
+    return BoxMeshes(
+        arr[:, 0:2],
+        arr[:, 2:4],
+        arr[:, 4:6],
+        arr[:, 6],
+        arr[:, 7:10],
+        arr[:, 10:13],
+        arr[:, 13].astype(np.int64),
+        np.zeros(len(arr), bool),
+    )

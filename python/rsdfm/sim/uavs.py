@@ -22,8 +22,13 @@ DEFAULT_HEIGHTS = (30.0, 30.0, 30.0, 50.0, 70.0)
 
 # Nominal placement per UAV slot (bearing from the centre in degrees, standoff m, aim offset deg,
 # look distance m); slots beyond these repeat around the circle.
-_SLOTS = ((180.0, 28.0, 12.0, 30.0), (-60.0, 28.0, -12.0, 30.0), (60.0, 28.0, 10.0, 30.0),
-          (-135.0, 32.0, 0.0, 40.0), (20.0, 24.0, 0.0, 40.0))  # fmt: skip
+_SLOTS = (
+    (180.0, 28.0, 12.0, 30.0),
+    (-60.0, 28.0, -12.0, 30.0),
+    (60.0, 28.0, 10.0, 30.0),
+    (-135.0, 32.0, 0.0, 40.0),
+    (20.0, 24.0, 0.0, 40.0),
+)
 
 
 def intrinsics_for(width: int, height: int, fov_deg: float = HORIZONTAL_FOV_DEG) -> np.ndarray:

@@ -55,7 +55,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
     from rsdfm.errors import UsageError
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
-    from rsdfm.train.trainer import Distributed, make_dataset, make_loader, model_from_checkpoint
+    from rsdfm.train.trainer import make_dataset, make_loader, model_from_checkpoint
 
     if args.max_samples is not None and args.max_samples < 1:
         raise UsageError("--max-samples must be at least 1")
@@ -64,7 +64,7 @@ def run_eval(args: argparse.Namespace) -> int:
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
         raise UsageError(f"split {args.split!r} of {args.data} has no samples")
-    loader = make_loader(dataset, config, shuffle=False, distributed=Distributed(0, 1))
+    loader = make_loader(dataset, config)
     result = evaluate(model, loader, config, max_batches=args.max_samples)
     result["checkpoint"] = str(args.checkpoint)
     result["split"] = args.split

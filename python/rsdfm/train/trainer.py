@@ -3,11 +3,11 @@
 Runs as one process, or unchanged under ``torchrun --nproc_per_node K`` (each rank takes a shard of every
 epoch; gradients are averaged by DistributedDataParallel on the gloo backend; rank 0 logs, validates and
 writes checkpoints). Deterministic for a seed: the model is initialised from the seed, the epoch order
-comes from a sampler seeded with it, and the run is single-threaded data loading by default.
+is a function of (seed, epoch), and the RNG state travels in the checkpoint.
 
 A run directory holds ``config.yaml`` (the resolved config), ``log.csv``, and ``checkpoints/last.pt`` and
 ``best.pt`` (highest long-range RS-DFM val mAP). Each checkpoint holds the full config, so it alone rebuilds
-the model. ``--resume`` continues from ``last.pt`` at the start of the epoch after the last completed one.
+the model. ``--resume`` continues from ``last.pt`` at the step where it stopped, bit for bit.
 """
 
 from __future__ import annotations
@@ -114,38 +114,47 @@ def make_dataset(config: RunConfig, root: Path, split: str) -> Any:
     return AirCoDataset(root, split, data_config(config))
 
 
-def make_loader(dataset: Any, config: RunConfig, shuffle: bool, distributed: Distributed) -> Any:
-    from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, SequentialSampler
+def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
+    """Batches of collated samples, in ``order`` (a list of indices) or the dataset's order."""
+    from torch.utils.data import DataLoader
 
     from rsdfm.data import collate
 
-    if distributed.world_size > 1:
-        sampler = DistributedSampler(
-            dataset,
-            num_replicas=distributed.world_size,
-            rank=distributed.rank,
-            shuffle=shuffle,
-            seed=config.seed,
-        )
-    elif shuffle:
-        sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(config.seed))
-    else:
-        sampler = SequentialSampler(dataset)
     return DataLoader(
         dataset,
         batch_size=config.train.batch_size,
-        sampler=sampler,
+        sampler=order,
         num_workers=config.train.num_workers,
         collate_fn=collate,
-        drop_last=shuffle,
+        drop_last=order is not None,
     )
 
 
-def lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warmup to 1, then cosine decay to 1 % over the remaining steps."""
+def epoch_order(dataset_size: int, epoch: int, seed: int, distributed: Distributed) -> list[int]:
+    """This rank's shuffled sample indices for an epoch: a function of (seed, epoch) only, so a resumed
+    run sees the same order as an uninterrupted one."""
+    from torch.utils.data import DistributedSampler
+
+    sampler = DistributedSampler(
+        range(dataset_size),
+        num_replicas=distributed.world_size,
+        rank=distributed.rank,
+        shuffle=True,
+        seed=seed,
+    )
+    sampler.set_epoch(epoch)
+    return list(sampler)
+
+
+def lr_factor(step: int, warmup: int, total: int, time_progress: float = 0.0) -> float:
+    """Linear warmup to 1, then cosine decay to 1 % over the remaining steps.
+
+    With a time budget the decay follows whichever is further along, the steps or the budget, so that a
+    run cut short by its budget still ends at the bottom of the schedule.
+    """
     if step < warmup:
         return (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    progress = min(1.0, max((step - warmup) / max(1, total - warmup), time_progress))
     return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress))
 
 
@@ -190,7 +199,11 @@ def training_loss(
 
 
 def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False) -> Path:
-    """Train ``config`` on ``data_dir`` into ``out_dir``; returns the path of the last checkpoint."""
+    """Train ``config`` on ``data_dir`` into ``out_dir``; returns the path of the last checkpoint.
+
+    With ``resume`` the run continues exactly where ``last.pt`` stopped (same sample order, RNG, optimizer
+    and schedule); ``config`` may change training settings (more epochs, a new time budget) but not the model.
+    """
     import yaml
     from tqdm import tqdm
 
@@ -199,7 +212,11 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
     last_path, best_path = out_dir / "checkpoints" / "last.pt", out_dir / "checkpoints" / "best.pt"
     checkpoint = None
     if resume:
-        checkpoint, config = load_checkpoint(last_path)
+        checkpoint, saved = load_checkpoint(last_path)
+        if saved.model != config.model or saved.data != config.data:
+            raise UsageError(
+                f"--config describes another model than the checkpoint in {out_dir}; resume with its own"
+            )
     elif last_path.exists():
         raise UsageError(
             f"{out_dir} already holds a run; pass --resume to continue it or choose another --out"
@@ -207,26 +224,27 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
     seed_everything(config.seed)
     train_set = make_dataset(config, data_dir, "train")
     val_set = make_dataset(config, data_dir, "val")
-    if len(train_set) == 0:
-        raise InputError(f"{data_dir} has no training samples")
-    train_loader = make_loader(train_set, config, shuffle=True, distributed=distributed)
-    val_loader = make_loader(val_set, config, shuffle=False, distributed=Distributed(0, 1))
+    steps_per_epoch = len(epoch_order(len(train_set), 0, config.seed, distributed)) // config.train.batch_size
+    if steps_per_epoch == 0:
+        raise InputError(f"{data_dir} has fewer training samples than one batch per process")
+    val_loader = make_loader(val_set, config)
 
     core = build_model(config)
     optimizer = torch.optim.AdamW(
         core.parameters(), lr=config.train.lr, weight_decay=config.train.weight_decay
     )
-    total_steps = config.train.epochs * len(train_loader)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: lr_factor(step, config.train.warmup_steps, total_steps)
-    )
-    start_epoch, step, train_seconds, best_map = 0, 0, 0.0, -1.0
+    total_steps = config.train.epochs * steps_per_epoch
+    budget = config.train.time_budget_minutes * 60
+    step, train_seconds, best_map = 0, 0.0, -1.0
     if checkpoint is not None:
         core.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
-        scheduler.load_state_dict(checkpoint["scheduler"])
-        start_epoch, step = checkpoint["epochs_done"], checkpoint["step"]
-        train_seconds, best_map = checkpoint["train_seconds"], checkpoint["best_val_map"]
+        torch.set_rng_state(checkpoint["rng"][distributed.rank % len(checkpoint["rng"])])
+        step, train_seconds, best_map = (
+            checkpoint["step"],
+            checkpoint["train_seconds"],
+            checkpoint["best_val_map"],
+        )
     model: nn.Module = core
     if distributed.world_size > 1:
         model = nn.parallel.DistributedDataParallel(core)
@@ -238,7 +256,6 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
         if not log_path.exists():
             with log_path.open("w", newline="") as f:
                 csv.writer(f).writerow(LOG_FIELDS)
-    budget = config.train.time_budget_minutes * 60
 
     def log_row(epoch: int, values: dict[str, Any]) -> None:
         if distributed.is_main:
@@ -246,32 +263,49 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
                 row = {"time": round(train_seconds, 1), "epoch": epoch, "step": step, **values}
                 csv.writer(f).writerow([row.get(k, "") for k in LOG_FIELDS])
 
-    def checkpoint_state(epochs_done: int) -> dict[str, Any]:
-        return {
+    def save(path: Path, **extra: Any) -> None:
+        rng = [torch.get_rng_state()]
+        if distributed.world_size > 1:
+            rng = [torch.empty_like(rng[0]) for _ in range(distributed.world_size)]
+            dist.all_gather(rng, torch.get_rng_state())
+        state = {
             "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "epochs_done": epochs_done,
             "step": step,
             "train_seconds": train_seconds,
             "best_val_map": best_map,
+            "rng": rng,
+            **extra,
         }
+        if distributed.is_main:
+            save_checkpoint(path, core, config, **state)
 
     out_of_time = False
-    for epoch in range(start_epoch, config.train.epochs):
-        if hasattr(train_loader.sampler, "set_epoch"):
-            train_loader.sampler.set_epoch(epoch)
+    for epoch in range(step // steps_per_epoch, config.train.epochs):
+        done_in_epoch = step - epoch * steps_per_epoch
+        order = epoch_order(len(train_set), epoch, config.seed, distributed)[
+            done_in_epoch * config.train.batch_size :
+        ]
+        loader = make_loader(train_set, config, order)
         model.train()
         bar = tqdm(
-            train_loader, desc=f"epoch {epoch + 1}/{config.train.epochs}", disable=not distributed.is_main
+            loader,
+            desc=f"epoch {epoch + 1}/{config.train.epochs}",
+            initial=done_in_epoch,
+            total=steps_per_epoch,
+            disable=not distributed.is_main,
         )
         for batch in bar:
             started = time.perf_counter()
+            factor = lr_factor(
+                step, config.train.warmup_steps, total_steps, train_seconds / budget if budget else 0.0
+            )
+            for group in optimizer.param_groups:
+                group["lr"] = config.train.lr * factor
             losses = training_loss(model, core, batch, config)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
             nn.utils.clip_grad_norm_(core.parameters(), config.train.grad_clip)
             optimizer.step()
-            scheduler.step()
             step += 1
             train_seconds += time.perf_counter() - started
             bar.set_postfix(loss=f"{losses['total'].item():.3f}")
@@ -279,33 +313,31 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
                 log_row(
                     epoch + 1,
                     {
-                        "lr": f"{scheduler.get_last_lr()[0]:.3g}",
-                        **{k: f"{losses[k].item():.4f}" for k in ("heatmap", "regression")},
+                        "lr": f"{config.train.lr * factor:.3g}",
                         "loss": f"{losses['total'].item():.4f}",
+                        **{k: f"{losses[k].item():.4f}" for k in ("heatmap", "regression")},
                     },
                 )
             out_of_time = distributed.agree(budget > 0 and train_seconds >= budget)
             if out_of_time:
                 break
-        epochs_done = epoch + 1 if not out_of_time else epoch
         last_epoch = out_of_time or epoch + 1 == config.train.epochs
-        if distributed.is_main and (last_epoch or (epoch + 1) % config.train.val_every_epochs == 0):
-            result = evaluate(core, val_loader, config) if len(val_set) else None
-            if result is not None:
-                print(format_table(result))
-                rsdfm_map = result["methods"]["rsdfm"]["long"]["mAP"] or 0.0
-                log_row(
-                    epoch + 1,
-                    {
-                        "val_rsdfm_mAP": f"{rsdfm_map:.4f}",
-                        "val_no_collab_mAP": f"{result['methods']['no_collab']['long']['mAP'] or 0.0:.4f}",
-                    },
-                )
-                if rsdfm_map > best_map:
-                    best_map = rsdfm_map
-                    save_checkpoint(best_path, core, config, **checkpoint_state(epochs_done), val=result)
-        if distributed.is_main:
-            save_checkpoint(last_path, core, config, **checkpoint_state(epochs_done))
+        if (
+            distributed.is_main
+            and len(val_set)
+            and (last_epoch or (epoch + 1) % config.train.val_every_epochs == 0)
+        ):
+            result = evaluate(core, val_loader, config)
+            print(format_table(result))
+            rsdfm_map = result["methods"]["rsdfm"]["long"]["mAP"] or 0.0
+            no_collab_map = result["methods"]["no_collab"]["long"]["mAP"] or 0.0
+            log_row(
+                epoch + 1, {"val_rsdfm_mAP": f"{rsdfm_map:.4f}", "val_no_collab_mAP": f"{no_collab_map:.4f}"}
+            )
+            if rsdfm_map > best_map:
+                best_map = rsdfm_map
+                save_checkpoint(best_path, core, config, step=step, train_seconds=train_seconds, val=result)
+        save(last_path)
         distributed.barrier()
         if out_of_time:
             if distributed.is_main:

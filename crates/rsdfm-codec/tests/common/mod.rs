@@ -85,7 +85,8 @@ pub fn sample_message(dtype: Dtype, zstd_level: i32) -> Vec<u8> {
 /// A little-endian float32 `.npy` (format 1.0) of `values` with `shape`.
 pub fn npy_bytes(shape: &[usize], values: &[f32]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_text =
+        if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
     // The magic (6) + version (2) + length (2) + header + '\n' is padded to a multiple of 64.
     while (10 + header.len() + 1) % 64 != 0 {

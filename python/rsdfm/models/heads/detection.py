@@ -31,7 +31,8 @@ class CenterHead(nn.Module):
             nn.BatchNorm2d(hidden),
             nn.ReLU(inplace=True),
         )
-        outputs = {"heatmap": num_classes, **REGRESSION_HEADS}
+        # Two branches: the class heatmaps, and all regressions together (split by REGRESSION_HEADS).
+        outputs = {"heatmap": num_classes, "regression": sum(REGRESSION_HEADS.values())}
         self.branches = nn.ModuleDict(
             {
                 name: nn.Sequential(
@@ -48,7 +49,12 @@ class CenterHead(nn.Module):
 
     def forward(self, fused: Tensor) -> dict[str, Tensor]:
         shared = self.shared(fused)
-        return {name: branch(shared) for name, branch in self.branches.items()}
+        regression = self.branches["regression"](shared)
+        parts = regression.split(list(REGRESSION_HEADS.values()), dim=1)
+        return {
+            "heatmap": self.branches["heatmap"](shared),
+            **dict(zip(REGRESSION_HEADS, parts, strict=True)),
+        }
 
 
 def gaussian_radius(length_cells: float, width_cells: float, min_overlap: float) -> float:

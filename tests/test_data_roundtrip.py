@@ -1,0 +1,92 @@
+"""Simulator → nuScenes tables → loader: what the loader reads is what the simulator rendered."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from rsdfm.data import CLASSES, AirCoDataset, DataConfig, label_of_category
+from rsdfm.data.tables import NuScenesTables
+from rsdfm.sim.nuscenes_writer import TABLES, VERSION
+from rsdfm.sim.simulate import Scene, SimConfig, agent_box, simulate_dataset, view_visibility
+
+CONFIG = SimConfig(scenes=1, frames=4, seed=5, image_size=(128, 72), val_fraction=0.0)
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    simulate_dataset(root, CONFIG, progress=False)
+    return root
+
+
+def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
+    dataset = AirCoDataset(simulated, "train", DataConfig(image_size=(128, 72), min_views_visible=0))
+    assert len(dataset) == CONFIG.frames
+    for i, frame in enumerate(Scene(CONFIG, 0).frames()):
+        sample = dataset[i]
+        np.testing.assert_allclose(sample["cam_to_world"].numpy(), np.stack(frame.cameras), atol=1e-4)
+        np.testing.assert_allclose(sample["altitude"].numpy(), [c[2, 3] for c in frame.cameras], atol=1e-4)
+        expected = np.stack([agent_box(a) for a in frame.agents])
+        got = sample["boxes"].numpy()
+        assert len(got) == len(expected)
+        # Pair each simulated agent with the loaded box at its position (positions are distinct).
+        distance = np.linalg.norm(expected[:, None, :3] - got[None, :, :3], axis=-1)
+        got = got[distance.argmin(axis=1)]
+        np.testing.assert_allclose(got[:, :6], expected[:, :6], atol=1e-4)
+        yaw_error = np.angle(np.exp(1j * (got[:, 6] - expected[:, 6])))
+        assert np.abs(yaw_error).max() < 1e-4
+        np.testing.assert_allclose(got[:, 7:], expected[:, 7:], atol=1e-4)
+        labels = sorted(label_of_category(a.category) for a in frame.agents)
+        assert sorted(sample["labels"].tolist()) == labels
+        views = sorted(view_visibility(frame.views, a.agent_id)[1] for a in frame.agents)
+        assert sorted(sample["num_views_visible"].tolist()) == views
+        rendered = np.stack([v.image for v in frame.views]).astype(np.float32) / 255
+        loaded = sample["images"].permute(0, 2, 3, 1).numpy()
+        assert np.abs(rendered - loaded).mean() < 0.03  # JPEG
+
+
+def test_tables_survive_a_read_write_round_trip(simulated, tmp_path) -> None:
+    tables = NuScenesTables(simulated)
+    copy = tmp_path / "copy"
+    (copy / VERSION).mkdir(parents=True)
+    for name in TABLES:
+        with open(copy / VERSION / f"{name}.json", "w") as f:
+            json.dump(tables.tables[name], f)
+    shutil.copytree(simulated / "samples", copy / "samples")
+    shutil.copy(simulated / "splits.json", copy / "splits.json")
+    again = NuScenesTables(copy)
+    assert again.tables == tables.tables
+    a = AirCoDataset(simulated, "train")[2]
+    b = AirCoDataset(copy, "train")[2]
+    for key in ("images", "boxes", "cam_to_world", "intrinsics"):
+        assert torch.equal(a[key], b[key])
+    for key in a["bev"]:
+        assert torch.equal(a["bev"][key], b["bev"][key])
+
+
+def test_every_sample_has_every_camera_and_categories_are_nuscenes_names(simulated) -> None:
+    tables = NuScenesTables(simulated)
+    channels = sorted(s["channel"] for s in tables.tables["sensor"])
+    assert channels == [f"UAV_{k}" for k in range(1, 6)]
+    per_sample: dict[str, int] = {}
+    for row in tables.tables["sample_data"]:
+        per_sample[row["sample_token"]] = per_sample.get(row["sample_token"], 0) + 1
+        assert row["filename"].startswith("samples/UAV_")
+    assert set(per_sample.values()) == {5} and len(per_sample) == CONFIG.frames
+    names = {c["name"] for c in tables.tables["category"]}
+    assert {label_of_category(n) for n in names} == set(range(len(CLASSES)))
+    timestamps = sorted(s["timestamp"] for s in tables.tables["sample"])
+    assert set(np.diff(timestamps).tolist()) == {500_000}  # 2 Hz keyframes
+
+
+def test_simulation_is_deterministic_for_a_seed(simulated, tmp_path) -> None:
+    simulate_dataset(tmp_path, CONFIG, progress=False)
+    for name in ("sample_annotation", "ego_pose", "sample_data"):
+        a = (simulated / VERSION / f"{name}.json").read_bytes()
+        b = (tmp_path / VERSION / f"{name}.json").read_bytes()
+        assert a == b

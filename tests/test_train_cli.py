@@ -1,0 +1,156 @@
+"""`rsdfm train` / `rsdfm eval` end to end on a tiny simulated dataset: checkpoints, exact resume, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from rsdfm.cli import main
+from rsdfm.train.trainer import model_from_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """2 scenes × 3 keyframes at 176×99 (one train scene, one val scene)."""
+    root = tmp_path_factory.mktemp("airco") / "data"
+    args = ["simulate", "--out", str(root), "--scenes", "2", "--frames", "3", "--seed", "3"]
+    assert main([*args, "--image-size", "176x99", "--val-fraction", "0.5", "--quiet"]) == 0
+    return root
+
+
+def tiny_config(directory: Path, name: str = "run", **train: object) -> Path:
+    """A config file inheriting the shipped `tiny` one, with train settings overridden."""
+    path = directory / f"{name}.yaml"
+    overrides = ", ".join(f"{k}: {v}" for k, v in {"epochs": 2, **train}.items())
+    path.write_text(f"base: tiny\ntrain: {{{overrides}}}\n")
+    return path
+
+
+def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
+    return torch.load(checkpoint, map_location="cpu", weights_only=False)["model"]
+
+
+@pytest.fixture(scope="module")
+def straight_run(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted 2-epoch run of the tiny config."""
+    directory = tmp_path_factory.mktemp("straight")
+    out = directory / "run"
+    assert (
+        main(["train", "--config", str(tiny_config(directory)), "--data", str(dataset), "--out", str(out)])
+        == 0
+    )
+    return out
+
+
+def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
+    dataset: Path, straight_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = straight_run
+    rows = (out / "log.csv").read_text().splitlines()
+    assert rows[0].startswith("time,epoch,step,lr,loss") and len(rows) >= 3
+    model, config, _ = model_from_checkpoint(out / "checkpoints" / "last.pt")
+    assert config.model.hlfdc.window == 3 and config.train.epochs == 2
+    for name, tensor in model.state_dict().items():
+        torch.testing.assert_close(tensor, weights(out / "checkpoints" / "last.pt")[name])
+
+    report = tmp_path / "eval.json"
+    checkpoint = str(out / "checkpoints" / "last.pt")
+    args = [
+        "eval",
+        "--checkpoint",
+        checkpoint,
+        "--data",
+        str(dataset),
+        "--json",
+        str(report),
+        "--max-samples",
+        "2",
+    ]
+    assert main(args) == 0
+    result = json.loads(report.read_text())
+    for method in ("no_collab", "rsdfm"):
+        for scope in ("long", "short"):
+            assert set(result["methods"][method][scope]) >= {
+                "mAP",
+                "mATE",
+                "mASE",
+                "mAOE",
+                "excluded_classes",
+            }
+    assert result["transmission_ratio"] == pytest.approx(0.5 + 0.5 / 9)  # tiny: M = 3
+    assert result["inference"]["uavs"] == 5
+    assert "rsdfm" in capsys.readouterr().out
+
+
+def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
+    resumed = tmp_path / "resumed"
+    config = tiny_config(tmp_path)
+    # A budget that runs out after the first step stops mid-epoch; resuming with the full config must land on
+    # exactly the weights of the uninterrupted run (same order, RNG, optimizer state and schedule).
+    cut = tiny_config(tmp_path, "cut", time_budget_minutes=1.0e-9)
+    assert main(["train", "--config", str(cut), "--data", str(dataset), "--out", str(resumed)]) == 0
+    assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=False)["step"] == 1
+    assert (
+        main(["train", "--config", str(config), "--data", str(dataset), "--out", str(resumed), "--resume"])
+        == 0
+    )
+    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(resumed / "checkpoints" / "last.pt")
+    assert a.keys() == b.keys()
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+
+
+def test_runs_unchanged_under_torchrun_with_two_processes(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ddp"
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO / "python"), os.environ.get("PYTHONPATH", "")]),
+    }
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29571",
+    ]
+    command += ["-m", "rsdfm.cli", "train", "--config", str(tiny_config(tmp_path, epochs=1))]
+    command += ["--data", str(dataset), "--out", str(out)]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    checkpoint = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert len(checkpoint["rng"]) == 2  # one RNG state per rank, for an exact resume
+    # 3 training samples over 2 ranks: the sampler pads to 4, 2 steps per rank.
+    assert checkpoint["step"] == 2
+
+
+def test_user_mistakes_are_one_line_errors(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = str(tiny_config(tmp_path, epochs=1))
+    assert main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(dataset)]) == 3
+    assert (
+        main(["train", "--config", config, "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")])
+        == 3
+    )
+    assert (
+        main(["train", "--config", config, "--data", str(dataset), "--out", str(tmp_path / "r"), "--resume"])
+        == 3
+    )
+    (tmp_path / "not-a-checkpoint.pt").write_bytes(b"hello")
+    assert main(["eval", "--checkpoint", str(tmp_path / "not-a-checkpoint.pt"), "--data", str(dataset)]) == 3
+    assert (
+        main(["train", "--config", "no-such-config", "--data", str(dataset), "--out", str(tmp_path / "r")])
+        == 2
+    )
+    errors = [line for line in capsys.readouterr().err.splitlines() if line]
+    assert len(errors) == 5 and all(line.startswith("rsdfm ") and "error" in line for line in errors)
