@@ -8,13 +8,14 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from rsdfm.data import CLASSES, AirCoDataset, DataConfig, label_of_category
 from rsdfm.data.tables import NuScenesTables
 from rsdfm.sim.nuscenes_writer import TABLES, VERSION
 from rsdfm.sim.simulate import Scene, SimConfig, agent_box, simulate_dataset, view_visibility
 
-CONFIG = SimConfig(scenes=1, frames=4, seed=5, image_size=(128, 72), val_fraction=0.0)
+CONFIG = SimConfig(scenes=1, frames=4, seed=5, image_size=(128, 72), val_fraction=0.0, write_depth=True)
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +49,11 @@ def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
         rendered = np.stack([v.image for v in frame.views]).astype(np.float32) / 255
         loaded = sample["images"].permute(0, 2, 3, 1).numpy()
         assert np.abs(rendered - loaded).mean() < 0.03  # JPEG
+        for k, view in enumerate(frame.views):
+            image = dataset.scenes[0].image_paths[i][k]
+            depth_png = simulated / "depth" / image.parent.name / f"{image.stem}.png"
+            centimetres = np.asarray(Image.open(depth_png)).astype(np.float64)
+            np.testing.assert_allclose(centimetres / 100, np.minimum(view.depth, 655.35), atol=0.0051)
 
 
 def test_tables_survive_a_read_write_round_trip(simulated, tmp_path) -> None:

@@ -83,6 +83,13 @@ def test_targets_agree_with_boxes_in_every_uav_frame(sample: dict) -> None:
     assert sample["bev"]["centerness"].max() > 0.9
 
 
+def test_short_range_is_the_central_window_of_the_long_range_maps(sample: dict) -> None:
+    config = DataConfig()
+    short = config.short_range(sample["bev"]["instance"])
+    assert short.shape[-2:] == config.short_grid.shape == (100, 100)
+    assert torch.equal(short, sample["bev"]["instance"][..., 50:150, 50:150])
+
+
 def test_backward_flow_points_to_the_previous_centre(sample: dict) -> None:
     instance = sample["bev"]["instance"].numpy()
     flow = sample["bev"]["flow"].numpy()

@@ -95,7 +95,7 @@ def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_pat
     config = tiny_config(tmp_path)
     # A budget that runs out after the first step stops mid-epoch; resuming with the full config must land on
     # exactly the weights of the uninterrupted run (same order, RNG, optimizer state and schedule).
-    cut = tiny_config(tmp_path, "cut", time_budget_minutes=1.0e-9)
+    cut = tiny_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
     assert main(["train", "--config", str(cut), "--data", str(dataset), "--out", str(resumed)]) == 0
     assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=False)["step"] == 1
     assert (
@@ -154,3 +154,15 @@ def test_user_mistakes_are_one_line_errors(
     )
     errors = [line for line in capsys.readouterr().err.splitlines() if line]
     assert len(errors) == 5 and all(line.startswith("rsdfm ") and "error" in line for line in errors)
+
+
+def test_export_keeps_only_what_inference_needs(straight_run: Path, tmp_path: Path) -> None:
+    source, target = straight_run / "checkpoints" / "last.pt", tmp_path / "small.pt"
+    assert main(["export", str(source), str(target), "--half", "--data-command", "rsdfm simulate ..."]) == 0
+    exported = torch.load(target, weights_only=False)
+    assert "optimizer" not in exported and exported["provenance"]["data_command"] == "rsdfm simulate ..."
+    assert target.stat().st_size < source.stat().st_size / 2
+    model, config, _ = model_from_checkpoint(target)
+    assert config.name == "run"
+    for name, tensor in weights(source).items():
+        torch.testing.assert_close(model.state_dict()[name], tensor.half().to(tensor.dtype), rtol=0, atol=0)

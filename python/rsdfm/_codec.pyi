@@ -122,7 +122,7 @@ class Recorder:
         self, path: str | PathLike[str], metadata: dict[str, str], *, name: str = "session"
     ) -> None: ...
     def write(self, data: bytes, log_time_ns: int) -> None:
-        """Records a wire message on ``/uav/<sender>/collab`` (the header is verified first)."""
+        """Records a wire message on ``/uav/<sender>/collab``; a bad message raises its decode error."""
     def write_json(
         self, topic: str, schema_name: str, schema_json: str, message_json: bytes, log_time_ns: int
     ) -> None:

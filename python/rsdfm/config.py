@@ -107,6 +107,8 @@ class TrainConfig:
     # Stop (and checkpoint) after this much training wall time; 0 means no limit.
     time_budget_minutes: float = 0.0
     num_workers: int = 0
+    # Intra-op CPU threads for torch; 0 keeps torch's default (one per core).
+    num_threads: int = 0
     log_every_steps: int = 10
     # On-the-wire dtype during training: "f32", or "int8"/"f16" with a straight-through gradient.
     wire_quant: str = "f32"

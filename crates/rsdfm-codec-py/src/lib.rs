@@ -1,6 +1,8 @@
 //! `rsdfm._codec`: thin PyO3 bindings of the `rsdfm-codec` crate (API: `python/rsdfm/_codec.pyi`).
 //!
-//! Every heavy call (encode, decode, warp, recording I/O) runs with the GIL released.
+//! Every heavy call (encode, decode, warp, recording I/O) runs with the GIL released. Contiguous input
+//! arrays are read in place while the GIL is released (numpy's read-only borrow is held), so callers must
+//! not write to an array from another thread while it is being encoded or warped.
 
 use numpy::ndarray::Array3;
 use numpy::{Element, IntoPyArray, PyArray1, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
@@ -342,12 +344,18 @@ impl PyRecorder {
 
 #[pymethods]
 impl PyRecorder {
+    /// `chunk_size`: uncompressed bytes per MCAP chunk (a killed writer loses at most the open chunk).
     #[new]
-    #[pyo3(signature = (path, metadata, *, name = "session"))]
-    fn new(py: Python<'_>, path: PathBuf, metadata: BTreeMap<String, String>, name: &str) -> PyResult<Self> {
-        let recorder = py
-            .detach(|| Recorder::create(&path, &metadata, name, RecorderOptions::default()))
-            .map_err(to_py)?;
+    #[pyo3(signature = (path, metadata, *, name = "session", chunk_size = 1 << 20))]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        metadata: BTreeMap<String, String>,
+        name: &str,
+        chunk_size: u64,
+    ) -> PyResult<Self> {
+        let options = RecorderOptions { chunk_size, ..RecorderOptions::default() };
+        let recorder = py.detach(|| Recorder::create(&path, &metadata, name, options)).map_err(to_py)?;
         Ok(PyRecorder { inner: Mutex::new(recorder) })
     }
 

@@ -273,3 +273,39 @@ pub fn decode(dtype: Dtype, channels: usize, elements: usize, bytes: &[u8], name
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn int8_params_cover_the_range_and_zero() {
+        assert_eq!(int8_params(&[0.0, 0.0]), (1.0, -128));
+        let (scale, zero_point) = int8_params(&[-1.0, 0.5, 1.0]);
+        assert!(f64::from(scale) * 255.0 >= 2.0 && scale < 2.0 / 255.0 * 1.000_001);
+        // −1 / scale is just above −127.5 (the scale was rounded up), so it rounds to −127.
+        assert_eq!(zero_point, -1);
+        assert_eq!(int8_params(&[2.0, 3.0]).1, -128); // all positive: lo = 0
+        assert_eq!(int8_params(&[-2.0, -3.0]).1, 127); // all negative: hi = 0
+        let (tiny, _) = int8_params(&[1e-42]);
+        assert!(tiny >= f32::MIN_POSITIVE && (1.0 / tiny).is_finite());
+    }
+
+    #[test]
+    fn int8_codes_round_half_to_even_and_clamp() {
+        assert_eq!(quantise_int8(0.5, 1.0, 512.0), 0);
+        assert_eq!(quantise_int8(1.5, 1.0, 512.0), 2);
+        assert_eq!(quantise_int8(-0.5, 1.0, 512.0), 0);
+        assert_eq!(quantise_int8(1e9, 1.0, 512.0), 127);
+        assert_eq!(quantise_int8(-1e9, 1.0, 512.0), -128);
+    }
+
+    #[test]
+    fn finite_scan_finds_the_first_bad_value() {
+        let mut values = vec![1.0f32; 40_000];
+        assert_eq!(first_non_finite(&values), None);
+        values[33_333] = f32::NEG_INFINITY;
+        values[39_999] = f32::NAN;
+        assert_eq!(first_non_finite(&values), Some(33_333));
+    }
+}

@@ -240,6 +240,9 @@ pub struct Recording {
 struct ScanState {
     schemas: HashMap<u16, String>,
     channel_index: HashMap<u16, usize>,
+    /// Messages whose channel record has not been seen (it may sit in a damaged chunk and be repeated
+    /// in the summary section): `(channel id, log time, data)`.
+    orphans: Vec<(u16, u64, Vec<u8>)>,
     recording: Recording,
 }
 
@@ -264,24 +267,37 @@ impl ScanState {
                 });
             }
             Record::Message { header, data } => match self.channel_index.get(&header.channel_id) {
-                Some(&channel) => {
-                    self.recording.channels[channel].count += 1;
-                    self.recording.messages.push(RecordedMessage {
-                        channel,
-                        log_time_ns: header.log_time,
-                        data: data.into_owned(),
-                    });
-                }
-                None => self
-                    .recording
-                    .warnings
-                    .push(format!("skipped a message on unknown channel id {}", header.channel_id)),
+                Some(&channel) => self.push(channel, header.log_time, data.into_owned()),
+                None => self.orphans.push((header.channel_id, header.log_time, data.into_owned())),
             },
             Record::Metadata(metadata) => {
                 self.recording.metadata.entry(metadata.name).or_default().extend(metadata.metadata);
             }
             _ => {}
         }
+    }
+
+    fn push(&mut self, channel: usize, log_time_ns: u64, data: Vec<u8>) {
+        self.recording.channels[channel].count += 1;
+        self.recording.messages.push(RecordedMessage { channel, log_time_ns, data });
+    }
+
+    /// Files the orphans whose channel turned up later; drops the rest with one warning; sorts.
+    fn finish(mut self) -> Recording {
+        let mut unknown = 0;
+        for (id, log_time_ns, data) in std::mem::take(&mut self.orphans) {
+            match self.channel_index.get(&id) {
+                Some(&channel) => self.push(channel, log_time_ns, data),
+                None => unknown += 1,
+            }
+        }
+        if unknown > 0 {
+            self.recording
+                .warnings
+                .push(format!("skipped {unknown} messages on channels with no channel record"));
+        }
+        self.recording.messages.sort_by_key(|m| m.log_time_ns);
+        self.recording
     }
 }
 
@@ -343,7 +359,6 @@ impl Recording {
             state.recording.truncated = true;
             state.recording.warnings.push("recording has no footer".to_string());
         }
-        state.recording.messages.sort_by_key(|m| m.log_time_ns);
-        Ok(state.recording)
+        Ok(state.finish())
     }
 }

@@ -69,14 +69,14 @@ impl<T: Sample> Tap<T> {
     }
 }
 
-/// Channels warped together by one task (each tap is read once per block).
-const CHANNEL_BLOCK: usize = 4;
+/// Channels warped together by one task (each tap is read once per block, its channels in SIMD lanes).
+const CHANNEL_BLOCK: usize = 8;
 
 /// Sampling taps for one (sender pose, receiver pose, grid), reusable across channels and calls.
 ///
 /// The sender plane is addressed with one cell of zero padding on every side (`(Y+2) × (X+2)`), so each
-/// receiver cell whose four taps touch the grid reads them without bounds checks; cells whose taps all
-/// fall outside carry no tap and stay zero.
+/// receiver cell whose four taps touch the grid reads them without per-tap bounds logic; cells whose
+/// taps all fall outside carry no tap and stay zero.
 #[derive(Debug, Clone)]
 pub struct WarpPlan<T> {
     rows: usize,
@@ -96,7 +96,7 @@ fn cell_taps(u: f64, n: usize) -> Option<(i64, f64)> {
     let nearest = (u + 1.5) as i64 - 1;
     let u = if (u - nearest as f64).abs() < SNAP { nearest as f64 } else { u };
     let floor = (u + 1.0) as i64 - 1;
-    (floor < n as i64).then(|| (floor, u - floor as f64))
+    (floor < n as i64).then_some((floor, u - floor as f64))
 }
 
 impl<T: Sample> WarpPlan<T> {
@@ -155,40 +155,53 @@ impl<T: Sample> WarpPlan<T> {
         Ok(())
     }
 
-    /// Copies one `[Y, X]` plane into the interior of a zero-bordered `[Y + 2, X + 2]` plane.
-    fn pad_into(&self, plane: &[T], padded: &mut [T]) {
+    /// Writes a block of `[k, Y, X]` planes (k ≤ [`CHANNEL_BLOCK`]) into the interior of a zero-bordered,
+    /// channel-interleaved `[Y + 2, X + 2, CHANNEL_BLOCK]` buffer, so that the 2 × 2 taps of all channels
+    /// of a cell sit in two short contiguous runs.
+    fn interleave_into(&self, block: &[T], padded: &mut [T]) {
+        let plane = self.rows * self.cols;
         let padded_cols = self.cols + 2;
-        for (r, row) in plane.chunks_exact(self.cols).enumerate() {
-            let start = (r + 1) * padded_cols + 1;
-            padded[start..start + self.cols].copy_from_slice(row);
+        // Row by row, so that the destination row (X · CHANNEL_BLOCK values) stays in L1.
+        for r in 0..self.rows {
+            let start = ((r + 1) * padded_cols + 1) * CHANNEL_BLOCK;
+            let dst = &mut padded[start..start + self.cols * CHANNEL_BLOCK];
+            for (k, channel) in block.chunks_exact(plane).enumerate() {
+                let src = &channel[r * self.cols..(r + 1) * self.cols];
+                for (c, &v) in src.iter().enumerate() {
+                    dst[c * CHANNEL_BLOCK + k] = v;
+                }
+            }
         }
     }
 
     /// Warps `features` (`[channels, Y, X]`, row-major, sender frame) into the receiver frame.
     pub fn apply(&self, features: &[T], channels: usize) -> Result<Vec<T>> {
         self.check_len(features.len(), channels, "features")?;
+        const K: usize = CHANNEL_BLOCK;
         let plane = self.rows * self.cols;
-        let padded_cols = self.cols + 2;
-        let padded_plane = (self.rows + 2) * padded_cols;
+        let row_stride = (self.cols + 2) * K;
+        let padded_len = (self.rows + 2) * row_stride;
         let mut out = vec![T::default(); channels * plane];
-        let block = CHANNEL_BLOCK * plane;
-        // Each task warps a block of channels through a per-thread padded copy (hot in cache), reading
-        // each tap once per block; the padding border is never written, so it stays zero.
-        out.par_chunks_mut(block).zip(features.par_chunks(block)).for_each_init(
-            || vec![T::default(); CHANNEL_BLOCK * padded_plane],
+        // Each task warps a block of channels through a per-thread interleaved copy, reading each tap
+        // once per block. The padding border is never written, so it stays zero; lanes past a short last
+        // block hold stale values that are never stored.
+        out.par_chunks_mut(K * plane).zip(features.par_chunks(K * plane)).for_each_init(
+            || vec![T::default(); padded_len],
             |padded, (out_block, in_block)| {
                 let count = in_block.len() / plane;
-                for (src, dst) in in_block.chunks_exact(plane).zip(padded.chunks_exact_mut(padded_plane)) {
-                    self.pad_into(src, dst);
-                }
+                self.interleave_into(in_block, padded);
                 for &(cell, tap) in &self.taps {
-                    let b = tap.base as usize;
                     let w = tap.weights();
-                    for k in 0..count {
-                        // The 2 × 2 window ends at most at the padded plane's last cell.
-                        let p = &padded[k * padded_plane + b..k * padded_plane + b + padded_cols + 2];
-                        out_block[k * plane + cell as usize] =
-                            p[0] * w[0] + p[1] * w[1] + p[padded_cols] * w[2] + p[padded_cols + 1] * w[3];
+                    let b = tap.base as usize * K;
+                    let top = &padded[b..b + 2 * K];
+                    let bottom = &padded[b + row_stride..b + row_stride + 2 * K];
+                    let mut value = [T::default(); K];
+                    for k in 0..K {
+                        value[k] =
+                            top[k] * w[0] + top[K + k] * w[1] + bottom[k] * w[2] + bottom[K + k] * w[3];
+                    }
+                    for (k, v) in value.iter().take(count).enumerate() {
+                        out_block[k * plane + cell as usize] = *v;
                     }
                 }
             },
@@ -200,33 +213,39 @@ impl<T: Sample> WarpPlan<T> {
     /// frame) back onto the sender grid with the same weights.
     pub fn apply_adjoint(&self, grad: &[T], channels: usize) -> Result<Vec<T>> {
         self.check_len(grad.len(), channels, "grad")?;
+        const K: usize = CHANNEL_BLOCK;
         let plane = self.rows * self.cols;
-        let padded_cols = self.cols + 2;
-        let padded_plane = (self.rows + 2) * padded_cols;
+        let row_stride = (self.cols + 2) * K;
+        let padded_len = (self.rows + 2) * row_stride;
         let mut out = vec![T::default(); channels * plane];
-        let block = CHANNEL_BLOCK * plane;
-        out.par_chunks_mut(block).zip(grad.par_chunks(block)).for_each_init(
-            || vec![T::default(); CHANNEL_BLOCK * padded_plane],
+        out.par_chunks_mut(K * plane).zip(grad.par_chunks(K * plane)).for_each_init(
+            || vec![T::default(); padded_len],
             |acc, (out_block, g)| {
                 let count = g.len() / plane;
                 acc.fill(T::default());
                 for &(cell, tap) in &self.taps {
-                    let b = tap.base as usize;
                     let w = tap.weights();
-                    for k in 0..count {
-                        let v = g[k * plane + cell as usize];
-                        let a = &mut acc[k * padded_plane + b..k * padded_plane + b + padded_cols + 2];
-                        a[0] += v * w[0];
-                        a[1] += v * w[1];
-                        a[padded_cols] += v * w[2];
-                        a[padded_cols + 1] += v * w[3];
+                    let mut value = [T::default(); K];
+                    for (k, v) in value.iter_mut().take(count).enumerate() {
+                        *v = g[k * plane + cell as usize];
+                    }
+                    let b = tap.base as usize * K;
+                    let (top, bottom) = acc[b..b + row_stride + 2 * K].split_at_mut(row_stride);
+                    for k in 0..K {
+                        top[k] += value[k] * w[0];
+                        top[K + k] += value[k] * w[1];
+                        bottom[k] += value[k] * w[2];
+                        bottom[K + k] += value[k] * w[3];
                     }
                 }
-                // Padding cells are zeros in the forward map, so their gradient is dropped.
-                for (dst, a) in out_block.chunks_exact_mut(plane).zip(acc.chunks_exact(padded_plane)) {
-                    for (r, row) in dst.chunks_exact_mut(self.cols).enumerate() {
-                        let start = (r + 1) * padded_cols + 1;
-                        row.copy_from_slice(&a[start..start + self.cols]);
+                // De-interleave the interior; padding cells are zeros in the forward map, so their
+                // gradient is dropped.
+                for (k, channel) in out_block.chunks_exact_mut(plane).enumerate() {
+                    for (r, row) in channel.chunks_exact_mut(self.cols).enumerate() {
+                        let start = (r + 1) * row_stride + K + k;
+                        for (c, v) in row.iter_mut().enumerate() {
+                            *v = acc[start + c * K];
+                        }
                     }
                 }
             },
@@ -249,4 +268,22 @@ pub fn warp_adjoint<T: Sample>(
     grid: &Grid,
 ) -> Result<Vec<T>> {
     WarpPlan::new(src, dst, grid)?.apply_adjoint(grad, channels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cell_taps_floor_snap_and_range() {
+        assert_eq!(cell_taps(2.25, 5), Some((2, 0.25)));
+        assert_eq!(cell_taps(-0.75, 5), Some((-1, 0.25)));
+        assert_eq!(cell_taps(3.0 - 1e-12, 5), Some((3, 0.0)));
+        assert_eq!(cell_taps(-1.0 - 1e-12, 5), Some((-1, 0.0)));
+        assert_eq!(cell_taps(4.5, 5), Some((4, 0.5)));
+        assert_eq!(cell_taps(5.0, 5), None);
+        assert_eq!(cell_taps(-1.5, 5), None);
+        assert_eq!(cell_taps(f64::NAN, 5), None);
+        assert_eq!(cell_taps(1e300, 5), None);
+    }
 }

@@ -125,3 +125,24 @@ fn misuse_is_a_recording_error() {
     assert!(matches!(Recording::from_bytes(b"PK\x03\x04 not mcap"), Err(CodecError::Recording(_))));
     assert!(matches!(Recording::read(&temp_path("missing")), Err(CodecError::Recording(_))));
 }
+
+#[test]
+fn a_damaged_chunk_is_skipped_with_a_warning() {
+    let path = temp_path("damaged");
+    let expected = write_session(&path);
+    let mut bytes = std::fs::read(&path).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let second = &summary.chunk_indexes[1];
+    let lost = summary.stream_chunk(&bytes, second).unwrap().count();
+    // A byte in the middle of the second chunk's compressed records.
+    let at = (second.chunk_start_offset + second.chunk_length - 8) as usize;
+    bytes[at] ^= 0xFF;
+    let recording = Recording::from_bytes(&bytes).unwrap();
+    assert!(!recording.truncated);
+    assert_eq!(recording.warnings.len(), 1, "{:?}", recording.warnings);
+    assert!(recording.warnings[0].contains("damaged chunk"));
+    // Later messages on a channel whose record was in the damaged chunk are kept via the summary's copy.
+    assert_eq!(recording.messages.len(), expected.len() - lost);
+    assert!(lost > 0 && recording.channels.len() == 3);
+}

@@ -272,11 +272,26 @@ fn header_only_decode_skips_the_payload() {
     assert_eq!(info.tensors[0].payload_bytes, 4 * 5 + 256);
 }
 
+/// 4096 cases per property unless `PROPTEST_CASES` asks for more (or fewer).
+fn proptest_cases() -> u32 {
+    std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(4096)
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(4096))]
+    #![proptest_config(ProptestConfig::with_cases(proptest_cases()))]
 
     #[test]
     fn decode_of_arbitrary_bytes_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
+        prop_assert!(decode(&bytes).is_err());
+    }
+
+    #[test]
+    fn decode_of_arbitrary_bytes_after_a_valid_preamble_never_panics(
+        tail in proptest::collection::vec(any::<u8>(), 0..600),
+    ) {
+        // Magic and version valid, so the header, table and limit checks see the arbitrary bytes.
+        let mut bytes = b"RSDF\x01\x00".to_vec();
+        bytes.extend_from_slice(&tail);
         prop_assert!(decode(&bytes).is_err());
     }
 

@@ -22,3 +22,6 @@ train:
   warmup_steps: 50
   val_every_epochs: 2
   time_budget_minutes: 30
+  # One intra-op thread: on the 2 shared cores of this machine two OpenMP threads spin against other
+  # processes; one thread measured 3-4x faster per step under that load.
+  num_threads: 1

@@ -8,11 +8,27 @@
 Targets (:mod:`rsdfm.data.targets`): detection uses ``boxes``/``labels`` of all three classes; the
 semantic / instance / centerness / offset / flow maps use ``DataConfig.segmentation_classes`` (vehicles
 by default, as Fiery and PowerBEV). Short-range targets are the central crop
-``DataConfig.grid.central_crop(DataConfig.short_half_extent)`` of the long-range maps.
+``DataConfig.short_range(maps)`` of the long-range maps.
 """
 
-from rsdfm.data.config import CLASSES, DataConfig, label_of_category
-from rsdfm.data.dataset import AirCoDataset, collate
-from rsdfm.data.targets import boxes_in_ground_frame
+from __future__ import annotations
 
-__all__ = ["CLASSES", "AirCoDataset", "DataConfig", "boxes_in_ground_frame", "collate", "label_of_category"]
+import importlib
+from typing import Any
+
+# Loaded on first use, so that importing `rsdfm.data.commands` (every `rsdfm` run) stays light.
+_EXPORTS = {
+    "CLASSES": "rsdfm.data.config",
+    "DataConfig": "rsdfm.data.config",
+    "label_of_category": "rsdfm.data.config",
+    "AirCoDataset": "rsdfm.data.dataset",
+    "collate": "rsdfm.data.dataset",
+    "boxes_in_ground_frame": "rsdfm.data.targets",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from rsdfm.geometry import BevGrid
 
@@ -41,8 +42,10 @@ class DataConfig:
         segmentation_classes: labels (names from CLASSES) drawn into the semantic, instance, centerness,
             offset and flow targets. Fiery and PowerBEV segment vehicles only, the default here; note that
             Fiery's "vehicle" also includes bicycles, which are their own class here.
-        min_views_visible: annotations seen by fewer UAVs (from the render's visibility) are left out of
-            every target and of ``boxes``; 0 keeps everything, including objects no UAV can see.
+        min_views_visible: ``boxes`` holds the present annotations seen by at least this many UAVs (from
+            the render's visibility); the BEV maps hold a track from the first step of the window at which
+            it was seen so (as Fiery, a track once seen stays while occluded). 0 keeps everything,
+            including objects no UAV can see.
         centerness_sigma: std of the Gaussian centerness target, in cells.
         cameras: camera channels in sample order (None: every camera channel, sorted by name).
         version: the table directory (None: the single ``v1.0-*`` under the root).
@@ -69,6 +72,11 @@ class DataConfig:
     def short_grid(self) -> BevGrid:
         """The short-range grid (the central crop of the long one)."""
         return BevGrid.square(self.short_half_extent, self.resolution)
+
+    def short_range(self, maps: Any) -> Any:
+        """The short-range window ``[..., Y_s, X_s]`` of long-range maps ``[..., Y, X]`` (a view, no copy)."""
+        rows, cols = self.grid.central_crop(self.short_half_extent)
+        return maps[..., rows, cols]
 
     @property
     def time_steps(self) -> int:

@@ -192,9 +192,7 @@ class AirCoDataset:
             box = np.array(
                 [*row["translation"], w, length, h, quaternion_yaw(row["rotation"]), *velocity[:2]]
             )
-            views = row.get("num_views_visible")
-            if views is None:  # datasets without our field: count the UAVs whose image the centre falls in
-                views = -1
+            views = row.get("num_views_visible", -1)  # −1: unknown, counted from the cameras on use
             per_frame[i].append((track, box, label, int(views)))
         out = []
         for rows in per_frame:
@@ -233,8 +231,9 @@ class AirCoDataset:
     def __len__(self) -> int:
         return len(self.index)
 
-    def _visible(self, frame: FrameAnnotations, scene: SceneRecord, f: int) -> np.ndarray:
-        """Mask of the annotations kept by ``min_views_visible``."""
+    def _visible(self, frame: FrameAnnotations, scene: SceneRecord, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(kept, views)``: mask of the annotations kept by ``min_views_visible`` and the number of UAVs
+        that see each (datasets without our field: the cameras whose image holds the box centre)."""
         views = frame.num_views.copy()
         unknown = views < 0
         if unknown.any():
@@ -279,6 +278,27 @@ class AirCoDataset:
         adjust = np.array([[new_w / width, 0, -left], [0, new_h / height, -top], [0, 0, 1.0]])
         return np.ascontiguousarray(array.transpose(2, 0, 1)), adjust
 
+    def _temporal_window(self, scene: SceneRecord, f: int) -> tuple[list[tuple], np.ndarray]:
+        """Per step t of the window around frame f: ``(tracks [K], boxes [K, 9] world, labels [K])`` of the
+        segmentation classes, and ``time_valid`` [T] (False before the scene's first or after its last
+        frame). An annotation enters at t once its track has been seen by ``min_views_visible`` UAVs at
+        some step ≤ t of the window (as Fiery: once seen, a track stays while occluded)."""
+        cfg = self.config
+        steps = range(f - cfg.past_frames, f + cfg.future_frames + 1)
+        time_valid = np.array([0 <= t < len(scene.sample_tokens) for t in steps])
+        window: list[tuple] = []
+        seen: set[int] = set()
+        for t, valid in zip(steps, time_valid, strict=True):
+            if not valid:
+                window.append((np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64)))
+                continue
+            ann = scene.annotations[t]
+            visible_t, _ = self._visible(ann, scene, t)
+            seen.update(ann.track[visible_t].tolist())
+            keep_t = np.isin(ann.track, list(seen)) & np.isin(ann.labels, self.segmentation_labels)
+            window.append((ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t]))
+        return window, time_valid
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         import torch
 
@@ -294,23 +314,12 @@ class AirCoDataset:
         poses, altitudes = zip(*(ground_pose_from_camera(c) for c in cam_to_world), strict=True)
         ground_pose = np.stack(poses)
 
-        # Present boxes, and the tracks of the temporal window for the BEV targets.
         frame = scene.annotations[f]
         keep, views = self._visible(frame, scene, f)
         boxes, labels = frame.boxes[keep], frame.labels[keep]
-        frames = list(range(f - cfg.past_frames, f + cfg.future_frames + 1))
-        time_valid = np.array([0 <= t < len(scene.sample_tokens) for t in frames])
-        window = []
-        for t, valid in zip(frames, time_valid, strict=True):
-            if not valid:
-                window.append((np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64)))
-                continue
-            ann = scene.annotations[t]
-            keep_t, _ = self._visible(ann, scene, t)
-            keep_t &= np.isin(ann.labels, self.segmentation_labels)
-            window.append((ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t]))
+        window, time_valid = self._temporal_window(scene, f)
         # Sample-local instance ids 1..K (same id for a track at every time and in every UAV).
-        tracks = np.unique(np.concatenate([w[0] for w in window])) if window else np.zeros(0, np.int64)
+        tracks = np.unique(np.concatenate([ids for ids, _, _ in window]))
         id_of_track = {int(t): n + 1 for n, t in enumerate(tracks)}
         semantic_of_id = np.zeros(len(tracks) + 1, np.int64)
         for track_ids, _, track_labels in window:

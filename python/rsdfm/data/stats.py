@@ -168,7 +168,7 @@ def plot_statistics(stats: dict[str, Any], out_dir: Path) -> list[Path]:
     ax.set_yscale("log")
     ax.set_ylabel("count")
     ax.set_title("Number of objects per class")
-    ax.legend()
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, frameon=False)
     save(fig, "objects_per_class.png")
 
     dist = stats["object_drone_distance_m"]

@@ -38,6 +38,9 @@ class ImageEncoder(nn.Module):
             strict_img_size=False,
         )
         self.stages = tuple(config.neck_stages)
+        # Drop what the neck never reads (later stages, the final norm, the classifier), so that every
+        # parameter gets a gradient (DistributedDataParallel requires it) and checkpoints stay small.
+        self.backbone.prune_intermediate_layers(list(self.stages), prune_norm=True, prune_head=True)
         self.stride = 4 * 2 ** self.stages[0]
         stage_channels = [config.embed_dim * 2**k for k in self.stages]
         self.laterals = nn.ModuleList(

@@ -35,10 +35,31 @@ _FACES = np.array([[4, 5, 6, 7], [0, 3, 7, 4], [1, 0, 4, 5], [2, 1, 5, 6], [3, 2
 _FACE_NORMALS = np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]])
 
 
+@dataclass(frozen=True)
+class Weather:
+    """A kind of weather: how often it is drawn and the light it makes."""
+
+    probability: float
+    brightness: float
+    ambient: float  # share of light that is not direct sun
+    haze_distance: float  # metres at which haze reaches 1 − 1/e
+    tint: tuple[float, float, float]  # white balance
+    haze_colour: tuple[float, float, float]
+
+
+WEATHER = {
+    "clear": Weather(0.45, 1.05, 0.45, 900.0, (1.0, 1.0, 1.0), (0.72, 0.80, 0.90)),
+    "overcast": Weather(0.25, 0.85, 0.75, 450.0, (0.96, 0.98, 1.02), (0.75, 0.76, 0.78)),
+    "hazy": Weather(0.20, 0.95, 0.65, 160.0, (1.0, 0.99, 0.96), (0.80, 0.80, 0.76)),
+    "dusk": Weather(0.10, 0.62, 0.55, 500.0, (1.08, 0.92, 0.80), (0.70, 0.55, 0.50)),
+}
+
+
 @dataclass
 class Lighting:
-    """Per-scene appearance: sun, ambient, brightness, haze and sensor noise."""
+    """Per-scene appearance: weather kind, sun, ambient, brightness, haze and sensor noise."""
 
+    kind: str
     sun_direction: np.ndarray  # unit vector towards the sun
     ambient: float
     brightness: float
@@ -50,34 +71,19 @@ class Lighting:
 
     @classmethod
     def random(cls, rng: np.random.Generator, sun_direction: np.ndarray) -> Lighting:
-        """Weather and light drawn per scene: clear, overcast, hazy or dusk."""
-        kind = rng.choice(["clear", "overcast", "hazy", "dusk"], p=[0.45, 0.25, 0.2, 0.1])
-        brightness = {"clear": 1.05, "overcast": 0.85, "hazy": 0.95, "dusk": 0.62}[kind] * rng.uniform(
-            0.9, 1.1
-        )
-        ambient = {"clear": 0.45, "overcast": 0.75, "hazy": 0.65, "dusk": 0.55}[kind]
-        haze = {"clear": 900.0, "overcast": 450.0, "hazy": 160.0, "dusk": 500.0}[kind] * rng.uniform(0.7, 1.3)
-        tint = {
-            "clear": [1.0, 1.0, 1.0],
-            "overcast": [0.96, 0.98, 1.02],
-            "hazy": [1.0, 0.99, 0.96],
-            "dusk": [1.08, 0.92, 0.80],
-        }[kind]
-        haze_colour = np.array(
-            {
-                "clear": [0.72, 0.80, 0.90],
-                "overcast": [0.75, 0.76, 0.78],
-                "hazy": [0.80, 0.80, 0.76],
-                "dusk": [0.70, 0.55, 0.50],
-            }[kind]
-        )
+        """Weather drawn from WEATHER, each setting jittered."""
+        names = list(WEATHER)
+        kind = names[rng.choice(len(names), p=[WEATHER[n].probability for n in names])]
+        weather = WEATHER[kind]
+        haze_colour = np.array(weather.haze_colour)
         return cls(
+            kind=kind,
             sun_direction=sun_direction,
-            ambient=ambient,
-            brightness=float(brightness),
-            tint=np.array(tint) * rng.uniform(0.97, 1.03, 3),
+            ambient=weather.ambient,
+            brightness=weather.brightness * float(rng.uniform(0.9, 1.1)),
+            tint=np.array(weather.tint) * rng.uniform(0.97, 1.03, 3),
             haze_colour=haze_colour,
-            haze_distance=float(haze),
+            haze_distance=weather.haze_distance * float(rng.uniform(0.7, 1.3)),
             noise_sigma=float(rng.uniform(0.004, 0.025)),
             sky_colour=haze_colour * 1.05,
         )
@@ -90,7 +96,7 @@ class Lighting:
 @dataclass
 class RenderedView:
     """One camera's render: ``image`` [H, W, 3] uint8, ``depth`` [H, W] float32 (camera z, metres),
-    ``instance`` [H, W] int32 (agent id, 0 for ground and scenery), and per agent id the number of
+    ``instance`` [H, W] int32 (agent id ≥ 1, 0 for the ground, −1 for scenery), and per agent id the number of
     visible pixels and of pixels it would cover without occluders (``unoccluded``)."""
 
     image: np.ndarray
@@ -157,7 +163,7 @@ def _clip_near(polygon: np.ndarray) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
-def _scan_convert(
+def scan_convert(
     polys: np.ndarray, counts: np.ndarray, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels whose centres lie inside convex screen polygons.
@@ -217,7 +223,7 @@ def _draw_faces(
     place) over what is there (the ground). ``rays`` are the x, y, z components [P] of the world pixel
     rays, scaled to unit camera-z component. Returns, per agent id, its visible pixels and the pixels it
     would cover without occluders."""
-    face, pixel = _scan_convert(faces.polys, faces.counts, width, height)
+    face, pixel = scan_convert(faces.polys, faces.counts, width, height)
     if face.size == 0:
         return {}, {}
     plane = faces.inv_depth

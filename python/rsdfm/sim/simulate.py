@@ -74,15 +74,9 @@ class Scene:
     def description(self) -> str:
         t = self.town
         return (
-            f"{t.layout} layout, {t.lanes_ew}+{t.lanes_ns} lanes per direction, {self.lighting_kind()}, "
+            f"{t.layout} layout, {t.lanes_ew}+{t.lanes_ns} lanes per direction, {self.lighting.kind}, "
             f"{len(t.static_meshes)} static boxes"
         )
-
-    def lighting_kind(self) -> str:
-        light = self.lighting
-        if light.brightness < 0.75:
-            return "dusk"
-        return "hazy" if light.haze_distance < 250 else ("overcast" if light.ambient > 0.7 else "clear")
 
     def _shadow_mask(self, meshes: BoxMeshes) -> np.ndarray:
         mask = Image.fromarray(self.town.static_shadow)

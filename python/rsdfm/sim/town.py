@@ -12,7 +12,7 @@ northbound lanes lie at x > 0. The intersection is centred on the world origin.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -90,10 +90,9 @@ class Town:
     lanes_ns: int  # lanes per direction on the north–south road (0 for a straight roadside)
     sidewalk: float
     static_meshes: BoxMeshes
-    ground: np.ndarray  # [R, R, 3] uint8, row ↔ y, column ↔ x (see raster_index)
+    ground: np.ndarray  # [R, R, 3] uint8, row ↔ y, column ↔ x, texel (0, 0) at (−R/2, −R/2)·resolution
     static_shadow: np.ndarray  # [R, R] uint8, 255 = lit
     sun_direction: np.ndarray  # unit vector towards the sun (z > 0)
-    ns_arms: tuple[bool, bool] = field(default=(True, True))  # (south arm, north arm) exist
 
     @property
     def half_ew(self) -> float:
@@ -109,17 +108,11 @@ class Town:
     def has_junction(self) -> bool:
         return self.lanes_ns > 0
 
-    def stop_offset(self, along_ew: bool) -> float:
-        """Distance from the centre to the stop line of an approach on the given road."""
-        cross_half = self.half_ns if along_ew else self.half_ew
-        return cross_half + CROSSWALK_WIDTH + 2.0
 
-
-def raster_index(x: np.ndarray, y: np.ndarray, resolution: float = RASTER_RESOLUTION) -> tuple:
-    """Integer ``(row, col)`` texel of world points; callers clip to the raster."""
-    col = np.floor((x + RASTER_HALF_EXTENT) / resolution).astype(np.int64)
-    row = np.floor((y + RASTER_HALF_EXTENT) / resolution).astype(np.int64)
-    return row, col
+def stop_line_distance(cross_half: float) -> float:
+    """Distance from the junction centre to the stop line of a road crossing one of half width
+    ``cross_half``: past the zebra (which starts at the crossing road's edge) and a 2 m gap."""
+    return cross_half + CROSSWALK_WIDTH + 2.0
 
 
 def _smooth_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
@@ -188,8 +181,8 @@ def _paint_ground(
     for x0, y0, x1, y1 in roads:
         canvas.rect(*[(v + 0.0) for v in (x0, y0, x1, y1)], 4)
     junction = layout != "straight"
-    stop_ew = half_ns + CROSSWALK_WIDTH + 2.0  # stop lines on the east–west road
-    stop_ns = half_ew + CROSSWALK_WIDTH + 2.0
+    stop_ew = stop_line_distance(half_ns)  # stop lines on the east–west road
+    stop_ns = stop_line_distance(half_ew)
 
     def dashed(axis_x: bool, offset: float, start: float, end: float, colour: int) -> None:
         for a in np.arange(start, end, 9.0):
@@ -508,7 +501,6 @@ def build_town(rng: np.random.Generator, uav_ground_xy: np.ndarray) -> Town:
         ground=np.zeros((0, 0, 3), np.uint8),
         static_shadow=np.zeros((0, 0), np.uint8),
         sun_direction=sun,
-        ns_arms=(layout == "cross", layout != "straight"),
     )
     buildings = _building_meshes(rng, town, uav_ground_xy)
     trees = _tree_meshes(rng, town, buildings)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rsdfm.sim.town import CROSSWALK_WIDTH, LANE_WIDTH, ROAD_HALF_LENGTH, BoxMeshes, Town
+from rsdfm.sim.town import CROSSWALK_WIDTH, LANE_WIDTH, ROAD_HALF_LENGTH, BoxMeshes, Town, stop_line_distance
 
 SIM_DT = 0.1
 KEYFRAME_DT = 0.5
@@ -158,7 +158,7 @@ def lane_paths(
         for k in lanes:
             y_lane = -(k + 0.5) * LANE_WIDTH - lateral_offset  # right-hand traffic: heading +x on y < 0
             entry_x = -(approach.cross_half + 0.5) if junction else 0.0
-            stop_x = -(approach.cross_half + CROSSWALK_WIDTH + 2.0)
+            stop_x = -stop_line_distance(approach.cross_half)
             start = np.array([-ROAD_HALF_LENGTH, y_lane])
             for turn in approach.turns:
                 if turn == "straight":

@@ -37,7 +37,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--json", type=Path, help="write the metrics as JSON here ('-' for stdout)")
     evaluate.add_argument("--max-samples", type=int, help="evaluate only the first N samples")
     evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
+    evaluate.add_argument(
+        "--threads", type=int, help="torch CPU threads (default: the config's train.num_threads)"
+    )
     evaluate.set_defaults(handler=run_eval)
+
+    export = subparsers.add_parser(
+        "export",
+        help="write a small inference checkpoint (weights + config + provenance, no optimizer state)",
+        description="Strip a training checkpoint to what inference needs; weights optionally stored as fp16.",
+    )
+    export.add_argument("checkpoint", type=Path, help="a checkpoint from `rsdfm train`")
+    export.add_argument("out", type=Path, help="the exported checkpoint")
+    export.add_argument(
+        "--half", action="store_true", help="store float weights as fp16 (loaded back as fp32)"
+    )
+    export.add_argument("--data-command", help="the command that generated the training data, for the record")
+    export.set_defaults(handler=run_export)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -55,11 +71,16 @@ def run_eval(args: argparse.Namespace) -> int:
 
     from rsdfm.errors import UsageError
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
-    from rsdfm.train.trainer import make_dataset, make_loader, model_from_checkpoint
+    from rsdfm.train.trainer import make_dataset, make_loader, model_from_checkpoint, set_threads
 
     if args.max_samples is not None and args.max_samples < 1:
         raise UsageError("--max-samples must be at least 1")
-    model, config, _ = model_from_checkpoint(args.checkpoint)
+    if args.threads is not None and args.threads < 1:
+        raise UsageError("--threads must be at least 1")
+    model, config, checkpoint = model_from_checkpoint(args.checkpoint)
+    if args.threads is not None:
+        config.train.num_threads = args.threads
+    set_threads(config)
     config.train.batch_size = 1
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
@@ -67,7 +88,12 @@ def run_eval(args: argparse.Namespace) -> int:
     loader = make_loader(dataset, config)
     result = evaluate(model, loader, config, max_batches=args.max_samples)
     result["checkpoint"] = str(args.checkpoint)
+    result["data"] = str(args.data)
     result["split"] = args.split
+    result["config"] = config.to_dict()
+    result["training"] = {
+        k: checkpoint[k] for k in ("step", "train_seconds", "provenance") if k in checkpoint
+    }
     if not args.no_timing:
         with torch.no_grad():
             result["inference"] = time_inference(model, next(iter(loader)))
@@ -86,4 +112,12 @@ def run_eval(args: argparse.Namespace) -> int:
         else:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(text + "\n")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from rsdfm.train.trainer import export_checkpoint
+
+    export_checkpoint(args.checkpoint, args.out, half=args.half, data_command=args.data_command)
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return 0

@@ -105,6 +105,11 @@ def data_config(config: RunConfig) -> Any:
         raise UsageError(f"config section data: {exc}") from None
 
 
+def set_threads(config: RunConfig) -> None:
+    if config.train.num_threads > 0:
+        torch.set_num_threads(config.train.num_threads)
+
+
 def make_dataset(config: RunConfig, root: Path, split: str) -> Any:
     """The dataset split a run trains or evaluates on."""
     from rsdfm.data import AirCoDataset
@@ -127,6 +132,9 @@ def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
         num_workers=config.train.num_workers,
         collate_fn=collate,
         drop_last=order is not None,
+        # Its own generator: creating an iterator would otherwise draw from the global RNG, and an epoch
+        # resumed mid-way would then see different dropout/drop-path draws than an uninterrupted one.
+        generator=torch.Generator().manual_seed(config.seed),
     )
 
 
@@ -179,6 +187,28 @@ def load_checkpoint(path: Path) -> tuple[dict[str, Any], RunConfig]:
     return checkpoint, config_from_dict(checkpoint["config"])
 
 
+def export_checkpoint(
+    source: Path, target: Path, half: bool = False, data_command: str | None = None
+) -> None:
+    """An inference checkpoint: weights (fp16 if ``half``), the config, step, training time, provenance."""
+    checkpoint, config = load_checkpoint(source)
+    weights = {k: v.half() if half and v.is_floating_point() else v for k, v in checkpoint["model"].items()}
+    provenance = {"exported_from": str(source), "weights_dtype": "float16" if half else "float32"}
+    if data_command:
+        provenance["data_command"] = data_command
+    target.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {
+            "config": config.to_dict(),
+            "model": weights,
+            "step": checkpoint.get("step"),
+            "train_seconds": checkpoint.get("train_seconds"),
+            "provenance": provenance,
+        },
+        target,
+    )
+
+
 def model_from_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, Any]]:
     """Rebuild the model of a checkpoint and load its weights (stored in any float dtype)."""
     checkpoint, config = load_checkpoint(path)
@@ -222,6 +252,7 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
             f"{out_dir} already holds a run; pass --resume to continue it or choose another --out"
         )
     seed_everything(config.seed)
+    set_threads(config)
     train_set = make_dataset(config, data_dir, "train")
     val_set = make_dataset(config, data_dir, "val")
     steps_per_epoch = len(epoch_order(len(train_set), 0, config.seed, distributed)) // config.train.batch_size
