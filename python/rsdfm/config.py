@@ -127,7 +127,7 @@ class RunConfig:
         return dataclasses.asdict(self)
 
 
-def _build(cls: type, values: dict[str, Any], where: str) -> Any:
+def build_dataclass(cls: type, values: dict[str, Any], where: str) -> Any:
     """Instantiate dataclass ``cls`` from a mapping, recursing into nested dataclasses."""
     if not isinstance(values, dict):
         raise UsageError(f"config section {where or 'root'} must be a mapping, got {type(values).__name__}")
@@ -140,7 +140,7 @@ def _build(cls: type, values: dict[str, Any], where: str) -> Any:
     for name, value in values.items():
         hint = hints[name]
         if dataclasses.is_dataclass(hint):
-            kwargs[name] = _build(hint, value, f"{where}{name}.")
+            kwargs[name] = build_dataclass(hint, value, f"{where}{name}.")
         elif typing.get_origin(hint) is tuple:
             kwargs[name] = tuple(value)
         elif hint is float and isinstance(value, int):
@@ -201,7 +201,7 @@ def load_config(name_or_path: str) -> RunConfig:
 
 def config_from_dict(values: dict[str, Any]) -> RunConfig:
     """Rebuild a config from its ``to_dict()`` form (e.g. the copy saved in a checkpoint)."""
-    config = _build(RunConfig, values, "")
+    config = build_dataclass(RunConfig, values, "")
     validate(config)
     return config
 

@@ -69,6 +69,39 @@ impl<T: Sample> Tap<T> {
     }
 }
 
+/// Bilinear interpolation of [`CHANNEL_BLOCK`] interleaved channels at once: `top` and `bottom` hold the
+/// left and right taps of the upper and lower row, `w` the four weights.
+#[inline(always)]
+fn bilinear_lanes<T: Sample>(
+    top: &[T; 2 * CHANNEL_BLOCK],
+    bottom: &[T; 2 * CHANNEL_BLOCK],
+    w: [T; 4],
+) -> [T; CHANNEL_BLOCK] {
+    const K: usize = CHANNEL_BLOCK;
+    let mut value = [T::default(); K];
+    for k in 0..K {
+        value[k] = top[k] * w[0] + top[K + k] * w[1] + bottom[k] * w[2] + bottom[K + k] * w[3];
+    }
+    value
+}
+
+/// The transpose of [`bilinear_lanes`]: adds `value · w` onto the four taps of each lane.
+#[inline(always)]
+fn scatter_lanes<T: Sample>(
+    top: &mut [T; 2 * CHANNEL_BLOCK],
+    bottom: &mut [T; 2 * CHANNEL_BLOCK],
+    value: &[T; CHANNEL_BLOCK],
+    w: [T; 4],
+) {
+    const K: usize = CHANNEL_BLOCK;
+    for k in 0..K {
+        top[k] += value[k] * w[0];
+        top[K + k] += value[k] * w[1];
+        bottom[k] += value[k] * w[2];
+        bottom[K + k] += value[k] * w[3];
+    }
+}
+
 /// Channels warped together by one task (each tap is read once per block, its channels in SIMD lanes).
 const CHANNEL_BLOCK: usize = 8;
 
@@ -182,26 +215,30 @@ impl<T: Sample> WarpPlan<T> {
         let row_stride = (self.cols + 2) * K;
         let padded_len = (self.rows + 2) * row_stride;
         let mut out = vec![T::default(); channels * plane];
-        // Each task warps a block of channels through a per-thread interleaved copy, reading each tap
-        // once per block. The padding border is never written, so it stays zero; lanes past a short last
-        // block hold stale values that are never stored.
+        // Each task warps a block of channels through per-thread channel-interleaved buffers, reading
+        // each tap once per block and computing its channels in SIMD lanes. The padding border is never
+        // written, so it stays zero; neither are the output cells without taps (the same for every
+        // block), so they stay zero too. Lanes past a short last block hold stale values never stored.
         out.par_chunks_mut(K * plane).zip(features.par_chunks(K * plane)).for_each_init(
-            || vec![T::default(); padded_len],
-            |padded, (out_block, in_block)| {
-                let count = in_block.len() / plane;
+            || (vec![T::default(); padded_len], vec![T::default(); plane * K]),
+            |(padded, gathered), (out_block, in_block)| {
                 self.interleave_into(in_block, padded);
                 for &(cell, tap) in &self.taps {
                     let w = tap.weights();
                     let b = tap.base as usize * K;
-                    let top = &padded[b..b + 2 * K];
-                    let bottom = &padded[b + row_stride..b + row_stride + 2 * K];
-                    let mut value = [T::default(); K];
-                    for k in 0..K {
-                        value[k] =
-                            top[k] * w[0] + top[K + k] * w[1] + bottom[k] * w[2] + bottom[K + k] * w[3];
-                    }
-                    for (k, v) in value.iter().take(count).enumerate() {
-                        out_block[k * plane + cell as usize] = *v;
+                    // Fixed-size views (one bounds check each) let the lane loop vectorise.
+                    let top: &[T; 2 * K] = padded[b..b + 2 * K].try_into().expect("2K values");
+                    let bottom: &[T; 2 * K] =
+                        padded[b + row_stride..b + row_stride + 2 * K].try_into().expect("2K values");
+                    gathered[cell as usize * K..(cell as usize + 1) * K]
+                        .copy_from_slice(&bilinear_lanes(top, bottom, w));
+                }
+                for (r, row) in gathered.chunks_exact(self.cols * K).enumerate() {
+                    for (k, channel) in out_block.chunks_exact_mut(plane).enumerate() {
+                        let dst = &mut channel[r * self.cols..(r + 1) * self.cols];
+                        for (c, v) in dst.iter_mut().enumerate() {
+                            *v = row[c * K + k];
+                        }
                     }
                 }
             },
@@ -231,12 +268,9 @@ impl<T: Sample> WarpPlan<T> {
                     }
                     let b = tap.base as usize * K;
                     let (top, bottom) = acc[b..b + row_stride + 2 * K].split_at_mut(row_stride);
-                    for k in 0..K {
-                        top[k] += value[k] * w[0];
-                        top[K + k] += value[k] * w[1];
-                        bottom[k] += value[k] * w[2];
-                        bottom[K + k] += value[k] * w[3];
-                    }
+                    let top: &mut [T; 2 * K] = (&mut top[..2 * K]).try_into().expect("2K values");
+                    let bottom: &mut [T; 2 * K] = bottom.try_into().expect("2K values");
+                    scatter_lanes(top, bottom, &value, w);
                 }
                 // De-interleave the interior; padding cells are zeros in the forward map, so their
                 // gradient is dropped.

@@ -209,7 +209,7 @@ def camera_frame_transform(uav_id: int, cam_to_world: np.ndarray, stamp_ns: int)
 def bev_grid(values: np.ndarray, grid: BevGrid, frame_id: str, stamp_ns: int) -> dict[str, Any]:
     """`foxglove.Grid` of a ``[Y, X]`` map in ``frame_id``; row 0 is y_min, as Foxglove's grid origin."""
     cells = np.ascontiguousarray(values, dtype="<f4")
-    rows, cols = cells.shape
+    cols = cells.shape[1]
     return {
         "timestamp": _time(stamp_ns),
         "frame_id": frame_id,

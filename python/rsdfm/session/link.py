@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Protocol
 
 
-class DeliveryStatus(str, Enum):
+class DeliveryStatus(StrEnum):
     """Fate of one message on one directed link."""
 
     DELIVERED = "delivered"

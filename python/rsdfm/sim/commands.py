@@ -58,7 +58,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="flight height of each UAV in metres (default 30,30,30,50,70)",
     )
     parser.add_argument(
-        "--val-fraction", type=float, default=0.15, help="fraction of scenes in val (default 0.15)"
+        "--val-fraction",
+        type=float,
+        default=0.15,
+        help="fraction of scenes in val, at least one when positive (default 0.15)",
     )
     parser.add_argument("--write-depth", action="store_true", help="also write depth maps (uint16 cm PNG)")
     parser.add_argument(
@@ -84,6 +87,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError("--out is required (or --benchmark N to time the renderer)")
     if args.scenes < 1 or args.frames < 1:
         raise UsageError("--scenes and --frames must be at least 1")
+    if args.seed < 0:
+        raise UsageError("--seed must be a non-negative integer")
     if not 0.0 <= args.val_fraction < 1.0:
         raise UsageError("--val-fraction must be in [0, 1)")
     if not 1 <= args.jpeg_quality <= 100:

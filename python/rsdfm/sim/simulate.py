@@ -198,7 +198,10 @@ def simulate_dataset(out: Path, config: SimConfig, progress: bool = True) -> dic
     """Generate ``config.scenes`` scenes under ``out``; returns a small summary."""
     from tqdm import tqdm
 
+    # The last scenes form the val split; a positive fraction keeps at least one when there are two or more.
     n_val = round(config.scenes * config.val_fraction)
+    if config.val_fraction > 0 and config.scenes >= 2:
+        n_val = max(n_val, 1)
     writer = NuScenesWriter(out, len(config.heights), namespace=f"rsdfm-sim-{config.seed}")
     bar = tqdm(total=config.scenes * config.frames, unit="frame", desc="simulate", disable=not progress)
     for index in range(config.scenes):

@@ -214,6 +214,17 @@ class Agent:
     done: bool = False
 
 
+TURN_WEIGHTS = {"straight": 0.6, "right": 0.2, "left": 0.2}
+
+
+def _by_start_lane(paths: dict[tuple[int, int, str], Path]) -> list[list[tuple[str, Path]]]:
+    """Paths grouped by their start lane: a list of (movement, path) options per lane."""
+    starts: dict[tuple[int, int], list[tuple[str, Path]]] = {}
+    for (approach, lane, turn), path in paths.items():
+        starts.setdefault((approach, lane), []).append((turn, path))
+    return list(starts.values())
+
+
 class TrafficLights:
     """Two-phase signal: east–west green, yellow, all red, north–south green, yellow, all red."""
 
@@ -240,8 +251,9 @@ class Traffic:
     def __init__(self, town: Town, rng: np.random.Generator) -> None:
         self.town, self.rng = town, rng
         self.lights = TrafficLights(rng)
-        self.vehicle_paths = lane_paths(town)
-        self.bicycle_paths = lane_paths(town, lateral_offset=1.1, lane="curb")
+        # Per start lane (approach, lane): the movements that begin there.
+        self.vehicle_starts = _by_start_lane(lane_paths(town))
+        self.bicycle_starts = _by_start_lane(lane_paths(town, lateral_offset=1.1, lane="curb"))
         self.vehicle_rate = float(rng.uniform(0.10, 0.25))  # arrivals per second per start lane
         self.bicycle_rate = float(rng.uniform(0.02, 0.06))
         self.pedestrian_rate = float(rng.uniform(0.12, 0.4))
@@ -253,22 +265,17 @@ class Traffic:
 
     # --- spawning -----------------------------------------------------------------------------------
 
-    def _starts(self, paths: dict) -> dict[tuple[int, int], list]:
-        starts: dict[tuple[int, int], list] = {}
-        for key, path in paths.items():
-            starts.setdefault(key[:2], []).append((key[2], path))
-        return starts
-
     def _entry_clear(self, path: Path, gap: float) -> bool:
         x0, y0 = path.points[0]
         return all((a.x - x0) ** 2 + (a.y - y0) ** 2 > gap**2 for a in self.agents if a.label != "pedestrian")
 
-    def _spawn_on_path(self, label: str, paths: dict, rate: float) -> None:
+    def _spawn_on_path(self, label: str, starts: list[list[tuple[str, Path]]], rate: float) -> None:
+        """Poisson arrivals at every start lane; a movement is drawn by TURN_WEIGHTS."""
         rng = self.rng
-        for _start, options in self._starts(paths).items():
+        for options in starts:
             if rng.random() > rate * SIM_DT:
                 continue
-            weights = np.array([{"straight": 0.6, "right": 0.2, "left": 0.2}[turn] for turn, _ in options])
+            weights = np.array([TURN_WEIGHTS[turn] for turn, _ in options])
             turn_index = rng.choice(len(options), p=weights / weights.sum())
             path = options[turn_index][1]
             if not self._entry_clear(path, 14.0):
@@ -429,8 +436,8 @@ class Traffic:
 
     def step(self) -> None:
         """Advance every agent by ``SIM_DT``, spawn arrivals and retire those that left the map."""
-        self._spawn_on_path("vehicle", self.vehicle_paths, self.vehicle_rate)
-        self._spawn_on_path("bicycle", self.bicycle_paths, self.bicycle_rate)
+        self._spawn_on_path("vehicle", self.vehicle_starts, self.vehicle_rate)
+        self._spawn_on_path("bicycle", self.bicycle_starts, self.bicycle_rate)
         if self.rng.random() < self.pedestrian_rate * SIM_DT:
             self._spawn_pedestrian(anywhere=False)
         movers = [a for a in self.agents if a.path is not None]

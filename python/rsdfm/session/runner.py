@@ -1,0 +1,205 @@
+"""A live collaboration session: N agents, one link, one recording, frame by frame.
+
+Per frame every agent senses and publishes its message; then every agent collects what its link
+delivered, fuses it and detects, and also detects alone (``no_collab``) for comparison. Everything that
+crossed the link, each agent's own BEV and the Foxglove views go into the recording as they happen, so
+a session killed mid-way leaves every complete chunk readable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rsdfm.data import CLASSES, collate
+from rsdfm.geometry import BevGrid
+from rsdfm.metrics.detection import EgoFrame
+from rsdfm.models import RSDFM
+from rsdfm.session import foxglove
+from rsdfm.session.agent import Perception, UavAgent
+from rsdfm.session.link import DeliveryStatus, InProcessLink
+from rsdfm.session.recording import SessionRecorder
+from rsdfm.train.evaluation import ego_ground_truth
+
+MODES = ("no_collab", "rsdfm")
+
+
+def uav_ids(num_uavs: int) -> list[int]:
+    """Wire ids of the UAVs: 1-based, matching the camera channels UAV_1 … UAV_N."""
+    return list(range(1, num_uavs + 1))
+
+
+def stamp_ns_of(sample: dict[str, Any]) -> int:
+    return int(sample["timestamp_us"]) * 1000
+
+
+@dataclass
+class FrameResult:
+    """One frame of a session: per UAV id and mode, what the ego detected; plus its GT and traffic."""
+
+    seq: int
+    sample_token: str
+    stamp_ns: int
+    perceptions: dict[int, dict[str, Perception]]
+    ground_truth: dict[int, tuple[np.ndarray, np.ndarray]]  # id → (boxes [M, 9], labels [M]) ego frame
+    bytes_sent: dict[int, int]
+    deliveries: dict[int, dict[int, str]]  # receiver → sender → status
+
+    def detections_json(self) -> dict[str, Any]:
+        return {
+            "seq": self.seq,
+            "sample_token": self.sample_token,
+            "stamp_ns": self.stamp_ns,
+            "uavs": {
+                str(uav): {mode: p.as_json() for mode, p in modes.items()}
+                for uav, modes in self.perceptions.items()
+            },
+        }
+
+
+@dataclass
+class SessionResult:
+    frames: list[FrameResult] = field(default_factory=list)
+
+    def detections_json(self) -> dict[str, Any]:
+        return {
+            "classes": list(CLASSES),
+            "frame": "ego ground frame",
+            "frames": [f.detections_json() for f in self.frames],
+        }
+
+    def ego_frames(self, uav: int | None, mode: str) -> list[EgoFrame]:
+        """Metric inputs of one UAV (or every UAV with ``None``) in one mode."""
+        frames = []
+        for frame in self.frames:
+            for uav_id, modes in frame.perceptions.items():
+                if uav is None or uav_id == uav:
+                    p = modes[mode]
+                    gt_boxes, gt_labels = frame.ground_truth[uav_id]
+                    frames.append(EgoFrame(p.boxes, p.scores, p.labels, gt_boxes, gt_labels))
+        return frames
+
+
+def _camera_image(image: torch.Tensor) -> np.ndarray:
+    """``[3, H, W]`` in [0, 1] → ``[H, W, 3]`` uint8."""
+    return (image.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+
+def run_session(
+    model: RSDFM,
+    samples: list[dict[str, Any]],
+    link: InProcessLink,
+    recorder: SessionRecorder,
+    *,
+    quant: str,
+    zstd_level: int,
+    on_frame: Callable[[FrameResult], None] | None = None,
+) -> SessionResult:
+    """Play ``samples`` (dataset samples of consecutive keyframes) through one agent per UAV."""
+    grid: BevGrid = model.grid
+    num_uavs = samples[0]["images"].shape[0]
+    ids = uav_ids(num_uavs)
+    agents = {uav: UavAgent(uav, model, quant=quant, zstd_level=zstd_level) for uav in ids}
+    result = SessionResult()
+    frame_period_ns = 0
+    for seq, sample in enumerate(samples):
+        stamp = stamp_ns_of(sample)
+        if seq:
+            frame_period_ns = stamp - stamp_ns_of(samples[seq - 1])
+        gt_boxes, gt_labels = ego_ground_truth(collate([sample]), grid)
+        bytes_sent: dict[int, int] = {}
+        for view, uav in enumerate(ids):
+            message, local = agents[uav].sense(
+                sample["images"][view],
+                sample["intrinsics"][view],
+                sample["cam_to_world"][view],
+                sample["ground_pose"][view],
+                float(sample["altitude"][view]),
+                seq=seq,
+                stamp_ns=stamp,
+            )
+            bytes_sent[uav] = len(message)
+            recorder.sent_message(message, stamp)
+            recorder.local_bev(local, uav, stamp)
+            recorder.camera(
+                uav,
+                _camera_image(sample["images"][view]),
+                sample["cam_to_world"][view].double().numpy(),
+                stamp,
+            )
+            recorder.ground_frame(uav, sample["ground_pose"][view].tolist(), stamp)
+            link.publish(uav, seq, message)
+        perceptions: dict[int, dict[str, Perception]] = {}
+        deliveries: dict[int, dict[int, str]] = {}
+        ground_truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for view, uav in enumerate(ids):
+            arrived = link.collect(uav, seq)
+            recorder.deliveries(uav, seq, arrived, stamp)
+            deliveries[uav] = {d.sender: d.status.value for d in arrived}
+            delivered = [
+                d.data for d in arrived if d.status is DeliveryStatus.DELIVERED and d.data is not None
+            ]
+            perceptions[uav] = {
+                "no_collab": agents[uav].perceive([]),
+                "rsdfm": agents[uav].perceive(delivered),
+            }
+            ground_truth[uav] = (gt_boxes[view].double().numpy(), gt_labels[view].numpy())
+            _record_outputs(
+                recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, stamp, frame_period_ns
+            )
+        frame = FrameResult(
+            seq, sample["sample_token"], stamp, perceptions, ground_truth, bytes_sent, deliveries
+        )
+        result.frames.append(frame)
+        if on_frame is not None:
+            on_frame(frame)
+    return result
+
+
+def _record_outputs(
+    recorder: SessionRecorder,
+    uav: int,
+    perception: Perception,
+    ground_truth: tuple[np.ndarray, np.ndarray],
+    grid: BevGrid,
+    stamp_ns: int,
+    lifetime_ns: int,
+) -> None:
+    """The Foxglove views of one ego's collaborative result: heat map, detections, GT."""
+    frame_id = foxglove.uav_frame(uav)
+    recorder.bev_heatmap(uav, perception.heatmap, grid, stamp_ns)
+    shown = perception.scores >= 0.3
+    recorder.boxes(
+        f"/uav/{uav}/detections",
+        frame_id,
+        perception.boxes[shown],
+        [CLASSES[int(k)] for k in perception.labels[shown]],
+        stamp_ns,
+        ground_truth=False,
+        lifetime_ns=lifetime_ns,
+    )
+    gt_boxes, gt_labels = ground_truth
+    recorder.boxes(
+        f"/uav/{uav}/gt",
+        frame_id,
+        gt_boxes,
+        [CLASSES[int(k)] for k in gt_labels],
+        stamp_ns,
+        ground_truth=True,
+        lifetime_ns=lifetime_ns,
+    )
+
+
+def checkpoint_sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
