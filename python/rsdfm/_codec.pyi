@@ -96,7 +96,10 @@ def encode(
     quant: Literal["f32", "f16", "int8"] = "f32",
     zstd_level: int = 0,
 ) -> bytes:
-    """Encodes float32 ``[C, Y, X]`` tensors (int8: per-channel affine over axis 0); zstd_level 0 = off, 1..=22."""
+    """Encodes float32 ``[C, Y, X]`` tensors into one message.
+
+    int8 is per-channel affine over axis 0; ``zstd_level`` 0 means no compression, 1..=22 a zstd level.
+    """
 
 def decode(data: bytes) -> Message:
     """Verifies and decodes a message; raises a ``CodecError`` subclass on bad input."""

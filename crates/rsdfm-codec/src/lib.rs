@@ -20,6 +20,7 @@ pub use error::{CodecError, Result};
 pub use grid::{Grid, Pose};
 pub use quant::Dtype;
 pub use wire::{
-    decode, decode_header, decode_with_limits, encode, DecodeLimits, DecodedMessage, DecodedTensor,
-    EncodeOptions, Header, MessageInfo, TensorSpec, TensorView, FORMAT_VERSION, MAGIC, MESSAGE_ENCODING,
+    decode, decode_header, decode_header_with_limits, decode_with_limits, encode, DecodeLimits,
+    DecodedMessage, DecodedTensor, EncodeOptions, Header, MessageInfo, TensorSpec, TensorView,
+    FORMAT_VERSION, MAGIC, MESSAGE_ENCODING,
 };

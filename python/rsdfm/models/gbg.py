@@ -235,5 +235,7 @@ class GeneralizedBevGeneration(nn.Module):
         depth_probs = out[:, : self.config.num_bins].softmax(dim=1)
         context = out[:, self.config.num_bins :]
         index = self.pooling_index_for(intrinsics, cam_to_world, ground_pose, tuple(features.shape[-2:]))
+        if index.cell.device != features.device:
+            index = PoolingIndex(*(t.to(features.device) for t in (index.point, index.pixel, index.cell)))
         bev = bev_pool(context, depth_probs, index, self.grid)
         return self.bev_encoder(bev)

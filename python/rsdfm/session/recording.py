@@ -8,6 +8,7 @@ Channels:
 - Foxglove channels: ``/uav/<id>/camera`` (`foxglove.CompressedImage`), ``/tf`` (`foxglove.FrameTransform`),
   ``/uav/<id>/bev`` (`foxglove.Grid` of the fused heat map), ``/uav/<id>/detections`` and ``/gt``
   (`foxglove.SceneUpdate`).
+- ``/session/frame``: the start of each frame (sequence number, dataset sample token).
 - Metadata ``rsdfm.session``: the run config (JSON), the checkpoint path and its SHA-256.
 """
 
@@ -50,6 +51,14 @@ LINK_SCHEMA: dict[str, Any] = {
         },
     },
     "required": ["receiver", "frame", "deliveries"],
+}
+FRAME_TOPIC = "/session/frame"
+FRAME_SCHEMA_NAME = "rsdfm.Frame"
+FRAME_SCHEMA: dict[str, Any] = {
+    "title": FRAME_SCHEMA_NAME,
+    "type": "object",
+    "properties": {"seq": {"type": "integer"}, "sample_token": {"type": "string"}},
+    "required": ["seq", "sample_token"],
 }
 GT_COLOR = (0.1, 0.8, 0.2, 0.35)
 PREDICTION_COLOR = (0.9, 0.2, 0.1, 0.6)
@@ -95,6 +104,11 @@ class SessionRecorder:
         self, topic: str, schema_name: str, schema: str, message: dict[str, Any], stamp_ns: int
     ) -> None:
         self._recorder.write_json(topic, schema_name, schema, foxglove.encode(message), stamp_ns)
+
+    def frame(self, seq: int, sample_token: str, stamp_ns: int) -> None:
+        """The start of frame ``seq``: which dataset sample it plays."""
+        message = {"seq": seq, "sample_token": sample_token}
+        self._json(FRAME_TOPIC, FRAME_SCHEMA_NAME, json.dumps(FRAME_SCHEMA), message, stamp_ns)
 
     def sent_message(self, data: bytes, stamp_ns: int) -> None:
         """A wire message as it left its sender."""

@@ -27,6 +27,8 @@ from rsdfm.session.recording import SessionRecorder
 from rsdfm.train.evaluation import ego_ground_truth
 
 MODES = ("no_collab", "rsdfm")
+# Boxes drawn in Foxglove and the figures; metrics use every detection.
+DISPLAY_SCORE_THRESHOLD = 0.3
 
 
 def uav_ids(num_uavs: int) -> list[int]:
@@ -51,15 +53,27 @@ class FrameResult:
     deliveries: dict[int, dict[int, str]]  # receiver → sender → status
 
     def detections_json(self) -> dict[str, Any]:
-        return {
-            "seq": self.seq,
-            "sample_token": self.sample_token,
-            "stamp_ns": self.stamp_ns,
-            "uavs": {
-                str(uav): {mode: p.as_json() for mode, p in modes.items()}
-                for uav, modes in self.perceptions.items()
-            },
-        }
+        return frame_detections_json(self.seq, self.sample_token, self.stamp_ns, self.perceptions)
+
+
+def detections_document(frames: list[dict[str, Any]]) -> dict[str, Any]:
+    """The whole ``detections.json``: class names (label order) and every frame."""
+    return {"classes": list(CLASSES), "frame": "each ego's ground frame", "frames": frames}
+
+
+def frame_detections_json(
+    seq: int, sample_token: str, stamp_ns: int, perceptions: dict[int, dict[str, Perception]]
+) -> dict[str, Any]:
+    """One frame of ``detections.json``: per UAV id and mode, boxes in that ego's ground frame."""
+    return {
+        "seq": seq,
+        "sample_token": sample_token,
+        "stamp_ns": stamp_ns,
+        "uavs": {
+            str(uav): {mode: perception.as_json() for mode, perception in modes.items()}
+            for uav, modes in sorted(perceptions.items())
+        },
+    }
 
 
 @dataclass
@@ -85,7 +99,7 @@ class SessionResult:
         return frames
 
 
-def _camera_image(image: torch.Tensor) -> np.ndarray:
+def camera_image(image: torch.Tensor) -> np.ndarray:
     """``[3, H, W]`` in [0, 1] → ``[H, W, 3]`` uint8."""
     return (image.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
 
@@ -111,6 +125,7 @@ def run_session(
         stamp = stamp_ns_of(sample)
         if seq:
             frame_period_ns = stamp - stamp_ns_of(samples[seq - 1])
+        recorder.frame(seq, sample["sample_token"], stamp)
         gt_boxes, gt_labels = ego_ground_truth(collate([sample]), grid)
         bytes_sent: dict[int, int] = {}
         for view, uav in enumerate(ids):
@@ -128,7 +143,7 @@ def run_session(
             recorder.local_bev(local, uav, stamp)
             recorder.camera(
                 uav,
-                _camera_image(sample["images"][view]),
+                camera_image(sample["images"][view]),
                 sample["cam_to_world"][view].double().numpy(),
                 stamp,
             )
@@ -173,7 +188,7 @@ def _record_outputs(
     """The Foxglove views of one ego's collaborative result: heat map, detections, GT."""
     frame_id = foxglove.uav_frame(uav)
     recorder.bev_heatmap(uav, perception.heatmap, grid, stamp_ns)
-    shown = perception.scores >= 0.3
+    shown = perception.scores >= DISPLAY_SCORE_THRESHOLD
     recorder.boxes(
         f"/uav/{uav}/detections",
         frame_id,

@@ -1,0 +1,75 @@
+"""Subcommands of collaboration sessions: `rsdfm demo` and `rsdfm replay`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    demo = subparsers.add_parser(
+        "demo",
+        help="run a recorded 5-UAV collaboration session (the main job)",
+        description="Play a scene of the committed tiny dataset through one agent per UAV with the shipped "
+        "checkpoint, exchanging encoded messages over a modelled link; write session.mcap (Foxglove), "
+        "detections.json, metrics.json and figures.",
+    )
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (runs/demo)")
+    demo.add_argument("--frames", type=int, help="number of keyframes to play (default: the config's)")
+    demo.add_argument("--config", default="demo", help="session config: a YAML path or a shipped name (demo)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(handler=run_demo)
+
+    replay = subparsers.add_parser(
+        "replay",
+        help="rebuild every receiver's detections from a session recording",
+        description="Re-run fusion and heads from the recorded messages alone (plus the checkpoint named in "
+        "the recording, whose SHA-256 must match) and write detections in the format of detections.json.",
+    )
+    replay.add_argument("recording", type=Path, help="session.mcap")
+    replay.add_argument("--json", type=Path, help="write the detections here (default: stdout)")
+    replay.add_argument(
+        "--checkpoint", type=Path, help="use this checkpoint file instead of the recorded path"
+    )
+    replay.set_defaults(handler=run_replay)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from rsdfm.errors import UsageError
+    from rsdfm.session.config import load_session_config
+    from rsdfm.session.demo import run_demo as play
+
+    if args.frames is not None and args.frames < 1:
+        raise UsageError("--frames must be at least 1")
+    paths = play(load_session_config(args.config), args.out, args.frames, progress=not args.quiet)
+    print(f"recording   {paths['recording']}  (open in Foxglove)")
+    print(f"detections  {paths['detections']}")
+    print(f"metrics     {paths['metrics']}")
+    print(f"figures     {paths['figures']}/")
+    return 0
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    import json
+    import sys
+
+    from rsdfm.errors import InputError
+    from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+    from rsdfm.session.runner import detections_document
+
+    if not args.recording.is_file():
+        raise InputError(f"recording {args.recording} does not exist")
+    session = read_session(args.recording)
+    if session.truncated:
+        print(
+            f"rsdfm replay: warning: {args.recording} is truncated; replaying its complete chunks",
+            file=sys.stderr,
+        )
+    frames = replay(session, load_checkpoint_of(session, args.checkpoint))
+    text = json.dumps(detections_document(frames), indent=1)
+    if args.json is None:
+        print(text)
+    else:
+        args.json.write_text(text)
+        print(f"detections  {args.json}  ({len(frames)} frames)")
+    return 0

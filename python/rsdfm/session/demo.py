@@ -1,0 +1,179 @@
+"""`rsdfm demo`: a recorded 5-UAV session on the committed tiny dataset with the shipped checkpoint.
+
+Writes into the output directory: ``session.mcap`` (open it in Foxglove), ``detections.json``,
+``metrics.json`` and one PNG per frame under ``figures/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from rsdfm.errors import InputError
+from rsdfm.session.config import SessionConfig, resolve_path
+from rsdfm.session.runner import DISPLAY_SCORE_THRESHOLD, MODES, SessionResult
+
+
+def session_metrics(
+    result: SessionResult, classes: tuple[str, ...], half_extents: dict[str, float], full_bev_fp32_bytes: int
+) -> dict[str, Any]:
+    """Per UAV and over all egos: mAP & TP errors of both modes in each scope, and the traffic."""
+    from rsdfm.metrics.detection import evaluate_detections
+
+    uavs = sorted(result.frames[0].perceptions)
+
+    def metrics_of(uav: int | None) -> dict[str, Any]:
+        return {
+            mode: {
+                scope: evaluate_detections(result.ego_frames(uav, mode), classes, half_extent)
+                for scope, half_extent in half_extents.items()
+            }
+            for mode in MODES
+        }
+
+    per_uav = {}
+    for uav in uavs:
+        sent = [frame.bytes_sent[uav] for frame in result.frames]
+        received = [
+            sum(status == "delivered" for status in frame.deliveries[uav].values()) for frame in result.frames
+        ]
+        per_uav[str(uav)] = {
+            **metrics_of(uav),
+            "bytes_sent_per_frame": statistics.fmean(sent),
+            "ratio_to_fp32_full_bev": statistics.fmean(sent) / full_bev_fp32_bytes,
+            "peer_messages_fused_per_frame": statistics.fmean(received),
+        }
+    return {"uavs": per_uav, "all": metrics_of(None), "full_bev_fp32_bytes": full_bev_fp32_bytes}
+
+
+def metrics_table(metrics: dict[str, Any]) -> str:
+    """The printed summary: one row per UAV, long-range mAP of both modes and the traffic."""
+    lines = [
+        f"{'UAV':<6}{'no-collab mAP':>14}{'RS-DFM mAP':>12}{'bytes/frame':>13}{'ratio':>8}{'peers':>7}",
+    ]
+
+    def fmt(value: float | None) -> str:
+        return "   n/a" if value is None else f"{value:.3f}"
+
+    def maps(row: dict[str, Any]) -> str:
+        return f"{fmt(row['no_collab']['long']['mAP']):>14}{fmt(row['rsdfm']['long']['mAP']):>12}"
+
+    for uav, row in metrics["uavs"].items():
+        lines.append(
+            f"{'UAV' + uav:<6}{maps(row)}{row['bytes_sent_per_frame']:>13.0f}"
+            f"{row['ratio_to_fp32_full_bev']:>8.4f}{row['peer_messages_fused_per_frame']:>7.1f}"
+        )
+    lines.append(f"{'all':<6}{maps(metrics['all'])}")
+    return "\n".join(lines)
+
+
+def run_demo(
+    config: SessionConfig, out_dir: Path, frames: int | None = None, progress: bool = True
+) -> dict[str, Path]:
+    """Play the configured session and write every output; returns the paths written."""
+    import torch
+    from tqdm import tqdm
+
+    from rsdfm.session.figures import plot_frame
+    from rsdfm.session.link import InProcessLink
+    from rsdfm.session.recording import SessionRecorder
+    from rsdfm.session.runner import camera_image, checkpoint_sha256, run_session, uav_ids
+    from rsdfm.train.trainer import make_dataset, model_from_checkpoint
+
+    if frames is not None:
+        config = replace(config, frames=frames)
+    checkpoint = resolve_path(config.checkpoint)
+    if not checkpoint.is_file():
+        raise InputError(f"checkpoint {checkpoint} does not exist")
+    model, run_config, _ = model_from_checkpoint(checkpoint)
+    model.eval()
+    if run_config.train.num_threads > 0:
+        torch.set_num_threads(run_config.train.num_threads)
+    dataset = make_dataset(run_config, resolve_path(config.data), config.split)
+    indices = _scene_indices(dataset, config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "recording": out_dir / "session.mcap",
+        "detections": out_dir / "detections.json",
+        "metrics": out_dir / "metrics.json",
+        "figures": out_dir / "figures",
+    }
+    samples = [dataset[i] for i in indices]
+    link = InProcessLink(uav_ids(samples[0]["images"].shape[0]), config.link)
+    bar = tqdm(total=len(samples), desc="session", unit="frame", disable=not progress)
+    figures: list[Path] = []
+
+    def on_frame(frame: Any) -> None:
+        sample = samples[frame.seq]
+        images = {
+            uav: camera_image(sample["images"][view]) for view, uav in enumerate(sorted(frame.perceptions))
+        }
+        figures.append(
+            plot_frame(
+                images,
+                frame.perceptions,
+                frame.ground_truth,
+                model.grid,
+                paths["figures"] / f"frame_{frame.seq:03d}.png",
+                f"frame {frame.seq} ({frame.sample_token})",
+                DISPLAY_SCORE_THRESHOLD,
+            )
+        )
+        bar.update()
+
+    started = time.perf_counter()
+    # The checkpoint is recorded as configured (relative to the repository), so a replay in another
+    # checkout resolves it too; its SHA-256 pins the exact weights.
+    recording_tmp = paths["recording"].with_suffix(".mcap.partial")
+    with SessionRecorder(
+        recording_tmp, config.to_dict(), Path(config.checkpoint), checkpoint_sha256(checkpoint)
+    ) as recorder:
+        result = run_session(
+            model,
+            samples,
+            link,
+            recorder,
+            quant=config.quant,
+            zstd_level=config.zstd_level,
+            on_frame=on_frame,
+        )
+    # A finished session replaces the previous one only once complete; a killed one stays .partial.
+    os.replace(recording_tmp, paths["recording"])
+    bar.close()
+    bev = run_config.model.bev
+    metrics = session_metrics(
+        result,
+        tuple(run_config.model.classes),
+        {"long": bev.half_extent, "short": bev.short_half_extent},
+        4 * run_config.model.channels * model.grid.height * model.grid.width,
+    )
+    metrics["seconds"] = time.perf_counter() - started
+    metrics["frames"] = len(result.frames)
+    metrics["session"] = config.to_dict()
+    _write_json(paths["detections"], result.detections_json())
+    _write_json(paths["metrics"], metrics)
+    print(metrics_table(metrics))
+    return paths
+
+
+def _scene_indices(dataset: Any, config: SessionConfig) -> list[int]:
+    names = [scene.name for scene in dataset.scenes]
+    if not names:
+        raise InputError(f"split {config.split!r} of {config.data} has no scenes")
+    scene = config.scene or names[0]
+    if scene not in names:
+        raise InputError(f"scene {scene!r} is not in split {config.split!r} of {config.data} (have {names})")
+    chosen = names.index(scene)
+    indices = [k for k, (s, _) in enumerate(dataset.index) if s == chosen]
+    return indices[: config.frames]
+
+
+def _write_json(path: Path, value: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(value, indent=1))
+    os.replace(tmp, path)

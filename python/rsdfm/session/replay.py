@@ -1,0 +1,178 @@
+"""Read a session recording back: rebuild every receiver's fusion and heads from the recording alone.
+
+A replay needs the recorded messages (``/uav/<id>/collab``), each UAV's own BEV (``/uav/<id>/local``), the
+link outcomes (``/uav/<id>/link``) and the checkpoint named in the metadata, whose SHA-256 must match.
+It runs the same :func:`rsdfm.session.agent.perceive` as the live agents, so its detections are
+bit-identical to the live session's. A corrupted message is skipped with a warning naming its sender
+and frame; the rest is replayed.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import warnings
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rsdfm import codec
+from rsdfm.errors import InputError
+from rsdfm.session.agent import LOCAL_BEV, Perception, perceive
+from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
+from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
+
+_UAV_TOPIC = re.compile(r"^/uav/(\d+)/(collab|local|link)$")
+
+
+class CorruptMessageWarning(UserWarning):
+    """A message in a recording could not be decoded and was skipped."""
+
+
+@dataclass
+class RecordedSession:
+    """The parts of a recording a replay needs, keyed by (UAV id, frame stamp in ns)."""
+
+    path: Path
+    config: SessionConfig
+    checkpoint: Path
+    checkpoint_sha256: str
+    frames: list[dict[str, Any]] = field(default_factory=list)  # seq, sample_token, stamp_ns
+    collab: dict[tuple[int, int], bytes] = field(default_factory=dict)
+    local: dict[tuple[int, int], bytes] = field(default_factory=dict)
+    links: dict[tuple[int, int], list[dict[str, Any]]] = field(default_factory=dict)
+    truncated: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+
+def read_session(path: Path) -> RecordedSession:
+    """Parse a session recording; a recording of another format version or without session metadata
+    is rejected with :class:`InputError`; a truncated one yields what its complete chunks hold."""
+    with codec.codec_errors_as_input_errors(str(path)):
+        reader = codec.RecordingReader(str(path))
+        metadata = reader.metadata.get(SESSION_METADATA)
+        if metadata is None:
+            raise InputError(f"{path} is not a session recording (no '{SESSION_METADATA}' metadata)")
+        version = metadata.get("format_version")
+        if version != str(codec.FORMAT_VERSION):
+            raise InputError(
+                f"{path} was recorded with wire format version {version}; "
+                f"this rsdfm reads version {codec.FORMAT_VERSION}"
+            )
+        try:
+            config = session_config_from_dict(json.loads(metadata["config"]))
+            session = RecordedSession(
+                path=path,
+                config=config,
+                checkpoint=Path(metadata["checkpoint"]),
+                checkpoint_sha256=metadata["checkpoint_sha256"],
+            )
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise InputError(f"{path}: malformed '{SESSION_METADATA}' metadata ({exc})") from None
+        for topic, stamp_ns, data in reader:
+            if topic == FRAME_TOPIC:
+                session.frames.append({**json.loads(data), "stamp_ns": stamp_ns})
+                continue
+            match = _UAV_TOPIC.match(topic)
+            if match is None:
+                continue
+            uav, kind = int(match.group(1)), match.group(2)
+            if kind == "link":
+                session.links[(uav, stamp_ns)] = json.loads(data)["deliveries"]
+            else:
+                getattr(session, kind)[(uav, stamp_ns)] = data
+        session.truncated = reader.truncated
+        session.warnings = list(reader.warnings)
+    return session
+
+
+def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -> Any:
+    """The model the session ran, after checking the checkpoint's SHA-256 against the recording."""
+    from rsdfm.session.runner import checkpoint_sha256
+    from rsdfm.train.trainer import model_from_checkpoint
+
+    path = override or resolve_path(str(session.checkpoint))
+    if not path.is_file():
+        raise InputError(f"checkpoint {path} named by {session.path} does not exist (pass --checkpoint)")
+    digest = checkpoint_sha256(path)
+    if digest != session.checkpoint_sha256:
+        raise InputError(
+            f"checkpoint {path} has SHA-256 {digest[:12]}…, but {session.path} was recorded with "
+            f"{session.checkpoint_sha256[:12]}…"
+        )
+    model, _, _ = model_from_checkpoint(path)
+    return model.eval()
+
+
+def _decode_or_warn(data: bytes, what: str) -> codec.Message | None:
+    try:
+        return codec.decode(data)
+    except codec.CodecError as exc:
+        warnings.warn(f"skipping {what}: {exc}", CorruptMessageWarning, stacklevel=3)
+        return None
+
+
+@torch.no_grad()
+def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
+    """Per frame, every ego's detections (``no_collab`` and ``rsdfm``) rebuilt from the recording,
+    in the format of the live session's ``detections.json`` frames."""
+    from rsdfm.session.runner import frame_detections_json
+
+    frames = []
+    for frame in session.frames:
+        seq, stamp = frame["seq"], frame["stamp_ns"]
+        perceptions: dict[int, dict[str, Perception]] = {}
+        for (uav, link_stamp), deliveries in sorted(session.links.items()):
+            if link_stamp != stamp:
+                continue
+            local = session.local.get((uav, stamp))
+            own = None if local is None else _decode_or_warn(local, f"UAV {uav}'s own BEV of frame {seq}")
+            if own is None:
+                continue
+            bev = torch.from_numpy(own.tensors[LOCAL_BEV])[None]
+            peers = []
+            for delivery in deliveries:
+                if delivery["status"] != "delivered":
+                    continue
+                data = session.collab.get((delivery["sender"], stamp))
+                what = f"the message from UAV {delivery['sender']} to UAV {uav} of frame {seq}"
+                if data is None:
+                    warnings.warn(
+                        f"skipping {what}: not in the recording", CorruptMessageWarning, stacklevel=2
+                    )
+                elif _decode_or_warn(data, what) is not None:
+                    peers.append(data)
+            perceptions[uav] = {
+                "no_collab": perceive(model, bev, own.pose, []),
+                "rsdfm": perceive(model, bev, own.pose, peers),
+            }
+        frames.append(frame_detections_json(seq, frame["sample_token"], stamp, perceptions))
+    return frames
+
+
+def describe_session(path: Path) -> dict[str, Any]:
+    """What ``rsdfm inspect`` adds for a session: frames, bytes per sender per frame, link outcomes."""
+    session = read_session(path)
+    outcomes: dict[str, Counter[str]] = defaultdict(Counter)
+    for (receiver, _), deliveries in session.links.items():
+        for delivery in deliveries:
+            outcomes[str(receiver)][delivery["status"]] += 1
+    bytes_per_sender: dict[int, list[int]] = defaultdict(list)
+    for (sender, _), data in session.collab.items():
+        bytes_per_sender[sender].append(len(data))
+    return {
+        "frames_recovered": len(session.frames),
+        "frames_configured": session.config.frames,
+        "checkpoint": str(session.checkpoint),
+        "checkpoint_sha256": session.checkpoint_sha256,
+        "quant": session.config.quant,
+        "zstd_level": session.config.zstd_level,
+        "bytes_per_frame_by_sender": {
+            str(sender): sum(sizes) / len(sizes) for sender, sizes in sorted(bytes_per_sender.items())
+        },
+        "link_outcomes_by_receiver": {rx: dict(counts) for rx, counts in sorted(outcomes.items())},
+        "truncated": session.truncated,
+    }

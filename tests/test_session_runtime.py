@@ -1,0 +1,273 @@
+"""Collaboration sessions: live agents vs. the batched path, replay vs. live, recordings, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+import torch
+import yaml
+from mcap.reader import make_reader
+
+from rsdfm import codec
+from rsdfm.config import load_config
+from rsdfm.data import collate
+from rsdfm.errors import InputError
+from rsdfm.models import build_model
+from rsdfm.session.config import SessionConfig, load_session_config
+from rsdfm.session.demo import run_demo
+from rsdfm.session.foxglove import SCHEMAS
+from rsdfm.session.link import LinkConfig
+from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read_session, replay
+from rsdfm.session.runner import uav_ids
+from rsdfm.train.evaluation import EVAL_SCORE_THRESHOLD, frame_inputs
+from rsdfm.train.trainer import make_dataset, save_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = REPO / "fixtures" / "airco-tiny"
+FOXGLOVE_SCHEMA_NAMES = {
+    "foxglove.Grid",
+    "foxglove.SceneUpdate",
+    "foxglove.FrameTransform",
+    "foxglove.CompressedImage",
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained `tiny` model saved as a checkpoint (a checkpoint alone rebuilds its model)."""
+    torch.manual_seed(0)
+    config = load_config("tiny")
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, build_model(config), config)
+    return path
+
+
+def session_config(checkpoint: Path, **overrides: Any) -> SessionConfig:
+    values: dict[str, Any] = {
+        "data": str(FIXTURE),
+        "split": "val",
+        "frames": 2,
+        "checkpoint": str(checkpoint),
+        "quant": "f32",
+        "zstd_level": 0,
+        "link": LinkConfig(),
+    }
+    values.update(overrides)
+    return SessionConfig(**values)
+
+
+@pytest.fixture(scope="module")
+def live_session(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A two-frame session with a lossy link (so drops are exercised), int8 + zstd on the wire."""
+    out = tmp_path_factory.mktemp("demo")
+    config = session_config(
+        tiny_checkpoint, quant="int8", zstd_level=3, link=LinkConfig(loss_probability=0.3, seed=3)
+    )
+    run_demo(config, out, progress=False)
+    return out
+
+
+def test_shipped_demo_config_loads() -> None:
+    config = load_session_config("demo")
+    assert config.frames >= 1 and config.quant in codec.QUANTS
+
+
+def test_demo_writes_every_output(live_session: Path) -> None:
+    detections = json.loads((live_session / "detections.json").read_text())
+    metrics = json.loads((live_session / "metrics.json").read_text())
+    assert len(detections["frames"]) == 2
+    assert set(detections["frames"][0]["uavs"]) == {str(i) for i in uav_ids(5)}
+    assert set(metrics["uavs"]) == {str(i) for i in uav_ids(5)}
+    for row in metrics["uavs"].values():
+        assert row["bytes_sent_per_frame"] > 0 and 0 < row["ratio_to_fp32_full_bev"] < 1
+    assert sorted(p.name for p in (live_session / "figures").glob("*.png")) == [
+        "frame_000.png",
+        "frame_001.png",
+    ]
+    assert not list(live_session.glob("*.partial"))
+
+
+def test_replay_is_bit_identical_to_live(live_session: Path) -> None:
+    session = read_session(live_session / "session.mcap")
+    frames = replay(session, load_checkpoint_of(session))
+    live = json.loads((live_session / "detections.json").read_text())["frames"]
+    assert json.loads(json.dumps(frames)) == live
+
+
+def test_lossy_link_drops_are_recorded_and_respected(live_session: Path) -> None:
+    session = read_session(live_session / "session.mcap")
+    statuses = [d["status"] for deliveries in session.links.values() for d in deliveries]
+    assert "lost" in statuses and "delivered" in statuses
+    live = json.loads((live_session / "detections.json").read_text())["frames"]
+    for (receiver, stamp), deliveries in session.links.items():
+        frame = next(f for f in live if f["stamp_ns"] == stamp)
+        delivered = [d["sender"] for d in deliveries if d["status"] == "delivered"]
+        assert frame["uavs"][str(receiver)]["rsdfm"]["peers"] == delivered
+
+
+def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_session: Path) -> None:
+    counts: dict[str, int] = {}
+    with open(live_session / "session.mcap", "rb") as file:
+        reader = make_reader(file)
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if schema.name in SCHEMAS:
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            if channel.topic.endswith("/collab"):
+                assert channel.message_encoding == codec.MESSAGE_ENCODING
+                codec.decode(message.data)
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    schema_names = set()
+    with open(live_session / "session.mcap", "rb") as file:
+        schema_names = {s.name for s in make_reader(file).get_summary().schemas.values()}
+    assert schema_names >= FOXGLOVE_SCHEMA_NAMES
+    assert counts["/uav/1/collab"] == 2 and counts["/uav/5/camera"] == 2 and counts["/uav/3/bev"] == 2
+    assert "rsdfm.session" in metadata and "checkpoint_sha256" in metadata["rsdfm.session"]
+
+
+def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    """Per-UAV agents (one crate message per link) give the batched `rsdfm eval` path's outputs."""
+    run_demo(session_config(tiny_checkpoint, frames=1), tmp_path, progress=False)
+    live = json.loads((tmp_path / "detections.json").read_text())["frames"][0]["uavs"]
+    model, config = load_checkpoint_of(read_session(tmp_path / "session.mcap")), load_config("tiny")
+    dataset = make_dataset(config, FIXTURE, "val")
+    with torch.no_grad():
+        outputs = model(*frame_inputs(collate([dataset[0]])), modes=("no_collab", "rsdfm"))
+    for mode in ("no_collab", "rsdfm"):
+        batched = model.decode_detections(outputs.heads[mode], EVAL_SCORE_THRESHOLD)
+        for view, uav in enumerate(uav_ids(5)):
+            ours = live[str(uav)][mode]
+            np.testing.assert_allclose(ours["scores"], batched[view]["scores"].numpy(), atol=1e-5)
+            np.testing.assert_allclose(ours["boxes"], batched[view]["boxes"].numpy(), atol=1e-4)
+            assert ours["labels"] == batched[view]["labels"].tolist()
+
+
+def test_corrupted_message_is_skipped_with_a_warning(live_session: Path, tmp_path: Path) -> None:
+    session = read_session(live_session / "session.mcap")
+    (sender, stamp), data = next(iter(sorted(session.collab.items())))
+    broken = bytearray(data)
+    broken[len(broken) // 2] ^= 0xFF
+    session.collab[(sender, stamp)] = bytes(broken)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        frames = replay(session, load_checkpoint_of(session))
+    messages = [str(w.message) for w in caught if issubclass(w.category, CorruptMessageWarning)]
+    assert messages and all(f"from UAV {sender}" in m and "frame 0" in m for m in messages)
+    for receiver, modes in frames[0]["uavs"].items():
+        assert sender not in modes["rsdfm"]["peers"] or int(receiver) == sender
+    assert len(frames) == 2
+
+
+def test_replay_rejects_a_changed_or_missing_checkpoint(live_session: Path, tmp_path: Path) -> None:
+    session = read_session(live_session / "session.mcap")
+    with pytest.raises(InputError, match="does not exist"):
+        load_checkpoint_of(session, tmp_path / "missing.pt")
+    other = tmp_path / "other.pt"
+    config = load_config("tiny")
+    save_checkpoint(other, build_model(config), config, note="different weights")
+    with pytest.raises(InputError, match="SHA-256"):
+        load_checkpoint_of(session, other)
+
+
+def run_cli(*args: str, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "rsdfm.cli", *args], capture_output=True, text=True, **kwargs
+    )
+
+
+def test_cli_replay_and_inspect_of_a_session(live_session: Path, tmp_path: Path) -> None:
+    out = tmp_path / "replayed.json"
+    result = run_cli("replay", str(live_session / "session.mcap"), "--json", str(out))
+    assert result.returncode == 0, result.stderr
+    assert json.loads(out.read_text()) == json.loads((live_session / "detections.json").read_text())
+    result = run_cli("inspect", str(live_session / "session.mcap"), "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)["session"]
+    assert info["frames_recovered"] == 2 and not info["truncated"]
+    outcomes = info["link_outcomes_by_receiver"]
+    assert sum(sum(c.values()) for c in outcomes.values()) == 2 * 5 * 4
+
+
+def test_cli_bad_inputs_are_one_line_errors(live_session: Path, tmp_path: Path) -> None:
+    missing = run_cli("replay", str(tmp_path / "nope.mcap"))
+    assert missing.returncode == 3 and len(missing.stderr.strip().splitlines()) == 1
+    not_a_session = tmp_path / "plain.mcap"
+    with codec.Recorder(str(not_a_session), {"k": "v"}) as recorder:
+        recorder.write(
+            codec.encode(
+                {"high": np.zeros((2, 4, 4), np.float32), "low": np.zeros((2, 2, 2), np.float32)},
+                sender=1,
+                seq=0,
+                stamp_ns=0,
+                pose=(0, 0, 0),
+                altitude=30,
+                grid=(-2, 2, -2, 2, 1),
+                window=2,
+            ),
+            0,
+        )
+    result = run_cli("replay", str(not_a_session))
+    assert result.returncode == 3 and "not a session recording" in result.stderr
+    bad_config = tmp_path / "bad.yaml"
+    bad_config.write_text(yaml.safe_dump({"session": {"frames": 0}}))
+    result = run_cli("demo", "--config", str(bad_config), "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_other_format_version_is_rejected(live_session: Path, tmp_path: Path) -> None:
+    recording = tmp_path / "future.mcap"
+    metadata = {"config": "{}", "checkpoint": "x.pt", "checkpoint_sha256": "0", "format_version": "999"}
+    with codec.Recorder(str(recording), metadata, name="rsdfm.session"):
+        pass
+    with pytest.raises(InputError, match="format version 999"):
+        read_session(recording)
+
+
+def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    config = tmp_path / "long.yaml"
+    values = session_config(tiny_checkpoint, frames=10).to_dict()
+    config.write_text(yaml.safe_dump({"session": values}))
+    out = tmp_path / "killed"
+    partial = out / "session.mcap.partial"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rsdfm.cli", "demo", "--config", str(config), "--out", str(out), "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    # Kill once at least one chunk has been flushed and the session is still running.
+    while time.monotonic() < deadline and process.poll() is None:
+        if partial.exists() and partial.stat().st_size > 3 * 1024 * 1024:
+            break
+        time.sleep(0.05)
+    if process.poll() is not None:
+        pytest.fail("the session ended before it could be killed; raise frames")
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = codec.RecordingReader(str(partial))
+        recovered = list(reader)
+    assert reader.truncated and recovered
+    # Every message PyPI's reader can get out of the cut file, ours gets too.
+    independent = 0
+    with open(partial, "rb") as file:
+        try:
+            for _ in make_reader(file).iter_messages():
+                independent += 1
+        except Exception:  # the independent reader stops at the cut with its own error
+            pass
+    assert len(recovered) >= independent
+    assert not (out / "session.mcap").exists()
