@@ -247,9 +247,10 @@ def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_p
         stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 120
-    # Kill once at least one chunk has been flushed and the session is still running.
+    # Kill once the first chunk has been flushed (before it the file holds only the MCAP header, well
+    # under 64 KiB) while the session is still running.
     while time.monotonic() < deadline and process.poll() is None:
-        if partial.exists() and partial.stat().st_size > 3 * 1024 * 1024:
+        if partial.exists() and partial.stat().st_size > 64 * 1024:
             break
         time.sleep(0.05)
     if process.poll() is not None:

@@ -122,10 +122,16 @@ class Recorder:
     """Writes a chunked, zstd-compressed MCAP recording; writes a metadata record ``name`` on creation."""
 
     def __init__(
-        self, path: str | PathLike[str], metadata: dict[str, str], *, name: str = "session"
+        self,
+        path: str | PathLike[str],
+        metadata: dict[str, str],
+        *,
+        name: str = "session",
+        chunk_size: int = 1048576,
     ) -> None: ...
-    def write(self, data: bytes, log_time_ns: int) -> None:
-        """Records a wire message on ``/uav/<sender>/collab``; a bad message raises its decode error."""
+    def write(self, data: bytes, log_time_ns: int, *, topic: str | None = None) -> None:
+        """Records a wire message on ``topic`` (default ``/uav/<sender>/collab``); a bad message raises
+        its decode error."""
     def write_json(
         self, topic: str, schema_name: str, schema_json: str, message_json: bytes, log_time_ns: int
     ) -> None:

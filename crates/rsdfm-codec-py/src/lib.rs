@@ -359,9 +359,11 @@ impl PyRecorder {
         Ok(PyRecorder { inner: Mutex::new(recorder) })
     }
 
-    /// Records a wire message on `/uav/<sender>/collab` (the sender comes from its verified header).
-    fn write(&self, py: Python<'_>, data: &[u8], log_time_ns: u64) -> PyResult<()> {
-        self.with(py, |r| r.write_message(data, log_time_ns))
+    /// Records a wire message on `topic`, by default `/uav/<sender>/collab` (the sender comes from its
+    /// verified header).
+    #[pyo3(signature = (data, log_time_ns, *, topic = None))]
+    fn write(&self, py: Python<'_>, data: &[u8], log_time_ns: u64, topic: Option<&str>) -> PyResult<()> {
+        self.with(py, |r| r.write_message_on(topic, data, log_time_ns))
     }
 
     /// Records a JSON message on `topic` with a `jsonschema` schema.

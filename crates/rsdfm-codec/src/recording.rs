@@ -140,11 +140,19 @@ impl Recorder {
 
     /// Records a wire message (verified first) on its sender's `/uav/<id>/collab` channel.
     pub fn write_message(&mut self, data: &[u8], log_time_ns: u64) -> Result<()> {
+        self.write_message_on(None, data, log_time_ns)
+    }
+
+    /// Records a wire message (verified first) on `topic`, or on its sender's `/uav/<id>/collab` channel
+    /// when `topic` is `None`. Other topics carry wire messages that are recorded but never sent, such as
+    /// a UAV's own BEV kept so that a replay can rebuild its fusion.
+    pub fn write_message_on(&mut self, topic: Option<&str>, data: &[u8], log_time_ns: u64) -> Result<()> {
         let info = wire::decode_header(data)?;
         let sender = info.header.sender;
         let channel_metadata = BTreeMap::from([("sender".to_string(), sender.to_string())]);
+        let topic = topic.map_or_else(|| collab_topic(sender), str::to_string);
         let id = self.channel(
-            &collab_topic(sender),
+            &topic,
             COLLAB_SCHEMA_NAME,
             COLLAB_SCHEMA_ENCODING,
             &collab_schema_data(),

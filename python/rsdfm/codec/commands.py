@@ -279,7 +279,7 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
                 stats["bytes"] += len(data)
         channels = [dict(channel) for channel in reader.channels]
         metadata = {key: dict(values) for key, values in reader.metadata.items()}
-    return {
+    info: dict[str, Any] = {
         "kind": "recording",
         "file": name,
         "file_bytes": Path(path).stat().st_size,
@@ -292,6 +292,14 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
         "truncated": reader.truncated,
         "warnings": list(reader.warnings),
     }
+    # A collaboration session's recording also says what each link did (rsdfm.session knows the layout).
+    from rsdfm.session.recording import SESSION_METADATA
+
+    if SESSION_METADATA in metadata:
+        from rsdfm.session.replay import describe_session
+
+        info["session"] = describe_session(Path(path))
+    return info
 
 
 def _message_table(info: dict[str, Any]) -> str:
@@ -328,6 +336,18 @@ def _recording_table(info: dict[str, Any]) -> str:
             f"  sender {sender:<6} {stats['messages']:>6} messages {stats['bytes']:>12} bytes "
             f"({mean:.0f}/msg)"
         )
+    session = info.get("session")
+    if session is not None:
+        lines.append(
+            f"  session: {session['frames_recovered']} of {session['frames_configured']} frames recovered, "
+            f"{session['quant']} on the wire (zstd {session['zstd_level']}), "
+            f"checkpoint {session['checkpoint']}"
+        )
+        for sender, size in session["bytes_per_frame_by_sender"].items():
+            lines.append(f"  UAV {sender:<4} sends {size:.0f} bytes/frame")
+        for receiver, outcomes in session["link_outcomes_by_receiver"].items():
+            counts = ", ".join(f"{count} {status}" for status, count in sorted(outcomes.items()))
+            lines.append(f"  UAV {receiver:<4} received: {counts}")
     lines.extend(f"  metadata {key}: {values}" for key, values in info["metadata"].items())
     lines.extend(f"  warning: {warning}" for warning in info["warnings"])
     return "\n".join(lines)

@@ -81,11 +81,7 @@ class SessionResult:
     frames: list[FrameResult] = field(default_factory=list)
 
     def detections_json(self) -> dict[str, Any]:
-        return {
-            "classes": list(CLASSES),
-            "frame": "ego ground frame",
-            "frames": [f.detections_json() for f in self.frames],
-        }
+        return detections_document([frame.detections_json() for frame in self.frames])
 
     def ego_frames(self, uav: int | None, mode: str) -> list[EgoFrame]:
         """Metric inputs of one UAV (or every UAV with ``None``) in one mode."""

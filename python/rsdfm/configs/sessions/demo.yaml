@@ -8,7 +8,7 @@ session:
   quant: int8
   zstd_level: 3
   link:
-    bandwidth_bytes_per_s: 4.0e6
+    bandwidth_bytes_per_s: 4000000.0
     latency_s: 0.02
     loss_probability: 0.02
     deadline_s: 0.25
