@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from rsdfm import __version__
-from rsdfm.errors import RsdfmError
+from rsdfm.errors import InputError, RsdfmError
 
 # Modules that register subcommands, in the order they appear in `rsdfm --help`.
 COMMAND_MODULES = (
@@ -34,28 +34,31 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="rsdfm", description=__doc__.splitlines()[0])
+    parser = _Parser(
+        prog="rsdfm",
+        description="RS-DFM multi-UAV collaborative perception: simulate data, train and evaluate the model, "
+        "run and replay recorded collaboration sessions, and encode, decode and inspect wire messages.",
+    )
     parser.add_argument("--version", action="version", version=f"rsdfm {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:  # a real import error inside an existing module must surface
-                raise
-            continue
-        module.register(subparsers)
+        importlib.import_module(name).register(subparsers)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; user mistakes become one line on stderr and exit 2 or 3."""
+    from rsdfm.codec import CodecError
+
     args = build_parser().parse_args(argv)
     try:
         status = args.handler(args)
     except RsdfmError as exc:
         print(f"rsdfm {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except CodecError as exc:  # a corrupt message or recording that no handler put in context
+        print(f"rsdfm {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return InputError.exit_code
     except BrokenPipeError:
         # A downstream `head` closed the pipe: not an error of ours.
         return 0
