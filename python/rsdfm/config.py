@@ -166,14 +166,21 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
-def _read_yaml(name_or_path: str, seen: tuple[str, ...] = ()) -> dict[str, Any]:
+def read_yaml_config(
+    name_or_path: str, directory: Path = CONFIG_DIR, seen: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """The mapping in a YAML config: a path, or a name (no suffix) of a file in ``directory``.
+
+    A ``base: NAME`` key inherits from another config, looked up beside the file first, then in
+    ``directory``; the file's own values override the base's.
+    """
     import yaml
 
     path = Path(name_or_path)
     if not path.suffix:
-        path = CONFIG_DIR / f"{name_or_path}.yaml"
+        path = directory / f"{name_or_path}.yaml"
     if not path.is_file():
-        available = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.yaml")))
+        available = ", ".join(sorted(p.stem for p in directory.glob("*.yaml")))
         raise UsageError(f"no config {name_or_path!r} (a path, or one of: {available})")
     if str(path.resolve()) in seen:
         raise UsageError(f"config {path} inherits from itself")
@@ -188,13 +195,13 @@ def _read_yaml(name_or_path: str, seen: tuple[str, ...] = ()) -> dict[str, Any]:
         # A base is looked up beside the file first, then among the shipped configs.
         beside = path.parent / f"{base}.yaml"
         base_ref = str(beside) if beside.is_file() else str(base)
-        values = _merge(_read_yaml(base_ref, (*seen, str(path.resolve()))), values)
+        values = _merge(read_yaml_config(base_ref, directory, (*seen, str(path.resolve()))), values)
     return values
 
 
 def load_config(name_or_path: str) -> RunConfig:
     """The run config named ``name_or_path`` (a file in rsdfm/configs without suffix, or a YAML path)."""
-    values = _read_yaml(name_or_path)
+    values = read_yaml_config(name_or_path)
     values.setdefault("name", Path(name_or_path).stem)
     return config_from_dict(values)
 

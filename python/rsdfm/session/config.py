@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rsdfm.config import CONFIG_DIR, build_dataclass
+from rsdfm.config import CONFIG_DIR, build_dataclass, read_yaml_config
 from rsdfm.errors import UsageError
 from rsdfm.session.link import LinkConfig
 
@@ -57,18 +57,7 @@ def resolve_path(value: str) -> Path:
 
 def load_session_config(name_or_path: str) -> SessionConfig:
     """A session config: a YAML path, or the name of one in ``rsdfm/configs/sessions`` (e.g. ``demo``)."""
-    import yaml
-
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = SESSION_CONFIG_DIR / f"{name_or_path}.yaml"
-    if not path.is_file():
-        available = ", ".join(sorted(p.stem for p in SESSION_CONFIG_DIR.glob("*.yaml")))
-        raise UsageError(f"no session config {name_or_path!r} (a path, or one of: {available})")
-    try:
-        values = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise UsageError(f"session config {path} is not valid YAML: {exc}") from None
+    values = read_yaml_config(name_or_path, SESSION_CONFIG_DIR)
     return session_config_from_dict(values.get("session", values))
 
 
