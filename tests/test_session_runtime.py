@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import signal
@@ -35,12 +36,25 @@ from rsdfm.train.trainer import make_dataset, save_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "fixtures" / "airco-tiny"
-FOXGLOVE_SCHEMA_NAMES = {
-    "foxglove.Grid",
-    "foxglove.SceneUpdate",
-    "foxglove.FrameTransform",
-    "foxglove.CompressedImage",
+# The top-level fields of Foxglove's message schemas, written out here independently of our own schemas
+# (rsdfm.session.foxglove), so that a misspelt field cannot hide in both.
+FOXGLOVE_FIELDS = {
+    "foxglove.Grid": {
+        "timestamp",
+        "frame_id",
+        "pose",
+        "column_count",
+        "cell_size",
+        "row_stride",
+        "cell_stride",
+        "fields",
+        "data",
+    },
+    "foxglove.FrameTransform": {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"},
+    "foxglove.CompressedImage": {"timestamp", "frame_id", "data", "format"},
+    "foxglove.SceneUpdate": {"deletions", "entities"},
 }
+FOXGLOVE_SCHEMA_NAMES = set(FOXGLOVE_FIELDS)
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +138,10 @@ def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_sessio
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if schema.name in SCHEMAS:
                 assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
-                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                decoded = json.loads(message.data)
+                jsonschema.validate(decoded, json.loads(schema.data))
+                assert set(decoded) == FOXGLOVE_FIELDS[schema.name]
+                check_foxglove_semantics(schema.name, decoded)
             if channel.topic.endswith("/collab"):
                 assert channel.message_encoding == codec.MESSAGE_ENCODING
                 codec.decode(message.data)
@@ -135,6 +152,23 @@ def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_sessio
     assert schema_names >= FOXGLOVE_SCHEMA_NAMES
     assert counts["/uav/1/collab"] == 2 and counts["/uav/5/camera"] == 2 and counts["/uav/3/bev"] == 2
     assert "rsdfm.session" in metadata and "checkpoint_sha256" in metadata["rsdfm.session"]
+
+
+def check_foxglove_semantics(name: str, message: dict[str, Any]) -> None:
+    """What a schema cannot say: grid bytes match the declared layout, box updates replace the last."""
+    if name == "foxglove.Grid":
+        data = base64.b64decode(message["data"])
+        assert message["fields"] == [{"name": "value", "offset": 0, "type": 7}]  # FLOAT32
+        assert message["cell_stride"] == 4 and message["row_stride"] == 4 * message["column_count"]
+        assert len(data) % message["row_stride"] == 0
+    elif name == "foxglove.SceneUpdate":
+        assert [d["type"] for d in message["deletions"]] == [1]  # ALL: previous frame's boxes go
+        for entity in message["entities"]:
+            (cube,) = entity["cubes"]
+            assert min(cube["size"].values()) > 0
+    elif name == "foxglove.FrameTransform":
+        q = message["rotation"]
+        assert abs(sum(v * v for v in q.values()) - 1) < 1e-6  # from float32 camera poses
 
 
 def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: Path) -> None:

@@ -48,15 +48,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; user mistakes become one line on stderr and exit 2 or 3."""
-    from rsdfm.codec import CodecError
-
     args = build_parser().parse_args(argv)
     try:
         status = args.handler(args)
     except RsdfmError as exc:
         print(f"rsdfm {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except CodecError as exc:  # a corrupt message or recording that no handler put in context
+    except OSError as exc:  # an unreadable input or an unwritable output path
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"rsdfm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return InputError.exit_code
+    except Exception as exc:
+        # A corrupt message or recording that no handler put in context. The extension is looked up
+        # only here, so that `rsdfm --help` works before it is built.
+        codec_error = getattr(sys.modules.get("rsdfm._codec"), "CodecError", None)
+        if codec_error is None or not isinstance(exc, codec_error):
+            raise
         print(f"rsdfm {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return InputError.exit_code
     except BrokenPipeError:

@@ -259,15 +259,16 @@ fn warp_typed<'py, T: Sample + Element>(
         None => readonly.as_slice().map_err(|e| CodecError::new_err(e.to_string()))?,
     };
     let grid = grid_of(grid);
+    // Checked before the plan is built: a wrong grid must not cost a plan's allocation for its cells.
+    let cells = grid.shape().map_err(to_py)?;
+    if cells != (shape[1], shape[2]) {
+        return Err(to_py(Error::InvalidArgument(format!(
+            "features of shape {shape:?} do not match the grid's {cells:?} cells"
+        ))));
+    }
     let out = py
         .detach(|| {
             let plan = WarpPlan::<T>::new(pose_of(src_pose), pose_of(dst_pose), &grid)?;
-            if plan.shape() != (shape[1], shape[2]) {
-                return Err(Error::InvalidArgument(format!(
-                    "features of shape {shape:?} do not match the grid's {:?} cells",
-                    plan.shape()
-                )));
-            }
             if adjoint {
                 plan.apply_adjoint(values, shape[0])
             } else {

@@ -1,7 +1,7 @@
 //! MCAP session recordings (DESIGN.md §7).
 //!
 //! [`Recorder`] writes a chunked, zstd-compressed MCAP file: one channel per sender
-//! (`/uav/<id>/collab`, message encoding [`MESSAGE_ENCODING`], a schema naming the wire format), JSON
+//! (`/uav/<id>/collab`, message encoding [`MESSAGE_ENCODING`], whose schema is the wire format's spec), JSON
 //! channels (`jsonschema` schemas, e.g. Foxglove's `foxglove.Grid`), and metadata records.
 //!
 //! [`Recording::read`] scans a file linearly from the start and never relies on the summary section:
@@ -9,7 +9,7 @@
 //! cut at any byte yields every message of every complete chunk, then reports `truncated`.
 
 use crate::error::{CodecError, Result};
-use crate::wire::{self, FORMAT_VERSION, MESSAGE_ENCODING};
+use crate::wire::{self, MESSAGE_ENCODING};
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::{McapError, WriteOptions, Writer};
 use std::collections::{BTreeMap, HashMap};
@@ -19,8 +19,11 @@ use std::path::Path;
 
 /// Schema name of the collaboration channels.
 pub const COLLAB_SCHEMA_NAME: &str = "rsdfm.CollabMessage";
-/// Schema encoding of the collaboration channels: the schema data names the spec.
+/// Schema encoding of the collaboration channels: the schema data is the spec, as Markdown.
 pub const COLLAB_SCHEMA_ENCODING: &str = "rsdfm-wire-spec";
+/// Schema data of the collaboration channels: `docs/wire-format.md`, the normative spec of the messages
+/// (DESIGN.md §7: schema = the spec), so a recording carries the description of its own bytes.
+pub const COLLAB_SCHEMA_DATA: &str = include_str!("../../../docs/wire-format.md");
 /// Message encoding of JSON channels.
 pub const JSON_ENCODING: &str = "json";
 /// Schema encoding of JSON channels.
@@ -29,13 +32,6 @@ pub const JSONSCHEMA_ENCODING: &str = "jsonschema";
 /// The topic of sender `sender`'s collaboration messages.
 pub fn collab_topic(sender: u32) -> String {
     format!("/uav/{sender}/collab")
-}
-
-fn collab_schema_data() -> String {
-    format!(
-        "rsdfm collaboration message, wire format version {FORMAT_VERSION} ({MESSAGE_ENCODING}); \
-         specification: docs/wire-format.md"
-    )
 }
 
 fn recording_error(context: &str, e: impl std::fmt::Display) -> CodecError {
@@ -155,7 +151,7 @@ impl Recorder {
             &topic,
             COLLAB_SCHEMA_NAME,
             COLLAB_SCHEMA_ENCODING,
-            &collab_schema_data(),
+            COLLAB_SCHEMA_DATA,
             MESSAGE_ENCODING,
             channel_metadata,
         )?;

@@ -49,12 +49,14 @@ from rsdfm.geometry import BevGrid
 __all__ = [
     "FORMAT_VERSION",
     "MAGIC",
+    "MAX_ZSTD_LEVEL",
     "MCAP_MAGIC",
     "MESSAGE_ENCODING",
     "QUANTS",
     "BadMagicError",
     "ChecksumError",
     "CodecError",
+    "DamagedRecordingWarning",
     "EncodeError",
     "InvalidMessageError",
     "LimitExceededError",
@@ -65,6 +67,7 @@ __all__ = [
     "TruncatedError",
     "TruncatedRecordingWarning",
     "UnsupportedVersionError",
+    "check_bev_message",
     "codec_errors_as_input_errors",
     "collab_topic",
     "decode",
@@ -81,6 +84,11 @@ __all__ = [
 QUANTS = ("f32", "f16", "int8")
 #: The first bytes of every MCAP file (MCAP spec, "Magic").
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: zstd levels of the payload: 0 leaves it raw, 1..=22 compress (docs/wire-format.md).
+MAX_ZSTD_LEVEL = 22
+#: Message tensors on the full-resolution grid; ``low`` lives on that grid pooled by the window M.
+_FULL_GRID_TENSORS = ("high", "full", "bev")
+_COARSE_GRID_TENSORS = ("low",)
 
 Pose = tuple[float, float, float]
 Grid = tuple[float, float, float, float, float]
@@ -89,6 +97,10 @@ _COLLAB_TOPIC = re.compile(r"^/uav/(\d+)/collab$")
 
 class TruncatedRecordingWarning(UserWarning):
     """A recording ended mid-write; everything up to its last complete chunk was read."""
+
+
+class DamagedRecordingWarning(UserWarning):
+    """A complete recording had damaged chunks (or orphaned messages); every other message was read."""
 
 
 # --- argument checks ------------------------------------------------------------------------------
@@ -136,6 +148,16 @@ def _uint(name: str, value: Any, bits: int) -> int:
     if not 0 <= number < 1 << bits:
         raise ValueError(f"{name} must be in [0, 2^{bits}), got {number}")
     return number
+
+
+def _zstd_level(value: Any) -> int:
+    try:
+        level = operator.index(value)
+    except TypeError as exc:
+        raise ValueError(f"zstd_level must be an integer, got {value!r}") from exc
+    if not 0 <= level <= MAX_ZSTD_LEVEL:
+        raise ValueError(f"zstd_level must be 0 (off) or a level in 1..{MAX_ZSTD_LEVEL}, got {level}")
+    return level
 
 
 def _map(name: str, array: Any, float64_ok: bool = False) -> np.ndarray:
@@ -190,10 +212,11 @@ def encode(
         grid: ``(x_min, x_max, y_min, y_max, resolution)`` of the full-resolution maps, metres.
         window: HLFDC window M (``low`` is ``high`` average-pooled by M).
         quant: ``"f32"`` (lossless), ``"f16"`` (IEEE half) or ``"int8"`` (per-channel affine).
-        zstd_level: 0 for no compression, else the zstd level applied to the payload.
+        zstd_level: 0 for no compression, else the zstd level (1..22) applied to the payload.
 
     Raises:
-        EncodeError: non-finite values, a tensor that is not 3-D, an unknown quantiser, a bad header field.
+        EncodeError: non-finite values, a tensor that is not 3-D, an unknown quantiser, a bad header field
+            or zstd level.
     """
     try:
         if not isinstance(tensors, Mapping) or not tensors:
@@ -210,7 +233,7 @@ def encode(
             grid=_grid(grid),
             window=_uint("window", window, 32),
             quant=quant,
-            zstd_level=operator.index(zstd_level),
+            zstd_level=_zstd_level(zstd_level),
         )
     except (TypeError, ValueError) as exc:
         raise EncodeError(str(exc)) from None
@@ -219,6 +242,9 @@ def encode(
 
 def decode(data: bytes | bytearray | memoryview) -> Message:
     """Verify and decode one message; ``.tensors`` are float32 ``[C, Y, X]`` in the sender's frame.
+
+    The check is structural (what the wire format says); whether the tensors fit the header's grid is
+    :func:`check_bev_message`'s, which a receiver calls before warping them.
 
     Raises:
         CodecError: the subclass says why (truncated, bad magic, unsupported version, checksum, limits).
@@ -232,6 +258,41 @@ def decode_header(data: bytes | bytearray | memoryview) -> Message:
     The result has every field of :func:`decode`'s except ``.tensors``, which is empty.
     """
     return _codec.decode_header(_bytes(data))
+
+
+def check_bev_message(message: Message) -> None:
+    """Check that a decoded message's maps lie on its header's grid, as a receiver needs to warp them.
+
+    ``high``, ``full`` and ``bev`` must be ``[C, Y, X]`` with ``(Y, X) = grid_shape(message.grid)``;
+    ``low`` must be ``[C, Y // M, X // M]`` with M = ``message.window``. Works on :func:`decode` and
+    :func:`decode_header` results alike (it reads ``tensor_specs``). :func:`decode` does not call it:
+    the wire format itself allows any named tensors.
+
+    Raises:
+        InvalidMessageError: a tensor of another name, another rank or another spatial shape, or a
+            grid or window that gives no cells.
+    """
+    try:
+        rows, cols = grid_shape(message.grid)
+    except ValueError as exc:
+        raise InvalidMessageError(f"message grid: {exc}") from None
+    window = message.window
+    for name, _, shape, _ in message.tensor_specs:
+        if name in _FULL_GRID_TENSORS:
+            cells, where = (rows, cols), f"grid {message.grid}"
+        elif name in _COARSE_GRID_TENSORS:
+            if window < 1 or rows // window < 1 or cols // window < 1:
+                raise InvalidMessageError(
+                    f"tensor {name!r}: window {window} gives no cells on the {rows}×{cols} grid"
+                )
+            cells, where = (rows // window, cols // window), f"grid {message.grid} pooled by {window}"
+        else:
+            known = ", ".join(repr(n) for n in _FULL_GRID_TENSORS + _COARSE_GRID_TENSORS)
+            raise InvalidMessageError(f"tensor {name!r} is not a BEV map (expected {known})")
+        if len(shape) != 3 or tuple(shape[1:]) != cells:
+            raise InvalidMessageError(
+                f"tensor {name!r} has shape {list(shape)}, expected [C, {cells[0]}, {cells[1]}] on {where}"
+            )
 
 
 # --- SE(2) warp -----------------------------------------------------------------------------------
@@ -291,7 +352,9 @@ def read_recording(path: str | os.PathLike[str]) -> Iterator[tuple[int, int, byt
     """``(sender, log_time_ns, message bytes)`` of every collaboration message, in log-time order.
 
     Other channels (Foxglove views) are skipped. A file cut off mid-write yields every message of its
-    complete chunks and then warns with :class:`TruncatedRecordingWarning` instead of raising.
+    complete chunks and then warns with :class:`TruncatedRecordingWarning` instead of raising; a complete
+    file with damaged chunks yields every other message and then warns with
+    :class:`DamagedRecordingWarning`.
 
     Raises:
         RecordingError: the file is not an MCAP recording at all.
@@ -306,6 +369,9 @@ def read_recording(path: str | os.PathLike[str]) -> Iterator[tuple[int, int, byt
         warnings.warn(
             f"{os.fspath(path)}: truncated recording: {detail}", TruncatedRecordingWarning, stacklevel=2
         )
+    elif reader.warnings:
+        detail = "; ".join(reader.warnings)
+        warnings.warn(f"{os.fspath(path)}: damaged recording: {detail}", DamagedRecordingWarning, stacklevel=2)
 
 
 @contextlib.contextmanager

@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     encode.add_argument("input", metavar="IN", help="input .npz, or - for stdin")
     encode.add_argument("-o", "--output", default="-", metavar="OUT", help="message file, or - for stdout")
     encode.add_argument("--quant", choices=("f32", "f16", "int8"), default="f32", help="tensor encoding")
-    encode.add_argument("--zstd", type=int, default=0, metavar="LEVEL", help="zstd level, 0 = uncompressed")
+    encode.add_argument("--zstd", type=int, default=0, metavar="LEVEL", help="zstd level 1..22, 0 = uncompressed")
     encode.set_defaults(handler=run_encode)
 
     decode = subparsers.add_parser(
@@ -181,8 +181,8 @@ def load_message_npz(data: bytes, name: str) -> tuple[dict[str, Any], dict[str, 
 def run_encode(args: argparse.Namespace) -> int:
     from rsdfm import codec
 
-    if args.zstd < 0:
-        raise UsageError(f"--zstd must be 0 (off) or a positive level, got {args.zstd}")
+    if not 0 <= args.zstd <= codec.MAX_ZSTD_LEVEL:
+        raise UsageError(f"--zstd must be 0 (off) or a level in 1..{codec.MAX_ZSTD_LEVEL}, got {args.zstd}")
     name = _name(args.input)
     tensors, header = load_message_npz(read_input(args.input), name)
     with codec.codec_errors_as_input_errors(name):
@@ -360,7 +360,7 @@ def run_inspect(args: argparse.Namespace) -> int:
     if args.input == "-":
         data = read_input("-")
         if data.startswith(codec.MCAP_MAGIC):
-            # The MCAP reader seeks, so a piped recording is spooled to a temporary file first.
+            # RecordingReader opens a path, so a piped recording is spooled to a temporary file first.
             with tempfile.NamedTemporaryFile(suffix=".mcap") as spool:
                 spool.write(data)
                 spool.flush()

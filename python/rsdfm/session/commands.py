@@ -60,11 +60,8 @@ def run_replay(args: argparse.Namespace) -> int:
     if not args.recording.is_file():
         raise InputError(f"recording {args.recording} does not exist")
     session = read_session(args.recording)
-    if session.truncated:
-        print(
-            f"rsdfm replay: warning: {args.recording} is truncated; replaying its complete chunks",
-            file=sys.stderr,
-        )
+    for warning in session.warnings:  # a cut-off file or a damaged chunk: replay what is intact
+        print(f"rsdfm replay: warning: {args.recording}: {warning}", file=sys.stderr)
     frames = replay(session, load_checkpoint_of(session, args.checkpoint))
     text = json.dumps(detections_document(frames), indent=1)
     if args.json is None:

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import base64
 import json
-import math
 from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
-from rsdfm.geometry import BevGrid
+from rsdfm.geometry import BevGrid, matrix_to_quaternion, yaw_to_quaternion
 
 _NUMBER = {"type": "number"}
 _STRING = {"type": "string"}
@@ -51,6 +50,7 @@ _COLOR = {
     "required": ["r", "g", "b", "a"],
 }
 _BASE64 = {"type": "string", "contentEncoding": "base64"}
+DELETE_ALL = 1  # foxglove.SceneEntityDeletionType.ALL
 
 
 def _message_schema(title: str, properties: dict[str, Any]) -> dict[str, Any]:
@@ -86,7 +86,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "foxglove.SceneUpdate": _message_schema(
         "foxglove.SceneUpdate",
         {
-            "deletions": {"type": "array"},
+            "deletions": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "timestamp": _TIME,
+                        "type": {"type": "integer", "enum": [0, 1]},
+                        "id": _STRING,
+                    },
+                    "required": ["timestamp", "type", "id"],
+                },
+            },
             "entities": {
                 "type": "array",
                 "items": {
@@ -159,27 +170,9 @@ def _time(stamp_ns: int) -> dict[str, int]:
     return {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000}
 
 
-def _yaw_quaternion(yaw: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
-
-
-def _matrix_quaternion(rotation: np.ndarray) -> dict[str, float]:
-    """Unit quaternion of a 3×3 rotation (Shepperd's method, stable for every rotation)."""
-    m = rotation
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+def _quaternion(wxyz: np.ndarray) -> dict[str, float]:
+    w, x, y, z = (float(v) for v in wxyz)
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def ground_frame_transform(uav_id: int, ground_pose: Sequence[float], stamp_ns: int) -> dict[str, Any]:
@@ -190,7 +183,7 @@ def ground_frame_transform(uav_id: int, ground_pose: Sequence[float], stamp_ns: 
         "parent_frame_id": "world",
         "child_frame_id": uav_frame(uav_id),
         "translation": {"x": x, "y": y, "z": 0.0},
-        "rotation": _yaw_quaternion(yaw),
+        "rotation": _quaternion(yaw_to_quaternion(yaw)),
     }
 
 
@@ -202,7 +195,7 @@ def camera_frame_transform(uav_id: int, cam_to_world: np.ndarray, stamp_ns: int)
         "parent_frame_id": "world",
         "child_frame_id": f"{uav_frame(uav_id)}/camera",
         "translation": {"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
-        "rotation": _matrix_quaternion(cam_to_world[:3, :3]),
+        "rotation": _quaternion(matrix_to_quaternion(cam_to_world[:3, :3])),
     }
 
 
@@ -233,11 +226,11 @@ def box_scene(
     stamp_ns: int,
     color: tuple[float, float, float, float],
     id_prefix: str,
-    lifetime_ns: int,
 ) -> dict[str, Any]:
     """`foxglove.SceneUpdate` with one cube per box ``(x, y, z, w, l, h, yaw, ...)`` in ``frame_id``.
 
-    The cube's x axis is the box heading, so its size is ``(l, w, h)``.
+    The cube's x axis is the box heading, so its size is ``(l, w, h)``. The update first deletes every
+    entity of the topic, so each frame's boxes replace the previous frame's (entities never expire).
     """
     r, g, b, a = color
     entities = []
@@ -248,19 +241,23 @@ def box_scene(
                 "timestamp": _time(stamp_ns),
                 "frame_id": frame_id,
                 "id": f"{id_prefix}{index}",
-                "lifetime": {"sec": lifetime_ns // 1_000_000_000, "nsec": lifetime_ns % 1_000_000_000},
+                "lifetime": {"sec": 0, "nsec": 0},
                 "frame_locked": False,
                 "metadata": [{"key": "label", "value": label}],
                 "cubes": [
                     {
-                        "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": _yaw_quaternion(yaw)},
+                        "pose": {
+                            "position": {"x": x, "y": y, "z": z},
+                            "orientation": _quaternion(yaw_to_quaternion(yaw)),
+                        },
                         "size": {"x": length, "y": w, "z": h},
                         "color": {"r": r, "g": g, "b": b, "a": a},
                     }
                 ],
             }
         )
-    return {"deletions": [], "entities": entities}
+    deletions = [{"timestamp": _time(stamp_ns), "type": DELETE_ALL, "id": ""}]
+    return {"deletions": deletions, "entities": entities}
 
 
 def compressed_image(jpeg: bytes, frame_id: str, stamp_ns: int) -> dict[str, Any]:

@@ -64,10 +64,6 @@ GT_COLOR = (0.1, 0.8, 0.2, 0.35)
 PREDICTION_COLOR = (0.9, 0.2, 0.1, 0.6)
 
 
-def collab_topic(uav_id: int) -> str:
-    return f"/uav/{uav_id}/collab"
-
-
 def local_topic(uav_id: int) -> str:
     return f"/uav/{uav_id}/local"
 
@@ -105,13 +101,16 @@ class SessionRecorder:
     ) -> None:
         self._recorder.write_json(topic, schema_name, schema, foxglove.encode(message), stamp_ns)
 
+    def _foxglove(self, topic: str, schema_name: str, message: dict[str, Any], stamp_ns: int) -> None:
+        self._json(topic, schema_name, foxglove.schema_json(schema_name), message, stamp_ns)
+
     def frame(self, seq: int, sample_token: str, stamp_ns: int) -> None:
         """The start of frame ``seq``: which dataset sample it plays."""
         message = {"seq": seq, "sample_token": sample_token}
         self._json(FRAME_TOPIC, FRAME_SCHEMA_NAME, json.dumps(FRAME_SCHEMA), message, stamp_ns)
 
     def sent_message(self, data: bytes, stamp_ns: int) -> None:
-        """A wire message as it left its sender."""
+        """A wire message as it left its sender (on its ``/uav/<id>/collab`` channel)."""
         self._recorder.write(data, stamp_ns)
 
     def local_bev(self, data: bytes, uav_id: int, stamp_ns: int) -> None:
@@ -119,6 +118,7 @@ class SessionRecorder:
         self._recorder.write(data, stamp_ns, topic=local_topic(uav_id))
 
     def deliveries(self, receiver: int, frame: int, deliveries: Sequence[Delivery], stamp_ns: int) -> None:
+        """What the link did with each peer message of ``frame`` addressed to ``receiver``."""
         message = {
             "receiver": receiver,
             "frame": frame,
@@ -134,37 +134,20 @@ class SessionRecorder:
         buffer = io.BytesIO()
         Image.fromarray(image).save(buffer, format="JPEG", quality=85)
         frame_id = f"{foxglove.uav_frame(uav_id)}/camera"
-        name = "foxglove.CompressedImage"
-        self._json(
-            f"/uav/{uav_id}/camera",
-            name,
-            foxglove.schema_json(name),
-            foxglove.compressed_image(buffer.getvalue(), frame_id, stamp_ns),
-            stamp_ns,
-        )
-        name = "foxglove.FrameTransform"
-        self._json(
-            "/tf",
-            name,
-            foxglove.schema_json(name),
-            foxglove.camera_frame_transform(uav_id, cam_to_world, stamp_ns),
-            stamp_ns,
-        )
+        image_message = foxglove.compressed_image(buffer.getvalue(), frame_id, stamp_ns)
+        self._foxglove(f"/uav/{uav_id}/camera", "foxglove.CompressedImage", image_message, stamp_ns)
+        transform = foxglove.camera_frame_transform(uav_id, cam_to_world, stamp_ns)
+        self._foxglove("/tf", "foxglove.FrameTransform", transform, stamp_ns)
 
     def ground_frame(self, uav_id: int, ground_pose: Sequence[float], stamp_ns: int) -> None:
-        name = "foxglove.FrameTransform"
-        self._json(
-            "/tf",
-            name,
-            foxglove.schema_json(name),
-            foxglove.ground_frame_transform(uav_id, ground_pose, stamp_ns),
-            stamp_ns,
-        )
+        """UAV ``uav_id``'s ground frame in the world."""
+        transform = foxglove.ground_frame_transform(uav_id, ground_pose, stamp_ns)
+        self._foxglove("/tf", "foxglove.FrameTransform", transform, stamp_ns)
 
     def bev_heatmap(self, uav_id: int, heat: np.ndarray, grid: BevGrid, stamp_ns: int) -> None:
-        name = "foxglove.Grid"
+        """A ``[Y, X]`` map in UAV ``uav_id``'s ground frame."""
         message = foxglove.bev_grid(heat, grid, foxglove.uav_frame(uav_id), stamp_ns)
-        self._json(f"/uav/{uav_id}/bev", name, foxglove.schema_json(name), message, stamp_ns)
+        self._foxglove(f"/uav/{uav_id}/bev", "foxglove.Grid", message, stamp_ns)
 
     def boxes(
         self,
@@ -175,9 +158,8 @@ class SessionRecorder:
         stamp_ns: int,
         *,
         ground_truth: bool,
-        lifetime_ns: int,
     ) -> None:
-        name = "foxglove.SceneUpdate"
+        """Boxes ``[K, 9]`` in ``frame_id``; each update replaces the topic's previous boxes."""
         message = foxglove.box_scene(
             boxes,
             labels,
@@ -185,6 +167,5 @@ class SessionRecorder:
             stamp_ns,
             GT_COLOR if ground_truth else PREDICTION_COLOR,
             "gt_" if ground_truth else "det_",
-            lifetime_ns,
         )
-        self._json(topic, name, foxglove.schema_json(name), message, stamp_ns)
+        self._foxglove(topic, "foxglove.SceneUpdate", message, stamp_ns)

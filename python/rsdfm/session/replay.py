@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from rsdfm import codec
-from rsdfm.errors import InputError
+from rsdfm.errors import InputError, UsageError
 from rsdfm.session.agent import LOCAL_BEV, Perception, perceive
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
 from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
@@ -70,20 +70,21 @@ def read_session(path: Path) -> RecordedSession:
                 checkpoint=Path(metadata["checkpoint"]),
                 checkpoint_sha256=metadata["checkpoint_sha256"],
             )
-        except (KeyError, json.JSONDecodeError) as exc:
+        except (KeyError, json.JSONDecodeError, UsageError) as exc:
             raise InputError(f"{path}: malformed '{SESSION_METADATA}' metadata ({exc})") from None
+        # Frames are keyed by their log time: it is unique per keyframe, and unlike a message's header it
+        # is still known when the message itself is corrupted.
         for topic, stamp_ns, data in reader:
-            if topic == FRAME_TOPIC:
-                session.frames.append({**json.loads(data), "stamp_ns": stamp_ns})
-                continue
             match = _UAV_TOPIC.match(topic)
-            if match is None:
-                continue
-            uav, kind = int(match.group(1)), match.group(2)
-            if kind == "link":
-                session.links[(uav, stamp_ns)] = json.loads(data)["deliveries"]
-            else:
-                getattr(session, kind)[(uav, stamp_ns)] = data
+            try:
+                if topic == FRAME_TOPIC:
+                    session.frames.append({**json.loads(data), "stamp_ns": stamp_ns})
+                elif match is not None and match.group(2) == "link":
+                    session.links[(int(match.group(1)), stamp_ns)] = json.loads(data)["deliveries"]
+                elif match is not None:
+                    getattr(session, match.group(2))[(int(match.group(1)), stamp_ns)] = data
+            except (KeyError, TypeError, json.JSONDecodeError) as exc:
+                raise InputError(f"{path}: malformed {topic} record at {stamp_ns} ns ({exc})") from None
         session.truncated = reader.truncated
         session.warnings = list(reader.warnings)
     return session

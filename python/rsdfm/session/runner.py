@@ -116,11 +116,8 @@ def run_session(
     ids = uav_ids(num_uavs)
     agents = {uav: UavAgent(uav, model, quant=quant, zstd_level=zstd_level) for uav in ids}
     result = SessionResult()
-    frame_period_ns = 0
     for seq, sample in enumerate(samples):
         stamp = stamp_ns_of(sample)
-        if seq:
-            frame_period_ns = stamp - stamp_ns_of(samples[seq - 1])
         recorder.frame(seq, sample["sample_token"], stamp)
         gt_boxes, gt_labels = ego_ground_truth(collate([sample]), grid)
         bytes_sent: dict[int, int] = {}
@@ -160,9 +157,7 @@ def run_session(
                 "rsdfm": agents[uav].perceive(delivered),
             }
             ground_truth[uav] = (gt_boxes[view].double().numpy(), gt_labels[view].numpy())
-            _record_outputs(
-                recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, stamp, frame_period_ns
-            )
+            _record_outputs(recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, stamp)
         frame = FrameResult(
             seq, sample["sample_token"], stamp, perceptions, ground_truth, bytes_sent, deliveries
         )
@@ -179,7 +174,6 @@ def _record_outputs(
     ground_truth: tuple[np.ndarray, np.ndarray],
     grid: BevGrid,
     stamp_ns: int,
-    lifetime_ns: int,
 ) -> None:
     """The Foxglove views of one ego's collaborative result: heat map, detections, GT."""
     frame_id = foxglove.uav_frame(uav)
@@ -192,7 +186,6 @@ def _record_outputs(
         [CLASSES[int(k)] for k in perception.labels[shown]],
         stamp_ns,
         ground_truth=False,
-        lifetime_ns=lifetime_ns,
     )
     gt_boxes, gt_labels = ground_truth
     recorder.boxes(
@@ -202,7 +195,6 @@ def _record_outputs(
         [CLASSES[int(k)] for k in gt_labels],
         stamp_ns,
         ground_truth=True,
-        lifetime_ns=lifetime_ns,
     )
 
 
