@@ -3,7 +3,7 @@ SHELL := /bin/bash
 VENV  := .venv
 PY    := $(VENV)/bin/python
 STAMP := .make
-RUST_SOURCES := Cargo.toml Cargo.lock $(shell find crates -name '*.rs' -o -name Cargo.toml 2>/dev/null)
+RUST_SOURCES := Cargo.toml Cargo.lock docs/wire-format.md $(shell find crates -name '*.rs' -o -name Cargo.toml 2>/dev/null)
 
 .PHONY: all setup build demo test test-rust test-python lint bench clean
 
@@ -20,6 +20,7 @@ setup: $(STAMP)/venv
 
 # The extension (rsdfm._codec) and the editable package, built by maturin into .venv.
 $(STAMP)/build: $(STAMP)/venv pyproject.toml $(RUST_SOURCES)
+	@command -v cargo >/dev/null || { echo "make: cargo not found; install Rust (https://rustup.rs) to build the codec extension" >&2; exit 1; }
 	VIRTUAL_ENV=$(abspath $(VENV)) PATH=$(abspath $(VENV))/bin:$$PATH $(VENV)/bin/maturin develop --release -q
 	@touch $@
 
@@ -37,8 +38,8 @@ test-python: build
 test: test-rust test-python
 
 lint: build
-	$(VENV)/bin/ruff check python tests bench
-	$(VENV)/bin/ruff format --check python tests bench
+	$(VENV)/bin/ruff check python tests
+	$(VENV)/bin/ruff format --check python tests
 	cargo clippy --workspace --all-targets -- -D warnings
 
 bench: build

@@ -140,6 +140,12 @@ def test_bad_flags_are_exit_2(run_rsdfm, args: list[str]) -> None:
     assert result.returncode == 2 and "Traceback" not in result.stderr.decode()
 
 
+@pytest.mark.parametrize("level", ["23", "-1", "3000000000"])
+def test_out_of_range_zstd_level_is_a_usage_error(run_rsdfm, npz_path: Path, level: str) -> None:
+    stderr = assert_one_line_error(run_rsdfm("encode", npz_path, "--zstd", level), 2)
+    assert f"--zstd must be 0 (off) or a level in 1..22, got {level}" in stderr
+
+
 def test_bad_npz_is_exit_3(run_rsdfm, tmp_path: Path, bev_tensors) -> None:
     path = tmp_path / "bad.npz"
     np.savez(path, high=bev_tensors["high"], low=bev_tensors["low"][:, :5])

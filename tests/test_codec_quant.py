@@ -114,7 +114,10 @@ def test_non_finite_input_is_rejected(bev_tensors, message_header, quant: str, b
         ({"seq": 1.5}, "seq must be an integer"),
         ({"altitude": float("nan")}, "altitude must be finite"),
         ({"window": 0}, "window"),
-        ({"zstd_level": 23}, "zstd level"),
+        ({"zstd_level": 23}, r"zstd_level must be 0 \(off\) or a level in 1..22, got 23"),
+        ({"zstd_level": -1}, "zstd_level must be 0"),
+        ({"zstd_level": 3_000_000_000}, "zstd_level must be 0"),  # beyond the crate's i32
+        ({"zstd_level": 2.0}, "zstd_level must be an integer"),
     ],
 )
 def test_bad_encode_arguments_raise_encode_error(bev_tensors, message_header, overrides, match) -> None:

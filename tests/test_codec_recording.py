@@ -16,13 +16,16 @@ GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)
 SENDERS = (0, 1, 5)
 METADATA = {"config": json.dumps({"uavs": 3, "grid": list(GRID)}), "seed": "7"}
 POSE_SCHEMA = json.dumps({"type": "object", "properties": {"x": {"type": "number"}}})
+SPEC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
 
 
-def write_session(path: Path, frames: int, channels: int = 4) -> list[tuple[int, int, bytes]]:
+def write_session(
+    path: Path, frames: int, channels: int = 4, chunk_size: int = 1 << 20
+) -> list[tuple[int, int, bytes]]:
     """Record ``frames`` frames of three senders plus a JSON channel; returns the (sender, time, bytes)."""
     rng = np.random.default_rng(3)
     written = []
-    with codec.Recorder(str(path), METADATA, name="test-session") as recorder:
+    with codec.Recorder(str(path), METADATA, name="test-session", chunk_size=chunk_size) as recorder:
         recorder.add_metadata("run", {"purpose": "test"})
         for frame in range(frames):
             frame_ns = 1_000_000_000 + frame * 100_000_000
@@ -44,9 +47,9 @@ def write_session(path: Path, frames: int, channels: int = 4) -> list[tuple[int,
                 log_time = frame_ns + sender * 1000
                 recorder.write(data, log_time)
                 written.append((sender, log_time, data))
-            recorder.write_json(
-                "/uav/poses", "test.Poses", POSE_SCHEMA, json.dumps({"x": frame}).encode(), frame_ns + 1
-            )
+            # Logged after the frame's messages: file order is log-time order, so chunks cover disjoint times.
+            pose_json = json.dumps({"x": frame}).encode()
+            recorder.write_json("/uav/poses", "test.Poses", POSE_SCHEMA, pose_json, frame_ns + 10_000)
     return written
 
 
@@ -68,7 +71,9 @@ def test_pypi_mcap_reads_every_message_channel_and_metadata(tmp_path: Path) -> N
     for sender in SENDERS:
         channel = topics[codec.collab_topic(sender)]
         assert channel.message_encoding == codec.MESSAGE_ENCODING
-        assert summary.schemas[channel.schema_id].name
+        schema = summary.schemas[channel.schema_id]
+        assert (schema.name, schema.encoding) == ("rsdfm.CollabMessage", "rsdfm-wire-spec")
+        assert schema.data.decode() == SPEC.read_text()  # the schema is the spec (DESIGN.md §7)
     poses = topics["/uav/poses"]
     assert poses.message_encoding == "json"
     assert summary.schemas[poses.schema_id].name == "test.Poses"
@@ -119,6 +124,24 @@ def test_truncated_file_yields_every_complete_chunk_then_warns(tmp_path: Path) -
             read = list(codec.read_recording(cut_path))
         assert read == written[: len(read)], cut
         assert len(read) == complete_before(cut), cut
+
+
+def test_damaged_chunk_warns_and_every_other_message_is_read(tmp_path: Path) -> None:
+    path = tmp_path / "session.mcap"
+    written = write_session(path, frames=6, chunk_size=20_000)  # ~13 kB messages: a few per chunk
+    data = bytearray(path.read_bytes())
+    with path.open("rb") as file:
+        chunks = sorted(make_reader(file).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3, "the test needs several chunks"
+    middle = chunks[len(chunks) // 2]
+    data[middle.chunk_start_offset + middle.chunk_length // 2] ^= 0xFF  # inside its compressed records
+    path.write_bytes(bytes(data))
+    with pytest.warns(codec.DamagedRecordingWarning, match="damaged chunk"):
+        read = list(codec.read_recording(path))
+    kept = [m for m in written if not middle.message_start_time <= m[1] <= middle.message_end_time]
+    assert len(kept) < len(written)
+    assert read == kept
+    assert not codec.RecordingReader(str(path)).truncated
 
 
 def test_not_a_recording_is_a_recording_error(tmp_path: Path) -> None:

@@ -102,6 +102,42 @@ def test_adjoint_is_the_transpose_of_the_warp_matrix() -> None:
     np.testing.assert_allclose(adjoint, forward.T, rtol=0, atol=1e-14)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_quarter_turn_is_an_exact_index_permutation(rng: np.random.Generator, dtype) -> None:
+    """Worked from DESIGN.md §5 alone, not from relative_se2 or the grid_sample oracle.
+
+    T = G_dst⁻¹ ∘ G_src is a rotation by +π/2, so receiver point p = (x, y) samples the sender map at
+    T⁻¹ p = (y, −x). On the symmetric 8 × 8 grid (centres at ±0.5 … ±3.5 m) the receiver cell (r, c)
+    has y = r − 3.5, x = c − 3.5, hence sender column r and sender row 7 − c: out[r, c] = f[7 − c, r].
+    The opposite rotation would give f[c, 7 − r].
+    """
+    grid = (-4.0, 4.0, -4.0, 4.0, 1.0)
+    features = rng.standard_normal((3, 8, 8)).astype(dtype)
+    out = codec.warp(features, (0.0, 0.0, np.pi / 2), (0.0, 0.0, 0.0), grid)
+    rows, cols = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
+    np.testing.assert_array_equal(out, features[:, 7 - cols, rows])
+    # One feature at the sender's (x, y) = (3.5, 0.5), ahead of it: the sender faces the world's +y, so the
+    # receiver (at the same place, facing +x) has it at (−0.5, 3.5), i.e. row 7, column 3.
+    impulse = np.zeros((1, 8, 8), dtype)
+    impulse[0, 4, 7] = 1.0
+    expected = np.zeros_like(impulse)
+    expected[0, 7, 3] = 1.0
+    np.testing.assert_array_equal(codec.warp(impulse, (0.0, 0.0, np.pi / 2), (0.0, 0.0, 0.0), grid), expected)
+
+
+def test_the_extension_checks_the_grid_before_planning_the_warp() -> None:
+    """A map that does not fit the grid fails before any per-cell work: even a grid of 2^26 cells and a
+    non-finite pose (which the plan would reject) report the shape mismatch."""
+    from rsdfm import _codec
+
+    features = np.zeros((1, 2, 2), np.float32)
+    for grid in ((0.0, 8000.0, 0.0, 8000.0, 1.0), (0.0, 3.0, 0.0, 2.0, 1.0)):
+        with pytest.raises(codec.CodecError, match="do not match the grid"):
+            _codec.warp(features, (np.nan, 0.0, 0.0), (0.0, 0.0, 0.0), grid)
+        with pytest.raises(codec.CodecError, match="do not match the grid"):
+            _codec.warp_adjoint(features, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), grid)
+
+
 def test_warp_rejects_bad_arguments(small_grid) -> None:
     features = np.zeros((2, 24, 32), np.float32)
     with pytest.raises(ValueError, match="3-D"):

@@ -1,4 +1,5 @@
-"""Hostile bytes: every truncation, random byte flips, bad magic, unknown version, absurd sizes.
+"""Hostile bytes: every truncation, random byte flips, bad magic, unknown version, absurd sizes, and
+well-formed messages whose maps do not fit their grid.
 
 A decoder must answer each with the right CodecError subclass, never a crash or a huge allocation.
 The header offsets used here are those of docs/wire-format.md (version 1).
@@ -95,3 +96,33 @@ def test_absurd_sizes_hit_the_limits_before_any_allocation(make_message) -> None
     struct.pack_into("<Q", body, PAYLOAD_LEN_OFFSET, 1 << 62)
     with pytest.raises(codec.LimitExceededError):
         codec.decode(with_crc(bytes(body)))
+
+
+def test_check_bev_message_accepts_maps_on_the_grid(make_message, bev_tensors, message_header) -> None:
+    data, _, _ = make_message(quant="int8")
+    codec.check_bev_message(codec.decode(data))
+    codec.check_bev_message(codec.decode_header(data))
+    for name in ("full", "bev"):
+        codec.check_bev_message(codec.decode(codec.encode({name: bev_tensors["high"]}, **message_header)))
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (
+            {"grid": (-12.0, 12.0, -6.0, 13.5, 0.75)},
+            r"'high' has shape \[4, 24, 32\], expected \[C, 26, 32\]",
+        ),
+        ({"grid": (-12.0, 12.75, -6.0, 12.0, 0.75)}, r"'high' .* expected \[C, 24, 33\]"),
+        ({"window": 2}, r"'low' has shape \[4, 6, 8\], expected \[C, 12, 16\]"),
+        ({"window": 64}, r"'low' has shape \[4, 6, 8\], expected \[C, 0, 0\]"),
+        ({"extra": np.zeros((1, 24, 32), np.float32)}, "'extra' is not a BEV map"),
+        ({"full": np.zeros((2, 32, 24), np.float32)}, r"'full' .* expected \[C, 24, 32\]"),
+    ],
+)
+def test_check_bev_message_rejects_maps_off_the_grid(bev_tensors, message_header, change, match) -> None:
+    tensors = {**bev_tensors, **{k: v for k, v in change.items() if isinstance(v, np.ndarray)}}
+    header = {**message_header, **{k: v for k, v in change.items() if not isinstance(v, np.ndarray)}}
+    message = codec.decode(codec.encode(tensors, **header))  # structurally valid: decode accepts it
+    with pytest.raises(codec.InvalidMessageError, match=match):
+        codec.check_bev_message(message)

@@ -11,9 +11,10 @@ import torch
 from PIL import Image
 
 from rsdfm.data import CLASSES, AirCoDataset, DataConfig, label_of_category
-from rsdfm.data.tables import NuScenesTables
-from rsdfm.sim.nuscenes_writer import TABLES, VERSION
+from rsdfm.data.tables import TABLES, NuScenesTables
+from rsdfm.sim.nuscenes_writer import VERSION
 from rsdfm.sim.simulate import Scene, SimConfig, agent_box, simulate_dataset, view_visibility
+from rsdfm.sim.uavs import intrinsics_for
 
 CONFIG = SimConfig(scenes=1, frames=4, seed=5, image_size=(128, 72), val_fraction=0.0, write_depth=True)
 
@@ -56,23 +57,52 @@ def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
             np.testing.assert_allclose(centimetres / 100, np.minimum(view.depth, 655.35), atol=0.0051)
 
 
-def test_tables_survive_a_read_write_round_trip(simulated, tmp_path) -> None:
+def assert_samples_equal(a: dict, b: dict) -> None:
+    """Every key of two samples holds the same value (tensors bit for bit, the ``bev`` dict too)."""
+    assert a.keys() == b.keys()
+    for key, value in a.items():
+        if isinstance(value, dict):
+            assert value.keys() == b[key].keys(), key
+            for name, tensor in value.items():
+                assert torch.equal(tensor, b[key][name]), f"{key}/{name}"
+        elif isinstance(value, torch.Tensor):
+            assert value.dtype == b[key].dtype and torch.equal(value, b[key]), key
+        else:
+            assert value == b[key], key
+
+
+def test_samples_do_not_depend_on_the_tables_row_order_or_layout(simulated, tmp_path) -> None:
     tables = NuScenesTables(simulated)
     copy = tmp_path / "copy"
     (copy / VERSION).mkdir(parents=True)
+    rng = np.random.default_rng(9)
     for name in TABLES:
+        rows = tables.tables[name]
+        shuffled = [rows[i] for i in rng.permutation(len(rows))]
         with open(copy / VERSION / f"{name}.json", "w") as f:
-            json.dump(tables.tables[name], f)
+            json.dump(shuffled, f, indent=2)
     shutil.copytree(simulated / "samples", copy / "samples")
     shutil.copy(simulated / "splits.json", copy / "splits.json")
     again = NuScenesTables(copy)
-    assert again.tables == tables.tables
-    a = AirCoDataset(simulated, "train")[2]
-    b = AirCoDataset(copy, "train")[2]
-    for key in ("images", "boxes", "cam_to_world", "intrinsics"):
-        assert torch.equal(a[key], b[key])
-    for key in a["bev"]:
-        assert torch.equal(a["bev"][key], b["bev"][key])
+    for name in ("sample", "sample_data", "sample_annotation", "ego_pose", "instance"):
+        assert again.tables[name] != tables.tables[name], f"{name} kept its order"
+    for name in TABLES:
+        by_token = sorted(again.tables[name], key=lambda row: row["token"])
+        assert by_token == sorted(tables.tables[name], key=lambda row: row["token"]), name
+    original, reordered = AirCoDataset(simulated, "train"), AirCoDataset(copy, "train")
+    assert len(original) == len(reordered) == CONFIG.frames
+    for i in range(len(original)):
+        assert_samples_equal(original[i], reordered[i])
+
+
+def test_resized_intrinsics_are_those_the_simulator_renders_at_that_size(simulated) -> None:
+    """Pixel corners at integers (rsdfm.geometry): scaling by s and cropping is exactly diag(s)·K − offset,
+    so loading a 128 × 72 render at 64 × 36, or at 64 × 32 (then cropped 2 rows top and bottom), gives the K
+    the simulator uses to render at that size directly."""
+    for size in ((64, 36), (64, 32)):
+        sample = AirCoDataset(simulated, "train", DataConfig(image_size=size, min_views_visible=0))[0]
+        expected = np.broadcast_to(intrinsics_for(*size), sample["intrinsics"].shape)
+        np.testing.assert_allclose(sample["intrinsics"].numpy(), expected, rtol=1e-6)
 
 
 def test_every_sample_has_every_camera_and_categories_are_nuscenes_names(simulated) -> None:

@@ -111,3 +111,25 @@ def test_cli_reports_bad_dataset_in_one_line(broken: Path, run_rsdfm) -> None:
     assert result.returncode == 3
     lines = result.stderr.decode().strip().splitlines()
     assert len(lines) == 1 and "sample.json" in lines[0]
+
+
+def test_statistics_read_per_view_visibility_by_camera_channel(broken: Path) -> None:
+    """``view_visibility[k]`` belongs to channel k even where a sample lacks earlier views."""
+    from rsdfm.data.stats import dataset_statistics
+
+    full = dataset_statistics(broken)
+    path = broken / "v1.0-trainval" / "sample_data.json"
+    rows = json.loads(path.read_text())
+    tables = NuScenesTables(broken)
+    uav_1 = {
+        c["token"]
+        for c in tables.tables["calibrated_sensor"]
+        if tables.get("sensor", c["sensor_token"])["channel"] == "UAV_1"
+    }
+    path.write_text(json.dumps([row for row in rows if row["calibrated_sensor_token"] not in uav_1]))
+    without_uav_1 = dataset_statistics(broken)
+    assert without_uav_1["images"] == full["images"] * 4 // 5
+    per_view = "proportion_of_objects_per_observation"
+    assert without_uav_1[per_view]["UAV_1"]["mean"] is None
+    for channel in ("UAV_2", "UAV_3", "UAV_4", "UAV_5"):
+        assert without_uav_1[per_view][channel] == full[per_view][channel], channel

@@ -11,7 +11,7 @@ import torch
 
 from rsdfm.data import AirCoDataset, DataConfig, boxes_in_ground_frame, collate
 from rsdfm.data.targets import rasterise_boxes
-from rsdfm.geometry import BevGrid, world_to_ground_points
+from rsdfm.geometry import BevGrid, box_corners_xy, world_to_ground_points
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 GRID = BevGrid(-6.0, 6.0, -3.0, 9.0, 1.0)  # X ≠ Y origin, so swapped axes fail
@@ -51,6 +51,16 @@ def test_boxes_in_ground_frame_matches_point_transform_and_accepts_torch() -> No
     np.testing.assert_allclose(local[:, 7:], world_to_ground_points(boxes[:, 7:], (0.0, 0.0, pose[2])))
     as_torch = boxes_in_ground_frame(torch.from_numpy(boxes), pose)
     np.testing.assert_allclose(as_torch.numpy(), local)
+
+
+def test_box_corners_are_counter_clockwise_from_front_left_with_length_along_the_heading() -> None:
+    # Heading +y (yaw = π/2): the 4 m length runs along y, the 2 m width along x.
+    corners = box_corners_xy(np.array([[1.0, 2.0], [0.0, 0.0]]), [4.0, 2.0], [2.0, 1.0], [math.pi / 2, 0.0])
+    np.testing.assert_allclose(corners[0], [[0, 4], [0, 0], [2, 0], [2, 4]], atol=1e-12)
+    np.testing.assert_allclose(corners[1], [[1, 0.5], [-1, 0.5], [-1, -0.5], [1, -0.5]], atol=1e-12)
+    x, y = corners[..., 0], corners[..., 1]
+    signed_area = 0.5 * (x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1)
+    np.testing.assert_allclose(signed_area, [8.0, 2.0])  # positive: counter-clockwise seen from +z
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,12 @@
 Conventions (DESIGN.md §3–§4):
 - World: right-handed, z up, metres; the ground is the plane z = 0.
 - Camera: OpenCV (x right, y down, z forward); ``cam_to_world`` is a 4×4 rigid transform.
+- Pixels: continuous image coordinates (u, v) have pixel *corners* at integers, so pixel (i, j) (row i,
+  column j) covers [j, j + 1) × [i, i + 1) and is centred at (j + ½, i + ½); a W × H image spans
+  [0, W) × [0, H) and a principal point at the image centre is cx = W/2, cy = H/2. The simulator renders
+  with this convention; under it, resizing an image by s maps K to diag(s, s, 1)·K exactly. (OpenCV's
+  convention puts pixel centres at integers, cx ≈ (W − 1)/2; K in that convention is off by ½(s − 1) px
+  after the same resize.)
 - UAV ground frame G_i: origin at the ground point under the camera, x = camera heading projected on the
   ground, z up. Its pose in the world is SE(2) ``(x, y, yaw)``.
 - BEV tensors are ``[C, Y, X]``; row r ↔ y = y_min + (r + ½)·res, column c ↔ x = x_min + (c + ½)·res.
@@ -120,6 +126,27 @@ def world_to_ground_points(points_xy: Array, ground_pose: Any) -> Array:
     out[..., 0] = c * dx + s * dy
     out[..., 1] = -s * dx + c * dy
     return out
+
+
+def box_corners_xy(
+    centre_xy: np.ndarray, length: np.ndarray, width: np.ndarray, yaw: np.ndarray
+) -> np.ndarray:
+    """``[K, 4, 2]`` ground-plane corners of oriented boxes, counter-clockwise seen from +z, starting at
+    front-left: (+l/2, +w/2), (−l/2, +w/2), (−l/2, −w/2), (+l/2, −w/2) in each box's own frame.
+
+    Args:
+        centre_xy: ``[K, 2]`` box centres; length: ``[K]`` along the heading ``yaw`` ``[K]``; width: ``[K]``
+            across it. Corners are in the frame the centres and headings are given in.
+    """
+    centre_xy, length, width, yaw = (np.asarray(a, dtype=np.float64) for a in (centre_xy, length, width, yaw))
+    signs = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+    along = signs[None, :, 0] * length[:, None] / 2  # [K, 4]
+    across = signs[None, :, 1] * width[:, None] / 2
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    return np.stack(
+        [centre_xy[:, 0, None] + c * along - s * across, centre_xy[:, 1, None] + s * along + c * across],
+        axis=-1,
+    )
 
 
 # --- Ground-plane depth bound (paper eq. 3) ------------------------------------------------------

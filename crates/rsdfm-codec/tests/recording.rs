@@ -3,8 +3,10 @@
 mod common;
 
 use common::{sample_header, views, Rng};
-use rsdfm_codec::recording::{collab_topic, Recorder, RecorderOptions, Recording};
-use rsdfm_codec::{encode, CodecError, Dtype, EncodeOptions, MESSAGE_ENCODING};
+use rsdfm_codec::recording::{
+    collab_topic, Recorder, RecorderOptions, Recording, COLLAB_SCHEMA_ENCODING, COLLAB_SCHEMA_NAME,
+};
+use rsdfm_codec::{encode, CodecError, Dtype, EncodeOptions, FORMAT_VERSION, MESSAGE_ENCODING};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -78,6 +80,28 @@ fn round_trip_channels_metadata_and_messages() {
     assert_eq!(recording.channels[2].schema_name, "foxglove.FrameTransform");
     assert_eq!(recording.metadata["session"]["config"], "{\"uavs\": 2}");
     assert_eq!(recording.metadata["result"]["frames"], "6");
+}
+
+#[test]
+fn the_collab_schema_is_the_wire_format_spec() {
+    let path = temp_path("schema");
+    write_session(&path);
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let spec =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/wire-format.md")).unwrap();
+    assert!(spec.lines().next().unwrap().ends_with(&format!("wire format version {FORMAT_VERSION}")));
+    let collab: Vec<_> = summary.channels.values().filter(|c| c.topic.ends_with("/collab")).collect();
+    assert_eq!(collab.len(), 2);
+    for channel in collab {
+        let schema = channel.schema.as_ref().unwrap();
+        assert_eq!(
+            (schema.name.as_str(), schema.encoding.as_str()),
+            (COLLAB_SCHEMA_NAME, COLLAB_SCHEMA_ENCODING)
+        );
+        assert_eq!(std::str::from_utf8(&schema.data).unwrap(), spec);
+    }
 }
 
 #[test]

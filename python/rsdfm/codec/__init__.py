@@ -269,22 +269,14 @@ def check_bev_message(message: Message) -> None:
     the wire format itself allows any named tensors.
 
     Raises:
-        InvalidMessageError: a tensor of another name, another rank or another spatial shape, or a
-            grid or window that gives no cells.
+        InvalidMessageError: a tensor of another name, another rank or another spatial shape.
     """
-    try:
-        rows, cols = grid_shape(message.grid)
-    except ValueError as exc:
-        raise InvalidMessageError(f"message grid: {exc}") from None
+    rows, cols = grid_shape(message.grid)  # decode has checked the grid and that the window is ≥ 1
     window = message.window
     for name, _, shape, _ in message.tensor_specs:
         if name in _FULL_GRID_TENSORS:
             cells, where = (rows, cols), f"grid {message.grid}"
         elif name in _COARSE_GRID_TENSORS:
-            if window < 1 or rows // window < 1 or cols // window < 1:
-                raise InvalidMessageError(
-                    f"tensor {name!r}: window {window} gives no cells on the {rows}×{cols} grid"
-                )
             cells, where = (rows // window, cols // window), f"grid {message.grid} pooled by {window}"
         else:
             known = ", ".join(repr(n) for n in _FULL_GRID_TENSORS + _COARSE_GRID_TENSORS)
@@ -371,7 +363,9 @@ def read_recording(path: str | os.PathLike[str]) -> Iterator[tuple[int, int, byt
         )
     elif reader.warnings:
         detail = "; ".join(reader.warnings)
-        warnings.warn(f"{os.fspath(path)}: damaged recording: {detail}", DamagedRecordingWarning, stacklevel=2)
+        warnings.warn(
+            f"{os.fspath(path)}: damaged recording: {detail}", DamagedRecordingWarning, stacklevel=2
+        )
 
 
 @contextlib.contextmanager

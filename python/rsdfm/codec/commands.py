@@ -35,7 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     encode.add_argument("input", metavar="IN", help="input .npz, or - for stdin")
     encode.add_argument("-o", "--output", default="-", metavar="OUT", help="message file, or - for stdout")
     encode.add_argument("--quant", choices=("f32", "f16", "int8"), default="f32", help="tensor encoding")
-    encode.add_argument("--zstd", type=int, default=0, metavar="LEVEL", help="zstd level 1..22, 0 = uncompressed")
+    encode.add_argument(
+        "--zstd", type=int, default=0, metavar="LEVEL", help="zstd level 1..22, 0 = uncompressed"
+    )
     encode.set_defaults(handler=run_encode)
 
     decode = subparsers.add_parser(

@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 
 from rsdfm.data.config import CLASSES, DataConfig, label_of_category
-from rsdfm.data.tables import NuScenesTables, channel_sort_key
+from rsdfm.data.tables import NuScenesTables
 from rsdfm.data.targets import bev_targets, boxes_in_ground_frame
 from rsdfm.errors import InputError, UsageError
-from rsdfm.geometry import ground_pose_from_camera, quaternion_to_matrix, quaternion_yaw, rigid_transform
+from rsdfm.geometry import ground_pose_from_camera, quaternion_yaw
 
 SPLITS_FILE = "splits.json"
 
@@ -49,10 +49,6 @@ class SceneRecord:
     image_sizes: np.ndarray  # [F, N, 2] stored (W, H)
     cam_to_world: np.ndarray  # [F, N, 4, 4]
     annotations: list[FrameAnnotations]
-
-
-def _pose(row: dict[str, Any]) -> np.ndarray:
-    return rigid_transform(quaternion_to_matrix(row["rotation"]), row["translation"])
 
 
 def read_splits(root: Path) -> dict[str, list[str]]:
@@ -84,7 +80,9 @@ class AirCoDataset:
         self.config = config or DataConfig()
         self.segmentation_labels = self.config.segmentation_labels
         tables = NuScenesTables(self.root, self.config.version)
-        scenes = tables.tables["scene"]
+        # Samples never depend on the tables' row order: scenes by name (or the split's order), annotations
+        # by token.
+        scenes = sorted(tables.tables["scene"], key=lambda scene: (scene["name"], scene["token"]))
         if split != "all":
             splits = read_splits(self.root)
             if split not in splits:
@@ -103,10 +101,7 @@ class AirCoDataset:
     # --- static data ------------------------------------------------------------------------------
 
     def _camera_channels(self, tables: NuScenesTables) -> tuple[str, ...]:
-        channels = sorted(
-            {row["channel"] for row in tables.tables["sensor"] if row.get("modality", "camera") == "camera"},
-            key=channel_sort_key,
-        )
+        channels = tables.camera_channels()
         if self.config.cameras is None:
             if not channels:
                 raise InputError(f"{tables.table_dir / 'sensor.json'}: no camera sensors")
@@ -114,7 +109,7 @@ class AirCoDataset:
         unknown = [c for c in self.config.cameras if c not in channels]
         if unknown:
             raise UsageError(
-                f"camera {unknown[0]} not in {tables.table_dir / 'sensor.json'} (have {channels})"
+                f"camera {unknown[0]} not in {tables.table_dir / 'sensor.json'} (have {list(channels)})"
             )
         return tuple(self.config.cameras)
 
@@ -122,38 +117,27 @@ class AirCoDataset:
         samples = tables.scene_samples(scene)
         sample_index = {s["token"]: i for i, s in enumerate(samples)}
         n_frames, n_cams = len(samples), len(self.cameras)
-        views: list[dict[str, dict]] = [{} for _ in samples]
-        for row in tables.tables["sample_data"]:
-            i = sample_index.get(row["sample_token"])
-            if i is None or not row.get("is_key_frame", True):
-                continue
-            sensor = tables.get(
-                "sensor", tables.get("calibrated_sensor", row["calibrated_sensor_token"])["sensor_token"]
-            )
-            if sensor["channel"] in self.cameras:
-                views[i][sensor["channel"]] = row
         intrinsics = np.zeros((n_frames, n_cams, 3, 3))
         cam_to_world = np.zeros((n_frames, n_cams, 4, 4))
         sizes = np.zeros((n_frames, n_cams, 2), np.int64)
         paths: list[list[Path]] = []
         for i, sample in enumerate(samples):
+            views = tables.camera_views(sample["token"])
             frame_paths = []
             for k, channel in enumerate(self.cameras):
-                row = views[i].get(channel)
-                if row is None:
+                view = views.get(channel)
+                if view is None:
                     raise InputError(
                         f"{tables.table_dir / 'sample_data.json'}: sample {sample['token']} "
                         f"has no {channel} image"
                     )
-                path = self.root / row["filename"]
+                path = self.root / view.sample_data["filename"]
                 if not path.is_file():
-                    raise InputError(f"{path}: missing image of sample_data {row['token']}")
+                    raise InputError(f"{path}: missing image of sample_data {view.sample_data['token']}")
                 frame_paths.append(path)
-                calib = tables.get("calibrated_sensor", row["calibrated_sensor_token"])
-                ego = tables.get("ego_pose", row["ego_pose_token"])
-                intrinsics[i, k] = np.asarray(calib["camera_intrinsic"], dtype=np.float64)
-                cam_to_world[i, k] = _pose(ego) @ _pose(calib)
-                sizes[i, k] = (row.get("width", 0), row.get("height", 0))
+                intrinsics[i, k] = view.intrinsics
+                cam_to_world[i, k] = view.cam_to_world
+                sizes[i, k] = view.size
             paths.append(frame_paths)
         annotations = self._read_annotations(tables, samples, sample_index)
         return SceneRecord(
@@ -173,7 +157,7 @@ class AirCoDataset:
         tracks: dict[str, int] = {}
         label_cache: dict[str, int | None] = {}
         timestamps = [s["timestamp"] for s in samples]
-        for row in tables.tables["sample_annotation"]:
+        for row in sorted(tables.tables["sample_annotation"], key=lambda annotation: annotation["token"]):
             i = sample_index.get(row["sample_token"])
             if i is None:
                 continue
@@ -244,20 +228,16 @@ class AirCoDataset:
     def _centre_in_views(boxes: np.ndarray, scene: SceneRecord, f: int) -> np.ndarray:
         """Number of cameras whose image contains each box centre (for datasets without visibility)."""
         count = np.zeros(len(boxes), np.int64)
-        centres = np.concatenate([boxes[:, :3], np.ones((len(boxes), 1))], axis=1)
         for k in range(scene.cam_to_world.shape[1]):
-            cam = centres @ np.linalg.inv(scene.cam_to_world[f, k]).T
-            z = cam[:, 2]
-            uv = (
-                cam[:, :2] / np.maximum(z[:, None], 1e-6) @ scene.intrinsics[f, k][:2, :2].T
-                + scene.intrinsics[f, k][:2, 2]
+            count += NuScenesTables.centre_in_image(
+                boxes[:, :3], scene.cam_to_world[f, k], scene.intrinsics[f, k], scene.image_sizes[f, k]
             )
-            width, height = scene.image_sizes[f, k]
-            count += (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         return count
 
     def _load_image(self, path: Path) -> tuple[np.ndarray, np.ndarray]:
-        """``([3, H, W] float32 in [0, 1], A [3, 3])`` with A mapping stored pixels to output pixels."""
+        """``([3, H, W] float32 in [0, 1], A [3, 3])`` with A mapping stored pixel coordinates to output
+        pixel coordinates (the output K is A @ K): the image is scaled to cover the output size, then
+        centre-cropped."""
         from PIL import Image
 
         out_w, out_h = self.config.image_size
@@ -275,6 +255,9 @@ class AirCoDataset:
                 array = np.asarray(image, dtype=np.float32) / 255.0
         except OSError as exc:
             raise InputError(f"{path}: cannot read image ({exc})") from None
+        # Pixel corners at integers (rsdfm.geometry): PIL's resize maps u to s·u exactly and the crop
+        # shifts by (left, top), so A = [diag(s) | −offset] is exact. K from the OpenCV centre convention
+        # (pixel centres at integers, cx ≈ (W − 1)/2) would be off by ½(s − 1) px after the resize.
         adjust = np.array([[new_w / width, 0, -left], [0, new_h / height, -top], [0, 0, 1.0]])
         return np.ascontiguousarray(array.transpose(2, 0, 1)), adjust
 

@@ -2,8 +2,9 @@
 distances and the proportion of objects within each observation (one UAV image).
 
 Computed from the tables alone. Per-view visibility comes from the ``view_visibility`` field that
-``rsdfm simulate`` writes; datasets without it (Air-Co-Pred) fall back to the annotation's nuScenes
-visibility level and count an object as observed by a view when its centre projects into the image.
+``rsdfm simulate`` writes (entry k for camera channel k of :meth:`NuScenesTables.camera_channels`);
+datasets without it (Air-Co-Pred) fall back to the annotation's nuScenes visibility level and count an
+object as observed by a view when its centre projects into the image.
 """
 
 from __future__ import annotations
@@ -15,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from rsdfm.data.config import CLASSES, label_of_category
-from rsdfm.data.tables import NuScenesTables, channel_sort_key
-from rsdfm.geometry import quaternion_to_matrix, rigid_transform
+from rsdfm.data.tables import NuScenesTables
 
 OCCLUSION_BINS = ("0–20%", "20–40%", "40–60%", "60–80%", "80–100%", "100% (hidden)")
 DISTANCE_EDGES = np.arange(0, 181, 10.0)
@@ -25,34 +25,15 @@ PROPORTION_EDGES = np.linspace(0, 1, 11)
 _TOKEN_FRACTION = {"1": 0.2, "2": 0.5, "3": 0.7, "4": 0.9}
 
 
-def _pose(row: dict[str, Any]) -> np.ndarray:
-    return rigid_transform(quaternion_to_matrix(row["rotation"]), row["translation"])
-
-
 def dataset_statistics(root: Path | str, version: str | None = None) -> dict[str, Any]:
     """Numbers behind the four charts (JSON-serialisable)."""
     tables = NuScenesTables(root, version)
-    views_of_sample: dict[str, list[tuple[str, np.ndarray, np.ndarray, tuple[int, int]]]] = {}
-    for row in tables.tables["sample_data"]:
-        if not row.get("is_key_frame", True):
-            continue
-        calib = tables.get("calibrated_sensor", row["calibrated_sensor_token"])
-        sensor = tables.get("sensor", calib["sensor_token"])
-        if sensor.get("modality", "camera") != "camera":
-            continue
-        channel = sensor["channel"]
-        cam_to_world = _pose(tables.get("ego_pose", row["ego_pose_token"])) @ _pose(calib)
-        views_of_sample.setdefault(row["sample_token"], []).append(
-            (
-                channel,
-                cam_to_world,
-                np.asarray(calib["camera_intrinsic"]),
-                (row.get("width", 0), row.get("height", 0)),
-            )
-        )
-    for views in views_of_sample.values():
-        views.sort(key=lambda v: channel_sort_key(v[0]))
-    channels = sorted({v[0] for views in views_of_sample.values() for v in views}, key=channel_sort_key)
+    views_of_sample = {
+        s["token"]: list(tables.camera_views(s["token"]).values()) for s in tables.tables["sample"]
+    }
+    channels = tables.camera_channels()
+    # view_visibility[k] belongs to camera channel k, whichever views a sample actually has.
+    camera_index = {channel: k for k, channel in enumerate(channels)}
 
     occlusion = np.zeros(len(OCCLUSION_BINS), np.int64)
     per_class_annotations = dict.fromkeys(CLASSES, 0)
@@ -71,25 +52,26 @@ def dataset_statistics(root: Path | str, version: str | None = None) -> dict[str
         per_class_annotations[name] += 1
         per_class_instances[name].add(row["instance_token"])
         views = views_of_sample.get(row["sample_token"], [])
-        centre = np.array([*row["translation"], 1.0])
+        centre = np.asarray(row["translation"], dtype=np.float64)
         fractions = row.get("view_visibility")
         n_seeing = 0
-        for k, (channel, cam_to_world, intrinsics, (width, height)) in enumerate(views):
+        for view in views:
             if fractions is not None:
+                k = camera_index[view.channel]
                 fraction = fractions[k] if k < len(fractions) else None
             else:  # no per-view visibility: the annotation's level where the centre is in the image
-                cam = np.linalg.inv(cam_to_world) @ centre
-                u, v = (intrinsics @ cam[:3])[:2] / max(cam[2], 1e-6)
-                inside = cam[2] > 0 and 0 <= u < width and 0 <= v < height
-                fraction = _TOKEN_FRACTION.get(row.get("visibility_token", "4"), 0.9) if inside else None
+                inside = NuScenesTables.centre_in_image(
+                    centre[None], view.cam_to_world, view.intrinsics, view.size
+                )
+                fraction = _TOKEN_FRACTION.get(row.get("visibility_token", "4"), 0.9) if inside[0] else None
             if fraction is None:
                 continue
             hidden = fraction <= 0.0
             occlusion[len(OCCLUSION_BINS) - 1 if hidden else min(int((1.0 - fraction) * 5), 4)] += 1
             if fraction >= 0.1:
                 n_seeing += 1
-                distances.append(float(np.linalg.norm(cam_to_world[:3, 3] - centre[:3])))
-                key = (row["sample_token"], channel)
+                distances.append(float(np.linalg.norm(view.cam_to_world[:3, 3] - centre)))
+                key = (row["sample_token"], view.channel)
                 seen_in_view[key] = seen_in_view.get(key, 0) + 1
         n_seeing = int(row.get("num_views_visible", n_seeing))
         seen_by[min(n_seeing, len(channels))] += 1
@@ -101,8 +83,8 @@ def dataset_statistics(root: Path | str, version: str | None = None) -> dict[str
         total = seen_in_sample.get(sample_token, 0)
         if total == 0:
             continue
-        for channel, *_ in views:
-            proportions[channel].append(seen_in_view.get((sample_token, channel), 0) / total)
+        for view in views:
+            proportions[view.channel].append(seen_in_view.get((sample_token, view.channel), 0) / total)
     distance_hist, _ = np.histogram(distances, bins=DISTANCE_EDGES)
     return {
         "root": str(root),

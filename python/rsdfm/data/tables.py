@@ -3,16 +3,22 @@ sample" layout, which use the same tables.
 
 :class:`NuScenesTables` loads every table once, indexes rows by token and checks that every reference
 resolves, so a broken dataset fails at load time with the file and token named, not later in a worker.
+It also assembles what the loader and the statistics both need: row poses, the camera channels, the
+keyframe camera views of a sample and whether points project into a view's image.
 """
 
 from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rsdfm.errors import InputError
+from rsdfm.geometry import quaternion_to_matrix, rigid_transform
 
 REQUIRED_TABLES = (
     "scene",
@@ -26,6 +32,8 @@ REQUIRED_TABLES = (
     "category",
 )
 OPTIONAL_TABLES = ("attribute", "visibility", "log", "map")
+#: Every table of the layout, in the order ``rsdfm simulate`` writes them.
+TABLES = REQUIRED_TABLES + OPTIONAL_TABLES
 
 # Foreign keys checked at load: (table, field, referenced table). Empty strings mean "none" (prev/next).
 _REFERENCES = (
@@ -53,6 +61,22 @@ _REFERENCES = (
 def channel_sort_key(channel: str) -> tuple:
     """Natural order of channel names: UAV_2 before UAV_10, UAV_1_2 before UAV_2 (Air-Co-Pred's names)."""
     return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", channel))
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """One keyframe camera image of a sample.
+
+    ``cam_to_world`` [4, 4] (OpenCV camera → world) = ego pose ∘ calibrated sensor; ``intrinsics`` [3, 3]
+    K of the stored image (pixel corners at integers, pixel (i, j) centred at (j + ½, i + ½); see
+    :mod:`rsdfm.geometry`); ``size`` the stored ``(W, H)`` (0 where the table does not say).
+    """
+
+    channel: str
+    sample_data: dict[str, Any]
+    cam_to_world: np.ndarray
+    intrinsics: np.ndarray
+    size: tuple[int, int]
 
 
 def find_version_dir(root: Path, version: str | None = None) -> Path:
@@ -92,6 +116,11 @@ class NuScenesTables:
                 index[tok] = row
             self.by_token[name] = index
         self._check_references()
+        # Keyframe camera sample_data rows of each sample (every other modality and sweep left out).
+        self._camera_rows: dict[str, list[dict[str, Any]]] = {}
+        for row in self.tables["sample_data"]:
+            if row.get("is_key_frame", True) and self._sensor_of(row).get("modality", "camera") == "camera":
+                self._camera_rows.setdefault(row["sample_token"], []).append(row)
 
     def _read(self, name: str, required: bool) -> list[dict[str, Any]]:
         path = self.table_dir / f"{name}.json"
@@ -145,3 +174,51 @@ class NuScenesTables:
             samples.append(sample)
             tok = sample.get("next", "")
         return samples
+
+    def _sensor_of(self, sample_data: dict[str, Any]) -> dict[str, Any]:
+        return self.get(
+            "sensor", self.get("calibrated_sensor", sample_data["calibrated_sensor_token"])["sensor_token"]
+        )
+
+    @staticmethod
+    def pose(row: dict[str, Any]) -> np.ndarray:
+        """``[4, 4]`` transform of a row with ``rotation`` (w, x, y, z) and ``translation`` (an ego pose:
+        body → world; a calibrated sensor: sensor → body)."""
+        return rigid_transform(quaternion_to_matrix(row["rotation"]), row["translation"])
+
+    def camera_channels(self) -> tuple[str, ...]:
+        """The camera sensors' channels in natural order (UAV_1, UAV_2, …; lidar and radar left out).
+
+        Index k of this tuple is the camera index of per-view annotation fields (``view_visibility``)."""
+        channels = {
+            row["channel"] for row in self.tables["sensor"] if row.get("modality", "camera") == "camera"
+        }
+        return tuple(sorted(channels, key=channel_sort_key))
+
+    def camera_views(self, sample_token: str) -> dict[str, CameraView]:
+        """The keyframe camera views of a sample by channel, in natural channel order."""
+        views = {}
+        for row in self._camera_rows.get(sample_token, []):
+            calib = self.get("calibrated_sensor", row["calibrated_sensor_token"])
+            channel = self._sensor_of(row)["channel"]
+            views[channel] = CameraView(
+                channel=channel,
+                sample_data=row,
+                cam_to_world=self.pose(self.get("ego_pose", row["ego_pose_token"])) @ self.pose(calib),
+                intrinsics=np.asarray(calib["camera_intrinsic"], dtype=np.float64),
+                size=(int(row.get("width", 0)), int(row.get("height", 0))),
+            )
+        return {channel: views[channel] for channel in sorted(views, key=channel_sort_key)}
+
+    @staticmethod
+    def centre_in_image(
+        points_world: np.ndarray, cam_to_world: np.ndarray, intrinsics: np.ndarray, size: Any
+    ) -> np.ndarray:
+        """``[K]`` bool: which world points ``[K, 3]`` (box centres) lie in front of a camera and project
+        into its stored image of ``size`` (W, H), i.e. into [0, W) × [0, H) with pixel corners at integers."""
+        width, height = size
+        homogeneous = np.concatenate([points_world, np.ones((len(points_world), 1))], axis=1)
+        cam = homogeneous @ np.linalg.inv(cam_to_world).T
+        z = cam[:, 2]
+        uv = cam[:, :2] / np.maximum(z[:, None], 1e-6) @ intrinsics[:2, :2].T + intrinsics[:2, 2]
+        return (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)

@@ -19,21 +19,18 @@ import math
 
 import numpy as np
 
-from rsdfm.geometry import BevGrid, wrap_angle
+from rsdfm.geometry import BevGrid, world_to_ground_points, wrap_angle
 
 
 def boxes_in_ground_frame(boxes_world: np.ndarray, ground_pose) -> np.ndarray:
     """World boxes ``[M, 9]`` expressed in a UAV ground frame ``(x, y, yaw)``: positions, headings and
     velocities rotated into it; z and sizes unchanged. Works for numpy arrays and torch tensors."""
-    gx, gy, yaw = (float(v) for v in ground_pose)
-    c, s = math.cos(yaw), math.sin(yaw)
+    yaw = float(ground_pose[2])
     out = boxes_world * 1  # a copy of the same type
-    dx, dy = boxes_world[..., 0] - gx, boxes_world[..., 1] - gy
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = -s * dx + c * dy
+    out[..., 0:2] = world_to_ground_points(boxes_world[..., 0:2], ground_pose)
     out[..., 6] = wrap_angle(boxes_world[..., 6] - yaw)
-    out[..., 7] = c * boxes_world[..., 7] + s * boxes_world[..., 8]
-    out[..., 8] = -s * boxes_world[..., 7] + c * boxes_world[..., 8]
+    # Velocities are directions: the rotation alone (the same map with the frame's origin at 0).
+    out[..., 7:9] = world_to_ground_points(boxes_world[..., 7:9], (0.0, 0.0, yaw))
     return out
 
 

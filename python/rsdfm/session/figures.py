@@ -7,21 +7,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rsdfm.geometry import BevGrid
+from rsdfm.geometry import BevGrid, box_corners_xy
 from rsdfm.session.agent import Perception
 
 GT_EDGE = "#2ca02c"
 PREDICTION_EDGE = "#d62728"
 
 
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """``[K, 9]`` boxes → ``[K, 4, 2]`` ground-plane corners (l along the heading, w across it)."""
-    x, y, w, length, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6]
-    local = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]])
-    along = local[None, :, 0] * length[:, None]
-    across = local[None, :, 1] * w[:, None]
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    return np.stack([x[:, None] + c * along - s * across, y[:, None] + s * along + c * across], axis=-1)
+def _ground_corners(boxes: np.ndarray) -> np.ndarray:
+    """``[K, 9]`` boxes (x, y, z, w, l, h, yaw, …) → ``[K, 4, 2]`` ground-plane corners."""
+    return box_corners_xy(boxes[:, :2], boxes[:, 4], boxes[:, 3], boxes[:, 6])
 
 
 def _draw_bev(axis, grid: BevGrid, perception: Perception, gt_boxes: np.ndarray, min_score: float) -> None:
@@ -36,10 +31,10 @@ def _draw_bev(axis, grid: BevGrid, perception: Perception, gt_boxes: np.ndarray,
         vmax=1.0,
         alpha=0.6,
     )
-    for corners in box_corners(gt_boxes):
+    for corners in _ground_corners(gt_boxes):
         axis.add_patch(Polygon(corners, closed=True, fill=False, edgecolor=GT_EDGE, linewidth=0.9))
     shown = perception.scores >= min_score
-    for corners in box_corners(perception.boxes[shown]):
+    for corners in _ground_corners(perception.boxes[shown]):
         axis.add_patch(Polygon(corners, closed=True, fill=False, edgecolor=PREDICTION_EDGE, linewidth=0.9))
     axis.plot([0.0], [0.0], marker=(3, 0, -90), color="#1f77b4", markersize=8)  # the UAV, heading +x
     axis.set_xlim(grid.x_min, grid.x_max)

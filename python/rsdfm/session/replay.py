@@ -109,8 +109,11 @@ def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -
 
 
 def _decode_or_warn(data: bytes, what: str) -> codec.Message | None:
+    """The decoded message, or None (with a warning) for a corrupt one or one that does not fit its grid."""
     try:
-        return codec.decode(data)
+        message = codec.decode(data)
+        codec.check_bev_message(message)
+        return message
     except codec.CodecError as exc:
         warnings.warn(f"skipping {what}: {exc}", CorruptMessageWarning, stacklevel=3)
         return None

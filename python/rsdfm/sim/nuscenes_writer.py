@@ -13,10 +13,11 @@ Conventions: the ego pose of a UAV camera is the drone body (hover point, yaw on
 sensor is the camera on the body's gimbal (OpenCV axes, pitched down) with the intrinsics of the stored
 image. Boxes are in the world: translation = box centre, size = (w, l, h), rotation = yaw quaternion
 (w, x, y, z). Besides nuScenes' fields every annotation carries ``velocity`` (vx, vy in m/s, the
-simulator's exact value), ``view_visibility`` (per UAV, the visible fraction of the object's pixels, or
-null when it does not project into that image), ``num_views_visible`` (UAVs that see it) and
-``num_lidar_pts`` = the number of visible pixels over all views (so tools that drop boxes without
-points drop the unseen ones).
+simulator's exact value), ``view_visibility`` (entry k for camera k, i.e. channel ``UAV_<k+1>``: the
+visible fraction of the object's pixels in that image, or null when it does not project into it),
+``num_views_visible`` (UAVs that see it) and ``num_lidar_pts`` = the number of visible pixels over all
+views (so tools that drop boxes without points drop the unseen ones). ``visibility_token`` is the
+nuScenes bin of the *largest* per-view fraction, i.e. how well the best-placed UAV sees the object.
 """
 
 from __future__ import annotations
@@ -30,21 +31,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-TABLES = (
-    "scene",
-    "sample",
-    "sample_data",
-    "calibrated_sensor",
-    "ego_pose",
-    "sensor",
-    "sample_annotation",
-    "instance",
-    "category",
-    "attribute",
-    "visibility",
-    "log",
-    "map",
-)
+from rsdfm.data.tables import TABLES
+
 VERSION = "v1.0-trainval"
 
 CATEGORIES = {

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageDraw
 
+from rsdfm.geometry import box_corners_xy
+
 LANE_WIDTH = 3.5
 CROSSWALK_WIDTH = 3.0
 # The ground raster covers [-RASTER_HALF_EXTENT, RASTER_HALF_EXTENT]² at RASTER_RESOLUTION (m / texel).
@@ -68,16 +70,11 @@ class BoxMeshes:
         return len(self.yaw)
 
     def corners(self) -> np.ndarray:
-        """``[B, 8, 3]`` world corners: bottom face 0–3 then top face 4–7, counter-clockwise from above."""
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        half_l, half_w = self.size_lw[:, 0] / 2, self.size_lw[:, 1] / 2
-        local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)  # CCW seen from +z
-        lx = local[None, :, 0] * half_l[:, None]
-        ly = local[None, :, 1] * half_w[:, None]
-        x = self.centre_xy[:, 0, None] + c[:, None] * lx - s[:, None] * ly
-        y = self.centre_xy[:, 1, None] + s[:, None] * lx + c[:, None] * ly
-        bottom = np.stack([x, y, np.repeat(self.z_range[:, :1], 4, axis=1)], axis=-1)
-        top = np.stack([x, y, np.repeat(self.z_range[:, 1:], 4, axis=1)], axis=-1)
+        """``[B, 8, 3]`` world corners: bottom face 0–3 then top face 4–7, counter-clockwise from above
+        (the order of :func:`rsdfm.geometry.box_corners_xy`)."""
+        xy = box_corners_xy(self.centre_xy, self.size_lw[:, 0], self.size_lw[:, 1], self.yaw)  # [B, 4, 2]
+        bottom = np.concatenate([xy, np.repeat(self.z_range[:, None, :1], 4, axis=1)], axis=-1)
+        top = np.concatenate([xy, np.repeat(self.z_range[:, None, 1:], 4, axis=1)], axis=-1)
         return np.concatenate([bottom, top], axis=1)
 
 
