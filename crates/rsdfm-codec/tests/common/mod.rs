@@ -55,7 +55,7 @@ pub fn feature_values(shape: &[usize], seed: u64) -> Vec<f32> {
         .map(|i| {
             let channel = i / per_channel;
             let v = rng.range(-1.0, 3.0) * (channel as f64 + 0.5);
-            if channel == 1 || (channel % 2 == 0 && v < 0.0) {
+            if channel == 1 || (channel.is_multiple_of(2) && v < 0.0) {
                 0.0
             } else {
                 v as f32
