@@ -13,7 +13,7 @@
 use crate::error::{CodecError, Result};
 use crate::grid::{Grid, Pose};
 use rayon::prelude::*;
-use std::ops::{Add, AddAssign, Mul, Sub};
+use std::ops::{Add, AddAssign, Mul, Range, Sub};
 
 /// Scalar types the warp runs in (f32 and f64).
 pub trait Sample:
@@ -51,22 +51,12 @@ impl Sample for f64 {
 /// shifts reproduce the input exactly instead of blending in 1e-13 of a neighbour.
 const SNAP: f64 = 1e-9;
 
-/// Bilinear taps of one receiver cell: the top-left tap `base` in the zero-padded sender plane and the
+/// Bilinear weights of the taps at `(x0, y0)`, `(x0 + 1, y0)`, `(x0, y0 + 1)` and `(x0 + 1, y0 + 1)` for
 /// fractional offsets `(fx, fy)` towards the next column and row.
-#[derive(Debug, Clone, Copy)]
-struct Tap<T> {
-    base: u32,
-    fx: T,
-    fy: T,
-}
-
-impl<T: Sample> Tap<T> {
-    /// Weights of the taps at `base`, `base + 1`, `base + X + 2` and `base + X + 3`.
-    #[inline]
-    fn weights(&self) -> [T; 4] {
-        let (gx, gy) = (T::ONE - self.fx, T::ONE - self.fy);
-        [gx * gy, self.fx * gy, gx * self.fy, self.fx * self.fy]
-    }
+fn bilinear_weights<T: Sample>(fx: f64, fy: f64) -> [T; 4] {
+    let (fx, fy) = (T::from_f64(fx), T::from_f64(fy));
+    let (gx, gy) = (T::ONE - fx, T::ONE - fy);
+    [gx * gy, fx * gy, gx * fy, fx * fy]
 }
 
 /// Bilinear interpolation of [`CHANNEL_BLOCK`] interleaved channels at once: `top` and `bottom` hold the
@@ -102,20 +92,60 @@ fn scatter_lanes<T: Sample>(
     }
 }
 
-/// Channels warped together by one task (each tap is read once per block, its channels in SIMD lanes).
-const CHANNEL_BLOCK: usize = 8;
+/// A receiver cell whose four taps all lie inside the sender grid: the top-left tap `base` (index into
+/// the `[Y, X]` sender plane) and the weights of the taps at `base`, `base + 1`, `base + X`, `base + X + 1`.
+#[derive(Debug, Clone, Copy)]
+struct Tap<T> {
+    base: u32,
+    w: [T; 4],
+}
+
+/// Consecutive receiver cells `cell .. cell + len` of one row whose taps are `interior[first .. first + len]`.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    cell: u32,
+    first: u32,
+    len: u32,
+}
+
+/// A receiver cell whose taps straddle the sender grid's edge: its `count` in-grid taps as
+/// `(sender plane index, weight)`, in the order of [`Tap::w`]; the taps outside contribute nothing.
+#[derive(Debug, Clone, Copy)]
+struct EdgeTap<T> {
+    cell: u32,
+    count: u8,
+    taps: [(u32, T); 4],
+}
+
+impl<T: Sample> EdgeTap<T> {
+    /// The in-grid taps that this cell reads.
+    #[inline]
+    fn taps(&self) -> &[(u32, T)] {
+        &self.taps[..usize::from(self.count)]
+    }
+}
+
+/// Channels warped together, interleaved into SIMD lanes (four f32 fill an SSE register): each tap is
+/// read once per block. Four beat eight: the interleave and de-interleave are cheaper shuffles and a
+/// tap's two cells of lanes mostly share one cache line.
+const CHANNEL_BLOCK: usize = 4;
 
 /// Sampling taps for one (sender pose, receiver pose, grid), reusable across channels and calls.
 ///
-/// The sender plane is addressed with one cell of zero padding on every side (`(Y+2) × (X+2)`), so each
-/// receiver cell whose four taps touch the grid reads them without per-tap bounds logic; cells whose
-/// taps all fall outside carry no tap and stay zero.
+/// Receiver cells whose four taps lie inside the sender grid are kept as row runs over `interior`, so
+/// the hot loops need neither per-tap bounds logic nor a zero-padded copy of the input, and write each
+/// run's outputs contiguously; the few cells on the sender grid's edge are kept apart in `edges` with
+/// their in-grid taps only. Cells whose taps all fall outside carry no tap and stay zero.
 #[derive(Debug, Clone)]
 pub struct WarpPlan<T> {
     rows: usize,
     cols: usize,
-    /// `(receiver cell index, taps)` for every receiver cell that sees the sender grid, row-major.
-    taps: Vec<(u32, Tap<T>)>,
+    /// Row runs of interior cells, row-major.
+    runs: Vec<Run>,
+    /// Taps of the interior cells, in run order.
+    interior: Vec<Tap<T>>,
+    /// Cells with one to three of their four taps outside the sender grid, row-major.
+    edges: Vec<EdgeTap<T>>,
 }
 
 /// `(floor, fraction)` of a continuous cell coordinate `u` (snapped to an integer within [`SNAP`]) when
@@ -132,6 +162,27 @@ fn cell_taps(u: f64, n: usize) -> Option<(i64, f64)> {
     (floor < n as i64).then_some((floor, u - floor as f64))
 }
 
+/// The receiver columns `c` of a row where the cell coordinate `u = a·c + u0` can pass [`cell_taps`]'s
+/// range check for `n` cells: a superset, with two columns of slack on each side for rounding, so that
+/// plan construction skips the cells far outside the sender grid.
+fn columns_in_range(a: f64, u0: f64, n: usize, cols: usize) -> Range<usize> {
+    // Below this slope `u` barely moves along a row, and the boundary columns are ill-conditioned.
+    if a.abs() < 1e-6 {
+        return 0..cols;
+    }
+    let (from, to) = ((-1.0 - SNAP - u0) / a, (n as f64 + SNAP - u0) / a);
+    let (first, last) = if a > 0.0 { (from, to) } else { (to, from) };
+    // Saturating casts send far-away (even infinite) columns to the ends.
+    let end = ((last + 3.0).max(0.0) as usize).min(cols);
+    ((first - 2.0).max(0.0) as usize).min(end)..end
+}
+
+/// The taps of one receiver row: interior taps with their receiver cell, and edge cells.
+struct RowTaps<T> {
+    interior: Vec<(u32, Tap<T>)>,
+    edges: Vec<EdgeTap<T>>,
+}
+
 impl<T: Sample> WarpPlan<T> {
     /// Taps that move maps from the sender's ground frame (pose `src`) into the receiver's (`dst`).
     pub fn new(src: Pose, dst: Pose, grid: &Grid) -> Result<Self> {
@@ -143,34 +194,68 @@ impl<T: Sample> WarpPlan<T> {
                 dst.to_array()
             )));
         }
-        // T⁻¹ = G_src⁻¹ ∘ G_dst: receiver point → sender point.
+        // T⁻¹ = G_src⁻¹ ∘ G_dst: receiver point → sender point, rewritten in continuous cell coordinates
+        // (cell centres at integers): (u, v) = A · (c, r) + t.
         let m = (src.isometry().inverse() * dst.isometry()).to_homogeneous();
-        let padded_cols = cols + 2;
-        let row_taps: Vec<Vec<(u32, Tap<T>)>> = (0..rows)
+        let (centre_x, centre_y) = (grid.x_min + 0.5 * grid.resolution, grid.y_min + 0.5 * grid.resolution);
+        let translation = |row: usize| {
+            (m[(row, 0)] * centre_x + m[(row, 1)] * centre_y + m[(row, 2)] - [centre_x, centre_y][row])
+                / grid.resolution
+        };
+        let (tu, tv) = (translation(0), translation(1));
+        let (last_row, last_col) = (rows as i64 - 1, cols as i64 - 1);
+        let row_taps: Vec<RowTaps<T>> = (0..rows)
             .into_par_iter()
             .map(|r| {
-                let y = grid.y_min + (r as f64 + 0.5) * grid.resolution;
-                let mut taps = Vec::with_capacity(cols);
-                for c in 0..cols {
-                    let x = grid.x_min + (c as f64 + 0.5) * grid.resolution;
-                    let (qx, qy) = (
-                        m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)],
-                        m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)],
-                    );
-                    let u = (qx - grid.x_min) / grid.resolution - 0.5;
-                    let v = (qy - grid.y_min) / grid.resolution - 0.5;
+                let (u_row, v_row) = (m[(0, 1)] * r as f64 + tu, m[(1, 1)] * r as f64 + tv);
+                let mut taps = RowTaps { interior: Vec::with_capacity(cols), edges: Vec::new() };
+                let (us, vs) = (
+                    columns_in_range(m[(0, 0)], u_row, cols, cols),
+                    columns_in_range(m[(1, 0)], v_row, rows, cols),
+                );
+                for c in us.start.max(vs.start)..us.end.min(vs.end) {
+                    let (u, v) = (m[(0, 0)] * c as f64 + u_row, m[(1, 0)] * c as f64 + v_row);
                     let (Some((x0, fx)), Some((y0, fy))) = (cell_taps(u, cols), cell_taps(v, rows)) else {
                         continue;
                     };
-                    let base = (y0 + 1) as usize * padded_cols + (x0 + 1) as usize;
-                    let tap = Tap { base: base as u32, fx: T::from_f64(fx), fy: T::from_f64(fy) };
-                    taps.push(((r * cols + c) as u32, tap));
+                    let w = bilinear_weights::<T>(fx, fy);
+                    let cell = (r * cols + c) as u32;
+                    if x0 >= 0 && x0 < last_col && y0 >= 0 && y0 < last_row {
+                        taps.interior.push((cell, Tap { base: (y0 * cols as i64 + x0) as u32, w }));
+                        continue;
+                    }
+                    let mut edge = EdgeTap { cell, count: 0, taps: [(0, T::default()); 4] };
+                    for (i, (dx, dy)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+                        let (xi, yi) = (x0 + dx, y0 + dy);
+                        if (0..=last_col).contains(&xi) && (0..=last_row).contains(&yi) {
+                            edge.taps[usize::from(edge.count)] = ((yi * cols as i64 + xi) as u32, w[i]);
+                            edge.count += 1;
+                        }
+                    }
+                    taps.edges.push(edge);
                 }
                 taps
             })
             .collect();
-        let taps: Vec<(u32, Tap<T>)> = row_taps.into_iter().flatten().collect();
-        Ok(WarpPlan { rows, cols, taps })
+        let mut plan = WarpPlan {
+            rows,
+            cols,
+            runs: Vec::new(),
+            interior: Vec::with_capacity(row_taps.iter().map(|t| t.interior.len()).sum()),
+            edges: Vec::with_capacity(row_taps.iter().map(|t| t.edges.len()).sum()),
+        };
+        for row in row_taps {
+            for (cell, tap) in row.interior {
+                let starts_row = (cell as usize).is_multiple_of(cols);
+                match plan.runs.last_mut() {
+                    Some(run) if run.cell + run.len == cell && !starts_row => run.len += 1,
+                    _ => plan.runs.push(Run { cell, first: plan.interior.len() as u32, len: 1 }),
+                }
+                plan.interior.push(tap);
+            }
+            plan.edges.extend(row.edges);
+        }
+        Ok(plan)
     }
 
     /// `(Y, X)` of the maps this plan warps.
@@ -188,61 +273,65 @@ impl<T: Sample> WarpPlan<T> {
         Ok(())
     }
 
-    /// Writes a block of `[k, Y, X]` planes (k ≤ [`CHANNEL_BLOCK`]) into the interior of a zero-bordered,
-    /// channel-interleaved `[Y + 2, X + 2, CHANNEL_BLOCK]` buffer, so that the 2 × 2 taps of all channels
-    /// of a cell sit in two short contiguous runs.
-    fn interleave_into(&self, block: &[T], padded: &mut [T]) {
-        let plane = self.rows * self.cols;
-        let padded_cols = self.cols + 2;
-        // Row by row, so that the destination row (X · CHANNEL_BLOCK values) stays in L1.
-        for r in 0..self.rows {
-            let start = ((r + 1) * padded_cols + 1) * CHANNEL_BLOCK;
-            let dst = &mut padded[start..start + self.cols * CHANNEL_BLOCK];
-            for (k, channel) in block.chunks_exact(plane).enumerate() {
-                let src = &channel[r * self.cols..(r + 1) * self.cols];
-                for (c, &v) in src.iter().enumerate() {
-                    dst[c * CHANNEL_BLOCK + k] = v;
-                }
-            }
-        }
-    }
-
     /// Warps `features` (`[channels, Y, X]`, row-major, sender frame) into the receiver frame.
     pub fn apply(&self, features: &[T], channels: usize) -> Result<Vec<T>> {
         self.check_len(features.len(), channels, "features")?;
         const K: usize = CHANNEL_BLOCK;
-        let plane = self.rows * self.cols;
-        let row_stride = (self.cols + 2) * K;
-        let padded_len = (self.rows + 2) * row_stride;
-        let mut out = vec![T::default(); channels * plane];
-        // Each task warps a block of channels through per-thread channel-interleaved buffers, reading
-        // each tap once per block and computing its channels in SIMD lanes. The padding border is never
-        // written, so it stays zero; neither are the output cells without taps (the same for every
-        // block), so they stay zero too. Lanes past a short last block hold stale values never stored.
-        out.par_chunks_mut(K * plane).zip(features.par_chunks(K * plane)).for_each_init(
-            || (vec![T::default(); padded_len], vec![T::default(); plane * K]),
-            |(padded, gathered), (out_block, in_block)| {
-                self.interleave_into(in_block, padded);
-                for &(cell, tap) in &self.taps {
-                    let w = tap.weights();
-                    let b = tap.base as usize * K;
-                    // Fixed-size views (one bounds check each) let the lane loop vectorise.
-                    let top: &[T; 2 * K] = padded[b..b + 2 * K].try_into().expect("2K values");
-                    let bottom: &[T; 2 * K] =
-                        padded[b + row_stride..b + row_stride + 2 * K].try_into().expect("2K values");
-                    gathered[cell as usize * K..(cell as usize + 1) * K]
-                        .copy_from_slice(&bilinear_lanes(top, bottom, w));
-                }
-                for (r, row) in gathered.chunks_exact(self.cols * K).enumerate() {
-                    for (k, channel) in out_block.chunks_exact_mut(plane).enumerate() {
-                        let dst = &mut channel[r * self.cols..(r + 1) * self.cols];
-                        for (c, v) in dst.iter_mut().enumerate() {
-                            *v = row[c * K + k];
+        let (plane, row_stride) = (self.rows * self.cols, self.cols * K);
+        // Cells without taps are never written, so they keep these zeros.
+        let mut out = vec![T::default(); features.len()];
+        // Each task interleaves a block of channels into `[Y, X, K]` lanes, so a tap's K channels sit in
+        // two short contiguous runs and are interpolated in SIMD lanes; a run's results are staged in
+        // `staged` and written to the planar output channel by channel. A short last block fills its
+        // missing lanes from its first channel; they are computed and never stored.
+        out.par_chunks_mut(K * plane)
+            .zip(features.par_chunks(K * plane))
+            .with_min_len(per_thread(channels))
+            .for_each_init(
+                || (vec![T::default(); plane * K], vec![T::default(); self.cols * K]),
+                |(lanes, staged), (out_block, in_block)| {
+                    let count = in_block.len() / plane;
+                    let planes: [&[T]; K] = std::array::from_fn(|k| {
+                        let k = if k < count { k } else { 0 };
+                        &in_block[k * plane..][..plane]
+                    });
+                    for (c, cell) in lanes.chunks_exact_mut(K).enumerate() {
+                        for k in 0..K {
+                            cell[k] = planes[k][c];
                         }
                     }
-                }
-            },
-        );
+                    let lanes = &lanes[..];
+                    for run in &self.runs {
+                        let taps = &self.interior[run.first as usize..][..run.len as usize];
+                        let staged = &mut staged[..taps.len() * K];
+                        for (value, tap) in staged.chunks_exact_mut(K).zip(taps) {
+                            let b = tap.base as usize * K;
+                            // Fixed-size views (one bounds check each) let the lane loop vectorise.
+                            let top: &[T; 2 * K] = lanes[b..b + 2 * K].try_into().expect("2K values");
+                            let bottom: &[T; 2 * K] =
+                                lanes[b + row_stride..b + row_stride + 2 * K].try_into().expect("2K values");
+                            value.copy_from_slice(&bilinear_lanes(top, bottom, tap.w));
+                        }
+                        for (k, channel) in (0..K).zip(out_block.chunks_exact_mut(plane)) {
+                            let dst = &mut channel[run.cell as usize..][..taps.len()];
+                            for (v, value) in dst.iter_mut().zip(staged.chunks_exact(K)) {
+                                *v = value[k];
+                            }
+                        }
+                    }
+                    for edge in &self.edges {
+                        for (k, channel) in out_block.chunks_exact_mut(plane).enumerate() {
+                            let mut taps = edge.taps().iter();
+                            let Some(&(i, w)) = taps.next() else { continue };
+                            let mut value = lanes[i as usize * K + k] * w;
+                            for &(i, w) in taps {
+                                value += lanes[i as usize * K + k] * w;
+                            }
+                            channel[edge.cell as usize] = value;
+                        }
+                    }
+                },
+            );
         Ok(out)
     }
 
@@ -251,41 +340,61 @@ impl<T: Sample> WarpPlan<T> {
     pub fn apply_adjoint(&self, grad: &[T], channels: usize) -> Result<Vec<T>> {
         self.check_len(grad.len(), channels, "grad")?;
         const K: usize = CHANNEL_BLOCK;
-        let plane = self.rows * self.cols;
-        let row_stride = (self.cols + 2) * K;
-        let padded_len = (self.rows + 2) * row_stride;
-        let mut out = vec![T::default(); channels * plane];
-        out.par_chunks_mut(K * plane).zip(grad.par_chunks(K * plane)).for_each_init(
-            || vec![T::default(); padded_len],
-            |acc, (out_block, g)| {
-                let count = g.len() / plane;
-                acc.fill(T::default());
-                for &(cell, tap) in &self.taps {
-                    let w = tap.weights();
-                    let mut value = [T::default(); K];
-                    for (k, v) in value.iter_mut().take(count).enumerate() {
-                        *v = g[k * plane + cell as usize];
-                    }
-                    let b = tap.base as usize * K;
-                    let (top, bottom) = acc[b..b + row_stride + 2 * K].split_at_mut(row_stride);
-                    let top: &mut [T; 2 * K] = (&mut top[..2 * K]).try_into().expect("2K values");
-                    let bottom: &mut [T; 2 * K] = bottom.try_into().expect("2K values");
-                    scatter_lanes(top, bottom, &value, w);
-                }
-                // De-interleave the interior; padding cells are zeros in the forward map, so their
-                // gradient is dropped.
-                for (k, channel) in out_block.chunks_exact_mut(plane).enumerate() {
-                    for (r, row) in channel.chunks_exact_mut(self.cols).enumerate() {
-                        let start = (r + 1) * row_stride + K + k;
-                        for (c, v) in row.iter_mut().enumerate() {
-                            *v = acc[start + c * K];
+        let (plane, row_stride) = (self.rows * self.cols, self.cols * K);
+        let mut out = vec![T::default(); grad.len()];
+        // Each task accumulates a block of channels in a channel-interleaved `[Y, X, K]` buffer, so the
+        // scatter adds whole SIMD lanes and neighbouring taps' read-modify-writes hit the same aligned
+        // lanes; lanes past a short last block accumulate zeros and are never read.
+        out.par_chunks_mut(K * plane)
+            .zip(grad.par_chunks(K * plane))
+            .with_min_len(per_thread(channels))
+            .for_each_init(
+                || vec![T::default(); plane * K],
+                |acc, (out_block, g)| {
+                    let count = g.len() / plane;
+                    let grad_lanes = |cell: usize| {
+                        let mut value = [T::default(); K];
+                        for (k, v) in value.iter_mut().take(count).enumerate() {
+                            *v = g[k * plane + cell];
+                        }
+                        value
+                    };
+                    acc.fill(T::default());
+                    for run in &self.runs {
+                        let taps = &self.interior[run.first as usize..][..run.len as usize];
+                        for (cell, tap) in (run.cell as usize..).zip(taps) {
+                            let value = grad_lanes(cell);
+                            let b = tap.base as usize * K;
+                            let (top, bottom) = acc[b..b + row_stride + 2 * K].split_at_mut(row_stride);
+                            let top: &mut [T; 2 * K] = (&mut top[..2 * K]).try_into().expect("2K values");
+                            let bottom: &mut [T; 2 * K] = bottom.try_into().expect("2K values");
+                            scatter_lanes(top, bottom, &value, tap.w);
                         }
                     }
-                }
-            },
-        );
+                    for edge in &self.edges {
+                        let value = grad_lanes(edge.cell as usize);
+                        for &(i, w) in edge.taps() {
+                            let lane: &mut [T; K] =
+                                (&mut acc[i as usize * K..][..K]).try_into().expect("K values");
+                            for k in 0..K {
+                                lane[k] += value[k] * w;
+                            }
+                        }
+                    }
+                    for (k, channel) in (0..K).zip(out_block.chunks_exact_mut(plane)) {
+                        for (v, cell) in channel.iter_mut().zip(acc.chunks_exact(K)) {
+                            *v = cell[k];
+                        }
+                    }
+                },
+            );
         Ok(out)
     }
+}
+
+/// Channel blocks per rayon task: an even share per thread, so each thread allocates its buffers once.
+fn per_thread(channels: usize) -> usize {
+    channels.div_ceil(CHANNEL_BLOCK).div_ceil(rayon::current_num_threads()).max(1)
 }
 
 /// Warps `features` `[channels, Y, X]` from the sender's ground frame into the receiver's.
@@ -319,5 +428,22 @@ mod tests {
         assert_eq!(cell_taps(-1.5, 5), None);
         assert_eq!(cell_taps(f64::NAN, 5), None);
         assert_eq!(cell_taps(1e300, 5), None);
+    }
+
+    #[test]
+    fn columns_in_range_keeps_every_column_with_taps() {
+        let (n, cols) = (40, 60);
+        let cases =
+            [(0.7, -20.0), (-0.7, 30.0), (1.3, 5.0), (-2.0, 120.0), (1e-5, -1.0 - 0.9e-9), (1e-300, 3.0)];
+        for (a, u0) in cases {
+            let range = columns_in_range(a, u0, n, cols);
+            for c in 0..cols {
+                if cell_taps(a * c as f64 + u0, n).is_some() {
+                    assert!(range.contains(&c), "a {a} u0 {u0}: column {c} outside {range:?}");
+                }
+            }
+        }
+        assert_eq!(columns_in_range(0.7, -20.0, n, cols), 25..60);
+        assert_eq!(columns_in_range(0.5, 1e6, n, cols), 0..0);
     }
 }
