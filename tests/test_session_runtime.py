@@ -119,6 +119,19 @@ def test_replay_is_bit_identical_to_live(live_session: Path) -> None:
     assert json.loads(json.dumps(frames)) == live
 
 
+def test_replay_runs_with_the_live_thread_count(live_session: Path) -> None:
+    """Float sums depend on torch's thread split, so a replay must use the recorded count."""
+    session = read_session(live_session / "session.mcap")
+    assert session.torch_threads is not None and session.torch_threads >= 1
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(session.torch_threads + 1)
+        load_checkpoint_of(session)
+        assert torch.get_num_threads() == session.torch_threads
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_lossy_link_drops_are_recorded_and_respected(live_session: Path) -> None:
     session = read_session(live_session / "session.mcap")
     statuses = [d["status"] for deliveries in session.links.values() for d in deliveries]

@@ -76,14 +76,13 @@ def run_demo(
     config: SessionConfig, out_dir: Path, frames: int | None = None, progress: bool = True
 ) -> dict[str, Path]:
     """Play the configured session and write every output; returns the paths written."""
-    import torch
     from tqdm import tqdm
 
     from rsdfm.session.figures import plot_frame
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
     from rsdfm.session.runner import camera_image, checkpoint_sha256, run_session, uav_ids
-    from rsdfm.train.trainer import make_dataset, model_from_checkpoint
+    from rsdfm.train.trainer import make_dataset, model_from_checkpoint, set_threads
 
     if frames is not None:
         config = replace(config, frames=frames)
@@ -92,8 +91,7 @@ def run_demo(
         raise InputError(f"checkpoint {checkpoint} does not exist")
     model, run_config, _ = model_from_checkpoint(checkpoint)
     model.eval()
-    if run_config.train.num_threads > 0:
-        torch.set_num_threads(run_config.train.num_threads)
+    set_threads(run_config)
     dataset = make_dataset(run_config, resolve_path(config.data), config.split)
     indices = _scene_indices(dataset, config)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from PIL import Image
 
 from rsdfm import codec
@@ -83,6 +84,8 @@ class SessionRecorder:
                 "checkpoint": str(checkpoint),
                 "checkpoint_sha256": checkpoint_sha256,
                 "format_version": str(codec.FORMAT_VERSION),
+                # Float sums depend on how torch splits them over threads: a replay uses the same count.
+                "torch_threads": str(torch.get_num_threads()),
             },
             name=SESSION_METADATA,
         )

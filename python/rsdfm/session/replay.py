@@ -44,6 +44,7 @@ class RecordedSession:
     collab: dict[tuple[int, int], bytes] = field(default_factory=dict)
     local: dict[tuple[int, int], bytes] = field(default_factory=dict)
     links: dict[tuple[int, int], list[dict[str, Any]]] = field(default_factory=dict)
+    torch_threads: int | None = None  # None: recorded before the thread count was kept
     truncated: bool = False
     warnings: list[str] = field(default_factory=list)
 
@@ -69,8 +70,9 @@ def read_session(path: Path) -> RecordedSession:
                 config=config,
                 checkpoint=Path(metadata["checkpoint"]),
                 checkpoint_sha256=metadata["checkpoint_sha256"],
+                torch_threads=int(metadata["torch_threads"]) if "torch_threads" in metadata else None,
             )
-        except (KeyError, json.JSONDecodeError, UsageError) as exc:
+        except (KeyError, ValueError, UsageError) as exc:  # JSONDecodeError is a ValueError
             raise InputError(f"{path}: malformed '{SESSION_METADATA}' metadata ({exc})") from None
         # Frames are keyed by their log time: it is unique per keyframe, and unlike a message's header it
         # is still known when the message itself is corrupted.
@@ -91,7 +93,8 @@ def read_session(path: Path) -> RecordedSession:
 
 
 def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -> Any:
-    """The model the session ran, after checking the checkpoint's SHA-256 against the recording."""
+    """The model the session ran, after checking the checkpoint's SHA-256 against the recording; also sets
+    torch's thread count to the live session's."""
     from rsdfm.session.runner import checkpoint_sha256
     from rsdfm.train.trainer import model_from_checkpoint
 
@@ -105,6 +108,8 @@ def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -
             f"{session.checkpoint_sha256[:12]}…"
         )
     model, _, _ = model_from_checkpoint(path)
+    if session.torch_threads is not None:
+        torch.set_num_threads(session.torch_threads)  # bit-identical sums need the live thread count
     return model.eval()
 
 
