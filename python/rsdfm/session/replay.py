@@ -113,10 +113,14 @@ def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -
     return model.eval()
 
 
-def _decode_or_warn(data: bytes, what: str) -> codec.Message | None:
-    """The decoded message, or None (with a warning) for a corrupt one or one that does not fit its grid."""
+def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> codec.Message | None:
+    """The decoded message, or None (with a warning) for a corrupt one or one that does not fit its grid.
+
+    ``header_only`` verifies (the checksum covers the payload too) without dequantising, for messages
+    that :func:`perceive` decodes itself.
+    """
     try:
-        message = codec.decode(data)
+        message = codec.decode_header(data) if header_only else codec.decode(data)
         codec.check_bev_message(message)
         return message
     except codec.CodecError as exc:
@@ -152,7 +156,7 @@ def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
                     warnings.warn(
                         f"skipping {what}: not in the recording", CorruptMessageWarning, stacklevel=2
                     )
-                elif _decode_or_warn(data, what) is not None:
+                elif _decode_or_warn(data, what, header_only=True) is not None:
                     peers.append(data)
             perceptions[uav] = {
                 "no_collab": perceive(model, bev, own.pose, []),
