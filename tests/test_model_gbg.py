@@ -40,6 +40,16 @@ def _below_horizon(rig: dict) -> torch.Tensor:
     return torch.einsum("bj,bjp->bp", rig["cam_to_world"][:, 2, :3].double(), rays) < 0
 
 
+def test_feature_cells_are_centred_on_the_image_pixels_they_pool() -> None:
+    # Pixel corners sit at integers (rsdfm.geometry), so image pixel (i, j) is centred at (j + ½, i + ½)
+    # and a feature cell at the centre of its stride × stride block of them.
+    centres = feature_pixel_centres(FEATURES, STRIDE).view(*FEATURES, 2)
+    pixel_centres = torch.arange(WIDTH, dtype=torch.float64) + 0.5
+    block = pixel_centres[STRIDE : 2 * STRIDE].mean()
+    assert centres[0, 1, 0] == block and centres[1, 0, 1] == block
+    assert torch.equal(feature_pixel_centres((2, 3), 1)[:, 0], torch.tensor([0.5, 1.5, 2.5] * 2).double())
+
+
 def test_relative_depth_one_lands_on_the_ground_and_bins_lie_between_camera_and_ground() -> None:
     fractions = torch.tensor([0.25, 0.5, 1.0], dtype=torch.float64)
     points, rig = _points("relative", fractions)

@@ -77,11 +77,17 @@ pub fn encode_into(
     name: &str,
     out: &mut Vec<u8>,
 ) -> Result<()> {
-    if let Some(index) = first_non_finite(values) {
-        return Err(CodecError::Encode(format!(
+    let non_finite = |index: usize| {
+        CodecError::Encode(format!(
             "tensor '{name}' has a non-finite value {} at flat index {index}",
             values[index]
-        )));
+        ))
+    };
+    // Int8 checks finiteness in the same sweep that finds each channel's range.
+    if dtype != Dtype::Int8 {
+        if let Some(index) = first_non_finite(values) {
+            return Err(non_finite(index));
+        }
     }
     let start = out.len();
     let len = dtype
@@ -121,7 +127,13 @@ pub fn encode_into(
                 )));
             }
         }
-        Dtype::Int8 => encode_int8(channels, values, dst),
+        Dtype::Int8 => {
+            if !encode_int8(channels, values, dst) {
+                out.truncate(start);
+                let index = first_non_finite(values).expect("a channel reported a non-finite value");
+                return Err(non_finite(index));
+            }
+        }
     }
     Ok(())
 }
@@ -149,9 +161,15 @@ fn first_non_finite(values: &[f32]) -> Option<usize> {
     }
 }
 
-/// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for one channel's values.
-pub fn int8_params(values: &[f32]) -> (f32, i8) {
-    let (lo, hi) = range_with_zero(values);
+/// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for one channel's values,
+/// or `None` if one of them is not finite.
+pub fn int8_params(values: &[f32]) -> Option<(f32, i8)> {
+    let (lo, hi) = range_with_zero(values)?;
+    Some(int8_params_of_range(lo, hi))
+}
+
+/// [`int8_params`] of a channel whose values span `[lo, hi]` (`lo ≤ 0 ≤ hi`, both finite).
+fn int8_params_of_range(lo: f32, hi: f32) -> (f32, i8) {
     let range = f64::from(hi) - f64::from(lo);
     if range == 0.0 {
         return (1.0, -128);
@@ -167,10 +185,11 @@ pub fn int8_params(values: &[f32]) -> (f32, i8) {
     (scale, zero_point as i8)
 }
 
-/// `(min(min x, 0), max(max x, 0))` of finite values; 16 independent lanes so that it vectorises.
-fn range_with_zero(values: &[f32]) -> (f32, f32) {
+/// `(min(min x, 0), max(max x, 0))`, or `None` if a value is not finite; one sweep in 16 independent
+/// lanes so that it vectorises.
+fn range_with_zero(values: &[f32]) -> Option<(f32, f32)> {
     const LANES: usize = 16;
-    let (mut lo, mut hi) = ([0.0f32; LANES], [0.0f32; LANES]);
+    let (mut lo, mut hi, mut nan_if_non_finite) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
     let chunks = values.chunks_exact(LANES);
     let rest = chunks.remainder();
     for chunk in chunks {
@@ -178,11 +197,16 @@ fn range_with_zero(values: &[f32]) -> (f32, f32) {
         for i in 0..LANES {
             lo[i] = lo[i].min(chunk[i]);
             hi[i] = hi[i].max(chunk[i]);
+            // x · 0 is ±0 for finite x and NaN for ±∞ and NaN (which min/max would skip).
+            nan_if_non_finite[i] += chunk[i] * 0.0;
         }
+    }
+    if nan_if_non_finite.iter().chain(rest).any(|v| !(v * 0.0 == 0.0)) {
+        return None;
     }
     let fold =
         |lanes: &[f32], pick: fn(f32, f32) -> f32| lanes.iter().chain(rest).fold(0.0f32, |a, &b| pick(a, b));
-    (fold(&lo, f32::min), fold(&hi, f32::max))
+    Some((fold(&lo, f32::min), fold(&hi, f32::max)))
 }
 
 /// 2²³: adding it to a float in [0, 2²²) rounds it to an integer (half to even) held in the low
@@ -198,30 +222,41 @@ fn quantise_int8(x: f32, inv_scale: f32, offset: f32) -> i8 {
     ((biased.to_bits() & 0x3FF) as i32 - 512) as i8
 }
 
-fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) {
+/// Writes the int8 encoding of `values` into `dst` (exactly [`Dtype::encoded_len`] long); `false` if a
+/// value is not finite (`dst` is then partly written).
+///
+/// Each channel is swept twice back to back, for its range and then for its codes, so the second sweep
+/// reads a channel that is still in cache: one pass over the input from memory.
+fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) -> bool {
     if channels == 0 {
-        return;
+        return true;
     }
     let per_channel = values.len() / channels;
     let (params_bytes, codes) = dst.split_at_mut(5 * channels);
-    let params: Vec<(f32, i8)> = values.par_chunks(per_channel.max(1)).map(int8_params).collect();
+    let params: Option<Vec<(f32, i8)>> = if per_channel == 0 {
+        Some(vec![int8_params_of_range(0.0, 0.0); channels])
+    } else {
+        codes
+            .par_chunks_mut(per_channel)
+            .zip(values.par_chunks(per_channel))
+            .map(|(q, x)| {
+                let (scale, zero_point) = int8_params(x)?;
+                let inv_scale = 1.0 / scale;
+                let offset = f32::from(zero_point) + 512.0;
+                for (q, &x) in q.iter_mut().zip(x) {
+                    *q = quantise_int8(x, inv_scale, offset) as u8;
+                }
+                Some((scale, zero_point))
+            })
+            .collect()
+    };
+    let Some(params) = params else { return false };
     let (scale_bytes, zero_bytes) = params_bytes.split_at_mut(4 * channels);
     for (i, &(scale, zero_point)) in params.iter().enumerate() {
         scale_bytes[4 * i..4 * i + 4].copy_from_slice(&scale.to_le_bytes());
         zero_bytes[i] = zero_point as u8;
     }
-    if per_channel == 0 {
-        return;
-    }
-    codes.par_chunks_mut(per_channel).zip(values.par_chunks(per_channel)).zip(params.par_iter()).for_each(
-        |((q, x), &(scale, zero_point))| {
-            let inv_scale = 1.0 / scale;
-            let offset = f32::from(zero_point) + 512.0;
-            for (q, &x) in q.iter_mut().zip(x) {
-                *q = quantise_int8(x, inv_scale, offset) as u8;
-            }
-        },
-    );
+    true
 }
 
 /// Decodes `bytes` (exactly [`Dtype::encoded_len`] long) of a tensor with `channels` channels and
@@ -280,14 +315,16 @@ mod tests {
 
     #[test]
     fn int8_params_cover_the_range_and_zero() {
-        assert_eq!(int8_params(&[0.0, 0.0]), (1.0, -128));
-        let (scale, zero_point) = int8_params(&[-1.0, 0.5, 1.0]);
+        assert_eq!(int8_params(&[0.0, 0.0]), Some((1.0, -128)));
+        assert_eq!(int8_params(&[0.0, f32::INFINITY]), None);
+        assert_eq!(int8_params(&[f32::NAN; 17]), None);
+        let (scale, zero_point) = int8_params(&[-1.0, 0.5, 1.0]).unwrap();
         assert!(f64::from(scale) * 255.0 >= 2.0 && scale < 2.0 / 255.0 * 1.000_001);
         // −1 / scale is just above −127.5 (the scale was rounded up), so it rounds to −127.
         assert_eq!(zero_point, -1);
-        assert_eq!(int8_params(&[2.0, 3.0]).1, -128); // all positive: lo = 0
-        assert_eq!(int8_params(&[-2.0, -3.0]).1, 127); // all negative: hi = 0
-        let (tiny, _) = int8_params(&[1e-42]);
+        assert_eq!(int8_params(&[2.0, 3.0]).unwrap().1, -128); // all positive: lo = 0
+        assert_eq!(int8_params(&[-2.0, -3.0]).unwrap().1, 127); // all negative: hi = 0
+        let (tiny, _) = int8_params(&[1e-42]).unwrap();
         assert!(tiny >= f32::MIN_POSITIVE && (1.0 / tiny).is_finite());
     }
 

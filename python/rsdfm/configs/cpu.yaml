@@ -15,13 +15,16 @@ model:
     neck_channels: 64
   gbg: {num_bins: 48}
   head: {head_channels: 32}
-# Training stops after 30 min of step time (the schedule decays over that budget) or 10 epochs.
+# Training stops after 60 min of step time (the cosine schedule decays over that budget) or 20 epochs.
+# The paper's lr of 2e-4 is for 20 GPU epochs at batch 8; at batch 1 and a one-hour budget the model
+# underfits with it, while 1e-3 still trains stably (a 2-frame overfit reaches mAP 0.89 in 200 steps).
 train:
-  epochs: 10
+  epochs: 20
   batch_size: 1
-  warmup_steps: 50
-  val_every_epochs: 2
-  time_budget_minutes: 30
-  # One intra-op thread: on the 2 shared cores of this machine two OpenMP threads spin against other
-  # processes; one thread measured 3-4x faster per step under that load.
+  lr: 1.0e-3
+  warmup_steps: 100
+  val_every_epochs: 1
+  time_budget_minutes: 60
+  # One intra-op thread: the ablation runs train side by side, one process per core, and OpenMP
+  # threads spinning against each other on 2 cores are slower than one thread each.
   num_threads: 1

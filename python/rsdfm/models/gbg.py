@@ -31,12 +31,13 @@ from rsdfm.geometry import BevGrid, depth_upper_bound, world_to_ground_points
 def feature_pixel_centres(feature_shape: tuple[int, int], stride: int) -> Tensor:
     """``[Hf·Wf, 2]`` image coordinates (u, v) of the feature cells' centres, row-major.
 
-    Feature cell (i, j) pools image pixels [j·s, (j+1)·s) whose centre is at j·s + (s − 1)/2 in the
-    OpenCV convention (pixel centres at integers).
+    Feature cell (i, j) pools the image pixels that cover [j·s, (j+1)·s) × [i·s, (i+1)·s) in the
+    pixel-corner convention of :mod:`rsdfm.geometry` (the one K is given in), so its centre is
+    ((j + ½)·s, (i + ½)·s).
     """
     rows, cols = feature_shape
-    v = (torch.arange(rows, dtype=torch.float64) + 0.5) * stride - 0.5
-    u = (torch.arange(cols, dtype=torch.float64) + 0.5) * stride - 0.5
+    v = (torch.arange(rows, dtype=torch.float64) + 0.5) * stride
+    u = (torch.arange(cols, dtype=torch.float64) + 0.5) * stride
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     return torch.stack([uu.reshape(-1), vv.reshape(-1)], dim=-1)
 
