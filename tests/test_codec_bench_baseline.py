@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -27,3 +29,38 @@ def test_numpy_baseline_on_bev_like_maps(rng, message_header) -> None:
     header = {**message_header, "grid": grid}
     expected = codec.encode(tensors, **header, quant="int8")
     assert numpy_encode(tensors, **header, quant="int8") == expected
+
+
+def test_bench_command_writes_every_required_figure(run_rsdfm, tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    result = run_rsdfm("bench", "codec", "--repeats", "1", "--threads", "1", "--json", out)
+    assert result.returncode == 0, result.stderr.decode()
+    results = json.loads(out.read_text())
+    required = (
+        "warp_speedup_vs_torch",
+        "encode_int8_speedup_vs_numpy",
+        "encode_int8_vs_memcpy",
+        "decode_int8_vs_memcpy",
+        "wire_bytes_ratio_int8_zstd",
+        "warp_crate_vs_memcpy",
+        "warp_torch_vs_memcpy",
+    )
+    assert all(results[key] > 0 for key in required)
+    # Ratios, not timings: the message sizes are exact, and the crate and its baselines agree.
+    assert (
+        results["wire_bytes_ratio"]["f32"]
+        > results["wire_bytes_ratio"]["f16"]
+        > results["wire_bytes_ratio"]["int8"]
+    )
+    assert results["wire_bytes_ratio_int8_zstd"] < results["wire_bytes_ratio"]["int8"]
+    assert results["checks"]["numpy_encode_bytes_identical"] is True
+    # torch builds its sampling grid in float32 (maps here reach ~3); test_codec_warp pins the crate to a
+    # float64 oracle, so this only checks that both sides warp the same way.
+    assert results["checks"]["warp_max_abs_diff_vs_torch"] < 1e-3
+    assert "warp_crate_vs_memcpy" in result.stdout.decode()
+
+
+def test_bench_command_rejects_bad_arguments(run_rsdfm) -> None:
+    result = run_rsdfm("bench", "codec", "--repeats", "0")
+    assert result.returncode == 2
+    assert result.stderr.decode().count("\n") == 1 and "--repeats" in result.stderr.decode()

@@ -99,7 +99,8 @@ def test_int8_all_zero_channel_is_exact(bev_tensors, message_header) -> None:
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_input_is_rejected(bev_tensors, message_header, quant: str, bad: float) -> None:
     bev_tensors["low"][3, 5, 7] = bad
-    with pytest.raises(codec.EncodeError, match="non-finite"):
+    index = np.ravel_multi_index((3, 5, 7), bev_tensors["low"].shape)
+    with pytest.raises(codec.EncodeError, match=f"'low' has a non-finite value .* at flat index {index}$"):
         codec.encode(bev_tensors, **message_header, quant=quant)
 
 

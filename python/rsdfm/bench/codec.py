@@ -188,6 +188,7 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
     warp_torch_input = torch.from_numpy(warp_input)[None]
     theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, PAPER_GRID)).float()[None]
     copies = {name: np.empty_like(array) for name, array in tensors.items()}
+    warp_copy = np.empty_like(warp_input)
     messages = {quant: codec.encode(tensors, **header, quant=quant) for quant in ("f32", "f16", "int8")}
     messages["int8+zstd"] = codec.encode(tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL)
 
@@ -203,6 +204,8 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
     workloads: dict[str, Callable[[], Any]] = {
         "warp_crate": lambda: codec.warp(warp_input, SRC_POSE, DST_POSE, PAPER_GRID),
         "warp_torch_grid_sample": torch_warp,
+        # The floor of any out-of-place warp: read the map once, write the output once.
+        "memcpy_warp_input": lambda: np.copyto(warp_copy, warp_input),
         "memcpy_input": memcpy,
         "encode_int8_numpy": lambda: numpy_encode(tensors, **header, quant="int8"),
     }
@@ -225,6 +228,8 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         "encode_int8_vs_memcpy": times["encode_int8"] / times["memcpy_input"],
         "decode_int8_vs_memcpy": times["decode_int8"] / times["memcpy_input"],
         "wire_bytes_ratio_int8_zstd": len(messages["int8+zstd"]) / full_bev_bytes,
+        "warp_crate_vs_memcpy": times["warp_crate"] / times["memcpy_warp_input"],
+        "warp_torch_vs_memcpy": times["warp_torch_grid_sample"] / times["memcpy_warp_input"],
         "wire_bytes_ratio": {quant: len(data) / full_bev_bytes for quant, data in messages.items()},
         "wire_bytes": {quant: len(data) for quant, data in messages.items()},
         "full_bev_fp32_bytes": full_bev_bytes,
@@ -268,6 +273,8 @@ def format_table(results: Mapping[str, Any]) -> str:
     ms = {name: 1e3 * seconds for name, seconds in times.items()}
     rows = [
         ("warp 64×200×200 (crate)", ms["warp_crate"], "torch grid_sample", ms["warp_torch_grid_sample"]),
+        ("warp 64×200×200 (crate)", ms["warp_crate"], "memcpy of the map", ms["memcpy_warp_input"]),
+        ("torch grid_sample", ms["warp_torch_grid_sample"], "memcpy of the map", ms["memcpy_warp_input"]),
         ("encode int8 (crate)", ms["encode_int8"], "numpy quantise+pack", ms["encode_int8_numpy"]),
     ]
     for quant in ("int8", "f16", "f32"):
@@ -308,6 +315,12 @@ def format_table(results: Mapping[str, Any]) -> str:
         bound = "≤" if key.endswith("vs_memcpy") else "≥"
         lines.append(f"{key:<32} {value:8.2f}   (target {bound} {target:g}: {'met' if ok else 'MISSED'})")
     lines.append(f"{'decode_int8_vs_memcpy':<32} {results['decode_int8_vs_memcpy']:8.2f}")
+    warp_floor = results["warp_torch_vs_memcpy"] / TARGETS["warp_speedup_vs_torch"]
+    lines.append(
+        f"{'warp_crate_vs_memcpy':<32} {results['warp_crate_vs_memcpy']:8.2f}   "
+        f"(the warp target needs ≤ {warp_floor:.2f}: torch's time / {TARGETS['warp_speedup_vs_torch']:g}, "
+        "in copies of the map)"
+    )
     for quant, ratio in results["wire_bytes_ratio"].items():
         lines.append(
             f"wire bytes / fp32 full BEV, {quant:<10} {ratio:8.4f}  ({results['wire_bytes'][quant]} bytes)"
