@@ -12,11 +12,13 @@ from rsdfm.models import build_model
 from rsdfm.models.exchange import receive
 
 
-@pytest.fixture(scope="module", params=["tiny", "tiny-no-hlfdc"])
+@pytest.fixture(scope="module", params=["tiny", "tiny-no-hlfdc", "tiny-ego-col"])
 def setup(request: pytest.FixtureRequest) -> tuple:
     config = load_config("tiny")
     if request.param == "tiny-no-hlfdc":
         config.model.hlfdc.enabled = False
+    if request.param == "tiny-ego-col":
+        config.model.hlfdc.ego_candidate = "col"
     torch.manual_seed(0)
     model = build_model(config).eval()
     enc = config.model.encoder
@@ -101,3 +103,16 @@ def test_int8_on_the_wire_changes_values_but_keeps_shapes(setup: tuple) -> None:
     assert quantised.message_bytes[0] < exact.message_bytes[0] / 3
     difference = (exact.heads["rsdfm"]["heatmap"] - quantised.heads["rsdfm"]["heatmap"]).abs().max()
     assert 0 < difference < 0.5
+
+
+def test_an_ego_fusing_its_own_f_col_uses_its_decoupled_maps_alone_without_peers() -> None:
+    config = load_config("tiny")
+    config.model.hlfdc.ego_candidate = "col"
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    bev = torch.randn(1, config.model.channels, *model.grid.shape)
+    with torch.no_grad():
+        own = model.compress(bev)
+        expected = torch.cat([model.upsampler(own["low"]), own["high"]], dim=1)
+        torch.testing.assert_close(model.fuse(bev, []), expected)
+        torch.testing.assert_close(model.fuse(bev, [], own), expected)

@@ -65,11 +65,18 @@ class GbgConfig:
 
 @dataclass
 class HlfdcConfig:
-    """High/low-frequency decoupled exchange. ``enabled: false`` sends the full BEV (transmission ratio 1)."""
+    """High/low-frequency decoupled exchange. ``enabled: false`` sends the full BEV (transmission ratio 1).
+
+    ``ego_candidate``: what the ego itself contributes to the fusion. ``bev``: its F_bev. ``col``: its
+    own F_col = [Up(low); high], computed locally (nothing is sent), so that every term of eq. 11 lives
+    in the same feature space, as its sum over the F_col of all N platforms reads. With the full BEV
+    exchanged the two are the same.
+    """
 
     enabled: bool = True
     window: int = 4
     num_heads: int = 4
+    ego_candidate: str = "bev"
 
 
 @dataclass
@@ -231,5 +238,9 @@ def validate(config: RunConfig) -> None:
             raise UsageError(f"model.hlfdc.window={window} must divide the BEV size {round(grid_cells)}")
         if (model.channels // 2) % model.hlfdc.num_heads:
             raise UsageError("model.hlfdc.num_heads must divide model.channels / 2")
+        if model.hlfdc.ego_candidate not in ("bev", "col"):
+            raise UsageError(
+                f"model.hlfdc.ego_candidate must be bev or col, not {model.hlfdc.ego_candidate!r}"
+            )
     if config.train.wire_quant not in ("f32", "f16", "int8"):
         raise UsageError(f"train.wire_quant must be f32, f16 or int8, not {config.train.wire_quant!r}")

@@ -9,14 +9,15 @@ from torch import Tensor, nn
 class PixelWeightedFusion(nn.Module):
     """``F_fused = Σ_j W_j F_j`` over the ego and every peer whose message arrived.
 
-    Candidates are the ego's own ``F_bev`` (never transmitted) and each peer's ``F_col,j``, all
-    ``[B, C, Y, X]`` in the ego's ground frame. φ_conv scores each candidate from ``[F_bev; F_j]``.
+    Candidates are the ego's own features first (its ``F_bev`` or its own ``F_col``, never transmitted)
+    and then each peer's ``F_col,j``, all ``[B, C, Y, X]`` in the ego's ground frame. φ_conv scores each
+    candidate from ``[F_bev; F_j]``, guided by the ego's ``F_bev``.
 
     Eq. 10 divides φ_j by Σφ, which is only well-defined for positive scores with a positive sum. We
     make φ = exp(logit), i.e. a softmax over agents per pixel: every weight is in (0, 1), they sum to 1,
     and the ego term is always present, so the denominator never vanishes (computed with the max
     subtracted, so it cannot overflow either). With no peers the ego weight is exactly 1 and the
-    fusion returns ``F_bev`` unchanged: the no-collaboration model is the same network with the
+    fusion returns the ego's candidate unchanged: the no-collaboration model is the same network with the
     messages withheld.
     """
 
@@ -29,17 +30,16 @@ class PixelWeightedFusion(nn.Module):
         self.candidate_conv = nn.Conv2d(channels, hidden, 3, padding=1, bias=False)
         self.score = nn.Sequential(nn.BatchNorm2d(hidden), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1))
 
-    def weights(self, ego: Tensor, collaborators: list[Tensor]) -> Tensor:
-        """``[B, 1 + len(collaborators), Y, X]`` per-pixel weights; index 0 is the ego."""
-        ego_term = self.ego_conv(ego)
-        logits = torch.cat(
-            [self.score(ego_term + self.candidate_conv(f)) for f in [ego, *collaborators]], dim=1
-        )
+    def weights(self, bev_ego: Tensor, candidates: list[Tensor]) -> Tensor:
+        """``[B, len(candidates), Y, X]`` per-pixel weights of the candidates (index 0: the ego's own)."""
+        ego_term = self.ego_conv(bev_ego)
+        logits = torch.cat([self.score(ego_term + self.candidate_conv(f)) for f in candidates], dim=1)
         return logits.softmax(dim=1)
 
-    def forward(self, ego: Tensor, collaborators: list[Tensor]) -> Tensor:
-        if not collaborators:
-            return ego
-        weights = self.weights(ego, collaborators)
-        stacked = torch.stack([ego, *collaborators], dim=1)  # [B, N, C, Y, X]
+    def forward(self, bev_ego: Tensor, candidates: list[Tensor]) -> Tensor:
+        """``F_bev_ego`` guides; ``candidates`` are the ego's own features, then the peers' ``F_col``."""
+        if len(candidates) == 1:
+            return candidates[0]
+        weights = self.weights(bev_ego, candidates)
+        stacked = torch.stack(candidates, dim=1)  # [B, N, C, Y, X]
         return (weights[:, :, None] * stacked).sum(dim=1)

@@ -2,8 +2,8 @@
 
 Per UAV: ``encode_view`` (Swin + neck → GBG → F_bev in its ground frame) → ``compress`` (HLFDC) →
 the crate (:mod:`rsdfm.models.exchange`) → every peer warps the message into its own frame → ``fuse``
-(ego F_bev with each peer's F_col) → ``heads`` → ``decode_detections``. Every UAV is an ego in turn;
-``no_collab`` is the same network with the peers' messages withheld.
+(the ego's own features with each peer's F_col) → ``heads`` → ``decode_detections``. Every UAV is an
+ego in turn; ``no_collab`` is the same network with the peers' messages withheld.
 """
 
 from __future__ import annotations
@@ -79,10 +79,23 @@ class RSDFM(nn.Module):
         (or ``full [B, C, Y, X]`` with HLFDC off)."""
         return self.hlfdc(bev) if self.hlfdc is not None else {"full": bev}
 
-    def fuse(self, bev_ego: Tensor, received: list[dict[str, Tensor]]) -> Tensor:
+    def ego_candidate(self, bev_ego: Tensor, own_message: dict[str, Tensor] | None = None) -> Tensor:
+        """What the ego contributes to the fusion (``hlfdc.ego_candidate``): ``F_bev_ego`` itself, or its
+        own ``F_col`` from ``own_message`` (its :meth:`compress` output, computed here if not given)."""
+        if self.hlfdc is None or self.config.hlfdc.ego_candidate == "bev":
+            return bev_ego
+        message = own_message if own_message is not None else self.compress(bev_ego)
+        return collaborative_features(message, self.upsampler)
+
+    def fuse(
+        self,
+        bev_ego: Tensor,
+        received: list[dict[str, Tensor]],
+        own_message: dict[str, Tensor] | None = None,
+    ) -> Tensor:
         """``F_bev_ego [B, C, Y, X]`` and peers' messages already warped into the ego frame → ``F_fused``."""
         collaborators = [collaborative_features(message, self.upsampler) for message in received]
-        return self.fusion(bev_ego, collaborators)
+        return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own_message), *collaborators])
 
     def heads(self, fused: Tensor) -> dict[str, Tensor]:
         return self.head(fused)
@@ -121,8 +134,10 @@ class RSDFM(nn.Module):
         heads: dict[str, dict[str, Tensor]] = {}
         message_bytes: list[int] = []
         floats_sent = 0
+        # The ego's own decoupled maps, when it fuses its own F_col (local: never on the wire).
+        own = self.compress(bev) if self.config.hlfdc.ego_candidate == "col" and self.hlfdc else None
         if "rsdfm" in modes and uavs > 1:
-            compressed = self.compress(bev)
+            compressed = own if own is not None else self.compress(bev)
             floats_sent = sum(t[0].numel() for t in compressed.values())
             sent = exchange.send(
                 compressed,
@@ -151,11 +166,11 @@ class RSDFM(nn.Module):
                         self.window,
                     )
                 )
-            heads["rsdfm"] = self.heads(self.fuse(bev, received))
+            heads["rsdfm"] = self.heads(self.fuse(bev, received, own))
         elif "rsdfm" in modes:
-            heads["rsdfm"] = self.heads(self.fuse(bev, []))
+            heads["rsdfm"] = self.heads(self.fuse(bev, [], own))
         if "no_collab" in modes:
-            heads["no_collab"] = self.heads(self.fuse(bev, []))
+            heads["no_collab"] = self.heads(self.fuse(bev, [], own))
         return FrameOutputs(
             heads=heads,
             message_bytes=message_bytes,
