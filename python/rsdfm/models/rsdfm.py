@@ -135,7 +135,8 @@ class RSDFM(nn.Module):
         message_bytes: list[int] = []
         floats_sent = 0
         # The ego's own decoupled maps, when it fuses its own F_col (local: never on the wire).
-        own = self.compress(bev) if self.config.hlfdc.ego_candidate == "col" and self.hlfdc else None
+        fuses_own_col = self.hlfdc is not None and self.config.hlfdc.ego_candidate == "col"
+        own = self.compress(bev) if fuses_own_col else None
         if "rsdfm" in modes and uavs > 1:
             compressed = own if own is not None else self.compress(bev)
             floats_sent = sum(t[0].numel() for t in compressed.values())
