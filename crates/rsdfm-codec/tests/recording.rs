@@ -14,6 +14,9 @@ fn temp_path(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("rsdfm-codec-{}-{name}.mcap", std::process::id()))
 }
 
+/// What a recording holds, in log-time order: (topic, log time ns, message bytes).
+type Logged = Vec<(String, u64, Vec<u8>)>;
+
 /// A small wire message from `sender` with random values (incompressible enough to fill chunks).
 fn message(sender: u32, seq: u64, rng: &mut Rng) -> Vec<u8> {
     let values: Vec<f32> = (0..2 * 6 * 6).map(|_| rng.range(-1.0, 1.0) as f32).collect();
@@ -24,7 +27,7 @@ fn message(sender: u32, seq: u64, rng: &mut Rng) -> Vec<u8> {
 
 /// Writes a session of two senders plus a JSON channel with ~300-byte chunks; returns the expected
 /// `(topic, log_time_ns, data)` in log-time order.
-fn write_session(path: &Path) -> Vec<(String, u64, Vec<u8>)> {
+fn write_session(path: &Path) -> Logged {
     let metadata = BTreeMap::from([("config".to_string(), "{\"uavs\": 2}".to_string())]);
     let options = RecorderOptions { chunk_size: 300, zstd_level: 3 };
     let mut recorder = Recorder::create(path, &metadata, "session", options).unwrap();
@@ -57,6 +60,15 @@ fn messages(recording: &Recording) -> Vec<(String, u64, Vec<u8>)> {
         .collect()
 }
 
+/// The bytes of a [`write_session`] file (written under `name`, then removed) and what it holds.
+fn session_bytes(name: &str) -> (Vec<u8>, Logged) {
+    let path = temp_path(name);
+    let expected = write_session(&path);
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    (bytes, expected)
+}
+
 #[test]
 fn round_trip_channels_metadata_and_messages() {
     let path = temp_path("round-trip");
@@ -84,10 +96,7 @@ fn round_trip_channels_metadata_and_messages() {
 
 #[test]
 fn the_collab_schema_is_the_wire_format_spec() {
-    let path = temp_path("schema");
-    write_session(&path);
-    let bytes = std::fs::read(&path).unwrap();
-    std::fs::remove_file(&path).unwrap();
+    let (bytes, _) = session_bytes("schema");
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     let spec =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/wire-format.md")).unwrap();
@@ -106,10 +115,7 @@ fn the_collab_schema_is_the_wire_format_spec() {
 
 #[test]
 fn a_file_cut_at_any_byte_yields_the_complete_chunks() {
-    let path = temp_path("cut");
-    write_session(&path);
-    let bytes = std::fs::read(&path).unwrap();
-    std::fs::remove_file(&path).unwrap();
+    let (bytes, _) = session_bytes("cut");
     let full = Recording::from_bytes(&bytes).unwrap();
     // Chunk boundaries and message counts from the summary section of the complete file.
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
@@ -152,10 +158,7 @@ fn misuse_is_a_recording_error() {
 
 #[test]
 fn a_damaged_chunk_is_skipped_with_a_warning() {
-    let path = temp_path("damaged");
-    let expected = write_session(&path);
-    let mut bytes = std::fs::read(&path).unwrap();
-    std::fs::remove_file(&path).unwrap();
+    let (mut bytes, expected) = session_bytes("damaged");
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     let second = &summary.chunk_indexes[1];
     let lost = summary.stream_chunk(&bytes, second).unwrap().count();
