@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -51,28 +52,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         status = args.handler(args)
+    except BrokenPipeError:
+        # A downstream `head` closed the pipe: not an error of ours. Point stdout at /dev/null so that
+        # the interpreter's final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except RsdfmError as exc:
-        print(f"rsdfm {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return _report(args, str(exc), exc.exit_code)
     except OSError as exc:  # an unreadable input or an unwritable output path
         where = f"{exc.filename}: " if exc.filename else ""
-        print(f"rsdfm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return InputError.exit_code
+        return _report(args, f"{where}{exc.strerror or exc}", InputError.exit_code)
+    except KeyboardInterrupt:
+        print(f"rsdfm {args.command}: interrupted", file=sys.stderr)
+        return 130
     except Exception as exc:
         # A corrupt message or recording that no handler put in context. The extension is looked up
         # only here, so that `rsdfm --help` works before it is built.
         codec_error = getattr(sys.modules.get("rsdfm._codec"), "CodecError", None)
         if codec_error is None or not isinstance(exc, codec_error):
             raise
-        print(f"rsdfm {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return InputError.exit_code
-    except BrokenPipeError:
-        # A downstream `head` closed the pipe: not an error of ours.
-        return 0
-    except KeyboardInterrupt:
-        print(f"rsdfm {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return _report(args, f"{type(exc).__name__}: {exc}", InputError.exit_code)
     return int(status or 0)
+
+
+def _report(args: argparse.Namespace, message: str, status: int) -> int:
+    """One line on stderr, the error's first line only (a user's mistake is never a traceback)."""
+    first_line = message.strip().splitlines()[0] if message.strip() else "failed"
+    print(f"rsdfm {args.command}: error: {first_line}", file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

@@ -1,0 +1,153 @@
+"""The options every `rsdfm` subcommand shares, and the I/O behind them: one convention everywhere.
+
+- ``--out DIR``: a directory the command fills; ``-o/--output FILE``: one file (``-`` is stdout).
+- ``--json PATH``: the result as JSON; ``-`` means stdout, and then stdout carries the JSON alone (every
+  human line goes to stderr), so ``rsdfm eval ... --json - | jq`` works.
+- ``--quiet``: no progress bars and no human summary; errors are still reported.
+- ``--threads N``: torch and rayon threads (default: the command's own, resolved when it runs).
+- ``--config NAME`` + ``--set KEY=VALUE ...``: a run or session config and overrides of its keys.
+
+Files are written atomically (a temporary file beside the target, then a rename), so a failed or
+interrupted command never leaves a half-written file where a good one was. This module imports only the
+standard library: building the parser must stay cheap (`rsdfm decode` does not import torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import IO, Any
+
+from rsdfm.errors import InputError, UsageError
+
+STDIO = "-"
+
+
+# --- options ----------------------------------------------------------------------------------------
+
+
+def add_out_dir(parser: argparse.ArgumentParser, help: str, default: Path | None = None) -> None:
+    """``--out DIR`` (required unless a default is given)."""
+    parser.add_argument(
+        "--out", type=Path, default=default, required=default is None, metavar="DIR", help=help
+    )
+
+
+def add_output_file(parser: argparse.ArgumentParser, help: str, default: str = STDIO) -> None:
+    """``-o/--output FILE``; ``-`` is stdout."""
+    parser.add_argument("-o", "--output", default=default, metavar="FILE", help=f"{help} ('-': stdout)")
+
+
+def add_json(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--json PATH``; ``-`` writes the JSON, and only the JSON, to stdout."""
+    parser.add_argument(
+        "--json", metavar="PATH", help=f"{help} ('-': stdout, which then carries the JSON alone)"
+    )
+
+
+def add_quiet(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quiet", action="store_true", help="no progress bars and no summary lines")
+
+
+def add_threads(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--threads N`` (None when not given; see :func:`threads_or_available`)."""
+    parser.add_argument("--threads", type=positive_int, metavar="N", help=help)
+
+
+def add_config(parser: argparse.ArgumentParser, help: str, default: str | None = None) -> None:
+    """``--config NAME|PATH`` (required unless a default is given) and repeatable ``--set KEY=VALUE``."""
+    parser.add_argument("--config", default=default, required=default is None, metavar="NAME|PATH", help=help)
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set train.lr=1e-3 --set model.hlfdc.window=8 (YAML values)",
+    )
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def threads_or_available(threads: int | None) -> int:
+    """``threads`` if given, else the CPUs this process may run on (every core where the OS cannot say)."""
+    if threads is not None:
+        return threads
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux only; macOS and Windows lack it
+    return len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+
+
+# --- output -----------------------------------------------------------------------------------------
+
+
+def human_stream(args: argparse.Namespace) -> IO[str]:
+    """Where a command's human lines go: stderr when stdout carries JSON or data, else stdout."""
+    to_stdout = getattr(args, "json", None) == STDIO or getattr(args, "output", None) == STDIO
+    return sys.stderr if to_stdout else sys.stdout
+
+
+def say(args: argparse.Namespace, line: str) -> None:
+    """Print a human summary line, unless ``--quiet``; never onto a stdout that carries JSON."""
+    if not getattr(args, "quiet", False):
+        print(line, file=human_stream(args))
+
+
+def write_json(target: str | Path, document: Any, indent: int | None = 2) -> None:
+    """``document`` as JSON to ``target``: a path (written atomically, parents created) or ``-``."""
+    write_output(target, (json.dumps(document, indent=indent) + "\n").encode())
+
+
+def write_output(target: str | Path, data: bytes) -> None:
+    """``data`` to stdout for ``-``, else atomically to a file (a temporary beside it, then a rename).
+
+    A failure leaves any existing file at ``target`` untouched; unwritable places are an InputError.
+    """
+    if str(target) == STDIO:
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
+        return
+    path = Path(target)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "wb") as file:
+            file.write(data)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+        raise
+
+
+def write_binary_output(target: str, data: bytes) -> None:
+    """Like :func:`write_output`, but refuses to dump binary data onto a terminal."""
+    if target == STDIO and sys.stdout.isatty():
+        raise UsageError("refusing to write binary data to a terminal; use -o FILE or a pipe")
+    write_output(target, data)
+
+
+def read_input(source: str | Path) -> bytes:
+    """The bytes of a file, or of stdin for ``-``; a missing or unreadable file is an InputError."""
+    if str(source) == STDIO:
+        return sys.stdin.buffer.read()
+    try:
+        return Path(source).read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read {source}: {exc.strerror or exc}") from None
