@@ -1,1 +1,2 @@
-"""Evaluation metrics."""
+"""Evaluation metrics, numpy only: detection (nuScenes), instance segmentation (FIERY) and trajectory
+prediction (FIERY / PowerBEV)."""

@@ -1,16 +1,25 @@
 """nuScenes-style 3D detection metrics, adapted to our classes (paper §Evaluation Metrics).
 
-- Matching: by 2D centre distance on the ground plane, greedily in descending score over all frames of a
-  class, each prediction taking the nearest still-unmatched GT of its frame if closer than the threshold.
+Each step follows the nuScenes devkit (``nuscenes/eval/detection/algo.py``: ``accumulate``, ``calc_ap``,
+``calc_tp``) so that the same boxes give the same numbers:
+
+- Order: the predictions of a class over all frames, by descending score; ties from the last prediction
+  to the first (frames in order, boxes in order within a frame), as the devkit's
+  ``sorted((score, index))[::-1]``.
+- Matching: greedily in that order, each prediction taking the nearest still-unmatched GT of its frame if
+  its 2D centre distance on the ground plane is below the threshold.
 - AP: precision interpolated at 101 recall points (0, 0.01, …, 1; 0 beyond the highest recall reached),
   then the area over recall > 0.1 of the precision above 0.1, normalised to [0, 1]:
   ``AP = mean_{r > 0.1}(max(p(r) − 0.1, 0)) / 0.9``. mAP is the mean over classes × thresholds
   {0.5, 1, 2, 4} m.
-- TP errors at the 2 m threshold, averaged over the class's true positives, then over classes: ATE
-  (centre distance, m), ASE (1 − IoU of the boxes after aligning centre and yaw), AOE (smallest yaw
-  difference, rad). A class with GT but no true positive scores 1 on each error (as nuScenes).
+- TP errors at the 2 m threshold: ATE (centre distance, m), ASE (1 − IoU of the boxes after aligning
+  centre and yaw), AOE (smallest yaw difference, rad). Per class, the running mean of each error over the
+  true positives in score order is read at the score reached at each of the 101 recall points (linear in
+  the score), and averaged over the recall points above 0.1 up to the highest recall reached. A class
+  whose highest recall is ≤ 0.1 (or that has no true positive) scores 1 on each error. mATE, mASE, mAOE
+  are the means over classes.
 - Classes without GT in the evaluated scope are excluded from every mean and listed in
-  ``excluded_classes``.
+  ``excluded_classes`` (the devkit, evaluating a fixed class list, would score them AP 0 and errors 1).
 
 Boxes are ``[·, 9]`` (x, y, z, w, l, h, yaw, vx, vy) in the frame of their ego; a scope is a centred square
 of the ego's ground frame (long range: the full 150 × 150 m grid; short range: the central 75 × 75 m).
@@ -28,6 +37,8 @@ TP_THRESHOLD = 2.0
 MIN_RECALL = 0.1
 MIN_PRECISION = 0.1
 RECALL_POINTS = 101
+RECALL_GRID = np.linspace(0.0, 1.0, RECALL_POINTS)
+FIRST_POINT = round((RECALL_POINTS - 1) * MIN_RECALL) + 1  # the first recall point strictly above MIN_RECALL
 
 
 @dataclass(frozen=True)
@@ -60,10 +71,8 @@ def average_precision(precision: np.ndarray, recall: np.ndarray) -> float:
     """nuScenes AP from the cumulative precision/recall of score-sorted predictions."""
     if len(precision) == 0:
         return 0.0
-    recall_points = np.linspace(0.0, 1.0, RECALL_POINTS)
-    interpolated = np.interp(recall_points, recall, precision, right=0.0)
-    first = round(100 * MIN_RECALL) + 1  # recall points strictly above MIN_RECALL
-    above = np.clip(interpolated[first:] - MIN_PRECISION, 0.0, None)
+    interpolated = np.interp(RECALL_GRID, recall, precision, right=0.0)
+    above = np.clip(interpolated[FIRST_POINT:] - MIN_PRECISION, 0.0, None)
     return float(above.mean() / (1.0 - MIN_PRECISION))
 
 
@@ -81,9 +90,21 @@ def yaw_difference(a: float, b: float) -> float:
 
 @dataclass(frozen=True)
 class _Matching:
-    precision: np.ndarray
-    recall: np.ndarray
-    errors: np.ndarray  # [TP, 3] translation, scale, orientation
+    """One class at one threshold, its predictions in score order."""
+
+    precision: np.ndarray  # [K] cumulative
+    recall: np.ndarray  # [K] cumulative
+    scores: np.ndarray  # [K]
+    is_tp: np.ndarray  # [K] bool
+    errors: np.ndarray  # [TP, 3] translation, scale, orientation, of the true positives in order
+
+
+def score_order(scores: np.ndarray) -> np.ndarray:
+    """Indices of ``scores`` ``[K]`` from the highest score down, ties from the last index to the first.
+
+    The devkit's ``sorted((score, index))[::-1]``: a stable ascending sort, reversed.
+    """
+    return np.argsort(scores, kind="stable")[::-1]
 
 
 def match_class(frames: Sequence[EgoFrame], label: int, threshold: float) -> _Matching:
@@ -97,17 +118,19 @@ def match_class(frames: Sequence[EgoFrame], label: int, threshold: float) -> _Ma
             f.pred_scores[f.pred_labels == label], f.pred_boxes[f.pred_labels == label], strict=True
         )
     ]
-    preds.sort(key=lambda p: -p[0])  # stable: ties keep frame order
+    scores = np.array([p[0] for p in preds], dtype=float)
+    order = score_order(scores)
     taken = [np.zeros(len(g), dtype=bool) for g in gts]
-    is_tp = np.zeros(len(preds), dtype=bool)
+    is_tp = np.zeros(len(order), dtype=bool)
     errors = []
-    for k, (_, frame, box) in enumerate(preds):
+    for k, index in enumerate(order):
+        _, frame, box = preds[index]
         gt = gts[frame]
         if len(gt) == 0:
             continue
         dist = np.hypot(gt[:, 0] - box[0], gt[:, 1] - box[1])
         dist[taken[frame]] = np.inf
-        best = int(np.argmin(dist))
+        best = int(np.argmin(dist))  # the first of equally near GT, as the devkit
         if dist[best] < threshold:
             taken[frame][best] = True
             is_tp[k] = True
@@ -119,7 +142,31 @@ def match_class(frames: Sequence[EgoFrame], label: int, threshold: float) -> _Ma
     fp = np.cumsum(~is_tp)
     precision = tp / np.maximum(tp + fp, 1)
     recall = tp / max(num_gt, 1)
-    return _Matching(precision, recall, np.array(errors, dtype=float).reshape(-1, 3))
+    return _Matching(precision, recall, scores[order], is_tp, np.array(errors, dtype=float).reshape(-1, 3))
+
+
+def tp_errors(matching: _Matching) -> np.ndarray:
+    """ATE, ASE, AOE ``[3]`` of one class, as the devkit's ``accumulate`` and ``calc_tp`` compute them.
+
+    The running mean of each error over the true positives is read at the score the predictions reach at
+    each recall point (``np.interp`` over the scores of the true positives), then averaged over the recall
+    points from the first above ``MIN_RECALL`` to the highest recall reached (the last point whose
+    interpolated score is non-zero); 1 for each error when that range is empty.
+    """
+    if len(matching.errors) == 0:
+        return np.ones(3)
+    confidence = np.interp(RECALL_GRID, matching.recall, matching.scores, right=0.0)  # [101]
+    reached = np.nonzero(confidence)[0]
+    last = int(reached[-1]) if len(reached) else 0
+    if last < FIRST_POINT:
+        return np.ones(3)
+    running_mean = np.cumsum(matching.errors, axis=0) / np.arange(1, len(matching.errors) + 1)[:, None]
+    tp_scores = matching.scores[matching.is_tp]
+    # np.interp needs increasing abscissae: read the descending score curves backwards.
+    at_recall = np.stack(
+        [np.interp(confidence[::-1], tp_scores[::-1], running_mean[::-1, e])[::-1] for e in range(3)], axis=1
+    )
+    return at_recall[FIRST_POINT : last + 1].mean(axis=0)
 
 
 def evaluate_detections(
@@ -149,8 +196,7 @@ def evaluate_detections(
             entry[f"AP@{threshold:g}"] = ap
             aps.append(ap)
             if threshold == TP_THRESHOLD:
-                errors = matching.errors.mean(axis=0) if len(matching.errors) else np.ones(3)
-                entry["ATE"], entry["ASE"], entry["AOE"] = (float(e) for e in errors)
+                entry["ATE"], entry["ASE"], entry["AOE"] = (float(e) for e in tp_errors(matching))
         entry["AP"] = float(np.mean(aps))
         per_class[name] = entry
     summary: dict = {"mAP": None, "mATE": None, "mASE": None, "mAOE": None}
