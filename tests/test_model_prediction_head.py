@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from rsdfm.data.targets import bev_targets
 from rsdfm.geometry import BevGrid
 from rsdfm.models.heads.prediction import (
     PredictionHead,
@@ -17,6 +18,7 @@ from rsdfm.models.heads.prediction import (
     temporal_input,
     warp_to_present,
 )
+from rsdfm.models.heads.segmentation import instances_from_centres
 
 GRID = BevGrid(-5.0, 5.0, -4.0, 4.0, 1.0)  # 8 rows × 10 columns: swapped axes fail
 HEIGHT, WIDTH = GRID.shape
@@ -185,3 +187,30 @@ def test_head_shapes_decode_and_a_few_steps_lower_the_loss() -> None:
         loss.backward()
         optimiser.step()
     assert head.loss(head(frames), targets)["total"].item() < 0.5 * first
+
+
+def test_the_loaders_targets_decode_and_propagate_back_into_its_instances() -> None:
+    # Three vehicles (one rotated) 2 m per keyframe along x, on a 1 m grid: whole cells per step, so
+    # the targets' own centerness, offset and flow must give back their instance maps exactly.
+    grid = BevGrid(-12.0, 12.0, -8.0, 8.0, 1.0)
+    start = np.array([[-8.5, -4.5, 0.0], [-6.5, 3.5, 0.6], [2.5, -0.5, math.pi / 2]])  # x, y, yaw
+    frames = []
+    for t in range(4):  # one past, the present, two future keyframes
+        boxes = np.zeros((3, 9))
+        boxes[:, 0], boxes[:, 1], boxes[:, 6] = start[:, 0] + 2.0 * t, start[:, 1], start[:, 2]
+        boxes[:, 3:6] = (2.0, 4.0, 1.5)  # w, l, h
+        frames.append((np.array([1, 2, 3]), boxes))
+    targets = {
+        key: torch.from_numpy(value)
+        for key, value in bev_targets(grid, frames, 1, 2.0, np.array([0, 1, 1, 1])).items()
+    }
+    present = instances_from_centres(
+        targets["centerness"][0], targets["offset"], targets["semantic"], 0.1, 3, 10
+    )
+    truth = targets["instance"][1:]  # present and future
+    on = truth[0] > 0
+    relabel = dict(zip(present.ids[on].tolist(), truth[0][on].tolist(), strict=True))
+    assert sorted(relabel) == [1, 2, 3] and sorted(relabel.values()) == [1, 2, 3]
+    assert torch.equal(present.ids > 0, on)
+    ids = propagate_instances(present.ids[None], (truth > 0)[None], targets["flow"][1:][None])[0]
+    assert torch.equal(ids.apply_(lambda k: relabel.get(k, 0)), truth)
