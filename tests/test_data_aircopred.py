@@ -64,7 +64,7 @@ def aircopred_root(tmp_path_factory) -> Path:
 def test_cameras_are_read_in_natural_order_and_lidar_is_ignored(aircopred_root: Path) -> None:
     dataset = AirCoDataset(aircopred_root, "all")
     assert dataset.cameras == ("UAV_1_1", "UAV_1_2", "UAV_1_3", "UAV_2", "UAV_3")
-    assert dataset[0]["images"].shape[0] == 5
+    assert dataset[0].images.shape[0] == 5
 
 
 def test_missing_fields_fall_back_to_finite_differences_and_projection(aircopred_root: Path) -> None:
@@ -73,13 +73,13 @@ def test_missing_fields_fall_back_to_finite_differences_and_projection(aircopred
     theirs = AirCoDataset(aircopred_root, "all", config)
     i = len(ours) // 2
     a, b = ours[i], theirs[i]
-    np.testing.assert_allclose(a["boxes"][:, :7].numpy(), b["boxes"][:, :7].numpy(), atol=1e-5)
+    np.testing.assert_allclose(a.boxes[:, :7].numpy(), b.boxes[:, :7].numpy(), atol=1e-5)
     # Velocity from the neighbouring keyframes agrees with the simulator's exact value.
-    speed_error = np.linalg.norm(a["boxes"][:, 7:].numpy() - b["boxes"][:, 7:].numpy(), axis=1)
+    speed_error = np.linalg.norm(a.boxes[:, 7:].numpy() - b.boxes[:, 7:].numpy(), axis=1)
     assert np.median(speed_error) < 0.1
     # Without rendered visibility, a box counts for every camera whose image holds its centre.
-    assert np.all(b["num_views_visible"].numpy() >= 0) and b["num_views_visible"].max() == 5
-    assert np.mean(b["num_views_visible"].numpy() >= a["num_views_visible"].numpy()) > 0.9
+    assert np.all(b.num_views_visible.numpy() >= 0) and b.num_views_visible.max() == 5
+    assert np.mean(b.num_views_visible.numpy() >= a.num_views_visible.numpy()) > 0.9
 
 
 def test_dataset_statistics_run_without_per_view_visibility(aircopred_root: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -10,7 +11,7 @@ import pytest
 import torch
 from PIL import Image
 
-from rsdfm.data import CLASSES, AirCoDataset, DataConfig, label_of_category
+from rsdfm.data import CLASSES, TASKS, AirCoDataset, DataConfig, Sample, label_of_category
 from rsdfm.data.tables import TABLES, NuScenesTables
 from rsdfm.sim.nuscenes_writer import VERSION
 from rsdfm.sim.simulate import Scene, SimConfig, agent_box, simulate_dataset, view_visibility
@@ -27,14 +28,14 @@ def simulated(tmp_path_factory):
 
 
 def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
-    dataset = AirCoDataset(simulated, "train", DataConfig(image_size=(128, 72), min_views_visible=0))
+    dataset = AirCoDataset(simulated, "train", DataConfig(min_views_visible=0), image_size=(128, 72))
     assert len(dataset) == CONFIG.frames
     for i, frame in enumerate(Scene(CONFIG, 0).frames()):
         sample = dataset[i]
-        np.testing.assert_allclose(sample["cam_to_world"].numpy(), np.stack(frame.cameras), atol=1e-4)
-        np.testing.assert_allclose(sample["altitude"].numpy(), [c[2, 3] for c in frame.cameras], atol=1e-4)
+        np.testing.assert_allclose(sample.cam_to_world.numpy(), np.stack(frame.cameras), atol=1e-4)
+        np.testing.assert_allclose(sample.altitude.numpy(), [c[2, 3] for c in frame.cameras], atol=1e-4)
         expected = np.stack([agent_box(a) for a in frame.agents])
-        got = sample["boxes"].numpy()
+        got = sample.boxes.numpy()
         assert len(got) == len(expected)
         # Pair each simulated agent with the loaded box at its position (positions are distinct).
         distance = np.linalg.norm(expected[:, None, :3] - got[None, :, :3], axis=-1)
@@ -44,11 +45,11 @@ def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
         assert np.abs(yaw_error).max() < 1e-4
         np.testing.assert_allclose(got[:, 7:], expected[:, 7:], atol=1e-4)
         labels = sorted(label_of_category(a.category) for a in frame.agents)
-        assert sorted(sample["labels"].tolist()) == labels
+        assert sorted(sample.labels.tolist()) == labels
         views = sorted(view_visibility(frame.views, a.agent_id)[1] for a in frame.agents)
-        assert sorted(sample["num_views_visible"].tolist()) == views
+        assert sorted(sample.num_views_visible.tolist()) == views
         rendered = np.stack([v.image for v in frame.views]).astype(np.float32) / 255
-        loaded = sample["images"].permute(0, 2, 3, 1).numpy()
+        loaded = sample.images.permute(0, 2, 3, 1).numpy()
         assert np.abs(rendered - loaded).mean() < 0.03  # JPEG
         for k, view in enumerate(frame.views):
             image = dataset.scenes[0].image_paths[i][k]
@@ -57,18 +58,16 @@ def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
             np.testing.assert_allclose(centimetres / 100, np.minimum(view.depth, 655.35), atol=0.0051)
 
 
-def assert_samples_equal(a: dict, b: dict) -> None:
-    """Every key of two samples holds the same value (tensors bit for bit, the ``bev`` dict too)."""
-    assert a.keys() == b.keys()
-    for key, value in a.items():
-        if isinstance(value, dict):
-            assert value.keys() == b[key].keys(), key
-            for name, tensor in value.items():
-                assert torch.equal(tensor, b[key][name]), f"{key}/{name}"
+def assert_samples_equal(a: Sample, b: Sample) -> None:
+    """Every field of two samples holds the same value (tensors bit for bit, the targets' too)."""
+    for field in dataclasses.fields(a):
+        value, other = getattr(a, field.name), getattr(b, field.name)
+        if dataclasses.is_dataclass(value):
+            assert_samples_equal(value, other)
         elif isinstance(value, torch.Tensor):
-            assert value.dtype == b[key].dtype and torch.equal(value, b[key]), key
+            assert value.dtype == other.dtype and torch.equal(value, other), field.name
         else:
-            assert value == b[key], key
+            assert value == other, field.name
 
 
 def test_samples_do_not_depend_on_the_tables_row_order_or_layout(simulated, tmp_path) -> None:
@@ -89,7 +88,7 @@ def test_samples_do_not_depend_on_the_tables_row_order_or_layout(simulated, tmp_
     for name in TABLES:
         by_token = sorted(again.tables[name], key=lambda row: row["token"])
         assert by_token == sorted(tables.tables[name], key=lambda row: row["token"]), name
-    original, reordered = AirCoDataset(simulated, "train"), AirCoDataset(copy, "train")
+    original, reordered = (AirCoDataset(root, "train", tasks=TASKS) for root in (simulated, copy))
     assert len(original) == len(reordered) == CONFIG.frames
     for i in range(len(original)):
         assert_samples_equal(original[i], reordered[i])
@@ -100,9 +99,9 @@ def test_resized_intrinsics_are_those_the_simulator_renders_at_that_size(simulat
     so loading a 128 × 72 render at 64 × 36, or at 64 × 32 (then cropped 2 rows top and bottom), gives the K
     the simulator uses to render at that size directly."""
     for size in ((64, 36), (64, 32)):
-        sample = AirCoDataset(simulated, "train", DataConfig(image_size=size, min_views_visible=0))[0]
-        expected = np.broadcast_to(intrinsics_for(*size), sample["intrinsics"].shape)
-        np.testing.assert_allclose(sample["intrinsics"].numpy(), expected, rtol=1e-6)
+        sample = AirCoDataset(simulated, "train", DataConfig(min_views_visible=0), image_size=size)[0]
+        expected = np.broadcast_to(intrinsics_for(*size), sample.intrinsics.shape)
+        np.testing.assert_allclose(sample.intrinsics.numpy(), expected, rtol=1e-6)
 
 
 def test_every_sample_has_every_camera_and_categories_are_nuscenes_names(simulated) -> None:

@@ -1,4 +1,4 @@
-"""BEV targets, ground-frame boxes, image resizing and batching."""
+"""BEV targets, the typed sample per task set, ground-frame boxes, image resizing and batching."""
 
 from __future__ import annotations
 
@@ -9,8 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from rsdfm.data import AirCoDataset, DataConfig, boxes_in_ground_frame, collate
+from rsdfm.config import load_config
+from rsdfm.data import (
+    TASKS,
+    AirCoDataset,
+    DataConfig,
+    GridConfig,
+    Sample,
+    boxes_in_ground_frame,
+    collate,
+    make_dataset,
+)
 from rsdfm.data.targets import rasterise_boxes
+from rsdfm.errors import InputError, UsageError
 from rsdfm.geometry import BevGrid, box_corners_xy, world_to_ground_points
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
@@ -64,20 +75,23 @@ def test_box_corners_are_counter_clockwise_from_front_left_with_length_along_the
 
 
 @pytest.fixture(scope="module")
-def sample() -> dict:
-    dataset = AirCoDataset(FIXTURE, "train", DataConfig())
+def sample() -> Sample:
+    dataset = AirCoDataset(FIXTURE, "train", tasks=TASKS)
     return dataset[len(dataset) // 2]
 
 
-def test_targets_agree_with_boxes_in_every_uav_frame(sample: dict) -> None:
-    config = DataConfig()
-    grid, present = config.grid, config.past_frames
-    instance = sample["bev"]["instance"].numpy()
-    offset = sample["bev"]["offset"].numpy()
+def test_targets_agree_with_boxes_in_every_uav_frame(sample: Sample) -> None:
+    config, grid = DataConfig(), GridConfig().long_grid
+    present = config.past_frames
+    assert sample.segmentation is not None and sample.prediction is not None
+    instance = sample.prediction.instance.numpy()
+    offset = sample.segmentation.offset.numpy()
     assert instance.shape == (5, config.time_steps, *grid.shape)
+    np.testing.assert_array_equal(sample.segmentation.instance.numpy(), instance[:, present])
     checked = 0
     for k in range(5):
-        for box, inst in zip(sample["boxes_ground"][k].numpy(), sample["box_instance"].numpy(), strict=True):
+        boxes = boxes_in_ground_frame(sample.boxes.double().numpy(), sample.ground_pose[k].double().numpy())
+        for box, inst in zip(boxes, sample.box_instance.numpy(), strict=True):
             col, row = grid.to_cell(box[0], box[1])
             r, c = math.floor(row + 0.5), math.floor(col + 0.5)
             if inst == 0 or not (0 <= r < grid.height and 0 <= c < grid.width):
@@ -89,20 +103,22 @@ def test_targets_agree_with_boxes_in_every_uav_frame(sample: dict) -> None:
             np.testing.assert_allclose(rr + offset[k, 1, rr, cc], row, atol=1e-4)
             checked += 1
     assert checked > 10
-    np.testing.assert_array_equal(sample["bev"]["semantic"].numpy() > 0, instance[:, present] > 0)
-    assert sample["bev"]["centerness"].max() > 0.9
+    np.testing.assert_array_equal(sample.segmentation.semantic.numpy() > 0, instance[:, present] > 0)
+    assert sample.segmentation.centerness.max() > 0.9
 
 
-def test_short_range_is_the_central_window_of_the_long_range_maps(sample: dict) -> None:
-    config = DataConfig()
-    short = config.short_range(sample["bev"]["instance"])
-    assert short.shape[-2:] == config.short_grid.shape == (100, 100)
-    assert torch.equal(short, sample["bev"]["instance"][..., 50:150, 50:150])
+def test_short_range_is_the_central_window_of_the_long_range_maps(sample: Sample) -> None:
+    grid = GridConfig()
+    assert sample.segmentation is not None
+    short = grid.short_range(sample.segmentation.instance)
+    assert short.shape[-2:] == grid.short_grid.shape == (100, 100)
+    assert torch.equal(short, sample.segmentation.instance[..., 50:150, 50:150])
 
 
-def test_backward_flow_points_to_the_previous_centre(sample: dict) -> None:
-    instance = sample["bev"]["instance"].numpy()
-    flow = sample["bev"]["flow"].numpy()
+def test_backward_flow_points_to_the_previous_centre(sample: Sample) -> None:
+    assert sample.prediction is not None
+    instance = sample.prediction.instance.numpy()
+    flow = sample.prediction.flow.numpy()
     assert np.all(flow[:, 0] == 0)
     moved = 0
     for t in range(1, instance.shape[1]):
@@ -118,26 +134,128 @@ def test_backward_flow_points_to_the_previous_centre(sample: dict) -> None:
     assert moved > 0
 
 
+def test_a_window_past_the_scenes_ends_is_marked_invalid_and_empty() -> None:
+    dataset = AirCoDataset(FIXTURE, "val", tasks=("det", "pred"))
+    last_of_first_scene = max(k for k, (s, _) in enumerate(dataset.index) if s == 0)
+    for index, valid in (
+        (0, [False, False, True, True, True, True, True]),
+        (last_of_first_scene, [True, True, True, False, False, False, False]),
+    ):
+        prediction = dataset[index].prediction
+        assert prediction is not None and prediction.time_valid.dtype == torch.bool
+        assert prediction.time_valid.tolist() == valid
+        invalid = ~prediction.time_valid
+        assert not prediction.instance[:, invalid].any() and not prediction.flow[:, invalid].any()
+        assert prediction.instance[:, ~invalid].any()
+
+
+@pytest.mark.parametrize("tasks", [("det",), ("det", "seg"), ("det", "pred"), ("det", "seg", "pred")])
+def test_a_sample_holds_the_targets_of_its_tasks_only(tasks: tuple[str, ...]) -> None:
+    config = DataConfig()
+    grid = GridConfig(half_extent=30.0, resolution=2.0, short_half_extent=15.0)  # 30 × 30
+    sample = AirCoDataset(FIXTURE, "val", config, grid=grid, image_size=(64, 36), tasks=tasks)[3]
+    n, m = 5, len(sample.boxes)
+    expected_camera = {
+        "images": ((n, 3, 36, 64), torch.float32),
+        "intrinsics": ((n, 3, 3), torch.float32),
+        "cam_to_world": ((n, 4, 4), torch.float32),
+        "ground_pose": ((n, 3), torch.float32),
+        "altitude": ((n,), torch.float32),
+        "boxes": ((m, 9), torch.float32),
+        "labels": ((m,), torch.int64),
+        "num_views_visible": ((m,), torch.int64),
+    }
+    for name, (shape, dtype) in expected_camera.items():
+        value = getattr(sample, name)
+        assert (tuple(value.shape), value.dtype) == (shape, dtype), name
+    assert m > 0 and isinstance(sample.sample_token, str) and isinstance(sample.timestamp_us, int)
+    if "seg" in tasks:
+        seg = sample.segmentation
+        assert seg is not None
+        assert (tuple(seg.instance.shape), seg.instance.dtype) == ((n, 30, 30), torch.int64)
+        assert (tuple(seg.semantic.shape), seg.semantic.dtype) == ((n, 30, 30), torch.int64)
+        assert (tuple(seg.centerness.shape), seg.centerness.dtype) == ((n, 1, 30, 30), torch.float32)
+        assert (tuple(seg.offset.shape), seg.offset.dtype) == ((n, 2, 30, 30), torch.float32)
+        assert seg.instance.any()
+    else:
+        assert sample.segmentation is None
+    if "pred" in tasks:
+        pred = sample.prediction
+        t = config.time_steps
+        assert pred is not None
+        assert (tuple(pred.instance.shape), pred.instance.dtype) == ((n, t, 30, 30), torch.int64)
+        assert (tuple(pred.flow.shape), pred.flow.dtype) == ((n, t, 2, 30, 30), torch.float32)
+        assert tuple(pred.time_valid.shape) == (t,)
+    else:
+        assert sample.prediction is None
+    if tasks == ("det",):
+        assert sample.box_instance is None
+    else:
+        assert (tuple(sample.box_instance.shape), sample.box_instance.dtype) == ((m,), torch.int64)
+
+
+def test_segmentation_targets_do_not_depend_on_prediction_being_on() -> None:
+    """Segmentation alone rasterises the present frame only; its maps are those of the full window's
+    present step (instance ids may be numbered differently: they are sample-local)."""
+    alone = AirCoDataset(FIXTURE, "val", tasks=("det", "seg"))[4]
+    both = AirCoDataset(FIXTURE, "val", tasks=("det", "seg", "pred"))[4]
+    assert alone.segmentation is not None and both.segmentation is not None
+    for name in ("semantic", "centerness", "offset"):
+        assert torch.equal(getattr(alone.segmentation, name), getattr(both.segmentation, name)), name
+    a, b = alone.segmentation.instance, both.segmentation.instance
+    assert torch.equal(a > 0, b > 0)
+    pairs = set(zip(a.flatten().tolist(), b.flatten().tolist(), strict=True))
+    assert len(pairs) == len(set(a.flatten().tolist())) == len(set(b.flatten().tolist()))  # a relabelling
+    assert torch.equal(alone.box_instance > 0, both.box_instance > 0)
+
+
+def test_unknown_tasks_are_rejected() -> None:
+    with pytest.raises(UsageError, match="unknown task 'segm'"):
+        AirCoDataset(FIXTURE, "val", tasks=("det", "segm"))  # type: ignore[arg-type]
+
+
+def test_make_dataset_follows_the_run_config() -> None:
+    config = load_config("tiny", overrides=("model.tasks=[det, seg]",))
+    dataset = make_dataset(config, FIXTURE, "val")
+    sample = dataset[0]
+    assert sample.images.shape[-2:] == (64, 112)  # the encoder's image size
+    assert sample.segmentation is not None and sample.segmentation.instance.shape[-2:] == (30, 30)
+    assert sample.prediction is None
+    with pytest.raises(InputError, match="does not exist"):
+        make_dataset(config, FIXTURE / "nowhere", "val")
+
+
 def test_resizing_scales_intrinsics_and_crops_consistently() -> None:
-    full = AirCoDataset(FIXTURE, "val", DataConfig(min_views_visible=0))[0]
-    half = AirCoDataset(FIXTURE, "val", DataConfig(image_size=(176, 99), min_views_visible=0))[0]
-    square = AirCoDataset(FIXTURE, "val", DataConfig(image_size=(120, 120), min_views_visible=0))[0]
-    assert half["images"].shape == (5, 3, 99, 176) and square["images"].shape == (5, 3, 120, 120)
-    np.testing.assert_allclose(
-        half["intrinsics"][:, :2].numpy(), full["intrinsics"][:, :2].numpy() / 2, rtol=1e-6
-    )
+    config = DataConfig(min_views_visible=0)
+    full = AirCoDataset(FIXTURE, "val", config)[0]
+    half = AirCoDataset(FIXTURE, "val", config, image_size=(176, 99))[0]
+    square = AirCoDataset(FIXTURE, "val", config, image_size=(120, 120))[0]
+    assert half.images.shape == (5, 3, 99, 176) and square.images.shape == (5, 3, 120, 120)
+    np.testing.assert_allclose(half.intrinsics[:, :2].numpy(), full.intrinsics[:, :2].numpy() / 2, rtol=1e-6)
     # A pixel of the stored image lands where the cropped K says: u' = s u − left.
     scale = 120 / 198
     left = (round(352 * scale) - 120) // 2
-    k_full, k_square = full["intrinsics"][0].numpy(), square["intrinsics"][0].numpy()
+    k_full, k_square = full.intrinsics[0].numpy(), square.intrinsics[0].numpy()
     np.testing.assert_allclose(k_square[0, 2], k_full[0, 2] * round(352 * scale) / 352 - left, rtol=1e-5)
     np.testing.assert_allclose(k_square[1, 1], k_full[1, 1] * 120 / 198, rtol=1e-5)
 
 
-def test_collate_stacks_tensors_and_lists_boxes() -> None:
-    dataset = AirCoDataset(FIXTURE, "val")
-    batch = collate([dataset[0], dataset[1]])
-    assert batch["images"].shape[:2] == (2, 5)
-    assert batch["bev"]["flow"].shape[:3] == (2, 5, DataConfig().time_steps)
-    assert isinstance(batch["boxes"], list) and len(batch["boxes"]) == 2
-    assert batch["boxes"][0].shape[1] == 9 and batch["sample_token"][0] != batch["sample_token"][1]
+def test_collate_stacks_tensors_and_targets_and_lists_boxes() -> None:
+    dataset = AirCoDataset(FIXTURE, "val", tasks=TASKS)
+    first, second = dataset[0], dataset[1]
+    batch = collate([first, second])
+    assert batch.images.shape[:2] == (2, 5) and torch.equal(batch.images[1], second.images)
+    assert batch.ground_pose.shape == (2, 5, 3)
+    assert batch.segmentation is not None and batch.prediction is not None
+    assert batch.segmentation.offset.shape == (2, 5, 2, 200, 200)
+    assert torch.equal(batch.segmentation.semantic[1], second.segmentation.semantic)
+    assert batch.prediction.flow.shape[:3] == (2, 5, DataConfig().time_steps)
+    assert batch.prediction.time_valid.shape == (2, DataConfig().time_steps)
+    assert isinstance(batch.boxes, list) and len(batch.boxes) == 2
+    assert torch.equal(batch.boxes[1], second.boxes)
+    assert torch.equal(batch.box_instance[0], first.box_instance)
+    assert batch.sample_token == [first.sample_token, second.sample_token]
+    assert batch.timestamp_us == [first.timestamp_us, second.timestamp_us]
+    detection_only = collate([AirCoDataset(FIXTURE, "val")[0]])
+    assert detection_only.segmentation is None and detection_only.prediction is None
+    assert detection_only.box_instance is None and detection_only.images.shape[0] == 1

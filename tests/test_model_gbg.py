@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from model_helpers import uav_rig
-from rsdfm.config import BevConfig, GbgConfig
+from rsdfm.config import GbgConfig
+from rsdfm.data import GridConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.gbg import (
     GeneralizedBevGeneration,
@@ -19,7 +20,7 @@ from rsdfm.models.gbg import (
 
 WIDTH, HEIGHT, STRIDE = 96, 54, 6
 FEATURES = (HEIGHT // STRIDE, WIDTH // STRIDE)
-BEV = BevConfig(half_extent=75.0, resolution=5.0)
+BEV = GridConfig(half_extent=75.0, resolution=5.0)
 
 
 def _points(kind: str, fractions: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:

@@ -8,17 +8,20 @@ import torch
 from model_helpers import uav_rig
 from rsdfm import codec
 from rsdfm.config import load_config
+from rsdfm.data import CLASSES
 from rsdfm.models import build_model
 from rsdfm.models.exchange import receive
 
+VARIANTS = {
+    "tiny": (),
+    "tiny-no-hlfdc": ("model.hlfdc.enabled=false",),
+    "tiny-ego-col": ("model.hlfdc.ego_candidate=col",),
+}
 
-@pytest.fixture(scope="module", params=["tiny", "tiny-no-hlfdc", "tiny-ego-col"])
+
+@pytest.fixture(scope="module", params=list(VARIANTS))
 def setup(request: pytest.FixtureRequest) -> tuple:
-    config = load_config("tiny")
-    if request.param == "tiny-no-hlfdc":
-        config.model.hlfdc.enabled = False
-    if request.param == "tiny-ego-col":
-        config.model.hlfdc.ego_candidate = "col"
+    config = load_config("tiny", VARIANTS[request.param])
     torch.manual_seed(0)
     model = build_model(config).eval()
     enc = config.model.encoder
@@ -40,7 +43,7 @@ def test_shapes_and_transmission_ratio(setup: tuple) -> None:
     payload = 4 * out.floats_sent_per_message
     assert all(payload < size < payload + 1024 for size in out.message_bytes)
     for heads in out.heads.values():
-        assert heads["heatmap"].shape == (uavs, len(config.model.classes), *model.grid.shape)
+        assert heads["heatmap"].shape == (uavs, len(CLASSES), *model.grid.shape)
 
 
 def test_one_uav_at_a_time_through_encoded_bytes_equals_the_batched_path(setup: tuple) -> None:
@@ -106,8 +109,7 @@ def test_int8_on_the_wire_changes_values_but_keeps_shapes(setup: tuple) -> None:
 
 
 def test_an_ego_fusing_its_own_f_col_uses_its_decoupled_maps_alone_without_peers() -> None:
-    config = load_config("tiny")
-    config.model.hlfdc.ego_candidate = "col"
+    config = load_config("tiny", ("model.hlfdc.ego_candidate=col",))
     torch.manual_seed(0)
     model = build_model(config).eval()
     bev = torch.randn(1, config.model.channels, *model.grid.shape)

@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 
 from rsdfm import codec
 from rsdfm.config import load_config
-from rsdfm.data import collate
+from rsdfm.data import collate, make_dataset
 from rsdfm.errors import InputError
 from rsdfm.models import build_model
 from rsdfm.session.config import SessionConfig, load_session_config
@@ -31,8 +31,8 @@ from rsdfm.session.foxglove import SCHEMAS
 from rsdfm.session.link import LinkConfig
 from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read_session, replay
 from rsdfm.session.runner import uav_ids
-from rsdfm.train.evaluation import EVAL_SCORE_THRESHOLD, frame_inputs
-from rsdfm.train.trainer import make_dataset, save_checkpoint
+from rsdfm.train.evaluation import frame_inputs
+from rsdfm.train.trainer import save_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "fixtures" / "airco-tiny"
@@ -193,7 +193,7 @@ def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: 
     with torch.no_grad():
         outputs = model(*frame_inputs(collate([dataset[0]])), modes=("no_collab", "rsdfm"))
     for mode in ("no_collab", "rsdfm"):
-        batched = model.decode_detections(outputs.heads[mode], EVAL_SCORE_THRESHOLD)
+        batched = model.decode_detections(outputs.heads[mode])
         for view, uav in enumerate(uav_ids(5)):
             ours = live[str(uav)][mode]
             np.testing.assert_allclose(ours["scores"], batched[view]["scores"].numpy(), atol=1e-5)

@@ -1,15 +1,26 @@
-"""Run configs: every shipped YAML loads, inherits, round-trips through a checkpoint dict, rejects typos."""
+"""Run configs: every shipped YAML loads, inherits, round-trips through a checkpoint dict, takes overrides,
+rejects typos and bad values with one line naming the key, and the shipped checkpoint's config still reads."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+import torch
+import yaml
 
 from rsdfm.config import CONFIG_DIR, config_from_dict, load_config
 from rsdfm.errors import UsageError
 
 SHIPPED = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED_CHECKPOINT = REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
+
+
+def write(directory: Path, text: str, name: str = "run") -> str:
+    path = directory / f"{name}.yaml"
+    path.write_text(text)
+    return str(path)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -17,45 +28,174 @@ def test_every_shipped_config_loads_and_round_trips(name: str) -> None:
     config = load_config(name)
     assert config.name == name
     assert config_from_dict(config.to_dict()) == config
+    # The saved form is plain data: it survives YAML (the run directory's config.yaml) unchanged.
+    assert config_from_dict(yaml.safe_load(yaml.safe_dump(config.to_dict()))) == config
 
 
 def test_paper_config_is_the_papers_setting() -> None:
-    model = load_config("paper").model
+    config = load_config("paper")
+    model = config.model
     assert (model.encoder.image_height, model.encoder.image_width) == (256, 704)
     assert (model.encoder.embed_dim, model.encoder.depths) == (96, (2, 2, 6, 2))
-    assert (model.bev.half_extent, model.bev.resolution, model.bev.z_max) == (75.0, 0.75, 10.0)
+    assert (config.grid.half_extent, config.grid.resolution, config.grid.z_max) == (75.0, 0.75, 10.0)
+    assert config.grid.long_grid.shape == (200, 200) and config.grid.short_grid.shape == (100, 100)
     assert (model.gbg.depth_bins, model.gbg.num_bins) == ("relative", 100)
-    assert (model.hlfdc.window, model.channels) == (4, 64)
-    assert load_config("paper").train.lr == 2e-4
+    assert (model.hlfdc.window, model.channels, model.tasks) == (4, 64, ("det",))
+    assert config.train.lr == 2e-4
 
 
 def test_a_config_inherits_from_its_base_and_overrides_only_what_it_names() -> None:
     cpu, no_hlfdc, lss = load_config("cpu"), load_config("cpu-no-hlfdc"), load_config("cpu-lss-no-hlfdc")
     assert cpu.model.hlfdc.window == 4  # from paper
-    assert cpu.model.channels == 32
+    assert cpu.model.channels == 32 and cpu.grid.resolution == 1.5 and cpu.grid.half_extent == 75.0
     assert not no_hlfdc.model.hlfdc.enabled and no_hlfdc.model.encoder == cpu.model.encoder
     assert lss.model.gbg.depth_bins == "absolute" and not lss.model.hlfdc.enabled
+
+
+def test_a_base_beside_the_file_wins_over_a_shipped_one(tmp_path: Path) -> None:
+    write(tmp_path, "base: tiny\nmodel: {channels: 24}\n", name="cpu")  # shadows the shipped `cpu`
+    config = load_config(write(tmp_path, "base: cpu\ntrain: {epochs: 3}\n"))
+    assert (config.model.channels, config.train.epochs, config.grid.resolution) == (24, 3, 5.0)
+    assert config.name == "run"
+
+
+def test_a_config_that_inherits_from_itself_is_rejected(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match="inherits from itself"):
+        load_config(write(tmp_path, "base: loop\n", name="loop"))
+
+
+def test_overrides_set_nested_keys_lists_and_sections() -> None:
+    config = load_config(
+        "cpu",
+        overrides=(
+            "train.lr=1e-3",
+            "model.hlfdc.window=5",
+            "model.encoder.depths=[1, 1, 2]",
+            "model.tasks=[det, seg]",
+            "data={past_frames: 1}",
+            "data.cameras=[UAV_1, UAV_2]",
+            "model.hlfdc.enabled=false",
+            "name=other",
+        ),
+    )
+    assert config.train.lr == 1e-3 and isinstance(config.train.lr, float)
+    assert config.model.hlfdc.window == 5 and not config.model.hlfdc.enabled
+    assert config.model.encoder.depths == (1, 1, 2) and config.model.encoder.num_heads == (2, 4, 8)
+    assert config.model.tasks == ("det", "seg")
+    # A mapping value merges into the section, like a file over its base.
+    assert (config.data.past_frames, config.data.future_frames) == (1, 4)
+    assert config.data.cameras == ("UAV_1", "UAV_2") and config.name == "other"
+    # Later overrides win; untouched sections keep the file's values.
+    assert load_config("cpu", ("train.epochs=2", "train.epochs=7")).train.epochs == 7
+    assert config.model.gbg == load_config("cpu").model.gbg
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("model.hlfdc.windw=8", "unknown config key model.hlfdc.windw"),
+        ("data.past_frame=1", "unknown config key data.past_frame"),
+        ("grid.x=1", "unknown config key grid.x"),
+        ("seeds=1", "unknown config key seeds"),
+        ("train.lr=fast", "config key train.lr: .*'fast'"),
+        ("model.channels.x=1", "config key model.channels: .*valid integer"),
+        ("model.encoder.depths=[2, two]", r"config key model\.encoder\.depths\[1\]"),
+        ("model.tasks=[det, track]", r"config key model\.tasks\[1\]: .*'det', 'seg' or 'pred'"),
+        ("model.hlfdc.enabled=maybe", "config key model.hlfdc.enabled"),
+        ("train.epochs", "must be KEY=VALUE"),
+        ("=3", "must be KEY=VALUE"),
+        ("train..lr=1", "must be KEY=VALUE"),
+        ("train.lr=[1", "not valid YAML"),
+    ],
+)
+def test_bad_overrides_are_one_line_usage_errors(override: str, message: str) -> None:
+    with pytest.raises(UsageError, match=message) as caught:
+        load_config("tiny", overrides=(override,))
+    assert "\n" not in str(caught.value)
 
 
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("base: cpu\nmodel: {chanels: 8}\n", "model.chanels"),
-        ("base: cpu\nmodel: {gbg: {depth_bins: metric}}\n", "depth_bins"),
-        ("base: cpu\nmodel: {hlfdc: {window: 3}}\n", "window=3"),
-        ("base: cpu\ntrain: {epochs: many}\n", "train.epochs"),
-        ("base: cpu\ntrain: {wire_quant: int4}\n", "wire_quant"),
-        ("base: nowhere\n", "no config"),
-        ("[1, 2]\n", "mapping"),
+        ("base: cpu\nmodel: {chanels: 8}\n", "unknown config key model.chanels"),
+        ("base: cpu\nmodel: {bev: {resolution: 2.0}}\n", "unknown config key model.bev"),
+        ("base: cpu\nmodel: {encoder: {depth: [1]}}\n", "unknown config key model.encoder.depth"),
+        ("base: cpu\nmodel: {head: {score: 0.2}}\n", "unknown config key model.head.score"),
+        ("base: cpu\ndata: {past_frame: 1}\n", "unknown config key data.past_frame"),
+        ("base: cpu\ndata: {image_size: [10, 10]}\n", "unknown config key data.image_size"),
+        ("base: cpu\ngrid: {size: 3}\n", "unknown config key grid.size"),
+        ("base: cpu\ntrain: {lr: 0.1, epoch: 3}\n", "unknown config key train.epoch"),
+        ("base: cpu\nextra: 1\n", "unknown config key extra"),
+        ("base: cpu\nmodel: {gbg: {depth_bins: metric}}\n", "model.gbg.depth_bins: .*'metric'"),
+        ("base: cpu\nmodel: {hlfdc: {window: 3}}\n", "window=3 must divide the BEV size 100"),
+        ("base: cpu\nmodel: {hlfdc: {window: 0}}\n", "model.hlfdc.window: .*greater than or equal to 1"),
+        ("base: cpu\nmodel: {channels: 31}\n", "model.channels: must be even"),
+        ("base: cpu\nmodel: {hlfdc: {num_heads: 3}}\n", "hlfdc.num_heads=3 must divide channels / 2 = 16"),
+        ("base: cpu\nmodel: {tasks: [seg]}\n", "model.tasks: must include det"),
+        ("base: cpu\nmodel: {tasks: [det, det]}\n", "model.tasks: names a task twice"),
+        ("base: cpu\nmodel: {tasks: [det, pred]}\ndata: {future_frames: 0}\n", "pred.*future_frames"),
+        ("base: cpu\nmodel: {gbg: {min_depth: 300.0}}\n", "model.gbg: max_depth must be above min_depth"),
+        ("base: cpu\ngrid: {half_extent: 75.2}\n", "config key grid: half_extent=75.2 must be a multiple"),
+        ("base: cpu\ngrid: {short_half_extent: 80.0}\n", "grid: short_half_extent must not exceed"),
+        ("base: cpu\ngrid: {resolution: -1.0}\n", "grid.resolution: .*greater than 0"),
+        ("base: cpu\ndata: {segmentation_classes: [car]}\n", "data.segmentation_classes: .*car"),
+        ("base: cpu\ndata: {past_frames: -1}\n", "data.past_frames"),
+        ("base: cpu\ndata: {cameras: UAV_1}\n", "data.cameras: .*tuple"),
+        ("base: cpu\ntrain: {epochs: many}\n", "train.epochs: .*'many'"),
+        ("base: cpu\ntrain: {wire_quant: int4}\n", "train.wire_quant: .*'int4'"),
+        ("base: cpu\ntrain: 3\n", "config key train: "),
+        ("base: cpu\nmodel: {tasks: det}\n", "model.tasks"),
+        ("base: nowhere\n", "no config 'nowhere'"),
+        ("[1, 2]\n", "must be a mapping"),
+        ("model: {channels: [1\n", "not valid YAML"),
     ],
 )
 def test_bad_configs_are_one_line_usage_errors(tmp_path: Path, text: str, message: str) -> None:
-    path = tmp_path / "bad.yaml"
-    path.write_text(text)
-    with pytest.raises(UsageError, match=message):
-        load_config(str(path))
+    with pytest.raises(UsageError, match=message) as caught:
+        load_config(write(tmp_path, text))
+    assert "\n" not in str(caught.value)
+
+
+def test_several_problems_are_counted_on_the_one_line(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match=r"^unknown config key train\.a \(and 1 more\)$"):
+        load_config(write(tmp_path, "train: {a: 1, b: 2}\n"))
 
 
 def test_unknown_config_name_lists_the_shipped_ones() -> None:
     with pytest.raises(UsageError, match="cpu"):
         load_config("no-such-config")
+
+
+def test_configs_are_frozen_and_replace_validates() -> None:
+    config = load_config("tiny")
+    with pytest.raises(ValueError, match="frozen"):
+        config.train.lr = 1.0  # type: ignore[misc]
+    changed = config.replace(train=config.train.replace(batch_size=3))
+    assert changed.train.batch_size == 3 and config.train.batch_size == 1
+    assert changed.model == config.model
+    with pytest.raises(UsageError, match="config key batch_size"):
+        config.train.replace(batch_size=0)
+
+
+def test_the_shipped_checkpoints_saved_config_reads_as_the_same_run() -> None:
+    """The shipped checkpoint was saved with schema 1 (grid in model.bev, model.classes, thresholds fixed
+    in code); it must read as the cpu run that trained it, decoding at the thresholds it was evaluated
+    with (0.05; boxes drawn from 0.3)."""
+    saved = torch.load(SHIPPED_CHECKPOINT, map_location="cpu", weights_only=True)["config"]
+    assert "schema_version" not in saved and "bev" in saved["model"]  # the old form, unconverted
+    config = config_from_dict(saved)
+    cpu = load_config("cpu")
+    assert config.name == "cpu" and config.seed == 0
+    assert (config.grid, config.model.encoder, config.train) == (cpu.grid, cpu.model.encoder, cpu.train)
+    assert config.grid.long_grid.shape == (100, 100) and config.grid.short_half_extent == 37.5
+    assert (config.model.head.score_threshold, config.model.head.display_score_threshold) == (0.05, 0.3)
+    assert config.model == cpu.model
+    assert (config.data.past_frames, config.data.future_frames) == (0, 0)
+    assert config_from_dict(config.to_dict()) == config  # and it saves in the current form
+
+
+def test_a_saved_config_of_schema_1_with_other_classes_is_rejected() -> None:
+    saved = torch.load(SHIPPED_CHECKPOINT, map_location="cpu", weights_only=True)["config"]
+    saved["model"]["classes"] = ["vehicle"]
+    with pytest.raises(UsageError, match=r"model\.classes"):
+        config_from_dict(saved)

@@ -1,9 +1,9 @@
 # Sized for a 2-core CPU (the shipped checkpoint): images 144×256, a 1.5 M-parameter Swin (embed 40,
 # depths 2-2-4), C = 32, 48 relative depth bins, BEV [-75, 75]² m at 1.5 m (100×100), HLFDC M = 4.
 base: paper
+grid: {resolution: 1.5}
 model:
   channels: 32
-  bev: {resolution: 1.5}
   encoder:
     image_height: 144
     image_width: 256

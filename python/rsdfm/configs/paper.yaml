@@ -1,10 +1,10 @@
 # The paper's setting (Implementation details): Swin-Tiny at 256×704, relative depth in (0, 1) with 100 bins,
 # BEV [-75, 75]² m at 0.75 m (200×200), z in [0, 10] m, HLFDC window M = 4, C = 64, AdamW lr 2e-4, 20 epochs.
-# Detection needs only the present keyframe, so the loader builds no temporal targets.
-data: {past_frames: 0, future_frames: 0}
+# Detection needs only the present keyframe's boxes, so the loader builds no BEV instance targets.
+grid: {half_extent: 75.0, resolution: 0.75, short_half_extent: 37.5, z_min: 0.0, z_max: 10.0}
 model:
   channels: 64
-  bev: {half_extent: 75.0, resolution: 0.75, z_min: 0.0, z_max: 10.0, short_half_extent: 37.5}
+  tasks: [det]
   encoder:
     image_height: 256
     image_width: 704

@@ -1,8 +1,8 @@
 # A seconds-per-step model for tests and smoke runs: 64×112 images, BEV 30×30 at 5 m.
 base: cpu
+grid: {resolution: 5.0, short_half_extent: 37.5}
 model:
   channels: 16
-  bev: {resolution: 5.0, short_half_extent: 37.5}
   encoder: {image_height: 64, image_width: 112, embed_dim: 16, depths: [1, 1, 1], num_heads: [1, 2, 4], neck_channels: 16}
   gbg: {num_bins: 12}
   hlfdc: {window: 3, num_heads: 2}

@@ -1,14 +1,16 @@
 """Dataset loading and BEV targets for multi-UAV collaborative perception.
 
 - :class:`AirCoDataset` — nuScenes-layout datasets (``rsdfm simulate`` output, Air-Co-Pred) as samples of
-  every UAV camera at one keyframe; see the team contract for the sample dict.
-- :class:`DataConfig` — image size, BEV grids, temporal horizons, target classes.
-- :func:`collate`, :func:`boxes_in_ground_frame`, :data:`CLASSES`.
+  every UAV camera at one keyframe; :func:`make_dataset` builds the one a run config describes.
+- :class:`Sample` / :class:`Batch` (:func:`collate`) — what it yields: fields, shapes, dtypes and frames
+  in :mod:`rsdfm.data.sample`; the BEV targets are built only for the run's tasks.
+- :class:`GridConfig` (the BEV grid), :class:`DataConfig` (the ``data`` section), :data:`CLASSES`,
+  :data:`TASKS`, :func:`boxes_in_ground_frame`.
 
 Targets (:mod:`rsdfm.data.targets`): detection uses ``boxes``/``labels`` of all three classes; the
-semantic / instance / centerness / offset / flow maps use ``DataConfig.segmentation_classes`` (vehicles
-by default, as Fiery and PowerBEV). Short-range targets are the central crop
-``DataConfig.short_range(maps)`` of the long-range maps.
+segmentation and prediction maps use ``DataConfig.segmentation_classes`` (vehicles by default, as Fiery
+and PowerBEV). Short-range targets are the central crop ``GridConfig.short_range(maps)`` of the
+long-range maps.
 """
 
 from __future__ import annotations
@@ -19,10 +21,15 @@ from typing import Any
 # Loaded on first use, so that importing `rsdfm.data.commands` (every `rsdfm` run) stays light.
 _EXPORTS = {
     "CLASSES": "rsdfm.data.config",
+    "TASKS": "rsdfm.data.config",
     "DataConfig": "rsdfm.data.config",
+    "GridConfig": "rsdfm.data.config",
     "label_of_category": "rsdfm.data.config",
     "AirCoDataset": "rsdfm.data.dataset",
-    "collate": "rsdfm.data.dataset",
+    "make_dataset": "rsdfm.data.dataset",
+    "Batch": "rsdfm.data.sample",
+    "Sample": "rsdfm.data.sample",
+    "collate": "rsdfm.data.sample",
     "boxes_in_ground_frame": "rsdfm.data.targets",
 }
 __all__ = sorted(_EXPORTS)

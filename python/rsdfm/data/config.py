@@ -1,14 +1,27 @@
-"""The data side of a run's configuration: image size, BEV grids, temporal horizons and target classes."""
+"""The data side of a run's configuration: the BEV grid, the temporal horizons and target classes.
+
+:class:`GridConfig` is the one place of the BEV grid: the model builds its feature maps on it and the
+dataset draws its targets on it. :class:`DataConfig` is the run config's ``data`` section. Which
+targets a sample carries follows the run's tasks (:data:`TASKS`).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+import math
+from typing import Any, Literal, Self
 
+from pydantic import Field, field_validator, model_validator
+
+from rsdfm.config_base import Section
 from rsdfm.geometry import BevGrid
 
 # Detection classes, in label order (``labels`` in a sample index this tuple).
 CLASSES = ("vehicle", "bicycle", "pedestrian")
+
+# What a model is trained and evaluated on: 3D detection, BEV instance segmentation of the present frame,
+# and instance prediction over the future frames (FIERY / PowerBEV).
+Task = Literal["det", "seg", "pred"]
+TASKS: tuple[Task, ...] = ("det", "seg", "pred")
 
 
 def label_of_category(name: str) -> int | None:
@@ -26,45 +39,35 @@ def label_of_category(name: str) -> int | None:
     return None
 
 
-@dataclass
-class DataConfig:
-    """How samples are read and which targets are built.
+class GridConfig(Section):
+    """The BEV grid of every UAV ground frame, in metres (the run config's ``grid`` section).
 
     Attributes:
-        image_size: ``(W, H)`` of the images the model sees; stored images are resized to cover it and
-            centre-cropped, and K is adjusted to match.
-        half_extent, resolution: the long-range BEV grid ``[-half_extent, half_extent]²`` at ``resolution``
-            metres per cell in each UAV's ground frame (the paper: 75 m at 0.75 m → 200 × 200).
-        short_half_extent: the short range, the central ``[-short, short]²`` window of the long grid.
-        past_frames, future_frames: temporal targets cover ``past_frames`` keyframes before the sample,
-            the sample itself and ``future_frames`` after it (T = past + 1 + future). The defaults follow
-            PowerBEV: 3 observed frames (2 past + present, 1 s) and 4 future frames (2 s) at 2 Hz.
-        segmentation_classes: labels (names from CLASSES) drawn into the semantic, instance, centerness,
-            offset and flow targets. Fiery and PowerBEV segment vehicles only, the default here; note that
-            Fiery's "vehicle" also includes bicycles, which are their own class here.
-        min_views_visible: ``boxes`` holds the present annotations seen by at least this many UAVs (from
-            the render's visibility); the BEV maps hold a track from the first step of the window at which
-            it was seen so (as Fiery, a track once seen stays while occluded). 0 keeps everything,
-            including objects no UAV can see.
-        centerness_sigma: std of the Gaussian centerness target, in cells.
-        cameras: camera channels in sample order (None: every camera channel, sorted by name).
-        version: the table directory (None: the single ``v1.0-*`` under the root).
+        half_extent, resolution: the long range ``[-half_extent, half_extent]²`` at ``resolution`` metres
+            per cell (the paper: 75 m at 0.75 m → 200 × 200).
+        short_half_extent: the short range, the central ``[-short, short]²`` window of the long one.
+        z_min, z_max: the heights above ground pooled into each BEV cell.
     """
 
-    image_size: tuple[int, int] = (352, 198)
-    half_extent: float = 75.0
-    resolution: float = 0.75
-    short_half_extent: float = 37.5
-    past_frames: int = 2
-    future_frames: int = 4
-    segmentation_classes: tuple[str, ...] = ("vehicle",)
-    min_views_visible: int = 1
-    centerness_sigma: float = 2.0
-    cameras: tuple[str, ...] | None = None
-    version: str | None = None
+    half_extent: float = Field(75.0, gt=0)
+    resolution: float = Field(0.75, gt=0)
+    short_half_extent: float = Field(37.5, gt=0)
+    z_min: float = 0.0
+    z_max: float = 10.0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        cells = 2 * self.half_extent / self.resolution
+        if not math.isclose(cells, round(cells), abs_tol=1e-6):
+            raise ValueError(f"half_extent={self.half_extent:g} must be a multiple of resolution / 2")
+        if self.short_half_extent > self.half_extent:
+            raise ValueError("short_half_extent must not exceed half_extent")
+        if self.z_max <= self.z_min:
+            raise ValueError("z_max must be above z_min")
+        return self
 
     @property
-    def grid(self) -> BevGrid:
+    def long_grid(self) -> BevGrid:
         """The long-range grid."""
         return BevGrid.square(self.half_extent, self.resolution)
 
@@ -75,8 +78,46 @@ class DataConfig:
 
     def short_range(self, maps: Any) -> Any:
         """The short-range window ``[..., Y_s, X_s]`` of long-range maps ``[..., Y, X]`` (a view, no copy)."""
-        rows, cols = self.grid.central_crop(self.short_half_extent)
+        rows, cols = self.long_grid.central_crop(self.short_half_extent)
         return maps[..., rows, cols]
+
+
+class DataConfig(Section):
+    """How samples are read and how their targets are drawn (the run config's ``data`` section).
+
+    Attributes:
+        past_frames, future_frames: the temporal window covers ``past_frames`` keyframes before the
+            sample, the sample itself and ``future_frames`` after it (T = past + 1 + future). The
+            defaults follow PowerBEV: 3 observed frames (2 past + present, 1 s) and 4 future frames (2 s)
+            at 2 Hz. The prediction targets span the window; the segmentation targets use its past to
+            keep a track once seen (below).
+        segmentation_classes: labels (names from CLASSES) drawn into the segmentation and prediction
+            maps. Fiery and PowerBEV segment vehicles only, the default here; note that Fiery's
+            "vehicle" also includes bicycles, which are their own class here.
+        min_views_visible: ``boxes`` holds the present annotations seen by at least this many UAVs (from
+            the render's visibility); the BEV maps hold a track from the first step of the window at which
+            it was seen so (as Fiery, a track once seen stays while occluded). 0 keeps everything,
+            including objects no UAV can see.
+        centerness_sigma: std of the Gaussian centerness target, in cells.
+        cameras: camera channels in sample order (None: every camera channel, sorted by name).
+        version: the table directory (None: the single ``v1.0-*`` under the root).
+    """
+
+    past_frames: int = Field(2, ge=0)
+    future_frames: int = Field(4, ge=0)
+    segmentation_classes: tuple[str, ...] = ("vehicle",)
+    min_views_visible: int = Field(1, ge=0)
+    centerness_sigma: float = Field(2.0, gt=0)
+    cameras: tuple[str, ...] | None = None
+    version: str | None = None
+
+    @field_validator("segmentation_classes")
+    @classmethod
+    def _known_classes(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [name for name in names if name not in CLASSES]
+        if unknown or not names:
+            raise ValueError(f"choose one or more of {', '.join(CLASSES)} (got {list(names)})")
+        return names
 
     @property
     def time_steps(self) -> int:
@@ -86,9 +127,4 @@ class DataConfig:
     @property
     def segmentation_labels(self) -> tuple[int, ...]:
         """Label ids of ``segmentation_classes``."""
-        unknown = [c for c in self.segmentation_classes if c not in CLASSES]
-        if unknown:
-            from rsdfm.errors import UsageError
-
-            raise UsageError(f"unknown segmentation classes {unknown}; choose from {CLASSES}")
         return tuple(CLASSES.index(c) for c in self.segmentation_classes)

@@ -3,7 +3,8 @@
 :class:`AirCoDataset` reads a nuScenes-layout root (``rsdfm simulate`` output, or Air-Co-Pred's layout
 where the UAVs are the cameras of one sample). Everything static is read once in ``__init__`` into plain
 numpy arrays per scene (poses, intrinsics, image paths, annotations per frame), so ``__getitem__`` only
-decodes images and rasterises targets, and the object pickles cheaply into DataLoader workers.
+decodes images and rasterises the targets its tasks need, and the object pickles cheaply into DataLoader
+workers. :func:`make_dataset` builds the dataset a run config describes.
 """
 
 from __future__ import annotations
@@ -12,17 +13,23 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rsdfm.data.config import CLASSES, DataConfig, label_of_category
+from rsdfm.data.config import TASKS, DataConfig, GridConfig, Task, label_of_category
+from rsdfm.data.sample import PredictionTargets, Sample, SegmentationTargets
 from rsdfm.data.tables import NuScenesTables
-from rsdfm.data.targets import bev_targets, boxes_in_ground_frame
+from rsdfm.data.targets import backward_flow, boxes_in_ground_frame, instance_maps, segmentation_targets
 from rsdfm.errors import InputError, UsageError
 from rsdfm.geometry import ground_pose_from_camera, quaternion_yaw
 
+if TYPE_CHECKING:
+    from rsdfm.config import RunConfig
+
 SPLITS_FILE = "splits.json"
+# `rsdfm simulate`'s default image size: its images are used as stored.
+DEFAULT_IMAGE_SIZE = (352, 198)
 
 
 @dataclass
@@ -67,17 +74,36 @@ def read_splits(root: Path) -> dict[str, list[str]]:
 
 
 class AirCoDataset:
-    """``dataset[i]`` → the sample dict of the team contract (see ``rsdfm.data`` docs).
+    """``dataset[i]`` → a :class:`~rsdfm.data.sample.Sample` (keyframe i of the split, scenes in order).
 
     Args:
         root: dataset root holding ``v1.0-*/`` tables and the image folders.
         split: "train", "val" (scene lists from ``splits.json``) or "all".
-        config: image size, grids, horizons and target classes.
+        config: horizons, target classes, visibility, cameras.
+        grid: the BEV grid the targets are drawn on.
+        image_size: ``(W, H)`` of the images the model sees; stored images are scaled to cover it and
+            centre-cropped, and K is adjusted to match.
+        tasks: which targets to build (see :mod:`rsdfm.data.sample`).
     """
 
-    def __init__(self, root: Path | str, split: str = "train", config: DataConfig | None = None) -> None:
+    def __init__(
+        self,
+        root: Path | str,
+        split: str = "train",
+        config: DataConfig | None = None,
+        *,
+        grid: GridConfig | None = None,
+        image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+        tasks: tuple[Task, ...] = ("det",),
+    ) -> None:
+        unknown = sorted(set(tasks) - set(TASKS))
+        if unknown:
+            raise UsageError(f"unknown task {unknown[0]!r} (choose from {', '.join(TASKS)})")
         self.root = Path(root)
         self.config = config or DataConfig()
+        self.grid = grid or GridConfig()
+        self.image_size = image_size
+        self.tasks = tasks
         self.segmentation_labels = self.config.segmentation_labels
         tables = NuScenesTables(self.root, self.config.version)
         # Samples never depend on the tables' row order: scenes by name (or the split's order), annotations
@@ -240,7 +266,7 @@ class AirCoDataset:
         centre-cropped."""
         from PIL import Image
 
-        out_w, out_h = self.config.image_size
+        out_w, out_h = self.image_size
         try:
             with Image.open(path) as image:
                 image = image.convert("RGB")
@@ -261,13 +287,13 @@ class AirCoDataset:
         adjust = np.array([[new_w / width, 0, -left], [0, new_h / height, -top], [0, 0, 1.0]])
         return np.ascontiguousarray(array.transpose(2, 0, 1)), adjust
 
-    def _temporal_window(self, scene: SceneRecord, f: int) -> tuple[list[tuple], np.ndarray]:
-        """Per step t of the window around frame f: ``(tracks [K], boxes [K, 9] world, labels [K])`` of the
-        segmentation classes, and ``time_valid`` [T] (False before the scene's first or after its last
-        frame). An annotation enters at t once its track has been seen by ``min_views_visible`` UAVs at
-        some step ≤ t of the window (as Fiery: once seen, a track stays while occluded)."""
-        cfg = self.config
-        steps = range(f - cfg.past_frames, f + cfg.future_frames + 1)
+    def _temporal_window(self, scene: SceneRecord, f: int, future: int) -> tuple[list[tuple], np.ndarray]:
+        """Per step t of the window from ``past_frames`` before frame f to ``future`` after it: ``(tracks
+        [K], boxes [K, 9] world, labels [K])`` of the segmentation classes, and ``time_valid`` [T] (False
+        before the scene's first or after its last frame). An annotation enters at t once its track has
+        been seen by ``min_views_visible`` UAVs at some step ≤ t of the window (as Fiery: once seen, a
+        track stays while occluded)."""
+        steps = range(f - self.config.past_frames, f + future + 1)
         time_valid = np.array([0 <= t < len(scene.sample_tokens) for t in steps])
         window: list[tuple] = []
         seen: set[int] = set()
@@ -282,12 +308,11 @@ class AirCoDataset:
             window.append((ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t]))
         return window, time_valid
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, i: int) -> Sample:
         import torch
 
         s, f = self.index[i]
         scene = self.scenes[s]
-        cfg = self.config
         images, intrinsics = [], []
         for k, path in enumerate(scene.image_paths[f]):
             image, adjust = self._load_image(path)
@@ -296,11 +321,38 @@ class AirCoDataset:
         cam_to_world = scene.cam_to_world[f]
         poses, altitudes = zip(*(ground_pose_from_camera(c) for c in cam_to_world), strict=True)
         ground_pose = np.stack(poses)
-
         frame = scene.annotations[f]
         keep, views = self._visible(frame, scene, f)
-        boxes, labels = frame.boxes[keep], frame.labels[keep]
-        window, time_valid = self._temporal_window(scene, f)
+        instance_targets = (
+            self._instance_targets(scene, f, frame.track[keep], ground_pose)
+            if {"seg", "pred"} & set(self.tasks)
+            else {}
+        )
+        return Sample(
+            images=torch.from_numpy(np.stack(images)),
+            intrinsics=torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
+            cam_to_world=torch.from_numpy(cam_to_world.astype(np.float32)),
+            ground_pose=torch.from_numpy(ground_pose.astype(np.float32)),
+            altitude=torch.tensor(altitudes, dtype=torch.float32),
+            boxes=torch.from_numpy(frame.boxes[keep].astype(np.float32)),
+            labels=torch.from_numpy(frame.labels[keep].astype(np.int64)),
+            num_views_visible=torch.from_numpy(views[keep].astype(np.int64)),
+            sample_token=scene.sample_tokens[f],
+            scene_token=scene.token,
+            timestamp_us=int(scene.timestamps_us[f]),
+            **instance_targets,
+        )
+
+    def _instance_targets(
+        self, scene: SceneRecord, f: int, box_tracks: np.ndarray, ground_pose: np.ndarray
+    ) -> dict[str, Any]:
+        """``box_instance`` and the ``segmentation`` / ``prediction`` targets of the tasks asked for, for
+        frame f seen from every UAV ground frame ``ground_pose [N, 3]``."""
+        import torch
+
+        cfg = self.config
+        predict = "pred" in self.tasks
+        window, time_valid = self._temporal_window(scene, f, cfg.future_frames if predict else 0)
         # Sample-local instance ids 1..K (same id for a track at every time and in every UAV).
         tracks = np.unique(np.concatenate([ids for ids, _, _ in window]))
         id_of_track = {int(t): n + 1 for n, t in enumerate(tracks)}
@@ -308,57 +360,59 @@ class AirCoDataset:
         for track_ids, _, track_labels in window:
             for t, lab in zip(track_ids, track_labels, strict=True):
                 semantic_of_id[id_of_track[int(t)]] = self.segmentation_labels.index(int(lab)) + 1
-        box_instance = np.array([id_of_track.get(int(t), 0) for t in frame.track[keep]], np.int64)
-
-        grid = cfg.grid
-        per_uav = []
-        boxes_ground = []
-        for pose in ground_pose:
-            local = [
+        # Segmentation alone needs the window's past only to know what was seen: rasterise the present.
+        present = cfg.past_frames
+        first = 0 if predict else present
+        now = present - first
+        grid = self.grid.long_grid
+        frames_per_uav = [
+            [
                 (np.array([id_of_track[int(t)] for t in ids], np.int64), boxes_in_ground_frame(b, pose))
-                for ids, b, _ in window
+                for ids, b, _ in window[first:]
             ]
-            per_uav.append(bev_targets(grid, local, cfg.past_frames, cfg.centerness_sigma, semantic_of_id))
-            boxes_ground.append(boxes_in_ground_frame(boxes, pose))
-        bev = {key: torch.from_numpy(np.stack([t[key] for t in per_uav])) for key in per_uav[0]}
-        bev["time_valid"] = torch.from_numpy(np.repeat(time_valid[None], len(ground_pose), axis=0))
-        return {
-            "images": torch.from_numpy(np.stack(images)),
-            "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
-            "cam_to_world": torch.from_numpy(cam_to_world.astype(np.float32)),
-            "ground_pose": torch.from_numpy(ground_pose.astype(np.float32)),
-            "altitude": torch.tensor(altitudes, dtype=torch.float32),
-            "boxes": torch.from_numpy(boxes.astype(np.float32)),
-            "boxes_ground": torch.from_numpy(np.stack(boxes_ground).astype(np.float32)),
-            "labels": torch.from_numpy(labels.astype(np.int64)),
-            "num_views_visible": torch.from_numpy(views[keep].astype(np.int64)),
-            "box_instance": torch.from_numpy(box_instance),
-            "bev": bev,
-            "sample_token": scene.sample_tokens[f],
-            "scene_token": scene.token,
-            "timestamp_us": int(scene.timestamps_us[f]),
+            for pose in ground_pose
+        ]
+        maps = [instance_maps(grid, frames, len(semantic_of_id)) for frames in frames_per_uav]
+
+        def stacked(arrays: list[np.ndarray]) -> Any:
+            return torch.from_numpy(np.stack(arrays))
+
+        targets: dict[str, Any] = {
+            "box_instance": torch.from_numpy(
+                np.array([id_of_track.get(int(t), 0) for t in box_tracks], np.int64)
+            )
         }
+        if "seg" in self.tasks:
+            present_maps = [
+                segmentation_targets(
+                    grid, instance[now], centres[now], frames[now][0], cfg.centerness_sigma, semantic_of_id
+                )
+                for (instance, centres), frames in zip(maps, frames_per_uav, strict=True)
+            ]
+            targets["segmentation"] = SegmentationTargets(
+                instance=stacked([instance[now] for instance, _ in maps]),
+                semantic=stacked([m["semantic"] for m in present_maps]),
+                centerness=stacked([m["centerness"] for m in present_maps]),
+                offset=stacked([m["offset"] for m in present_maps]),
+            )
+        if predict:
+            targets["prediction"] = PredictionTargets(
+                instance=stacked([instance for instance, _ in maps]),
+                flow=stacked([backward_flow(instance, centres) for instance, centres in maps]),
+                time_valid=torch.from_numpy(time_valid),
+            )
+        return targets
 
 
-# Keys whose length differs between samples: collate keeps them as lists.
-LIST_KEYS = ("boxes", "boxes_ground", "labels", "num_views_visible", "box_instance")
-
-
-def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack a list of samples into a batch: tensors gain a leading batch dimension (the ``bev`` dict too);
-    per-sample box lists and the string/int identifiers become lists."""
-    import torch
-
-    batch: dict[str, Any] = {}
-    for key, value in samples[0].items():
-        values = [s[key] for s in samples]
-        if key in LIST_KEYS or not isinstance(value, (torch.Tensor, dict)):
-            batch[key] = values
-        elif isinstance(value, dict):
-            batch[key] = {k: torch.stack([v[k] for v in values]) for k in value}
-        else:
-            batch[key] = torch.stack(values)
-    return batch
-
-
-__all__ = ["CLASSES", "AirCoDataset", "collate"]
+def make_dataset(config: RunConfig, root: Path | str, split: str) -> AirCoDataset:
+    """The dataset split a run trains or evaluates on: its grid, its encoder's image size, its tasks."""
+    if not Path(root).is_dir():
+        raise InputError(f"dataset directory {root} does not exist")
+    return AirCoDataset(
+        root,
+        split,
+        config.data,
+        grid=config.grid,
+        image_size=config.model.encoder.image_size,
+        tasks=config.model.tasks,
+    )

@@ -2,15 +2,9 @@
 
 All maps are ``[..., Y, X]`` on a :class:`~rsdfm.geometry.BevGrid` (row ↔ y, column ↔ x, cell centres at
 ``min + (i + ½)·res``). Boxes are rows ``x, y, z, w, l, h, yaw, vx, vy`` already in the ground frame.
-
-- ``instance`` [T, Y, X] int64: 0 background, otherwise the sample's instance id (the same id for the same
-  track at every time step, and in every UAV's maps), boxes filled as rotated rectangles (a box smaller
-  than a cell still marks the cell holding its centre).
-- ``semantic`` [Y, X] int64: 0 background, 1 + index in the configured segmentation classes (present frame).
-- ``centerness`` [1, Y, X] float32: max over instances of exp(−d² / 2σ²), d in cells from the box centre.
-- ``offset`` [2, Y, X] float32: (dx, dy) in cells from each instance cell to its box centre; 0 elsewhere.
-- ``flow`` [T, 2, Y, X] float32: backward flow, (dx, dy) in cells from an instance's centre at t to its
-  centre at t − 1, on that instance's cells at t; 0 at t = 0, where the instance is new, and off instances.
+:func:`instance_maps` rasterises a window of steps; :func:`segmentation_targets` derives the present
+frame's semantic / centerness / offset maps from it and :func:`backward_flow` the flow over the window
+(the fields of :class:`~rsdfm.data.sample.SegmentationTargets` and ``PredictionTargets``).
 """
 
 from __future__ import annotations
@@ -90,57 +84,66 @@ def centerness_map(grid: BevGrid, centres_cell: np.ndarray, sigma: float) -> np.
     return out.reshape(height, width)
 
 
-def bev_targets(
-    grid: BevGrid,
-    frames: list[tuple[np.ndarray, np.ndarray]],
-    present: int,
-    sigma: float,
-    semantic_of_id: np.ndarray,
-) -> dict[str, np.ndarray]:
-    """Targets of one UAV.
+def instance_maps(
+    grid: BevGrid, frames: list[tuple[np.ndarray, np.ndarray]], num_ids: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Instance maps of one UAV over a window of steps.
 
     Args:
         grid: the BEV grid of the UAV's ground frame.
-        frames: per time step ``(ids [K_t] int ≥ 1, boxes [K_t, 9] in the ground frame)``; only boxes of
-            the segmentation classes.
-        present: index of the present frame in ``frames``.
-        sigma: centerness std in cells.
-        semantic_of_id: ``[max_id + 1]`` semantic class (1-based) of every instance id.
+        frames: per step ``(ids [K_t] int in 1..num_ids − 1, boxes [K_t, 9] in the ground frame)``; only
+            boxes of the segmentation classes.
+        num_ids: one more than the largest id.
+
+    Returns:
+        ``instance [T, Y, X]`` int64 and ``centres [T, num_ids, 2]`` float32, the continuous (col, row)
+        cell of each id's box centre at each step (NaN where the id is absent).
     """
     height, width = grid.shape
-    n_t = len(frames)
-    instance = np.zeros((n_t, height, width), np.int64)
-    centre_cells: list[dict[int, np.ndarray]] = []
+    instance = np.zeros((len(frames), height, width), np.int64)
+    centres = np.full((len(frames), num_ids, 2), np.nan, np.float32)
     for t, (ids, boxes) in enumerate(frames):
         instance[t] = rasterise_boxes(grid, boxes, ids)
-        col, row = grid.to_cell(boxes[:, 0], boxes[:, 1]) if len(boxes) else (np.zeros(0), np.zeros(0))
-        centre_cells.append({int(i): np.array([c, r]) for i, c, r in zip(ids, col, row, strict=True)})
-    max_id = len(semantic_of_id)
-    # Per-id centre lookups at each time (NaN where absent), for offsets and flow.
-    centres = np.full((n_t, max_id, 2), np.nan, np.float32)
-    for t, cells in enumerate(centre_cells):
-        for i, cell in cells.items():
-            centres[t, i] = cell
+        if len(boxes):
+            col, row = grid.to_cell(boxes[:, 0], boxes[:, 1])
+            centres[t, ids] = np.stack([col, row], axis=1)
+    return instance, centres
+
+
+def segmentation_targets(
+    grid: BevGrid,
+    instance: np.ndarray,
+    centres: np.ndarray,
+    ids: np.ndarray,
+    sigma: float,
+    semantic_of_id: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """``semantic``, ``centerness`` and ``offset`` of one frame from its ``instance [Y, X]`` map, the
+    ``centres [num_ids, 2]`` of its ids, the ``ids [K]`` present, the centerness std in cells and the
+    1-based semantic class of every id ``semantic_of_id [num_ids]``."""
+    height, width = grid.shape
     rows_idx, cols_idx = np.mgrid[0:height, 0:width].astype(np.float32)
-    present_map = instance[present]
-    semantic = semantic_of_id[present_map]
-    on = present_map > 0
+    on = instance > 0
     offset = np.zeros((2, height, width), np.float32)
-    offset[0][on] = centres[present, present_map[on], 0] - cols_idx[on]
-    offset[1][on] = centres[present, present_map[on], 1] - rows_idx[on]
-    ids_now = frames[present][0]
-    centerness = centerness_map(grid, centres[present, ids_now] if len(ids_now) else np.zeros((0, 2)), sigma)
+    offset[0][on] = centres[instance[on], 0] - cols_idx[on]
+    offset[1][on] = centres[instance[on], 1] - rows_idx[on]
+    centerness = centerness_map(grid, centres[ids] if len(ids) else np.zeros((0, 2)), sigma)
+    return {
+        "semantic": semantic_of_id[instance].astype(np.int64),
+        "centerness": centerness[None],
+        "offset": offset,
+    }
+
+
+def backward_flow(instance: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """``flow [T, 2, Y, X]`` float32 from ``instance [T, Y, X]`` and ``centres [T, num_ids, 2]``: on an
+    instance's cells at t, (dx, dy) in cells from its centre at t to its centre at t − 1; 0 elsewhere."""
+    n_t, height, width = instance.shape
     flow = np.zeros((n_t, 2, height, width), np.float32)
     for t in range(1, n_t):
-        motion = centres[t - 1] - centres[t]  # [max_id, 2], NaN where the instance is missing at t or t − 1
-        motion = np.nan_to_num(motion, nan=0.0)
+        # [num_ids, 2]; NaN where the instance is missing at t or t − 1, where the flow is 0.
+        motion = np.nan_to_num(centres[t - 1] - centres[t], nan=0.0)
         on_t = instance[t] > 0
         flow[t, 0][on_t] = motion[instance[t][on_t], 0]
         flow[t, 1][on_t] = motion[instance[t][on_t], 1]
-    return {
-        "semantic": semantic.astype(np.int64),
-        "instance": instance,
-        "centerness": centerness[None],
-        "offset": offset,
-        "flow": flow,
-    }
+    return flow

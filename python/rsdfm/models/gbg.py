@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from rsdfm.config import BevConfig, GbgConfig
+from rsdfm.config import GbgConfig
+from rsdfm.data.config import GridConfig
 from rsdfm.geometry import BevGrid, depth_upper_bound, world_to_ground_points
 
 
@@ -44,7 +45,7 @@ def feature_pixel_centres(feature_shape: tuple[int, int], stride: int) -> Tensor
 
 def bin_depths(
     config: GbgConfig,
-    bev: BevConfig,
+    bev: GridConfig,
     depth_bound: Tensor,
     camera_height: Tensor,
     fractions: Tensor | None = None,
@@ -74,7 +75,7 @@ def bin_depths(
 
 def frustum_points(
     config: GbgConfig,
-    bev: BevConfig,
+    bev: GridConfig,
     intrinsics: Tensor,
     cam_to_world: Tensor,
     ground_pose: Tensor,
@@ -185,7 +186,7 @@ class GeneralizedBevGeneration(nn.Module):
         in_channels: int,
         channels: int,
         config: GbgConfig,
-        bev: BevConfig,
+        bev: GridConfig,
         stride: int,
         cache_size: int = 32,
     ) -> None:

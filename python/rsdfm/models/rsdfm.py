@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from rsdfm.config import ModelConfig, RunConfig
+from rsdfm.data.config import CLASSES, GridConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models import exchange
 from rsdfm.models.encoder import ImageEncoder
@@ -40,19 +41,19 @@ class FrameOutputs:
 
 
 class RSDFM(nn.Module):
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: ModelConfig, grid: GridConfig) -> None:
         super().__init__()
         self.config = config
-        self.grid = BevGrid.square(config.bev.half_extent, config.bev.resolution)
+        self.grid = grid.long_grid
         self.encoder = ImageEncoder(config.encoder)
         self.gbg = GeneralizedBevGeneration(
-            config.encoder.neck_channels, config.channels, config.gbg, config.bev, self.encoder.stride
+            config.encoder.neck_channels, config.channels, config.gbg, grid, self.encoder.stride
         )
         half = config.channels // 2
         self.hlfdc = HlfdcEncoder(config.channels, config.hlfdc) if config.hlfdc.enabled else None
         self.upsampler = LowFrequencyUpsampler(half, config.hlfdc.window) if config.hlfdc.enabled else None
         self.fusion = PixelWeightedFusion(config.channels)
-        self.head = CenterHead(config.channels, len(config.classes), config.head)
+        self.head = CenterHead(config.channels, len(CLASSES), config.head)
 
     @property
     def window(self) -> int:
@@ -100,11 +101,10 @@ class RSDFM(nn.Module):
     def heads(self, fused: Tensor) -> dict[str, Tensor]:
         return self.head(fused)
 
-    def decode_detections(
-        self, outputs: dict[str, Tensor], score_threshold: float | None = None
-    ) -> list[dict[str, Tensor]]:
-        """Per batch item ``boxes [K, 9]`` in the ego ground frame, ``scores [K]``, ``labels [K]``."""
-        return decode_detections(outputs, self.grid, self.config.head, score_threshold)
+    def decode_detections(self, outputs: dict[str, Tensor]) -> list[dict[str, Tensor]]:
+        """Per batch item ``boxes [K, 9]`` in the ego ground frame, ``scores [K]``, ``labels [K]``
+        (those above ``head.score_threshold``)."""
+        return decode_detections(outputs, self.grid, self.config.head)
 
     # --- a batch of frames, every UAV an ego in turn ----------------------------------------------
 
@@ -180,6 +180,6 @@ class RSDFM(nn.Module):
         )
 
 
-def build_model(config: ModelConfig | RunConfig) -> RSDFM:
-    """The RS-DFM network for a run or model config (weights initialised, none loaded)."""
-    return RSDFM(config.model if isinstance(config, RunConfig) else config)
+def build_model(config: RunConfig) -> RSDFM:
+    """The RS-DFM network of a run config (weights initialised, none loaded)."""
+    return RSDFM(config.model, config.grid)

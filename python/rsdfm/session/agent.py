@@ -18,7 +18,6 @@ from torch import Tensor
 
 from rsdfm import codec
 from rsdfm.models import RSDFM, exchange
-from rsdfm.train.evaluation import EVAL_SCORE_THRESHOLD
 
 # Name of the tensor that carries a UAV's own BEV on its local (never transmitted) channel.
 LOCAL_BEV = "bev"
@@ -56,7 +55,7 @@ def perceive(
     """Fuse the ego's ``F_bev [1, C, Y, X]`` with the decoded, warped peer messages and detect."""
     received = [exchange.receive(data, ego_pose) for data in peer_messages]
     outputs = model.heads(model.fuse(bev_ego, received))
-    detection = model.decode_detections(outputs, EVAL_SCORE_THRESHOLD)[0]
+    detection = model.decode_detections(outputs)[0]
     peers = tuple(codec.decode_header(data).sender for data in peer_messages)
     return Perception(
         boxes=detection["boxes"].double().numpy(),

@@ -1,17 +1,21 @@
 """The configuration of a collaboration session (``rsdfm demo``), loaded from YAML.
 
+A session file holds one ``session:`` section (a bare mapping is read as that section); ``base:``
+inheritance and ``session.KEY=VALUE`` overrides work as for run configs (:mod:`rsdfm.config_base`).
 Paths are relative to the repository root when they do not exist relative to the working directory, so
 ``rsdfm demo`` works from anywhere in a checkout.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rsdfm.config import CONFIG_DIR, build_dataclass, read_yaml_config
+from pydantic import Field
+
+from rsdfm.config import CONFIG_DIR, WireQuant
+from rsdfm.config_base import Section, apply_overrides, read_yaml, validate
 from rsdfm.errors import UsageError
 from rsdfm.session.link import LinkConfig
 
@@ -19,8 +23,7 @@ REPO_ROOT = Path(__file__).resolve().parents[3]
 SESSION_CONFIG_DIR = CONFIG_DIR / "sessions"
 
 
-@dataclass
-class SessionConfig:
+class SessionConfig(Section):
     """One session: which frames, which checkpoint, what goes on the wire and over which link.
 
     Attributes:
@@ -37,14 +40,11 @@ class SessionConfig:
     data: str = "fixtures/airco-tiny"
     split: str = "val"
     scene: str | None = None
-    frames: int = 10
+    frames: int = Field(10, ge=1)
     checkpoint: str = "fixtures/checkpoints/rsdfm-cpu.pt"
-    quant: str = "int8"
+    quant: WireQuant = "int8"
     zstd_level: int = 3
-    link: LinkConfig = field(default_factory=LinkConfig)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+    link: LinkConfig = LinkConfig()
 
 
 def resolve_path(value: str) -> Path:
@@ -55,20 +55,18 @@ def resolve_path(value: str) -> Path:
     return REPO_ROOT / path
 
 
-def load_session_config(name_or_path: str) -> SessionConfig:
-    """A session config: a YAML path, or the name of one in ``rsdfm/configs/sessions`` (e.g. ``demo``)."""
-    values = read_yaml_config(name_or_path, SESSION_CONFIG_DIR)
-    return session_config_from_dict(values.get("session", values))
+def load_session_config(name_or_path: str, overrides: Sequence[str] = ()) -> SessionConfig:
+    """A session config: a YAML path, or the name of one in ``rsdfm/configs/sessions`` (e.g. ``demo``),
+    with ``session.KEY=VALUE`` overrides applied (e.g. ``session.link.latency_s=0.05``)."""
+    values = read_yaml(name_or_path, SESSION_CONFIG_DIR)
+    document = values if "session" in values else {"session": values}
+    document = apply_overrides(document, overrides)
+    unknown = sorted(set(document) - {"session"})
+    if unknown:
+        raise UsageError(f"unknown config key {unknown[0]} (a session config holds one session section)")
+    return session_config_from_dict(document["session"])
 
 
 def session_config_from_dict(values: dict[str, Any]) -> SessionConfig:
     """Rebuild a session config from its ``to_dict()`` form (e.g. a recording's metadata)."""
-    try:
-        config = build_dataclass(SessionConfig, values, "session.")
-    except (TypeError, ValueError) as exc:
-        raise UsageError(f"bad session config: {exc}") from None
-    if config.quant not in ("f32", "f16", "int8"):
-        raise UsageError(f"session.quant must be f32, f16 or int8, not {config.quant!r}")
-    if config.frames < 1:
-        raise UsageError("session.frames must be at least 1")
-    return config
+    return validate(SessionConfig, values, "session")

@@ -10,13 +10,13 @@ import json
 import os
 import statistics
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from rsdfm.data.config import CLASSES
 from rsdfm.errors import InputError
 from rsdfm.session.config import SessionConfig, resolve_path
-from rsdfm.session.runner import DISPLAY_SCORE_THRESHOLD, MODES, SessionResult
+from rsdfm.session.runner import MODES, SessionResult
 
 
 def session_metrics(
@@ -78,20 +78,22 @@ def run_demo(
     """Play the configured session and write every output; returns the paths written."""
     from tqdm import tqdm
 
+    from rsdfm.data import make_dataset
+    from rsdfm.runtime import set_threads
     from rsdfm.session.figures import plot_frame
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
     from rsdfm.session.runner import camera_image, checkpoint_sha256, run_session, uav_ids
-    from rsdfm.train.trainer import make_dataset, model_from_checkpoint, set_threads
+    from rsdfm.train.trainer import model_from_checkpoint
 
     if frames is not None:
-        config = replace(config, frames=frames)
+        config = config.replace(frames=frames)
     checkpoint = resolve_path(config.checkpoint)
     if not checkpoint.is_file():
         raise InputError(f"checkpoint {checkpoint} does not exist")
     model, run_config, _ = model_from_checkpoint(checkpoint)
     model.eval()
-    set_threads(run_config)
+    set_threads(run_config.train.num_threads)
     dataset = make_dataset(run_config, resolve_path(config.data), config.split)
     indices = _scene_indices(dataset, config)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -102,14 +104,14 @@ def run_demo(
         "figures": out_dir / "figures",
     }
     samples = [dataset[i] for i in indices]
-    link = InProcessLink(uav_ids(samples[0]["images"].shape[0]), config.link)
+    link = InProcessLink(uav_ids(samples[0].images.shape[0]), config.link)
     bar = tqdm(total=len(samples), desc="session", unit="frame", disable=not progress)
     figures: list[Path] = []
 
     def on_frame(frame: Any) -> None:
         sample = samples[frame.seq]
         images = {
-            uav: camera_image(sample["images"][view]) for view, uav in enumerate(sorted(frame.perceptions))
+            uav: camera_image(sample.images[view]) for view, uav in enumerate(sorted(frame.perceptions))
         }
         figures.append(
             plot_frame(
@@ -119,7 +121,7 @@ def run_demo(
                 model.grid,
                 paths["figures"] / f"frame_{frame.seq:03d}.png",
                 f"frame {frame.seq} ({frame.sample_token})",
-                DISPLAY_SCORE_THRESHOLD,
+                run_config.model.head.display_score_threshold,
             )
         )
         bar.update()
@@ -143,11 +145,11 @@ def run_demo(
     # A finished session replaces the previous one only once complete; a killed one stays .partial.
     os.replace(recording_tmp, paths["recording"])
     bar.close()
-    bev = run_config.model.bev
+    grid = run_config.grid
     metrics = session_metrics(
         result,
-        tuple(run_config.model.classes),
-        {"long": bev.half_extent, "short": bev.short_half_extent},
+        CLASSES,
+        {"long": grid.half_extent, "short": grid.short_half_extent},
         4 * run_config.model.channels * model.grid.height * model.grid.width,
     )
     metrics["seconds"] = time.perf_counter() - started

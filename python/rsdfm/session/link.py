@@ -14,6 +14,10 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
 
+from pydantic import Field
+
+from rsdfm.config_base import Section
+
 
 class DeliveryStatus(StrEnum):
     """Fate of one message on one directed link."""
@@ -23,9 +27,8 @@ class DeliveryStatus(StrEnum):
     LOST = "lost"
 
 
-@dataclass(frozen=True)
-class LinkConfig:
-    """Per-link channel model.
+class LinkConfig(Section):
+    """Per-link channel model (the session config's ``link`` section).
 
     Attributes:
         bandwidth_bytes_per_s: link throughput; ``None`` for an unlimited link.
@@ -35,19 +38,11 @@ class LinkConfig:
         seed: seed of the loss process, so that a session is reproducible.
     """
 
-    bandwidth_bytes_per_s: float | None = None
-    latency_s: float = 0.0
-    loss_probability: float = 0.0
-    deadline_s: float = 0.5
+    bandwidth_bytes_per_s: float | None = Field(None, gt=0)
+    latency_s: float = Field(0.0, ge=0)
+    loss_probability: float = Field(0.0, ge=0, le=1)
+    deadline_s: float = Field(0.5, ge=0)
     seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.bandwidth_bytes_per_s is not None and self.bandwidth_bytes_per_s <= 0:
-            raise ValueError(f"bandwidth_bytes_per_s must be positive, got {self.bandwidth_bytes_per_s}")
-        if not 0.0 <= self.loss_probability <= 1.0:
-            raise ValueError(f"loss_probability must be in [0, 1], got {self.loss_probability}")
-        if self.latency_s < 0 or self.deadline_s < 0:
-            raise ValueError("latency_s and deadline_s must be non-negative")
 
     def arrival_delay_s(self, nbytes: int) -> float:
         """Seconds from send to complete arrival of an ``nbytes`` message."""

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rsdfm.data import CLASSES, collate
+from rsdfm.data import CLASSES, Sample, collate
 from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame
 from rsdfm.models import RSDFM
@@ -27,8 +27,6 @@ from rsdfm.session.recording import SessionRecorder
 from rsdfm.train.evaluation import ego_ground_truth
 
 MODES = ("no_collab", "rsdfm")
-# Boxes drawn in Foxglove and the figures; metrics use every detection.
-DISPLAY_SCORE_THRESHOLD = 0.3
 
 
 def uav_ids(num_uavs: int) -> list[int]:
@@ -36,8 +34,8 @@ def uav_ids(num_uavs: int) -> list[int]:
     return list(range(1, num_uavs + 1))
 
 
-def stamp_ns_of(sample: dict[str, Any]) -> int:
-    return int(sample["timestamp_us"]) * 1000
+def stamp_ns_of(sample: Sample) -> int:
+    return sample.timestamp_us * 1000
 
 
 @dataclass
@@ -102,7 +100,7 @@ def camera_image(image: torch.Tensor) -> np.ndarray:
 
 def run_session(
     model: RSDFM,
-    samples: list[dict[str, Any]],
+    samples: list[Sample],
     link: InProcessLink,
     recorder: SessionRecorder,
     *,
@@ -112,22 +110,23 @@ def run_session(
 ) -> SessionResult:
     """Play ``samples`` (dataset samples of consecutive keyframes) through one agent per UAV."""
     grid: BevGrid = model.grid
-    num_uavs = samples[0]["images"].shape[0]
+    shown_score = model.config.head.display_score_threshold
+    num_uavs = samples[0].images.shape[0]
     ids = uav_ids(num_uavs)
     agents = {uav: UavAgent(uav, model, quant=quant, zstd_level=zstd_level) for uav in ids}
     result = SessionResult()
     for seq, sample in enumerate(samples):
         stamp = stamp_ns_of(sample)
-        recorder.frame(seq, sample["sample_token"], stamp)
+        recorder.frame(seq, sample.sample_token, stamp)
         gt_boxes, gt_labels = ego_ground_truth(collate([sample]), grid)
         bytes_sent: dict[int, int] = {}
         for view, uav in enumerate(ids):
             message, local = agents[uav].sense(
-                sample["images"][view],
-                sample["intrinsics"][view],
-                sample["cam_to_world"][view],
-                sample["ground_pose"][view],
-                float(sample["altitude"][view]),
+                sample.images[view],
+                sample.intrinsics[view],
+                sample.cam_to_world[view],
+                sample.ground_pose[view],
+                float(sample.altitude[view]),
                 seq=seq,
                 stamp_ns=stamp,
             )
@@ -136,11 +135,11 @@ def run_session(
             recorder.local_bev(local, uav, stamp)
             recorder.camera(
                 uav,
-                camera_image(sample["images"][view]),
-                sample["cam_to_world"][view].double().numpy(),
+                camera_image(sample.images[view]),
+                sample.cam_to_world[view].double().numpy(),
                 stamp,
             )
-            recorder.ground_frame(uav, sample["ground_pose"][view].tolist(), stamp)
+            recorder.ground_frame(uav, sample.ground_pose[view].tolist(), stamp)
             link.publish(uav, seq, message)
         perceptions: dict[int, dict[str, Perception]] = {}
         deliveries: dict[int, dict[int, str]] = {}
@@ -157,9 +156,11 @@ def run_session(
                 "rsdfm": agents[uav].perceive(delivered),
             }
             ground_truth[uav] = (gt_boxes[view].double().numpy(), gt_labels[view].numpy())
-            _record_outputs(recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, stamp)
+            _record_outputs(
+                recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, shown_score, stamp
+            )
         frame = FrameResult(
-            seq, sample["sample_token"], stamp, perceptions, ground_truth, bytes_sent, deliveries
+            seq, sample.sample_token, stamp, perceptions, ground_truth, bytes_sent, deliveries
         )
         result.frames.append(frame)
         if on_frame is not None:
@@ -173,12 +174,14 @@ def _record_outputs(
     perception: Perception,
     ground_truth: tuple[np.ndarray, np.ndarray],
     grid: BevGrid,
+    min_score: float,
     stamp_ns: int,
 ) -> None:
-    """The Foxglove views of one ego's collaborative result: heat map, detections, GT."""
+    """The Foxglove views of one ego's collaborative result: heat map, detections of at least
+    ``min_score``, GT."""
     frame_id = foxglove.uav_frame(uav)
     recorder.bev_heatmap(uav, perception.heatmap, grid, stamp_ns)
-    shown = perception.scores >= DISPLAY_SCORE_THRESHOLD
+    shown = perception.scores >= min_score
     recorder.boxes(
         f"/uav/{uav}/detections",
         frame_id,

@@ -69,19 +69,20 @@ def run_train(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     import torch
 
+    from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
+    from rsdfm.runtime import set_threads
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
-    from rsdfm.train.trainer import make_dataset, make_loader, model_from_checkpoint, set_threads
+    from rsdfm.train.trainer import make_loader, model_from_checkpoint
 
     if args.max_samples is not None and args.max_samples < 1:
         raise UsageError("--max-samples must be at least 1")
     if args.threads is not None and args.threads < 1:
         raise UsageError("--threads must be at least 1")
     model, config, checkpoint = model_from_checkpoint(args.checkpoint)
-    if args.threads is not None:
-        config.train.num_threads = args.threads
-    set_threads(config)
-    config.train.batch_size = 1
+    threads = config.train.num_threads if args.threads is None else args.threads
+    config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))
+    set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
         raise UsageError(f"split {args.split!r} of {args.data} has no samples")

@@ -16,34 +16,27 @@ import torch
 from torch import Tensor
 
 from rsdfm.config import RunConfig
+from rsdfm.data import Batch
+from rsdfm.data.config import CLASSES
 from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame, evaluate_detections
 from rsdfm.models import MODES, RSDFM
 
-# Decoding threshold for evaluation: low, so that the precision/recall curve covers low-score detections.
-EVAL_SCORE_THRESHOLD = 0.05
 
-
-def frame_inputs(batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def frame_inputs(batch: Batch) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The camera inputs of a collated batch: images, intrinsics, cam_to_world, ground_pose, altitude."""
-    return (
-        batch["images"],
-        batch["intrinsics"],
-        batch["cam_to_world"],
-        batch["ground_pose"],
-        batch["altitude"],
-    )
+    return batch.images, batch.intrinsics, batch.cam_to_world, batch.ground_pose, batch.altitude
 
 
-def ego_ground_truth(batch: dict[str, Any], grid: BevGrid) -> tuple[list[Tensor], list[Tensor]]:
+def ego_ground_truth(batch: Batch, grid: BevGrid) -> tuple[list[Tensor], list[Tensor]]:
     """GT boxes ``[M, 9]`` and labels ``[M]`` of every ego of a collated batch, in ego order (b·N + i)."""
     from rsdfm.data import boxes_in_ground_frame
 
     boxes, labels = [], []
-    poses = batch["ground_pose"]
+    poses = batch.ground_pose
     for b in range(poses.shape[0]):
-        world = torch.as_tensor(batch["boxes"][b]).reshape(-1, 9)
-        visible = torch.as_tensor(batch["num_views_visible"][b]) >= 1
+        world = torch.as_tensor(batch.boxes[b]).reshape(-1, 9)
+        visible = torch.as_tensor(batch.num_views_visible[b]) >= 1
         for i in range(poses.shape[1]):
             ego = torch.as_tensor(boxes_in_ground_frame(world, poses[b, i])).float().reshape(-1, 9)
             inside = (
@@ -54,7 +47,7 @@ def ego_ground_truth(batch: dict[str, Any], grid: BevGrid) -> tuple[list[Tensor]
                 & (ego[:, 1] < grid.y_max)
             )
             boxes.append(ego[inside])
-            labels.append(torch.as_tensor(batch["labels"][b])[inside])
+            labels.append(torch.as_tensor(batch.labels[b])[inside])
     return boxes, labels
 
 
@@ -88,18 +81,18 @@ def evaluate(
             ratios.append(outputs.transmission_ratio)
         gt_boxes, gt_labels = ego_ground_truth(batch, model.grid)
         for mode in MODES:
-            detections = model.decode_detections(outputs.heads[mode], EVAL_SCORE_THRESHOLD)
+            detections = model.decode_detections(outputs.heads[mode])
             for det, boxes, labels in zip(detections, gt_boxes, gt_labels, strict=True):
                 pred_boxes, scores, pred_labels = _to_numpy(det)
                 frames[mode].append(
                     EgoFrame(pred_boxes, scores, pred_labels, boxes.double().numpy(), labels.numpy())
                 )
     model.train(was_training)
-    bev = config.model.bev
+    grid = config.grid
     methods = {
         mode: {
-            "long": evaluate_detections(frames[mode], config.model.classes, bev.half_extent),
-            "short": evaluate_detections(frames[mode], config.model.classes, bev.short_half_extent),
+            "long": evaluate_detections(frames[mode], CLASSES, grid.half_extent),
+            "short": evaluate_detections(frames[mode], CLASSES, grid.short_half_extent),
         }
         for mode in MODES
     }
@@ -113,7 +106,7 @@ def evaluate(
 
 
 @torch.no_grad()
-def time_inference(model: RSDFM, batch: dict[str, Any], repeats: int = 5) -> dict[str, float]:
+def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, float]:
     """Median seconds for one frame of every UAV (encode, compress, crate exchange, fuse, heads, decode).
 
     Uses the first frame of ``batch``; the first run warms up and is not counted.

@@ -27,9 +27,12 @@ import torch.distributed as dist
 from torch import nn
 
 from rsdfm.config import RunConfig, config_from_dict
+from rsdfm.data import Batch, make_dataset
+from rsdfm.data.config import CLASSES
 from rsdfm.errors import InputError, UsageError
 from rsdfm.models import RSDFM, build_model
 from rsdfm.models.heads.detection import build_targets, detection_loss
+from rsdfm.runtime import set_threads
 from rsdfm.train.evaluation import ego_ground_truth, evaluate, format_table, frame_inputs
 
 LOG_FIELDS = (
@@ -79,44 +82,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-
-
-# DataConfig fields that follow from the model config (one source of truth for image size and grids).
-MODEL_OWNED_DATA_KEYS = ("image_size", "half_extent", "resolution", "short_half_extent")
-
-
-def data_config(config: RunConfig) -> Any:
-    """The loader's DataConfig: image size and grids from the model, everything else from ``data``."""
-    from rsdfm.data import DataConfig
-
-    clash = sorted(set(config.data) & set(MODEL_OWNED_DATA_KEYS))
-    if clash:
-        raise UsageError(f"config data.{clash[0]} is set by the model section; remove it from data")
-    encoder, bev = config.model.encoder, config.model.bev
-    try:
-        return DataConfig(
-            image_size=(encoder.image_width, encoder.image_height),
-            half_extent=bev.half_extent,
-            resolution=bev.resolution,
-            short_half_extent=bev.short_half_extent,
-            **config.data,
-        )
-    except TypeError as exc:
-        raise UsageError(f"config section data: {exc}") from None
-
-
-def set_threads(config: RunConfig) -> None:
-    if config.train.num_threads > 0:
-        torch.set_num_threads(config.train.num_threads)
-
-
-def make_dataset(config: RunConfig, root: Path, split: str) -> Any:
-    """The dataset split a run trains or evaluates on."""
-    from rsdfm.data import AirCoDataset
-
-    if not Path(root).is_dir():
-        raise InputError(f"dataset directory {root} does not exist")
-    return AirCoDataset(root, split, data_config(config))
 
 
 def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
@@ -218,13 +183,11 @@ def model_from_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, Any]]
     return model, config, checkpoint
 
 
-def training_loss(
-    model: nn.Module, core: RSDFM, batch: dict[str, Any], config: RunConfig
-) -> dict[str, torch.Tensor]:
+def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig) -> dict[str, torch.Tensor]:
     """Detection loss of every ego of a batch, fusing its peers' messages through the crate."""
     outputs = model(*frame_inputs(batch), modes=("rsdfm",), quant=config.train.wire_quant)
     boxes, labels = ego_ground_truth(batch, core.grid)
-    targets = build_targets(boxes, labels, core.grid, len(config.model.classes), config.model.head)
+    targets = build_targets(boxes, labels, core.grid, len(CLASSES), config.model.head)
     return detection_loss(outputs.heads["rsdfm"], targets, config.model.head)
 
 
@@ -243,7 +206,7 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
     checkpoint = None
     if resume:
         checkpoint, saved = load_checkpoint(last_path)
-        if saved.model != config.model or saved.data != config.data:
+        if (saved.grid, saved.data, saved.model) != (config.grid, config.data, config.model):
             raise UsageError(
                 f"--config describes another model than the checkpoint in {out_dir}; resume with its own"
             )
@@ -252,7 +215,7 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
             f"{out_dir} already holds a run; pass --resume to continue it or choose another --out"
         )
     seed_everything(config.seed)
-    set_threads(config)
+    set_threads(config.train.num_threads)
     train_set = make_dataset(config, data_dir, "train")
     val_set = make_dataset(config, data_dir, "val")
     steps_per_epoch = len(epoch_order(len(train_set), 0, config.seed, distributed)) // config.train.batch_size

@@ -164,13 +164,12 @@ def detection_loss(
 
 @torch.no_grad()
 def decode_detections(
-    outputs: dict[str, Tensor], grid: BevGrid, config: HeadConfig, score_threshold: float | None = None
+    outputs: dict[str, Tensor], grid: BevGrid, config: HeadConfig
 ) -> list[dict[str, Tensor]]:
     """Boxes from head outputs: per item ``boxes [K, 9]`` (ego ground frame), ``scores [K]``, ``labels [K]``.
 
     Velocities (the last two box values) are not predicted and are 0.
     """
-    threshold = config.score_threshold if score_threshold is None else score_threshold
     heat = outputs["heatmap"].sigmoid()
     peaks = heat * (nn.functional.max_pool2d(heat, 3, stride=1, padding=1) == heat)
     batch, num_classes, height, width = heat.shape
@@ -182,7 +181,7 @@ def decode_detections(
     rows, cols = (cells // width).double(), (cells % width).double()
     results = []
     for b in range(batch):
-        keep = scores[b] > threshold
+        keep = scores[b] > config.score_threshold
         reg = regression[b][keep].double()
         x = grid.x_min + (cols[b][keep] + reg[:, 0] + 0.5) * grid.resolution
         y = grid.y_min + (rows[b][keep] + reg[:, 1] + 0.5) * grid.resolution
