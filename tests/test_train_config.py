@@ -199,3 +199,25 @@ def test_a_saved_config_of_schema_1_with_other_classes_is_rejected() -> None:
     saved["model"]["classes"] = ["vehicle"]
     with pytest.raises(UsageError, match=r"model\.classes"):
         config_from_dict(saved)
+
+
+def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_split() -> None:
+    """Pinned from the first 4 val frames of fixtures/airco-tiny, evaluated by the code before the config
+    moved to schema 2 (the same call gives these numbers exactly; the tolerance only absorbs another
+    torch thread count)."""
+    from rsdfm.data import make_dataset
+    from rsdfm.train.evaluation import evaluate
+    from rsdfm.train.trainer import make_loader, model_from_checkpoint
+
+    model, config, _ = model_from_checkpoint(SHIPPED_CHECKPOINT)
+    loader = make_loader(make_dataset(config, REPO / "fixtures" / "airco-tiny", "val"), config)
+    result = evaluate(model.eval(), loader, config, progress=False, max_batches=4)
+    expected = {
+        ("no_collab", "long"): 0.04793148139323045,
+        ("no_collab", "short"): 0.05241824560395269,
+        ("rsdfm", "long"): 0.28588448299270813,
+        ("rsdfm", "short"): 0.3343928700256363,
+    }
+    for (mode, scope), mean_ap in expected.items():
+        assert result["methods"][mode][scope]["mAP"] == pytest.approx(mean_ap, abs=1e-3), (mode, scope)
+    assert (result["num_ego_frames"], result["wire_bytes_per_message"]) == (20, 680181.0)

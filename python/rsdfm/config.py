@@ -142,6 +142,8 @@ class ModelConfig(Section):
 
 
 class TrainConfig(Section):
+    """Optimiser, schedule, budget and logging of ``rsdfm train``."""
+
     epochs: int = Field(20, ge=1)
     batch_size: int = Field(1, ge=1)
     lr: float = Field(2e-4, gt=0)
@@ -160,6 +162,9 @@ class TrainConfig(Section):
 
 
 class RunConfig(Section):
+    """One run: the BEV grid, the data, the model and its training. ``schema_version`` numbers the layout
+    of this tree; :func:`config_from_dict` upgrades the saved form of an older one."""
+
     schema_version: Literal[2] = SCHEMA_VERSION
     name: str = "paper"
     seed: int = 0
