@@ -16,10 +16,11 @@ PACKAGE = Path(__file__).resolve().parents[1] / "python" / "rsdfm"
 
 # What each part of the package may import from rsdfm (besides itself). A stage's `commands` module may
 # use the same, plus the shared command-line helpers; only the CLI imports the `commands` modules.
-BASE = {"errors", "_codec"}
+BASE = {"errors", "_codec", "config_base"}
 ALLOWED: dict[str, set[str]] = {
     "errors": set(),
     "_codec": set(),
+    "config_base": {"errors"},
     "geometry": BASE,
     "commandline": BASE,
     "metrics": BASE,
