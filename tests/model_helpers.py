@@ -23,8 +23,10 @@ def look_at(camera: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def intrinsics_for(width: int, height: int, hfov_deg: float = 70.0) -> np.ndarray:
+    """K of a centred pinhole camera in the project's pixel-corner convention (:mod:`rsdfm.geometry`):
+    pixel (i, j) is centred at (j + ½, i + ½), so the image centre is (W/2, H/2)."""
     focal = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
-    return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
 
 
 def uav_rig(
@@ -33,10 +35,10 @@ def uav_rig(
     """N UAVs on a ring around the origin, each looking at a ground point near the centre.
 
     Returns float32 ``intrinsics [N, 3, 3]``, ``cam_to_world [N, 4, 4]``, ``ground_pose [N, 3]``,
-    ``altitude [N]``.
+    ``altitude [N]``, and float64 ``look_at [N, 3]``, the world ground point on each optical axis.
     """
     rng = np.random.default_rng(seed)
-    poses, grounds, heights = [], [], []
+    poses, grounds, heights, targets = [], [], [], []
     for k, altitude in enumerate(altitudes):
         angle = 2 * math.pi * k / len(altitudes) + rng.uniform(-0.2, 0.2)
         camera = np.array([40 * math.cos(angle), 40 * math.sin(angle), altitude])
@@ -46,10 +48,12 @@ def uav_rig(
         poses.append(pose)
         grounds.append(ground)
         heights.append(h)
+        targets.append(target)
     count = len(altitudes)
     return {
         "intrinsics": torch.tensor(np.stack([intrinsics_for(width, height)] * count), dtype=torch.float32),
         "cam_to_world": torch.tensor(np.stack(poses), dtype=torch.float32),
         "ground_pose": torch.tensor(np.stack(grounds), dtype=torch.float32),
         "altitude": torch.tensor(heights, dtype=torch.float32),
+        "look_at": torch.tensor(np.stack(targets), dtype=torch.float64),
     }

@@ -57,7 +57,12 @@ def test_targets_decode_back_to_the_boxes() -> None:
     labels = torch.tensor([0, 2])
     targets = build_targets([boxes], [labels], GRID, 3, CONFIG)
     assert targets["mask"].tolist() == [[1.0, 1.0]]
-    assert targets["heatmap"].max() == 1.0 and int((targets["heatmap"] == 1).sum()) == 2
+    # (3.3, -7.6) is 22.8 columns and 11.9 rows from the first cell's centre: cell (col 23, row 12), offset
+    # (-0.2, -0.1); (-12.2, 15.1) is at 7.3 and 34.6: cell (7, 35), offset (0.3, -0.4).
+    assert targets["index"].tolist() == [[12 * 40 + 23, 35 * 40 + 7]]
+    torch.testing.assert_close(targets["regression"][0, :, :2], torch.tensor([[-0.2, -0.1], [0.3, -0.4]]))
+    assert targets["heatmap"][0, 0, 12, 23] == 1.0 and targets["heatmap"][0, 2, 35, 7] == 1.0
+    assert int((targets["heatmap"] == 1).sum()) == 2
     outputs = _empty_outputs()
     # Logits that put the gaussians' peaks above the threshold and everything else below.
     outputs["heatmap"] = torch.where(targets["heatmap"] == 1, 5.0, -5.0)
@@ -76,30 +81,60 @@ def test_targets_decode_back_to_the_boxes() -> None:
 
 def test_gaussian_is_one_at_the_centre_and_clipped_at_the_border() -> None:
     heat = torch.zeros(5, 5)
-    draw_gaussian(heat, 0, 4, 2)
-    assert heat[4, 0] == 1.0 and 0 < heat[3, 1] < 1 and heat[0, 4] == 0
-    assert gaussian_radius(4.0, 2.0, 0.1) > 0
+    heat[0, 0] = 0.5  # outside the kernel: kept
+    heat[4, 1] = 2.0  # above the kernel: the maximum is kept
+    draw_gaussian(heat, 0, 4, 2)  # col 0, row 4: the bottom-left corner, radius 2
+    # σ = (2·2 + 1)/6 = 5/6, so a cell (dr, dc) away holds exp(-(dr² + dc²) · 18/25), within |dr|, |dc| ≤ 2.
+    expected = torch.zeros(5, 5)
+    for row in range(2, 5):
+        for col in range(3):
+            expected[row, col] = math.exp(-((row - 4) ** 2 + col**2) * 18 / 25)
+    expected[0, 0], expected[4, 1] = 0.5, 2.0
+    torch.testing.assert_close(heat, expected)
 
 
-def test_focal_loss_prefers_the_right_heatmap() -> None:
-    target = torch.zeros(1, 1, 9, 9)
-    draw_gaussian(target[0, 0], 4, 4, 2)
-    right = torch.where(target == 1, 6.0, -6.0)
-    wrong = torch.where(target == 1, -6.0, 6.0)
-    assert gaussian_focal_loss(right, target) < 0.01 < gaussian_focal_loss(wrong, target)
+def test_gaussian_radius_is_cornernets_smallest_root() -> None:
+    # A 10 × 10 box at overlap 0.7, by hand: both corners inside binds, 4·0.7·r² − 2·0.7·20·r − 0.3·100 = 0
+    # taken as CornerNet takes it, r = (−28 + √(28² + 4·2.8·30)) / 2 = (−28 + √1120) / 2; the other two
+    # cases give (20 + √(400 − 4·30/1.7)) / 2 ≈ 19.1 and (40 + √(1600 − 16·30)) / 2 ≈ 36.7.
+    assert gaussian_radius(10.0, 10.0, 0.7) == pytest.approx((-28 + math.sqrt(1120)) / 2)
+    # A 4 × 2 box at 0.1: the same case, (−1.2 + √(1.2² + 4·0.4·7.2)) / 2 = (−1.2 + 3.6) / 2.
+    assert gaussian_radius(4.0, 2.0, 0.1) == pytest.approx(1.2)
 
 
-def test_loss_is_zero_regression_for_exact_predictions() -> None:
+def test_focal_loss_of_a_peak_and_a_neighbour_by_hand() -> None:
+    target = torch.tensor([[[[1.0, 0.5, 0.0]]]])  # a peak, a cell on its gaussian, a background cell
+    logits = torch.tensor([[[[2.0, 0.0, -1.0]]]])
+    p = [1 / (1 + math.exp(-x)) for x in (2.0, 0.0, -1.0)]
+
+    # CenterNet: −(1 − p)² log p at a peak; −(1 − t)⁴ p² log(1 − p) elsewhere; over the number of peaks.
+    def negative(p: float, t: float) -> float:
+        return -((1 - t) ** 4) * p**2 * math.log(1 - p)
+
+    peak = -((1 - p[0]) ** 2) * math.log(p[0])
+    expected = peak + negative(p[1], 0.5) + negative(p[2], 0.0)
+    assert gaussian_focal_loss(logits, target).item() == pytest.approx(expected, rel=1e-6)
+    # Without a peak the sum is divided by 1, not 0.
+    expected = negative(p[0], 0.5) + negative(p[1], 0.25) + negative(p[2], 0.0)
+    assert gaussian_focal_loss(logits, target / 2).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_regression_loss_is_the_weighted_l1_error_at_the_centre_cells() -> None:
     boxes = torch.tensor([[1.2, 2.3, 0.5, 2.0, 4.0, 1.5, 0.3, 0.0, 0.0]])
     targets = build_targets([boxes], [torch.tensor([0])], GRID, 3, CONFIG)
     outputs = _empty_outputs()
-    cell = int(targets["index"][0, 0])
-    row, col = divmod(cell, GRID.width)
+    # (1.2, 2.3) is in cell (col 21, row 22).
     values = targets["regression"][0, 0]
     start = 0
     for name, size in REGRESSION_HEADS.items():
-        outputs[name][0, :, row, col] = values[start : start + size]
+        outputs[name][0, :, 22, 21] = values[start : start + size]
         start += size
-    losses = detection_loss(outputs, targets, CONFIG)
-    assert losses["regression"].item() == pytest.approx(0.0, abs=1e-6)
-    assert losses["total"] >= losses["heatmap"]
+    exact = detection_loss(outputs, targets, CONFIG)
+    assert exact["regression"].item() == pytest.approx(0.0, abs=1e-6)
+    outputs["z"][0, 0, 22, 21] += 0.4  # 0.4 m too high
+    outputs["size"][0, 1, 22, 21] -= 0.1  # log length 0.1 too small
+    outputs["z"][0, 0, 5, 5] += 9.0  # away from every centre: not penalised
+    off = detection_loss(outputs, targets, CONFIG)
+    assert off["regression"].item() == pytest.approx(CONFIG.regression_weight * 0.5, rel=1e-5)
+    assert off["total"].item() == pytest.approx(off["heatmap"].item() + off["regression"].item())
+    assert off["heatmap"] == exact["heatmap"]

@@ -50,6 +50,30 @@ def test_feature_cells_are_centred_on_the_image_pixels_they_pool() -> None:
     assert torch.equal(feature_pixel_centres((2, 3), 1)[:, 0], torch.tensor([0.5, 1.5, 2.5] * 2).double())
 
 
+def test_the_middle_feature_cell_sees_the_ground_point_its_camera_looks_at() -> None:
+    # 15 × 9 cells of 6 px on a 90 × 54 image: cell (4, 7) is centred on the image centre (45, 27), which
+    # is the principal point, so its ray is the optical axis and relative depth 1 ends on the look-at point.
+    width, height, stride = 90, 54, 6
+    rig = uav_rig(width, height)
+    points = frustum_points(
+        GbgConfig(depth_bins="relative", num_bins=8, max_depth=400.0),
+        BEV,
+        rig["intrinsics"],
+        rig["cam_to_world"],
+        rig["ground_pose"],
+        (height // stride, width // stride),
+        stride,
+        torch.tensor([1.0], dtype=torch.float64),
+    )
+    x, y, yaw = rig["ground_pose"].double().unbind(1)
+    dx, dy = rig["look_at"][:, 0] - x, rig["look_at"][:, 1] - y
+    # The look-at point in each UAV's ground frame: rotated by −yaw about the point under the camera.
+    expected = torch.stack(
+        [yaw.cos() * dx + yaw.sin() * dy, -yaw.sin() * dx + yaw.cos() * dy, torch.zeros_like(dx)], dim=1
+    )
+    torch.testing.assert_close(points[:, 0, 4, 7], expected, atol=1e-3, rtol=0)
+
+
 def test_relative_depth_one_lands_on_the_ground_and_bins_lie_between_camera_and_ground() -> None:
     fractions = torch.tensor([0.25, 0.5, 1.0], dtype=torch.float64)
     points, rig = _points("relative", fractions)

@@ -25,6 +25,8 @@ from rsdfm.config import load_config
 from rsdfm.data import collate
 from rsdfm.errors import InputError
 from rsdfm.models import build_model
+from rsdfm.models.checkpoint import save_checkpoint
+from rsdfm.models.exchange import CrateExchange
 from rsdfm.session.config import SessionConfig, load_session_config
 from rsdfm.session.demo import run_demo
 from rsdfm.session.foxglove import SCHEMAS
@@ -32,7 +34,7 @@ from rsdfm.session.link import LinkConfig
 from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read_session, replay
 from rsdfm.session.runner import uav_ids
 from rsdfm.train.evaluation import EVAL_SCORE_THRESHOLD, frame_inputs
-from rsdfm.train.trainer import make_dataset, save_checkpoint
+from rsdfm.train.trainer import make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "fixtures" / "airco-tiny"
@@ -190,10 +192,13 @@ def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: 
     live = json.loads((tmp_path / "detections.json").read_text())["frames"][0]["uavs"]
     model, config = load_checkpoint_of(read_session(tmp_path / "session.mcap")), load_config("tiny")
     dataset = make_dataset(config, FIXTURE, "val")
+    batch = collate([dataset[0]])
     with torch.no_grad():
-        outputs = model(*frame_inputs(collate([dataset[0]])), modes=("no_collab", "rsdfm"))
+        heads = model(
+            *frame_inputs(batch), modes=("no_collab", "rsdfm"), exchange=CrateExchange(batch["altitude"])
+        )
     for mode in ("no_collab", "rsdfm"):
-        batched = model.decode_detections(outputs.heads[mode], EVAL_SCORE_THRESHOLD)
+        batched = model.decode_detections(heads[mode], EVAL_SCORE_THRESHOLD)
         for view, uav in enumerate(uav_ids(5)):
             ours = live[str(uav)][mode]
             np.testing.assert_allclose(ours["scores"], batched[view]["scores"].numpy(), atol=1e-5)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from rsdfm.cli import main
-from rsdfm.train.trainer import model_from_checkpoint
+from rsdfm.models.checkpoint import model_from_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def tiny_config(directory: Path, name: str = "run", **train: object) -> Path:
 
 
 def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
-    return torch.load(checkpoint, map_location="cpu", weights_only=False)["model"]
+    return torch.load(checkpoint, map_location="cpu", weights_only=True)["model"]
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +60,8 @@ def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
     assert config.model.hlfdc.window == 3 and config.train.epochs == 2
     for name, tensor in model.state_dict().items():
         torch.testing.assert_close(tensor, weights(out / "checkpoints" / "last.pt")[name])
+    best = torch.load(out / "checkpoints" / "best.pt", weights_only=True)  # its eval JSON is plain data
+    assert set(best["val"]["methods"]) == {"no_collab", "rsdfm"}
 
     report = tmp_path / "eval.json"
     checkpoint = str(out / "checkpoints" / "last.pt")
@@ -97,7 +99,7 @@ def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_pat
     # exactly the weights of the uninterrupted run (same order, RNG, optimizer state and schedule).
     cut = tiny_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
     assert main(["train", "--config", str(cut), "--data", str(dataset), "--out", str(resumed)]) == 0
-    assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=False)["step"] == 1
+    assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
     assert (
         main(["train", "--config", str(config), "--data", str(dataset), "--out", str(resumed), "--resume"])
         == 0
@@ -127,7 +129,7 @@ def test_runs_unchanged_under_torchrun_with_two_processes(dataset: Path, tmp_pat
     command += ["--data", str(dataset), "--out", str(out)]
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
-    checkpoint = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    checkpoint = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert len(checkpoint["rng"]) == 2  # one RNG state per rank, for an exact resume
     # 3 training samples over 2 ranks: the sampler pads to 4, 2 steps per rank.
     assert checkpoint["step"] == 2
@@ -159,7 +161,7 @@ def test_user_mistakes_are_one_line_errors(
 def test_export_keeps_only_what_inference_needs(straight_run: Path, tmp_path: Path) -> None:
     source, target = straight_run / "checkpoints" / "last.pt", tmp_path / "small.pt"
     assert main(["export", str(source), str(target), "--half", "--data-command", "rsdfm simulate ..."]) == 0
-    exported = torch.load(target, weights_only=False)
+    exported = torch.load(target, weights_only=True)
     assert "optimizer" not in exported and exported["provenance"]["data_command"] == "rsdfm simulate ..."
     assert target.stat().st_size < source.stat().st_size / 2
     model, config, _ = model_from_checkpoint(target)

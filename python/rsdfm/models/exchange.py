@@ -5,13 +5,17 @@ wire message by :func:`rsdfm.codec.torch_ops.transmit` (crate encode → bytes �
 straight-through gradient in training). Receiver: the decoded maps are moved from the sender's ground
 frame into its own with the crate's SE(2) warp (:func:`rsdfm.codec.torch_ops.warp_tensor`, whose backward
 is the crate's adjoint): ``high``/``full`` on the BEV grid, ``low`` on the coarse grid of the same extent
-with resolution × M. The batched training/eval path and a live session both use these functions.
+with resolution × M. The batched training/eval path (:class:`CrateExchange`) and a live session
+(:func:`receive`) both use these functions.
+
+The network (:class:`rsdfm.models.RSDFM`) knows none of what a message says beyond its maps: sender ids,
+altitudes, sequence numbers, stamps, the wire dtype and the bytes sent are the exchange's.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -74,6 +78,70 @@ def send(
         for name, value in received.items():
             decoded[name].append(value)
     return Sent(messages=messages, decoded={name: torch.stack(values) for name, values in decoded.items()})
+
+
+@dataclass
+class CrateExchange:
+    """The exchange of a batch of B frames of N UAVs: every UAV sends its maps through the crate to the
+    N − 1 other UAVs of its frame, which warp them into their own ground frames.
+
+    UAV i of frame b (row b·N + i of the maps) sends one message with sender id i, carrying its ground
+    pose, ``altitude[b, i]``, ``seq`` and ``stamp_ns``. Each call appends the size of every message it
+    sent to ``message_bytes`` (in row order) and sets ``floats_per_message``.
+
+    Attributes:
+        altitude: ``[B, N]`` camera heights above ground written into the headers.
+        quant: wire dtype of the maps (f32, f16, int8; straight-through gradient when quantised).
+        seq, stamp_ns: the frame sequence and timestamp written into the headers.
+        message_bytes: wire size of every message sent so far.
+        floats_per_message: floats of one message's maps as sent (before quantisation).
+    """
+
+    altitude: Tensor
+    quant: str = "f32"
+    seq: int = 0
+    stamp_ns: int = 0
+    message_bytes: list[int] = field(default_factory=list, init=False)
+    floats_per_message: int = field(default=0, init=False)
+
+    def __call__(
+        self, maps: dict[str, Tensor], ground_pose: Tensor, grid: BevGrid, window: int
+    ) -> list[dict[str, Tensor]]:
+        """Send every UAV's ``maps`` (name → ``[B·N, C_k, Y_k, X_k]`` in its ground frame, on ``grid``
+        and its window-``window`` coarse grid) from ``ground_pose [B, N, 3]``; return what the egos fuse.
+
+        Returns N − 1 messages: entry s − 1 maps each name to ``[B·N, C_k, Y_k, X_k]`` whose row b·N + i
+        is what UAV (i + s) mod N of frame b sent, warped into UAV i's ground frame.
+        """
+        batch, uavs = ground_pose.shape[:2]
+        flat_pose = ground_pose.reshape(-1, 3)
+        sent = send(
+            maps,
+            senders=[i for _ in range(batch) for i in range(uavs)],
+            ground_pose=flat_pose,
+            altitude=self.altitude.reshape(-1),
+            grid=grid,
+            window=window,
+            seq=self.seq,
+            stamp_ns=self.stamp_ns,
+            quant=self.quant,
+        )
+        self.message_bytes += [len(m) for m in sent.messages]
+        self.floats_per_message = sum(t[0].numel() for t in maps.values())
+        received = []
+        for shift in range(1, uavs):
+            # Peer `shift` of ego (b, i) is UAV (i + shift) mod N of the same frame.
+            peer = torch.tensor([b * uavs + (i + shift) % uavs for b in range(batch) for i in range(uavs)])
+            received.append(
+                warp_to_receivers(
+                    {name: decoded[peer] for name, decoded in sent.decoded.items()},
+                    flat_pose[peer],
+                    flat_pose,
+                    grid,
+                    window,
+                )
+            )
+        return received
 
 
 def warp_to_receivers(

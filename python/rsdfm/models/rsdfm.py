@@ -8,35 +8,18 @@ ego in turn; ``no_collab`` is the same network with the peers' messages withheld
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import torch
 from torch import Tensor, nn
 
 from rsdfm.config import ModelConfig, RunConfig
 from rsdfm.geometry import BevGrid
-from rsdfm.models import exchange
 from rsdfm.models.encoder import ImageEncoder
+from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.gbg import GeneralizedBevGeneration
 from rsdfm.models.heads.detection import CenterHead, decode_detections
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler, collaborative_features
 
 MODES = ("no_collab", "rsdfm")
-
-
-@dataclass
-class FrameOutputs:
-    """Head outputs of every ego ``[B·N, ·, Y, X]`` per mode, and what went over the wire."""
-
-    heads: dict[str, dict[str, Tensor]]
-    message_bytes: list[int]
-    floats_sent_per_message: int
-    floats_full_bev: int
-
-    @property
-    def transmission_ratio(self) -> float:
-        return self.floats_sent_per_message / self.floats_full_bev
 
 
 class RSDFM(nn.Module):
@@ -58,11 +41,6 @@ class RSDFM(nn.Module):
     def window(self) -> int:
         """The HLFDC window M written into each message (1 when the full BEV is sent)."""
         return self.config.hlfdc.window if self.hlfdc is not None else 1
-
-    def tensor_grids(self) -> dict[str, BevGrid]:
-        """The grid (in the sender's ground frame) of each tensor :meth:`compress` returns."""
-        names = ("high", "low") if self.hlfdc is not None else ("full",)
-        return {name: exchange.tensor_grid(name, self.grid, self.window) for name in names}
 
     # --- the stages, one call per UAV in a session ---------------------------------------------------
 
@@ -114,70 +92,37 @@ class RSDFM(nn.Module):
         intrinsics: Tensor,
         cam_to_world: Tensor,
         ground_pose: Tensor,
-        altitude: Tensor,
         modes: tuple[str, ...] = ("rsdfm",),
-        quant: str = "f32",
-        seq: int = 0,
-        stamp_ns: int = 0,
-    ) -> FrameOutputs:
+        exchange: CrateExchange | None = None,
+    ) -> dict[str, dict[str, Tensor]]:
         """Run B frames of N UAVs: ``images [B, N, 3, H, W]``, ``intrinsics [B, N, 3, 3]``,
-        ``cam_to_world [B, N, 4, 4]``, ``ground_pose [B, N, 3]``, ``altitude [B, N]``.
+        ``cam_to_world [B, N, 4, 4]``, ``ground_pose [B, N, 3]``.
 
-        Ego e = b·N + i receives the messages of the N − 1 other UAVs of frame b. Outputs are in
+        Ego e = b·N + i fuses what ``exchange`` delivers from the N − 1 other UAVs of frame b (needed for
+        ``rsdfm`` with N > 1). Returns the head outputs ``[B·N, ·, Y, X]`` of every mode in ``modes``, in
         ego order, each in that ego's ground frame.
         """
-        batch, uavs = images.shape[:2]
-        flat_pose = ground_pose.reshape(-1, 3)
         bev = self.encode_view(
-            images.flatten(0, 1), intrinsics.flatten(0, 1), cam_to_world.flatten(0, 1), flat_pose
+            images.flatten(0, 1),
+            intrinsics.flatten(0, 1),
+            cam_to_world.flatten(0, 1),
+            ground_pose.flatten(0, 1),
         )
-        heads: dict[str, dict[str, Tensor]] = {}
-        message_bytes: list[int] = []
-        floats_sent = 0
         # The ego's own decoupled maps, when it fuses its own F_col (local: never on the wire).
         fuses_own_col = self.hlfdc is not None and self.config.hlfdc.ego_candidate == "col"
         own = self.compress(bev) if fuses_own_col else None
-        if "rsdfm" in modes and uavs > 1:
-            compressed = own if own is not None else self.compress(bev)
-            floats_sent = sum(t[0].numel() for t in compressed.values())
-            sent = exchange.send(
-                compressed,
-                senders=[i for _ in range(batch) for i in range(uavs)],
-                ground_pose=flat_pose,
-                altitude=altitude.reshape(-1),
-                grid=self.grid,
-                window=self.window,
-                seq=seq,
-                stamp_ns=stamp_ns,
-                quant=quant,
-            )
-            message_bytes = [len(m) for m in sent.messages]
-            received = []
-            for shift in range(1, uavs):
-                # Peer `shift` of ego (b, i) is UAV (i + shift) mod N of the same frame.
-                peer = torch.tensor(
-                    [b * uavs + (i + shift) % uavs for b in range(batch) for i in range(uavs)]
-                )
-                received.append(
-                    exchange.warp_to_receivers(
-                        {name: maps[peer] for name, maps in sent.decoded.items()},
-                        flat_pose[peer],
-                        flat_pose,
-                        self.grid,
-                        self.window,
-                    )
-                )
+        heads: dict[str, dict[str, Tensor]] = {}
+        if "rsdfm" in modes:
+            received: list[dict[str, Tensor]] = []
+            if images.shape[1] > 1:
+                if exchange is None:
+                    raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
+                compressed = own if own is not None else self.compress(bev)
+                received = exchange(compressed, ground_pose, self.grid, self.window)
             heads["rsdfm"] = self.heads(self.fuse(bev, received, own))
-        elif "rsdfm" in modes:
-            heads["rsdfm"] = self.heads(self.fuse(bev, [], own))
         if "no_collab" in modes:
             heads["no_collab"] = self.heads(self.fuse(bev, [], own))
-        return FrameOutputs(
-            heads=heads,
-            message_bytes=message_bytes,
-            floats_sent_per_message=floats_sent,
-            floats_full_bev=bev[0].numel(),
-        )
+        return heads
 
 
 def build_model(config: ModelConfig | RunConfig) -> RSDFM:

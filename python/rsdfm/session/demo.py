@@ -78,11 +78,12 @@ def run_demo(
     """Play the configured session and write every output; returns the paths written."""
     from tqdm import tqdm
 
+    from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
     from rsdfm.session.figures import plot_frame
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
-    from rsdfm.session.runner import camera_image, checkpoint_sha256, run_session, uav_ids
-    from rsdfm.train.trainer import make_dataset, model_from_checkpoint, set_threads
+    from rsdfm.session.runner import camera_image, run_session, uav_ids
+    from rsdfm.train.trainer import make_dataset, set_threads
 
     if frames is not None:
         config = replace(config, frames=frames)

@@ -95,8 +95,7 @@ def read_session(path: Path) -> RecordedSession:
 def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -> Any:
     """The model the session ran, after checking the checkpoint's SHA-256 against the recording; also sets
     torch's thread count to the live session's."""
-    from rsdfm.session.runner import checkpoint_sha256
-    from rsdfm.train.trainer import model_from_checkpoint
+    from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
 
     path = override or resolve_path(str(session.checkpoint))
     if not path.is_file():

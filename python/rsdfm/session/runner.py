@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from rsdfm.data import CLASSES, collate
+from rsdfm.data.ground_truth import ego_ground_truth
 from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame
 from rsdfm.models import RSDFM
@@ -24,7 +24,6 @@ from rsdfm.session import foxglove
 from rsdfm.session.agent import Perception, UavAgent
 from rsdfm.session.link import DeliveryStatus, InProcessLink
 from rsdfm.session.recording import SessionRecorder
-from rsdfm.train.evaluation import ego_ground_truth
 
 MODES = ("no_collab", "rsdfm")
 # Boxes drawn in Foxglove and the figures; metrics use every detection.
@@ -196,13 +195,3 @@ def _record_outputs(
         stamp_ns,
         ground_truth=True,
     )
-
-
-def checkpoint_sha256(path: Path) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -70,8 +70,9 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
 
     from rsdfm.errors import UsageError
+    from rsdfm.models.checkpoint import model_from_checkpoint
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
-    from rsdfm.train.trainer import make_dataset, make_loader, model_from_checkpoint, set_threads
+    from rsdfm.train.trainer import make_dataset, make_loader, set_threads
 
     if args.max_samples is not None and args.max_samples < 1:
         raise UsageError("--max-samples must be at least 1")
@@ -116,7 +117,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from rsdfm.train.trainer import export_checkpoint
+    from rsdfm.models.checkpoint import export_checkpoint
 
     export_checkpoint(args.checkpoint, args.out, half=args.half, data_command=args.data_command)
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)

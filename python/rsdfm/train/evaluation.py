@@ -16,46 +16,18 @@ import torch
 from torch import Tensor
 
 from rsdfm.config import RunConfig
-from rsdfm.geometry import BevGrid
+from rsdfm.data.ground_truth import ego_ground_truth
 from rsdfm.metrics.detection import EgoFrame, evaluate_detections
 from rsdfm.models import MODES, RSDFM
+from rsdfm.models.exchange import CrateExchange
 
 # Decoding threshold for evaluation: low, so that the precision/recall curve covers low-score detections.
 EVAL_SCORE_THRESHOLD = 0.05
 
 
-def frame_inputs(batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The camera inputs of a collated batch: images, intrinsics, cam_to_world, ground_pose, altitude."""
-    return (
-        batch["images"],
-        batch["intrinsics"],
-        batch["cam_to_world"],
-        batch["ground_pose"],
-        batch["altitude"],
-    )
-
-
-def ego_ground_truth(batch: dict[str, Any], grid: BevGrid) -> tuple[list[Tensor], list[Tensor]]:
-    """GT boxes ``[M, 9]`` and labels ``[M]`` of every ego of a collated batch, in ego order (b·N + i)."""
-    from rsdfm.data import boxes_in_ground_frame
-
-    boxes, labels = [], []
-    poses = batch["ground_pose"]
-    for b in range(poses.shape[0]):
-        world = torch.as_tensor(batch["boxes"][b]).reshape(-1, 9)
-        visible = torch.as_tensor(batch["num_views_visible"][b]) >= 1
-        for i in range(poses.shape[1]):
-            ego = torch.as_tensor(boxes_in_ground_frame(world, poses[b, i])).float().reshape(-1, 9)
-            inside = (
-                visible
-                & (ego[:, 0] >= grid.x_min)
-                & (ego[:, 0] < grid.x_max)
-                & (ego[:, 1] >= grid.y_min)
-                & (ego[:, 1] < grid.y_max)
-            )
-            boxes.append(ego[inside])
-            labels.append(torch.as_tensor(batch["labels"][b])[inside])
-    return boxes, labels
+def frame_inputs(batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The camera inputs of a collated batch: images, intrinsics, cam_to_world, ground_pose."""
+    return batch["images"], batch["intrinsics"], batch["cam_to_world"], batch["ground_pose"]
 
 
 def _to_numpy(detection: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,17 +50,19 @@ def evaluate(
     frames: dict[str, list[EgoFrame]] = {mode: [] for mode in MODES}
     message_bytes: list[int] = []
     ratios: list[float] = []
+    full_bev_floats = config.model.channels * model.grid.height * model.grid.width
     total = len(loader) if max_batches is None else min(max_batches, len(loader))
     for k, batch in enumerate(tqdm(loader, total=total, desc="eval", disable=not progress, leave=False)):
         if max_batches is not None and k >= max_batches:
             break
-        outputs = model(*frame_inputs(batch), modes=MODES)
-        message_bytes += outputs.message_bytes
-        if outputs.message_bytes:
-            ratios.append(outputs.transmission_ratio)
+        exchange = CrateExchange(batch["altitude"])
+        heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange)
+        message_bytes += exchange.message_bytes
+        if exchange.message_bytes:
+            ratios.append(exchange.floats_per_message / full_bev_floats)
         gt_boxes, gt_labels = ego_ground_truth(batch, model.grid)
         for mode in MODES:
-            detections = model.decode_detections(outputs.heads[mode], EVAL_SCORE_THRESHOLD)
+            detections = model.decode_detections(heads[mode], EVAL_SCORE_THRESHOLD)
             for det, boxes, labels in zip(detections, gt_boxes, gt_labels, strict=True):
                 pred_boxes, scores, pred_labels = _to_numpy(det)
                 frames[mode].append(
@@ -107,7 +81,7 @@ def evaluate(
         "methods": methods,
         "transmission_ratio": statistics.fmean(ratios) if ratios else None,
         "wire_bytes_per_message": statistics.fmean(message_bytes) if message_bytes else None,
-        "full_bev_fp32_bytes": 4 * config.model.channels * model.grid.height * model.grid.width,
+        "full_bev_fp32_bytes": 4 * full_bev_floats,
         "num_ego_frames": len(frames["rsdfm"]),
     }
 
@@ -121,12 +95,13 @@ def time_inference(model: RSDFM, batch: dict[str, Any], repeats: int = 5) -> dic
     was_training = model.training
     model.eval()
     inputs = tuple(t[:1] for t in frame_inputs(batch))
+    altitude = batch["altitude"][:1]
     timings: dict[str, list[float]] = {mode: [] for mode in MODES}
     for run in range(repeats + 1):
         for mode in MODES:
             start = time.perf_counter()
-            outputs = model(*inputs, modes=(mode,))
-            model.decode_detections(outputs.heads[mode])
+            heads = model(*inputs, modes=(mode,), exchange=CrateExchange(altitude))
+            model.decode_detections(heads[mode])
             if run:
                 timings[mode].append(time.perf_counter() - start)
     model.train(was_training)

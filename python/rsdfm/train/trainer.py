@@ -26,11 +26,14 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from rsdfm.config import RunConfig, config_from_dict
+from rsdfm.config import RunConfig
+from rsdfm.data.ground_truth import ego_ground_truth
 from rsdfm.errors import InputError, UsageError
 from rsdfm.models import RSDFM, build_model
+from rsdfm.models.checkpoint import load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.detection import build_targets, detection_loss
-from rsdfm.train.evaluation import ego_ground_truth, evaluate, format_table, frame_inputs
+from rsdfm.train.evaluation import evaluate, format_table, frame_inputs
 
 LOG_FIELDS = (
     "time",
@@ -166,66 +169,15 @@ def lr_factor(step: int, warmup: int, total: int, time_progress: float = 0.0) ->
     return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def save_checkpoint(path: Path, model: RSDFM, config: RunConfig, **state: Any) -> None:
-    """Write atomically (a killed run never leaves a half-written checkpoint behind)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save({"config": config.to_dict(), "model": model.state_dict(), **state}, tmp)
-    tmp.replace(path)
-
-
-def load_checkpoint(path: Path) -> tuple[dict[str, Any], RunConfig]:
-    """A checkpoint dict and the config it holds (clear errors for a missing or foreign file)."""
-    if not Path(path).is_file():
-        raise InputError(f"checkpoint {path} does not exist")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises several types for a file that is not a checkpoint
-        raise InputError(f"checkpoint {path} cannot be read: {exc}") from None
-    if not isinstance(checkpoint, dict) or "config" not in checkpoint or "model" not in checkpoint:
-        raise InputError(f"{path} is not an rsdfm checkpoint (no config/model)")
-    return checkpoint, config_from_dict(checkpoint["config"])
-
-
-def export_checkpoint(
-    source: Path, target: Path, half: bool = False, data_command: str | None = None
-) -> None:
-    """An inference checkpoint: weights (fp16 if ``half``), the config, step, training time, provenance."""
-    checkpoint, config = load_checkpoint(source)
-    weights = {k: v.half() if half and v.is_floating_point() else v for k, v in checkpoint["model"].items()}
-    provenance = {"exported_from": str(source), "weights_dtype": "float16" if half else "float32"}
-    if data_command:
-        provenance["data_command"] = data_command
-    target.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "config": config.to_dict(),
-            "model": weights,
-            "step": checkpoint.get("step"),
-            "train_seconds": checkpoint.get("train_seconds"),
-            "provenance": provenance,
-        },
-        target,
-    )
-
-
-def model_from_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, Any]]:
-    """Rebuild the model of a checkpoint and load its weights (stored in any float dtype)."""
-    checkpoint, config = load_checkpoint(path)
-    model = build_model(config)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in checkpoint["model"].items()}
-    model.load_state_dict(state)
-    return model, config, checkpoint
-
-
 def training_loss(
     model: nn.Module, core: RSDFM, batch: dict[str, Any], config: RunConfig
 ) -> dict[str, torch.Tensor]:
     """Detection loss of every ego of a batch, fusing its peers' messages through the crate."""
-    outputs = model(*frame_inputs(batch), modes=("rsdfm",), quant=config.train.wire_quant)
+    exchange = CrateExchange(batch["altitude"], quant=config.train.wire_quant)
+    heads = model(*frame_inputs(batch), modes=("rsdfm",), exchange=exchange)
     boxes, labels = ego_ground_truth(batch, core.grid)
     targets = build_targets(boxes, labels, core.grid, len(config.model.classes), config.model.head)
-    return detection_loss(outputs.heads["rsdfm"], targets, config.model.head)
+    return detection_loss(heads["rsdfm"], targets, config.model.head)
 
 
 def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False) -> Path:
@@ -270,7 +222,7 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
     if checkpoint is not None:
         core.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
-        torch.set_rng_state(checkpoint["rng"][distributed.rank % len(checkpoint["rng"])])
+        restore_rng_state(checkpoint["rng"][distributed.rank % len(checkpoint["rng"])])
         step, train_seconds, best_map = (
             checkpoint["step"],
             checkpoint["train_seconds"],
@@ -295,10 +247,10 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
                 csv.writer(f).writerow([row.get(k, "") for k in LOG_FIELDS])
 
     def save(path: Path, **extra: Any) -> None:
-        rng = [torch.get_rng_state()]
+        rng: list[Any] = [rng_state()]
         if distributed.world_size > 1:
-            rng = [torch.empty_like(rng[0]) for _ in range(distributed.world_size)]
-            dist.all_gather(rng, torch.get_rng_state())
+            rng = [None] * distributed.world_size
+            dist.all_gather_object(rng, rng_state())
         state = {
             "optimizer": optimizer.state_dict(),
             "step": step,
