@@ -30,7 +30,7 @@ from rsdfm.models.exchange import CrateExchange
 from rsdfm.session.config import SessionConfig, load_session_config
 from rsdfm.session.demo import run_demo
 from rsdfm.session.foxglove import SCHEMAS
-from rsdfm.session.link import LinkConfig
+from rsdfm.session.link import DeliveryStatus, InProcessLink, LinkConfig
 from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read_session, replay
 from rsdfm.session.runner import uav_ids
 from rsdfm.train.evaluation import EVAL_SCORE_THRESHOLD, frame_inputs
@@ -143,6 +143,47 @@ def test_lossy_link_drops_are_recorded_and_respected(live_session: Path) -> None
         frame = next(f for f in live if f["stamp_ns"] == stamp)
         delivered = [d["sender"] for d in deliveries if d["status"] == "delivered"]
         assert frame["uavs"][str(receiver)]["rsdfm"]["peers"] == delivered
+
+
+def test_a_message_arriving_after_the_deadline_is_late_and_not_delivered() -> None:
+    # 1000 B/s after a 0.1 s latency, fused at 0.5 s: 300 bytes arrive at 0.4 s, 500 bytes at 0.6 s.
+    link = InProcessLink([1, 2, 3], LinkConfig(bandwidth_bytes_per_s=1000.0, latency_s=0.1, deadline_s=0.5))
+    link.publish(1, 0, b"s" * 300)
+    link.publish(2, 0, b"l" * 500)
+    on_time, late = link.collect(3, 0)
+    assert (on_time.sender, on_time.status, on_time.data) == (1, DeliveryStatus.DELIVERED, b"s" * 300)
+    assert (late.sender, late.status, late.data, late.nbytes) == (2, DeliveryStatus.LATE, None, 500)
+    assert (on_time.delay_s, late.delay_s) == pytest.approx((0.4, 0.6))
+    # A late message is not kept for a later frame.
+    assert link.collect(3, 0) == [] and link.collect(3, 1) == []
+
+
+def test_losses_do_not_depend_on_whether_messages_are_late() -> None:
+    def outcomes(bandwidth: float | None) -> list[list[DeliveryStatus]]:
+        config = LinkConfig(bandwidth_bytes_per_s=bandwidth, loss_probability=0.5, deadline_s=0.5, seed=7)
+        link = InProcessLink([1, 2, 3, 4], config)
+        for sender in (1, 2, 3, 4):
+            link.publish(sender, 0, bytes(1000))
+        return [[d.status for d in link.collect(receiver, 0)] for receiver in (1, 2, 3, 4)]
+
+    in_time, late = outcomes(None), outcomes(100.0)  # at 100 B/s every message takes 10 s
+    lost = [[status is DeliveryStatus.LOST for status in row] for row in in_time]
+    assert lost == [[status is DeliveryStatus.LOST for status in row] for row in late]
+    assert 0 < sum(map(sum, lost)) < 12
+    assert {status for row in late for status in row} == {DeliveryStatus.LOST, DeliveryStatus.LATE}
+
+
+def test_late_messages_are_recorded_and_not_fused(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    """Every message misses the deadline: each ego fuses nothing, exactly as without collaboration."""
+    config = session_config(tiny_checkpoint, frames=1, link=LinkConfig(latency_s=0.3, deadline_s=0.2))
+    run_demo(config, tmp_path, progress=False)
+    session = read_session(tmp_path / "session.mcap")
+    assert {d["status"] for deliveries in session.links.values() for d in deliveries} == {"late"}
+    (frame,) = json.loads((tmp_path / "detections.json").read_text())["frames"]
+    for modes in frame["uavs"].values():
+        assert modes["rsdfm"]["peers"] == []
+        assert modes["rsdfm"] == modes["no_collab"]
+    assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == [frame]
 
 
 def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_session: Path) -> None:
