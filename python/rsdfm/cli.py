@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from rsdfm import __version__
-from rsdfm.errors import InputError, RsdfmError
+from rsdfm.errors import RsdfmError, UsageError
 
 # Modules that register subcommands, in the order they appear in `rsdfm --help`.
 COMMAND_MODULES = (
@@ -25,12 +25,15 @@ COMMAND_MODULES = (
     "rsdfm.bench.commands",
 )
 
+# Exit statuses (DESIGN.md §8): a usage mistake, and bad input (a missing, corrupt or malformed file).
+EXIT_USAGE, EXIT_INPUT = 2, 3
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with the project's exit status for usage mistakes (2) and one-line messages."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,11 +56,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         status = args.handler(args)
     except RsdfmError as exc:
         print(f"rsdfm {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return EXIT_USAGE if isinstance(exc, UsageError) else EXIT_INPUT
     except OSError as exc:  # an unreadable input or an unwritable output path
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"rsdfm {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return InputError.exit_code
+        return EXIT_INPUT
     except Exception as exc:
         # A corrupt message or recording that no handler put in context. The extension is looked up
         # only here, so that `rsdfm --help` works before it is built.
@@ -65,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if codec_error is None or not isinstance(exc, codec_error):
             raise
         print(f"rsdfm {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return InputError.exit_code
+        return EXIT_INPUT
     except BrokenPipeError:
         # A downstream `head` closed the pipe: not an error of ours.
         return 0
