@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import base64
+import glob
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+import tomllib
 import warnings
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ import torch
 import yaml
 from mcap.reader import make_reader
 
+import rsdfm
 from rsdfm import codec
 from rsdfm.config import load_config
 from rsdfm.data import collate
@@ -27,7 +30,7 @@ from rsdfm.errors import InputError
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import save_checkpoint
 from rsdfm.models.exchange import CrateExchange
-from rsdfm.session.config import SessionConfig, load_session_config
+from rsdfm.session.config import SessionConfig, load_session_config, resolve_path
 from rsdfm.session.demo import run_demo
 from rsdfm.session.foxglove import SCHEMAS
 from rsdfm.session.link import DeliveryStatus, InProcessLink, LinkConfig
@@ -97,6 +100,37 @@ def live_session(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory
 def test_shipped_demo_config_loads() -> None:
     config = load_session_config("demo")
     assert config.frames >= 1 and config.quant in codec.QUANTS
+
+
+def test_the_demo_defaults_resolve_outside_a_checkout(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # no fixtures/ here: the package's own copy is used
+    config = load_session_config("demo")
+    data, checkpoint = resolve_path(config.data), resolve_path(config.checkpoint)
+    assert data == Path(rsdfm.__file__).resolve().parent / "fixtures" / "airco-tiny"
+    assert (data / "splits.json").samefile(FIXTURE / "splits.json")
+    assert checkpoint.samefile(REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt")
+    # What exists relative to the working directory wins; an absolute path stays as given.
+    (tmp_path / "fixtures" / "airco-tiny").mkdir(parents=True)
+    assert resolve_path("fixtures/airco-tiny") == Path("fixtures/airco-tiny")
+    assert resolve_path(str(tmp_path / "elsewhere.pt")) == tmp_path / "elsewhere.pt"
+
+
+def test_the_wheel_ships_every_file_of_the_demo_defaults() -> None:
+    """The wheel's ``[tool.maturin] include`` globs (relative to python/, where the package links the
+    repository's fixtures/ in) cover the demo's dataset and checkpoint, so `rsdfm demo` runs installed."""
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["maturin"]["include"]
+    shipped = set()
+    for entry in include:
+        formats = [entry["format"]] if isinstance(entry["format"], str) else entry["format"]
+        if "wheel" in formats:
+            shipped |= {
+                Path(p).resolve() for p in glob.glob(str(REPO / "python" / entry["path"]), recursive=True)
+            }
+    config = load_session_config("demo")
+    needed = {p.resolve() for p in (REPO / config.data).rglob("*") if p.is_file()}
+    assert len(needed) > 10 and needed | {(REPO / config.checkpoint).resolve()} <= shipped
 
 
 def test_demo_writes_every_output(live_session: Path) -> None:

@@ -1,7 +1,9 @@
 """The configuration of a collaboration session (``rsdfm demo``), loaded from YAML.
 
-Paths are relative to the repository root when they do not exist relative to the working directory, so
-``rsdfm demo`` works from anywhere in a checkout.
+Paths are relative to the package when they do not exist relative to the working directory. The package
+links the repository's ``fixtures/`` in as ``rsdfm/fixtures`` (a symlink in a checkout, copied into a wheel
+for the demo's dataset and checkpoint, see ``[tool.maturin] include``), so the demo's defaults
+(``fixtures/airco-tiny``, ``fixtures/checkpoints/rsdfm-cpu.pt``) resolve from anywhere, installed or not.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from rsdfm.config import CONFIG_DIR, build_dataclass, read_yaml_config
 from rsdfm.errors import UsageError
 from rsdfm.session.link import LinkConfig
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
+PACKAGE_DIR = Path(__file__).resolve().parents[1]
 SESSION_CONFIG_DIR = CONFIG_DIR / "sessions"
 
 
@@ -48,11 +50,11 @@ class SessionConfig:
 
 
 def resolve_path(value: str) -> Path:
-    """``value`` as given if it exists, else relative to the repository root."""
+    """``value`` as given if it exists, else relative to the package (``fixtures/…``: the shipped ones)."""
     path = Path(value)
     if path.exists() or path.is_absolute():
         return path
-    return REPO_ROOT / path
+    return PACKAGE_DIR / path
 
 
 def load_session_config(name_or_path: str) -> SessionConfig:

@@ -126,8 +126,8 @@ def run_demo(
         bar.update()
 
     started = time.perf_counter()
-    # The checkpoint is recorded as configured (relative to the repository), so a replay in another
-    # checkout resolves it too; its SHA-256 pins the exact weights.
+    # The checkpoint is recorded as configured (e.g. relative to the package), so a replay in another
+    # checkout or installation resolves it too; its SHA-256 pins the exact weights.
     recording_tmp = paths["recording"].with_suffix(".mcap.partial")
     with SessionRecorder(
         recording_tmp, config.to_dict(), Path(config.checkpoint), checkpoint_sha256(checkpoint)
