@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rsdfm.data.config import DataConfig
+from rsdfm.data.config import GridConfig
 from rsdfm.metrics.segmentation import SegmentationMetric, central_half
 
 # A 4 × 6 GT with two vehicles: A (id 1, 4 cells) and B (id 2, 2 cells).
@@ -122,8 +122,8 @@ def test_void_cells_are_left_out_of_every_count() -> None:
 def test_central_half_is_the_short_range_window() -> None:
     maps = np.arange(2 * 8 * 8).reshape(2, 8, 8)
     assert np.array_equal(central_half(maps), maps[:, 2:6, 2:6])
-    for config in (DataConfig(), DataConfig(resolution=5.0)):  # 200 × 200 (paper) and 30 × 30 (tiny)
-        grid = np.arange(config.grid.height * config.grid.width).reshape(config.grid.shape)
+    for config in (GridConfig(), GridConfig(resolution=5.0)):  # 200 × 200 (paper) and 30 × 30 (tiny)
+        grid = np.arange(config.long_grid.height * config.long_grid.width).reshape(config.long_grid.shape)
         assert np.array_equal(central_half(grid), config.short_range(grid))
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from rsdfm.data.targets import bev_targets
+from rsdfm.data.targets import backward_flow, instance_maps, segmentation_targets
 from rsdfm.geometry import BevGrid
 from rsdfm.models.heads.prediction import (
     PredictionHead,
@@ -200,9 +200,17 @@ def test_the_loaders_targets_decode_and_propagate_back_into_its_instances() -> N
         boxes[:, 0], boxes[:, 1], boxes[:, 6] = start[:, 0] + 2.0 * t, start[:, 1], start[:, 2]
         boxes[:, 3:6] = (2.0, 4.0, 1.5)  # w, l, h
         frames.append((np.array([1, 2, 3]), boxes))
+    instance, centres = instance_maps(grid, frames, num_ids=4)
+    present_maps = segmentation_targets(
+        grid, instance[1], centres[1], frames[1][0], 2.0, np.array([0, 1, 1, 1])
+    )
     targets = {
         key: torch.from_numpy(value)
-        for key, value in bev_targets(grid, frames, 1, 2.0, np.array([0, 1, 1, 1])).items()
+        for key, value in {
+            **present_maps,
+            "instance": instance,
+            "flow": backward_flow(instance, centres),
+        }.items()
     }
     present = instances_from_centres(
         targets["centerness"][0], targets["offset"], targets["semantic"], 0.1, 3, 10

@@ -207,7 +207,8 @@ def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_spli
     torch thread count)."""
     from rsdfm.data import make_dataset
     from rsdfm.train.evaluation import evaluate
-    from rsdfm.train.trainer import make_loader, model_from_checkpoint
+    from rsdfm.models.checkpoint import model_from_checkpoint
+    from rsdfm.train.trainer import make_loader
 
     model, config, _ = model_from_checkpoint(SHIPPED_CHECKPOINT)
     loader = make_loader(make_dataset(config, REPO / "fixtures" / "airco-tiny", "val"), config)

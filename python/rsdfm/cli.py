@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from rsdfm import __version__
-from rsdfm.errors import InputError, RsdfmError
+from rsdfm.errors import RsdfmError, UsageError
 
 # Modules that register subcommands, in the order they appear in `rsdfm --help`.
 COMMAND_MODULES = (
@@ -26,12 +26,15 @@ COMMAND_MODULES = (
     "rsdfm.bench.commands",
 )
 
+# Exit statuses (DESIGN.md §8): a usage mistake, and bad input (a missing, corrupt or malformed file).
+EXIT_USAGE, EXIT_INPUT = 2, 3
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with the project's exit status for usage mistakes (2) and one-line messages."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,10 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except RsdfmError as exc:
-        return _report(args, str(exc), exc.exit_code)
+        return _report(args, str(exc), EXIT_USAGE if isinstance(exc, UsageError) else EXIT_INPUT)
     except OSError as exc:  # an unreadable input or an unwritable output path
         where = f"{exc.filename}: " if exc.filename else ""
-        return _report(args, f"{where}{exc.strerror or exc}", InputError.exit_code)
+        return _report(args, f"{where}{exc.strerror or exc}", EXIT_INPUT)
     except KeyboardInterrupt:
         print(f"rsdfm {args.command}: interrupted", file=sys.stderr)
         return 130
@@ -71,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         codec_error = getattr(sys.modules.get("rsdfm._codec"), "CodecError", None)
         if codec_error is None or not isinstance(exc, codec_error):
             raise
-        return _report(args, f"{type(exc).__name__}: {exc}", InputError.exit_code)
+        return _report(args, f"{type(exc).__name__}: {exc}", EXIT_INPUT)
     return int(status or 0)
 
 

@@ -79,12 +79,12 @@ def run_demo(
     from tqdm import tqdm
 
     from rsdfm.data import make_dataset
+    from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
     from rsdfm.runtime import set_threads
     from rsdfm.session.figures import plot_frame
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
-    from rsdfm.session.runner import camera_image, checkpoint_sha256, run_session, uav_ids
-    from rsdfm.train.trainer import model_from_checkpoint
+    from rsdfm.session.runner import camera_image, run_session, uav_ids
 
     if frames is not None:
         config = config.replace(frames=frames)
@@ -127,8 +127,8 @@ def run_demo(
         bar.update()
 
     started = time.perf_counter()
-    # The checkpoint is recorded as configured (relative to the repository), so a replay in another
-    # checkout resolves it too; its SHA-256 pins the exact weights.
+    # The checkpoint is recorded as configured (e.g. relative to the package), so a replay in another
+    # checkout or installation resolves it too; its SHA-256 pins the exact weights.
     recording_tmp = paths["recording"].with_suffix(".mcap.partial")
     with SessionRecorder(
         recording_tmp, config.to_dict(), Path(config.checkpoint), checkpoint_sha256(checkpoint)
