@@ -206,8 +206,8 @@ def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_spli
     moved to schema 2 (the same call gives these numbers exactly; the tolerance only absorbs another
     torch thread count)."""
     from rsdfm.data import make_dataset
-    from rsdfm.train.evaluation import evaluate
     from rsdfm.models.checkpoint import model_from_checkpoint
+    from rsdfm.train.evaluation import evaluate
     from rsdfm.train.trainer import make_loader
 
     model, config, _ = model_from_checkpoint(SHIPPED_CHECKPOINT)
