@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import subprocess
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -74,11 +76,45 @@ def make_message(
     return make
 
 
-@pytest.fixture
-def run_rsdfm() -> Callable[..., subprocess.CompletedProcess[bytes]]:
-    """Run ``python -m rsdfm.cli ARGS`` in a subprocess: ``run_rsdfm(*args, stdin=b"", cwd=None)``."""
+@dataclass(frozen=True)
+class CliResult:
+    """What one `rsdfm` run left: exit status, and the bytes it wrote to stdout and stderr."""
 
-    def run(*args: str, stdin: bytes = b"", cwd: Any = None) -> subprocess.CompletedProcess[bytes]:
+    returncode: int
+    stdout: bytes
+    stderr: bytes
+
+
+@pytest.fixture
+def run_rsdfm(
+    capsysbinary: pytest.CaptureFixture[bytes], monkeypatch: pytest.MonkeyPatch
+) -> Callable[..., CliResult]:
+    """Run ``rsdfm ARGS`` in this process (no interpreter start, no torch import per call):
+    ``run_rsdfm(*args, stdin=b"", cwd=None)``. Use :func:`run_rsdfm_process` where a separate process
+    is the point (pipes between commands, what a fresh interpreter imports)."""
+    from rsdfm.cli import main
+
+    def run(*args: Any, stdin: bytes = b"", cwd: Any = None) -> CliResult:
+        capsysbinary.readouterr()  # drop anything written before this run
+        with monkeypatch.context() as patch:
+            patch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(stdin)))
+            if cwd is not None:
+                patch.chdir(cwd)
+            try:
+                status = main([str(arg) for arg in args])
+            except SystemExit as exc:  # argparse: --help, or a usage error
+                status = exc.code if isinstance(exc.code, int) else 2
+        captured = capsysbinary.readouterr()
+        return CliResult(status, captured.out, captured.err)
+
+    return run
+
+
+@pytest.fixture
+def run_rsdfm_process() -> Callable[..., subprocess.CompletedProcess[bytes]]:
+    """Run ``python -m rsdfm.cli ARGS`` in a subprocess: ``run_rsdfm_process(*args, stdin=b"", cwd=None)``."""
+
+    def run(*args: Any, stdin: bytes = b"", cwd: Any = None) -> subprocess.CompletedProcess[bytes]:
         return subprocess.run(
             [sys.executable, "-m", "rsdfm.cli", *map(str, args)],
             input=stdin,

@@ -307,27 +307,25 @@ def test_replay_rejects_a_changed_or_missing_checkpoint(live_session: Path, tmp_
         load_checkpoint_of(session, other)
 
 
-def run_cli(*args: str, **kwargs: Any) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "rsdfm.cli", *args], capture_output=True, text=True, **kwargs
-    )
-
-
-def test_cli_replay_and_inspect_of_a_session(live_session: Path, tmp_path: Path) -> None:
+def test_cli_replay_and_inspect_of_a_session(run_rsdfm, live_session: Path, tmp_path: Path) -> None:
     out = tmp_path / "replayed.json"
-    result = run_cli("replay", str(live_session / "session.mcap"), "--json", str(out))
-    assert result.returncode == 0, result.stderr
-    assert json.loads(out.read_text()) == json.loads((live_session / "detections.json").read_text())
-    result = run_cli("inspect", str(live_session / "session.mcap"), "--json")
-    assert result.returncode == 0, result.stderr
+    result = run_rsdfm("replay", live_session / "session.mcap", "--json", out)
+    assert result.returncode == 0, result.stderr.decode()
+    live = json.loads((live_session / "detections.json").read_text())
+    assert json.loads(out.read_text()) == live
+    for args in ((), ("--json", "-")):  # stdout by default, and for `-`: the JSON alone
+        result = run_rsdfm("replay", live_session / "session.mcap", *args)
+        assert result.returncode == 0 and json.loads(result.stdout) == live
+    result = run_rsdfm("inspect", live_session / "session.mcap", "--json")
+    assert result.returncode == 0, result.stderr.decode()
     info = json.loads(result.stdout)["session"]
     assert info["frames_recovered"] == 2 and not info["truncated"]
     outcomes = info["link_outcomes_by_receiver"]
     assert sum(sum(c.values()) for c in outcomes.values()) == 2 * 5 * 4
 
 
-def test_cli_bad_inputs_are_one_line_errors(live_session: Path, tmp_path: Path) -> None:
-    missing = run_cli("replay", str(tmp_path / "nope.mcap"))
+def test_cli_bad_inputs_are_one_line_errors(run_rsdfm, live_session: Path, tmp_path: Path) -> None:
+    missing = run_rsdfm("replay", tmp_path / "nope.mcap")
     assert missing.returncode == 3 and len(missing.stderr.strip().splitlines()) == 1
     not_a_session = tmp_path / "plain.mcap"
     with codec.Recorder(str(not_a_session), {"k": "v"}) as recorder:
@@ -344,12 +342,12 @@ def test_cli_bad_inputs_are_one_line_errors(live_session: Path, tmp_path: Path) 
             ),
             0,
         )
-    result = run_cli("replay", str(not_a_session))
-    assert result.returncode == 3 and "not a session recording" in result.stderr
+    result = run_rsdfm("replay", not_a_session)
+    assert result.returncode == 3 and b"not a session recording" in result.stderr
     bad_config = tmp_path / "bad.yaml"
     bad_config.write_text(yaml.safe_dump({"session": {"frames": 0}}))
-    result = run_cli("demo", "--config", str(bad_config), "--out", str(tmp_path / "o"))
-    assert result.returncode == 2 and "Traceback" not in result.stderr
+    result = run_rsdfm("demo", "--config", bad_config, "--out", tmp_path / "o")
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
 
 
 def test_other_format_version_is_rejected(live_session: Path, tmp_path: Path) -> None:

@@ -30,9 +30,10 @@ def test_simulate_usage_errors_are_one_line_with_exit_2(
 
 
 def test_benchmark_times_frames_without_writing(run_rsdfm, tmp_path: Path) -> None:
-    result = run_rsdfm("simulate", "--benchmark", "1", "--image-size", "64x36", cwd=tmp_path)
+    result = run_rsdfm("simulate", "--benchmark", "1", "--image-size", "64x36", "--json", "-", cwd=tmp_path)
     assert result.returncode == 0, result.stderr.decode()
-    report = json.loads(result.stdout)
+    report = json.loads(result.stdout)  # stdout carries the JSON alone; the human line went to stderr
+    assert "1 frames of 5 UAVs at 64x36" in result.stderr.decode()
     assert report["image_size"] == [64, 36] and report["uavs"] == 5 and report["frame_wall_s"]["min"] > 0
     assert list(tmp_path.iterdir()) == []
 

@@ -160,7 +160,10 @@ def test_user_mistakes_are_one_line_errors(
 
 def test_export_keeps_only_what_inference_needs(straight_run: Path, tmp_path: Path) -> None:
     source, target = straight_run / "checkpoints" / "last.pt", tmp_path / "small.pt"
-    assert main(["export", str(source), str(target), "--half", "--data-command", "rsdfm simulate ..."]) == 0
+    assert (
+        main(["export", str(source), "-o", str(target), "--half", "--data-command", "rsdfm simulate ..."])
+        == 0
+    )
     exported = torch.load(target, weights_only=True)
     assert "optimizer" not in exported and exported["provenance"]["data_command"] == "rsdfm simulate ..."
     assert target.stat().st_size < source.stat().st_size / 2

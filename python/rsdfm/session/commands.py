@@ -5,6 +5,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rsdfm.commandline import (
+    STDIO,
+    add_config,
+    add_json,
+    add_out_dir,
+    add_quiet,
+    positive_int,
+    say,
+    write_json,
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     demo = subparsers.add_parser(
@@ -14,10 +25,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint, exchanging encoded messages over a modelled link; write session.mcap (Foxglove), "
         "detections.json, metrics.json and figures.",
     )
-    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (runs/demo)")
-    demo.add_argument("--frames", type=int, help="number of keyframes to play (default: the config's)")
-    demo.add_argument("--config", default="demo", help="session config: a YAML path or a shipped name (demo)")
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_out_dir(demo, "output directory (default runs/demo)", default=Path("runs/demo"))
+    demo.add_argument(
+        "--frames", type=positive_int, metavar="N", help="number of keyframes to play (default: the config's)"
+    )
+    add_config(demo, "session config: a YAML path or a shipped name (default demo)", default="demo")
+    add_quiet(demo)
     demo.set_defaults(handler=run_demo)
 
     replay = subparsers.add_parser(
@@ -27,7 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the recording, whose SHA-256 must match) and write detections in the format of detections.json.",
     )
     replay.add_argument("recording", type=Path, help="session.mcap")
-    replay.add_argument("--json", type=Path, help="write the detections here (default: stdout)")
+    add_json(replay, "write the detections here (default: stdout)")
+    replay.set_defaults(json=STDIO)
+    add_quiet(replay)
     replay.add_argument(
         "--checkpoint", type=Path, help="use this checkpoint file instead of the recorded path"
     )
@@ -35,22 +50,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from rsdfm.errors import UsageError
     from rsdfm.session.config import load_session_config
     from rsdfm.session.demo import run_demo as play
 
-    if args.frames is not None and args.frames < 1:
-        raise UsageError("--frames must be at least 1")
-    paths = play(load_session_config(args.config), args.out, args.frames, progress=not args.quiet)
-    print(f"recording   {paths['recording']}  (open in Foxglove)")
-    print(f"detections  {paths['detections']}")
-    print(f"metrics     {paths['metrics']}")
-    print(f"figures     {paths['figures']}/")
+    config = load_session_config(args.config, args.overrides)
+    paths = play(config, args.out, args.frames, progress=not args.quiet)
+    say(args, f"recording   {paths['recording']}  (open in Foxglove)")
+    say(args, f"detections  {paths['detections']}")
+    say(args, f"metrics     {paths['metrics']}")
+    say(args, f"figures     {paths['figures']}/")
     return 0
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    import json
     import sys
 
     from rsdfm.errors import InputError
@@ -63,10 +75,7 @@ def run_replay(args: argparse.Namespace) -> int:
     for warning in session.warnings:  # a cut-off file or a damaged chunk: replay what is intact
         print(f"rsdfm replay: warning: {args.recording}: {warning}", file=sys.stderr)
     frames = replay(session, load_checkpoint_of(session, args.checkpoint))
-    text = json.dumps(detections_document(frames), indent=1)
-    if args.json is None:
-        print(text)
-    else:
-        args.json.write_text(text)
-        print(f"detections  {args.json}  ({len(frames)} frames)")
+    write_json(args.json, detections_document(frames), indent=1)
+    if args.json != STDIO:
+        say(args, f"detections  {args.json}  ({len(frames)} frames)")
     return 0

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
+from rsdfm.commandline import add_json, add_quiet, say, write_json
 from rsdfm.errors import UsageError
 
 
@@ -67,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--jpeg-quality", type=int, default=92, help="JPEG quality of the images (default 92)"
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(parser)
+    add_json(parser, "write the dataset summary (or the --benchmark timings) as JSON")
     parser.add_argument(
         "--benchmark",
         type=int,
@@ -104,14 +104,23 @@ def run_simulate(args: argparse.Namespace) -> int:
         jpeg_quality=args.jpeg_quality,
     )
     if args.benchmark:
-        json.dump(benchmark_frames(config, args.benchmark), sys.stdout, indent=1)
-        sys.stdout.write("\n")
+        timings = benchmark_frames(config, args.benchmark)
+        width, height = timings["image_size"]
+        say(
+            args,
+            f"{timings['frames_timed']} frames of {timings['uavs']} UAVs at {width}x{height}: "
+            f"{timings['frame_wall_s']['median']} s wall, {timings['frame_cpu_s']['median']} s CPU per frame "
+            f"(median); scene build {timings['scene_build_s']} s",
+        )
+        if args.json is not None:
+            write_json(args.json, timings, indent=1)
         return 0
     existing = [name for name in ("v1.0-trainval", "samples") if (args.out / name).exists()]
     if existing:
         raise UsageError(f"{args.out / existing[0]} exists: will not overwrite a dataset")
     args.out.mkdir(parents=True, exist_ok=True)
     summary = simulate_dataset(args.out, config, progress=not args.quiet)
-    json.dump(summary, sys.stdout, indent=1)
-    sys.stdout.write("\n")
+    say(args, ", ".join(f"{key} {value}" for key, value in summary.items()))
+    if args.json is not None:
+        write_json(args.json, summary, indent=1)
     return 0

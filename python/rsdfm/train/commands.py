@@ -3,9 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
+
+from rsdfm.commandline import (
+    add_config,
+    add_json,
+    add_out_dir,
+    add_quiet,
+    add_threads,
+    positive_int,
+    say,
+    write_json,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -14,13 +24,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train RS-DFM on a dataset (also under torchrun, DDP on gloo)",
         description="Train RS-DFM into RUN_DIR: config.yaml, log.csv, checkpoints/{last,best}.pt.",
     )
-    train.add_argument(
-        "--config", required=True, help="a config name in rsdfm/configs (paper, cpu, ...) or a YAML path"
-    )
+    add_config(train, "a config name in rsdfm/configs (paper, cpu, ...) or a YAML path")
     train.add_argument(
         "--data", required=True, type=Path, help="dataset root (nuScenes layout, from `rsdfm simulate`)"
     )
-    train.add_argument("--out", required=True, type=Path, help="run directory")
+    add_out_dir(train, "run directory")
+    add_threads(train, "torch CPU threads (default: the config's train.num_threads)")
     train.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
     )
@@ -34,12 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--checkpoint", required=True, type=Path)
     evaluate.add_argument("--data", required=True, type=Path, help="dataset root")
     evaluate.add_argument("--split", default="val", help="dataset split (default val)")
-    evaluate.add_argument("--json", type=Path, help="write the metrics as JSON here ('-' for stdout)")
-    evaluate.add_argument("--max-samples", type=int, help="evaluate only the first N samples")
-    evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
+    add_json(evaluate, "write the metrics as JSON")
     evaluate.add_argument(
-        "--threads", type=int, help="torch CPU threads (default: the config's train.num_threads)"
+        "--max-samples", type=positive_int, metavar="N", help="evaluate only the first N samples"
     )
+    evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
+    add_threads(evaluate, "torch CPU threads (default: the config's train.num_threads)")
+    add_quiet(evaluate)
     evaluate.set_defaults(handler=run_eval)
 
     export = subparsers.add_parser(
@@ -48,7 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Strip a training checkpoint to what inference needs; weights optionally stored as fp16.",
     )
     export.add_argument("checkpoint", type=Path, help="a checkpoint from `rsdfm train`")
-    export.add_argument("out", type=Path, help="the exported checkpoint")
+    export.add_argument(
+        "-o", "--output", required=True, type=Path, metavar="FILE", help="the exported checkpoint"
+    )
     export.add_argument(
         "--half", action="store_true", help="store float weights as fp16 (loaded back as fp32)"
     )
@@ -60,7 +72,9 @@ def run_train(args: argparse.Namespace) -> int:
     from rsdfm.config import load_config
     from rsdfm.train.trainer import train
 
-    config = load_config(args.config)
+    config = load_config(args.config, args.overrides)
+    if args.threads is not None:
+        config = config.replace(train=config.train.replace(num_threads=args.threads))
     last = train(config, args.data, args.out, resume=args.resume)
     print(f"last checkpoint: {last}", file=sys.stderr)
     return 0
@@ -76,10 +90,6 @@ def run_eval(args: argparse.Namespace) -> int:
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
-    if args.max_samples is not None and args.max_samples < 1:
-        raise UsageError("--max-samples must be at least 1")
-    if args.threads is not None and args.threads < 1:
-        raise UsageError("--threads must be at least 1")
     model, config, checkpoint = model_from_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))
@@ -88,7 +98,7 @@ def run_eval(args: argparse.Namespace) -> int:
     if len(dataset) == 0:
         raise UsageError(f"split {args.split!r} of {args.data} has no samples")
     loader = make_loader(dataset, config)
-    result = evaluate(model, loader, config, max_batches=args.max_samples)
+    result = evaluate(model, loader, config, progress=not args.quiet, max_batches=args.max_samples)
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
     result["split"] = args.split
@@ -99,27 +109,23 @@ def run_eval(args: argparse.Namespace) -> int:
     if not args.no_timing:
         with torch.no_grad():
             result["inference"] = time_inference(model, next(iter(loader)))
-    print(format_table(result))
+    say(args, format_table(result))
     if "inference" in result:
         timing = result["inference"]
-        print(
+        say(
+            args,
             f"inference, {timing['uavs']} UAVs per frame on {timing['threads']} threads: "
             f"RS-DFM {timing['rsdfm_seconds_per_frame']:.3f} s, "
-            f"no-collab {timing['no_collab_seconds_per_frame']:.3f} s"
+            f"no-collab {timing['no_collab_seconds_per_frame']:.3f} s",
         )
     if args.json is not None:
-        text = json.dumps(result, indent=2)
-        if str(args.json) == "-":
-            print(text)
-        else:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(text + "\n")
+        write_json(args.json, result)
     return 0
 
 
 def run_export(args: argparse.Namespace) -> int:
     from rsdfm.models.checkpoint import export_checkpoint
 
-    export_checkpoint(args.checkpoint, args.out, half=args.half, data_command=args.data_command)
-    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
+    export_checkpoint(args.checkpoint, args.output, half=args.half, data_command=args.data_command)
+    print(f"wrote {args.output} ({args.output.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return 0

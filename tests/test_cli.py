@@ -1,0 +1,73 @@
+"""The conventions every `rsdfm` subcommand shares (rsdfm.commandline, rsdfm.cli)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import rsdfm
+from rsdfm.cli import build_parser
+from rsdfm.commandline import threads_or_available, write_json
+
+REPO = Path(__file__).resolve().parents[1]
+CHECKPOINT = REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
+FIXTURE = REPO / "fixtures" / "airco-tiny"
+
+
+def test_version(run_rsdfm) -> None:
+    result = run_rsdfm("--version")
+    assert result.returncode == 0 and result.stdout.decode().strip() == f"rsdfm {rsdfm.__version__}"
+
+
+def test_the_parser_builds_where_the_os_cannot_tell_the_cpu_affinity(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delattr(os, "sched_getaffinity", raising=False)  # macOS, Windows
+    build_parser()
+    assert threads_or_available(None) == (os.cpu_count() or 1)
+    assert threads_or_available(3) == 3
+
+
+def test_eval_json_to_stdout_carries_the_json_alone(run_rsdfm) -> None:
+    args = ("eval", "--checkpoint", CHECKPOINT, "--data", FIXTURE, "--max-samples", "1", "--no-timing")
+    result = run_rsdfm(*args, "--json", "-")
+    assert result.returncode == 0, result.stderr.decode()
+    document = json.loads(result.stdout)  # the table went to stderr
+    assert document["split"] == "val" and set(document["methods"]) == {"no_collab", "rsdfm"}
+    assert "mAP" in result.stderr.decode()
+    quiet = run_rsdfm(*args, "--json", "-", "--quiet")
+    assert quiet.stderr == b"" and json.loads(quiet.stdout)["methods"] == document["methods"]
+
+
+def test_config_overrides_reach_the_run_and_bad_ones_are_usage_errors(run_rsdfm, tmp_path: Path) -> None:
+    common = ("train", "--config", "tiny", "--data", FIXTURE, "--out", tmp_path / "run")
+    result = run_rsdfm(*common, "--set", "model.hlfdc.windw=8")
+    assert result.returncode == 2 and b"model.hlfdc.windw" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    result = run_rsdfm(*common, "--set", "train.lr=fast")
+    assert result.returncode == 2 and b"train.lr" in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_failed_write_keeps_the_file_that_was_there(tmp_path: Path) -> None:
+    target = tmp_path / "result.json"
+    target.write_text("precious")
+    with pytest.raises(TypeError):
+        write_json(target, {"not json": object()})
+    assert target.read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]
+
+
+def test_a_closed_pipe_is_not_an_error() -> None:
+    # The reader goes away before the command writes (as `| head -c1` does once it has its byte).
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rsdfm.cli", "decode", str(REPO / "fixtures" / "wire" / "f32.bin"), "-o", "-"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert process.stdout is not None and process.stderr is not None
+    process.stdout.close()
+    stderr = process.stderr.read()
+    assert process.wait(timeout=120) == 0 and stderr == b""
