@@ -18,6 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--frames", type=int, help="number of keyframes to play (default: the config's)")
     demo.add_argument("--config", default="demo", help="session config: a YAML path or a shipped name (demo)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--no-figures", action="store_true", help="write no per-frame PNG figures")
     demo.set_defaults(handler=run_demo)
 
     replay = subparsers.add_parser(
@@ -41,11 +42,18 @@ def run_demo(args: argparse.Namespace) -> int:
 
     if args.frames is not None and args.frames < 1:
         raise UsageError("--frames must be at least 1")
-    paths = play(load_session_config(args.config), args.out, args.frames, progress=not args.quiet)
+    paths = play(
+        load_session_config(args.config),
+        args.out,
+        args.frames,
+        progress=not args.quiet,
+        figures=not args.no_figures,
+    )
     print(f"recording   {paths['recording']}  (open in Foxglove)")
     print(f"detections  {paths['detections']}")
     print(f"metrics     {paths['metrics']}")
-    print(f"figures     {paths['figures']}/")
+    if "figures" in paths:
+        print(f"figures     {paths['figures']}/")
     return 0
 
 

@@ -1,7 +1,7 @@
 """`rsdfm demo`: a recorded 5-UAV session on the committed tiny dataset with the shipped checkpoint.
 
 Writes into the output directory: ``session.mcap`` (open it in Foxglove), ``detections.json``,
-``metrics.json`` and one PNG per frame under ``figures/``.
+``metrics.json`` and, unless turned off, one PNG per frame under ``figures/``.
 """
 
 from __future__ import annotations
@@ -73,12 +73,15 @@ def metrics_table(metrics: dict[str, Any]) -> str:
 
 
 def run_demo(
-    config: SessionConfig, out_dir: Path, frames: int | None = None, progress: bool = True
+    config: SessionConfig,
+    out_dir: Path,
+    frames: int | None = None,
+    progress: bool = True,
+    figures: bool = True,
 ) -> dict[str, Path]:
-    """Play the configured session and write every output; returns the paths written."""
+    """Play the configured session and write every output (figures optional); returns the paths written."""
     from tqdm import tqdm
 
-    from rsdfm.session.figures import plot_frame
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
     from rsdfm.session.runner import camera_image, checkpoint_sha256, run_session, uav_ids
@@ -99,29 +102,29 @@ def run_demo(
         "recording": out_dir / "session.mcap",
         "detections": out_dir / "detections.json",
         "metrics": out_dir / "metrics.json",
-        "figures": out_dir / "figures",
     }
+    figure = None
+    if figures:
+        from rsdfm.session.figures import SessionFigure, uav_views
+
+        paths["figures"] = out_dir / "figures"
+        figure = SessionFigure(model.grid, DISPLAY_SCORE_THRESHOLD)
     samples = [dataset[i] for i in indices]
     link = InProcessLink(uav_ids(samples[0]["images"].shape[0]), config.link)
     bar = tqdm(total=len(samples), desc="session", unit="frame", disable=not progress)
-    figures: list[Path] = []
 
     def on_frame(frame: Any) -> None:
-        sample = samples[frame.seq]
-        images = {
-            uav: camera_image(sample["images"][view]) for view, uav in enumerate(sorted(frame.perceptions))
-        }
-        figures.append(
-            plot_frame(
-                images,
-                frame.perceptions,
-                frame.ground_truth,
-                model.grid,
-                paths["figures"] / f"frame_{frame.seq:03d}.png",
+        if figure is not None:
+            sample = samples[frame.seq]
+            images = {
+                uav: camera_image(sample["images"][view])
+                for view, uav in enumerate(sorted(frame.perceptions))
+            }
+            figure.write(
                 f"frame {frame.seq} ({frame.sample_token})",
-                DISPLAY_SCORE_THRESHOLD,
+                uav_views(frame, images),
+                paths["figures"] / f"frame_{frame.seq:03d}.png",
             )
-        )
         bar.update()
 
     started = time.perf_counter()
