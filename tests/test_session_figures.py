@@ -132,7 +132,8 @@ def test_heads_add_gt_and_per_mode_instance_panels(tmp_path: Path) -> None:
     assert "dashed: GT tracks" in figure.figure.texts[0].get_text()
 
     on_track = (-7.0, -3.75)  # on instance 1's future track, beyond its cells
-    assert not np.array_equal(pixel_at(figure, full, "UAV1 RS-DFM: instances + tracks", *on_track), [255] * 4)
+    red, green, blue, _ = pixel_at(figure, full, "UAV1 GT: instances + tracks", *on_track).astype(int)
+    assert max(red, green, blue) - min(red, green, blue) > 60  # the track's colour, not grey or white
 
     without_tracks = {1: instances({1: (2, 3)}, tracks=False)}
     segmentation_only = {
@@ -163,14 +164,15 @@ def test_instance_colours_depend_on_the_id_alone_and_differ_between_ids() -> Non
 
 
 def test_instances_keep_their_colour_across_frames_where_the_grid_puts_them(tmp_path: Path) -> None:
-    """Instance 3 moves and its neighbours change between frames; its pixels keep one colour, drawn
-    where DESIGN.md §4 puts its cells (row 0 at y_min), and instance 4 has another colour."""
+    """Instance 3 moves and its neighbours change (it is the lowest id, then the second) between frames;
+    its pixels keep one colour, drawn where DESIGN.md §4 puts its cells (row 0 at y_min), and instance 4
+    has another colour."""
     figure = SessionFigure(GRID, MIN_SCORE)
     first = pixels(figure.write("frame 0", views(0, {3: (2, 25), 4: (18, 4)}), tmp_path / "a.png"))
     first_3 = pixel_at(figure, first, "UAV1 GT: instances + tracks", *cell_centre(2, 25))
     first_4 = pixel_at(figure, first, "UAV1 GT: instances + tracks", *cell_centre(18, 4))
     flipped = pixel_at(figure, first, "UAV1 GT: instances + tracks", *cell_centre(GRID.height - 3, 25))
-    second = pixels(figure.write("frame 1", views(1, {9: (2, 25), 3: (20, 10)}), tmp_path / "b.png"))
+    second = pixels(figure.write("frame 1", views(1, {1: (2, 25), 3: (20, 10)}), tmp_path / "b.png"))
     second_3 = pixel_at(figure, second, "UAV1 GT: instances + tracks", *cell_centre(20, 10))
     np.testing.assert_array_equal(first_3, second_3)
     assert first_3[3] == 255 and not np.array_equal(first_3, first_4)
