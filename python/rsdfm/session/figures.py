@@ -16,14 +16,16 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.collections import Collection, LineCollection, PolyCollection
 from matplotlib.colors import hsv_to_rgb
 from matplotlib.figure import Figure
+from matplotlib.image import AxesImage
 from PIL import Image
 
 from rsdfm.geometry import BevGrid, box_corners_xy
@@ -44,11 +46,13 @@ PAD_LEFT, PAD_RIGHT, PAD_BOTTOM, PAD_TOP = 0.45, 0.1, 0.3, 0.25
 CELL_WIDTH, CELL_HEIGHT = PAD_LEFT + PANEL + PAD_RIGHT, PAD_BOTTOM + PANEL + PAD_TOP
 HEADER = 0.4
 DPI = 100
-# zlib level 1 writes a frame about twice as fast as PNG's default 6, for files ~15 % larger.
+# zlib level 1 writes a demo frame about twice as fast as PNG's default 6, for files ~20 % larger.
 PNG_COMPRESS_LEVEL = 1
 # Golden-ratio hue steps: a colour is a function of the instance id alone (the same in every frame and
 # panel), and ids a few apart get far-apart hues.
 HUE_STEP = (5**0.5 - 1) / 2
+
+AnyCollection = TypeVar("AnyCollection", bound=Collection)
 
 
 @dataclass(frozen=True)
@@ -168,7 +172,7 @@ class _BevPanel(_Panel):
         (uav,) = axes.plot([0.0], [0.0], marker=(3, 0, -90), color=UAV_COLOUR, markersize=8, zorder=4)
         self._make_dynamic(uav, *axes.spines.values())  # both lie over the images, so they are redrawn
 
-    def _image(self, data: np.ndarray, **style: object):
+    def _image(self, data: np.ndarray, **style: Any) -> AxesImage:
         """A dynamic image of ``[Y, X, …]`` grid data; display only: origin "lower" puts row 0 (y_min)
         at the bottom, as y grows upwards in the ground frame."""
         grid = self.grid
@@ -177,7 +181,7 @@ class _BevPanel(_Panel):
         self._make_dynamic(image)
         return image
 
-    def _collection(self, collection):
+    def _collection(self, collection: AnyCollection) -> AnyCollection:
         self.axes.add_collection(collection, autolim=False)
         self._make_dynamic(collection)
         return collection
