@@ -31,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_config(demo, "session config: a YAML path or a shipped name (default demo)", default="demo")
     add_quiet(demo)
+    demo.add_argument("--no-figures", action="store_true", help="write no per-frame PNG figures")
     demo.set_defaults(handler=run_demo)
 
     replay = subparsers.add_parser(
@@ -50,15 +51,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    import json
+
     from rsdfm.session.config import load_session_config
+    from rsdfm.session.demo import metrics_table
     from rsdfm.session.demo import run_demo as play
 
     config = load_session_config(args.config, args.overrides)
-    paths = play(config, args.out, args.frames, progress=not args.quiet)
+    paths = play(config, args.out, args.frames, progress=not args.quiet, figures=not args.no_figures)
+    say(args, metrics_table(json.loads(paths["metrics"].read_text())))
     say(args, f"recording   {paths['recording']}  (open in Foxglove)")
     say(args, f"detections  {paths['detections']}")
     say(args, f"metrics     {paths['metrics']}")
-    say(args, f"figures     {paths['figures']}/")
+    if "figures" in paths:
+        say(args, f"figures     {paths['figures']}/")
     return 0
 
 
