@@ -30,7 +30,7 @@ demo: build
 	$(VENV)/bin/rsdfm demo
 
 test-rust:
-	cargo test -p rsdfm-codec --release
+	cargo test -p rsdfm-codec
 
 test-python: build
 	$(PY) -m pytest -q
@@ -40,6 +40,7 @@ test: test-rust test-python
 lint: build
 	$(VENV)/bin/ruff check python tests
 	$(VENV)/bin/ruff format --check python tests
+	$(PY) -m mypy.stubtest rsdfm._codec
 	cargo clippy --workspace --all-targets -- -D warnings
 
 bench: build

@@ -5,10 +5,13 @@ from __future__ import annotations
 import subprocess
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
+
+if TYPE_CHECKING:
+    from rsdfm.codec import Header
 
 # A small grid with X ≠ Y and an off-centre origin, so that a swapped axis or sign cannot pass unnoticed.
 SMALL_GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)  # 24 rows × 32 columns
@@ -25,8 +28,10 @@ def small_grid() -> tuple[float, float, float, float, float]:
     return SMALL_GRID
 
 
-def _header(**overrides: Any) -> dict[str, Any]:
-    header = dict(
+def _header(**overrides: Any) -> Header:
+    from rsdfm import codec
+
+    header = codec.Header(
         sender=3,
         seq=41,
         stamp_ns=1_765_000_000_123_456_789,
@@ -35,8 +40,7 @@ def _header(**overrides: Any) -> dict[str, Any]:
         grid=SMALL_GRID,
         window=SMALL_WINDOW,
     )
-    header.update(overrides)
-    return header
+    return header.replace(**overrides)
 
 
 def _tensors(rng: np.random.Generator, channels: int = 4) -> dict[str, np.ndarray]:
@@ -48,8 +52,8 @@ def _tensors(rng: np.random.Generator, channels: int = 4) -> dict[str, np.ndarra
 
 
 @pytest.fixture
-def message_header() -> dict[str, Any]:
-    """Header keyword arguments of `rsdfm.codec.encode` for a message on SMALL_GRID."""
+def message_header() -> Header:
+    """The `rsdfm.codec.Header` of a message on SMALL_GRID."""
     return _header()
 
 
@@ -62,14 +66,14 @@ def bev_tensors(rng: np.random.Generator) -> dict[str, np.ndarray]:
 @pytest.fixture
 def make_message(
     rng: np.random.Generator,
-) -> Callable[..., tuple[bytes, dict[str, np.ndarray], dict[str, Any]]]:
+) -> Callable[..., tuple[bytes, dict[str, np.ndarray], Header]]:
     """``make_message(quant=..., zstd_level=..., **header) -> (bytes, tensors, header)``."""
     from rsdfm import codec
 
     def make(quant: str = "f32", zstd_level: int = 0, **overrides: Any):
         tensors = _tensors(rng)
         header = _header(**overrides)
-        return codec.encode(tensors, **header, quant=quant, zstd_level=zstd_level), tensors, header
+        return codec.encode(tensors, header, quant=quant, zstd_level=zstd_level), tensors, header
 
     return make
 

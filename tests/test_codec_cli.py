@@ -18,7 +18,7 @@ from rsdfm import codec
 def npz_path(tmp_path: Path, bev_tensors, message_header) -> Path:
     """An .npz with every key `rsdfm encode` reads."""
     path = tmp_path / "f.npz"
-    np.savez(path, **bev_tensors, **{key: np.asarray(value) for key, value in message_header.items()})
+    np.savez(path, **bev_tensors, **{key: np.asarray(v) for key, v in message_header.as_dict().items()})
     return path
 
 
@@ -37,11 +37,11 @@ def test_encode_decode_shell_pipeline(tmp_path: Path, npz_path: Path, bev_tensor
     result = subprocess.run(command, shell=True, capture_output=True, timeout=120, check=False)
     assert result.returncode == 0, result.stderr.decode()
     with np.load(out) as decoded:
-        assert set(decoded.files) == {"high", "low", *message_header}
+        assert set(decoded.files) == {"high", "low", *codec.Header.FIELDS}
         for name, array in bev_tensors.items():
             step = (np.maximum(array.max(axis=(1, 2)), 0) - np.minimum(array.min(axis=(1, 2)), 0)) / 255
             assert (np.abs(decoded[name] - array) <= step[:, None, None] * 0.5001 + 1e-6).all()
-        for key, value in message_header.items():
+        for key, value in message_header.as_dict().items():
             assert np.array_equal(decoded[key], np.asarray(value)), key
 
 
@@ -60,10 +60,16 @@ def test_encode_fills_in_defaults(run_rsdfm, tmp_path: Path, bev_tensors) -> Non
     np.savez(path, **bev_tensors)
     result = run_rsdfm("encode", path)
     assert result.returncode == 0, result.stderr.decode()
-    message = codec.decode(result.stdout)
-    assert message.window == 4
-    assert message.grid == (-12.0, 12.0, -9.0, 9.0, 0.75)
-    assert (message.sender, message.seq, message.stamp_ns, message.pose) == (0, 0, 0, (0.0, 0.0, 0.0))
+    # Centred at 0.75 m per cell on the largest map (24 × 32 cells); M = 24 / 6 rows of `low`.
+    expected = codec.Header(
+        sender=0, seq=0, stamp_ns=0, pose=(0, 0, 0), altitude=0, grid=(-12, 12, -9, 9, 0.75), window=4
+    )
+    assert codec.decode(result.stdout).header == expected
+    np.savez(path, full=bev_tensors["high"][:, :, :30], altitude=30.0)
+    result = run_rsdfm("encode", path)
+    assert result.returncode == 0, result.stderr.decode()
+    expected = expected.replace(grid=(-11.25, 11.25, -9, 9, 0.75), window=1, altitude=30)
+    assert codec.decode(result.stdout).header == expected
 
 
 def test_inspect_message_json(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:
@@ -148,12 +154,15 @@ def test_out_of_range_zstd_level_is_a_usage_error(run_rsdfm, npz_path: Path, lev
 
 def test_bad_npz_is_exit_3(run_rsdfm, tmp_path: Path, bev_tensors) -> None:
     path = tmp_path / "bad.npz"
-    np.savez(path, high=bev_tensors["high"], low=bev_tensors["low"][:, :5])
-    assert "'low' must be high's grid / window" in assert_one_line_error(run_rsdfm("encode", path), 3)
-    np.savez(path, high=bev_tensors["high"])
-    assert "missing array 'low'" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    np.savez(path, pose=np.zeros(3), low=np.zeros(5))
+    assert "no [C, Y, X] map (keys: low, pose)" in assert_one_line_error(run_rsdfm("encode", path), 3)
     np.savez(path, **bev_tensors, pose=np.zeros(2))
-    assert "'pose' must be 3 numbers" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    stderr = assert_one_line_error(run_rsdfm("encode", path), 3)
+    assert "pose must be 3 numbers (x, y, yaw), got [0.0, 0.0]" in stderr
+    np.savez(path, **bev_tensors, sender=np.float64(1.5))
+    assert "sender must be an integer" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    np.savez(path, **bev_tensors, extra=np.zeros(5))
+    assert "'extra' must be a 3-D [C, Y, X] array" in assert_one_line_error(run_rsdfm("encode", path), 3)
     bad = dict(bev_tensors)
     bad["high"] = bad["high"].copy()
     bad["high"][0, 0, 0] = np.nan
@@ -170,3 +179,32 @@ def test_failed_run_does_not_clobber_the_output(run_rsdfm, tmp_path: Path) -> No
     assert_one_line_error(run_rsdfm("decode", corrupt, "-o", out), 3)
     assert out.read_bytes() == b"precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["corrupt.bin", "keep.npz"]
+
+
+_IMPORTS_AFTER_INSPECT = """
+import sys
+from rsdfm.cli import main
+statuses = [main(["inspect", path, "--json"]) for path in sys.argv[1:]]
+print(statuses, sorted({name.split(".")[0] for name in sys.modules} & {"torch", "timm"}))
+"""
+
+
+def test_inspect_imports_torch_only_for_a_session_recording(tmp_path: Path, make_message) -> None:
+    """A message or a plain recording is described by the codec alone; a recording with session metadata
+    is handed to the session layer, which loads torch (here to reject its malformed metadata)."""
+    data, _, _ = make_message()
+    message = tmp_path / "m.bin"
+    message.write_bytes(data)
+    plain, session = tmp_path / "plain.mcap", tmp_path / "session.mcap"
+    for path, name in ((plain, "run"), (session, "rsdfm.session")):
+        with codec.Recorder(str(path), {"config": "{"}, name=name) as recorder:
+            recorder.write(data, 1_000)
+
+    def imports_after_inspecting(*paths: Path) -> str:
+        command = [sys.executable, "-c", _IMPORTS_AFTER_INSPECT, *map(str, paths)]
+        result = subprocess.run(command, capture_output=True, timeout=120, check=False)
+        assert result.returncode == 0, result.stderr.decode()
+        return result.stdout.decode().splitlines()[-1]
+
+    assert imports_after_inspecting(message, plain) == "[0, 0] []"
+    assert imports_after_inspecting(session) == "[3] ['timm', 'torch']"

@@ -20,10 +20,8 @@ WIRE = Path(__file__).resolve().parent.parent / "fixtures" / "wire"
 MANIFEST = json.loads((WIRE / "manifest.json").read_text())
 
 
-def manifest_header() -> dict[str, Any]:
-    header = dict(MANIFEST["header"])
-    header["pose"], header["grid"] = tuple(header["pose"]), tuple(header["grid"])
-    return header
+def manifest_header() -> codec.Header:
+    return codec.Header(**MANIFEST["header"])
 
 
 def inputs() -> dict[str, np.ndarray]:
@@ -38,8 +36,8 @@ def test_golden_vector_decodes_to_its_arrays(vector: dict[str, Any]) -> None:
     message = codec.decode(data)
     assert message.version == MANIFEST["format_version"] == codec.FORMAT_VERSION
     assert message.compressed == (vector["zstd_level"] > 0)
-    for key, value in manifest_header().items():
-        assert getattr(message, key) == value, key
+    expected = {key: tuple(v) if isinstance(v, list) else v for key, v in MANIFEST["header"].items()}
+    assert message.header.as_dict() == expected
     stem = vector["file"].removesuffix(".bin")
     for name in MANIFEST["tensors"]:
         expected = np.load(WIRE / MANIFEST["decoded"].replace("<stem>", stem).replace("<tensor>", name))
@@ -51,6 +49,6 @@ def test_golden_vector_decodes_to_its_arrays(vector: dict[str, Any]) -> None:
 def test_golden_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> None:
     data = (WIRE / vector["file"]).read_bytes()
     header = manifest_header()
-    assert codec.encode(inputs(), **header, quant=vector["quant"], zstd_level=vector["zstd_level"]) == data
+    assert codec.encode(inputs(), header, quant=vector["quant"], zstd_level=vector["zstd_level"]) == data
     if vector["zstd_level"] == 0:
-        assert numpy_encode(inputs(), **header, quant=vector["quant"]) == data
+        assert numpy_encode(inputs(), header, quant=vector["quant"]) == data

@@ -1,14 +1,17 @@
-"""MCAP recordings: read back by PyPI's `mcap` (an independent reader) and by ours after truncation."""
+"""MCAP recordings: read back by PyPI's `mcap` (an independent reader) and by ours, also after truncation."""
 
 from __future__ import annotations
 
+import io
 import json
+import struct
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
 
 from rsdfm import codec
 
@@ -16,7 +19,9 @@ GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)
 SENDERS = (0, 1, 5)
 METADATA = {"config": json.dumps({"uavs": 3, "grid": list(GRID)}), "seed": "7"}
 POSE_SCHEMA = json.dumps({"type": "object", "properties": {"x": {"type": "number"}}})
-SPEC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = ROOT / "docs" / "wire-format.md"
+CRATE_SPEC = ROOT / "crates" / "rsdfm-codec" / "wire-format.md"  # what the crate ships and embeds
 
 
 def write_session(
@@ -34,8 +39,7 @@ def write_session(
                     "high": rng.standard_normal((channels, 24, 32)).astype(np.float32),
                     "low": rng.standard_normal((channels, 6, 8)).astype(np.float32),
                 }
-                data = codec.encode(
-                    tensors,
+                header = codec.Header(
                     sender=sender,
                     seq=frame,
                     stamp_ns=frame_ns,
@@ -44,6 +48,7 @@ def write_session(
                     grid=GRID,
                     window=4,
                 )
+                data = codec.encode(tensors, header)
                 log_time = frame_ns + sender * 1000
                 recorder.write(data, log_time)
                 written.append((sender, log_time, data))
@@ -51,6 +56,10 @@ def write_session(
             pose_json = json.dumps({"x": frame}).encode()
             recorder.write_json("/uav/poses", "test.Poses", POSE_SCHEMA, pose_json, frame_ns + 10_000)
     return written
+
+
+def test_the_docs_spec_is_the_crates_spec() -> None:
+    assert SPEC.read_bytes() == CRATE_SPEC.read_bytes(), f"{SPEC} and {CRATE_SPEC} differ: copy one over"
 
 
 def test_pypi_mcap_reads_every_message_channel_and_metadata(tmp_path: Path) -> None:
@@ -97,7 +106,25 @@ def test_our_reader_agrees_and_skips_other_channels(tmp_path: Path) -> None:
     assert not reader.truncated
     assert reader.metadata == {"test-session": METADATA, "run": {"purpose": "test"}}
     for _, _, data in written:
-        assert codec.decode(data).grid == GRID
+        assert codec.decode(data).header.grid == GRID
+
+
+def reference_read(data: bytes) -> tuple[list[tuple[int, int, bytes]], type[Exception]]:
+    """The collaboration messages PyPI's linear reader yields from a cut-off file, and how it stops.
+
+    It yields each chunk's messages once the whole chunk record is read, then stops at the cut with
+    ``EndOfFile`` where a read finds no byte left, or ``struct.error`` where the cut splits a fixed-width
+    field; anything else it raises fails the test.
+    """
+    read = []
+    try:
+        for _, channel, message in NonSeekingReader(io.BytesIO(data)).iter_messages(log_time_order=False):
+            sender = codec.sender_of_topic(channel.topic)
+            if sender is not None:
+                read.append((sender, message.log_time, message.data))
+    except (EndOfFile, struct.error) as stop:
+        return read, type(stop)
+    raise AssertionError("the reference reader read a cut-off file to its end")
 
 
 def test_truncated_file_yields_every_complete_chunk_then_warns(tmp_path: Path) -> None:
@@ -124,6 +151,12 @@ def test_truncated_file_yields_every_complete_chunk_then_warns(tmp_path: Path) -
             read = list(codec.read_recording(cut_path))
         assert read == written[: len(read)], cut
         assert len(read) == complete_before(cut), cut
+        reference, stop = reference_read(full[:cut])
+        assert read == reference, cut
+        if cut == 0 or any(abs(cut - b) <= 1 for b in boundaries):
+            assert stop is EndOfFile, cut  # no byte left of the next record's opcode or length
+        elif cut < len(codec.MCAP_MAGIC):
+            assert stop is struct.error, cut  # part of the magic
 
 
 def test_damaged_chunk_warns_and_every_other_message_is_read(tmp_path: Path) -> None:

@@ -62,15 +62,10 @@ def test_transmit_returns_the_decoded_values_with_a_straight_through_gradient(
     bev_tensors, message_header, quant: str
 ) -> None:
     sent = {name: torch.from_numpy(array).requires_grad_() for name, array in bev_tensors.items()}
-    header = message_header
-    data, received = transmit(sent, **header, quant=quant, zstd_level=3 if quant == "int8" else 0)
+    data, received = transmit(sent, message_header, quant=quant, zstd_level=3 if quant == "int8" else 0)
 
     message = codec.decode(data)
-    assert (message.sender, message.seq, message.window) == (
-        header["sender"],
-        header["seq"],
-        header["window"],
-    )
+    assert message.header == message_header
     for name, tensor in received.items():
         assert np.array_equal(tensor.detach().numpy(), message.tensors[name])
         if quant == "f32":
@@ -84,7 +79,7 @@ def test_transmit_returns_the_decoded_values_with_a_straight_through_gradient(
 
 def test_transmit_keeps_dtype_and_needs_no_grad(bev_tensors, message_header) -> None:
     sent = {name: torch.from_numpy(array).double() for name, array in bev_tensors.items()}
-    _, received = transmit(sent, **message_header)
+    _, received = transmit(sent, message_header)
     for name, tensor in received.items():
         assert tensor.dtype == torch.float64 and not tensor.requires_grad
         assert torch.equal(tensor, sent[name].float().double())

@@ -1,5 +1,5 @@
 """Hostile bytes: every truncation, random byte flips, bad magic, unknown version, absurd sizes, and
-well-formed messages whose maps do not fit their grid.
+well-formed messages whose maps do not fit their grid (the receiver's check, in rsdfm.models.exchange).
 
 A decoder must answer each with the right CodecError subclass, never a crash or a huge allocation.
 The header offsets used here are those of docs/wire-format.md (version 1).
@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from rsdfm import codec
+from rsdfm.models.exchange import check_bev_message
 
 VERSION_OFFSET = 4
 HEADER_LEN = 124
@@ -100,10 +101,10 @@ def test_absurd_sizes_hit_the_limits_before_any_allocation(make_message) -> None
 
 def test_check_bev_message_accepts_maps_on_the_grid(make_message, bev_tensors, message_header) -> None:
     data, _, _ = make_message(quant="int8")
-    codec.check_bev_message(codec.decode(data))
-    codec.check_bev_message(codec.decode_header(data))
+    check_bev_message(codec.decode(data))
+    check_bev_message(codec.decode_header(data))
     for name in ("full", "bev"):
-        codec.check_bev_message(codec.decode(codec.encode({name: bev_tensors["high"]}, **message_header)))
+        check_bev_message(codec.decode(codec.encode({name: bev_tensors["high"]}, message_header)))
 
 
 @pytest.mark.parametrize(
@@ -122,7 +123,7 @@ def test_check_bev_message_accepts_maps_on_the_grid(make_message, bev_tensors, m
 )
 def test_check_bev_message_rejects_maps_off_the_grid(bev_tensors, message_header, change, match) -> None:
     tensors = {**bev_tensors, **{k: v for k, v in change.items() if isinstance(v, np.ndarray)}}
-    header = {**message_header, **{k: v for k, v in change.items() if not isinstance(v, np.ndarray)}}
-    message = codec.decode(codec.encode(tensors, **header))  # structurally valid: decode accepts it
+    header = message_header.replace(**{k: v for k, v in change.items() if not isinstance(v, np.ndarray)})
+    message = codec.decode(codec.encode(tensors, header))  # structurally valid: decode accepts it
     with pytest.raises(codec.InvalidMessageError, match=match):
-        codec.check_bev_message(message)
+        check_bev_message(message)

@@ -55,13 +55,15 @@ def test_one_uav_at_a_time_through_encoded_bytes_equals_the_batched_path(setup: 
             messages.append(
                 codec.encode(
                     {name: t[0].numpy() for name, t in sent.items()},
-                    sender=i,
-                    seq=0,
-                    stamp_ns=0,
-                    pose=tuple(ground_pose[0, i].double().tolist()),
-                    altitude=float(altitude[0, i]),
-                    grid=model.grid.as_tuple(),
-                    window=model.window,
+                    codec.Header(
+                        sender=i,
+                        seq=0,
+                        stamp_ns=0,
+                        pose=tuple(ground_pose[0, i].double().tolist()),
+                        altitude=float(altitude[0, i]),
+                        grid=model.grid.as_tuple(),
+                        window=model.window,
+                    ),
                 )
             )
             bevs.append(bev)

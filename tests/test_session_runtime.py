@@ -6,6 +6,7 @@ import base64
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -18,7 +19,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
 
 from rsdfm import codec
 from rsdfm.config import load_config
@@ -255,13 +257,9 @@ def test_cli_bad_inputs_are_one_line_errors(live_session: Path, tmp_path: Path) 
         recorder.write(
             codec.encode(
                 {"high": np.zeros((2, 4, 4), np.float32), "low": np.zeros((2, 2, 2), np.float32)},
-                sender=1,
-                seq=0,
-                stamp_ns=0,
-                pose=(0, 0, 0),
-                altitude=30,
-                grid=(-2, 2, -2, 2, 1),
-                window=2,
+                codec.Header(
+                    sender=1, seq=0, stamp_ns=0, pose=(0, 0, 0), altitude=30, grid=(-2, 2, -2, 2, 1), window=2
+                ),
             ),
             0,
         )
@@ -309,13 +307,11 @@ def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_p
         reader = codec.RecordingReader(str(partial))
         recovered = list(reader)
     assert reader.truncated and recovered
-    # Every message PyPI's reader can get out of the cut file, ours gets too.
+    # PyPI's linear reader gets the same messages out of the cut file, then stops at the cut (see
+    # tests/test_codec_recording.py::reference_read for when it raises which).
     independent = 0
-    with open(partial, "rb") as file:
-        try:
-            for _ in make_reader(file).iter_messages():
-                independent += 1
-        except Exception:  # the independent reader stops at the cut with its own error
-            pass
-    assert len(recovered) >= independent
+    with open(partial, "rb") as file, pytest.raises((EndOfFile, struct.error)):
+        for _ in NonSeekingReader(file).iter_messages(log_time_order=False):
+            independent += 1
+    assert len(recovered) == independent
     assert not (out / "session.mcap").exists()

@@ -1,28 +1,87 @@
 """Type stubs of ``rsdfm._codec``, the Rust extension built from ``crates/rsdfm-codec-py`` (kept by hand).
 
-Wire format: ``docs/wire-format.md``. Heavy calls (encode, decode, warp, recording I/O) release the GIL.
-Poses are SE(2) ``(x, y, yaw)`` of UAV ground frames in the world; grids are
-``(x_min, x_max, y_min, y_max, resolution)`` in metres; maps are ``[C, Y, X]`` (row ↔ y, column ↔ x).
+Wire format: ``crates/rsdfm-codec/wire-format.md`` (``docs/wire-format.md`` is the same file). Heavy calls
+(encode, decode, warp, recording I/O) release the GIL. Poses are SE(2) ``(x, y, yaw)`` of UAV ground frames
+in the world; grids are ``(x_min, x_max, y_min, y_max, resolution)`` in metres; maps are ``[C, Y, X]``
+(row ↔ y, column ↔ x).
+
+Every argument is checked once, by the extension or by the crate. Each error kind of the crate
+(``rsdfm_codec::CodecError``) raises its own class, every one a subclass of :class:`CodecError`:
+
+- ``Truncated``, ``BadMagic``, ``UnsupportedVersion``, ``ChecksumMismatch``, ``LimitExceeded`` and
+  ``InvalidMessage``: :class:`TruncatedError`, :class:`BadMagicError`, :class:`UnsupportedVersionError`,
+  :class:`ChecksumError`, :class:`LimitExceededError` and :class:`InvalidMessageError`, from ``decode``,
+  ``decode_header`` and ``Recorder.write`` (which verifies what it records);
+- ``Encode``: :class:`EncodeError`, from ``encode`` (non-finite or unrepresentable values, shapes, names,
+  an unknown quant, a zstd level outside 0..=``MAX_ZSTD_LEVEL``);
+- ``InvalidArgument``: :class:`InvalidArgumentError`, also a ``ValueError``, from ``Header`` and
+  ``Header.replace`` (the field it names), ``grid_shape``, ``warp`` and ``warp_adjoint``;
+- ``Recording``: :class:`RecordingError`, from ``Recorder`` and ``RecordingReader``.
+
+An argument of a type nothing converts (a dict for a :class:`Header`, a ``str`` for message bytes) raises
+``TypeError``; an integer outside 64 bits for ``zstd_level``, or outside 32 unsigned bits for the
+``sender`` of :func:`collab_topic`, raises ``OverflowError``.
 """
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from os import PathLike
 from types import TracebackType
-from typing import Literal, TypeVar
+from typing import Any, ClassVar, Final, Literal, Self, TypedDict, final, overload
 
 import numpy as np
 import numpy.typing as npt
 
-_Float = TypeVar("_Float", np.float32, np.float64)
-Pose = tuple[float, float, float]
-Grid = tuple[float, float, float, float, float]
+__all__ = [
+    "FORMAT_VERSION",
+    "MAGIC",
+    "MAX_ZSTD_LEVEL",
+    "MCAP_MAGIC",
+    "MESSAGE_ENCODING",
+    "QUANTS",
+    "BadMagicError",
+    "ChecksumError",
+    "CodecError",
+    "EncodeError",
+    "Header",
+    "InvalidArgumentError",
+    "InvalidMessageError",
+    "LimitExceededError",
+    "Message",
+    "Recorder",
+    "RecordingError",
+    "RecordingReader",
+    "TruncatedError",
+    "UnsupportedVersionError",
+    "collab_topic",
+    "decode",
+    "decode_header",
+    "encode",
+    "grid_shape",
+    "sender_of_topic",
+    "warp",
+    "warp_adjoint",
+]
 
-FORMAT_VERSION: int
-MAGIC: bytes
-MESSAGE_ENCODING: str
+_Pose = tuple[float, float, float]
+_Grid = tuple[float, float, float, float, float]
+_Numbers = Sequence[float] | npt.NDArray[Any]  # any sequence of numbers, e.g. a tuple or a 1-D array
+_Quant = Literal["f32", "f16", "int8"]
+
+#: The wire format version this build writes and reads.
+FORMAT_VERSION: Final[int]
+#: The first four bytes of every message, ``b"RSDF"``.
+MAGIC: Final[bytes]
+#: The MCAP ``message_encoding`` of recorded messages: the format's name and version.
+MESSAGE_ENCODING: Final[str]
+#: Highest zstd level of a payload; ``zstd_level`` 0 leaves it raw.
+MAX_ZSTD_LEVEL: Final[int]
+#: Names of the tensor encodings, in wire-code order: ``("f32", "f16", "int8")``.
+QUANTS: Final[tuple[_Quant, ...]]
+#: The first bytes of every MCAP file (MCAP spec, "Magic").
+MCAP_MAGIC: Final[bytes]
 
 class CodecError(Exception):
-    """Base class of every codec error (also raised for invalid warp arguments)."""
+    """Base class of every codec error."""
 
 class TruncatedError(CodecError):
     """The input ended before the message was complete."""
@@ -45,15 +104,46 @@ class InvalidMessageError(CodecError):
 class EncodeError(CodecError):
     """``encode`` was given input it cannot represent (non-finite values, bad shapes, unknown quant)."""
 
+class InvalidArgumentError(CodecError, ValueError):
+    """A bad argument: a header field, pose, grid or map the crate cannot use (also a ValueError)."""
+
 class RecordingError(CodecError):
     """MCAP I/O failed or a recording is malformed."""
 
-class Message:
-    """A decoded message (``decode``) or a verified header (``decode_header``, whose ``tensors`` is empty)."""
+class _HeaderFields(TypedDict):
+    sender: int
+    seq: int
+    stamp_ns: int
+    pose: _Pose
+    altitude: float
+    grid: _Grid
+    window: int
 
-    @property
-    def tensors(self) -> dict[str, npt.NDArray[np.float32]]:
-        """Dequantised tensors by name, in table order (a new dict each access)."""
+@final
+class Header:
+    """The sender's metadata of one message (DESIGN.md §6); frozen, and valid once made.
+
+    ``sender`` is a u32 and ``seq``, ``stamp_ns`` (capture time, ns) are u64; ``pose`` is the sender's
+    ground frame in the world, ``altitude`` its camera height above the ground in metres (both finite);
+    ``grid`` is the BEV grid of the full-resolution maps in the sender's ground frame (finite, positive
+    resolution, non-empty extent); ``window`` is the HLFDC window M ≥ 1 (``low`` is pooled by M).
+    Anything else raises :class:`InvalidArgumentError` naming the field. Equal headers hash alike.
+    """
+
+    #: The field names in wire order, which are the constructor's keyword arguments.
+    FIELDS: ClassVar[tuple[str, ...]]
+
+    def __new__(
+        cls,
+        *,
+        sender: int,
+        seq: int,
+        stamp_ns: int,
+        pose: _Numbers,
+        altitude: float,
+        grid: _Numbers,
+        window: int,
+    ) -> Self: ...
     @property
     def sender(self) -> int: ...
     @property
@@ -61,16 +151,39 @@ class Message:
     @property
     def stamp_ns(self) -> int: ...
     @property
-    def pose(self) -> Pose:
-        """The sender's ground-frame pose in the world."""
+    def pose(self) -> _Pose: ...
     @property
     def altitude(self) -> float: ...
     @property
-    def grid(self) -> Grid:
-        """The BEV grid of the full-resolution tensors, in the sender's ground frame."""
+    def grid(self) -> _Grid: ...
     @property
-    def window(self) -> int:
-        """HLFDC window M."""
+    def window(self) -> int: ...
+    def as_dict(self) -> _HeaderFields:
+        """``{field: value}`` in wire order; ``Header(**h.as_dict()) == h``."""
+    def replace(
+        self,
+        *,
+        sender: int = ...,
+        seq: int = ...,
+        stamp_ns: int = ...,
+        pose: _Numbers = ...,
+        altitude: float = ...,
+        grid: _Numbers = ...,
+        window: int = ...,
+    ) -> Header:
+        """A copy with the given fields changed, checked as the constructor checks."""
+    def __eq__(self, value: object, /) -> bool: ...
+    def __hash__(self) -> int: ...
+
+@final
+class Message:
+    """A decoded message (``decode``) or a verified header (``decode_header``, whose ``tensors`` is empty)."""
+
+    @property
+    def header(self) -> Header: ...
+    @property
+    def tensors(self) -> dict[str, npt.NDArray[np.float32]]:
+        """Dequantised tensors by name, in table order (a new dict each access)."""
     @property
     def nbytes(self) -> int:
         """Size of the message on the wire."""
@@ -80,55 +193,73 @@ class Message:
     def compressed(self) -> bool:
         """Whether the payload was zstd-compressed."""
     @property
-    def tensor_specs(self) -> list[tuple[str, Literal["f32", "f16", "int8"], tuple[int, ...], int]]:
+    def tensor_specs(self) -> list[tuple[str, _Quant, tuple[int, ...], int]]:
         """``(name, dtype, shape, payload_bytes)`` per tensor; payload bytes are uncompressed."""
 
 def encode(
-    tensors: dict[str, npt.NDArray[np.float32]],
+    tensors: Mapping[str, npt.ArrayLike],
+    header: Header,
     *,
-    sender: int,
-    seq: int,
-    stamp_ns: int,
-    pose: Pose,
-    altitude: float,
-    grid: Grid,
-    window: int,
-    quant: Literal["f32", "f16", "int8"] = "f32",
+    quant: _Quant = "f32",
     zstd_level: int = 0,
 ) -> bytes:
-    """Encodes float32 ``[C, Y, X]`` tensors into one message.
+    """Encodes ``[C, Y, X]`` maps (any numeric arrays, cast to float32) and ``header`` into one message.
 
-    int8 is per-channel affine over axis 0; ``zstd_level`` 0 means no compression, 1..=22 a zstd level.
+    int8 is per-channel affine over axis 0; ``zstd_level`` 0 means no compression, 1..=``MAX_ZSTD_LEVEL``
+    a zstd level. Any named tensors go (the format carries any); every problem is an :class:`EncodeError`.
     """
 
-def decode(data: bytes) -> Message:
+def decode(data: bytes | bytearray) -> Message:
     """Verifies and decodes a message; raises a ``CodecError`` subclass on bad input."""
 
-def decode_header(data: bytes) -> Message:
+def decode_header(data: bytes | bytearray) -> Message:
     """Verifies a message (structure, limits, checksum) without dequantising its tensors."""
 
-def warp(features: npt.NDArray[_Float], src_pose: Pose, dst_pose: Pose, grid: Grid) -> npt.NDArray[_Float]:
+def grid_shape(grid: _Numbers) -> tuple[int, int]:
+    """``(Y, X)`` cells of a grid: its extents over its resolution, rounded (as ``BevGrid.shape``)."""
+
+@overload
+def warp(
+    features: npt.NDArray[np.float64], src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+) -> npt.NDArray[np.float64]: ...
+@overload
+def warp(
+    features: npt.ArrayLike, src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+) -> npt.NDArray[np.float32]:
     """``[C, Y, X]`` map of the sender (``src_pose``) resampled in the receiver's frame (``dst_pose``).
 
     Bilinear, cell-centre convention, zeros outside; ``features``' ``(Y, X)`` must match ``grid``.
+    float64 maps are warped in float64, every other numeric map in float32.
     """
 
+@overload
 def warp_adjoint(
-    grad: npt.NDArray[_Float], src_pose: Pose, dst_pose: Pose, grid: Grid
-) -> npt.NDArray[_Float]:
+    grad: npt.NDArray[np.float64], src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+) -> npt.NDArray[np.float64]: ...
+@overload
+def warp_adjoint(
+    grad: npt.ArrayLike, src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+) -> npt.NDArray[np.float32]:
     """The exact transpose of ``warp``: ``[C, Y, X]`` receiver-frame gradient → sender frame."""
 
+def collab_topic(sender: int) -> str:
+    """The MCAP topic of a sender's collaboration messages, ``/uav/<sender>/collab`` (DESIGN.md §7)."""
+
+def sender_of_topic(topic: str) -> int | None:
+    """The sender of a ``/uav/<id>/collab`` topic as :func:`collab_topic` writes it, None for any other."""
+
+@final
 class Recorder:
     """Writes a chunked, zstd-compressed MCAP recording; writes a metadata record ``name`` on creation."""
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         path: str | PathLike[str],
-        metadata: dict[str, str],
+        metadata: Mapping[str, str],
         *,
         name: str = "session",
         chunk_size: int = 1048576,
-    ) -> None: ...
+    ) -> Self: ...
     def write(self, data: bytes, log_time_ns: int, *, topic: str | None = None) -> None:
         """Records a wire message on ``topic`` (default ``/uav/<sender>/collab``); a bad message raises
         its decode error."""
@@ -136,7 +267,7 @@ class Recorder:
         self, topic: str, schema_name: str, schema_json: str, message_json: bytes, log_time_ns: int
     ) -> None:
         """Records a JSON message on ``topic`` whose ``jsonschema`` schema is ``schema_json``."""
-    def add_metadata(self, name: str, values: dict[str, str]) -> None: ...
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None: ...
     def close(self) -> None:
         """Finishes the file (summary, footer); calling it again does nothing."""
     @property
@@ -149,10 +280,11 @@ class Recorder:
         traceback: TracebackType | None = None,
     ) -> bool: ...
 
+@final
 class RecordingReader:
     """Everything readable from an MCAP recording, read linearly (the summary section is not needed)."""
 
-    def __init__(self, path: str | PathLike[str]) -> None: ...
+    def __new__(cls, path: str | PathLike[str]) -> Self: ...
     @property
     def metadata(self) -> dict[str, dict[str, str]]: ...
     @property

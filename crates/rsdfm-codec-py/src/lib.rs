@@ -1,20 +1,27 @@
 //! `rsdfm._codec`: thin PyO3 bindings of the `rsdfm-codec` crate (API: `python/rsdfm/_codec.pyi`).
 //!
+//! Every argument is checked here or by the crate, once: Python callers hand values straight through.
 //! Every heavy call (encode, decode, warp, recording I/O) runs with the GIL released. Contiguous input
 //! arrays are read in place while the GIL is released (numpy's read-only borrow is held), so callers must
 //! not write to an array from another thread while it is being encoded or warped.
 
 use numpy::ndarray::Array3;
-use numpy::{Element, IntoPyArray, PyArray1, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
+use numpy::{
+    AllowTypeChange, Element, IntoPyArray, PyArray1, PyArray3, PyArrayLike3, PyArrayMethods,
+    PyUntypedArrayMethods,
+};
 use pyo3::create_exception;
-use pyo3::exceptions::PyException;
+use pyo3::exceptions::{PyException, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict, PyList, PyTuple};
-use rsdfm_codec::recording::{Recorder, RecorderOptions, Recording};
+use pyo3::sync::PyOnceLock;
+use pyo3::types::{PyBytes, PyDict, PyList, PyMapping, PyTuple, PyType};
+use rsdfm_codec::recording::{self, Recorder, RecorderOptions, Recording};
 use rsdfm_codec::warp::{Sample, WarpPlan};
 use rsdfm_codec::wire::{self, DecodedMessage, EncodeOptions, Header, MessageInfo, TensorView};
 use rsdfm_codec::{CodecError as Error, Dtype, Grid, Pose};
+use std::borrow::Cow;
 use std::collections::BTreeMap;
+use std::hash::{DefaultHasher, Hash, Hasher};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -49,7 +56,34 @@ create_exception!(rsdfm._codec, InvalidMessageError, CodecError, "The message is
 create_exception!(rsdfm._codec, EncodeError, CodecError, "encode() was given input it cannot represent.");
 create_exception!(rsdfm._codec, RecordingError, CodecError, "MCAP I/O failed or a recording is malformed.");
 
-/// The Python exception of a crate error (invalid arguments raise the base `CodecError`).
+/// `InvalidArgumentError(CodecError, ValueError)`, made on first use: `create_exception!` takes one base.
+static INVALID_ARGUMENT: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+
+fn invalid_argument_type(py: Python<'_>) -> PyResult<&Bound<'_, PyType>> {
+    let made = INVALID_ARGUMENT.get_or_try_init(py, || -> PyResult<Py<PyType>> {
+        let bases = PyTuple::new(py, [py.get_type::<CodecError>(), py.get_type::<PyValueError>()])?;
+        let namespace = PyDict::new(py);
+        namespace.set_item("__module__", "rsdfm._codec")?;
+        namespace.set_item(
+            "__doc__",
+            "A bad argument: a header field, pose, grid or map the crate cannot use (also a ValueError).",
+        )?;
+        let class = py.get_type::<PyType>().call1(("InvalidArgumentError", bases, namespace))?;
+        Ok(class.cast_into::<PyType>()?.unbind())
+    })?;
+    Ok(made.bind(py))
+}
+
+/// An `InvalidArgumentError` carrying `text`.
+fn invalid_argument(text: impl Into<String>) -> PyErr {
+    let text = text.into();
+    Python::attach(|py| match invalid_argument_type(py) {
+        Ok(class) => PyErr::from_type(class.clone(), text),
+        Err(failed) => failed,
+    })
+}
+
+/// The Python exception of a crate error: one class per variant (the mapping the `.pyi` documents).
 fn to_py(e: Error) -> PyErr {
     let text = e.to_string();
     match e {
@@ -61,20 +95,200 @@ fn to_py(e: Error) -> PyErr {
         Error::InvalidMessage(_) => InvalidMessageError::new_err(text),
         Error::Encode(_) => EncodeError::new_err(text),
         Error::Recording(_) => RecordingError::new_err(text),
-        Error::InvalidArgument(_) => CodecError::new_err(text),
+        Error::InvalidArgument(_) => invalid_argument(text),
     }
 }
 
-type PoseTuple = (f64, f64, f64);
-type GridTuple = (f64, f64, f64, f64, f64);
+// --- arguments ------------------------------------------------------------------------------------
 
-fn pose_of(p: PoseTuple) -> Pose {
-    Pose { x: p.0, y: p.1, yaw: p.2 }
+fn repr(value: &Bound<'_, PyAny>) -> String {
+    value.repr().map_or_else(|_| "<unprintable>".to_string(), |r| r.to_string())
 }
 
-fn grid_of(g: GridTuple) -> Grid {
-    Grid { x_min: g.0, x_max: g.1, y_min: g.2, y_max: g.3, resolution: g.4 }
+/// An unsigned integer field (a Python int or a numpy integer) that fits `bits` bits.
+fn unsigned<T: TryFrom<i128>>(field: &str, value: &Bound<'_, PyAny>, bits: u32) -> PyResult<T> {
+    value.extract::<i128>().ok().and_then(|v| T::try_from(v).ok()).ok_or_else(|| {
+        invalid_argument(format!("{field} must be an integer in [0, 2^{bits}), got {}", repr(value)))
+    })
 }
+
+/// A real number (the crate checks that it is finite where that matters).
+fn number(field: &str, value: &Bound<'_, PyAny>) -> PyResult<f64> {
+    value.extract::<f64>().map_err(|_| invalid_argument(format!("{field} must be a number, got {}", repr(value))))
+}
+
+/// `N` real numbers from any sequence (tuple, list, 1-D array); `meaning` names them for the error.
+fn numbers<const N: usize>(field: &str, value: &Bound<'_, PyAny>, meaning: &str) -> PyResult<[f64; N]> {
+    value
+        .extract::<Vec<f64>>()
+        .ok()
+        .and_then(|v| <[f64; N]>::try_from(v).ok())
+        .ok_or_else(|| invalid_argument(format!("{field} must be {N} numbers {meaning}, got {}", repr(value))))
+}
+
+fn pose_of(field: &str, value: &Bound<'_, PyAny>) -> PyResult<Pose> {
+    numbers(field, value, "(x, y, yaw)").map(Pose::from_array)
+}
+
+fn grid_of(value: &Bound<'_, PyAny>) -> PyResult<Grid> {
+    numbers("grid", value, "(x_min, x_max, y_min, y_max, resolution)").map(Grid::from_array)
+}
+
+/// What `value` is, for an error about it: its shape if it has one, else its type.
+fn described(value: &Bound<'_, PyAny>) -> String {
+    match value.getattr("shape") {
+        Ok(shape) => format!("shape {}", repr(&shape)),
+        Err(_) => value.get_type().name().map_or_else(|_| "?".to_string(), |n| n.to_string()),
+    }
+}
+
+/// `value` as a `[C, Y, X]` float32 array (numpy casts other numeric dtypes), or `error` naming `what`.
+fn float32_map<'py>(
+    what: &str,
+    value: &Bound<'py, PyAny>,
+    error: fn(String) -> PyErr,
+) -> PyResult<PyArrayLike3<'py, f32, AllowTypeChange>> {
+    value
+        .extract()
+        .map_err(|_| error(format!("{what} must be a 3-D [C, Y, X] array of numbers, got {}", described(value))))
+}
+
+/// The values of a 3-D array in C order: borrowed when contiguous, else copied once.
+fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArray3<'_, T>) -> PyResult<Cow<'a, [T]>> {
+    if array.is_c_contiguous() {
+        Ok(Cow::Borrowed(array.as_slice().map_err(|e| CodecError::new_err(e.to_string()))?))
+    } else {
+        Ok(Cow::Owned(array.as_array().iter().copied().collect()))
+    }
+}
+
+// --- the header -----------------------------------------------------------------------------------
+
+/// The field names of a header, in wire order.
+const HEADER_FIELDS: [&str; 7] = ["sender", "seq", "stamp_ns", "pose", "altitude", "grid", "window"];
+
+/// The sender's metadata carried by every message, valid by construction.
+#[pyclass(frozen, eq, module = "rsdfm._codec", name = "Header")]
+#[derive(PartialEq)]
+struct PyHeader(Header);
+
+#[pymethods]
+impl PyHeader {
+    #[new]
+    #[pyo3(signature = (*, sender, seq, stamp_ns, pose, altitude, grid, window))]
+    fn new(
+        sender: &Bound<'_, PyAny>,
+        seq: &Bound<'_, PyAny>,
+        stamp_ns: &Bound<'_, PyAny>,
+        pose: &Bound<'_, PyAny>,
+        altitude: &Bound<'_, PyAny>,
+        grid: &Bound<'_, PyAny>,
+        window: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let header = Header {
+            sender: unsigned("sender", sender, 32)?,
+            seq: unsigned("seq", seq, 64)?,
+            stamp_ns: unsigned("stamp_ns", stamp_ns, 64)?,
+            pose: pose_of("pose", pose)?,
+            altitude: number("altitude", altitude)?,
+            grid: grid_of(grid)?,
+            window: unsigned("window", window, 32)?,
+        };
+        match header.problem() {
+            Some(problem) => Err(invalid_argument(problem)),
+            None => Ok(PyHeader(header)),
+        }
+    }
+
+    /// The field names, in wire order (the keyword arguments of the constructor).
+    #[classattr]
+    #[pyo3(name = "FIELDS")]
+    fn fields(py: Python<'_>) -> PyResult<Py<PyTuple>> {
+        Ok(PyTuple::new(py, HEADER_FIELDS)?.unbind())
+    }
+
+    #[getter]
+    fn sender(&self) -> u32 {
+        self.0.sender
+    }
+    #[getter]
+    fn seq(&self) -> u64 {
+        self.0.seq
+    }
+    #[getter]
+    fn stamp_ns(&self) -> u64 {
+        self.0.stamp_ns
+    }
+    #[getter]
+    fn pose(&self) -> (f64, f64, f64) {
+        let p = self.0.pose;
+        (p.x, p.y, p.yaw)
+    }
+    #[getter]
+    fn altitude(&self) -> f64 {
+        self.0.altitude
+    }
+    #[getter]
+    fn grid(&self) -> (f64, f64, f64, f64, f64) {
+        let g = self.0.grid;
+        (g.x_min, g.x_max, g.y_min, g.y_max, g.resolution)
+    }
+    #[getter]
+    fn window(&self) -> u32 {
+        self.0.window
+    }
+
+    /// `{field: value}` in wire order; `Header(**h.as_dict()) == h`.
+    fn as_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let h = &self.0;
+        let dict = PyDict::new(py);
+        dict.set_item("sender", h.sender)?;
+        dict.set_item("seq", h.seq)?;
+        dict.set_item("stamp_ns", h.stamp_ns)?;
+        dict.set_item("pose", self.pose())?;
+        dict.set_item("altitude", h.altitude)?;
+        dict.set_item("grid", self.grid())?;
+        dict.set_item("window", h.window)?;
+        Ok(dict)
+    }
+
+    /// A copy with some fields changed, checked as the constructor checks.
+    #[pyo3(signature = (**changes))]
+    fn replace<'py>(
+        &self,
+        py: Python<'py>,
+        changes: Option<&Bound<'py, PyDict>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let fields = self.as_dict(py)?;
+        if let Some(changes) = changes {
+            fields.update(changes.as_mapping())?;
+        }
+        py.get_type::<PyHeader>().call((), Some(&fields))
+    }
+
+    fn __hash__(&self) -> u64 {
+        let h = &self.0;
+        let mut hasher = DefaultHasher::new();
+        (h.sender, h.seq, h.stamp_ns, h.window).hash(&mut hasher);
+        // + 0.0 maps -0.0 to 0.0: equal headers hash alike (the values are finite by construction).
+        for v in h.pose.to_array().into_iter().chain([h.altitude]).chain(h.grid.to_array()) {
+            (v + 0.0).to_bits().hash(&mut hasher);
+        }
+        hasher.finish()
+    }
+
+    fn __repr__(&self) -> String {
+        let h = &self.0;
+        let (p, g) = (h.pose.to_array(), h.grid.to_array());
+        format!(
+            "Header(sender={}, seq={}, stamp_ns={}, pose=({:?}, {:?}, {:?}), altitude={:?}, \
+             grid=({:?}, {:?}, {:?}, {:?}, {:?}), window={})",
+            h.sender, h.seq, h.stamp_ns, p[0], p[1], p[2], h.altitude, g[0], g[1], g[2], g[3], g[4], h.window
+        )
+    }
+}
+
+// --- messages -------------------------------------------------------------------------------------
 
 /// A decoded (or header-only) message.
 #[pyclass(frozen, module = "rsdfm._codec", name = "Message")]
@@ -85,40 +299,14 @@ struct Message {
 
 #[pymethods]
 impl Message {
+    #[getter]
+    fn header(&self) -> PyHeader {
+        PyHeader(self.info.header)
+    }
     /// Tensors by name, float32 arrays in table order (empty for `decode_header`).
     #[getter]
     fn tensors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         self.tensors.bind(py).copy()
-    }
-    #[getter]
-    fn sender(&self) -> u32 {
-        self.info.header.sender
-    }
-    #[getter]
-    fn seq(&self) -> u64 {
-        self.info.header.seq
-    }
-    #[getter]
-    fn stamp_ns(&self) -> u64 {
-        self.info.header.stamp_ns
-    }
-    #[getter]
-    fn pose(&self) -> PoseTuple {
-        let p = self.info.header.pose;
-        (p.x, p.y, p.yaw)
-    }
-    #[getter]
-    fn altitude(&self) -> f64 {
-        self.info.header.altitude
-    }
-    #[getter]
-    fn grid(&self) -> GridTuple {
-        let g = self.info.header.grid;
-        (g.x_min, g.x_max, g.y_min, g.y_max, g.resolution)
-    }
-    #[getter]
-    fn window(&self) -> u32 {
-        self.info.header.window
     }
     /// Size of the message on the wire, bytes.
     #[getter]
@@ -163,41 +351,35 @@ impl Message {
     }
 }
 
-/// Encodes float32 tensors `[C, Y, X]` and the sender's header into one wire message.
+/// The names of every tensor encoding, in wire-code order.
+fn quant_names() -> Vec<&'static str> {
+    (0u8..).map_while(Dtype::from_code).map(Dtype::name).collect()
+}
+
+/// Encodes `[C, Y, X]` maps (cast to float32) and the sender's header into one wire message.
 #[pyfunction]
-#[pyo3(signature = (tensors, *, sender, seq, stamp_ns, pose, altitude, grid, window, quant = "f32", zstd_level = 0))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (tensors, header, *, quant = "f32", zstd_level = 0))]
 fn encode<'py>(
     py: Python<'py>,
-    tensors: &Bound<'py, PyDict>,
-    sender: u32,
-    seq: u64,
-    stamp_ns: u64,
-    pose: PoseTuple,
-    altitude: f64,
-    grid: GridTuple,
-    window: u32,
+    tensors: &Bound<'py, PyMapping>,
+    header: &Bound<'py, PyHeader>,
     quant: &str,
-    zstd_level: i32,
+    zstd_level: i64,
 ) -> PyResult<Bound<'py, PyBytes>> {
     let dtype = Dtype::from_name(quant).ok_or_else(|| {
-        EncodeError::new_err(format!("unknown quant '{quant}' (expected f32, f16 or int8)"))
+        EncodeError::new_err(format!("unknown quant '{quant}' (expected one of {})", quant_names().join(", ")))
     })?;
-    let mut names = Vec::with_capacity(tensors.len());
-    let mut arrays = Vec::with_capacity(tensors.len());
-    for (key, value) in tensors.iter() {
+    let options = EncodeOptions::new(dtype, zstd_level).map_err(to_py)?;
+    let items = tensors.items()?;
+    let mut names = Vec::with_capacity(items.len());
+    let mut arrays = Vec::with_capacity(items.len());
+    for item in items.iter() {
+        let (key, value) = item.extract::<(Bound<'py, PyAny>, Bound<'py, PyAny>)>()?;
         let name: String = key.extract().map_err(|_| EncodeError::new_err("tensor names must be str"))?;
-        let array = value.cast::<PyArray3<f32>>().map_err(|_| {
-            EncodeError::new_err(format!("tensor '{name}' must be a 3-D float32 numpy array [C, Y, X]"))
-        })?;
+        arrays.push(float32_map(&format!("tensor '{name}'"), &value, EncodeError::new_err)?);
         names.push(name);
-        arrays.push(array.readonly());
     }
-    // Contiguous arrays are read in place; others are copied once into C order.
-    let copies: Vec<Option<Vec<f32>>> = arrays
-        .iter()
-        .map(|a| if a.is_c_contiguous() { None } else { Some(a.as_array().iter().copied().collect()) })
-        .collect();
+    let values = arrays.iter().map(|a| c_order(a)).collect::<PyResult<Vec<_>>>()?;
     let shapes: Vec<[usize; 3]> = arrays
         .iter()
         .map(|a| {
@@ -205,17 +387,11 @@ fn encode<'py>(
             [s[0], s[1], s[2]]
         })
         .collect();
-    let mut views = Vec::with_capacity(arrays.len());
-    for (i, array) in arrays.iter().enumerate() {
-        let values = match &copies[i] {
-            Some(copy) => copy.as_slice(),
-            None => array.as_slice().map_err(|e| EncodeError::new_err(e.to_string()))?,
-        };
-        views.push(TensorView { name: &names[i], shape: &shapes[i], values });
-    }
-    let header = Header { sender, seq, stamp_ns, pose: pose_of(pose), altitude, grid: grid_of(grid), window };
-    let bytes =
-        py.detach(|| wire::encode(&header, &views, EncodeOptions { dtype, zstd_level })).map_err(to_py)?;
+    let views: Vec<TensorView<'_>> = (0..arrays.len())
+        .map(|i| TensorView { name: &names[i], shape: &shapes[i], values: &values[i] })
+        .collect();
+    let header = header.get().0;
+    let bytes = py.detach(|| wire::encode(&header, &views, options)).map_err(to_py)?;
     Ok(PyBytes::new(py, &bytes))
 }
 
@@ -228,51 +404,57 @@ fn message_of(py: Python<'_>, decoded: DecodedMessage) -> PyResult<Message> {
     Ok(Message { info: decoded.info, tensors: dict.unbind() })
 }
 
-/// Verifies and decodes a wire message; tensors come back as float32 arrays.
+/// Verifies and decodes a wire message (`bytes` or `bytearray`); tensors come back as float32 arrays.
 #[pyfunction]
-fn decode(py: Python<'_>, data: &[u8]) -> PyResult<Message> {
-    let decoded = py.detach(|| wire::decode(data)).map_err(to_py)?;
+fn decode(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
+    let decoded = py.detach(|| wire::decode(&data)).map_err(to_py)?;
     message_of(py, decoded)
 }
 
 /// Verifies a wire message (structure, limits, checksum) and returns its header; `.tensors` is empty.
 #[pyfunction]
-fn decode_header(py: Python<'_>, data: &[u8]) -> PyResult<Message> {
-    let info = py.detach(|| wire::decode_header(data)).map_err(to_py)?;
+fn decode_header(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
+    let info = py.detach(|| wire::decode_header(&data)).map_err(to_py)?;
     Ok(Message { info, tensors: PyDict::new(py).unbind() })
+}
+
+// --- SE(2) warp -----------------------------------------------------------------------------------
+
+/// `(Y, X)` cells of a grid `(x_min, x_max, y_min, y_max, resolution)`.
+#[pyfunction]
+fn grid_shape(grid: &Bound<'_, PyAny>) -> PyResult<(usize, usize)> {
+    grid_of(grid)?.shape().map_err(to_py)
+}
+
+/// The poses and grid of a warp call, checked.
+struct WarpArgs {
+    src: Pose,
+    dst: Pose,
+    grid: Grid,
+    adjoint: bool,
 }
 
 fn warp_typed<'py, T: Sample + Element>(
     py: Python<'py>,
-    features: &Bound<'py, PyArray3<T>>,
-    src_pose: PoseTuple,
-    dst_pose: PoseTuple,
-    grid: GridTuple,
-    adjoint: bool,
+    features: &numpy::PyReadonlyArray3<'py, T>,
+    args: &WarpArgs,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let readonly = features.readonly();
-    let shape = readonly.shape().to_vec();
-    let copy: Option<Vec<T>> =
-        if readonly.is_c_contiguous() { None } else { Some(readonly.as_array().iter().copied().collect()) };
-    let values = match &copy {
-        Some(copy) => copy.as_slice(),
-        None => readonly.as_slice().map_err(|e| CodecError::new_err(e.to_string()))?,
-    };
-    let grid = grid_of(grid);
+    let shape = features.shape().to_vec();
     // Checked before the plan is built: a wrong grid must not cost a plan's allocation for its cells.
-    let cells = grid.shape().map_err(to_py)?;
+    let cells = args.grid.shape().map_err(to_py)?;
     if cells != (shape[1], shape[2]) {
         return Err(to_py(Error::InvalidArgument(format!(
             "features of shape {shape:?} do not match the grid's {cells:?} cells"
         ))));
     }
+    let values = c_order(features)?;
     let out = py
         .detach(|| {
-            let plan = WarpPlan::<T>::new(pose_of(src_pose), pose_of(dst_pose), &grid)?;
-            if adjoint {
-                plan.apply_adjoint(values, shape[0])
+            let plan = WarpPlan::<T>::new(args.src, args.dst, &args.grid)?;
+            if args.adjoint {
+                plan.apply_adjoint(&values, shape[0])
             } else {
-                plan.apply(values, shape[0])
+                plan.apply(&values, shape[0])
             }
         })
         .map_err(to_py)?;
@@ -281,21 +463,23 @@ fn warp_typed<'py, T: Sample + Element>(
     Ok(array.into_pyarray(py).into_any())
 }
 
+/// float64 maps are warped in float64, every other numeric map in float32.
 fn warp_any<'py>(
     py: Python<'py>,
+    what: &str,
     features: &Bound<'py, PyAny>,
-    src_pose: PoseTuple,
-    dst_pose: PoseTuple,
-    grid: GridTuple,
+    src_pose: &Bound<'py, PyAny>,
+    dst_pose: &Bound<'py, PyAny>,
+    grid: &Bound<'py, PyAny>,
     adjoint: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
-    if let Ok(a) = features.cast::<PyArray3<f32>>() {
-        return warp_typed(py, a, src_pose, dst_pose, grid, adjoint);
+    let args =
+        WarpArgs { src: pose_of("src_pose", src_pose)?, dst: pose_of("dst_pose", dst_pose)?, grid: grid_of(grid)?, adjoint };
+    if let Ok(array) = features.cast::<PyArray3<f64>>() {
+        return warp_typed(py, &array.readonly(), &args);
     }
-    if let Ok(a) = features.cast::<PyArray3<f64>>() {
-        return warp_typed(py, a, src_pose, dst_pose, grid, adjoint);
-    }
-    Err(CodecError::new_err("warp needs a 3-D float32 or float64 numpy array [C, Y, X]"))
+    let array = float32_map(what, features, invalid_argument)?;
+    warp_typed::<f32>(py, &array, &args)
 }
 
 /// Warps `features` `[C, Y, X]` from the sender's ground frame (`src_pose`) into the receiver's (`dst_pose`).
@@ -303,11 +487,11 @@ fn warp_any<'py>(
 fn warp<'py>(
     py: Python<'py>,
     features: &Bound<'py, PyAny>,
-    src_pose: PoseTuple,
-    dst_pose: PoseTuple,
-    grid: GridTuple,
+    src_pose: &Bound<'py, PyAny>,
+    dst_pose: &Bound<'py, PyAny>,
+    grid: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    warp_any(py, features, src_pose, dst_pose, grid, false)
+    warp_any(py, "features", features, src_pose, dst_pose, grid, false)
 }
 
 /// The exact adjoint (transpose) of `warp` for the same poses and grid.
@@ -315,11 +499,25 @@ fn warp<'py>(
 fn warp_adjoint<'py>(
     py: Python<'py>,
     grad: &Bound<'py, PyAny>,
-    src_pose: PoseTuple,
-    dst_pose: PoseTuple,
-    grid: GridTuple,
+    src_pose: &Bound<'py, PyAny>,
+    dst_pose: &Bound<'py, PyAny>,
+    grid: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    warp_any(py, grad, src_pose, dst_pose, grid, true)
+    warp_any(py, "grad", grad, src_pose, dst_pose, grid, true)
+}
+
+// --- recordings -----------------------------------------------------------------------------------
+
+/// The MCAP topic of a sender's collaboration messages, `/uav/<sender>/collab`.
+#[pyfunction]
+fn collab_topic(sender: u32) -> String {
+    recording::collab_topic(sender)
+}
+
+/// The sender of a `/uav/<id>/collab` topic, None for any other topic.
+#[pyfunction]
+fn sender_of_topic(topic: &str) -> Option<u32> {
+    recording::sender_of_collab_topic(topic)
 }
 
 /// Writes a session's MCAP recording; a context manager.
@@ -345,9 +543,10 @@ impl PyRecorder {
 
 #[pymethods]
 impl PyRecorder {
-    /// `chunk_size`: uncompressed bytes per MCAP chunk (a killed writer loses at most the open chunk).
+    /// `chunk_size`: uncompressed bytes per MCAP chunk (a killed writer loses at most the open chunk);
+    /// 1 MiB, written out so that the signature Python sees shows it.
     #[new]
-    #[pyo3(signature = (path, metadata, *, name = "session", chunk_size = 1 << 20))]
+    #[pyo3(signature = (path, metadata, *, name = "session", chunk_size = 1048576))]
     fn new(
         py: Python<'_>,
         path: PathBuf,
@@ -498,8 +697,12 @@ fn _codec(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(encode, m)?)?;
     m.add_function(wrap_pyfunction!(decode, m)?)?;
     m.add_function(wrap_pyfunction!(decode_header, m)?)?;
+    m.add_function(wrap_pyfunction!(grid_shape, m)?)?;
     m.add_function(wrap_pyfunction!(warp, m)?)?;
     m.add_function(wrap_pyfunction!(warp_adjoint, m)?)?;
+    m.add_function(wrap_pyfunction!(collab_topic, m)?)?;
+    m.add_function(wrap_pyfunction!(sender_of_topic, m)?)?;
+    m.add_class::<PyHeader>()?;
     m.add_class::<Message>()?;
     m.add_class::<PyRecorder>()?;
     m.add_class::<PyRecordingReader>()?;
@@ -512,8 +715,12 @@ fn _codec(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("InvalidMessageError", py.get_type::<InvalidMessageError>())?;
     m.add("EncodeError", py.get_type::<EncodeError>())?;
     m.add("RecordingError", py.get_type::<RecordingError>())?;
+    m.add("InvalidArgumentError", invalid_argument_type(py)?)?;
     m.add("FORMAT_VERSION", wire::FORMAT_VERSION)?;
     m.add("MAGIC", PyBytes::new(py, &wire::MAGIC))?;
     m.add("MESSAGE_ENCODING", wire::MESSAGE_ENCODING)?;
+    m.add("MAX_ZSTD_LEVEL", wire::MAX_ZSTD_LEVEL)?;
+    m.add("QUANTS", PyTuple::new(py, quant_names())?)?;
+    m.add("MCAP_MAGIC", PyBytes::new(py, recording::MCAP_MAGIC))?;
     Ok(())
 }

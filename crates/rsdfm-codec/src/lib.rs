@@ -1,7 +1,7 @@
 //! rsdfm-codec: the only path between UAVs in RS-DFM.
 //!
-//! - [`wire`]: the versioned collaboration message (header, tensor table, payload, CRC-32), see
-//!   `docs/wire-format.md`;
+//! - [`wire`]: the versioned collaboration message (header, tensor table, payload, CRC-32), specified
+//!   in the crate's `wire-format.md` ([`recording::COLLAB_SCHEMA_DATA`]);
 //! - [`quant`]: f32 / f16 / per-channel affine int8 tensor encodings;
 //! - [`warp`]: the SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame and its
 //!   exact adjoint;
@@ -22,5 +22,5 @@ pub use quant::Dtype;
 pub use wire::{
     decode, decode_header, decode_header_with_limits, decode_with_limits, encode, DecodeLimits,
     DecodedMessage, DecodedTensor, EncodeOptions, Header, MessageInfo, TensorSpec, TensorView,
-    FORMAT_VERSION, MAGIC, MESSAGE_ENCODING,
+    FORMAT_VERSION, MAGIC, MAX_ZSTD_LEVEL, MESSAGE_ENCODING,
 };

@@ -21,17 +21,26 @@ use std::path::Path;
 pub const COLLAB_SCHEMA_NAME: &str = "rsdfm.CollabMessage";
 /// Schema encoding of the collaboration channels: the schema data is the spec, as Markdown.
 pub const COLLAB_SCHEMA_ENCODING: &str = "rsdfm-wire-spec";
-/// Schema data of the collaboration channels: `docs/wire-format.md`, the normative spec of the messages
-/// (DESIGN.md §7: schema = the spec), so a recording carries the description of its own bytes.
-pub const COLLAB_SCHEMA_DATA: &str = include_str!("../../../docs/wire-format.md");
+/// Schema data of the collaboration channels: the crate's `wire-format.md`, the normative spec of the
+/// messages (DESIGN.md §7: schema = the spec), so a recording carries the description of its own bytes.
+pub const COLLAB_SCHEMA_DATA: &str = include_str!("../wire-format.md");
+/// The first bytes of every MCAP file (MCAP spec, "Magic").
+pub const MCAP_MAGIC: &[u8] = mcap::MAGIC;
 /// Message encoding of JSON channels.
 pub const JSON_ENCODING: &str = "json";
 /// Schema encoding of JSON channels.
 pub const JSONSCHEMA_ENCODING: &str = "jsonschema";
 
-/// The topic of sender `sender`'s collaboration messages.
+/// The topic of sender `sender`'s collaboration messages: `/uav/<sender>/collab`.
 pub fn collab_topic(sender: u32) -> String {
     format!("/uav/{sender}/collab")
+}
+
+/// The sender whose collaboration topic `topic` is (the inverse of [`collab_topic`]); `None` for every
+/// other topic, including spellings `collab_topic` never writes (`/uav/007/collab`, `/uav/+7/collab`).
+pub fn sender_of_collab_topic(topic: &str) -> Option<u32> {
+    let id = topic.strip_prefix("/uav/")?.strip_suffix("/collab")?;
+    id.parse().ok().filter(|&sender| collab_topic(sender) == topic)
 }
 
 fn recording_error(context: &str, e: impl std::fmt::Display) -> CodecError {

@@ -1,4 +1,5 @@
-//! The collaboration message, wire format version 1 (docs/wire-format.md is the normative spec).
+//! The collaboration message, wire format version 1 (`wire-format.md` at the crate root is the normative
+//! spec; `docs/wire-format.md` of the repository is the same file).
 //!
 //! ```text
 //! fixed header (124 B) | tensor table (variable) | payload (raw or one zstd frame) | CRC-32 (4 B)
@@ -28,6 +29,8 @@ pub const FLAG_ZSTD: u16 = 1;
 pub const MAX_NDIM: usize = 4;
 /// Longest tensor name in bytes.
 pub const MAX_NAME_LEN: usize = 255;
+/// Highest zstd level of a payload ([`EncodeOptions::zstd_level`] 0 leaves it raw).
+pub const MAX_ZSTD_LEVEL: i32 = 22;
 
 /// The sender's metadata carried by every message.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,7 +52,10 @@ pub struct Header {
 }
 
 impl Header {
-    fn problem(&self) -> Option<String> {
+    /// Why this header cannot go on the wire, if it cannot: non-finite pose or altitude, an unusable grid
+    /// ([`Grid::problem`]) or a zero window. [`encode`] reports it as [`CodecError::Encode`], a decoder as
+    /// [`CodecError::InvalidMessage`].
+    pub fn problem(&self) -> Option<String> {
         if !self.pose.is_finite() {
             return Some(format!("pose {:?} has non-finite values", self.pose.to_array()));
         }
@@ -79,8 +85,21 @@ pub struct TensorView<'a> {
 pub struct EncodeOptions {
     /// Storage type of every tensor.
     pub dtype: Dtype,
-    /// 0: raw payload; 1..=22: one zstd frame at that level.
+    /// 0: raw payload; 1..=[`MAX_ZSTD_LEVEL`]: one zstd frame at that level.
     pub zstd_level: i32,
+}
+
+impl EncodeOptions {
+    /// Options that store every tensor as `dtype` and the payload raw (`zstd_level` 0) or as one zstd
+    /// frame at level 1..=[`MAX_ZSTD_LEVEL`]; any other level is [`CodecError::Encode`].
+    pub fn new(dtype: Dtype, zstd_level: i64) -> Result<Self> {
+        match i32::try_from(zstd_level) {
+            Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => Ok(EncodeOptions { dtype, zstd_level: level }),
+            _ => Err(CodecError::Encode(format!(
+                "zstd level must be 0 (off) or 1..={MAX_ZSTD_LEVEL}, got {zstd_level}"
+            ))),
+        }
+    }
 }
 
 impl Default for EncodeOptions {
@@ -156,18 +175,13 @@ pub struct DecodedMessage {
 /// Encodes one message. Fails with [`CodecError::Encode`] on bad input: non-finite values or header
 /// fields, an unusable grid, empty/duplicate/overlong names, shapes that do not match the values, more
 /// than [`MAX_NDIM`] dimensions, tensors the default [`DecodeLimits`] would reject, or a zstd level
-/// outside 0..=22.
+/// outside 0..=[`MAX_ZSTD_LEVEL`].
 pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOptions) -> Result<Vec<u8>> {
     let limits = DecodeLimits::default();
     if let Some(problem) = header.problem() {
         return Err(CodecError::Encode(problem));
     }
-    if !(0..=22).contains(&options.zstd_level) {
-        return Err(CodecError::Encode(format!(
-            "zstd level must be 0 (off) or 1..=22, got {}",
-            options.zstd_level
-        )));
-    }
+    let options = EncodeOptions::new(options.dtype, options.zstd_level.into())?;
     if tensors.len() > limits.max_tensors {
         return Err(CodecError::Encode(format!(
             "{} tensors, more than the decoder's limit of {}",

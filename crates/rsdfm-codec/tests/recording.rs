@@ -4,7 +4,8 @@ mod common;
 
 use common::{sample_header, views, Rng};
 use rsdfm_codec::recording::{
-    collab_topic, Recorder, RecorderOptions, Recording, COLLAB_SCHEMA_ENCODING, COLLAB_SCHEMA_NAME,
+    collab_topic, sender_of_collab_topic, Recorder, RecorderOptions, Recording, COLLAB_SCHEMA_ENCODING,
+    COLLAB_SCHEMA_NAME,
 };
 use rsdfm_codec::{encode, CodecError, Dtype, EncodeOptions, FORMAT_VERSION, MESSAGE_ENCODING};
 use std::collections::BTreeMap;
@@ -98,8 +99,7 @@ fn round_trip_channels_metadata_and_messages() {
 fn the_collab_schema_is_the_wire_format_spec() {
     let (bytes, _) = session_bytes("schema");
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-    let spec =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/wire-format.md")).unwrap();
+    let spec = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/wire-format.md")).unwrap();
     assert!(spec.lines().next().unwrap().ends_with(&format!("wire format version {FORMAT_VERSION}")));
     let collab: Vec<_> = summary.channels.values().filter(|c| c.topic.ends_with("/collab")).collect();
     assert_eq!(collab.len(), 2);
@@ -172,4 +172,25 @@ fn a_damaged_chunk_is_skipped_with_a_warning() {
     // Later messages on a channel whose record was in the damaged chunk are kept via the summary's copy.
     assert_eq!(recording.messages.len(), expected.len() - lost);
     assert!(lost > 0 && recording.channels.len() == 3);
+}
+
+#[test]
+fn the_sender_of_a_collab_topic_is_the_inverse_of_collab_topic() {
+    for sender in [0, 7, 42, u32::MAX] {
+        assert_eq!(sender_of_collab_topic(&collab_topic(sender)), Some(sender));
+    }
+    assert_eq!(collab_topic(7), "/uav/7/collab");
+    for other in [
+        "/uav/7/local",
+        "/uav//collab",
+        "/uav/007/collab",
+        "/uav/+7/collab",
+        "/uav/-7/collab",
+        "/uav/4294967296/collab",
+        "/uav/7/collab/",
+        "uav/7/collab",
+        "/tf",
+    ] {
+        assert_eq!(sender_of_collab_topic(other), None, "{other}");
+    }
 }

@@ -142,6 +142,14 @@ fn encode_rejects_bad_input() {
     for zstd_level in [-1, 23] {
         assert!(is_encode_error(encode(&header, &[good], EncodeOptions { dtype: Dtype::F32, zstd_level })));
     }
+    for zstd_level in [-1, 23, i64::from(i32::MAX) + 1, i64::MIN] {
+        let options = EncodeOptions::new(Dtype::F16, zstd_level);
+        assert!(matches!(options, Err(CodecError::Encode(ref e)) if e.ends_with(&format!("got {zstd_level}"))));
+    }
+    for zstd_level in [0, 1, 22] {
+        let expected = EncodeOptions { dtype: Dtype::F16, zstd_level: zstd_level as i32 };
+        assert_eq!(EncodeOptions::new(Dtype::F16, zstd_level), Ok(expected));
+    }
     let mut bad = header;
     bad.pose.yaw = f64::NAN;
     assert!(is_encode_error(encode(&bad, &[good], options)));

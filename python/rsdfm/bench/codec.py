@@ -20,9 +20,12 @@ import struct
 import time
 import zlib
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from rsdfm.codec import Header
 
 # Paper-size workload (DESIGN.md §4): long range [-75, 75]² m at 0.75 m, C = 64, HLFDC window M = 4.
 PAPER_GRID = (-75.0, 75.0, -75.0, 75.0, 0.75)
@@ -75,19 +78,11 @@ def numpy_quantise_int8(values: np.ndarray) -> bytes:
     return scale.astype("<f4").tobytes() + zero_point.astype(np.int8).tobytes() + codes.tobytes()
 
 
-def numpy_encode(
-    tensors: Mapping[str, np.ndarray],
-    *,
-    sender: int,
-    seq: int,
-    stamp_ns: int,
-    pose: tuple[float, float, float],
-    altitude: float,
-    grid: tuple[float, float, float, float, float],
-    window: int,
-    quant: str = "f32",
-) -> bytes:
-    """A whole uncompressed message (wire format v1) from numpy and ``struct``: the crate's bytes exactly."""
+def numpy_encode(tensors: Mapping[str, np.ndarray], header: Header, quant: str = "f32") -> bytes:
+    """A whole uncompressed message (wire format v1) from numpy and ``struct``: the crate's bytes exactly.
+
+    Only ``header``'s field values are taken from the crate; the packing is this function's own.
+    """
     table, payload = [], []
     for name, array in tensors.items():
         values = np.ascontiguousarray(array, dtype=np.float32)
@@ -108,23 +103,23 @@ def numpy_encode(
         )
         payload.append(data)
     payload_len = sum(map(len, payload))
-    header = _HEADER.pack(
+    fixed = _HEADER.pack(
         b"RSDF",
         1,
         0,
-        sender,
-        seq,
-        stamp_ns,
-        *pose,
-        altitude,
-        *grid,
-        window,
+        header.sender,
+        header.seq,
+        header.stamp_ns,
+        *header.pose,
+        header.altitude,
+        *header.grid,
+        header.window,
         len(table),
         0,
         payload_len,
         payload_len,
     )
-    body = b"".join([header, *table, *payload])
+    body = b"".join([fixed, *table, *payload])
     return body + struct.pack("<I", zlib.crc32(body))
 
 
@@ -181,7 +176,7 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         "high": bev_features(rng, half, rows, cols),
         "low": bev_features(rng, half, rows // WINDOW, cols // WINDOW),
     }
-    header = dict(
+    header = codec.Header(
         sender=1, seq=7, stamp_ns=1_000_000_000, pose=SRC_POSE, altitude=60.0, grid=PAPER_GRID, window=WINDOW
     )
     warp_input = bev_features(rng, CHANNELS, rows, cols)
@@ -189,8 +184,8 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
     theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, PAPER_GRID)).float()[None]
     copies = {name: np.empty_like(array) for name, array in tensors.items()}
     warp_copy = np.empty_like(warp_input)
-    messages = {quant: codec.encode(tensors, **header, quant=quant) for quant in ("f32", "f16", "int8")}
-    messages["int8+zstd"] = codec.encode(tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL)
+    messages = {quant: codec.encode(tensors, header, quant=quant) for quant in ("f32", "f16", "int8")}
+    messages["int8+zstd"] = codec.encode(tensors, header, quant="int8", zstd_level=ZSTD_LEVEL)
 
     def torch_warp() -> torch.Tensor:
         with torch.no_grad():
@@ -207,14 +202,12 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         # The floor of any out-of-place warp: read the map once, write the output once.
         "memcpy_warp_input": lambda: np.copyto(warp_copy, warp_input),
         "memcpy_input": memcpy,
-        "encode_int8_numpy": lambda: numpy_encode(tensors, **header, quant="int8"),
+        "encode_int8_numpy": lambda: numpy_encode(tensors, header, quant="int8"),
     }
     for quant in ("int8", "f16", "f32"):
-        workloads[f"encode_{quant}"] = lambda q=quant: codec.encode(tensors, **header, quant=q)
+        workloads[f"encode_{quant}"] = lambda q=quant: codec.encode(tensors, header, quant=q)
         workloads[f"decode_{quant}"] = lambda q=quant: codec.decode(messages[q]).tensors
-    workloads["encode_int8_zstd"] = lambda: codec.encode(
-        tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL
-    )
+    workloads["encode_int8_zstd"] = lambda: codec.encode(tensors, header, quant="int8", zstd_level=ZSTD_LEVEL)
     workloads["decode_int8_zstd"] = lambda: codec.decode(messages["int8+zstd"]).tensors
 
     times = median_times(workloads, repeats, progress)
@@ -236,7 +229,7 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         "times_s": times,
         "targets": TARGETS,
         "checks": {
-            "numpy_encode_bytes_identical": numpy_encode(tensors, **header, quant="int8") == messages["int8"],
+            "numpy_encode_bytes_identical": numpy_encode(tensors, header, quant="int8") == messages["int8"],
             "warp_max_abs_diff_vs_torch": warp_error,
         },
         "workload": {

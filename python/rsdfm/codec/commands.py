@@ -1,25 +1,33 @@
-"""`rsdfm encode`, `rsdfm decode` and `rsdfm inspect`: the wire format from the command line.
+"""`rsdfm encode` and `rsdfm decode`, and what `rsdfm inspect` reads: the wire format from the command line.
 
-``rsdfm encode f.npz --quant int8 | rsdfm decode - -o g.npz`` round-trips a map pair through real message
-bytes. ``-`` is stdin/stdout; output files are written to a temporary file and renamed, so a failed run
-never destroys an existing file. A corrupt or malformed input is one line on stderr and exit 3.
+``rsdfm encode f.npz --quant int8 | rsdfm decode - -o g.npz`` round-trips maps through real message bytes.
+``-`` is stdin/stdout; output files are written to a temporary file and renamed, so a failed run never
+destroys an existing file. A corrupt or malformed input is one line on stderr and exit 3.
+
+`rsdfm inspect` is registered by :mod:`rsdfm.session.commands`, the layer that knows both plain and
+session recordings; it describes a message or a plain recording with :func:`described_input` here, which
+never imports torch. Like the wire format, these commands know no tensor names.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
-import json
 import os
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rsdfm.errors import InputError, UsageError
 
-# Header keys of the .npz form of a message, besides its tensors (written back by `decode`).
-HEADER_KEYS = ("pose", "altitude", "grid", "sender", "seq", "stamp_ns", "window")
+if TYPE_CHECKING:
+    import numpy as np
+
+    from rsdfm.codec import Header
+
 # Grid resolution assumed when an .npz carries no grid: the paper's long range, 0.75 m per cell.
 DEFAULT_RESOLUTION = 0.75
 
@@ -28,9 +36,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     encode = subparsers.add_parser(
         "encode",
         help="encode BEV maps (.npz) into one wire message",
-        description="Encode the maps `high` [C, Y, X] and `low` [C, Y/M, X/M] of an .npz into one message. "
-        "Optional keys: pose (3,), altitude, grid (5,), sender, seq, stamp_ns, window; without a grid the "
-        f"maps are centred on the sender at {DEFAULT_RESOLUTION} m per cell, without a window M = Y / Y_low.",
+        description="Encode every [C, Y, X] array of an .npz (e.g. HLFDC's `high` [C, Y, X] and `low` "
+        "[C, Y/M, X/M]) into one message; arrays named after a header field are the header: pose (3,), "
+        "altitude, grid (5,), sender, seq, stamp_ns, window. Without a grid the maps are centred on the "
+        f"sender at {DEFAULT_RESOLUTION} m per cell, sized to the largest map; without a window M is the "
+        "largest map's rows over the smallest's; other fields default to 0.",
     )
     encode.add_argument("input", metavar="IN", help="input .npz, or - for stdin")
     encode.add_argument("-o", "--output", default="-", metavar="OUT", help="message file, or - for stdout")
@@ -48,16 +58,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     decode.add_argument("input", metavar="IN", help="message file, or - for stdin")
     decode.add_argument("-o", "--output", default="-", metavar="OUT.npz", help="output .npz, or - for stdout")
     decode.set_defaults(handler=run_decode)
-
-    inspect = subparsers.add_parser(
-        "inspect",
-        help="describe a message or an MCAP recording",
-        description="A message: header, tensors, byte sizes and the ratio to an fp32 full BEV "
-        "(C = 2·C_high channels). A recording: channels, message counts, bytes per sender, time range.",
-    )
-    inspect.add_argument("input", metavar="FILE", help="message or .mcap file, or - for stdin")
-    inspect.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    inspect.set_defaults(handler=run_inspect)
 
 
 # --- I/O ------------------------------------------------------------------------------------------
@@ -104,79 +104,47 @@ def _name(path: str) -> str:
 # --- encode ---------------------------------------------------------------------------------------
 
 
-def load_message_npz(data: bytes, name: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``(tensors, header kwargs of rsdfm.codec.encode)`` from the bytes of an .npz; InputError if wrong."""
+def default_header_fields(maps: list[np.ndarray]) -> dict[str, Any]:
+    """The header fields an .npz may leave out, from its ``[C, Y, X]`` maps (see `rsdfm encode --help`)."""
+    by_cells = sorted(maps, key=lambda m: m.shape[1] * m.shape[2])
+    rows, cols = by_cells[-1].shape[1:]
+    half_x, half_y = cols * DEFAULT_RESOLUTION / 2, rows * DEFAULT_RESOLUTION / 2
+    return {
+        "sender": 0,
+        "seq": 0,
+        "stamp_ns": 0,
+        "pose": (0.0, 0.0, 0.0),
+        "altitude": 0.0,
+        "grid": (-half_x, half_x, -half_y, half_y, DEFAULT_RESOLUTION),
+        "window": max(rows // by_cells[0].shape[1], 1),
+    }
+
+
+def load_message_npz(data: bytes, name: str) -> tuple[dict[str, np.ndarray], Header]:
+    """``(tensors, header)`` from the bytes of an .npz in the form `rsdfm decode` writes.
+
+    Arrays named after a :class:`~rsdfm.codec.Header` field are the header, every other array a tensor;
+    the crate checks both (at :class:`~rsdfm.codec.Header` and at encode). InputError if it is not an .npz,
+    holds no ``[C, Y, X]`` map, or a header field is invalid.
+    """
     import zipfile
 
     import numpy as np
+
+    from rsdfm import codec
 
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             arrays = {key: npz[key] for key in npz.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise InputError(f"{name}: not a readable .npz ({exc})") from None
-
-    for key in ("high", "low"):
-        if key not in arrays:
-            raise InputError(f"{name}: missing array {key!r} (keys: {', '.join(sorted(arrays)) or 'none'})")
-    tensors = {key: value for key, value in arrays.items() if key not in HEADER_KEYS}
-    for key, value in tensors.items():
-        if value.ndim != 3 or value.dtype.kind not in "fiu":
-            raise InputError(
-                f"{name}: {key!r} must be a numeric [C, Y, X] array, got {value.dtype} {value.shape}"
-            )
-    high, low = tensors["high"], tensors["low"]
-    channels, rows, cols = high.shape
-
-    def scalar(key: str, default: Any, kind: str) -> Any:
-        if key not in arrays:
-            return default
-        value = arrays[key]
-        if value.size != 1 or value.dtype.kind not in kind:
-            expected = "an integer" if kind == "iu" else "a number"
-            raise InputError(f"{name}: {key!r} must be {expected}, got {value.dtype} {value.shape}")
-        return value.reshape(()).item()
-
-    def vector(key: str, default: tuple[float, ...]) -> tuple[float, ...]:
-        if key not in arrays:
-            return default
-        value = arrays[key]
-        if value.shape != (len(default),) or value.dtype.kind not in "fiu":
-            raise InputError(
-                f"{name}: {key!r} must be {len(default)} numbers, got {value.dtype} {value.shape}"
-            )
-        return tuple(float(v) for v in value)
-
-    half_x, half_y = cols * DEFAULT_RESOLUTION / 2, rows * DEFAULT_RESOLUTION / 2
-    grid = vector("grid", (-half_x, half_x, -half_y, half_y, DEFAULT_RESOLUTION))
-    window = scalar("window", rows // low.shape[1] if low.ndim == 3 and low.shape[1] else 0, "iu")
-    if window <= 0 or rows % window or cols % window:
-        raise InputError(f"{name}: window {window} does not divide the {rows}×{cols} grid of 'high'")
-    expected_low = (channels, rows // window, cols // window)
-    if low.shape != expected_low:
-        raise InputError(
-            f"{name}: 'low' must be high's grid / window {window}, i.e. {list(expected_low)}, "
-            f"got {list(low.shape)}"
-        )
-    header = {
-        "sender": scalar("sender", 0, "iu"),
-        "seq": scalar("seq", 0, "iu"),
-        "stamp_ns": scalar("stamp_ns", 0, "iu"),
-        "pose": vector("pose", (0.0, 0.0, 0.0)),
-        "altitude": float(scalar("altitude", 0.0, "fiu")),
-        "grid": grid,
-        "window": window,
-    }
-    from rsdfm.codec import grid_shape
-
-    try:
-        grid_cells = grid_shape(grid)
-    except ValueError as exc:
-        raise InputError(f"{name}: {exc}") from None
-    if grid_cells != (rows, cols):
-        raise InputError(
-            f"{name}: grid {grid} is {grid_cells[0]}×{grid_cells[1]} cells but 'high' is {rows}×{cols}"
-        )
+    tensors = {key: value for key, value in arrays.items() if key not in codec.Header.FIELDS}
+    maps = [value for value in tensors.values() if value.ndim == 3]
+    if not maps:
+        raise InputError(f"{name}: no [C, Y, X] map (keys: {', '.join(sorted(arrays)) or 'none'})")
+    given = {key: arrays[key].tolist() for key in codec.Header.FIELDS if key in arrays}
+    with codec.codec_errors_as_input_errors(name):
+        header = codec.Header(**(default_header_fields(maps) | given))
     return tensors, header
 
 
@@ -188,7 +156,7 @@ def run_encode(args: argparse.Namespace) -> int:
     name = _name(args.input)
     tensors, header = load_message_npz(read_input(args.input), name)
     with codec.codec_errors_as_input_errors(name):
-        data = codec.encode(tensors, **header, quant=args.quant, zstd_level=args.zstd)
+        data = codec.encode(tensors, header, quant=args.quant, zstd_level=args.zstd)
     write_output(args.output, data)
     return 0
 
@@ -197,19 +165,10 @@ def run_encode(args: argparse.Namespace) -> int:
 
 
 def message_npz_bytes(message: Any) -> bytes:
-    """The .npz form of a decoded message: its tensors and the header keys `rsdfm encode` reads."""
+    """The .npz form of a decoded message: its tensors and its header fields, as `rsdfm encode` reads."""
     import numpy as np
 
-    arrays: dict[str, Any] = dict(message.tensors)
-    arrays.update(
-        pose=np.asarray(message.pose, dtype=np.float64),
-        altitude=np.float64(message.altitude),
-        grid=np.asarray(message.grid, dtype=np.float64),
-        sender=np.uint32(message.sender),
-        seq=np.uint64(message.seq),
-        stamp_ns=np.uint64(message.stamp_ns),
-        window=np.uint32(message.window),
-    )
+    arrays = {**message.tensors, **{key: np.asarray(v) for key, v in message.header.as_dict().items()}}
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     return buffer.getvalue()
@@ -226,33 +185,31 @@ def run_decode(args: argparse.Namespace) -> int:
     return 0
 
 
-# --- inspect --------------------------------------------------------------------------------------
+# --- what `rsdfm inspect` reads -------------------------------------------------------------------
 
 
 def describe_message(data: bytes, name: str) -> dict[str, Any]:
-    """Header fields, tensor table and sizes of one message (checksum verified, nothing dequantised)."""
+    """Header fields, tensor table and sizes of one message (checksum verified, nothing dequantised).
+
+    The size is also compared with the same channels in fp32 on the header's full-resolution grid: for
+    HLFDC's ``high`` and ``low`` (C/2 channels each) that is the full fp32 BEV ``[C, Y, X]``, the paper's
+    baseline of the transmission ratio.
+    """
     from rsdfm import codec
 
     with codec.codec_errors_as_input_errors(name):
         message = codec.decode_header(data)
+        rows, cols = codec.grid_shape(message.header.grid)
     tensors = [
         {"name": t_name, "dtype": dtype, "shape": list(shape), "payload_bytes": payload}
         for t_name, dtype, shape, payload in message.tensor_specs
     ]
-    high = next((t for t in tensors if t["name"] == "high"), None)
-    # The paper's baseline: the full fp32 BEV F [C, Y, X] with C = 2·C_high (high and low halves).
-    full_bev_bytes = 2 * high["shape"][0] * high["shape"][1] * high["shape"][2] * 4 if high else None
+    full_bev_bytes = 4 * sum(tensor["shape"][0] for tensor in tensors) * rows * cols or None
     return {
         "kind": "message",
         "file": name,
         "version": message.version,
-        "sender": message.sender,
-        "seq": message.seq,
-        "stamp_ns": message.stamp_ns,
-        "pose": list(message.pose),
-        "altitude": message.altitude,
-        "grid": list(message.grid),
-        "window": message.window,
+        **message.header.as_dict(),
         "compressed": message.compressed,
         "tensors": tensors,
         "wire_bytes": message.nbytes,
@@ -262,7 +219,7 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
 
 
 def describe_recording(path: str, name: str) -> dict[str, Any]:
-    """Channels, message counts, bytes per sender and time range of an MCAP recording."""
+    """Channels, message counts, bytes per sender, time range and metadata of an MCAP recording."""
     from rsdfm import codec
 
     with codec.codec_errors_as_input_errors(name):
@@ -281,7 +238,7 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
                 stats["bytes"] += len(data)
         channels = [dict(channel) for channel in reader.channels]
         metadata = {key: dict(values) for key, values in reader.metadata.items()}
-    info: dict[str, Any] = {
+    return {
         "kind": "recording",
         "file": name,
         "file_bytes": Path(path).stat().st_size,
@@ -294,19 +251,45 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
         "truncated": reader.truncated,
         "warnings": list(reader.warnings),
     }
-    # A collaboration session's recording also says what each link did (rsdfm.session knows the layout).
-    from rsdfm.session.recording import SESSION_METADATA
-
-    if SESSION_METADATA in metadata:
-        from rsdfm.session.replay import describe_session
-
-        info["session"] = describe_session(Path(path))
-    return info
 
 
-def _message_table(info: dict[str, Any]) -> str:
+@contextlib.contextmanager
+def described_input(path: str) -> Iterator[tuple[dict[str, Any], Path | None]]:
+    """``(description, recording)`` of a message or MCAP file, or of stdin for ``-``.
+
+    ``recording`` is the path of the recording on disk while the context lasts (a piped one is spooled to
+    a temporary file, as the reader opens a path), so a caller can read it further; None for a message.
+    """
+    from rsdfm import codec
+
+    name = _name(path)
+    if path == "-":
+        data = read_input("-")
+        if not data.startswith(codec.MCAP_MAGIC):
+            yield describe_message(data, name), None
+            return
+        with tempfile.NamedTemporaryFile(suffix=".mcap") as spool:
+            spool.write(data)
+            spool.flush()
+            yield describe_recording(spool.name, name), Path(spool.name)
+        return
+    try:
+        with open(path, "rb") as file:
+            head = file.read(len(codec.MCAP_MAGIC))
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if head == codec.MCAP_MAGIC:
+        yield describe_recording(path, name), Path(path)
+    else:
+        yield describe_message(read_input(path), name), None
+
+
+def message_table(info: dict[str, Any]) -> str:
+    """The human form of :func:`describe_message`'s result."""
+    from rsdfm.codec import Header
+
     lines = [f"message {info['file']}  (format v{info['version']}, {info['wire_bytes']} bytes on the wire)"]
-    for key in ("sender", "seq", "stamp_ns", "pose", "altitude", "grid", "window", "compressed"):
+    for key in (*Header.FIELDS, "compressed"):
         lines.append(f"  {key:<12} {info[key]}")
     lines.append(f"  {'tensor':<8} {'dtype':<6} {'shape':<18} {'payload bytes':>13}")
     for tensor in info["tensors"]:
@@ -320,7 +303,8 @@ def _message_table(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _recording_table(info: dict[str, Any]) -> str:
+def recording_table(info: dict[str, Any]) -> str:
+    """The human form of :func:`describe_recording`'s result."""
     state = "TRUNCATED (read up to the last complete chunk)" if info["truncated"] else "complete"
     lines = [f"recording {info['file']}  ({info['file_bytes']} bytes, {info['messages']} messages, {state})"]
     if info["time_range_ns"]:
@@ -338,49 +322,6 @@ def _recording_table(info: dict[str, Any]) -> str:
             f"  sender {sender:<6} {stats['messages']:>6} messages {stats['bytes']:>12} bytes "
             f"({mean:.0f}/msg)"
         )
-    session = info.get("session")
-    if session is not None:
-        lines.append(
-            f"  session: {session['frames_recovered']} of {session['frames_configured']} frames recovered, "
-            f"{session['quant']} on the wire (zstd {session['zstd_level']}), "
-            f"checkpoint {session['checkpoint']}"
-        )
-        for sender, size in session["bytes_per_frame_by_sender"].items():
-            lines.append(f"  UAV {sender:<4} sends {size:.0f} bytes/frame")
-        for receiver, outcomes in session["link_outcomes_by_receiver"].items():
-            counts = ", ".join(f"{count} {status}" for status, count in sorted(outcomes.items()))
-            lines.append(f"  UAV {receiver:<4} received: {counts}")
     lines.extend(f"  metadata {key}: {values}" for key, values in info["metadata"].items())
     lines.extend(f"  warning: {warning}" for warning in info["warnings"])
     return "\n".join(lines)
-
-
-def run_inspect(args: argparse.Namespace) -> int:
-    from rsdfm import codec
-
-    name = _name(args.input)
-    if args.input == "-":
-        data = read_input("-")
-        if data.startswith(codec.MCAP_MAGIC):
-            # RecordingReader opens a path, so a piped recording is spooled to a temporary file first.
-            with tempfile.NamedTemporaryFile(suffix=".mcap") as spool:
-                spool.write(data)
-                spool.flush()
-                info = describe_recording(spool.name, name)
-        else:
-            info = describe_message(data, name)
-    else:
-        try:
-            with open(args.input, "rb") as file:
-                head = file.read(len(codec.MCAP_MAGIC))
-        except OSError as exc:
-            raise InputError(f"cannot read {args.input}: {exc.strerror or exc}") from None
-        if head == codec.MCAP_MAGIC:
-            info = describe_recording(args.input, name)
-        else:
-            info = describe_message(read_input(args.input), name)
-    if args.json:
-        print(json.dumps(info, indent=2))
-    else:
-        print(_message_table(info) if info["kind"] == "message" else _recording_table(info))
-    return 0

@@ -125,23 +125,13 @@ class _StraightThrough(torch.autograd.Function):
 
 
 def transmit(
-    tensors: Mapping[str, torch.Tensor],
-    *,
-    sender: int,
-    seq: int,
-    stamp_ns: int,
-    pose: Sequence[float],
-    altitude: float,
-    grid: Sequence[float],
-    window: int,
-    quant: str = "f32",
-    zstd_level: int = 0,
+    tensors: Mapping[str, torch.Tensor], header: codec.Header, *, quant: str = "f32", zstd_level: int = 0
 ) -> tuple[bytes, dict[str, torch.Tensor]]:
     """Send tensors through the wire format and back: encode with the crate, decode the bytes.
 
     Args:
         tensors: named maps ``[C_k, Y_k, X_k]`` in the sender's ground frame (``high``, ``low``, ...).
-        sender, seq, stamp_ns, pose, altitude, grid, window, quant, zstd_level: as :func:`rsdfm.codec.encode`.
+        header, quant, zstd_level: as :func:`rsdfm.codec.encode`.
 
     Returns:
         ``(message bytes, decoded tensors)``. Each decoded tensor has the value the receiver sees (exact for
@@ -149,18 +139,7 @@ def transmit(
         gradient: the identity to the input.
     """
     arrays = {name: tensor.detach().cpu().float().numpy() for name, tensor in tensors.items()}
-    data = codec.encode(
-        arrays,
-        sender=sender,
-        seq=seq,
-        stamp_ns=stamp_ns,
-        pose=pose,
-        altitude=altitude,
-        grid=grid,
-        window=window,
-        quant=quant,
-        zstd_level=zstd_level,
-    )
+    data = codec.encode(arrays, header, quant=quant, zstd_level=zstd_level)
     decoded = codec.decode(data).tensors
     received = {}
     for name, sent in tensors.items():

@@ -12,11 +12,20 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from rsdfm.geometry import BevGrid
+
+if TYPE_CHECKING:
+    from rsdfm.codec import Message
+
+#: Message tensors on the full-resolution grid: HLFDC's ``high``, the whole BEV ``full`` when HLFDC is
+#: off, and a UAV's own ``bev`` (recorded, never sent); ``low`` lives on that grid pooled by the window M.
+FULL_GRID_TENSORS = ("high", "full", "bev")
+COARSE_GRID_TENSORS = ("low",)
 
 
 def tensor_grid(name: str, grid: BevGrid, window: int) -> BevGrid:
@@ -32,6 +41,36 @@ class Sent:
 
     messages: list[bytes]
     decoded: dict[str, Tensor]  # name → [V, C_k, Y_k, X_k] in each sender's ground frame
+
+
+def check_bev_message(message: Message) -> None:
+    """Check that a decoded message's maps lie on its header's grid, as a receiver needs to warp them.
+
+    ``high``, ``full`` and ``bev`` must be ``[C, Y, X]`` with ``(Y, X)`` the header grid's cells; ``low``
+    must be ``[C, Y // M, X // M]`` with M the header's window. Works on ``decode`` and ``decode_header``
+    results alike (it reads ``tensor_specs``). The codec does not call it: the wire format itself carries
+    any named tensors.
+
+    Raises:
+        InvalidMessageError: a tensor of another name, another rank or another spatial shape.
+    """
+    from rsdfm import codec
+
+    header = message.header
+    rows, cols = codec.grid_shape(header.grid)  # a decoded header has a valid grid and a window ≥ 1
+    for name, _, shape, _ in message.tensor_specs:
+        if name in FULL_GRID_TENSORS:
+            cells, where = (rows, cols), f"grid {header.grid}"
+        elif name in COARSE_GRID_TENSORS:
+            cells = (rows // header.window, cols // header.window)
+            where = f"grid {header.grid} pooled by {header.window}"
+        else:
+            known = ", ".join(repr(n) for n in FULL_GRID_TENSORS + COARSE_GRID_TENSORS)
+            raise codec.InvalidMessageError(f"tensor {name!r} is not a BEV map (expected {known})")
+        if len(shape) != 3 or tuple(shape[1:]) != cells:
+            raise codec.InvalidMessageError(
+                f"tensor {name!r} has shape {list(shape)}, expected [C, {cells[0]}, {cells[1]}] on {where}"
+            )
 
 
 def send(
@@ -52,6 +91,7 @@ def send(
         tensors: name → ``[V, C_k, Y_k, X_k]``, one row per sending UAV, in its ground frame.
         senders: ``[V]`` UAV ids; ``ground_pose``: ``[V, 3]``; ``altitude``: ``[V]``.
     """
+    from rsdfm.codec import Header
     from rsdfm.codec.torch_ops import transmit
 
     messages: list[bytes] = []
@@ -59,17 +99,16 @@ def send(
     poses = ground_pose.detach().double().cpu().tolist()
     heights = altitude.detach().double().cpu().tolist()
     for v, sender in enumerate(senders):
-        data, received = transmit(
-            {name: t[v] for name, t in tensors.items()},
-            sender=int(sender),
+        header = Header(
+            sender=sender,
             seq=seq,
             stamp_ns=stamp_ns,
-            pose=tuple(poses[v]),
+            pose=poses[v],
             altitude=heights[v],
             grid=grid.as_tuple(),
             window=window,
-            quant=quant,
         )
+        data, received = transmit({name: t[v] for name, t in tensors.items()}, header, quant=quant)
         messages.append(data)
         for name, value in received.items():
             decoded[name].append(value)
@@ -99,9 +138,10 @@ def receive(data: bytes, ego_pose: Sequence[float], device: torch.device | str =
     from rsdfm import codec
 
     message = codec.decode(data)
-    grid = BevGrid(*message.grid)
+    header = message.header
+    grid = BevGrid(*header.grid)
     decoded = {name: torch.from_numpy(array)[None].to(device) for name, array in message.tensors.items()}
-    sender_pose = torch.tensor(message.pose, dtype=torch.float64)
+    sender_pose = torch.tensor(header.pose, dtype=torch.float64)
     return warp_to_receivers(
-        decoded, sender_pose, torch.as_tensor(ego_pose, dtype=torch.float64), grid, message.window
+        decoded, sender_pose, torch.as_tensor(ego_pose, dtype=torch.float64), grid, header.window
     )

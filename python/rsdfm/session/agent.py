@@ -57,7 +57,7 @@ def perceive(
     received = [exchange.receive(data, ego_pose) for data in peer_messages]
     outputs = model.heads(model.fuse(bev_ego, received))
     detection = model.decode_detections(outputs, EVAL_SCORE_THRESHOLD)[0]
-    peers = tuple(codec.decode_header(data).sender for data in peer_messages)
+    peers = tuple(codec.decode_header(data).header.sender for data in peer_messages)
     return Perception(
         boxes=detection["boxes"].double().numpy(),
         scores=detection["scores"].double().numpy(),
@@ -93,24 +93,19 @@ class UavAgent:
         """Encode one camera frame ``[3, H, W]``: returns (message for the peers, local BEV message)."""
         bev = self.model.encode_view(image[None], intrinsics[None], cam_to_world[None], ground_pose[None])
         pose = tuple(float(v) for v in ground_pose.double())
-
-        def encode(tensors: dict[str, Tensor], window: int, quant: str, zstd_level: int = 0) -> bytes:
-            return codec.encode(
-                {name: maps[0].numpy() for name, maps in tensors.items()},
-                sender=self.uav_id,
-                seq=seq,
-                stamp_ns=stamp_ns,
-                pose=pose,
-                altitude=float(altitude),
-                grid=self.model.grid.as_tuple(),
-                window=window,
-                quant=quant,
-                zstd_level=zstd_level,
-            )
-
-        message = encode(self.model.compress(bev), self.model.window, self.quant, self.zstd_level)
+        header = codec.Header(
+            sender=self.uav_id,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            pose=pose,
+            altitude=altitude,
+            grid=self.model.grid.as_tuple(),
+            window=self.model.window,
+        )
+        compressed = {name: maps[0].numpy() for name, maps in self.model.compress(bev).items()}
+        message = codec.encode(compressed, header, quant=self.quant, zstd_level=self.zstd_level)
         # The local BEV is lossless (f32, window 1): replay must see exactly what the agent fused.
-        local = encode({LOCAL_BEV: bev}, 1, "f32")
+        local = codec.encode({LOCAL_BEV: bev[0].numpy()}, header.replace(window=1))
         self._bev, self._pose = bev, pose
         return message, local
 

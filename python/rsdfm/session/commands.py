@@ -1,9 +1,15 @@
-"""Subcommands of collaboration sessions: `rsdfm demo` and `rsdfm replay`."""
+"""Subcommands of collaboration sessions: `rsdfm demo`, `rsdfm replay` and `rsdfm inspect`.
+
+`rsdfm inspect` lives here because this layer knows both kinds of recording: the codec describes any
+message or recording, and a session recording (told apart by its metadata) also gets what its links did.
+Only that last part imports torch and the model.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,6 +38,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--checkpoint", type=Path, help="use this checkpoint file instead of the recorded path"
     )
     replay.set_defaults(handler=run_replay)
+
+    inspect = subparsers.add_parser(
+        "inspect",
+        help="describe a message or an MCAP recording",
+        description="A message: header, tensors, byte sizes and the ratio to an fp32 full BEV "
+        "(the same channels on the header's grid). A recording: channels, message counts, bytes per "
+        "sender, time range; a session recording also: frames, bytes per frame and link outcomes.",
+    )
+    inspect.add_argument("input", metavar="FILE", help="message or .mcap file, or - for stdin")
+    inspect.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    inspect.set_defaults(handler=run_inspect)
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -70,3 +87,39 @@ def run_replay(args: argparse.Namespace) -> int:
         args.json.write_text(text)
         print(f"detections  {args.json}  ({len(frames)} frames)")
     return 0
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    import json
+
+    from rsdfm.codec.commands import described_input, message_table, recording_table
+    from rsdfm.session.recording import SESSION_METADATA
+
+    with described_input(args.input) as (info, recording):
+        if recording is not None and SESSION_METADATA in info["metadata"]:
+            from rsdfm.session.replay import describe_session  # torch and the model: sessions only
+
+            info["session"] = describe_session(recording)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    elif info["kind"] == "message":
+        print(message_table(info))
+    else:
+        print(recording_table(info))
+        if "session" in info:
+            print(session_table(info["session"]))
+    return 0
+
+
+def session_table(session: dict[str, Any]) -> str:
+    """The human form of :func:`rsdfm.session.replay.describe_session`'s result."""
+    lines = [
+        f"  session: {session['frames_recovered']} of {session['frames_configured']} frames recovered, "
+        f"{session['quant']} on the wire (zstd {session['zstd_level']}), checkpoint {session['checkpoint']}"
+    ]
+    for sender, size in session["bytes_per_frame_by_sender"].items():
+        lines.append(f"  UAV {sender:<4} sends {size:.0f} bytes/frame")
+    for receiver, outcomes in session["link_outcomes_by_receiver"].items():
+        counts = ", ".join(f"{count} {status}" for status, count in sorted(outcomes.items()))
+        lines.append(f"  UAV {receiver:<4} received: {counts}")
+    return "\n".join(lines)

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from PIL import Image
 
 from rsdfm import codec
@@ -77,6 +76,8 @@ class SessionRecorder:
     """Writes a session's transcript; a context manager that closes the file on exit."""
 
     def __init__(self, path: Path, config: dict[str, Any], checkpoint: Path, checkpoint_sha256: str) -> None:
+        import torch  # here, not above: `rsdfm inspect` reads SESSION_METADATA without importing torch
+
         self._recorder = codec.Recorder(
             str(path),
             {

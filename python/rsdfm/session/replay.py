@@ -21,6 +21,7 @@ import torch
 
 from rsdfm import codec
 from rsdfm.errors import InputError, UsageError
+from rsdfm.models.exchange import check_bev_message
 from rsdfm.session.agent import LOCAL_BEV, Perception, perceive
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
 from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
@@ -121,7 +122,7 @@ def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> cod
     """
     try:
         message = codec.decode_header(data) if header_only else codec.decode(data)
-        codec.check_bev_message(message)
+        check_bev_message(message)
         return message
     except codec.CodecError as exc:
         warnings.warn(f"skipping {what}: {exc}", CorruptMessageWarning, stacklevel=3)
@@ -159,8 +160,8 @@ def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
                 elif _decode_or_warn(data, what, header_only=True) is not None:
                     peers.append(data)
             perceptions[uav] = {
-                "no_collab": perceive(model, bev, own.pose, []),
-                "rsdfm": perceive(model, bev, own.pose, peers),
+                "no_collab": perceive(model, bev, own.header.pose, []),
+                "rsdfm": perceive(model, bev, own.header.pose, peers),
             }
         frames.append(frame_detections_json(seq, frame["sample_token"], stamp, perceptions))
     return frames
