@@ -114,16 +114,16 @@ fn unsigned<T: TryFrom<i128>>(field: &str, value: &Bound<'_, PyAny>, bits: u32) 
 
 /// A real number (the crate checks that it is finite where that matters).
 fn number(field: &str, value: &Bound<'_, PyAny>) -> PyResult<f64> {
-    value.extract::<f64>().map_err(|_| invalid_argument(format!("{field} must be a number, got {}", repr(value))))
+    value
+        .extract::<f64>()
+        .map_err(|_| invalid_argument(format!("{field} must be a number, got {}", repr(value))))
 }
 
 /// `N` real numbers from any sequence (tuple, list, 1-D array); `meaning` names them for the error.
 fn numbers<const N: usize>(field: &str, value: &Bound<'_, PyAny>, meaning: &str) -> PyResult<[f64; N]> {
-    value
-        .extract::<Vec<f64>>()
-        .ok()
-        .and_then(|v| <[f64; N]>::try_from(v).ok())
-        .ok_or_else(|| invalid_argument(format!("{field} must be {N} numbers {meaning}, got {}", repr(value))))
+    value.extract::<Vec<f64>>().ok().and_then(|v| <[f64; N]>::try_from(v).ok()).ok_or_else(|| {
+        invalid_argument(format!("{field} must be {N} numbers {meaning}, got {}", repr(value)))
+    })
 }
 
 fn pose_of(field: &str, value: &Bound<'_, PyAny>) -> PyResult<Pose> {
@@ -148,9 +148,9 @@ fn float32_map<'py>(
     value: &Bound<'py, PyAny>,
     error: fn(String) -> PyErr,
 ) -> PyResult<PyArrayLike3<'py, f32, AllowTypeChange>> {
-    value
-        .extract()
-        .map_err(|_| error(format!("{what} must be a 3-D [C, Y, X] array of numbers, got {}", described(value))))
+    value.extract().map_err(|_| {
+        error(format!("{what} must be a 3-D [C, Y, X] array of numbers, got {}", described(value)))
+    })
 }
 
 /// The values of a 3-D array in C order: borrowed when contiguous, else copied once.
@@ -367,7 +367,10 @@ fn encode<'py>(
     zstd_level: i64,
 ) -> PyResult<Bound<'py, PyBytes>> {
     let dtype = Dtype::from_name(quant).ok_or_else(|| {
-        EncodeError::new_err(format!("unknown quant '{quant}' (expected one of {})", quant_names().join(", ")))
+        EncodeError::new_err(format!(
+            "unknown quant '{quant}' (expected one of {})",
+            quant_names().join(", ")
+        ))
     })?;
     let options = EncodeOptions::new(dtype, zstd_level).map_err(to_py)?;
     let items = tensors.items()?;
@@ -473,8 +476,12 @@ fn warp_any<'py>(
     grid: &Bound<'py, PyAny>,
     adjoint: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let args =
-        WarpArgs { src: pose_of("src_pose", src_pose)?, dst: pose_of("dst_pose", dst_pose)?, grid: grid_of(grid)?, adjoint };
+    let args = WarpArgs {
+        src: pose_of("src_pose", src_pose)?,
+        dst: pose_of("dst_pose", dst_pose)?,
+        grid: grid_of(grid)?,
+        adjoint,
+    };
     if let Ok(array) = features.cast::<PyArray3<f64>>() {
         return warp_typed(py, &array.readonly(), &args);
     }

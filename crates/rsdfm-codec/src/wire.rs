@@ -94,7 +94,9 @@ impl EncodeOptions {
     /// frame at level 1..=[`MAX_ZSTD_LEVEL`]; any other level is [`CodecError::Encode`].
     pub fn new(dtype: Dtype, zstd_level: i64) -> Result<Self> {
         match i32::try_from(zstd_level) {
-            Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => Ok(EncodeOptions { dtype, zstd_level: level }),
+            Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => {
+                Ok(EncodeOptions { dtype, zstd_level: level })
+            }
             _ => Err(CodecError::Encode(format!(
                 "zstd level must be 0 (off) or 1..={MAX_ZSTD_LEVEL}, got {zstd_level}"
             ))),

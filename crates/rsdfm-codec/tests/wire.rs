@@ -144,7 +144,9 @@ fn encode_rejects_bad_input() {
     }
     for zstd_level in [-1, 23, i64::from(i32::MAX) + 1, i64::MIN] {
         let options = EncodeOptions::new(Dtype::F16, zstd_level);
-        assert!(matches!(options, Err(CodecError::Encode(ref e)) if e.ends_with(&format!("got {zstd_level}"))));
+        assert!(
+            matches!(options, Err(CodecError::Encode(ref e)) if e.ends_with(&format!("got {zstd_level}")))
+        );
     }
     for zstd_level in [0, 1, 22] {
         let expected = EncodeOptions { dtype: Dtype::F16, zstd_level: zstd_level as i32 };

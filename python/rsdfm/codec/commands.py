@@ -26,7 +26,7 @@ from rsdfm.errors import InputError, UsageError
 if TYPE_CHECKING:
     import numpy as np
 
-    from rsdfm.codec import Header
+    from rsdfm.codec import Header, Message
 
 # Grid resolution assumed when an .npz carries no grid: the paper's long range, 0.75 m per cell.
 DEFAULT_RESOLUTION = 0.75
@@ -164,7 +164,7 @@ def run_encode(args: argparse.Namespace) -> int:
 # --- decode ---------------------------------------------------------------------------------------
 
 
-def message_npz_bytes(message: Any) -> bytes:
+def message_npz_bytes(message: Message) -> bytes:
     """The .npz form of a decoded message: its tensors and its header fields, as `rsdfm encode` reads."""
     import numpy as np
 
