@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from mcap.exceptions import EndOfFile
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.reader import NonSeekingReader, make_reader
 
 from rsdfm import codec
@@ -307,11 +307,15 @@ def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_p
         reader = codec.RecordingReader(str(partial))
         recovered = list(reader)
     assert reader.truncated and recovered
-    # PyPI's linear reader gets the same messages out of the cut file, then stops at the cut (see
-    # tests/test_codec_recording.py::reference_read for when it raises which).
+    # PyPI's linear reader gets the same messages out of the killed file, then stops where the writer died:
+    # at the open chunk, whose length the writer fills in only when it closes it (u64::MAX until then), or
+    # at the end of what was flushed (EndOfFile, or struct.error inside a fixed-width field).
     independent = 0
-    with open(partial, "rb") as file, pytest.raises((EndOfFile, struct.error)):
+    stops = (RecordLengthLimitExceeded, EndOfFile, struct.error)
+    with open(partial, "rb") as file, pytest.raises(stops) as stop:
         for _ in NonSeekingReader(file).iter_messages(log_time_order=False):
             independent += 1
+    if stop.type is RecordLengthLimitExceeded:
+        assert f"CHUNK record has length {2**64 - 1} " in str(stop.value)
     assert len(recovered) == independent
     assert not (out / "session.mcap").exists()
