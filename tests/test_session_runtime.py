@@ -7,6 +7,7 @@ import glob
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -20,7 +21,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.reader import NonSeekingReader, make_reader
 
 import rsdfm
 from rsdfm import codec
@@ -332,13 +334,9 @@ def test_cli_bad_inputs_are_one_line_errors(run_rsdfm, live_session: Path, tmp_p
         recorder.write(
             codec.encode(
                 {"high": np.zeros((2, 4, 4), np.float32), "low": np.zeros((2, 2, 2), np.float32)},
-                sender=1,
-                seq=0,
-                stamp_ns=0,
-                pose=(0, 0, 0),
-                altitude=30,
-                grid=(-2, 2, -2, 2, 1),
-                window=2,
+                codec.Header(
+                    sender=1, seq=0, stamp_ns=0, pose=(0, 0, 0), altitude=30, grid=(-2, 2, -2, 2, 1), window=2
+                ),
             ),
             0,
         )
@@ -386,13 +384,15 @@ def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_p
         reader = codec.RecordingReader(str(partial))
         recovered = list(reader)
     assert reader.truncated and recovered
-    # Every message PyPI's reader can get out of the cut file, ours gets too.
+    # PyPI's linear reader gets the same messages out of the killed file, then stops where the writer died:
+    # at the open chunk, whose length the writer fills in only when it closes it (u64::MAX until then), or
+    # at the end of what was flushed (EndOfFile, or struct.error inside a fixed-width field).
     independent = 0
-    with open(partial, "rb") as file:
-        try:
-            for _ in make_reader(file).iter_messages():
-                independent += 1
-        except Exception:  # the independent reader stops at the cut with its own error
-            pass
-    assert len(recovered) >= independent
+    stops = (RecordLengthLimitExceeded, EndOfFile, struct.error)
+    with open(partial, "rb") as file, pytest.raises(stops) as stop:
+        for _ in NonSeekingReader(file).iter_messages(log_time_order=False):
+            independent += 1
+    if stop.type is RecordLengthLimitExceeded:
+        assert f"CHUNK record has length {2**64 - 1} " in str(stop.value)
+    assert len(recovered) == independent
     assert not (out / "session.mcap").exists()
