@@ -75,7 +75,7 @@ def test_encode_fills_in_defaults(run_rsdfm, tmp_path: Path, bev_tensors) -> Non
 def test_inspect_message_json(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:
     message = tmp_path / "m.bin"
     assert run_rsdfm("encode", npz_path, "-o", message, "--quant", "int8").returncode == 0
-    result = run_rsdfm("inspect", message, "--json")
+    result = run_rsdfm("inspect", message, "--json", "-")
     assert result.returncode == 0, result.stderr.decode()
     info = json.loads(result.stdout)
     size = message.stat().st_size
@@ -98,13 +98,13 @@ def test_inspect_recording_json_complete_and_truncated(run_rsdfm, tmp_path: Path
                 data, _, _ = make_message(sender=sender, seq=frame)
                 recorder.write(data, 5_000 + 1_000 * frame + sender)
                 sizes[sender] += len(data)
-    info = json.loads(run_rsdfm("inspect", path, "--json").stdout)
+    info = json.loads(run_rsdfm("inspect", path, "--json", "-").stdout)
     assert info["kind"] == "recording" and not info["truncated"]
     assert info["senders"] == {str(s): {"messages": 4, "bytes": n} for s, n in sizes.items()}
     assert info["time_range_ns"] == [5_000, 8_002]
     assert {c["topic"]: c["count"] for c in info["channels"]} == {"/uav/0/collab": 4, "/uav/2/collab": 4}
 
-    piped = json.loads(run_rsdfm("inspect", "-", "--json", stdin=path.read_bytes()).stdout)
+    piped = json.loads(run_rsdfm("inspect", "-", "--json", "-", stdin=path.read_bytes()).stdout)
     assert piped["senders"] == info["senders"] and piped["file"] == "<stdin>"
 
     cut = tmp_path / "cut.mcap"
@@ -184,7 +184,7 @@ def test_failed_run_does_not_clobber_the_output(run_rsdfm, tmp_path: Path) -> No
 _IMPORTS_AFTER_INSPECT = """
 import sys
 from rsdfm.cli import main
-statuses = [main(["inspect", path, "--json"]) for path in sys.argv[1:]]
+statuses = [main(["inspect", path, "--json", "-"]) for path in sys.argv[1:]]
 print(statuses, sorted({name.split(".")[0] for name in sys.modules} & {"torch", "timm"}))
 """
 

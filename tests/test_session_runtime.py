@@ -318,7 +318,7 @@ def test_cli_replay_and_inspect_of_a_session(run_rsdfm, live_session: Path, tmp_
     for args in ((), ("--json", "-")):  # stdout by default, and for `-`: the JSON alone
         result = run_rsdfm("replay", live_session / "session.mcap", *args)
         assert result.returncode == 0 and json.loads(result.stdout) == live
-    result = run_rsdfm("inspect", live_session / "session.mcap", "--json")
+    result = run_rsdfm("inspect", live_session / "session.mcap", "--json", "-")
     assert result.returncode == 0, result.stderr.decode()
     info = json.loads(result.stdout)["session"]
     assert info["frames_recovered"] == 2 and not info["truncated"]

@@ -18,6 +18,7 @@ from rsdfm.commandline import (
     add_out_dir,
     add_quiet,
     positive_int,
+    read_input,
     say,
     write_json,
 )
@@ -63,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "sender, time range; a session recording also: frames, bytes per frame and link outcomes.",
     )
     inspect.add_argument("input", metavar="FILE", help="message or .mcap file, or - for stdin")
-    inspect.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    add_json(inspect, "the description as JSON instead of a table")
     inspect.set_defaults(handler=run_inspect)
 
 
@@ -105,18 +106,17 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_inspect(args: argparse.Namespace) -> int:
-    import json
-
-    from rsdfm.codec.commands import described_input, message_table, recording_table
+    from rsdfm.codec.describe import described_input, message_table, recording_table
     from rsdfm.session.recording import SESSION_METADATA
 
-    with described_input(args.input) as (info, recording):
+    piped = read_input(STDIO) if args.input == STDIO else None
+    with described_input("<stdin>" if piped is not None else args.input, piped) as (info, recording):
         if recording is not None and SESSION_METADATA in info["metadata"]:
             from rsdfm.session.replay import describe_session  # torch and the model: sessions only
 
             info["session"] = describe_session(recording)
-    if args.json:
-        print(json.dumps(info, indent=2))
+    if args.json is not None:
+        write_json(args.json, info)
     elif info["kind"] == "message":
         print(message_table(info))
     else:
