@@ -13,6 +13,7 @@ pub mod error;
 pub mod grid;
 pub mod quant;
 pub mod recording;
+mod simd;
 pub mod warp;
 pub mod wire;
 

@@ -14,8 +14,10 @@
 //! Every value then satisfies `|x − x̂| ≤ scale / 2` up to f32 rounding (below `10⁻⁴ · scale`).
 
 use crate::error::{CodecError, Result};
+use crate::simd::{as_uninit, vec_written_by, Isa};
 use half::f16;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// The storage type of one tensor on the wire; the discriminant is the wire code.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -67,9 +69,33 @@ impl Dtype {
     }
 }
 
+/// Payloads up to this size keep the requested zstd level's own parameters: zstd tunes its smallest
+/// inputs with a table of its own, and there the stronger match finders do pay off.
+const ZSTD_SMALL_PAYLOAD: usize = 16 << 10;
+
+/// The zstd level that compresses a payload of `len` bytes of `dtype` tensors as well as `level` does.
+///
+/// Int8 BEV codes are noise-like where they are not runs of the zero code, so the double-fast match
+/// finder of levels 2 and 3 finds nothing that level 1's single hash misses: on int8 planes above
+/// [`ZSTD_SMALL_PAYLOAD`] (synthetic paper-size maps and the demo's messages, 1 KiB to 1.3 MiB) level 1
+/// gives the smallest frames of the three, about 1.7× faster, and is used for them. Any level's frame
+/// decodes the same, so this changes no decoder.
+pub(crate) fn zstd_level(dtype: Dtype, len: usize, level: i32) -> i32 {
+    match (dtype, level) {
+        (Dtype::Int8, 2 | 3) if len > ZSTD_SMALL_PAYLOAD => 1,
+        _ => level,
+    }
+}
+
+/// Values per parallel task of the element-wise encodings (256 KiB of f32): rayon's cost per task is
+/// then negligible, and each task's input is still in cache when a second sweep over it runs.
+const ELEMENT_CHUNK: usize = 1 << 16;
+
 /// Appends the encoding of `values` (`channels` equal-length channels, channel-major) to `out`.
 ///
-/// Fails with [`CodecError::Encode`] on a non-finite value, or an f16 value outside the f16 range.
+/// Fails with [`CodecError::Encode`] on a non-finite value, or an f16 value outside the f16 range, and
+/// with [`CodecError::InvalidArgument`] when `values` does not split into `channels` channels; `out` is
+/// then unchanged.
 pub fn encode_into(
     dtype: Dtype,
     channels: usize,
@@ -77,94 +103,151 @@ pub fn encode_into(
     name: &str,
     out: &mut Vec<u8>,
 ) -> Result<()> {
-    let non_finite = |index: usize| {
-        CodecError::Encode(format!(
-            "tensor '{name}' has a non-finite value {} at flat index {index}",
-            values[index]
-        ))
-    };
-    // Int8 checks finiteness in the same sweep that finds each channel's range.
-    if dtype != Dtype::Int8 {
-        if let Some(index) = first_non_finite(values) {
-            return Err(non_finite(index));
-        }
-    }
-    let start = out.len();
+    encode_into_with(Isa::detect(), dtype, channels, values, name, out)
+}
+
+/// [`encode_into`] with the kernels of `isa`.
+fn encode_into_with(
+    isa: Isa,
+    dtype: Dtype,
+    channels: usize,
+    values: &[f32],
+    name: &str,
+    out: &mut Vec<u8>,
+) -> Result<()> {
+    check_channels(channels, values.len(), name)?;
     let len = dtype
         .encoded_len(channels, values.len())
         .ok_or_else(|| CodecError::Encode(format!("tensor '{name}' is too large")))?;
-    out.resize(start + len, 0);
-    let dst = &mut out[start..];
-    match dtype {
-        Dtype::F32 => {
-            dst.par_chunks_mut(4 * 4096).zip(values.par_chunks(4096)).for_each(|(d, v)| {
-                for (b, x) in d.chunks_exact_mut(4).zip(v) {
-                    b.copy_from_slice(&x.to_le_bytes());
-                }
-            });
-        }
-        Dtype::F16 => {
-            let overflow = dst
-                .par_chunks_mut(2 * 4096)
-                .zip(values.par_chunks(4096))
-                .map(|(d, v)| {
-                    let mut overflow = None;
-                    for (b, &x) in d.chunks_exact_mut(2).zip(v) {
-                        let h = f16::from_f32(x);
-                        if h.is_infinite() && overflow.is_none() {
-                            overflow = Some(x);
-                        }
-                        b.copy_from_slice(&h.to_le_bytes());
-                    }
-                    overflow
-                })
-                .find_any(|o| o.is_some())
-                .flatten();
-            if let Some(x) = overflow {
-                out.truncate(start);
-                return Err(CodecError::Encode(format!(
-                    "tensor '{name}' has a value {x} outside the f16 range (|x| < 65520)"
-                )));
-            }
-        }
-        Dtype::Int8 => {
-            if !encode_int8(channels, values, dst) {
-                out.truncate(start);
-                let index = first_non_finite(values).expect("a channel reported a non-finite value");
-                return Err(non_finite(index));
-            }
-        }
+    out.reserve(len);
+    let dst = &mut out.spare_capacity_mut()[..len];
+    let encoded = match dtype {
+        Dtype::F32 => encode_elementwise(values, dst, 4, |v, d| f32_encode(isa, v, d)),
+        Dtype::F16 => encode_elementwise(values, dst, 2, |v, d| f16_encode(isa, v, d)),
+        Dtype::Int8 => encode_int8(isa, channels, values, dst),
+    };
+    if encoded {
+        // SAFETY: `dst` is `out`'s spare capacity from `out.len()` on, `len` bytes long, and each
+        // encoder writes every byte of `dst` when it returns true (see their docs).
+        unsafe { out.set_len(out.len() + len) };
+        return Ok(());
+    }
+    // The encoders only tell that something is off; find the first culprit for the message.
+    if let Some(index) = first_non_finite(values) {
+        return Err(CodecError::Encode(format!(
+            "tensor '{name}' has a non-finite value {} at flat index {index}",
+            values[index]
+        )));
+    }
+    let x = values.iter().find(|x| !fits_f16(**x)).expect("only f16 rejects finite values");
+    Err(CodecError::Encode(format!("tensor '{name}' has a value {x} outside the f16 range (|x| < 65520)")))
+}
+
+/// Checks that `len` values split into `channels` channels of equal length.
+fn check_channels(channels: usize, len: usize, name: &str) -> Result<()> {
+    if (channels == 0 && len > 0) || (channels > 0 && !len.is_multiple_of(channels)) {
+        return Err(CodecError::InvalidArgument(format!(
+            "tensor '{name}' has {len} values, which do not split into {channels} channels"
+        )));
     }
     Ok(())
 }
 
+/// Whether f16 represents `x` as a finite value: `|x| < 65520`, above which it rounds to infinity.
+fn fits_f16(x: f32) -> bool {
+    x.abs() < 65520.0
+}
+
+/// Encodes `values` into `dst` (`width` bytes per value) in parallel chunks with `kernel`, which writes
+/// every byte of its chunk and tells whether the chunk's values are representable; so does this.
+fn encode_elementwise(
+    values: &[f32],
+    dst: &mut [MaybeUninit<u8>],
+    width: usize,
+    kernel: impl Fn(&[f32], &mut [MaybeUninit<u8>]) -> bool + Sync,
+) -> bool {
+    debug_assert_eq!(dst.len(), width * values.len());
+    dst.par_chunks_mut(width * ELEMENT_CHUNK)
+        .zip(values.par_chunks(ELEMENT_CHUNK))
+        .map(|(d, v)| kernel(v, d))
+        .reduce(|| true, |a, b| a && b)
+}
+
+/// Lanes of the vectorised scans: independent accumulators that the compiler maps to SIMD registers.
+const LANES: usize = 16;
+
+/// Whether every value is finite, in [`LANES`] independent lanes so that the scan vectorises.
+#[inline(always)]
+fn all_finite(values: &[f32]) -> bool {
+    // x · 0 is ±0 for finite x and NaN otherwise.
+    let mut acc = [0.0f32; LANES];
+    let chunks = values.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        let chunk: &[f32; LANES] = chunk.try_into().expect("chunks_exact yields LANES values");
+        for i in 0..LANES {
+            acc[i] += chunk[i] * 0.0;
+        }
+    }
+    acc.iter().chain(rest).all(|v| v * 0.0 == 0.0)
+}
+
 /// Index of the first NaN or infinity, if any.
 fn first_non_finite(values: &[f32]) -> Option<usize> {
-    const LANES: usize = 16;
-    // x · 0 is ±0 for finite x and NaN otherwise; independent lanes let the scan vectorise.
-    let has_non_finite = values.par_chunks(1 << 14).any(|block| {
-        let mut acc = [0.0f32; LANES];
-        let chunks = block.chunks_exact(LANES);
-        let rest = chunks.remainder();
-        for chunk in chunks {
-            let chunk: &[f32; LANES] = chunk.try_into().expect("chunks_exact yields LANES values");
-            for i in 0..LANES {
-                acc[i] += chunk[i] * 0.0;
-            }
-        }
-        acc.iter().chain(rest).any(|v| !(v * 0.0 == 0.0))
-    });
-    if has_non_finite {
-        values.iter().position(|v| !v.is_finite())
-    } else {
+    if values.par_chunks(ELEMENT_CHUNK).all(all_finite) {
         None
+    } else {
+        values.iter().position(|v| !v.is_finite())
     }
+}
+
+/// [`f32_encode_portable`] with the best instruction set.
+fn f32_encode(isa: Isa, src: &[f32], dst: &mut [MaybeUninit<u8>]) -> bool {
+    match isa {
+        Isa::Portable => f32_encode_portable(src, dst),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.f32_encode(src, dst),
+    }
+}
+
+/// Writes `src` into `dst` (4 bytes each) as little-endian f32; whether every value is finite.
+#[inline(always)]
+pub(crate) fn f32_encode_portable(src: &[f32], dst: &mut [MaybeUninit<u8>]) -> bool {
+    for (d, x) in dst.chunks_exact_mut(4).zip(src) {
+        for (d, b) in d.iter_mut().zip(x.to_le_bytes()) {
+            d.write(b);
+        }
+    }
+    all_finite(src)
+}
+
+/// [`f16_encode_portable`] with the best instruction set.
+fn f16_encode(isa: Isa, src: &[f32], dst: &mut [MaybeUninit<u8>]) -> bool {
+    match isa {
+        Isa::Portable => f16_encode_portable(src, dst),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.f16_encode(src, dst),
+    }
+}
+
+/// Writes `src` into `dst` (2 bytes each) as little-endian IEEE binary16, rounded to nearest-even (in
+/// software); whether every value [fits f16](fits_f16) (NaN does not).
+#[inline(always)]
+pub(crate) fn f16_encode_portable(src: &[f32], dst: &mut [MaybeUninit<u8>]) -> bool {
+    let mut fits = true;
+    for (d, &x) in dst.chunks_exact_mut(2).zip(src) {
+        fits &= fits_f16(x);
+        for (d, b) in d.iter_mut().zip(f16::from_f32_const(x).to_le_bytes()) {
+            d.write(b);
+        }
+    }
+    fits
 }
 
 /// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for one channel's values,
 /// or `None` if one of them is not finite.
 pub fn int8_params(values: &[f32]) -> Option<(f32, i8)> {
-    let (lo, hi) = range_with_zero(values)?;
+    let (lo, hi) = range_with_zero(Isa::detect(), values)?;
     Some(int8_params_of_range(lo, hi))
 }
 
@@ -185,19 +268,29 @@ fn int8_params_of_range(lo: f32, hi: f32) -> (f32, i8) {
     (scale, zero_point as i8)
 }
 
-/// `(min(min x, 0), max(max x, 0))`, or `None` if a value is not finite; one sweep in 16 independent
-/// lanes so that it vectorises.
-fn range_with_zero(values: &[f32]) -> Option<(f32, f32)> {
-    const LANES: usize = 16;
+/// [`range_with_zero_portable`] with the best instruction set.
+fn range_with_zero(isa: Isa, values: &[f32]) -> Option<(f32, f32)> {
+    match isa {
+        Isa::Portable => range_with_zero_portable(values),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.range_with_zero(values),
+    }
+}
+
+/// `(min(min x, 0), max(max x, 0))`, or `None` if a value is not finite; one sweep in [`LANES`]
+/// independent lanes so that it vectorises.
+#[inline(always)]
+pub(crate) fn range_with_zero_portable(values: &[f32]) -> Option<(f32, f32)> {
     let (mut lo, mut hi, mut nan_if_non_finite) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
     let chunks = values.chunks_exact(LANES);
     let rest = chunks.remainder();
     for chunk in chunks {
         let chunk: &[f32; LANES] = chunk.try_into().expect("chunks_exact yields LANES values");
         for i in 0..LANES {
+            // NaN, which min and max skip, is caught by the finiteness lanes.
             lo[i] = lo[i].min(chunk[i]);
             hi[i] = hi[i].max(chunk[i]);
-            // x · 0 is ±0 for finite x and NaN for ±∞ and NaN (which min/max would skip).
+            // x · 0 is ±0 for finite x and NaN for ±∞ and NaN.
             nan_if_non_finite[i] += chunk[i] * 0.0;
         }
     }
@@ -214,7 +307,7 @@ fn range_with_zero(values: &[f32]) -> Option<(f32, f32)> {
 const ROUNDING_BIAS: f32 = 8_388_608.0;
 
 /// The int8 code of `x`: `clamp(round_half_even(x · inv_scale + zero_point), −128, 127)` in f32.
-#[inline]
+#[inline(always)]
 fn quantise_int8(x: f32, inv_scale: f32, offset: f32) -> i8 {
     // offset = zero_point + 512 puts the code range at [384, 639]; clamping there and adding 2²³ leaves
     // the rounded code + 512 in the low 10 mantissa bits (a form that vectorises).
@@ -222,12 +315,31 @@ fn quantise_int8(x: f32, inv_scale: f32, offset: f32) -> i8 {
     ((biased.to_bits() & 0x3FF) as i32 - 512) as i8
 }
 
-/// Writes the int8 encoding of `values` into `dst` (exactly [`Dtype::encoded_len`] long); `false` if a
-/// value is not finite (`dst` is then partly written).
+/// [`quantise_portable`] with the best instruction set.
+fn quantise(isa: Isa, x: &[f32], q: &mut [MaybeUninit<u8>], scale: f32, zero_point: i8) {
+    match isa {
+        Isa::Portable => quantise_portable(x, q, scale, zero_point),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.quantise(x, q, scale, zero_point),
+    }
+}
+
+/// Writes the int8 codes of one channel `x` with parameters `(scale, zero_point)` into `q` (one byte
+/// per value).
+#[inline(always)]
+pub(crate) fn quantise_portable(x: &[f32], q: &mut [MaybeUninit<u8>], scale: f32, zero_point: i8) {
+    let (inv_scale, offset) = (1.0 / scale, f32::from(zero_point) + 512.0);
+    for (q, &x) in q.iter_mut().zip(x) {
+        q.write(quantise_int8(x, inv_scale, offset) as u8);
+    }
+}
+
+/// Writes the int8 encoding of `values` into `dst` (exactly [`Dtype::encoded_len`] long, `values`
+/// already split into `channels` channels): every byte, and true, unless a value is not finite.
 ///
 /// Each channel is swept twice back to back, for its range and then for its codes, so the second sweep
 /// reads a channel that is still in cache: one pass over the input from memory.
-fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) -> bool {
+fn encode_int8(isa: Isa, channels: usize, values: &[f32], dst: &mut [MaybeUninit<u8>]) -> bool {
     if channels == 0 {
         return true;
     }
@@ -240,21 +352,20 @@ fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) -> bool {
             .par_chunks_mut(per_channel)
             .zip(values.par_chunks(per_channel))
             .map(|(q, x)| {
-                let (scale, zero_point) = int8_params(x)?;
-                let inv_scale = 1.0 / scale;
-                let offset = f32::from(zero_point) + 512.0;
-                for (q, &x) in q.iter_mut().zip(x) {
-                    *q = quantise_int8(x, inv_scale, offset) as u8;
-                }
+                let (lo, hi) = range_with_zero(isa, x)?;
+                let (scale, zero_point) = int8_params_of_range(lo, hi);
+                quantise(isa, x, q, scale, zero_point);
                 Some((scale, zero_point))
             })
             .collect()
     };
     let Some(params) = params else { return false };
     let (scale_bytes, zero_bytes) = params_bytes.split_at_mut(4 * channels);
-    for (i, &(scale, zero_point)) in params.iter().enumerate() {
-        scale_bytes[4 * i..4 * i + 4].copy_from_slice(&scale.to_le_bytes());
-        zero_bytes[i] = zero_point as u8;
+    for ((s, z), &(scale, zero_point)) in scale_bytes.chunks_exact_mut(4).zip(zero_bytes).zip(&params) {
+        for (s, b) in s.iter_mut().zip(scale.to_le_bytes()) {
+            s.write(b);
+        }
+        z.write(zero_point as u8);
     }
     true
 }
@@ -262,51 +373,146 @@ fn encode_int8(channels: usize, values: &[f32], dst: &mut [u8]) -> bool {
 /// Decodes `bytes` (exactly [`Dtype::encoded_len`] long) of a tensor with `channels` channels and
 /// `elements` values into f32.
 ///
-/// Fails with [`CodecError::InvalidMessage`] when an int8 scale is not finite and positive.
+/// Fails with [`CodecError::InvalidMessage`] when an int8 scale is not finite and positive, and with
+/// [`CodecError::InvalidArgument`] when the lengths do not match.
 pub fn decode(dtype: Dtype, channels: usize, elements: usize, bytes: &[u8], name: &str) -> Result<Vec<f32>> {
-    debug_assert_eq!(Some(bytes.len()), dtype.encoded_len(channels, elements));
-    let mut out = vec![0.0f32; elements];
+    decode_with(Isa::detect(), dtype, channels, elements, bytes, name)
+}
+
+/// [`decode`] with the kernels of `isa`.
+fn decode_with(
+    isa: Isa,
+    dtype: Dtype,
+    channels: usize,
+    elements: usize,
+    bytes: &[u8],
+    name: &str,
+) -> Result<Vec<f32>> {
+    let scales = checked_scales(dtype, channels, elements, bytes, name)?;
+    // SAFETY: `decode_checked` writes every value of its output.
+    Ok(unsafe { vec_written_by(elements, |out| decode_checked(isa, dtype, bytes, &scales, out)) })
+}
+
+/// [`decode`] into a caller's buffer of `out.len()` values (e.g. one reused across frames, so that no
+/// fresh pages are faulted in per message).
+pub fn decode_into(dtype: Dtype, channels: usize, bytes: &[u8], name: &str, out: &mut [f32]) -> Result<()> {
+    let scales = checked_scales(dtype, channels, out.len(), bytes, name)?;
+    // SAFETY: `decode_checked` only stores initialised values.
+    decode_checked(Isa::detect(), dtype, bytes, &scales, unsafe { as_uninit(out) });
+    Ok(())
+}
+
+/// Checks that `bytes` holds `elements` values of `dtype` in `channels` channels and returns the int8
+/// scales (one per channel, empty for the other dtypes), which must be finite and positive.
+fn checked_scales(
+    dtype: Dtype,
+    channels: usize,
+    elements: usize,
+    bytes: &[u8],
+    name: &str,
+) -> Result<Vec<f32>> {
+    check_channels(channels, elements, name)?;
+    if dtype.encoded_len(channels, elements) != Some(bytes.len()) {
+        return Err(CodecError::InvalidArgument(format!(
+            "tensor '{name}': {} bytes of {} cannot hold {elements} values in {channels} channels",
+            bytes.len(),
+            dtype.name()
+        )));
+    }
+    if dtype != Dtype::Int8 {
+        return Ok(Vec::new());
+    }
+    let scales: Vec<f32> =
+        bytes[..4 * channels].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    if let Some((c, s)) = scales.iter().enumerate().find(|(_, s)| !(s.is_finite() && **s > 0.0)) {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' channel {c} has int8 scale {s} (must be finite and positive)"
+        )));
+    }
+    Ok(scales)
+}
+
+/// Decodes `bytes`, already checked by [`checked_scales`] (which gave `scales`), into `out` with the
+/// kernels of `isa`; writes every value of `out`.
+fn decode_checked(isa: Isa, dtype: Dtype, bytes: &[u8], scales: &[f32], out: &mut [MaybeUninit<f32>]) {
     match dtype {
-        Dtype::F32 => {
-            out.par_chunks_mut(4096).zip(bytes.par_chunks(4 * 4096)).for_each(|(o, b)| {
-                for (o, b) in o.iter_mut().zip(b.chunks_exact(4)) {
-                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                }
-            });
-        }
-        Dtype::F16 => {
-            out.par_chunks_mut(4096).zip(bytes.par_chunks(2 * 4096)).for_each(|(o, b)| {
-                for (o, b) in o.iter_mut().zip(b.chunks_exact(2)) {
-                    *o = f16::from_le_bytes([b[0], b[1]]).to_f32();
-                }
-            });
-        }
+        Dtype::F32 => decode_elementwise(bytes, out, 4, |b, o| f32_decode(isa, b, o)),
+        Dtype::F16 => decode_elementwise(bytes, out, 2, |b, o| f16_decode(isa, b, o)),
+        Dtype::Int8 if out.is_empty() => {}
         Dtype::Int8 => {
-            if channels == 0 || elements == 0 {
-                return Ok(out);
-            }
-            let per_channel = elements / channels;
-            let (params, codes) = bytes.split_at(5 * channels);
-            let (scales, zero_points) = params.split_at(4 * channels);
-            let scales: Vec<f32> =
-                scales.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            if let Some((c, s)) = scales.iter().enumerate().find(|(_, s)| !(s.is_finite() && **s > 0.0)) {
-                return Err(CodecError::InvalidMessage(format!(
-                    "tensor '{name}' channel {c} has int8 scale {s} (must be finite and positive)"
-                )));
-            }
-            out.par_chunks_mut(per_channel).zip(codes.par_chunks(per_channel)).enumerate().for_each(
-                |(c, (o, q))| {
-                    let scale = scales[c];
-                    let zero_point = i32::from(zero_points[c] as i8);
-                    for (o, &q) in o.iter_mut().zip(q) {
-                        *o = scale * (i32::from(q as i8) - zero_point) as f32;
-                    }
-                },
-            );
+            let channels = scales.len();
+            let (zero_points, codes) = bytes[4 * channels..].split_at(channels);
+            out.par_chunks_mut(out.len() / channels)
+                .zip(codes.par_chunks(codes.len() / channels))
+                .zip(scales.par_iter().zip(zero_points))
+                .for_each(|((o, q), (&scale, &zero_point))| dequantise(isa, q, o, scale, zero_point as i8));
         }
     }
-    Ok(out)
+}
+
+/// Decodes `bytes` into `out` (`width` bytes per value) in parallel chunks with `kernel`, which writes
+/// every value of its chunk.
+fn decode_elementwise(
+    bytes: &[u8],
+    out: &mut [MaybeUninit<f32>],
+    width: usize,
+    kernel: impl Fn(&[u8], &mut [MaybeUninit<f32>]) + Sync,
+) {
+    out.par_chunks_mut(ELEMENT_CHUNK)
+        .zip(bytes.par_chunks(width * ELEMENT_CHUNK))
+        .for_each(|(o, b)| kernel(b, o));
+}
+
+/// [`f32_decode_portable`] with the best instruction set.
+fn f32_decode(isa: Isa, src: &[u8], dst: &mut [MaybeUninit<f32>]) {
+    match isa {
+        Isa::Portable => f32_decode_portable(src, dst),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.f32_decode(src, dst),
+    }
+}
+
+/// Reads little-endian f32 `src` (4 bytes each) into `dst`.
+#[inline(always)]
+pub(crate) fn f32_decode_portable(src: &[u8], dst: &mut [MaybeUninit<f32>]) {
+    for (d, b) in dst.iter_mut().zip(src.chunks_exact(4)) {
+        d.write(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+    }
+}
+
+/// [`f16_decode_portable`] with the best instruction set.
+fn f16_decode(isa: Isa, src: &[u8], dst: &mut [MaybeUninit<f32>]) {
+    match isa {
+        Isa::Portable => f16_decode_portable(src, dst),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.f16_decode(src, dst),
+    }
+}
+
+/// Reads little-endian IEEE binary16 `src` (2 bytes each) into `dst`, converting in software.
+#[inline(always)]
+pub(crate) fn f16_decode_portable(src: &[u8], dst: &mut [MaybeUninit<f32>]) {
+    for (d, b) in dst.iter_mut().zip(src.chunks_exact(2)) {
+        d.write(f16::from_le_bytes([b[0], b[1]]).to_f32_const());
+    }
+}
+
+/// [`dequantise_portable`] with the best instruction set.
+fn dequantise(isa: Isa, q: &[u8], out: &mut [MaybeUninit<f32>], scale: f32, zero_point: i8) {
+    match isa {
+        Isa::Portable => dequantise_portable(q, out, scale, zero_point),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2(avx2) => avx2.dequantise(q, out, scale, zero_point),
+    }
+}
+
+/// Writes `scale · (q − zero_point)` of one channel's codes `q` into `out`.
+#[inline(always)]
+pub(crate) fn dequantise_portable(q: &[u8], out: &mut [MaybeUninit<f32>], scale: f32, zero_point: i8) {
+    let zero_point = i32::from(zero_point);
+    for (o, &q) in out.iter_mut().zip(q) {
+        o.write(scale * (i32::from(q as i8) - zero_point) as f32);
+    }
 }
 
 #[cfg(test)]
@@ -335,6 +541,144 @@ mod tests {
         assert_eq!(quantise_int8(-0.5, 1.0, 512.0), 0);
         assert_eq!(quantise_int8(1e9, 1.0, 512.0), 127);
         assert_eq!(quantise_int8(-1e9, 1.0, 512.0), -128);
+    }
+
+    /// f32 values where f16 rounding decides: every finite f16 value, the midpoints between neighbours
+    /// (ties to even) and the f32 values either side of them, from subnormals to the overflow limit.
+    fn f16_rounding_cases() -> Vec<f32> {
+        let mut cases = Vec::new();
+        for bits in 0..0x7BFFu16 {
+            let (here, next) = (f16::from_bits(bits).to_f64(), f16::from_bits(bits + 1).to_f64());
+            let tie = ((here + next) / 2.0) as f32; // exact: a tie needs only one bit more than f16 has
+            for x in [here as f32, tie, f32::from_bits(tie.to_bits() - 1), f32::from_bits(tie.to_bits() + 1)]
+            {
+                cases.extend([x, -x]);
+            }
+        }
+        cases.extend([1e-30, -1e-30, f32::MIN_POSITIVE, 65519.996, 1.0e-8]);
+        cases
+    }
+
+    /// Deterministic pseudo-random f32 across all exponents (finite) from a 64-bit LCG.
+    fn scattered_values(n: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed;
+        (0..n)
+            .map(|_| {
+                state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                let x = f32::from_bits((state >> 32) as u32);
+                if x.is_finite() {
+                    x
+                } else {
+                    0.5
+                }
+            })
+            .collect()
+    }
+
+    fn encode_with(isa: Isa, dtype: Dtype, channels: usize, values: &[f32]) -> Result<Vec<u8>> {
+        let mut out = vec![0xA5];
+        encode_into_with(isa, dtype, channels, values, "t", &mut out)?;
+        assert_eq!(out[0], 0xA5, "encode_into must append");
+        Ok(out.split_off(1))
+    }
+
+    #[test]
+    fn f16_encoding_is_round_to_nearest_even_on_every_path() {
+        let cases = f16_rounding_cases();
+        // Known conversions, by hand: 1, the largest finite half (also for 65519, which rounds down),
+        // the smallest subnormal, a tie to 0 (even) and a tie up to the second subnormal (even).
+        let by_hand = [1.0, 65504.0, 65519.0, 2f32.powi(-24), 2f32.powi(-25), 3.0 * 2f32.powi(-25)];
+        let expected_bits = [0x3C00u16, 0x7BFF, 0x7BFF, 0x0001, 0x0000, 0x0002];
+        for isa in Isa::available() {
+            let bytes = encode_with(isa, Dtype::F16, 1, &by_hand).unwrap();
+            let bits: Vec<u16> = bytes.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+            assert_eq!(bits, expected_bits, "{isa:?}");
+            // Lengths that leave every tail length of the 8-wide kernels.
+            for len in [cases.len(), cases.len() - 1, cases.len() - 5, 7, 3] {
+                let got = encode_with(isa, Dtype::F16, 1, &cases[..len]).unwrap();
+                let want = encode_with(Isa::Portable, Dtype::F16, 1, &cases[..len]).unwrap();
+                assert!(got == want, "{isa:?}, {len} values");
+            }
+            let scattered: Vec<f32> =
+                scattered_values(100_003, 1).into_iter().filter(|x| fits_f16(*x)).collect();
+            let got = encode_with(isa, Dtype::F16, 1, &scattered).unwrap();
+            assert!(got == encode_with(Isa::Portable, Dtype::F16, 1, &scattered).unwrap(), "{isa:?}");
+        }
+    }
+
+    #[test]
+    fn f16_encoding_rejects_what_f16_cannot_hold_on_every_path() {
+        for isa in Isa::available() {
+            for (bad, what) in
+                [(65520.0, "outside the f16 range"), (-1e6, "outside"), (f32::NAN, "non-finite")]
+            {
+                // In the vector body and in the tail.
+                for at in [3, 20] {
+                    let mut values = vec![1.0f32; 21];
+                    values[at] = bad;
+                    let err = encode_with(isa, Dtype::F16, 1, &values).unwrap_err().to_string();
+                    assert!(err.contains(what), "{isa:?}: {err}");
+                }
+            }
+            // A non-finite value is reported before an earlier value that is merely too large.
+            let err = encode_with(isa, Dtype::F16, 1, &[1e6, f32::INFINITY]).unwrap_err().to_string();
+            assert!(err.contains("non-finite value inf at flat index 1"), "{err}");
+        }
+    }
+
+    #[test]
+    fn f16_decoding_matches_on_every_bit_pattern() {
+        let bytes: Vec<u8> = (0..=u16::MAX).flat_map(u16::to_le_bytes).collect();
+        let want = decode_with(Isa::Portable, Dtype::F16, 1, 65536, &bytes, "t").unwrap();
+        assert_eq!(want[0x3C00], 1.0);
+        assert_eq!(want[0x0001], 2f32.powi(-24));
+        assert_eq!(want[0xFC00], f32::NEG_INFINITY);
+        for isa in Isa::available() {
+            let got = decode_with(isa, Dtype::F16, 1, 65536, &bytes, "t").unwrap();
+            for (bits, (g, w)) in got.iter().zip(&want).enumerate() {
+                // NaN payloads may differ between conversions; NaN-ness may not.
+                assert!(g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()), "{isa:?}: {bits:#06x}");
+            }
+        }
+    }
+
+    #[test]
+    fn f32_and_int8_are_identical_on_every_path() {
+        let mut values = scattered_values(3 * 20_011, 2);
+        values.iter_mut().for_each(|x| *x = x.clamp(-1e30, 1e30));
+        // Exact ties of the int8 rounding (quarter steps of a channel spanning [-64, 63.75]).
+        let ties: Vec<f32> = (0..3 * 1_021).map(|i| (i % 512) as f32 / 4.0 - 64.0).collect();
+        for isa in Isa::available() {
+            for (values, channels) in [(&values, 3), (&ties, 3), (&values, 1)] {
+                for dtype in [Dtype::F32, Dtype::Int8] {
+                    let got = encode_with(isa, dtype, channels, values).unwrap();
+                    assert!(
+                        got == encode_with(Isa::Portable, dtype, channels, values).unwrap(),
+                        "{isa:?} {dtype:?}"
+                    );
+                    let decoded = decode_with(isa, dtype, channels, values.len(), &got, "t").unwrap();
+                    let portable =
+                        decode_with(Isa::Portable, dtype, channels, values.len(), &got, "t").unwrap();
+                    assert!(
+                        decoded.iter().zip(&portable).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{isa:?} {dtype:?}"
+                    );
+                }
+            }
+            let f32_bytes = encode_with(isa, Dtype::F32, 3, &values).unwrap();
+            let by_hand: Vec<u8> = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+            assert!(f32_bytes == by_hand, "{isa:?}");
+            // In a vector body and in the last channel's tail (20 011 = 16 · 1250 + 11).
+            for at in [40_000, values.len() - 1] {
+                let mut bad = values.clone();
+                bad[at] = f32::NAN;
+                for dtype in [Dtype::F32, Dtype::Int8] {
+                    let err = encode_with(isa, dtype, 3, &bad).unwrap_err().to_string();
+                    let expected = format!("non-finite value NaN at flat index {at}");
+                    assert!(err.contains(&expected), "{isa:?} {dtype:?}: {err}");
+                }
+            }
+        }
     }
 
     #[test]

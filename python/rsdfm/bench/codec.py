@@ -1,18 +1,22 @@
-"""`rsdfm bench codec`: the crate against plain baselines, measured side by side in one run.
+"""`rsdfm bench codec`: the crate against a memcpy of the same data and plain baselines, side by side.
 
-Workloads are the paper's sizes (C = 64 on the 200 × 200 long-range grid):
-- the message ``high`` [32, 200, 200] + ``low`` [32, 50, 50] (HLFDC window M = 4), int8 / f16 / f32;
-- the SE(2) warp of a [64, 200, 200] map between two UAVs.
+Workloads, at the paper's sizes (C = 64 on the 200 × 200 long-range grid) and the ``cpu`` config's
+(C = 32 on 100 × 100):
+- the message ``high`` [C/2, Y, X] + ``low`` [C/2, Y/4, X/4] (HLFDC window M = 4), int8 / f16 / f32 and
+  int8 + zstd at the demo's level;
+- the SE(2) warp of a [C, Y, X] map between two UAVs.
 
-Baselines: torch ``affine_grid`` + ``grid_sample`` on the matching normalised matrix (the warp's test
-oracle); :func:`numpy_encode`, a plain numpy implementation of the same quantise + pack that produces the
-very same bytes; and a memcpy (``np.copyto``) of the message's float32 input. Every figure is the median of
-``repeats`` timed rounds (each round runs every workload once) after one warm-up; torch and the crate's
-rayon pool use the same number of threads.
+Each operation is reported in memcpys (``np.copyto``, one thread) of its own float32 input, the measure
+that does not move with the machine (issue 13's table); torch ``affine_grid`` + ``grid_sample`` on the
+matching normalised matrix (the warp's test oracle) and :func:`numpy_encode`, a plain numpy quantise +
+pack that produces the very same bytes, are rows too. Every figure is the median of ``repeats`` timed
+rounds (each round runs every workload of both sizes once) after one warm-up; torch and the crate's
+rayon pool use the same number of threads, and the crate's rows are also measured on one thread.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import platform
 import statistics
@@ -20,19 +24,22 @@ import struct
 import time
 import zlib
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 # Paper-size workload (DESIGN.md §4): long range [-75, 75]² m at 0.75 m, C = 64, HLFDC window M = 4.
 PAPER_GRID = (-75.0, 75.0, -75.0, 75.0, 0.75)
+# The `cpu` config's grid: the same range at 1.5 m (100 × 100).
+CPU_GRID = (-75.0, 75.0, -75.0, 75.0, 1.5)
 CHANNELS = 64
 WINDOW = 4
+# The level the demo session sends with (configs/sessions/demo.yaml).
 ZSTD_LEVEL = 3
 # Two UAVs 40 m apart with different headings: most receiver cells sample inside the sender's map.
 SRC_POSE = (12.0, -25.0, 0.6)
 DST_POSE = (-20.0, 5.0, -0.3)
-TARGETS = {"warp_speedup_vs_torch": 5.0, "encode_int8_speedup_vs_numpy": 3.0, "encode_int8_vs_memcpy": 3.0}
 
 # Wire format v1 (docs/wire-format.md): the fixed 124-byte header, then the tensor table entries.
 _HEADER = struct.Struct("<4sHHIQQ3dd5dIHHQQ")
@@ -131,6 +138,50 @@ def numpy_encode(
 # --- measurement ----------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Size:
+    """One size of the workload: the message ``high`` [C/2, Y, X] + ``low`` [C/2, Y/M, X/M] and the
+    warp of a [C, Y, X] map, on ``grid``."""
+
+    name: str
+    grid: tuple[float, float, float, float, float]
+    channels: int
+    window: int
+
+
+#: The paper's sizes (long range at 0.75 m, C = 64) and the ``cpu`` config's (1.5 m, C = 32).
+SIZES = (Size("paper", PAPER_GRID, CHANNELS, WINDOW), Size("cpu", CPU_GRID, 32, WINDOW))
+
+
+@dataclass(frozen=True)
+class Row:
+    """A row of issue 13's table: the crate's ``operation`` timed as ``workload`` over ``baseline`` (a
+    memcpy of the operation's float32 input), with the ratio the crate should reach, if it has one."""
+
+    operation: str
+    workload: str
+    baseline: str
+    target: float | None = None
+
+
+#: Every operation against a memcpy of its own input; targets from issue 13 (memcpys, paper sizes).
+ROWS = (
+    Row("SE(2) warp", "warp_crate", "memcpy_warp_input", 1.5),
+    Row("int8 encode high+low", "encode_int8", "memcpy_input", 1.0),
+    Row("int8 decode", "decode_int8", "memcpy_input", 0.75),
+    Row("f16 encode", "encode_f16", "memcpy_input", 1.5),
+    Row("f16 decode", "decode_f16", "memcpy_input", 1.5),
+    Row(f"int8 + zstd {ZSTD_LEVEL} encode", "encode_int8_zstd", "memcpy_input", 5.0),
+    Row("f32 encode", "encode_f32", "memcpy_input"),
+    Row("f32 decode", "decode_f32", "memcpy_input"),
+    Row(f"int8 + zstd {ZSTD_LEVEL} decode", "decode_int8_zstd", "memcpy_input"),
+    Row("torch grid_sample warp", "warp_torch_grid_sample", "memcpy_warp_input"),
+    Row("numpy int8 encode", "encode_int8_numpy", "memcpy_input"),
+)
+#: The rows of crate operations, whose thread scaling is reported.
+CRATE_ROWS = tuple(row for row in ROWS if not row.workload.endswith(("torch_grid_sample", "numpy")))
+
+
 def median_times(
     workloads: Mapping[str, Callable[[], Any]], repeats: int, progress: bool = True
 ) -> dict[str, float]:
@@ -162,31 +213,38 @@ def bev_features(rng: np.random.Generator, channels: int, rows: int, cols: int) 
     return np.maximum(blurred + 0.1 * rng.standard_normal(blurred.shape), 0).astype(np.float32)
 
 
-def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
-    """Measure every workload; returns the JSON-ready results (ratios, raw times, checks)."""
-    # The crate's rayon pool is created on its first parallel call and reads this variable then.
-    os.environ["RAYON_NUM_THREADS"] = str(threads)
+@dataclass
+class SizeWorkloads:
+    """The timed operations of one size, the messages they decode and what the checks compare."""
+
+    size: Size
+    functions: dict[str, Callable[[], Any]]
+    messages: dict[str, bytes]
+    tensors: dict[str, np.ndarray]
+    header: dict[str, Any]
+    warp_input: np.ndarray
+
+
+def size_workloads(size: Size, rng: np.random.Generator) -> SizeWorkloads:
+    """Every operation of one size on BEV-like maps, keyed by its ``times_s`` name."""
     import torch
     import torch.nn.functional as F
 
     from rsdfm import codec
     from rsdfm.codec.torch_ops import grid_sample_theta
 
-    torch.set_num_threads(threads)
-    load_before = os.getloadavg()[0]
-    rng = np.random.default_rng(0)
-    rows, cols = codec.grid_shape(PAPER_GRID)
-    half = CHANNELS // 2
+    rows, cols = codec.grid_shape(size.grid)
+    half = size.channels // 2
     tensors = {
         "high": bev_features(rng, half, rows, cols),
-        "low": bev_features(rng, half, rows // WINDOW, cols // WINDOW),
+        "low": bev_features(rng, half, rows // size.window, cols // size.window),
     }
     header = dict(
-        sender=1, seq=7, stamp_ns=1_000_000_000, pose=SRC_POSE, altitude=60.0, grid=PAPER_GRID, window=WINDOW
+        sender=1, seq=7, stamp_ns=1_000_000_000, pose=SRC_POSE, altitude=60.0, grid=size.grid, window=size.window
     )
-    warp_input = bev_features(rng, CHANNELS, rows, cols)
+    warp_input = bev_features(rng, size.channels, rows, cols)
     warp_torch_input = torch.from_numpy(warp_input)[None]
-    theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, PAPER_GRID)).float()[None]
+    theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, size.grid)).float()[None]
     copies = {name: np.empty_like(array) for name, array in tensors.items()}
     warp_copy = np.empty_like(warp_input)
     messages = {quant: codec.encode(tensors, **header, quant=quant) for quant in ("f32", "f16", "int8")}
@@ -201,8 +259,8 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         for name, array in tensors.items():
             np.copyto(copies[name], array)
 
-    workloads: dict[str, Callable[[], Any]] = {
-        "warp_crate": lambda: codec.warp(warp_input, SRC_POSE, DST_POSE, PAPER_GRID),
+    functions: dict[str, Callable[[], Any]] = {
+        "warp_crate": lambda: codec.warp(warp_input, SRC_POSE, DST_POSE, size.grid),
         "warp_torch_grid_sample": torch_warp,
         # The floor of any out-of-place warp: read the map once, write the output once.
         "memcpy_warp_input": lambda: np.copyto(warp_copy, warp_input),
@@ -210,56 +268,119 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         "encode_int8_numpy": lambda: numpy_encode(tensors, **header, quant="int8"),
     }
     for quant in ("int8", "f16", "f32"):
-        workloads[f"encode_{quant}"] = lambda q=quant: codec.encode(tensors, **header, quant=q)
-        workloads[f"decode_{quant}"] = lambda q=quant: codec.decode(messages[q]).tensors
-    workloads["encode_int8_zstd"] = lambda: codec.encode(
-        tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL
-    )
-    workloads["decode_int8_zstd"] = lambda: codec.decode(messages["int8+zstd"]).tensors
+        functions[f"encode_{quant}"] = lambda q=quant: codec.encode(tensors, **header, quant=q)
+        functions[f"decode_{quant}"] = lambda q=quant: codec.decode(messages[q]).tensors
+    functions["encode_int8_zstd"] = lambda: codec.encode(tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL)
+    functions["decode_int8_zstd"] = lambda: codec.decode(messages["int8+zstd"]).tensors
+    return SizeWorkloads(size, functions, messages, tensors, header, warp_input)
 
-    times = median_times(workloads, repeats, progress)
+
+def vs_memcpy(times: Mapping[str, float]) -> dict[str, float]:
+    """Each row's time over its memcpy, by operation."""
+    return {row.operation: times[row.workload] / times[row.baseline] for row in ROWS}
+
+
+def measure(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
+    """Time every size's workloads on ``threads`` threads, interleaved in the same rounds.
+
+    Runs in a fresh process per thread count (see :func:`run`): the crate's rayon pool is created on its
+    first parallel call and reads ``RAYON_NUM_THREADS`` then.
+    """
+    os.environ["RAYON_NUM_THREADS"] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    rng = np.random.default_rng(0)
+    per_size = {size.name: size_workloads(size, rng) for size in SIZES}
+    load_before = os.getloadavg()[0]
+    flat = {
+        f"{name}/{workload}": fn for name, w in per_size.items() for workload, fn in w.functions.items()
+    }
+    flat_times = median_times(flat, repeats, progress)
     load_after = os.getloadavg()[0]
+    results: dict[str, Any] = {"sizes": {}, "load_average_1min": [load_before, load_after]}
+    for name, w in per_size.items():
+        times = {workload: flat_times[f"{name}/{workload}"] for workload in w.functions}
+        rows, cols = w.warp_input.shape[1:]
+        full_bev_bytes = w.size.channels * rows * cols * 4
+        torch_warp = w.functions["warp_torch_grid_sample"]()[0].numpy()
+        results["sizes"][name] = {
+            "times_s": times,
+            "vs_memcpy": vs_memcpy(times),
+            "wire_bytes": {quant: len(data) for quant, data in w.messages.items()},
+            "wire_bytes_ratio": {quant: len(data) / full_bev_bytes for quant, data in w.messages.items()},
+            "full_bev_fp32_bytes": full_bev_bytes,
+            "checks": {
+                "numpy_encode_bytes_identical": numpy_encode(w.tensors, **w.header, quant="int8")
+                == w.messages["int8"],
+                "warp_max_abs_diff_vs_torch": float(np.abs(w.functions["warp_crate"]() - torch_warp).max()),
+            },
+            "workload": {
+                "message": {tensor: list(array.shape) for tensor, array in w.tensors.items()},
+                "warp": list(w.warp_input.shape),
+                "grid": list(w.size.grid),
+            },
+        }
+    results["threads"] = {"torch": torch.get_num_threads(), "rayon": threads, "numpy": 1}
+    results["torch_version"] = torch.__version__
+    return results
 
-    full_bev_bytes = CHANNELS * rows * cols * 4
-    warp_error = float(np.abs(workloads["warp_crate"]() - torch_warp()[0].numpy()).max())
+
+def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
+    """Measure every workload at both sizes on ``threads`` threads, and the crate's rows on one thread
+    too (thread scaling); returns the JSON-ready results.
+
+    Each thread count runs in its own fresh process, so that the crate's rayon pool and torch get that
+    many threads; all ratios are to a memcpy timed in the same process and rounds.
+    """
+    counts = sorted({1, threads})
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(1) as pool:
+        by_threads = {n: pool.apply(measure, (repeats, n, progress)) for n in counts}
+    main = by_threads[threads]
+    paper = main["sizes"]["paper"]
+    times = paper["times_s"]
     results: dict[str, Any] = {
         "warp_speedup_vs_torch": times["warp_torch_grid_sample"] / times["warp_crate"],
         "encode_int8_speedup_vs_numpy": times["encode_int8_numpy"] / times["encode_int8"],
         "encode_int8_vs_memcpy": times["encode_int8"] / times["memcpy_input"],
         "decode_int8_vs_memcpy": times["decode_int8"] / times["memcpy_input"],
-        "wire_bytes_ratio_int8_zstd": len(messages["int8+zstd"]) / full_bev_bytes,
+        "wire_bytes_ratio_int8_zstd": paper["wire_bytes_ratio"]["int8+zstd"],
         "warp_crate_vs_memcpy": times["warp_crate"] / times["memcpy_warp_input"],
         "warp_torch_vs_memcpy": times["warp_torch_grid_sample"] / times["memcpy_warp_input"],
-        "wire_bytes_ratio": {quant: len(data) / full_bev_bytes for quant, data in messages.items()},
-        "wire_bytes": {quant: len(data) for quant, data in messages.items()},
-        "full_bev_fp32_bytes": full_bev_bytes,
+        "vs_memcpy": paper["vs_memcpy"],
+        "wire_bytes_ratio": paper["wire_bytes_ratio"],
+        "wire_bytes": paper["wire_bytes"],
+        "full_bev_fp32_bytes": paper["full_bev_fp32_bytes"],
         "times_s": times,
-        "targets": TARGETS,
-        "checks": {
-            "numpy_encode_bytes_identical": numpy_encode(tensors, **header, quant="int8") == messages["int8"],
-            "warp_max_abs_diff_vs_torch": warp_error,
+        "targets": {row.operation: row.target for row in ROWS if row.target is not None},
+        "checks": paper["checks"],
+        "sizes": main["sizes"],
+        "thread_scaling": {
+            str(n): {
+                name: {row.operation: size["vs_memcpy"][row.operation] for row in CRATE_ROWS}
+                for name, size in result["sizes"].items()
+            }
+            for n, result in by_threads.items()
+        },
+        "thread_scaling_times_s": {
+            str(n): {name: size["times_s"] for name, size in result["sizes"].items()}
+            for n, result in by_threads.items()
         },
         "workload": {
-            "message": {name: list(array.shape) for name, array in tensors.items()},
-            "warp": list(warp_input.shape),
-            "grid": list(PAPER_GRID),
+            **paper["workload"],
             "zstd_level": ZSTD_LEVEL,
             "features": "ReLU of 9x9 box-blurred Gaussian noise (synthetic; zstd gains on real maps differ)",
         },
-        "threads": {
-            "torch": torch.get_num_threads(),
-            "rayon": threads,
-            "numpy": 1,
-            "set_by": "torch.set_num_threads and RAYON_NUM_THREADS",
-        },
+        "threads": {**main["threads"], "set_by": "torch.set_num_threads and RAYON_NUM_THREADS"},
         "repeats": repeats,
         "machine": {
             "cpu": platform.processor() or platform.machine(),
             "cpus_available": len(os.sched_getaffinity(0)),
-            "load_average_1min": [load_before, load_after],
+            "load_average_1min": main["load_average_1min"],
         },
         "versions": {
-            "torch": torch.__version__,
+            "torch": main["torch_version"],
             "numpy": np.__version__,
             "python": platform.python_version(),
         },
@@ -268,69 +389,55 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
 
 
 def format_table(results: Mapping[str, Any]) -> str:
-    """The human-readable table of one run."""
-    times = results["times_s"]
-    ms = {name: 1e3 * seconds for name, seconds in times.items()}
-    rows = [
-        ("warp 64×200×200 (crate)", ms["warp_crate"], "torch grid_sample", ms["warp_torch_grid_sample"]),
-        ("warp 64×200×200 (crate)", ms["warp_crate"], "memcpy of the map", ms["memcpy_warp_input"]),
-        ("torch grid_sample", ms["warp_torch_grid_sample"], "memcpy of the map", ms["memcpy_warp_input"]),
-        ("encode int8 (crate)", ms["encode_int8"], "numpy quantise+pack", ms["encode_int8_numpy"]),
-    ]
-    for quant in ("int8", "f16", "f32"):
-        rows.append(
-            (f"encode {quant} (crate)", ms[f"encode_{quant}"], "memcpy of the input", ms["memcpy_input"])
-        )
-        rows.append(
-            (f"decode {quant} (crate)", ms[f"decode_{quant}"], "memcpy of the input", ms["memcpy_input"])
-        )
-    rows.append(
-        (
-            f"encode int8+zstd{ZSTD_LEVEL} (crate)",
-            ms["encode_int8_zstd"],
-            "memcpy of the input",
-            ms["memcpy_input"],
-        )
-    )
-    rows.append(
-        (
-            f"decode int8+zstd{ZSTD_LEVEL} (crate)",
-            ms["decode_int8_zstd"],
-            "memcpy of the input",
-            ms["memcpy_input"],
-        )
-    )
-    lines = [
-        f"{'operation':<28} {'ms':>8}   {'baseline':<22} {'ms':>8}   {'time / baseline':>15}",
-        "-" * 90,
-    ]
-    for name, value, baseline, baseline_ms in rows:
+    """The human-readable tables of one run: every row at both sizes, then the thread scaling."""
+    lines = []
+    for name, size in results["sizes"].items():
+        times = size["times_s"]
+        workload = size["workload"]
         lines.append(
-            f"{name:<28} {value:>8.3f}   {baseline:<22} {baseline_ms:>8.3f}   {value / baseline_ms:>15.3f}"
+            f"{name} sizes: message {workload['message']}, warp {workload['warp']} "
+            f"({results['threads']['rayon']} threads)"
         )
+        lines.append(
+            f"{'operation':<24} {'ms':>8}   {'baseline':<22} {'ms':>8}   {'ratio':>7}   {'target':>7}"
+        )
+        lines.append("-" * 86)
+        for row in ROWS:
+            ratio = size["vs_memcpy"][row.operation]
+            target = ""
+            if row.target is not None and name == "paper":
+                target = f"≤ {row.target:g} {'met' if ratio <= row.target else 'MISSED'}"
+            baseline = "memcpy of the map" if row.baseline == "memcpy_warp_input" else "memcpy of the input"
+            lines.append(
+                f"{row.operation:<24} {1e3 * times[row.workload]:>8.3f}   {baseline:<22} "
+                f"{1e3 * times[row.baseline]:>8.3f}   {ratio:>7.3f}   {target}"
+            )
+        lines.append(
+            f"crate vs torch grid_sample {times['warp_torch_grid_sample'] / times['warp_crate']:.2f}×, "
+            f"vs numpy int8 encode {times['encode_int8_numpy'] / times['encode_int8']:.2f}×"
+        )
+        for quant, ratio in size["wire_bytes_ratio"].items():
+            lines.append(
+                f"wire bytes / fp32 full BEV, {quant:<10} {ratio:8.4f}  ({size['wire_bytes'][quant]} bytes)"
+            )
+        checks = size["checks"]
+        lines.append(
+            f"checks: numpy bytes identical to the crate's: {checks['numpy_encode_bytes_identical']}; "
+            f"warp max |crate − torch| = {checks['warp_max_abs_diff_vs_torch']:.2e}"
+        )
+        lines.append("")
+    scaling = results["thread_scaling"]
+    counts = list(scaling)
+    lines.append("thread scaling, crate time / memcpy (memcpy on one thread, as numpy does it)")
+    columns = [(size.name, n) for size in SIZES for n in counts]
+    lines.append(f"{'operation':<24} " + " ".join(f"{f'{name} {n}T':>12}" for name, n in columns))
+    for row in CRATE_ROWS:
+        cells = " ".join(f"{scaling[n][name][row.operation]:>12.3f}" for name, n in columns)
+        lines.append(f"{row.operation:<24} {cells}")
     lines.append("")
-    for key, target in TARGETS.items():
-        value = results[key]
-        ok = value <= target if key.endswith("vs_memcpy") else value >= target
-        bound = "≤" if key.endswith("vs_memcpy") else "≥"
-        lines.append(f"{key:<32} {value:8.2f}   (target {bound} {target:g}: {'met' if ok else 'MISSED'})")
-    lines.append(f"{'decode_int8_vs_memcpy':<32} {results['decode_int8_vs_memcpy']:8.2f}")
-    warp_floor = results["warp_torch_vs_memcpy"] / TARGETS["warp_speedup_vs_torch"]
-    lines.append(
-        f"{'warp_crate_vs_memcpy':<32} {results['warp_crate_vs_memcpy']:8.2f}   "
-        f"(the warp target needs ≤ {warp_floor:.2f}: torch's time / {TARGETS['warp_speedup_vs_torch']:g}, "
-        "in copies of the map)"
-    )
-    for quant, ratio in results["wire_bytes_ratio"].items():
-        lines.append(
-            f"wire bytes / fp32 full BEV, {quant:<10} {ratio:8.4f}  ({results['wire_bytes'][quant]} bytes)"
-        )
-    checks = results["checks"]
+    for key in ("warp_crate_vs_memcpy", "encode_int8_vs_memcpy", "decode_int8_vs_memcpy"):
+        lines.append(f"{key:<32} {results[key]:8.3f}")
     threads = results["threads"]
-    lines.append(
-        f"checks: numpy bytes identical to the crate's: {checks['numpy_encode_bytes_identical']}; "
-        f"warp max |crate − torch| = {checks['warp_max_abs_diff_vs_torch']:.2e}"
-    )
     lines.append(
         f"threads: torch {threads['torch']}, rayon {threads['rayon']}, numpy 1; "
         f"median of {results['repeats']} rounds; 1-min load average "

@@ -1,0 +1,65 @@
+//! CPU-feature dispatch for the hot loops of [`crate::quant`] and [`crate::warp`].
+//!
+//! Every kernel has a portable version, written in plain Rust next to the code that uses it, and on
+//! x86-64 a version for AVX2 + F16C (in [`x86`]) chosen at run time. Both compute every value with the
+//! same IEEE operations in the same order (no fused multiply-add, no reassociation), so they give
+//! bit-identical results; the tests run both and compare.
+
+use std::mem::MaybeUninit;
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod x86;
+
+/// The instruction set a kernel runs with (`pub` only so that the sealed warp kernels can name it; the
+/// module is private).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    /// Baseline instructions only: the code as written, vectorised as far as the compile target allows.
+    Portable,
+    /// AVX2 and F16C, detected on this CPU (the token can only be made by [`Isa::detect`]).
+    #[cfg(target_arch = "x86_64")]
+    Avx2(x86::Avx2),
+}
+
+impl Isa {
+    /// The best instruction set this CPU supports (std caches the CPUID query, so this is cheap).
+    pub(crate) fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(token) = x86::Avx2::detect() {
+            return Isa::Avx2(token);
+        }
+        Isa::Portable
+    }
+
+    /// Every instruction set this CPU can run, portable first: what the tests compare.
+    #[cfg(test)]
+    pub(crate) fn available() -> Vec<Isa> {
+        let mut all = vec![Isa::Portable];
+        if Isa::detect() != Isa::Portable {
+            all.push(Isa::detect());
+        }
+        all
+    }
+}
+
+/// A `Vec` of `len` values written by `fill`, which gets them as uninitialised storage: outputs need no
+/// zero-filling pass before the kernel's own.
+///
+/// # Safety
+/// `fill` must write every one of the `len` values.
+pub(crate) unsafe fn vec_written_by<T>(len: usize, fill: impl FnOnce(&mut [MaybeUninit<T>])) -> Vec<T> {
+    let mut out = Vec::with_capacity(len);
+    fill(&mut out.spare_capacity_mut()[..len]);
+    // SAFETY: the first `len` values of the capacity are initialised (the caller's promise).
+    unsafe { out.set_len(len) };
+    out
+}
+
+/// `values` as storage for a kernel that writes into uninitialised outputs.
+///
+/// # Safety
+/// Only initialised values may be stored through the result, so that `values` stays initialised.
+pub(crate) unsafe fn as_uninit<T>(values: &mut [T]) -> &mut [MaybeUninit<T>] {
+    // SAFETY: `MaybeUninit<T>` has the size, alignment and layout of `T`; the caller keeps it initialised.
+    unsafe { &mut *(values as *mut [T] as *mut [MaybeUninit<T>]) }
+}
