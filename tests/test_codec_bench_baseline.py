@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rsdfm import codec
-from rsdfm.bench.codec import bev_features, numpy_encode
+from rsdfm.bench.codec import CRATE_ROWS, ROWS, bev_features, numpy_encode
 
 
 @pytest.mark.parametrize("quant", codec.QUANTS)
@@ -58,6 +58,17 @@ def test_bench_command_writes_every_required_figure(run_rsdfm, tmp_path) -> None
     # float64 oracle, so this only checks that both sides warp the same way.
     assert results["checks"]["warp_max_abs_diff_vs_torch"] < 1e-3
     assert "warp_crate_vs_memcpy" in result.stdout.decode()
+    # Every row of issue 13's table, at both sizes, in memcpys of its input, and on one thread.
+    legacy = ("warp_crate", "memcpy_warp_input", "memcpy_input", "encode_int8", "decode_int8", "encode_f16")
+    assert set(legacy) | {"decode_f16", "encode_int8_zstd"} <= set(results["times_s"])
+    for name in ("paper", "cpu"):
+        size = results["sizes"][name]
+        assert set(size["vs_memcpy"]) == {row.operation for row in ROWS}
+        assert all(ratio > 0 for ratio in size["vs_memcpy"].values())
+        assert set(results["thread_scaling"]["1"][name]) == {row.operation for row in CRATE_ROWS}
+        assert size["wire_bytes"]["int8+zstd"] < size["wire_bytes"]["int8"]
+    assert results["sizes"]["cpu"]["workload"]["warp"] == [32, 100, 100]
+    assert results["targets"]["SE(2) warp"] == 1.5
 
 
 def test_bench_command_rejects_bad_arguments(run_rsdfm) -> None:

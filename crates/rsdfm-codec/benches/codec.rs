@@ -1,9 +1,12 @@
-//! Paper-size hot paths: the 64 × 200 × 200 warp (plan + apply, and apply alone) and int8 encode/decode
-//! of `high` 32 × 200 × 200 + `low` 32 × 50 × 50, next to a memcpy of the same input.
+//! Paper-size hot paths next to a memcpy of the same input: the 64 × 200 × 200 warp (plan, apply into a
+//! fresh and into a reused buffer, adjoint) and the message `high` 32 × 200 × 200 + `low` 32 × 50 × 50
+//! encoded and decoded as int8, f16 and int8 + zstd 3.
 //!
-//! `cargo bench -p rsdfm-codec` (the Python-side `rsdfm bench codec` compares against torch and numpy).
+//! `cargo bench -p rsdfm-codec` (the Python-side `rsdfm bench codec` reports the same operations as
+//! ratios to a memcpy timed in the same rounds, next to torch and numpy).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use rsdfm_codec::quant;
 use rsdfm_codec::warp::WarpPlan;
 use rsdfm_codec::{decode, encode, Dtype, EncodeOptions, Grid, Header, Pose, TensorView};
 use std::hint::black_box;
@@ -20,16 +23,25 @@ fn bench_warp(c: &mut Criterion) {
     let (src, dst) = (Pose { x: 3.0, y: -2.0, yaw: 0.4 }, Pose { x: 0.0, y: 1.0, yaw: -0.2 });
     let mut group = c.benchmark_group("warp 64x200x200 f32");
     group.throughput(Throughput::Bytes((features.len() * 4) as u64));
+    let mut out = vec![0.0f32; features.len()];
+    group.bench_function("memcpy of the input", |b| b.iter(|| out.copy_from_slice(black_box(&features))));
+    group.bench_function("plan", |b| b.iter(|| WarpPlan::<f32>::new(src, dst, &GRID).unwrap()));
     group.bench_function("plan + apply", |b| {
         b.iter(|| WarpPlan::<f32>::new(src, dst, &GRID).unwrap().apply(black_box(&features), 64).unwrap())
     });
     let plan = WarpPlan::<f32>::new(src, dst, &GRID).unwrap();
     group.bench_function("apply", |b| b.iter(|| plan.apply(black_box(&features), 64).unwrap()));
+    group.bench_function("apply into a reused buffer", |b| {
+        b.iter(|| plan.apply_into(black_box(&features), 64, &mut out).unwrap())
+    });
     group.bench_function("adjoint", |b| b.iter(|| plan.apply_adjoint(black_box(&features), 64).unwrap()));
+    group.bench_function("adjoint into a reused buffer", |b| {
+        b.iter(|| plan.apply_adjoint_into(black_box(&features), 64, &mut out).unwrap())
+    });
     group.finish();
 }
 
-fn bench_int8(c: &mut Criterion) {
+fn bench_message(c: &mut Criterion) {
     let (high, low) = (values(32 * 200 * 200, 2), values(32 * 50 * 50, 3));
     let tensors = [
         TensorView { name: "high", shape: &[32, 200, 200], values: &high },
@@ -44,17 +56,32 @@ fn bench_int8(c: &mut Criterion) {
         grid: GRID,
         window: 4,
     };
-    let options = EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 };
-    let message = encode(&header, &tensors, options).unwrap();
-    let mut group = c.benchmark_group("int8 high+low");
+    let mut group = c.benchmark_group("message high+low");
     group.throughput(Throughput::Bytes(((high.len() + low.len()) * 4) as u64));
-    group.bench_function("encode", |b| b.iter(|| encode(&header, black_box(&tensors), options).unwrap()));
-    group.bench_function("decode", |b| b.iter(|| decode(black_box(&message)).unwrap()));
+    let (mut high_copy, mut low_copy) = (vec![0.0f32; high.len()], vec![0.0f32; low.len()]);
     group.bench_function("memcpy of the input", |b| {
-        b.iter(|| (black_box(&high).clone(), black_box(&low).clone()))
+        b.iter(|| {
+            high_copy.copy_from_slice(black_box(&high));
+            low_copy.copy_from_slice(black_box(&low));
+        })
+    });
+    for (name, dtype, zstd_level) in
+        [("int8", Dtype::Int8, 0), ("f16", Dtype::F16, 0), ("int8+zstd3", Dtype::Int8, 3)]
+    {
+        let options = EncodeOptions { dtype, zstd_level };
+        let message = encode(&header, &tensors, options).unwrap();
+        group.bench_function(format!("encode {name}"), |b| {
+            b.iter(|| encode(&header, black_box(&tensors), options).unwrap())
+        });
+        group.bench_function(format!("decode {name}"), |b| b.iter(|| decode(black_box(&message)).unwrap()));
+    }
+    let mut codes = Vec::new();
+    quant::encode_into(Dtype::Int8, 32, &high, "high", &mut codes).unwrap();
+    group.bench_function("int8 decode of high into a reused buffer", |b| {
+        b.iter(|| quant::decode_into(Dtype::Int8, 32, black_box(&codes), "high", &mut high_copy).unwrap())
     });
     group.finish();
 }
 
-criterion_group!(benches, bench_warp, bench_int8);
+criterion_group!(benches, bench_warp, bench_message);
 criterion_main!(benches);

@@ -17,7 +17,10 @@ use crate::error::{CodecError, Result};
 use crate::simd::{as_uninit, vec_written_by, Isa};
 use half::f16;
 use rayon::prelude::*;
+use std::cell::RefCell;
+use std::io::Cursor;
 use std::mem::MaybeUninit;
+use zstd::zstd_safe::{CCtx, CParameter, ErrorCode, ResetDirective};
 
 /// The storage type of one tensor on the wire; the discriminant is the wire code.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -69,22 +72,27 @@ impl Dtype {
     }
 }
 
-/// Payloads up to this size keep the requested zstd level's own parameters: zstd tunes its smallest
-/// inputs with a table of its own, and there the stronger match finders do pay off.
-const ZSTD_SMALL_PAYLOAD: usize = 16 << 10;
-
-/// The zstd level that compresses a payload of `len` bytes of `dtype` tensors as well as `level` does.
-///
-/// Int8 BEV codes are noise-like where they are not runs of the zero code, so the double-fast match
-/// finder of levels 2 and 3 finds nothing that level 1's single hash misses: on int8 planes above
-/// [`ZSTD_SMALL_PAYLOAD`] (synthetic paper-size maps and the demo's messages, 1 KiB to 1.3 MiB) level 1
-/// gives the smallest frames of the three, about 1.7× faster, and is used for them. Any level's frame
-/// decodes the same, so this changes no decoder.
-pub(crate) fn zstd_level(dtype: Dtype, len: usize, level: i32) -> i32 {
-    match (dtype, level) {
-        (Dtype::Int8, 2 | 3) if len > ZSTD_SMALL_PAYLOAD => 1,
-        _ => level,
+/// Appends `payload` to `out` as one zstd frame at `level` (1..=22), compressed with this thread's
+/// context: the same frame as `zstd::bulk::compress`, without allocating and zeroing a context's match
+/// tables (a megabyte at level 3) for every message.
+pub(crate) fn append_zstd_frame(payload: &[u8], level: i32, out: &mut Vec<u8>) -> Result<()> {
+    thread_local! {
+        static CONTEXT: RefCell<Option<CCtx<'static>>> = const { RefCell::new(None) };
     }
+    let failed = |e: ErrorCode| {
+        CodecError::Encode(format!("zstd compression failed: {}", zstd::zstd_safe::get_error_name(e)))
+    };
+    CONTEXT.with_borrow_mut(|context| {
+        let context = context.get_or_insert_with(CCtx::create);
+        // Only the level is ever set, and a frame of its own starts each time.
+        context.reset(ResetDirective::SessionAndParameters).map_err(failed)?;
+        context.set_parameter(CParameter::CompressionLevel(level)).map_err(failed)?;
+        out.reserve(zstd::zstd_safe::compress_bound(payload.len()));
+        let mut tail = Cursor::new(&mut *out);
+        tail.set_position(tail.get_ref().len() as u64);
+        context.compress2(&mut tail, payload).map_err(failed)?;
+        Ok(())
+    })
 }
 
 /// Values per parallel task of the element-wise encodings (256 KiB of f32): rayon's cost per task is

@@ -482,7 +482,7 @@ impl<T: Sample> WarpPlan<T> {
     /// The portable [`Self::apply`]: writes every value of `out` (as long as `features`).
     fn apply_portable(&self, features: &[T], out: &mut [MaybeUninit<T>]) {
         const K: usize = PORTABLE_BLOCK;
-        let (plane, cols) = (self.rows * self.cols, self.cols);
+        let (plane, cols) = (self.plane(), self.cols);
         let row_stride = cols * K;
         let zero = MaybeUninit::new(T::default());
         // Each task interleaves a block of channels into `[Y, X, K]` lanes, so a tap's K channels sit in
@@ -539,7 +539,7 @@ impl<T: Sample> WarpPlan<T> {
     /// The portable [`Self::apply_adjoint`]: writes every value of `out` (as long as `grad`).
     fn adjoint_portable(&self, grad: &[T], out: &mut [MaybeUninit<T>]) {
         const K: usize = PORTABLE_BLOCK;
-        let (plane, cols) = (self.rows * self.cols, self.cols);
+        let (plane, cols) = (self.plane(), self.cols);
         let row_stride = cols * K;
         // Each task accumulates a block of channels in a channel-interleaved `[Y, X, K]` buffer, so the
         // scatter adds whole SIMD lanes; receiver cells are visited in row-major order, which fixes the

@@ -265,10 +265,7 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
         for tensor in tensors {
             quant::encode_into(options.dtype, tensor.shape[0], tensor.values, tensor.name, &mut payload)?;
         }
-        let level = quant::zstd_level(options.dtype, payload.len(), options.zstd_level);
-        let compressed = zstd::bulk::compress(&payload, level)
-            .map_err(|e| CodecError::Encode(format!("zstd compression failed: {e}")))?;
-        out.extend_from_slice(&compressed);
+        quant::append_zstd_frame(&payload, options.zstd_level, &mut out)?;
     } else {
         // Raw payloads are written straight into the message.
         for tensor in tensors {

@@ -171,3 +171,48 @@ fn bad_arguments_are_rejected() {
     let huge = Grid { resolution: 1e-6, ..g };
     assert!(matches!(warp(&features, 2, origin, origin, &huge), Err(CodecError::InvalidArgument(_))));
 }
+
+#[test]
+fn f32_blocks_of_every_width_match_the_reference() {
+    // 19 channels: two full blocks of the 8-channel kernels and a short one (and four 4-channel ones
+    // and a short one for the portable kernels), on a grid whose width is no multiple of 8.
+    let g = Grid { x_min: -9.5, x_max: 13.0, y_min: -7.0, y_max: 10.5, resolution: 0.5 };
+    let (channels, mut rng) = (19, Rng::new(21));
+    let features = random_map(channels, &g, 8);
+    let features32: Vec<f32> = features.iter().map(|&v| v as f32).collect();
+    for _ in 0..5 {
+        let (src, dst) = (random_pose(&mut rng), random_pose(&mut rng));
+        let expected = reference_warp(&features, channels, src, dst, &g);
+        let plan = WarpPlan::<f32>::new(src, dst, &g).unwrap();
+        let got = plan.apply(&features32, channels).unwrap();
+        let err = expected.iter().zip(&got).map(|(a, b)| (a - f64::from(*b)).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-5, "{err}");
+        // One plan serves every map sent between the pair; `apply_into` overwrites a reused buffer.
+        let mut reused = vec![f32::NAN; got.len()];
+        plan.apply_into(&features32, channels, &mut reused).unwrap();
+        assert_eq!(reused, got);
+        let other: Vec<f32> = features32.iter().map(|v| 2.0 * v + 1.0).collect();
+        plan.apply_into(&other, channels, &mut reused).unwrap();
+        assert_eq!(reused, warp(&other, channels, src, dst, &g).unwrap());
+    }
+}
+
+#[test]
+fn f32_adjoint_satisfies_the_dot_product_identity() {
+    let g = Grid { x_min: -9.5, x_max: 13.0, y_min: -7.0, y_max: 10.5, resolution: 0.5 };
+    let (channels, mut rng) = (11, Rng::new(5));
+    for seed in 0..4 {
+        let (src, dst) = (random_pose(&mut rng), random_pose(&mut rng));
+        let x: Vec<f32> = random_map(channels, &g, 300 + seed).iter().map(|&v| v as f32).collect();
+        let y: Vec<f32> = random_map(channels, &g, 400 + seed).iter().map(|&v| v as f32).collect();
+        let plan = WarpPlan::<f32>::new(src, dst, &g).unwrap();
+        let (wx, wty) = (plan.apply(&x, channels).unwrap(), plan.apply_adjoint(&y, channels).unwrap());
+        let lhs: f64 = wx.iter().zip(&y).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum();
+        let rhs: f64 = x.iter().zip(&wty).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum();
+        // f32 rounding of ~10⁴ products of order one.
+        assert!((lhs - rhs).abs() <= 1e-4 * lhs.abs().max(1.0), "{lhs} vs {rhs}");
+        let mut reused = vec![f32::NAN; x.len()];
+        plan.apply_adjoint_into(&y, channels, &mut reused).unwrap();
+        assert_eq!(reused, wty);
+    }
+}

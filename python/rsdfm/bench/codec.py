@@ -3,7 +3,7 @@
 Workloads, at the paper's sizes (C = 64 on the 200 × 200 long-range grid) and the ``cpu`` config's
 (C = 32 on 100 × 100):
 - the message ``high`` [C/2, Y, X] + ``low`` [C/2, Y/4, X/4] (HLFDC window M = 4), int8 / f16 / f32 and
-  int8 + zstd at the demo's level;
+  int8 + zstd at the demo session's level (read from its config) and at level 1;
 - the SE(2) warp of a [C, Y, X] map between two UAVs.
 
 Each operation is reported in memcpys (``np.copyto``, one thread) of its own float32 input, the measure
@@ -24,6 +24,7 @@ import struct
 import time
 import zlib
 from collections.abc import Callable, Mapping
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,8 +36,8 @@ PAPER_GRID = (-75.0, 75.0, -75.0, 75.0, 0.75)
 CPU_GRID = (-75.0, 75.0, -75.0, 75.0, 1.5)
 CHANNELS = 64
 WINDOW = 4
-# The level the demo session sends with (configs/sessions/demo.yaml).
-ZSTD_LEVEL = 3
+# The zstd level the demo session sends with is read from its config; level 1 is timed next to it.
+FAST_ZSTD_LEVEL = 1
 # Two UAVs 40 m apart with different headings: most receiver cells sample inside the sender's map.
 SRC_POSE = (12.0, -25.0, 0.6)
 DST_POSE = (-20.0, 5.0, -0.3)
@@ -155,13 +156,15 @@ SIZES = (Size("paper", PAPER_GRID, CHANNELS, WINDOW), Size("cpu", CPU_GRID, 32, 
 
 @dataclass(frozen=True)
 class Row:
-    """A row of issue 13's table: the crate's ``operation`` timed as ``workload`` over ``baseline`` (a
-    memcpy of the operation's float32 input), with the ratio the crate should reach, if it has one."""
+    """A row of issue 13's table: ``operation`` timed as ``workload`` over ``baseline`` (a memcpy of the
+    operation's float32 input), with the ratio it should reach, if it has one; ``crate`` is false for the
+    torch and numpy baselines."""
 
     operation: str
     workload: str
     baseline: str
     target: float | None = None
+    crate: bool = True
 
 
 #: Every operation against a memcpy of its own input; targets from issue 13 (memcpys, paper sizes).
@@ -171,15 +174,16 @@ ROWS = (
     Row("int8 decode", "decode_int8", "memcpy_input", 0.75),
     Row("f16 encode", "encode_f16", "memcpy_input", 1.5),
     Row("f16 decode", "decode_f16", "memcpy_input", 1.5),
-    Row(f"int8 + zstd {ZSTD_LEVEL} encode", "encode_int8_zstd", "memcpy_input", 5.0),
+    Row("int8 + zstd encode", "encode_int8_zstd", "memcpy_input", 5.0),
+    Row(f"int8 + zstd {FAST_ZSTD_LEVEL} encode", "encode_int8_zstd1", "memcpy_input"),
     Row("f32 encode", "encode_f32", "memcpy_input"),
     Row("f32 decode", "decode_f32", "memcpy_input"),
-    Row(f"int8 + zstd {ZSTD_LEVEL} decode", "decode_int8_zstd", "memcpy_input"),
-    Row("torch grid_sample warp", "warp_torch_grid_sample", "memcpy_warp_input"),
-    Row("numpy int8 encode", "encode_int8_numpy", "memcpy_input"),
+    Row("int8 + zstd decode", "decode_int8_zstd", "memcpy_input"),
+    Row("torch grid_sample warp", "warp_torch_grid_sample", "memcpy_warp_input", crate=False),
+    Row("numpy int8 encode", "encode_int8_numpy", "memcpy_input", crate=False),
 )
 #: The rows of crate operations, whose thread scaling is reported.
-CRATE_ROWS = tuple(row for row in ROWS if not row.workload.endswith(("torch_grid_sample", "numpy")))
+CRATE_ROWS = tuple(row for row in ROWS if row.crate)
 
 
 def median_times(
@@ -225,8 +229,16 @@ class SizeWorkloads:
     warp_input: np.ndarray
 
 
-def size_workloads(size: Size, rng: np.random.Generator) -> SizeWorkloads:
-    """Every operation of one size on BEV-like maps, keyed by its ``times_s`` name."""
+def demo_zstd_level() -> int:
+    """The zstd level of the ``rsdfm demo`` session (configs/sessions/demo.yaml)."""
+    from rsdfm.session.config import load_session_config
+
+    return load_session_config("demo").zstd_level
+
+
+def size_workloads(size: Size, rng: np.random.Generator, zstd_level: int) -> SizeWorkloads:
+    """Every operation of one size on BEV-like maps, keyed by its ``times_s`` name; int8 + zstd at
+    ``zstd_level`` and at :data:`FAST_ZSTD_LEVEL`."""
     import torch
     import torch.nn.functional as F
 
@@ -239,16 +251,17 @@ def size_workloads(size: Size, rng: np.random.Generator) -> SizeWorkloads:
         "high": bev_features(rng, half, rows, cols),
         "low": bev_features(rng, half, rows // size.window, cols // size.window),
     }
-    header = dict(
-        sender=1, seq=7, stamp_ns=1_000_000_000, pose=SRC_POSE, altitude=60.0, grid=size.grid, window=size.window
-    )
+    header = dict(sender=1, seq=7, stamp_ns=1_000_000_000, pose=SRC_POSE, altitude=60.0)
+    header.update(grid=size.grid, window=size.window)
     warp_input = bev_features(rng, size.channels, rows, cols)
     warp_torch_input = torch.from_numpy(warp_input)[None]
     theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, size.grid)).float()[None]
     copies = {name: np.empty_like(array) for name, array in tensors.items()}
     warp_copy = np.empty_like(warp_input)
     messages = {quant: codec.encode(tensors, **header, quant=quant) for quant in ("f32", "f16", "int8")}
-    messages["int8+zstd"] = codec.encode(tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL)
+    zstd_levels = {"int8+zstd": zstd_level, f"int8+zstd{FAST_ZSTD_LEVEL}": FAST_ZSTD_LEVEL}
+    for kind, level in zstd_levels.items():
+        messages[kind] = codec.encode(tensors, **header, quant="int8", zstd_level=level)
 
     def torch_warp() -> torch.Tensor:
         with torch.no_grad():
@@ -270,7 +283,10 @@ def size_workloads(size: Size, rng: np.random.Generator) -> SizeWorkloads:
     for quant in ("int8", "f16", "f32"):
         functions[f"encode_{quant}"] = lambda q=quant: codec.encode(tensors, **header, quant=q)
         functions[f"decode_{quant}"] = lambda q=quant: codec.decode(messages[q]).tensors
-    functions["encode_int8_zstd"] = lambda: codec.encode(tensors, **header, quant="int8", zstd_level=ZSTD_LEVEL)
+    for kind, level in zstd_levels.items():
+        functions[f"encode_{kind.replace('+', '_')}"] = lambda z=level: codec.encode(
+            tensors, **header, quant="int8", zstd_level=z
+        )
     functions["decode_int8_zstd"] = lambda: codec.decode(messages["int8+zstd"]).tensors
     return SizeWorkloads(size, functions, messages, tensors, header, warp_input)
 
@@ -291,11 +307,10 @@ def measure(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]
 
     torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
-    per_size = {size.name: size_workloads(size, rng) for size in SIZES}
+    zstd_level = demo_zstd_level()
+    per_size = {size.name: size_workloads(size, rng, zstd_level) for size in SIZES}
     load_before = os.getloadavg()[0]
-    flat = {
-        f"{name}/{workload}": fn for name, w in per_size.items() for workload, fn in w.functions.items()
-    }
+    flat = {f"{name}/{workload}": fn for name, w in per_size.items() for workload, fn in w.functions.items()}
     flat_times = median_times(flat, repeats, progress)
     load_after = os.getloadavg()[0]
     results: dict[str, Any] = {"sizes": {}, "load_average_1min": [load_before, load_after]}
@@ -322,6 +337,7 @@ def measure(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]
             },
         }
     results["threads"] = {"torch": torch.get_num_threads(), "rayon": threads, "numpy": 1}
+    results["zstd_level"] = zstd_level
     results["torch_version"] = torch.__version__
     return results
 
@@ -333,10 +349,10 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
     Each thread count runs in its own fresh process, so that the crate's rayon pool and torch get that
     many threads; all ratios are to a memcpy timed in the same process and rounds.
     """
-    counts = sorted({1, threads})
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(1) as pool:
-        by_threads = {n: pool.apply(measure, (repeats, n, progress)) for n in counts}
+    by_threads = {}
+    for n in sorted({1, threads}):
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            by_threads[n] = pool.submit(measure, repeats, n, progress).result()
     main = by_threads[threads]
     paper = main["sizes"]["paper"]
     times = paper["times_s"]
@@ -369,7 +385,7 @@ def run(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]:
         },
         "workload": {
             **paper["workload"],
-            "zstd_level": ZSTD_LEVEL,
+            "zstd_level": main["zstd_level"],
             "features": "ReLU of 9x9 box-blurred Gaussian noise (synthetic; zstd gains on real maps differ)",
         },
         "threads": {**main["threads"], "set_by": "torch.set_num_threads and RAYON_NUM_THREADS"},
@@ -396,7 +412,8 @@ def format_table(results: Mapping[str, Any]) -> str:
         workload = size["workload"]
         lines.append(
             f"{name} sizes: message {workload['message']}, warp {workload['warp']} "
-            f"({results['threads']['rayon']} threads)"
+            f"({results['threads']['rayon']} threads, zstd level {results['workload']['zstd_level']}, "
+            "the demo's)"
         )
         lines.append(
             f"{'operation':<24} {'ms':>8}   {'baseline':<22} {'ms':>8}   {'ratio':>7}   {'target':>7}"
