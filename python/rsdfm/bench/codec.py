@@ -181,15 +181,18 @@ ROWS = (
     Row("int8 + zstd decode", "decode_int8_zstd", "memcpy_input"),
     Row("torch grid_sample warp", "warp_torch_grid_sample", "memcpy_warp_input", crate=False),
     Row("numpy int8 encode", "encode_int8_numpy", "memcpy_input", crate=False),
+    # One pass of numpy arithmetic over the map into a reused buffer: a plain read-compute-write next to
+    # the copy, for reading the warp's figure.
+    Row("numpy 2·x into a buffer", "stream_warp_input", "memcpy_warp_input", crate=False),
 )
 #: The rows of crate operations, whose thread scaling is reported.
 CRATE_ROWS = tuple(row for row in ROWS if row.crate)
 
 
-def median_times(
+def round_times(
     workloads: Mapping[str, Callable[[], Any]], repeats: int, progress: bool = True
-) -> dict[str, float]:
-    """Median wall time of each workload over ``repeats`` rounds, after one untimed warm-up each.
+) -> dict[str, list[float]]:
+    """Wall times of each workload over ``repeats`` rounds, after one untimed warm-up each.
 
     Every round runs every workload once, so a change in machine load (the host may be shared) hits the
     crate and its baselines alike instead of skewing their ratio.
@@ -204,7 +207,7 @@ def median_times(
             start = time.perf_counter()
             fn()
             samples[name].append(time.perf_counter() - start)
-    return {name: statistics.median(times) for name, times in samples.items()}
+    return samples
 
 
 def bev_features(rng: np.random.Generator, channels: int, rows: int, cols: int) -> np.ndarray:
@@ -257,7 +260,7 @@ def size_workloads(size: Size, rng: np.random.Generator, zstd_level: int) -> Siz
     warp_torch_input = torch.from_numpy(warp_input)[None]
     theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, size.grid)).float()[None]
     copies = {name: np.empty_like(array) for name, array in tensors.items()}
-    warp_copy = np.empty_like(warp_input)
+    warp_copy, warp_doubled = np.empty_like(warp_input), np.empty_like(warp_input)
     messages = {quant: codec.encode(tensors, **header, quant=quant) for quant in ("f32", "f16", "int8")}
     zstd_levels = {"int8+zstd": zstd_level, f"int8+zstd{FAST_ZSTD_LEVEL}": FAST_ZSTD_LEVEL}
     for kind, level in zstd_levels.items():
@@ -277,6 +280,7 @@ def size_workloads(size: Size, rng: np.random.Generator, zstd_level: int) -> Siz
         "warp_torch_grid_sample": torch_warp,
         # The floor of any out-of-place warp: read the map once, write the output once.
         "memcpy_warp_input": lambda: np.copyto(warp_copy, warp_input),
+        "stream_warp_input": lambda: np.multiply(warp_input, np.float32(2), out=warp_doubled),
         "memcpy_input": memcpy,
         "encode_int8_numpy": lambda: numpy_encode(tensors, **header, quant="int8"),
     }
@@ -311,17 +315,22 @@ def measure(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]
     per_size = {size.name: size_workloads(size, rng, zstd_level) for size in SIZES}
     load_before = os.getloadavg()[0]
     flat = {f"{name}/{workload}": fn for name, w in per_size.items() for workload, fn in w.functions.items()}
-    flat_times = median_times(flat, repeats, progress)
+    samples = round_times(flat, repeats, progress)
     load_after = os.getloadavg()[0]
     results: dict[str, Any] = {"sizes": {}, "load_average_1min": [load_before, load_after]}
     for name, w in per_size.items():
-        times = {workload: flat_times[f"{name}/{workload}"] for workload in w.functions}
+        of_size = {workload: samples[f"{name}/{workload}"] for workload in w.functions}
+        times = {workload: statistics.median(times) for workload, times in of_size.items()}
+        fastest = {workload: min(times) for workload, times in of_size.items()}
         rows, cols = w.warp_input.shape[1:]
         full_bev_bytes = w.size.channels * rows * cols * 4
         torch_warp = w.functions["warp_torch_grid_sample"]()[0].numpy()
         results["sizes"][name] = {
             "times_s": times,
             "vs_memcpy": vs_memcpy(times),
+            # Load from other processes only ever adds time: the fastest rounds show what the code can do.
+            "fastest_times_s": fastest,
+            "fastest_vs_memcpy": vs_memcpy(fastest),
             "wire_bytes": {quant: len(data) for quant, data in w.messages.items()},
             "wire_bytes_ratio": {quant: len(data) / full_bev_bytes for quant, data in w.messages.items()},
             "full_bev_fp32_bytes": full_bev_bytes,
@@ -416,19 +425,21 @@ def format_table(results: Mapping[str, Any]) -> str:
             "the demo's)"
         )
         lines.append(
-            f"{'operation':<24} {'ms':>8}   {'baseline':<22} {'ms':>8}   {'ratio':>7}   {'target':>7}"
+            f"{'operation':<24} {'ms':>8}   {'baseline':<19} {'ms':>8}   {'ratio':>7} {'fastest':>8}   target"
         )
-        lines.append("-" * 86)
+        lines.append("-" * 96)
         for row in ROWS:
             ratio = size["vs_memcpy"][row.operation]
             target = ""
             if row.target is not None and name == "paper":
                 target = f"≤ {row.target:g} {'met' if ratio <= row.target else 'MISSED'}"
             baseline = "memcpy of the map" if row.baseline == "memcpy_warp_input" else "memcpy of the input"
+            fastest = size["fastest_vs_memcpy"][row.operation]
             lines.append(
-                f"{row.operation:<24} {1e3 * times[row.workload]:>8.3f}   {baseline:<22} "
-                f"{1e3 * times[row.baseline]:>8.3f}   {ratio:>7.3f}   {target}"
+                f"{row.operation:<24} {1e3 * times[row.workload]:>8.3f}   {baseline:<19} "
+                f"{1e3 * times[row.baseline]:>8.3f}   {ratio:>7.3f} {fastest:>8.3f}   {target}"
             )
+        lines.append("ratio: of the median times; fastest: of the fastest rounds (load only ever adds time)")
         lines.append(
             f"crate vs torch grid_sample {times['warp_torch_grid_sample'] / times['warp_crate']:.2f}×, "
             f"vs numpy int8 encode {times['encode_int8_numpy'] / times['encode_int8']:.2f}×"
