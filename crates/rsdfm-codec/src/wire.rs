@@ -281,9 +281,7 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
         for tensor in tensors {
             quant::encode_into(options.dtype, tensor.shape[0], tensor.values, tensor.name, &mut payload)?;
         }
-        let compressed = zstd::bulk::compress(&payload, options.zstd_level)
-            .map_err(|e| CodecError::Encode(format!("zstd compression failed: {e}")))?;
-        out.extend_from_slice(&compressed);
+        quant::append_zstd_frame(&payload, options.zstd_level, &mut out)?;
     } else {
         // Raw payloads are written straight into the message.
         for tensor in tensors {
