@@ -20,7 +20,7 @@ from rsdfm.data import (
     collate,
     make_dataset,
 )
-from rsdfm.data.targets import rasterise_boxes
+from rsdfm.data.targets import backward_flow, rasterise_boxes
 from rsdfm.errors import InputError, UsageError
 from rsdfm.geometry import BevGrid, box_corners_xy, world_to_ground_points
 
@@ -119,7 +119,9 @@ def test_backward_flow_points_to_the_previous_centre(sample: Sample) -> None:
     assert sample.prediction is not None
     instance = sample.prediction.instance.numpy()
     flow = sample.prediction.flow.numpy()
-    assert np.all(flow[:, 0] == 0)
+    # At the window's first step every instance is new: its motion is unknown; off instances it is 0.
+    first_on = np.broadcast_to((instance[:, 0] > 0)[:, None], flow[:, 0].shape)
+    assert first_on.any() and np.isnan(flow[:, 0][first_on]).all() and np.all(flow[:, 0][~first_on] == 0)
     moved = 0
     for t in range(1, instance.shape[1]):
         for i in np.unique(instance[0, t])[1:]:
@@ -132,6 +134,21 @@ def test_backward_flow_points_to_the_previous_centre(sample: Sample) -> None:
             np.testing.assert_allclose(flow[0, t, 0, rows, cols].mean(), expected[1], atol=0.75)
             moved += np.abs(expected).max() > 1
     assert moved > 0
+
+
+def test_backward_flow_is_unknown_on_an_instance_new_at_t() -> None:
+    """Id 1 moves from cell (col 1, row 1) to (2, 1); id 2 appears at t = 1 on (0, 3): FIERY ignores the
+    flow of an instance without a previous position instead of calling it a zero motion."""
+    instance = np.zeros((2, 4, 4), np.int64)
+    instance[0, 1, 1] = instance[1, 1, 2] = 1
+    instance[1, 3, 0] = 2
+    centres = np.full((2, 3, 2), np.nan, np.float32)
+    centres[0, 1], centres[1, 1], centres[1, 2] = (1.0, 1.0), (2.0, 1.0), (0.0, 3.0)
+    flow = backward_flow(instance, centres)
+    assert np.isnan(flow[0, :, 1, 1]).all() and np.isnan(flow[1, :, 3, 0]).all()
+    assert flow[1, :, 1, 2].tolist() == [-1.0, 0.0]  # back to (1, 1): one column left
+    known = ~np.isnan(flow)
+    assert known.sum() == 2 * (2 * 16 - 2) and np.count_nonzero(flow[known]) == 1
 
 
 def test_a_window_past_the_scenes_ends_is_marked_invalid_and_empty() -> None:

@@ -165,6 +165,20 @@ def test_loss_is_minimal_when_perfect_and_ignores_background_and_invalid_frames(
     assert head.loss(flipped, targets)["segmentation"].item() > 1.0
 
 
+def test_the_flow_loss_ignores_cells_whose_target_is_unknown() -> None:
+    """A NaN flow target (an instance new at that frame) counts for nothing, whatever is predicted there."""
+    targets = _targets()
+    head = PredictionHead(3, past_frames=1, future_frames=2)
+    outputs = {"segmentation": torch.zeros(1, 3, 2, HEIGHT, WIDTH), "flow": targets["flow"].clone()}
+    outputs["flow"][0, 0, 0, 3, 3] += 1.0  # present frame, cell (col 3, row 3): off by 1 in x
+    outputs["flow"][0, 1, 0, 3, 5] += 7.0  # frame 1, cell (col 5, row 3): its target becomes unknown
+    unknown = {**targets, "flow": targets["flow"].clone()}
+    unknown["flow"][0, 1, :, 3, 5] = float("nan")
+    # The one counted error: smooth L1 of 1 is 0.5, on frame 0 (discount 1), over 4 + 3 counted cells.
+    expected = 0.2 * 0.5 / 7
+    assert head.loss(outputs, unknown)["flow"].item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_head_shapes_decode_and_a_few_steps_lower_the_loss() -> None:
     torch.manual_seed(0)
     targets = _targets()

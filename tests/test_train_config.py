@@ -40,8 +40,25 @@ def test_paper_config_is_the_papers_setting() -> None:
     assert (config.grid.half_extent, config.grid.resolution, config.grid.z_max) == (75.0, 0.75, 10.0)
     assert config.grid.long_grid.shape == (200, 200) and config.grid.short_grid.shape == (100, 100)
     assert (model.gbg.depth_bins, model.gbg.num_bins) == ("relative", 100)
-    assert (model.hlfdc.window, model.channels, model.tasks) == (4, 64, ("det",))
+    assert (model.hlfdc.window, model.channels, model.tasks) == (4, 64, ("det", "seg", "pred"))
+    # PowerBEV's horizons: 2 past keyframes + the present (1 s at 2 Hz), 4 future ones (2 s); vehicles.
+    assert (config.data.past_frames, config.data.future_frames) == (2, 4)
+    assert config.data.segmentation_classes == ("vehicle",)
     assert config.train.lr == 2e-4
+
+
+def test_cpu_config_is_the_multi_task_model_on_two_threads() -> None:
+    config = load_config("cpu")
+    assert config.model.tasks == ("det", "seg", "pred")
+    assert (config.data.past_frames, config.data.future_frames) == (2, 4)
+    assert (config.train.num_threads, config.train.time_budget_minutes) == (2, 120)
+    assert (config.model.seg.hidden, config.model.pred.hidden) == (32, 16)
+    assert load_config("tiny").model.tasks == ("det",)
+    tasks = load_config("tiny-tasks")
+    assert (
+        tasks.model.tasks == ("det", "seg", "pred")
+        and tasks.model.encoder == load_config("tiny").model.encoder
+    )
 
 
 def test_a_config_inherits_from_its_base_and_overrides_only_what_it_names() -> None:
@@ -133,7 +150,16 @@ def test_bad_overrides_are_one_line_usage_errors(override: str, message: str) ->
         ("base: cpu\nmodel: {hlfdc: {num_heads: 3}}\n", "hlfdc.num_heads=3 must divide channels / 2 = 16"),
         ("base: cpu\nmodel: {tasks: [seg]}\n", "model.tasks: must include det"),
         ("base: cpu\nmodel: {tasks: [det, det]}\n", "model.tasks: names a task twice"),
-        ("base: cpu\nmodel: {tasks: [det, pred]}\ndata: {future_frames: 0}\n", "pred.*future_frames"),
+        ("base: cpu\nmodel: {tasks: [det, seg, pred]}\ndata: {future_frames: 0}\n", "pred.*future_frames"),
+        ("base: cpu\nmodel: {tasks: [det, pred]}\n", "model.tasks: has pred, which needs seg"),
+        ("base: cpu\nmodel: {seg: {class_weights: [1.0]}}\n", "model.seg.class_weights needs 2 values"),
+        ("base: cpu\nmodel: {pred: {class_weights: [1.0]}}\n", "model.pred.class_weights"),
+        ("base: cpu\nmodel: {seg: {nms_kernel: 4}}\n", "model.seg.nms_kernel: must be odd"),
+        ("base: cpu\nmodel: {seg: {top_k_ratio: 0}}\n", "model.seg.top_k_ratio"),
+        ("base: cpu\nmodel: {pred: {flow_norm: l2}}\n", "model.pred.flow_norm"),
+        ("base: cpu\nmodel: {pred: {hiden: 8}}\n", "unknown config key model.pred.hiden"),
+        ("base: cpu\ntrain: {task_weights: {seg: -1}}\n", "train.task_weights.seg"),
+        ("base: cpu\ntrain: {task_weights: {track: 1}}\n", "unknown config key train.task_weights.track"),
         ("base: cpu\nmodel: {gbg: {min_depth: 300.0}}\n", "model.gbg: max_depth must be above min_depth"),
         ("base: cpu\ngrid: {half_extent: 75.2}\n", "config key grid: half_extent=75.2 must be a multiple"),
         ("base: cpu\ngrid: {short_half_extent: 80.0}\n", "grid: short_half_extent must not exceed"),
@@ -186,10 +212,15 @@ def test_the_shipped_checkpoints_saved_config_reads_as_the_same_run() -> None:
     config = config_from_dict(saved)
     cpu = load_config("cpu")
     assert config.name == "cpu" and config.seed == 0
-    assert (config.grid, config.model.encoder, config.train) == (cpu.grid, cpu.model.encoder, cpu.train)
+    assert (config.grid, config.model.encoder) == (cpu.grid, cpu.model.encoder)
     assert config.grid.long_grid.shape == (100, 100) and config.grid.short_half_extent == 37.5
     assert (config.model.head.score_threshold, config.model.head.display_score_threshold) == (0.05, 0.3)
-    assert config.model == cpu.model
+    # The cpu model of its day: detection only, trained for 60 min on one thread.
+    assert config.model.tasks == ("det",)
+    for section in ("channels", "gbg", "hlfdc", "head"):
+        assert getattr(config.model, section) == getattr(cpu.model, section), section
+    assert (config.train.time_budget_minutes, config.train.num_threads) == (60, 1)
+    assert config.train.replace(time_budget_minutes=120, num_threads=2) == cpu.train
     assert (config.data.past_frames, config.data.future_frames) == (0, 0)
     assert config_from_dict(config.to_dict()) == config  # and it saves in the current form
 

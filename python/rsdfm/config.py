@@ -104,10 +104,59 @@ class HeadConfig(Section):
     max_detections: int = Field(300, gt=0)
 
 
+class InstanceHeadConfig(Section):
+    """FIERY's instance segmentation head (task ``seg``, :class:`~rsdfm.models.heads.InstanceHead`): its
+    arguments but the classes, which are ``data.segmentation_classes``.
+
+    ``class_weights``: cross-entropy weight per class, background first (one more than the segmentation
+    classes; None: FIERY's 1 for the background, 2 for each class). ``segmentation_weight``,
+    ``centerness_weight``, ``offset_weight``: the weights of the head's three loss terms.
+    ``centre_threshold``, ``nms_kernel``, ``max_instances``: decoding (FIERY: 0.1, 3, 100).
+    """
+
+    hidden: int = Field(64, gt=0)
+    class_weights: tuple[float, ...] | None = None
+    top_k_ratio: float = Field(0.25, gt=0, le=1)
+    segmentation_weight: float = Field(1.0, ge=0)
+    centerness_weight: float = Field(10.0, ge=0)
+    offset_weight: float = Field(0.2, ge=0)
+    centre_threshold: float = Field(0.1, ge=0, lt=1)
+    nms_kernel: int = Field(3, ge=1)
+    max_instances: int = Field(100, gt=0)
+
+    @field_validator("nms_kernel")
+    @classmethod
+    def _odd_kernel(cls, kernel: int) -> int:
+        if kernel % 2 == 0:
+            raise ValueError(f"must be odd (a window centred on its cell), got {kernel}")
+        return kernel
+
+
+class PredictionHeadConfig(Section):
+    """PowerBEV's prediction head (task ``pred``, :class:`~rsdfm.models.heads.PredictionHead`): its
+    arguments but the horizons, which are ``data.past_frames`` and ``data.future_frames``.
+
+    ``hidden``, ``depth``: width of the full-resolution stage and number of stride-2 stages of each of its
+    two branches. ``class_weights``: (background, foreground) cross-entropy weights (None: 1, 2).
+    ``future_discount``: frame t's losses count ``future_discount^t``. ``segmentation_weight``,
+    ``flow_weight``: the weights of its two loss terms.
+    """
+
+    hidden: int = Field(32, gt=0)
+    depth: int = Field(2, ge=0)
+    class_weights: tuple[float, float] | None = None
+    top_k_ratio: float = Field(0.25, gt=0, le=1)
+    future_discount: float = Field(0.95, gt=0, le=1)
+    segmentation_weight: float = Field(1.0, ge=0)
+    flow_weight: float = Field(0.2, ge=0)
+    flow_norm: Literal["l1", "smooth_l1"] = "smooth_l1"
+
+
 class ModelConfig(Section):
-    """The network. ``tasks``: what it is trained and evaluated on (``det``, ``seg``, ``pred``); the
-    dataset builds the targets of these tasks only. Only the detection head exists so far, so ``det``
-    is required."""
+    """The network. ``tasks``: the heads it carries, is trained and evaluated on (``det``: detection,
+    always; ``seg``: instance segmentation; ``pred``: prediction, which needs ``seg`` for the present
+    instances it carries into the future); the dataset builds the targets of these tasks only. ``head``,
+    ``seg``, ``pred``: the settings of each task's head (a disabled task's section is unused)."""
 
     channels: int = Field(64, gt=0)
     tasks: tuple[Task, ...] = ("det",)
@@ -115,6 +164,8 @@ class ModelConfig(Section):
     gbg: GbgConfig = GbgConfig()
     hlfdc: HlfdcConfig = HlfdcConfig()
     head: HeadConfig = HeadConfig()
+    seg: InstanceHeadConfig = InstanceHeadConfig()
+    pred: PredictionHeadConfig = PredictionHeadConfig()
 
     @field_validator("channels")
     @classmethod
@@ -130,6 +181,8 @@ class ModelConfig(Section):
             raise ValueError(f"names a task twice: {list(tasks)}")
         if "det" not in tasks:
             raise ValueError(f"must include det (the detection head is always built), got {list(tasks)}")
+        if "pred" in tasks and "seg" not in tasks:
+            raise ValueError(f"has pred, which needs seg (its present instances), got {list(tasks)}")
         return tasks
 
     @model_validator(mode="after")
@@ -139,6 +192,14 @@ class ModelConfig(Section):
                 f"hlfdc.num_heads={self.hlfdc.num_heads} must divide channels / 2 = {self.channels // 2}"
             )
         return self
+
+
+class TaskWeights(Section):
+    """Weights of each task's loss in the training loss (tasks the model does not have are ignored)."""
+
+    det: float = Field(1.0, ge=0)
+    seg: float = Field(1.0, ge=0)
+    pred: float = Field(1.0, ge=0)
 
 
 class TrainConfig(Section):
@@ -159,6 +220,8 @@ class TrainConfig(Section):
     log_every_steps: int = Field(10, ge=1)
     # On-the-wire dtype during training: "f32", or "int8"/"f16" with a straight-through gradient.
     wire_quant: WireQuant = "f32"
+    # The training loss is the sum over the model's tasks of weight × that head's loss.
+    task_weights: TaskWeights = TaskWeights()
 
 
 class RunConfig(Section):
@@ -181,6 +244,13 @@ class RunConfig(Section):
             raise ValueError(f"model.hlfdc.window={window} must divide the BEV size {cells} (cells a side)")
         if "pred" in self.model.tasks and self.data.future_frames == 0:
             raise ValueError("model.tasks has pred, which needs data.future_frames ≥ 1")
+        weights = self.model.seg.class_weights
+        classes = len(self.data.segmentation_classes)
+        if weights is not None and len(weights) != classes + 1:
+            raise ValueError(
+                f"model.seg.class_weights needs {classes + 1} values (background, then each of "
+                f"data.segmentation_classes), got {list(weights)}"
+            )
         return self
 
 
@@ -207,9 +277,9 @@ def upgrade_from_v1(values: dict[str, Any]) -> dict[str, Any]:
     """A schema-1 config (checkpoints before schema versions, e.g. the shipped ``rsdfm-cpu.pt``) in the
     current form, meaning the same run.
 
-    Schema 1 kept the grid in ``model.bev``, listed ``model.classes`` (always CLASSES), and decoded with
+    Schema 1 kept the grid in ``model.bev``, listed ``model.classes`` (always CLASSES), decoded with
     fixed thresholds: 0.05 for evaluation and sessions, 0.3 for display (its ``head.score_threshold``
-    applied only to timing runs).
+    applied only to timing runs), and had the detection head alone (``tasks: [det]``).
     """
     model = dict(values.get("model", {}))
     classes = tuple(model.pop("classes", CLASSES))
@@ -221,5 +291,5 @@ def upgrade_from_v1(values: dict[str, Any]) -> dict[str, Any]:
         **values,
         "schema_version": SCHEMA_VERSION,
         "grid": grid,
-        "model": {**model, "head": head},
+        "model": {**model, "tasks": ["det"], "head": head},
     }

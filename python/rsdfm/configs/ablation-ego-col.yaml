@@ -4,4 +4,4 @@
 base: cpu
 model:
   hlfdc: {ego_candidate: col}
-train: {time_budget_minutes: 45, val_every_epochs: 100}
+train: {time_budget_minutes: 45, val_every_epochs: 100, num_threads: 1}

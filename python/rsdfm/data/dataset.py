@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rsdfm.data.config import TASKS, DataConfig, GridConfig, Task, label_of_category
-from rsdfm.data.sample import PredictionTargets, Sample, SegmentationTargets
+from rsdfm.data.sample import PastFrames, PredictionTargets, Sample, SegmentationTargets
 from rsdfm.data.tables import NuScenesTables
 from rsdfm.data.targets import backward_flow, boxes_in_ground_frame, instance_maps, segmentation_targets
 from rsdfm.errors import InputError, UsageError
@@ -308,11 +308,9 @@ class AirCoDataset:
             window.append((ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t]))
         return window, time_valid
 
-    def __getitem__(self, i: int) -> Sample:
-        import torch
-
-        s, f = self.index[i]
-        scene = self.scenes[s]
+    def _camera_inputs(self, scene: SceneRecord, f: int) -> dict[str, np.ndarray]:
+        """The camera fields of frame f (as :class:`Sample` names them) as numpy arrays; the ground poses
+        and altitudes in float64, as the targets are drawn from them (the tensors are float32)."""
         images, intrinsics = [], []
         for k, path in enumerate(scene.image_paths[f]):
             image, adjust = self._load_image(path)
@@ -320,26 +318,54 @@ class AirCoDataset:
             intrinsics.append(adjust @ scene.intrinsics[f, k])
         cam_to_world = scene.cam_to_world[f]
         poses, altitudes = zip(*(ground_pose_from_camera(c) for c in cam_to_world), strict=True)
-        ground_pose = np.stack(poses)
+        return {
+            "images": np.stack(images),
+            "intrinsics": np.stack(intrinsics),
+            "cam_to_world": cam_to_world,
+            "ground_pose": np.stack(poses),
+            "altitude": np.array(altitudes),
+        }
+
+    def _past_frames(self, scene: SceneRecord, f: int) -> PastFrames:
+        """The camera inputs of the ``past_frames`` keyframes before frame f, oldest first; one before the
+        scene's first repeats the first (each keyframe read once) and is invalid."""
+        import torch
+
+        wanted = range(f - self.config.past_frames, f)
+        frames = [max(t, 0) for t in wanted]
+        inputs = {t: self._camera_inputs(scene, t) for t in set(frames)}
+        return PastFrames(
+            **{
+                name: torch.from_numpy(np.stack([inputs[t][name] for t in frames]).astype(np.float32))
+                for name in inputs[frames[0]]
+            },
+            valid=torch.tensor([t >= 0 for t in wanted]),
+        )
+
+    def __getitem__(self, i: int) -> Sample:
+        import torch
+
+        s, f = self.index[i]
+        scene = self.scenes[s]
+        camera = self._camera_inputs(scene, f)
         frame = scene.annotations[f]
         keep, views = self._visible(frame, scene, f)
         instance_targets = (
-            self._instance_targets(scene, f, frame.track[keep], ground_pose)
+            self._instance_targets(scene, f, frame.track[keep], camera["ground_pose"])
             if {"seg", "pred"} & set(self.tasks)
             else {}
         )
         return Sample(
-            images=torch.from_numpy(np.stack(images)),
-            intrinsics=torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
-            cam_to_world=torch.from_numpy(cam_to_world.astype(np.float32)),
-            ground_pose=torch.from_numpy(ground_pose.astype(np.float32)),
-            altitude=torch.tensor(altitudes, dtype=torch.float32),
+            **{
+                name: torch.from_numpy(value.astype(np.float32, copy=False)) for name, value in camera.items()
+            },
             boxes=torch.from_numpy(frame.boxes[keep].astype(np.float32)),
             labels=torch.from_numpy(frame.labels[keep].astype(np.int64)),
             num_views_visible=torch.from_numpy(views[keep].astype(np.int64)),
             sample_token=scene.sample_tokens[f],
             scene_token=scene.token,
             timestamp_us=int(scene.timestamps_us[f]),
+            past=self._past_frames(scene, f) if "pred" in self.tasks and self.config.past_frames else None,
             **instance_targets,
         )
 

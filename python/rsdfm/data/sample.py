@@ -10,6 +10,8 @@ The annotations (``boxes``, ``labels``, ``num_views_visible``) are in every samp
 them (its heat-map targets are drawn per ego from them, in :mod:`rsdfm.models.heads.detection`) and every
 task's evaluation reads them. The BEV instance targets are built only for the tasks of the run
 (``model.tasks``): ``segmentation`` for ``seg``, ``prediction`` for ``pred``, ``box_instance`` for either.
+With ``pred`` a sample also carries the camera inputs of its past keyframes (``past``), from which the
+model builds the fused BEVs its prediction head sees.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import TYPE_CHECKING, TypeVar
 if TYPE_CHECKING:
     from torch import Tensor
 
-TargetsT = TypeVar("TargetsT", "SegmentationTargets", "PredictionTargets")
+TargetsT = TypeVar("TargetsT", "SegmentationTargets", "PredictionTargets", "PastFrames")
 
 
 @dataclass(frozen=True)
@@ -52,8 +54,8 @@ class PredictionTargets:
     Attributes:
         instance: ``[N, T, Y, X]`` int64, instance ids at each step.
         flow: ``[N, T, 2, Y, X]`` float32, backward flow: (dx, dy) in cells from an instance's centre at
-            t to its centre at t − 1, on its cells at t; 0 at t = 0, where the instance is new, and off
-            instances.
+            t to its centre at t − 1, on its cells at t; NaN (unknown: FIERY's ignore) on the cells of
+            an instance new at t (absent at t − 1, as every instance at t = 0), 0 off instances.
         time_valid: ``[T]`` bool, False for steps before the scene's first or after its last keyframe
             (their maps are empty).
     """
@@ -61,6 +63,29 @@ class PredictionTargets:
     instance: Tensor
     flow: Tensor
     time_valid: Tensor
+
+
+@dataclass(frozen=True)
+class PastFrames:
+    """The camera inputs of the P = ``data.past_frames`` keyframes before a sample, oldest first, in the
+    layout of the sample's own (``[B, P, N, …]``, ``valid [B, P]`` once batched).
+
+    A keyframe before the scene's first does not exist: its entry repeats the inputs of the oldest one
+    that does (the scene's first keyframe, which may be the sample itself) and is marked invalid, so the
+    model repeats that frame's BEV as the first keyframes of a live session do.
+
+    Attributes:
+        images: ``[P, N, 3, H, W]``; intrinsics: ``[P, N, 3, 3]``; cam_to_world: ``[P, N, 4, 4]``;
+            ground_pose: ``[P, N, 3]``; altitude: ``[P, N]``: as the fields of :class:`Sample`.
+        valid: ``[P]`` bool, False for the keyframes before the scene's first.
+    """
+
+    images: Tensor
+    intrinsics: Tensor
+    cam_to_world: Tensor
+    ground_pose: Tensor
+    altitude: Tensor
+    valid: Tensor
 
 
 @dataclass(frozen=True)
@@ -83,6 +108,7 @@ class Sample:
             or not yet seen); with ``seg`` or ``pred``, else None.
         segmentation: with ``seg``, else None.
         prediction: with ``pred``, else None.
+        past: the inputs of the past keyframes, with ``pred`` and ``data.past_frames`` ≥ 1, else None.
     """
 
     images: Tensor
@@ -99,12 +125,14 @@ class Sample:
     box_instance: Tensor | None = None
     segmentation: SegmentationTargets | None = None
     prediction: PredictionTargets | None = None
+    past: PastFrames | None = None
 
 
 @dataclass(frozen=True)
 class Batch:
     """B samples: the camera tensors stacked (``[B, N, …]``), the per-sample box lists kept as lists of
-    length B (their M differ), the identifiers as lists, and the targets stacked (``[B, N, …]``)."""
+    length B (their M differ), the identifiers as lists, and the targets and past inputs stacked
+    (``[B, N, …]``, ``[B, P, N, …]``)."""
 
     images: Tensor
     intrinsics: Tensor
@@ -120,10 +148,12 @@ class Batch:
     box_instance: list[Tensor] | None = None
     segmentation: SegmentationTargets | None = None
     prediction: PredictionTargets | None = None
+    past: PastFrames | None = None
 
 
 def _stack_targets(targets: list[TargetsT | None]) -> TargetsT | None:
-    """Every tensor of a list of target sets stacked along a new batch dimension (None stays None)."""
+    """Every tensor of a list of target sets (or past inputs) stacked along a new batch dimension (None
+    stays None)."""
     import torch
 
     if targets[0] is None:
@@ -159,4 +189,5 @@ def collate(samples: list[Sample]) -> Batch:
         box_instance=None if samples[0].box_instance is None else [s.box_instance for s in samples],
         segmentation=_stack_targets([s.segmentation for s in samples]),
         prediction=_stack_targets([s.prediction for s in samples]),
+        past=_stack_targets([s.past for s in samples]),
     )

@@ -137,12 +137,14 @@ def segmentation_targets(
 
 def backward_flow(instance: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """``flow [T, 2, Y, X]`` float32 from ``instance [T, Y, X]`` and ``centres [T, num_ids, 2]``: on an
-    instance's cells at t, (dx, dy) in cells from its centre at t to its centre at t − 1; 0 elsewhere."""
+    instance's cells at t, (dx, dy) in cells from its centre at t to its centre at t − 1; NaN on the
+    cells of an instance absent at t − 1 (new at t, as every instance at t = 0), whose motion is unknown
+    (FIERY's ignore, not a zero motion); 0 off instances."""
     n_t, height, width = instance.shape
     flow = np.zeros((n_t, 2, height, width), np.float32)
-    for t in range(1, n_t):
-        # [num_ids, 2]; NaN where the instance is missing at t or t − 1, where the flow is 0.
-        motion = np.nan_to_num(centres[t - 1] - centres[t], nan=0.0)
+    for t in range(n_t):
+        # [num_ids, 2]; NaN where the instance is missing at t − 1 (or at t, where no cell reads it).
+        motion = centres[t - 1] - centres[t] if t else np.full_like(centres[t], np.nan)
         on_t = instance[t] > 0
         flow[t, 0][on_t] = motion[instance[t][on_t], 0]
         flow[t, 1][on_t] = motion[instance[t][on_t], 1]

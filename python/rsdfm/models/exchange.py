@@ -104,6 +104,11 @@ class CrateExchange:
     message_bytes: list[int] = field(default_factory=list, init=False)
     floats_per_message: int = field(default=0, init=False)
 
+    def for_frame(self, altitude: Tensor) -> CrateExchange:
+        """The exchange of another frame of the same batch (e.g. a past keyframe's): the same wire dtype,
+        that frame's ``altitude [B', N]``, and its own count of the bytes sent."""
+        return CrateExchange(altitude, quant=self.quant)
+
     def __call__(
         self, maps: dict[str, Tensor], ground_pose: Tensor, grid: BevGrid, window: int
     ) -> list[dict[str, Tensor]]:

@@ -2,31 +2,62 @@
 
 Per UAV: ``encode_view`` (Swin + neck → GBG → F_bev in its ground frame) → ``compress`` (HLFDC) →
 the crate (:mod:`rsdfm.models.exchange`) → every peer warps the message into its own frame → ``fuse``
-(the ego's own features with each peer's F_col) → ``heads`` → ``decode_detections``. Every UAV is an
-ego in turn; ``no_collab`` is the same network with the peers' messages withheld.
+(the ego's own features with each peer's F_col) → ``heads`` → ``decode_*``. Every UAV is an ego in turn;
+``no_collab`` is the same network with the peers' messages withheld.
+
+The heads are the run's tasks (``model.tasks``), all on the same fused BEV: ``det`` (always) and ``seg``
+on the present keyframe's F_fused (:meth:`RSDFM.heads`), ``pred`` on the ego's F_fused of the last
+``past_frames + 1`` keyframes, each computed at its keyframe in the ego's ground frame of that moment and
+warped into the present one by the crate (:meth:`RSDFM.predict` on :meth:`RSDFM.temporal_input`).
+
+A model's outputs are one flat mapping of maps ``[B, ·, Y, X]`` (``[B, F + 1, ·, Y, X]`` for ``pred``)
+in each ego's ground frame: the detection head's under its own names (``heatmap``, ``offset``, ``z``,
+``size``, ``rot``), the instance head's as ``seg.<name>`` and the prediction head's as ``pred.<name>``;
+:func:`task_outputs` gives one head's maps under that head's own names.
 """
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from rsdfm.config import ModelConfig, RunConfig
-from rsdfm.data.config import CLASSES, GridConfig
+from rsdfm.data.config import CLASSES, DataConfig, GridConfig, Task
+from rsdfm.data.sample import PastFrames
 from rsdfm.models.encoder import ImageEncoder
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.gbg import GeneralizedBevGeneration
 from rsdfm.models.heads.detection import CenterHead, decode_detections
+from rsdfm.models.heads.prediction import PredictionHead, warp_to_present
+from rsdfm.models.heads.segmentation import InstanceHead, Instances
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler, collaborative_features
 
 MODES = ("no_collab", "rsdfm")
 
 
+def task_outputs(outputs: dict[str, Tensor], task: Task) -> dict[str, Tensor]:
+    """The maps of one task's head in a model's outputs, under the head's own names."""
+    if task == "det":
+        return {name: maps for name, maps in outputs.items() if "." not in name}
+    prefix = f"{task}."
+    return {name.removeprefix(prefix): maps for name, maps in outputs.items() if name.startswith(prefix)}
+
+
+def _under(task: Task, outputs: dict[str, Tensor]) -> dict[str, Tensor]:
+    """A head's maps named for a model's outputs (``seg.centerness``, …)."""
+    return {f"{task}.{name}": maps for name, maps in outputs.items()}
+
+
 class RSDFM(nn.Module):
-    def __init__(self, config: ModelConfig, grid: GridConfig) -> None:
+    """The network of a run: ``config`` (``model``), the BEV ``grid``, and from ``data`` the segmentation
+    classes and the temporal horizons of the prediction head."""
+
+    def __init__(self, config: ModelConfig, grid: GridConfig, data: DataConfig) -> None:
         super().__init__()
         self.config = config
         self.grid = grid.long_grid
+        self.past_frames = data.past_frames
         self.encoder = ImageEncoder(config.encoder)
         self.gbg = GeneralizedBevGeneration(
             config.encoder.neck_channels, config.channels, config.gbg, grid, self.encoder.stride
@@ -36,6 +67,16 @@ class RSDFM(nn.Module):
         self.upsampler = LowFrequencyUpsampler(half, config.hlfdc.window) if config.hlfdc.enabled else None
         self.fusion = PixelWeightedFusion(config.channels)
         self.head = CenterHead(config.channels, len(CLASSES), config.head)
+        self.instance_head = (
+            InstanceHead(config.channels, len(data.segmentation_classes), **dict(config.seg))
+            if "seg" in config.tasks
+            else None
+        )
+        self.prediction_head = (
+            PredictionHead(config.channels, data.past_frames, data.future_frames, **dict(config.pred))
+            if "pred" in config.tasks
+            else None
+        )
 
     @property
     def window(self) -> int:
@@ -76,12 +117,56 @@ class RSDFM(nn.Module):
         return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own_message), *collaborators])
 
     def heads(self, fused: Tensor) -> dict[str, Tensor]:
-        return self.head(fused)
+        """The heads of one keyframe on ``F_fused [B, C, Y, X]``: detection, and with ``seg`` the instance
+        head's ``seg.*`` maps."""
+        outputs = self.head(fused)
+        if self.instance_head is not None:
+            outputs |= _under("seg", self.instance_head(fused))
+        return outputs
+
+    def temporal_input(self, history: Tensor, poses: Tensor, valid: Tensor | None = None) -> Tensor:
+        """The prediction head's input from an ego's fused BEVs of the last ``past_frames + 1`` keyframes.
+
+        Args:
+            history: ``[B, P + 1, C, Y, X]`` oldest first, the present last; frame t in the ego's ground
+                frame at keyframe t.
+            poses: ``[B, P + 1, 3]`` the ego's ground pose at each keyframe.
+            valid: ``[B, P + 1]`` which keyframes exist (None: all); the missing first ones repeat the
+                oldest that does, as a session's first keyframes do.
+
+        Returns:
+            ``[B, P + 1, C, Y, X]`` in the present ground frame (the crate's warp).
+        """
+        return warp_to_present(history, poses, self.grid, valid)
+
+    def predict(self, frames: Tensor) -> dict[str, Tensor]:
+        """The prediction head on :meth:`temporal_input`'s ``frames``: ``pred.segmentation`` and
+        ``pred.flow`` ``[B, F + 1, 2, Y, X]`` for the present (index 0) and future keyframes."""
+        return _under("pred", self._prediction_head()(frames))
 
     def decode_detections(self, outputs: dict[str, Tensor]) -> list[dict[str, Tensor]]:
         """Per batch item ``boxes [K, 9]`` in the ego ground frame, ``scores [K]``, ``labels [K]``
         (those above ``head.score_threshold``)."""
         return decode_detections(outputs, self.grid, self.config.head)
+
+    def decode_instances(self, outputs: dict[str, Tensor]) -> list[Instances]:
+        """Per batch item the present keyframe's instances (``ids [Y, X]``, 0 background) in the ego
+        ground frame, from the ``seg.*`` maps."""
+        if self.instance_head is None:
+            raise ValueError("the model has no instance segmentation head (model.tasks lacks seg)")
+        return self.instance_head.decode(task_outputs(outputs, "seg"))
+
+    def decode_future(self, outputs: dict[str, Tensor], instances: list[Instances]) -> Tensor:
+        """``[B, F + 1, Y, X]`` int64 instance ids of the present (``instances``, from
+        :meth:`decode_instances`) and future keyframes, carried along the predicted flow, in the present
+        ego ground frame."""
+        present = torch.stack([found.ids for found in instances])
+        return self._prediction_head().decode(task_outputs(outputs, "pred"), present)
+
+    def _prediction_head(self) -> PredictionHead:
+        if self.prediction_head is None:
+            raise ValueError("the model has no prediction head (model.tasks lacks pred)")
+        return self.prediction_head
 
     # --- a batch of frames, every UAV an ego in turn ----------------------------------------------
 
@@ -93,14 +178,40 @@ class RSDFM(nn.Module):
         ground_pose: Tensor,
         modes: tuple[str, ...] = ("rsdfm",),
         exchange: CrateExchange | None = None,
+        past: PastFrames | None = None,
     ) -> dict[str, dict[str, Tensor]]:
         """Run B frames of N UAVs: ``images [B, N, 3, H, W]``, ``intrinsics [B, N, 3, 3]``,
         ``cam_to_world [B, N, 4, 4]``, ``ground_pose [B, N, 3]``.
 
         Ego e = b·N + i fuses what ``exchange`` delivers from the N − 1 other UAVs of frame b (needed for
-        ``rsdfm`` with N > 1). Returns the head outputs ``[B·N, ·, Y, X]`` of every mode in ``modes``, in
-        ego order, each in that ego's ground frame.
+        ``rsdfm`` with N > 1). Returns the outputs ``[B·N, ·, Y, X]`` of every mode in ``modes``, in ego
+        order, each in that ego's ground frame.
+
+        With ``pred``, ``past`` holds the camera inputs of the ``past_frames`` keyframes before each frame
+        (``[B, P, N, …]``, a :class:`~rsdfm.data.sample.PastFrames`); None means there are none (a scene's
+        first keyframe: the present is repeated). Each past keyframe's F_fused is computed by the same
+        network and exchange (its own crate messages) as the present one, but without gradients: in
+        training only the present keyframe's features learn, the past ones are the network's own outputs.
         """
+        fused = self.fuse_views(images, intrinsics, cam_to_world, ground_pose, modes, exchange)
+        outputs = {mode: self.heads(maps) for mode, maps in fused.items()}
+        if self.prediction_head is not None:
+            history = self._history(fused, ground_pose, modes, exchange, past)
+            for mode, (frames, poses, valid) in history.items():
+                outputs[mode] |= self.predict(self.temporal_input(frames, poses, valid))
+        return outputs
+
+    def fuse_views(
+        self,
+        images: Tensor,
+        intrinsics: Tensor,
+        cam_to_world: Tensor,
+        ground_pose: Tensor,
+        modes: tuple[str, ...],
+        exchange: CrateExchange | None,
+    ) -> dict[str, Tensor]:
+        """``F_fused [B·N, C, Y, X]`` of every ego of B frames of N UAVs in each mode (inputs as
+        :meth:`forward`'s), in ego order, each in that ego's ground frame."""
         bev = self.encode_view(
             images.flatten(0, 1),
             intrinsics.flatten(0, 1),
@@ -110,7 +221,7 @@ class RSDFM(nn.Module):
         # The ego's own decoupled maps, when it fuses its own F_col (local: never on the wire).
         fuses_own_col = self.hlfdc is not None and self.config.hlfdc.ego_candidate == "col"
         own = self.compress(bev) if fuses_own_col else None
-        heads: dict[str, dict[str, Tensor]] = {}
+        fused: dict[str, Tensor] = {}
         if "rsdfm" in modes:
             received: list[dict[str, Tensor]] = []
             if images.shape[1] > 1:
@@ -118,12 +229,71 @@ class RSDFM(nn.Module):
                     raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
                 compressed = own if own is not None else self.compress(bev)
                 received = exchange(compressed, ground_pose, self.grid, self.window)
-            heads["rsdfm"] = self.heads(self.fuse(bev, received, own))
+            fused["rsdfm"] = self.fuse(bev, received, own)
         if "no_collab" in modes:
-            heads["no_collab"] = self.heads(self.fuse(bev, [], own))
-        return heads
+            fused["no_collab"] = self.fuse(bev, [], own)
+        return fused
+
+    @torch.no_grad()
+    def fuse_past(
+        self, past: PastFrames, modes: tuple[str, ...], exchange: CrateExchange | None
+    ) -> dict[str, Tensor]:
+        """``F_fused [B·N, P, C, Y, X]`` of every ego at each of its P past keyframes, in each mode: frame
+        p in the ego's ground frame at keyframe p, through a crate exchange of that keyframe (the wire
+        dtype of ``exchange``); zeros at keyframes that do not exist (``past.valid``), which are neither
+        computed nor sent. Without gradients (see :meth:`forward`)."""
+        batch, steps, uavs = past.images.shape[:3]
+        history: dict[str, Tensor] = {}
+        for p in range(steps):
+            rows = past.valid[:, p].nonzero()[:, 0]
+            if len(rows) == 0:
+                continue
+            frame_exchange = None if exchange is None else exchange.for_frame(past.altitude[rows, p])
+            fused = self.fuse_views(
+                past.images[rows, p],
+                past.intrinsics[rows, p],
+                past.cam_to_world[rows, p],
+                past.ground_pose[rows, p],
+                modes,
+                frame_exchange,
+            )
+            for mode, maps in fused.items():
+                if mode not in history:
+                    history[mode] = maps.new_zeros(batch, steps, uavs, *maps.shape[1:])
+                history[mode][rows, p] = maps.view(len(rows), uavs, *maps.shape[1:])
+        return {mode: maps.transpose(1, 2).flatten(0, 1) for mode, maps in history.items()}
+
+    def _history(
+        self,
+        fused: dict[str, Tensor],
+        ground_pose: Tensor,
+        modes: tuple[str, ...],
+        exchange: CrateExchange | None,
+        past: PastFrames | None,
+    ) -> dict[str, tuple[Tensor, Tensor, Tensor | None]]:
+        """Per mode, :meth:`temporal_input`'s ``(history [B·N, P + 1, C, Y, X], poses [B·N, P + 1, 3],
+        valid [B·N, P + 1] or None)`` from the present ``fused`` maps and the ``past`` keyframes (None:
+        there are none, and the present stands for each of them)."""
+        if past is not None and past.images.shape[1] != self.past_frames:
+            raise ValueError(
+                f"past holds {past.images.shape[1]} keyframes, the model sees {self.past_frames}"
+            )
+        uavs, steps = ground_pose.shape[1], self.past_frames + 1
+        present_pose = ground_pose.flatten(0, 1)[:, None]  # [B·N, 1, 3]
+        past_fused = self.fuse_past(past, modes, exchange) if past is not None else {}
+        history: dict[str, tuple[Tensor, Tensor, Tensor | None]] = {}
+        for mode, present in fused.items():
+            if past is None or mode not in past_fused:
+                frames = present[:, None].expand(-1, steps, *present.shape[1:])
+                history[mode] = (frames, present_pose.expand(-1, steps, -1), None)
+                continue
+            frames = torch.cat([past_fused[mode], present[:, None]], dim=1)
+            poses = torch.cat([past.ground_pose.transpose(1, 2).flatten(0, 1), present_pose], dim=1)
+            valid = past.valid.repeat_interleave(uavs, dim=0)  # [B·N, P]: ego b·N + i is of frame b
+            history[mode] = (frames, poses, torch.cat([valid, valid.new_ones(len(valid), 1)], dim=1))
+        return history
 
 
 def build_model(config: RunConfig) -> RSDFM:
     """The RS-DFM network of a run config (weights initialised, none loaded)."""
-    return RSDFM(config.model, config.grid)
+    return RSDFM(config.model, config.grid, config.data)

@@ -2,9 +2,9 @@
 
 A replay needs the recorded messages (``/uav/<id>/collab``), each UAV's own BEV (``/uav/<id>/local``), the
 link outcomes (``/uav/<id>/link``) and the checkpoint named in the metadata, whose SHA-256 must match.
-It runs the same :func:`rsdfm.session.agent.perceive` as the live agents, so its detections are
-bit-identical to the live session's. A corrupted message is skipped with a warning naming its sender
-and frame; the rest is replayed.
+It runs the same :func:`rsdfm.session.agent.perceive` as the live agents, each ego keeping the same
+history of its own fusions for its prediction, so its outputs are bit-identical to the live session's.
+A corrupted message is skipped with a warning naming its sender and frame; the rest is replayed.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 
 from rsdfm import codec
 from rsdfm.errors import InputError, UsageError
-from rsdfm.session.agent import LOCAL_BEV, Perception, perceive
+from rsdfm.session.agent import LOCAL_BEV, FusedHistory, Perception, perceive
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
 from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
 
@@ -128,14 +128,18 @@ def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> cod
 
 
 @torch.no_grad()
-def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
-    """Per frame, every ego's detections (``no_collab`` and ``rsdfm``) rebuilt from the recording,
-    in the format of the live session's ``detections.json`` frames."""
-    from rsdfm.session.runner import frame_detections_json
-
+def replay_perceptions(
+    session: RecordedSession, model: Any
+) -> list[tuple[dict[str, Any], dict[int, dict[str, Perception]]]]:
+    """Per frame (its ``seq``, ``sample_token``, ``stamp_ns``), every ego's perceptions (``no_collab`` and
+    ``rsdfm``) rebuilt from the recording, each mode predicting from its own history of the ego's
+    replayed fusions, as the live agent does."""
+    histories: dict[tuple[int, str], FusedHistory] = defaultdict(lambda: FusedHistory(model.past_frames))
     frames = []
     for frame in session.frames:
         seq, stamp = frame["seq"], frame["stamp_ns"]
+        for history in histories.values():
+            history.advance()
         perceptions: dict[int, dict[str, Perception]] = {}
         for (uav, link_stamp), deliveries in sorted(session.links.items()):
             if link_stamp != stamp:
@@ -158,11 +162,22 @@ def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
                 elif _decode_or_warn(data, what, header_only=True) is not None:
                     peers.append(data)
             perceptions[uav] = {
-                "no_collab": perceive(model, bev, own.pose, []),
-                "rsdfm": perceive(model, bev, own.pose, peers),
+                "no_collab": perceive(model, bev, own.pose, [], histories[(uav, "no_collab")]),
+                "rsdfm": perceive(model, bev, own.pose, peers, histories[(uav, "rsdfm")]),
             }
-        frames.append(frame_detections_json(seq, frame["sample_token"], stamp, perceptions))
+        frames.append((frame, perceptions))
     return frames
+
+
+def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
+    """Per frame, every ego's detections (``no_collab`` and ``rsdfm``) rebuilt from the recording,
+    in the format of the live session's ``detections.json`` frames."""
+    from rsdfm.session.runner import frame_detections_json
+
+    return [
+        frame_detections_json(frame["seq"], frame["sample_token"], frame["stamp_ns"], perceptions)
+        for frame, perceptions in replay_perceptions(session, model)
+    ]
 
 
 def describe_session(path: Path) -> dict[str, Any]:

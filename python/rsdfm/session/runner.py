@@ -151,8 +151,8 @@ def run_session(
                 d.data for d in arrived if d.status is DeliveryStatus.DELIVERED and d.data is not None
             ]
             perceptions[uav] = {
-                "no_collab": agents[uav].perceive([]),
-                "rsdfm": agents[uav].perceive(delivered),
+                "no_collab": agents[uav].perceive([], mode="no_collab"),
+                "rsdfm": agents[uav].perceive(delivered, mode="rsdfm"),
             }
             ground_truth[uav] = (gt_boxes[view].double().numpy(), gt_labels[view].numpy())
             _record_outputs(

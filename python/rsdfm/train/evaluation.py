@@ -1,8 +1,13 @@
-"""Batched evaluation: every UAV an ego in turn, with and without its peers' messages.
+"""Batched evaluation: every UAV an ego in turn, with and without its peers' messages, on every task.
 
-GT of an ego: the boxes seen by at least one UAV (``num_views_visible ≥ 1``), in the ego's ground frame,
-inside its long-range grid. The same GT serves both methods, so their difference is what collaboration
-adds. Metrics follow :mod:`rsdfm.metrics.detection` in the long and short scopes.
+GT of an ego: for detection, the boxes seen by at least one UAV (``num_views_visible ≥ 1``), in the ego's
+ground frame, inside its long-range grid; for segmentation and prediction, the loader's instance maps
+(:mod:`rsdfm.train.targets`). The same GT serves both methods, so their difference is what collaboration
+adds. Each task is scored in the long range (the full grid) and the short range (its central window,
+``grid.short_range``): detection by :mod:`rsdfm.metrics.detection`, segmentation by
+:class:`~rsdfm.metrics.segmentation.SegmentationMetric` (IoU, PQ, SQ, RQ), prediction by
+:class:`~rsdfm.metrics.prediction.PredictionMetric` (IoU, VPQ over the present and future keyframes,
+those past the scene's end left out).
 """
 
 from __future__ import annotations
@@ -20,8 +25,15 @@ from rsdfm.data import Batch
 from rsdfm.data.config import CLASSES
 from rsdfm.data.ground_truth import ego_ground_truth
 from rsdfm.metrics.detection import EgoFrame, evaluate_detections
+from rsdfm.metrics.prediction import PredictionMetric
+from rsdfm.metrics.segmentation import PooledMetric, SegmentationMetric
 from rsdfm.models import MODES, RSDFM
 from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.heads.segmentation import Instances
+from rsdfm.models.rsdfm import task_outputs
+from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
+
+SCOPES = ("long", "short")
 
 
 def frame_inputs(batch: Batch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -37,16 +49,75 @@ def _to_numpy(detection: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray, np.
     )
 
 
+class TaskScores:
+    """The segmentation and prediction accumulators of one mode, both ranges each (fed full-grid maps;
+    the short range crops them with ``grid.short_range``)."""
+
+    def __init__(self, config: RunConfig) -> None:
+        classes = config.data.segmentation_classes
+        crops = {"long": None, "short": config.grid.short_range}
+        tasks = config.model.tasks
+        self.seg: dict[str, PooledMetric] = (
+            {scope: SegmentationMetric(classes, crop) for scope, crop in crops.items()}
+            if "seg" in tasks
+            else {}
+        )
+        # Prediction is foreground / background: the segmentation classes together.
+        foreground = (" + ".join(classes),)
+        self.pred: dict[str, PooledMetric] = (
+            {scope: PredictionMetric(foreground, crop) for scope, crop in crops.items()}
+            if "pred" in tasks
+            else {}
+        )
+
+    def add_segmentation(
+        self, outputs: dict[str, Tensor], instances: list[Instances], gt: dict[str, Tensor]
+    ) -> None:
+        """One batch: predicted ``instances`` and semantic classes (the head's argmax) against the GT."""
+        pred_instance = torch.stack([found.ids for found in instances]).cpu().numpy()
+        pred_semantic = task_outputs(outputs, "seg")["segmentation"].argmax(dim=1).cpu().numpy()
+        for metric in self.seg.values():
+            metric.update(pred_instance, gt["instance"].numpy(), pred_semantic, gt["semantic"].numpy())
+
+    def add_prediction(self, outputs: dict[str, Tensor], future: Tensor, gt: dict[str, Tensor]) -> None:
+        """One batch: the propagated instances ``future [B·N, F + 1, Y, X]`` against the GT sequences.
+
+        The predicted foreground is the prediction head's for the future keyframes and, for the present,
+        the instance head's, from which the present instances (frame 0 of ``future``) come. Keyframes past
+        the scene's end are void: they count for nothing.
+        """
+        foreground = task_outputs(outputs, "pred")["segmentation"].argmax(dim=2) > 0
+        foreground[:, 0] = task_outputs(outputs, "seg")["segmentation"].argmax(dim=1) > 0
+        void = ~gt["valid"][:, :, None, None].expand_as(gt["instance"])
+        for metric in self.pred.values():
+            metric.update(
+                future.cpu().numpy(),
+                gt["instance"].numpy(),
+                foreground.long().cpu().numpy(),
+                gt["segmentation"].numpy(),
+                void.numpy(),
+            )
+
+    def results(self, scope: str) -> dict[str, Any]:
+        """``{"seg": {...}, "pred": {...}}`` of one range, for the tasks evaluated."""
+        found = {"seg": self.seg, "pred": self.pred}
+        return {task: metrics[scope].compute() for task, metrics in found.items() if metrics}
+
+
 @torch.no_grad()
 def evaluate(
     model: RSDFM, loader: Any, config: RunConfig, progress: bool = True, max_batches: int | None = None
 ) -> dict[str, Any]:
-    """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape)."""
+    """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape):
+    ``methods.<mode>.<long|short>`` holds the detection metrics and, for the model's tasks, ``seg``
+    (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1]."""
     from tqdm import tqdm
 
     was_training = model.training
     model.eval()
+    tasks = config.model.tasks
     frames: dict[str, list[EgoFrame]] = {mode: [] for mode in MODES}
+    scores = {mode: TaskScores(config) for mode in MODES}
     message_bytes: list[int] = []
     ratios: list[float] = []
     full_bev_floats = config.model.channels * model.grid.height * model.grid.width
@@ -55,24 +126,36 @@ def evaluate(
         if max_batches is not None and k >= max_batches:
             break
         exchange = CrateExchange(batch.altitude)
-        heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange)
+        heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
         message_bytes += exchange.message_bytes
         if exchange.message_bytes:
             ratios.append(exchange.floats_per_message / full_bev_floats)
         gt_boxes, gt_labels = ego_ground_truth(batch, model.grid)
+        seg_gt = ego_segmentation_targets(batch) if "seg" in tasks else {}
+        pred_gt = ego_prediction_targets(batch, config.data.past_frames) if "pred" in tasks else {}
         for mode in MODES:
             detections = model.decode_detections(heads[mode])
             for det, boxes, labels in zip(detections, gt_boxes, gt_labels, strict=True):
-                pred_boxes, scores, pred_labels = _to_numpy(det)
+                pred_boxes, box_scores, pred_labels = _to_numpy(det)
                 frames[mode].append(
-                    EgoFrame(pred_boxes, scores, pred_labels, boxes.double().numpy(), labels.numpy())
+                    EgoFrame(pred_boxes, box_scores, pred_labels, boxes.double().numpy(), labels.numpy())
                 )
+            if "seg" in tasks:
+                instances = model.decode_instances(heads[mode])
+                scores[mode].add_segmentation(heads[mode], instances, seg_gt)
+            if "pred" in tasks:
+                future = model.decode_future(heads[mode], instances)
+                scores[mode].add_prediction(heads[mode], future, pred_gt)
     model.train(was_training)
     grid = config.grid
+    half_extents = {"long": grid.half_extent, "short": grid.short_half_extent}
     methods = {
         mode: {
-            "long": evaluate_detections(frames[mode], CLASSES, grid.half_extent),
-            "short": evaluate_detections(frames[mode], CLASSES, grid.short_half_extent),
+            scope: {
+                **evaluate_detections(frames[mode], CLASSES, half_extents[scope]),
+                **scores[mode].results(scope),
+            }
+            for scope in SCOPES
         }
         for mode in MODES
     }
@@ -85,11 +168,23 @@ def evaluate(
     }
 
 
+def decode(model: RSDFM, outputs: dict[str, Tensor]) -> None:
+    """Every decoding a live ego runs on its outputs: detections, and the instances and their future for
+    the model's tasks (what :func:`time_inference` counts)."""
+    model.decode_detections(outputs)
+    if model.instance_head is not None:
+        instances = model.decode_instances(outputs)
+        if model.prediction_head is not None:
+            model.decode_future(outputs, instances)
+
+
 @torch.no_grad()
 def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, float]:
     """Median seconds for one frame of every UAV (encode, compress, crate exchange, fuse, heads, decode).
 
-    Uses the first frame of ``batch``; the first run warms up and is not counted.
+    Uses the first frame of ``batch``; the first run warms up and is not counted. A live ego computes
+    each keyframe's fused BEV once and keeps it for its prediction, so the past keyframes are not run
+    again: their place is taken by the present (the prediction head's warp and work are the same).
     """
     was_training = model.training
     model.eval()
@@ -100,7 +195,7 @@ def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, fl
         for mode in MODES:
             start = time.perf_counter()
             heads = model(*inputs, modes=(mode,), exchange=CrateExchange(altitude))
-            model.decode_detections(heads[mode])
+            decode(model, heads[mode])
             if run:
                 timings[mode].append(time.perf_counter() - start)
     model.train(was_training)
@@ -111,16 +206,36 @@ def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, fl
     }
 
 
+# The columns of the printed table per task (the paper's Tables I–III) and the width of each.
+TABLE_COLUMNS: dict[str, tuple[str, ...]] = {
+    "det": ("mAP", "mATE", "mASE", "mAOE"),
+    "seg": ("IoU", "PQ", "SQ", "RQ"),
+    "pred": ("IoU", "VPQ"),
+}
+TASK_TITLES = {"det": "detection", "seg": "segmentation", "pred": "prediction"}
+
+
 def format_table(result: dict[str, Any]) -> str:
-    """A human table of the eval JSON: one row per method and scope."""
-    lines = [f"{'method':<10} {'scope':<6} {'mAP':>7} {'mATE':>7} {'mASE':>7} {'mAOE':>7}"]
+    """A human table of the eval JSON: one row per method and scope, the tasks side by side."""
+    first = next(iter(next(iter(result["methods"].values())).values()))
+    tasks = ["det", *(task for task in ("seg", "pred") if task in first)]
+    groups = [" ".join(f"{name:>7}" for name in TABLE_COLUMNS[task]) for task in tasks]
+    titles = "   ".join(
+        f"{TASK_TITLES[task]:^{len(group)}}" for task, group in zip(tasks, groups, strict=True)
+    )
+    lines = [f"{'':<17} {titles}", f"{'method':<10} {'scope':<6} {'   '.join(groups)}"]
     for mode, scopes in result["methods"].items():
         for scope, metrics in scopes.items():
-            cells = [
-                f"{metrics[k]:7.4f}" if metrics[k] is not None else f"{'n/a':>7}"
-                for k in ("mAP", "mATE", "mASE", "mAOE")
-            ]
-            lines.append(f"{mode:<10} {scope:<6} {' '.join(cells)}")
+            cells = []
+            for task in tasks:
+                values = metrics if task == "det" else metrics[task]
+                cells.append(
+                    " ".join(
+                        f"{values[k]:7.4f}" if values[k] is not None else f"{'n/a':>7}"
+                        for k in TABLE_COLUMNS[task]
+                    )
+                )
+            lines.append(f"{mode:<10} {scope:<6} {'   '.join(cells)}")
             if metrics["excluded_classes"]:
                 lines.append(f"{'':<17} (no GT, excluded: {', '.join(metrics['excluded_classes'])})")
     if result.get("transmission_ratio") is not None:

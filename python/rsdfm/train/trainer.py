@@ -28,27 +28,48 @@ from torch import nn
 
 from rsdfm.config import RunConfig
 from rsdfm.data import Batch, make_dataset
-from rsdfm.data.config import CLASSES
-from rsdfm.data.ground_truth import ego_ground_truth
+from rsdfm.data.config import Task
 from rsdfm.errors import InputError, UsageError
 from rsdfm.models import RSDFM, build_model
 from rsdfm.models.checkpoint import load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
-from rsdfm.models.heads.detection import build_targets, detection_loss
+from rsdfm.models.heads.detection import detection_loss
+from rsdfm.models.rsdfm import task_outputs
 from rsdfm.runtime import set_threads
 from rsdfm.train.evaluation import evaluate, format_table, frame_inputs
+from rsdfm.train.targets import ego_detection_targets, ego_prediction_targets, ego_segmentation_targets
 
-LOG_FIELDS = (
-    "time",
-    "epoch",
-    "step",
-    "lr",
-    "loss",
-    "heatmap",
-    "regression",
-    "val_rsdfm_mAP",
-    "val_no_collab_mAP",
-)
+# The loss terms logged per task (each head's own weighted terms; ``loss`` is their task-weighted total).
+LOSS_TERMS: dict[Task, tuple[str, ...]] = {
+    "det": ("heatmap", "regression"),
+    "seg": ("seg_segmentation", "seg_centerness", "seg_offset"),
+    "pred": ("pred_segmentation", "pred_flow"),
+}
+# The long-range validation score logged per task and mode (``best.pt`` keeps the best RS-DFM mAP).
+VAL_SCORES: dict[Task, tuple[str, str]] = {
+    "det": ("det", "mAP"),
+    "seg": ("seg", "PQ"),
+    "pred": ("pred", "VPQ"),
+}
+
+
+def log_fields(tasks: tuple[Task, ...]) -> tuple[str, ...]:
+    """The columns of ``log.csv`` for a model of these tasks."""
+    losses = [term for task in tasks for term in LOSS_TERMS[task]]
+    scores = [f"val_{mode}_{VAL_SCORES[task][1]}" for task in tasks for mode in ("rsdfm", "no_collab")]
+    return ("time", "epoch", "step", "lr", "loss", *losses, *scores)
+
+
+def val_scores(result: dict[str, Any], tasks: tuple[Task, ...]) -> dict[str, float]:
+    """The long-range validation scores of ``log.csv`` from an eval result (0 for an undefined mAP)."""
+    scores = {}
+    for task in tasks:
+        section, key = VAL_SCORES[task]
+        for mode in ("rsdfm", "no_collab"):
+            long_range = result["methods"][mode]["long"]
+            value = long_range[key] if task == "det" else long_range[section][key]
+            scores[f"val_{mode}_{key}"] = value or 0.0
+    return scores
 
 
 @dataclass(frozen=True)
@@ -135,12 +156,30 @@ def lr_factor(step: int, warmup: int, total: int, time_progress: float = 0.0) ->
 
 
 def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig) -> dict[str, torch.Tensor]:
-    """Detection loss of every ego of a batch, fusing its peers' messages through the crate."""
+    """The loss terms of every task of the model on every ego of a batch (each ego fusing its peers'
+    messages through the crate; with ``pred``, its past keyframes too) and their ``total``, the sum over
+    tasks of ``train.task_weights`` × that head's total."""
     exchange = CrateExchange(batch.altitude, quant=config.train.wire_quant)
-    heads = model(*frame_inputs(batch), modes=("rsdfm",), exchange=exchange)
-    boxes, labels = ego_ground_truth(batch, core.grid)
-    targets = build_targets(boxes, labels, core.grid, len(CLASSES), config.model.head)
-    return detection_loss(heads["rsdfm"], targets, config.model.head)
+    heads = model(*frame_inputs(batch), modes=("rsdfm",), exchange=exchange, past=batch.past)["rsdfm"]
+    losses = {
+        "det": detection_loss(
+            task_outputs(heads, "det"), ego_detection_targets(batch, config), config.model.head
+        )
+    }
+    if core.instance_head is not None:
+        losses["seg"] = core.instance_head.loss(task_outputs(heads, "seg"), ego_segmentation_targets(batch))
+    if core.prediction_head is not None:
+        targets = ego_prediction_targets(batch, config.data.past_frames)
+        losses["pred"] = core.prediction_head.loss(task_outputs(heads, "pred"), targets)
+    weights = config.train.task_weights
+    terms: dict[str, torch.Tensor] = {}
+    for task, task_losses in losses.items():
+        prefix = "" if task == "det" else f"{task}_"
+        terms |= {prefix + name: value for name, value in task_losses.items() if name != "total"}
+    terms["total"] = sum(
+        getattr(weights, task) * task_losses["total"] for task, task_losses in losses.items()
+    )
+    return terms
 
 
 def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False) -> Path:
@@ -196,18 +235,19 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
         model = nn.parallel.DistributedDataParallel(core)
 
     log_path = out_dir / "log.csv"
+    fields = log_fields(config.model.tasks)
     if distributed.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         if not log_path.exists():
             with log_path.open("w", newline="") as f:
-                csv.writer(f).writerow(LOG_FIELDS)
+                csv.writer(f).writerow(fields)
 
     def log_row(epoch: int, values: dict[str, Any]) -> None:
         if distributed.is_main:
             with log_path.open("a", newline="") as f:
                 row = {"time": round(train_seconds, 1), "epoch": epoch, "step": step, **values}
-                csv.writer(f).writerow([row.get(k, "") for k in LOG_FIELDS])
+                csv.writer(f).writerow([row.get(k, "") for k in fields])
 
     def save(path: Path, **extra: Any) -> None:
         rng: list[Any] = [rng_state()]
@@ -261,7 +301,7 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
                     {
                         "lr": f"{config.train.lr * factor:.3g}",
                         "loss": f"{losses['total'].item():.4f}",
-                        **{k: f"{losses[k].item():.4f}" for k in ("heatmap", "regression")},
+                        **{k: f"{v.item():.4f}" for k, v in losses.items() if k != "total"},
                     },
                 )
             out_of_time = distributed.agree(budget > 0 and train_seconds >= budget)
@@ -275,11 +315,9 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
         ):
             result = evaluate(core, val_loader, config)
             print(format_table(result))
-            rsdfm_map = result["methods"]["rsdfm"]["long"]["mAP"] or 0.0
-            no_collab_map = result["methods"]["no_collab"]["long"]["mAP"] or 0.0
-            log_row(
-                epoch + 1, {"val_rsdfm_mAP": f"{rsdfm_map:.4f}", "val_no_collab_mAP": f"{no_collab_map:.4f}"}
-            )
+            scores = val_scores(result, config.model.tasks)
+            log_row(epoch + 1, {name: f"{value:.4f}" for name, value in scores.items()})
+            rsdfm_map = scores["val_rsdfm_mAP"]
             if rsdfm_map > best_map:
                 best_map = rsdfm_map
                 save_checkpoint(best_path, core, config, step=step, train_seconds=train_seconds, val=result)

@@ -9,7 +9,8 @@ Model (PowerBEV's multi-branch design, simplified): the warped frames stacked on
 small multi-scale conv nets (:class:`SpatioTemporalNet`), one predicting the segmentation logits
 (background / foreground, the segmentation classes together as PowerBEV's vehicles) and one the backward
 flow, for the present and each of the ``future_frames`` future keyframes. Backward flow at frame t is
-(dx, dy) in cells from a cell of an instance to that instance's centre at t − 1 (the loader's ``flow``).
+(dx, dy) in cells from a cell of an instance to that instance's centre at t − 1 (the loader's ``flow``;
+unknown, NaN, for an instance new at t, whose cells the flow loss ignores).
 
 Losses as PowerBEV's: class-weighted top-k cross-entropy for the segmentation and smooth-L1 (or L1) on
 the foreground flow, both discounted by ``future_discount^t``; frames after the end of a scene do not count.
@@ -232,9 +233,15 @@ class PredictionHead(nn.Module):
         return {"segmentation": self.segmentation(frames), "flow": self.flow(frames)}
 
     def loss(self, outputs: dict[str, Tensor], targets: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Weighted loss terms and their ``total``; ``targets`` as :func:`prediction_targets` builds them."""
+        """Weighted loss terms and their ``total``; ``targets`` as :func:`prediction_targets` builds them.
+
+        The flow counts on the foreground cells whose target is known: a NaN target (an instance new at
+        that frame) is ignored, as FIERY ignores it.
+        """
         segmentation = targets["segmentation"].long()
         valid = targets["valid"]
+        flow = targets["flow"]
+        known = ~flow.isnan().any(dim=2)
         terms = {
             "segmentation": segmentation_loss(
                 outputs["segmentation"],
@@ -246,9 +253,9 @@ class PredictionHead(nn.Module):
             ),
             "flow": regression_loss(
                 outputs["flow"],
-                targets["flow"],
+                flow.nan_to_num(0.0),
                 self.flow_norm,
-                segmentation > 0,
+                (segmentation > 0) & known,
                 self.future_discount,
                 valid,
             ),
@@ -271,7 +278,7 @@ def prediction_targets(
     Args:
         instance: ``[B, T, Y, X]`` int64 ids (0 background) for past .. present .. future, T = past_frames
             + 1 + future_frames, all in the present ground frame.
-        flow: ``[B, T, 2, Y, X]`` backward flow in cells.
+        flow: ``[B, T, 2, Y, X]`` backward flow in cells (NaN where unknown: an instance new at t).
         time_valid: ``[B, T]`` bool, False before the scene's first or after its last keyframe.
         past_frames: index of the present in T.
 
