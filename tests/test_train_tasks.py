@@ -1,0 +1,133 @@
+"""Training and evaluating every task at once: all losses finite and falling, a log column per term,
+`rsdfm eval --json` with seg and pred in both ranges and modes, an exact resume of a multi-task run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from rsdfm.cli import main
+from rsdfm.config import load_config
+from rsdfm.data import collate, make_dataset
+from rsdfm.models import build_model
+from rsdfm.train.trainer import LOSS_TERMS, training_loss
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
+
+
+def tasks_config(directory: Path, name: str = "run", **train: object) -> Path:
+    """A config file inheriting the shipped `tiny-tasks` one, with train settings overridden."""
+    path = directory / f"{name}.yaml"
+    overrides = ", ".join(f"{k}: {v}" for k, v in {"epochs": 2, **train}.items())
+    path.write_text(f"base: tiny-tasks\ntrain: {{{overrides}}}\n")
+    return path
+
+
+def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
+    return torch.load(checkpoint, map_location="cpu", weights_only=True)["model"]
+
+
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted 2-epoch run of `tiny-tasks` on the fixture's train scene (10 keyframes)."""
+    directory = tmp_path_factory.mktemp("tasks")
+    out = directory / "run"
+    assert (
+        main(["train", "--config", str(tasks_config(directory)), "--data", str(FIXTURE), "--out", str(out)])
+        == 0
+    )
+    return out
+
+
+def test_every_loss_term_is_finite_and_falls_on_a_repeated_batch() -> None:
+    config = load_config("tiny-tasks")
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    batch = collate([make_dataset(config, FIXTURE, "train")[4]])
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    history = []
+    for _ in range(8):
+        losses = training_loss(model, model, batch, config)
+        optimizer.zero_grad()
+        losses["total"].backward()
+        optimizer.step()
+        history.append({name: value.item() for name, value in losses.items()})
+    terms = [term for task in config.model.tasks for term in LOSS_TERMS[task]]
+    assert set(history[0]) == {*terms, "total"}
+    # Every task weighs 1 by default: the total is the sum of the terms.
+    assert history[0]["total"] == pytest.approx(sum(history[0][t] for t in terms), rel=1e-5)
+    for name in history[0]:
+        assert all(math.isfinite(step[name]) for step in history), name
+        assert history[-1][name] < history[0][name], name
+
+
+def test_task_weights_scale_each_tasks_share_of_the_total() -> None:
+    config = load_config("tiny-tasks", ("train.task_weights={det: 0.5, seg: 2.0, pred: 0.0}",))
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    losses = training_loss(model, model, collate([make_dataset(config, FIXTURE, "train")[4]]), config)
+    det = losses["heatmap"] + losses["regression"]
+    seg = losses["seg_segmentation"] + losses["seg_centerness"] + losses["seg_offset"]
+    torch.testing.assert_close(losses["total"], 0.5 * det + 2.0 * seg)
+
+
+def test_the_log_has_a_column_per_term_and_validation_scores_every_task(straight_run: Path) -> None:
+    with (straight_run / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    steps = [row for row in rows if row["loss"]]
+    assert len(steps) == 20
+    for term in (
+        "heatmap",
+        "seg_segmentation",
+        "seg_centerness",
+        "seg_offset",
+        "pred_segmentation",
+        "pred_flow",
+    ):
+        assert all(math.isfinite(float(row[term])) for row in steps), term
+    validations = [row for row in rows if row["val_rsdfm_mAP"]]
+    assert len(validations) == 2
+    for row in validations:
+        for key in ("mAP", "PQ", "VPQ"):
+            assert 0 <= float(row[f"val_rsdfm_{key}"]) <= 1 and 0 <= float(row[f"val_no_collab_{key}"]) <= 1
+
+
+def test_eval_json_reports_every_task_in_both_ranges_and_modes(
+    straight_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    report = tmp_path / "eval.json"
+    checkpoint = straight_run / "checkpoints" / "last.pt"
+    args = ["eval", "--checkpoint", str(checkpoint), "--data", str(FIXTURE), "--json", str(report)]
+    assert main([*args, "--max-samples", "3", "--no-timing"]) == 0
+    methods = json.loads(report.read_text())["methods"]
+    for mode in ("no_collab", "rsdfm"):
+        for scope in ("long", "short"):
+            result = methods[mode][scope]
+            assert {"mAP", "mATE", "mASE", "mAOE", "classes"} <= set(result)
+            assert set(result["seg"]) == {"IoU", "PQ", "SQ", "RQ"}
+            assert set(result["pred"]) == {"IoU", "VPQ"}
+            for value in (*result["seg"].values(), *result["pred"].values()):
+                assert 0 <= value <= 1
+    table = capsys.readouterr().out
+    assert all(word in table for word in ("detection", "segmentation", "prediction", "VPQ", "RQ"))
+
+
+def test_resume_of_a_multi_task_run_continues_bit_for_bit(straight_run: Path, tmp_path: Path) -> None:
+    resumed = tmp_path / "resumed"
+    cut = tasks_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
+    assert main(["train", "--config", str(cut), "--data", str(FIXTURE), "--out", str(resumed)]) == 0
+    assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
+    config = tasks_config(tmp_path)
+    assert (
+        main(["train", "--config", str(config), "--data", str(FIXTURE), "--out", str(resumed), "--resume"])
+        == 0
+    )
+    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(resumed / "checkpoints" / "last.pt")
+    assert a.keys() == b.keys() and any(name.startswith("prediction_head") for name in a)
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
