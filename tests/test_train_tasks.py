@@ -15,6 +15,9 @@ from rsdfm.cli import main
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
 from rsdfm.models import build_model
+from rsdfm.models.heads.segmentation import Instances
+from rsdfm.train.evaluation import TaskScores
+from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
 from rsdfm.train.trainer import LOSS_TERMS, training_loss
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
@@ -74,6 +77,48 @@ def test_task_weights_scale_each_tasks_share_of_the_total() -> None:
     det = losses["heatmap"] + losses["regression"]
     seg = losses["seg_segmentation"] + losses["seg_centerness"] + losses["seg_offset"]
     torch.testing.assert_close(losses["total"], 0.5 * det + 2.0 * seg)
+
+
+def test_the_ground_truth_itself_scores_one_on_every_segmentation_and_prediction_metric() -> None:
+    """The eval's wiring: outputs made from a batch's own targets score 1 in both ranges, however wrong the
+    keyframes past the scene's end are (the last val keyframe: both future ones are past it)."""
+    config = load_config("tiny-tasks")
+    dataset = make_dataset(config, FIXTURE, "val")
+    batch = collate([dataset[len(dataset) - 1], dataset[4]])
+    seg, pred = ego_segmentation_targets(batch), ego_prediction_targets(batch, config.data.past_frames)
+    assert pred["valid"][:5].tolist() == [[True, False, False]] * 5 and pred["valid"][5:].all()
+    assert seg["instance"].any() and pred["instance"][:, 1:].any()
+
+    def logits(classes: torch.Tensor, dim: int) -> torch.Tensor:
+        return torch.nn.functional.one_hot(classes, 2).movedim(-1, dim).float()
+
+    outputs = {
+        "seg.segmentation": logits(seg["semantic"], 1),
+        "pred.segmentation": logits(pred["segmentation"], 2),
+    }
+    instances = [Instances(ids, torch.zeros(0), torch.zeros(0, 2)) for ids in seg["instance"]]
+    future = pred["instance"].clone()
+    future[~pred["valid"]] = 1  # past the scene's end: void, whatever is predicted
+    scores = TaskScores(config)
+    scores.add_segmentation(outputs, instances, seg)
+    scores.add_prediction(outputs, future, pred)
+    for scope in ("long", "short"):
+        assert scores.results(scope) == {
+            "seg": {"IoU": 1.0, "PQ": 1.0, "SQ": 1.0, "RQ": 1.0},
+            "pred": {"IoU": 1.0, "VPQ": 1.0},
+        }
+    # A missed instance in one present frame: PQ falls, by FIERY's pooled count.
+    missed = [
+        Instances(torch.zeros_like(instances[0].ids), torch.zeros(0), torch.zeros(0, 2)),
+        *instances[1:],
+    ]
+    partial = TaskScores(config)
+    partial.add_segmentation(outputs, missed, seg)
+    gt_instances = sum(len(ids.unique()) - 1 for ids in seg["instance"])
+    first = len(seg["instance"][0].unique()) - 1
+    assert 0 < first < gt_instances
+    expected_pq = (gt_instances - first) / (gt_instances - first + first / 2)
+    assert partial.results("long")["seg"]["PQ"] == pytest.approx(expected_pq)
 
 
 def test_the_log_has_a_column_per_term_and_validation_scores_every_task(straight_run: Path) -> None:

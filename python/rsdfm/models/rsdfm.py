@@ -239,28 +239,24 @@ class RSDFM(nn.Module):
         self, past: PastFrames, modes: tuple[str, ...], exchange: CrateExchange | None
     ) -> dict[str, Tensor]:
         """``F_fused [B·N, P, C, Y, X]`` of every ego at each of its P past keyframes, in each mode: frame
-        p in the ego's ground frame at keyframe p, through a crate exchange of that keyframe (the wire
-        dtype of ``exchange``); zeros at keyframes that do not exist (``past.valid``), which are neither
-        computed nor sent. Without gradients (see :meth:`forward`)."""
+        p in the ego's ground frame at keyframe p, exchanged through the crate like a frame of its own
+        (the wire dtype of ``exchange``); zeros at keyframes that do not exist (``past.valid``), which are
+        neither computed nor sent. Without gradients (see :meth:`forward`)."""
         batch, steps, uavs = past.images.shape[:3]
-        history: dict[str, Tensor] = {}
-        for p in range(steps):
-            rows = past.valid[:, p].nonzero()[:, 0]
-            if len(rows) == 0:
-                continue
-            frame_exchange = None if exchange is None else exchange.for_frame(past.altitude[rows, p])
-            fused = self.fuse_views(
-                past.images[rows, p],
-                past.intrinsics[rows, p],
-                past.cam_to_world[rows, p],
-                past.ground_pose[rows, p],
-                modes,
-                frame_exchange,
-            )
-            for mode, maps in fused.items():
-                if mode not in history:
-                    history[mode] = maps.new_zeros(batch, steps, uavs, *maps.shape[1:])
-                history[mode][rows, p] = maps.view(len(rows), uavs, *maps.shape[1:])
+        items, keyframes = past.valid.nonzero(as_tuple=True)  # the K keyframes that exist, as frames
+        frame_exchange = None if exchange is None else exchange.for_frame(past.altitude[items, keyframes])
+        fused = self.fuse_views(
+            past.images[items, keyframes],
+            past.intrinsics[items, keyframes],
+            past.cam_to_world[items, keyframes],
+            past.ground_pose[items, keyframes],
+            modes,
+            frame_exchange,
+        )
+        history = {}
+        for mode, maps in fused.items():
+            history[mode] = maps.new_zeros(batch, steps, uavs, *maps.shape[1:])
+            history[mode][items, keyframes] = maps.view(len(items), uavs, *maps.shape[1:])
         return {mode: maps.transpose(1, 2).flatten(0, 1) for mode, maps in history.items()}
 
     def _history(
@@ -280,10 +276,11 @@ class RSDFM(nn.Module):
             )
         uavs, steps = ground_pose.shape[1], self.past_frames + 1
         present_pose = ground_pose.flatten(0, 1)[:, None]  # [B·N, 1, 3]
-        past_fused = self.fuse_past(past, modes, exchange) if past is not None else {}
+        has_past = past is not None and bool(past.valid.any())
+        past_fused = self.fuse_past(past, modes, exchange) if has_past else {}
         history: dict[str, tuple[Tensor, Tensor, Tensor | None]] = {}
         for mode, present in fused.items():
-            if past is None or mode not in past_fused:
+            if mode not in past_fused:
                 frames = present[:, None].expand(-1, steps, *present.shape[1:])
                 history[mode] = (frames, present_pose.expand(-1, steps, -1), None)
                 continue

@@ -5,7 +5,8 @@ epoch; gradients are averaged by DistributedDataParallel on the gloo backend; ra
 writes checkpoints). Deterministic for a seed: the model is initialised from the seed, the epoch order
 is a function of (seed, epoch), and the RNG state travels in the checkpoint.
 
-A run directory holds ``config.yaml`` (the resolved config), ``log.csv``, and ``checkpoints/last.pt`` and
+A run directory holds ``config.yaml`` (the resolved config), ``log.csv`` (every loss term of the model's
+tasks, and their long-range val scores: mAP, PQ, VPQ per mode), and ``checkpoints/last.pt`` and
 ``best.pt`` (highest long-range RS-DFM val mAP). Each checkpoint holds the full config, so it alone rebuilds
 the model. ``--resume`` continues from ``last.pt`` at the step where it stopped, bit for bit.
 """
@@ -46,17 +47,13 @@ LOSS_TERMS: dict[Task, tuple[str, ...]] = {
     "pred": ("pred_segmentation", "pred_flow"),
 }
 # The long-range validation score logged per task and mode (``best.pt`` keeps the best RS-DFM mAP).
-VAL_SCORES: dict[Task, tuple[str, str]] = {
-    "det": ("det", "mAP"),
-    "seg": ("seg", "PQ"),
-    "pred": ("pred", "VPQ"),
-}
+VAL_SCORES: dict[Task, str] = {"det": "mAP", "seg": "PQ", "pred": "VPQ"}
 
 
 def log_fields(tasks: tuple[Task, ...]) -> tuple[str, ...]:
     """The columns of ``log.csv`` for a model of these tasks."""
     losses = [term for task in tasks for term in LOSS_TERMS[task]]
-    scores = [f"val_{mode}_{VAL_SCORES[task][1]}" for task in tasks for mode in ("rsdfm", "no_collab")]
+    scores = [f"val_{mode}_{VAL_SCORES[task]}" for task in tasks for mode in ("rsdfm", "no_collab")]
     return ("time", "epoch", "step", "lr", "loss", *losses, *scores)
 
 
@@ -64,11 +61,10 @@ def val_scores(result: dict[str, Any], tasks: tuple[Task, ...]) -> dict[str, flo
     """The long-range validation scores of ``log.csv`` from an eval result (0 for an undefined mAP)."""
     scores = {}
     for task in tasks:
-        section, key = VAL_SCORES[task]
+        key = VAL_SCORES[task]
         for mode in ("rsdfm", "no_collab"):
             long_range = result["methods"][mode]["long"]
-            value = long_range[key] if task == "det" else long_range[section][key]
-            scores[f"val_{mode}_{key}"] = value or 0.0
+            scores[f"val_{mode}_{key}"] = (long_range if task == "det" else long_range[task])[key] or 0.0
     return scores
 
 
