@@ -59,13 +59,15 @@ def test_loader_reads_back_what_the_simulator_rendered(simulated) -> None:
 
 
 def assert_samples_equal(a: Sample, b: Sample) -> None:
-    """Every field of two samples holds the same value (tensors bit for bit, the targets' too)."""
+    """Every field of two samples holds the same value (tensors bit for bit, the targets' too, NaN where
+    the other has NaN: the flow of an instance new at a step is unknown)."""
     for field in dataclasses.fields(a):
         value, other = getattr(a, field.name), getattr(b, field.name)
         if dataclasses.is_dataclass(value):
             assert_samples_equal(value, other)
         elif isinstance(value, torch.Tensor):
-            assert value.dtype == other.dtype and torch.equal(value, other), field.name
+            # Same dtype, and every value equal.
+            torch.testing.assert_close(value, other, rtol=0, atol=0, equal_nan=True, msg=field.name)
         else:
             assert value == other, field.name
 
