@@ -92,6 +92,15 @@ def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
     assert "rsdfm" in capsys.readouterr().out
 
 
+def test_checkpoints_between_epochs_change_nothing(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "often"
+    config = tiny_config(tmp_path, checkpoint_every_steps=1)
+    assert main(["train", "--config", str(config), "--data", str(dataset), "--out", str(out)]) == 0
+    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(out / "checkpoints" / "last.pt")
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+
+
 def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
     resumed = tmp_path / "resumed"
     config = tiny_config(tmp_path)

@@ -218,6 +218,9 @@ class TrainConfig(Section):
     # Intra-op CPU threads for torch; 0 keeps torch's default (one per core).
     num_threads: int = Field(0, ge=0)
     log_every_steps: int = Field(10, ge=1)
+    # Also write checkpoints/last.pt every this many steps (0: only at the end of each epoch), so that a
+    # run stopped from outside loses at most that much work; `--resume` continues from it exactly.
+    checkpoint_every_steps: int = Field(200, ge=0)
     # On-the-wire dtype during training: "f32", or "int8"/"f16" with a straight-through gradient.
     wire_quant: WireQuant = "f32"
     # The training loss is the sum over the model's tasks of weight × that head's loss.

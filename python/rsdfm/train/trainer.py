@@ -303,6 +303,8 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
             out_of_time = distributed.agree(budget > 0 and train_seconds >= budget)
             if out_of_time:
                 break
+            if config.train.checkpoint_every_steps and step % config.train.checkpoint_every_steps == 0:
+                save(last_path)
         last_epoch = out_of_time or epoch + 1 == config.train.epochs
         if (
             distributed.is_main
