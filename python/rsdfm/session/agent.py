@@ -39,8 +39,12 @@ class Perception:
         peers: the senders whose messages were fused.
         instances: with ``seg``, ``[Y, X]`` int64 instance ids of the present keyframe (0 background,
             1..I), else None.
+        semantic: with ``seg``, ``[Y, X]`` int64 classes of the segmentation head's argmax (0 background),
+            else None.
         future_instances: with ``pred``, ``[F + 1, Y, X]`` int64 ids of the present (index 0, equal to
             ``instances``) and the F future keyframes, all in the present ground frame, else None.
+        future_foreground: with ``pred``, ``[F + 1, Y, X]`` int64, 1 on the predicted foreground: the
+            segmentation head's at the present, the prediction head's at the future keyframes, else None.
         track_ids: with ``pred``, ``[I]`` the ids of ``future_instances`` (ascending), else None.
         tracks: with ``pred``, ``[I, F + 1, 2]`` float64 (x, y) in metres in the present ground frame:
             the centre (mean cell) of instance ``track_ids[k]`` at each keyframe, NaN where it has no
@@ -53,7 +57,9 @@ class Perception:
     heatmap: np.ndarray
     peers: tuple[int, ...]
     instances: np.ndarray | None = None
+    semantic: np.ndarray | None = None
     future_instances: np.ndarray | None = None
+    future_foreground: np.ndarray | None = None
     track_ids: np.ndarray | None = None
     tracks: np.ndarray | None = None
 
@@ -126,12 +132,16 @@ def perceive(
     found: dict[str, np.ndarray] = {}
     if model.instance_head is not None:
         instances = model.decode_instances(outputs)
-        found["instances"] = instances[0].ids.numpy()
+        semantic = outputs["seg.segmentation"][0].argmax(0)
+        found |= {"instances": instances[0].ids.numpy(), "semantic": semantic.numpy()}
         if model.prediction_head is not None:
             future = model.decode_future(outputs, instances)[0]
             ids, centres = instance_tracks(future)
+            foreground = outputs["pred.segmentation"][0].argmax(1) > 0
+            foreground[0] = semantic > 0
             found |= {
                 "future_instances": future.numpy(),
+                "future_foreground": foreground.long().numpy(),
                 "track_ids": ids.numpy(),
                 "tracks": metric_tracks(centres, model.grid),
             }

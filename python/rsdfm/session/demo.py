@@ -13,28 +13,74 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rsdfm.data.config import CLASSES
 from rsdfm.errors import InputError
 from rsdfm.session.config import SessionConfig, resolve_path
 from rsdfm.session.runner import MODES, SessionResult
 
 
+def task_scores(
+    result: SessionResult, uav: int | None, mode: str, segmentation_classes: tuple[str, ...]
+) -> dict[str, dict[str, float]]:
+    """Long-range ``seg`` (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ) of one UAV (every UAV with ``None``)
+    in one mode, as `rsdfm eval` computes them, for the tasks the session's model has (none: ``{}``)."""
+    from rsdfm.metrics.prediction import PredictionMetric
+    from rsdfm.metrics.segmentation import SegmentationMetric
+
+    if result.frames[0].instance_truth is None:
+        return {}
+    seg = SegmentationMetric(segmentation_classes)
+    # Prediction is foreground / background: the segmentation classes together.
+    pred = PredictionMetric((" + ".join(segmentation_classes),))
+    predicts = False
+    for frame in result.frames:
+        truths = frame.instance_truth or {}
+        for uav_id, modes in frame.perceptions.items():
+            if uav is not None and uav_id != uav:
+                continue
+            found, truth = modes[mode], truths[uav_id]
+            seg.update(
+                found.instances[None], truth.instances[None], found.semantic[None], truth.semantic[None]
+            )
+            if found.future_instances is not None and truth.future_instances is not None:
+                predicts = True
+                void = np.broadcast_to(~truth.future_valid[:, None, None], truth.future_instances.shape)
+                pred.update(
+                    found.future_instances[None],
+                    truth.future_instances[None],
+                    found.future_foreground[None],
+                    (truth.future_instances[None] > 0).astype(np.int64),
+                    void[None],
+                )
+    return {"seg": seg.compute()} | ({"pred": pred.compute()} if predicts else {})
+
+
 def session_metrics(
-    result: SessionResult, classes: tuple[str, ...], half_extents: dict[str, float], full_bev_fp32_bytes: int
+    result: SessionResult,
+    classes: tuple[str, ...],
+    half_extents: dict[str, float],
+    full_bev_fp32_bytes: int,
+    segmentation_classes: tuple[str, ...],
 ) -> dict[str, Any]:
-    """Per UAV and over all egos: mAP & TP errors of both modes in each scope, and the traffic."""
+    """Per UAV and over all egos: mAP & TP errors of both modes in each scope, with the model's tasks the
+    long range's ``seg`` and ``pred`` scores, and the traffic."""
     from rsdfm.metrics.detection import evaluate_detections
 
     uavs = sorted(result.frames[0].perceptions)
 
     def metrics_of(uav: int | None) -> dict[str, Any]:
-        return {
+        metrics = {
             mode: {
                 scope: evaluate_detections(result.ego_frames(uav, mode), classes, half_extent)
                 for scope, half_extent in half_extents.items()
             }
             for mode in MODES
         }
+        for mode in MODES:
+            metrics[mode]["long"] |= task_scores(result, uav, mode, segmentation_classes)
+        return metrics
 
     per_uav = {}
     for uav in uavs:
@@ -153,6 +199,7 @@ def run_demo(
         CLASSES,
         {"long": grid.half_extent, "short": grid.short_half_extent},
         4 * run_config.model.channels * model.grid.height * model.grid.width,
+        run_config.data.segmentation_classes,
     )
     metrics["seconds"] = time.perf_counter() - started
     metrics["frames"] = len(result.frames)

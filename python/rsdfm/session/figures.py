@@ -23,13 +23,13 @@ from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import Collection, LineCollection, PolyCollection
-from matplotlib.colors import hsv_to_rgb
 from matplotlib.figure import Figure
 from matplotlib.image import AxesImage
 from PIL import Image
 
 from rsdfm.geometry import BevGrid, box_corners_xy
 from rsdfm.session.agent import Perception
+from rsdfm.session.foxglove import instance_colours, instance_image
 from rsdfm.session.runner import FrameResult
 
 GT_EDGE = "#2ca02c"
@@ -48,9 +48,6 @@ HEADER = 0.4
 DPI = 100
 # zlib level 1 writes a demo frame about twice as fast as PNG's default 6, for files ~20 % larger.
 PNG_COMPRESS_LEVEL = 1
-# Golden-ratio hue steps: a colour is a function of the instance id alone (the same in every frame and
-# panel), and ids a few apart get far-apart hues.
-HUE_STEP = (5**0.5 - 1) / 2
 
 AnyCollection = TypeVar("AnyCollection", bound=Collection)
 
@@ -104,22 +101,6 @@ class UavView:
         """The instance panels of this UAV in order: the GT first, then each mode."""
         gt = {} if self.gt_instances is None else {GT_SOURCE: self.gt_instances}
         return {**gt, **self.instances}
-
-
-def instance_colours(ids: np.ndarray) -> np.ndarray:
-    """``[K]`` instance ids → ``[K, 3]`` RGB in [0, 1], the same for an id in every frame and panel."""
-    hues = (np.asarray(ids, dtype=np.float64) * HUE_STEP) % 1.0
-    return hsv_to_rgb(np.stack([hues, np.full_like(hues, 0.8), np.full_like(hues, 0.9)], axis=-1))
-
-
-def instance_image(instance_map: np.ndarray) -> np.ndarray:
-    """``[Y, X]`` instance ids → ``[Y, X, 4]`` uint8 RGBA: each instance in its colour, background clear."""
-    ids, cells = np.unique(instance_map, return_inverse=True)
-    palette = np.zeros((len(ids), 4), dtype=np.uint8)
-    foreground = ids > 0
-    palette[foreground, :3] = np.round(instance_colours(ids[foreground]) * 255)
-    palette[foreground, 3] = 255
-    return palette[cells.reshape(instance_map.shape)]
 
 
 def _ground_corners(boxes: np.ndarray) -> np.ndarray:
@@ -342,8 +323,27 @@ class SessionFigure:
 
 
 def uav_views(frame: FrameResult, cameras: Mapping[int, np.ndarray]) -> dict[int, UavView]:
-    """The views of a session frame: per UAV its camera ``[H, W, 3]``, each mode's detections and the GT."""
-    return {
-        uav: UavView(cameras[uav], modes, frame.ground_truth[uav][0])
-        for uav, modes in frame.perceptions.items()
-    }
+    """The views of a session frame: per UAV its camera ``[H, W, 3]``, each mode's detections and the GT,
+    and with the model's tasks each mode's instances and tracks over the GT's."""
+    truths = frame.instance_truth or {}
+    views = {}
+    for uav, modes in frame.perceptions.items():
+        predicted = {
+            mode: _instances(p.instances, p.track_ids, p.tracks)
+            for mode, p in modes.items()
+            if p.instances is not None
+        }
+        truth = truths.get(uav)
+        gt = None if truth is None else _instances(truth.instances, truth.track_ids, truth.tracks)
+        views[uav] = UavView(cameras[uav], modes, frame.ground_truth[uav][0], predicted, gt)
+    return views
+
+
+def _instances(
+    instance_map: np.ndarray | None, track_ids: np.ndarray | None, tracks: np.ndarray | None
+) -> Instances:
+    """An :class:`Instances` of a map and its tracks ``[I, T, 2]`` of ids ``[I]`` (None: no prediction)."""
+    by_id = (
+        None if track_ids is None or tracks is None else dict(zip(track_ids.tolist(), tracks, strict=True))
+    )
+    return Instances(instance_map, by_id)

@@ -5,6 +5,11 @@ Messages are JSON with the field names of Foxglove's well-known schemas (`foxglo
 image panels show them without configuration. The JSON schemas below are our own minimal statements of
 those messages (the fields we write, with their types); the schema *names* are what Foxglove keys on.
 
+Instance maps are `foxglove.Grid` messages, not `foxglove.RawImage` ones: a grid lies in the UAV's ground
+frame in the 3D panel, under its boxes and tracks, where an image would only show in a 2D panel. Each cell
+carries its instance id (INT32) and that instance's colour as separate uint8 ``red``/``green``/``blue``/
+``alpha`` fields (transparent background), the same colour as in the figures and the tracks.
+
 Frames: ``world`` is the shared world frame; ``uav_<id>`` is UAV ``id``'s ground frame G_i (DESIGN.md §3);
 ``uav_<id>/camera`` is its OpenCV camera.
 """
@@ -12,6 +17,7 @@ Frames: ``world`` is the shared world frame; ``uav_<id>`` is UAV ``id``'s ground
 from __future__ import annotations
 
 import base64
+import colorsys
 import json
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -50,7 +56,18 @@ _COLOR = {
     "required": ["r", "g", "b", "a"],
 }
 _BASE64 = {"type": "string", "contentEncoding": "base64"}
+_IDENTITY_POSE = {
+    "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+    "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+}
 DELETE_ALL = 1  # foxglove.SceneEntityDeletionType.ALL
+LINE_STRIP = 0  # foxglove.LineType.LINE_STRIP
+# foxglove.NumericType of the Grid fields we write.
+UINT8, INT32, FLOAT32 = 1, 6, 7
+# Golden-ratio hue steps: a colour is a function of the instance id alone (the same in every frame, panel
+# and channel), and ids a few apart get far-apart hues.
+HUE_STEP = (5**0.5 - 1) / 2
+INSTANCE_SATURATION, INSTANCE_VALUE = 0.8, 0.9
 
 
 def _message_schema(title: str, properties: dict[str, Any]) -> dict[str, Any]:
@@ -75,7 +92,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                     "properties": {
                         "name": _STRING,
                         "offset": _INTEGER,
-                        "type": {"type": "integer", "enum": [7]},
+                        "type": {"type": "integer", "enum": [UINT8, INT32, FLOAT32]},
                     },
                     "required": ["name", "offset", "type"],
                 },
@@ -128,8 +145,30 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                                 "required": ["pose", "size", "color"],
                             },
                         },
+                        "lines": {
+                            "type": "array",
+                            "items": {
+                                "type": "object",
+                                "properties": {
+                                    "type": {"type": "integer", "enum": [LINE_STRIP]},
+                                    "pose": _POSE,
+                                    "thickness": _NUMBER,
+                                    "scale_invariant": {"type": "boolean"},
+                                    "points": {"type": "array", "items": _VECTOR3},
+                                    "color": _COLOR,
+                                },
+                                "required": [
+                                    "type",
+                                    "pose",
+                                    "thickness",
+                                    "scale_invariant",
+                                    "points",
+                                    "color",
+                                ],
+                            },
+                        },
                     },
-                    "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "cubes"],
+                    "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked"],
                 },
             },
         },
@@ -200,9 +239,68 @@ def camera_frame_transform(uav_id: int, cam_to_world: np.ndarray, stamp_ns: int)
 
 
 def bev_grid(values: np.ndarray, grid: BevGrid, frame_id: str, stamp_ns: int) -> dict[str, Any]:
-    """`foxglove.Grid` of a ``[Y, X]`` map in ``frame_id``; row 0 is y_min, as Foxglove's grid origin."""
+    """`foxglove.Grid` of a ``[Y, X]`` float map in ``frame_id`` (one FLOAT32 field ``value``)."""
     cells = np.ascontiguousarray(values, dtype="<f4")
-    cols = cells.shape[1]
+    return _grid_message(
+        cells.tobytes(), cells.shape[1], 4, [("value", 0, FLOAT32)], grid, frame_id, stamp_ns
+    )
+
+
+def instance_colours(ids: np.ndarray) -> np.ndarray:
+    """``[K]`` instance ids → ``[K, 3]`` RGB in [0, 1], the same for an id in every frame and view."""
+    hues = (np.asarray(ids, dtype=np.float64) * HUE_STEP) % 1.0
+    rgb = [colorsys.hsv_to_rgb(hue, INSTANCE_SATURATION, INSTANCE_VALUE) for hue in hues]
+    return np.array(rgb, dtype=np.float64).reshape(-1, 3)
+
+
+def instance_image(instance_map: np.ndarray) -> np.ndarray:
+    """``[Y, X]`` instance ids → ``[Y, X, 4]`` uint8 RGBA: each instance in its colour, background clear."""
+    ids, cells = np.unique(instance_map, return_inverse=True)
+    palette = np.zeros((len(ids), 4), dtype=np.uint8)
+    foreground = ids > 0
+    palette[foreground, :3] = np.round(instance_colours(ids[foreground]) * 255)
+    palette[foreground, 3] = 255
+    return palette[cells.reshape(instance_map.shape)]
+
+
+# One cell of an instance grid: the id (INT32) and its colour (RGBA, transparent background), so that
+# Foxglove's 3D panel paints each instance in its figure colour ("RGBA (separate fields)" colour mode)
+# while the id stays readable in the cell's tooltip.
+INSTANCE_CELL = np.dtype(
+    [("instance", "<i4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+)
+
+
+def instance_grid(instance_map: np.ndarray, grid: BevGrid, frame_id: str, stamp_ns: int) -> dict[str, Any]:
+    """`foxglove.Grid` of a ``[Y, X]`` instance map (0 background) in ``frame_id``: per cell its id and
+    the instance's colour."""
+    if instance_map.size and not 0 <= int(instance_map.min()) <= int(instance_map.max()) < 2**31:
+        raise ValueError("instance ids are non-negative 32-bit integers")
+    cells = np.empty(instance_map.shape, dtype=INSTANCE_CELL)
+    cells["instance"] = instance_map
+    rgba = instance_image(instance_map)
+    for channel, name in enumerate(("red", "green", "blue", "alpha")):
+        cells[name] = rgba[..., channel]
+    fields = [
+        (name, INSTANCE_CELL.fields[name][1], INT32 if name == "instance" else UINT8)
+        for name in INSTANCE_CELL.names
+    ]
+    return _grid_message(
+        cells.tobytes(), instance_map.shape[1], INSTANCE_CELL.itemsize, fields, grid, frame_id, stamp_ns
+    )
+
+
+def _grid_message(
+    data: bytes,
+    cols: int,
+    cell_stride: int,
+    fields: Sequence[tuple[str, int, int]],
+    grid: BevGrid,
+    frame_id: str,
+    stamp_ns: int,
+) -> dict[str, Any]:
+    """`foxglove.Grid` of row-major cells (``fields``: name, byte offset, NumericType) on ``grid`` in
+    ``frame_id``; row 0 is y_min, as Foxglove's grid origin."""
     return {
         "timestamp": _time(stamp_ns),
         "frame_id": frame_id,
@@ -212,10 +310,10 @@ def bev_grid(values: np.ndarray, grid: BevGrid, frame_id: str, stamp_ns: int) ->
         },
         "column_count": cols,
         "cell_size": {"x": grid.resolution, "y": grid.resolution},
-        "row_stride": cols * 4,
-        "cell_stride": 4,
-        "fields": [{"name": "value", "offset": 0, "type": 7}],
-        "data": base64.b64encode(cells.tobytes()).decode(),
+        "row_stride": cols * cell_stride,
+        "cell_stride": cell_stride,
+        "fields": [{"name": name, "offset": offset, "type": kind} for name, offset, kind in fields],
+        "data": base64.b64encode(data).decode(),
     }
 
 
@@ -252,6 +350,39 @@ def box_scene(
                         },
                         "size": {"x": length, "y": w, "z": h},
                         "color": {"r": r, "g": g, "b": b, "a": a},
+                    }
+                ],
+            }
+        )
+    deletions = [{"timestamp": _time(stamp_ns), "type": DELETE_ALL, "id": ""}]
+    return {"deletions": deletions, "entities": entities}
+
+
+def track_scene(
+    track_ids: np.ndarray, tracks: np.ndarray, frame_id: str, stamp_ns: int, thickness: float
+) -> dict[str, Any]:
+    """`foxglove.SceneUpdate` with one entity per instance ``track_ids[k]``: a line strip at z = 0 through
+    the (x, y) points of ``tracks [I, T, 2]`` in ``frame_id`` where they are finite (NaN: the instance
+    has no cell at that keyframe), in the instance's colour. The update replaces the topic's last one."""
+    entities = []
+    for instance, track, (r, g, b) in zip(track_ids, tracks, instance_colours(track_ids), strict=True):
+        points = [{"x": float(x), "y": float(y), "z": 0.0} for x, y in track[np.isfinite(track).all(1)]]
+        entities.append(
+            {
+                "timestamp": _time(stamp_ns),
+                "frame_id": frame_id,
+                "id": f"track_{int(instance)}",
+                "lifetime": {"sec": 0, "nsec": 0},
+                "frame_locked": False,
+                "metadata": [{"key": "instance", "value": str(int(instance))}],
+                "lines": [
+                    {
+                        "type": LINE_STRIP,
+                        "pose": _IDENTITY_POSE,
+                        "thickness": thickness,
+                        "scale_invariant": False,
+                        "points": points,
+                        "color": {"r": float(r), "g": float(g), "b": float(b), "a": 1.0},
                     }
                 ],
             }

@@ -7,7 +7,9 @@ Channels:
 - ``/uav/<id>/link``: which peer messages reached UAV ``id`` for each frame (delivered / late / lost).
 - Foxglove channels: ``/uav/<id>/camera`` (`foxglove.CompressedImage`), ``/tf`` (`foxglove.FrameTransform`),
   ``/uav/<id>/bev`` (`foxglove.Grid` of the fused heat map), ``/uav/<id>/detections`` and ``/gt``
-  (`foxglove.SceneUpdate`).
+  (`foxglove.SceneUpdate`); with the model's tasks ``/uav/<id>/instances`` (`foxglove.Grid` of the instance
+  ids and their colours) and ``/uav/<id>/tracks`` (`foxglove.SceneUpdate` of the predicted future centre
+  tracks as line strips).
 - ``/session/frame``: the start of each frame (sequence number, dataset sample token).
 - Metadata ``rsdfm.session``: the run config (JSON), the checkpoint path and its SHA-256.
 """
@@ -62,6 +64,7 @@ FRAME_SCHEMA: dict[str, Any] = {
 }
 GT_COLOR = (0.1, 0.8, 0.2, 0.35)
 PREDICTION_COLOR = (0.9, 0.2, 0.1, 0.6)
+TRACK_THICKNESS_M = 0.3
 
 
 def local_topic(uav_id: int) -> str:
@@ -173,3 +176,15 @@ class SessionRecorder:
             "gt_" if ground_truth else "det_",
         )
         self._foxglove(topic, "foxglove.SceneUpdate", message, stamp_ns)
+
+    def instances(self, uav_id: int, instance_map: np.ndarray, grid: BevGrid, stamp_ns: int) -> None:
+        """A ``[Y, X]`` instance map (0 background) in UAV ``uav_id``'s ground frame."""
+        message = foxglove.instance_grid(instance_map, grid, foxglove.uav_frame(uav_id), stamp_ns)
+        self._foxglove(f"/uav/{uav_id}/instances", "foxglove.Grid", message, stamp_ns)
+
+    def tracks(self, uav_id: int, track_ids: np.ndarray, tracks: np.ndarray, stamp_ns: int) -> None:
+        """The centre tracks ``[I, T, 2]`` (x, y) metres of instances ``track_ids [I]`` in UAV ``uav_id``'s
+        ground frame; each update replaces the topic's previous tracks."""
+        frame_id = foxglove.uav_frame(uav_id)
+        message = foxglove.track_scene(track_ids, tracks, frame_id, stamp_ns, TRACK_THICKNESS_M)
+        self._foxglove(f"/uav/{uav_id}/tracks", "foxglove.SceneUpdate", message, stamp_ns)

@@ -20,8 +20,9 @@ from rsdfm.data.ground_truth import ego_ground_truth
 from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame
 from rsdfm.models import RSDFM
+from rsdfm.models.heads.prediction import instance_tracks, prediction_targets
 from rsdfm.session import foxglove
-from rsdfm.session.agent import Perception, UavAgent
+from rsdfm.session.agent import Perception, UavAgent, metric_tracks
 from rsdfm.session.link import DeliveryStatus, InProcessLink
 from rsdfm.session.recording import SessionRecorder
 
@@ -37,9 +38,63 @@ def stamp_ns_of(sample: Sample) -> int:
     return sample.timestamp_us * 1000
 
 
+@dataclass(frozen=True)
+class InstanceTruth:
+    """The GT instances of one ego in one frame, in its ground frame (the dataset's targets).
+
+    Attributes:
+        instances: ``[Y, X]`` int64 instance ids of the present keyframe (0 background).
+        semantic: ``[Y, X]`` int64 classes (0 background, 1 + index in ``data.segmentation_classes``).
+        future_instances: with ``pred``, ``[F + 1, Y, X]`` int64 ids of the present and future keyframes,
+            all in the present ground frame, else None.
+        future_valid: with ``pred``, ``[F + 1]`` bool, False past the scene's end, else None.
+        track_ids: with ``pred``, ``[I]`` the ids of ``future_instances`` (ascending), else None.
+        tracks: with ``pred``, ``[I, F + 1, 2]`` float64 (x, y) metres of their centres (mean cell), NaN
+            where absent, else None.
+    """
+
+    instances: np.ndarray
+    semantic: np.ndarray
+    future_instances: np.ndarray | None = None
+    future_valid: np.ndarray | None = None
+    track_ids: np.ndarray | None = None
+    tracks: np.ndarray | None = None
+
+
+def instance_truth(sample: Sample, grid: BevGrid, past_frames: int) -> list[InstanceTruth] | None:
+    """Per view of ``sample`` its :class:`InstanceTruth`; None when the sample has no segmentation
+    targets (a detection-only model's dataset)."""
+    if sample.segmentation is None:
+        return None
+    present = sample.segmentation
+    if sample.prediction is None:
+        return [
+            InstanceTruth(ids.numpy(), semantic.numpy())
+            for ids, semantic in zip(present.instance, present.semantic, strict=True)
+        ]
+    maps = sample.prediction
+    views = maps.instance.shape[0]
+    future = prediction_targets(maps.instance, maps.flow, maps.time_valid.expand(views, -1), past_frames)
+    truths = []
+    for view in range(views):
+        ids, centres = instance_tracks(future["instance"][view])
+        truths.append(
+            InstanceTruth(
+                present.instance[view].numpy(),
+                present.semantic[view].numpy(),
+                future["instance"][view].numpy(),
+                future["valid"][view].numpy(),
+                ids.numpy(),
+                metric_tracks(centres, grid),
+            )
+        )
+    return truths
+
+
 @dataclass
 class FrameResult:
-    """One frame of a session: per UAV id and mode, what the ego detected; plus its GT and traffic."""
+    """One frame of a session: per UAV id and mode, what the ego detected (and with the model's tasks
+    segmented and predicted); plus its GT and traffic."""
 
     seq: int
     sample_token: str
@@ -48,6 +103,7 @@ class FrameResult:
     ground_truth: dict[int, tuple[np.ndarray, np.ndarray]]  # id → (boxes [M, 9], labels [M]) ego frame
     bytes_sent: dict[int, int]
     deliveries: dict[int, dict[int, str]]  # receiver → sender → status
+    instance_truth: dict[int, InstanceTruth] | None = None  # id → its GT instances; None without seg
 
     def detections_json(self) -> dict[str, Any]:
         return frame_detections_json(self.seq, self.sample_token, self.stamp_ns, self.perceptions)
@@ -118,6 +174,7 @@ def run_session(
         stamp = stamp_ns_of(sample)
         recorder.frame(seq, sample.sample_token, stamp)
         gt_boxes, gt_labels = ego_ground_truth(collate([sample]), grid)
+        truths = instance_truth(sample, grid, model.past_frames)
         bytes_sent: dict[int, int] = {}
         for view, uav in enumerate(ids):
             message, local = agents[uav].sense(
@@ -159,7 +216,14 @@ def run_session(
                 recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, shown_score, stamp
             )
         frame = FrameResult(
-            seq, sample.sample_token, stamp, perceptions, ground_truth, bytes_sent, deliveries
+            seq,
+            sample.sample_token,
+            stamp,
+            perceptions,
+            ground_truth,
+            bytes_sent,
+            deliveries,
+            None if truths is None else dict(zip(ids, truths, strict=True)),
         )
         result.frames.append(frame)
         if on_frame is not None:
@@ -177,9 +241,13 @@ def _record_outputs(
     stamp_ns: int,
 ) -> None:
     """The Foxglove views of one ego's collaborative result: heat map, detections of at least
-    ``min_score``, GT."""
+    ``min_score``, GT; with the model's tasks its instances and their predicted tracks."""
     frame_id = foxglove.uav_frame(uav)
     recorder.bev_heatmap(uav, perception.heatmap, grid, stamp_ns)
+    if perception.instances is not None:
+        recorder.instances(uav, perception.instances, grid, stamp_ns)
+    if perception.track_ids is not None and perception.tracks is not None:
+        recorder.tracks(uav, perception.track_ids, perception.tracks, stamp_ns)
     shown = perception.scores >= min_score
     recorder.boxes(
         f"/uav/{uav}/detections",
