@@ -142,6 +142,7 @@ def test_demo_writes_every_output(live_session: Path) -> None:
     assert set(metrics["uavs"]) == {str(i) for i in uav_ids(5)}
     for row in metrics["uavs"].values():
         assert row["bytes_sent_per_frame"] > 0 and 0 < row["ratio_to_fp32_full_bev"] < 1
+        assert set(row["rsdfm"]["long"]).isdisjoint({"seg", "pred"})  # detection only
     assert sorted(p.name for p in (live_session / "figures").glob("*.png")) == [
         "frame_000.png",
         "frame_001.png",
@@ -242,6 +243,7 @@ def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_sessio
         schema_names = {s.name for s in make_reader(file).get_summary().schemas.values()}
     assert schema_names >= FOXGLOVE_SCHEMA_NAMES
     assert counts["/uav/1/collab"] == 2 and counts["/uav/5/camera"] == 2 and counts["/uav/3/bev"] == 2
+    assert not [topic for topic in counts if topic.endswith(("/instances", "/tracks"))]  # detection only
     assert "rsdfm.session" in metadata and "checkpoint_sha256" in metadata["rsdfm.session"]
 
 

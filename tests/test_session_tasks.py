@@ -3,12 +3,16 @@ and a replay rebuilds them bit for bit (each ego predicting from its own ring of
 
 from __future__ import annotations
 
+import base64
 import json
 from pathlib import Path
+from typing import Any
 
+import jsonschema
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
@@ -17,6 +21,9 @@ from rsdfm.models.checkpoint import checkpoint_sha256, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.prediction import instance_tracks
 from rsdfm.session.agent import Perception
+from rsdfm.session.config import SessionConfig
+from rsdfm.session.demo import run_demo
+from rsdfm.session.figures import SessionFigure
 from rsdfm.session.link import InProcessLink, LinkConfig
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay, replay_perceptions
@@ -155,3 +162,122 @@ def test_the_session_path_predicts_what_the_batched_eval_path_predicts(
                 np.testing.assert_allclose(live.tracks, expected, rtol=0, atol=1e-9)
                 compared += int(live.future_instances.any())
     assert compared > 0
+
+
+NUMERIC_TYPES = {1: "u1", 6: "<i4", 7: "<f4"}  # foxglove.NumericType: UINT8, INT32, FLOAT32
+VIEW_SCHEMAS = {"instances": "foxglove.Grid", "tracks": "foxglove.SceneUpdate"}
+
+
+def grid_fields(message: dict[str, Any], rows: int) -> dict[str, np.ndarray]:
+    """Every field of a `foxglove.Grid` as a ``[rows, column_count]`` array, read from its declared layout."""
+    data = base64.b64decode(message["data"])
+    assert len(data) == rows * message["row_stride"]
+    return {
+        field["name"]: np.ndarray(
+            (rows, message["column_count"]),
+            dtype=NUMERIC_TYPES[field["type"]],
+            buffer=data,
+            offset=field["offset"],
+            strides=(message["row_stride"], message["cell_stride"]),
+        )
+        for field in message["fields"]
+    }
+
+
+def recorded_views(recording: Path) -> dict[tuple[str, int], dict[str, Any]]:
+    """(topic, log time) → the decoded message of every `/instances` and `/tracks` channel, each checked
+    against the schema its channel declares."""
+    found = {}
+    with open(recording, "rb") as file:
+        for schema, channel, message in make_reader(file).iter_messages():
+            if channel.topic.endswith(("/instances", "/tracks")):
+                assert schema.name == VIEW_SCHEMAS[channel.topic.rsplit("/", 1)[1]]
+                decoded = json.loads(message.data)
+                jsonschema.validate(decoded, json.loads(schema.data))
+                found[channel.topic, message.log_time] = decoded
+    return found
+
+
+def test_the_recording_shows_each_egos_instances_and_tracks(tasks_checkpoint: Path, tmp_path: Path) -> None:
+    result, recording = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
+    views = recorded_views(recording)
+    assert len(views) == 2 * FRAMES * 5  # both channels of every UAV in every frame
+    tracked = 0
+    for frame in result.frames:
+        for uav, modes in frame.perceptions.items():
+            live = modes["rsdfm"]  # the collaborative result, as on /uav/<id>/bev
+            cells = grid_fields(views[f"/uav/{uav}/instances", frame.stamp_ns], live.instances.shape[0])
+            np.testing.assert_array_equal(cells["instance"], live.instances)
+            np.testing.assert_array_equal(cells["alpha"], np.where(live.instances > 0, 255, 0))
+            scene = views[f"/uav/{uav}/tracks", frame.stamp_ns]
+            assert [d["type"] for d in scene["deletions"]] == [1]  # ALL: the last frame's tracks go
+            assert [e["id"] for e in scene["entities"]] == [f"track_{k}" for k in live.track_ids]
+            for entity, track in zip(scene["entities"], live.tracks, strict=True):
+                (line,) = entity["lines"]
+                assert entity["frame_id"] == f"uav_{uav}" and line["type"] == 0  # LINE_STRIP
+                points = np.array([[p["x"], p["y"], p["z"]] for p in line["points"]]).reshape(-1, 3)
+                np.testing.assert_array_equal(points[:, :2], track[~np.isnan(track).any(axis=1)])
+                assert not points[:, 2].any()
+                tracked += len(points) > 1
+    assert tracked > 0
+
+
+def test_the_session_carries_each_egos_gt_instances_and_tracks(
+    tasks_checkpoint: Path, tmp_path: Path
+) -> None:
+    """The GT of every ego: the dataset's present instance map, and the centres (mean cell, in metres) of
+    each instance over the present and future keyframes, worked out here cell by cell."""
+    result, _ = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
+    config = load_config("tiny-tasks")
+    dataset, grid, past = make_dataset(config, FIXTURE, "val"), config.grid.long_grid, config.data.past_frames
+    for k, frame in enumerate(result.frames):
+        sample = dataset[k]
+        assert frame.instance_truth is not None
+        for view, uav in enumerate(uav_ids(5)):
+            truth = frame.instance_truth[uav]
+            np.testing.assert_array_equal(truth.instances, sample.segmentation.instance[view].numpy())
+            future = sample.prediction.instance[view, past:].numpy()
+            ids = sorted(set(np.unique(future).tolist()) - {0})
+            assert truth.track_ids.tolist() == ids
+            for track, instance in zip(truth.tracks, ids, strict=True):
+                for t, ids_at in enumerate(future):
+                    rows, cols = np.nonzero(ids_at == instance)
+                    if len(rows) == 0:
+                        assert np.isnan(track[t]).all()
+                        continue
+                    expected = (
+                        grid.x_min + (cols.mean() + 0.5) * grid.resolution,
+                        grid.y_min + (rows.mean() + 0.5) * grid.resolution,
+                    )
+                    np.testing.assert_allclose(track[t], expected, rtol=0, atol=1e-9)
+
+
+def test_the_demo_of_a_multi_task_model_scores_and_draws_instances(
+    tasks_checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    titles: list[list[str]] = []
+    write = SessionFigure.write
+
+    def spy(figure: SessionFigure, *args: Any) -> Path:
+        path = write(figure, *args)
+        titles.append([axes.get_title() for axes in figure.figure.axes])
+        return path
+
+    monkeypatch.setattr(SessionFigure, "write", spy)
+    config = SessionConfig(
+        data=str(FIXTURE), split="val", frames=2, checkpoint=str(tasks_checkpoint), quant="f32", zstd_level=0
+    )
+    run_demo(config, tmp_path, progress=False)
+    assert len(titles) == 2
+    for source in ("GT", "no collaboration", "RS-DFM"):
+        assert f"UAV3 {source}: instances + tracks" in titles[0]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for row in [*metrics["uavs"].values(), metrics["all"]]:
+        for mode in ("no_collab", "rsdfm"):
+            long = row[mode]["long"]
+            assert set(long["seg"]) >= {"IoU", "PQ"} and set(long["pred"]) >= {"IoU", "VPQ"}
+            assert all(0 <= v <= 1 for task in ("seg", "pred") for v in long[task].values())
+            assert "seg" not in row[mode]["short"]
+    assert any(
+        row[m]["long"]["seg"]["IoU"] > 0 for row in metrics["uavs"].values() for m in ("no_collab", "rsdfm")
+    )
