@@ -52,6 +52,13 @@ def test_config_overrides_reach_the_run_and_bad_ones_are_usage_errors(run_rsdfm,
     assert not (tmp_path / "run").exists()
 
 
+def test_written_files_get_the_usual_mode(tmp_path: Path) -> None:
+    write_json(tmp_path / "result.json", {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "result.json").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
 def test_a_failed_write_keeps_the_file_that_was_there(tmp_path: Path) -> None:
     target = tmp_path / "result.json"
     target.write_text("precious")
