@@ -2,7 +2,7 @@
 //! fresh and into a reused buffer, adjoint) and the message `high` 32 × 200 × 200 + `low` 32 × 50 × 50
 //! encoded and decoded as int8, f16 and int8 + zstd 3.
 //!
-//! `cargo bench -p rsdfm-codec` (the Python-side `rsdfm bench codec` reports the same operations as
+//! `cargo bench -p rsdfm-codec-bench` (the Python-side `rsdfm bench codec` reports the same operations as
 //! ratios to a memcpy timed in the same rounds, next to torch and numpy).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
