@@ -48,6 +48,28 @@ def test_warp_tensor_batches_with_shared_and_per_element_poses() -> None:
         assert torch.equal(each[b], warp_tensor(batch[b], src[b], dst[b], GRID))
 
 
+def test_warp_tensor_backward_with_per_element_and_repeated_poses() -> None:
+    """Elements 0 and 2 share a pose pair (and a plan): every gradient is its own element's adjoint."""
+    batch = torch.randn(3, 2, 6, 8, requires_grad=True)
+    weights = torch.randn(3, 2, 6, 8)
+    src = torch.tensor([SRC, DST, SRC])
+    dst = torch.tensor([DST, SRC, DST])
+    out = warp_tensor(batch, src, dst, GRID)
+    (out * weights).sum().backward()
+    for b in range(3):
+        pair = (tuple(src[b].tolist()), tuple(dst[b].tolist()))
+        assert np.array_equal(out[b].detach().numpy(), codec.warp(batch[b].detach().numpy(), *pair, GRID))
+        assert np.array_equal(batch.grad[b].numpy(), codec.warp_adjoint(weights[b].numpy(), *pair, GRID))
+
+
+def test_warp_tensor_output_is_fresh_and_takes_non_contiguous_input() -> None:
+    features = torch.randn(8, 6, 3).permute(2, 1, 0)  # [3, 6, 8], not contiguous
+    assert not features.is_contiguous()
+    out = warp_tensor(features, SRC, DST, GRID)
+    assert out.is_contiguous() and out.data_ptr() != features.data_ptr()
+    assert np.array_equal(out.numpy(), codec.warp(features.contiguous().numpy(), SRC, DST, GRID))
+
+
 def test_warp_tensor_rejects_bad_input() -> None:
     with pytest.raises(TypeError, match="float32 or float64"):
         warp_tensor(torch.zeros(1, 6, 8, dtype=torch.int32), SRC, DST, GRID)

@@ -159,3 +159,94 @@ def test_warp_takes_non_contiguous_and_integer_input(rng: np.random.Generator, s
     assert np.array_equal(codec.warp(features, src, dst, small_grid), expected)
     ints = np.ones((1, 24, 32), np.int64)
     assert codec.warp(ints, src, dst, small_grid).dtype == np.float32
+
+
+# --- warp plans and caller-provided outputs -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_plan_warps_every_map_of_its_pose_pair_as_warp_does(rng: np.random.Generator, dtype) -> None:
+    features, src, dst, grid = random_case(rng)
+    plan = codec.WarpPlan(src, dst, grid)
+    assert (plan.src_pose, plan.dst_pose, plan.grid) == (src, dst, grid)
+    assert plan.shape == features.shape[1:]
+    for channels in (features.shape[0], 1, 7):  # one plan, maps of any channel count, again and again
+        maps = rng.standard_normal((channels, *features.shape[1:])).astype(dtype)
+        warped = plan.apply(maps)
+        assert warped.dtype == dtype
+        assert np.array_equal(warped, codec.warp(maps, src, dst, grid))
+        assert np.array_equal(plan.apply_adjoint(maps), codec.warp_adjoint(maps, src, dst, grid))
+
+
+def test_warps_write_into_out_and_return_it(rng: np.random.Generator, small_grid) -> None:
+    features = rng.standard_normal((3, 24, 32)).astype(np.float32)
+    src, dst = (1.0, 2.0, 0.3), (0.0, 0.5, -0.1)
+    plan = codec.WarpPlan(src, dst, small_grid)
+    runs = {
+        "warp": (lambda out: codec.warp(features, src, dst, small_grid, out=out), plan.apply(features)),
+        "warp_adjoint": (
+            lambda out: codec.warp_adjoint(features, src, dst, small_grid, out=out),
+            plan.apply_adjoint(features),
+        ),
+        "apply": (lambda out: plan.apply(features, out=out), plan.apply(features)),
+        "apply_adjoint": (lambda out: plan.apply_adjoint(features, out=out), plan.apply_adjoint(features)),
+    }
+    for name, (run, expected) in runs.items():
+        out = np.full(features.shape, np.nan, np.float32)  # every value must be overwritten
+        assert run(out) is out, name
+        assert np.array_equal(out, expected), name
+    # The receiver cells that sample nothing are written as zeros too, not left as they were.
+    far = np.full(features.shape, np.nan, np.float32)
+    codec.warp(features, (500.0, 0.0, 0.0), dst, small_grid, out=far)
+    assert not far.any()
+
+
+def test_out_must_fit_the_result_and_be_safe_to_write(rng: np.random.Generator, small_grid) -> None:
+    features = rng.standard_normal((2, 24, 32)).astype(np.float32)
+    plan = codec.WarpPlan((1.0, 2.0, 0.3), (0.0, 0.5, -0.1), small_grid)
+    read_only = np.zeros_like(features)
+    read_only.flags.writeable = False
+    wide = np.zeros((2, 24, 64), np.float32)
+    bad = {
+        "3-D float32": np.zeros(features.shape, np.float64),
+        "shape": np.zeros((3, 24, 32), np.float32),
+        "C-contiguous": wide[:, :, ::2],
+        "written": read_only,
+        "shares memory": features,
+    }
+    for problem, out in bad.items():
+        with pytest.raises(codec.InvalidArgumentError, match=problem):
+            plan.apply(features, out=out)
+    with pytest.raises(codec.InvalidArgumentError, match="3-D float64"):
+        plan.apply_adjoint(features.astype(np.float64), out=np.zeros(features.shape, np.float32))
+    with pytest.raises(ValueError, match="3-D float32"):
+        codec.warp(features, (0, 0, 0), (0, 0, 0), small_grid, out=[[[0.0]]])
+
+
+def test_out_may_not_alias_the_input_through_another_object(rng: np.random.Generator, small_grid) -> None:
+    """Two arrays over the same memory that numpy does not know are related (torch's views): compared by
+    address, and a partial overlap is refused as a full one is."""
+    storage = torch.from_numpy(rng.standard_normal((4, 24, 32)).astype(np.float32))
+    maps, overlapping = storage[:2].numpy(), storage[1:3].numpy()
+    assert maps.base is not overlapping.base
+    plan = codec.WarpPlan((1.0, 2.0, 0.3), (0.0, 0.5, -0.1), small_grid)
+    with pytest.raises(codec.InvalidArgumentError, match="shares memory"):
+        plan.apply(maps, out=overlapping)
+    beside = storage[2:].numpy()  # the same storage, no shared element: allowed
+    assert plan.apply(maps, out=beside) is beside
+    assert np.array_equal(beside, plan.apply(storage[:2].numpy()))
+
+
+def test_a_plan_checks_its_arguments_and_the_maps(small_grid) -> None:
+    with pytest.raises(codec.InvalidArgumentError, match="finite"):
+        codec.WarpPlan((0.0, np.inf, 0.0), (0.0, 0.0, 0.0), small_grid)
+    with pytest.raises(codec.InvalidArgumentError, match="dst_pose must be 3 numbers"):
+        codec.WarpPlan((0.0, 0.0, 0.0), (0.0, 0.0), small_grid)
+    with pytest.raises(codec.InvalidArgumentError, match="grid must be 5 numbers"):
+        codec.WarpPlan((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), small_grid[:4])
+    plan = codec.WarpPlan((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), small_grid)
+    with pytest.raises(codec.InvalidArgumentError, match="do not match the grid"):
+        plan.apply(np.zeros((1, 32, 24), np.float32))
+    with pytest.raises(codec.InvalidArgumentError, match="3-D"):
+        plan.apply_adjoint(np.zeros((24, 32), np.float32))
+    assert "WarpPlan(src_pose=(0.0, 0.0, 0.0), dst_pose=(1.0, 0.0, 0.0)" in repr(plan)

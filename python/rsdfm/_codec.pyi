@@ -15,7 +15,9 @@ Every argument is checked once, by the extension or by the crate. Each error kin
 - ``Encode``: :class:`EncodeError`, from ``encode`` (non-finite or unrepresentable values, shapes, names,
   an unknown quant, a zstd level outside 0..=``MAX_ZSTD_LEVEL``);
 - ``InvalidArgument``: :class:`InvalidArgumentError`, also a ``ValueError``, from ``Header`` and
-  ``Header.replace`` (the field it names), ``grid_shape``, ``warp`` and ``warp_adjoint``;
+  ``Header.replace`` (the field it names), ``grid_shape``, ``warp``, ``warp_adjoint`` and
+  :class:`WarpPlan` (also for an ``out=`` array of the wrong dtype or shape, not C-contiguous, read-only,
+  or sharing memory with the input);
 - ``Recording``: :class:`RecordingError`, from ``Recorder`` and ``RecordingReader``.
 
 An argument of a type nothing converts (a dict for a :class:`Header`, a ``str`` for message bytes) raises
@@ -52,6 +54,7 @@ __all__ = [
     "RecordingReader",
     "TruncatedError",
     "UnsupportedVersionError",
+    "WarpPlan",
     "collab_topic",
     "decode",
     "decode_header",
@@ -220,27 +223,91 @@ def grid_shape(grid: _Numbers) -> tuple[int, int]:
 
 @overload
 def warp(
-    features: npt.NDArray[np.float64], src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+    features: npt.NDArray[np.float64],
+    src_pose: _Numbers,
+    dst_pose: _Numbers,
+    grid: _Numbers,
+    *,
+    out: npt.NDArray[np.float64] | None = None,
 ) -> npt.NDArray[np.float64]: ...
 @overload
 def warp(
-    features: npt.ArrayLike, src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+    features: npt.ArrayLike,
+    src_pose: _Numbers,
+    dst_pose: _Numbers,
+    grid: _Numbers,
+    *,
+    out: npt.NDArray[np.float32] | None = None,
 ) -> npt.NDArray[np.float32]:
     """``[C, Y, X]`` map of the sender (``src_pose``) resampled in the receiver's frame (``dst_pose``).
 
     Bilinear, cell-centre convention, zeros outside; ``features``' ``(Y, X)`` must match ``grid``.
-    float64 maps are warped in float64, every other numeric map in float32.
+    float64 maps are warped in float64, every other numeric map in float32. With ``out`` (an array of
+    the result's dtype and shape, C-contiguous, writeable, sharing no memory with ``features``) the result
+    is written there and ``out`` is returned; else a new array. Plans the warp on every call: a
+    :class:`WarpPlan` plans it once for many maps.
     """
 
 @overload
 def warp_adjoint(
-    grad: npt.NDArray[np.float64], src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+    grad: npt.NDArray[np.float64],
+    src_pose: _Numbers,
+    dst_pose: _Numbers,
+    grid: _Numbers,
+    *,
+    out: npt.NDArray[np.float64] | None = None,
 ) -> npt.NDArray[np.float64]: ...
 @overload
 def warp_adjoint(
-    grad: npt.ArrayLike, src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers
+    grad: npt.ArrayLike,
+    src_pose: _Numbers,
+    dst_pose: _Numbers,
+    grid: _Numbers,
+    *,
+    out: npt.NDArray[np.float32] | None = None,
 ) -> npt.NDArray[np.float32]:
-    """The exact transpose of ``warp``: ``[C, Y, X]`` receiver-frame gradient → sender frame."""
+    """The exact transpose of ``warp``: ``[C, Y, X]`` receiver-frame gradient → sender frame (``out`` as
+    for ``warp``)."""
+
+@final
+class WarpPlan:
+    """The warp of one (sender pose, receiver pose, grid), planned once: its sampling taps serve every map
+    sent between that pair, forward and adjoint, in any number of calls (frozen; safe to share).
+
+    ``WarpPlan(src, dst, grid).apply(x)`` equals ``warp(x, src, dst, grid)`` bit for bit, and
+    ``apply_adjoint`` equals ``warp_adjoint``. The constructor checks the poses and the grid and builds
+    the float32 taps; float64 taps are built on the first float64 map. Inputs and ``out`` are as for
+    :func:`warp`; the maps' ``(Y, X)`` must be :attr:`shape`.
+    """
+
+    def __new__(cls, src_pose: _Numbers, dst_pose: _Numbers, grid: _Numbers) -> Self: ...
+    @property
+    def src_pose(self) -> _Pose: ...
+    @property
+    def dst_pose(self) -> _Pose: ...
+    @property
+    def grid(self) -> _Grid: ...
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(Y, X)`` of the maps the plan warps: the grid's cells."""
+    @overload
+    def apply(
+        self, maps: npt.NDArray[np.float64], *, out: npt.NDArray[np.float64] | None = None
+    ) -> npt.NDArray[np.float64]: ...
+    @overload
+    def apply(
+        self, maps: npt.ArrayLike, *, out: npt.NDArray[np.float32] | None = None
+    ) -> npt.NDArray[np.float32]:
+        """``[C, Y, X]`` maps in the sender's ground frame → the receiver's (into ``out`` if given)."""
+    @overload
+    def apply_adjoint(
+        self, grad: npt.NDArray[np.float64], *, out: npt.NDArray[np.float64] | None = None
+    ) -> npt.NDArray[np.float64]: ...
+    @overload
+    def apply_adjoint(
+        self, grad: npt.ArrayLike, *, out: npt.NDArray[np.float32] | None = None
+    ) -> npt.NDArray[np.float32]:
+        """The exact transpose of :meth:`apply`: receiver-frame ``grad`` → sender frame."""
 
 def collab_topic(sender: int) -> str:
     """The MCAP topic of a sender's collaboration messages, ``/uav/<sender>/collab`` (DESIGN.md §7)."""

@@ -7,7 +7,9 @@ warp and the MCAP recorder are all the crate's, and the crate checks every argum
 or damaged file, and the CLI's view of a codec error.
 
 Frames: a message carries maps ``[C, Y, X]`` in its *sender's* ground frame; :func:`warp` moves such a
-map into a receiver's ground frame. Row r ↔ y = y_min + (r + ½)·res, column c ↔ x = x_min + (c + ½)·res.
+map into a receiver's ground frame, and a :class:`WarpPlan` does so for every map sent between one pose
+pair, planned once (both write into a caller's ``out=`` array when given one). Row r ↔ y =
+y_min + (r + ½)·res, column c ↔ x = x_min + (c + ½)·res.
 The codec knows no tensor names: which maps a model sends, and on which grid, is
 :mod:`rsdfm.models.exchange`'s. The torch glue (``warp_tensor``, ``transmit``) lives in
 :mod:`rsdfm.codec.torch_ops` so that importing this module does not import torch.
@@ -41,6 +43,7 @@ from rsdfm._codec import (
     RecordingReader,
     TruncatedError,
     UnsupportedVersionError,
+    WarpPlan,
     collab_topic,
     decode,
     decode_header,
@@ -75,6 +78,7 @@ __all__ = [
     "TruncatedError",
     "TruncatedRecordingWarning",
     "UnsupportedVersionError",
+    "WarpPlan",
     "codec_errors_as_input_errors",
     "collab_topic",
     "decode",

@@ -17,7 +17,8 @@ from rsdfm import codec
 from rsdfm.geometry import BevGrid, relative_se2
 
 PoseLike = Sequence[float] | np.ndarray | torch.Tensor
-Poses = list[tuple[float, float, float]]  # one (x, y, yaw) per batch element
+Pose = tuple[float, float, float]  # (x, y, yaw)
+Poses = list[Pose]  # one per batch element
 
 
 def _poses(name: str, pose: PoseLike, batch: int | None) -> Poses:
@@ -33,35 +34,49 @@ def _poses(name: str, pose: PoseLike, batch: int | None) -> Poses:
     raise ValueError(f"{name} must have shape {expected}, got {list(array.shape)}")
 
 
-def _apply(op: Any, maps: torch.Tensor, src: Poses, dst: Poses, grid: tuple[float, ...]) -> torch.Tensor:
-    """Run a crate warp (or adjoint) over ``[B, C, Y, X]`` with one pose pair per batch element."""
-    device, dtype = maps.device, maps.dtype
-    array = maps.detach().cpu().numpy()
-    if len(set(zip(src, dst, strict=True))) == 1:
-        # One pose pair for the whole batch: a single call over B·C channels shares the weights.
-        flat = op(array.reshape(-1, *array.shape[2:]), src[0], dst[0], grid)
-        out = flat.reshape(array.shape)
+def _plans(src: Poses, dst: Poses, grid: tuple[float, ...]) -> list[codec.WarpPlan]:
+    """The crate's warp plan of every batch element, one built per distinct (sender, receiver) pose pair."""
+    built: dict[tuple[Pose, Pose], codec.WarpPlan] = {}
+    for pair in zip(src, dst, strict=True):
+        if pair not in built:
+            built[pair] = codec.WarpPlan(*pair, grid)
+    return [built[pair] for pair in zip(src, dst, strict=True)]
+
+
+def _apply(plans: list[codec.WarpPlan], maps: torch.Tensor, adjoint: bool) -> torch.Tensor:
+    """``plans[b]`` (or its adjoint) over element b of ``[B, C, Y, X]`` maps; same dtype and device.
+
+    The crate writes every element straight into one output array, which the returned tensor shares: one
+    allocation per call, however many elements. It is numpy's: numpy backs large arrays with huge pages
+    and reuses freed ones, so that a call faults in far fewer fresh pages than a ``torch.empty`` of the
+    same size does (measured, issue 13).
+    """
+    inputs = maps.detach().cpu().numpy()
+    out = np.empty(inputs.shape, inputs.dtype)
+    if all(plan is plans[0] for plan in plans):
+        # One pose pair for the whole batch: a single call over B·C channels shares the taps.
+        work = [(plans[0], inputs.reshape(-1, *inputs.shape[2:]), out.reshape(-1, *out.shape[2:]))]
     else:
-        out = np.stack([op(array[b], src[b], dst[b], grid) for b in range(array.shape[0])])
-    return torch.from_numpy(out).to(device=device, dtype=dtype)
+        work = list(zip(plans, inputs, out, strict=True))
+    for plan, element, into in work:
+        (plan.apply_adjoint if adjoint else plan.apply)(element, out=into)
+    return torch.from_numpy(out).to(maps.device)
 
 
 class _WarpFunction(torch.autograd.Function):
-    """Forward: the crate's bilinear SE(2) warp; backward: the crate's exact adjoint of it."""
+    """Forward: the crate's bilinear SE(2) warp; backward: the crate's exact adjoint of it, with the same
+    plans (the taps are built once per pose pair for both)."""
 
     @staticmethod
-    def forward(
-        ctx: Any, features: torch.Tensor, src: Poses, dst: Poses, grid: tuple[float, ...]
-    ) -> torch.Tensor:
-        ctx.warp_args = (src, dst, grid)
-        return _apply(codec.warp, features, src, dst, grid)
+    def forward(ctx: Any, features: torch.Tensor, plans: list[codec.WarpPlan]) -> torch.Tensor:
+        ctx.plans = plans
+        return _apply(plans, features, adjoint=False)
 
     @staticmethod
-    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, None, None, None]:
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, None]:
         if not ctx.needs_input_grad[0]:
-            return None, None, None, None
-        src, dst, grid = ctx.warp_args
-        return _apply(codec.warp_adjoint, grad_out.contiguous(), src, dst, grid), None, None, None
+            return None, None
+        return _apply(ctx.plans, grad_out, adjoint=True), None
 
 
 def warp_tensor(
@@ -88,7 +103,7 @@ def warp_tensor(
     batch = features.shape[0] if batched else None
     src, dst = _poses("src_pose", src_pose, batch), _poses("dst_pose", dst_pose, batch)
     maps = features if batched else features.unsqueeze(0)
-    out = _WarpFunction.apply(maps, src, dst, tuple(float(v) for v in grid))
+    out = _WarpFunction.apply(maps, _plans(src, dst, tuple(float(v) for v in grid)))
     return out if batched else out.squeeze(0)
 
 
