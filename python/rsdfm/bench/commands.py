@@ -3,9 +3,19 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from rsdfm.commandline import add_json, add_threads, say, threads_or_available, write_json
-from rsdfm.errors import UsageError
+from rsdfm.commandline import (
+    add_config,
+    add_json,
+    add_quiet,
+    add_threads,
+    positive_int,
+    say,
+    threads_or_available,
+    write_json,
+)
+from rsdfm.errors import InputError, UsageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,6 +42,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_threads(codec, "threads for torch and rayon alike (default: the CPUs available)")
     codec.set_defaults(handler=run_codec_bench)
 
+    session = benches.add_parser(
+        "session",
+        help="one UAV agent's frame, stage by stage, against the 150 ms real-time target",
+        description="Play a scene with one agent per UAV as `rsdfm demo` does and time the first UAV's "
+        "frame on new keyframes: sense (encoder, GBG, HLFDC, encode) and perceive (decode every peer's "
+        "message, warp, fuse, heads, decode), by stage, against 150 ms on one thread (a keyframe every "
+        "500 ms).",
+    )
+    add_config(session, "session config: a YAML path or a shipped name (default demo)", default="demo")
+    session.add_argument("--checkpoint", type=Path, help="the model every UAV runs (default: the config's)")
+    session.add_argument("--data", type=Path, help="dataset root (default: the config's)")
+    session.add_argument(
+        "--frames",
+        type=positive_int,
+        metavar="N",
+        help="keyframes to time, after one warm-up (default: the config's frames, less the warm-up)",
+    )
+    add_threads(session, "torch and rayon threads (default 1: a drone's one small computer)")
+    add_json(session, "also write the results as JSON")
+    add_quiet(session)
+    session.set_defaults(handler=run_session_bench)
+
 
 def run_codec_bench(args: argparse.Namespace) -> int:
     from rsdfm.bench import codec
@@ -40,6 +72,24 @@ def run_codec_bench(args: argparse.Namespace) -> int:
         raise UsageError("--repeats must be at least 1")
     results = codec.run(repeats=args.repeats, threads=threads_or_available(args.threads))
     say(args, codec.format_table(results))
+    if args.json is not None:
+        write_json(args.json, results)
+    return 0
+
+
+def run_session_bench(args: argparse.Namespace) -> int:
+    from rsdfm.bench import session
+    from rsdfm.session.config import load_session_config, resolve_path
+
+    config = load_session_config(args.config, args.overrides)
+    changes = {"checkpoint": args.checkpoint, "data": args.data}
+    config = config.replace(**{key: str(value) for key, value in changes.items() if value is not None})
+    if args.frames is not None:
+        config = config.replace(frames=args.frames + session.WARMUP_FRAMES)
+    if not resolve_path(config.checkpoint).is_file():
+        raise InputError(f"checkpoint {config.checkpoint} does not exist")
+    results = session.run(config, threads=args.threads or 1, progress=not args.quiet)
+    say(args, session.format_table(results))
     if args.json is not None:
         write_json(args.json, results)
     return 0
