@@ -298,16 +298,16 @@ def measure(config: SessionConfig, threads: int, progress: bool = True) -> dict[
             f"scene {scene} of {config.data} has {len(indices)} keyframes; the bench plays "
             f"{max(config.frames, WARMUP_FRAMES + 1)} ({WARMUP_FRAMES} warm-up)"
         )
+    samples = [dataset[index] for index in indices]
     model.eval()
     ego, *peers = (
         UavAgent(uav, model, quant=config.quant, zstd_level=config.zstd_level)
-        for uav in uav_ids(dataset[indices[0]].images.shape[0])
+        for uav in uav_ids(samples[0].images.shape[0])
     )
     clock = StageClock()
     frames = []
     load_before = os.getloadavg()[0]
-    for seq, index in enumerate(tqdm(indices, desc="bench session", unit="frame", disable=not progress)):
-        sample = dataset[index]
+    for seq, sample in enumerate(tqdm(samples, desc="bench session", unit="frame", disable=not progress)):
         # The peers (views 1…) sense first, untimed: the ego perceives what they sent this keyframe.
         messages = [sense(peer, sample, view, seq) for view, peer in enumerate(peers, start=1)]
         spent = time_frame(ego, clock, sample, 0, seq, messages)
@@ -330,7 +330,7 @@ def measure(config: SessionConfig, threads: int, progress: bool = True) -> dict[
             "quant": config.quant,
             "zstd_level": config.zstd_level,
             "warmup_frames": WARMUP_FRAMES,
-            "image": list(dataset[indices[0]].images.shape[-2:]),
+            "image": list(samples[0].images.shape[-2:]),
             "bev": [model.grid.height, model.grid.width],
             "channels": run_config.model.channels,
         },
