@@ -26,6 +26,8 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
+mod auth;
+
 create_exception!(rsdfm._codec, CodecError, PyException, "Base class of every rsdfm codec error.");
 create_exception!(
     rsdfm._codec,
@@ -96,6 +98,7 @@ fn to_py(e: Error) -> PyErr {
         Error::Encode(_) => EncodeError::new_err(text),
         Error::Recording(_) => RecordingError::new_err(text),
         Error::InvalidArgument(_) => invalid_argument(text),
+        Error::Authentication { reason, .. } => auth::authentication_error(reason, text),
     }
 }
 
@@ -729,5 +732,6 @@ fn _codec(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MAX_ZSTD_LEVEL", wire::MAX_ZSTD_LEVEL)?;
     m.add("QUANTS", PyTuple::new(py, quant_names())?)?;
     m.add("MCAP_MAGIC", PyBytes::new(py, recording::MCAP_MAGIC))?;
+    auth::register(m)?;
     Ok(())
 }

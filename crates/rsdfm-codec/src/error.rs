@@ -34,6 +34,54 @@ pub enum CodecError {
     /// MCAP I/O failed or a recording is malformed.
     #[error("recording: {0}")]
     Recording(String),
+    /// A signed envelope was refused by [`crate::auth`]: `reason` says which check failed.
+    #[error("authentication failed ({}): {detail}", reason.name())]
+    Authentication { reason: AuthFailure, detail: String },
+}
+
+/// Why [`crate::auth`] refused an envelope (structural problems are the other [`CodecError`] kinds).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum AuthFailure {
+    /// Not a signed envelope (a plain wire message, or any other bytes).
+    Unsigned,
+    /// The signer is not in the receiver's roster.
+    UnknownSigner,
+    /// The signer is not the sender the envelope was received from, or not the sender its message names.
+    SenderMismatch,
+    /// The envelope was signed for another channel than the one it was received on.
+    WrongChannel,
+    /// The signature does not verify with the signer's key: forged, or a byte changed.
+    BadSignature,
+    /// Not newer (seq and stamp) than the last envelope accepted from the signer.
+    Replay,
+    /// The stamp is outside the receiver's window around its clock.
+    Stale,
+}
+
+impl AuthFailure {
+    /// Every reason, in the order of the checks.
+    pub const ALL: [AuthFailure; 7] = [
+        AuthFailure::Unsigned,
+        AuthFailure::UnknownSigner,
+        AuthFailure::SenderMismatch,
+        AuthFailure::WrongChannel,
+        AuthFailure::BadSignature,
+        AuthFailure::Replay,
+        AuthFailure::Stale,
+    ];
+
+    /// The reason's snake_case name (what Python's `AuthenticationError.reason` holds).
+    pub fn name(self) -> &'static str {
+        match self {
+            AuthFailure::Unsigned => "unsigned",
+            AuthFailure::UnknownSigner => "unknown_signer",
+            AuthFailure::SenderMismatch => "sender_mismatch",
+            AuthFailure::WrongChannel => "wrong_channel",
+            AuthFailure::BadSignature => "bad_signature",
+            AuthFailure::Replay => "replay",
+            AuthFailure::Stale => "stale",
+        }
+    }
 }
 
 /// Result alias used throughout the crate.

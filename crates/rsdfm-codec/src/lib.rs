@@ -5,10 +5,12 @@
 //! - [`quant`]: f32 / f16 / per-channel affine int8 tensor encodings;
 //! - [`warp`]: the SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame and its
 //!   exact adjoint;
-//! - [`recording`]: MCAP session recordings (writer and a truncation-tolerant linear reader).
+//! - [`recording`]: MCAP session recordings (writer and a truncation-tolerant linear reader);
+//! - [`auth`]: Ed25519-signed envelopes, rosters of public keys and replay protection.
 //!
 //! The crate knows nothing of Python; `rsdfm-codec-py` wraps it as `rsdfm._codec`.
 
+pub mod auth;
 pub mod error;
 pub mod grid;
 pub mod quant;
@@ -17,7 +19,7 @@ mod simd;
 pub mod warp;
 pub mod wire;
 
-pub use error::{CodecError, Result};
+pub use error::{AuthFailure, CodecError, Result};
 pub use grid::{Grid, Pose};
 pub use quant::Dtype;
 pub use wire::{
