@@ -298,3 +298,78 @@ class RecordingReader:
     def __len__(self) -> int: ...
     def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
         """``(topic, log_time_ns, data)`` in log-time order."""
+
+# --- Signed envelopes (docs/wire-format.md §11; crates/rsdfm-codec-py/src/auth.rs) ------------------
+
+SIGNED_MAGIC: bytes
+SIGNED_VERSION: int
+#: Every ``AuthenticationError.reason``, in the order of the checks.
+AUTH_REASONS: list[str]
+
+class AuthenticationError(CodecError):
+    """A signed envelope was refused; ``reason`` is one of ``AUTH_REASONS``."""
+
+    reason: Literal[
+        "unsigned", "unknown_signer", "sender_mismatch", "wrong_channel", "bad_signature", "replay", "stale"
+    ]
+
+class SigningKey:
+    """A sender's Ed25519 private key (``repr`` shows only the public key)."""
+
+    @staticmethod
+    def generate() -> SigningKey:
+        """A fresh key from the operating system's CSPRNG."""
+    @staticmethod
+    def from_pem(pem: str) -> SigningKey:
+        """Reads a PKCS#8 PEM private key; raises ``CodecError`` if it is none."""
+    def to_pem(self) -> str:
+        """The key as PKCS#8 v1 PEM."""
+    @property
+    def public_key(self) -> bytes:
+        """The 32-byte public key."""
+
+class Roster:
+    """The public keys a receiver trusts, by sender id; refuses non-points and weak keys (``CodecError``)."""
+
+    def __init__(self, keys: dict[int, bytes]) -> None: ...
+    @property
+    def senders(self) -> list[int]: ...
+    def public_key(self, sender: int) -> bytes | None: ...
+    def __len__(self) -> int: ...
+    def __contains__(self, sender: int) -> bool: ...
+
+class Signed:
+    """A verified envelope."""
+
+    content: Literal["message", "record"]
+    channel: str
+    signer: int
+    seq: int
+    stamp_ns: int
+    nbytes: int
+    @property
+    def body(self) -> bytes:
+        """A complete wire message (content ``"message"``) or the record's bytes."""
+
+def sign_message(message: bytes, channel: str, key: SigningKey) -> bytes:
+    """The envelope of a wire message signed for ``channel``; signer, seq and stamp are its header's."""
+
+def sign_record(body: bytes, *, channel: str, signer: int, seq: int, stamp_ns: int, key: SigningKey) -> bytes:
+    """The envelope of opaque record bytes."""
+
+def open_signed(
+    data: bytes, roster: Roster, *, channel: str | None = None, sender: int | None = None, max_bytes: int = ...
+) -> Signed:
+    """Verifies one envelope (no replay state); ``channel``/``sender``: what it must have been signed for/by."""
+
+class Verifier:
+    """A receiver's authentication state for one stream: rejects replays and stamps outside the window."""
+
+    def __init__(self, roster: Roster, *, window_ns: int, max_bytes: int = ...) -> None: ...
+    def admit(
+        self, data: bytes, now_ns: int | None = None, *, channel: str | None = None, sender: int | None = None
+    ) -> Signed:
+        """``open_signed``, then requires seq and stamp newer than the signer's last, and the stamp within the
+        window of ``now_ns`` (None, for a receiver without a clock: no older than the window before the
+        newest stamp accepted so far)."""
+    def last_accepted(self, signer: int) -> tuple[int, int] | None: ...

@@ -226,13 +226,14 @@ impl PyVerifier {
         PyVerifier { inner: Mutex::new(verifier) }
     }
 
-    /// Verifies `data` and rejects replays and stamps outside the window of `now_ns`.
-    #[pyo3(signature = (data, now_ns, *, channel = None, sender = None))]
+    /// Verifies `data` and rejects replays and stale stamps (around `now_ns`, or, without a clock, behind
+    /// the newest accepted stamp).
+    #[pyo3(signature = (data, now_ns = None, *, channel = None, sender = None))]
     fn admit(
         &self,
         py: Python<'_>,
         data: &[u8],
-        now_ns: u64,
+        now_ns: Option<u64>,
         channel: Option<&str>,
         sender: Option<u32>,
     ) -> PyResult<PySigned> {

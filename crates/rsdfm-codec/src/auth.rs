@@ -386,19 +386,28 @@ pub struct Verifier {
     window_ns: u64,
     limits: EnvelopeLimits,
     last: HashMap<u32, (u64, u64)>,
+    /// The newest stamp accepted from any signer: the clock of a receiver that has none of its own.
+    newest_ns: Option<u64>,
 }
 
 impl Verifier {
-    /// A verifier that accepts stamps within `window_ns` of the receiver's clock (either side).
+    /// A verifier whose freshness window is `window_ns` wide on either side of the receiver's clock.
     pub fn new(roster: Roster, window_ns: u64, limits: EnvelopeLimits) -> Self {
-        Verifier { roster, window_ns, limits, last: HashMap::new() }
+        Verifier { roster, window_ns, limits, last: HashMap::new(), newest_ns: None }
     }
 
     /// [`open`]s `data`, then rejects it unless both its sequence number and its stamp are greater than
-    /// those of the last envelope accepted from its signer ([`AuthFailure::Replay`]) and its stamp lies
-    /// within the window of `now_ns` ([`AuthFailure::Stale`]); an accepted envelope becomes the signer's
-    /// last. A rejected envelope leaves the state as it was.
-    pub fn admit<'a>(&mut self, data: &'a [u8], now_ns: u64, expect: &Expect<'_>) -> Result<Signed<'a>> {
+    /// those of the last envelope accepted from its signer ([`AuthFailure::Replay`]) and its stamp is
+    /// fresh ([`AuthFailure::Stale`]): within the window of `now_ns` when the receiver has a clock, else
+    /// no older than the window before the newest stamp accepted so far (a recorder follows its senders'
+    /// clock; an envelope can move it forward only, so a replayed old one cannot hold it back). An
+    /// accepted envelope becomes its signer's last; a rejected one leaves the state as it was.
+    pub fn admit<'a>(
+        &mut self,
+        data: &'a [u8],
+        now_ns: Option<u64>,
+        expect: &Expect<'_>,
+    ) -> Result<Signed<'a>> {
         let signed = open(data, &self.roster, expect, &self.limits)?;
         if let Some(&(seq, stamp_ns)) = self.last.get(&signed.signer) {
             if signed.seq <= seq || signed.stamp_ns <= stamp_ns {
@@ -411,16 +420,24 @@ impl Verifier {
                 ));
             }
         }
-        if signed.stamp_ns.abs_diff(now_ns) > self.window_ns {
+        let stale = match now_ns {
+            Some(now) => signed.stamp_ns.abs_diff(now) > self.window_ns,
+            None => {
+                self.newest_ns.is_some_and(|newest| signed.stamp_ns.saturating_add(self.window_ns) < newest)
+            }
+        };
+        if stale {
+            let clock = now_ns.map_or_else(
+                || format!("the newest accepted stamp {}", self.newest_ns.unwrap_or(0)),
+                |now| format!("the receiver's clock {now}"),
+            );
             return Err(rejected(
                 AuthFailure::Stale,
-                format!(
-                    "stamp {} is more than {} ns from the receiver's clock {now_ns}",
-                    signed.stamp_ns, self.window_ns
-                ),
+                format!("stamp {} is more than {} ns from {clock}", signed.stamp_ns, self.window_ns),
             ));
         }
         self.last.insert(signed.signer, (signed.seq, signed.stamp_ns));
+        self.newest_ns = self.newest_ns.max(Some(signed.stamp_ns));
         Ok(signed)
     }
 

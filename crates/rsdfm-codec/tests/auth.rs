@@ -279,18 +279,18 @@ fn the_verifier_accepts_each_envelope_once_and_only_newer_ones() {
     let mut verifier = Verifier::new(roster, 2 * SECOND, EnvelopeLimits::default());
     let now = 100 * SECOND;
     let first = envelope_at(5, now);
-    verifier.admit(&first, now, &Expect::default()).unwrap();
+    verifier.admit(&first, Some(now), &Expect::default()).unwrap();
     assert_eq!(verifier.last_accepted(3), Some((5, now)));
-    assert_eq!(reason(verifier.admit(&first, now, &Expect::default())), AuthFailure::Replay);
+    assert_eq!(reason(verifier.admit(&first, Some(now), &Expect::default())), AuthFailure::Replay);
     for (seq, stamp) in [(4, now + 1), (6, now), (5, now + 1), (6, now - 1)] {
         let envelope = envelope_at(seq, stamp);
         assert_eq!(
-            reason(verifier.admit(&envelope, now, &Expect::default())),
+            reason(verifier.admit(&envelope, Some(now), &Expect::default())),
             AuthFailure::Replay,
             "{seq} {stamp}"
         );
     }
-    verifier.admit(&envelope_at(6, now + 1), now, &Expect::default()).unwrap();
+    verifier.admit(&envelope_at(6, now + 1), Some(now), &Expect::default()).unwrap();
     assert_eq!(verifier.last_accepted(3), Some((6, now + 1)));
 }
 
@@ -301,12 +301,38 @@ fn the_verifier_rejects_stamps_outside_its_window_on_either_side() {
     let now = 100 * SECOND;
     for (seq, stamp) in [(1, now - 2 * SECOND - 1), (2, now + 2 * SECOND + 1)] {
         let envelope = envelope_at(seq, stamp);
-        assert_eq!(reason(verifier.admit(&envelope, now, &Expect::default())), AuthFailure::Stale);
+        assert_eq!(reason(verifier.admit(&envelope, Some(now), &Expect::default())), AuthFailure::Stale);
     }
     // A refused envelope leaves no trace: the window's edges are still accepted, in order.
     assert_eq!(verifier.last_accepted(3), None);
-    verifier.admit(&envelope_at(1, now - 2 * SECOND), now, &Expect::default()).unwrap();
-    verifier.admit(&envelope_at(2, now + 2 * SECOND), now, &Expect::default()).unwrap();
+    verifier.admit(&envelope_at(1, now - 2 * SECOND), Some(now), &Expect::default()).unwrap();
+    verifier.admit(&envelope_at(2, now + 2 * SECOND), Some(now), &Expect::default()).unwrap();
+}
+
+#[test]
+fn a_receiver_without_a_clock_follows_the_newest_accepted_stamp() {
+    let roster = roster_of(&[(3, &SigningKey::from_seed(&SEED))]);
+    let mut verifier = Verifier::new(roster, 2 * SECOND, EnvelopeLimits::default());
+    // Anything goes first; later stamps may run ahead freely but not fall behind by more than the window.
+    verifier.admit(&envelope_at(1, 100 * SECOND), None, &Expect::default()).unwrap();
+    verifier.admit(&envelope_at(2, 500 * SECOND), None, &Expect::default()).unwrap();
+    let four = SigningKey::from_seed(&OTHER_SEED);
+    let mut two_senders = Verifier::new(
+        roster_of(&[(3, &SigningKey::from_seed(&SEED)), (4, &four)]),
+        2 * SECOND,
+        EnvelopeLimits::default(),
+    );
+    two_senders.admit(&envelope_at(1, 100 * SECOND), None, &Expect::default()).unwrap();
+    let record = |stamp_ns| {
+        let fields =
+            EnvelopeFields { content: Content::Record, channel: CHANNEL, signer: 4, seq: 1, stamp_ns };
+        sign(&fields, b"x", &four).unwrap()
+    };
+    assert_eq!(
+        reason(two_senders.admit(&record(98 * SECOND - 1), None, &Expect::default())),
+        AuthFailure::Stale
+    );
+    two_senders.admit(&record(98 * SECOND), None, &Expect::default()).unwrap();
 }
 
 #[test]
@@ -320,14 +346,14 @@ fn replay_state_is_per_signer_and_survives_refusals() {
             EnvelopeFields { content: Content::Record, channel: CHANNEL, signer, seq, stamp_ns: seq };
         sign(&fields, b"x", key).unwrap()
     };
-    verifier.admit(&record(3, &three, 10), 10, &Expect::default()).unwrap();
-    verifier.admit(&record(4, &four, 2), 10, &Expect::default()).unwrap();
+    verifier.admit(&record(3, &three, 10), Some(10), &Expect::default()).unwrap();
+    verifier.admit(&record(4, &four, 2), Some(10), &Expect::default()).unwrap();
     let mut tampered = record(3, &three, 11);
     let last = tampered.len() - 1;
     tampered[last] ^= 1;
-    assert_eq!(reason(verifier.admit(&tampered, 10, &Expect::default())), AuthFailure::BadSignature);
+    assert_eq!(reason(verifier.admit(&tampered, Some(10), &Expect::default())), AuthFailure::BadSignature);
     assert_eq!((verifier.last_accepted(3), verifier.last_accepted(4)), (Some((10, 10)), Some((2, 2))));
-    verifier.admit(&record(3, &three, 11), 10, &Expect::default()).unwrap();
+    verifier.admit(&record(3, &three, 11), Some(10), &Expect::default()).unwrap();
 }
 
 #[test]
@@ -374,6 +400,6 @@ proptest! {
         spliced.extend_from_slice(&data);
         prop_assert!(open_default(&spliced, &roster).is_err() || spliced == envelope);
         let mut verifier = Verifier::new(roster, u64::MAX, EnvelopeLimits::default());
-        let _ = verifier.admit(&data, 0, &Expect { channel: Some(CHANNEL), sender: Some(3) });
+        let _ = verifier.admit(&data, Some(0), &Expect { channel: Some(CHANNEL), sender: Some(3) });
     }
 }

@@ -18,7 +18,8 @@ from __future__ import annotations
 import contextlib
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING
 
 from rsdfm._codec import (
     FORMAT_VERSION,
@@ -42,15 +43,28 @@ from rsdfm._codec import (
     TruncatedError,
     UnsupportedVersionError,
     collab_topic,
-    decode,
     decode_header,
-    encode,
     grid_shape,
     sender_of_topic,
     warp,
     warp_adjoint,
 )
+from rsdfm import _codec
+from rsdfm.codec import auth
+from rsdfm.codec.auth import (
+    AuthenticationError,
+    Roster,
+    Signed,
+    SigningKey,
+    Verifier,
+    open_signed,
+    sign_message,
+    sign_record,
+)
 from rsdfm.errors import InputError
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
 
 __all__ = [
     "FORMAT_VERSION",
@@ -75,6 +89,15 @@ __all__ = [
     "TruncatedError",
     "TruncatedRecordingWarning",
     "UnsupportedVersionError",
+    # Signed envelopes (rsdfm.codec.auth)
+    "AuthenticationError",
+    "Roster",
+    "Signed",
+    "SigningKey",
+    "Verifier",
+    "open_signed",
+    "sign_message",
+    "sign_record",
     "codec_errors_as_input_errors",
     "collab_topic",
     "decode",
@@ -86,6 +109,34 @@ __all__ = [
     "warp",
     "warp_adjoint",
 ]
+
+
+def encode(
+    tensors: Mapping[str, npt.ArrayLike],
+    header: Header,
+    *,
+    quant: str = "f32",
+    zstd_level: int = 0,
+    signing_key: SigningKey | None = None,
+) -> bytes:
+    """:func:`rsdfm._codec.encode`; with the sender's ``signing_key``, the message comes back in a signed
+    envelope for the sender's ``uav/<sender>/collab`` channel (``docs/wire-format.md`` §11)."""
+    message = _codec.encode(tensors, header, quant=quant, zstd_level=zstd_level)
+    if signing_key is None:
+        return message
+    return sign_message(message, auth.channel(header.sender, "collab"), signing_key)
+
+
+def decode(data: bytes | bytearray, roster: Roster | None = None) -> Message:
+    """:func:`rsdfm._codec.decode`; with a ``roster``, ``data`` must be a signed envelope whose signature
+    verifies with its sender's key in the roster, checked before anything of the message is decoded
+    (``AuthenticationError`` otherwise). Without one, a bare message (an envelope is a ``BadMagicError``)."""
+    if roster is None:
+        return _codec.decode(data)
+    signed = open_signed(bytes(data), roster)
+    if signed.content != "message":
+        raise InvalidMessageError(f"the envelope carries a {signed.content}, not a wire message")
+    return _codec.decode(signed.body)
 
 
 class TruncatedRecordingWarning(UserWarning):

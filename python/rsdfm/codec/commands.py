@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import io
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rsdfm.commandline import read_input, write_binary_output
@@ -43,6 +44,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     encode.add_argument(
         "--zstd", type=int, default=0, metavar="LEVEL", help="zstd level 1..22, 0 = uncompressed"
     )
+    encode.add_argument(
+        "--sign",
+        type=Path,
+        metavar="KEY",
+        help="sign with the sender's private key (rsdfm keygen): write a signed envelope",
+    )
     encode.set_defaults(handler=run_encode)
 
     decode = subparsers.add_parser(
@@ -52,6 +59,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     decode.add_argument("input", metavar="IN", help="message file, or - for stdin")
     decode.add_argument("-o", "--output", default="-", metavar="OUT.npz", help="output .npz, or - for stdout")
+    decode.add_argument(
+        "--verify",
+        type=Path,
+        metavar="ROSTER",
+        help="IN is a signed envelope: verify it against this roster (rsdfm keygen) before decoding",
+    )
     decode.set_defaults(handler=run_decode)
 
 
@@ -112,9 +125,10 @@ def run_encode(args: argparse.Namespace) -> int:
     if not 0 <= args.zstd <= codec.MAX_ZSTD_LEVEL:
         raise UsageError(f"--zstd must be 0 (off) or a level in 1..{codec.MAX_ZSTD_LEVEL}, got {args.zstd}")
     name = _name(args.input)
+    key = None if args.sign is None else codec.auth.load_signing_key(args.sign)
     tensors, header = load_message_npz(read_input(args.input), name)
     with codec.codec_errors_as_input_errors(name):
-        data = codec.encode(tensors, header, quant=args.quant, zstd_level=args.zstd)
+        data = codec.encode(tensors, header, quant=args.quant, zstd_level=args.zstd, signing_key=key)
     write_binary_output(args.output, data)
     return 0
 
@@ -136,8 +150,11 @@ def run_decode(args: argparse.Namespace) -> int:
     from rsdfm import codec
 
     name = _name(args.input)
+    roster = None if args.verify is None else codec.auth.load_roster(args.verify)
     data = read_input(args.input)
+    if roster is None and data.startswith(codec.auth.SIGNED_MAGIC):
+        raise UsageError(f"{name} is a signed envelope: pass --verify ROSTER to check and decode it")
     with codec.codec_errors_as_input_errors(name):
-        message = codec.decode(data)
+        message = codec.decode(data, roster=roster)
     write_binary_output(args.output, message_npz_bytes(message))
     return 0

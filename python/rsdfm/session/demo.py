@@ -144,7 +144,7 @@ def run_demo(
     model.eval()
     set_threads(run_config.train.num_threads)
     dataset = make_dataset(run_config, resolve_path(config.data), config.split)
-    indices = _scene_indices(dataset, config)
+    indices = scene_indices(dataset, config)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {
         "recording": out_dir / "session.mcap",
@@ -209,7 +209,7 @@ def run_demo(
     return paths
 
 
-def _scene_indices(dataset: Any, config: SessionConfig) -> list[int]:
+def scene_indices(dataset: Any, config: SessionConfig) -> list[int]:
     names = [scene.name for scene in dataset.scenes]
     if not names:
         raise InputError(f"split {config.split!r} of {config.data} has no scenes")

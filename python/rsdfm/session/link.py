@@ -49,6 +49,16 @@ class LinkConfig(Section):
         transfer = 0.0 if self.bandwidth_bytes_per_s is None else nbytes / self.bandwidth_bytes_per_s
         return self.latency_s + transfer
 
+    def fate(self, nbytes: int, lost: bool) -> tuple[DeliveryStatus, float]:
+        """What happens to an ``nbytes`` message on one directed link, given the loss draw ``lost``:
+        ``(status, arrival delay in s)``."""
+        delay = self.arrival_delay_s(nbytes)
+        if lost:
+            return DeliveryStatus.LOST, delay
+        if delay > self.deadline_s:
+            return DeliveryStatus.LATE, delay
+        return DeliveryStatus.DELIVERED, delay
+
 
 @dataclass(frozen=True)
 class Delivery:
@@ -61,6 +71,24 @@ class Delivery:
     status: DeliveryStatus
     delay_s: float
     data: bytes | None  # None unless delivered
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A message a receiver refused before fusing anything of it (a bad signature, a replay, garbage).
+
+    Attributes:
+        sender: the sender it arrived as (named by the channel it came on); None if the channel names none.
+        reason: an ``rsdfm.codec.AuthenticationError`` reason, or the snake_case kind of the codec error.
+        nbytes: its size.
+    """
+
+    sender: int | None
+    reason: str
+    nbytes: int
+
+    def as_json(self) -> dict[str, object]:
+        return {"sender": self.sender, "reason": self.reason, "nbytes": self.nbytes}
 
 
 class Link(Protocol):
@@ -87,19 +115,13 @@ class InProcessLink:
         self._inbox: dict[tuple[int, int], list[Delivery]] = {}
 
     def publish(self, sender: int, frame: int, data: bytes) -> None:
-        delay = self.config.arrival_delay_s(len(data))
         for receiver in self.uav_ids:
             if receiver == sender:
                 continue
             # Draw for every link even when the message is late anyway, so the loss process does not
             # depend on message sizes and sessions stay comparable across codecs.
             lost = self._rng.random() < self.config.loss_probability
-            if lost:
-                status = DeliveryStatus.LOST
-            elif delay > self.config.deadline_s:
-                status = DeliveryStatus.LATE
-            else:
-                status = DeliveryStatus.DELIVERED
+            status, delay = self.config.fate(len(data), lost)
             delivery = Delivery(
                 sender=sender,
                 receiver=receiver,

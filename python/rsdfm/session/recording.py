@@ -4,7 +4,8 @@ Channels:
 - ``/uav/<id>/collab``: every message UAV ``id`` sent, as wire bytes (the codec picks the channel).
 - ``/uav/<id>/local``: the UAV's own BEV ``[C, Y, X]`` as a lossless f32 wire message. It never crosses a
   link; it is recorded so that a replay can rebuild the receiver's fusion from the recording alone.
-- ``/uav/<id>/link``: which peer messages reached UAV ``id`` for each frame (delivered / late / lost).
+- ``/uav/<id>/link``: which peer messages reached UAV ``id`` for each frame (delivered / late / lost), which
+  peers sent nothing by the deadline (``absent``) or were known to be down, and the messages it refused.
 - Foxglove channels: ``/uav/<id>/camera`` (`foxglove.CompressedImage`), ``/tf`` (`foxglove.FrameTransform`),
   ``/uav/<id>/bev`` (`foxglove.Grid` of the fused heat map), ``/uav/<id>/detections`` and ``/gt``
   (`foxglove.SceneUpdate`); with the model's tasks ``/uav/<id>/instances`` (`foxglove.Grid` of the instance
@@ -28,7 +29,7 @@ from PIL import Image
 from rsdfm import codec
 from rsdfm.geometry import BevGrid
 from rsdfm.session import foxglove
-from rsdfm.session.link import Delivery
+from rsdfm.session.link import Delivery, Rejection
 
 SESSION_METADATA = "rsdfm.session"
 LINK_SCHEMA_NAME = "rsdfm.LinkEvents"
@@ -49,6 +50,20 @@ LINK_SCHEMA: dict[str, Any] = {
                     "delay_s": {"type": "number"},
                 },
                 "required": ["sender", "status", "nbytes", "delay_s"],
+            },
+        },
+        "absent": {"type": "array", "items": {"type": "integer"}},
+        "down": {"type": "array", "items": {"type": "integer"}},
+        "rejected": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "sender": {"type": ["integer", "null"]},
+                    "reason": {"type": "string"},
+                    "nbytes": {"type": "integer"},
+                },
+                "required": ["sender", "reason", "nbytes"],
             },
         },
     },
@@ -78,7 +93,16 @@ def link_topic(uav_id: int) -> str:
 class SessionRecorder:
     """Writes a session's transcript; a context manager that closes the file on exit."""
 
-    def __init__(self, path: Path, config: dict[str, Any], checkpoint: Path, checkpoint_sha256: str) -> None:
+    def __init__(
+        self,
+        path: Path,
+        config: dict[str, Any],
+        checkpoint: Path,
+        checkpoint_sha256: str,
+        chunk_size: int = 1 << 20,
+    ) -> None:
+        """``chunk_size``: uncompressed bytes per MCAP chunk; a writer killed mid-session loses at most
+        the open chunk."""
         import torch  # here, not above: `rsdfm inspect` reads SESSION_METADATA without importing torch
 
         self._recorder = codec.Recorder(
@@ -92,6 +116,7 @@ class SessionRecorder:
                 "torch_threads": str(torch.get_num_threads()),
             },
             name=SESSION_METADATA,
+            chunk_size=chunk_size,
         )
 
     def __enter__(self) -> SessionRecorder:
@@ -102,6 +127,10 @@ class SessionRecorder:
 
     def close(self) -> None:
         self._recorder.close()
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A further metadata record next to the session's (e.g. a swarm's roster)."""
+        self._recorder.add_metadata(name, values)
 
     def _json(
         self, topic: str, schema_name: str, schema: str, message: dict[str, Any], stamp_ns: int
@@ -124,8 +153,20 @@ class SessionRecorder:
         """The receiver-side state (own BEV) as a wire message, on the UAV's local channel."""
         self._recorder.write(data, stamp_ns, topic=local_topic(uav_id))
 
-    def deliveries(self, receiver: int, frame: int, deliveries: Sequence[Delivery], stamp_ns: int) -> None:
-        """What the link did with each peer message of ``frame`` addressed to ``receiver``."""
+    def deliveries(
+        self,
+        receiver: int,
+        frame: int,
+        deliveries: Sequence[Delivery],
+        stamp_ns: int,
+        *,
+        absent: Sequence[int] = (),
+        down: Sequence[int] = (),
+        rejected: Sequence[Rejection] = (),
+    ) -> None:
+        """What the link did with each peer message of ``frame`` addressed to ``receiver``; ``absent``:
+        peers that sent nothing for the frame by its deadline, ``down``: peers known to be gone,
+        ``rejected``: messages the receiver refused while it waited."""
         message = {
             "receiver": receiver,
             "frame": frame,
@@ -133,6 +174,9 @@ class SessionRecorder:
                 {"sender": d.sender, "status": d.status.value, "nbytes": d.nbytes, "delay_s": d.delay_s}
                 for d in deliveries
             ],
+            "absent": list(absent),
+            "down": list(down),
+            "rejected": [r.as_json() for r in rejected],
         }
         self._json(link_topic(receiver), LINK_SCHEMA_NAME, json.dumps(LINK_SCHEMA), message, stamp_ns)
 

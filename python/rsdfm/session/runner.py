@@ -212,7 +212,7 @@ def run_session(
                 "rsdfm": agents[uav].perceive(delivered, mode="rsdfm"),
             }
             ground_truth[uav] = (gt_boxes[view].double().numpy(), gt_labels[view].numpy())
-            _record_outputs(
+            record_outputs(
                 recorder, uav, perceptions[uav]["rsdfm"], ground_truth[uav], grid, shown_score, stamp
             )
         frame = FrameResult(
@@ -231,7 +231,7 @@ def run_session(
     return result
 
 
-def _record_outputs(
+def record_outputs(
     recorder: SessionRecorder,
     uav: int,
     perception: Perception,
