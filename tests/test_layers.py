@@ -34,6 +34,7 @@ ALLOWED: dict[str, set[str]] = {
     "baselines": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "train"},
     "session": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
     "bench": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
+    "swarm": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
 }
 TOP = {"cli", "commandline"}
 

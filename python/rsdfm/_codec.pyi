@@ -358,9 +358,14 @@ def sign_record(body: bytes, *, channel: str, signer: int, seq: int, stamp_ns: i
     """The envelope of opaque record bytes."""
 
 def open_signed(
-    data: bytes, roster: Roster, *, channel: str | None = None, sender: int | None = None, max_bytes: int = ...
+    data: bytes,
+    roster: Roster,
+    *,
+    channel: str | None = None,
+    sender: int | None = None,
+    max_bytes: int = ...,
 ) -> Signed:
-    """Verifies one envelope (no replay state); ``channel``/``sender``: what it must have been signed for/by."""
+    """Verifies one envelope (no replay state); ``channel``/``sender``: what it must be signed for/by."""
 
 class Verifier:
     """A receiver's authentication state for one stream: rejects replays and stamps outside the window."""

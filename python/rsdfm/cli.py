@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "rsdfm.data.commands",
     "rsdfm.train.commands",
     "rsdfm.session.commands",
+    "rsdfm.swarm.commands",
     "rsdfm.bench.commands",
 )
 

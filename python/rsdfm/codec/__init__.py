@@ -19,8 +19,9 @@ import contextlib
 import os
 import warnings
 from collections.abc import Iterator, Mapping
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
+from rsdfm import _codec
 from rsdfm._codec import (
     FORMAT_VERSION,
     MAGIC,
@@ -49,7 +50,6 @@ from rsdfm._codec import (
     warp,
     warp_adjoint,
 )
-from rsdfm import _codec
 from rsdfm.codec import auth
 from rsdfm.codec.auth import (
     AuthenticationError,
@@ -73,6 +73,8 @@ __all__ = [
     "MCAP_MAGIC",
     "MESSAGE_ENCODING",
     "QUANTS",
+    # Signed envelopes (rsdfm.codec.auth)
+    "AuthenticationError",
     "BadMagicError",
     "ChecksumError",
     "CodecError",
@@ -86,26 +88,24 @@ __all__ = [
     "Recorder",
     "RecordingError",
     "RecordingReader",
-    "TruncatedError",
-    "TruncatedRecordingWarning",
-    "UnsupportedVersionError",
-    # Signed envelopes (rsdfm.codec.auth)
-    "AuthenticationError",
     "Roster",
     "Signed",
     "SigningKey",
+    "TruncatedError",
+    "TruncatedRecordingWarning",
+    "UnsupportedVersionError",
     "Verifier",
-    "open_signed",
-    "sign_message",
-    "sign_record",
     "codec_errors_as_input_errors",
     "collab_topic",
     "decode",
     "decode_header",
     "encode",
     "grid_shape",
+    "open_signed",
     "read_recording",
     "sender_of_topic",
+    "sign_message",
+    "sign_record",
     "warp",
     "warp_adjoint",
 ]
@@ -115,7 +115,7 @@ def encode(
     tensors: Mapping[str, npt.ArrayLike],
     header: Header,
     *,
-    quant: str = "f32",
+    quant: Literal["f32", "f16", "int8"] = "f32",
     zstd_level: int = 0,
     signing_key: SigningKey | None = None,
 ) -> bytes:

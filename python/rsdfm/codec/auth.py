@@ -115,7 +115,9 @@ def load_signing_key(path: Path) -> SigningKey:
     try:
         mode = path.stat().st_mode
         if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise InputError(f"{path} is accessible by other users (mode {stat.filemode(mode)}); chmod 600 it")
+            raise InputError(
+                f"{path} is accessible by other users (mode {stat.filemode(mode)}); chmod 600 it"
+            )
         text = path.read_text()
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
@@ -140,9 +142,9 @@ def load_roster(path: Path) -> Roster:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not JSON ({exc})") from None
     if not isinstance(document, dict) or document.get("format") != ROSTER_FORMAT:
-        raise InputError(f"{path}: not a roster (expected \"format\": \"{ROSTER_FORMAT}\")")
+        raise InputError(f'{path}: not a roster (expected "format": "{ROSTER_FORMAT}")')
     if document.get("algorithm") != ALGORITHM or not isinstance(document.get("keys"), dict):
-        raise InputError(f"{path}: a roster needs \"algorithm\": \"{ALGORITHM}\" and a \"keys\" object")
+        raise InputError(f'{path}: a roster needs "algorithm": "{ALGORITHM}" and a "keys" object')
     try:
         keys = {int(sender): bytes.fromhex(key) for sender, key in document["keys"].items()}
         return Roster(keys)

@@ -1,0 +1,261 @@
+"""`rsdfm swarm`: start the recorder and one process per UAV, watch them, stop them, write the report.
+
+Processes use the ``spawn`` start method (a Zenoh session does not survive ``fork``) and each gets a free
+loopback port. The launcher itself joins no Zenoh session: it hears from its children over their pipes.
+It writes into the output directory:
+
+- ``swarm.json`` once everything is started: the endpoints and process ids (to watch or test a live swarm);
+- ``session.mcap`` and ``detections.json`` (the recorder's);
+- ``report.json`` at the end: per UAV how it ended, the frames it completed and from which frame it was
+  missing, what it refused (per reason) and when it saw peers go down; the recorder's outcome likewise.
+
+Ctrl-C (SIGINT to the launcher, or to its whole process group as a terminal sends it) stops every child:
+each finishes its step and closes its Zenoh session and, for the recorder, the recording; a child that
+has not exited after the grace period is killed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any
+
+from rsdfm.commandline import write_json
+from rsdfm.session.config import SessionConfig
+from rsdfm.swarm.config import RecorderSpec, SwarmConfig, UavSpec
+from rsdfm.swarm.entry import recorder_process, uav_process
+from rsdfm.swarm.keys import key_directory
+from rsdfm.swarm.link import SwarmError
+from rsdfm.swarm.network import endpoint, free_ports
+
+REPORT = "report.json"
+RUNTIME = "swarm.json"
+#: How often the launcher looks at its children when none has anything to say.
+POLL_S = 0.2
+
+
+@dataclass
+class Child:
+    """A child process as the launcher sees it, from what it sent over its pipe and its exit code."""
+
+    name: str
+    process: BaseProcess
+    conn: Connection
+    ready: bool = False
+    frames_completed: int = 0
+    summary: dict[str, Any] | None = None
+    error: str | None = None
+
+    def receive(self) -> None:
+        """Read what the child has sent; a closed pipe (the child is gone) is closed here too."""
+        try:
+            while self.conn.poll():
+                kind, *rest = self.conn.recv()
+                if kind == "ready":
+                    self.ready = True
+                elif kind == "frame":
+                    self.frames_completed = rest[0] + 1
+                elif kind == "done":
+                    self.summary = rest[0]
+                elif kind == "error":
+                    self.error = rest[0]
+        except (EOFError, OSError):
+            self.conn.close()
+
+    @property
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def ending(self) -> str:
+        """How it ended: ``ok``, ``stopped``, ``error: …``, ``killed by SIGKILL``, or ``running``."""
+        code = self.process.exitcode
+        if code is None:
+            return "running"
+        if code < 0:
+            return f"killed by {signal.Signals(-code).name}"
+        if self.error is not None:
+            return f"error: {self.error}"
+        if code != 0:
+            return f"exit status {code}"
+        return "stopped" if self.summary is not None and self.summary.get("stopped") else "ok"
+
+    def signal(self, signum: signal.Signals) -> None:
+        if self.process.pid is not None and self.alive:
+            with contextlib.suppress(ProcessLookupError):  # it exited in between
+                os.kill(self.process.pid, signum)
+
+
+@dataclass
+class Processes:
+    """The swarm's children."""
+
+    uavs: dict[int, Child]
+    recorder: Child
+    events: list[str] = field(default_factory=list)
+
+    @property
+    def children(self) -> list[Child]:
+        return [*self.uavs.values(), self.recorder]
+
+    def poll(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for a child to send something or exit, then read every pipe."""
+        pipes = [child.conn for child in self.children if not child.conn.closed]
+        sentinels = [child.process.sentinel for child in self.children if child.alive]
+        wait([*pipes, *sentinels], timeout_s)
+        for child in self.children:
+            if not child.conn.closed:
+                child.receive()
+
+    def stop(self, grace_s: float) -> None:
+        """SIGINT to every child still running; SIGKILL to any still running ``grace_s`` later."""
+        for child in self.children:
+            child.signal(signal.SIGINT)
+        deadline = time.monotonic() + grace_s
+        while any(child.alive for child in self.children) and time.monotonic() < deadline:
+            self.poll(POLL_S)
+        for child in self.children:
+            if child.alive:
+                self.events.append(f"{child.name} did not stop within {grace_s:g} s and was killed")
+                child.signal(signal.SIGKILL)
+            child.process.join(5)
+
+
+def start(context: Any, name: str, target: Callable[[Any, Connection], None], spec: Any) -> Child:
+    """Start ``target(spec, pipe)`` in a spawned process; the launcher keeps the pipe's reading end."""
+    reader, writer = context.Pipe(duplex=False)
+    process = context.Process(target=target, args=(spec, writer), name=name, daemon=True)
+    process.start()
+    writer.close()  # the child's end: once the child is gone, reading gives EOF
+    return Child(name, process, reader)
+
+
+def run_swarm(
+    session: SessionConfig,
+    swarm: SwarmConfig,
+    out: Path,
+    keys: Path | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Run the swarm to its end (or Ctrl-C) and write its outputs into ``out``; returns the report.
+
+    Raises:
+        SwarmError: a process failed to start or crashed, or the recorder died (report.json says more).
+        KeyboardInterrupt: after every child was stopped and the report written.
+    """
+    ids = swarm.uav_ids
+    out.mkdir(parents=True, exist_ok=True)
+    grace_s = 4 * swarm.close_timeout_s + 10
+    with key_directory(keys, ids) as key_dir:
+        *ports, recorder_port = free_ports(len(ids) + 1)
+        uav_ports = dict(zip(ids, ports, strict=True))
+        context = multiprocessing.get_context("spawn")
+        recorder_spec = RecorderSpec(session, swarm, recorder_port, tuple(ports), key_dir, out)
+        children = Processes(
+            recorder=start(context, "recorder", recorder_process, recorder_spec),
+            uavs={
+                uav_id: start(
+                    context,
+                    f"UAV {uav_id}",
+                    uav_process,
+                    UavSpec(uav_id, session, swarm, uav_ports, recorder_port, key_dir),
+                )
+                for uav_id in ids
+            },
+        )
+        runtime = runtime_document(children, uav_ports, recorder_port)
+        interrupted, failure = False, None
+        try:
+            write_json(out / RUNTIME, runtime)
+            watch(children, on_progress, grace_s)
+        except KeyboardInterrupt:
+            interrupted = True
+        except SwarmError as error:
+            failure = error
+        finally:
+            # Further Ctrl-Cs must not cut the shutdown short: every child gets stopped.
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                children.stop(grace_s)
+            finally:
+                signal.signal(signal.SIGINT, previous)
+    report = swarm_report(children, runtime, session, interrupted)
+    write_json(out / REPORT, report)
+    if interrupted:
+        raise KeyboardInterrupt
+    if failure is not None:
+        raise failure
+    problems = [
+        f"{child.name}: {child.ending()}"
+        for child in children.children
+        if child.error is not None or (child is children.recorder and child.ending() != "ok")
+    ]
+    if problems:
+        raise SwarmError(f"{'; '.join(problems)} (see {out / REPORT})")
+    return report
+
+
+def watch(children: Processes, on_progress: Callable[[int], None] | None, grace_s: float) -> None:
+    """Follow the children until every UAV has exited and the recorder has finished (or ``grace_s``
+    after the UAVs). A child failing before the swarm is up ends everything at once."""
+    while any(child.alive for child in children.uavs.values()):
+        children.poll(POLL_S)
+        if on_progress is not None:
+            on_progress(sum(child.frames_completed for child in children.uavs.values()))
+        failed = [child for child in children.children if child.error is not None and not child.ready]
+        if failed:
+            raise SwarmError(f"{failed[0].name} failed to start: {failed[0].error}")
+    deadline = time.monotonic() + grace_s
+    while children.recorder.alive and time.monotonic() < deadline:
+        children.poll(POLL_S)
+    if children.recorder.alive:
+        children.events.append(f"the recorder did not finish within {grace_s:g} s of the last UAV")
+
+
+def runtime_document(children: Processes, uav_ports: dict[int, int], recorder_port: int) -> dict[str, Any]:
+    """Where the running swarm listens and which processes it is (``swarm.json``)."""
+    return {
+        "launcher_pid": os.getpid(),
+        "recorder": {"endpoint": endpoint(recorder_port), "pid": children.recorder.process.pid},
+        "uavs": {
+            str(uav_id): {"endpoint": endpoint(uav_ports[uav_id]), "pid": child.process.pid}
+            for uav_id, child in children.uavs.items()
+        },
+    }
+
+
+def swarm_report(
+    children: Processes, runtime: dict[str, Any], session: SessionConfig, interrupted: bool
+) -> dict[str, Any]:
+    """``report.json``: how each process ended and what it saw."""
+    summaries = [child.summary for child in children.uavs.values() if child.summary is not None]
+    played = max((summary["frames"] for summary in summaries), default=session.frames)
+    uavs = {}
+    for uav_id, child in children.uavs.items():
+        summary = child.summary or {}
+        completed = summary.get("frames_completed", child.frames_completed)
+        uavs[str(uav_id)] = {
+            "ending": child.ending(),
+            "frames_completed": completed,
+            "missing_from": completed if completed < played else None,
+            "rejected": summary.get("rejected", {}),
+            "peers_down_since": summary.get("peers_down_since", {}),
+            "after_deadline": summary.get("after_deadline", 0),
+        }
+    recorded = children.recorder.summary or {}
+    return {
+        "complete": not interrupted and bool(recorded.get("complete")),
+        "interrupted": interrupted,
+        "frames": played,
+        "uavs": uavs,
+        "recorder": {"ending": children.recorder.ending(), **recorded},
+        "processes": runtime,
+        "events": children.events,
+    }

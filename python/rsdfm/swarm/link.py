@@ -1,0 +1,289 @@
+"""One UAV's end of the swarm network, behind the session's :class:`~rsdfm.session.link.Link` protocol.
+
+**Sending.** :meth:`SwarmLink.publish` signs the agent's message for the UAV's ``collab`` channel and
+puts it on Zenoh once, for every peer. The link model is the sender's: it draws each directed link's
+fate as :class:`~rsdfm.session.link.InProcessLink` does (loss, then arrival delay against the deadline),
+from a generator seeded by (link seed, sender, frame) so that no process depends on another's draws, and
+sends the verdicts along as the sample's attachment. The attachment is outside the signature: it steers the
+simulated channel, never what is fused. Each receiver treats a message the verdict calls lost or late
+as the in-process link does: recorded, not fused.
+
+**Receiving.** Every sample is verified first (:class:`rsdfm.codec.Verifier`: roster, channel, sender,
+signature, replay, freshness against the receiver's clock, which is the capture stamp of its own current
+frame); a refused one becomes a :class:`~rsdfm.session.link.Rejection` and nothing of it is decoded. For a
+frame, :meth:`SwarmLink.collect` waits until every peer that is up has delivered its message of that
+frame, or until the deadline (realtime: capture + the link's ``deadline_s`` in wall time; otherwise
+``peer_timeout_s``); a peer whose liveliness token is gone is not waited for.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import random
+import re
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from rsdfm import codec
+from rsdfm.codec import auth
+from rsdfm.errors import RsdfmError
+from rsdfm.session.link import Delivery, DeliveryStatus, LinkConfig, Rejection
+from rsdfm.swarm.config import SwarmConfig
+from rsdfm.swarm.network import (
+    COLLAB,
+    PREFIX,
+    RECORDER_ALIVE,
+    Arrival,
+    Node,
+    Presence,
+    key_of,
+    parse_uav_key,
+)
+
+#: How long one wait on the inbox lasts before the stop flag is looked at again.
+POLL_S = 0.05
+
+
+class SwarmError(RsdfmError):
+    """A swarm could not start or a process of it failed."""
+
+
+class Stopped(Exception):
+    """The process was asked to stop (Ctrl-C, SIGTERM): unwind and close everything."""
+
+
+def rejection_reason(error: codec.CodecError) -> str:
+    """``reason`` of an AuthenticationError, else the snake_case kind of the error (``truncated``, ...)."""
+    if isinstance(error, codec.AuthenticationError):
+        return error.reason
+    name = type(error).__name__.removesuffix("Error")
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def verdict_for(attachment: bytes | None, receiver: int) -> DeliveryStatus:
+    """The sender's verdict on its link to ``receiver``; none (or none readable): delivered."""
+    try:
+        return DeliveryStatus(json.loads(attachment or b"")[str(receiver)])
+    except (TypeError, ValueError, KeyError, IndexError):
+        return DeliveryStatus.DELIVERED
+
+
+@dataclass
+class FrameClock:
+    """When frames are captured: with ``realtime``, a frame's capture is its stamp's offset from the first
+    frame's, in monotonic seconds from the first call; without, every frame is captured when asked."""
+
+    realtime: bool
+    _origin: tuple[float, int] | None = None  # (monotonic s, stamp ns) of the first frame
+
+    def capture_time(self, stamp_ns: int) -> float:
+        """Monotonic seconds at which the frame of ``stamp_ns`` is captured (realtime) or now."""
+        if not self.realtime:
+            return time.monotonic()
+        if self._origin is None:
+            self._origin = (time.monotonic(), stamp_ns)
+        start, first = self._origin
+        return start + (stamp_ns - first) / 1e9
+
+    def wait_for(self, stamp_ns: int, stop: threading.Event) -> None:
+        """Sleep until the frame of ``stamp_ns`` is captured; raises :class:`Stopped` when asked to stop."""
+        capture = self.capture_time(stamp_ns)
+        while (remaining := capture - time.monotonic()) > 0:
+            if stop.wait(min(remaining, POLL_S)):
+                raise Stopped
+        if stop.is_set():
+            raise Stopped
+
+
+@dataclass(frozen=True)
+class Arrived:
+    """A verified peer message of some frame: the sender's verdict for us, its size, the bare message."""
+
+    status: DeliveryStatus
+    nbytes: int
+    message: bytes
+
+
+@dataclass
+class SwarmLink:
+    """UAV ``uav``'s link to its peers over ``node``; implements :class:`rsdfm.session.link.Link`.
+
+    Attributes:
+        rejections: per reason, how many messages this receiver refused in the whole session.
+        down_since: peer → the frame during which its liveliness token went away.
+        after_deadline: verified peer messages that came after their frame had been fused.
+    """
+
+    node: Node
+    uav: int
+    uav_ids: Sequence[int]
+    signing_key: codec.SigningKey
+    roster: codec.Roster
+    link_config: LinkConfig
+    swarm: SwarmConfig
+    clock: FrameClock
+    stop: threading.Event
+    rejections: dict[str, int] = field(default_factory=dict)
+    down_since: dict[int, int] = field(default_factory=dict)
+    after_deadline: int = 0
+
+    def __post_init__(self) -> None:
+        self._peers = [uav for uav in self.uav_ids if uav != self.uav]
+        self._verifier = codec.Verifier(
+            self.roster,
+            window_ns=round(self.swarm.replay_window_s * 1e9),
+            max_bytes=self.swarm.max_message_bytes,
+        )
+        self._arrived: dict[tuple[int, int], Arrived] = {}
+        self._alive: set[int] = set()
+        self._recorder_alive = False
+        self._frame = 0
+        self._collected = -1  # the last frame collected
+        self._stamp_ns: int | None = None
+        self._rejected: list[Rejection] = []
+        self._absent: list[int] = []
+        self.node.subscribe(f"{PREFIX}/uav/*/{COLLAB}")
+        self.node.watch(f"{PREFIX}/uav/*/alive")
+        self.node.watch(RECORDER_ALIVE)
+
+    # --- the Link protocol ---------------------------------------------------------------------------
+
+    def publish(self, sender: int, frame: int, data: bytes) -> None:
+        """Sign the bare message ``data`` of ``frame`` and send it to every peer with the verdicts."""
+        self._frame = frame
+        self._stamp_ns = codec.decode_header(data).header.stamp_ns
+        channel = auth.channel(sender, COLLAB)
+        envelope = codec.sign_message(data, channel, self.signing_key)
+        verdicts = {
+            str(peer): status.value for peer, status in self.fates(sender, frame, len(envelope)).items()
+        }
+        self.node.put(key_of(channel), envelope, attachment=json.dumps(verdicts).encode())
+
+    def collect(self, receiver: int, frame: int) -> list[Delivery]:
+        """The peers' messages of ``frame`` in sender order, once every live peer's has come or the frame's
+        deadline has passed; a peer that sent nothing in time is in :meth:`absent`, not here."""
+        if self._stamp_ns is None:
+            raise RuntimeError("collect() before publish(): the receiver has no clock for this frame")
+        deadline = self._deadline(self._stamp_ns)
+        self._drain(block_s=0.0)
+        while self._waiting_for(frame) and (remaining := deadline - time.monotonic()) > 0:
+            self._drain(block_s=min(remaining, POLL_S))
+        deliveries, self._absent = [], []
+        for peer in self._peers:
+            arrived = self._arrived.pop((peer, frame), None)
+            if arrived is None:
+                self._absent.append(peer)
+                continue
+            deliveries.append(
+                Delivery(
+                    sender=peer,
+                    receiver=receiver,
+                    frame=frame,
+                    nbytes=arrived.nbytes,
+                    status=arrived.status,
+                    delay_s=self.link_config.arrival_delay_s(arrived.nbytes),
+                    data=arrived.message if arrived.status is DeliveryStatus.DELIVERED else None,
+                )
+            )
+        self._arrived = {key: value for key, value in self._arrived.items() if key[1] > frame}
+        self._collected = frame
+        return deliveries
+
+    # --- what the swarm adds ---------------------------------------------------------------------------
+
+    def fates(self, sender: int, frame: int, nbytes: int) -> dict[int, DeliveryStatus]:
+        """The sender's verdict on each directed link for one ``nbytes`` message of ``frame``."""
+        rng = random.Random(f"{self.link_config.seed}/{sender}/{frame}")
+        # One draw per peer, late or not, as InProcessLink: losses do not depend on message sizes.
+        draws = {peer: rng.random() < self.link_config.loss_probability for peer in self._peers}
+        return {peer: self.link_config.fate(nbytes, lost)[0] for peer, lost in draws.items()}
+
+    def absent(self) -> list[int]:
+        """Peers that sent nothing for the last collected frame by its deadline."""
+        return list(self._absent)
+
+    def down(self) -> list[int]:
+        """Peers whose liveliness token has gone."""
+        return sorted(self.down_since)
+
+    def take_rejected(self) -> list[Rejection]:
+        """The messages refused since the last call."""
+        rejected, self._rejected = self._rejected, []
+        return rejected
+
+    def wait_for_swarm(self) -> None:
+        """Return once every peer and the recorder are up; SwarmError after ``startup_timeout_s``."""
+        deadline = time.monotonic() + self.swarm.startup_timeout_s
+        while (missing := self._missing()) and (remaining := deadline - time.monotonic()) > 0:
+            self._drain(block_s=min(remaining, POLL_S))
+        if missing:
+            waited = self.swarm.startup_timeout_s
+            raise SwarmError(f"UAV {self.uav}: {', '.join(missing)} did not come up within {waited:g} s")
+
+    # --- inbox ----------------------------------------------------------------------------------------
+
+    def _missing(self) -> list[str]:
+        missing = [f"UAV {peer}" for peer in self._peers if peer not in self._alive]
+        return missing + ([] if self._recorder_alive else ["the recorder"])
+
+    def _deadline(self, stamp_ns: int) -> float:
+        if self.swarm.realtime:
+            return self.clock.capture_time(stamp_ns) + self.link_config.deadline_s
+        return time.monotonic() + self.swarm.peer_timeout_s
+
+    def _waiting_for(self, frame: int) -> bool:
+        return any((peer, frame) not in self._arrived and peer not in self.down_since for peer in self._peers)
+
+    def _drain(self, block_s: float) -> None:
+        """Handle every queued item, waiting up to ``block_s`` for the first; raises Stopped if asked."""
+        try:
+            item = self.node.inbox.get(timeout=block_s) if block_s > 0 else self.node.inbox.get_nowait()
+            while True:
+                self._handle(item)
+                item = self.node.inbox.get_nowait()
+        except queue.Empty:
+            pass
+        if self.stop.is_set():
+            raise Stopped
+
+    def _handle(self, item: Arrival | Presence) -> None:
+        if isinstance(item, Presence):
+            self._presence(item)
+        else:
+            self._receive(item)
+
+    def _presence(self, presence: Presence) -> None:
+        if presence.key == RECORDER_ALIVE:
+            self._recorder_alive = presence.alive
+            return
+        key = parse_uav_key(presence.key)
+        if key is None or key.sender is None:
+            return
+        if presence.alive:
+            self._alive.add(key.sender)
+        else:
+            self._alive.discard(key.sender)
+            self.down_since.setdefault(key.sender, self._frame)
+
+    def _receive(self, arrival: Arrival) -> None:
+        key = parse_uav_key(arrival.key)
+        channel, sender = (key.channel, key.sender) if key is not None else (arrival.key, None)
+        try:
+            signed = self._verifier.admit(arrival.payload, self._stamp_ns, channel=channel, sender=sender)
+            if signed.content != "message":
+                raise codec.InvalidMessageError(f"a {signed.content} on a collaboration channel")
+        except codec.CodecError as error:
+            self._refuse(Rejection(sender, rejection_reason(error), len(arrival.payload)))
+            return
+        if signed.seq <= self._collected:
+            self.after_deadline += 1
+            return
+        status = verdict_for(arrival.attachment, self.uav)
+        self._arrived[(signed.signer, signed.seq)] = Arrived(status, len(arrival.payload), signed.body)
+
+    def _refuse(self, rejection: Rejection) -> None:
+        self._rejected.append(rejection)
+        self.rejections[rejection.reason] = self.rejections.get(rejection.reason, 0) + 1

@@ -1,0 +1,236 @@
+"""The recorder's process: every UAV's streams in, one session recording and ``detections.json`` out.
+
+It subscribes to every UAV key, verifies each envelope against the roster (one
+:class:`rsdfm.codec.Verifier` per stream; it has no clock of its own, so freshness follows the newest
+stamp it accepted) and writes what it accepted with the in-process session's
+:class:`~rsdfm.session.recording.SessionRecorder`: the same channels as ``rsdfm demo``, so ``rsdfm replay``
+and ``rsdfm inspect`` read a swarm's recording unchanged. Messages are recorded bare (the envelope was
+verified here; the recording is not a network), and the roster goes into the metadata.
+
+The file is ``session.mcap.partial`` while the session runs and is renamed to ``session.mcap`` once every
+UAV has recorded its final frame or gone down. Stopped early (Ctrl-C), the file is still closed properly
+but keeps its ``.partial`` name; killed, it keeps every complete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rsdfm import codec
+from rsdfm.codec import auth
+from rsdfm.session.agent import Perception
+from rsdfm.session.recording import SessionRecorder
+from rsdfm.swarm.config import RecorderSpec
+from rsdfm.swarm.keys import swarm_roster
+from rsdfm.swarm.link import POLL_S, rejection_reason
+from rsdfm.swarm.network import (
+    COLLAB,
+    DETECTIONS,
+    LINK,
+    LOCAL,
+    PREFIX,
+    RECORDER_ALIVE,
+    SENSOR,
+    STREAMS,
+    Arrival,
+    Node,
+    Presence,
+    loopback_config,
+    parse_uav_key,
+)
+from rsdfm.swarm.process import Report
+from rsdfm.swarm.records import (
+    DetectionsRecord,
+    LinkRecord,
+    RecordError,
+    SensorRecord,
+    decode_record,
+)
+
+SWARM_METADATA = "rsdfm.swarm"
+RECORDING = "session.mcap"
+DETECTIONS_JSON = "detections.json"
+#: What each stream's envelopes carry.
+CONTENT = {SENSOR: "record", COLLAB: "message", LOCAL: "message", LINK: "record", DETECTIONS: "record"}
+
+
+@dataclass
+class Transcript:
+    """What the recorder has written so far, to know what it still waits for and what detections.json
+    holds. Frames are keyed by seq."""
+
+    tokens: dict[int, tuple[str, int]] = field(default_factory=dict)  # seq → (sample token, stamp)
+    sensors: dict[tuple[int, int], SensorRecord] = field(default_factory=dict)  # (uav, seq)
+    detections: dict[tuple[int, int], DetectionsRecord] = field(default_factory=dict)
+    finished: set[int] = field(default_factory=set)  # UAVs whose final frame is recorded
+    seen: set[int] = field(default_factory=set)  # UAVs whose token appeared
+    down: set[int] = field(default_factory=set)  # UAVs whose token went away
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def done(self, uav_ids: tuple[int, ...]) -> bool:
+        """Every UAV has recorded its final frame or gone down."""
+        return all(uav in self.finished or uav in self.down for uav in uav_ids)
+
+    def detections_frames(self) -> list[dict[str, Any]]:
+        """detections.json's frames: per recorded frame, each UAV's detections in both modes."""
+        from rsdfm.session.runner import frame_detections_json
+
+        frames = []
+        for seq, (token, stamp) in sorted(self.tokens.items()):
+            perceptions: dict[int, dict[str, Perception]] = {
+                uav: record.perceptions for (uav, at), record in sorted(self.detections.items()) if at == seq
+            }
+            frames.append(frame_detections_json(seq, token, stamp, perceptions))
+        return frames
+
+
+class SwarmRecorder:
+    """Verifies and writes one arrival at a time (on the recorder's own thread)."""
+
+    def __init__(self, spec: RecorderSpec, recorder: SessionRecorder, run_config: Any) -> None:
+        roster = swarm_roster(spec.keys, spec.swarm.uav_ids)
+        window_ns = round(spec.swarm.replay_window_s * 1e9)
+        self.verifiers = {
+            stream: codec.Verifier(roster, window_ns=window_ns, max_bytes=spec.swarm.max_message_bytes)
+            for stream in STREAMS
+        }
+        self.recorder = recorder
+        self.grid = run_config.grid.long_grid
+        self.shown_score = run_config.model.head.display_score_threshold
+        self.transcript = Transcript()
+        recorder.add_metadata(
+            SWARM_METADATA,
+            {"swarm": json.dumps(spec.swarm.to_dict()), "roster": json.dumps(auth.roster_document(roster))},
+        )
+
+    def handle(self, item: Arrival | Presence) -> None:
+        if isinstance(item, Presence):
+            key = parse_uav_key(item.key)
+            if key is not None and key.sender is not None:
+                (self.transcript.seen if item.alive else self.transcript.down).add(key.sender)
+            return
+        key = parse_uav_key(item.key)
+        if key is None or key.stream not in CONTENT:
+            self._refuse("unknown_stream")
+            return
+        try:
+            signed = self.verifiers[key.stream].admit(
+                item.payload, None, channel=key.channel, sender=key.sender
+            )
+            if signed.content != CONTENT[key.stream]:
+                raise codec.InvalidMessageError(f"a {signed.content} on the {key.stream} stream")
+            self._write(key.stream, signed)
+        except codec.CodecError as error:
+            self._refuse(rejection_reason(error))
+        except RecordError:
+            self._refuse("invalid_record")
+
+    def _refuse(self, reason: str) -> None:
+        self.transcript.rejected[reason] = self.transcript.rejected.get(reason, 0) + 1
+
+    def _write(self, stream: str, signed: codec.Signed) -> None:
+        uav, stamp = signed.signer, signed.stamp_ns
+        if stream == COLLAB:
+            self.recorder.sent_message(signed.body, stamp)
+        elif stream == LOCAL:
+            self.recorder.local_bev(signed.body, uav, stamp)
+        elif stream == SENSOR:
+            self._sensor(uav, SensorRecord.from_json(decode_record(signed.body)))
+        elif stream == LINK:
+            link = LinkRecord.from_json(decode_record(signed.body))
+            self.recorder.deliveries(
+                uav,
+                link.seq,
+                link.deliveries,
+                stamp,
+                absent=link.absent,
+                down=link.down,
+                rejected=link.rejected,
+            )
+        else:
+            self._detections(uav, DetectionsRecord.from_json(decode_record(signed.body)))
+
+    def _sensor(self, uav: int, sensor: SensorRecord) -> None:
+        if sensor.seq not in self.transcript.tokens:
+            self.transcript.tokens[sensor.seq] = (sensor.sample_token, sensor.stamp_ns)
+            self.recorder.frame(sensor.seq, sensor.sample_token, sensor.stamp_ns)
+        self.recorder.camera(uav, sensor.image, sensor.cam_to_world, sensor.stamp_ns)
+        self.recorder.ground_frame(uav, sensor.ground_pose, sensor.stamp_ns)
+        self.transcript.sensors[(uav, sensor.seq)] = sensor
+        self._views(uav, sensor.seq)
+
+    def _detections(self, uav: int, detections: DetectionsRecord) -> None:
+        self.transcript.detections[(uav, detections.seq)] = detections
+        if detections.final:
+            self.transcript.finished.add(uav)
+        self._views(uav, detections.seq)
+
+    def _views(self, uav: int, seq: int) -> None:
+        """The Foxglove views of an ego's frame, once both its ground truth and its detections are in."""
+        from rsdfm.session.runner import record_outputs
+
+        sensor = self.transcript.sensors.get((uav, seq))
+        detections = self.transcript.detections.get((uav, seq))
+        if sensor is None or detections is None:
+            return
+        ground_truth = (sensor.gt_boxes, sensor.gt_labels)
+        perception = detections.perceptions["rsdfm"]
+        record_outputs(
+            self.recorder, uav, perception, ground_truth, self.grid, self.shown_score, sensor.stamp_ns
+        )
+
+
+def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
+    """Record the swarm until every UAV is finished or down, or until asked to stop."""
+    from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
+    from rsdfm.runtime import set_threads
+    from rsdfm.session.config import resolve_path
+    from rsdfm.session.runner import detections_document
+
+    checkpoint = resolve_path(spec.session.checkpoint)
+    _, run_config = load_checkpoint(checkpoint)
+    # The recording keeps torch's thread count for replay: the UAVs' count, not this process's default.
+    set_threads(run_config.train.num_threads)
+    partial = spec.out / f"{RECORDING}.partial"
+    with (
+        Node(loopback_config(spec.port, spec.uav_ports), spec.swarm.close_timeout_s) as node,
+        SessionRecorder(
+            partial,
+            spec.session.to_dict(),
+            Path(spec.session.checkpoint),
+            checkpoint_sha256(checkpoint),
+            chunk_size=spec.swarm.recorder_chunk_bytes,
+        ) as recorder,
+    ):
+        swarm_recorder = SwarmRecorder(spec, recorder, run_config)
+        node.subscribe(f"{PREFIX}/uav/*/*")
+        node.watch(f"{PREFIX}/uav/*/alive")
+        node.announce(RECORDER_ALIVE)
+        report("ready")
+        transcript = swarm_recorder.transcript
+        while not transcript.done(spec.swarm.uav_ids) and not stop.is_set():
+            try:
+                swarm_recorder.handle(node.inbox.get(timeout=POLL_S))
+            except queue.Empty:
+                continue
+    complete = transcript.done(spec.swarm.uav_ids)
+    recording = spec.out / RECORDING if complete else partial
+    if complete:
+        os.replace(partial, recording)
+    frames = transcript.detections_frames()
+    detections = spec.out / DETECTIONS_JSON
+    tmp = detections.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(detections_document(frames), indent=1))
+    os.replace(tmp, detections)
+    return {
+        "recording": str(recording),
+        "complete": complete,
+        "frames": len(frames),
+        "rejected": dict(sorted(transcript.rejected.items())),
+    }

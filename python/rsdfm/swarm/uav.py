@@ -1,0 +1,144 @@
+"""One UAV's process: its camera of the dataset, its own model, its end of the swarm network.
+
+Per frame it does the in-process runner's steps for one agent (:func:`rsdfm.session.runner.run_session`):
+sense its camera image, send its message to the peers and its own BEV, camera and ground truth to the
+recorder, collect what its link delivered, perceive with and without collaboration, and publish what
+reached it and what it detected.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+from rsdfm import codec
+from rsdfm.codec import auth
+from rsdfm.data import Sample, collate
+from rsdfm.data.ground_truth import ego_ground_truth
+from rsdfm.session.agent import UavAgent
+from rsdfm.session.link import DeliveryStatus
+from rsdfm.session.runner import camera_image, stamp_ns_of
+from rsdfm.swarm.config import UavSpec
+from rsdfm.swarm.keys import swarm_roster, uav_key
+from rsdfm.swarm.link import FrameClock, Stopped, SwarmError, SwarmLink
+from rsdfm.swarm.network import DETECTIONS, LINK, LOCAL, SENSOR, Node, alive_key, key_of, loopback_config
+from rsdfm.swarm.process import Report
+from rsdfm.swarm.records import DetectionsRecord, LinkRecord, SensorRecord, encode_record
+
+
+@dataclass
+class Uplink:
+    """Signs and sends what a UAV tells the recorder (on keys no peer fuses)."""
+
+    node: Node
+    uav: int
+    signing_key: codec.SigningKey
+
+    def message(self, stream: str, data: bytes) -> None:
+        channel = auth.channel(self.uav, stream)
+        self.node.put(key_of(channel), codec.sign_message(data, channel, self.signing_key))
+
+    def record(self, stream: str, seq: int, stamp_ns: int, document: dict[str, Any]) -> None:
+        channel = auth.channel(self.uav, stream)
+        body = encode_record(document)
+        envelope = codec.sign_record(
+            body, channel=channel, signer=self.uav, seq=seq, stamp_ns=stamp_ns, key=self.signing_key
+        )
+        self.node.put(key_of(channel), envelope)
+
+
+@dataclass
+class Flight:
+    """A UAV in the swarm: its agent (camera ``view`` of each sample), its link and its uplink."""
+
+    agent: UavAgent
+    view: int
+    link: SwarmLink
+    uplink: Uplink
+
+    def frame(self, seq: int, sample: Sample, final: bool) -> None:
+        """Sense, exchange and perceive one frame; everything it produced goes on the network."""
+        uav, view, stamp = self.agent.uav_id, self.view, stamp_ns_of(sample)
+        message, local = self.agent.sense(
+            sample.images[view],
+            sample.intrinsics[view],
+            sample.cam_to_world[view],
+            sample.ground_pose[view],
+            float(sample.altitude[view]),
+            seq=seq,
+            stamp_ns=stamp,
+        )
+        gt_boxes, gt_labels = ego_ground_truth(collate([sample]), self.agent.model.grid)
+        sensor = SensorRecord(
+            seq,
+            stamp,
+            sample.sample_token,
+            camera_image(sample.images[view]),
+            sample.cam_to_world[view].double().numpy(),
+            sample.ground_pose[view].tolist(),
+            gt_boxes[view].double().numpy(),
+            gt_labels[view].numpy(),
+        )
+        self.uplink.record(SENSOR, seq, stamp, sensor.to_json())
+        self.link.publish(uav, seq, message)
+        self.uplink.message(LOCAL, local)
+        arrived = self.link.collect(uav, seq)
+        delivered = [d.data for d in arrived if d.status is DeliveryStatus.DELIVERED and d.data is not None]
+        perceptions = {"no_collab": self.agent.perceive([]), "rsdfm": self.agent.perceive(delivered)}
+        link = LinkRecord(
+            uav, seq, stamp, arrived, self.link.absent(), self.link.down(), self.link.take_rejected()
+        )
+        self.uplink.record(LINK, seq, stamp, link.to_json())
+        self.uplink.record(DETECTIONS, seq, stamp, DetectionsRecord(seq, stamp, perceptions, final).to_json())
+
+
+def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
+    """Play the session's frames as UAV ``spec.uav``; returns its summary for the launcher."""
+    from rsdfm.data import make_dataset
+    from rsdfm.models.checkpoint import model_from_checkpoint
+    from rsdfm.runtime import set_threads
+    from rsdfm.session.config import resolve_path
+    from rsdfm.session.demo import scene_indices
+
+    session, uav = spec.session, spec.uav
+    signing_key, roster = uav_key(spec.keys, uav), swarm_roster(spec.keys, spec.swarm.uav_ids)
+    model, run_config, _ = model_from_checkpoint(resolve_path(session.checkpoint))
+    set_threads(run_config.train.num_threads)  # as `rsdfm demo`: float sums depend on the thread count
+    dataset = make_dataset(run_config, resolve_path(session.data), session.split)
+    indices = scene_indices(dataset, session)
+    cameras = dataset[indices[0]].images.shape[0]
+    if uav > cameras:
+        raise SwarmError(
+            f"UAV {uav} has no camera: the dataset has {cameras} (use --uavs {cameras} or fewer)"
+        )
+    agent = UavAgent(uav, model.eval(), quant=session.quant, zstd_level=session.zstd_level)
+    clock = FrameClock(spec.swarm.realtime)
+    peers = [port for other, port in spec.ports.items() if other != uav] + [spec.recorder_port]
+    completed = 0
+    with Node(loopback_config(spec.ports[uav], peers), spec.swarm.close_timeout_s) as node:
+        link = SwarmLink(
+            node, uav, spec.swarm.uav_ids, signing_key, roster, session.link, spec.swarm, clock, stop
+        )
+        flight = Flight(agent, uav - 1, link, Uplink(node, uav, signing_key))
+        # Announced after subscribing: whoever sees this UAV up already reaches its subscriptions.
+        node.announce(alive_key(uav))
+        try:
+            link.wait_for_swarm()
+            report("ready")
+            for seq, index in enumerate(indices):
+                sample = dataset[index]
+                clock.wait_for(stamp_ns_of(sample), stop)
+                flight.frame(seq, sample, final=seq == len(indices) - 1)
+                completed += 1
+                report("frame", seq)
+        except Stopped:
+            pass
+    return {
+        "frames_completed": completed,
+        "frames": len(indices),
+        "stopped": stop.is_set(),
+        "rejected": dict(sorted(link.rejections.items())),
+        "peers_down_since": {str(peer): frame for peer, frame in sorted(link.down_since.items())},
+        "after_deadline": link.after_deadline,
+    }
