@@ -237,19 +237,21 @@ def swarm_report(
     """``report.json``: how each process ended and what it saw."""
     summaries = [child.summary for child in children.uavs.values() if child.summary is not None]
     played = max((summary["frames"] for summary in summaries), default=session.frames)
+    recorded = children.recorder.summary or {}
     uavs = {}
     for uav_id, child in children.uavs.items():
         summary = child.summary or {}
         completed = summary.get("frames_completed", child.frames_completed)
+        # What the recording holds is the truth; without the recorder's word, what the UAV said it did.
+        present = recorded.get("frames_recorded", {}).get(str(uav_id), completed)
         uavs[str(uav_id)] = {
             "ending": child.ending(),
             "frames_completed": completed,
-            "missing_from": completed if completed < played else None,
+            "missing_from": present if present < played else None,
             "rejected": summary.get("rejected", {}),
             "peers_down_since": summary.get("peers_down_since", {}),
             "after_deadline": summary.get("after_deadline", 0),
         }
-    recorded = children.recorder.summary or {}
     return {
         "complete": not interrupted and bool(recorded.get("complete")),
         "interrupted": interrupted,

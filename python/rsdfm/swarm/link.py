@@ -4,15 +4,16 @@
 puts it on Zenoh once, for every peer. The link model is the sender's: it draws each directed link's
 fate as :class:`~rsdfm.session.link.InProcessLink` does (loss, then arrival delay against the deadline),
 from a generator seeded by (link seed, sender, frame) so that no process depends on another's draws, and
-sends the verdicts along as the sample's attachment. The attachment is outside the signature: it steers the
-simulated channel, never what is fused. Each receiver treats a message the verdict calls lost or late
+sends the verdicts along as the sample's attachment. The attachment is outside the signature: it steers
+the simulated channel, never what is fused. Each receiver treats a message the verdict calls lost or late
 as the in-process link does: recorded, not fused.
 
-**Receiving.** Every sample is verified first (:class:`rsdfm.codec.Verifier`: roster, channel, sender,
-signature, replay, freshness against the receiver's clock, which is the capture stamp of its own current
-frame); a refused one becomes a :class:`~rsdfm.session.link.Rejection` and nothing of it is decoded. For a
-frame, :meth:`SwarmLink.collect` waits until every peer that is up has delivered its message of that
-frame, or until the deadline (realtime: capture + the link's ``deadline_s`` in wall time; otherwise
+**Receiving.** Every sample is verified first (:class:`rsdfm.codec.Verifier` with the peers' keys: a
+message signed as the receiver itself is an impostor's; then channel, sender, signature, replay, and
+freshness against the receiver's clock, the capture stamp of its own current frame); a refused one
+becomes a :class:`~rsdfm.session.link.Rejection` and nothing of it is decoded. For a frame,
+:meth:`SwarmLink.collect` waits until every peer that is up has delivered its message of that frame, or
+until the deadline (realtime: capture + the link's ``deadline_s`` in wall time; otherwise
 ``peer_timeout_s``); a peer whose liveliness token is gone is not waited for.
 """
 
@@ -132,8 +133,10 @@ class SwarmLink:
 
     def __post_init__(self) -> None:
         self._peers = [uav for uav in self.uav_ids if uav != self.uav]
+        # A UAV hears only from its peers: a message signed as itself is an impostor's or a reflection.
+        peer_keys = {peer: key for peer in self._peers if (key := self.roster.public_key(peer)) is not None}
         self._verifier = codec.Verifier(
-            self.roster,
+            codec.Roster(peer_keys),
             window_ns=round(self.swarm.replay_window_s * 1e9),
             max_bytes=self.swarm.max_message_bytes,
         )

@@ -90,6 +90,9 @@ def loopback_config(listen_port: int | None, connect_ports: Sequence[int]) -> ze
         "listen/endpoints", json.dumps([] if listen_port is None else [endpoint(listen_port)])
     )
     config.insert_json5("connect/endpoints", json.dumps([endpoint(port) for port in connect_ports]))
+    # The processes start at different times: retry often, so the swarm assembles as soon as all listen.
+    retry = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+    config.insert_json5("connect/retry", json.dumps(retry))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     return config

@@ -8,6 +8,7 @@ seq)`` after each frame, then ``("done", summary)`` or ``("error", text)``.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 import threading
@@ -41,9 +42,15 @@ def run_child(name: str, conn: Connection, work: Callable[[threading.Event, Repo
 
     try:
         summary = work(stop, report)
+        report("done", summary)
+        status = 0
     except Exception as exc:
         report("error", f"{type(exc).__name__}: {exc}")
-        conn.close()
-        sys.exit(1)
-    report("done", summary)
+        status = 1
     conn.close()
+    # Everything the work opened is closed by now (its Zenoh session, the recording, files written
+    # atomically). Skip the interpreter's teardown of torch and the model, which takes seconds.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

@@ -18,6 +18,7 @@ import json
 import os
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,8 @@ from rsdfm.swarm.records import (
 SWARM_METADATA = "rsdfm.swarm"
 RECORDING = "session.mcap"
 DETECTIONS_JSON = "detections.json"
+#: How long the recorder still listens to a UAV whose token went away.
+DOWN_GRACE_S = 1.0
 #: What each stream's envelopes carry.
 CONTENT = {SENSOR: "record", COLLAB: "message", LOCAL: "message", LINK: "record", DETECTIONS: "record"}
 
@@ -69,13 +72,22 @@ class Transcript:
     sensors: dict[tuple[int, int], SensorRecord] = field(default_factory=dict)  # (uav, seq)
     detections: dict[tuple[int, int], DetectionsRecord] = field(default_factory=dict)
     finished: set[int] = field(default_factory=set)  # UAVs whose final frame is recorded
-    seen: set[int] = field(default_factory=set)  # UAVs whose token appeared
-    down: set[int] = field(default_factory=set)  # UAVs whose token went away
+    down: dict[int, float] = field(default_factory=dict)  # UAV → monotonic time its token went away
     rejected: dict[str, int] = field(default_factory=dict)
 
     def done(self, uav_ids: tuple[int, ...]) -> bool:
-        """Every UAV has recorded its final frame or gone down."""
-        return all(uav in self.finished or uav in self.down for uav in uav_ids)
+        """Every UAV has recorded its final frame, or went down at least :data:`DOWN_GRACE_S` ago:
+        liveliness travels at a higher priority than data, so a UAV's last records may still be on
+        their way when its token is gone."""
+        now = time.monotonic()
+        return all(uav in self.finished or now - self.down.get(uav, now) >= DOWN_GRACE_S for uav in uav_ids)
+
+    def frames_recorded(self, uav: int) -> int:
+        """How many frames from the first on have ``uav``'s detections: the frame it is missing from."""
+        count = 0
+        while (uav, count) in self.detections:
+            count += 1
+        return count
 
     def detections_frames(self) -> list[dict[str, Any]]:
         """detections.json's frames: per recorded frame, each UAV's detections in both modes."""
@@ -112,8 +124,8 @@ class SwarmRecorder:
     def handle(self, item: Arrival | Presence) -> None:
         if isinstance(item, Presence):
             key = parse_uav_key(item.key)
-            if key is not None and key.sender is not None:
-                (self.transcript.seen if item.alive else self.transcript.down).add(key.sender)
+            if key is not None and key.sender is not None and not item.alive:
+                self.transcript.down.setdefault(key.sender, time.monotonic())
             return
         key = parse_uav_key(item.key)
         if key is None or key.stream not in CONTENT:
@@ -232,5 +244,6 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
         "recording": str(recording),
         "complete": complete,
         "frames": len(frames),
+        "frames_recorded": {str(uav): transcript.frames_recorded(uav) for uav in spec.swarm.uav_ids},
         "rejected": dict(sorted(transcript.rejected.items())),
     }

@@ -1,0 +1,208 @@
+"""Running a real swarm in a test: its own process group (killed whatever happens), a Zenoh observer that
+connects to it as any other process on the network could, and what the kernel says about its sockets.
+
+Every wait here is bounded; a swarm left running by a failing test is killed with its whole group.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from rsdfm.config import load_config
+from rsdfm.models import build_model
+from rsdfm.models.checkpoint import save_checkpoint
+from rsdfm.session.config import SessionConfig
+from rsdfm.session.link import LinkConfig
+from rsdfm.swarm.network import Arrival, Node, Presence, loopback_config
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = REPO / "fixtures" / "airco-tiny"
+#: Bound on any one wait of a test for the swarm (startup on a loaded 2-core machine included).
+WAIT_S = 120.0
+#: The swarm's settings in these tests: a generous deadline, so that in realtime a slow frame is never
+#: late and the detections stay exactly those of the in-process session.
+GENEROUS = LinkConfig(deadline_s=60.0)
+
+
+def save_tiny_checkpoint(path: Path) -> Path:
+    """An untrained `tiny` model as a checkpoint (the approach of tests/test_session_runtime.py)."""
+    torch.manual_seed(0)
+    config = load_config("tiny")
+    save_checkpoint(path, build_model(config), config)
+    return path
+
+
+def session_config(checkpoint: Path, frames: int, link: LinkConfig = GENEROUS) -> SessionConfig:
+    return SessionConfig(
+        data=str(FIXTURE),
+        split="val",
+        frames=frames,
+        checkpoint=str(checkpoint),
+        quant="f32",
+        zstd_level=0,
+        link=link,
+    )
+
+
+def write_session(path: Path, config: SessionConfig) -> Path:
+    path.write_text(yaml.safe_dump({"session": config.to_dict()}))
+    return path
+
+
+def wait_until(condition: Callable[[], Any], what: str, timeout_s: float = WAIT_S) -> Any:
+    """Poll ``condition`` until it returns something truthy; fail the test after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        result = condition()
+        if result:
+            return result
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+@dataclass
+class SwarmRun:
+    """`rsdfm swarm` running in its own session (process group)."""
+
+    process: subprocess.Popen[str]
+    out: Path
+
+    def runtime(self) -> dict[str, Any]:
+        """``swarm.json``: endpoints and pids, once the launcher has written it."""
+        path = self.out / "swarm.json"
+        return json.loads(wait_until(lambda: path.is_file() and path.read_text(), "swarm.json"))
+
+    def pids(self) -> dict[str, int]:
+        runtime = self.runtime()
+        pids = {f"UAV {uav}": entry["pid"] for uav, entry in runtime["uavs"].items()}
+        return {**pids, "recorder": runtime["recorder"]["pid"]}
+
+    def endpoints(self) -> list[str]:
+        runtime = self.runtime()
+        return [runtime["recorder"]["endpoint"], *(entry["endpoint"] for entry in runtime["uavs"].values())]
+
+    def finish(self, timeout_s: float = WAIT_S) -> subprocess.CompletedProcess[str]:
+        stdout, stderr = self.process.communicate(timeout=timeout_s)
+        return subprocess.CompletedProcess(self.process.args, self.process.returncode, stdout, stderr)
+
+    def interrupt(self) -> None:
+        """Ctrl-C as a terminal sends it: SIGINT to the whole process group."""
+        os.killpg(self.process.pid, signal.SIGINT)
+
+    def report(self) -> dict[str, Any]:
+        return json.loads((self.out / "report.json").read_text())
+
+
+@contextlib.contextmanager
+def swarm_run(out: Path, config: Path, *args: str) -> Iterator[SwarmRun]:
+    """Start ``rsdfm swarm --out OUT --config CONFIG ARGS``; on leaving, its process group is killed
+    (children included) if anything of it is still running."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rsdfm.cli", "swarm", "--out", str(out), "--config", str(config), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        yield SwarmRun(process, out)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.communicate(timeout=10)
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` is a running (not zombie) process."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@dataclass
+class Observer:
+    """A Zenoh peer of the test that listens nowhere and connects to the swarm: it sees what any process
+    on the network would, and can publish as a rogue would. Items land in ``inbox`` (network.Node's)."""
+
+    node: Node
+    seen: list[Arrival | Presence] = field(default_factory=list)
+
+    def next(self, timeout_s: float = WAIT_S) -> Arrival | Presence:
+        try:
+            return self.node.inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            raise AssertionError(f"the observer heard nothing for {timeout_s:g} s") from None
+
+    def wait_for(self, matches: Callable[[Arrival | Presence], bool], what: str) -> Arrival | Presence:
+        """The first item, among those heard so far and then new ones, that ``matches``."""
+        for item in self.seen:
+            if matches(item):
+                return item
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            item = self.next(max(deadline - time.monotonic(), 0.01))
+            self.seen.append(item)
+            if matches(item):
+                return item
+        raise AssertionError(f"timed out waiting for {what}")
+
+
+@contextlib.contextmanager
+def observer(endpoints: list[str], subscriptions: list[str], watches: list[str]) -> Iterator[Observer]:
+    ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in endpoints]
+    with Node(loopback_config(None, ports), close_timeout_s=5.0) as node:
+        for key_expr in subscriptions:
+            node.subscribe(key_expr)
+        for key_expr in watches:
+            node.watch(key_expr)
+        yield Observer(node)
+
+
+def socket_inodes(pid: int) -> set[int]:
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        with contextlib.suppress(OSError):
+            target = os.readlink(fd)
+            if target.startswith("socket:["):
+                inodes.add(int(target[8:-1]))
+    return inodes
+
+
+def _address(hex_address: str) -> str:
+    """``0100007F:1F90`` (/proc/net/tcp) → ``127.0.0.1``; IPv6 → its 32 hex digits."""
+    host = hex_address.split(":")[0]
+    if len(host) == 8:
+        return ".".join(str(b) for b in reversed(bytes.fromhex(host)))
+    return host.lower()
+
+
+def bound_sockets(pid: int) -> list[tuple[str, str]]:
+    """``(protocol, local address)`` of every listening TCP socket and every UDP socket of ``pid``."""
+    inodes = socket_inodes(pid)
+    found = []
+    for protocol in ("tcp", "tcp6", "udp", "udp6"):
+        lines = Path(f"/proc/{pid}/net/{protocol}").read_text().splitlines()[1:]
+        for line in lines:
+            fields = line.split()
+            local, state, inode = fields[1], fields[3], int(fields[9])
+            listening = state == "0A" if protocol.startswith("tcp") else True  # 0A: TCP_LISTEN
+            if inode in inodes and listening:
+                found.append((protocol, _address(local)))
+    return found

@@ -1,0 +1,237 @@
+"""A real swarm (3 UAV processes and a recorder over Zenoh) with a rogue on its network.
+
+One run serves every test here: during it, a rogue peer (this test process) publishes forged, replayed,
+altered, misattributed, garbage and oversize messages on the UAVs' collaboration keys. The swarm must
+refuse every one (each counted per receiver and reason, on `/uav/<id>/link` and in report.json), fuse
+none, and still compute exactly the detections of the in-process session on the same frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from rsdfm import cli, codec
+from rsdfm.codec import auth
+from rsdfm.data import Sample, make_dataset
+from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
+from rsdfm.runtime import set_threads
+from rsdfm.session.demo import scene_indices
+from rsdfm.session.link import InProcessLink
+from rsdfm.session.recording import SessionRecorder
+from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+from rsdfm.session.runner import run_session, uav_ids
+from rsdfm.swarm.network import Arrival, Presence
+from swarm_helpers import (
+    Observer,
+    bound_sockets,
+    observer,
+    save_tiny_checkpoint,
+    session_config,
+    swarm_run,
+    write_session,
+)
+
+UAVS = 3
+FRAMES = 5
+MAX_MESSAGE_BYTES = 1 << 20
+
+
+@dataclass
+class RogueRun:
+    out: Path
+    config: Path
+    keys: Path
+    result: subprocess.CompletedProcess[str]
+    tokens: set[str]
+    sockets: dict[str, list[tuple[str, str]]]
+    faults: int
+
+
+def inject_faults(rogue: Observer, roster: codec.Roster) -> int:
+    """Capture UAV 1's first message, wait until every UAV has fused that frame, then publish the faults
+    on the collaboration keys; returns how many."""
+    captured = rogue.wait_for(lambda i: isinstance(i, Arrival) and i.key == "rsdfm/uav/1/collab", "UAV 1")
+    assert isinstance(captured, Arrival)
+    frame = codec.open_signed(captured.payload, roster).seq
+    done: set[int] = set()
+
+    def fused(item: Arrival | Presence) -> bool:
+        if isinstance(item, Arrival) and item.key.endswith("/detections"):
+            signed = codec.open_signed(item.payload, roster)
+            if signed.seq == frame:
+                done.add(signed.signer)
+        return done == {1, 2, 3}
+
+    rogue.wait_for(fused, f"every UAV's detections of frame {frame}")
+    envelope = captured.payload
+    bare = codec.open_signed(envelope, roster).body
+    flipped = bytearray(envelope)
+    flipped[len(flipped) // 2] ^= 0x01  # a byte of the payload
+    faults = [
+        (
+            "rsdfm/uav/1/collab",
+            auth.sign_message(bare, "uav/1/collab", codec.SigningKey.generate()),
+        ),  # wrong key
+        ("rsdfm/uav/1/collab", envelope),  # a valid message replayed
+        ("rsdfm/uav/1/collab", bytes(flipped)),  # one byte changed
+        ("rsdfm/uav/3/collab", envelope),  # UAV 1's message, sent as UAV 3's
+        ("rsdfm/uav/2/collab", os.urandom(2000)),  # garbage
+        ("rsdfm/uav/2/collab", bytes(MAX_MESSAGE_BYTES + 1)),  # oversize
+    ]
+    for key, payload in faults:
+        rogue.node.put(key, payload, attachment=b'{"1": "delivered", "2": "delivered", "3": "delivered"}')
+    return len(faults)
+
+
+@pytest.fixture(scope="module")
+def rogue_run(tmp_path_factory: pytest.TempPathFactory) -> RogueRun:
+    root = tmp_path_factory.mktemp("swarm")
+    config = write_session(root / "session.yaml", session_config(save_tiny_checkpoint(root / "t.pt"), FRAMES))
+    keys = root / "keys"
+    roster = auth.write_keys(keys, uav_ids(UAVS))
+    flags = ["--uavs", str(UAVS), "--keys", str(keys), "--realtime", "on", "--quiet"]
+    with swarm_run(root / "out", config, *flags, "--max-message-bytes", str(MAX_MESSAGE_BYTES)) as run:
+        keys_of_tokens = ["rsdfm/uav/*/alive", "rsdfm/recorder/alive"]
+        with observer(
+            run.endpoints(), ["rsdfm/uav/*/collab", "rsdfm/uav/*/detections"], keys_of_tokens
+        ) as rogue:
+            tokens: set[str] = set()
+
+            def everyone_up(item: Arrival | Presence) -> bool:
+                if isinstance(item, Presence) and item.alive:
+                    tokens.add(item.key)
+                return len(tokens) == UAVS + 1
+
+            rogue.wait_for(everyone_up, "every process's liveliness token")
+            sockets = {name: bound_sockets(pid) for name, pid in run.pids().items()}
+            faults = inject_faults(rogue, roster)
+        result = run.finish()
+    return RogueRun(root / "out", config, keys, result, tokens, sockets, faults)
+
+
+def first_views(sample: Sample, count: int) -> Sample:
+    """The sample as seen by the first ``count`` UAVs only."""
+    views = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
+    return dataclasses.replace(sample, **{name: getattr(sample, name)[:count] for name in views})
+
+
+def in_process_detections(config_path: Path, tmp_path: Path) -> dict[str, Any]:
+    """The same session played by the in-process runner (`rsdfm demo`'s) with the same UAVs."""
+    from rsdfm.session.config import load_session_config
+
+    config = load_session_config(str(config_path))
+    checkpoint = Path(config.checkpoint)
+    model, run_config, _ = model_from_checkpoint(checkpoint)
+    threads = torch.get_num_threads()
+    set_threads(run_config.train.num_threads)
+    try:
+        dataset = make_dataset(run_config, config.data, config.split)
+        samples = [first_views(dataset[i], UAVS) for i in scene_indices(dataset, config)]
+        link = InProcessLink(uav_ids(UAVS), config.link)
+        with SessionRecorder(
+            tmp_path / "s.mcap", config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)
+        ) as rec:
+            result = run_session(
+                model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
+            )
+    finally:
+        torch.set_num_threads(threads)
+    return json.loads(json.dumps(result.detections_json()))
+
+
+def test_the_swarm_ran_to_completion(rogue_run: RogueRun) -> None:
+    assert rogue_run.result.returncode == 0, rogue_run.result.stderr
+    report = json.loads((rogue_run.out / "report.json").read_text())
+    assert report["complete"] and report["recorder"]["ending"] == "ok"
+    assert {uav: row["ending"] for uav, row in report["uavs"].items()} == {"1": "ok", "2": "ok", "3": "ok"}
+    assert all(
+        row["frames_completed"] == FRAMES and row["missing_from"] is None for row in report["uavs"].values()
+    )
+    assert (rogue_run.out / "session.mcap").is_file() and not list(rogue_run.out.glob("*.partial"))
+
+
+def test_swarm_detections_equal_the_in_process_session(rogue_run: RogueRun, tmp_path: Path) -> None:
+    swarm = json.loads((rogue_run.out / "detections.json").read_text())
+    assert len(swarm["frames"]) == FRAMES
+    assert swarm == in_process_detections(rogue_run.config, tmp_path)
+
+
+def test_replaying_the_swarm_recording_reproduces_its_detections(rogue_run: RogueRun) -> None:
+    session = read_session(rogue_run.out / "session.mcap")
+    frames = replay(session, load_checkpoint_of(session))
+    assert (
+        json.loads(json.dumps(frames))
+        == json.loads((rogue_run.out / "detections.json").read_text())["frames"]
+    )
+
+
+def test_inspect_reads_the_swarm_recording(rogue_run: RogueRun, tmp_path: Path) -> None:
+    assert cli.main(["inspect", str(rogue_run.out / "session.mcap"), "--json", str(tmp_path / "i.json")]) == 0
+    session = json.loads((tmp_path / "i.json").read_text())["session"]
+    assert session["frames_recovered"] == FRAMES and not session["truncated"]
+    outcomes = session["link_outcomes_by_receiver"]
+    assert outcomes == {str(uav): {"delivered": FRAMES * (UAVS - 1)} for uav in uav_ids(UAVS)}
+
+
+def test_every_process_listens_on_the_loopback_only(rogue_run: RogueRun) -> None:
+    assert set(rogue_run.sockets) == {"UAV 1", "UAV 2", "UAV 3", "recorder"}
+    for name, sockets in rogue_run.sockets.items():
+        assert sockets, f"{name} listens nowhere"
+        assert all(protocol == "tcp" and address == "127.0.0.1" for protocol, address in sockets), (
+            name,
+            sockets,
+        )
+
+
+def test_each_uav_and_the_recorder_hold_a_liveliness_token(rogue_run: RogueRun) -> None:
+    assert rogue_run.tokens == {
+        "rsdfm/uav/1/alive",
+        "rsdfm/uav/2/alive",
+        "rsdfm/uav/3/alive",
+        "rsdfm/recorder/alive",
+    }
+
+
+# What each receiver must have answered to the six faults, worked out from the checks' order
+# (docs/wire-format.md §11): size, magic, signer in the receiver's roster, expected sender, signature,
+# replay. A UAV trusts only its peers' keys, so to UAV 1 everything signed as UAV 1 has an unknown signer.
+EXPECTED_REFUSALS = {
+    "1": {"unknown_signer": 4, "unsigned": 1, "limit_exceeded": 1},
+    "2": {"bad_signature": 2, "replay": 1, "sender_mismatch": 1, "unsigned": 1, "limit_exceeded": 1},
+    "3": {"bad_signature": 2, "replay": 1, "sender_mismatch": 1, "unsigned": 1, "limit_exceeded": 1},
+}
+
+
+def test_every_rogue_message_is_refused_counted_and_recorded(rogue_run: RogueRun) -> None:
+    assert sum(EXPECTED_REFUSALS["1"].values()) == rogue_run.faults
+    report = json.loads((rogue_run.out / "report.json").read_text())
+    assert {uav: row["rejected"] for uav, row in report["uavs"].items()} == EXPECTED_REFUSALS
+    assert report["recorder"]["rejected"] == EXPECTED_REFUSALS["2"]
+    recorded: dict[str, Counter[str]] = {uav: Counter() for uav in EXPECTED_REFUSALS}
+    with open(rogue_run.out / "session.mcap", "rb") as file:
+        from mcap.reader import make_reader
+
+        for _, channel, message in make_reader(file).iter_messages(
+            topics=[f"/uav/{u}/link" for u in (1, 2, 3)]
+        ):
+            receiver = channel.topic.split("/")[2]
+            for rejection in json.loads(message.data)["rejected"]:
+                recorded[receiver][rejection["reason"]] += 1
+    assert {uav: dict(counts) for uav, counts in recorded.items()} == EXPECTED_REFUSALS
+
+
+def test_no_rogue_message_was_fused(rogue_run: RogueRun) -> None:
+    detections = json.loads((rogue_run.out / "detections.json").read_text())
+    for frame in detections["frames"]:
+        for uav, modes in frame["uavs"].items():
+            assert modes["rsdfm"]["peers"] == [peer for peer in uav_ids(UAVS) if str(peer) != uav]
