@@ -14,6 +14,7 @@ but keeps its ``.partial`` name; killed, it keeps every complete chunk.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -227,10 +228,15 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
         report("ready")
         transcript = swarm_recorder.transcript
         while not transcript.done(spec.swarm.uav_ids) and not stop.is_set():
-            try:
+            with contextlib.suppress(queue.Empty):
                 swarm_recorder.handle(node.inbox.get(timeout=POLL_S))
+        # Asked to stop: what has arrived is still recorded (for at most the close timeout).
+        drain_until = time.monotonic() + spec.swarm.close_timeout_s
+        while stop.is_set() and time.monotonic() < drain_until:
+            try:
+                swarm_recorder.handle(node.inbox.get_nowait())
             except queue.Empty:
-                continue
+                break
     complete = transcript.done(spec.swarm.uav_ids)
     recording = spec.out / RECORDING if complete else partial
     if complete:
@@ -243,6 +249,7 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     return {
         "recording": str(recording),
         "complete": complete,
+        "stopped": stop.is_set(),
         "frames": len(frames),
         "frames_recorded": {str(uav): transcript.frames_recorded(uav) for uav in spec.swarm.uav_ids},
         "rejected": dict(sorted(transcript.rejected.items())),

@@ -1,0 +1,149 @@
+"""Processes of a swarm dying under it: a UAV SIGKILLed mid-session (then Ctrl-C), the recorder SIGKILLed.
+
+Each test runs one small swarm (3 UAVs, frames at their keyframe times so that there is a "mid-session")
+in its own process group and watches it as a Zenoh peer; envelope headers are read by the layout of
+docs/wire-format.md §11 (these swarms make their own keys, which the test does not have).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import warnings
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
+
+from rsdfm import codec
+from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+from rsdfm.swarm.network import Arrival, Presence
+from swarm_helpers import alive, observer, save_tiny_checkpoint, session_config, swarm_run, write_session
+
+
+def signer_and_seq(envelope: bytes) -> tuple[int, int]:
+    """The envelope header's signer (u32 at 8) and seq (u64 at 12)."""
+    return struct.unpack_from("<IQ", envelope, 8)
+
+
+def detections_of(uav: int, at_least: int):
+    def matches(item: Arrival | Presence) -> bool:
+        if not isinstance(item, Arrival) or not item.key.endswith("/detections"):
+            return False
+        signer, seq = signer_and_seq(item.payload)
+        return signer == uav and seq >= at_least
+
+    return matches
+
+
+def test_a_killed_uav_is_fused_without_then_ctrl_c_stops_everything(tmp_path: Path) -> None:
+    frames = 10
+    config = write_session(
+        tmp_path / "s.yaml", session_config(save_tiny_checkpoint(tmp_path / "t.pt"), frames)
+    )
+    out = tmp_path / "out"
+    with swarm_run(out, config, "--uavs", "3", "--realtime", "on", "--quiet") as run:
+        pids = run.pids()
+        with observer(run.endpoints(), ["rsdfm/uav/*/detections"], ["rsdfm/uav/*/alive"]) as watcher:
+            # Frame 2: by then, UAV 2's frames 0 and 1 have long left it for every peer.
+            watcher.wait_for(detections_of(2, at_least=2), "UAV 2's detections of frame 2")
+            os.kill(pids["UAV 2"], signal.SIGKILL)
+            gone = watcher.wait_for(lambda i: isinstance(i, Presence) and not i.alive, "a token going away")
+            assert gone.key == "rsdfm/uav/2/alive"
+            last_seen = max(
+                signer_and_seq(item.payload)[1]
+                for item in watcher.seen
+                if isinstance(item, Arrival) and signer_and_seq(item.payload)[0] == 2
+            )
+            # The others go on: two more frames each after UAV 2 was gone.
+            for survivor in (1, 3):
+                watcher.wait_for(detections_of(survivor, at_least=last_seen + 3), f"UAV {survivor} going on")
+        run.interrupt()
+        result = run.finish()
+    assert result.returncode == 130, result.stderr
+    assert "interrupted" in result.stderr
+    assert not [name for name, pid in pids.items() if alive(pid)]
+
+    report = run.report()
+    assert report["interrupted"] and not report["complete"]
+    rows = report["uavs"]
+    assert rows["2"]["ending"] == "killed by SIGKILL"
+    assert rows["1"]["ending"] == rows["3"]["ending"] == "stopped"
+    detections = json.loads((out / "detections.json").read_text())["frames"]
+    recorded_2 = [frame["seq"] for frame in detections if "2" in frame["uavs"]]
+    missing_from = rows["2"]["missing_from"]
+    # The report's word is the recording's: UAV 2 is in every frame before missing_from, in none after.
+    assert recorded_2 == list(range(missing_from)) and 2 <= missing_from <= last_seen + 1
+    for survivor in ("1", "3"):
+        assert rows[survivor]["frames_completed"] >= last_seen + 3
+        assert abs(rows[survivor]["peers_down_since"]["2"] - (last_seen + 1)) <= 1
+    # UAV 2 died during frame last_seen + 1 at the latest: from the frame after, nobody fused it.
+    gone_for_good = last_seen + 2
+    after = [frame for frame in detections if frame["seq"] >= gone_for_good]
+    assert after, "no frame was fused after UAV 2 was gone"
+    for frame in after:
+        assert set(frame["uavs"]) == {"1", "3"}
+        assert frame["uavs"]["1"]["rsdfm"]["peers"] == [3] and frame["uavs"]["3"]["rsdfm"]["peers"] == [1]
+
+    # Ctrl-C leaves the recording closed (readable to its end) but named .partial: the session is unfinished.
+    partial = out / "session.mcap.partial"
+    assert partial.is_file() and not (out / "session.mcap").exists()
+    reader = codec.RecordingReader(partial)
+    assert not reader.truncated and not reader.warnings
+    session = read_session(partial)
+    assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == detections
+    # What each survivor recorded on its link channel once UAV 2 was gone: absent, and known to be down.
+    seq_of = {frame["stamp_ns"]: frame["seq"] for frame in detections}
+    with open(partial, "rb") as file:
+        links = [
+            (channel.topic, json.loads(message.data))
+            for _, channel, message in make_reader(file).iter_messages(topics=["/uav/1/link", "/uav/3/link"])
+            if seq_of[message.log_time] >= gone_for_good
+        ]
+    assert links and all((link["absent"], link["down"]) == ([2], [2]) for _, link in links)
+
+
+def test_a_killed_recorder_leaves_every_complete_chunk_readable(tmp_path: Path) -> None:
+    frames = 6
+    config = write_session(
+        tmp_path / "s.yaml", session_config(save_tiny_checkpoint(tmp_path / "t.pt"), frames)
+    )
+    out = tmp_path / "out"
+    flags = ("--uavs", "3", "--realtime", "on", "--quiet", "--chunk-bytes", str(32 * 1024))
+    with swarm_run(out, config, *flags) as run:
+        pids = run.pids()
+        with observer(run.endpoints(), ["rsdfm/uav/*/detections"], []) as watcher:
+            for uav in (1, 2, 3):
+                watcher.wait_for(detections_of(uav, at_least=2), f"UAV {uav}'s detections of frame 2")
+            os.kill(pids["recorder"], signal.SIGKILL)
+        result = run.finish()
+    assert result.returncode == 3, result.stderr
+    assert "recorder: killed by SIGKILL" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+    report = run.report()
+    assert report["recorder"]["ending"] == "killed by SIGKILL"
+    assert {uav: (row["ending"], row["frames_completed"]) for uav, row in report["uavs"].items()} == {
+        uav: ("ok", frames) for uav in ("1", "2", "3")
+    }
+    partial = out / "session.mcap.partial"
+    assert not (out / "session.mcap").exists() and not (out / "detections.json").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = codec.RecordingReader(partial)
+        recovered = list(reader)
+    assert reader.truncated and recovered
+    # Every message PyPI's stream reader gets out of the cut file, record by record until it breaks off at
+    # the cut, ours gets too.
+    independent = 0
+    with open(partial, "rb") as file:
+        try:
+            for record in StreamReader(file, validate_crcs=True).records:
+                independent += isinstance(record, Message)
+        except Exception:  # the independent reader ends at the cut with its own error
+            pass
+    assert len(recovered) >= independent > 0
+    session = read_session(partial)
+    assert session.truncated and session.frames and session.collab
