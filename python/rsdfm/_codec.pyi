@@ -299,20 +299,41 @@ class RecordingReader:
     def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
         """``(topic, log_time_ns, data)`` in log-time order."""
 
-# --- Signed envelopes (docs/wire-format.md §11; crates/rsdfm-codec-py/src/auth.rs) ------------------
+# --- Signed envelopes (crates/rsdfm-codec/wire-format.md §11; crates/rsdfm-codec-py/src/auth.rs) ------
+# The crate's ``Authentication`` error kind raises :class:`AuthenticationError`; a key or roster entry the
+# crate cannot use raises :class:`InvalidArgumentError`; a damaged envelope the structural kinds above.
 
-SIGNED_MAGIC: bytes
-SIGNED_VERSION: int
+__all__ += [
+    "AUTH_REASONS",
+    "SIGNED_MAGIC",
+    "SIGNED_VERSION",
+    "AuthenticationError",
+    "Roster",
+    "Signed",
+    "SigningKey",
+    "Verifier",
+    "open_signed",
+    "sign_message",
+    "sign_record",
+]
+
+#: The first four bytes of every signed envelope, ``b"RSDS"``.
+SIGNED_MAGIC: Final[bytes]
+#: The envelope version this build writes and reads.
+SIGNED_VERSION: Final[int]
 #: Every ``AuthenticationError.reason``, in the order of the checks.
-AUTH_REASONS: list[str]
+AUTH_REASONS: Final[list[str]]
+
+_Reason = Literal[
+    "unsigned", "unknown_signer", "sender_mismatch", "wrong_channel", "bad_signature", "replay", "stale"
+]
 
 class AuthenticationError(CodecError):
-    """A signed envelope was refused; ``reason`` is one of ``AUTH_REASONS``."""
+    """A signed envelope was refused; ``reason`` names the check that failed (one of ``AUTH_REASONS``)."""
 
-    reason: Literal[
-        "unsigned", "unknown_signer", "sender_mismatch", "wrong_channel", "bad_signature", "replay", "stale"
-    ]
+    reason: _Reason
 
+@final
 class SigningKey:
     """A sender's Ed25519 private key (``repr`` shows only the public key)."""
 
@@ -321,35 +342,46 @@ class SigningKey:
         """A fresh key from the operating system's CSPRNG."""
     @staticmethod
     def from_pem(pem: str) -> SigningKey:
-        """Reads a PKCS#8 PEM private key; raises ``CodecError`` if it is none."""
+        """Reads a PKCS#8 PEM private key (``InvalidArgumentError`` if it is none)."""
     def to_pem(self) -> str:
-        """The key as PKCS#8 v1 PEM."""
+        """The key as PKCS#8 v1 PEM (the seed alone, as ``openssl genpkey -algorithm ed25519`` writes)."""
     @property
     def public_key(self) -> bytes:
         """The 32-byte public key."""
 
+@final
 class Roster:
-    """The public keys a receiver trusts, by sender id; refuses non-points and weak keys (``CodecError``)."""
+    """The public keys a receiver trusts, by sender id; refuses non-points and weak keys."""
 
-    def __init__(self, keys: dict[int, bytes]) -> None: ...
+    def __new__(cls, keys: Mapping[int, bytes]) -> Self: ...
     @property
-    def senders(self) -> list[int]: ...
+    def senders(self) -> list[int]:
+        """Sender ids in increasing order."""
     def public_key(self, sender: int) -> bytes | None: ...
     def __len__(self) -> int: ...
-    def __contains__(self, sender: int) -> bool: ...
+    def __contains__(self, sender: int, /) -> bool: ...
 
+@final
 class Signed:
     """A verified envelope."""
 
-    content: Literal["message", "record"]
-    channel: str
-    signer: int
-    seq: int
-    stamp_ns: int
-    nbytes: int
+    @property
+    def content(self) -> Literal["message", "record"]: ...
+    @property
+    def channel(self) -> str:
+        """The stream it was signed for, e.g. ``uav/3/collab``."""
+    @property
+    def signer(self) -> int: ...
+    @property
+    def seq(self) -> int: ...
+    @property
+    def stamp_ns(self) -> int: ...
+    @property
+    def nbytes(self) -> int:
+        """Size of the whole envelope."""
     @property
     def body(self) -> bytes:
-        """A complete wire message (content ``"message"``) or the record's bytes."""
+        """A complete, verified wire message (content ``"message"``) or the record's bytes."""
 
 def sign_message(message: bytes, channel: str, key: SigningKey) -> bytes:
     """The envelope of a wire message signed for ``channel``; signer, seq and stamp are its header's."""
@@ -367,10 +399,11 @@ def open_signed(
 ) -> Signed:
     """Verifies one envelope (no replay state); ``channel``/``sender``: what it must be signed for/by."""
 
+@final
 class Verifier:
-    """A receiver's authentication state for one stream: rejects replays and stamps outside the window."""
+    """A receiver's authentication state for one stream: rejects replays and stale stamps, per signer."""
 
-    def __init__(self, roster: Roster, *, window_ns: int, max_bytes: int = ...) -> None: ...
+    def __new__(cls, roster: Roster, *, window_ns: int, max_bytes: int = ...) -> Self: ...
     def admit(
         self, data: bytes, now_ns: int | None = None, *, channel: str | None = None, sender: int | None = None
     ) -> Signed:
