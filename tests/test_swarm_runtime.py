@@ -42,7 +42,7 @@ from swarm_helpers import (
 )
 
 UAVS = 3
-FRAMES = 5
+FRAMES = 8
 MAX_MESSAGE_BYTES = 1 << 20
 
 
@@ -58,8 +58,8 @@ class RogueRun:
 
 
 def inject_faults(rogue: Observer, roster: codec.Roster) -> int:
-    """Capture UAV 1's first message, wait until every UAV has fused that frame, then publish the faults
-    on the collaboration keys; returns how many."""
+    """Capture UAV 1's first message, wait until every UAV has fused that frame (its detections of that
+    frame or a later one), then publish the faults on the collaboration keys; returns how many."""
     captured = rogue.wait_for(lambda i: isinstance(i, Arrival) and i.key == "rsdfm/uav/1/collab", "UAV 1")
     assert isinstance(captured, Arrival)
     frame = codec.open_signed(captured.payload, roster).seq
@@ -68,7 +68,7 @@ def inject_faults(rogue: Observer, roster: codec.Roster) -> int:
     def fused(item: Arrival | Presence) -> bool:
         if isinstance(item, Arrival) and item.key.endswith("/detections"):
             signed = codec.open_signed(item.payload, roster)
-            if signed.seq == frame:
+            if signed.seq >= frame:
                 done.add(signed.signer)
         return done == {1, 2, 3}
 

@@ -72,8 +72,8 @@ def run_swarm(args: argparse.Namespace) -> int:
 
     from rsdfm.session.config import load_session_config
     from rsdfm.swarm.config import SwarmConfig
-    from rsdfm.swarm.launcher import REPORT
     from rsdfm.swarm.launcher import run_swarm as launch
+    from rsdfm.swarm.outputs import DETECTIONS_JSON, REPORT_JSON
 
     session = load_session_config(args.config)
     if args.frames is not None:
@@ -101,8 +101,8 @@ def run_swarm(args: argparse.Namespace) -> int:
         if refused:
             say(args, f"UAV {uav} refused: {refused}")
     say(args, f"recording   {report['recorder']['recording']}")
-    say(args, f"detections  {args.out / 'detections.json'}")
-    say(args, f"report      {args.out / REPORT}")
+    say(args, f"detections  {args.out / DETECTIONS_JSON}")
+    say(args, f"report      {args.out / REPORT_JSON}")
     return 0
 
 

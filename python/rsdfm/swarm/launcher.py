@@ -28,16 +28,14 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
-from rsdfm.commandline import write_json
 from rsdfm.session.config import SessionConfig
 from rsdfm.swarm.config import RecorderSpec, SwarmConfig, UavSpec
 from rsdfm.swarm.entry import recorder_process, uav_process
 from rsdfm.swarm.keys import key_directory
 from rsdfm.swarm.link import SwarmError
 from rsdfm.swarm.network import endpoint, free_ports
+from rsdfm.swarm.outputs import REPORT_JSON, RUNTIME_JSON, write_json
 
-REPORT = "report.json"
-RUNTIME = "swarm.json"
 #: How often the launcher looks at its children when none has anything to say.
 POLL_S = 0.2
 
@@ -87,7 +85,7 @@ class Child:
             return f"exit status {code}"
         return "stopped" if self.summary is not None and self.summary.get("stopped") else "ok"
 
-    def signal(self, signum: signal.Signals) -> None:
+    def send(self, signum: signal.Signals) -> None:
         if self.process.pid is not None and self.alive:
             with contextlib.suppress(ProcessLookupError):  # it exited in between
                 os.kill(self.process.pid, signum)
@@ -117,14 +115,14 @@ class Processes:
     def stop(self, grace_s: float) -> None:
         """SIGINT to every child still running; SIGKILL to any still running ``grace_s`` later."""
         for child in self.children:
-            child.signal(signal.SIGINT)
+            child.send(signal.SIGINT)
         deadline = time.monotonic() + grace_s
         while any(child.alive for child in self.children) and time.monotonic() < deadline:
             self.poll(POLL_S)
         for child in self.children:
             if child.alive:
                 self.events.append(f"{child.name} did not stop within {grace_s:g} s and was killed")
-                child.signal(signal.SIGKILL)
+                child.send(signal.SIGKILL)
             child.process.join(5)
 
 
@@ -173,7 +171,7 @@ def run_swarm(
         runtime = runtime_document(children, uav_ports, recorder_port)
         interrupted, failure = False, None
         try:
-            write_json(out / RUNTIME, runtime)
+            write_json(out / RUNTIME_JSON, runtime)
             watch(children, on_progress, grace_s)
         except KeyboardInterrupt:
             interrupted = True
@@ -187,7 +185,7 @@ def run_swarm(
             finally:
                 signal.signal(signal.SIGINT, previous)
     report = swarm_report(children, runtime, session, interrupted)
-    write_json(out / REPORT, report)
+    write_json(out / REPORT_JSON, report)
     if interrupted:
         raise KeyboardInterrupt
     if failure is not None:
@@ -198,7 +196,7 @@ def run_swarm(
         if child.error is not None or (child is children.recorder and child.ending() != "ok")
     ]
     if problems:
-        raise SwarmError(f"{'; '.join(problems)} (see {out / REPORT})")
+        raise SwarmError(f"{'; '.join(problems)} (see {out / REPORT_JSON})")
     return report
 
 

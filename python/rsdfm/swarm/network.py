@@ -95,6 +95,8 @@ def loopback_config(listen_port: int | None, connect_ports: Sequence[int]) -> ze
     config.insert_json5("connect/retry", json.dumps(retry))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
+    # Nothing to scout for: open at once instead of waiting the default half second for answers.
+    config.insert_json5("scouting/delay", "0")
     return config
 
 

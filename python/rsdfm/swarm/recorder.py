@@ -24,10 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rsdfm import codec
 from rsdfm.codec import auth
+from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
+from rsdfm.runtime import set_threads
 from rsdfm.session.agent import Perception
+from rsdfm.session.config import resolve_path
 from rsdfm.session.recording import SessionRecorder
+from rsdfm.session.runner import detections_document, frame_detections_json, record_outputs
 from rsdfm.swarm.config import RecorderSpec
 from rsdfm.swarm.keys import swarm_roster
 from rsdfm.swarm.link import POLL_S, rejection_reason
@@ -46,6 +52,7 @@ from rsdfm.swarm.network import (
     loopback_config,
     parse_uav_key,
 )
+from rsdfm.swarm.outputs import DETECTIONS_JSON, RECORDING, write_json
 from rsdfm.swarm.process import Report
 from rsdfm.swarm.records import (
     DetectionsRecord,
@@ -56,8 +63,6 @@ from rsdfm.swarm.records import (
 )
 
 SWARM_METADATA = "rsdfm.swarm"
-RECORDING = "session.mcap"
-DETECTIONS_JSON = "detections.json"
 #: How long the recorder still listens to a UAV whose token went away.
 DOWN_GRACE_S = 1.0
 #: What each stream's envelopes carry.
@@ -70,7 +75,8 @@ class Transcript:
     holds. Frames are keyed by seq."""
 
     tokens: dict[int, tuple[str, int]] = field(default_factory=dict)  # seq → (sample token, stamp)
-    sensors: dict[tuple[int, int], SensorRecord] = field(default_factory=dict)  # (uav, seq)
+    # (uav, seq) → the ego's GT boxes [M, 9] and labels [M], until its views are written
+    ground_truth: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     detections: dict[tuple[int, int], DetectionsRecord] = field(default_factory=dict)
     finished: set[int] = field(default_factory=set)  # UAVs whose final frame is recorded
     down: dict[int, float] = field(default_factory=dict)  # UAV → monotonic time its token went away
@@ -92,8 +98,6 @@ class Transcript:
 
     def detections_frames(self) -> list[dict[str, Any]]:
         """detections.json's frames: per recorded frame, each UAV's detections in both modes."""
-        from rsdfm.session.runner import frame_detections_json
-
         frames = []
         for seq, (token, stamp) in sorted(self.tokens.items()):
             perceptions: dict[int, dict[str, Perception]] = {
@@ -175,7 +179,7 @@ class SwarmRecorder:
             self.recorder.frame(sensor.seq, sensor.sample_token, sensor.stamp_ns)
         self.recorder.camera(uav, sensor.image, sensor.cam_to_world, sensor.stamp_ns)
         self.recorder.ground_frame(uav, sensor.ground_pose, sensor.stamp_ns)
-        self.transcript.sensors[(uav, sensor.seq)] = sensor
+        self.transcript.ground_truth[(uav, sensor.seq)] = (sensor.gt_boxes, sensor.gt_labels)
         self._views(uav, sensor.seq)
 
     def _detections(self, uav: int, detections: DetectionsRecord) -> None:
@@ -186,26 +190,18 @@ class SwarmRecorder:
 
     def _views(self, uav: int, seq: int) -> None:
         """The Foxglove views of an ego's frame, once both its ground truth and its detections are in."""
-        from rsdfm.session.runner import record_outputs
-
-        sensor = self.transcript.sensors.get((uav, seq))
         detections = self.transcript.detections.get((uav, seq))
-        if sensor is None or detections is None:
+        if detections is None or (uav, seq) not in self.transcript.ground_truth:
             return
-        ground_truth = (sensor.gt_boxes, sensor.gt_labels)
+        ground_truth = self.transcript.ground_truth.pop((uav, seq))
         perception = detections.perceptions["rsdfm"]
         record_outputs(
-            self.recorder, uav, perception, ground_truth, self.grid, self.shown_score, sensor.stamp_ns
+            self.recorder, uav, perception, ground_truth, self.grid, self.shown_score, detections.stamp_ns
         )
 
 
 def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     """Record the swarm until every UAV is finished or down, or until asked to stop."""
-    from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
-    from rsdfm.runtime import set_threads
-    from rsdfm.session.config import resolve_path
-    from rsdfm.session.runner import detections_document
-
     checkpoint = resolve_path(spec.session.checkpoint)
     _, run_config = load_checkpoint(checkpoint)
     # The recording keeps torch's thread count for replay: the UAVs' count, not this process's default.
@@ -242,10 +238,7 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     if complete:
         os.replace(partial, recording)
     frames = transcript.detections_frames()
-    detections = spec.out / DETECTIONS_JSON
-    tmp = detections.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(detections_document(frames), indent=1))
-    os.replace(tmp, detections)
+    write_json(spec.out / DETECTIONS_JSON, detections_document(frames))
     return {
         "recording": str(recording),
         "complete": complete,

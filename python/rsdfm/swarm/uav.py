@@ -14,9 +14,13 @@ from typing import Any
 
 from rsdfm import codec
 from rsdfm.codec import auth
-from rsdfm.data import Sample, collate
+from rsdfm.data import Sample, collate, make_dataset
 from rsdfm.data.ground_truth import ego_ground_truth
+from rsdfm.models.checkpoint import model_from_checkpoint
+from rsdfm.runtime import set_threads
 from rsdfm.session.agent import UavAgent
+from rsdfm.session.config import resolve_path
+from rsdfm.session.demo import scene_indices
 from rsdfm.session.link import DeliveryStatus
 from rsdfm.session.runner import camera_image, stamp_ns_of
 from rsdfm.swarm.config import UavSpec
@@ -95,12 +99,6 @@ class Flight:
 
 def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     """Play the session's frames as UAV ``spec.uav``; returns its summary for the launcher."""
-    from rsdfm.data import make_dataset
-    from rsdfm.models.checkpoint import model_from_checkpoint
-    from rsdfm.runtime import set_threads
-    from rsdfm.session.config import resolve_path
-    from rsdfm.session.demo import scene_indices
-
     session, uav = spec.session, spec.uav
     signing_key, roster = uav_key(spec.keys, uav), swarm_roster(spec.keys, spec.swarm.uav_ids)
     model, run_config, _ = model_from_checkpoint(resolve_path(session.checkpoint))
