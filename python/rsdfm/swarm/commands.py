@@ -88,7 +88,8 @@ def run_swarm(args: argparse.Namespace) -> int:
     bar = tqdm(total=session.frames * args.uavs, desc="swarm", unit="frame", disable=args.quiet)
 
     def progress(done: int) -> None:
-        bar.update(done - bar.n)
+        if done > bar.n:
+            bar.update(done - bar.n)
 
     try:
         report = launch(session, swarm, args.out, args.keys, progress)
