@@ -1,24 +1,33 @@
 """Entry points of the swarm's processes (``multiprocessing`` targets).
 
-They import their work when they run, in the child: the launcher refers to them without importing torch
-or the model, so it starts the children at once.
+They import their work only once :func:`~rsdfm.swarm.process.run_child` has set up the child's signal
+handling (a Ctrl-C during the seconds torch takes to import then stops the child cleanly, too), and so
+the launcher refers to them without importing torch or the model itself.
 """
 
 from __future__ import annotations
 
+import threading
 from multiprocessing.connection import Connection
+from typing import Any
 
 from rsdfm.swarm.config import RecorderSpec, UavSpec
-from rsdfm.swarm.process import run_child
+from rsdfm.swarm.process import Report, run_child
 
 
 def uav_process(spec: UavSpec, conn: Connection) -> None:
-    from rsdfm.swarm.uav import fly
+    def work(stop: threading.Event, report: Report) -> dict[str, Any]:
+        from rsdfm.swarm.uav import fly
 
-    run_child(f"UAV {spec.uav}", conn, lambda stop, report: fly(spec, stop, report))
+        return fly(spec, stop, report)
+
+    run_child(f"UAV {spec.uav}", conn, work)
 
 
 def recorder_process(spec: RecorderSpec, conn: Connection) -> None:
-    from rsdfm.swarm.recorder import record
+    def work(stop: threading.Event, report: Report) -> dict[str, Any]:
+        from rsdfm.swarm.recorder import record
 
-    run_child("recorder", conn, lambda stop, report: record(spec, stop, report))
+        return record(spec, stop, report)
+
+    run_child("recorder", conn, work)

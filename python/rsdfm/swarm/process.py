@@ -7,6 +7,7 @@ seq)`` after each frame, then ``("done", summary)`` or ``("error", text)``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -41,12 +42,12 @@ def run_child(name: str, conn: Connection, work: Callable[[threading.Event, Repo
         conn.send(message)
 
     try:
-        summary = work(stop, report)
-        report("done", summary)
+        outcome: tuple[Any, ...] = ("done", work(stop, report))
         status = 0
-    except Exception as exc:
-        report("error", f"{type(exc).__name__}: {exc}")
-        status = 1
+    except Exception as exc:  # anything the work did not handle is this child's failure, reported home
+        outcome, status = ("error", f"{type(exc).__name__}: {exc}"), 1
+    with contextlib.suppress(OSError):  # the launcher is gone: nobody is left to tell
+        conn.send(outcome)
     conn.close()
     # Everything the work opened is closed by now (its Zenoh session, the recording, files written
     # atomically). Skip the interpreter's teardown of torch and the model, which takes seconds.
