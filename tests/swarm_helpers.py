@@ -38,10 +38,11 @@ WAIT_S = 120.0
 GENEROUS = LinkConfig(deadline_s=60.0)
 
 
-def save_tiny_checkpoint(path: Path) -> Path:
-    """An untrained `tiny` model as a checkpoint (the approach of tests/test_session_runtime.py)."""
+def save_tiny_checkpoint(path: Path, config_name: str = "tiny") -> Path:
+    """An untrained small model as a checkpoint (the approach of tests/test_session_runtime.py):
+    ``tiny`` detects; ``tiny-tasks`` also segments and predicts."""
     torch.manual_seed(0)
-    config = load_config("tiny")
+    config = load_config(config_name)
     save_checkpoint(path, build_model(config), config)
     return path
 

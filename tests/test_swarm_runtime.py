@@ -12,19 +12,21 @@ import dataclasses
 import json
 import os
 import subprocess
-from collections import Counter
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from rsdfm import cli, codec
 from rsdfm.codec import auth
 from rsdfm.data import Sample, make_dataset
 from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
 from rsdfm.runtime import set_threads
+from rsdfm.session.config import load_session_config
 from rsdfm.session.demo import scene_indices
 from rsdfm.session.link import InProcessLink
 from rsdfm.session.recording import SessionRecorder
@@ -44,6 +46,8 @@ from swarm_helpers import (
 UAVS = 3
 FRAMES = 8
 MAX_MESSAGE_BYTES = 1 << 20
+#: The fields of a Sample with one entry per UAV camera.
+VIEWS = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
 
 
 @dataclass
@@ -96,7 +100,8 @@ def inject_faults(rogue: Observer, roster: codec.Roster) -> int:
 @pytest.fixture(scope="module")
 def rogue_run(tmp_path_factory: pytest.TempPathFactory) -> RogueRun:
     root = tmp_path_factory.mktemp("swarm")
-    config = write_session(root / "session.yaml", session_config(save_tiny_checkpoint(root / "t.pt"), FRAMES))
+    checkpoint = save_tiny_checkpoint(root / "t.pt", "tiny-tasks")
+    config = write_session(root / "session.yaml", session_config(checkpoint, FRAMES))
     keys = root / "keys"
     roster = auth.write_keys(keys, uav_ids(UAVS))
     flags = ["--uavs", str(UAVS), "--keys", str(keys), "--realtime", "on", "--quiet"]
@@ -120,33 +125,56 @@ def rogue_run(tmp_path_factory: pytest.TempPathFactory) -> RogueRun:
 
 
 def first_views(sample: Sample, count: int) -> Sample:
-    """The sample as seen by the first ``count`` UAVs only."""
-    views = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
-    return dataclasses.replace(sample, **{name: getattr(sample, name)[:count] for name in views})
+    """The sample as seen by the first ``count`` UAVs only: camera tensors and per-view targets."""
+
+    def per_view(record: Any, shared: tuple[str, ...] = ()) -> Any:
+        names = [f.name for f in dataclasses.fields(record) if f.name not in shared]
+        return dataclasses.replace(record, **{name: getattr(record, name)[:count] for name in names})
+
+    views = per_view(sample, shared=tuple(f.name for f in dataclasses.fields(sample) if f.name not in VIEWS))
+    targets = {
+        name: per_view(getattr(sample, name), shared=("time_valid",))
+        for name in ("segmentation", "prediction")
+        if getattr(sample, name) is not None
+    }
+    return dataclasses.replace(views, **targets)
 
 
-def in_process_detections(config_path: Path, tmp_path: Path) -> dict[str, Any]:
+@dataclass
+class InProcess:
+    detections: dict[str, Any]
+    recording: Path
+
+
+@pytest.fixture(scope="module")
+def in_process(rogue_run: RogueRun, tmp_path_factory: pytest.TempPathFactory) -> InProcess:
     """The same session played by the in-process runner (`rsdfm demo`'s) with the same UAVs."""
-    from rsdfm.session.config import load_session_config
-
-    config = load_session_config(str(config_path))
+    config = load_session_config(str(rogue_run.config))
     checkpoint = Path(config.checkpoint)
     model, run_config, _ = model_from_checkpoint(checkpoint)
+    recording = tmp_path_factory.mktemp("in-process") / "session.mcap"
     threads = torch.get_num_threads()
     set_threads(run_config.train.num_threads)
     try:
         dataset = make_dataset(run_config, config.data, config.split)
         samples = [first_views(dataset[i], UAVS) for i in scene_indices(dataset, config)]
         link = InProcessLink(uav_ids(UAVS), config.link)
-        with SessionRecorder(
-            tmp_path / "s.mcap", config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)
-        ) as rec:
+        with SessionRecorder(recording, config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)) as rec:
             result = run_session(
                 model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
             )
     finally:
         torch.set_num_threads(threads)
-    return json.loads(json.dumps(result.detections_json()))
+    return InProcess(json.loads(json.dumps(result.detections_json())), recording)
+
+
+def recorded_messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    """Per topic, every message's ``(log time, bytes)``, sorted."""
+    messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    with open(path, "rb") as file:
+        for _, channel, message in make_reader(file).iter_messages():
+            messages[channel.topic].append((message.log_time, message.data))
+    return {topic: sorted(items) for topic, items in messages.items()}
 
 
 def test_the_swarm_ran_to_completion(rogue_run: RogueRun) -> None:
@@ -160,10 +188,37 @@ def test_the_swarm_ran_to_completion(rogue_run: RogueRun) -> None:
     assert (rogue_run.out / "session.mcap").is_file() and not list(rogue_run.out.glob("*.partial"))
 
 
-def test_swarm_detections_equal_the_in_process_session(rogue_run: RogueRun, tmp_path: Path) -> None:
+def test_swarm_detections_equal_the_in_process_session(rogue_run: RogueRun, in_process: InProcess) -> None:
     swarm = json.loads((rogue_run.out / "detections.json").read_text())
     assert len(swarm["frames"]) == FRAMES
-    assert swarm == in_process_detections(rogue_run.config, tmp_path)
+    assert swarm == in_process.detections
+
+
+def test_the_swarm_recording_is_the_in_process_sessions_byte_for_byte(
+    rogue_run: RogueRun, in_process: InProcess
+) -> None:
+    """Every channel of `rsdfm demo`'s layout (messages, own BEVs, camera, poses, heat maps, boxes, and
+    with seg + pred the instances and tracks) holds the same bytes; the link records differ only in
+    what the swarm adds: sizes of signed envelopes, and the refused rogue messages."""
+    swarm, reference = (
+        recorded_messages(rogue_run.out / "session.mcap"),
+        recorded_messages(in_process.recording),
+    )
+    assert set(swarm) == set(reference) and {"/uav/1/instances", "/uav/3/tracks"} <= set(swarm)
+    links = {topic for topic in swarm if topic.endswith("/link")}
+    assert {topic: swarm[topic] for topic in set(swarm) - links} == {
+        topic: reference[topic] for topic in set(reference) - links
+    }
+
+    def outcomes(records: list[tuple[int, bytes]]) -> list[list[tuple[int, str, float]]]:
+        return [
+            [(d["sender"], d["status"], d["delay_s"]) for d in json.loads(data)["deliveries"]]
+            for _, data in records
+        ]
+
+    assert {topic: outcomes(swarm[topic]) for topic in links} == {
+        topic: outcomes(reference[topic]) for topic in links
+    }
 
 
 def test_replaying_the_swarm_recording_reproduces_its_detections(rogue_run: RogueRun) -> None:

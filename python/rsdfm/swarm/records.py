@@ -9,6 +9,7 @@ survives ``json`` exactly), so the recorder writes what the UAV had, bit for bit
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 from dataclasses import dataclass
 from typing import Any
@@ -168,10 +169,29 @@ class LinkRecord:
         return _parsed("link", parse)
 
 
+def perception_json(perception: Perception) -> dict[str, Any]:
+    """Every field of a :class:`Perception`, each array exactly (dtype and bytes), None as null."""
+    document: dict[str, Any] = {"peers": list(perception.peers)}
+    for item in dataclasses.fields(Perception):
+        value = getattr(perception, item.name)
+        if item.name != "peers":
+            document[item.name] = None if value is None else array_json(value)
+    return document
+
+
+def perception_of(document: dict[str, Any]) -> Perception:
+    arrays = {
+        item.name: None if document[item.name] is None else array_of(document[item.name])
+        for item in dataclasses.fields(Perception)
+        if item.name != "peers"
+    }
+    return Perception(**arrays, peers=tuple(int(p) for p in document["peers"]))
+
+
 @dataclass(frozen=True)
 class DetectionsRecord:
-    """One ego's conclusions for one frame, per mode (``no_collab``, ``rsdfm``); ``final``: the UAV's
-    last frame of the session."""
+    """One ego's conclusions for one frame, per mode (``no_collab``, ``rsdfm``): its detections and,
+    with the model's tasks, its instances and predictions; ``final``: the UAV's last frame."""
 
     seq: int
     stamp_ns: int
@@ -183,29 +203,17 @@ class DetectionsRecord:
             "seq": self.seq,
             "stamp_ns": self.stamp_ns,
             "final": self.final,
-            "modes": {
-                mode: {**p.as_json(), "heatmap": array_json(p.heatmap)}
-                for mode, p in self.perceptions.items()
-            },
+            "modes": {mode: perception_json(p) for mode, p in self.perceptions.items()},
         }
 
     @staticmethod
     def from_json(document: dict[str, Any]) -> DetectionsRecord:
-        def perception(mode: dict[str, Any]) -> Perception:
-            return Perception(
-                boxes=np.asarray(mode["boxes"], dtype=np.float64).reshape(-1, 9),
-                scores=np.asarray(mode["scores"], dtype=np.float64).reshape(-1),
-                labels=np.asarray(mode["labels"], dtype=np.int64).reshape(-1),
-                heatmap=array_of(mode["heatmap"]),
-                peers=tuple(int(p) for p in mode["peers"]),
-            )
-
         return _parsed(
             "detections",
             lambda: DetectionsRecord(
                 int(document["seq"]),
                 int(document["stamp_ns"]),
-                {str(name): perception(mode) for name, mode in document["modes"].items()},
+                {str(mode): perception_of(fields) for mode, fields in document["modes"].items()},
                 bool(document["final"]),
             ),
         )

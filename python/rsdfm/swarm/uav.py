@@ -89,7 +89,10 @@ class Flight:
         self.uplink.message(LOCAL, local)
         arrived = self.link.collect(uav, seq)
         delivered = [d.data for d in arrived if d.status is DeliveryStatus.DELIVERED and d.data is not None]
-        perceptions = {"no_collab": self.agent.perceive([]), "rsdfm": self.agent.perceive(delivered)}
+        perceptions = {
+            "no_collab": self.agent.perceive([], mode="no_collab"),
+            "rsdfm": self.agent.perceive(delivered, mode="rsdfm"),
+        }
         link = LinkRecord(
             uav, seq, stamp, arrived, self.link.absent(), self.link.down(), self.link.take_rejected()
         )
