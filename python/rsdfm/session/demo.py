@@ -204,8 +204,8 @@ def run_demo(
     metrics["seconds"] = time.perf_counter() - started
     metrics["frames"] = len(result.frames)
     metrics["session"] = config.to_dict()
-    _write_json(paths["detections"], result.detections_json())
-    _write_json(paths["metrics"], metrics)
+    write_json(paths["detections"], result.detections_json())
+    write_json(paths["metrics"], metrics)
     return paths
 
 
@@ -221,7 +221,8 @@ def scene_indices(dataset: Any, config: SessionConfig) -> list[int]:
     return indices[: config.frames]
 
 
-def _write_json(path: Path, value: Any) -> None:
+def write_json(path: Path, value: Any) -> None:
+    """``value`` as JSON at ``path``, written beside it and renamed: a reader never sees half a file."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(value, indent=1))
     os.replace(tmp, path)

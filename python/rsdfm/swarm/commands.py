@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rsdfm.commandline import add_out_dir, add_quiet, positive_int, say
+from rsdfm.commandline import add_out_dir, add_quiet, positive_int, say, write_json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -72,8 +72,9 @@ def run_swarm(args: argparse.Namespace) -> int:
 
     from rsdfm.session.config import load_session_config
     from rsdfm.swarm.config import SwarmConfig
+    from rsdfm.swarm.launcher import REPORT_JSON
     from rsdfm.swarm.launcher import run_swarm as launch
-    from rsdfm.swarm.outputs import DETECTIONS_JSON, REPORT_JSON
+    from rsdfm.swarm.recorder import DETECTIONS_JSON
 
     session = load_session_config(args.config)
     if args.frames is not None:
@@ -92,7 +93,7 @@ def run_swarm(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
 
     try:
-        report = launch(session, swarm, args.out, args.keys, progress)
+        report = launch(session, swarm, args.out, args.keys, write_json, progress)
     finally:
         bar.close()
     for uav, row in report["uavs"].items():

@@ -10,6 +10,16 @@ from pydantic import Field
 from rsdfm.config_base import Section
 from rsdfm.session.config import SessionConfig
 
+#: The files a swarm writes into its output directory: the recording (``.partial`` until the session is
+#: complete) and detections (the recorder's), the report (the launcher's, at the end) and, while it runs,
+#: where the processes listen.
+RECORDING, DETECTIONS_JSON, REPORT_JSON, RUNTIME_JSON = (
+    "session.mcap",
+    "detections.json",
+    "report.json",
+    "swarm.json",
+)
+
 
 class SwarmConfig(Section):
     """The swarm's own settings; the frames, checkpoint, wire encoding and link model are the session's.

@@ -29,12 +29,11 @@ from pathlib import Path
 from typing import Any
 
 from rsdfm.session.config import SessionConfig
-from rsdfm.swarm.config import RecorderSpec, SwarmConfig, UavSpec
+from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, UavSpec
 from rsdfm.swarm.entry import recorder_process, uav_process
 from rsdfm.swarm.keys import key_directory
 from rsdfm.swarm.link import SwarmError
 from rsdfm.swarm.network import endpoint, free_ports
-from rsdfm.swarm.outputs import REPORT_JSON, RUNTIME_JSON, write_json
 
 #: How often the launcher looks at its children when none has anything to say.
 POLL_S = 0.2
@@ -139,10 +138,16 @@ def run_swarm(
     session: SessionConfig,
     swarm: SwarmConfig,
     out: Path,
-    keys: Path | None = None,
+    keys: Path | None,
+    write_json: Callable[[Path, Any], None],
     on_progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run the swarm to its end (or Ctrl-C) and write its outputs into ``out``; returns the report.
+
+    Args:
+        keys: the key directory (``rsdfm keygen``); None: fresh keys for this run only.
+        write_json: how ``swarm.json`` and ``report.json`` are written (the CLI's atomic writer).
+        on_progress: called with the number of UAV frames completed so far.
 
     Raises:
         SwarmError: a process failed to start or crashed, or the recorder died (report.json says more).

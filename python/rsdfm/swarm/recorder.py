@@ -32,9 +32,10 @@ from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
 from rsdfm.runtime import set_threads
 from rsdfm.session.agent import Perception
 from rsdfm.session.config import resolve_path
+from rsdfm.session.demo import write_json
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.runner import detections_document, frame_detections_json, record_outputs
-from rsdfm.swarm.config import RecorderSpec
+from rsdfm.swarm.config import DETECTIONS_JSON, RECORDING, RecorderSpec
 from rsdfm.swarm.keys import swarm_roster
 from rsdfm.swarm.link import POLL_S, rejection_reason
 from rsdfm.swarm.network import (
@@ -52,7 +53,6 @@ from rsdfm.swarm.network import (
     loopback_config,
     parse_uav_key,
 )
-from rsdfm.swarm.outputs import DETECTIONS_JSON, RECORDING, write_json
 from rsdfm.swarm.process import Report
 from rsdfm.swarm.records import (
     DetectionsRecord,
