@@ -72,6 +72,15 @@ class Delivery:
     delay_s: float
     data: bytes | None  # None unless delivered
 
+    def as_json(self) -> dict[str, object]:
+        """What a recording keeps of it (the bytes are recorded on the sender's channel)."""
+        return {
+            "sender": self.sender,
+            "status": self.status.value,
+            "nbytes": self.nbytes,
+            "delay_s": self.delay_s,
+        }
+
 
 @dataclass(frozen=True)
 class Rejection:

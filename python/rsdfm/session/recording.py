@@ -170,10 +170,7 @@ class SessionRecorder:
         message = {
             "receiver": receiver,
             "frame": frame,
-            "deliveries": [
-                {"sender": d.sender, "status": d.status.value, "nbytes": d.nbytes, "delay_s": d.delay_s}
-                for d in deliveries
-            ],
+            "deliveries": [d.as_json() for d in deliveries],
             "absent": list(absent),
             "down": list(down),
             "rejected": [r.as_json() for r in rejected],

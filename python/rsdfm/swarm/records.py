@@ -125,10 +125,7 @@ class LinkRecord:
             "receiver": self.receiver,
             "seq": self.seq,
             "stamp_ns": self.stamp_ns,
-            "deliveries": [
-                {"sender": d.sender, "status": d.status.value, "nbytes": d.nbytes, "delay_s": d.delay_s}
-                for d in self.deliveries
-            ],
+            "deliveries": [d.as_json() for d in self.deliveries],
             "absent": self.absent,
             "down": self.down,
             "rejected": [r.as_json() for r in self.rejected],
