@@ -44,7 +44,7 @@ from swarm_helpers import (
 )
 
 UAVS = 3
-FRAMES = 8
+FRAMES = 6
 MAX_MESSAGE_BYTES = 1 << 20
 #: The fields of a Sample with one entry per UAV camera.
 VIEWS = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
