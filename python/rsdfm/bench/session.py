@@ -236,15 +236,7 @@ def instrumented(agent: UavAgent, clock: StageClock, peers: int) -> Iterator[set
 
 def sense(agent: UavAgent, sample: Sample, view: int, seq: int) -> bytes:
     """``agent`` senses camera ``view`` of keyframe ``seq`` (``sample``); returns its message."""
-    message, _ = agent.sense(
-        sample.images[view],
-        sample.intrinsics[view],
-        sample.cam_to_world[view],
-        sample.ground_pose[view],
-        float(sample.altitude[view]),
-        seq=seq,
-        stamp_ns=stamp_ns_of(sample),
-    )
+    message, _ = agent.sense_sample(sample, view, seq=seq, stamp_ns=stamp_ns_of(sample))
     return message
 
 

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from rsdfm import codec
+from rsdfm.data.sample import Sample
 from rsdfm.geometry import BevGrid
 from rsdfm.models import RSDFM, exchange
 from rsdfm.models.heads.prediction import instance_tracks, temporal_input
@@ -200,6 +201,18 @@ class UavAgent:
         for history in self._histories.values():
             history.advance()
         return message, local
+
+    def sense_sample(self, sample: Sample, view: int, *, seq: int, stamp_ns: int) -> tuple[bytes, bytes]:
+        """:meth:`sense` of camera ``view`` of a dataset sample (one keyframe seen by every UAV)."""
+        return self.sense(
+            sample.images[view],
+            sample.intrinsics[view],
+            sample.cam_to_world[view],
+            sample.ground_pose[view],
+            float(sample.altitude[view]),
+            seq=seq,
+            stamp_ns=stamp_ns,
+        )
 
     def perceive(self, peer_messages: Sequence[bytes], mode: str = "rsdfm") -> Perception:
         """Fuse this frame's delivered peer messages (none: the ego alone), detect, and with the model's

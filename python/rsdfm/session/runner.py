@@ -177,15 +177,7 @@ def run_session(
         truths = instance_truth(sample, grid, model.past_frames)
         bytes_sent: dict[int, int] = {}
         for view, uav in enumerate(ids):
-            message, local = agents[uav].sense(
-                sample.images[view],
-                sample.intrinsics[view],
-                sample.cam_to_world[view],
-                sample.ground_pose[view],
-                float(sample.altitude[view]),
-                seq=seq,
-                stamp_ns=stamp,
-            )
+            message, local = agents[uav].sense_sample(sample, view, seq=seq, stamp_ns=stamp)
             bytes_sent[uav] = len(message)
             recorder.sent_message(message, stamp)
             recorder.local_bev(local, uav, stamp)

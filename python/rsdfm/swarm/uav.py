@@ -64,15 +64,7 @@ class Flight:
     def frame(self, seq: int, sample: Sample, final: bool) -> None:
         """Sense, exchange and perceive one frame; everything it produced goes on the network."""
         uav, view, stamp = self.agent.uav_id, self.view, stamp_ns_of(sample)
-        message, local = self.agent.sense(
-            sample.images[view],
-            sample.intrinsics[view],
-            sample.cam_to_world[view],
-            sample.ground_pose[view],
-            float(sample.altitude[view]),
-            seq=seq,
-            stamp_ns=stamp,
-        )
+        message, local = self.agent.sense_sample(sample, view, seq=seq, stamp_ns=stamp)
         gt_boxes, gt_labels = ego_ground_truth(collate([sample]), self.agent.model.grid)
         sensor = SensorRecord(
             seq,
