@@ -186,9 +186,19 @@ def run_swarm(
             # Further Ctrl-Cs must not cut the shutdown short: every child gets stopped.
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
             try:
+                still_running = {id(child) for child in children.children if child.alive}
                 children.stop(grace_s)
             finally:
                 signal.signal(signal.SIGINT, previous)
+        # A Ctrl-C reaches the whole process group: a child may stop on it while this process's own
+        # handler has not run (its SIGINT landed after `watch` returned). A child that ended "stopped"
+        # without `stop` signalling it was stopped from outside: the run was interrupted.
+        stopped_from_outside = [
+            child
+            for child in children.children
+            if id(child) not in still_running and child.ending() == "stopped"
+        ]
+        interrupted = interrupted or (failure is None and bool(stopped_from_outside))
     report = swarm_report(children, runtime, session, interrupted)
     write_json(out / REPORT_JSON, report)
     if interrupted:
