@@ -16,11 +16,12 @@ PACKAGE = Path(__file__).resolve().parents[1] / "python" / "rsdfm"
 
 # What each part of the package may import from rsdfm (besides itself). A stage's `commands` module may
 # use the same, plus the shared command-line helpers; only the CLI imports the `commands` modules.
-BASE = {"errors", "_codec", "config_base"}
+BASE = {"errors", "_codec", "config_base", "files"}
 ALLOWED: dict[str, set[str]] = {
     "errors": set(),
     "_codec": set(),
     "config_base": {"errors"},
+    "files": {"errors"},
     "geometry": BASE,
     "commandline": BASE,
     "metrics": BASE,

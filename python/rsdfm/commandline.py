@@ -15,17 +15,17 @@ standard library: building the parser must stay cheap (`rsdfm decode` does not i
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 from rsdfm.errors import InputError, UsageError
 
-STDIO = "-"
-
+# The commands' atomic output is the one every layer uses.
+from rsdfm.files import STDIO as STDIO
+from rsdfm.files import write_json as write_json
+from rsdfm.files import write_output as write_output
 
 # --- options ----------------------------------------------------------------------------------------
 
@@ -103,45 +103,6 @@ def say(args: argparse.Namespace, line: str) -> None:
     """Print a human summary line, unless ``--quiet``; never onto a stdout that carries JSON."""
     if not getattr(args, "quiet", False):
         print(line, file=human_stream(args))
-
-
-def write_json(target: str | Path, document: Any, indent: int | None = 2) -> None:
-    """``document`` as JSON to ``target``: a path (written atomically, parents created) or ``-``."""
-    write_output(target, (json.dumps(document, indent=indent) + "\n").encode())
-
-
-def write_output(target: str | Path, data: bytes) -> None:
-    """``data`` to stdout for ``-``, else atomically to a file (a temporary beside it, then a rename).
-
-    A failure leaves any existing file at ``target`` untouched; unwritable places are an InputError.
-    """
-    if str(target) == STDIO:
-        sys.stdout.buffer.write(data)
-        sys.stdout.buffer.flush()
-        return
-    path = Path(target)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a result file gets the usual mode
-        os.replace(tmp, path)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
-        raise
-
-
-def _umask() -> int:
-    """The process umask (reading it means setting it, so it is set straight back)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def write_binary_output(target: str, data: bytes) -> None:

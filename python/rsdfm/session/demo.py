@@ -6,7 +6,6 @@ Writes into the output directory: ``session.mcap`` (open it in Foxglove), ``dete
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import time
@@ -17,6 +16,7 @@ import numpy as np
 
 from rsdfm.data.config import CLASSES
 from rsdfm.errors import InputError
+from rsdfm.files import write_json
 from rsdfm.session.config import SessionConfig, resolve_path
 from rsdfm.session.runner import MODES, SessionResult
 
@@ -204,8 +204,8 @@ def run_demo(
     metrics["seconds"] = time.perf_counter() - started
     metrics["frames"] = len(result.frames)
     metrics["session"] = config.to_dict()
-    write_json(paths["detections"], result.detections_json())
-    write_json(paths["metrics"], metrics)
+    write_json(paths["detections"], result.detections_json(), indent=1)
+    write_json(paths["metrics"], metrics, indent=1)
     return paths
 
 
@@ -219,10 +219,3 @@ def scene_indices(dataset: Any, config: SessionConfig) -> list[int]:
     chosen = names.index(scene)
     indices = [k for k, (s, _) in enumerate(dataset.index) if s == chosen]
     return indices[: config.frames]
-
-
-def write_json(path: Path, value: Any) -> None:
-    """``value`` as JSON at ``path``, written beside it and renamed: a reader never sees half a file."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(value, indent=1))
-    os.replace(tmp, path)

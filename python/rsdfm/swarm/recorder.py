@@ -28,11 +28,11 @@ import numpy as np
 
 from rsdfm import codec
 from rsdfm.codec import auth
+from rsdfm.files import write_json
 from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
 from rsdfm.runtime import set_threads
 from rsdfm.session.agent import Perception
 from rsdfm.session.config import resolve_path
-from rsdfm.session.demo import write_json
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.runner import detections_document, frame_detections_json, record_outputs
 from rsdfm.swarm.config import DETECTIONS_JSON, RECORDING, RecorderSpec
@@ -238,7 +238,7 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     if complete:
         os.replace(partial, recording)
     frames = transcript.detections_frames()
-    write_json(spec.out / DETECTIONS_JSON, detections_document(frames))
+    write_json(spec.out / DETECTIONS_JSON, detections_document(frames), indent=1)
     return {
         "recording": str(recording),
         "complete": complete,

@@ -1,0 +1,54 @@
+"""Atomic file output, shared by every layer: a result file is written beside its target and renamed,
+so a reader (or a failed run) never leaves half a file where a good one was. ``-`` means stdout."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from rsdfm.errors import InputError
+
+STDIO = "-"
+
+
+def write_json(target: str | Path, document: Any, indent: int | None = 2) -> None:
+    """``document`` as JSON to ``target``: a path (written atomically, parents created) or ``-``."""
+    write_output(target, (json.dumps(document, indent=indent) + "\n").encode())
+
+
+def write_output(target: str | Path, data: bytes) -> None:
+    """``data`` to stdout for ``-``, else atomically to a file (a temporary beside it, then a rename).
+
+    A failure leaves any existing file at ``target`` untouched; unwritable places are an InputError.
+    """
+    if str(target) == STDIO:
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
+        return
+    path = Path(target)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "wb") as file:
+            file.write(data)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a result file gets the usual mode
+        os.replace(tmp, path)
+    except BaseException as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+        raise
+
+
+def _umask() -> int:
+    """The process umask (reading it means setting it, so it is set straight back)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
