@@ -22,7 +22,7 @@ from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.prediction import instance_tracks
 from rsdfm.session.agent import Perception
 from rsdfm.session.config import SessionConfig
-from rsdfm.session.demo import run_demo
+from rsdfm.session.demo import metrics_table, run_demo
 from rsdfm.session.figures import SessionFigure
 from rsdfm.session.link import InProcessLink, LinkConfig
 from rsdfm.session.recording import SessionRecorder
@@ -281,3 +281,20 @@ def test_the_demo_of_a_multi_task_model_scores_and_draws_instances(
     assert any(
         row[m]["long"]["seg"]["IoU"] > 0 for row in metrics["uavs"].values() for m in ("no_collab", "rsdfm")
     )
+    # The printed summary has every task's long-range score, both modes, per UAV and over all egos.
+    header, *rows = metrics_table(metrics).splitlines()
+    assert all(f"{name} (alone" in header for name in ("mAP", "PQ", "VPQ"))
+    label, *cells = rows[-1].split()
+    printed = [float(cell) for cell in cells if cell != "→"]
+    long = {mode: metrics["all"][mode]["long"] for mode in ("no_collab", "rsdfm")}
+    expected = [
+        value
+        for pair in (
+            (long["no_collab"]["mAP"], long["rsdfm"]["mAP"]),
+            (long["no_collab"]["seg"]["PQ"], long["rsdfm"]["seg"]["PQ"]),
+            (long["no_collab"]["pred"]["VPQ"], long["rsdfm"]["pred"]["VPQ"]),
+        )
+        for value in pair
+    ]
+    assert label == "all" and len(rows) == len(metrics["uavs"]) + 1
+    assert printed == pytest.approx(expected, abs=5e-4)

@@ -97,24 +97,37 @@ def session_metrics(
     return {"uavs": per_uav, "all": metrics_of(None), "full_bev_fp32_bytes": full_bev_fp32_bytes}
 
 
+# The long-range score per task in the printed summary (as ``rsdfm train`` logs them).
+SUMMARY_SCORES = (("det", "mAP"), ("seg", "PQ"), ("pred", "VPQ"))
+
+
 def metrics_table(metrics: dict[str, Any]) -> str:
-    """The printed summary: one row per UAV, long-range mAP of both modes and the traffic."""
-    lines = [
-        f"{'UAV':<6}{'no-collab mAP':>14}{'RS-DFM mAP':>12}{'bytes/frame':>13}{'ratio':>8}{'peers':>7}",
-    ]
+    """The printed summary: one row per UAV and one over all egos, the long-range score of every task the
+    model has (mAP, PQ, VPQ) without → with collaboration, and the traffic."""
+    long_range = metrics["all"]["rsdfm"]["long"]
+    scores = [(task, name) for task, name in SUMMARY_SCORES if task == "det" or task in long_range]
 
     def fmt(value: float | None) -> str:
-        return "   n/a" if value is None else f"{value:.3f}"
+        return "  n/a" if value is None else f"{value:.3f}"
 
-    def maps(row: dict[str, Any]) -> str:
-        return f"{fmt(row['no_collab']['long']['mAP']):>14}{fmt(row['rsdfm']['long']['mAP']):>12}"
+    def score(row: dict[str, Any], mode: str, task: str, name: str) -> float | None:
+        values = row[mode]["long"]
+        return (values if task == "det" else values[task])[name]
 
+    def cells(row: dict[str, Any]) -> str:
+        return "".join(
+            f"{fmt(score(row, 'no_collab', task, name)):>9} → {fmt(score(row, 'rsdfm', task, name)):<5}"
+            for task, name in scores
+        )
+
+    titles = "".join(f"{name + ' (alone → RS-DFM)':>19}" for _, name in scores)
+    lines = [f"{'UAV':<6}{titles}{'bytes/frame':>13}{'ratio':>8}{'peers':>7}"]
     for uav, row in metrics["uavs"].items():
         lines.append(
-            f"{'UAV' + uav:<6}{maps(row)}{row['bytes_sent_per_frame']:>13.0f}"
+            f"{'UAV' + uav:<6}{cells(row)}{row['bytes_sent_per_frame']:>13.0f}"
             f"{row['ratio_to_fp32_full_bev']:>8.4f}{row['peer_messages_fused_per_frame']:>7.1f}"
         )
-    lines.append(f"{'all':<6}{maps(metrics['all'])}")
+    lines.append(f"{'all':<6}{cells(metrics['all'])}")
     return "\n".join(lines)
 
 
