@@ -147,9 +147,14 @@ def test_bad_flags_are_exit_2(run_rsdfm, args: list[str]) -> None:
 
 
 @pytest.mark.parametrize("level", ["23", "-1", "3000000000"])
-def test_out_of_range_zstd_level_is_a_usage_error(run_rsdfm, npz_path: Path, level: str) -> None:
-    stderr = assert_one_line_error(run_rsdfm("encode", npz_path, "--zstd", level), 2)
-    assert f"--zstd must be 0 (off) or a level in 1..22, got {level}" in stderr
+@pytest.mark.parametrize("command", ["encode", "eval"])
+def test_out_of_range_zstd_level_is_a_usage_error(
+    run_rsdfm, npz_path: Path, command: str, level: str
+) -> None:
+    # eval rejects the level before it reads its (here missing) checkpoint or data.
+    args = [npz_path] if command == "encode" else ["--checkpoint", "missing.pt", "--data", "missing"]
+    stderr = assert_one_line_error(run_rsdfm(command, *args, "--zstd", level), 2)
+    assert f"--zstd: must be 0 (off) or a level in 1..22, got {level}" in stderr
 
 
 def test_bad_npz_is_exit_3(run_rsdfm, tmp_path: Path, bev_tensors) -> None:

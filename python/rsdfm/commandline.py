@@ -71,6 +71,27 @@ def add_config(parser: argparse.ArgumentParser, help: str, default: str | None =
     )
 
 
+def add_wire_options(parser: argparse.ArgumentParser, quant_help: str = "tensor encoding") -> None:
+    """``--quant f32|f16|int8`` (default f32) and ``--zstd LEVEL`` (default 0: uncompressed)."""
+    parser.add_argument("--quant", choices=("f32", "f16", "int8"), default="f32", help=quant_help)
+    parser.add_argument(
+        "--zstd", type=zstd_level, default=0, metavar="LEVEL", help="zstd level 1..22, 0 = uncompressed"
+    )
+
+
+def zstd_level(text: str) -> int:
+    """An argparse type: 0 (no compression) or a zstd level the crate accepts."""
+    from rsdfm._codec import MAX_ZSTD_LEVEL  # the extension alone: no torch
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= value <= MAX_ZSTD_LEVEL:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or a level in 1..{MAX_ZSTD_LEVEL}, got {value}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """An argparse type: an integer ≥ 1."""
     try:

@@ -214,6 +214,13 @@ class TrainConfig(Section):
     val_every_epochs: int = Field(1, ge=1)
     # Stop (and checkpoint) after this much training wall time; 0 means no limit.
     time_budget_minutes: float = Field(0.0, ge=0)
+    # Stop after this many optimiser steps (None: after `epochs`); the schedule decays over them.
+    max_steps: int | None = Field(None, ge=1)
+    # Validate on at most this many val batches (None: the whole split).
+    val_max_batches: int | None = Field(None, ge=1)
+    # Each ego fuses its peers' messages in training (False: every UAV learns alone, OpenCOOD's
+    # "no fusion" model; eval still reports both modes).
+    collaborative: bool = True
     num_workers: int = Field(0, ge=0)
     # Intra-op CPU threads for torch; 0 keeps torch's default (one per core).
     num_threads: int = Field(0, ge=0)

@@ -16,7 +16,7 @@ import io
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rsdfm.commandline import read_input, write_binary_output
+from rsdfm.commandline import add_wire_options, read_input, write_binary_output
 from rsdfm.errors import InputError, UsageError
 
 if TYPE_CHECKING:
@@ -40,10 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     encode.add_argument("input", metavar="IN", help="input .npz, or - for stdin")
     encode.add_argument("-o", "--output", default="-", metavar="OUT", help="message file, or - for stdout")
-    encode.add_argument("--quant", choices=("f32", "f16", "int8"), default="f32", help="tensor encoding")
-    encode.add_argument(
-        "--zstd", type=int, default=0, metavar="LEVEL", help="zstd level 1..22, 0 = uncompressed"
-    )
+    add_wire_options(encode)
     encode.add_argument(
         "--sign",
         type=Path,
@@ -122,8 +119,6 @@ def load_message_npz(data: bytes, name: str) -> tuple[dict[str, np.ndarray], Hea
 def run_encode(args: argparse.Namespace) -> int:
     from rsdfm import codec
 
-    if not 0 <= args.zstd <= codec.MAX_ZSTD_LEVEL:
-        raise UsageError(f"--zstd must be 0 (off) or a level in 1..{codec.MAX_ZSTD_LEVEL}, got {args.zstd}")
     name = _name(args.input)
     key = None if args.sign is None else codec.auth.load_signing_key(args.sign)
     tensors, header = load_message_npz(read_input(args.input), name)

@@ -88,6 +88,7 @@ def send(
     seq: int = 0,
     stamp_ns: int = 0,
     quant: str = "f32",
+    zstd_level: int = 0,
 ) -> Sent:
     """Encode every sender's maps into a message and decode it back, as the receivers will see it.
 
@@ -112,7 +113,8 @@ def send(
             grid=grid.as_tuple(),
             window=window,
         )
-        data, received = transmit({name: t[v] for name, t in tensors.items()}, header, quant=quant)
+        maps = {name: t[v] for name, t in tensors.items()}
+        data, received = transmit(maps, header, quant=quant, zstd_level=zstd_level)
         messages.append(data)
         for name, value in received.items():
             decoded[name].append(value)
@@ -131,6 +133,7 @@ class CrateExchange:
     Attributes:
         altitude: ``[B, N]`` camera heights above ground written into the headers.
         quant: wire dtype of the maps (f32, f16, int8; straight-through gradient when quantised).
+        zstd_level: zstd level of the payload (0: uncompressed).
         seq, stamp_ns: the frame sequence and timestamp written into the headers.
         message_bytes: wire size of every message sent so far.
         floats_per_message: floats of one message's maps as sent (before quantisation).
@@ -138,6 +141,7 @@ class CrateExchange:
 
     altitude: Tensor
     quant: str = "f32"
+    zstd_level: int = 0
     seq: int = 0
     stamp_ns: int = 0
     message_bytes: list[int] = field(default_factory=list, init=False)
@@ -146,7 +150,7 @@ class CrateExchange:
     def for_frame(self, altitude: Tensor) -> CrateExchange:
         """The exchange of another frame of the same batch (e.g. a past keyframe's): the same wire dtype,
         that frame's ``altitude [B', N]``, and its own count of the bytes sent."""
-        return CrateExchange(altitude, quant=self.quant)
+        return CrateExchange(altitude, quant=self.quant, zstd_level=self.zstd_level)
 
     def __call__(
         self, maps: dict[str, Tensor], ground_pose: Tensor, grid: BevGrid, window: int
@@ -169,6 +173,7 @@ class CrateExchange:
             seq=self.seq,
             stamp_ns=self.stamp_ns,
             quant=self.quant,
+            zstd_level=self.zstd_level,
         )
         self.message_bytes += [len(m) for m in sent.messages]
         self.floats_per_message = sum(t[0].numel() for t in maps.values())

@@ -12,6 +12,7 @@ from rsdfm.commandline import (
     add_out_dir,
     add_quiet,
     add_threads,
+    add_wire_options,
     positive_int,
     say,
     write_json,
@@ -47,6 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument(
         "--max-samples", type=positive_int, metavar="N", help="evaluate only the first N samples"
     )
+    add_wire_options(evaluate, "wire dtype of the exchanged maps")
     evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
     add_threads(evaluate, "torch CPU threads (default: the config's train.num_threads)")
     add_quiet(evaluate)
@@ -98,7 +100,15 @@ def run_eval(args: argparse.Namespace) -> int:
     if len(dataset) == 0:
         raise UsageError(f"split {args.split!r} of {args.data} has no samples")
     loader = make_loader(dataset, config)
-    result = evaluate(model, loader, config, progress=not args.quiet, max_batches=args.max_samples)
+    result = evaluate(
+        model,
+        loader,
+        config,
+        progress=not args.quiet,
+        max_batches=args.max_samples,
+        quant=args.quant,
+        zstd_level=args.zstd,
+    )
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
     result["split"] = args.split

@@ -106,11 +106,18 @@ class TaskScores:
 
 @torch.no_grad()
 def evaluate(
-    model: RSDFM, loader: Any, config: RunConfig, progress: bool = True, max_batches: int | None = None
+    model: RSDFM,
+    loader: Any,
+    config: RunConfig,
+    progress: bool = True,
+    max_batches: int | None = None,
+    quant: str = "f32",
+    zstd_level: int = 0,
 ) -> dict[str, Any]:
     """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape):
     ``methods.<mode>.<long|short>`` holds the detection metrics and, for the model's tasks, ``seg``
-    (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1]."""
+    (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1]. The messages are encoded with
+    ``quant`` and ``zstd_level``; ``wire_bytes_per_message`` is their mean size."""
     from tqdm import tqdm
 
     was_training = model.training
@@ -125,7 +132,7 @@ def evaluate(
     for k, batch in enumerate(tqdm(loader, total=total, desc="eval", disable=not progress, leave=False)):
         if max_batches is not None and k >= max_batches:
             break
-        exchange = CrateExchange(batch.altitude)
+        exchange = CrateExchange(batch.altitude, quant=quant, zstd_level=zstd_level)
         heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
         message_bytes += exchange.message_bytes
         if exchange.message_bytes:
@@ -164,6 +171,7 @@ def evaluate(
         "transmission_ratio": statistics.fmean(ratios) if ratios else None,
         "wire_bytes_per_message": statistics.fmean(message_bytes) if message_bytes else None,
         "full_bev_fp32_bytes": 4 * full_bev_floats,
+        "wire": {"quant": quant, "zstd_level": zstd_level},
         "num_ego_frames": len(frames["rsdfm"]),
     }
 

@@ -156,7 +156,8 @@ def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig
     messages through the crate; with ``pred``, its past keyframes too) and their ``total``, the sum over
     tasks of ``train.task_weights`` × that head's total."""
     exchange = CrateExchange(batch.altitude, quant=config.train.wire_quant)
-    heads = model(*frame_inputs(batch), modes=("rsdfm",), exchange=exchange, past=batch.past)["rsdfm"]
+    mode = "rsdfm" if config.train.collaborative else "no_collab"
+    heads = model(*frame_inputs(batch), modes=(mode,), exchange=exchange, past=batch.past)[mode]
     losses = {
         "det": detection_loss(
             task_outputs(heads, "det"), ego_detection_targets(batch, config), config.model.head
@@ -215,6 +216,8 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
         core.parameters(), lr=config.train.lr, weight_decay=config.train.weight_decay
     )
     total_steps = config.train.epochs * steps_per_epoch
+    if config.train.max_steps is not None:
+        total_steps = min(total_steps, config.train.max_steps)
     budget = config.train.time_budget_minutes * 60
     step, train_seconds, best_map = 0, 0.0, -1.0
     if checkpoint is not None:
@@ -263,6 +266,8 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
 
     out_of_time = False
     for epoch in range(step // steps_per_epoch, config.train.epochs):
+        if step >= total_steps or (budget > 0 and train_seconds >= budget):
+            break  # a finished run resumed: nothing left to do
         done_in_epoch = step - epoch * steps_per_epoch
         order = epoch_order(len(train_set), epoch, config.seed, distributed)[
             done_in_epoch * config.train.batch_size :
@@ -301,17 +306,17 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
                     },
                 )
             out_of_time = distributed.agree(budget > 0 and train_seconds >= budget)
-            if out_of_time:
+            if out_of_time or step >= total_steps:
                 break
             if config.train.checkpoint_every_steps and step % config.train.checkpoint_every_steps == 0:
                 save(last_path)
-        last_epoch = out_of_time or epoch + 1 == config.train.epochs
+        last_epoch = out_of_time or step >= total_steps
         if (
             distributed.is_main
             and len(val_set)
             and (last_epoch or (epoch + 1) % config.train.val_every_epochs == 0)
         ):
-            result = evaluate(core, val_loader, config)
+            result = evaluate(core, val_loader, config, max_batches=config.train.val_max_batches)
             print(format_table(result))
             scores = val_scores(result, config.model.tasks)
             log_row(epoch + 1, {name: f"{value:.4f}" for name, value in scores.items()})
