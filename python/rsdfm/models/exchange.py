@@ -6,7 +6,9 @@ straight-through gradient in training). Receiver: the decoded maps are moved fro
 frame into its own with the crate's SE(2) warp (:func:`rsdfm.codec.torch_ops.warp_tensor`, whose backward
 is the crate's adjoint): ``high``/``full`` on the BEV grid, ``low`` on the coarse grid of the same extent
 with resolution × M. The batched training/eval path (:class:`CrateExchange`) and a live session
-(:func:`receive`) both use these functions.
+(:func:`receive`) both use these functions. The batched path can also model what goes wrong on a link
+(:class:`LinkFaults`: pose errors, lost messages) and fuse earlier keyframes' messages (:class:`Capture`),
+for `rsdfm robustness`.
 
 The network (:class:`rsdfm.models.RSDFM`) knows none of what a message says beyond its maps: sender ids,
 altitudes, sequence numbers, stamps, the wire dtype and the bytes sent are the exchange's.
@@ -14,6 +16,7 @@ altitudes, sequence numbers, stamps, the wire dtype and the bytes sent are the e
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -25,6 +28,7 @@ from rsdfm.geometry import BevGrid
 
 if TYPE_CHECKING:
     from rsdfm.codec import Message
+    from rsdfm.data.sample import PastFrames
 
 #: Message tensors on the full-resolution grid: HLFDC's ``high``, the whole BEV ``full`` when HLFDC is
 #: off, and a UAV's own ``bev`` (recorded, never sent); ``low`` lives on that grid pooled by the window M.
@@ -120,6 +124,93 @@ def send(
 
 
 @dataclass
+class LinkFaults:
+    """What goes wrong between the UAVs of a batched exchange, drawn from one generator seeded by ``seed``
+    (the same seed, the same draws in the same order: an evaluation is reproducible).
+
+    Attributes:
+        pose_sigma: σ of the error on every UAV's pose as it believes, sends and uses it (CoAlign, HEAL):
+            per UAV and frame one draw of x, y ~ N(0, σ) metres and yaw ~ N(0, σ) degrees, added to the pose
+            in its message's header as a sender and to the pose it warps into as a receiver, so that the
+            relative pose of every pair is off. A UAV's own camera geometry (its BEV) stays true.
+        loss_probability: chance that one directed message is dropped, independently of every other; a
+            dropped message is absent from its receiver's fusion.
+        seed: seed of the draws.
+    """
+
+    pose_sigma: float = 0.0
+    loss_probability: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.pose_sigma >= 0:
+            raise ValueError(f"pose_sigma must be ≥ 0, got {self.pose_sigma}")
+        if not 0 <= self.loss_probability <= 1:
+            raise ValueError(f"loss_probability must be in [0, 1], got {self.loss_probability}")
+        self._generator = torch.Generator().manual_seed(self.seed)
+
+    def pose_errors(self, uavs: tuple[int, ...]) -> Tensor | None:
+        """``[*uavs, 3]`` float64 ``(dx m, dy m, dyaw rad)``, one per UAV of a frame; None (and nothing
+        drawn) when σ is 0."""
+        if self.pose_sigma == 0:
+            return None
+        errors = torch.randn(*uavs, 3, generator=self._generator, dtype=torch.float64) * self.pose_sigma
+        return errors * torch.tensor([1.0, 1.0, math.pi / 180], dtype=torch.float64)
+
+    def arrivals(self, receivers: int, peers: int) -> Tensor | None:
+        """``[receivers, peers]`` bool, which directed messages arrive; None (and nothing drawn) when
+        nothing is lost."""
+        if self.loss_probability == 0:
+            return None
+        return torch.rand(receivers, peers, generator=self._generator) >= self.loss_probability
+
+
+@dataclass(frozen=True)
+class Capture:
+    """What every sender of a batch last sent, when that is an earlier keyframe's message than the
+    present (V2X-ViT's asynchronous setting): its maps as computed then, its pose and altitude then.
+
+    Leading dimensions ``[B, N]`` (a frame of N UAVs per batch item); ``past`` holds the same for each of
+    the batch's P past keyframes (``[B, P, N, …]``), for the prediction head's history, or is None.
+
+    Attributes:
+        maps: name → ``[B, N, C_k, Y_k, X_k]`` in each sender's ground frame at capture.
+        ground_pose: ``[B, N, 3]`` each sender's ground pose at capture; altitude: ``[B, N]``.
+    """
+
+    maps: dict[str, Tensor]
+    ground_pose: Tensor
+    altitude: Tensor
+    past: Capture | None = None
+
+    def select(self, items: Tensor, keyframes: Tensor) -> Capture:
+        """The captures ``[K, N, …]`` of the K past keyframes ``(items[k], keyframes[k])``."""
+        if self.past is None:
+            raise ValueError("this capture holds no past keyframes")
+        past = self.past
+        return Capture(
+            {name: maps[items, keyframes] for name, maps in past.maps.items()},
+            past.ground_pose[items, keyframes],
+            past.altitude[items, keyframes],
+        )
+
+
+@dataclass(frozen=True)
+class Inbox:
+    """What the egos of a batch receive: N − 1 peer messages warped into each ego's frame and, when
+    messages can be lost, which of them arrived.
+
+    Attributes:
+        messages: entry s − 1 maps each name to ``[B·N, C_k, Y_k, X_k]`` whose row b·N + i is what UAV
+            (i + s) mod N of frame b sent, in UAV i's ground frame.
+        arrived: ``[B·N, N − 1]`` bool, column s − 1 for entry s − 1; None: every message arrived.
+    """
+
+    messages: list[dict[str, Tensor]]
+    arrived: Tensor | None = None
+
+
+@dataclass
 class CrateExchange:
     """The exchange of a batch of B frames of N UAVs: every UAV sends its maps through the crate to the
     N − 1 other UAVs of its frame, which warp them into their own ground frames.
@@ -132,6 +223,9 @@ class CrateExchange:
         altitude: ``[B, N]`` camera heights above ground written into the headers.
         quant: wire dtype of the maps (f32, f16, int8; straight-through gradient when quantised).
         seq, stamp_ns: the frame sequence and timestamp written into the headers.
+        faults: pose errors and message loss (None: an ideal link).
+        captured: what the senders send instead of the present frame's maps (None: the present's),
+            warped from their poses at capture into the receivers' present poses.
         message_bytes: wire size of every message sent so far.
         floats_per_message: floats of one message's maps as sent (before quantisation).
     """
@@ -140,30 +234,37 @@ class CrateExchange:
     quant: str = "f32"
     seq: int = 0
     stamp_ns: int = 0
+    faults: LinkFaults | None = None
+    captured: Capture | None = None
     message_bytes: list[int] = field(default_factory=list, init=False)
     floats_per_message: int = field(default=0, init=False)
 
-    def for_frame(self, altitude: Tensor) -> CrateExchange:
-        """The exchange of another frame of the same batch (e.g. a past keyframe's): the same wire dtype,
-        that frame's ``altitude [B', N]``, and its own count of the bytes sent."""
-        return CrateExchange(altitude, quant=self.quant)
+    def for_past(self, past: PastFrames, items: Tensor, keyframes: Tensor) -> CrateExchange:
+        """The exchange of the K past keyframes ``(items[k], keyframes[k])`` of the batch: the same wire
+        dtype and faults (their draws go on), those keyframes' altitudes and captures, and its own count
+        of the bytes sent."""
+        captured = None if self.captured is None else self.captured.select(items, keyframes)
+        altitude = past.altitude[items, keyframes]
+        return CrateExchange(altitude, quant=self.quant, faults=self.faults, captured=captured)
 
-    def __call__(
-        self, maps: dict[str, Tensor], ground_pose: Tensor, grid: BevGrid, window: int
-    ) -> list[dict[str, Tensor]]:
+    def __call__(self, maps: dict[str, Tensor], ground_pose: Tensor, grid: BevGrid, window: int) -> Inbox:
         """Send every UAV's ``maps`` (name → ``[B·N, C_k, Y_k, X_k]`` in its ground frame, on ``grid``
-        and its window-``window`` coarse grid) from ``ground_pose [B, N, 3]``; return what the egos fuse.
-
-        Returns N − 1 messages: entry s − 1 maps each name to ``[B·N, C_k, Y_k, X_k]`` whose row b·N + i
-        is what UAV (i + s) mod N of frame b sent, warped into UAV i's ground frame.
-        """
+        and its window-``window`` coarse grid) from ``ground_pose [B, N, 3]`` (or, with ``captured``, the
+        captured maps from the poses at capture); return what the egos fuse, in their present frames."""
         batch, uavs = ground_pose.shape[:2]
-        flat_pose = ground_pose.reshape(-1, 3)
+        sender_pose, receiver_pose, altitude = ground_pose, ground_pose, self.altitude
+        if self.captured is not None:
+            maps = {name: t.flatten(0, 1) for name, t in self.captured.maps.items()}
+            sender_pose, altitude = self.captured.ground_pose, self.captured.altitude
+        errors = None if self.faults is None else self.faults.pose_errors((batch, uavs))
+        if errors is not None:  # UAV i's one belief of its pose in this frame, as sender and as receiver
+            sender_pose, receiver_pose = sender_pose.double() + errors, receiver_pose.double() + errors
+        flat_sender, flat_receiver = sender_pose.reshape(-1, 3), receiver_pose.reshape(-1, 3)
         sent = send(
             maps,
             senders=[i for _ in range(batch) for i in range(uavs)],
-            ground_pose=flat_pose,
-            altitude=self.altitude.reshape(-1),
+            ground_pose=flat_sender,
+            altitude=altitude.reshape(-1),
             grid=grid,
             window=window,
             seq=self.seq,
@@ -179,13 +280,14 @@ class CrateExchange:
             received.append(
                 warp_to_receivers(
                     {name: decoded[peer] for name, decoded in sent.decoded.items()},
-                    flat_pose[peer],
-                    flat_pose,
+                    flat_sender[peer],
+                    flat_receiver,
                     grid,
                     window,
                 )
             )
-        return received
+        arrived = None if self.faults is None else self.faults.arrivals(batch * uavs, uavs - 1)
+        return Inbox(received, arrived)
 
 
 def warp_to_receivers(

@@ -30,16 +30,24 @@ class PixelWeightedFusion(nn.Module):
         self.candidate_conv = nn.Conv2d(channels, hidden, 3, padding=1, bias=False)
         self.score = nn.Sequential(nn.BatchNorm2d(hidden), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1))
 
-    def weights(self, bev_ego: Tensor, candidates: list[Tensor]) -> Tensor:
-        """``[B, len(candidates), Y, X]`` per-pixel weights of the candidates (index 0: the ego's own)."""
+    def weights(self, bev_ego: Tensor, candidates: list[Tensor], present: Tensor | None = None) -> Tensor:
+        """``[B, len(candidates), Y, X]`` per-pixel weights of the candidates (index 0: the ego's own).
+
+        ``present [B, len(candidates)]`` bool marks which candidates each batch item has (None: all); an
+        absent one gets weight exactly 0, so the others' weights are those of a fusion without it. The
+        ego's own candidate must be present.
+        """
         ego_term = self.ego_conv(bev_ego)
         logits = torch.cat([self.score(ego_term + self.candidate_conv(f)) for f in candidates], dim=1)
+        if present is not None:
+            logits = logits.masked_fill(~present[:, :, None, None], float("-inf"))
         return logits.softmax(dim=1)
 
-    def forward(self, bev_ego: Tensor, candidates: list[Tensor]) -> Tensor:
-        """``F_bev_ego`` guides; ``candidates`` are the ego's own features, then the peers' ``F_col``."""
+    def forward(self, bev_ego: Tensor, candidates: list[Tensor], present: Tensor | None = None) -> Tensor:
+        """``F_bev_ego`` guides; ``candidates`` are the ego's own features, then the peers' ``F_col``;
+        ``present`` as in :meth:`weights` (a batch whose egos received different peers)."""
         if len(candidates) == 1:
             return candidates[0]
-        weights = self.weights(bev_ego, candidates)
+        weights = self.weights(bev_ego, candidates, present)
         stacked = torch.stack(candidates, dim=1)  # [B, N, C, Y, X]
         return (weights[:, :, None] * stacked).sum(dim=1)

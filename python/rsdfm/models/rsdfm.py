@@ -25,7 +25,7 @@ from rsdfm.config import ModelConfig, RunConfig
 from rsdfm.data.config import CLASSES, DataConfig, GridConfig, Task
 from rsdfm.data.sample import PastFrames
 from rsdfm.models.encoder import ImageEncoder
-from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.exchange import CrateExchange, Inbox
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.gbg import GeneralizedBevGeneration
 from rsdfm.models.heads.detection import CenterHead, decode_detections
@@ -111,10 +111,21 @@ class RSDFM(nn.Module):
         bev_ego: Tensor,
         received: list[dict[str, Tensor]],
         own_message: dict[str, Tensor] | None = None,
+        arrived: Tensor | None = None,
     ) -> Tensor:
-        """``F_bev_ego [B, C, Y, X]`` and peers' messages already warped into the ego frame → ``F_fused``."""
+        """``F_bev_ego [B, C, Y, X]`` and peers' messages already warped into the ego frame → ``F_fused``.
+
+        ``arrived [B, len(received)]`` bool says which message each ego has (None: all); one that did not
+        arrive is absent from that ego's fusion, as if it had never been sent.
+        """
+        present = None
+        if arrived is not None:
+            reached = arrived.any(dim=0).tolist()  # a message no ego has is left out altogether
+            received = [message for message, kept in zip(received, reached, strict=True) if kept]
+            arrived = arrived[:, reached]
+            present = torch.cat([arrived.new_ones(len(arrived), 1), arrived], dim=1)
         collaborators = [collaborative_features(message, self.upsampler) for message in received]
-        return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own_message), *collaborators])
+        return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own_message), *collaborators], present)
 
     def heads(self, fused: Tensor) -> dict[str, Tensor]:
         """The heads of one keyframe on ``F_fused [B, C, Y, X]``: detection, and with ``seg`` the instance
@@ -223,13 +234,13 @@ class RSDFM(nn.Module):
         own = self.compress(bev) if fuses_own_col else None
         fused: dict[str, Tensor] = {}
         if "rsdfm" in modes:
-            received: list[dict[str, Tensor]] = []
+            inbox = Inbox([])
             if images.shape[1] > 1:
                 if exchange is None:
                     raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
                 compressed = own if own is not None else self.compress(bev)
-                received = exchange(compressed, ground_pose, self.grid, self.window)
-            fused["rsdfm"] = self.fuse(bev, received, own)
+                inbox = exchange(compressed, ground_pose, self.grid, self.window)
+            fused["rsdfm"] = self.fuse(bev, inbox.messages, own, inbox.arrived)
         if "no_collab" in modes:
             fused["no_collab"] = self.fuse(bev, [], own)
         return fused
@@ -244,7 +255,7 @@ class RSDFM(nn.Module):
         neither computed nor sent. Without gradients (see :meth:`forward`)."""
         batch, steps, uavs = past.images.shape[:3]
         items, keyframes = past.valid.nonzero(as_tuple=True)  # the K keyframes that exist, as frames
-        frame_exchange = None if exchange is None else exchange.for_frame(past.altitude[items, keyframes])
+        frame_exchange = None if exchange is None else exchange.for_past(past, items, keyframes)
         fused = self.fuse_views(
             past.images[items, keyframes],
             past.intrinsics[items, keyframes],

@@ -1,4 +1,5 @@
-"""`rsdfm train` and `rsdfm eval` (heavy imports happen inside the handlers)."""
+"""`rsdfm train`, `rsdfm eval`, `rsdfm robustness` and `rsdfm export` (heavy imports happen inside the
+handlers)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from rsdfm.commandline import (
     say,
     write_json,
 )
+from rsdfm.train.factors import FACTOR_LABELS, FACTORS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -51,6 +53,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_threads(evaluate, "torch CPU threads (default: the config's train.num_threads)")
     add_quiet(evaluate)
     evaluate.set_defaults(handler=run_eval)
+
+    robustness = subparsers.add_parser(
+        "robustness",
+        help="robustness curves: RS-DFM vs no collaboration under pose noise, latency and message loss",
+        description="Evaluate a checkpoint at each level of pose noise, latency and message loss (one "
+        "factor at a time); write OUT/robustness.json and one PNG per factor (long-range mAP per level).",
+    )
+    robustness.add_argument("--checkpoint", required=True, type=Path)
+    robustness.add_argument("--data", required=True, type=Path, help="dataset root")
+    robustness.add_argument("--split", default="val", help="dataset split (default val)")
+    add_out_dir(robustness, "output directory: robustness.json and robustness_<factor>.png")
+    robustness.add_argument(
+        "--max-samples", type=positive_int, metavar="N", help="evaluate only the first N samples"
+    )
+    robustness.add_argument("--seed", type=int, default=0, help="seed of the pose noise and loss draws")
+    for factor, defaults in FACTORS.items():
+        robustness.add_argument(
+            f"--{factor.replace('_', '-')}",
+            dest=factor,
+            type=int_levels if factor == "latency" else float_levels,
+            default=list(defaults),
+            metavar="LEVELS",
+            help=f"comma-separated levels of {FACTOR_LABELS[factor]} "
+            f"(default {','.join(map(str, defaults))})",
+        )
+    add_json(robustness, "also write robustness.json here")
+    add_threads(robustness, "torch CPU threads (default: the config's train.num_threads)")
+    add_quiet(robustness)
+    robustness.set_defaults(handler=run_robustness)
 
     export = subparsers.add_parser(
         "export",
@@ -120,6 +151,60 @@ def run_eval(args: argparse.Namespace) -> int:
         )
     if args.json is not None:
         write_json(args.json, result)
+    return 0
+
+
+def float_levels(text: str) -> list[float]:
+    """An argparse type: comma-separated numbers (``0,0.2,0.4``)."""
+    try:
+        return [float(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def int_levels(text: str) -> list[int]:
+    """An argparse type: comma-separated whole numbers (``0,1,2``)."""
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
+
+
+def run_robustness(args: argparse.Namespace) -> int:
+    from rsdfm.data import make_dataset
+    from rsdfm.errors import UsageError
+    from rsdfm.models.checkpoint import model_from_checkpoint
+    from rsdfm.runtime import set_threads
+    from rsdfm.train.factors import check_levels
+    from rsdfm.train.robustness import gain_table, plot_curves, sweep
+
+    levels = {factor: getattr(args, factor) for factor in FACTORS}
+    for factor, values in levels.items():
+        check_levels(factor, values)  # before the checkpoint and the data are read
+    model, config, _ = model_from_checkpoint(args.checkpoint)
+    threads = config.train.num_threads if args.threads is None else args.threads
+    config = config.replace(train=config.train.replace(num_threads=threads))
+    set_threads(threads)
+    dataset = make_dataset(config, args.data, args.split)
+    if len(dataset) == 0:
+        raise UsageError(f"split {args.split!r} of {args.data} has no samples")
+    document = sweep(
+        model, dataset, config, levels, max_samples=args.max_samples, seed=args.seed, progress=not args.quiet
+    )
+    document["run"] = {
+        "checkpoint": str(args.checkpoint),
+        "data": str(args.data),
+        "split": args.split,
+        "samples": min(len(dataset), args.max_samples or len(dataset)),
+        "seed": args.seed,
+        "tasks": list(config.model.tasks),
+    }
+    write_json(args.out / "robustness.json", document)
+    figures = plot_curves(document, args.out)
+    if args.json is not None:
+        write_json(args.json, document)
+    say(args, gain_table(document))
+    say(args, f"wrote {args.out / 'robustness.json'} and {', '.join(path.name for path in figures)}")
     return 0
 
 

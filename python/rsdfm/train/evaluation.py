@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -106,11 +107,19 @@ class TaskScores:
 
 @torch.no_grad()
 def evaluate(
-    model: RSDFM, loader: Any, config: RunConfig, progress: bool = True, max_batches: int | None = None
+    model: RSDFM,
+    loader: Any,
+    config: RunConfig,
+    progress: bool = True,
+    max_batches: int | None = None,
+    exchange_of: Callable[[Batch], CrateExchange] | None = None,
 ) -> dict[str, Any]:
     """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape):
     ``methods.<mode>.<long|short>`` holds the detection metrics and, for the model's tasks, ``seg``
-    (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1]."""
+    (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1].
+
+    ``exchange_of`` makes each batch's exchange (None: an ideal link, ``CrateExchange(batch.altitude)``);
+    `rsdfm robustness` passes one with faults or earlier keyframes' messages."""
     from tqdm import tqdm
 
     was_training = model.training
@@ -125,7 +134,7 @@ def evaluate(
     for k, batch in enumerate(tqdm(loader, total=total, desc="eval", disable=not progress, leave=False)):
         if max_batches is not None and k >= max_batches:
             break
-        exchange = CrateExchange(batch.altitude)
+        exchange = CrateExchange(batch.altitude) if exchange_of is None else exchange_of(batch)
         heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
         message_bytes += exchange.message_bytes
         if exchange.message_bytes:
