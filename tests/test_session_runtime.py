@@ -222,6 +222,57 @@ def test_late_messages_are_recorded_and_not_fused(tiny_checkpoint: Path, tmp_pat
     assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == [frame]
 
 
+@pytest.mark.parametrize(("latency_s", "back"), [(0.7, 1), (1.2, 2)])
+def test_fuse_latest_fuses_each_peers_newest_message_that_has_arrived(
+    make_message, latency_s: float, back: int
+) -> None:
+    """Keyframes every 0.5 s, fused 0.3 s after capture: a message 0.7 s (1.2 s) on its way is late for its
+    own frame and the newest arrived one for the frame 1 (2) later, which fuses it as ``stale``."""
+    config = LinkConfig(latency_s=latency_s, deadline_s=0.3, late_messages="fuse_latest")
+    link = InProcessLink([1, 2, 3], config)
+    sent: dict[tuple[int, int], bytes] = {}
+    for frame in range(5):
+        for sender in (1, 2, 3):
+            data, _, _ = make_message(sender=sender, seq=frame, stamp_ns=1_000_000_000 + frame * 500_000_000)
+            sent[(sender, frame)] = data
+            link.publish(sender, frame, data)
+        deliveries = link.collect(3, frame)
+        expected = [(sender, DeliveryStatus.LATE, None, None) for sender in (1, 2)]
+        if frame >= back:
+            expected = [
+                row
+                for sender in (1, 2)
+                for row in (
+                    (sender, DeliveryStatus.LATE, None, None),
+                    (sender, DeliveryStatus.STALE, frame - back, sent[(sender, frame - back)]),
+                )
+            ]
+        assert [(d.sender, d.status, d.from_frame, d.data) for d in deliveries] == expected
+        assert all(d.frame == frame for d in deliveries)
+        stale = [d.as_json() for d in deliveries if d.status is DeliveryStatus.STALE]
+        assert all(row["from_frame"] == frame - back for row in stale)
+
+
+def test_a_session_fusing_late_messages_records_their_frames_and_replays_bit_identically(
+    tiny_checkpoint: Path, tmp_path: Path
+) -> None:
+    link = LinkConfig(latency_s=0.7, deadline_s=0.3, late_messages="fuse_latest")
+    run_demo(session_config(tiny_checkpoint, frames=3, link=link), tmp_path, progress=False, figures=False)
+    session = read_session(tmp_path / "session.mcap")
+    seq_of = {frame["stamp_ns"]: frame["seq"] for frame in session.frames}
+    live = json.loads((tmp_path / "detections.json").read_text())["frames"]
+    for (receiver, stamp), deliveries in session.links.items():
+        seq = seq_of[stamp]
+        peers = [uav for uav in uav_ids(5) if uav != receiver]
+        stale = [d for d in deliveries if d["status"] == "stale"]
+        assert [d["sender"] for d in deliveries if d["status"] == "late"] == peers
+        assert [(d["sender"], d["from_frame"]) for d in stale] == (
+            [(p, seq - 1) for p in peers] if seq else []
+        )
+        assert live[seq]["uavs"][str(receiver)]["rsdfm"]["peers"] == (peers if seq else [])
+    assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == live
+
+
 def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_session: Path) -> None:
     counts: dict[str, int] = {}
     with open(live_session / "session.mcap", "rb") as file:

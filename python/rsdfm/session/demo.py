@@ -18,6 +18,7 @@ from rsdfm.data.config import CLASSES
 from rsdfm.errors import InputError
 from rsdfm.files import write_json
 from rsdfm.session.config import SessionConfig, resolve_path
+from rsdfm.session.link import FUSED
 from rsdfm.session.runner import MODES, SessionResult
 
 
@@ -86,7 +87,7 @@ def session_metrics(
     for uav in uavs:
         sent = [frame.bytes_sent[uav] for frame in result.frames]
         received = [
-            sum(status == "delivered" for status in frame.deliveries[uav].values()) for frame in result.frames
+            sum(status in FUSED for status in frame.deliveries[uav].values()) for frame in result.frames
         ]
         per_uav[str(uav)] = {
             **metrics_of(uav),

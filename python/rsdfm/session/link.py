@@ -3,8 +3,10 @@
 A link carries encoded messages (bytes from `rsdfm.codec.encode`) from one sender to every peer. The
 in-process implementation models, per directed link, a bandwidth budget, a fixed latency and random
 loss. A message that does not arrive before the receiver's fusion deadline is absent for that frame:
-the receiver fuses what it has (late messages are not used for later frames either, since they describe
-a scene that has moved on).
+the receiver fuses what it has. What it does about such a peer is the link's ``late_messages`` policy:
+``drop`` (the default) leaves the peer out, since its late message describes a scene that has moved on;
+``fuse_latest`` fuses instead the newest earlier message of that peer that has arrived by the deadline
+(V2X-ViT's asynchronous setting: the receiver warps it from the sender's pose at its capture).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Protocol
+from typing import Literal, Protocol
 
 from pydantic import Field
 
@@ -25,6 +27,13 @@ class DeliveryStatus(StrEnum):
     DELIVERED = "delivered"
     LATE = "late"
     LOST = "lost"
+    #: An earlier frame's message, fused in place of a late or lost one (``late_messages: fuse_latest``).
+    STALE = "stale"
+
+
+#: The statuses whose message a receiver fuses.
+FUSED = (DeliveryStatus.DELIVERED, DeliveryStatus.STALE)
+LateMessages = Literal["drop", "fuse_latest"]
 
 
 class LinkConfig(Section):
@@ -36,6 +45,10 @@ class LinkConfig(Section):
         loss_probability: chance that a message is lost outright, independently per directed link.
         deadline_s: time after capture at which a receiver fuses whatever has arrived.
         seed: seed of the loss process, so that a session is reproducible.
+        late_messages: for a peer whose message of the frame is late or lost, ``drop``: fuse nothing of
+            it; ``fuse_latest``: fuse its newest earlier message that has arrived by the deadline (the
+            frame's capture stamp + ``deadline_s``), if any. With ``latency_s`` = k keyframe periods and a
+            shorter deadline, every receiver fuses each peer's message of k keyframes ago.
     """
 
     bandwidth_bytes_per_s: float | None = Field(None, gt=0)
@@ -43,6 +56,7 @@ class LinkConfig(Section):
     loss_probability: float = Field(0.0, ge=0, le=1)
     deadline_s: float = Field(0.5, ge=0)
     seed: int = 0
+    late_messages: LateMessages = "drop"
 
     def arrival_delay_s(self, nbytes: int) -> float:
         """Seconds from send to complete arrival of an ``nbytes`` message."""
@@ -62,7 +76,14 @@ class LinkConfig(Section):
 
 @dataclass(frozen=True)
 class Delivery:
-    """One message as seen by one receiver."""
+    """One message as seen by one receiver for one frame.
+
+    Attributes:
+        frame: the frame it is fused in (or would have been).
+        delay_s: from its capture to its complete arrival.
+        data: the bytes, for the statuses in :data:`FUSED`; else None.
+        from_frame: for a ``stale`` message, the frame it was sent for; else None (it is ``frame``'s).
+    """
 
     sender: int
     receiver: int
@@ -70,16 +91,20 @@ class Delivery:
     nbytes: int
     status: DeliveryStatus
     delay_s: float
-    data: bytes | None  # None unless delivered
+    data: bytes | None
+    from_frame: int | None = None
 
     def as_json(self) -> dict[str, object]:
         """What a recording keeps of it (the bytes are recorded on the sender's channel)."""
-        return {
+        kept: dict[str, object] = {
             "sender": self.sender,
             "status": self.status.value,
             "nbytes": self.nbytes,
             "delay_s": self.delay_s,
         }
+        if self.from_frame is not None:
+            kept["from_frame"] = self.from_frame
+        return kept
 
 
 @dataclass(frozen=True)
@@ -112,6 +137,16 @@ class Link(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class _InFlight:
+    """A message on its way to one receiver (kept for ``fuse_latest``): when it arrives, in ns."""
+
+    frame: int
+    data: bytes
+    delay_s: float
+    arrival_ns: int
+
+
 @dataclass
 class InProcessLink:
     """All UAVs in one process; deliveries are decided when a message is published."""
@@ -122,8 +157,17 @@ class InProcessLink:
     def __post_init__(self) -> None:
         self._rng = random.Random(self.config.seed)
         self._inbox: dict[tuple[int, int], list[Delivery]] = {}
+        # fuse_latest: per (receiver, sender) the messages not yet superseded, and each frame's deadline.
+        self._in_flight: dict[tuple[int, int], list[_InFlight]] = {}
+        self._deadline_ns: dict[int, int] = {}
 
     def publish(self, sender: int, frame: int, data: bytes) -> None:
+        keeps_latest = self.config.late_messages == "fuse_latest"
+        if keeps_latest:
+            from rsdfm import codec
+
+            stamp_ns = codec.decode_header(data).header.stamp_ns
+            self._deadline_ns[frame] = stamp_ns + round(self.config.deadline_s * 1e9)
         for receiver in self.uav_ids:
             if receiver == sender:
                 continue
@@ -141,7 +185,47 @@ class InProcessLink:
                 data=data if status is DeliveryStatus.DELIVERED else None,
             )
             self._inbox.setdefault((receiver, frame), []).append(delivery)
+            if keeps_latest and not lost:
+                arrival = _InFlight(frame, data, delay, stamp_ns + round(delay * 1e9))
+                self._in_flight.setdefault((receiver, sender), []).append(arrival)
 
     def collect(self, receiver: int, frame: int) -> list[Delivery]:
-        deliveries = self._inbox.pop((receiver, frame), [])
-        return sorted(deliveries, key=lambda d: d.sender)
+        """As :meth:`Link.collect`; with ``fuse_latest``, a peer whose message is late or lost is followed
+        by its newest earlier message that has arrived by the deadline (status ``stale``), if any."""
+        deliveries = sorted(self._inbox.pop((receiver, frame), []), key=lambda d: d.sender)
+        if self.config.late_messages == "drop":
+            return deliveries
+        collected = []
+        for delivery in deliveries:
+            collected.append(delivery)
+            if delivery.status is DeliveryStatus.DELIVERED:
+                self._forget_before(receiver, delivery.sender, frame)
+            elif (stale := self._newest_arrived(receiver, delivery.sender, frame)) is not None:
+                collected.append(stale)
+        return collected
+
+    def _forget_before(self, receiver: int, sender: int, frame: int) -> None:
+        """Drop ``sender``'s messages to ``receiver`` of frames before ``frame``: a newer one has arrived."""
+        waiting = self._in_flight.get((receiver, sender), [])
+        self._in_flight[(receiver, sender)] = [m for m in waiting if m.frame >= frame]
+
+    def _newest_arrived(self, receiver: int, sender: int, frame: int) -> Delivery | None:
+        """``sender``'s newest message to ``receiver`` of a frame before ``frame`` that has arrived by
+        ``frame``'s deadline, as a ``stale`` delivery of ``frame``; the older ones are forgotten."""
+        deadline = self._deadline_ns[frame]
+        waiting = self._in_flight.get((receiver, sender), [])
+        arrived = [m for m in waiting if m.frame < frame and m.arrival_ns <= deadline]
+        if not arrived:
+            return None
+        newest = max(arrived, key=lambda m: m.frame)
+        self._forget_before(receiver, sender, newest.frame)
+        return Delivery(
+            sender=sender,
+            receiver=receiver,
+            frame=frame,
+            nbytes=len(newest.data),
+            status=DeliveryStatus.STALE,
+            delay_s=newest.delay_s,
+            data=newest.data,
+            from_frame=newest.frame,
+        )

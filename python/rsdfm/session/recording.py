@@ -4,8 +4,10 @@ Channels:
 - ``/uav/<id>/collab``: every message UAV ``id`` sent, as wire bytes (the codec picks the channel).
 - ``/uav/<id>/local``: the UAV's own BEV ``[C, Y, X]`` as a lossless f32 wire message. It never crosses a
   link; it is recorded so that a replay can rebuild the receiver's fusion from the recording alone.
-- ``/uav/<id>/link``: which peer messages reached UAV ``id`` for each frame (delivered / late / lost), which
-  peers sent nothing by the deadline (``absent``) or were known to be down, and the messages it refused.
+- ``/uav/<id>/link``: which peer messages reached UAV ``id`` for each frame (delivered / late / lost, and
+  ``stale`` with its ``from_frame`` for an earlier frame's message fused in place of a late or lost one),
+  which peers sent nothing by the deadline (``absent``) or were known to be down, and the messages it
+  refused.
 - Foxglove channels: ``/uav/<id>/camera`` (`foxglove.CompressedImage`), ``/tf`` (`foxglove.FrameTransform`),
   ``/uav/<id>/bev`` (`foxglove.Grid` of the fused heat map), ``/uav/<id>/detections`` and ``/gt``
   (`foxglove.SceneUpdate`); with the model's tasks ``/uav/<id>/instances`` (`foxglove.Grid` of the instance
@@ -45,9 +47,10 @@ LINK_SCHEMA: dict[str, Any] = {
                 "type": "object",
                 "properties": {
                     "sender": {"type": "integer"},
-                    "status": {"type": "string", "enum": ["delivered", "late", "lost"]},
+                    "status": {"type": "string", "enum": ["delivered", "late", "lost", "stale"]},
                     "nbytes": {"type": "integer"},
                     "delay_s": {"type": "number"},
+                    "from_frame": {"type": "integer"},
                 },
                 "required": ["sender", "status", "nbytes", "delay_s"],
             },

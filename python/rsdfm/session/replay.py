@@ -24,6 +24,7 @@ from rsdfm.errors import InputError, UsageError
 from rsdfm.models.exchange import check_bev_message
 from rsdfm.session.agent import LOCAL_BEV, FusedHistory, Perception, perceive
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
+from rsdfm.session.link import FUSED
 from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
 
 _UAV_TOPIC = re.compile(r"^/uav/(\d+)/(collab|local|link)$")
@@ -136,6 +137,7 @@ def replay_perceptions(
     ``rsdfm``) rebuilt from the recording, each mode predicting from its own history of the ego's
     replayed fusions, as the live agent does."""
     histories: dict[tuple[int, str], FusedHistory] = defaultdict(lambda: FusedHistory(model.past_frames))
+    stamp_of_seq = {frame["seq"]: frame["stamp_ns"] for frame in session.frames}
     frames = []
     for frame in session.frames:
         seq, stamp = frame["seq"], frame["stamp_ns"]
@@ -152,9 +154,11 @@ def replay_perceptions(
             bev = torch.from_numpy(own.tensors[LOCAL_BEV])[None]
             peers = []
             for delivery in deliveries:
-                if delivery["status"] != "delivered":
+                if delivery["status"] not in FUSED:
                     continue
-                data = session.collab.get((delivery["sender"], stamp))
+                # A stale message is the one its sender sent for an earlier frame.
+                sent_at = stamp_of_seq.get(delivery.get("from_frame", seq))
+                data = session.collab.get((delivery["sender"], sent_at))
                 what = f"the message from UAV {delivery['sender']} to UAV {uav} of frame {seq}"
                 if data is None:
                     warnings.warn(

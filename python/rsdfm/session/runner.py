@@ -23,7 +23,7 @@ from rsdfm.models import RSDFM
 from rsdfm.models.heads.prediction import instance_tracks, prediction_targets
 from rsdfm.session import foxglove
 from rsdfm.session.agent import Perception, UavAgent, metric_tracks
-from rsdfm.session.link import DeliveryStatus, InProcessLink
+from rsdfm.session.link import FUSED, InProcessLink
 from rsdfm.session.recording import SessionRecorder
 
 MODES = ("no_collab", "rsdfm")
@@ -102,7 +102,7 @@ class FrameResult:
     perceptions: dict[int, dict[str, Perception]]
     ground_truth: dict[int, tuple[np.ndarray, np.ndarray]]  # id → (boxes [M, 9], labels [M]) ego frame
     bytes_sent: dict[int, int]
-    deliveries: dict[int, dict[int, str]]  # receiver → sender → status
+    deliveries: dict[int, dict[int, str]]  # receiver → sender → status (of what was fused, if anything)
     instance_truth: dict[int, InstanceTruth] | None = None  # id → its GT instances; None without seg
 
     def detections_json(self) -> dict[str, Any]:
@@ -196,9 +196,7 @@ def run_session(
             arrived = link.collect(uav, seq)
             recorder.deliveries(uav, seq, arrived, stamp)
             deliveries[uav] = {d.sender: d.status.value for d in arrived}
-            delivered = [
-                d.data for d in arrived if d.status is DeliveryStatus.DELIVERED and d.data is not None
-            ]
+            delivered = [d.data for d in arrived if d.status in FUSED and d.data is not None]
             perceptions[uav] = {
                 "no_collab": agents[uav].perceive([], mode="no_collab"),
                 "rsdfm": agents[uav].perceive(delivered, mode="rsdfm"),

@@ -28,6 +28,7 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
+from rsdfm.errors import UsageError
 from rsdfm.session.config import SessionConfig
 from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, UavSpec
 from rsdfm.swarm.entry import recorder_process, uav_process
@@ -150,9 +151,12 @@ def run_swarm(
         on_progress: called with the number of UAV frames completed so far.
 
     Raises:
+        UsageError: a link that fuses late messages (``late_messages: fuse_latest``, in-process only).
         SwarmError: a process failed to start or crashed, or the recorder died (report.json says more).
         KeyboardInterrupt: after every child was stopped and the report written.
     """
+    if session.link.late_messages != "drop":
+        raise UsageError("the swarm drops late messages: link.late_messages must be 'drop'")
     ids = swarm.uav_ids
     out.mkdir(parents=True, exist_ok=True)
     grace_s = 4 * swarm.close_timeout_s + 10
