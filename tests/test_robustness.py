@@ -19,8 +19,10 @@ from rsdfm.geometry import BevGrid, relative_se2
 from rsdfm.models import MODES, build_model
 from rsdfm.models.checkpoint import save_checkpoint
 from rsdfm.models.exchange import CrateExchange, LinkFaults, receive
+from rsdfm.models.heads.prediction import temporal_input
+from rsdfm.session.agent import FusedHistory
 from rsdfm.train.evaluation import evaluate, frame_inputs
-from rsdfm.train.robustness import Condition, capture_indices, exchange_maker
+from rsdfm.train.robustness import Condition, capture_indices, capture_of, exchange_maker
 from rsdfm.train.trainer import make_loader
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
@@ -226,6 +228,31 @@ def test_latency_fuses_the_peers_messages_of_k_keyframes_back_from_their_poses_t
             expected = model.heads(model.fuse(bev_now[ego : ego + 1], received))
             for name, maps in expected.items():
                 torch.testing.assert_close(heads["rsdfm"][name][ego : ego + 1], maps, atol=1e-4, rtol=1e-4)
+
+
+def test_with_latency_the_predictions_past_keyframes_fuse_their_messages_k_back_too() -> None:
+    """With a prediction head, keyframe t − 1 of the history fuses the peers' messages of t − 1 − k, as a
+    live ego's ring of its earlier fusions holds them."""
+    config = load_config("tiny-tasks")  # one past keyframe
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    dataset = make_dataset(config, FIXTURE, "val")
+    keyframes, present, ego = 1, 4, 3
+    exchange_of = exchange_maker(model, dataset, Condition.at("latency", keyframes), seed=0)
+    assert exchange_of is not None
+    batch = collate([dataset[present]])
+    with torch.no_grad():
+        batched = model(*frame_inputs(batch), modes=("rsdfm",), exchange=exchange_of(batch), past=batch.past)
+        history = FusedHistory(config.data.past_frames)
+        for t in (present - 1, present):
+            frame, then = collate([dataset[t]]), collate([dataset[t - keyframes]])
+            stale = CrateExchange(frame.altitude, captured=capture_of(model, then))
+            fused = model.fuse_views(*frame_inputs(frame), ("rsdfm",), stale)["rsdfm"][ego : ego + 1]
+            window = history.window(fused, tuple(float(v) for v in frame.ground_pose[0, ego].double()))
+            history.advance()
+        ring = model.predict(temporal_input(window, config.data.past_frames, model.grid))
+    for name, maps in ring.items():
+        torch.testing.assert_close(maps[0], batched["rsdfm"][name][ego], atol=1e-5, rtol=1e-5, msg=name)
 
 
 # --- the command ------------------------------------------------------------------------------------------
