@@ -114,6 +114,52 @@ def test_inspect_recording_json_complete_and_truncated(run_rsdfm, tmp_path: Path
     assert b"TRUNCATED" in result.stdout
 
 
+SIGNED = Path(__file__).resolve().parents[1] / "fixtures" / "wire" / "signed"
+
+
+@pytest.mark.parametrize("verify", [False, True])
+def test_inspect_describes_a_signed_envelope_and_the_message_inside(run_rsdfm, verify: bool) -> None:
+    """The golden envelopes' fields as their manifest states them; the body is the golden int8 message."""
+    manifest = json.loads((SIGNED / "manifest.json").read_text())
+    roster = ("--verify", SIGNED / "roster.json") if verify else ()
+    inner = json.loads(run_rsdfm("inspect", SIGNED.parent / "int8.bin", "--json", "-").stdout)
+    for vector in manifest["vectors"]:
+        path = SIGNED / vector["file"]
+        result = run_rsdfm("inspect", path, *roster, "--json", "-")
+        assert result.returncode == 0, result.stderr.decode()
+        info = json.loads(result.stdout)
+        assert info["kind"] == "envelope" and info["verified"] is verify
+        assert (info["signer"], info["seq"], info["stamp_ns"]) == (
+            manifest["signer"],
+            manifest["seq"],
+            manifest["stamp_ns"],
+        )
+        assert (info["content"], info["channel"]) == (vector["content"], vector["channel"])
+        assert info["envelope_bytes"] == path.stat().st_size
+        if vector["content"] == "message":
+            assert {k: v for k, v in info["body"].items() if k != "file"} == {
+                k: v for k, v in inner.items() if k != "file"
+            }
+        else:
+            assert info["body"] == {"kind": "record", "record_bytes": len(manifest["record_body"])}
+        table = run_rsdfm("inspect", path, *roster)
+        assert table.returncode == 0 and vector["channel"].encode() in table.stdout
+        assert (b"signature verified" in table.stdout) is verify
+
+
+def test_inspect_of_a_forged_or_cut_envelope_is_one_line_and_exit_3(run_rsdfm, tmp_path: Path) -> None:
+    data = bytearray((SIGNED / "message.signed.bin").read_bytes())
+    data[-1] ^= 0x01  # in the signature: the envelope and its message still read, it no longer verifies
+    forged = tmp_path / "forged.bin"
+    forged.write_bytes(bytes(data))
+    assert run_rsdfm("inspect", forged, "--json", "-").returncode == 0  # unverified, it is described
+    stderr = assert_one_line_error(run_rsdfm("inspect", forged, "--verify", SIGNED / "roster.json"), 3)
+    assert "signature" in stderr
+    cut = tmp_path / "cut.bin"
+    cut.write_bytes(bytes(data[:-10]))
+    assert "signed envelope of" in assert_one_line_error(run_rsdfm("inspect", cut), 3)
+
+
 def test_corrupt_message_is_one_line_and_exit_3(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:
     message = tmp_path / "m.bin"
     assert run_rsdfm("encode", npz_path, "-o", message).returncode == 0

@@ -1,19 +1,25 @@
-"""What `rsdfm inspect` shows of a message or an MCAP recording, read through the crate (no torch).
+"""What `rsdfm inspect` shows of a message, a signed envelope or an MCAP recording (no torch).
 
 A message: its header, tensor table, sizes and the ratio to the same channels in fp32 on its grid. A
-recording: channels, message counts, bytes per sender, time range, metadata, and whether it was cut off.
-Higher layers add their own parts (a session recording's link outcomes) to these descriptions.
+signed envelope (``docs/wire-format.md`` §11): its signer, channel, seq, stamp and content, whether its
+signature was checked (against a roster, by the crate), and the message inside it. A recording:
+channels, message counts, bytes per sender, time range, metadata, and whether it was cut off. Higher
+layers add their own parts (a session recording's link outcomes) to these descriptions.
 """
 
 from __future__ import annotations
 
 import contextlib
+import struct
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rsdfm.errors import InputError
+
+if TYPE_CHECKING:
+    from rsdfm.codec.auth import Roster
 
 
 def describe_message(data: bytes, name: str) -> dict[str, Any]:
@@ -43,6 +49,77 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
         "wire_bytes": message.nbytes,
         "full_bev_fp32_bytes": full_bev_bytes,
         "ratio_to_fp32_full_bev": message.nbytes / full_bev_bytes if full_bev_bytes else None,
+    }
+
+
+#: The fixed part of an envelope (§11): magic, version, content, channel_len, signer, seq, stamp_ns,
+#: body_len; then the channel, the body and the 64-byte signature.
+_ENVELOPE_HEADER = struct.Struct("<4sHBBIQQQ")
+_SIGNATURE_BYTES = 64
+_CONTENTS = {1: "message", 2: "record"}
+
+
+def _envelope_fields(data: bytes, name: str) -> dict[str, Any]:
+    """The fields of an envelope as its bytes state them, its layout checked, its signature not.
+
+    Raises:
+        InputError: too short for its header, another version or content code, or a length that does not
+            match the bytes present.
+    """
+    if len(data) < _ENVELOPE_HEADER.size:
+        raise InputError(f"{name}: truncated signed envelope ({len(data)} bytes)")
+    _, version, content, channel_len, signer, seq, stamp_ns, body_len = _ENVELOPE_HEADER.unpack_from(data)
+    if version != 1 or content not in _CONTENTS or channel_len == 0:
+        raise InputError(f"{name}: signed envelope of version {version}, content {content}: not readable")
+    start = _ENVELOPE_HEADER.size + channel_len
+    if len(data) != start + body_len + _SIGNATURE_BYTES:
+        raise InputError(
+            f"{name}: signed envelope of {len(data)} bytes, its lengths say {start + body_len + _SIGNATURE_BYTES}"
+        )
+    try:
+        channel = data[_ENVELOPE_HEADER.size : start].decode()
+    except UnicodeDecodeError:
+        raise InputError(f"{name}: signed envelope whose channel is not UTF-8") from None
+    return {
+        "content": _CONTENTS[content],
+        "channel": channel,
+        "signer": signer,
+        "seq": seq,
+        "stamp_ns": stamp_ns,
+        "body": data[start : start + body_len],
+    }
+
+
+def describe_envelope(data: bytes, name: str, roster: Roster | None = None) -> dict[str, Any]:
+    """Signer, channel, seq, stamp and content of a signed envelope, and what it carries: for a message
+    its :func:`describe_message`, for a record its size.
+
+    With ``roster`` the crate verifies the envelope first (signature, signer, body) and the fields are the
+    verified ones; without, they are what the bytes say and ``verified`` is False.
+    """
+    from rsdfm import codec
+
+    if roster is not None:
+        with codec.codec_errors_as_input_errors(name):
+            signed = codec.auth.open_signed(data, roster)
+        fields = {
+            key: getattr(signed, key) for key in ("content", "channel", "signer", "seq", "stamp_ns", "body")
+        }
+    else:
+        fields = _envelope_fields(data, name)
+    body = fields.pop("body")
+    inner = (
+        describe_message(body, f"{name} (body)")
+        if fields["content"] == "message"
+        else {"kind": "record", "record_bytes": len(body)}
+    )
+    return {
+        "kind": "envelope",
+        "file": name,
+        **fields,
+        "verified": roster is not None,
+        "envelope_bytes": len(data),
+        "body": inner,
     }
 
 
@@ -81,13 +158,24 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
     }
 
 
+def describe_bytes(data: bytes, name: str, roster: Roster | None = None) -> dict[str, Any]:
+    """The description of one message or signed envelope (``roster``: verify an envelope against it)."""
+    from rsdfm import codec
+
+    if data.startswith(codec.auth.SIGNED_MAGIC):
+        return describe_envelope(data, name, roster)
+    return describe_message(data, name)
+
+
 @contextlib.contextmanager
-def described_input(path: str, piped: bytes | None = None) -> Iterator[tuple[dict[str, Any], Path | None]]:
-    """``(description, recording)`` of a message or MCAP file at ``path``, or of the bytes ``piped`` in
-    (e.g. stdin; ``path`` then only names them).
+def described_input(
+    path: str, piped: bytes | None = None, roster: Roster | None = None
+) -> Iterator[tuple[dict[str, Any], Path | None]]:
+    """``(description, recording)`` of a message, signed envelope or MCAP file at ``path``, or of the
+    bytes ``piped`` in (e.g. stdin; ``path`` then only names them); ``roster`` verifies an envelope.
 
     ``recording`` is the path of the recording on disk while the context lasts (piped bytes are spooled
-    to a temporary file, as the reader opens a path), so a caller can read it further; None for a message.
+    to a temporary file, as the reader opens a path), so a caller can read it further; None otherwise.
     """
     from rsdfm import codec
 
@@ -95,7 +183,7 @@ def described_input(path: str, piped: bytes | None = None) -> Iterator[tuple[dic
     if piped is not None:
         data = piped
         if not data.startswith(codec.MCAP_MAGIC):
-            yield describe_message(data, name), None
+            yield describe_bytes(data, name, roster), None
             return
         with tempfile.NamedTemporaryFile(suffix=".mcap") as spool:
             spool.write(data)
@@ -110,7 +198,7 @@ def described_input(path: str, piped: bytes | None = None) -> Iterator[tuple[dic
     if head == codec.MCAP_MAGIC:
         yield describe_recording(path, name), Path(path)
     else:
-        yield describe_message(Path(path).read_bytes(), name), None
+        yield describe_bytes(Path(path).read_bytes(), name, roster), None
 
 
 def message_table(info: dict[str, Any]) -> str:
@@ -129,6 +217,20 @@ def message_table(info: dict[str, Any]) -> str:
             f"  ratio to fp32 full BEV: {info['ratio_to_fp32_full_bev']:.4f} "
             f"({info['wire_bytes']} / {info['full_bev_fp32_bytes']} bytes)"
         )
+    return "\n".join(lines)
+
+
+def envelope_table(info: dict[str, Any]) -> str:
+    """The human form of :func:`describe_envelope`'s result, the message inside it indented."""
+    checked = "signature verified" if info["verified"] else "signature NOT checked (pass --verify ROSTER)"
+    lines = [f"signed envelope {info['file']}  ({info['envelope_bytes']} bytes, {checked})"]
+    for key in ("signer", "channel", "seq", "stamp_ns", "content"):
+        lines.append(f"  {key:<12} {info[key]}")
+    body = info["body"]
+    if body["kind"] == "message":
+        lines.extend(f"  {line}" for line in message_table(body).splitlines())
+    else:
+        lines.append(f"  record of {body['record_bytes']} bytes")
     return "\n".join(lines)
 
 

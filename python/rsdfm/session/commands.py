@@ -60,10 +60,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "inspect",
         help="describe a message or an MCAP recording",
         description="A message: header, tensors, byte sizes and the ratio to an fp32 full BEV "
-        "(the same channels on the header's grid). A recording: channels, message counts, bytes per "
+        "(the same channels on the header's grid). A signed envelope: signer, channel, seq, stamp, "
+        "content and the message inside. A recording: channels, message counts, bytes per "
         "sender, time range; a session recording also: frames, bytes per frame and link outcomes.",
     )
-    inspect.add_argument("input", metavar="FILE", help="message or .mcap file, or - for stdin")
+    inspect.add_argument("input", metavar="FILE", help="message, signed envelope or .mcap file, or -")
+    inspect.add_argument(
+        "--verify",
+        type=Path,
+        metavar="ROSTER",
+        help="check a signed envelope's signature against this roster (rsdfm keygen) before describing it",
+    )
     add_json(inspect, "the description as JSON instead of a table")
     inspect.set_defaults(handler=run_inspect)
 
@@ -106,11 +113,14 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_inspect(args: argparse.Namespace) -> int:
-    from rsdfm.codec.describe import described_input, message_table, recording_table
+    from rsdfm.codec.auth import load_roster
+    from rsdfm.codec.describe import described_input, envelope_table, message_table, recording_table
     from rsdfm.session.recording import SESSION_METADATA
 
+    roster = None if args.verify is None else load_roster(args.verify)
     piped = read_input(STDIO) if args.input == STDIO else None
-    with described_input("<stdin>" if piped is not None else args.input, piped) as (info, recording):
+    name = "<stdin>" if piped is not None else args.input
+    with described_input(name, piped, roster) as (info, recording):
         if recording is not None and SESSION_METADATA in info["metadata"]:
             from rsdfm.session.replay import describe_session  # torch and the model: sessions only
 
@@ -119,6 +129,8 @@ def run_inspect(args: argparse.Namespace) -> int:
         write_json(args.json, info)
     elif info["kind"] == "message":
         print(message_table(info))
+    elif info["kind"] == "envelope":
+        print(envelope_table(info))
     else:
         print(recording_table(info))
         if "session" in info:
