@@ -14,6 +14,7 @@ import struct
 import warnings
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
@@ -87,6 +88,13 @@ def test_a_killed_uav_is_fused_without_then_ctrl_c_stops_everything(tmp_path: Pa
     for frame in after:
         assert set(frame["uavs"]) == {"1", "3"}
         assert frame["uavs"]["1"]["rsdfm"]["peers"] == [3] and frame["uavs"]["3"]["rsdfm"]["peers"] == [1]
+    # metrics.json scores each UAV over the frames it perceived: UAV 2 over those before it died.
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["uavs"]) == {"1", "2", "3"} and metrics["frames"] == len(detections)
+    fused_by_2 = [len(frame["uavs"]["2"]["rsdfm"]["peers"]) for frame in detections if "2" in frame["uavs"]]
+    assert metrics["uavs"]["2"]["peer_messages_fused_per_frame"] == pytest.approx(
+        sum(fused_by_2) / len(fused_by_2)
+    )
 
     # Ctrl-C leaves the recording closed (readable to its end) but named .partial: the session is unfinished.
     partial = out / "session.mcap.partial"

@@ -27,7 +27,7 @@ from rsdfm.data import Sample, make_dataset
 from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
 from rsdfm.runtime import set_threads
 from rsdfm.session.config import load_session_config
-from rsdfm.session.demo import scene_indices
+from rsdfm.session.demo import metrics_document, scene_indices
 from rsdfm.session.link import InProcessLink
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay
@@ -144,6 +144,7 @@ def first_views(sample: Sample, count: int) -> Sample:
 class InProcess:
     detections: dict[str, Any]
     recording: Path
+    metrics: dict[str, Any]
 
 
 @pytest.fixture(scope="module")
@@ -165,7 +166,10 @@ def in_process(rogue_run: RogueRun, tmp_path_factory: pytest.TempPathFactory) ->
             )
     finally:
         torch.set_num_threads(threads)
-    return InProcess(json.loads(json.dumps(result.detections_json())), recording)
+    metrics = metrics_document(result, run_config, config, seconds=0.0)
+    return InProcess(
+        json.loads(json.dumps(result.detections_json())), recording, json.loads(json.dumps(metrics))
+    )
 
 
 def recorded_messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -192,6 +196,27 @@ def test_swarm_detections_equal_the_in_process_session(rogue_run: RogueRun, in_p
     swarm = json.loads((rogue_run.out / "detections.json").read_text())
     assert len(swarm["frames"]) == FRAMES
     assert swarm == in_process.detections
+
+
+def test_swarm_metrics_are_the_in_process_sessions_for_detection_and_traffic(
+    rogue_run: RogueRun, in_process: InProcess
+) -> None:
+    """`rsdfm demo`'s metrics.json, but for the segmentation and prediction scores: the UAVs do not send
+    their instance ground truth to the recorder."""
+
+    def comparable(metrics: dict[str, Any]) -> dict[str, Any]:
+        rows = [*metrics["uavs"].values(), metrics["all"]]
+        for row in rows:
+            for mode in ("no_collab", "rsdfm"):
+                row[mode]["long"].pop("seg", None)
+                row[mode]["long"].pop("pred", None)
+        return {key: value for key, value in metrics.items() if key != "seconds"}
+
+    swarm = json.loads((rogue_run.out / "metrics.json").read_text())
+    assert swarm["frames"] == FRAMES and swarm["seconds"] > 0
+    assert "seg" in in_process.metrics["all"]["rsdfm"]["long"]  # a model with every task
+    assert "seg" not in swarm["all"]["rsdfm"]["long"]
+    assert comparable(swarm) == comparable(in_process.metrics)
 
 
 def test_the_swarm_recording_is_the_in_process_sessions_byte_for_byte(

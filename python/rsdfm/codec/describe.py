@@ -72,10 +72,9 @@ def _envelope_fields(data: bytes, name: str) -> dict[str, Any]:
     if version != 1 or content not in _CONTENTS or channel_len == 0:
         raise InputError(f"{name}: signed envelope of version {version}, content {content}: not readable")
     start = _ENVELOPE_HEADER.size + channel_len
-    if len(data) != start + body_len + _SIGNATURE_BYTES:
-        raise InputError(
-            f"{name}: signed envelope of {len(data)} bytes, its lengths say {start + body_len + _SIGNATURE_BYTES}"
-        )
+    total = start + body_len + _SIGNATURE_BYTES
+    if len(data) != total:
+        raise InputError(f"{name}: signed envelope of {len(data)} bytes, its lengths say {total}")
     try:
         channel = data[_ENVELOPE_HEADER.size : start].decode()
     except UnicodeDecodeError:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from rsdfm.config import RunConfig
 from rsdfm.data.config import CLASSES
 from rsdfm.errors import InputError
 from rsdfm.files import write_json
@@ -66,10 +67,11 @@ def session_metrics(
     segmentation_classes: tuple[str, ...],
 ) -> dict[str, Any]:
     """Per UAV and over all egos: mAP & TP errors of both modes in each scope, with the model's tasks the
-    long range's ``seg`` and ``pred`` scores, and the traffic."""
+    long range's ``seg`` and ``pred`` scores, and the traffic. A UAV counts in the frames it perceived (a
+    swarm's UAV that died is missing from the later ones)."""
     from rsdfm.metrics.detection import evaluate_detections
 
-    uavs = sorted(result.frames[0].perceptions)
+    uavs = sorted({uav for frame in result.frames for uav in frame.perceptions})
 
     def metrics_of(uav: int | None) -> dict[str, Any]:
         metrics = {
@@ -85,10 +87,9 @@ def session_metrics(
 
     per_uav = {}
     for uav in uavs:
-        sent = [frame.bytes_sent[uav] for frame in result.frames]
-        received = [
-            sum(status in FUSED for status in frame.deliveries[uav].values()) for frame in result.frames
-        ]
+        frames = [frame for frame in result.frames if uav in frame.perceptions]
+        sent = [frame.bytes_sent[uav] for frame in frames]
+        received = [sum(status in FUSED for status in frame.deliveries[uav].values()) for frame in frames]
         per_uav[str(uav)] = {
             **metrics_of(uav),
             "bytes_sent_per_frame": statistics.fmean(sent),
@@ -194,20 +195,27 @@ def run_demo(
     # A finished session replaces the previous one only once complete; a killed one stays .partial.
     os.replace(recording_tmp, paths["recording"])
     bar.close()
+    metrics = metrics_document(result, run_config, config, time.perf_counter() - started)
+    write_json(paths["detections"], result.detections_json(), indent=1)
+    write_json(paths["metrics"], metrics, indent=1)
+    return paths
+
+
+def metrics_document(
+    result: SessionResult, run_config: RunConfig, session: SessionConfig, seconds: float
+) -> dict[str, Any]:
+    """``metrics.json`` of a session (in-process or a swarm's): :func:`session_metrics` on the run's grid
+    and classes, the seconds it took, its number of frames and its config."""
     grid = run_config.grid
+    long_grid = grid.long_grid
     metrics = session_metrics(
         result,
         CLASSES,
         {"long": grid.half_extent, "short": grid.short_half_extent},
-        4 * run_config.model.channels * model.grid.height * model.grid.width,
+        4 * run_config.model.channels * long_grid.height * long_grid.width,
         run_config.data.segmentation_classes,
     )
-    metrics["seconds"] = time.perf_counter() - started
-    metrics["frames"] = len(result.frames)
-    metrics["session"] = config.to_dict()
-    write_json(paths["detections"], result.detections_json(), indent=1)
-    write_json(paths["metrics"], metrics, indent=1)
-    return paths
+    return metrics | {"seconds": seconds, "frames": len(result.frames), "session": session.to_dict()}
 
 
 def scene_indices(dataset: Any, config: SessionConfig) -> list[int]:

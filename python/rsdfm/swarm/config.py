@@ -11,11 +11,12 @@ from rsdfm.config_base import Section
 from rsdfm.session.config import SessionConfig
 
 #: The files a swarm writes into its output directory: the recording (``.partial`` until the session is
-#: complete) and detections (the recorder's), the report (the launcher's, at the end) and, while it runs,
-#: where the processes listen.
-RECORDING, DETECTIONS_JSON, REPORT_JSON, RUNTIME_JSON = (
+#: complete), detections and metrics (the recorder's), the report (the launcher's, at the end) and, while
+#: it runs, where the processes listen.
+RECORDING, DETECTIONS_JSON, METRICS_JSON, REPORT_JSON, RUNTIME_JSON = (
     "session.mcap",
     "detections.json",
+    "metrics.json",
     "report.json",
     "swarm.json",
 )

@@ -1,4 +1,5 @@
-"""The recorder's process: every UAV's streams in, one session recording and ``detections.json`` out.
+"""The recorder's process: every UAV's streams in, one session recording, ``detections.json`` and
+``metrics.json`` out.
 
 It subscribes to every UAV key, verifies each envelope against the roster (one
 :class:`rsdfm.codec.Verifier` per stream; it has no clock of its own, so freshness follows the newest
@@ -33,9 +34,16 @@ from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
 from rsdfm.runtime import set_threads
 from rsdfm.session.agent import Perception
 from rsdfm.session.config import resolve_path
+from rsdfm.session.demo import metrics_document
 from rsdfm.session.recording import SessionRecorder
-from rsdfm.session.runner import detections_document, frame_detections_json, record_outputs
-from rsdfm.swarm.config import DETECTIONS_JSON, RECORDING, RecorderSpec
+from rsdfm.session.runner import (
+    FrameResult,
+    SessionResult,
+    detections_document,
+    frame_detections_json,
+    record_outputs,
+)
+from rsdfm.swarm.config import DETECTIONS_JSON, METRICS_JSON, RECORDING, RecorderSpec
 from rsdfm.swarm.keys import swarm_roster
 from rsdfm.swarm.link import POLL_S, rejection_reason
 from rsdfm.swarm.network import (
@@ -72,12 +80,14 @@ CONTENT = {SENSOR: "record", COLLAB: "message", LOCAL: "message", LINK: "record"
 @dataclass
 class Transcript:
     """What the recorder has written so far, to know what it still waits for and what detections.json
-    holds. Frames are keyed by seq."""
+    and metrics.json hold. Frames are keyed by seq."""
 
     tokens: dict[int, tuple[str, int]] = field(default_factory=dict)  # seq → (sample token, stamp)
-    # (uav, seq) → the ego's GT boxes [M, 9] and labels [M], until its views are written
+    # (uav, seq) → the ego's GT boxes [M, 9] and labels [M]
     ground_truth: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     detections: dict[tuple[int, int], DetectionsRecord] = field(default_factory=dict)
+    bytes_sent: dict[tuple[int, int], int] = field(default_factory=dict)  # (uav, seq) → its message's size
+    deliveries: dict[tuple[int, int], dict[int, str]] = field(default_factory=dict)  # → sender → status
     finished: set[int] = field(default_factory=set)  # UAVs whose final frame is recorded
     down: dict[int, float] = field(default_factory=dict)  # UAV → monotonic time its token went away
     rejected: dict[str, int] = field(default_factory=dict)
@@ -105,6 +115,31 @@ class Transcript:
             }
             frames.append(frame_detections_json(seq, token, stamp, perceptions))
         return frames
+
+    def session_result(self) -> SessionResult:
+        """What metrics.json is computed from, as an in-process session's result: per recorded frame, the
+        UAVs of which everything arrived (detections, ground truth, message size, link outcomes). Without
+        the instance ground truth (the UAVs do not send it), the metrics are detection and traffic only."""
+        result = SessionResult()
+        for seq, (token, stamp) in sorted(self.tokens.items()):
+            kept = (self.ground_truth, self.bytes_sent, self.deliveries)
+            uavs = [
+                uav
+                for (uav, at) in sorted(self.detections)
+                if at == seq and all((uav, seq) in part for part in kept)
+            ]
+            result.frames.append(
+                FrameResult(
+                    seq,
+                    token,
+                    stamp,
+                    {uav: self.detections[(uav, seq)].perceptions for uav in uavs},
+                    {uav: self.ground_truth[(uav, seq)] for uav in uavs},
+                    {uav: self.bytes_sent[(uav, seq)] for uav in uavs},
+                    {uav: self.deliveries[(uav, seq)] for uav in uavs},
+                )
+            )
+        return result
 
 
 class SwarmRecorder:
@@ -155,6 +190,7 @@ class SwarmRecorder:
         uav, stamp = signed.signer, signed.stamp_ns
         if stream == COLLAB:
             self.recorder.sent_message(signed.body, stamp)
+            self.transcript.bytes_sent[(uav, signed.seq)] = len(signed.body)
         elif stream == LOCAL:
             self.recorder.local_bev(signed.body, uav, stamp)
         elif stream == SENSOR:
@@ -170,6 +206,7 @@ class SwarmRecorder:
                 down=link.down,
                 rejected=link.rejected,
             )
+            self.transcript.deliveries[(uav, link.seq)] = {d.sender: d.status.value for d in link.deliveries}
         else:
             self._detections(uav, DetectionsRecord.from_json(decode_record(signed.body)))
 
@@ -193,7 +230,7 @@ class SwarmRecorder:
         detections = self.transcript.detections.get((uav, seq))
         if detections is None or (uav, seq) not in self.transcript.ground_truth:
             return
-        ground_truth = self.transcript.ground_truth.pop((uav, seq))
+        ground_truth = self.transcript.ground_truth[(uav, seq)]
         perception = detections.perceptions["rsdfm"]
         record_outputs(
             self.recorder, uav, perception, ground_truth, self.grid, self.shown_score, detections.stamp_ns
@@ -202,6 +239,7 @@ class SwarmRecorder:
 
 def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     """Record the swarm until every UAV is finished or down, or until asked to stop."""
+    started = time.perf_counter()
     checkpoint = resolve_path(spec.session.checkpoint)
     _, run_config = load_checkpoint(checkpoint)
     # The recording keeps torch's thread count for replay: the UAVs' count, not this process's default.
@@ -239,6 +277,11 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
         os.replace(partial, recording)
     frames = transcript.detections_frames()
     write_json(spec.out / DETECTIONS_JSON, detections_document(frames), indent=1)
+    if frames:
+        metrics = metrics_document(
+            transcript.session_result(), run_config, spec.session, time.perf_counter() - started
+        )
+        write_json(spec.out / METRICS_JSON, metrics, indent=1)
     return {
         "recording": str(recording),
         "complete": complete,
