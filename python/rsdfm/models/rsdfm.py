@@ -120,8 +120,8 @@ class RSDFM(nn.Module):
         """
         present = None
         if arrived is not None:
-            reached = arrived.any(dim=0).tolist()  # a message no ego has is left out altogether
-            received = [message for message, kept in zip(received, reached, strict=True) if kept]
+            reached = arrived.any(dim=0)  # a message no ego has is left out altogether
+            received = [message for message, kept in zip(received, reached.tolist(), strict=True) if kept]
             arrived = arrived[:, reached]
             present = torch.cat([arrived.new_ones(len(arrived), 1), arrived], dim=1)
         collaborators = [collaborative_features(message, self.upsampler) for message in received]

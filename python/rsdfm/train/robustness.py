@@ -19,6 +19,7 @@ The GT is always the present keyframe's, so what the curves show is what the fau
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,11 +55,11 @@ class Condition:
     @classmethod
     def at(cls, factor: str, level: float) -> Condition:
         """The condition of ``level`` of ``factor`` (a key of :data:`FACTORS`), the others ideal."""
+        check_levels(factor, [level])
         if factor == "pose_noise":
             return cls(pose_sigma=float(level))
         if factor == "latency":
             return cls(latency=int(level))
-        check_levels(factor, [level])
         return cls(loss=float(level))
 
 
@@ -108,12 +109,13 @@ def exchange_maker(
     return stale
 
 
-def long_range_value(result: dict[str, Any], mode: str, task: str) -> float:
-    """The long-range metric of ``task`` (:data:`CURVE_METRICS`) of ``mode`` in an eval result."""
+def long_range_value(result: dict[str, Any], mode: str, task: str) -> float | None:
+    """The long-range metric of ``task`` (:data:`CURVE_METRICS`) of ``mode`` in an eval result (None
+    where it is undefined, e.g. mAP without any GT)."""
     found: Any = result["methods"][mode]["long"]
     for key in CURVE_METRICS[task][1]:
         found = found[key]
-    return float(found)
+    return None if found is None else float(found)
 
 
 def sweep(
@@ -168,6 +170,10 @@ def sweep(
 
 def gain_table(document: dict[str, Any]) -> str:
     """A human table of a sweep: per factor and level, both methods' long mAP and RS-DFM's gain."""
+
+    def cell(value: float | None, width: int, sign: str = "") -> str:
+        return f"{'n/a':>{width}}" if value is None else f"{value:{sign}{width}.4f}"
+
     lines = [f"{'factor':<11} {'level':>6} {'rsdfm':>8} {'no_collab':>10} {'gain':>8}"]
     for factor in FACTORS:
         if factor not in document:
@@ -175,7 +181,8 @@ def gain_table(document: dict[str, Any]) -> str:
         curve = document[factor]
         for k, level in enumerate(curve["levels"]):
             ours, alone = curve["methods"]["rsdfm"][k], curve["methods"]["no_collab"][k]
-            lines.append(f"{factor:<11} {level:>6g} {ours:8.4f} {alone:10.4f} {ours - alone:+8.4f}")
+            gain = None if ours is None or alone is None else ours - alone
+            lines.append(f"{factor:<11} {level:>6g} {cell(ours, 8)} {cell(alone, 10)} {cell(gain, 8, '+')}")
     return "\n".join(lines)
 
 
@@ -193,7 +200,8 @@ def plot_curves(document: dict[str, Any], out_dir: Path) -> list[Path]:
         curve = document[factor]
         fig, ax = plt.subplots(figsize=(6, 4))
         for mode, label in (("rsdfm", "RS-DFM"), ("no_collab", "no collaboration")):
-            ax.plot(curve["levels"], curve["methods"][mode], marker="o", label=label)
+            values = [math.nan if value is None else value for value in curve["methods"][mode]]
+            ax.plot(curve["levels"], values, marker="o", label=label)
         ax.set_xlabel(FACTOR_LABELS[factor])
         ax.set_ylabel("long-range mAP")
         ax.set_title(f"Robustness to {factor.replace('_', ' ')}")
