@@ -124,6 +124,21 @@ def test_the_ideal_levels_are_the_plain_evaluation_bit_for_bit(tiny: tuple) -> N
 # --- message loss ---------------------------------------------------------------------------------------
 
 
+def test_messages_are_lost_independently_at_the_stated_rate_and_by_the_seed() -> None:
+    arrived = LinkFaults(loss_probability=0.3, seed=4).arrivals(5000, 4)
+    assert arrived is not None and arrived.shape == (5000, 4) and arrived.dtype == torch.bool
+    assert float(arrived.float().mean()) == pytest.approx(0.7, abs=0.01)
+    # Independent: a lost message says nothing about its receiver's other messages.
+    lost = ~arrived
+    both = float((lost[:, 0] & lost[:, 1]).float().mean())
+    assert both == pytest.approx(0.09, abs=0.01)
+    again = LinkFaults(loss_probability=0.3, seed=4).arrivals(5000, 4)
+    other = LinkFaults(loss_probability=0.3, seed=5).arrivals(5000, 4)
+    assert again is not None and other is not None
+    assert torch.equal(again, arrived) and not torch.equal(other, arrived)
+    assert LinkFaults(loss_probability=0.0).arrivals(5, 4) is None
+
+
 def test_losing_every_message_is_no_collaboration_exactly(tiny: tuple) -> None:
     model, _, dataset = tiny
     batch = collate([dataset[2]])
