@@ -48,7 +48,7 @@ class LinkConfig(Section):
         late_messages: for a peer whose message of the frame is late or lost, ``drop``: fuse nothing of
             it; ``fuse_latest``: fuse its newest earlier message that has arrived by the deadline (the
             frame's capture stamp + ``deadline_s``), if any. With ``latency_s`` = k keyframe periods and a
-            shorter deadline, every receiver fuses each peer's message of k keyframes ago.
+            deadline under one period, every receiver fuses each peer's message of k keyframes ago.
     """
 
     bandwidth_bytes_per_s: float | None = Field(None, gt=0)
