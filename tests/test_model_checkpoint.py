@@ -41,8 +41,12 @@ def test_the_shipped_checkpoint_is_weights_and_plain_data() -> None:
     assert {"config", "model"} <= set(checkpoint)
     model, config, _ = model_from_checkpoint(SHIPPED)
     assert config.name == "cpu"
+    loaded = model.state_dict()
     for name, tensor in checkpoint["model"].items():  # stored as fp16, rebuilt as f32 with the same values
-        assert torch.equal(model.state_dict()[name], tensor.float()), name
+        # Saved before RS-DFM's HLFDC, upsampler and fusion moved into the model's collaboration module.
+        moved = name.split(".")[0] in ("hlfdc", "upsampler", "fusion")
+        assert torch.equal(loaded[f"collaboration.{name}" if moved else name], tensor.float()), name
+    assert len(loaded) == len(checkpoint["model"])
 
 
 def test_save_then_load_gives_back_the_config_weights_and_state(tmp_path: Path) -> None:

@@ -139,9 +139,10 @@ def test_gradients_reach_the_sender_through_the_crate(setup: tuple) -> None:
         heads = model(*inputs, modes=("rsdfm",), exchange=CrateExchange(altitude))
         # Only peers' features: ego 0's fused map depends on the other senders through the exchange.
         heads["rsdfm"]["heatmap"][0].sum().backward()
-        sender_params = model.hlfdc.parameters() if model.hlfdc is not None else model.gbg.parameters()
+        hlfdc = model.collaboration.hlfdc
+        sender_params = hlfdc.parameters() if hlfdc is not None else model.gbg.parameters()
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in sender_params)
-        assert model.fusion.candidate_conv.weight.grad.abs().sum() > 0
+        assert model.collaboration.fusion.candidate_conv.weight.grad.abs().sum() > 0
     finally:
         model.zero_grad(set_to_none=True)
         model.eval()
@@ -165,6 +166,6 @@ def test_an_ego_fusing_its_own_f_col_uses_its_decoupled_maps_alone_without_peers
     bev = torch.randn(1, config.model.channels, *model.grid.shape)
     with torch.no_grad():
         own = model.compress(bev)
-        expected = torch.cat([model.upsampler(own["low"]), own["high"]], dim=1)
+        expected = torch.cat([model.collaboration.upsampler(own["low"]), own["high"]], dim=1)
         torch.testing.assert_close(model.fuse(bev, []), expected)
         torch.testing.assert_close(model.fuse(bev, [], own), expected)

@@ -152,17 +152,78 @@ class PredictionHeadConfig(Section):
     flow_norm: Literal["l1", "smooth_l1"] = "smooth_l1"
 
 
+class V2VNetConfig(Section):
+    """V2VNet's message passing (``collaboration: v2vnet``, :mod:`rsdfm.baselines.v2vnet`): ``rounds``
+    K of full-map exchange, each one message per UAV (OpenCOOD's ``num_iteration``: 2)."""
+
+    rounds: int = Field(2, ge=1)
+
+
+class V2XViTConfig(Section):
+    """V2X-ViT's fusion transformer (``collaboration: v2xvit``, :mod:`rsdfm.baselines.v2xvit`).
+
+    ``blocks``: encoder layers, each per-cell multi-agent attention then multi-scale window attention
+    then an MLP; ``num_heads`` heads of each attention; ``windows``: the window sizes (cells) of the
+    multi-scale branches; ``mlp_ratio``: hidden width of the MLP over ``channels``; ``compression``: the
+    sender divides the channels by this before sending (V2X-ViT's channel compressor; 1: none).
+    """
+
+    blocks: int = Field(3, ge=1)
+    num_heads: int = Field(4, ge=1)
+    windows: tuple[int, ...] = Field((4, 8, 16), min_length=1)
+    mlp_ratio: float = Field(2.0, gt=0)
+    compression: int = Field(1, ge=1)
+
+    @field_validator("windows")
+    @classmethod
+    def _positive_windows(cls, windows: tuple[int, ...]) -> tuple[int, ...]:
+        if min(windows) < 1:
+            raise ValueError(f"window sizes must be ≥ 1, got {list(windows)}")
+        return windows
+
+
+class HandshakeConfig(Section):
+    """The query/key handshake of Who2com (``collaboration: who2com``, :mod:`rsdfm.baselines.who2com`):
+    the sizes of the query vector every UAV broadcasts and of the key every UAV answers with (the
+    originals' 32 and 1024)."""
+
+    query_size: int = Field(32, gt=0)
+    key_size: int = Field(1024, gt=0)
+
+
+class When2comConfig(HandshakeConfig):
+    """When2com's handshake (``collaboration: when2com``, :mod:`rsdfm.baselines.when2com`), and the
+    ``threshold`` an attention weight must pass, at evaluation, for its peer's map to be requested
+    (the original's activated inference: 0.2)."""
+
+    threshold: float = Field(0.2, ge=0, lt=1)
+
+
+#: What a model's UAVs send, how, and how they fuse it: RS-DFM's own HLFDC exchange and pixel-weighted
+#: fusion, or a baseline of :mod:`rsdfm.baselines` on the same encoder, GBG and heads.
+Collaboration = Literal["rsdfm", "v2vnet", "v2xvit", "when2com", "who2com"]
+
+
 class ModelConfig(Section):
     """The network. ``tasks``: the heads it carries, is trained and evaluated on (``det``: detection,
     always; ``seg``: instance segmentation; ``pred``: prediction, which needs ``seg`` for the present
     instances it carries into the future); the dataset builds the targets of these tasks only. ``head``,
-    ``seg``, ``pred``: the settings of each task's head (a disabled task's section is unused)."""
+    ``seg``, ``pred``: the settings of each task's head (a disabled task's section is unused).
+
+    ``collaboration``: how the UAVs collaborate (:data:`Collaboration`); ``hlfdc`` configures RS-DFM's
+    own, ``v2vnet``, ``v2xvit``, ``when2com`` and ``who2com`` the baselines' (each unused unless chosen).
+    """
 
     channels: int = Field(64, gt=0)
     tasks: tuple[Task, ...] = ("det",)
+    collaboration: Collaboration = "rsdfm"
     encoder: EncoderConfig = EncoderConfig()
     gbg: GbgConfig = GbgConfig()
     hlfdc: HlfdcConfig = HlfdcConfig()
+    v2vnet: V2VNetConfig = V2VNetConfig()
+    v2xvit: V2XViTConfig = V2XViTConfig()
+    when2com: When2comConfig = When2comConfig()
+    who2com: HandshakeConfig = HandshakeConfig()
     head: HeadConfig = HeadConfig()
     seg: InstanceHeadConfig = InstanceHeadConfig()
     pred: PredictionHeadConfig = PredictionHeadConfig()
@@ -191,6 +252,17 @@ class ModelConfig(Section):
             raise ValueError(
                 f"hlfdc.num_heads={self.hlfdc.num_heads} must divide channels / 2 = {self.channels // 2}"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _v2xvit_widths(self) -> Self:
+        if self.collaboration != "v2xvit":
+            return self
+        vit = self.v2xvit
+        if self.channels % vit.num_heads:
+            raise ValueError(f"v2xvit.num_heads={vit.num_heads} must divide channels = {self.channels}")
+        if self.channels % vit.compression:
+            raise ValueError(f"v2xvit.compression={vit.compression} must divide channels = {self.channels}")
         return self
 
 

@@ -116,23 +116,28 @@ def send(
         messages.append(data)
         for name, value in received.items():
             decoded[name].append(value)
-    return Sent(messages=messages, decoded={name: torch.stack(values) for name, values in decoded.items()})
+    # With no sender (V = 0) the inputs themselves are the empty stacks.
+    stacked = {name: torch.stack(values) if values else tensors[name] for name, values in decoded.items()}
+    return Sent(messages=messages, decoded=stacked)
 
 
 @dataclass
 class CrateExchange:
     """The exchange of a batch of B frames of N UAVs: every UAV sends its maps through the crate to the
-    N − 1 other UAVs of its frame, which warp them into their own ground frames.
+    N − 1 other UAVs of its frame (or to those a call names), which warp them into their own ground frames.
 
-    UAV i of frame b (row b·N + i of the maps) sends one message with sender id i, carrying its ground
-    pose, ``altitude[b, i]``, ``seq`` and ``stamp_ns``. Each call appends the size of every message it
-    sent to ``message_bytes`` (in row order) and sets ``floats_per_message``.
+    UAV i of frame b (row b·N + i of the maps) sends one message per call with sender id i, carrying its
+    ground pose, ``altitude[b, i]``, ``seq`` and ``stamp_ns``; a method of several rounds or a handshake
+    calls once per message. Each call appends the size of every message it encoded to ``message_bytes``
+    (in row order), adds it to ``link_bytes`` on every link it travelled, and sets ``floats_per_message``.
 
     Attributes:
         altitude: ``[B, N]`` camera heights above ground written into the headers.
         quant: wire dtype of the maps (f32, f16, int8; straight-through gradient when quantised).
         seq, stamp_ns: the frame sequence and timestamp written into the headers.
         message_bytes: wire size of every message sent so far.
+        link_bytes: ``[B, N, N]`` int64, the bytes sent so far from UAV i to UAV j of frame b at
+            ``[b, i, j]`` (zero on the diagonal).
         floats_per_message: floats of one message's maps as sent (before quantisation).
     """
 
@@ -141,7 +146,24 @@ class CrateExchange:
     seq: int = 0
     stamp_ns: int = 0
     message_bytes: list[int] = field(default_factory=list, init=False)
+    link_bytes: Tensor = field(init=False)
     floats_per_message: int = field(default=0, init=False)
+
+    def __post_init__(self) -> None:
+        batch, uavs = self.altitude.shape
+        self.link_bytes = torch.zeros(batch, uavs, uavs, dtype=torch.int64)
+
+    @property
+    def links(self) -> int:
+        """The directed links of the batch: N · (N − 1) per frame."""
+        batch, uavs = self.altitude.shape
+        return batch * uavs * (uavs - 1)
+
+    @property
+    def bytes_per_link(self) -> float:
+        """Mean bytes one sender put on one link per frame (every round and handshake so far); 0.0 for
+        frames of one UAV, which have no link."""
+        return int(self.link_bytes.sum()) / self.links if self.links else 0.0
 
     def for_frame(self, altitude: Tensor) -> CrateExchange:
         """The exchange of another frame of the same batch (e.g. a past keyframe's): the same wire dtype,
@@ -149,43 +171,84 @@ class CrateExchange:
         return CrateExchange(altitude, quant=self.quant)
 
     def __call__(
-        self, maps: dict[str, Tensor], ground_pose: Tensor, grid: BevGrid, window: int
+        self,
+        maps: dict[str, Tensor],
+        ground_pose: Tensor,
+        grid: BevGrid,
+        window: int,
+        *,
+        receivers: Tensor | None = None,
+        warp: bool = True,
     ) -> list[dict[str, Tensor]]:
         """Send every UAV's ``maps`` (name → ``[B·N, C_k, Y_k, X_k]`` in its ground frame, on ``grid``
         and its window-``window`` coarse grid) from ``ground_pose [B, N, 3]``; return what the egos fuse.
 
-        Returns N − 1 messages: entry s − 1 maps each name to ``[B·N, C_k, Y_k, X_k]`` whose row b·N + i
-        is what UAV (i + s) mod N of frame b sent, warped into UAV i's ground frame.
+        Args:
+            receivers: ``[B, N, N]`` bool, ``[b, i, j]``: UAV i of frame b sends to UAV j (unicast); None
+                sends to every peer. A UAV that sends to nobody encodes nothing and is charged nothing.
+            warp: False for tensors that are not BEV maps (e.g. a handshake's ``query [B·N, D]``): they
+                reach the receivers as decoded, in no frame.
+
+        Returns N − 1 messages: entry s − 1 maps each name to ``[B·N, C_k, …]`` whose row b·N + i is what
+        UAV (i + s) mod N of frame b sent, warped into UAV i's ground frame; zeros where it sent nothing
+        to UAV i.
         """
         batch, uavs = ground_pose.shape[:2]
         flat_pose = ground_pose.reshape(-1, 3)
+        links = self._links(receivers, batch, uavs)
+        rows = links.any(dim=2).flatten().nonzero().flatten()  # the UAVs that send anything
         sent = send(
-            maps,
-            senders=[i for _ in range(batch) for i in range(uavs)],
-            ground_pose=flat_pose,
-            altitude=self.altitude.reshape(-1),
+            {name: tensor[rows] for name, tensor in maps.items()},
+            senders=[int(row) % uavs for row in rows],
+            ground_pose=flat_pose[rows],
+            altitude=self.altitude.reshape(-1)[rows],
             grid=grid,
             window=window,
             seq=self.seq,
             stamp_ns=self.stamp_ns,
             quant=self.quant,
         )
+        sizes = torch.zeros(batch * uavs, dtype=torch.int64)
+        sizes[rows] = torch.tensor([len(m) for m in sent.messages], dtype=torch.int64)
+        self.link_bytes += links * sizes.view(batch, uavs, 1)
         self.message_bytes += [len(m) for m in sent.messages]
         self.floats_per_message = sum(t[0].numel() for t in maps.values())
+        decoded = {name: _scatter_rows(values, rows, batch * uavs) for name, values in sent.decoded.items()}
         received = []
         for shift in range(1, uavs):
             # Peer `shift` of ego (b, i) is UAV (i + shift) mod N of the same frame.
             peer = torch.tensor([b * uavs + (i + shift) % uavs for b in range(batch) for i in range(uavs)])
-            received.append(
-                warp_to_receivers(
-                    {name: decoded[peer] for name, decoded in sent.decoded.items()},
-                    flat_pose[peer],
-                    flat_pose,
-                    grid,
-                    window,
-                )
-            )
+            delivered = links.flatten()[peer * uavs + torch.arange(batch * uavs) % uavs]
+            message = {name: _keep_rows(values[peer], delivered) for name, values in decoded.items()}
+            if warp:
+                message = warp_to_receivers(message, flat_pose[peer], flat_pose, grid, window)
+            received.append(message)
         return received
+
+    def _links(self, receivers: Tensor | None, batch: int, uavs: int) -> Tensor:
+        """``[B, N, N]`` bool: which UAV sends to which in one call (never to itself)."""
+        others = ~torch.eye(uavs, dtype=torch.bool).expand(batch, uavs, uavs)
+        if receivers is None:
+            return others
+        if receivers.shape != (batch, uavs, uavs):
+            raise ValueError(f"receivers must be [{batch}, {uavs}, {uavs}], got {list(receivers.shape)}")
+        return receivers.bool().cpu() & others
+
+
+def _scatter_rows(values: Tensor, rows: Tensor, total: int) -> Tensor:
+    """``[R, …]`` values of ``rows`` placed in ``[total, …]`` zeros (nothing was sent from the others)."""
+    if len(rows) == total:
+        return values
+    placed = values.new_zeros(total, *values.shape[1:])
+    placed[rows.to(values.device)] = values
+    return placed
+
+
+def _keep_rows(values: Tensor, kept: Tensor) -> Tensor:
+    """``values [P, …]`` with the rows where ``kept [P]`` is False zeroed (messages not delivered)."""
+    if bool(kept.all()):
+        return values
+    return values * kept.to(values.device, values.dtype).view(-1, *[1] * (values.dim() - 1))
 
 
 def warp_to_receivers(

@@ -1,9 +1,11 @@
 """RS-DFM: the stages composed, one UAV at a time (a live session) or a batch of frames (training, eval).
 
-Per UAV: ``encode_view`` (Swin + neck → GBG → F_bev in its ground frame) → ``compress`` (HLFDC) →
+Per UAV: ``encode_view`` (Swin + neck → GBG → F_bev in its ground frame) → the collaboration
+(:mod:`rsdfm.models.collaboration`, ``model.collaboration``): for RS-DFM's own, ``compress`` (HLFDC) →
 the crate (:mod:`rsdfm.models.exchange`) → every peer warps the message into its own frame → ``fuse``
 (the ego's own features with each peer's F_col) → ``heads`` → ``decode_*``. Every UAV is an ego in turn;
-``no_collab`` is the same network with the peers' messages withheld.
+``no_collab`` is the same network with the peers' messages withheld. A baseline (:mod:`rsdfm.baselines`)
+is the same network with another collaboration module: what it sends, how, and how it fuses.
 
 The heads are the run's tasks (``model.tasks``), all on the same fused BEV: ``det`` (always) and ``seg``
 on the present keyframe's F_fused (:meth:`RSDFM.heads`), ``pred`` on the ego's F_fused of the last
@@ -24,16 +26,20 @@ from torch import Tensor, nn
 from rsdfm.config import ModelConfig, RunConfig
 from rsdfm.data.config import CLASSES, DataConfig, GridConfig, Task
 from rsdfm.data.sample import PastFrames
+from rsdfm.errors import UsageError
+from rsdfm.models.collaboration import BroadcastCollaboration, build_collaboration
 from rsdfm.models.encoder import ImageEncoder
 from rsdfm.models.exchange import CrateExchange
-from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.gbg import GeneralizedBevGeneration
 from rsdfm.models.heads.detection import CenterHead, decode_detections
 from rsdfm.models.heads.prediction import PredictionHead, warp_to_present
 from rsdfm.models.heads.segmentation import InstanceHead, Instances
-from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler, collaborative_features
 
+# The modes of a forward pass: each ego alone, and with its model's collaboration (RS-DFM's or a
+# baseline's: ``rsdfm`` names the collaborative mode whichever method the model runs).
 MODES = ("no_collab", "rsdfm")
+# Where RS-DFM's exchange modules lived before they moved into ``collaboration`` (the shipped checkpoint).
+LEGACY_COLLABORATION_MODULES = ("hlfdc.", "upsampler.", "fusion.")
 
 
 def task_outputs(outputs: dict[str, Tensor], task: Task) -> dict[str, Tensor]:
@@ -62,10 +68,9 @@ class RSDFM(nn.Module):
         self.gbg = GeneralizedBevGeneration(
             config.encoder.neck_channels, config.channels, config.gbg, grid, self.encoder.stride
         )
-        half = config.channels // 2
-        self.hlfdc = HlfdcEncoder(config.channels, config.hlfdc) if config.hlfdc.enabled else None
-        self.upsampler = LowFrequencyUpsampler(half, config.hlfdc.window) if config.hlfdc.enabled else None
-        self.fusion = PixelWeightedFusion(config.channels)
+        # Registered where RS-DFM's HLFDC and fusion were, so that the parameters keep their order.
+        self.collaboration = build_collaboration(config, self.grid)
+        self.register_load_state_dict_pre_hook(_move_legacy_collaboration_keys)
         self.head = CenterHead(config.channels, len(CLASSES), config.head)
         self.instance_head = (
             InstanceHead(config.channels, len(data.segmentation_classes), **dict(config.seg))
@@ -80,8 +85,8 @@ class RSDFM(nn.Module):
 
     @property
     def window(self) -> int:
-        """The HLFDC window M written into each message (1 when the full BEV is sent)."""
-        return self.config.hlfdc.window if self.hlfdc is not None else 1
+        """The HLFDC window M written into each message (1 when no map is pooled)."""
+        return self.collaboration.window
 
     # --- the stages, one call per UAV in a session ---------------------------------------------------
 
@@ -94,17 +99,9 @@ class RSDFM(nn.Module):
         return self.gbg(features, intrinsics, cam_to_world, ground_pose)
 
     def compress(self, bev: Tensor) -> dict[str, Tensor]:
-        """``F_bev [B, C, Y, X]`` → the maps to send: ``high [B, C/2, Y, X]`` and ``low [B, C/2, Y/M, X/M]``
-        (or ``full [B, C, Y, X]`` with HLFDC off)."""
-        return self.hlfdc(bev) if self.hlfdc is not None else {"full": bev}
-
-    def ego_candidate(self, bev_ego: Tensor, own_message: dict[str, Tensor] | None = None) -> Tensor:
-        """What the ego contributes to the fusion (``hlfdc.ego_candidate``): ``F_bev_ego`` itself, or its
-        own ``F_col`` from ``own_message`` (its :meth:`compress` output, computed here if not given)."""
-        if self.hlfdc is None or self.config.hlfdc.ego_candidate == "bev":
-            return bev_ego
-        message = own_message if own_message is not None else self.compress(bev_ego)
-        return collaborative_features(message, self.upsampler)
+        """``F_bev [B, C, Y, X]`` → the maps one UAV sends its peers: for RS-DFM ``high [B, C/2, Y, X]``
+        and ``low [B, C/2, Y/M, X/M]`` (or ``full [B, C, Y, X]`` with HLFDC off)."""
+        return self._broadcast().compress(bev)
 
     def fuse(
         self,
@@ -112,9 +109,18 @@ class RSDFM(nn.Module):
         received: list[dict[str, Tensor]],
         own_message: dict[str, Tensor] | None = None,
     ) -> Tensor:
-        """``F_bev_ego [B, C, Y, X]`` and peers' messages already warped into the ego frame → ``F_fused``."""
-        collaborators = [collaborative_features(message, self.upsampler) for message in received]
-        return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own_message), *collaborators])
+        """``F_bev_ego [B, C, Y, X]`` and peers' messages already warped into the ego frame → ``F_fused``
+        (``own_message``: the ego's own :meth:`compress` output, if computed)."""
+        return self._broadcast().fuse(bev_ego, received, own_message)
+
+    def _broadcast(self) -> BroadcastCollaboration:
+        """The collaboration, if it sends one message per UAV per frame (what one UAV at a time runs)."""
+        if not isinstance(self.collaboration, BroadcastCollaboration):
+            raise UsageError(
+                f"model.collaboration {self.config.collaboration!r} exchanges more than one message per "
+                "frame; it runs on batches of frames (training, evaluation), not one UAV at a time"
+            )
+        return self.collaboration
 
     def heads(self, fused: Tensor) -> dict[str, Tensor]:
         """The heads of one keyframe on ``F_fused [B, C, Y, X]``: detection, and with ``seg`` the instance
@@ -218,20 +224,14 @@ class RSDFM(nn.Module):
             cam_to_world.flatten(0, 1),
             ground_pose.flatten(0, 1),
         )
-        # The ego's own decoupled maps, when it fuses its own F_col (local: never on the wire).
-        fuses_own_col = self.hlfdc is not None and self.config.hlfdc.ego_candidate == "col"
-        own = self.compress(bev) if fuses_own_col else None
         fused: dict[str, Tensor] = {}
         if "rsdfm" in modes:
-            received: list[dict[str, Tensor]] = []
-            if images.shape[1] > 1:
-                if exchange is None:
-                    raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
-                compressed = own if own is not None else self.compress(bev)
-                received = exchange(compressed, ground_pose, self.grid, self.window)
-            fused["rsdfm"] = self.fuse(bev, received, own)
+            alone = images.shape[1] == 1
+            if not alone and exchange is None:
+                raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
+            fused["rsdfm"] = self.collaboration(bev, ground_pose, None if alone else exchange)
         if "no_collab" in modes:
-            fused["no_collab"] = self.fuse(bev, [], own)
+            fused["no_collab"] = self.collaboration(bev, ground_pose, None)
         return fused
 
     @torch.no_grad()
@@ -291,6 +291,15 @@ class RSDFM(nn.Module):
         return history
 
 
+def _move_legacy_collaboration_keys(module: nn.Module, state_dict: dict[str, Tensor], prefix: str, *_: object) -> None:
+    """Load-time hook: a state dict saved before the collaboration modules existed (``hlfdc.*``,
+    ``upsampler.*``, ``fusion.*`` on the model itself) names the same weights ``collaboration.*``."""
+    for key in list(state_dict):
+        local = key[len(prefix) :] if key.startswith(prefix) else ""
+        if local.startswith(LEGACY_COLLABORATION_MODULES):
+            state_dict[f"{prefix}collaboration.{local}"] = state_dict.pop(key)
+
+
 def build_model(config: RunConfig) -> RSDFM:
-    """The RS-DFM network of a run config (weights initialised, none loaded)."""
+    """The network of a run config, with the collaboration it names (weights initialised, none loaded)."""
     return RSDFM(config.model, config.grid, config.data)

@@ -1,0 +1,139 @@
+"""What the UAVs send each other, how it is exchanged, and how each ego fuses it: one module per method.
+
+A :class:`Collaboration` takes every UAV's ``F_bev`` in its own ground frame and returns every ego's
+``F_fused`` in the same place; the encoder, GBG, heads, prediction history, trainer, evaluation and
+sessions around it are the same whichever method it is. Everything one UAV learns from another crosses
+``exchange`` (:class:`~rsdfm.models.exchange.CrateExchange`): encoded messages, whose bytes it counts.
+Without an exchange the messages are withheld: each ego fuses its own features alone (``no_collab``).
+
+RS-DFM's own (:class:`RsdfmCollaboration`: HLFDC, the crate, pixel-weighted fusion) is built in; the
+baselines of :mod:`rsdfm.baselines` add theirs to :data:`COLLABORATIONS` under the name
+``model.collaboration`` gives them (models never import baselines: they register themselves, and whoever
+builds their models imports them first, as ``rsdfm.train`` does).
+
+A method that sends one message per UAV per frame to every peer is a :class:`BroadcastCollaboration`:
+``compress`` (what is sent) and ``fuse`` (the ego's features with the warped messages). A live session,
+which runs one UAV at a time, runs only these.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from torch import Tensor, nn
+
+from rsdfm.config import ModelConfig
+from rsdfm.errors import UsageError
+from rsdfm.geometry import BevGrid
+from rsdfm.models.fusion import PixelWeightedFusion
+from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler, collaborative_features
+
+if TYPE_CHECKING:
+    from rsdfm.models.exchange import CrateExchange
+
+
+class Collaboration(nn.Module, ABC):
+    """Every ego's fused BEV from every UAV's own, through the exchange.
+
+    Attributes:
+        grid: the BEV grid of the maps, the same in every UAV's ground frame.
+        window: the HLFDC window M written into each message header (1 unless a map is pooled).
+    """
+
+    window: int = 1
+
+    def __init__(self, grid: BevGrid) -> None:
+        super().__init__()
+        self.grid = grid
+
+    @abstractmethod
+    def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
+        """``F_bev [B·N, C, Y, X]`` of B frames of N UAVs (row b·N + i: UAV i of frame b, in its ground
+        frame at ``ground_pose [B, N, 3]``) → ``F_fused [B·N, C, Y, X]`` of each ego in its own ground
+        frame. ``exchange`` None withholds every message: each ego's features alone."""
+
+
+class BroadcastCollaboration(Collaboration):
+    """One message per UAV per frame, the same to every peer: :meth:`compress` it, send it through the
+    exchange (warped into each receiver's frame), and :meth:`fuse` each ego's features with what arrived."""
+
+    @abstractmethod
+    def compress(self, bev: Tensor) -> dict[str, Tensor]:
+        """``F_bev [B, C, Y, X]`` → the named maps to send, in the sender's ground frame."""
+
+    @abstractmethod
+    def fuse(
+        self, bev_ego: Tensor, received: list[dict[str, Tensor]], own: dict[str, Tensor] | None = None
+    ) -> Tensor:
+        """``F_bev_ego [B, C, Y, X]`` and the peers' messages already warped into the ego frame (one
+        mapping per peer) → ``F_fused``. ``own``: the ego's own :meth:`compress` output, if computed."""
+
+    def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
+        if exchange is None:
+            return self.fuse(bev, [])
+        sent = self.compress(bev)
+        return self.fuse(bev, exchange(sent, ground_pose, self.grid, self.window), sent)
+
+
+class RsdfmCollaboration(BroadcastCollaboration):
+    """RS-DFM's: HLFDC's ``high``/``low`` (or the ``full`` BEV with HLFDC off) to every peer, fused
+    pixel-wise with the ego's own candidate (paper eqs. 4–11)."""
+
+    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+        super().__init__(grid)
+        # The ego fuses its own F_col (computed locally, never sent) instead of its F_bev.
+        self.fuses_own_col = config.hlfdc.enabled and config.hlfdc.ego_candidate == "col"
+        half = config.channels // 2
+        self.hlfdc = HlfdcEncoder(config.channels, config.hlfdc) if config.hlfdc.enabled else None
+        self.upsampler = LowFrequencyUpsampler(half, config.hlfdc.window) if config.hlfdc.enabled else None
+        self.fusion = PixelWeightedFusion(config.channels)
+        self.window = config.hlfdc.window if config.hlfdc.enabled else 1
+
+    def compress(self, bev: Tensor) -> dict[str, Tensor]:
+        """``F_bev [B, C, Y, X]`` → ``high [B, C/2, Y, X]`` and ``low [B, C/2, Y/M, X/M]`` (or
+        ``full [B, C, Y, X]`` with HLFDC off)."""
+        return self.hlfdc(bev) if self.hlfdc is not None else {"full": bev}
+
+    def ego_candidate(self, bev_ego: Tensor, own: dict[str, Tensor] | None = None) -> Tensor:
+        """What the ego contributes to the fusion (``hlfdc.ego_candidate``): ``F_bev_ego`` itself, or its
+        own ``F_col`` from ``own`` (its :meth:`compress` output, computed here if not given)."""
+        if not self.fuses_own_col:
+            return bev_ego
+        message = own if own is not None else self.compress(bev_ego)
+        return collaborative_features(message, self.upsampler)
+
+    def fuse(
+        self, bev_ego: Tensor, received: list[dict[str, Tensor]], own: dict[str, Tensor] | None = None
+    ) -> Tensor:
+        collaborators = [collaborative_features(message, self.upsampler) for message in received]
+        return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own), *collaborators])
+
+
+#: ``model.collaboration`` name → the factory of its module (from the model config and the BEV grid).
+CollaborationFactory = Callable[[ModelConfig, BevGrid], Collaboration]
+COLLABORATIONS: dict[str, CollaborationFactory] = {"rsdfm": RsdfmCollaboration}
+
+
+def register_collaboration(name: str, factory: CollaborationFactory) -> None:
+    """Make ``model.collaboration: name`` build ``factory(config.model, grid)`` (once per name)."""
+    if COLLABORATIONS.get(name, factory) is not factory:
+        raise ValueError(f"collaboration {name!r} is already registered")
+    COLLABORATIONS[name] = factory
+
+
+def build_collaboration(config: ModelConfig, grid: BevGrid) -> Collaboration:
+    """The collaboration module ``config.collaboration`` names.
+
+    Raises:
+        UsageError: no module registered that name (a baseline's registers when ``rsdfm.baselines`` is
+            imported).
+    """
+    factory = COLLABORATIONS.get(config.collaboration)
+    if factory is None:
+        raise UsageError(
+            f"model.collaboration {config.collaboration!r} is a baseline of rsdfm.baselines, which this "
+            "process has not imported (rsdfm train and eval do; live sessions run RS-DFM only)"
+        )
+    return factory(config, grid)
