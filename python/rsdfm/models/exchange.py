@@ -186,7 +186,7 @@ class CrateExchange:
         Args:
             receivers: ``[B, N, N]`` bool, ``[b, i, j]``: UAV i of frame b sends to UAV j (unicast); None
                 sends to every peer. A UAV that sends to nobody encodes nothing and is charged nothing.
-            warp: False for tensors that are not BEV maps (e.g. a handshake's ``query [B·N, D]``): they
+            warp: False for tensors that are not BEV maps (e.g. a handshake's ``query [B·N, D, 1, 1]``): they
                 reach the receivers as decoded, in no frame.
 
         Returns N − 1 messages: entry s − 1 maps each name to ``[B·N, C_k, …]`` whose row b·N + i is what
