@@ -31,8 +31,9 @@ ALLOWED: dict[str, set[str]] = {
     "sim": BASE | {"geometry", "data"},
     "models": BASE | {"geometry", "config", "data", "codec", "runtime"},
     "runtime": BASE,
-    "train": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
-    "baselines": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "train"},
+    # The trainer builds and trains any collaboration, so it registers the baselines, which sit on models.
+    "train": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "baselines"},
+    "baselines": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
     "session": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
     "bench": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
     "swarm": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},

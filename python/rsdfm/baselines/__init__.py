@@ -2,15 +2,16 @@
 
 Each module is one method's :class:`~rsdfm.models.collaboration.Collaboration`: what its UAVs send, how
 (every message encoded by the crate and charged by its bytes, every round and handshake included), and
-how each ego fuses it. Importing this package registers them under their ``model.collaboration`` names,
-so that ``build_model`` and checkpoints rebuild them; ``rsdfm.train`` imports it.
+how each ego fuses it. :func:`register_baselines` adds them to the models' registry under their
+``model.collaboration`` names, so that ``build_model`` and checkpoints rebuild them (``rsdfm train`` and
+``rsdfm eval`` call it; the models layer never imports this one).
 
 | name | module | sends, per frame and link |
 |---|---|---|
 | ``v2vnet`` | :mod:`~rsdfm.baselines.v2vnet` | K full state maps (K rounds) |
 | ``v2xvit`` | :mod:`~rsdfm.baselines.v2xvit` | one full map (C / r channels) |
-| ``when2com`` | :mod:`~rsdfm.baselines.when2com` | query, key; a request and a full map if the weight passes |
-| ``who2com`` | :mod:`~rsdfm.baselines.who2com` | query, key; a request and a full map to one partner only |
+| ``when2com`` | :mod:`~rsdfm.baselines.when2com` | query, key; a request, a full map if the weight passes |
+| ``who2com`` | :mod:`~rsdfm.baselines.who2com` | query, key; a request, a full map to one partner only |
 """
 
 from rsdfm.baselines.v2vnet import V2VNet
@@ -20,7 +21,12 @@ from rsdfm.baselines.who2com import Who2com
 from rsdfm.models.collaboration import register_collaboration
 
 BASELINES = {"v2vnet": V2VNet, "v2xvit": V2XViT, "when2com": When2com, "who2com": Who2com}
-for _name, _module in BASELINES.items():
-    register_collaboration(_name, _module)
 
-__all__ = ["BASELINES", "V2VNet", "V2XViT", "When2com", "Who2com"]
+
+def register_baselines() -> None:
+    """Make every baseline's ``model.collaboration`` name buildable (again: a no-op)."""
+    for name, module in BASELINES.items():
+        register_collaboration(name, module)
+
+
+__all__ = ["BASELINES", "V2VNet", "V2XViT", "When2com", "Who2com", "register_baselines"]

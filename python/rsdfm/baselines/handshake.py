@@ -49,8 +49,8 @@ class QueryKeyGenerator(nn.Module):
             layers.append(nn.ReLU(inplace=True))
         self.trunk = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(POOLED), nn.Flatten())
         features = channels * POOLED * POOLED
-        self.query = nn.Sequential(nn.Linear(features, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, config.query_size))
-        self.key = nn.Sequential(nn.Linear(features, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, config.key_size))
+        self.query = _mlp(features, config.query_size)
+        self.key = _mlp(features, config.key_size)
 
     def forward(self, bev: Tensor) -> tuple[Tensor, Tensor]:
         trunk = self.trunk(bev)
@@ -75,7 +75,9 @@ class Handshake(nn.Module):
         keys = torch.cat([key[:, None], stack_peers(answers, "key").flatten(2)], dim=1)  # [B·N, N, Dk]
         return torch.einsum("ead,ed->ea", keys, self.match(query))
 
-    def request_maps(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange, requested: Tensor) -> Tensor:
+    def request_maps(
+        self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange, requested: Tensor
+    ) -> Tensor:
         """Each ego asks the peers it ``requested [B·N, N − 1]`` (bool, shift order) for their maps;
         returns ``[B·N, N − 1, C, Y, X]``, the requested peers' ``F_bev`` in each ego's ground frame,
         zeros from the others (which send nothing)."""
@@ -85,3 +87,7 @@ class Handshake(nn.Module):
         exchange(flag, ground_pose, self.grid, 1, receivers=asks, warp=False)
         received = exchange({"full": bev}, ground_pose, self.grid, 1, receivers=asks.transpose(1, 2))
         return stack_peers(received, "full")
+
+
+def _mlp(features: int, size: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(features, HIDDEN), nn.ReLU(inplace=True), nn.Linear(HIDDEN, size))

@@ -4,10 +4,11 @@ Grouping", CVPR 2020) as a collaboration on RS-DFM's encoder, GBG and heads.
 Faithful: the query/key handshake with the original's general attention ``k_j · W q_i`` over every
 agent, the ego itself included (:mod:`rsdfm.baselines.handshake`); softmax weights over the agents;
 ``F_fused = Σ_j a_ij F_j`` with each peer's map warped into the ego frame. Training uses every agent's
-map with its soft weight (every peer whose weight is not zero is asked); evaluation is the original's *activated* inference:
-weights at or below ``model.when2com.threshold`` (0.2) are zeroed, the ego's own included, the others
-not renormalised, and only the peers that pass are asked for their maps, so only those are sent and
-charged. The original's +0.001 on the self weight (a tie-break toward staying silent) is kept.
+map with its soft weight (every peer whose weight is not zero is asked); evaluation is the original's
+*activated* inference: weights at or below ``model.when2com.threshold`` (0.2) are zeroed, the ego's own
+included, the others not renormalised, and only the peers that pass are asked for their maps, so only
+those are sent and charged. The original's +0.001 on the self weight (a tie-break toward staying
+silent) is kept.
 
 Simplified: the query and key generators read a pooled ``F_bev`` (see the handshake); the fused map
 goes straight to our heads (the original decodes it with its U-Net decoder); no sparsemax variant.

@@ -8,8 +8,8 @@ Without an exchange the messages are withheld: each ego fuses its own features a
 
 RS-DFM's own (:class:`RsdfmCollaboration`: HLFDC, the crate, pixel-weighted fusion) is built in; the
 baselines of :mod:`rsdfm.baselines` add theirs to :data:`COLLABORATIONS` under the name
-``model.collaboration`` gives them (models never import baselines: they register themselves, and whoever
-builds their models imports them first, as ``rsdfm.train`` does).
+``model.collaboration`` gives them (models never import baselines: ``register_baselines`` registers
+them, and whoever builds their models calls it first, as ``rsdfm.train`` does).
 
 A method that sends one message per UAV per frame to every peer is a :class:`BroadcastCollaboration`:
 ``compress`` (what is sent) and ``fuse`` (the ego's features with the warped messages). A live session,
@@ -127,13 +127,13 @@ def build_collaboration(config: ModelConfig, grid: BevGrid) -> Collaboration:
     """The collaboration module ``config.collaboration`` names.
 
     Raises:
-        UsageError: no module registered that name (a baseline's registers when ``rsdfm.baselines`` is
-            imported).
+        UsageError: no module registered that name (the baselines are registered by
+            ``rsdfm.baselines.register_baselines``).
     """
     factory = COLLABORATIONS.get(config.collaboration)
     if factory is None:
         raise UsageError(
-            f"model.collaboration {config.collaboration!r} is a baseline of rsdfm.baselines, which this "
-            "process has not imported (rsdfm train and eval do; live sessions run RS-DFM only)"
+            f"model.collaboration {config.collaboration!r} is a baseline that this process has not "
+            "registered (rsdfm.baselines.register_baselines: rsdfm train and eval do, sessions do not)"
         )
     return factory(config, grid)

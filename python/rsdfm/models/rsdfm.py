@@ -291,7 +291,9 @@ class RSDFM(nn.Module):
         return history
 
 
-def _move_legacy_collaboration_keys(module: nn.Module, state_dict: dict[str, Tensor], prefix: str, *_: object) -> None:
+def _move_legacy_collaboration_keys(
+    module: nn.Module, state_dict: dict[str, Tensor], prefix: str, *_: object
+) -> None:
     """Load-time hook: a state dict saved before the collaboration modules existed (``hlfdc.*``,
     ``upsampler.*``, ``fusion.*`` on the model itself) names the same weights ``collaboration.*``."""
     for key in list(state_dict):

@@ -83,6 +83,7 @@ def run_train(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     import torch
 
+    from rsdfm.baselines import register_baselines
     from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
     from rsdfm.models.checkpoint import model_from_checkpoint
@@ -90,6 +91,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
+    register_baselines()
     model, config, checkpoint = model_from_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))

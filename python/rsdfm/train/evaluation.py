@@ -119,6 +119,7 @@ def evaluate(
     frames: dict[str, list[EgoFrame]] = {mode: [] for mode in MODES}
     scores = {mode: TaskScores(config) for mode in MODES}
     message_bytes: list[int] = []
+    link_bytes, links = 0, 0  # every byte on every directed link, rounds and handshakes included
     ratios: list[float] = []
     full_bev_floats = config.model.channels * model.grid.height * model.grid.width
     total = len(loader) if max_batches is None else min(max_batches, len(loader))
@@ -128,6 +129,7 @@ def evaluate(
         exchange = CrateExchange(batch.altitude)
         heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
         message_bytes += exchange.message_bytes
+        link_bytes, links = link_bytes + int(exchange.link_bytes.sum()), links + exchange.links
         if exchange.message_bytes:
             ratios.append(exchange.floats_per_message / full_bev_floats)
         gt_boxes, gt_labels = ego_ground_truth(batch, model.grid)
@@ -163,6 +165,8 @@ def evaluate(
         "methods": methods,
         "transmission_ratio": statistics.fmean(ratios) if ratios else None,
         "wire_bytes_per_message": statistics.fmean(message_bytes) if message_bytes else None,
+        # Mean bytes one sender puts on one link per frame (= the above for one message per frame).
+        "bytes_per_message": link_bytes / links if links else None,
         "full_bev_fp32_bytes": 4 * full_bev_floats,
         "num_ego_frames": len(frames["rsdfm"]),
     }
