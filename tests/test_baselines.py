@@ -20,7 +20,7 @@ from rsdfm.errors import UsageError
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.models.collaboration import COLLABORATIONS, build_collaboration
-from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.exchange import CrateExchange, receive
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler
 
@@ -121,18 +121,20 @@ def test_v2vnet_sends_one_full_state_map_per_round_on_every_link() -> None:
     torch.testing.assert_close(charged[3], 3 * charged[1])
 
 
-def test_v2xvit_sends_its_compressed_map_as_the_codec_encodes_it() -> None:
+def test_v2xvit_one_uav_at_a_time_through_its_encoded_messages_is_the_batched_path() -> None:
+    """V2X-ViT sends one message per frame, so a live UAV runs it: the messages encoded here one UAV at a
+    time are the bytes the batched exchange charged, and fusing them decoded gives the batched output."""
     config = tiny("v2xvit", "model.v2xvit.compression=2", "model.v2xvit.windows=[2, 4]")
     model = model_of(config)
     (images, intrinsics, cam_to_world, ground_pose), altitude = frame(config)
     exchange = CrateExchange(altitude)
     with torch.no_grad():
-        model(images, intrinsics, cam_to_world, ground_pose, modes=("rsdfm",), exchange=exchange)
-        sizes = []
-        for i in range(3):  # each UAV's message, computed and encoded here one UAV at a time
+        batched = model(images, intrinsics, cam_to_world, ground_pose, modes=("rsdfm",), exchange=exchange)
+        bevs, messages = [], []
+        for i in range(3):
             bev = model.encode_view(images[:, i], intrinsics[:, i], cam_to_world[:, i], ground_pose[:, i])
             sent = model.compress(bev)
-            assert sent["full"].shape == (1, config.model.channels // 2, *model.grid.shape)
+            assert set(sent) == {"full"} and sent["full"].shape == (1, 8, *model.grid.shape)  # C / 2
             header = codec.Header(
                 sender=i,
                 seq=0,
@@ -142,10 +144,25 @@ def test_v2xvit_sends_its_compressed_map_as_the_codec_encodes_it() -> None:
                 grid=model.grid.as_tuple(),
                 window=1,
             )
-            sizes.append(len(codec.encode({"full": sent["full"][0].numpy()}, header)))
-    expected = torch.tensor(sizes).view(3, 1) * off_diagonal(3).long()
-    torch.testing.assert_close(exchange.link_bytes[0], expected)
+            bevs.append(bev)
+            messages.append(codec.encode({"full": sent["full"][0].numpy()}, header))
+        for ego in range(3):
+            pose = ground_pose[0, ego].double().tolist()
+            received = [receive(messages[(ego + shift) % 3], pose) for shift in (1, 2)]
+            for name, maps in model.heads(model.fuse(bevs[ego], received)).items():
+                torch.testing.assert_close(maps[0], batched["rsdfm"][name][ego], atol=1e-4, rtol=1e-4)
+    sizes = [len(message) for message in messages]
     assert exchange.message_bytes == sizes
+    torch.testing.assert_close(
+        exchange.link_bytes[0], torch.tensor(sizes).view(3, 1) * off_diagonal(3).long()
+    )
+
+
+def test_a_method_of_several_messages_per_frame_does_not_run_one_uav_at_a_time() -> None:
+    model = model_of(tiny("v2vnet"))
+    bev = torch.zeros(1, 16, *model.grid.shape)
+    with pytest.raises(UsageError, match="more than one message per frame"):
+        model.compress(bev)
 
 
 def handshake_sizes(
