@@ -275,6 +275,10 @@ def test_unicast_encodes_and_charges_only_the_links_it_names(rng: np.random.Gene
         received[1]["full"][0], warp_tensor(maps[2], pose[0, 2], pose[0, 0], grid.as_tuple())
     )
     assert not received[0]["full"].any() and not received[1]["full"][1:].any()
+    # A call in which nobody asks for anything encodes nothing, charges nothing and delivers zeros.
+    nothing = exchange({"full": maps}, pose, grid, 1, receivers=torch.zeros_like(receivers))
+    assert exchange.message_bytes == [size] and int(exchange.link_bytes.sum()) == size
+    assert all(not message["full"].any() for message in nothing)
 
 
 def test_a_collaboration_nobody_registered_is_a_usage_error(monkeypatch: pytest.MonkeyPatch) -> None:
