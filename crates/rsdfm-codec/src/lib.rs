@@ -3,6 +3,8 @@
 //! - [`wire`]: the versioned collaboration message (header, tensor table, payload, CRC-32), specified
 //!   in the crate's `wire-format.md` ([`recording::COLLAB_SCHEMA_DATA`]);
 //! - [`quant`]: f32 / f16 / per-channel affine int8 tensor encodings;
+//! - [`discrete`]: u8 / u32 / bits tensor encodings (bytes, indices, booleans);
+//! - [`sparse`]: sparse maps, the cells of a BEV map that are sent and their values;
 //! - [`warp`]: the SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame and its
 //!   exact adjoint;
 //! - [`recording`]: MCAP session recordings (writer and a truncation-tolerant linear reader);
@@ -11,19 +13,23 @@
 //! The crate knows nothing of Python; `rsdfm-codec-py` wraps it as `rsdfm._codec`.
 
 pub mod auth;
+pub mod discrete;
 pub mod error;
 pub mod grid;
 pub mod quant;
 pub mod recording;
 mod simd;
+pub mod sparse;
 pub mod warp;
 pub mod wire;
 
+pub use discrete::TensorValues;
 pub use error::{AuthFailure, CodecError, Result};
 pub use grid::{Grid, Pose};
 pub use quant::Dtype;
+pub use sparse::SparseMap;
 pub use wire::{
-    decode, decode_header, decode_header_with_limits, decode_with_limits, encode, DecodeLimits,
-    DecodedMessage, DecodedTensor, EncodeOptions, Header, MessageInfo, TensorSpec, TensorView,
-    FORMAT_VERSION, MAGIC, MAX_ZSTD_LEVEL, MESSAGE_ENCODING,
+    decode, decode_header, decode_header_with_limits, decode_with_limits, encode, encode_tensors,
+    DecodeLimits, DecodedMessage, DecodedTensor, EncodeOptions, Header, MessageInfo, Tensor, TensorData,
+    TensorSpec, TensorView, FORMAT_VERSION, MAGIC, MAX_ZSTD_LEVEL, MESSAGE_ENCODING, MIN_FORMAT_VERSION,
 };

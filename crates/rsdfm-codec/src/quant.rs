@@ -6,6 +6,8 @@
 //! - [`Dtype::Int8`]: per channel affine, `C` f32 scales, then `C` i8 zero points, then `C·N` i8 codes;
 //!   `x̂ = scale · (q − zero_point)`.
 //!
+//! These are the *real* dtypes; the discrete ones (u8, u32, bits) are [`crate::discrete`]'s.
+//!
 //! Int8 scheme, for channel values with `lo = min(min x, 0)` and `hi = max(max x, 0)` (the range is
 //! widened to contain 0 so that zero — common in BEV features — is exact):
 //! `scale = (hi − lo) / 255` rounded up to the next f32 (1 when `hi = lo = 0`),
@@ -23,51 +25,61 @@ use std::mem::MaybeUninit;
 use zstd::zstd_safe::{CCtx, CParameter, ErrorCode, ResetDirective};
 
 /// The storage type of one tensor on the wire; the discriminant is the wire code.
+///
+/// The *real* dtypes (f32, f16, int8) store real values and are this module's; the discrete ones (u8,
+/// u32, bits: bytes, unsigned integers, booleans) are [`crate::discrete`]'s and arrived with format
+/// version 2.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum Dtype {
     F32 = 0,
     F16 = 1,
     Int8 = 2,
+    U8 = 3,
+    U32 = 4,
+    Bits = 5,
 }
 
 impl Dtype {
+    /// Every dtype, in wire-code order.
+    pub const ALL: [Dtype; 6] = [Dtype::F32, Dtype::F16, Dtype::Int8, Dtype::U8, Dtype::U32, Dtype::Bits];
+
     /// The dtype with wire code `code`.
     pub fn from_code(code: u8) -> Option<Self> {
-        match code {
-            0 => Some(Dtype::F32),
-            1 => Some(Dtype::F16),
-            2 => Some(Dtype::Int8),
-            _ => None,
-        }
+        Dtype::ALL.get(usize::from(code)).copied()
     }
 
-    /// The dtype named `name` (`"f32"`, `"f16"` or `"int8"`).
+    /// The dtype named `name` (`"f32"`, `"f16"`, `"int8"`, `"u8"`, `"u32"` or `"bits"`).
     pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "f32" => Some(Dtype::F32),
-            "f16" => Some(Dtype::F16),
-            "int8" => Some(Dtype::Int8),
-            _ => None,
-        }
+        Dtype::ALL.into_iter().find(|dtype| dtype.name() == name)
     }
 
-    /// `"f32"`, `"f16"` or `"int8"`.
+    /// `"f32"`, `"f16"`, `"int8"`, `"u8"`, `"u32"` or `"bits"`.
     pub fn name(self) -> &'static str {
         match self {
             Dtype::F32 => "f32",
             Dtype::F16 => "f16",
             Dtype::Int8 => "int8",
+            Dtype::U8 => "u8",
+            Dtype::U32 => "u32",
+            Dtype::Bits => "bits",
         }
+    }
+
+    /// Whether the dtype stores real values (f32, f16, int8), which encode from and decode to f32.
+    pub fn is_real(self) -> bool {
+        matches!(self, Dtype::F32 | Dtype::F16 | Dtype::Int8)
     }
 
     /// Bytes the encoding of a tensor with `channels` channels and `elements` values takes, or `None`
     /// on overflow.
     pub fn encoded_len(self, channels: usize, elements: usize) -> Option<usize> {
         match self {
-            Dtype::F32 => elements.checked_mul(4),
+            Dtype::F32 | Dtype::U32 => elements.checked_mul(4),
             Dtype::F16 => elements.checked_mul(2),
             Dtype::Int8 => channels.checked_mul(5)?.checked_add(elements),
+            Dtype::U8 => Some(elements),
+            Dtype::Bits => Some(elements.div_ceil(8)),
         }
     }
 }
@@ -123,6 +135,7 @@ fn encode_into_with(
     name: &str,
     out: &mut Vec<u8>,
 ) -> Result<()> {
+    check_real(dtype, name)?;
     check_channels(channels, values.len(), name)?;
     let len = dtype
         .encoded_len(channels, values.len())
@@ -133,6 +146,7 @@ fn encode_into_with(
         Dtype::F32 => encode_elementwise(values, dst, 4, |v, d| f32_encode(isa, v, d)),
         Dtype::F16 => encode_elementwise(values, dst, 2, |v, d| f16_encode(isa, v, d)),
         Dtype::Int8 => encode_int8(isa, channels, values, dst),
+        Dtype::U8 | Dtype::U32 | Dtype::Bits => unreachable!("check_real refused {dtype:?}"),
     };
     if encoded {
         // SAFETY: `dst` is `out`'s spare capacity from `out.len()` on, `len` bytes long, and each
@@ -149,6 +163,17 @@ fn encode_into_with(
     }
     let x = values.iter().find(|x| !fits_f16(**x)).expect("only f16 rejects finite values");
     Err(CodecError::Encode(format!("tensor '{name}' has a value {x} outside the f16 range (|x| < 65520)")))
+}
+
+/// Checks that `dtype` stores real values: the discrete dtypes are [`crate::discrete`]'s.
+fn check_real(dtype: Dtype, name: &str) -> Result<()> {
+    if !dtype.is_real() {
+        return Err(CodecError::InvalidArgument(format!(
+            "tensor '{name}': {} does not store real values (f32, f16 and int8 do)",
+            dtype.name()
+        )));
+    }
+    Ok(())
 }
 
 /// Checks that `len` values split into `channels` channels of equal length.
@@ -419,6 +444,7 @@ fn checked_scales(
     bytes: &[u8],
     name: &str,
 ) -> Result<Vec<f32>> {
+    check_real(dtype, name)?;
     check_channels(channels, elements, name)?;
     if dtype.encoded_len(channels, elements) != Some(bytes.len()) {
         return Err(CodecError::InvalidArgument(format!(
@@ -455,6 +481,7 @@ fn decode_checked(isa: Isa, dtype: Dtype, bytes: &[u8], scales: &[f32], out: &mu
                 .zip(scales.par_iter().zip(zero_points))
                 .for_each(|((o, q), (&scale, &zero_point))| dequantise(isa, q, o, scale, zero_point as i8));
         }
+        Dtype::U8 | Dtype::U32 | Dtype::Bits => unreachable!("checked_scales refused {dtype:?}"),
     }
 }
 

@@ -1,5 +1,5 @@
-//! The collaboration message, wire format version 1 (`wire-format.md` at the crate root is the normative
-//! spec; `docs/wire-format.md` of the repository is the same file).
+//! The collaboration message, wire format versions 1 and 2 (`wire-format.md` at the crate root is the
+//! normative spec; `docs/wire-format.md` of the repository is the same file).
 //!
 //! ```text
 //! fixed header (124 B) | tensor table (variable) | payload (raw or one zstd frame) | CRC-32 (4 B)
@@ -7,18 +7,26 @@
 //! All integers and floats are little-endian. The decoder validates every length against the bytes
 //! that remain and against [`DecodeLimits`] before allocating, verifies the CRC before looking at the
 //! payload, and never panics.
+//!
+//! Version 2 adds the discrete dtypes (u8, u32, bits), tensors with a zero dimension and sparse maps
+//! ([`crate::sparse`]); an encoder labels each message with the lowest version whose rules it meets, so
+//! that a message a version-1 decoder can read is the version-1 message, byte for byte.
 
+use crate::discrete::{self, TensorValues};
 use crate::error::{CodecError, Result};
 use crate::grid::{Grid, Pose};
 use crate::quant::{self, Dtype};
+use crate::sparse::{self, Cells, Fault, SparseMap};
 use std::collections::HashSet;
 
 /// The first four bytes of every message.
 pub const MAGIC: [u8; 4] = *b"RSDF";
-/// The wire format version this crate writes and reads.
-pub const FORMAT_VERSION: u16 = 1;
-/// The MCAP `message_encoding` of recorded messages: the format's name and version.
-pub const MESSAGE_ENCODING: &str = "rsdfm-collab/1";
+/// The newest wire format version, which this crate reads with every older one.
+pub const FORMAT_VERSION: u16 = 2;
+/// The oldest wire format version this crate reads.
+pub const MIN_FORMAT_VERSION: u16 = 1;
+/// The MCAP `message_encoding` of recorded messages: the format's name and the version a reader needs.
+pub const MESSAGE_ENCODING: &str = "rsdfm-collab/2";
 /// Length of the fixed header.
 pub const HEADER_LEN: usize = 124;
 /// Length of the CRC-32 trailer.
@@ -72,12 +80,74 @@ impl Header {
     }
 }
 
-/// A tensor handed to [`encode`]: channel-major f32 values of `shape` (channel axis first).
+/// A real tensor handed to [`encode`]: channel-major f32 values of `shape` (channel axis first).
 #[derive(Debug, Clone, Copy)]
 pub struct TensorView<'a> {
     pub name: &'a str,
     pub shape: &'a [usize],
     pub values: &'a [f32],
+}
+
+/// A tensor handed to [`encode_tensors`]: values of `shape` in C order, and how they are stored.
+#[derive(Debug, Clone, Copy)]
+pub struct Tensor<'a> {
+    pub name: &'a str,
+    pub shape: &'a [usize],
+    pub data: TensorData<'a>,
+}
+
+/// The values of a [`Tensor`], by dtype.
+#[derive(Debug, Clone, Copy)]
+pub enum TensorData<'a> {
+    /// Real values stored as `dtype`: f32, f16 or int8 (per channel of axis 0).
+    Real {
+        values: &'a [f32],
+        dtype: Dtype,
+    },
+    U8(&'a [u8]),
+    U32(&'a [u32]),
+    /// Booleans stored as a bitmap.
+    Bits(&'a [bool]),
+}
+
+impl TensorData<'_> {
+    fn dtype(&self) -> Dtype {
+        match self {
+            TensorData::Real { dtype, .. } => *dtype,
+            TensorData::U8(_) => Dtype::U8,
+            TensorData::U32(_) => Dtype::U32,
+            TensorData::Bits(_) => Dtype::Bits,
+        }
+    }
+
+    fn len(&self) -> usize {
+        match self {
+            TensorData::Real { values, .. } => values.len(),
+            TensorData::U8(v) => v.len(),
+            TensorData::U32(v) => v.len(),
+            TensorData::Bits(v) => v.len(),
+        }
+    }
+
+    /// Appends the encoding of these values (`channels` channels, for int8) to `out`.
+    fn encode_into(&self, channels: usize, name: &str, out: &mut Vec<u8>) -> Result<()> {
+        match *self {
+            TensorData::Real { values, dtype } => quant::encode_into(dtype, channels, values, name, out)?,
+            TensorData::U8(values) => discrete::encode_u8(values, out),
+            TensorData::U32(values) => discrete::encode_u32(values, out),
+            TensorData::Bits(values) => discrete::encode_bits(values, out),
+        }
+        Ok(())
+    }
+
+    /// These values as the cells of a sparse map.
+    fn cells(&self) -> Cells<'_> {
+        match *self {
+            TensorData::Bits(mask) => Cells::Mask(mask),
+            TensorData::U32(indices) => Cells::Indices(indices),
+            TensorData::Real { .. } | TensorData::U8(_) => Cells::Neither,
+        }
+    }
 }
 
 /// How [`encode`] stores the tensors.
@@ -93,14 +163,17 @@ impl EncodeOptions {
     /// Options that store every tensor as `dtype` and the payload raw (`zstd_level` 0) or as one zstd
     /// frame at level 1..=[`MAX_ZSTD_LEVEL`]; any other level is [`CodecError::Encode`].
     pub fn new(dtype: Dtype, zstd_level: i64) -> Result<Self> {
-        match i32::try_from(zstd_level) {
-            Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => {
-                Ok(EncodeOptions { dtype, zstd_level: level })
-            }
-            _ => Err(CodecError::Encode(format!(
-                "zstd level must be 0 (off) or 1..={MAX_ZSTD_LEVEL}, got {zstd_level}"
-            ))),
-        }
+        Ok(EncodeOptions { dtype, zstd_level: checked_zstd_level(zstd_level)? })
+    }
+}
+
+/// `zstd_level` if it is 0 (off) or 1..=[`MAX_ZSTD_LEVEL`], else [`CodecError::Encode`].
+pub fn checked_zstd_level(zstd_level: i64) -> Result<i32> {
+    match i32::try_from(zstd_level) {
+        Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => Ok(level),
+        _ => Err(CodecError::Encode(format!(
+            "zstd level must be 0 (off) or 1..={MAX_ZSTD_LEVEL}, got {zstd_level}"
+        ))),
     }
 }
 
@@ -142,6 +215,11 @@ impl TensorSpec {
     fn elements(&self) -> usize {
         self.shape.iter().product()
     }
+
+    /// Whether a version-1 decoder reads this entry: a real dtype and no zero dimension.
+    fn is_version_1(&self) -> bool {
+        self.dtype.is_real() && !self.shape.contains(&0)
+    }
 }
 
 /// A verified message without its tensors' values: everything [`decode_header`] returns.
@@ -154,16 +232,20 @@ pub struct MessageInfo {
     /// Size of the whole message on the wire.
     pub nbytes: usize,
     pub tensors: Vec<TensorSpec>,
+    /// The sparse maps among the tensors (version 2), in table order of their values.
+    pub sparse_maps: Vec<SparseMap>,
     payload_range: (usize, usize),
     raw_payload_len: usize,
 }
 
-/// One decoded tensor: f32 values of `shape`, channel-major.
+/// One decoded tensor: values of `shape` in C order (real dtypes dequantised to f32).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DecodedTensor {
     pub name: String,
+    /// The dtype it was stored as.
+    pub dtype: Dtype,
     pub shape: Vec<usize>,
-    pub values: Vec<f32>,
+    pub values: TensorValues,
 }
 
 /// A fully decoded message.
@@ -174,16 +256,33 @@ pub struct DecodedMessage {
     pub tensors: Vec<DecodedTensor>,
 }
 
-/// Encodes one message. Fails with [`CodecError::Encode`] on bad input: non-finite values or header
-/// fields, an unusable grid, empty/duplicate/overlong names, shapes that do not match the values, more
-/// than [`MAX_NDIM`] dimensions, tensors the default [`DecodeLimits`] would reject, or a zstd level
-/// outside 0..=[`MAX_ZSTD_LEVEL`].
+/// Encodes one message of real tensors, every one stored as `options.dtype` ([`encode_tensors`] with
+/// [`TensorData::Real`]).
 pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOptions) -> Result<Vec<u8>> {
+    let tensors: Vec<Tensor<'_>> = tensors
+        .iter()
+        .map(|t| Tensor {
+            name: t.name,
+            shape: t.shape,
+            data: TensorData::Real { values: t.values, dtype: options.dtype },
+        })
+        .collect();
+    encode_tensors(header, &tensors, options.zstd_level)
+}
+
+/// Encodes one message, labelled with the lowest version whose rules it meets (§10), its payload raw
+/// (`zstd_level` 0) or one zstd frame at level 1..=[`MAX_ZSTD_LEVEL`].
+///
+/// Fails with [`CodecError::Encode`] on bad input: non-finite values or header fields, an unusable
+/// grid, empty/duplicate/overlong names, shapes that do not match the values, more than [`MAX_NDIM`]
+/// dimensions, a real tensor of a discrete dtype, malformed sparse maps ([`crate::sparse`]), tensors the
+/// default [`DecodeLimits`] would reject, or a zstd level outside 0..=[`MAX_ZSTD_LEVEL`].
+pub fn encode_tensors(header: &Header, tensors: &[Tensor<'_>], zstd_level: i32) -> Result<Vec<u8>> {
     let limits = DecodeLimits::default();
     if let Some(problem) = header.problem() {
         return Err(CodecError::Encode(problem));
     }
-    let options = EncodeOptions::new(options.dtype, options.zstd_level.into())?;
+    let zstd_level = checked_zstd_level(zstd_level.into())?;
     if tensors.len() > limits.max_tensors {
         return Err(CodecError::Encode(format!(
             "{} tensors, more than the decoder's limit of {}",
@@ -192,70 +291,119 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
         )));
     }
     let mut names = HashSet::new();
-    let mut table = Vec::new();
-    let mut raw_len = 0usize;
+    let mut specs = Vec::with_capacity(tensors.len());
     for tensor in tensors {
-        let name = tensor.name;
-        if name.is_empty() || name.len() > MAX_NAME_LEN {
-            return Err(CodecError::Encode(format!(
-                "tensor name '{name}' must be 1..={MAX_NAME_LEN} bytes of UTF-8"
-            )));
+        if !names.insert(tensor.name) {
+            return Err(CodecError::Encode(format!("duplicate tensor name '{}'", tensor.name)));
         }
-        if !names.insert(name) {
-            return Err(CodecError::Encode(format!("duplicate tensor name '{name}'")));
-        }
-        if tensor.shape.is_empty() || tensor.shape.len() > MAX_NDIM {
-            return Err(CodecError::Encode(format!(
-                "tensor '{name}' has {} dimensions (1..={MAX_NDIM} supported)",
-                tensor.shape.len()
-            )));
-        }
-        if tensor.shape.iter().any(|&d| d == 0 || d > u32::MAX as usize) {
-            return Err(CodecError::Encode(format!(
-                "tensor '{name}' has shape {:?} (every dimension must be in 1..=2^32-1)",
-                tensor.shape
-            )));
-        }
-        let elements = tensor.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
-        if elements != Some(tensor.values.len()) {
-            return Err(CodecError::Encode(format!(
-                "tensor '{name}' has {} values but shape {:?}",
-                tensor.values.len(),
-                tensor.shape
-            )));
-        }
-        if tensor.values.len() > limits.max_tensor_elements {
-            return Err(CodecError::Encode(format!(
-                "tensor '{name}' has {} values, more than the decoder's limit of {}",
-                tensor.values.len(),
-                limits.max_tensor_elements
-            )));
-        }
-        let payload_bytes = options
-            .dtype
-            .encoded_len(tensor.shape[0], tensor.values.len())
-            .ok_or_else(|| CodecError::Encode(format!("tensor '{name}' is too large")))?;
-        raw_len += payload_bytes;
-        table.push(name.len() as u8);
-        table.extend_from_slice(name.as_bytes());
-        table.push(options.dtype as u8);
-        table.push(tensor.shape.len() as u8);
-        for &d in tensor.shape {
-            table.extend_from_slice(&(d as u32).to_le_bytes());
-        }
-        table.extend_from_slice(&(payload_bytes as u64).to_le_bytes());
+        specs.push(spec_of(tensor, &limits)?);
     }
+    let raw_len: usize = specs.iter().map(|s| s.payload_bytes).sum();
     if raw_len > limits.max_payload_bytes {
         return Err(CodecError::Encode(format!(
             "payload of {raw_len} bytes is more than the decoder's limit of {}",
             limits.max_payload_bytes
         )));
     }
-    let compress = options.zstd_level > 0;
+    let sparse_maps = sparse::sparse_maps(&specs, &header.grid, limits.max_tensor_elements)
+        .map_err(|(Fault::Invalid(e) | Fault::Limit(e))| CodecError::Encode(e))?;
+    for map in &sparse_maps {
+        sparse::check_cells(map, tensors[map.cells].data.cells()).map_err(CodecError::Encode)?;
+    }
+    let version = if specs.iter().all(TensorSpec::is_version_1) { 1 } else { FORMAT_VERSION };
+    let compress = zstd_level > 0;
     let flags = if compress { FLAG_ZSTD } else { 0 };
-    let mut out = Vec::with_capacity(HEADER_LEN + table.len() + raw_len + CHECKSUM_LEN);
+    let mut out = Vec::with_capacity(HEADER_LEN + 64 * specs.len() + raw_len + CHECKSUM_LEN);
+    write_header(header, version, flags, specs.len(), raw_len, &mut out);
+    for spec in &specs {
+        write_table_entry(spec, &mut out);
+    }
+    let payload_start = out.len();
+    if compress {
+        let mut payload = Vec::with_capacity(raw_len);
+        for tensor in tensors {
+            tensor.data.encode_into(channels_of(tensor.shape), tensor.name, &mut payload)?;
+        }
+        quant::append_zstd_frame(&payload, zstd_level, &mut out)?;
+    } else {
+        // Raw payloads are written straight into the message.
+        for tensor in tensors {
+            tensor.data.encode_into(channels_of(tensor.shape), tensor.name, &mut out)?;
+        }
+    }
+    let stored_len = (out.len() - payload_start) as u64;
+    out[HEADER_LEN - 8..HEADER_LEN].copy_from_slice(&stored_len.to_le_bytes());
+    let crc = crc32fast::hash(&out);
+    out.extend_from_slice(&crc.to_le_bytes());
+    Ok(out)
+}
+
+/// The channels of a tensor of `shape` (axis 0; the encoder has checked that there is one).
+fn channels_of(shape: &[usize]) -> usize {
+    shape[0]
+}
+
+/// The table entry of `tensor`, checked: its name, its shape against its values, its dtype and the
+/// decoder's limits.
+fn spec_of(tensor: &Tensor<'_>, limits: &DecodeLimits) -> Result<TensorSpec> {
+    let name = tensor.name;
+    if name.is_empty() || name.len() > MAX_NAME_LEN {
+        return Err(CodecError::Encode(format!(
+            "tensor name '{name}' must be 1..={MAX_NAME_LEN} bytes of UTF-8"
+        )));
+    }
+    if tensor.shape.is_empty() || tensor.shape.len() > MAX_NDIM {
+        return Err(CodecError::Encode(format!(
+            "tensor '{name}' has {} dimensions (1..={MAX_NDIM} supported)",
+            tensor.shape.len()
+        )));
+    }
+    if tensor.shape.iter().any(|&d| d > u32::MAX as usize) {
+        return Err(CodecError::Encode(format!(
+            "tensor '{name}' has shape {:?} (every dimension must be below 2^32)",
+            tensor.shape
+        )));
+    }
+    let elements = tensor.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
+    let len = tensor.data.len();
+    if elements != Some(len) {
+        return Err(CodecError::Encode(format!(
+            "tensor '{name}' has {len} values but shape {:?}",
+            tensor.shape
+        )));
+    }
+    if len > limits.max_tensor_elements {
+        return Err(CodecError::Encode(format!(
+            "tensor '{name}' has {len} values, more than the decoder's limit of {}",
+            limits.max_tensor_elements
+        )));
+    }
+    let dtype = tensor.data.dtype();
+    if let TensorData::Real { .. } = tensor.data {
+        if !dtype.is_real() {
+            return Err(CodecError::Encode(format!(
+                "tensor '{name}': {} does not store real values",
+                dtype.name()
+            )));
+        }
+    }
+    let payload_bytes = dtype
+        .encoded_len(channels_of(tensor.shape), len)
+        .ok_or_else(|| CodecError::Encode(format!("tensor '{name}' is too large")))?;
+    Ok(TensorSpec { name: name.to_string(), dtype, shape: tensor.shape.to_vec(), payload_bytes })
+}
+
+/// Appends the fixed header (§2), its stored payload length 0 until the encoder patches it.
+fn write_header(
+    header: &Header,
+    version: u16,
+    flags: u16,
+    tensors: usize,
+    raw_len: usize,
+    out: &mut Vec<u8>,
+) {
     out.extend_from_slice(&MAGIC);
-    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&version.to_le_bytes());
     out.extend_from_slice(&flags.to_le_bytes());
     out.extend_from_slice(&header.sender.to_le_bytes());
     out.extend_from_slice(&header.seq.to_le_bytes());
@@ -268,31 +416,23 @@ pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOption
         out.extend_from_slice(&v.to_le_bytes());
     }
     out.extend_from_slice(&header.window.to_le_bytes());
-    out.extend_from_slice(&(tensors.len() as u16).to_le_bytes());
+    out.extend_from_slice(&(tensors as u16).to_le_bytes());
     out.extend_from_slice(&0u16.to_le_bytes());
     out.extend_from_slice(&(raw_len as u64).to_le_bytes());
-    // The stored payload length, patched below once known.
     out.extend_from_slice(&0u64.to_le_bytes());
     debug_assert_eq!(out.len(), HEADER_LEN);
-    out.extend_from_slice(&table);
-    let payload_start = out.len();
-    if compress {
-        let mut payload = Vec::with_capacity(raw_len);
-        for tensor in tensors {
-            quant::encode_into(options.dtype, tensor.shape[0], tensor.values, tensor.name, &mut payload)?;
-        }
-        quant::append_zstd_frame(&payload, options.zstd_level, &mut out)?;
-    } else {
-        // Raw payloads are written straight into the message.
-        for tensor in tensors {
-            quant::encode_into(options.dtype, tensor.shape[0], tensor.values, tensor.name, &mut out)?;
-        }
+}
+
+/// Appends one tensor table entry (§3).
+fn write_table_entry(spec: &TensorSpec, out: &mut Vec<u8>) {
+    out.push(spec.name.len() as u8);
+    out.extend_from_slice(spec.name.as_bytes());
+    out.push(spec.dtype as u8);
+    out.push(spec.shape.len() as u8);
+    for &d in &spec.shape {
+        out.extend_from_slice(&(d as u32).to_le_bytes());
     }
-    let stored_len = (out.len() - payload_start) as u64;
-    out[HEADER_LEN - 8..HEADER_LEN].copy_from_slice(&stored_len.to_le_bytes());
-    let crc = crc32fast::hash(&out);
-    out.extend_from_slice(&crc.to_le_bytes());
-    Ok(out)
+    out.extend_from_slice(&(spec.payload_bytes as u64).to_le_bytes());
 }
 
 /// Bounds-checked little-endian reads; running out of bytes is [`CodecError::Truncated`].
@@ -366,7 +506,7 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
         return Err(bad_magic(data));
     }
     let version = r.u16("version")?;
-    if version != FORMAT_VERSION {
+    if !(MIN_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
         return Err(CodecError::UnsupportedVersion { found: version, supported: FORMAT_VERSION });
     }
     let flags = r.u16("flags")?;
@@ -440,9 +580,15 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
         for _ in 0..ndim {
             shape.push(r.u32("tensor dimension")? as usize);
         }
-        if shape.contains(&0) {
+        if version == 1 && !dtype.is_real() {
             return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has shape {shape:?} with a zero"
+                "tensor '{name}' has dtype {}, which needs format version 2",
+                dtype.name()
+            )));
+        }
+        if version == 1 && shape.contains(&0) {
+            return Err(CodecError::InvalidMessage(format!(
+                "tensor '{name}' has shape {shape:?} with a zero, which needs format version 2"
             )));
         }
         let elements = shape
@@ -498,12 +644,23 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     if let Some(problem) = header.problem() {
         return Err(CodecError::InvalidMessage(problem));
     }
+    // Version 1 knew no sparse maps: its names are only names.
+    let sparse_maps = match version {
+        1 => Vec::new(),
+        _ => {
+            sparse::sparse_maps(&tensors, &grid, limits.max_tensor_elements).map_err(|fault| match fault {
+                Fault::Invalid(e) => CodecError::InvalidMessage(e),
+                Fault::Limit(e) => CodecError::LimitExceeded(e),
+            })?
+        }
+    };
     Ok(MessageInfo {
         header,
         version,
         compressed,
         nbytes: total,
         tensors,
+        sparse_maps,
         payload_range: (payload_start, payload_start + stored_len),
         raw_payload_len,
     })
@@ -534,8 +691,30 @@ pub fn decode_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<DecodedM
     for spec in &info.tensors {
         let bytes = &payload[offset..offset + spec.payload_bytes];
         offset += spec.payload_bytes;
-        let values = quant::decode(spec.dtype, spec.shape[0], spec.elements(), bytes, &spec.name)?;
-        tensors.push(DecodedTensor { name: spec.name.clone(), shape: spec.shape.clone(), values });
+        let values = match spec.dtype.is_real() {
+            true => TensorValues::Real(quant::decode(
+                spec.dtype,
+                spec.shape[0],
+                spec.elements(),
+                bytes,
+                &spec.name,
+            )?),
+            false => discrete::decode(spec.dtype, spec.elements(), bytes, &spec.name)?,
+        };
+        tensors.push(DecodedTensor {
+            name: spec.name.clone(),
+            dtype: spec.dtype,
+            shape: spec.shape.clone(),
+            values,
+        });
+    }
+    for map in &info.sparse_maps {
+        let cells = match &tensors[map.cells].values {
+            TensorValues::Bits(mask) => Cells::Mask(mask),
+            TensorValues::U32(indices) => Cells::Indices(indices),
+            TensorValues::Real(_) | TensorValues::U8(_) => Cells::Neither,
+        };
+        sparse::check_cells(map, cells).map_err(CodecError::InvalidMessage)?;
     }
     Ok(DecodedMessage { info, tensors })
 }

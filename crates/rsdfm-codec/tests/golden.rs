@@ -3,12 +3,19 @@
 //!
 //! `RSDFM_REGEN_GOLDEN=1 cargo test -p rsdfm-codec --test golden` rewrites the fixtures (only do this
 //! together with a format version bump and a docs/wire-format.md update).
+//!
+//! These are version-1 messages, and stay so under version 2: an encoder labels a message with the
+//! lowest version whose rules it meets (wire-format.md §10), and `high`/`low` maps meet version 1's.
+//! `golden_kinds.rs` pins the kinds of version 2.
 
 mod common;
 
 use common::{npy_bytes, parse_npy, sample_header, sample_tensors, views};
 use rsdfm_codec::{decode, encode, CodecError, Dtype, EncodeOptions};
 use std::path::PathBuf;
+
+/// The version the vectors carry.
+const VERSION: u16 = 1;
 
 /// `(file stem, dtype, zstd level)` of every golden vector.
 const CASES: [(&str, Dtype, i32); 6] = [
@@ -40,7 +47,7 @@ fn manifest() -> String {
         "{{\n  \"format_version\": {},\n  \"header\": {{\"sender\": {}, \"seq\": {}, \"stamp_ns\": {}, \
          \"pose\": {:?}, \"altitude\": {:?}, \"grid\": {:?}, \"window\": {}}},\n  \"tensors\": [{}],\n  \
          \"inputs\": \"input.<tensor>.npy\",\n  \"decoded\": \"<stem>.<tensor>.npy\",\n  \"vectors\": [\n{}\n  ]\n}}\n",
-        rsdfm_codec::FORMAT_VERSION,
+        VERSION,
         h.sender,
         h.seq,
         h.stamp_ns,
@@ -65,7 +72,7 @@ fn regenerate() {
         for tensor in decode(&bytes).unwrap().tensors {
             std::fs::write(
                 dir.join(format!("{stem}.{}.npy", tensor.name)),
-                npy_bytes(&tensor.shape, &tensor.values),
+                npy_bytes(&tensor.shape, tensor.values.real().unwrap()),
             )
             .unwrap();
         }
@@ -98,11 +105,13 @@ fn golden_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
         assert!(golden.len() < 4096, "{stem}: keep golden vectors small");
         let message = decode(&golden).unwrap();
         assert_eq!(message.info.header, sample_header(), "{stem}");
+        assert_eq!(message.info.version, VERSION, "{stem}");
         assert_eq!(message.info.compressed, zstd_level > 0, "{stem}");
         for tensor in &message.tensors {
             let (shape, values) = parse_npy(&read(&format!("{stem}.{}.npy", tensor.name)));
             assert_eq!(tensor.shape, shape, "{stem}.{}", tensor.name);
-            let same_bits = tensor.values.iter().zip(&values).all(|(a, b)| a.to_bits() == b.to_bits());
+            let decoded = tensor.values.real().unwrap();
+            let same_bits = decoded.iter().zip(&values).all(|(a, b)| a.to_bits() == b.to_bits());
             assert!(same_bits, "{stem}.{}: decoded values differ from the fixture", tensor.name);
         }
         for n in 0..golden.len() {

@@ -28,17 +28,18 @@ fn round_trip_every_dtype_with_and_without_zstd() {
             assert_eq!(message.info.header, sample_header());
             assert_eq!(message.info.compressed, zstd_level > 0);
             assert_eq!(message.info.nbytes, bytes.len());
-            assert_eq!(message.info.version, 1);
+            assert_eq!(message.info.version, 1, "high and low are a version-1 message");
             assert_eq!(message.tensors.len(), 2);
             for ((name, shape, values), decoded) in tensors.iter().zip(&message.tensors) {
                 assert_eq!(&decoded.name, name);
                 assert_eq!(&decoded.shape, shape);
-                let max_error =
-                    values.iter().zip(&decoded.values).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert_eq!(decoded.dtype, dtype);
+                let decoded = decoded.values.real().unwrap();
+                let max_error = values.iter().zip(decoded).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
                 match dtype {
-                    Dtype::F32 => assert_eq!(&decoded.values, values),
+                    Dtype::F32 => assert_eq!(decoded, values.as_slice()),
                     Dtype::F16 => assert!(max_error < 4e-3, "{max_error}"),
-                    Dtype::Int8 => assert!(max_error < 0.05, "{max_error}"),
+                    _ => assert!(max_error < 0.05, "{max_error}"),
                 }
             }
             let header_only = decode_header(&bytes).unwrap();
@@ -77,7 +78,7 @@ fn int8_error_is_at_most_half_a_step_per_channel() {
     let tensors = [rsdfm_codec::TensorView { name: "x", shape: &shape, values: &values }];
     let bytes =
         encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap();
-    let decoded = &decode(&bytes).unwrap().tensors[0].values;
+    let decoded = decode(&bytes).unwrap().tensors[0].values.real().unwrap().to_vec();
     let scales_at = HEADER_LEN + 1 + 1 + 1 + 1 + 4 * 3 + 8;
     for c in 0..channels {
         let s = &bytes[scales_at + 4 * c..scales_at + 4 * c + 4];
@@ -98,7 +99,7 @@ fn int8_error_is_at_most_half_a_step_per_channel() {
     let tensors = [rsdfm_codec::TensorView { name: "z", shape: &shape, values: &zeros }];
     let bytes =
         encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap();
-    let decoded = &decode(&bytes).unwrap().tensors[0].values;
+    let decoded = decode(&bytes).unwrap().tensors[0].values.real().unwrap().to_vec();
     assert_eq!((decoded[0], decoded[3]), (0.0, 0.0));
 }
 
@@ -110,10 +111,10 @@ fn f16_values_are_ieee_half_round_to_nearest_even() {
     let tensors = [rsdfm_codec::TensorView { name: "h", shape: &shape, values: &values }];
     let bytes =
         encode(&sample_header(), &tensors, EncodeOptions { dtype: Dtype::F16, zstd_level: 0 }).unwrap();
-    let decoded = &decode(&bytes).unwrap().tensors[0].values;
+    let decoded = decode(&bytes).unwrap().tensors[0].values.real().unwrap().to_vec();
     let expected = [1.0f32, 1.0, 1.0 + 2.0 * 2f32.powi(-10), 65504.0, -2f32.powi(-24), 0.099975586];
     assert_eq!(decoded.as_slice(), expected.as_slice());
-    for (x, y) in values.iter().zip(decoded) {
+    for (x, y) in values.iter().zip(&decoded) {
         assert_eq!(half::f16::from_f32(*x).to_f32(), *y);
     }
 }
