@@ -13,7 +13,7 @@ pub enum CodecError {
     #[error("bad magic: expected {expected:?}, found {found:?}")]
     BadMagic { expected: [u8; 4], found: Vec<u8> },
     /// A format version this decoder does not implement.
-    #[error("unsupported wire format version {found} (this decoder reads versions 1 to {supported})")]
+    #[error("unsupported wire format version {found} (this decoder reads versions up to {supported})")]
     UnsupportedVersion { found: u16, supported: u16 },
     /// The CRC-32 trailer does not match the bytes before it.
     #[error("checksum mismatch: stored {stored:#010x}, computed {computed:#010x}")]

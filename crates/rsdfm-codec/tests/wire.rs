@@ -193,9 +193,9 @@ fn wrong_magic_and_unknown_version() {
     assert!(matches!(decode(&bytes), Err(CodecError::BadMagic { .. })));
     assert!(matches!(decode(b"PK\x03"), Err(CodecError::BadMagic { .. })));
     let mut bytes = sample_message(Dtype::Int8, 0);
-    bytes[4..6].copy_from_slice(&2u16.to_le_bytes());
+    bytes[4..6].copy_from_slice(&3u16.to_le_bytes());
     reseal(&mut bytes);
-    assert!(matches!(decode(&bytes), Err(CodecError::UnsupportedVersion { found: 2, supported: 1 })));
+    assert!(matches!(decode(&bytes), Err(CodecError::UnsupportedVersion { found: 3, supported: 2 })));
 }
 
 #[test]
@@ -298,10 +298,12 @@ proptest! {
 
     #[test]
     fn decode_of_arbitrary_bytes_after_a_valid_preamble_never_panics(
+        version in 1u8..=2,
         tail in proptest::collection::vec(any::<u8>(), 0..600),
     ) {
         // Magic and version valid, so the header, table and limit checks see the arbitrary bytes.
-        let mut bytes = b"RSDF\x01\x00".to_vec();
+        let mut bytes = b"RSDF".to_vec();
+        bytes.extend_from_slice(&[version, 0]);
         bytes.extend_from_slice(&tail);
         prop_assert!(decode(&bytes).is_err());
     }
