@@ -155,14 +155,15 @@ def test_out_of_range_zstd_level_is_a_usage_error(run_rsdfm, npz_path: Path, lev
 def test_bad_npz_is_exit_3(run_rsdfm, tmp_path: Path, bev_tensors) -> None:
     path = tmp_path / "bad.npz"
     np.savez(path, pose=np.zeros(3), low=np.zeros(5))
-    assert "no [C, Y, X] map (keys: low, pose)" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    stderr = assert_one_line_error(run_rsdfm("encode", path), 3)
+    assert "no [C, Y, X] map to size the grid by, and no grid and window (keys: low, pose)" in stderr
     np.savez(path, **bev_tensors, pose=np.zeros(2))
     stderr = assert_one_line_error(run_rsdfm("encode", path), 3)
     assert "pose must be 3 numbers (x, y, yaw), got [0.0, 0.0]" in stderr
     np.savez(path, **bev_tensors, sender=np.float64(1.5))
     assert "sender must be an integer" in assert_one_line_error(run_rsdfm("encode", path), 3)
-    np.savez(path, **bev_tensors, extra=np.zeros(5))
-    assert "'extra' must be a 3-D [C, Y, X] array" in assert_one_line_error(run_rsdfm("encode", path), 3)
+    np.savez(path, **bev_tensors, extra=np.zeros((1, 1, 1, 1, 5)))
+    assert "'extra' has 5 dimensions (1..=4 supported)" in assert_one_line_error(run_rsdfm("encode", path), 3)
     bad = dict(bev_tensors)
     bad["high"] = bad["high"].copy()
     bad["high"][0, 0, 0] = np.nan

@@ -34,7 +34,8 @@ def inputs() -> dict[str, np.ndarray]:
 def test_golden_vector_decodes_to_its_arrays(vector: dict[str, Any]) -> None:
     data = (WIRE / vector["file"]).read_bytes()
     message = codec.decode(data)
-    assert message.version == MANIFEST["format_version"] == codec.FORMAT_VERSION
+    # Version-1 messages, still written as such by a version-2 encoder (wire-format.md §10).
+    assert message.version == MANIFEST["format_version"] == codec.MIN_FORMAT_VERSION
     assert message.compressed == (vector["zstd_level"] > 0)
     expected = {key: tuple(v) if isinstance(v, list) else v for key, v in MANIFEST["header"].items()}
     assert message.header.as_dict() == expected

@@ -24,7 +24,7 @@ def test_header_and_tensor_table_round_trip(make_message) -> None:
     data, tensors, header = make_message(quant="f16")
     message = codec.decode(data)
     assert message.header == header
-    assert message.version == codec.FORMAT_VERSION
+    assert message.version == 1  # maps of real values: the version-1 message (wire-format.md §10)
     assert message.nbytes == len(data) and not message.compressed
     assert [(n, d, tuple(s)) for n, d, s, _ in message.tensor_specs] == [
         ("high", "f16", (4, 24, 32)),
@@ -116,9 +116,11 @@ def test_bad_encode_options_raise_encode_error(bev_tensors, message_header, opti
 
 
 def test_bad_tensors_raise_encode_error(bev_tensors, message_header) -> None:
-    with pytest.raises(codec.EncodeError, match=r"tensor 'extra' must be a 3-D \[C, Y, X\] array .* \(5,\)"):
-        codec.encode({**bev_tensors, "extra": np.zeros(5, np.float32)}, message_header)
-    with pytest.raises(codec.EncodeError, match="tensor 'text' must be a 3-D"):
+    with pytest.raises(codec.EncodeError, match=r"tensor 'extra' has 5 dimensions \(1..=4 supported\)"):
+        codec.encode({**bev_tensors, "extra": np.zeros((1, 1, 1, 1, 5), np.float32)}, message_header)
+    with pytest.raises(codec.EncodeError, match="tensor 'scalar' has 0 dimensions"):
+        codec.encode({"scalar": np.float32(1.0)}, message_header)
+    with pytest.raises(codec.EncodeError, match="tensor 'text' must be an array of numbers"):
         codec.encode({"text": "not a map"}, message_header)
     with pytest.raises(codec.EncodeError, match="names must be str"):
         codec.encode({7: bev_tensors["high"]}, message_header)

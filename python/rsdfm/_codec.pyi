@@ -1,6 +1,8 @@
 """Type stubs of ``rsdfm._codec``, the Rust extension built from ``crates/rsdfm-codec-py`` (kept by hand).
 
-Wire format: ``crates/rsdfm-codec/wire-format.md`` (``docs/wire-format.md`` is the same file). Heavy calls
+Wire format: ``crates/rsdfm-codec/wire-format.md`` (``docs/wire-format.md`` is the same file), versions 1
+and 2: real tensors (f32, f16, int8; float32 arrays in and out), discrete ones (u8, u32, bits; uint8, uint32
+and bool arrays in and out), empty ones, and sparse maps (``<map>.cells`` + ``<map>.values``). Heavy calls
 (encode, decode, warp, recording I/O) release the GIL. Poses are SE(2) ``(x, y, yaw)`` of UAV ground frames
 in the world; grids are ``(x_min, x_max, y_min, y_max, resolution)`` in metres; maps are ``[C, Y, X]``
 (row ↔ y, column ↔ x).
@@ -34,12 +36,16 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "CELLS_SUFFIX",
+    "DTYPES",
     "FORMAT_VERSION",
     "MAGIC",
     "MAX_ZSTD_LEVEL",
     "MCAP_MAGIC",
     "MESSAGE_ENCODING",
+    "MIN_FORMAT_VERSION",
     "QUANTS",
+    "VALUES_SUFFIX",
     "BadMagicError",
     "ChecksumError",
     "CodecError",
@@ -61,6 +67,7 @@ __all__ = [
     "encode",
     "grid_shape",
     "sender_of_topic",
+    "sparse_cells_dtype",
     "warp",
     "warp_adjoint",
 ]
@@ -69,17 +76,27 @@ _Pose = tuple[float, float, float]
 _Grid = tuple[float, float, float, float, float]
 _Numbers = Sequence[float] | npt.NDArray[Any]  # any sequence of numbers, e.g. a tuple or a 1-D array
 _Quant = Literal["f32", "f16", "int8"]
+_Dtype = Literal["f32", "f16", "int8", "u8", "u32", "bits"]
 
-#: The wire format version this build writes and reads.
+#: The newest wire format version, which this build reads with every older one down to ``MIN_FORMAT_VERSION``;
+#: a message is labelled with the lowest version whose rules it meets.
 FORMAT_VERSION: Final[int]
+#: The oldest wire format version this build reads.
+MIN_FORMAT_VERSION: Final[int]
 #: The first four bytes of every message, ``b"RSDF"``.
 MAGIC: Final[bytes]
 #: The MCAP ``message_encoding`` of recorded messages: the format's name and version.
 MESSAGE_ENCODING: Final[str]
 #: Highest zstd level of a payload; ``zstd_level`` 0 leaves it raw.
 MAX_ZSTD_LEVEL: Final[int]
-#: Names of the tensor encodings, in wire-code order: ``("f32", "f16", "int8")``.
+#: Names of the real tensor encodings (``quant=``), in wire-code order: ``("f32", "f16", "int8")``.
 QUANTS: Final[tuple[_Quant, ...]]
+#: Names of every dtype, in wire-code order: ``QUANTS`` then ``("u8", "u32", "bits")``.
+DTYPES: Final[tuple[_Dtype, ...]]
+#: Suffix of a sparse map's cells entry, ``".cells"``.
+CELLS_SUFFIX: Final[str]
+#: Suffix of a sparse map's values entry, ``".values"``.
+VALUES_SUFFIX: Final[str]
 #: The first bytes of every MCAP file (MCAP spec, "Magic").
 MCAP_MAGIC: Final[bytes]
 
@@ -185,8 +202,9 @@ class Message:
     @property
     def header(self) -> Header: ...
     @property
-    def tensors(self) -> dict[str, npt.NDArray[np.float32]]:
-        """Dequantised tensors by name, in table order (a new dict each access)."""
+    def tensors(self) -> dict[str, npt.NDArray[Any]]:
+        """Tensors by name, in table order (a new dict each access): real ones dequantised to float32,
+        u8 / u32 / bits ones as uint8 / uint32 / bool arrays."""
     @property
     def nbytes(self) -> int:
         """Size of the message on the wire."""
@@ -196,8 +214,11 @@ class Message:
     def compressed(self) -> bool:
         """Whether the payload was zstd-compressed."""
     @property
-    def tensor_specs(self) -> list[tuple[str, _Quant, tuple[int, ...], int]]:
+    def tensor_specs(self) -> list[tuple[str, _Dtype, tuple[int, ...], int]]:
         """``(name, dtype, shape, payload_bytes)`` per tensor; payload bytes are uncompressed."""
+    @property
+    def sparse_maps(self) -> list[tuple[str, int, int]]:
+        """``(name, channels C, cells sent K)`` per sparse map, in table order of their values."""
 
 def encode(
     tensors: Mapping[str, npt.ArrayLike],
@@ -206,10 +227,13 @@ def encode(
     quant: _Quant = "f32",
     zstd_level: int = 0,
 ) -> bytes:
-    """Encodes ``[C, Y, X]`` maps (any numeric arrays, cast to float32) and ``header`` into one message.
+    """Encodes named tensors of 1 to 4 dimensions and ``header`` into one message.
 
-    int8 is per-channel affine over axis 0; ``zstd_level`` 0 means no compression, 1..=``MAX_ZSTD_LEVEL``
-    a zstd level. Any named tensors go (the format carries any); every problem is an :class:`EncodeError`.
+    bool, uint8 and uint32 numpy arrays are stored as bits, u8 and u32; every other array (any numbers)
+    is cast to float32 and stored as ``quant`` (int8 per-channel affine over axis 0). Dimensions may be 0.
+    Names ending in ``CELLS_SUFFIX`` / ``VALUES_SUFFIX`` are sparse maps and must pair up as the spec's
+    §4.1 says. ``zstd_level`` 0 means no compression, 1..=``MAX_ZSTD_LEVEL`` a zstd level. Every problem
+    is an :class:`EncodeError`.
     """
 
 def decode(data: bytes | bytearray) -> Message:
@@ -217,6 +241,10 @@ def decode(data: bytes | bytearray) -> Message:
 
 def decode_header(data: bytes | bytearray) -> Message:
     """Verifies a message (structure, limits, checksum) without dequantising its tensors."""
+
+def sparse_cells_dtype(grid_cells: int, count: int) -> Literal["bits", "u32"]:
+    """The dtype the cells of a sparse map are sent as, ``count`` of ``grid_cells`` cells: ``"u32"`` (an
+    index list, 4 bytes a cell) when it is smaller than the bitmap (``"bits"``, ``⌈grid_cells / 8⌉``)."""
 
 def grid_shape(grid: _Numbers) -> tuple[int, int]:
     """``(Y, X)`` cells of a grid: its extents over its resolution, rounded (as ``BevGrid.shape``)."""

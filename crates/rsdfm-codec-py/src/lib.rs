@@ -7,10 +7,10 @@
 //! is written in place the same way (numpy's writeable borrow held), so nothing may read or write it
 //! from another thread until the call returns.
 
-use numpy::ndarray::Array3;
+use numpy::ndarray::{Array3, Dimension};
 use numpy::{
-    AllowTypeChange, Element, IntoPyArray, PyArray1, PyArray3, PyArrayLike3, PyArrayMethods,
-    PyUntypedArrayMethods,
+    AllowTypeChange, Element, IntoPyArray, PyArray1, PyArray3, PyArrayDyn, PyArrayLike3, PyArrayLikeDyn,
+    PyArrayMethods, PyReadonlyArray, PyReadonlyArrayDyn, PyUntypedArrayMethods,
 };
 use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyValueError};
@@ -19,8 +19,8 @@ use pyo3::sync::PyOnceLock;
 use pyo3::types::{PyBytes, PyDict, PyList, PyMapping, PyTuple, PyType};
 use rsdfm_codec::recording::{self, Recorder, RecorderOptions, Recording};
 use rsdfm_codec::warp::{Sample, WarpPlan};
-use rsdfm_codec::wire::{self, DecodedMessage, EncodeOptions, Header, MessageInfo, TensorView};
-use rsdfm_codec::{CodecError as Error, Dtype, Grid, Pose};
+use rsdfm_codec::wire::{self, DecodedMessage, Header, MessageInfo, Tensor, TensorData};
+use rsdfm_codec::{sparse, CodecError as Error, Dtype, Grid, Pose, TensorValues};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::hash::{DefaultHasher, Hash, Hasher};
@@ -158,8 +158,10 @@ fn float32_map<'py>(
     })
 }
 
-/// The values of a 3-D array in C order: borrowed when contiguous, else copied once.
-fn c_order<'a, T: Element + Copy>(array: &'a numpy::PyReadonlyArray3<'_, T>) -> PyResult<Cow<'a, [T]>> {
+/// The values of an array in C order: borrowed when contiguous, else copied once.
+fn c_order<'a, T: Element + Copy, D: Dimension>(
+    array: &'a PyReadonlyArray<'_, T, D>,
+) -> PyResult<Cow<'a, [T]>> {
     if array.is_c_contiguous() {
         Ok(Cow::Borrowed(array.as_slice().map_err(|e| CodecError::new_err(e.to_string()))?))
     } else {
@@ -308,7 +310,7 @@ impl Message {
     fn header(&self) -> PyHeader {
         PyHeader(self.info.header)
     }
-    /// Tensors by name, float32 arrays in table order (empty for `decode_header`).
+    /// Tensors by name in table order (empty for `decode_header`).
     #[getter]
     fn tensors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         self.tensors.bind(py).copy()
@@ -338,6 +340,11 @@ impl Message {
             .collect::<PyResult<Vec<_>>>()?;
         PyList::new(py, items)
     }
+    /// `[(name, channels, count)]` of the sparse maps, in table order of their values.
+    #[getter]
+    fn sparse_maps(&self) -> Vec<(String, usize, usize)> {
+        self.info.sparse_maps.iter().map(|m| (m.name.clone(), m.channels, m.count)).collect()
+    }
     fn __repr__(&self) -> String {
         let specs: Vec<String> = self
             .info
@@ -356,12 +363,87 @@ impl Message {
     }
 }
 
-/// The names of every tensor encoding, in wire-code order.
+/// The names of the real dtypes (`quant=`), in wire-code order.
 fn quant_names() -> Vec<&'static str> {
-    (0u8..).map_while(Dtype::from_code).map(Dtype::name).collect()
+    Dtype::ALL.into_iter().filter(|d| d.is_real()).map(Dtype::name).collect()
 }
 
-/// Encodes `[C, Y, X]` maps (cast to float32) and the sender's header into one wire message.
+/// One tensor argument of `encode`: a bool, uint8 or uint32 array as it is, anything else as float32.
+enum Argument<'py> {
+    Real(PyArrayLikeDyn<'py, f32, AllowTypeChange>),
+    U8(PyReadonlyArrayDyn<'py, u8>),
+    U32(PyReadonlyArrayDyn<'py, u32>),
+    Bits(PyReadonlyArrayDyn<'py, bool>),
+}
+
+/// The values of an [`Argument`] in C order.
+enum Values<'a> {
+    Real(Cow<'a, [f32]>),
+    U8(Cow<'a, [u8]>),
+    U32(Cow<'a, [u32]>),
+    Bits(Cow<'a, [bool]>),
+}
+
+/// `array` borrowed for reading, or an `EncodeError` naming tensor `name`.
+fn readonly<'py, T: Element>(
+    name: &str,
+    array: &Bound<'py, PyArrayDyn<T>>,
+) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+    array.try_readonly().map_err(|e| EncodeError::new_err(format!("tensor '{name}' cannot be read: {e}")))
+}
+
+impl<'py> Argument<'py> {
+    fn of(name: &str, value: &Bound<'py, PyAny>) -> PyResult<Self> {
+        if let Ok(array) = value.cast::<PyArrayDyn<bool>>() {
+            return Ok(Argument::Bits(readonly(name, array)?));
+        }
+        if let Ok(array) = value.cast::<PyArrayDyn<u8>>() {
+            return Ok(Argument::U8(readonly(name, array)?));
+        }
+        if let Ok(array) = value.cast::<PyArrayDyn<u32>>() {
+            return Ok(Argument::U32(readonly(name, array)?));
+        }
+        value.extract().map(Argument::Real).map_err(|_| {
+            EncodeError::new_err(format!(
+                "tensor '{name}' must be an array of numbers, got {}",
+                described(value)
+            ))
+        })
+    }
+
+    fn shape(&self) -> Vec<usize> {
+        match self {
+            Argument::Real(a) => a.shape().to_vec(),
+            Argument::U8(a) => a.shape().to_vec(),
+            Argument::U32(a) => a.shape().to_vec(),
+            Argument::Bits(a) => a.shape().to_vec(),
+        }
+    }
+
+    fn values(&self) -> PyResult<Values<'_>> {
+        Ok(match self {
+            Argument::Real(a) => Values::Real(c_order(a)?),
+            Argument::U8(a) => Values::U8(c_order(a)?),
+            Argument::U32(a) => Values::U32(c_order(a)?),
+            Argument::Bits(a) => Values::Bits(c_order(a)?),
+        })
+    }
+}
+
+impl Values<'_> {
+    /// The crate's view of these values, real ones stored as `quant`.
+    fn data(&self, quant: Dtype) -> TensorData<'_> {
+        match self {
+            Values::Real(v) => TensorData::Real { values: v, dtype: quant },
+            Values::U8(v) => TensorData::U8(v),
+            Values::U32(v) => TensorData::U32(v),
+            Values::Bits(v) => TensorData::Bits(v),
+        }
+    }
+}
+
+/// Encodes named arrays and the sender's header into one wire message: bool, uint8 and uint32 arrays as
+/// bits, u8 and u32, every other array cast to float32 and stored as `quant`.
 #[pyfunction]
 #[pyo3(signature = (tensors, header, *, quant = "f32", zstd_level = 0))]
 fn encode<'py>(
@@ -371,48 +453,57 @@ fn encode<'py>(
     quant: &str,
     zstd_level: i64,
 ) -> PyResult<Bound<'py, PyBytes>> {
-    let dtype = Dtype::from_name(quant).ok_or_else(|| {
+    let dtype = Dtype::from_name(quant).filter(|d| d.is_real()).ok_or_else(|| {
         EncodeError::new_err(format!(
             "unknown quant '{quant}' (expected one of {})",
             quant_names().join(", ")
         ))
     })?;
-    let options = EncodeOptions::new(dtype, zstd_level).map_err(to_py)?;
+    let zstd_level = wire::checked_zstd_level(zstd_level).map_err(to_py)?;
     let items = tensors.items()?;
     let mut names = Vec::with_capacity(items.len());
-    let mut arrays = Vec::with_capacity(items.len());
+    let mut arguments = Vec::with_capacity(items.len());
     for item in items.iter() {
         let (key, value) = item.extract::<(Bound<'py, PyAny>, Bound<'py, PyAny>)>()?;
         let name: String = key.extract().map_err(|_| EncodeError::new_err("tensor names must be str"))?;
-        arrays.push(float32_map(&format!("tensor '{name}'"), &value, EncodeError::new_err)?);
+        arguments.push(Argument::of(&name, &value)?);
         names.push(name);
     }
-    let values = arrays.iter().map(|a| c_order(a)).collect::<PyResult<Vec<_>>>()?;
-    let shapes: Vec<[usize; 3]> = arrays
-        .iter()
-        .map(|a| {
-            let s = a.shape();
-            [s[0], s[1], s[2]]
-        })
-        .collect();
-    let views: Vec<TensorView<'_>> = (0..arrays.len())
-        .map(|i| TensorView { name: &names[i], shape: &shapes[i], values: &values[i] })
+    let values = arguments.iter().map(Argument::values).collect::<PyResult<Vec<_>>>()?;
+    let shapes: Vec<Vec<usize>> = arguments.iter().map(Argument::shape).collect();
+    let views: Vec<Tensor<'_>> = (0..arguments.len())
+        .map(|i| Tensor { name: &names[i], shape: &shapes[i], data: values[i].data(dtype) })
         .collect();
     let header = header.get().0;
-    let bytes = py.detach(|| wire::encode(&header, &views, options)).map_err(to_py)?;
+    let bytes = py.detach(|| wire::encode_tensors(&header, &views, zstd_level)).map_err(to_py)?;
     Ok(PyBytes::new(py, &bytes))
+}
+
+/// `values` as a numpy array of `shape`.
+fn array_of<'py, T: Element>(
+    py: Python<'py>,
+    values: Vec<T>,
+    shape: Vec<usize>,
+) -> PyResult<Bound<'py, PyAny>> {
+    Ok(PyArray1::from_vec(py, values).reshape(shape)?.into_any())
 }
 
 fn message_of(py: Python<'_>, decoded: DecodedMessage) -> PyResult<Message> {
     let dict = PyDict::new(py);
     for tensor in decoded.tensors {
-        let array = PyArray1::from_vec(py, tensor.values).reshape(tensor.shape)?;
+        let array = match tensor.values {
+            TensorValues::Real(v) => array_of(py, v, tensor.shape)?,
+            TensorValues::U8(v) => array_of(py, v, tensor.shape)?,
+            TensorValues::U32(v) => array_of(py, v, tensor.shape)?,
+            TensorValues::Bits(v) => array_of(py, v, tensor.shape)?,
+        };
         dict.set_item(tensor.name, array)?;
     }
     Ok(Message { info: decoded.info, tensors: dict.unbind() })
 }
 
-/// Verifies and decodes a wire message (`bytes` or `bytearray`); tensors come back as float32 arrays.
+/// Verifies and decodes a wire message (`bytes` or `bytearray`); real tensors come back as float32
+/// arrays, u8 / u32 / bits ones as uint8 / uint32 / bool arrays.
 #[pyfunction]
 fn decode(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
     let decoded = py.detach(|| wire::decode(&data)).map_err(to_py)?;
@@ -424,6 +515,13 @@ fn decode(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
 fn decode_header(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
     let info = py.detach(|| wire::decode_header(&data)).map_err(to_py)?;
     Ok(Message { info, tensors: PyDict::new(py).unbind() })
+}
+
+/// The dtype of the cells of a sparse map with `count` of `grid_cells` cells sent: `"u32"` (an index
+/// list) when it is smaller than the bitmap, else `"bits"`.
+#[pyfunction]
+fn sparse_cells_dtype(grid_cells: usize, count: usize) -> &'static str {
+    sparse::cells_dtype(grid_cells, count).name()
 }
 
 // --- SE(2) warp -----------------------------------------------------------------------------------
@@ -909,6 +1007,7 @@ fn _codec(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(decode, m)?)?;
     m.add_function(wrap_pyfunction!(decode_header, m)?)?;
     m.add_function(wrap_pyfunction!(grid_shape, m)?)?;
+    m.add_function(wrap_pyfunction!(sparse_cells_dtype, m)?)?;
     m.add_function(wrap_pyfunction!(warp, m)?)?;
     m.add_function(wrap_pyfunction!(warp_adjoint, m)?)?;
     m.add_function(wrap_pyfunction!(collab_topic, m)?)?;
@@ -933,6 +1032,10 @@ fn _codec(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MESSAGE_ENCODING", wire::MESSAGE_ENCODING)?;
     m.add("MAX_ZSTD_LEVEL", wire::MAX_ZSTD_LEVEL)?;
     m.add("QUANTS", PyTuple::new(py, quant_names())?)?;
+    m.add("DTYPES", PyTuple::new(py, Dtype::ALL.map(Dtype::name))?)?;
+    m.add("MIN_FORMAT_VERSION", wire::MIN_FORMAT_VERSION)?;
+    m.add("CELLS_SUFFIX", sparse::CELLS_SUFFIX)?;
+    m.add("VALUES_SUFFIX", sparse::VALUES_SUFFIX)?;
     m.add("MCAP_MAGIC", PyBytes::new(py, recording::MCAP_MAGIC))?;
     auth::register(m)?;
     Ok(())

@@ -1,4 +1,4 @@
-//! Sparse maps (docs/wire-format.md §5): a `[C, Y, X]` map on the header's grid of which only some cells
+//! Sparse maps (docs/wire-format.md §4.1): a `[C, Y, X]` map on the header's grid of which only some cells
 //! are sent, as two table entries: `<map>.cells`, which cells, and `<map>.values` `[C, K]`, their values
 //! in row-major cell order. The cells are a bitmap `[Y, X]` (dtype bits) or a list of the K flat cell
 //! indices `r·X + c` (dtype u32, `[K]`, strictly increasing), whichever is smaller ([`cells_dtype`]).

@@ -10,8 +10,13 @@ Frames: a message carries maps ``[C, Y, X]`` in its *sender's* ground frame; :fu
 map into a receiver's ground frame, and a :class:`WarpPlan` does so for every map sent between one pose
 pair, planned once (both write into a caller's ``out=`` array when given one). Row r ↔ y =
 y_min + (r + ½)·res, column c ↔ x = x_min + (c + ½)·res.
-The codec knows no tensor names: which maps a model sends, and on which grid, is
-:mod:`rsdfm.models.exchange`'s. The torch glue (``warp_tensor``, ``transmit``) lives in
+A message carries any named tensors (``docs/wire-format.md`` §3–§4): real ones (float32 in and out, stored
+as ``quant``), uint8 / uint32 / bool arrays stored as they are (a JPEG's bytes, class labels, indices, masks),
+empty ones (a box list of no boxes is ``[0, 9]``) and *sparse maps* (§4.1): a ``[C, Y, X]`` map on the
+header's grid of which only some cells are sent, made by :func:`gather_cells` and read back by
+:func:`scatter_cells` / :func:`cell_mask`.
+The codec knows no tensor names beyond the sparse maps' suffixes: which maps a model sends, and on which
+grid, is :mod:`rsdfm.models.exchange`'s. The torch glue (``warp_tensor``, ``transmit``) lives in
 :mod:`rsdfm.codec.torch_ops` so that importing this module does not import torch.
 """
 
@@ -23,14 +28,20 @@ import warnings
 from collections.abc import Iterator, Mapping
 from typing import TYPE_CHECKING, Literal
 
+import numpy as np
+
 from rsdfm import _codec
 from rsdfm._codec import (
+    CELLS_SUFFIX,
+    DTYPES,
     FORMAT_VERSION,
     MAGIC,
     MAX_ZSTD_LEVEL,
     MCAP_MAGIC,
     MESSAGE_ENCODING,
+    MIN_FORMAT_VERSION,
     QUANTS,
+    VALUES_SUFFIX,
     BadMagicError,
     ChecksumError,
     CodecError,
@@ -50,6 +61,7 @@ from rsdfm._codec import (
     decode_header,
     grid_shape,
     sender_of_topic,
+    sparse_cells_dtype,
     warp,
     warp_adjoint,
 )
@@ -70,12 +82,16 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
 __all__ = [
+    "CELLS_SUFFIX",
+    "DTYPES",
     "FORMAT_VERSION",
     "MAGIC",
     "MAX_ZSTD_LEVEL",
     "MCAP_MAGIC",
     "MESSAGE_ENCODING",
+    "MIN_FORMAT_VERSION",
     "QUANTS",
+    "VALUES_SUFFIX",
     # Signed envelopes (rsdfm.codec.auth)
     "AuthenticationError",
     "BadMagicError",
@@ -99,17 +115,21 @@ __all__ = [
     "UnsupportedVersionError",
     "Verifier",
     "WarpPlan",
+    "cell_mask",
     "codec_errors_as_input_errors",
     "collab_topic",
     "decode",
     "decode_header",
     "encode",
+    "gather_cells",
     "grid_shape",
     "open_signed",
     "read_recording",
+    "scatter_cells",
     "sender_of_topic",
     "sign_message",
     "sign_record",
+    "sparse_cells_dtype",
     "warp",
     "warp_adjoint",
 ]
@@ -123,8 +143,9 @@ def encode(
     zstd_level: int = 0,
     signing_key: SigningKey | None = None,
 ) -> bytes:
-    """:func:`rsdfm._codec.encode`; with the sender's ``signing_key``, the message comes back in a signed
-    envelope for the sender's ``uav/<sender>/collab`` channel (``docs/wire-format.md`` §11)."""
+    """:func:`rsdfm._codec.encode`: bool, uint8 and uint32 arrays are stored as bits, u8 and u32, every
+    other array as float32 in ``quant``; with the sender's ``signing_key``, the message comes back in a
+    signed envelope for the sender's ``uav/<sender>/collab`` channel (``docs/wire-format.md`` §11)."""
     message = _codec.encode(tensors, header, quant=quant, zstd_level=zstd_level)
     if signing_key is None:
         return message
@@ -141,6 +162,72 @@ def decode(data: bytes | bytearray, roster: Roster | None = None) -> Message:
     if signed.content != "message":
         raise InvalidMessageError(f"the envelope carries a {signed.content}, not a wire message")
     return _codec.decode(signed.body)
+
+
+def gather_cells(name: str, maps: npt.ArrayLike, mask: npt.ArrayLike) -> dict[str, np.ndarray]:
+    """The sparse map ``name`` of ``maps`` at the cells where ``mask`` is true, as the tensors to encode
+    (``docs/wire-format.md`` §4.1); merge them into :func:`encode`'s ``tensors``.
+
+    ``maps`` is ``[C, Y, X]`` (any numbers, as float32) and ``mask`` ``[Y, X]`` (truthy = sent), both on
+    the message header's grid in the sender's ground frame. Returns ``{name.cells: ..., name.values: [C, K]
+    float32}``, the cells being whichever form the format prescribes for ``K`` of ``Y·X`` cells: the
+    ``[Y, X]`` bool bitmap, or the ``[K]`` uint32 flat indices ``r·X + c`` (increasing) when 4 bytes a cell
+    are fewer than the bitmap's ``⌈Y·X / 8⌉``. Values follow the cells in row-major order.
+
+    Raises:
+        InvalidArgumentError: ``maps`` is not 3-D, or ``mask`` is not ``[Y, X]`` of it.
+    """
+    maps = np.asarray(maps, dtype=np.float32)
+    mask = np.asarray(mask, dtype=bool)
+    if maps.ndim != 3 or mask.shape != maps.shape[1:]:
+        raise InvalidArgumentError(
+            f"sparse map '{name}': maps {maps.shape} and mask {mask.shape} are not [C, Y, X] and [Y, X]"
+        )
+    indices = np.flatnonzero(mask)
+    values = maps.reshape(maps.shape[0], -1)[:, indices]
+    cells = indices.astype(np.uint32) if sparse_cells_dtype(mask.size, indices.size) == "u32" else mask
+    return {name + CELLS_SUFFIX: cells, name + VALUES_SUFFIX: values}
+
+
+def cell_mask(message: Message, name: str) -> np.ndarray:
+    """``[Y, X]`` bool: which cells of the header's grid the sparse map ``name`` of a decoded ``message``
+    sends, whichever form they travelled in.
+
+    Raises:
+        InvalidArgumentError: the message has no sparse map ``name`` (or was only ``decode_header``-ed).
+    """
+    cells = _sparse_map_tensors(message, name)[0]
+    if cells.dtype == np.bool_:
+        return cells
+    rows, cols = grid_shape(message.header.grid)
+    mask = np.zeros(rows * cols, dtype=bool)
+    mask[cells] = True
+    return mask.reshape(rows, cols)
+
+
+def scatter_cells(message: Message, name: str) -> np.ndarray:
+    """The sparse map ``name`` of a decoded ``message`` as its dense ``[C, Y, X]`` float32 map on the
+    header's grid (the sender's ground frame): the sent cells' values, zero at every other cell.
+
+    Raises:
+        InvalidArgumentError: the message has no sparse map ``name`` (or was only ``decode_header``-ed).
+    """
+    values = _sparse_map_tensors(message, name)[1]
+    mask = cell_mask(message, name)
+    dense = np.zeros((values.shape[0], *mask.shape), dtype=np.float32)
+    dense.reshape(values.shape[0], -1)[:, np.flatnonzero(mask)] = values
+    return dense
+
+
+def _sparse_map_tensors(message: Message, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(cells, values)`` of the sparse map ``name`` of a decoded ``message`` (the decoder checked them)."""
+    names = [sparse_map[0] for sparse_map in message.sparse_maps]
+    tensors = message.tensors
+    if name not in names or not tensors:
+        raise InvalidArgumentError(
+            f"the message has no decoded sparse map '{name}' (its sparse maps: {', '.join(names) or 'none'})"
+        )
+    return tensors[name + CELLS_SUFFIX], tensors[name + VALUES_SUFFIX]
 
 
 class TruncatedRecordingWarning(UserWarning):

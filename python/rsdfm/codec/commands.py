@@ -32,9 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     encode = subparsers.add_parser(
         "encode",
         help="encode BEV maps (.npz) into one wire message",
-        description="Encode every [C, Y, X] array of an .npz (e.g. HLFDC's `high` [C, Y, X] and `low` "
-        "[C, Y/M, X/M]) into one message; arrays named after a header field are the header: pose (3,), "
-        "altitude, grid (5,), sender, seq, stamp_ns, window. Without a grid the maps are centred on the "
+        description="Encode every array of an .npz (e.g. HLFDC's `high` [C, Y, X] and `low` [C, Y/M, X/M]; "
+        "bool, uint8 and uint32 arrays as bits, u8 and u32, others in --quant) into one message; arrays named "
+        "after a header field are the header: pose (3,), altitude, grid (5,), sender, seq, stamp_ns, window "
+        "(an .npz without a [C, Y, X] map must give grid and window). Without a grid the maps are centred on the "
         f"sender at {DEFAULT_RESOLUTION} m per cell, sized to the largest map; without a window M is the "
         "largest map's rows over the smallest's; other fields default to 0.",
     )
@@ -76,16 +77,15 @@ def _name(path: str) -> str:
 
 
 def default_header_fields(maps: list[np.ndarray]) -> dict[str, Any]:
-    """The header fields an .npz may leave out, from its ``[C, Y, X]`` maps (see `rsdfm encode --help`)."""
+    """The header fields an .npz may leave out, from its ``[C, Y, X]`` maps (see `rsdfm encode --help`);
+    without maps, every field but the grid and the window."""
+    fields: dict[str, Any] = {"sender": 0, "seq": 0, "stamp_ns": 0, "pose": (0.0, 0.0, 0.0), "altitude": 0.0}
+    if not maps:
+        return fields
     by_cells = sorted(maps, key=lambda m: m.shape[1] * m.shape[2])
     rows, cols = by_cells[-1].shape[1:]
     half_x, half_y = cols * DEFAULT_RESOLUTION / 2, rows * DEFAULT_RESOLUTION / 2
-    return {
-        "sender": 0,
-        "seq": 0,
-        "stamp_ns": 0,
-        "pose": (0.0, 0.0, 0.0),
-        "altitude": 0.0,
+    return fields | {
         "grid": (-half_x, half_x, -half_y, half_y, DEFAULT_RESOLUTION),
         "window": max(rows // by_cells[0].shape[1], 1),
     }
@@ -96,7 +96,7 @@ def load_message_npz(data: bytes, name: str) -> tuple[dict[str, np.ndarray], Hea
 
     Arrays named after a :class:`~rsdfm.codec.Header` field are the header, every other array a tensor;
     the crate checks both (at :class:`~rsdfm.codec.Header` and at encode). InputError if it is not an .npz,
-    holds no ``[C, Y, X]`` map, or a header field is invalid.
+    holds neither a ``[C, Y, X]`` map nor a grid and a window, or a header field is invalid.
     """
     import zipfile
 
@@ -111,9 +111,12 @@ def load_message_npz(data: bytes, name: str) -> tuple[dict[str, np.ndarray], Hea
         raise InputError(f"{name}: not a readable .npz ({exc})") from None
     tensors = {key: value for key, value in arrays.items() if key not in codec.Header.FIELDS}
     maps = [value for value in tensors.values() if value.ndim == 3]
-    if not maps:
-        raise InputError(f"{name}: no [C, Y, X] map (keys: {', '.join(sorted(arrays)) or 'none'})")
     given = {key: arrays[key].tolist() for key in codec.Header.FIELDS if key in arrays}
+    if not maps and not {"grid", "window"} <= given.keys():
+        raise InputError(
+            f"{name}: no [C, Y, X] map to size the grid by, and no grid and window "
+            f"(keys: {', '.join(sorted(arrays)) or 'none'})"
+        )
     with codec.codec_errors_as_input_errors(name):
         header = codec.Header(**(default_header_fields(maps) | given))
     return tensors, header

@@ -1,6 +1,7 @@
 """What `rsdfm inspect` shows of a message or an MCAP recording, read through the crate (no torch).
 
-A message: its header, tensor table, sizes and the ratio to the same channels in fp32 on its grid. A
+A message: its header, tensor table, sparse maps, sizes and the ratio to the same channels in fp32 on its
+grid. A
 recording: channels, message counts, bytes per sender, time range, metadata, and whether it was cut off.
 Higher layers add their own parts (a session recording's link outcomes) to these descriptions.
 """
@@ -17,11 +18,13 @@ from rsdfm.errors import InputError
 
 
 def describe_message(data: bytes, name: str) -> dict[str, Any]:
-    """Header fields, tensor table and sizes of one message (checksum verified, nothing dequantised).
+    """Header fields, tensor table, sparse maps and sizes of one message (checksum verified, nothing
+    dequantised).
 
-    The size is also compared with the same channels in fp32 on the header's full-resolution grid: for
-    HLFDC's ``high`` and ``low`` (C/2 channels each) that is the full fp32 BEV ``[C, Y, X]``, the paper's
-    baseline of the transmission ratio.
+    The size is also compared with the same map channels in fp32 on the header's full-resolution grid —
+    the channels of every ``[C, Y, X]`` tensor and of every sparse map; box lists, images and handshake
+    vectors are no maps. For HLFDC's ``high`` and ``low`` (C/2 channels each) that is the full fp32 BEV
+    ``[C, Y, X]``, the paper's baseline of the transmission ratio; for a sparse map, its dense map.
     """
     from rsdfm import codec
 
@@ -32,7 +35,21 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
         {"name": t_name, "dtype": dtype, "shape": list(shape), "payload_bytes": payload}
         for t_name, dtype, shape, payload in message.tensor_specs
     ]
-    full_bev_bytes = 4 * sum(tensor["shape"][0] for tensor in tensors) * rows * cols or None
+    dtypes = {tensor["name"]: tensor["dtype"] for tensor in tensors}
+    sparse_maps = [
+        {
+            "name": map_name,
+            "channels": channels,
+            "cells": count,
+            "grid_cells": rows * cols,
+            "density": count / (rows * cols),
+            "form": "bitmap" if dtypes[map_name + codec.CELLS_SUFFIX] == "bits" else "indices",
+        }
+        for map_name, channels, count in message.sparse_maps
+    ]
+    map_channels = sum(t["shape"][0] for t in tensors if len(t["shape"]) == 3)
+    map_channels += sum(sparse_map["channels"] for sparse_map in sparse_maps)
+    full_bev_bytes = 4 * map_channels * rows * cols or None
     return {
         "kind": "message",
         "file": name,
@@ -40,6 +57,7 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
         **message.header.as_dict(),
         "compressed": message.compressed,
         "tensors": tensors,
+        "sparse_maps": sparse_maps,
         "wire_bytes": message.nbytes,
         "full_bev_fp32_bytes": full_bev_bytes,
         "ratio_to_fp32_full_bev": message.nbytes / full_bev_bytes if full_bev_bytes else None,
@@ -124,6 +142,12 @@ def message_table(info: dict[str, Any]) -> str:
     for tensor in info["tensors"]:
         shape = "×".join(map(str, tensor["shape"]))
         lines.append(f"  {tensor['name']:<8} {tensor['dtype']:<6} {shape:<18} {tensor['payload_bytes']:>13}")
+    for sparse_map in info["sparse_maps"]:
+        lines.append(
+            f"  sparse map {sparse_map['name']}: {sparse_map['channels']} channels at {sparse_map['cells']} of "
+            f"{sparse_map['grid_cells']} cells ({100 * sparse_map['density']:.1f} %), cells as "
+            f"{'a bitmap' if sparse_map['form'] == 'bitmap' else 'an index list'}"
+        )
     if info["ratio_to_fp32_full_bev"] is not None:
         lines.append(
             f"  ratio to fp32 full BEV: {info['ratio_to_fp32_full_bev']:.4f} "
