@@ -28,7 +28,7 @@ def test_the_format_constants_are_the_specs() -> None:
     assert codec.MAGIC == b"RSDF"
     assert codec.MESSAGE_ENCODING == "rsdfm-collab/2"
     assert codec.QUANTS == ("f32", "f16", "int8")  # dtype codes 0, 1, 2
-    assert codec.DTYPES == (*codec.QUANTS, "u8", "u32", "bits")  # dtype codes 0..=5
+    assert (*codec.QUANTS, "u8", "u32", "bits") == codec.DTYPES  # dtype codes 0..=5
     assert (codec.CELLS_SUFFIX, codec.VALUES_SUFFIX) == (".cells", ".values")
     assert codec.MAX_ZSTD_LEVEL == 22
     assert codec.MCAP_MAGIC == b"\x89MCAP0\r\n"

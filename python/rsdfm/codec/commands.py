@@ -33,11 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "encode",
         help="encode BEV maps (.npz) into one wire message",
         description="Encode every array of an .npz (e.g. HLFDC's `high` [C, Y, X] and `low` [C, Y/M, X/M]; "
-        "bool, uint8 and uint32 arrays as bits, u8 and u32, others in --quant) into one message; arrays named "
-        "after a header field are the header: pose (3,), altitude, grid (5,), sender, seq, stamp_ns, window "
-        "(an .npz without a [C, Y, X] map must give grid and window). Without a grid the maps are centred on the "
-        f"sender at {DEFAULT_RESOLUTION} m per cell, sized to the largest map; without a window M is the "
-        "largest map's rows over the smallest's; other fields default to 0.",
+        "bool, uint8 and uint32 arrays as bits, u8 and u32, others in --quant) into one message; arrays "
+        "named after a header field are the header: pose (3,), altitude, grid (5,), sender, seq, stamp_ns, "
+        "window (an .npz without a [C, Y, X] map must give grid and window). Without a grid the maps are "
+        f"centred on the sender at {DEFAULT_RESOLUTION} m per cell, sized to the largest map; without a "
+        "window M is the largest map's rows over the smallest's; other fields default to 0.",
     )
     encode.add_argument("input", metavar="IN", help="input .npz, or - for stdin")
     encode.add_argument("-o", "--output", default="-", metavar="OUT", help="message file, or - for stdout")

@@ -142,11 +142,11 @@ def message_table(info: dict[str, Any]) -> str:
     for tensor in info["tensors"]:
         shape = "×".join(map(str, tensor["shape"]))
         lines.append(f"  {tensor['name']:<8} {tensor['dtype']:<6} {shape:<18} {tensor['payload_bytes']:>13}")
-    for sparse_map in info["sparse_maps"]:
+    for sparse in info["sparse_maps"]:
+        form = "a bitmap" if sparse["form"] == "bitmap" else "an index list"
         lines.append(
-            f"  sparse map {sparse_map['name']}: {sparse_map['channels']} channels at {sparse_map['cells']} of "
-            f"{sparse_map['grid_cells']} cells ({100 * sparse_map['density']:.1f} %), cells as "
-            f"{'a bitmap' if sparse_map['form'] == 'bitmap' else 'an index list'}"
+            f"  sparse map {sparse['name']}: {sparse['channels']} channels at {sparse['cells']} of "
+            f"{sparse['grid_cells']} cells ({100 * sparse['density']:.1f} %), cells as {form}"
         )
     if info["ratio_to_fp32_full_bev"] is not None:
         lines.append(
