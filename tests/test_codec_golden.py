@@ -53,3 +53,39 @@ def test_golden_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> Non
     assert codec.encode(inputs(), header, quant=vector["quant"], zstd_level=vector["zstd_level"]) == data
     if vector["zstd_level"] == 0:
         assert numpy_encode(inputs(), header, quant=vector["quant"]) == data
+
+
+KINDS = WIRE / "kinds"
+KINDS_MANIFEST = json.loads((KINDS / "manifest.json").read_text())
+NUMPY_DTYPES = {"f32": np.float32, "f16": np.float32, "int8": np.float32, "u8": np.uint8, "u32": np.uint32}
+
+
+def kind_arrays(vector: dict[str, Any], pattern: str) -> dict[str, np.ndarray]:
+    """The arrays of a version-2 kind vector, by tensor name: its inputs or what it decodes to."""
+    stem = vector["file"].removesuffix(".bin")
+    return {
+        tensor["name"]: np.load(KINDS / pattern.replace("<stem>", stem).replace("<tensor>", tensor["name"]))
+        for tensor in vector["tensors"]
+    }
+
+
+@pytest.mark.parametrize("vector", KINDS_MANIFEST["vectors"], ids=lambda v: v["file"])
+def test_kind_vector_decodes_to_its_arrays_of_their_dtypes(vector: dict[str, Any]) -> None:
+    message = codec.decode((KINDS / vector["file"]).read_bytes())
+    assert message.version == vector["version"] <= KINDS_MANIFEST["format_version"] == codec.FORMAT_VERSION
+    assert message.compressed == (vector["zstd_level"] > 0)
+    expected_specs = [(t["name"], t["dtype"], tuple(t["shape"])) for t in vector["tensors"]]
+    assert [(name, dtype, shape) for name, dtype, shape, _ in message.tensor_specs] == expected_specs
+    for name, expected in kind_arrays(vector, KINDS_MANIFEST["decoded"]).items():
+        decoded = message.tensors[name]
+        spec_dtype = next(t["dtype"] for t in vector["tensors"] if t["name"] == name)
+        assert decoded.dtype == expected.dtype == NUMPY_DTYPES.get(spec_dtype, np.bool_), name
+        assert decoded.shape == expected.shape and np.array_equal(decoded, expected), name
+
+
+@pytest.mark.parametrize("vector", KINDS_MANIFEST["vectors"], ids=lambda v: v["file"])
+def test_kind_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> None:
+    header = codec.Header(**KINDS_MANIFEST["header"])
+    inputs = kind_arrays(vector, KINDS_MANIFEST["inputs"])
+    data = codec.encode(inputs, header, quant=vector["quant"], zstd_level=vector["zstd_level"])
+    assert data == (KINDS / vector["file"]).read_bytes()
