@@ -67,6 +67,9 @@ pub(crate) fn sparse_maps(
     let index_of = |name: &str| tensors.iter().position(|t| t.name == name);
     let mut maps = Vec::new();
     for (values, spec) in tensors.iter().enumerate() {
+        if spec.name == VALUES_SUFFIX || spec.name == CELLS_SUFFIX {
+            return Err(Fault::Invalid(format!("'{}' names no sparse map before its suffix", spec.name)));
+        }
         let Some(name) = spec.name.strip_suffix(VALUES_SUFFIX) else {
             if let Some(name) = spec.name.strip_suffix(CELLS_SUFFIX) {
                 if index_of(&format!("{name}{VALUES_SUFFIX}")).is_none() {

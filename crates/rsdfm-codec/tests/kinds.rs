@@ -218,6 +218,13 @@ fn sparse_map_table_rules_are_checked_by_encoder_and_decoder() {
     };
     let bad: Vec<(&str, Vec<Sample>)> = vec![
         ("values alone", vec![values.clone()]),
+        (
+            "no map name",
+            vec![
+                (".cells".into(), cells.1.clone(), cells.2.clone()),
+                (".values".into(), values.1.clone(), values.2.clone()),
+            ],
+        ),
         ("cells alone", vec![cells.clone()]),
         ("values 1-D", vec![cells.clone(), real("feat.values", &[80])]),
         ("no channels", vec![cells.clone(), real("feat.values", &[0, 20])]),
