@@ -410,6 +410,19 @@ def test_other_format_version_is_rejected(live_session: Path, tmp_path: Path) ->
         read_session(recording)
 
 
+@pytest.mark.parametrize("version", [str(codec.MIN_FORMAT_VERSION), str(codec.FORMAT_VERSION)])
+def test_recordings_of_every_readable_format_version_pass_the_version_check(
+    tmp_path: Path, version: str
+) -> None:
+    """A session recorded before version 2 (its messages are all version 1) is still read."""
+    recording = tmp_path / f"v{version}.mcap"
+    metadata = {"config": "{}", "checkpoint": "x.pt", "checkpoint_sha256": "0", "format_version": version}
+    with codec.Recorder(str(recording), metadata, name="rsdfm.session"):
+        pass
+    session = read_session(recording)
+    assert session.checkpoint_sha256 == "0" and session.frames == []
+
+
 def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_path: Path) -> None:
     config = tmp_path / "long.yaml"
     values = session_config(tiny_checkpoint, frames=10).to_dict()

@@ -60,10 +60,11 @@ def read_session(path: Path) -> RecordedSession:
         if metadata is None:
             raise InputError(f"{path} is not a session recording (no '{SESSION_METADATA}' metadata)")
         version = metadata.get("format_version")
-        if version != str(codec.FORMAT_VERSION):
+        readable = [str(v) for v in range(codec.MIN_FORMAT_VERSION, codec.FORMAT_VERSION + 1)]
+        if version not in readable:
             raise InputError(
                 f"{path} was recorded with wire format version {version}; "
-                f"this rsdfm reads version {codec.FORMAT_VERSION}"
+                f"this rsdfm reads versions {codec.MIN_FORMAT_VERSION}..{codec.FORMAT_VERSION}"
             )
         try:
             config = session_config_from_dict(json.loads(metadata["config"]))
