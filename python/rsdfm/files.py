@@ -1,5 +1,6 @@
-"""Atomic file output, shared by every layer: a result file is written beside its target and renamed,
-so a reader (or a failed run) never leaves half a file where a good one was. ``-`` means stdout."""
+"""Files, shared by every layer: atomic output (a result file is written beside its target and renamed,
+so a reader or a failed run never leaves half a file where a good one was; ``-`` means stdout), and the
+paths of the files the package ships (``fixtures/…``)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,15 @@ from typing import Any
 from rsdfm.errors import InputError
 
 STDIO = "-"
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def resolve_path(value: str) -> Path:
+    """``value`` as given if it exists, else relative to the package (``fixtures/…``: the shipped ones)."""
+    path = Path(value)
+    if path.exists() or path.is_absolute():
+        return path
+    return PACKAGE_DIR / path
 
 
 def write_json(target: str | Path, document: Any, indent: int | None = 2) -> None:

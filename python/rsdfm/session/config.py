@@ -11,7 +11,6 @@ for the demo's dataset and checkpoint, see ``[tool.maturin] include``), so the d
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from pydantic import Field
@@ -19,9 +18,9 @@ from pydantic import Field
 from rsdfm.config import CONFIG_DIR, WireQuant
 from rsdfm.config_base import Section, apply_overrides, read_yaml, validate
 from rsdfm.errors import UsageError
+from rsdfm.files import resolve_path as resolve_path  # the sessions name their files with it
 from rsdfm.session.link import LinkConfig
 
-PACKAGE_DIR = Path(__file__).resolve().parents[1]
 SESSION_CONFIG_DIR = CONFIG_DIR / "sessions"
 
 
@@ -47,14 +46,6 @@ class SessionConfig(Section):
     quant: WireQuant = "int8"
     zstd_level: int = 3
     link: LinkConfig = LinkConfig()
-
-
-def resolve_path(value: str) -> Path:
-    """``value`` as given if it exists, else relative to the package (``fixtures/…``: the shipped ones)."""
-    path = Path(value)
-    if path.exists() or path.is_absolute():
-        return path
-    return PACKAGE_DIR / path
 
 
 def load_session_config(name_or_path: str, overrides: Sequence[str] = ()) -> SessionConfig:
