@@ -34,6 +34,8 @@ ALLOWED: dict[str, set[str]] = {
     # The trainer builds and trains any collaboration, so it registers the baselines, which sit on models.
     "train": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "baselines"},
     "baselines": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
+    "benchmark": BASE
+    | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "baselines", "train"},
     "session": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
     "bench": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
     "swarm": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},

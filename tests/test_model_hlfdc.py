@@ -63,3 +63,53 @@ def test_full_exchange_message_is_its_own_collaborative_feature() -> None:
     bev = torch.randn(1, CHANNELS, 8, 8)
     assert collaborative_features({"full": bev}, None) is bev
     assert transmission_ratio({"full": bev}, bev.shape) == 1.0
+
+
+@pytest.mark.parametrize(("cells", "window"), [(30, 4), (30, 8), (100, 32), (7, 3)])
+def test_a_window_that_does_not_divide_the_grid_pads_it_to_whole_windows(cells: int, window: int) -> None:
+    """``high`` stays on the grid; ``low`` has ⌈Y/M⌉ × ⌈X/M⌉ cells, the last ones partial windows whose
+    pooled input is the mean of the grid's own cells in them (the pad is no data)."""
+    torch.manual_seed(1)
+    encoder = HlfdcEncoder(CHANNELS, HlfdcConfig(window=window, num_heads=2)).eval()
+    bev = torch.randn(1, CHANNELS, cells, cells)
+    message = encoder(bev)
+    coarse = -(-cells // window)
+    assert message["high"].shape == (1, CHANNELS // 2, cells, cells)
+    assert message["low"].shape == (1, CHANNELS // 2, coarse, coarse)
+    fused = collaborative_features(message, LowFrequencyUpsampler(CHANNELS // 2, window))
+    assert fused.shape == bev.shape
+    # The low branch sees the partial corner window as the mean of its real cells, computed by hand.
+    seen: list[torch.Tensor] = []
+    handle = encoder.low_attention.register_forward_pre_hook(lambda _, args: seen.append(args[0]))
+    encoder(bev)
+    handle.remove()
+    start = (coarse - 1) * window
+    torch.testing.assert_close(seen[0][0, -1], bev[0, :, start:, start:].mean(dim=(1, 2)))
+
+
+def test_a_padded_window_attends_as_its_cells_padded_with_zeros() -> None:
+    """The high branch of a partial window is that of the window completed with zeros (Swin's pad)."""
+    torch.manual_seed(2)
+    encoder = HlfdcEncoder(CHANNELS, HlfdcConfig(window=4, num_heads=2)).eval()
+    bev = torch.randn(1, CHANNELS, 6, 6)
+    padded = torch.zeros(1, CHANNELS, 8, 8)
+    padded[..., :6, :6] = bev
+    torch.testing.assert_close(encoder(bev)["high"], encoder(padded)["high"][..., :6, :6])
+
+
+def test_the_coarse_grid_of_a_padded_low_map_is_where_its_windows_are() -> None:
+    """30 cells of 5 m pooled by 4: 8 coarse cells of 20 m from x_min, the last reaching 10 m past x_max.
+    A sender 20 m ahead (in x) of the receiver: its coarse column c lands in the receiver's c + 1."""
+    from rsdfm.codec.torch_ops import warp_tensor
+    from rsdfm.geometry import BevGrid
+    from rsdfm.models.exchange import tensor_grid
+
+    grid = BevGrid.square(75.0, 5.0)
+    coarse = tensor_grid("low", grid, 4)
+    assert coarse.as_tuple() == (-75.0, 85.0, -75.0, 85.0, 20.0) and coarse.shape == (8, 8)
+    low = torch.zeros(1, 8, 8)
+    low[0, 3, 2] = 1.0
+    moved = warp_tensor(low, (20.0, 0.0, 0.0), (0.0, 0.0, 0.0), coarse.as_tuple())
+    expected = torch.zeros(1, 8, 8)
+    expected[0, 3, 3] = 1.0
+    torch.testing.assert_close(moved, expected)

@@ -3,10 +3,10 @@ rejects typos and bad values with one line naming the key, and the shipped check
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
-import torch
 import yaml
 
 from rsdfm.config import CONFIG_DIR, config_from_dict, load_config
@@ -15,6 +15,7 @@ from rsdfm.errors import UsageError
 SHIPPED = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_CHECKPOINT = REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
+SCHEMA_1_CONFIG = REPO / "fixtures" / "checkpoints" / "cpu-schema-1-config.json"
 
 
 def write(directory: Path, text: str, name: str = "run") -> str:
@@ -51,7 +52,7 @@ def test_cpu_config_is_the_multi_task_model_on_two_threads() -> None:
     config = load_config("cpu")
     assert config.model.tasks == ("det", "seg", "pred")
     assert (config.data.past_frames, config.data.future_frames) == (2, 4)
-    assert (config.train.num_threads, config.train.time_budget_minutes) == (2, 120)
+    assert (config.train.num_threads, config.train.time_budget_minutes) == (2, 100)
     assert (config.model.seg.hidden, config.model.pred.hidden) == (32, 16)
     assert load_config("tiny").model.tasks == ("det",)
     tasks = load_config("tiny-tasks")
@@ -144,7 +145,10 @@ def test_bad_overrides_are_one_line_usage_errors(override: str, message: str) ->
         ("base: cpu\ntrain: {lr: 0.1, epoch: 3}\n", "unknown config key train.epoch"),
         ("base: cpu\nextra: 1\n", "unknown config key extra"),
         ("base: cpu\nmodel: {gbg: {depth_bins: metric}}\n", "model.gbg.depth_bins: .*'metric'"),
-        ("base: cpu\nmodel: {hlfdc: {window: 3}}\n", "window=3 must divide the BEV size 100"),
+        (
+            "base: cpu\nmodel: {hlfdc: {window: 101}}\n",
+            "window=101 is larger than the BEV",
+        ),
         ("base: cpu\nmodel: {hlfdc: {window: 0}}\n", "model.hlfdc.window: .*greater than or equal to 1"),
         ("base: cpu\nmodel: {channels: 31}\n", "model.channels: must be even"),
         ("base: cpu\nmodel: {hlfdc: {num_heads: 3}}\n", "hlfdc.num_heads=3 must divide channels / 2 = 16"),
@@ -203,11 +207,11 @@ def test_configs_are_frozen_and_replace_validates() -> None:
         config.train.replace(batch_size=0)
 
 
-def test_the_shipped_checkpoints_saved_config_reads_as_the_same_run() -> None:
-    """The shipped checkpoint was saved with schema 1 (grid in model.bev, model.classes, thresholds fixed
-    in code); it must read as the cpu run that trained it, decoding at the thresholds it was evaluated
-    with (0.05; boxes drawn from 0.3)."""
-    saved = torch.load(SHIPPED_CHECKPOINT, map_location="cpu", weights_only=True)["config"]
+def test_a_saved_config_of_schema_1_reads_as_the_same_run() -> None:
+    """The detection-only checkpoint shipped until 2026-12-16 was saved with schema 1 (grid in model.bev,
+    model.classes, thresholds fixed in code; its config is kept in fixtures/checkpoints); it must read as
+    the cpu run that trained it, decoding at the thresholds it was evaluated with (0.05; boxes from 0.3)."""
+    saved = json.loads(SCHEMA_1_CONFIG.read_text())
     assert "schema_version" not in saved and "bev" in saved["model"]  # the old form, unconverted
     config = config_from_dict(saved)
     cpu = load_config("cpu")
@@ -220,13 +224,13 @@ def test_the_shipped_checkpoints_saved_config_reads_as_the_same_run() -> None:
     for section in ("channels", "gbg", "hlfdc", "head"):
         assert getattr(config.model, section) == getattr(cpu.model, section), section
     assert (config.train.time_budget_minutes, config.train.num_threads) == (60, 1)
-    assert config.train.replace(time_budget_minutes=120, num_threads=2) == cpu.train
+    assert config.train.replace(time_budget_minutes=100, num_threads=2) == cpu.train
     assert (config.data.past_frames, config.data.future_frames) == (0, 0)
     assert config_from_dict(config.to_dict()) == config  # and it saves in the current form
 
 
 def test_a_saved_config_of_schema_1_with_other_classes_is_rejected() -> None:
-    saved = torch.load(SHIPPED_CHECKPOINT, map_location="cpu", weights_only=True)["config"]
+    saved = json.loads(SCHEMA_1_CONFIG.read_text())
     saved["model"]["classes"] = ["vehicle"]
     with pytest.raises(UsageError, match=r"model\.classes"):
         config_from_dict(saved)

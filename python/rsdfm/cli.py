@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "rsdfm.train.commands",
     "rsdfm.session.commands",
     "rsdfm.swarm.commands",
+    "rsdfm.benchmark.commands",
     "rsdfm.bench.commands",
 )
 

@@ -322,8 +322,8 @@ class RunConfig(Section):
     def _sections_agree(self) -> Self:
         cells = round(2 * self.grid.half_extent / self.grid.resolution)
         window = self.model.hlfdc.window
-        if self.model.hlfdc.enabled and cells % window:
-            raise ValueError(f"model.hlfdc.window={window} must divide the BEV size {cells} (cells a side)")
+        if self.model.hlfdc.enabled and window > cells:
+            raise ValueError(f"model.hlfdc.window={window} is larger than the BEV ({cells} cells a side)")
         if "pred" in self.model.tasks and self.data.future_frames == 0:
             raise ValueError("model.tasks has pred, which needs data.future_frames ≥ 1")
         weights = self.model.seg.class_weights

@@ -32,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     encode = subparsers.add_parser(
         "encode",
         help="encode BEV maps (.npz) into one wire message",
-        description="Encode every array of an .npz (e.g. HLFDC's `high` [C, Y, X] and `low` [C, Y/M, X/M]; "
+        description="Encode every array of an .npz (e.g. HLFDC's `high` [C, Y, X] and `low` "
+        "[C, ⌈Y/M⌉, ⌈X/M⌉]; "
         "bool, uint8 and uint32 arrays as bits, u8 and u32, others in --quant) into one message; arrays "
         "named after a header field are the header: pose (3,), altitude, grid (5,), sender, seq, stamp_ns, "
         "window (an .npz without a [C, Y, X] map must give grid and window). Without a grid the maps are "

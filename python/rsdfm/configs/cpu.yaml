@@ -20,7 +20,7 @@ model:
   head: {head_channels: 32}
   seg: {hidden: 32}
   pred: {hidden: 16, depth: 2}
-# Training stops after 120 min of step time (the cosine schedule decays over that budget) or 20 epochs.
+# Training stops after 100 min of step time (the cosine schedule decays over that budget) or 20 epochs.
 # The paper's lr of 2e-4 is for 20 GPU epochs at batch 8; at batch 1 and a one-hour budget the model
 # underfits with it, while 1e-3 still trains stably (a 2-frame overfit reaches mAP 0.89 in 200 steps).
 train:
@@ -29,6 +29,6 @@ train:
   lr: 1.0e-3
   warmup_steps: 100
   val_every_epochs: 1
-  time_budget_minutes: 120
+  time_budget_minutes: 100
   # Both cores of the machine for the one run (the ablations, trained side by side, use one each).
   num_threads: 2

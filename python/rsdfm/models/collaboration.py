@@ -100,7 +100,7 @@ class RsdfmCollaboration(BroadcastCollaboration):
         self.window = config.hlfdc.window if config.hlfdc.enabled else 1
 
     def compress(self, bev: Tensor) -> dict[str, Tensor]:
-        """``F_bev [B, C, Y, X]`` → ``high [B, C/2, Y, X]`` and ``low [B, C/2, Y/M, X/M]`` (or
+        """``F_bev [B, C, Y, X]`` → ``high [B, C/2, Y, X]`` and ``low [B, C/2, ⌈Y/M⌉, ⌈X/M⌉]`` (or
         ``full [B, C, Y, X]`` with HLFDC off)."""
         return self.hlfdc(bev) if self.hlfdc is not None else {"full": bev}
 

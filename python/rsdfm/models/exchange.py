@@ -37,9 +37,13 @@ COARSE_GRID_TENSORS = ("low",)
 
 
 def tensor_grid(name: str, grid: BevGrid, window: int) -> BevGrid:
-    """The grid a message tensor lives on: ``low`` is ``high`` average-pooled by the window M."""
+    """The grid a message tensor lives on: ``low`` is ``high`` average-pooled by the window M, over
+    ⌈Y/M⌉ × ⌈X/M⌉ coarse cells from the grid's (x_min, y_min) corner (where M does not divide the grid,
+    the last ones reach past x_max and y_max)."""
     if name == "low":
-        return BevGrid(grid.x_min, grid.x_max, grid.y_min, grid.y_max, grid.resolution * window)
+        coarse = grid.resolution * window
+        rows, cols = (-(-cells // window) for cells in grid.shape)
+        return BevGrid(grid.x_min, grid.x_min + cols * coarse, grid.y_min, grid.y_min + rows * coarse, coarse)
     return grid
 
 
@@ -55,7 +59,7 @@ def check_bev_message(message: Message) -> None:
     """Check that a decoded message's maps lie on its header's grid, as a receiver needs to warp them.
 
     ``high``, ``full`` and ``bev`` must be ``[C, Y, X]`` with ``(Y, X)`` the header grid's cells; ``low``
-    must be ``[C, Y // M, X // M]`` with M the header's window. Works on ``decode`` and ``decode_header``
+    must be ``[C, ⌈Y/M⌉, ⌈X/M⌉]`` with M the header's window. Works on ``decode`` and ``decode_header``
     results alike (it reads ``tensor_specs``). The codec does not call it: the wire format itself carries
     any named tensors.
 
@@ -70,7 +74,7 @@ def check_bev_message(message: Message) -> None:
         if name in FULL_GRID_TENSORS:
             cells, where = (rows, cols), f"grid {header.grid}"
         elif name in COARSE_GRID_TENSORS:
-            cells = (rows // header.window, cols // header.window)
+            cells = (-(-rows // header.window), -(-cols // header.window))  # ⌈Y/M⌉ × ⌈X/M⌉
             where = f"grid {header.grid} pooled by {header.window}"
         else:
             known = ", ".join(repr(n) for n in FULL_GRID_TENSORS + COARSE_GRID_TENSORS)

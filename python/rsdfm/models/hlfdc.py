@@ -56,7 +56,13 @@ def window_merge(tokens: Tensor, batch: int, height: int, width: int, window: in
 
 
 class HlfdcEncoder(nn.Module):
-    """Sender side: ``F_bev [B, C, Y, X]`` → ``{"high": [B, C/2, Y, X], "low": [B, C/2, Y/M, X/M]}``."""
+    """Sender side: ``F_bev [B, C, Y, X]`` → ``{"high": [B, C/2, Y, X], "low": [B, C/2, ⌈Y/M⌉, ⌈X/M⌉]}``.
+
+    A grid that M does not divide is padded with zeros to whole windows past its last row and column (as
+    Swin pads): ``high`` is cropped back to the grid; ``low`` keeps the partial windows, each the mean of
+    the grid's own cells in it, on a coarse grid that reaches past the BEV's far edges by less than M
+    cells (:func:`rsdfm.models.exchange.tensor_grid`).
+    """
 
     def __init__(self, channels: int, config: HlfdcConfig) -> None:
         super().__init__()
@@ -67,15 +73,19 @@ class HlfdcEncoder(nn.Module):
     def forward(self, bev: Tensor) -> dict[str, Tensor]:
         b, _, y, x = bev.shape
         m = self.window
-        high = window_merge(self.high_attention(window_partition(bev, m)), b, y, x, m)
-        pooled = nn.functional.avg_pool2d(bev, kernel_size=m, stride=m)
-        tokens = pooled.flatten(2).transpose(1, 2)  # [B, Y/M·X/M, C]: one global sequence per map
-        low = self.low_attention(tokens).transpose(1, 2).reshape(b, -1, y // m, x // m)
+        padded = nn.functional.pad(bev, (0, -x % m, 0, -y % m))
+        rows, cols = padded.shape[-2:]
+        high = window_merge(self.high_attention(window_partition(padded, m)), b, rows, cols, m)[..., :y, :x]
+        # ceil_mode: a partial window averages the grid's cells in it only (the pad is no data).
+        pooled = nn.functional.avg_pool2d(bev, kernel_size=m, stride=m, ceil_mode=True)
+        tokens = pooled.flatten(2).transpose(1, 2)  # [B, ⌈Y/M⌉·⌈X/M⌉, C]: one global sequence per map
+        low = self.low_attention(tokens).transpose(1, 2).reshape(b, -1, rows // m, cols // m)
         return {"high": high, "low": low}
 
 
 class LowFrequencyUpsampler(nn.Module):
-    """Receiver side ``Up``: ``[B, C/2, Y/M, X/M]`` → ``[B, C/2, Y, X]`` with transposed convolutions.
+    """Receiver side ``Up``: ``[B, C/2, ⌈Y/M⌉, ⌈X/M⌉]`` → ``[B, C/2, M·⌈Y/M⌉, M·⌈X/M⌉]`` with transposed
+    convolutions (:func:`collaborative_features` crops it to the grid).
 
     A power-of-two M uses log2(M) stride-2 stages; any other M one stride-M stage.
     """
@@ -101,7 +111,9 @@ def collaborative_features(message: dict[str, Tensor], upsampler: LowFrequencyUp
     if "full" in message:
         return message["full"]
     assert upsampler is not None, "an HLFDC message needs the model's upsampler"
-    return torch.cat([upsampler(message["low"]), message["high"]], dim=1)
+    high = message["high"]
+    low = upsampler(message["low"])[..., : high.shape[-2], : high.shape[-1]]
+    return torch.cat([low, high], dim=1)
 
 
 def transmission_ratio(message: dict[str, Tensor], bev_shape: tuple[int, ...]) -> float:

@@ -100,7 +100,7 @@ class RSDFM(nn.Module):
 
     def compress(self, bev: Tensor) -> dict[str, Tensor]:
         """``F_bev [B, C, Y, X]`` → the maps one UAV sends its peers: for RS-DFM ``high [B, C/2, Y, X]``
-        and ``low [B, C/2, Y/M, X/M]`` (or ``full [B, C, Y, X]`` with HLFDC off)."""
+        and ``low [B, C/2, ⌈Y/M⌉, ⌈X/M⌉]`` (or ``full [B, C, Y, X]`` with HLFDC off)."""
         return self._broadcast().compress(bev)
 
     def fuse(

@@ -1,0 +1,106 @@
+"""Cells of a suite: one training run each, evaluated once per wire setting, kept under a hash.
+
+A cell's directory ``OUT/cells/<key>`` is an ``rsdfm train`` run directory (``config.yaml``,
+``log.csv``, ``checkpoints/``) plus its evaluations ``eval-<wire>.json`` of the last checkpoint on the
+val split. The key hashes everything that decides the result (the resolved run config with its seed,
+the dataset's split, the evaluation's sample bound), so an interrupted suite resumes its cells
+(``rsdfm train --resume``), a finished cell is read back instead of run again, and a changed cell gets a
+directory of its own.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rsdfm.benchmark.suite import Suite, WireChoice, overrides
+from rsdfm.config import RunConfig, load_config
+from rsdfm.files import write_json
+
+SPLIT = "val"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One training run of a suite: the run config (seed included) that makes it."""
+
+    config: RunConfig
+
+    def key(self, data: Path, eval_max_batches: int | None) -> str:
+        """12 hex digits of SHA-256 over what decides the cell's results."""
+        splits = (data / "splits.json").read_bytes() if (data / "splits.json").is_file() else b""
+        identity = {
+            "config": self.config.to_dict(),
+            "data": {"name": data.resolve().name, "splits_sha256": hashlib.sha256(splits).hexdigest()},
+            "eval": {"split": SPLIT, "max_batches": eval_max_batches},
+        }
+        return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def make_cell(suite: Suite, settings: dict[str, Any], seed: int) -> Cell:
+    """The cell of ``suite`` with the method's or ablation's ``settings`` and ``seed`` (the suite's own
+    settings first, so a cell can override them)."""
+    config = load_config(suite.config, [*overrides(suite.set), *overrides(settings), f"seed={seed}"])
+    return Cell(config)
+
+
+def run_cell(
+    cell: Cell,
+    data: Path,
+    out: Path,
+    eval_max_batches: int | None,
+    wire: tuple[WireChoice, ...] = (WireChoice(),),
+    progress: bool = True,
+) -> dict[str, dict[str, Any]]:
+    """Train ``cell`` (resuming its run, or not at all if it finished) and evaluate its last checkpoint
+    with each wire setting; returns ``{wire label: eval result}``, each read back if already written."""
+    directory = out / "cells" / cell.key(data, eval_max_batches)
+    paths = {choice.label: directory / f"eval-{choice.label}.json" for choice in wire}
+    if all(path.is_file() for path in paths.values()):
+        return {label: json.loads(path.read_text()) for label, path in paths.items()}
+    last = directory / "checkpoints" / "last.pt"
+    _train(cell.config, data, directory, resume=last.is_file())
+    results = {}
+    for choice in wire:
+        path = paths[choice.label]
+        if not path.is_file():
+            write_json(path, _evaluate(last, data, eval_max_batches, choice, progress))
+        results[choice.label] = json.loads(path.read_text())
+    return results
+
+
+def _train(config: RunConfig, data: Path, directory: Path, resume: bool) -> None:
+    from rsdfm.train.trainer import train
+
+    train(config, data, directory, resume=resume)
+
+
+def _evaluate(
+    checkpoint: Path, data: Path, max_batches: int | None, wire: WireChoice, progress: bool
+) -> dict[str, Any]:
+    """The eval JSON of ``checkpoint`` on the val split, its messages encoded as ``wire`` says."""
+    from rsdfm.baselines import register_baselines
+    from rsdfm.data import Batch, make_dataset
+    from rsdfm.models.checkpoint import model_from_checkpoint
+    from rsdfm.models.exchange import CrateExchange
+    from rsdfm.train.evaluation import evaluate
+    from rsdfm.train.trainer import make_loader
+
+    register_baselines()
+    model, config, saved = model_from_checkpoint(checkpoint)
+    loader = make_loader(
+        make_dataset(config, data, SPLIT), config.replace(train=config.train.replace(batch_size=1))
+    )
+
+    def exchange_of(batch: Batch) -> CrateExchange:
+        return CrateExchange(batch.altitude, quant=wire.quant, zstd_level=wire.zstd_level)
+
+    result = evaluate(
+        model, loader, config, progress=progress, max_batches=max_batches, exchange_of=exchange_of
+    )
+    result["wire"] = wire.to_dict()
+    result["training"] = {key: saved[key] for key in ("step", "train_seconds") if key in saved}
+    return result

@@ -1,0 +1,65 @@
+"""`rsdfm benchmark` (heavy imports happen inside the handler)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rsdfm.commandline import add_json, add_out_dir, add_quiet, say, write_json, write_output
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    benchmark = subparsers.add_parser(
+        "benchmark",
+        help="train and evaluate every method of a suite: the paper's Tables I-VI and a bandwidth figure",
+        description="Run a benchmark suite into DIR: cells/ (one training run per cell, resumed and skipped "
+        "by a hash of its config), benchmark.json, benchmark.md and bandwidth.png. Run it again to go on "
+        "where it stopped; --only runs some methods or sections and keeps the other results.",
+    )
+    benchmark.add_argument(
+        "--suite",
+        required=True,
+        metavar="NAME|PATH",
+        help="smoke (minutes, on the shipped tiny data), cpu, paper, or a suite YAML",
+    )
+    benchmark.add_argument("--data", type=Path, help="dataset root (default: the suite's)")
+    add_out_dir(benchmark, "benchmark directory", default=Path("runs/benchmark"))
+    benchmark.add_argument(
+        "--only",
+        nargs="+",
+        metavar="NAME",
+        help="methods (rsdfm, v2vnet, ...) or sections (ablation, window, wire)",
+    )
+    benchmark.add_argument("--seeds", nargs="+", type=int, metavar="SEED", help="replace the suite's seeds")
+    add_json(benchmark, "also write benchmark.json here")
+    add_quiet(benchmark)
+    benchmark.set_defaults(handler=run_benchmark)
+
+
+def run_benchmark(args: argparse.Namespace) -> int:
+    from rsdfm.benchmark.report import bandwidth_figure, markdown
+    from rsdfm.benchmark.runner import read_previous, run_suite
+    from rsdfm.benchmark.suite import load_suite
+    from rsdfm.errors import InputError, UsageError
+    from rsdfm.files import resolve_path
+
+    suite = load_suite(args.suite, args.seeds)
+    if args.data is None and suite.data is None:
+        raise UsageError(f"suite {suite.name} names no dataset: pass --data")
+    data = args.data if args.data is not None else resolve_path(suite.data)
+    if not (data / "splits.json").is_file():
+        raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
+    out = args.out
+    previous = read_previous(out / "benchmark.json")
+    if previous is not None and previous.get("suite") != suite.name:
+        raise UsageError(
+            f"{out} holds suite {previous.get('suite')!r}, not {suite.name!r}: choose another --out"
+        )
+    document = run_suite(suite, data, out, args.only, previous, progress=not args.quiet)
+    write_json(out / "benchmark.json", document)
+    write_output(out / "benchmark.md", markdown(document).encode())
+    bandwidth_figure(document, out / "bandwidth.png")
+    say(args, markdown(document))
+    if args.json is not None:
+        write_json(args.json, document)
+    return 0

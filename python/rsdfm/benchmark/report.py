@@ -1,0 +1,170 @@
+"""``benchmark.md`` (the paper's Tables I–VI from ``benchmark.json``) and ``bandwidth.png``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+# The long-range score of each task in the bandwidth figure and the ablation tables.
+SCORES = (("det", "mAP"), ("seg", "PQ"), ("pred", "VPQ"))
+
+
+def score(scope: dict[str, Any], task: str, name: str) -> float | None:
+    """One figure of a ``long``/``short`` object (None where the task was not evaluated)."""
+    values = scope if task == "det" else scope.get(task)
+    return None if values is None else values.get(name)
+
+
+def _cell(value: float | None, digits: int = 4) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---:" if i else "---" for i in range(len(header))) + "|",
+    ]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def _traffic(result: dict[str, Any]) -> list[str]:
+    return [f"{result['bytes_per_message']:,.0f}", f"{result['transmission_ratio']:.4f}"]
+
+
+def _rows(
+    results: dict[str, dict[str, Any]], columns: list[tuple[str, str, str]], label: Callable[[str], str] = str
+) -> list[list[str]]:
+    """One row per result: its label, traffic and each ``(scope, task, name)`` column."""
+    return [
+        [
+            label(name),
+            *_traffic(result),
+            *(_cell(score(result[scope], task, key)) for scope, task, key in columns),
+        ]
+        for name, result in results.items()
+    ]
+
+
+def markdown(document: dict[str, Any]) -> str:
+    """Tables I–VI of a ``benchmark.json`` document."""
+    methods = document["methods"]
+    has = {
+        task: any(score(r["long"], task, key) is not None for r in methods.values()) for task, key in SCORES
+    }
+    lines = [
+        f"# Benchmark `{document['suite']}`",
+        "",
+        f"Run config `{document['config']}` with {document['set']}, data `{document['data']}` (val split"
+        + (f", first {document['eval_max_batches']} samples" if document["eval_max_batches"] else "")
+        + f"), seeds {document['seeds']}. Bytes: mean encoded bytes one sender puts on one link per frame "
+        "(every round and handshake); ratio: over the fp32 full BEV. Scores are the mean over the seeds.",
+    ]
+    traffic = ["bytes/msg", "ratio"]
+    tables = [
+        (
+            "I. 3D detection",
+            ("det", "mAP"),
+            [("long", "det", k) for k in ("mAP", "mATE", "mASE", "mAOE")] + [("short", "det", "mAP")],
+        ),
+        (
+            "II. BEV instance segmentation",
+            ("seg", "PQ"),
+            [("long", "seg", k) for k in ("IoU", "PQ", "SQ", "RQ")]
+            + [("short", "seg", "IoU"), ("short", "seg", "PQ")],
+        ),
+        (
+            "III. Trajectory prediction",
+            ("pred", "VPQ"),
+            [
+                ("long", "pred", "IoU"),
+                ("long", "pred", "VPQ"),
+                ("short", "pred", "IoU"),
+                ("short", "pred", "VPQ"),
+            ],
+        ),
+    ]
+    for title, (task, _), columns in tables:
+        if not has[task]:
+            continue
+        header = ["method", *traffic, *(f"{key} {scope}" for scope, _, key in columns)]
+        lines += ["", f"## {title}", "", *_table(header, _rows(methods, columns))]
+    summary = [("long", task, key) for task, key in SCORES if has[task]]
+    summary_header = [f"{key} long" for _, _, key in summary]
+    sections = [
+        ("ablation", "IV. Module ablation (GBG × HLFDC)", "cell", str),
+        (
+            "window",
+            "V. HLFDC window M (ratio of floats 0.5 + 0.5/M²)",
+            "M",
+            lambda m: f"{m} ({0.5 + 0.5 / int(m) ** 2:.4f})",
+        ),
+        ("wire", "VI. Wire choices of the RS-DFM model at evaluation", "wire", str),
+    ]
+    for part, title, first, label in sections:
+        if document.get(part):
+            header = [first, *traffic, *summary_header]
+            lines += ["", f"## {title}", "", *_table(header, _rows(document[part], summary, label))]
+    return "\n".join(lines) + "\n"
+
+
+def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
+    """Long-range mAP (and PQ, VPQ where evaluated) against bytes per message on a log axis: a point per
+    method, RS-DFM's curves over the window M and the wire choices; methods that send nothing are
+    horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = document["methods"]
+    panels = [
+        (task, key)
+        for task, key in SCORES
+        if any(score(r["long"], task, key) is not None for r in methods.values())
+    ]
+    figure, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
+    for ax, (task, key) in zip(axes[0], panels, strict=True):
+        for name, result in methods.items():
+            value = score(result["long"], task, key)
+            if value is None:
+                continue
+            if result["bytes_per_message"] > 0:
+                ax.scatter(result["bytes_per_message"], value, zorder=3)
+                ax.annotate(
+                    name,
+                    (result["bytes_per_message"], value),
+                    textcoords="offset points",
+                    xytext=(4, 4),
+                    fontsize=8,
+                )
+            else:
+                ax.axhline(value, linestyle="--", linewidth=1, color="grey")
+                ax.annotate(name, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="grey")
+        for part, style in (("window", "o-"), ("wire", "s:")):
+            curve = sorted(
+                (r["bytes_per_message"], score(r["long"], task, key))
+                for r in document.get(part, {}).values()
+                if r["bytes_per_message"] > 0 and score(r["long"], task, key) is not None
+            )
+            if curve:
+                xs, ys = zip(*curve, strict=True)
+                ax.plot(
+                    xs,
+                    ys,
+                    style,
+                    linewidth=1,
+                    markersize=4,
+                    label=f"RS-DFM over {'M' if part == 'window' else 'wire'}",
+                )
+        ax.set_xscale("log")
+        ax.set_xlabel("bytes per message (one sender, one link, one frame)")
+        ax.set_ylabel(f"long-range {key}")
+        ax.grid(True, which="both", linewidth=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="lower right")
+    figure.suptitle(f"Bandwidth and accuracy, suite {document['suite']}")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)

@@ -1,0 +1,30 @@
+# The comparison at the cpu model's size on the 72-scene dataset of docs/results.md, every cell under
+# the same 15-minute budget of step time on the same data, threads and seed (RS-DFM and V2X-ViT with
+# two seeds). About 20 cells: run it in parts (`--only`), it resumes and skips finished cells.
+name: cpu
+config: cpu
+data: data/airco-cpu-72
+set: {train.time_budget_minutes: 15, train.val_max_batches: 24, train.checkpoint_every_steps: 100}
+eval_max_batches: 120
+seeds: [0]
+methods:
+  rsdfm: {seeds: [0, 1], withheld: no_collab_withheld}
+  no_collab: {set: {train.collaborative: false}, mode: no_collab}
+  v2vnet: {set: {model.collaboration: v2vnet}}
+  v2xvit: {set: {model.collaboration: v2xvit}, seeds: [0, 1]}
+  when2com: {set: {model.collaboration: when2com}}
+  who2com: {set: {model.collaboration: who2com}}
+ablation:
+  gbg+hlfdc: {}
+  gbg: {model.hlfdc.enabled: false}
+  lss+hlfdc: {model.gbg.depth_bins: absolute}
+  lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}
+# The paper's Table V; the cpu grid is 100 cells a side, so M = 8, 16, 32 pad it to whole windows.
+windows: [1, 2, 4, 8, 16, 32]
+wire:
+  - {quant: f32}
+  - {quant: f16}
+  - {quant: int8}
+  - {quant: f32, zstd_level: 3}
+  - {quant: f16, zstd_level: 3}
+  - {quant: int8, zstd_level: 3}

@@ -1,0 +1,22 @@
+# The paper's setup (Swin-T, 200 × 200 at 0.75 m, 20 epochs): a suite for a GPU machine.
+name: paper
+config: paper
+seeds: [0, 1]
+methods:
+  rsdfm: {withheld: no_collab_withheld}
+  no_collab: {set: {train.collaborative: false}, mode: no_collab}
+  v2vnet: {set: {model.collaboration: v2vnet}}
+  v2xvit: {set: {model.collaboration: v2xvit}}
+  when2com: {set: {model.collaboration: when2com}}
+  who2com: {set: {model.collaboration: who2com}}
+ablation:
+  gbg+hlfdc: {}
+  gbg: {model.hlfdc.enabled: false}
+  lss+hlfdc: {model.gbg.depth_bins: absolute}
+  lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}
+windows: [1, 2, 4, 8, 16, 32]
+wire:
+  - {quant: f32}
+  - {quant: f16}
+  - {quant: int8}
+  - {quant: int8, zstd_level: 3}

@@ -1,0 +1,215 @@
+"""`rsdfm benchmark`: cells trained once and read back, bytes that are encoded messages, the document,
+tables and figure, part runs, and bad input.
+
+One small suite (three methods, a two-cell ablation, two windows, two wire settings on the tiny model
+for one step each) is run once for the module; the bytes are checked against messages encoded here.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from rsdfm import codec
+from rsdfm.benchmark import cells
+from rsdfm.benchmark.cells import make_cell
+from rsdfm.benchmark.runner import mean_metrics
+from rsdfm.benchmark.suite import load_suite
+from rsdfm.config import load_config
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
+SUITE = {
+    "name": "test",
+    "config": "tiny-tasks",
+    "data": str(FIXTURE),
+    "set": {"train.max_steps": 1, "train.val_max_batches": 1},
+    "eval_max_batches": 1,
+    "seeds": [0],
+    "methods": {
+        "rsdfm": {"withheld": "no_collab_withheld"},
+        "no_collab": {"set": {"train.collaborative": False}, "mode": "no_collab"},
+        "v2vnet": {"set": {"model.collaboration": "v2vnet"}},
+    },
+    "ablation": {"gbg+hlfdc": {}, "gbg": {"model.hlfdc.enabled": False}},
+    "windows": [1, 3],
+    "wire": [{"quant": "f32"}, {"quant": "int8", "zstd_level": 3}],
+}
+
+
+def f32_message_bytes(shapes: dict[str, tuple[int, ...]], grid: tuple[float, ...], window: int) -> int:
+    """Bytes of one f32 message of these tensors, encoded here (an f32 size depends on no value)."""
+    header = codec.Header(
+        sender=0, seq=0, stamp_ns=0, pose=(0.0, 0.0, 0.0), altitude=30.0, grid=grid, window=window
+    )
+    return len(codec.encode({name: np.zeros(shape, np.float32) for name, shape in shapes.items()}, header))
+
+
+@pytest.fixture(scope="module")
+def suite_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("suite") / "test.yaml"
+    path.write_text(yaml.safe_dump(SUITE))
+    return path
+
+
+@pytest.fixture(scope="module")
+def benchmarked(suite_file: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    from rsdfm.cli import main
+
+    out = tmp_path_factory.mktemp("benchmark")
+    assert main(["benchmark", "--suite", str(suite_file), "--out", str(out), "--quiet"]) == 0
+    return out, json.loads((out / "benchmark.json").read_text())
+
+
+def test_the_document_has_every_part_shaped_like_eval(benchmarked: tuple[Path, dict[str, Any]]) -> None:
+    _, document = benchmarked
+    assert set(document["methods"]) == {"rsdfm", "no_collab_withheld", "no_collab", "v2vnet"}
+    assert set(document["ablation"]) == {"gbg+hlfdc", "gbg"}
+    assert set(document["window"]) == {"1", "3"} and set(document["wire"]) == {"f32", "int8+zstd3"}
+    for part in ("methods", "ablation", "window", "wire"):
+        for result in document[part].values():
+            for scope in ("long", "short"):
+                metrics = result[scope]
+                assert {"mAP", "mATE", "mASE", "mAOE"} <= set(metrics)
+                assert set(metrics["seg"]) == {"IoU", "PQ", "SQ", "RQ"} and set(metrics["pred"]) == {
+                    "IoU",
+                    "VPQ",
+                }
+            assert result["seeds"] == [0] and len(result["runs"]) == 1 and result["runs"][0]["step"] == 1
+
+
+def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dict[str, Any]]) -> None:
+    _, document = benchmarked
+    tiny = load_config("tiny-tasks")
+    grid, channels, window = tiny.grid.long_grid, tiny.model.channels, tiny.model.hlfdc.window
+    rows, cols = grid.shape
+    half = channels // 2
+    hlfdc = f32_message_bytes(
+        {"high": (half, rows, cols), "low": (half, rows // window, cols // window)}, grid.as_tuple(), window
+    )
+    full = f32_message_bytes({"full": (channels, rows, cols)}, grid.as_tuple(), 1)
+    methods = document["methods"]
+    assert methods["rsdfm"]["bytes_per_message"] == hlfdc
+    assert methods["v2vnet"]["bytes_per_message"] == 2 * full  # two rounds of its full state map
+    assert (
+        methods["no_collab"]["bytes_per_message"] == methods["no_collab_withheld"]["bytes_per_message"] == 0
+    )
+    assert document["ablation"]["gbg"]["bytes_per_message"] == full
+    window_one = f32_message_bytes(
+        {"high": (half, rows, cols), "low": (half, rows, cols)}, grid.as_tuple(), 1
+    )
+    assert document["window"]["1"]["bytes_per_message"] == window_one
+    assert methods["rsdfm"]["transmission_ratio"] == pytest.approx(hlfdc / (4 * channels * rows * cols))
+    assert (
+        document["wire"]["int8+zstd3"]["bytes_per_message"] < document["wire"]["f32"]["bytes_per_message"] / 3
+    )
+
+
+def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, dict[str, Any]]) -> None:
+    out, document = benchmarked
+    same = [document["methods"]["rsdfm"], document["ablation"]["gbg+hlfdc"], document["window"]["3"]]
+    assert len({result["runs"][0]["cell"] for result in same}) == 1
+    assert same[0]["long"] == same[1]["long"] == same[2]["long"]
+    # rsdfm, no_collab, v2vnet, the full-BEV ablation and M = 1: five trainings.
+    assert len(list((out / "cells").iterdir())) == 5
+    # The withheld figure is the rsdfm cell's no-collaboration mode, not another model.
+    assert document["methods"]["no_collab_withheld"]["runs"][0]["cell"] == same[0]["runs"][0]["cell"]
+
+
+def test_a_finished_suite_is_read_back_without_training(
+    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out, document = benchmarked
+
+    def no_training(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("a finished cell was trained again")
+
+    monkeypatch.setattr(cells, "_train", no_training)
+    monkeypatch.setattr(cells, "_evaluate", no_training)
+    result = run_rsdfm("benchmark", "--suite", suite_file, "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr.decode()
+    assert json.loads((out / "benchmark.json").read_text()) == document
+
+
+def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]]) -> None:
+    out, document = benchmarked
+    text = (out / "benchmark.md").read_text()
+    for title in (
+        "I. 3D detection",
+        "II. BEV instance",
+        "III. Trajectory",
+        "IV. Module",
+        "V. HLFDC window",
+        "VI. Wire",
+    ):
+        assert f"## {title}" in text
+    v2vnet_row = next(line for line in text.splitlines() if line.startswith("| v2vnet |"))
+    assert f"{document['methods']['v2vnet']['bytes_per_message']:,.0f}" in v2vnet_row
+    assert (out / "bandwidth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_part_run_keeps_the_results_of_the_other_parts(
+    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path
+) -> None:
+    out, _ = benchmarked
+    part = tmp_path / "part"
+    (part / "cells").mkdir(parents=True)
+    for cell in (out / "cells").iterdir():  # the finished cells, so nothing trains again
+        (part / "cells" / cell.name).symlink_to(cell)
+    assert (
+        run_rsdfm(
+            "benchmark", "--suite", suite_file, "--out", part, "--only", "no_collab", "--quiet"
+        ).returncode
+        == 0
+    )
+    assert set(json.loads((part / "benchmark.json").read_text())["methods"]) == {"no_collab"}
+    assert (
+        run_rsdfm(
+            "benchmark", "--suite", suite_file, "--out", part, "--only", "v2vnet", "wire", "--quiet"
+        ).returncode
+        == 0
+    )
+    document = json.loads((part / "benchmark.json").read_text())
+    assert set(document["methods"]) == {"no_collab", "v2vnet"} and set(document["wire"]) == {
+        "f32",
+        "int8+zstd3",
+    }
+
+
+def test_the_mean_over_seeds() -> None:
+    runs = [
+        {"mAP": 0.2, "seg": {"PQ": 0.1}, "excluded_classes": ["bicycle"]},
+        {"mAP": 0.4, "seg": {"PQ": None}, "excluded_classes": []},
+    ]
+    assert mean_metrics(runs) == {
+        "mAP": pytest.approx(0.3),
+        "seg": {"PQ": None},
+        "excluded_classes": ["bicycle"],
+    }
+
+
+def test_a_cell_key_follows_its_config_and_seed(suite_file: Path) -> None:
+    suite = load_suite(str(suite_file))
+    base = make_cell(suite, {}, 0).key(FIXTURE, 1)
+    assert make_cell(suite, {}, 0).key(FIXTURE, 1) == base
+    assert make_cell(suite, {}, 1).key(FIXTURE, 1) != base
+    assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(FIXTURE, 1) != base
+    assert make_cell(suite, {}, 0).key(FIXTURE, 2) != base
+
+
+@pytest.mark.parametrize(
+    ("args", "status", "message"),
+    [
+        (["--suite", "nonexistent"], 2, "no config 'nonexistent'"),
+        (["--suite", "smoke", "--only", "v2x"], 2, "--only v2x: not in suite smoke"),
+        (["--suite", "smoke", "--data", "."], 3, "is not an rsdfm dataset"),
+    ],
+)
+def test_bad_input_is_one_line(run_rsdfm, tmp_path: Path, args: list[str], status: int, message: str) -> None:
+    result = run_rsdfm("benchmark", *args, "--out", tmp_path / "b", "--quiet")
+    stderr = result.stderr.decode()
+    assert result.returncode == status and len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
