@@ -183,6 +183,7 @@ def int_levels(text: str) -> list[int]:
 
 
 def run_robustness(args: argparse.Namespace) -> int:
+    from rsdfm.baselines import register_baselines
     from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
     from rsdfm.models.checkpoint import model_from_checkpoint
@@ -193,6 +194,7 @@ def run_robustness(args: argparse.Namespace) -> int:
     levels = {factor: getattr(args, factor) for factor in FACTORS}
     for factor, values in levels.items():
         check_levels(factor, values)  # before the checkpoint and the data are read
+    register_baselines()
     model, config, _ = model_from_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads))
