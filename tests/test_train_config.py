@@ -237,9 +237,9 @@ def test_a_saved_config_of_schema_1_with_other_classes_is_rejected() -> None:
 
 
 def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_split() -> None:
-    """Pinned from the first 4 val frames of fixtures/airco-tiny, evaluated by the code before the config
-    moved to schema 2 (the same call gives these numbers exactly; the tolerance only absorbs another
-    torch thread count)."""
+    """Pinned from the first 4 val frames of fixtures/airco-tiny when the three-task checkpoint was
+    shipped (2026-12-16; the same call gives these numbers exactly; the tolerance only absorbs another
+    torch thread count): a change of the model, the exchange or the metrics that moves them is seen."""
     from rsdfm.data import make_dataset
     from rsdfm.models.checkpoint import model_from_checkpoint
     from rsdfm.train.evaluation import evaluate
@@ -249,11 +249,13 @@ def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_spli
     loader = make_loader(make_dataset(config, REPO / "fixtures" / "airco-tiny", "val"), config)
     result = evaluate(model.eval(), loader, config, progress=False, max_batches=4)
     expected = {
-        ("no_collab", "long"): 0.04793148139323045,
-        ("no_collab", "short"): 0.05241824560395269,
-        ("rsdfm", "long"): 0.28588448299270813,
-        ("rsdfm", "short"): 0.3343928700256363,
+        ("no_collab", "long"): (0.0804064796358195, 0.09640015157256536, 0.06609480650266149),
+        ("no_collab", "short"): (0.06594357440386528, 0.03788546255506608, 0.03959731543624161),
+        ("rsdfm", "long"): (0.35252982079412803, 0.360889627168697, 0.19798583725565017),
+        ("rsdfm", "short"): (0.413911642061673, 0.3863322428207925, 0.22233229058046572),
     }
-    for (mode, scope), mean_ap in expected.items():
-        assert result["methods"][mode][scope]["mAP"] == pytest.approx(mean_ap, abs=1e-3), (mode, scope)
+    for (mode, scope), (mean_ap, pq, vpq) in expected.items():
+        scores = result["methods"][mode][scope]
+        measured = (scores["mAP"], scores["seg"]["PQ"], scores["pred"]["VPQ"])
+        assert measured == pytest.approx((mean_ap, pq, vpq), abs=1e-3), (mode, scope)
     assert (result["num_ego_frames"], result["wire_bytes_per_message"]) == (20, 680181.0)
