@@ -199,9 +199,31 @@ class When2comConfig(HandshakeConfig):
     threshold: float = Field(0.2, ge=0, lt=1)
 
 
+class Where2commConfig(Section):
+    """Where2comm's spatial confidence (``collaboration: where2comm``, :mod:`rsdfm.baselines.where2comm`).
+
+    Each UAV sends the cells of its BEV whose confidence (the detection heatmap of its own features, max
+    over classes after the sigmoid, smoothed when ``smooth`` by Where2comm's ``kernel`` × ``kernel``
+    Gaussian of σ ``sigma`` cells) is above ``threshold``, in training and evaluation alike (its
+    OpenCOOD code's ``thre``: 0.01; 0 sends every cell, above the kernel's sum none).
+    """
+
+    threshold: float = Field(0.01, ge=0)
+    smooth: bool = True
+    kernel: int = Field(5, ge=1)
+    sigma: float = Field(1.0, gt=0)
+
+    @field_validator("kernel")
+    @classmethod
+    def _odd_kernel(cls, kernel: int) -> int:
+        if kernel % 2 == 0:
+            raise ValueError(f"must be odd (the smoothed map keeps the grid), got {kernel}")
+        return kernel
+
+
 #: What a model's UAVs send, how, and how they fuse it: RS-DFM's own HLFDC exchange and pixel-weighted
 #: fusion, or a baseline of :mod:`rsdfm.baselines` on the same encoder, GBG and heads.
-Collaboration = Literal["rsdfm", "v2vnet", "v2xvit", "when2com", "who2com"]
+Collaboration = Literal["rsdfm", "v2vnet", "v2xvit", "when2com", "who2com", "where2comm"]
 
 
 class ModelConfig(Section):
@@ -211,7 +233,8 @@ class ModelConfig(Section):
     ``seg``, ``pred``: the settings of each task's head (a disabled task's section is unused).
 
     ``collaboration``: how the UAVs collaborate (:data:`Collaboration`); ``hlfdc`` configures RS-DFM's
-    own, ``v2vnet``, ``v2xvit``, ``when2com`` and ``who2com`` the baselines' (each unused unless chosen).
+    own, ``v2vnet``, ``v2xvit``, ``when2com``, ``who2com`` and ``where2comm`` the baselines' (each unused
+    unless chosen).
     """
 
     channels: int = Field(64, gt=0)
@@ -224,6 +247,7 @@ class ModelConfig(Section):
     v2xvit: V2XViTConfig = V2XViTConfig()
     when2com: When2comConfig = When2comConfig()
     who2com: HandshakeConfig = HandshakeConfig()
+    where2comm: Where2commConfig = Where2commConfig()
     head: HeadConfig = HeadConfig()
     seg: InstanceHeadConfig = InstanceHeadConfig()
     pred: PredictionHeadConfig = PredictionHeadConfig()

@@ -12,15 +12,23 @@ how each ego fuses it. :func:`register_baselines` adds them to the models' regis
 | ``v2xvit`` | :mod:`~rsdfm.baselines.v2xvit` | one full map (C / r channels) |
 | ``when2com`` | :mod:`~rsdfm.baselines.when2com` | query, key; a request, a full map if the weight passes |
 | ``who2com`` | :mod:`~rsdfm.baselines.who2com` | query, key; a request, a full map to one partner only |
+| ``where2comm`` | :mod:`~rsdfm.baselines.where2comm` | the cells of its confident detections (a sparse map) |
 """
 
 from rsdfm.baselines.v2vnet import V2VNet
 from rsdfm.baselines.v2xvit import V2XViT
 from rsdfm.baselines.when2com import When2com
+from rsdfm.baselines.where2comm import Where2comm
 from rsdfm.baselines.who2com import Who2com
 from rsdfm.models.collaboration import register_collaboration
 
-BASELINES = {"v2vnet": V2VNet, "v2xvit": V2XViT, "when2com": When2com, "who2com": Who2com}
+BASELINES = {
+    "v2vnet": V2VNet,
+    "v2xvit": V2XViT,
+    "when2com": When2com,
+    "who2com": Who2com,
+    "where2comm": Where2comm,
+}
 
 
 def register_baselines() -> None:
@@ -29,4 +37,4 @@ def register_baselines() -> None:
         register_collaboration(name, module)
 
 
-__all__ = ["BASELINES", "V2VNet", "V2XViT", "When2com", "Who2com", "register_baselines"]
+__all__ = ["BASELINES", "V2VNet", "V2XViT", "When2com", "Where2comm", "Who2com", "register_baselines"]

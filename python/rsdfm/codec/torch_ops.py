@@ -140,24 +140,48 @@ class _StraightThrough(torch.autograd.Function):
 
 
 def transmit(
-    tensors: Mapping[str, torch.Tensor], header: codec.Header, *, quant: str = "f32", zstd_level: int = 0
+    tensors: Mapping[str, torch.Tensor],
+    header: codec.Header,
+    *,
+    quant: str = "f32",
+    zstd_level: int = 0,
+    cells: torch.Tensor | None = None,
 ) -> tuple[bytes, dict[str, torch.Tensor]]:
     """Send tensors through the wire format and back: encode with the crate, decode the bytes.
 
     Args:
         tensors: named maps ``[C_k, Y_k, X_k]`` in the sender's ground frame (``high``, ``low``, ...).
         header, quant, zstd_level: as :func:`rsdfm.codec.encode`.
+        cells: ``[Y, X]`` bool on the header's grid: every tensor (then a ``[C, Y, X]`` map on that grid)
+            is sent as a sparse map of these cells only (``docs/wire-format.md`` §4.1, Where2comm's).
 
     Returns:
         ``(message bytes, decoded tensors)``. Each decoded tensor has the value the receiver sees (exact for
         ``f32``, quantised for ``f16`` / ``int8``), the input's dtype and device, and a straight-through
-        gradient: the identity to the input.
+        gradient: the identity to the input. With ``cells``, a map is decoded dense, zero at the cells
+        not sent (where its gradient is zero too), and ``<name>.cells`` ``[1, Y, X]`` is the mask the
+        message says was sent (1.0 sent, 0.0 not).
     """
     arrays = {name: tensor.detach().cpu().float().numpy() for name, tensor in tensors.items()}
+    if cells is not None:
+        sent_cells = cells.detach().cpu().numpy()
+        arrays = {
+            part: values
+            for name, maps in arrays.items()
+            for part, values in codec.gather_cells(name, maps, sent_cells).items()
+        }
     data = codec.encode(arrays, header, quant=quant, zstd_level=zstd_level)
-    decoded = codec.decode(data).tensors
+    message = codec.decode(data)
+    decoded = message.tensors
     received = {}
     for name, sent in tensors.items():
-        value = torch.from_numpy(decoded[name]).to(device=sent.device, dtype=sent.dtype)
+        if cells is None:
+            value = torch.from_numpy(decoded[name])
+        else:
+            value = torch.from_numpy(codec.scatter_cells(message, name))
+            mask = torch.from_numpy(codec.cell_mask(message, name))[None].to(sent.device, sent.dtype)
+            received[name + codec.CELLS_SUFFIX] = mask
+            sent = sent * mask  # what was not sent has no gradient to give back
+        value = value.to(device=sent.device, dtype=sent.dtype)
         received[name] = _StraightThrough.apply(sent, value) if sent.requires_grad else value
     return data, received

@@ -49,6 +49,11 @@ class Collaboration(nn.Module, ABC):
         super().__init__()
         self.grid = grid
 
+    def attach_detection_head(self, head: nn.Module) -> None:
+        """Given the model's detection head once the model has built it (after this module). A method
+        that reads each UAV's own features through it before sending (Where2comm's confidence) keeps
+        it; the others ignore it."""
+
     @abstractmethod
     def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
         """``F_bev [B·N, C, Y, X]`` of B frames of N UAVs (row b·N + i: UAV i of frame b, in its ground

@@ -97,18 +97,27 @@ def send(
     stamp_ns: int = 0,
     quant: str = "f32",
     zstd_level: int = 0,
+    mask: Tensor | None = None,
 ) -> Sent:
     """Encode every sender's maps into a message and decode it back, as the receivers will see it.
 
     Args:
         tensors: name → ``[V, C_k, Y_k, X_k]``, one row per sending UAV, in its ground frame.
         senders: ``[V]`` UAV ids; ``ground_pose``: ``[V, 3]``; ``altitude``: ``[V]``.
+        mask: ``[V, Y, X]`` bool, the cells of ``grid`` each sender sends: its maps (all on ``grid``)
+            travel as sparse maps of those cells, come back dense (zeros at the others) and bring their
+            cells as ``<name>.cells`` ``[V, 1, Y, X]`` (1.0 sent, 0.0 not); None sends them whole.
     """
-    from rsdfm.codec import Header
+    from rsdfm.codec import CELLS_SUFFIX, Header
     from rsdfm.codec.torch_ops import transmit
 
+    if not senders:  # no message: the inputs themselves are the empty stacks of what one would hold
+        empty = dict(tensors)
+        if mask is not None:
+            empty |= {name + CELLS_SUFFIX: maps[:, :1] for name, maps in tensors.items()}
+        return Sent(messages=[], decoded=empty)
     messages: list[bytes] = []
-    decoded: dict[str, list[Tensor]] = {name: [] for name in tensors}
+    decoded: dict[str, list[Tensor]] = {}
     poses = ground_pose.detach().double().cpu().tolist()
     heights = altitude.detach().double().cpu().tolist()
     for v, sender in enumerate(senders):
@@ -122,13 +131,12 @@ def send(
             window=window,
         )
         maps = {name: t[v] for name, t in tensors.items()}
-        data, received = transmit(maps, header, quant=quant, zstd_level=zstd_level)
+        cells = None if mask is None else mask[v]
+        data, received = transmit(maps, header, quant=quant, zstd_level=zstd_level, cells=cells)
         messages.append(data)
         for name, value in received.items():
-            decoded[name].append(value)
-    # With no sender (V = 0) the inputs themselves are the empty stacks.
-    stacked = {name: torch.stack(values) if values else tensors[name] for name, values in decoded.items()}
-    return Sent(messages=messages, decoded=stacked)
+            decoded.setdefault(name, []).append(value)
+    return Sent(messages=messages, decoded={name: torch.stack(values) for name, values in decoded.items()})
 
 
 @dataclass
@@ -288,6 +296,7 @@ class CrateExchange:
         *,
         receivers: Tensor | None = None,
         warp: bool = True,
+        mask: Tensor | None = None,
     ) -> Inbox:
         """Send every UAV's ``maps`` (name → ``[B·N, C_k, Y_k, X_k]`` in its ground frame, on ``grid``
         and its window-``window`` coarse grid) from ``ground_pose [B, N, 3]`` (or, with ``captured``, the
@@ -298,6 +307,10 @@ class CrateExchange:
                 sends to every peer. A UAV that sends to nobody encodes nothing and is charged nothing.
             warp: False for tensors that are not BEV maps (e.g. a handshake's ``query [B·N, D, 1, 1]``): they
                 reach the receivers as decoded, in no frame.
+            mask: ``[B·N, Y, X]`` bool, the cells of ``grid`` each UAV sends (Where2comm's): every map
+                (all on ``grid``) travels as a sparse map of those cells (``docs/wire-format.md`` §4.1) and
+                arrives dense, zeros at the cells not sent, with ``<name>.cells`` ``[B·N, 1, Y, X]``, the
+                sender's mask as its message gives it (1.0 sent), warped like the map. None: whole maps.
 
         Returns the :class:`Inbox`: entry s − 1 of its messages maps each name to ``[B·N, C_k, …]`` whose
         row b·N + i is what UAV (i + s) mod N of frame b sent to UAV i, in UAV i's ground frame; zeros
@@ -305,6 +318,8 @@ class CrateExchange:
         """
         batch, uavs = ground_pose.shape[:2]
         sender_pose, receiver_pose, altitude = ground_pose, ground_pose, self.altitude
+        if self.captured is not None and mask is not None:
+            raise ValueError("a capture holds whole maps, not the cells a sender chose to send")
         if self.captured is not None:
             if set(maps) != set(self.captured.maps):
                 raise ValueError(
@@ -329,12 +344,13 @@ class CrateExchange:
             stamp_ns=self.stamp_ns,
             quant=self.quant,
             zstd_level=self.zstd_level,
+            mask=None if mask is None else mask[rows.to(mask.device)],
         )
         sizes = torch.zeros(batch * uavs, dtype=torch.int64)
         sizes[rows] = torch.tensor([len(m) for m in sent.messages], dtype=torch.int64)
         self.link_bytes += links * sizes.view(batch, uavs, 1)
         self.message_bytes += [len(m) for m in sent.messages]
-        self.floats_per_message = sum(t[0].numel() for t in maps.values())
+        self.floats_per_message = _floats_sent(maps, mask, rows)
         decoded = {name: _scatter_rows(values, rows, batch * uavs) for name, values in sent.decoded.items()}
         received: list[dict[str, Tensor]] = []
         delivered: list[Tensor] = []
@@ -369,6 +385,17 @@ class CrateExchange:
         if receivers.shape != (batch, uavs, uavs):
             raise ValueError(f"receivers must be [{batch}, {uavs}, {uavs}], got {list(receivers.shape)}")
         return receivers.bool().cpu() & others
+
+
+def _floats_sent(maps: dict[str, Tensor], mask: Tensor | None, rows: Tensor) -> int:
+    """Floats of one message's maps as sent: every value of them, or with ``mask`` their C values at each
+    cell the mean sender of ``rows`` sent."""
+    if mask is None:
+        return sum(t[0].numel() for t in maps.values())
+    if not len(rows):
+        return 0
+    cells = mask[rows.to(mask.device)].flatten(1).sum(dim=1).double().mean()
+    return round(sum(t.shape[1] for t in maps.values()) * float(cells))
 
 
 def _scatter_rows(values: Tensor, rows: Tensor, total: int) -> Tensor:

@@ -72,6 +72,7 @@ class RSDFM(nn.Module):
         self.collaboration = build_collaboration(config, self.grid)
         self.register_load_state_dict_pre_hook(_move_legacy_collaboration_keys)
         self.head = CenterHead(config.channels, len(CLASSES), config.head)
+        self.collaboration.attach_detection_head(self.head)
         self.instance_head = (
             InstanceHead(config.channels, len(data.segmentation_classes), **dict(config.seg))
             if "seg" in config.tasks

@@ -14,6 +14,7 @@ methods:
   v2xvit: {set: {model.collaboration: v2xvit}, seeds: [0, 1]}
   when2com: {set: {model.collaboration: when2com}}
   who2com: {set: {model.collaboration: who2com}}
+  where2comm: {set: {model.collaboration: where2comm}, seeds: [0, 1]}
 ablation:
   gbg+hlfdc: {}
   gbg: {model.hlfdc.enabled: false}

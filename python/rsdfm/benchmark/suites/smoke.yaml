@@ -13,6 +13,7 @@ methods:
   v2xvit: {set: {model.collaboration: v2xvit, model.v2xvit.windows: [2, 4]}}
   when2com: {set: {model.collaboration: when2com}}
   who2com: {set: {model.collaboration: who2com}}
+  where2comm: {set: {model.collaboration: where2comm}}
 ablation:
   gbg+hlfdc: {}
   gbg: {model.hlfdc.enabled: false}

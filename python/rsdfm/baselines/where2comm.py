@@ -1,0 +1,113 @@
+"""Where2comm (Hu, Fang, Xia, Xu, Chen: "Where2comm: Communication-Efficient Collaborative Perception via
+Spatial Confidence Maps", NeurIPS 2022) as a collaboration on RS-DFM's encoder, GBG and heads.
+
+Faithful: each UAV reads its own ``F_bev`` through the model's detection head (the paper's spatial
+confidence generator is the detection decoder) and takes the max over classes of the sigmoid heatmap,
+smoothed by the code's ``gaussian_smooth`` (a fixed ``k × k`` kernel ``exp(−(x² + y²) / 2σ²) / 2πσ``,
+zero-padded); it sends the cells whose confidence is above ``model.where2comm.threshold`` and only those:
+its ``full [C, Y, X]`` map as a sparse map of those cells (``docs/wire-format.md`` §4.1, bitmap or index
+list by density), one message to every peer, charged by its encoded bytes. Every receiver warps the
+dense map (zeros at the cells not sent) and the sender's mask, which the message carries, into its
+frame; the ego fuses per cell with the code's ``AttenFusion``: parameter-free scaled dot-product
+attention over the agents at that cell, q = k = v = their features, the ego's row kept. The threshold
+selects in training too, as the code of the paper's release (``comm_modules/where2comm.py``, ``thre``)
+does; the later CoPerception code instead trains on a random top-K (K = Y·X · U(0, 1)) and thresholds
+at evaluation only. :attr:`Where2comm.communication_rate` is the sender-side rate: cells sent over
+cells of the grid, over every sender of the last frame batch.
+
+Corrected for more than two agents: the original overwrites the mask of agents ``[::2]`` with ones to
+keep the ego's own map whole — right for N = 2 (agent 0), wrong for N > 2, where agents 2, 4, … then send
+everything. Here, as in OpenCOOD's rewrite (``mask[0] = 1``, the rate over the collaborators only), only
+the ego's own map is whole, and it is never sent: every UAV is the ego of its own fusion, and every
+message carries only its sender's selected cells. The rate counts those, not the ego's mask (the
+original's ``mask[0].sum() / (H·W)``).
+
+Simplified: one scale (our BEV), not the original's multi-scale backbone fusion, and no request maps
+(Where2comm's round 1: each UAV sends by its own confidence alone). Where the original attends over the
+zeros of a cell a peer did not send, a peer that sent nothing at a cell (or whose field of view or
+message does not reach it) is masked out of that cell's attention. A UAV that selects no cell sends no
+message. The detection head's batch norm sees the UAVs' own maps as well as the fused ones in training.
+Alone (messages withheld) the ego attends to itself: ``F_fused = F_bev``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+
+from rsdfm.baselines.links import stack_peers
+from rsdfm.codec import CELLS_SUFFIX
+from rsdfm.config import ModelConfig
+from rsdfm.geometry import BevGrid
+from rsdfm.models.collaboration import Collaboration
+from rsdfm.models.exchange import CrateExchange
+
+SENT = "full"  # the name of the sparse map every UAV sends
+
+
+def gaussian_kernel(size: int, sigma: float) -> Tensor:
+    """``[size, size]`` Where2comm's smoothing kernel ``exp(−(x² + y²) / 2σ²) / 2πσ`` around the centre
+    cell (its code's normalisation: it sums to ≈ 0.98 for size 5, σ = 1)."""
+    offsets = torch.arange(size, dtype=torch.float64) - size // 2
+    squared = offsets[:, None] ** 2 + offsets[None, :] ** 2
+    return (torch.exp(-squared / (2 * sigma**2)) / (2 * math.pi * sigma)).float()
+
+
+class AttentionFusion(nn.Module):
+    """Where2comm's ``AttenFusion``: at every cell, the ego's feature attends over the agents' features
+    there (scaled dot-product, q = k = v, no weights); an agent absent at a cell is not attended to."""
+
+    def forward(self, ego: Tensor, peers: Tensor, present: Tensor) -> Tensor:
+        """``ego [E, C, Y, X]``, ``peers [E, P, C, Y, X]`` in the ego frame and ``present [E, P, Y, X]``
+        bool (which peer has a feature at which cell) → ``F_fused [E, C, Y, X]``."""
+        egos, channels, rows, cols = ego.shape
+        agents = torch.cat([ego[:, None], peers], dim=1)  # [E, A, C, Y, X], the ego first
+        tokens = agents.permute(0, 3, 4, 1, 2).reshape(egos * rows * cols, -1, channels)
+        attended = torch.cat([present.new_ones(egos, 1, rows, cols), present], dim=1)
+        allowed = attended.permute(0, 2, 3, 1).reshape(egos * rows * cols, 1, -1)
+        fused = nn.functional.scaled_dot_product_attention(tokens[:, :1], tokens, tokens, attn_mask=allowed)
+        return fused.view(egos, rows, cols, channels).permute(0, 3, 1, 2)
+
+
+class Where2comm(Collaboration):
+    """Where2comm: the cells of confident detections only, fused per cell by attention across agents."""
+
+    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+        super().__init__(grid)
+        settings = config.where2comm
+        self.threshold = settings.threshold
+        kernel = gaussian_kernel(settings.kernel, settings.sigma)[None, None] if settings.smooth else None
+        self.register_buffer("smoothing", kernel, persistent=False)  # fixed by the config, not learned
+        self.fusion = AttentionFusion()
+        self.detect: Callable[[Tensor], dict[str, Tensor]] | None = None
+        self.communication_rate = 0.0
+
+    def attach_detection_head(self, head: nn.Module) -> None:
+        # Its call, not the module: its weights stay the model's ``head.*``, saved once.
+        self.detect = head.__call__
+
+    def confidence(self, bev: Tensor) -> Tensor:
+        """``F_bev [B·N, C, Y, X]`` → ``[B·N, Y, X]`` each UAV's spatial confidence in its ground frame:
+        the detection head's max class probability on its own map, smoothed. No gradient flows through it
+        (the threshold would stop it)."""
+        if self.detect is None:
+            raise RuntimeError("Where2comm reads the model's detection head: build it with build_model")
+        with torch.no_grad():
+            confidence = self.detect(bev)["heatmap"].sigmoid().amax(dim=1, keepdim=True)
+            if self.smoothing is not None:
+                confidence = nn.functional.conv2d(confidence, self.smoothing, padding=self.smoothing.shape[-1] // 2)
+        return confidence[:, 0]
+
+    def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
+        if exchange is None:
+            return bev  # the attention over the ego alone is the ego
+        batch, uavs = ground_pose.shape[:2]
+        mask = self.confidence(bev) > self.threshold  # [B·N, Y, X] the cells each UAV sends
+        self.communication_rate = float(mask.float().mean())
+        sends = mask.flatten(1).any(dim=1).cpu().view(batch, uavs, 1).expand(batch, uavs, uavs)
+        inbox = exchange({SENT: bev}, ground_pose, self.grid, self.window, receivers=sends, mask=mask)
+        present = stack_peers(inbox, SENT + CELLS_SUFFIX)[:, :, 0] > 0  # zeros where nothing reached the ego
+        return self.fusion(bev, stack_peers(inbox, SENT), present)
