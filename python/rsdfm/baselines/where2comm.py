@@ -98,7 +98,8 @@ class Where2comm(Collaboration):
         with torch.no_grad():
             confidence = self.detect(bev)["heatmap"].sigmoid().amax(dim=1, keepdim=True)
             if self.smoothing is not None:
-                confidence = nn.functional.conv2d(confidence, self.smoothing, padding=self.smoothing.shape[-1] // 2)
+                padding = self.smoothing.shape[-1] // 2  # zero-padded: the grid keeps its shape
+                confidence = nn.functional.conv2d(confidence, self.smoothing, padding=padding)
         return confidence[:, 0]
 
     def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
