@@ -10,10 +10,11 @@ list by density), one message to every peer, charged by its encoded bytes. Every
 dense map (zeros at the cells not sent) and the sender's mask, which the message carries, into its
 frame; the ego fuses per cell with the code's ``AttenFusion``: parameter-free scaled dot-product
 attention over the agents at that cell, q = k = v = their features, the ego's row kept. The threshold
-selects in training too, as the code of the paper's release (``comm_modules/where2comm.py``, ``thre``)
-does; the later CoPerception code instead trains on a random top-K (K = Y·X · U(0, 1)) and thresholds
-at evaluation only. :attr:`Where2comm.communication_rate` is the sender-side rate: cells sent over
-cells of the grid, over every sender of the last frame batch.
+selects in training too, as the OpenCOOD-based release of the code does (``comm_modules/where2comm.py``,
+``thre``, the same in HEAL); other versions of its ``Communication`` (with ``k_ratio``, "official
+training proxy objective") train on a random top-K of the cells (K = Y·X · U(0, 1)) and threshold at
+evaluation only. :attr:`Where2comm.communication_rate` is the sender-side rate: cells sent over cells
+of the grid, over every sender of the last forward pass.
 
 Corrected for more than two agents: the original overwrites the mask of agents ``[::2]`` with ones to
 keep the ego's own map whole — right for N = 2 (agent 0), wrong for N > 2, where agents 2, 4, … then send

@@ -2,7 +2,8 @@
 
 Sender: its compressed maps (``high`` and ``low``, or ``full`` with HLFDC off) are encoded into one
 wire message by :func:`rsdfm.codec.torch_ops.transmit` (crate encode → bytes → crate decode, with a
-straight-through gradient in training). Receiver: the decoded maps are moved from the sender's ground
+straight-through gradient in training), or (Where2comm's) only some cells of a map, as a sparse map
+that arrives dense with its mask. Receiver: the decoded maps are moved from the sender's ground
 frame into its own with the crate's SE(2) warp (:func:`rsdfm.codec.torch_ops.warp_tensor`, whose backward
 is the crate's adjoint): ``high``/``full`` on the BEV grid, ``low`` on the coarse grid of the same extent
 with resolution × M. The batched training/eval path (:class:`CrateExchange`) and a live session
