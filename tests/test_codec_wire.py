@@ -116,7 +116,7 @@ def test_check_bev_message_accepts_maps_on_the_grid(make_message, bev_tensors, m
         ),
         ({"grid": (-12.0, 12.75, -6.0, 12.0, 0.75)}, r"'high' .* expected \[C, 24, 33\]"),
         ({"window": 2}, r"'low' has shape \[4, 6, 8\], expected \[C, 12, 16\]"),
-        ({"window": 64}, r"'low' has shape \[4, 6, 8\], expected \[C, 0, 0\]"),
+        ({"window": 64}, r"'low' has shape \[4, 6, 8\], expected \[C, 1, 1\]"),  # ⌈24/64⌉ × ⌈32/64⌉
         ({"extra": np.zeros((1, 24, 32), np.float32)}, "'extra' is not a BEV map"),
         ({"full": np.zeros((2, 32, 24), np.float32)}, r"'full' .* expected \[C, 24, 32\]"),
     ],
