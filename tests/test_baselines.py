@@ -360,6 +360,7 @@ def test_the_shipped_checkpoint_gives_what_its_saved_modules_composed_by_hand_gi
         peers = [torch.cat([upsampler(message["low"]), message["high"]], dim=1) for message in received]
         expected = model.heads(fusion(bev, [bev, *peers]))
         actual = model(*inputs, modes=("rsdfm",), exchange=CrateExchange(altitude))["rsdfm"]
-    assert set(actual) == set(expected)
+    # The prediction head's maps (on the warped history of fused BEVs) come on top of the present's heads.
+    assert set(expected) == {key for key in actual if not key.startswith("pred.")}
     for key, maps in expected.items():
         torch.testing.assert_close(actual[key], maps, rtol=0, atol=0)

@@ -59,7 +59,7 @@ def assert_stages_add_up(results: dict, frames: int) -> None:
 
 def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) -> None:
     results = bench(run_rsdfm, tmp_path / "bench.json", "--frames", "2")
-    assert set(results["stages"]) == DETECTION_STAGES
+    assert set(results["stages"]) == DETECTION_STAGES | TASK_STAGES  # the shipped model has all three
     assert_stages_add_up(results, frames=2)
     tokens = [frame["sample_token"] for frame in results["frames"]]
     assert len(set(tokens)) == 2  # each timed frame a keyframe of its own
@@ -68,7 +68,7 @@ def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) ->
     assert (workload["quant"], workload["zstd_level"]) == ("int8", 3)  # the demo session's wire
     assert results["threads"] == {"torch": 1, "rayon": 1}
     assert [name for name in results["stages"]] == [
-        stage.name for stage in session.STAGES if stage.name in DETECTION_STAGES
+        stage.name for stage in session.STAGES if stage.name in DETECTION_STAGES | TASK_STAGES
     ]
 
 
