@@ -15,11 +15,17 @@ how each ego fuses it. :func:`register_baselines` adds them to the models' regis
 | ``where2comm`` | :mod:`~rsdfm.baselines.where2comm` | the cells of its confident detections (a sparse map) |
 """
 
+from pathlib import Path
+from typing import Any
+
 from rsdfm.baselines.v2vnet import V2VNet
 from rsdfm.baselines.v2xvit import V2XViT
 from rsdfm.baselines.when2com import When2com
 from rsdfm.baselines.where2comm import Where2comm
 from rsdfm.baselines.who2com import Who2com
+from rsdfm.config import RunConfig
+from rsdfm.models import RSDFM
+from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.models.collaboration import register_collaboration
 
 BASELINES = {
@@ -37,4 +43,20 @@ def register_baselines() -> None:
         register_collaboration(name, module)
 
 
-__all__ = ["BASELINES", "V2VNet", "V2XViT", "When2com", "Where2comm", "Who2com", "register_baselines"]
+def model_from_any_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, Any]]:
+    """:func:`rsdfm.models.checkpoint.model_from_checkpoint` for a checkpoint of any method: RS-DFM's or
+    a baseline's (registered first)."""
+    register_baselines()
+    return model_from_checkpoint(path)
+
+
+__all__ = [
+    "BASELINES",
+    "V2VNet",
+    "V2XViT",
+    "When2com",
+    "Where2comm",
+    "Who2com",
+    "model_from_any_checkpoint",
+    "register_baselines",
+]

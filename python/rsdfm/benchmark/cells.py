@@ -82,15 +82,13 @@ def _evaluate(
     checkpoint: Path, data: Path, max_batches: int | None, wire: WireChoice, progress: bool
 ) -> dict[str, Any]:
     """The eval JSON of ``checkpoint`` on the val split, its messages encoded as ``wire`` says."""
-    from rsdfm.baselines import register_baselines
+    from rsdfm.baselines import model_from_any_checkpoint
     from rsdfm.data import Batch, make_dataset
-    from rsdfm.models.checkpoint import model_from_checkpoint
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.train.evaluation import evaluate
     from rsdfm.train.trainer import make_loader
 
-    register_baselines()
-    model, config, saved = model_from_checkpoint(checkpoint)
+    model, config, saved = model_from_any_checkpoint(checkpoint)
     loader = make_loader(
         make_dataset(config, data, SPLIT), config.replace(train=config.train.replace(batch_size=1))
     )

@@ -116,17 +116,15 @@ def run_train(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     import torch
 
-    from rsdfm.baselines import register_baselines
+    from rsdfm.baselines import model_from_any_checkpoint
     from rsdfm.data import Batch, make_dataset
     from rsdfm.errors import UsageError
-    from rsdfm.models.checkpoint import model_from_checkpoint
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.runtime import set_threads
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
-    register_baselines()
-    model, config, checkpoint = model_from_checkpoint(args.checkpoint)
+    model, config, checkpoint = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))
     set_threads(threads)
@@ -183,10 +181,9 @@ def int_levels(text: str) -> list[int]:
 
 
 def run_robustness(args: argparse.Namespace) -> int:
-    from rsdfm.baselines import register_baselines
+    from rsdfm.baselines import model_from_any_checkpoint
     from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
-    from rsdfm.models.checkpoint import model_from_checkpoint
     from rsdfm.runtime import set_threads
     from rsdfm.train.factors import check_levels
     from rsdfm.train.robustness import gain_table, plot_curves, sweep
@@ -194,8 +191,7 @@ def run_robustness(args: argparse.Namespace) -> int:
     levels = {factor: getattr(args, factor) for factor in FACTORS}
     for factor, values in levels.items():
         check_levels(factor, values)  # before the checkpoint and the data are read
-    register_baselines()
-    model, config, _ = model_from_checkpoint(args.checkpoint)
+    model, config, _ = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads))
     set_threads(threads)
