@@ -4,7 +4,10 @@
 
 mod common;
 
-use common::{feature_values, kind_samples, sample_header, sparse_sample, tensors_of, Rng, Sample};
+use common::{
+    checksum_errors_over_flips, feature_values, kind_samples, sample_header, sparse_sample, tensors_of, Rng,
+    Sample,
+};
 use proptest::prelude::*;
 use rsdfm_codec::auth::{open, sign_message, EnvelopeLimits, Expect, Roster, SigningKey};
 use rsdfm_codec::sparse::cells_dtype;
@@ -325,25 +328,7 @@ fn every_truncation_of_every_kind_is_truncated_and_byte_flips_are_typed_errors()
             assert!(matches!(decode(&bytes[..n]), Err(CodecError::Truncated(_))), "cut at {n}");
         }
     }
-    let mut rng = Rng::new(21);
-    let mut checksum_errors = 0;
-    for i in 0..10_000 {
-        let mut bytes = messages[i % messages.len()].clone();
-        let at = rng.below(bytes.len());
-        bytes[at] ^= 1 + rng.below(255) as u8;
-        match decode(&bytes) {
-            Ok(_) => panic!("flip at {at} decoded"),
-            Err(CodecError::ChecksumMismatch { .. }) => checksum_errors += 1,
-            Err(
-                CodecError::Truncated(_)
-                | CodecError::BadMagic { .. }
-                | CodecError::UnsupportedVersion { .. }
-                | CodecError::LimitExceeded(_)
-                | CodecError::InvalidMessage(_),
-            ) => {}
-            Err(other) => panic!("flip at {at}: unexpected {other:?}"),
-        }
-    }
+    let checksum_errors = checksum_errors_over_flips(&messages, 21, 10_000);
     // These messages are small, so lengths, counts and codes take a larger share of their bytes.
     assert!(checksum_errors > 6_000, "{checksum_errors}");
 }

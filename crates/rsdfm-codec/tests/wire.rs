@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{sample_header, sample_message, sample_tensors, Rng};
+use common::{checksum_errors_over_flips, sample_header, sample_message, sample_tensors, Rng};
 use proptest::prelude::*;
 use rsdfm_codec::wire::{HEADER_LEN, MAX_NDIM};
 use rsdfm_codec::{
@@ -250,27 +250,9 @@ fn structural_errors_are_invalid_message() {
 
 #[test]
 fn ten_thousand_single_byte_flips_give_typed_errors() {
-    let mut rng = Rng::new(11);
     let messages: Vec<Vec<u8>> =
         DTYPES.iter().flat_map(|&d| [sample_message(d, 0), sample_message(d, 3)]).collect();
-    let mut checksum_errors = 0;
-    for i in 0..10_000 {
-        let mut bytes = messages[i % messages.len()].clone();
-        let at = rng.below(bytes.len());
-        bytes[at] ^= 1 + rng.below(255) as u8;
-        match decode(&bytes) {
-            Ok(_) => panic!("flip at {at} decoded"),
-            Err(CodecError::ChecksumMismatch { .. }) => checksum_errors += 1,
-            Err(
-                CodecError::Truncated(_)
-                | CodecError::BadMagic { .. }
-                | CodecError::UnsupportedVersion { .. }
-                | CodecError::LimitExceeded(_)
-                | CodecError::InvalidMessage(_),
-            ) => {}
-            Err(other) => panic!("flip at {at}: unexpected {other:?}"),
-        }
-    }
+    let checksum_errors = checksum_errors_over_flips(&messages, 11, 10_000);
     assert!(checksum_errors > 8_000, "{checksum_errors}");
 }
 

@@ -1,7 +1,10 @@
 //! Helpers shared by the integration tests: a deterministic generator, sample messages, `.npy` I/O.
 #![allow(dead_code)] // each test binary uses a different subset
 
-use rsdfm_codec::{Dtype, EncodeOptions, Grid, Header, Pose, Tensor, TensorData, TensorValues, TensorView};
+use rsdfm_codec::{
+    decode, CodecError, Dtype, EncodeOptions, Grid, Header, Pose, Tensor, TensorData, TensorValues,
+    TensorView,
+};
 
 /// xorshift64*: a tiny deterministic generator, so fixtures and tests need no RNG crate.
 pub struct Rng(u64);
@@ -230,4 +233,29 @@ pub fn sparse_sample(count: usize) -> Vec<Sample> {
         _ => ("feat.cells".to_string(), vec![8, 8], TensorValues::Bits(mask)),
     };
     vec![cells_tensor, ("feat.values".to_string(), vec![channels, count], TensorValues::Real(values))]
+}
+
+/// Flips one random byte (by a random non-zero mask) of one of `messages`, `flips` times, and decodes each
+/// result: every one must fail with a typed error; returns how many failed at the checksum.
+pub fn checksum_errors_over_flips(messages: &[Vec<u8>], seed: u64, flips: usize) -> usize {
+    let mut rng = Rng::new(seed);
+    let mut checksum_errors = 0;
+    for i in 0..flips {
+        let mut bytes = messages[i % messages.len()].clone();
+        let at = rng.below(bytes.len());
+        bytes[at] ^= 1 + rng.below(255) as u8;
+        match decode(&bytes) {
+            Ok(_) => panic!("flip at {at} decoded"),
+            Err(CodecError::ChecksumMismatch { .. }) => checksum_errors += 1,
+            Err(
+                CodecError::Truncated(_)
+                | CodecError::BadMagic { .. }
+                | CodecError::UnsupportedVersion { .. }
+                | CodecError::LimitExceeded(_)
+                | CodecError::InvalidMessage(_),
+            ) => {}
+            Err(other) => panic!("flip at {at}: unexpected {other:?}"),
+        }
+    }
+    checksum_errors
 }
