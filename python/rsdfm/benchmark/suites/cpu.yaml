@@ -1,10 +1,18 @@
 # The comparison at the cpu model's size on the 72-scene dataset of docs/results.md, every cell under
-# the same 15-minute budget of step time on the same data, threads and seed (RS-DFM and V2X-ViT with
-# two seeds). About 20 cells: run it in parts (`--only`), it resumes and skips finished cells.
+# the same budget of 400 steps (batch 1; ~17-21 min of one core, a third of an epoch) on the same data,
+# one thread and seed (RS-DFM, V2X-ViT and Where2comm with two seeds). A step budget, not minutes, so a
+# cell's result does not depend on what else the machine runs: two cells side by side (one thread each)
+# train what they would alone. The 120-minute cap only guards a stuck run. About 20 cells: run it in
+# parts (`--only`), it resumes and skips finished cells.
 name: cpu
 config: cpu
 data: data/airco-cpu-72
-set: {train.time_budget_minutes: 15, train.val_max_batches: 24, train.checkpoint_every_steps: 100}
+set:
+  train.max_steps: 400
+  train.time_budget_minutes: 120
+  train.num_threads: 1
+  train.val_max_batches: 24
+  train.checkpoint_every_steps: 100
 eval_max_batches: 120
 seeds: [0]
 methods:
