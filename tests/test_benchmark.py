@@ -33,6 +33,7 @@ SUITE = {
     "methods": {
         "rsdfm": {"withheld": "no_collab_withheld"},
         "no_collab": {"set": {"train.collaborative": False}, "mode": "no_collab"},
+        "late": {"set": {"train.collaborative": False}, "collaboration": "late"},
         "v2vnet": {"set": {"model.collaboration": "v2vnet"}},
     },
     "ablation": {"gbg+hlfdc": {}, "gbg": {"model.hlfdc.enabled": False}},
@@ -67,7 +68,7 @@ def benchmarked(suite_file: Path, tmp_path_factory: pytest.TempPathFactory) -> t
 
 def test_the_document_has_every_part_shaped_like_eval(benchmarked: tuple[Path, dict[str, Any]]) -> None:
     _, document = benchmarked
-    assert set(document["methods"]) == {"rsdfm", "no_collab_withheld", "no_collab", "v2vnet"}
+    assert set(document["methods"]) == {"rsdfm", "no_collab_withheld", "no_collab", "late", "v2vnet"}
     assert set(document["ablation"]) == {"gbg+hlfdc", "gbg"}
     assert set(document["window"]) == {"1", "3"} and set(document["wire"]) == {"f32", "int8+zstd3"}
     for part in ("methods", "ablation", "window", "wire"):
@@ -99,6 +100,9 @@ def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dic
         methods["no_collab"]["bytes_per_message"] == methods["no_collab_withheld"]["bytes_per_message"] == 0
     )
     assert document["ablation"]["gbg"]["bytes_per_message"] == full
+    # Late: a box list and a sparse map of the foreground cells, two messages with a header each.
+    header_only = f32_message_bytes({}, grid.as_tuple(), 1)
+    assert 2 * header_only < methods["late"]["bytes_per_message"] < full
     window_one = f32_message_bytes(
         {"high": (half, rows, cols), "low": (half, rows, cols)}, grid.as_tuple(), 1
     )
@@ -118,6 +122,10 @@ def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, 
     assert len(list((out / "cells").iterdir())) == 5
     # The withheld figure is the rsdfm cell's no-collaboration mode, not another model.
     assert document["methods"]["no_collab_withheld"]["runs"][0]["cell"] == same[0]["runs"][0]["cell"]
+    # Late collaboration evaluates the model trained alone: its cell, another evaluation.
+    late, alone = document["methods"]["late"], document["methods"]["no_collab"]
+    assert late["runs"][0]["cell"] == alone["runs"][0]["cell"]
+    assert (out / "cells" / late["runs"][0]["cell"] / "eval-late-f32.json").is_file()
 
 
 def test_a_finished_suite_is_read_back_without_training(

@@ -19,7 +19,7 @@ def write(directory: Path, text: str, name: str = "session") -> str:
 
 def test_the_shipped_demo_config_and_its_round_trip() -> None:
     config = load_session_config("demo")
-    assert (config.quant, config.zstd_level, config.frames) == ("int8", 3, 10)
+    assert (config.quant, config.zstd_level, config.frames) == ("int8", 1, 10)
     assert config.link == LinkConfig(
         bandwidth_bytes_per_s=4e6, latency_s=0.02, loss_probability=0.02, deadline_s=0.25, seed=0
     )

@@ -223,7 +223,7 @@ class Where2commConfig(Section):
 
 #: What a model's UAVs send, how, and how they fuse it: RS-DFM's own HLFDC exchange and pixel-weighted
 #: fusion, or a baseline of :mod:`rsdfm.baselines` on the same encoder, GBG and heads.
-Collaboration = Literal["rsdfm", "v2vnet", "v2xvit", "when2com", "who2com", "where2comm"]
+Collaboration = Literal["rsdfm", "v2vnet", "v2xvit", "when2com", "who2com", "where2comm", "early"]
 
 
 class ModelConfig(Section):
@@ -234,7 +234,7 @@ class ModelConfig(Section):
 
     ``collaboration``: how the UAVs collaborate (:data:`Collaboration`); ``hlfdc`` configures RS-DFM's
     own, ``v2vnet``, ``v2xvit``, ``when2com``, ``who2com`` and ``where2comm`` the baselines' (each unused
-    unless chosen).
+    unless chosen; ``early``, which sends the camera images, has no settings).
     """
 
     channels: int = Field(64, gt=0)

@@ -13,11 +13,16 @@ how each ego fuses it. :func:`register_baselines` adds them to the models' regis
 | ``when2com`` | :mod:`~rsdfm.baselines.when2com` | query, key; a request, a full map if the weight passes |
 | ``who2com`` | :mod:`~rsdfm.baselines.who2com` | query, key; a request, a full map to one partner only |
 | ``where2comm`` | :mod:`~rsdfm.baselines.where2comm` | the cells of its confident detections (a sparse map) |
+| ``early`` | :mod:`~rsdfm.baselines.early` | its camera image (JPEG), intrinsics and pose |
+
+Late collaboration (:mod:`~rsdfm.baselines.late`) is not a module of a model: it merges the results of
+a model run alone on every UAV (``rsdfm eval --late``), sending each UAV's boxes and foreground maps.
 """
 
 from pathlib import Path
 from typing import Any
 
+from rsdfm.baselines.early import EarlyCollaboration
 from rsdfm.baselines.v2vnet import V2VNet
 from rsdfm.baselines.v2xvit import V2XViT
 from rsdfm.baselines.when2com import When2com
@@ -34,6 +39,7 @@ BASELINES = {
     "when2com": When2com,
     "who2com": Who2com,
     "where2comm": Where2comm,
+    "early": EarlyCollaboration,
 }
 
 
@@ -52,6 +58,7 @@ def model_from_any_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, A
 
 __all__ = [
     "BASELINES",
+    "EarlyCollaboration",
     "V2VNet",
     "V2XViT",
     "When2com",

@@ -54,11 +54,14 @@ def run_cell(
     eval_max_batches: int | None,
     wire: tuple[WireChoice, ...] = (WireChoice(),),
     progress: bool = True,
+    late: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Train ``cell`` (resuming its run, or not at all if it finished) and evaluate its last checkpoint
-    with each wire setting; returns ``{wire label: eval result}``, each read back if already written."""
+    with each wire setting (``late``: as late collaboration, into ``eval-late-<wire>.json``); returns
+    ``{wire label: eval result}``, each read back if already written."""
     directory = out / "cells" / cell.key(data, eval_max_batches)
-    paths = {choice.label: directory / f"eval-{choice.label}.json" for choice in wire}
+    prefix = "eval-late-" if late else "eval-"
+    paths = {choice.label: directory / f"{prefix}{choice.label}.json" for choice in wire}
     if all(path.is_file() for path in paths.values()):
         return {label: json.loads(path.read_text()) for label, path in paths.items()}
     last = directory / "checkpoints" / "last.pt"
@@ -67,7 +70,7 @@ def run_cell(
     for choice in wire:
         path = paths[choice.label]
         if not path.is_file():
-            write_json(path, _evaluate(last, data, eval_max_batches, choice, progress))
+            write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late))
         results[choice.label] = json.loads(path.read_text())
     return results
 
@@ -79,10 +82,12 @@ def _train(config: RunConfig, data: Path, directory: Path, resume: bool) -> None
 
 
 def _evaluate(
-    checkpoint: Path, data: Path, max_batches: int | None, wire: WireChoice, progress: bool
+    checkpoint: Path, data: Path, max_batches: int | None, wire: WireChoice, progress: bool, late: bool
 ) -> dict[str, Any]:
-    """The eval JSON of ``checkpoint`` on the val split, its messages encoded as ``wire`` says."""
+    """The eval JSON of ``checkpoint`` on the val split, its messages encoded as ``wire`` says (``late``:
+    the checkpoint's model alone on every UAV, its results merged by late collaboration)."""
     from rsdfm.baselines import model_from_any_checkpoint
+    from rsdfm.baselines.late import LateCollaboration
     from rsdfm.data import Batch, make_dataset
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.train.evaluation import evaluate
@@ -97,7 +102,13 @@ def _evaluate(
         return CrateExchange(batch.altitude, quant=wire.quant, zstd_level=wire.zstd_level)
 
     result = evaluate(
-        model, loader, config, progress=progress, max_batches=max_batches, exchange_of=exchange_of
+        model,
+        loader,
+        config,
+        progress=progress,
+        max_batches=max_batches,
+        exchange_of=exchange_of,
+        perceive=LateCollaboration(model) if late else None,
     )
     result["wire"] = wire.to_dict()
     result["training"] = {key: saved[key] for key in ("step", "train_seconds") if key in saved}

@@ -61,18 +61,24 @@ def run_suite(
         **{part: dict((previous or {}).get(part, {})) for part in ("methods", *SECTIONS)},
     }
 
-    def run(settings: dict[str, Any], seeds: Iterable[int], wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,)):
+    def run(
+        settings: dict[str, Any],
+        seeds: Iterable[int],
+        wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
+        late: bool = False,
+    ):
         runs = []
         for seed in seeds:
             cell = make_cell(suite, settings, seed)
             key = cell.key(data, suite.eval_max_batches)
-            runs.append((seed, key, run_cell(cell, data, out, suite.eval_max_batches, wire, progress)))
+            result = run_cell(cell, data, out, suite.eval_max_batches, wire, progress, late)
+            runs.append((seed, key, result))
         return runs
 
     rsdfm = suite.methods["rsdfm"]
     for name, entry in suite.methods.items():
         if name in selected:
-            runs = run(entry.set, entry.seeds or suite.seeds)
+            runs = run(entry.set, entry.seeds or suite.seeds, late=entry.collaboration == "late")
             document["methods"][name] = summarise(runs, DEFAULT_WIRE.label, entry.mode)
             if entry.withheld:
                 document["methods"][entry.withheld] = summarise(runs, DEFAULT_WIRE.label, "no_collab")

@@ -12,6 +12,7 @@ A suite file (``rsdfm/benchmark/suites/NAME.yaml`` or a path) reads::
       rsdfm: {}
       v2vnet: {set: {model.collaboration: v2vnet}}
       no_collab: {set: {train.collaborative: false}, mode: no_collab}
+      late: {set: {train.collaborative: false}, collaboration: late}
     ablation: {gbg+hlfdc: {}, lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}}
     windows: [1, 3]                    # Table V: model.hlfdc.window
     wire: [{quant: f32}, {quant: int8, zstd_level: 3}]   # Table VI, on the rsdfm cell
@@ -44,12 +45,16 @@ class MethodEntry(Section):
             ``no_collab`` (a model that works alone).
         withheld: also report this cell's ``no_collab`` mode under that name (RS-DFM with its peers'
             messages withheld, which is not a model trained alone).
+        collaboration: how the cell's model is evaluated: ``model``, with its own collaboration, or
+            ``late``, each UAV's results merged by the ego (:mod:`rsdfm.baselines.late`; for a model
+            trained alone, whose cell it then shares).
     """
 
     set: dict[str, Any] = Field(default_factory=dict)
     seeds: tuple[int, ...] | None = None
     mode: Literal["rsdfm", "no_collab"] = "rsdfm"
     withheld: str | None = None
+    collaboration: Literal["model", "late"] = "model"
 
 
 class WireChoice(Section):

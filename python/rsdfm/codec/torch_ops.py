@@ -162,7 +162,13 @@ def transmit(
         not sent (where its gradient is zero too), and ``<name>.cells`` ``[1, Y, X]`` is the mask the
         message says was sent (1.0 sent, 0.0 not).
     """
-    arrays = {name: tensor.detach().cpu().float().numpy() for name, tensor in tensors.items()}
+    # Bytes (an image blob) and masks keep their dtype (u8, bits on the wire); everything else is f32.
+    arrays = {
+        name: tensor.detach().cpu().numpy()
+        if tensor.dtype in (torch.uint8, torch.bool)
+        else tensor.detach().cpu().float().numpy()
+        for name, tensor in tensors.items()
+    }
     if cells is not None:
         sent_cells = cells.detach().cpu().numpy()
         arrays = {

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
@@ -59,6 +60,44 @@ class Collaboration(nn.Module, ABC):
         """``F_bev [B·N, C, Y, X]`` of B frames of N UAVs (row b·N + i: UAV i of frame b, in its ground
         frame at ``ground_pose [B, N, 3]``) → ``F_fused [B·N, C, Y, X]`` of each ego in its own ground
         frame. ``exchange`` None withholds every message: each ego's features alone."""
+
+
+@dataclass(frozen=True)
+class Views:
+    """Every UAV's camera view of a batch of B frames of N UAVs (rows b·N + i), and the model's lifting
+    stages, for a method whose UAVs send the views themselves (early collaboration).
+
+    Attributes:
+        images: ``[B·N, 3, H, W]`` in [0, 1]; intrinsics ``[B·N, 3, 3]``; cam_to_world ``[B·N, 4, 4]``.
+        pooled: ``[B·N, C, Y, X]`` each UAV's own view sum-pooled into pillars of its ground frame.
+        encode: images → image features (the model's encoder).
+        pool: (features, intrinsics, cam_to_world, ground pose ``[V, 3]``) → pillars of that ground frame
+            (:meth:`~rsdfm.models.gbg.GeneralizedBevGeneration.pool`).
+        finish: pillars → ``F_bev`` (GBG's BEV encoder).
+    """
+
+    images: Tensor
+    intrinsics: Tensor
+    cam_to_world: Tensor
+    pooled: Tensor
+    encode: Callable[[Tensor], Tensor]
+    pool: Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]
+    finish: Callable[[Tensor], Tensor]
+
+
+class ViewCollaboration(Collaboration):
+    """A method whose UAVs send their camera views, which each ego lifts itself: the model calls
+    :meth:`fuse_views`; alone (no exchange) an ego has its own ``F_bev``."""
+
+    def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
+        if exchange is not None:
+            raise ValueError(f"{type(self).__name__} fuses camera views: call fuse_views")
+        return bev
+
+    @abstractmethod
+    def fuse_views(self, views: Views, ground_pose: Tensor, exchange: CrateExchange) -> Tensor:
+        """Every ego's ``F_fused [B·N, C, Y, X]`` from the ``views`` of its frame's UAVs (ground poses
+        ``[B, N, 3]``) that reach it through ``exchange``."""
 
 
 class BroadcastCollaboration(Collaboration):

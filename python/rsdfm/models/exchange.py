@@ -378,6 +378,47 @@ class CrateExchange:
         ]
         return Inbox(received, arrived)
 
+    def send_lists(
+        self, tensors: Sequence[dict[str, Tensor]], ground_pose: Tensor, grid: BevGrid
+    ) -> list[list[dict[str, Tensor]]]:
+        """Every UAV sends tensors of its own sizes that are not BEV maps (a box list) to every peer.
+
+        ``tensors[b·N + i]`` is what UAV i of frame b sends, in its ground frame at ``ground_pose [B, N,
+        3]``; each is one message (f32 whatever ``quant`` says: coordinates are not features to quantise;
+        ``zstd_level`` applies), charged to every link. Nothing is warped: a receiver transforms what it
+        reads with the header's pose.
+
+        Returns, per ego e = b·N + i, entry s − 1: the decoded tensors that UAV (i + s) mod N sent.
+        """
+        if self.faults is not None or self.captured is not None:
+            raise ValueError("lists travel over an ideal link of the present frame (no faults, no captures)")
+        batch, uavs = ground_pose.shape[:2]
+        if len(tensors) != batch * uavs:
+            raise ValueError(f"expected {batch * uavs} rows of tensors, got {len(tensors)}")
+        poses, heights = ground_pose.reshape(-1, 3), self.altitude.reshape(-1)
+        decoded: list[dict[str, Tensor]] = []
+        for row, values in enumerate(tensors):
+            sent = send(
+                {name: value[None] for name, value in values.items()},
+                senders=[row % uavs],
+                ground_pose=poses[row : row + 1],
+                altitude=heights[row : row + 1],
+                grid=grid,
+                window=1,
+                seq=self.seq,
+                stamp_ns=self.stamp_ns,
+                zstd_level=self.zstd_level,
+            )
+            size = len(sent.messages[0])
+            self.message_bytes.append(size)
+            self.link_bytes[row // uavs, row % uavs] += size
+            self.link_bytes[row // uavs, row % uavs, row % uavs] = 0
+            decoded.append({name: value[0] for name, value in sent.decoded.items()})
+        return [
+            [decoded[e - e % uavs + (e % uavs + shift) % uavs] for shift in range(1, uavs)]
+            for e in range(batch * uavs)
+        ]
+
     def _links(self, receivers: Tensor | None, batch: int, uavs: int) -> Tensor:
         """``[B, N, N]`` bool: which UAV sends to which in one call (never to itself)."""
         others = ~torch.eye(uavs, dtype=torch.bool).expand(batch, uavs, uavs)

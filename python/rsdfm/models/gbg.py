@@ -233,11 +233,16 @@ class GeneralizedBevGeneration(nn.Module):
     def forward(
         self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor, ground_pose: Tensor
     ) -> Tensor:
+        return self.bev_encoder(self.pool(features, intrinsics, cam_to_world, ground_pose))
+
+    def pool(self, features: Tensor, intrinsics: Tensor, cam_to_world: Tensor, ground_pose: Tensor) -> Tensor:
+        """The frustum of each view sum-pooled into pillars ``[B, C, Y, X]`` of the ground frame at
+        ``ground_pose [B, 3]`` (before the BEV encoder): any camera's view into any frame on the same
+        ground, as a multi-view lift sums several views into one frame."""
         out = self.depth_net(features)
         depth_probs = out[:, : self.config.num_bins].softmax(dim=1)
         context = out[:, self.config.num_bins :]
         index = self.pooling_index_for(intrinsics, cam_to_world, ground_pose, tuple(features.shape[-2:]))
         if index.cell.device != features.device:
             index = PoolingIndex(*(t.to(features.device) for t in (index.point, index.pixel, index.cell)))
-        bev = bev_pool(context, depth_probs, index, self.grid)
-        return self.bev_encoder(bev)
+        return bev_pool(context, depth_probs, index, self.grid)

@@ -20,6 +20,8 @@ in each ego's ground frame: the detection head's under its own names (``heatmap`
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
@@ -27,7 +29,12 @@ from rsdfm.config import ModelConfig, RunConfig
 from rsdfm.data.config import CLASSES, DataConfig, GridConfig, Task
 from rsdfm.data.sample import PastFrames
 from rsdfm.errors import UsageError
-from rsdfm.models.collaboration import BroadcastCollaboration, build_collaboration
+from rsdfm.models.collaboration import (
+    BroadcastCollaboration,
+    ViewCollaboration,
+    Views,
+    build_collaboration,
+)
 from rsdfm.models.encoder import ImageEncoder
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.gbg import GeneralizedBevGeneration
@@ -53,6 +60,19 @@ def task_outputs(outputs: dict[str, Tensor], task: Task) -> dict[str, Tensor]:
 def _under(task: Task, outputs: dict[str, Tensor]) -> dict[str, Tensor]:
     """A head's maps named for a model's outputs (``seg.centerness``, …)."""
     return {f"{task}.{name}": maps for name, maps in outputs.items()}
+
+
+@dataclass(frozen=True)
+class Perception:
+    """What the egos of a batch perceived in one mode.
+
+    Attributes:
+        outputs: the heads' maps, named as a model's outputs (``[B·N, ·, Y, X]`` in each ego's frame).
+        detections: per ego, as :meth:`RSDFM.decode_detections` gives them.
+    """
+
+    outputs: dict[str, Tensor]
+    detections: list[dict[str, Tensor]]
 
 
 class RSDFM(nn.Module):
@@ -210,6 +230,20 @@ class RSDFM(nn.Module):
                 outputs[mode] |= self.predict(self.temporal_input(frames, poses, valid))
         return outputs
 
+    def perceive(
+        self,
+        images: Tensor,
+        intrinsics: Tensor,
+        cam_to_world: Tensor,
+        ground_pose: Tensor,
+        modes: tuple[str, ...],
+        exchange: CrateExchange | None,
+        past: PastFrames | None = None,
+    ) -> dict[str, Perception]:
+        """:meth:`forward` with each mode's detections decoded."""
+        outputs = self(images, intrinsics, cam_to_world, ground_pose, modes, exchange, past)
+        return {mode: Perception(maps, self.decode_detections(maps)) for mode, maps in outputs.items()}
+
     def fuse_views(
         self,
         images: Tensor,
@@ -221,18 +255,19 @@ class RSDFM(nn.Module):
     ) -> dict[str, Tensor]:
         """``F_fused [B·N, C, Y, X]`` of every ego of B frames of N UAVs in each mode (inputs as
         :meth:`forward`'s), in ego order, each in that ego's ground frame."""
-        bev = self.encode_view(
-            images.flatten(0, 1),
-            intrinsics.flatten(0, 1),
-            cam_to_world.flatten(0, 1),
-            ground_pose.flatten(0, 1),
-        )
+        views = images.flatten(0, 1), intrinsics.flatten(0, 1), cam_to_world.flatten(0, 1)
+        pooled = self.gbg.pool(self.encoder(views[0]), *views[1:], ground_pose.flatten(0, 1))
+        bev = self.gbg.bev_encoder(pooled)
         fused: dict[str, Tensor] = {}
         if "rsdfm" in modes:
             alone = images.shape[1] == 1
             if not alone and exchange is None:
                 raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
-            fused["rsdfm"] = self.collaboration(bev, ground_pose, None if alone else exchange)
+            if alone or not isinstance(self.collaboration, ViewCollaboration):
+                fused["rsdfm"] = self.collaboration(bev, ground_pose, None if alone else exchange)
+            else:
+                lifting = Views(*views, pooled, self.encoder, self.gbg.pool, self.gbg.bev_encoder)
+                fused["rsdfm"] = self.collaboration.fuse_views(lifting, ground_pose, exchange)
         if "no_collab" in modes:
             fused["no_collab"] = self.collaboration(bev, ground_pose, None)
         return fused

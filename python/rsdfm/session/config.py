@@ -34,7 +34,8 @@ class SessionConfig(Section):
         frames: number of keyframes to play (from the scene's start).
         checkpoint: the model every UAV runs (each its own instance).
         quant: wire dtype of ``high``/``low`` (f32, f16, int8).
-        zstd_level: zstd level over the payload (0: none).
+        zstd_level: zstd level over the payload (0: none; 1, the default, is as small as 3 on int8 BEV
+            messages and faster).
         link: the per-link channel model.
     """
 
@@ -44,7 +45,7 @@ class SessionConfig(Section):
     frames: int = Field(10, ge=1)
     checkpoint: str = "fixtures/checkpoints/rsdfm-cpu.pt"
     quant: WireQuant = "int8"
-    zstd_level: int = 3
+    zstd_level: int = 1
     link: LinkConfig = LinkConfig()
 
 

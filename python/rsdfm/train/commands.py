@@ -51,6 +51,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--max-samples", type=positive_int, metavar="N", help="evaluate only the first N samples"
     )
     add_wire_options(evaluate, "wire dtype of the exchanged maps")
+    evaluate.add_argument(
+        "--late",
+        action="store_true",
+        help="late collaboration: every UAV runs the model alone and sends its boxes and foreground maps, "
+        "which the ego merges (for a model trained alone; reported as the rsdfm mode; no timing)",
+    )
     evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
     add_threads(evaluate, "torch CPU threads (default: the config's train.num_threads)")
     add_quiet(evaluate)
@@ -117,6 +123,7 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
 
     from rsdfm.baselines import model_from_any_checkpoint
+    from rsdfm.baselines.late import LateCollaboration
     from rsdfm.data import Batch, make_dataset
     from rsdfm.errors import UsageError
     from rsdfm.models.exchange import CrateExchange
@@ -137,8 +144,15 @@ def run_eval(args: argparse.Namespace) -> int:
         return CrateExchange(batch.altitude, quant=args.quant, zstd_level=args.zstd)
 
     result = evaluate(
-        model, loader, config, progress=not args.quiet, max_batches=args.max_samples, exchange_of=exchange_of
+        model,
+        loader,
+        config,
+        progress=not args.quiet,
+        max_batches=args.max_samples,
+        exchange_of=exchange_of,
+        perceive=LateCollaboration(model) if args.late else None,
     )
+    result["collaboration"] = "late" if args.late else config.model.collaboration
     result["wire"] = {"quant": args.quant, "zstd_level": args.zstd}
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
@@ -147,7 +161,7 @@ def run_eval(args: argparse.Namespace) -> int:
     result["training"] = {
         k: checkpoint[k] for k in ("step", "train_seconds", "provenance") if k in checkpoint
     }
-    if not args.no_timing:
+    if not (args.no_timing or args.late):
         with torch.no_grad():
             result["inference"] = time_inference(model, next(iter(loader)))
     say(args, format_table(result))

@@ -31,7 +31,7 @@ from rsdfm.metrics.segmentation import PooledMetric, SegmentationMetric
 from rsdfm.models import MODES, RSDFM
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.segmentation import Instances
-from rsdfm.models.rsdfm import task_outputs
+from rsdfm.models.rsdfm import Perception, task_outputs
 from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
 
 SCOPES = ("long", "short")
@@ -113,13 +113,16 @@ def evaluate(
     progress: bool = True,
     max_batches: int | None = None,
     exchange_of: Callable[[Batch], CrateExchange] | None = None,
+    perceive: Callable[[Batch, CrateExchange], dict[str, Perception]] | None = None,
 ) -> dict[str, Any]:
     """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape):
     ``methods.<mode>.<long|short>`` holds the detection metrics and, for the model's tasks, ``seg``
     (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1].
 
     ``exchange_of`` makes each batch's exchange (None: an ideal link, ``CrateExchange(batch.altitude)``);
-    `rsdfm robustness` passes one with faults or earlier keyframes' messages."""
+    `rsdfm robustness` passes one with faults or earlier keyframes' messages. ``perceive`` runs each batch
+    in both modes (None: the model's own :meth:`~rsdfm.models.RSDFM.perceive`; late collaboration,
+    :class:`~rsdfm.baselines.late.LateCollaboration`, fuses what the models perceived alone)."""
     from tqdm import tqdm
 
     was_training = model.training
@@ -136,7 +139,10 @@ def evaluate(
         if max_batches is not None and k >= max_batches:
             break
         exchange = CrateExchange(batch.altitude) if exchange_of is None else exchange_of(batch)
-        heads = model(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
+        if perceive is None:
+            perceived = model.perceive(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
+        else:
+            perceived = perceive(batch, exchange)
         message_bytes += exchange.message_bytes
         link_bytes, links = link_bytes + int(exchange.link_bytes.sum()), links + exchange.links
         if exchange.message_bytes:
@@ -145,18 +151,18 @@ def evaluate(
         seg_gt = ego_segmentation_targets(batch) if "seg" in tasks else {}
         pred_gt = ego_prediction_targets(batch, config.data.past_frames) if "pred" in tasks else {}
         for mode in MODES:
-            detections = model.decode_detections(heads[mode])
-            for det, boxes, labels in zip(detections, gt_boxes, gt_labels, strict=True):
+            outputs = perceived[mode].outputs
+            for det, boxes, labels in zip(perceived[mode].detections, gt_boxes, gt_labels, strict=True):
                 pred_boxes, box_scores, pred_labels = _to_numpy(det)
                 frames[mode].append(
                     EgoFrame(pred_boxes, box_scores, pred_labels, boxes.double().numpy(), labels.numpy())
                 )
             if "seg" in tasks:
-                instances = model.decode_instances(heads[mode])
-                scores[mode].add_segmentation(heads[mode], instances, seg_gt)
+                instances = model.decode_instances(outputs)
+                scores[mode].add_segmentation(outputs, instances, seg_gt)
             if "pred" in tasks:
-                future = model.decode_future(heads[mode], instances)
-                scores[mode].add_prediction(heads[mode], future, pred_gt)
+                future = model.decode_future(outputs, instances)
+                scores[mode].add_prediction(outputs, future, pred_gt)
     model.train(was_training)
     grid = config.grid
     half_extents = {"long": grid.half_extent, "short": grid.short_half_extent}

@@ -18,6 +18,8 @@ seeds: [0]
 methods:
   rsdfm: {seeds: [0, 1], withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
+  late: {set: {train.collaborative: false}, collaboration: late}
+  early: {set: {model.collaboration: early}}
   v2vnet: {set: {model.collaboration: v2vnet}}
   v2xvit: {set: {model.collaboration: v2xvit}, seeds: [0, 1]}
   when2com: {set: {model.collaboration: when2com}}

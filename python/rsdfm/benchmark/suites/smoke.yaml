@@ -9,6 +9,8 @@ seeds: [0]
 methods:
   rsdfm: {withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
+  late: {set: {train.collaborative: false}, collaboration: late}
+  early: {set: {model.collaboration: early}}
   v2vnet: {set: {model.collaboration: v2vnet}}
   v2xvit: {set: {model.collaboration: v2xvit, model.v2xvit.windows: [2, 4]}}
   when2com: {set: {model.collaboration: when2com}}

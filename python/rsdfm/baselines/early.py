@@ -1,0 +1,78 @@
+"""Early collaboration: every UAV sends its camera image; each ego lifts every view it has itself.
+
+Each UAV sends one message to every peer: its image as a JPEG blob at the model's input size
+(``image``, u8 bytes, quality :data:`JPEG_QUALITY`), its ``intrinsics [3, 3]`` and ``cam_to_world [4, 4]``
+(the header carries its ground pose). The ego decodes every view it received, runs the shared image
+encoder on it, and lifts it with that camera's own geometry straight into *its own* ground frame (GBG's
+ground-bounded depth, the same as for its own camera); the frustums of all views are sum-pooled into the
+same pillars as its own view's, then GBG's BEV encoder makes ``F_fused`` (a multi-view GBG, as BEVDet and
+LSS pool several cameras): no learned fusion, no warp of features.
+
+In training the peers' images reach the encoder as the receiver decodes them (JPEG artefacts included),
+with gradients, like the ego's own image. Each sender's image is decoded and encoded once per frame:
+every receiver of the same bytes computes the same features, which only its lift into its own frame then
+differs by.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rsdfm.config import ModelConfig
+from rsdfm.geometry import BevGrid
+from rsdfm.models.collaboration import ViewCollaboration, Views
+from rsdfm.models.exchange import CrateExchange
+
+#: JPEG quality of the images sent (Pillow's scale, 1-95): a high quality, as a perception input needs.
+JPEG_QUALITY = 90
+
+
+def jpeg_encode(image: Tensor, quality: int = JPEG_QUALITY) -> Tensor:
+    """``image [3, H, W]`` in [0, 1] → the JPEG file's bytes as a ``[L]`` uint8 tensor."""
+    from PIL import Image
+
+    pixels = (image.detach().clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="JPEG", quality=quality)
+    return torch.from_numpy(np.frombuffer(buffer.getvalue(), dtype=np.uint8).copy())
+
+
+def jpeg_decode(blob: Tensor) -> Tensor:
+    """The JPEG bytes ``[L]`` uint8 → ``[3, H, W]`` float32 in [0, 1]."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(blob.cpu().numpy().tobytes())) as image:
+        pixels = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    return torch.from_numpy(pixels).permute(2, 0, 1).contiguous()
+
+
+class EarlyCollaboration(ViewCollaboration):
+    """``collaboration: early`` (see the module docstring)."""
+
+    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+        super().__init__(grid)
+
+    def fuse_views(self, views: Views, ground_pose: Tensor, exchange: CrateExchange) -> Tensor:
+        uavs = ground_pose.shape[1]
+        sent = [
+            {"image": jpeg_encode(image), "intrinsics": k, "cam_to_world": pose}
+            for image, k, pose in zip(views.images, views.intrinsics, views.cam_to_world, strict=True)
+        ]
+        inbox = exchange.send_lists(sent, ground_pose, self.grid)
+        # UAV p's message as its next UAV received it (peer N - 1 of that UAV): decoded once per sender.
+        received = [inbox[p - p % uavs + (p % uavs + 1) % uavs][uavs - 2] for p in range(len(inbox))]
+        images = torch.stack([jpeg_decode(message["image"]) for message in received]).to(views.images)
+        features = views.encode(images)
+        intrinsics = torch.stack([message["intrinsics"] for message in received]).to(views.intrinsics)
+        cam_to_world = torch.stack([message["cam_to_world"] for message in received]).to(views.cam_to_world)
+        egos = torch.arange(len(received))
+        pillars = views.pooled
+        poses = ground_pose.flatten(0, 1)
+        for shift in range(1, uavs):
+            peer = egos - egos % uavs + (egos % uavs + shift) % uavs
+            pillars = pillars + views.pool(features[peer], intrinsics[peer], cam_to_world[peer], poses)
+        return views.finish(pillars)

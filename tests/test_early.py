@@ -1,0 +1,107 @@
+"""Early collaboration: the JPEG round trip, every byte an encoded message, each ego's fused BEV the
+multi-view lift of what it received (recomputed here one ego at a time), and gradients to the peers."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from rsdfm import codec
+from rsdfm.baselines import register_baselines
+from rsdfm.baselines.early import jpeg_decode, jpeg_encode
+from rsdfm.config import load_config
+from rsdfm.models import build_model
+from rsdfm.models.exchange import CrateExchange
+from test_baselines import frame
+
+
+@pytest.fixture(scope="module")
+def early() -> tuple:
+    register_baselines()
+    config = load_config("tiny", ("model.collaboration=early",))
+    torch.manual_seed(0)
+    return build_model(config).eval(), config
+
+
+def test_a_jpeg_round_trip_keeps_the_image_in_fewer_bytes() -> None:
+    generator = torch.Generator().manual_seed(0)
+    smooth = torch.nn.functional.interpolate(
+        torch.rand(1, 3, 9, 16, generator=generator), size=(72, 128), mode="bilinear"
+    )[0]
+    blob = jpeg_encode(smooth)
+    assert blob.dtype == torch.uint8 and bytes(blob[:2].tolist()) == b"\xff\xd8"  # a JPEG file
+    assert len(blob) < smooth.numel()  # fewer bytes than the raw u8 pixels
+    decoded = jpeg_decode(blob)
+    assert decoded.shape == smooth.shape and float((decoded - smooth).abs().mean()) < 0.02
+
+
+def test_every_byte_is_the_encoded_image_and_camera(early: tuple) -> None:
+    model, config = early
+    inputs, altitude = frame(config)
+    exchange = CrateExchange(altitude)
+    with torch.no_grad():
+        model(*inputs, modes=("rsdfm",), exchange=exchange)
+    images, intrinsics, cam_to_world, ground_pose = inputs
+    uavs = images.shape[1]
+    for i, size in enumerate(exchange.message_bytes):
+        header = codec.Header(
+            sender=i,
+            seq=0,
+            stamp_ns=0,
+            pose=tuple(ground_pose[0, i].double().tolist()),
+            altitude=float(altitude[0, i]),
+            grid=model.grid.as_tuple(),
+            window=1,
+        )
+        tensors = {
+            "image": jpeg_encode(images[0, i]).numpy(),
+            "intrinsics": intrinsics[0, i].numpy(),
+            "cam_to_world": cam_to_world[0, i].numpy(),
+        }
+        assert size == len(codec.encode(tensors, header))
+    assert len(exchange.message_bytes) == uavs
+    assert int(exchange.link_bytes.sum()) == (uavs - 1) * sum(exchange.message_bytes)
+
+
+def test_each_ego_fuses_the_lift_of_every_view_it_received_into_its_own_frame(early: tuple) -> None:
+    model, config = early
+    inputs, altitude = frame(config)
+    images, intrinsics, cam_to_world, ground_pose = (t[0] for t in inputs)
+    with torch.no_grad():
+        fused = model.fuse_views(*inputs, ("rsdfm", "no_collab"), CrateExchange(altitude))
+        uavs = len(images)
+        for ego in range(uavs):
+            pillars = 0
+            for uav in range(uavs):
+                image = images[uav] if uav == ego else jpeg_decode(jpeg_encode(images[uav]))
+                features = model.encoder(image[None])
+                lift = (intrinsics[uav : uav + 1], cam_to_world[uav : uav + 1], ground_pose[ego : ego + 1])
+                pillars = pillars + model.gbg.pool(features, *lift)
+            expected = model.gbg.bev_encoder(pillars)
+            torch.testing.assert_close(fused["rsdfm"][ego : ego + 1], expected, atol=1e-4, rtol=1e-4)
+            alone = model.encode_view(
+                images[ego : ego + 1],
+                intrinsics[ego : ego + 1],
+                cam_to_world[ego : ego + 1],
+                ground_pose[ego : ego + 1],
+            )
+            torch.testing.assert_close(fused["no_collab"][ego : ego + 1], alone)
+
+
+def test_the_peers_views_train_the_encoder(early: tuple) -> None:
+    """Ego 0's loss reaches the encoder through the JPEGs it received too: its gradient differs from
+    the one the ego's own image alone gives (the images themselves get none through the JPEG)."""
+    model, config = early
+    inputs, altitude = frame(config)
+    gradients = {}
+    model.train()
+    try:
+        for mode in ("no_collab", "rsdfm"):
+            model.zero_grad()
+            heads = model(*inputs, modes=(mode,), exchange=CrateExchange(altitude))[mode]
+            heads["heatmap"][0].sum().backward()
+            gradients[mode] = torch.cat([p.grad.flatten() for p in model.encoder.parameters()])
+    finally:
+        model.eval()
+    assert gradients["rsdfm"].abs().sum() > 0
+    assert not torch.allclose(gradients["rsdfm"], gradients["no_collab"])
