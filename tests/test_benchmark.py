@@ -39,6 +39,7 @@ SUITE = {
     "ablation": {"gbg+hlfdc": {}, "gbg": {"model.hlfdc.enabled": False}},
     "windows": [1, 3],
     "wire": [{"quant": "f32"}, {"quant": "int8", "zstd_level": 3}],
+    "sweeps": {"rsdfm": {"model.head.score_threshold": [0.05, 0.5]}},
 }
 
 
@@ -122,6 +123,14 @@ def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, 
     assert len(list((out / "cells").iterdir())) == 5
     # The withheld figure is the rsdfm cell's no-collaboration mode, not another model.
     assert document["methods"]["no_collab_withheld"]["runs"][0]["cell"] == same[0]["runs"][0]["cell"]
+    # A sweep evaluates its method's cell with the setting changed: no training of its own.
+    sweep = document["sweep"]["rsdfm"]
+    assert sweep["key"] == "model.head.score_threshold" and set(sweep["values"]) == {"0.05", "0.5"}
+    for value, result in sweep["values"].items():
+        assert result["runs"][0]["cell"] == same[0]["runs"][0]["cell"]
+        assert result["bytes_per_message"] == same[0]["bytes_per_message"]
+        cell = out / "cells" / result["runs"][0]["cell"]
+        assert (cell / f"eval-f32-model.head.score_threshold={value}.json").is_file()
     # Late collaboration evaluates the model trained alone: its cell, another evaluation.
     late, alone = document["methods"]["late"], document["methods"]["no_collab"]
     assert late["runs"][0]["cell"] == alone["runs"][0]["cell"]
@@ -153,6 +162,7 @@ def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]
         "IV. Module",
         "V. HLFDC window",
         "VI. Wire",
+        "VII. rsdfm over `model.head.score_threshold`",
     ):
         assert f"## {title}" in text
     v2vnet_row = next(line for line in text.splitlines() if line.startswith("| v2vnet |"))

@@ -70,8 +70,18 @@ def test_warp_tensor_output_is_fresh_and_takes_non_contiguous_input() -> None:
     assert np.array_equal(out.numpy(), codec.warp(features.contiguous().numpy(), SRC, DST, GRID))
 
 
+def test_warp_tensor_warps_half_precision_in_float32_and_keeps_its_dtype() -> None:
+    features = torch.randn(2, 6, 8, dtype=torch.float64).to(torch.bfloat16).requires_grad_(True)
+    out = warp_tensor(features, SRC, DST, GRID)
+    assert out.dtype == torch.bfloat16
+    expected = torch.from_numpy(codec.warp(features.detach().float().numpy(), SRC, DST, GRID))
+    assert torch.equal(out.detach(), expected.to(torch.bfloat16))
+    out.float().sum().backward()
+    assert features.grad is not None and features.grad.dtype == torch.bfloat16
+
+
 def test_warp_tensor_rejects_bad_input() -> None:
-    with pytest.raises(TypeError, match="float32 or float64"):
+    with pytest.raises(TypeError, match="floating-point features"):
         warp_tensor(torch.zeros(1, 6, 8, dtype=torch.int32), SRC, DST, GRID)
     with pytest.raises(ValueError, match=r"\[C, Y, X\] or \[B, C, Y, X\]"):
         warp_tensor(torch.zeros(6, 8), SRC, DST, GRID)

@@ -326,6 +326,10 @@ class TrainConfig(Section):
     checkpoint_every_steps: int = Field(200, ge=0)
     # On-the-wire dtype during training: "f32", or "int8"/"f16" with a straight-through gradient.
     wire_quant: WireQuant = "f32"
+    # Arithmetic of the training forward pass: "fp32", or "bf16" (autocast: convolutions and matmuls in
+    # bfloat16, on AMX / AVX-512-BF16 CPUs and GPUs; weights, optimiser, losses, BEV pooling and the
+    # crate's warp stay float32). Evaluation and sessions always run float32.
+    precision: Literal["fp32", "bf16"] = "fp32"
     # The training loss is the sum over the model's tasks of weight × that head's loss.
     task_weights: TaskWeights = TaskWeights()
 

@@ -55,13 +55,16 @@ def run_cell(
     wire: tuple[WireChoice, ...] = (WireChoice(),),
     progress: bool = True,
     late: bool = False,
+    setting: dict[str, Any] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Train ``cell`` (resuming its run, or not at all if it finished) and evaluate its last checkpoint
-    with each wire setting (``late``: as late collaboration, into ``eval-late-<wire>.json``); returns
+    with each wire setting (``late``: as late collaboration, into ``eval-late-<wire>.json``; ``setting``:
+    with these config keys changed at evaluation, into ``eval-<wire>-<key>=<value>.json``); returns
     ``{wire label: eval result}``, each read back if already written."""
     directory = out / "cells" / cell.key(data, eval_max_batches)
     prefix = "eval-late-" if late else "eval-"
-    paths = {choice.label: directory / f"{prefix}{choice.label}.json" for choice in wire}
+    suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
+    paths = {choice.label: directory / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
     if all(path.is_file() for path in paths.values()):
         return {label: json.loads(path.read_text()) for label, path in paths.items()}
     last = directory / "checkpoints" / "last.pt"
@@ -70,7 +73,7 @@ def run_cell(
     for choice in wire:
         path = paths[choice.label]
         if not path.is_file():
-            write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late))
+            write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late, setting))
         results[choice.label] = json.loads(path.read_text())
     return results
 
@@ -82,18 +85,33 @@ def _train(config: RunConfig, data: Path, directory: Path, resume: bool) -> None
 
 
 def _evaluate(
-    checkpoint: Path, data: Path, max_batches: int | None, wire: WireChoice, progress: bool, late: bool
+    checkpoint: Path,
+    data: Path,
+    max_batches: int | None,
+    wire: WireChoice,
+    progress: bool,
+    late: bool,
+    setting: dict[str, Any] | None,
 ) -> dict[str, Any]:
     """The eval JSON of ``checkpoint`` on the val split, its messages encoded as ``wire`` says (``late``:
-    the checkpoint's model alone on every UAV, its results merged by late collaboration)."""
+    the checkpoint's model alone on every UAV, its results merged by late collaboration; ``setting``:
+    config keys of the model changed for the evaluation, its weights the same)."""
     from rsdfm.baselines import model_from_any_checkpoint
     from rsdfm.baselines.late import LateCollaboration
+    from rsdfm.config import config_from_dict
+    from rsdfm.config_base import apply_overrides
     from rsdfm.data import Batch, make_dataset
+    from rsdfm.models import build_model
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.train.evaluation import evaluate
     from rsdfm.train.trainer import make_loader
 
     model, config, saved = model_from_any_checkpoint(checkpoint)
+    if setting:
+        config = config_from_dict(apply_overrides(config.to_dict(), overrides(setting)))
+        weights = model.state_dict()
+        model = build_model(config).eval()
+        model.load_state_dict(weights)
     loader = make_loader(
         make_dataset(config, data, SPLIT), config.replace(train=config.train.replace(batch_size=1))
     )
@@ -111,5 +129,7 @@ def _evaluate(
         perceive=LateCollaboration(model) if late else None,
     )
     result["wire"] = wire.to_dict()
+    if setting:
+        result["setting"] = setting
     result["training"] = {key: saved[key] for key in ("step", "train_seconds") if key in saved}
     return result

@@ -105,13 +105,17 @@ def markdown(document: dict[str, Any]) -> str:
         if document.get(part):
             header = [first, *traffic, *summary_header]
             lines += ["", f"## {title}", "", *_table(header, _rows(document[part], summary, label))]
+    for method, sweep in document.get("sweep", {}).items():
+        header = [sweep["key"], *traffic, *summary_header]
+        title = f"VII. {method} over `{sweep['key']}` at evaluation"
+        lines += ["", f"## {title}", "", *_table(header, _rows(sweep["values"], summary))]
     return "\n".join(lines) + "\n"
 
 
 def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
     """Long-range mAP (and PQ, VPQ where evaluated) against bytes per message on a log axis: a point per
-    method, RS-DFM's curves over the window M and the wire choices; methods that send nothing are
-    horizontal lines."""
+    method, RS-DFM's curves over the window M and the wire choices, a curve per sweep (Where2comm over
+    its threshold); methods that send nothing are horizontal lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,22 +145,23 @@ def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
             else:
                 ax.axhline(value, linestyle="--", linewidth=1, color="grey")
                 ax.annotate(name, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="grey")
-        for part, style in (("window", "o-"), ("wire", "s:")):
+        curves = [
+            ("RS-DFM over M", document.get("window", {}), "o-"),
+            ("RS-DFM over wire", document.get("wire", {}), "s:"),
+            *(
+                (f"{method} over {sweep['key'].rsplit('.', 1)[-1]}", sweep["values"], "^--")
+                for method, sweep in document.get("sweep", {}).items()
+            ),
+        ]
+        for label, results, style in curves:
             curve = sorted(
                 (r["bytes_per_message"], score(r["long"], task, key))
-                for r in document.get(part, {}).values()
+                for r in results.values()
                 if r["bytes_per_message"] > 0 and score(r["long"], task, key) is not None
             )
             if curve:
                 xs, ys = zip(*curve, strict=True)
-                ax.plot(
-                    xs,
-                    ys,
-                    style,
-                    linewidth=1,
-                    markersize=4,
-                    label=f"RS-DFM over {'M' if part == 'window' else 'wire'}",
-                )
+                ax.plot(xs, ys, style, linewidth=1, markersize=4, label=label)
         ax.set_xscale("log")
         ax.set_xlabel("bytes per message (one sender, one link, one frame)")
         ax.set_ylabel(f"long-range {key}")

@@ -6,7 +6,8 @@
      "methods":  {name: RESULT},                   # Tables I–III
      "ablation": {name: RESULT},                   # Table IV
      "window":   {"M": RESULT},                    # Table V
-     "wire":     {"f32" | "int8+zstd3" | ...: RESULT}}   # Table VI (the rsdfm model, first seed)
+     "wire":     {"f32" | "int8+zstd3" | ...: RESULT},   # Table VI (the rsdfm model, first seed)
+     "sweep":    {method: {"key": KEY, "values": {str(value): RESULT}}}}   # its cell, KEY set at eval
 
     RESULT = {"bytes_per_message", "transmission_ratio", "long": {...}, "short": {...},
               "seeds": [...], "runs": [{"seed", "cell", "step", "train_seconds", "long", "short"}]}
@@ -29,7 +30,7 @@ from rsdfm.benchmark.cells import make_cell, run_cell
 from rsdfm.benchmark.suite import Suite, WireChoice
 from rsdfm.errors import UsageError
 
-SECTIONS = ("ablation", "window", "wire")
+SECTIONS = ("ablation", "window", "wire", "sweep")
 DEFAULT_WIRE = WireChoice()
 
 
@@ -66,12 +67,13 @@ def run_suite(
         seeds: Iterable[int],
         wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
         late: bool = False,
+        setting: dict[str, Any] | None = None,
     ):
         runs = []
         for seed in seeds:
             cell = make_cell(suite, settings, seed)
             key = cell.key(data, suite.eval_max_batches)
-            result = run_cell(cell, data, out, suite.eval_max_batches, wire, progress, late)
+            result = run_cell(cell, data, out, suite.eval_max_batches, wire, progress, late, setting)
             runs.append((seed, key, result))
         return runs
 
@@ -96,6 +98,21 @@ def run_suite(
         runs = run(rsdfm.set, suite.seeds[:1], choices)
         for choice in suite.wire:
             document["wire"][choice.label] = summarise(runs, choice.label, "rsdfm")
+    if "sweep" in selected:
+        for name, settings in suite.sweeps.items():
+            ((key, values),) = settings.items()
+            entry = suite.methods[name]
+            document["sweep"][name] = {
+                "key": key,
+                "values": {
+                    str(value): summarise(
+                        run(entry.set, (entry.seeds or suite.seeds)[:1], setting={key: value}),
+                        DEFAULT_WIRE.label,
+                        entry.mode,
+                    )
+                    for value in values
+                },
+            }
     return document
 
 

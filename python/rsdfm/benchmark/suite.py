@@ -16,6 +16,8 @@ A suite file (``rsdfm/benchmark/suites/NAME.yaml`` or a path) reads::
     ablation: {gbg+hlfdc: {}, lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}}
     windows: [1, 3]                    # Table V: model.hlfdc.window
     wire: [{quant: f32}, {quant: int8, zstd_level: 3}]   # Table VI, on the rsdfm cell
+    sweeps:                            # a method's cell evaluated over one setting (the bandwidth curve)
+      where2comm: {model.where2comm.threshold: [0.01, 0.1]}
 
 Cells with the same resolved config and seed are one cell (``rsdfm`` and the ablation's full model are
 trained once).
@@ -27,7 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from rsdfm.config import WireQuant
 from rsdfm.config_base import Section, read_yaml, validate
@@ -68,6 +70,10 @@ class WireChoice(Section):
         return f"{self.quant}+zstd{self.zstd_level}" if self.zstd_level else self.quant
 
 
+#: method → {config key: values}: the method's first cell evaluated with the key set to each value.
+Sweeps = dict[str, dict[str, tuple[Any, ...]]]
+
+
 class Suite(Section):
     """A benchmark suite (see the module docstring for the file)."""
 
@@ -81,6 +87,7 @@ class Suite(Section):
     ablation: dict[str, dict[str, Any]] = Field(default_factory=dict)
     windows: tuple[int, ...] = ()
     wire: tuple[WireChoice, ...] = ()
+    sweeps: Sweeps = Field(default_factory=dict)
 
     @field_validator("methods")
     @classmethod
@@ -88,6 +95,23 @@ class Suite(Section):
         if "rsdfm" not in methods:
             raise ValueError("a suite needs the rsdfm method (the wire and window cells are built on it)")
         return methods
+
+    @field_validator("sweeps")
+    @classmethod
+    def _one_setting_each(
+        cls, sweeps: dict[str, dict[str, tuple[Any, ...]]]
+    ) -> dict[str, dict[str, tuple[Any, ...]]]:
+        for method, settings in sweeps.items():
+            if len(settings) != 1 or not next(iter(settings.values())):
+                raise ValueError(f"sweep of {method}: one setting with at least one value, got {settings}")
+        return sweeps
+
+    @model_validator(mode="after")
+    def _sweeps_of_methods(self) -> Suite:
+        unknown = sorted(set(self.sweeps) - set(self.methods))
+        if unknown:
+            raise ValueError(f"sweeps of methods not in the suite: {', '.join(unknown)}")
+        return self
 
     @field_validator("seeds")
     @classmethod

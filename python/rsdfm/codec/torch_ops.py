@@ -86,7 +86,8 @@ def warp_tensor(
 
     Args:
         features: ``[C, Y, X]`` or ``[B, C, Y, X]`` on ``grid`` in the sender's ground frame,
-            float32 or float64, on any device (computed on the CPU by the crate).
+            float32 or float64 (bfloat16 / float16, as autocast makes them, are warped in float32 and
+            returned in their dtype), on any device (computed on the CPU by the crate).
         src_pose, dst_pose: sender / receiver ground poses ``(x, y, yaw)`` in the world, ``[3]``, or
             ``[B, 3]`` for a batch whose elements come from different frames.
         grid: ``(x_min, x_max, y_min, y_max, resolution)``.
@@ -95,8 +96,10 @@ def warp_tensor(
         The maps in the receiver's ground frame, same shape, dtype and device as ``features``.
         Gradients flow to ``features`` (through the crate's adjoint), not to the poses.
     """
+    if features.dtype in (torch.bfloat16, torch.float16):
+        return warp_tensor(features.float(), src_pose, dst_pose, grid).to(features.dtype)
     if features.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"warp_tensor takes float32 or float64 features, got {features.dtype}")
+        raise TypeError(f"warp_tensor takes floating-point features, got {features.dtype}")
     if features.dim() not in (3, 4):
         raise ValueError(f"features must be [C, Y, X] or [B, C, Y, X], got {list(features.shape)}")
     batched = features.dim() == 4

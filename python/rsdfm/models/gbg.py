@@ -150,12 +150,13 @@ def bev_pool(features: Tensor, depth_probs: Tensor, index: PoolingIndex, grid: B
         features: ``[B, C, Hf, Wf]`` context features; ``depth_probs``: ``[B, K, Hf, Wf]``.
 
     Returns:
-        ``[B, C, Y, X]`` in each view's UAV ground frame.
+        ``[B, C, Y, X]`` float32 (a pillar sums many frustum points: not in bfloat16 under autocast) in
+        each view's UAV ground frame.
     """
     batch, channels = features.shape[:2]
     height, width = grid.shape
-    rows = features.permute(0, 2, 3, 1).reshape(-1, channels)
-    weights = depth_probs.reshape(-1)[index.point]
+    rows = features.float().permute(0, 2, 3, 1).reshape(-1, channels)
+    weights = depth_probs.float().reshape(-1)[index.point]
     values = rows[index.pixel] * weights[:, None]
     bev = features.new_zeros(batch * height * width, channels).index_add_(0, index.cell, values)
     return bev.view(batch, height, width, channels).permute(0, 3, 1, 2).contiguous()

@@ -158,7 +158,10 @@ def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig
     tasks of ``train.task_weights`` × that head's total."""
     exchange = CrateExchange(batch.altitude, quant=config.train.wire_quant)
     mode = "rsdfm" if config.train.collaborative else "no_collab"
-    heads = model(*frame_inputs(batch), modes=(mode,), exchange=exchange, past=batch.past)[mode]
+    device = next(core.parameters()).device.type
+    with torch.autocast(device, dtype=torch.bfloat16, enabled=config.train.precision == "bf16"):
+        heads = model(*frame_inputs(batch), modes=(mode,), exchange=exchange, past=batch.past)[mode]
+    heads = {name: maps.float() for name, maps in heads.items()}  # the losses in float32
     losses = {
         "det": detection_loss(
             task_outputs(heads, "det"), ego_detection_targets(batch, config), config.model.head

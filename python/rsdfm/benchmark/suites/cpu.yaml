@@ -39,3 +39,6 @@ wire:
   - {quant: f32, zstd_level: 3}
   - {quant: f16, zstd_level: 3}
   - {quant: int8, zstd_level: 3}
+# Where2comm's bandwidth curve: its cell evaluated with each confidence threshold (0.01 trained).
+sweeps:
+  where2comm: {model.where2comm.threshold: [0.001, 0.01, 0.05, 0.2]}

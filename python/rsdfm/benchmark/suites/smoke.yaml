@@ -30,3 +30,5 @@ wire:
   - {quant: f32, zstd_level: 3}
   - {quant: f16, zstd_level: 3}
   - {quant: int8, zstd_level: 3}
+sweeps:
+  where2comm: {model.where2comm.threshold: [0.01, 0.1]}
