@@ -1,13 +1,15 @@
 """`rsdfm benchmark`: cells trained once and read back, bytes that are encoded messages, the document,
 tables and figure, part runs, and bad input.
 
-One small suite (three methods, a two-cell ablation, two windows, two wire settings on the tiny model
-for one step each) is run once for the module; the bytes are checked against messages encoded here.
+One small suite (four methods, late collaboration among them, a two-cell ablation, two windows, two wire
+settings and a sweep on the tiny model, one step each) is run once for the module; the bytes are checked
+against messages encoded here.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +19,10 @@ import yaml
 
 from rsdfm import codec
 from rsdfm.benchmark import cells
-from rsdfm.benchmark.cells import make_cell
+from rsdfm.benchmark.cells import identity_key, make_cell
 from rsdfm.benchmark.runner import mean_metrics
 from rsdfm.benchmark.suite import load_suite
-from rsdfm.config import load_config
+from rsdfm.config import config_from_dict, load_config
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 SUITE = {
@@ -168,6 +170,32 @@ def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]
     v2vnet_row = next(line for line in text.splitlines() if line.startswith("| v2vnet |"))
     assert f"{document['methods']['v2vnet']['bytes_per_message']:,.0f}" in v2vnet_row
     assert (out / "bandwidth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_retrained(
+    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out, document = benchmarked
+    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
+    identity = json.loads((out / "cells" / key / "cell.json").read_text())
+    assert identity_key(identity) == key
+    # The same cell as an rsdfm without `train.precision` wrote it, under the key it gave it.
+    older = json.loads(json.dumps(identity))
+    del older["config"]["train"]["precision"]
+    moved = tmp_path / "cells"
+    shutil.copytree(out / "cells" / key, moved / identity_key(older))
+    (moved / identity_key(older) / "cell.json").write_text(json.dumps(older))
+
+    def no_training(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the old cell was trained again")
+
+    monkeypatch.setattr(cells, "_train", no_training)
+    monkeypatch.setattr(cells, "_evaluate", no_training)
+    cell = cells.Cell(config_from_dict(identity["config"]))
+    results = cells.run_cell(cell, FIXTURE, tmp_path, SUITE["eval_max_batches"])
+    assert results["f32"] == json.loads((out / "cells" / key / "eval-f32.json").read_text())
+    assert [path.name for path in moved.iterdir()] == [key]
+    assert json.loads((moved / key / "cell.json").read_text()) == identity
 
 
 def test_a_part_run_keeps_the_results_of_the_other_parts(

@@ -191,7 +191,7 @@ def test_rsdfm_eval_late_reports_the_merged_results_and_their_bytes(
     save_checkpoint(checkpoint, model, config)
     out = tmp_path / "late.json"
     args = ("eval", "--checkpoint", checkpoint, "--data", FIXTURE, "--max-samples", 2, "--quiet")
-    assert run_rsdfm(*args, "--late", "--json", out).status == 0
+    assert run_rsdfm(*args, "--late", "--json", out).returncode == 0
     result = json.loads(out.read_text())
     assert result["collaboration"] == "late" and "inference" not in result
     assert result["bytes_per_message"] > 0 and result["num_ego_frames"] == 2 * 5

@@ -37,7 +37,20 @@ ALLOWED: dict[str, set[str]] = {
     "benchmark": BASE
     | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "baselines", "train"},
     "session": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
-    "bench": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
+    # `rsdfm bench step` times the trainer's step, of any collaboration.
+    "bench": BASE
+    | {
+        "geometry",
+        "config",
+        "data",
+        "codec",
+        "metrics",
+        "models",
+        "runtime",
+        "session",
+        "train",
+        "baselines",
+    },
     "swarm": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
 }
 TOP = {"cli", "commandline"}

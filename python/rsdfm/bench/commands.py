@@ -64,6 +64,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_quiet(session)
     session.set_defaults(handler=run_session_bench)
 
+    step = benches.add_parser(
+        "step",
+        help="the training step of a run config in fp32 and bf16, side by side",
+        description="Alternate rounds of training steps (forward, backward, AdamW) of each "
+        "train.precision on the same batches, from the same initial model; medians and the speed of "
+        "each over the first.",
+    )
+    add_config(step, "run config: a YAML path or a shipped name (default cpu)", default="cpu")
+    step.add_argument("--data", type=Path, help="dataset root (default: the shipped tiny one)")
+    step.add_argument(
+        "--precision",
+        nargs="+",
+        choices=("fp32", "bf16"),
+        default=["fp32", "bf16"],
+        help="the variants, the first the baseline (default fp32 bf16)",
+    )
+    step.add_argument(
+        "--steps", type=positive_int, default=4, metavar="N", help="steps per round (default 4)"
+    )
+    step.add_argument("--rounds", type=positive_int, default=3, metavar="N", help="timed rounds (default 3)")
+    add_threads(step, "torch threads (default 1)")
+    add_json(step, "also write the results as JSON")
+    add_quiet(step)
+    step.set_defaults(handler=run_step_bench)
+
+
+def run_step_bench(args: argparse.Namespace) -> int:
+    from rsdfm.bench import step
+    from rsdfm.config import load_config
+    from rsdfm.files import resolve_path
+
+    config = load_config(args.config, args.overrides)
+    data = args.data if args.data is not None else resolve_path("fixtures/airco-tiny")
+    if not (data / "splits.json").is_file():
+        raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
+    precisions = tuple(dict.fromkeys(args.precision))
+    results = step.run(config, data, precisions, args.steps, args.rounds, args.threads or 1)
+    say(args, step.format_table(results))
+    if args.json is not None:
+        write_json(args.json, results)
+    return 0
+
 
 def run_codec_bench(args: argparse.Namespace) -> int:
     from rsdfm.bench import codec

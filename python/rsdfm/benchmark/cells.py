@@ -1,11 +1,12 @@
 """Cells of a suite: one training run each, evaluated once per wire setting, kept under a hash.
 
 A cell's directory ``OUT/cells/<key>`` is an ``rsdfm train`` run directory (``config.yaml``,
-``log.csv``, ``checkpoints/``) plus its evaluations ``eval-<wire>.json`` of the last checkpoint on the
-val split. The key hashes everything that decides the result (the resolved run config with its seed,
-the dataset's split, the evaluation's sample bound), so an interrupted suite resumes its cells
-(``rsdfm train --resume``), a finished cell is read back instead of run again, and a changed cell gets a
-directory of its own.
+``log.csv``, ``checkpoints/``) plus its identity ``cell.json`` and its evaluations ``eval-<wire>.json``
+of the last checkpoint on the val split. The key hashes everything that decides the result (the resolved
+run config with its seed, the dataset's split, the evaluation's sample bound), so an interrupted suite
+resumes its cells (``rsdfm train --resume``), a finished cell is read back instead of run again, and a
+changed cell gets a directory of its own. A newer rsdfm that adds config keys resolves the same cell to
+another key: the cell whose saved identity, read by it, is the same is moved to that key, not retrained.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 
 from rsdfm.benchmark.suite import Suite, WireChoice, overrides
 from rsdfm.config import RunConfig, load_config
+from rsdfm.errors import UsageError
 from rsdfm.files import write_json
 
 SPLIT = "val"
@@ -29,15 +31,46 @@ class Cell:
 
     config: RunConfig
 
-    def key(self, data: Path, eval_max_batches: int | None) -> str:
-        """12 hex digits of SHA-256 over what decides the cell's results."""
+    def identity(self, data: Path, eval_max_batches: int | None) -> dict[str, Any]:
+        """What decides the cell's results: the resolved run config, the dataset's split, the
+        evaluation's sample bound (kept in the cell as ``cell.json``)."""
         splits = (data / "splits.json").read_bytes() if (data / "splits.json").is_file() else b""
-        identity = {
+        return {
             "config": self.config.to_dict(),
             "data": {"name": data.resolve().name, "splits_sha256": hashlib.sha256(splits).hexdigest()},
             "eval": {"split": SPLIT, "max_batches": eval_max_batches},
         }
-        return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
+
+    def key(self, data: Path, eval_max_batches: int | None) -> str:
+        """12 hex digits of SHA-256 over :meth:`identity`."""
+        return identity_key(self.identity(data, eval_max_batches))
+
+
+def identity_key(identity: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def adopt_upgraded_cell(cells: Path, identity: dict[str, Any]) -> Path | None:
+    """The cell directory of ``identity`` under ``cells``, moved there from the key an older rsdfm gave
+    it if there is one: a cell whose ``cell.json`` config, resolved by this rsdfm (keys added since
+    take their defaults), is this identity's. None if there is none."""
+    from rsdfm.config import config_from_dict
+
+    key = identity_key(identity)
+    if not cells.is_dir():
+        return None
+    for saved in sorted(cells.glob("*/cell.json")):
+        old = json.loads(saved.read_text())
+        try:
+            upgraded = {**old, "config": config_from_dict(old["config"]).to_dict()}
+        except UsageError:
+            continue  # a config this rsdfm cannot read is not this cell
+        if upgraded == identity and saved.parent.name != key:
+            target = cells / key
+            saved.parent.rename(target)
+            write_json(target / "cell.json", identity)
+            return target
+    return None
 
 
 def make_cell(suite: Suite, settings: dict[str, Any], seed: int) -> Cell:
@@ -61,13 +94,18 @@ def run_cell(
     with each wire setting (``late``: as late collaboration, into ``eval-late-<wire>.json``; ``setting``:
     with these config keys changed at evaluation, into ``eval-<wire>-<key>=<value>.json``); returns
     ``{wire label: eval result}``, each read back if already written."""
-    directory = out / "cells" / cell.key(data, eval_max_batches)
+    identity = cell.identity(data, eval_max_batches)
+    directory = out / "cells" / identity_key(identity)
+    if not directory.is_dir():
+        directory = adopt_upgraded_cell(out / "cells", identity) or directory
     prefix = "eval-late-" if late else "eval-"
     suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
     paths = {choice.label: directory / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
     if all(path.is_file() for path in paths.values()):
         return {label: json.loads(path.read_text()) for label, path in paths.items()}
     last = directory / "checkpoints" / "last.pt"
+    if not (directory / "cell.json").is_file():
+        write_json(directory / "cell.json", identity)
     _train(cell.config, data, directory, resume=last.is_file())
     results = {}
     for choice in wire:
