@@ -158,7 +158,7 @@ def bev_pool(features: Tensor, depth_probs: Tensor, index: PoolingIndex, grid: B
     rows = features.float().permute(0, 2, 3, 1).reshape(-1, channels)
     weights = depth_probs.float().reshape(-1)[index.point]
     values = rows[index.pixel] * weights[:, None]
-    bev = features.new_zeros(batch * height * width, channels).index_add_(0, index.cell, values)
+    bev = rows.new_zeros(batch * height * width, channels).index_add_(0, index.cell, values)
     return bev.view(batch, height, width, channels).permute(0, 3, 1, 2).contiguous()
 
 
