@@ -57,21 +57,19 @@ def transform_boxes(boxes: Tensor, rotation: Tensor, translation: Tensor) -> Ten
 
 
 def circle_nms(boxes: Tensor, scores: Tensor, labels: Tensor) -> Tensor:
-    """Indices of the boxes kept, best first: a box is dropped when a better-scored box of its class has
-    its centre within that box's footprint circle (radius max(w, l) / 2), as CenterPoint's circle NMS
-    with the radius from the box's own size."""
+    """Indices of the boxes kept, best first: a box is dropped when a better-scored box kept before it,
+    of its class, has it within its footprint circle (radius max(w, l) / 2), as CenterPoint's circle
+    NMS with the radius from the box's own size."""
     order = scores.argsort(descending=True, stable=True)
-    kept: list[int] = []
-    for index in order.tolist():
-        centre = boxes[index, :2]
-        duplicate = any(
-            labels[k] == labels[index]
-            and float(torch.linalg.vector_norm(boxes[k, :2] - centre)) < float(boxes[k, 3:5].max()) / 2
-            for k in kept
-        )
-        if not duplicate:
-            kept.append(index)
-    return torch.tensor(kept, dtype=torch.long)
+    ranked, classes = boxes[order], labels[order]
+    radius = ranked[:, 3:5].amax(dim=1) / 2
+    # covers[i, j]: box j lies within box i's circle and is of its class.
+    covers = (torch.cdist(ranked[:, :2], ranked[:, :2]) < radius[:, None]) & (classes[:, None] == classes)
+    kept = torch.ones(len(order), dtype=torch.bool)
+    for i in range(len(order)):
+        if kept[i]:
+            kept[i + 1 :] &= ~covers[i, i + 1 :]
+    return order[kept]
 
 
 def pack_detections(detection: dict[str, Tensor]) -> Tensor:
