@@ -21,6 +21,8 @@ methods:
   late: {set: {train.collaborative: false}, collaboration: late}
   early: {set: {model.collaboration: early}}
   v2vnet: {set: {model.collaboration: v2vnet}}
+  # V2X-ViT's step is 9x RS-DFM's here (15.7 vs 1.7 s, one thread: every ego runs the multi-scale
+  # window attention over all five agents' maps, 3 blocks): 400 steps are ~1.75 h of one core a seed.
   v2xvit: {set: {model.collaboration: v2xvit}, seeds: [0, 1]}
   when2com: {set: {model.collaboration: when2com}}
   who2com: {set: {model.collaboration: who2com}}
