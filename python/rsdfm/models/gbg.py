@@ -150,13 +150,14 @@ def bev_pool(features: Tensor, depth_probs: Tensor, index: PoolingIndex, grid: B
         features: ``[B, C, Hf, Wf]`` context features; ``depth_probs``: ``[B, K, Hf, Wf]``.
 
     Returns:
-        ``[B, C, Y, X]`` float32 (a pillar sums many frustum points: not in bfloat16 under autocast) in
-        each view's UAV ground frame.
+        ``[B, C, Y, X]`` in each view's UAV ground frame, in float32 or wider (a pillar sums many frustum
+        points: not in bfloat16, as autocast would have it).
     """
     batch, channels = features.shape[:2]
     height, width = grid.shape
-    rows = features.float().permute(0, 2, 3, 1).reshape(-1, channels)
-    weights = depth_probs.float().reshape(-1)[index.point]
+    dtype = torch.promote_types(features.dtype, torch.float32)
+    rows = features.to(dtype).permute(0, 2, 3, 1).reshape(-1, channels)
+    weights = depth_probs.to(dtype).reshape(-1)[index.point]
     values = rows[index.pixel] * weights[:, None]
     bev = rows.new_zeros(batch * height * width, channels).index_add_(0, index.cell, values)
     return bev.view(batch, height, width, channels).permute(0, 3, 1, 2).contiguous()
