@@ -65,7 +65,7 @@ def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) ->
     assert len(set(tokens)) == 2  # each timed frame a keyframe of its own
     workload = results["workload"]
     assert (workload["config"], workload["uav"], workload["peers"]) == ("cpu", 1, 4)
-    assert (workload["quant"], workload["zstd_level"]) == ("int8", 3)  # the demo session's wire
+    assert (workload["quant"], workload["zstd_level"]) == ("int8", 1)  # the demo session's wire
     assert results["threads"] == {"torch": 1, "rayon": 1}
     assert [name for name in results["stages"]] == [
         stage.name for stage in session.STAGES if stage.name in DETECTION_STAGES | TASK_STAGES
