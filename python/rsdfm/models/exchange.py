@@ -396,6 +396,7 @@ class CrateExchange:
         if len(tensors) != batch * uavs:
             raise ValueError(f"expected {batch * uavs} rows of tensors, got {len(tensors)}")
         poses, heights = ground_pose.reshape(-1, 3), self.altitude.reshape(-1)
+        links = self._links(None, batch, uavs)
         decoded: list[dict[str, Tensor]] = []
         for row, values in enumerate(tensors):
             sent = send(
@@ -411,8 +412,7 @@ class CrateExchange:
             )
             size = len(sent.messages[0])
             self.message_bytes.append(size)
-            self.link_bytes[row // uavs, row % uavs] += size
-            self.link_bytes[row // uavs, row % uavs, row % uavs] = 0
+            self.link_bytes[row // uavs, row % uavs] += links[row // uavs, row % uavs] * size
             decoded.append({name: value[0] for name, value in sent.decoded.items()})
         return [
             [decoded[e - e % uavs + (e % uavs + shift) % uavs] for shift in range(1, uavs)]
