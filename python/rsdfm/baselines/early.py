@@ -25,7 +25,7 @@ from torch import Tensor
 from rsdfm.config import ModelConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import ViewCollaboration, Views
-from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.exchange import CrateExchange, peer_row
 
 #: JPEG quality of the images sent (Pillow's scale, 1-95): a high quality, as a perception input needs.
 JPEG_QUALITY = 90
@@ -64,7 +64,7 @@ class EarlyCollaboration(ViewCollaboration):
         ]
         inbox = exchange.send_lists(sent, ground_pose, self.grid)
         # UAV p's message as its next UAV received it (peer N - 1 of that UAV): decoded once per sender.
-        received = [inbox[p - p % uavs + (p % uavs + 1) % uavs][uavs - 2] for p in range(len(inbox))]
+        received = [inbox[peer_row(p, uavs, 1)][uavs - 2] for p in range(len(inbox))]
         images = torch.stack([jpeg_decode(message["image"]) for message in received]).to(views.images)
         features = views.encode(images)
         intrinsics = torch.stack([message["intrinsics"] for message in received]).to(views.intrinsics)
@@ -73,6 +73,6 @@ class EarlyCollaboration(ViewCollaboration):
         pillars = views.pooled
         poses = ground_pose.flatten(0, 1)
         for shift in range(1, uavs):
-            peer = egos - egos % uavs + (egos % uavs + shift) % uavs
+            peer = peer_row(egos, uavs, shift)
             pillars = pillars + views.pool(features[peer], intrinsics[peer], cam_to_world[peer], poses)
         return views.finish(pillars)

@@ -28,7 +28,7 @@ from torch import Tensor
 from rsdfm.data import Batch
 from rsdfm.geometry import BevGrid, relative_se2
 from rsdfm.models import RSDFM
-from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.exchange import CrateExchange, peer_row
 from rsdfm.models.rsdfm import Perception, task_outputs
 
 #: Probability above which a sender sees a cell as foreground (and sends it).
@@ -159,10 +159,7 @@ class LateCollaboration:
         poses = batch.ground_pose.reshape(-1, 3)
         # moves[e][s - 1]: from the frame of ego e's peer s (UAV (i + s) mod N of its frame) into e's.
         moves = [
-            [
-                relative_pose(poses[e - e % uavs + (e % uavs + shift) % uavs], poses[e])
-                for shift in range(1, uavs)
-            ]
+            [relative_pose(poses[peer_row(e, uavs, shift)], poses[e]) for shift in range(1, uavs)]
             for e in range(len(poses))
         ]
 

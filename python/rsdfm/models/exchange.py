@@ -20,12 +20,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 import torch
 from torch import Tensor
 
 from rsdfm.geometry import BevGrid
+
+RowT = TypeVar("RowT", int, Tensor)
 
 if TYPE_CHECKING:
     from rsdfm.codec import Message
@@ -46,6 +48,12 @@ def tensor_grid(name: str, grid: BevGrid, window: int) -> BevGrid:
         rows, cols = (-(-cells // window) for cells in grid.shape)
         return BevGrid(grid.x_min, grid.x_min + cols * coarse, grid.y_min, grid.y_min + rows * coarse, coarse)
     return grid
+
+
+def peer_row(row: RowT, uavs: int, shift: int) -> RowT:
+    """The row of UAV (i + shift) mod N of the frame whose UAV i is at ``row`` = b·N + i (an index or a
+    tensor of them): ego row's peer ``shift``."""
+    return row - row % uavs + (row % uavs + shift) % uavs
 
 
 @dataclass(frozen=True)
@@ -357,7 +365,7 @@ class CrateExchange:
         delivered: list[Tensor] = []
         for shift in range(1, uavs):
             # Peer `shift` of ego (b, i) is UAV (i + shift) mod N of the same frame.
-            peer = torch.tensor([b * uavs + (i + shift) % uavs for b in range(batch) for i in range(uavs)])
+            peer = peer_row(torch.arange(batch * uavs), uavs, shift)
             sent_to_ego = links.flatten()[peer * uavs + torch.arange(batch * uavs) % uavs]
             delivered.append(sent_to_ego)
             message = {name: values[peer] for name, values in decoded.items()}
@@ -414,10 +422,7 @@ class CrateExchange:
             self.message_bytes.append(size)
             self.link_bytes[row // uavs, row % uavs] += links[row // uavs, row % uavs] * size
             decoded.append({name: value[0] for name, value in sent.decoded.items()})
-        return [
-            [decoded[e - e % uavs + (e % uavs + shift) % uavs] for shift in range(1, uavs)]
-            for e in range(batch * uavs)
-        ]
+        return [[decoded[peer_row(e, uavs, shift)] for shift in range(1, uavs)] for e in range(batch * uavs)]
 
     def _links(self, receivers: Tensor | None, batch: int, uavs: int) -> Tensor:
         """``[B, N, N]`` bool: which UAV sends to which in one call (never to itself)."""
