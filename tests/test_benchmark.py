@@ -202,10 +202,7 @@ def test_a_part_run_keeps_the_results_of_the_other_parts(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path
 ) -> None:
     out, _ = benchmarked
-    part = tmp_path / "part"
-    (part / "cells").mkdir(parents=True)
-    for cell in (out / "cells").iterdir():  # the finished cells, so nothing trains again
-        (part / "cells" / cell.name).symlink_to(cell)
+    part = linked_cells(out, tmp_path / "part")
     assert (
         run_rsdfm(
             "benchmark", "--suite", suite_file, "--out", part, "--only", "no_collab", "--quiet"
@@ -224,6 +221,65 @@ def test_a_part_run_keeps_the_results_of_the_other_parts(
         "f32",
         "int8+zstd3",
     }
+
+
+def linked_cells(out: Path, part: Path) -> Path:
+    """``part`` a benchmark directory whose cells are ``out``'s finished ones (so nothing trains again)."""
+    (part / "cells").mkdir(parents=True)
+    for cell in (out / "cells").iterdir():
+        (part / "cells" / cell.name).symlink_to(cell)
+    return part
+
+
+def test_a_part_finished_alongside_is_kept(
+    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path, monkeypatch
+) -> None:
+    """Two parts of a suite run side by side: the one that ends last keeps what the other wrote after
+    this one began."""
+    from rsdfm.benchmark import runner
+
+    out, document = benchmarked
+    part = linked_cells(out, tmp_path / "part")
+    run_alone = runner.run_suite
+
+    def alongside(*args: Any, **kwargs: Any) -> Any:
+        fresh = run_alone(*args, **kwargs)
+        written = {**document, "methods": {"v2vnet": document["methods"]["v2vnet"]}}
+        (part / "benchmark.json").write_text(json.dumps({**written, "ablation": {}, "window": {}}))
+        return fresh
+
+    monkeypatch.setattr(runner, "run_suite", alongside)
+    result = run_rsdfm("benchmark", "--suite", suite_file, "--out", part, "--only", "no_collab", "--quiet")
+    assert result.returncode == 0, result.stderr.decode()
+    merged = json.loads((part / "benchmark.json").read_text())
+    assert set(merged["methods"]) == {"v2vnet", "no_collab"}
+    assert merged["methods"]["no_collab"] == document["methods"]["no_collab"]
+    assert merged["wire"] == document["wire"] and merged["ablation"] == {}
+
+
+def test_collect_gathers_the_evaluated_cells_and_names_the_others(
+    benchmarked: tuple[Path, dict[str, Any]], run_rsdfm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out, document = benchmarked
+    part = linked_cells(out, tmp_path / "part")
+    # The suite with a second V2VNet seed, never trained.
+    suite = json.loads(json.dumps(SUITE))
+    suite["methods"]["v2vnet"]["seeds"] = [0, 1]
+    (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
+
+    def no_training(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("--collect trained or evaluated a cell")
+
+    monkeypatch.setattr(cells, "_train", no_training)
+    monkeypatch.setattr(cells, "_evaluate", no_training)
+    result = run_rsdfm("benchmark", "--suite", tmp_path / "suite.yaml", "--out", part, "--collect", "--quiet")
+    assert result.returncode == 0, result.stderr.decode()
+    assert json.loads((part / "benchmark.json").read_text()) == document
+    unfinished = make_cell(load_suite(str(tmp_path / "suite.yaml")), suite["methods"]["v2vnet"]["set"], 1)
+    assert result.stderr.decode().splitlines() == [
+        f"rsdfm benchmark: warning: not finished, left out: v2vnet seed 1 (cell {unfinished.key(FIXTURE, 1)})"
+    ]
+    assert any(line.startswith("| v2vnet | 0 |") for line in (part / "benchmark.md").read_text().splitlines())
 
 
 def test_the_mean_over_seeds() -> None:

@@ -120,6 +120,11 @@ def human_stream(args: argparse.Namespace) -> IO[str]:
     return sys.stderr if to_stdout else sys.stdout
 
 
+def warn(args: argparse.Namespace, line: str) -> None:
+    """Print ``rsdfm COMMAND: warning: line`` on stderr (even with ``--quiet``): the command went on."""
+    print(f"rsdfm {args.command}: warning: {line}", file=sys.stderr)
+
+
 def say(args: argparse.Namespace, line: str) -> None:
     """Print a human summary line, unless ``--quiet``; never onto a stdout that carries JSON."""
     if not getattr(args, "quiet", False):

@@ -89,11 +89,13 @@ def run_cell(
     progress: bool = True,
     late: bool = False,
     setting: dict[str, Any] | None = None,
-) -> dict[str, dict[str, Any]]:
+    read_only: bool = False,
+) -> dict[str, dict[str, Any]] | None:
     """Train ``cell`` (resuming its run, or not at all if it finished) and evaluate its last checkpoint
     with each wire setting (``late``: as late collaboration, into ``eval-late-<wire>.json``; ``setting``:
     with these config keys changed at evaluation, into ``eval-<wire>-<key>=<value>.json``); returns
-    ``{wire label: eval result}``, each read back if already written."""
+    ``{wire label: eval result}``, each read back if already written. ``read_only``: train and evaluate
+    nothing; None unless every result was written before."""
     identity = cell.identity(data, eval_max_batches)
     directory = out / "cells" / identity_key(identity)
     if not directory.is_dir():
@@ -103,6 +105,8 @@ def run_cell(
     paths = {choice.label: directory / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
     if all(path.is_file() for path in paths.values()):
         return {label: json.loads(path.read_text()) for label, path in paths.items()}
+    if read_only:
+        return None
     last = directory / "checkpoints" / "last.pt"
     if not (directory / "cell.json").is_file():
         write_json(directory / "cell.json", identity)

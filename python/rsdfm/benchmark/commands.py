@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import fcntl
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-from rsdfm.commandline import add_json, add_out_dir, add_quiet, say, write_json, write_output
+from rsdfm.commandline import add_json, add_out_dir, add_quiet, say, warn, write_json, write_output
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,6 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="methods (rsdfm, v2vnet, ...) or sections (ablation, window, wire)",
     )
     benchmark.add_argument("--seeds", nargs="+", type=int, metavar="SEED", help="replace the suite's seeds")
+    benchmark.add_argument(
+        "--collect",
+        action="store_true",
+        help="train and evaluate nothing: gather the cells already evaluated (each result the mean over "
+        "the seeds there) and list the cells not finished",
+    )
     add_json(benchmark, "also write benchmark.json here")
     add_quiet(benchmark)
     benchmark.set_defaults(handler=run_benchmark)
@@ -38,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_benchmark(args: argparse.Namespace) -> int:
     from rsdfm.benchmark.report import bandwidth_figure, markdown
-    from rsdfm.benchmark.runner import read_previous, run_suite
+    from rsdfm.benchmark.runner import merge, read_previous, run_suite
     from rsdfm.benchmark.suite import load_suite
     from rsdfm.errors import InputError, UsageError
     from rsdfm.files import resolve_path
@@ -50,16 +60,38 @@ def run_benchmark(args: argparse.Namespace) -> int:
     if not (data / "splits.json").is_file():
         raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
     out = args.out
-    previous = read_previous(out / "benchmark.json")
-    if previous is not None and previous.get("suite") != suite.name:
-        raise UsageError(
-            f"{out} holds suite {previous.get('suite')!r}, not {suite.name!r}: choose another --out"
-        )
-    document = run_suite(suite, data, out, args.only, previous, progress=not args.quiet)
-    write_json(out / "benchmark.json", document)
-    write_output(out / "benchmark.md", markdown(document).encode())
-    bandwidth_figure(document, out / "bandwidth.png")
+    check_suite(read_previous(out / "benchmark.json"), suite.name, out)
+    fresh, missing = run_suite(suite, data, out, args.only, progress=not args.quiet, collect=args.collect)
+    # Parts of one suite may run side by side: the read, merge and write of the document are one step.
+    with exclusive(out / ".benchmark.lock"):
+        previous = read_previous(out / "benchmark.json")
+        check_suite(previous, suite.name, out)
+        document = merge(previous, fresh)
+        write_json(out / "benchmark.json", document)
+        write_output(out / "benchmark.md", markdown(document).encode())
+        bandwidth_figure(document, out / "bandwidth.png")
+    for cell in missing:
+        warn(args, f"not finished, left out: {cell}")
     say(args, markdown(document))
     if args.json is not None:
         write_json(args.json, document)
     return 0
+
+
+def check_suite(previous: dict[str, Any] | None, suite: str, out: Path) -> None:
+    from rsdfm.errors import UsageError
+
+    if previous is not None and previous.get("suite") != suite:
+        raise UsageError(f"{out} holds suite {previous.get('suite')!r}, not {suite!r}: choose another --out")
+
+
+@contextmanager
+def exclusive(lock: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock`` (created) for the block."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with lock.open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

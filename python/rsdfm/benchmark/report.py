@@ -29,7 +29,12 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _traffic(result: dict[str, Any]) -> list[str]:
-    return [f"{result['bytes_per_message']:,.0f}", f"{result['transmission_ratio']:.4f}"]
+    """A row's seeds and traffic columns."""
+    return [
+        ", ".join(map(str, result["seeds"])),
+        f"{result['bytes_per_message']:,.0f}",
+        f"{result['transmission_ratio']:.4f}",
+    ]
 
 
 def _rows(
@@ -58,9 +63,9 @@ def markdown(document: dict[str, Any]) -> str:
         f"Run config `{document['config']}` with {document['set']}, data `{document['data']}` (val split"
         + (f", first {document['eval_max_batches']} samples" if document["eval_max_batches"] else "")
         + f"), seeds {document['seeds']}. Bytes: mean encoded bytes one sender puts on one link per frame "
-        "(every round and handshake); ratio: over the fp32 full BEV. Scores are the mean over the seeds.",
+        "(every round and handshake); ratio: over the fp32 full BEV. Scores are the mean over a row's seeds.",
     ]
-    traffic = ["bytes/msg", "ratio"]
+    traffic = ["seeds", "bytes/msg", "ratio"]
     tables = [
         (
             "I. 3D detection",

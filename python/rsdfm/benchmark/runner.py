@@ -31,6 +31,7 @@ from rsdfm.benchmark.suite import Suite, WireChoice
 from rsdfm.errors import UsageError
 
 SECTIONS = ("ablation", "window", "wire", "sweep")
+PARTS = ("methods", *SECTIONS)
 DEFAULT_WIRE = WireChoice()
 
 
@@ -39,12 +40,15 @@ def run_suite(
     data: Path,
     out: Path,
     only: Iterable[str] | None = None,
-    previous: dict[str, Any] | None = None,
     progress: bool = True,
-) -> dict[str, Any]:
+    collect: bool = False,
+) -> tuple[dict[str, Any], list[str]]:
     """Run (or read back) the cells of ``suite`` named by ``only`` (method names and the sections
-    ``ablation``, ``window``, ``wire``; None: all) and return the document, ``previous`` results of the
-    parts not run kept."""
+    ``ablation``, ``window``, ``wire``, ``sweep``; None: all). ``collect``: train and evaluate nothing,
+    read back the cells already evaluated. Returns the document of the parts run (:func:`merge` keeps
+    the others') and the cells left out, unfinished (``"v2xvit seed 1 (cell 0123456789ab)"``; only
+    ``collect`` leaves any out): a result is the mean over the seeds whose cells are there, and one with
+    none is not in the document."""
     names = set(suite.methods) | set(SECTIONS)
     selected = names if only is None else set(only)
     unknown = sorted(selected - names)
@@ -59,61 +63,80 @@ def run_suite(
         "set": suite.set,
         "seeds": list(suite.seeds),
         "eval_max_batches": suite.eval_max_batches,
-        **{part: dict((previous or {}).get(part, {})) for part in ("methods", *SECTIONS)},
+        **{part: {} for part in PARTS},
     }
+    missing: list[str] = []
 
     def run(
+        what: str,
         settings: dict[str, Any],
         seeds: Iterable[int],
         wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
         late: bool = False,
         setting: dict[str, Any] | None = None,
-    ):
+    ) -> list[tuple[int, str, dict[str, dict[str, Any]]]]:
         runs = []
         for seed in seeds:
             cell = make_cell(suite, settings, seed)
             key = cell.key(data, suite.eval_max_batches)
-            result = run_cell(cell, data, out, suite.eval_max_batches, wire, progress, late, setting)
-            runs.append((seed, key, result))
+            result = run_cell(
+                cell, data, out, suite.eval_max_batches, wire, progress, late, setting, read_only=collect
+            )
+            if result is None:
+                missing.append(f"{what} seed {seed} (cell {key})")
+            else:
+                runs.append((seed, key, result))
         return runs
+
+    def put(part: dict[str, Any], name: str, runs: list, wire: WireChoice, mode: str) -> None:
+        if runs:
+            part[name] = summarise(runs, wire.label, mode)
 
     rsdfm = suite.methods["rsdfm"]
     for name, entry in suite.methods.items():
         if name in selected:
-            runs = run(entry.set, entry.seeds or suite.seeds, late=entry.collaboration == "late")
-            document["methods"][name] = summarise(runs, DEFAULT_WIRE.label, entry.mode)
+            runs = run(name, entry.set, entry.seeds or suite.seeds, late=entry.collaboration == "late")
+            put(document["methods"], name, runs, DEFAULT_WIRE, entry.mode)
             if entry.withheld:
-                document["methods"][entry.withheld] = summarise(runs, DEFAULT_WIRE.label, "no_collab")
+                put(document["methods"], entry.withheld, runs, DEFAULT_WIRE, "no_collab")
+    first_seed = suite.seeds[:1]
     if "ablation" in selected:
         for name, settings in suite.ablation.items():
-            document["ablation"][name] = summarise(
-                run(settings, suite.seeds[:1]), DEFAULT_WIRE.label, "rsdfm"
-            )
+            runs = run(f"ablation {name}", settings, first_seed)
+            put(document["ablation"], name, runs, DEFAULT_WIRE, "rsdfm")
     if "window" in selected:
         for window in suite.windows:
-            runs = run({**rsdfm.set, "model.hlfdc.window": window}, suite.seeds[:1])
-            document["window"][str(window)] = summarise(runs, DEFAULT_WIRE.label, "rsdfm")
+            runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, first_seed)
+            put(document["window"], str(window), runs, DEFAULT_WIRE, "rsdfm")
     if "wire" in selected and suite.wire:
         choices = (DEFAULT_WIRE, *(c for c in suite.wire if c != DEFAULT_WIRE))
-        runs = run(rsdfm.set, suite.seeds[:1], choices)
+        runs = run("wire", rsdfm.set, first_seed, choices)
         for choice in suite.wire:
-            document["wire"][choice.label] = summarise(runs, choice.label, "rsdfm")
+            put(document["wire"], choice.label, runs, choice, "rsdfm")
     if "sweep" in selected:
         for name, settings in suite.sweeps.items():
             ((key, values),) = settings.items()
             entry = suite.methods[name]
-            document["sweep"][name] = {
-                "key": key,
-                "values": {
-                    str(value): summarise(
-                        run(entry.set, (entry.seeds or suite.seeds)[:1], setting={key: value}),
-                        DEFAULT_WIRE.label,
-                        entry.mode,
-                    )
-                    for value in values
-                },
-            }
-    return document
+            results: dict[str, Any] = {}
+            for value in values:
+                runs = run(
+                    f"sweep {name} {key}={value}",
+                    entry.set,
+                    (entry.seeds or suite.seeds)[:1],
+                    setting={key: value},
+                )
+                put(results, str(value), runs, DEFAULT_WIRE, entry.mode)
+            if results:
+                document["sweep"][name] = {"key": key, "values": results}
+    return document, missing
+
+
+def merge(previous: dict[str, Any] | None, document: dict[str, Any]) -> dict[str, Any]:
+    """``document`` over the ``benchmark.json`` written before: each part's entries that were run
+    replace theirs, the others are kept."""
+    if previous is None:
+        return document
+    return {**document, **{part: {**previous.get(part, {}), **document[part]} for part in PARTS}}
 
 
 def summarise(runs: list[tuple[int, str, dict[str, dict[str, Any]]]], wire: str, mode: str) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from rsdfm.commandline import (
     positive_int,
     read_input,
     say,
+    warn,
     write_json,
 )
 
@@ -94,8 +95,6 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    import sys
-
     from rsdfm.errors import InputError
     from rsdfm.session.replay import load_checkpoint_of, read_session, replay
     from rsdfm.session.runner import detections_document
@@ -104,7 +103,7 @@ def run_replay(args: argparse.Namespace) -> int:
         raise InputError(f"recording {args.recording} does not exist")
     session = read_session(args.recording)
     for warning in session.warnings:  # a cut-off file or a damaged chunk: replay what is intact
-        print(f"rsdfm replay: warning: {args.recording}: {warning}", file=sys.stderr)
+        warn(args, f"{args.recording}: {warning}")
     frames = replay(session, load_checkpoint_of(session, args.checkpoint))
     write_json(args.json, detections_document(frames), indent=1)
     if args.json != STDIO:
