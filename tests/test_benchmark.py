@@ -179,9 +179,11 @@ def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_re
     key = document["methods"]["v2vnet"]["runs"][0]["cell"]
     identity = json.loads((out / "cells" / key / "cell.json").read_text())
     assert identity_key(identity) == key
-    # The same cell as an rsdfm without `train.precision` wrote it, under the key it gave it.
+    # The same cell as an rsdfm without `train.precision` wrote it (its threads in its identity),
+    # under the key it gave it.
     older = json.loads(json.dumps(identity))
     del older["config"]["train"]["precision"]
+    older["config"]["train"]["num_threads"] = 1
     moved = tmp_path / "cells"
     shutil.copytree(out / "cells" / key, moved / identity_key(older))
     (moved / identity_key(older) / "cell.json").write_text(json.dumps(older))
@@ -301,6 +303,9 @@ def test_a_cell_key_follows_its_config_and_seed(suite_file: Path) -> None:
     assert make_cell(suite, {}, 1).key(FIXTURE, 1) != base
     assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(FIXTURE, 1) != base
     assert make_cell(suite, {}, 0).key(FIXTURE, 2) != base
+    # How many threads train it decides its speed, not its result.
+    assert make_cell(suite, {}, 0, threads=2).key(FIXTURE, 1) == base
+    assert make_cell(suite, {"train.num_threads": 3}, 0).key(FIXTURE, 1) == base
 
 
 @pytest.mark.parametrize(

@@ -38,8 +38,12 @@ def run(
     set_threads(threads)
     register_baselines()
     dataset = make_dataset(config, data, "train")
-    stride = max(1, len(dataset) // steps)
-    batches = [collate([dataset[(k * stride) % len(dataset)]]) for k in range(steps)]
+    # Samples with every past keyframe, as nearly all the trainer's are: a scene's first frames have
+    # none to fuse, and their step would be the cheaper one (V2X-ViT's half).
+    whole = [i for i, (_, frame) in enumerate(dataset.index) if frame >= config.data.past_frames]
+    samples = whole or list(range(len(dataset)))
+    stride = max(1, len(samples) // steps)
+    batches = [collate([dataset[samples[(k * stride) % len(samples)]]]) for k in range(steps)]
     torch.manual_seed(config.seed)
     initial = build_model(config).train()
     variants = {}

@@ -5,8 +5,10 @@ A cell's directory ``OUT/cells/<key>`` is an ``rsdfm train`` run directory (``co
 of the last checkpoint on the val split. The key hashes everything that decides the result (the resolved
 run config with its seed, the dataset's split, the evaluation's sample bound), so an interrupted suite
 resumes its cells (``rsdfm train --resume``), a finished cell is read back instead of run again, and a
-changed cell gets a directory of its own. A newer rsdfm that adds config keys resolves the same cell to
-another key: the cell whose saved identity, read by it, is the same is moved to that key, not retrained.
+changed cell gets a directory of its own. The thread count says how fast a cell runs, not what it
+computes: it is not part of the key, so a cell resumes or is read back under any (``--threads``).
+A newer rsdfm that adds config keys resolves the same cell to another key: the cell whose saved
+identity, read by it, is the same is moved to that key, not retrained.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ class Cell:
         evaluation's sample bound (kept in the cell as ``cell.json``)."""
         splits = (data / "splits.json").read_bytes() if (data / "splits.json").is_file() else b""
         return {
-            "config": self.config.to_dict(),
+            "config": decisive(self.config.to_dict()),
             "data": {"name": data.resolve().name, "splits_sha256": hashlib.sha256(splits).hexdigest()},
             "eval": {"split": SPLIT, "max_batches": eval_max_batches},
         }
@@ -44,6 +46,12 @@ class Cell:
     def key(self, data: Path, eval_max_batches: int | None) -> str:
         """12 hex digits of SHA-256 over :meth:`identity`."""
         return identity_key(self.identity(data, eval_max_batches))
+
+
+def decisive(config: dict[str, Any]) -> dict[str, Any]:
+    """A run config's dict without what only decides its speed (``train.num_threads``)."""
+    train = {key: value for key, value in config["train"].items() if key != "num_threads"}
+    return {**config, "train": train}
 
 
 def identity_key(identity: dict[str, Any]) -> str:
@@ -62,7 +70,7 @@ def adopt_upgraded_cell(cells: Path, identity: dict[str, Any]) -> Path | None:
     for saved in sorted(cells.glob("*/cell.json")):
         old = json.loads(saved.read_text())
         try:
-            upgraded = {**old, "config": config_from_dict(old["config"]).to_dict()}
+            upgraded = {**old, "config": decisive(config_from_dict(old["config"]).to_dict())}
         except UsageError:
             continue  # a config this rsdfm cannot read is not this cell
         if upgraded == identity and saved.parent.name != key:
@@ -73,10 +81,11 @@ def adopt_upgraded_cell(cells: Path, identity: dict[str, Any]) -> Path | None:
     return None
 
 
-def make_cell(suite: Suite, settings: dict[str, Any], seed: int) -> Cell:
+def make_cell(suite: Suite, settings: dict[str, Any], seed: int, threads: int | None = None) -> Cell:
     """The cell of ``suite`` with the method's or ablation's ``settings`` and ``seed`` (the suite's own
-    settings first, so a cell can override them)."""
-    config = load_config(suite.config, [*overrides(suite.set), *overrides(settings), f"seed={seed}"])
+    settings first, so a cell can override them), trained with ``threads`` (None: as the settings say)."""
+    speed = [] if threads is None else [f"train.num_threads={threads}"]
+    config = load_config(suite.config, [*overrides(suite.set), *overrides(settings), f"seed={seed}", *speed])
     return Cell(config)
 
 

@@ -9,7 +9,16 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from rsdfm.commandline import add_json, add_out_dir, add_quiet, say, warn, write_json, write_output
+from rsdfm.commandline import (
+    add_json,
+    add_out_dir,
+    add_quiet,
+    add_threads,
+    say,
+    warn,
+    write_json,
+    write_output,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,6 +50,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train and evaluate nothing: gather the cells already evaluated (each result the mean over "
         "the seeds there) and list the cells not finished",
     )
+    add_threads(
+        benchmark,
+        "torch CPU threads of each cell's training (default: the suite's train.num_threads; not part of a "
+        "cell, so a cell resumes under another count)",
+    )
     add_json(benchmark, "also write benchmark.json here")
     add_quiet(benchmark)
     benchmark.set_defaults(handler=run_benchmark)
@@ -61,7 +75,9 @@ def run_benchmark(args: argparse.Namespace) -> int:
         raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
     out = args.out
     check_suite(read_previous(out / "benchmark.json"), suite.name, out)
-    fresh, missing = run_suite(suite, data, out, args.only, progress=not args.quiet, collect=args.collect)
+    fresh, missing = run_suite(
+        suite, data, out, args.only, not args.quiet, collect=args.collect, threads=args.threads
+    )
     # Parts of one suite may run side by side: the read, merge and write of the document are one step.
     with exclusive(out / ".benchmark.lock"):
         previous = read_previous(out / "benchmark.json")

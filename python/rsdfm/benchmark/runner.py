@@ -42,13 +42,14 @@ def run_suite(
     only: Iterable[str] | None = None,
     progress: bool = True,
     collect: bool = False,
+    threads: int | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Run (or read back) the cells of ``suite`` named by ``only`` (method names and the sections
     ``ablation``, ``window``, ``wire``, ``sweep``; None: all). ``collect``: train and evaluate nothing,
-    read back the cells already evaluated. Returns the document of the parts run (:func:`merge` keeps
-    the others') and the cells left out, unfinished (``"v2xvit seed 1 (cell 0123456789ab)"``; only
-    ``collect`` leaves any out): a result is the mean over the seeds whose cells are there, and one with
-    none is not in the document."""
+    read back the cells already evaluated; ``threads``: train with this many (None: the suite's).
+    Returns the document of the parts run (:func:`merge` keeps the others') and the cells left out,
+    unfinished (``"v2xvit seed 1 (cell 0123456789ab)"``; only ``collect`` leaves any out): a result is
+    the mean over the seeds whose cells are there, and one with none is not in the document."""
     names = set(suite.methods) | set(SECTIONS)
     selected = names if only is None else set(only)
     unknown = sorted(selected - names)
@@ -77,7 +78,7 @@ def run_suite(
     ) -> list[tuple[int, str, dict[str, dict[str, Any]]]]:
         runs = []
         for seed in seeds:
-            cell = make_cell(suite, settings, seed)
+            cell = make_cell(suite, settings, seed, threads)
             key = cell.key(data, suite.eval_max_batches)
             result = run_cell(
                 cell, data, out, suite.eval_max_batches, wire, progress, late, setting, read_only=collect
