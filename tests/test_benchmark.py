@@ -284,6 +284,30 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     assert any(line.startswith("| v2vnet | 0 |") for line in (part / "benchmark.md").read_text().splitlines())
 
 
+@pytest.mark.parametrize("name", ["smoke", "cpu", "paper"])
+def test_every_shipped_suite_has_every_part_of_the_paper(name: str) -> None:
+    suite = load_suite(name)
+    assert set(suite.methods) == {
+        "rsdfm",
+        "no_collab",
+        "late",
+        "early",
+        "v2vnet",
+        "v2xvit",
+        "when2com",
+        "who2com",
+        "where2comm",
+    }
+    assert suite.methods["rsdfm"].withheld == "no_collab_withheld"
+    assert {"gbg+hlfdc", "gbg", "lss+hlfdc", "lss"} == set(suite.ablation)
+    assert {(c.quant, c.zstd_level > 0) for c in suite.wire} == {
+        (quant, zstd) for quant in ("f32", "f16", "int8") for zstd in (False, True)
+    }
+    assert "where2comm" in suite.sweeps
+    if name != "smoke":  # the tiny grid is 30 cells a side
+        assert suite.windows == (1, 2, 4, 8, 16, 32)
+
+
 def test_the_mean_over_seeds() -> None:
     runs = [
         {"mAP": 0.2, "seg": {"PQ": 0.1}, "excluded_classes": ["bicycle"]},

@@ -21,9 +21,13 @@ methods:
   late: {set: {train.collaborative: false}, collaboration: late}
   early: {set: {model.collaboration: early}}
   v2vnet: {set: {model.collaboration: v2vnet}}
-  # V2X-ViT's step is 9x RS-DFM's here (15.7 vs 1.7 s, one thread: every ego runs the multi-scale
-  # window attention over all five agents' maps, 3 blocks): 400 steps are ~1.75 h of one core a seed.
-  v2xvit: {set: {model.collaboration: v2xvit}, seeds: [0, 1]}
+  # V2X-ViT's step is ~10x RS-DFM's here (13.5 vs 1.4 s on two threads: every ego runs the multi-scale
+  # window attention over all five agents' maps, 3 blocks, on the present and past keyframes): 400 steps
+  # are ~1.5 h of both cores a seed (`--only v2xvit --threads 2`; beside another cell it runs at half that).
+  # No time budget: the cosine decay follows whichever is further along, steps or budget, and at 13.5 s a
+  # step the 120 minutes would run ahead of the steps from step 100 to 228 (up to 13 % less lr there);
+  # the other cells' steps are fast enough that the budget moves their lr by at most 4 %, around step 110.
+  v2xvit: {set: {model.collaboration: v2xvit, train.time_budget_minutes: 0}, seeds: [0, 1]}
   when2com: {set: {model.collaboration: when2com}}
   who2com: {set: {model.collaboration: who2com}}
   where2comm: {set: {model.collaboration: where2comm}, seeds: [0, 1]}

@@ -11,6 +11,7 @@ methods:
   v2xvit: {set: {model.collaboration: v2xvit}}
   when2com: {set: {model.collaboration: when2com}}
   who2com: {set: {model.collaboration: who2com}}
+  where2comm: {set: {model.collaboration: where2comm}}
 ablation:
   gbg+hlfdc: {}
   gbg: {model.hlfdc.enabled: false}
@@ -21,4 +22,9 @@ wire:
   - {quant: f32}
   - {quant: f16}
   - {quant: int8}
+  - {quant: f32, zstd_level: 3}
+  - {quant: f16, zstd_level: 3}
   - {quant: int8, zstd_level: 3}
+# Where2comm's bandwidth curve: its cell evaluated with each confidence threshold (0.01 trained).
+sweeps:
+  where2comm: {model.where2comm.threshold: [0.001, 0.01, 0.05, 0.2]}
