@@ -134,10 +134,15 @@ def run_suite(
 
 def merge(previous: dict[str, Any] | None, document: dict[str, Any]) -> dict[str, Any]:
     """``document`` over the ``benchmark.json`` written before: each part's entries that were run
-    replace theirs, the others are kept."""
+    replace theirs (in the suite's order), the others are kept after them."""
     if previous is None:
         return document
-    return {**document, **{part: {**previous.get(part, {}), **document[part]} for part in PARTS}}
+
+    def merged(part: str) -> dict[str, Any]:
+        kept = {name: result for name, result in previous.get(part, {}).items() if name not in document[part]}
+        return {**document[part], **kept}
+
+    return {**document, **{part: merged(part) for part in PARTS}}
 
 
 def summarise(runs: list[tuple[int, str, dict[str, dict[str, Any]]]], wire: str, mode: str) -> dict[str, Any]:
