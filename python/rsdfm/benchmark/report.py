@@ -151,22 +151,31 @@ def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
                 ax.axhline(value, linestyle="--", linewidth=1, color="grey")
                 ax.annotate(name, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8, color="grey")
         curves = [
-            ("RS-DFM over M", document.get("window", {}), "o-"),
-            ("RS-DFM over wire", document.get("wire", {}), "s:"),
+            ("RS-DFM over M", document.get("window", {}), "o-", "M={}"),
+            ("RS-DFM over wire", document.get("wire", {}), "s:", "{}"),
             *(
-                (f"{method} over {sweep['key'].rsplit('.', 1)[-1]}", sweep["values"], "^--")
+                (f"{method} over {sweep['key'].rsplit('.', 1)[-1]}", sweep["values"], "^--", "{}")
                 for method, sweep in document.get("sweep", {}).items()
             ),
         ]
-        for label, results, style in curves:
+        for label, results, style, point_label in curves:
             curve = sorted(
-                (r["bytes_per_message"], score(r["long"], task, key))
-                for r in results.values()
+                (r["bytes_per_message"], score(r["long"], task, key), point_label.format(name))
+                for name, r in results.items()
                 if r["bytes_per_message"] > 0 and score(r["long"], task, key) is not None
             )
             if curve:
-                xs, ys = zip(*curve, strict=True)
-                ax.plot(xs, ys, style, linewidth=1, markersize=4, label=label)
+                xs, ys, _ = zip(*curve, strict=True)
+                (line,) = ax.plot(xs, ys, style, linewidth=1, markersize=4, label=label)
+                for x, y, name in curve:  # each point's setting, small, in its curve's colour
+                    ax.annotate(
+                        name,
+                        (x, y),
+                        textcoords="offset points",
+                        xytext=(3, -8),
+                        fontsize=6,
+                        color=line.get_color(),
+                    )
         ax.set_xscale("log")
         ax.set_xlabel("bytes per message (one sender, one link, one frame)")
         ax.set_ylabel(f"long-range {key}")
