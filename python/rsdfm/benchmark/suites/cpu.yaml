@@ -1,8 +1,10 @@
 # The comparison at the cpu model's size on the 72-scene dataset of docs/results.md, every cell under
-# the same budget of 400 steps (batch 1; ~17-21 min of one core, a third of an epoch) on the same data,
-# one thread and seed (RS-DFM, V2X-ViT and Where2comm with two seeds). A step budget, not minutes, so a
-# cell's result does not depend on what else the machine runs: two cells side by side (one thread each)
-# train what they would alone. The 120-minute cap only guards a stuck run. About 20 cells: run it in
+# the same budget of 400 steps (batch 1, a third of an epoch; ~7-10 min of both cores, V2X-ViT 1.5 h) on
+# the same data and seed (RS-DFM, V2X-ViT and Where2comm with two seeds). A step budget, not minutes, so
+# a cell's result hardly depends on what else the machine runs or on its threads (`--threads`, not part
+# of a cell): the 120-minute cap guards a stuck run, and its only other effect is through the lr decay,
+# which follows the budget where it is further along than the steps: at 7.5 s a step (a cell beside four
+# others) that is 3-4 % less lr around step 110, nothing from step 130 on. About 20 cells: run it in
 # parts (`--only`), it resumes and skips finished cells.
 name: cpu
 config: cpu
