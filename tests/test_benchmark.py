@@ -264,9 +264,10 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
 ) -> None:
     out, document = benchmarked
     part = linked_cells(out, tmp_path / "part")
-    # The suite with a second V2VNet seed, never trained.
+    # The suite with a second V2VNet seed, never trained, and a wire choice never evaluated.
     suite = json.loads(json.dumps(SUITE))
     suite["methods"]["v2vnet"]["seeds"] = [0, 1]
+    suite["wire"].append({"quant": "f16"})
     (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
 
     def no_training(*args: Any, **kwargs: Any) -> None:
@@ -277,9 +278,12 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     result = run_rsdfm("benchmark", "--suite", tmp_path / "suite.yaml", "--out", part, "--collect", "--quiet")
     assert result.returncode == 0, result.stderr.decode()
     assert json.loads((part / "benchmark.json").read_text()) == document
-    unfinished = make_cell(load_suite(str(tmp_path / "suite.yaml")), suite["methods"]["v2vnet"]["set"], 1)
+    loaded = load_suite(str(tmp_path / "suite.yaml"))
+    unfinished = make_cell(loaded, suite["methods"]["v2vnet"]["set"], 1).key(FIXTURE, 1)
+    unevaluated = make_cell(loaded, {}, 0).key(FIXTURE, 1)
     assert result.stderr.decode().splitlines() == [
-        f"rsdfm benchmark: warning: not finished, left out: v2vnet seed 1 (cell {unfinished.key(FIXTURE, 1)})"
+        f"rsdfm benchmark: warning: not finished, left out: v2vnet seed 1 (cell {unfinished})",
+        f"rsdfm benchmark: warning: not finished, left out: wire f16 seed 0 (cell {unevaluated})",
     ]
     assert any(line.startswith("| v2vnet | 0 |") for line in (part / "benchmark.md").read_text().splitlines())
 

@@ -109,10 +109,9 @@ def run_suite(
         for window in suite.windows:
             runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, first_seed)
             put(document["window"], str(window), runs, DEFAULT_WIRE, "rsdfm")
-    if "wire" in selected and suite.wire:
-        choices = (DEFAULT_WIRE, *(c for c in suite.wire if c != DEFAULT_WIRE))
-        runs = run("wire", rsdfm.set, first_seed, choices)
+    if "wire" in selected:
         for choice in suite.wire:
+            runs = run(f"wire {choice.label}", rsdfm.set, first_seed, (choice,))
             put(document["wire"], choice.label, runs, choice, "rsdfm")
     if "sweep" in selected:
         for name, settings in suite.sweeps.items():
