@@ -19,6 +19,7 @@ from rsdfm.commandline import (
     write_json,
     write_output,
 )
+from rsdfm.errors import InputError, UsageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -64,7 +65,6 @@ def run_benchmark(args: argparse.Namespace) -> int:
     from rsdfm.benchmark.report import bandwidth_figure, markdown
     from rsdfm.benchmark.runner import merge, read_previous, run_suite
     from rsdfm.benchmark.suite import load_suite
-    from rsdfm.errors import InputError, UsageError
     from rsdfm.files import resolve_path
 
     suite = load_suite(args.suite, args.seeds)
@@ -95,8 +95,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
 
 
 def check_suite(previous: dict[str, Any] | None, suite: str, out: Path) -> None:
-    from rsdfm.errors import UsageError
-
+    """Refuse a benchmark directory that holds another suite's document."""
     if previous is not None and previous.get("suite") != suite:
         raise UsageError(f"{out} holds suite {previous.get('suite')!r}, not {suite!r}: choose another --out")
 
