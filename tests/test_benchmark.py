@@ -8,6 +8,8 @@ against messages encoded here.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 from pathlib import Path
@@ -65,7 +67,11 @@ def benchmarked(suite_file: Path, tmp_path_factory: pytest.TempPathFactory) -> t
     from rsdfm.cli import main
 
     out = tmp_path_factory.mktemp("benchmark")
-    assert main(["benchmark", "--suite", str(suite_file), "--out", str(out), "--quiet"]) == 0
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        assert main(["benchmark", "--suite", str(suite_file), "--out", str(out), "--quiet"]) == 0
+    # --quiet: neither the training nor the evaluation draws a progress bar.
+    assert "epoch" not in stderr.getvalue() and "eval" not in stderr.getvalue(), stderr.getvalue()
     return out, json.loads((out / "benchmark.json").read_text())
 
 

@@ -119,7 +119,7 @@ def run_cell(
     last = directory / "checkpoints" / "last.pt"
     if not (directory / "cell.json").is_file():
         write_json(directory / "cell.json", identity)
-    _train(cell.config, data, directory, resume=last.is_file())
+    _train(cell.config, data, directory, resume=last.is_file(), progress=progress)
     results = {}
     for choice in wire:
         path = paths[choice.label]
@@ -129,10 +129,10 @@ def run_cell(
     return results
 
 
-def _train(config: RunConfig, data: Path, directory: Path, resume: bool) -> None:
+def _train(config: RunConfig, data: Path, directory: Path, resume: bool, progress: bool) -> None:
     from rsdfm.train.trainer import train
 
-    train(config, data, directory, resume=resume)
+    train(config, data, directory, resume=resume, progress=progress)
 
 
 def _evaluate(

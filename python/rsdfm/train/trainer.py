@@ -183,8 +183,11 @@ def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig
     return terms
 
 
-def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False) -> Path:
-    """Train ``config`` on ``data_dir`` into ``out_dir``; returns the path of the last checkpoint.
+def train(
+    config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False, progress: bool = True
+) -> Path:
+    """Train ``config`` on ``data_dir`` into ``out_dir``; returns the path of the last checkpoint
+    (``progress``: progress bars on stderr and each epoch's validation table on stdout).
 
     With ``resume`` the run continues exactly where ``last.pt`` stopped (same sample order, RNG, optimizer
     and schedule); ``config`` may change training settings (more epochs, a new time budget) but not the model.
@@ -284,7 +287,7 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
             desc=f"epoch {epoch + 1}/{config.train.epochs}",
             initial=done_in_epoch,
             total=steps_per_epoch,
-            disable=not distributed.is_main,
+            disable=not (progress and distributed.is_main),
         )
         for batch in bar:
             started = time.perf_counter()
@@ -321,8 +324,11 @@ def train(config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False
             and len(val_set)
             and (last_epoch or (epoch + 1) % config.train.val_every_epochs == 0)
         ):
-            result = evaluate(core, val_loader, config, max_batches=config.train.val_max_batches)
-            print(format_table(result))
+            result = evaluate(
+                core, val_loader, config, progress=progress, max_batches=config.train.val_max_batches
+            )
+            if progress:
+                print(format_table(result))
             scores = val_scores(result, config.model.tasks)
             log_row(epoch + 1, {name: f"{value:.4f}" for name, value in scores.items()})
             rsdfm_map = scores["val_rsdfm_mAP"]
