@@ -12,6 +12,7 @@ import contextlib
 import io
 import json
 import shutil
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +23,10 @@ import yaml
 from rsdfm import codec
 from rsdfm.benchmark import cells
 from rsdfm.benchmark.cells import identity_key, make_cell
-from rsdfm.benchmark.runner import mean_metrics
+from rsdfm.benchmark.runner import PARTS, mean_metrics, merge, summary_of
 from rsdfm.benchmark.suite import load_suite
 from rsdfm.config import config_from_dict, load_config
+from rsdfm.files import exclusive
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 SUITE = {
@@ -354,3 +356,125 @@ def test_bad_input_is_one_line(run_rsdfm, tmp_path: Path, args: list[str], statu
     result = run_rsdfm("benchmark", *args, "--out", tmp_path / "b", "--quiet")
     stderr = result.stderr.decode()
     assert result.returncode == status and len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
+
+
+def test_a_run_of_another_seed_adds_it_to_the_row(
+    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path
+) -> None:
+    """``--seeds 1 --only no_collab``: the row keeps its seed 0 and becomes the mean over both."""
+    out, document = benchmarked
+    part = linked_cells(out, tmp_path / "part")
+    shutil.copy(out / "benchmark.json", part / "benchmark.json")
+    args = ("--out", part, "--only", "no_collab", "--seeds", "1", "--quiet")
+    result = run_rsdfm("benchmark", "--suite", suite_file, *args)
+    assert result.returncode == 0, result.stderr.decode()
+    merged = json.loads((part / "benchmark.json").read_text())
+    row, before = merged["methods"]["no_collab"], document["methods"]["no_collab"]
+    assert row["seeds"] == [0, 1] and row["runs"][0] == before["runs"][0]
+    assert row["long"] == mean_metrics([run["long"] for run in row["runs"]])
+    assert merged["methods"]["v2vnet"] == document["methods"]["v2vnet"]
+
+
+def test_merge_adds_seeds_to_the_same_row_and_replaces_a_changed_one() -> None:
+    def result(row: str, seed: int, value: float) -> dict[str, Any]:
+        run = {"seed": seed, "cell": f"c{seed}", "bytes_per_message": 10.0 * (seed + 1)}
+        return summary_of(row, 100.0, [{**run, "long": {"mAP": value}, "short": {"mAP": value}}])
+
+    def document(methods: dict[str, Any], sweep: dict[str, Any]) -> dict[str, Any]:
+        return {
+            **{part: {} for part in PARTS},
+            "methods": methods,
+            "sweep": {"m": {"key": "k", "values": sweep}},
+        }
+
+    previous = document({"a": result("r", 0, 0.2), "b": result("r", 0, 0.2)}, {"1": result("s", 0, 0.1)})
+    fresh = document({"a": result("r", 1, 0.4), "b": result("other", 1, 0.4)}, {"1": result("s", 1, 0.3)})
+    merged = merge(previous, fresh)
+    same = merged["methods"]["a"]
+    assert same["seeds"] == [0, 1] and same["long"]["mAP"] == pytest.approx(0.3)
+    assert same["bytes_per_message"] == pytest.approx(15.0) and same["transmission_ratio"] == pytest.approx(
+        0.15
+    )
+    assert merged["methods"]["b"] == fresh["methods"]["b"]  # another config: its seed 0 is not this row's
+    assert merged["sweep"]["m"]["values"]["1"]["long"]["mAP"] == pytest.approx(0.2)
+
+
+def test_seeds_replace_the_methods_own(tmp_path: Path) -> None:
+    suite = json.loads(json.dumps(SUITE))
+    suite["methods"]["v2vnet"]["seeds"] = [0, 1]
+    (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
+    loaded = load_suite(str(tmp_path / "suite.yaml"), [2])
+    assert loaded.seeds == (2,) and all(entry.seeds is None for entry in loaded.methods.values())
+    assert load_suite(str(tmp_path / "suite.yaml")).methods["v2vnet"].seeds == (0, 1)
+
+
+@pytest.mark.parametrize("collect", [False, True])
+def test_a_section_alone_or_nothing_yet_into_a_new_directory(
+    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path, collect: bool
+) -> None:
+    """``--only wire`` into a new directory (no method row yet): Table VI with its scores and the figure;
+    ``--collect`` where nothing has run: no table, no figure, every cell named."""
+    out, _ = benchmarked
+    part = tmp_path / "part" if collect else linked_cells(out, tmp_path / "part")
+    args = ("--collect",) if collect else ("--only", "wire")
+    result = run_rsdfm("benchmark", "--suite", suite_file, "--out", part, *args, "--quiet")
+    assert result.returncode == 0, result.stderr.decode()
+    text = (part / "benchmark.md").read_text()
+    assert "## I. 3D detection" not in text
+    if collect:
+        assert "## VI." not in text and not (part / "bandwidth.png").exists()
+        assert "not finished, left out: rsdfm seed 0" in result.stderr.decode()
+    else:
+        header = next(line for line in text.splitlines() if line.startswith("| wire |"))
+        assert "mAP long" in header and "PQ long" in header
+        assert (part / "bandwidth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_bad_setting_anywhere_in_the_suite_stops_it_before_any_training(
+    run_rsdfm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_training(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("a cell trained before the suite was checked")
+
+    monkeypatch.setattr(cells, "_train", no_training)
+    for part, bad in (
+        ("ablation", {"ablation": {"gbg": {"model.hlfdc.enabld": False}}}),
+        ("sweep", {"sweeps": {"rsdfm": {"model.head.score_threshhold": [0.1]}}}),
+    ):
+        (tmp_path / "suite.yaml").write_text(yaml.safe_dump({**SUITE, **bad}))
+        args = ("--out", tmp_path / "b", "--only", "rsdfm", part, "--quiet")
+        result = run_rsdfm("benchmark", "--suite", tmp_path / "suite.yaml", *args)
+        stderr = result.stderr.decode()
+        assert result.returncode == 2 and len(stderr.strip().splitlines()) == 1, stderr
+        assert ("enabld" if part == "ablation" else "score_threshhold") in stderr
+
+
+def test_one_process_at_a_time_trains_a_cell(
+    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch
+) -> None:
+    """A cell held by another process (its lock) is waited for, then read back, not trained again."""
+    out, document = benchmarked
+    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
+    identity = json.loads((out / "cells" / key / "cell.json").read_text())
+    cell = tmp_path / "cells" / key
+    cell.mkdir(parents=True)
+
+    def no_training(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the cell was trained while another process held it")
+
+    monkeypatch.setattr(cells, "_train", no_training)
+    monkeypatch.setattr(cells, "_evaluate", no_training)
+    results: list[Any] = []
+    with exclusive(cell / ".lock"):
+        waiting = threading.Thread(
+            target=lambda: results.append(
+                cells.run_cell(cells.Cell(config_from_dict(identity["config"])), FIXTURE, tmp_path, 1)
+            )
+        )
+        waiting.start()
+        waiting.join(timeout=0.5)
+        assert waiting.is_alive() and not results  # blocked on the lock
+        for name in ("cell.json", "eval-f32.json"):  # what the holder wrote
+            shutil.copy(out / "cells" / key / name, cell / name)
+    waiting.join()
+    assert results == [{"f32": json.loads((out / "cells" / key / "eval-f32.json").read_text())}]

@@ -22,7 +22,7 @@ from typing import Any
 from rsdfm.benchmark.suite import Suite, WireChoice, overrides
 from rsdfm.config import RunConfig, load_config
 from rsdfm.errors import UsageError
-from rsdfm.files import write_json
+from rsdfm.files import exclusive, write_json
 
 SPLIT = "val"
 
@@ -112,21 +112,32 @@ def run_cell(
     prefix = "eval-late-" if late else "eval-"
     suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
     paths = {choice.label: directory / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
-    if all(path.is_file() for path in paths.values()):
-        return {label: json.loads(path.read_text()) for label, path in paths.items()}
-    if read_only:
+    if read_only and not all(path.is_file() for path in paths.values()):
         return None
-    last = directory / "checkpoints" / "last.pt"
-    if not (directory / "cell.json").is_file():
-        write_json(directory / "cell.json", identity)
-    _train(cell.config, data, directory, resume=last.is_file(), progress=progress)
-    results = {}
-    for choice in wire:
-        path = paths[choice.label]
-        if not path.is_file():
-            write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late, setting))
-        results[choice.label] = json.loads(path.read_text())
-    return results
+    # One process at a time trains and evaluates a cell: parts run side by side share cells (rsdfm,
+    # the ablation's gbg+hlfdc, the default window, the wire choices), and the one that waited reads back.
+    with exclusive(directory / ".lock"):
+        if not all(path.is_file() for path in paths.values()):
+            last = directory / "checkpoints" / "last.pt"
+            if not (directory / "cell.json").is_file():
+                write_json(directory / "cell.json", identity)
+            _train(cell.config, data, directory, resume=last.is_file(), progress=progress)
+            for choice in wire:
+                path = paths[choice.label]
+                if not path.is_file():
+                    write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late, setting))
+        return {label: json.loads(path.read_text()) for label, path in paths.items()}
+
+
+def evaluated_config(config: RunConfig, setting: dict[str, Any] | None) -> RunConfig:
+    """``config`` with the config keys of an evaluation's ``setting`` changed (a bad key or value: a
+    one-line UsageError)."""
+    from rsdfm.config import config_from_dict
+    from rsdfm.config_base import apply_overrides
+
+    if not setting:
+        return config
+    return config_from_dict(apply_overrides(config.to_dict(), overrides(setting)))
 
 
 def _train(config: RunConfig, data: Path, directory: Path, resume: bool, progress: bool) -> None:
@@ -149,8 +160,6 @@ def _evaluate(
     config keys of the model changed for the evaluation, its weights the same)."""
     from rsdfm.baselines import model_from_any_checkpoint
     from rsdfm.baselines.late import LateCollaboration
-    from rsdfm.config import config_from_dict
-    from rsdfm.config_base import apply_overrides
     from rsdfm.data import Batch, make_dataset
     from rsdfm.models import build_model
     from rsdfm.models.exchange import CrateExchange
@@ -159,7 +168,7 @@ def _evaluate(
 
     model, config, saved = model_from_any_checkpoint(checkpoint)
     if setting:
-        config = config_from_dict(apply_overrides(config.to_dict(), overrides(setting)))
+        config = evaluated_config(config, setting)
         weights = model.state_dict()
         model = build_model(config).eval()
         model.load_state_dict(weights)

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import fcntl
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -42,9 +39,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--only",
         nargs="+",
         metavar="NAME",
-        help="methods (rsdfm, v2vnet, ...) or sections (ablation, window, wire)",
+        help="methods (rsdfm, v2vnet, ...) or sections (ablation, window, wire, sweep)",
     )
-    benchmark.add_argument("--seeds", nargs="+", type=int, metavar="SEED", help="replace the suite's seeds")
+    benchmark.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        metavar="SEED",
+        help="run these seeds of every row in place of the suite's and the methods' own; a row of "
+        "benchmark.json keeps its other seeds",
+    )
     benchmark.add_argument(
         "--collect",
         action="store_true",
@@ -65,7 +69,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     from rsdfm.benchmark.report import bandwidth_figure, markdown
     from rsdfm.benchmark.runner import merge, read_previous, run_suite
     from rsdfm.benchmark.suite import load_suite
-    from rsdfm.files import resolve_path
+    from rsdfm.files import exclusive, resolve_path
 
     suite = load_suite(args.suite, args.seeds)
     if args.data is None and suite.data is None:
@@ -98,15 +102,3 @@ def check_suite(previous: dict[str, Any] | None, suite: str, out: Path) -> None:
     """Refuse a benchmark directory that holds another suite's document."""
     if previous is not None and previous.get("suite") != suite:
         raise UsageError(f"{out} holds suite {previous.get('suite')!r}, not {suite!r}: choose another --out")
-
-
-@contextmanager
-def exclusive(lock: Path) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``lock`` (created) for the block."""
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with lock.open("a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -16,6 +16,20 @@ def score(scope: dict[str, Any], task: str, name: str) -> float | None:
     return None if values is None else values.get(name)
 
 
+def all_results(document: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every RESULT of a ``benchmark.json`` document: methods, ablation, windows, wire and sweeps."""
+    sweeps = [result for sweep in document.get("sweep", {}).values() for result in sweep["values"].values()]
+    parts = ("methods", "ablation", "window", "wire")
+    return [result for part in parts for result in document.get(part, {}).values()] + sweeps
+
+
+def evaluated_scores(results: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The ``(task, score)`` of :data:`SCORES` that some result has."""
+    return [
+        (task, key) for task, key in SCORES if any(score(r["long"], task, key) is not None for r in results)
+    ]
+
+
 def _cell(value: float | None, digits: int = 4) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
@@ -54,15 +68,16 @@ def _rows(
 def markdown(document: dict[str, Any]) -> str:
     """Tables I–VI of a ``benchmark.json`` document."""
     methods = document["methods"]
-    has = {
-        task: any(score(r["long"], task, key) is not None for r in methods.values()) for task, key in SCORES
-    }
+    has = {task for task, _ in evaluated_scores(list(methods.values()))}
+    # The thread count decides a cell's speed, not its result (`cells.decisive`): a run sets it.
+    decisive_settings = {key: value for key, value in document["set"].items() if key != "train.num_threads"}
     lines = [
         f"# Benchmark `{document['suite']}`",
         "",
-        f"Run config `{document['config']}` with {document['set']}, data `{document['data']}` (val split"
+        f"Run config `{document['config']}` with {decisive_settings}, data `{document['data']}` (val split"
         + (f", first {document['eval_max_batches']} samples" if document["eval_max_batches"] else "")
-        + f"), seeds {document['seeds']}. Bytes: mean encoded bytes one sender puts on one link per frame "
+        + f"), suite seeds {document['seeds']} (a row's own in its column). Bytes: mean encoded bytes one "
+        "sender puts on one link per frame "
         "(every round and handshake); ratio: over the fp32 full BEV. Scores are the mean over a row's seeds.",
     ]
     traffic = ["seeds", "bytes/msg", "ratio"]
@@ -90,11 +105,12 @@ def markdown(document: dict[str, Any]) -> str:
         ),
     ]
     for title, (task, _), columns in tables:
-        if not has[task]:
+        if task not in has:
             continue
         header = ["method", *traffic, *(f"{key} {scope}" for scope, _, key in columns)]
         lines += ["", f"## {title}", "", *_table(header, _rows(methods, columns))]
-    summary = [("long", task, key) for task, key in SCORES if has[task]]
+    # The sections' columns: every task some result has (a part run may hold no method yet).
+    summary = [("long", task, key) for task, key in evaluated_scores(all_results(document))]
     summary_header = [f"{key} long" for _, _, key in summary]
     sections = [
         ("ablation", "IV. Module ablation (GBG × HLFDC)", "cell", str),
@@ -120,18 +136,17 @@ def markdown(document: dict[str, Any]) -> str:
 def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
     """Long-range mAP (and PQ, VPQ where evaluated) against bytes per message on a log axis: a point per
     method, RS-DFM's curves over the window M and the wire choices, a curve per sweep (Where2comm over
-    its threshold); methods that send nothing are horizontal lines."""
+    its threshold); methods that send nothing are horizontal lines. Writes nothing while the document
+    has no result."""
+    panels = evaluated_scores(all_results(document))
+    if not panels:
+        return
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     methods = document["methods"]
-    panels = [
-        (task, key)
-        for task, key in SCORES
-        if any(score(r["long"], task, key) is not None for r in methods.values())
-    ]
     figure, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
     for ax, (task, key) in zip(axes[0], panels, strict=True):
         for name, result in methods.items():

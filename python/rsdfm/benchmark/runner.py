@@ -9,24 +9,27 @@
      "wire":     {"f32" | "int8+zstd3" | ...: RESULT},   # Table VI (the rsdfm model, first seed)
      "sweep":    {method: {"key": KEY, "values": {str(value): RESULT}}}}   # its cell, KEY set at eval
 
-    RESULT = {"bytes_per_message", "transmission_ratio", "long": {...}, "short": {...},
-              "seeds": [...], "runs": [{"seed", "cell", "step", "train_seconds", "long", "short"}]}
+    RESULT = {"row", "bytes_per_message", "transmission_ratio", "full_bev_fp32_bytes",
+              "long": {...}, "short": {...}, "seeds": [...],
+              "runs": [{"seed", "cell", "step", "train_seconds", "bytes_per_message", "long", "short"}]}
 
 ``long``/``short`` are shaped like ``rsdfm eval``'s (``mAP``, ``mATE``, ``mASE``, ``mAOE``, ``seg``,
 ``pred``), the mean over the seeds. ``bytes_per_message`` is the mean encoded bytes one sender puts on one
 link per frame (every round and handshake included; 0 for a model that works alone) and
-``transmission_ratio`` that over the fp32 full BEV's bytes.
+``transmission_ratio`` that over the fp32 full BEV's bytes. ``row`` hashes what the row's runs share (their
+cells' identity but for the seed, and how they are evaluated): a part run that brings other seeds of the
+same row adds them to it (:func:`merge`).
 """
 
 from __future__ import annotations
 
 import json
 import statistics
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from rsdfm.benchmark.cells import make_cell, run_cell
+from rsdfm.benchmark.cells import Cell, evaluated_config, identity_key, make_cell, run_cell
 from rsdfm.benchmark.suite import Suite, WireChoice
 from rsdfm.errors import UsageError
 
@@ -67,6 +70,7 @@ def run_suite(
         **{part: {} for part in PARTS},
     }
     missing: list[str] = []
+    Runs = tuple[dict[str, Any], list[tuple[int, str, dict[str, dict[str, Any]]]]]
 
     def run(
         what: str,
@@ -75,11 +79,12 @@ def run_suite(
         wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
         late: bool = False,
         setting: dict[str, Any] | None = None,
-    ) -> list[tuple[int, str, dict[str, dict[str, Any]]]]:
-        runs = []
+    ) -> Runs:
+        runs, row = [], {}
         for seed in seeds:
             cell = make_cell(suite, settings, seed, threads)
             key = cell.key(data, suite.eval_max_batches)
+            row = row_identity(cell, data, suite.eval_max_batches, wire, late, setting)
             result = run_cell(
                 cell, data, out, suite.eval_max_batches, wire, progress, late, setting, read_only=collect
             )
@@ -87,89 +92,150 @@ def run_suite(
                 missing.append(f"{what} seed {seed} (cell {key})")
             else:
                 runs.append((seed, key, result))
-        return runs
+        return row, runs
 
-    def put(part: dict[str, Any], name: str, runs: list, wire: WireChoice, mode: str) -> None:
+    def check(
+        what: str,
+        settings: dict[str, Any],
+        seeds: Iterable[int],
+        wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
+        late: bool = False,
+        setting: dict[str, Any] | None = None,
+    ) -> Runs:
+        for seed in seeds:
+            evaluated_config(make_cell(suite, settings, seed, threads).config, setting)
+        return {}, []
+
+    def put(part: dict[str, Any], name: str, row_runs: Runs, wire: WireChoice, mode: str) -> None:
+        row, runs = row_runs
         if runs:
-            part[name] = summarise(runs, wire.label, mode)
+            part[name] = summarise(identity_key({**row, "mode": mode}), runs, wire.label, mode)
 
-    rsdfm = suite.methods["rsdfm"]
-    for name, entry in suite.methods.items():
-        if name in selected:
-            runs = run(name, entry.set, entry.seeds or suite.seeds, late=entry.collaboration == "late")
-            put(document["methods"], name, runs, DEFAULT_WIRE, entry.mode)
-            if entry.withheld:
-                put(document["methods"], entry.withheld, runs, DEFAULT_WIRE, "no_collab")
-    first_seed = suite.seeds[:1]
-    if "ablation" in selected:
-        for name, settings in suite.ablation.items():
-            runs = run(f"ablation {name}", settings, first_seed)
-            put(document["ablation"], name, runs, DEFAULT_WIRE, "rsdfm")
-    if "window" in selected:
-        for window in suite.windows:
-            runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, first_seed)
-            put(document["window"], str(window), runs, DEFAULT_WIRE, "rsdfm")
-    if "wire" in selected:
-        for choice in suite.wire:
-            runs = run(f"wire {choice.label}", rsdfm.set, first_seed, (choice,))
-            put(document["wire"], choice.label, runs, choice, "rsdfm")
-    if "sweep" in selected:
-        for name, settings in suite.sweeps.items():
-            ((key, values),) = settings.items()
-            entry = suite.methods[name]
-            results: dict[str, Any] = {}
-            for value in values:
-                runs = run(
-                    f"sweep {name} {key}={value}",
-                    entry.set,
-                    (entry.seeds or suite.seeds)[:1],
-                    setting={key: value},
-                )
-                put(results, str(value), runs, DEFAULT_WIRE, entry.mode)
-            if results:
-                document["sweep"][name] = {"key": key, "values": results}
+    def fill(run: Callable[..., Runs]) -> None:
+        """Run the selected rows with ``run`` and put their results into the document."""
+        rsdfm = suite.methods["rsdfm"]
+        for name, entry in suite.methods.items():
+            if name in selected:
+                runs = run(name, entry.set, entry.seeds or suite.seeds, late=entry.collaboration == "late")
+                put(document["methods"], name, runs, DEFAULT_WIRE, entry.mode)
+                if entry.withheld:
+                    put(document["methods"], entry.withheld, runs, DEFAULT_WIRE, "no_collab")
+        # The sections vary the RS-DFM cell, on its first seed.
+        first_seed = (rsdfm.seeds or suite.seeds)[:1]
+        if "ablation" in selected:
+            for name, settings in suite.ablation.items():
+                runs = run(f"ablation {name}", {**rsdfm.set, **settings}, first_seed)
+                put(document["ablation"], name, runs, DEFAULT_WIRE, "rsdfm")
+        if "window" in selected:
+            for window in suite.windows:
+                runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, first_seed)
+                put(document["window"], str(window), runs, DEFAULT_WIRE, "rsdfm")
+        if "wire" in selected:
+            for choice in suite.wire:
+                runs = run(f"wire {choice.label}", rsdfm.set, first_seed, (choice,))
+                put(document["wire"], choice.label, runs, choice, "rsdfm")
+        if "sweep" in selected:
+            for name, settings in suite.sweeps.items():
+                ((key, values),) = settings.items()
+                entry = suite.methods[name]
+                results: dict[str, Any] = {}
+                for value in values:
+                    runs = run(
+                        f"sweep {name} {key}={value}",
+                        entry.set,
+                        (entry.seeds or suite.seeds)[:1],
+                        setting={key: value},
+                    )
+                    put(results, str(value), runs, DEFAULT_WIRE, entry.mode)
+                if results:
+                    document["sweep"][name] = {"key": key, "values": results}
+
+    fill(check)  # every cell's config and evaluation setting is valid before any cell trains
+    fill(run)
     return document, missing
+
+
+def row_identity(
+    cell: Cell,
+    data: Path,
+    eval_max_batches: int | None,
+    wire: tuple[WireChoice, ...],
+    late: bool,
+    setting: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """What the runs of one row share but the scoring mode: their cells' identity without the seed, and
+    their evaluation."""
+    identity = cell.identity(data, eval_max_batches)
+    config = {key: value for key, value in identity["config"].items() if key != "seed"}
+    evaluation = {"wire": [choice.label for choice in wire], "late": late, "setting": setting}
+    return {**identity, "config": config, "evaluation": evaluation}
 
 
 def merge(previous: dict[str, Any] | None, document: dict[str, Any]) -> dict[str, Any]:
     """``document`` over the ``benchmark.json`` written before: each part's entries that were run
-    replace theirs (in the suite's order), the others are kept after them."""
+    replace theirs (in the suite's order) or, where both are the same row, add their seeds to it (a
+    part run of one seed keeps the row's other seeds); the entries not run are kept after them."""
     if previous is None:
         return document
 
-    def merged(part: str) -> dict[str, Any]:
-        kept = {name: result for name, result in previous.get(part, {}).items() if name not in document[part]}
-        return {**document[part], **kept}
+    def merged(fresh: dict[str, Any], old: dict[str, Any], combine: Any) -> dict[str, Any]:
+        kept = {name: result for name, result in old.items() if name not in fresh}
+        return {**{name: combine(old.get(name), result) for name, result in fresh.items()}, **kept}
 
-    return {**document, **{part: merged(part) for part in PARTS}}
+    def sweep(old: dict[str, Any] | None, fresh: dict[str, Any]) -> dict[str, Any]:
+        if old is None or old["key"] != fresh["key"]:
+            return fresh
+        return {**fresh, "values": merged(fresh["values"], old["values"], merged_result)}
+
+    return {
+        **document,
+        **{
+            part: merged(document[part], previous.get(part, {}), sweep if part == "sweep" else merged_result)
+            for part in PARTS
+        },
+    }
 
 
-def summarise(runs: list[tuple[int, str, dict[str, dict[str, Any]]]], wire: str, mode: str) -> dict[str, Any]:
-    """One method's RESULT (see the module docstring) from its cells' eval results under ``wire``,
-    scored in ``mode``."""
+def merged_result(previous: dict[str, Any] | None, fresh: dict[str, Any]) -> dict[str, Any]:
+    """``fresh``'s runs added to ``previous``'s if both are the same row (fresh ones win a seed)."""
+    if previous is None or previous.get("row") != fresh["row"]:
+        return fresh
+    runs = {run["seed"]: run for run in previous["runs"]} | {run["seed"]: run for run in fresh["runs"]}
+    return summary_of(fresh["row"], fresh["full_bev_fp32_bytes"], [runs[seed] for seed in sorted(runs)])
+
+
+def summarise(
+    row: str, runs: list[tuple[int, str, dict[str, dict[str, Any]]]], wire: str, mode: str
+) -> dict[str, Any]:
+    """One row's RESULT (see the module docstring) from its cells' eval results under ``wire``, scored
+    in ``mode``."""
     evaluations = [(seed, key, results[wire]) for seed, key, results in runs]
     alone = mode == "no_collab"
-    byte_counts = [0.0 if alone else result["bytes_per_message"] or 0.0 for _, _, result in evaluations]
-    full_bev = evaluations[0][2]["full_bev_fp32_bytes"]
-    bytes_per_message = statistics.fmean(byte_counts)
+    records = [
+        {
+            "seed": seed,
+            "cell": key,
+            **result.get("training", {}),
+            "bytes_per_message": 0.0 if alone else result["bytes_per_message"] or 0.0,
+            "long": result["methods"][mode]["long"],
+            "short": result["methods"][mode]["short"],
+        }
+        for seed, key, result in evaluations
+    ]
+    return summary_of(row, evaluations[0][2]["full_bev_fp32_bytes"], records)
+
+
+def summary_of(row: str, full_bev: float, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """A RESULT from its runs' records: bytes and scores the mean over them."""
+    bytes_per_message = statistics.fmean(record["bytes_per_message"] for record in records)
     return {
+        "row": row,
         "bytes_per_message": bytes_per_message,
         "transmission_ratio": bytes_per_message / full_bev,
-        **{
-            scope: mean_metrics([r["methods"][mode][scope] for _, _, r in evaluations])
-            for scope in ("long", "short")
-        },
-        "seeds": [seed for seed, _, _ in evaluations],
-        "runs": [
-            {
-                "seed": seed,
-                "cell": key,
-                **result.get("training", {}),
-                "long": result["methods"][mode]["long"],
-                "short": result["methods"][mode]["short"],
-            }
-            for seed, key, result in evaluations
-        ],
+        "full_bev_fp32_bytes": full_bev,
+        **{scope: mean_metrics([record[scope] for record in records]) for scope in ("long", "short")},
+        "seeds": [record["seed"] for record in records],
+        "runs": records,
     }
 
 

@@ -113,6 +113,14 @@ class Suite(Section):
             raise ValueError(f"sweeps of methods not in the suite: {', '.join(unknown)}")
         return self
 
+    @model_validator(mode="after")
+    def _rows_named_once(self) -> Suite:
+        withheld = [entry.withheld for entry in self.methods.values() if entry.withheld]
+        taken = sorted(name for name in set(withheld) if name in self.methods or withheld.count(name) > 1)
+        if taken:
+            raise ValueError(f"withheld names already rows of Tables I–III: {', '.join(taken)}")
+        return self
+
     @field_validator("seeds")
     @classmethod
     def _some_seed(cls, seeds: tuple[int, ...]) -> tuple[int, ...]:
@@ -131,8 +139,9 @@ def overrides(values: dict[str, Any]) -> list[str]:
 
 def load_suite(name_or_path: str, seeds: Sequence[int] | None = None) -> Suite:
     """The suite named ``name_or_path`` (a file in ``rsdfm/benchmark/suites`` or a YAML path), with its
-    seeds replaced by ``seeds`` if given; a bad file is a one-line UsageError."""
-    values = read_yaml(name_or_path, SUITE_DIR)
-    if seeds is not None:
-        values["seeds"] = list(seeds)
-    return validate(Suite, values)
+    seeds and every method's own replaced by ``seeds`` if given; a bad file is a one-line UsageError."""
+    suite = validate(Suite, read_yaml(name_or_path, SUITE_DIR))
+    if seeds is None:
+        return suite
+    methods = {name: entry.model_copy(update={"seeds": None}) for name, entry in suite.methods.items()}
+    return suite.model_copy(update={"seeds": tuple(seeds), "methods": methods})
