@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import statistics
 from collections.abc import Callable, Iterable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,8 @@ from rsdfm.errors import UsageError
 SECTIONS = ("ablation", "window", "wire", "sweep")
 PARTS = ("methods", *SECTIONS)
 DEFAULT_WIRE = WireChoice()
+#: A row's identity but for its scoring mode, and its runs as ``(seed, cell key, {wire label: eval})``.
+Runs = tuple[dict[str, Any], list[tuple[int, str, dict[str, dict[str, Any]]]]]
 
 
 def run_suite(
@@ -70,7 +73,6 @@ def run_suite(
         **{part: {} for part in PARTS},
     }
     missing: list[str] = []
-    Runs = tuple[dict[str, Any], list[tuple[int, str, dict[str, dict[str, Any]]]]]
 
     def run(
         what: str,
@@ -79,10 +81,17 @@ def run_suite(
         wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
         late: bool = False,
         setting: dict[str, Any] | None = None,
+        *,
+        check_only: bool = False,
     ) -> Runs:
+        """The row's cells, run (or read back); ``check_only``: only build each cell's config and its
+        evaluation's (a bad key is a UsageError) and return no runs."""
         runs, row = [], {}
         for seed in seeds:
             cell = make_cell(suite, settings, seed, threads)
+            if check_only:
+                evaluated_config(cell.config, setting)
+                continue
             key = cell.key(data, suite.eval_max_batches)
             row = row_identity(cell, data, suite.eval_max_batches, wire, late, setting)
             result = run_cell(
@@ -93,18 +102,6 @@ def run_suite(
             else:
                 runs.append((seed, key, result))
         return row, runs
-
-    def check(
-        what: str,
-        settings: dict[str, Any],
-        seeds: Iterable[int],
-        wire: tuple[WireChoice, ...] = (DEFAULT_WIRE,),
-        late: bool = False,
-        setting: dict[str, Any] | None = None,
-    ) -> Runs:
-        for seed in seeds:
-            evaluated_config(make_cell(suite, settings, seed, threads).config, setting)
-        return {}, []
 
     def put(part: dict[str, Any], name: str, row_runs: Runs, wire: WireChoice, mode: str) -> None:
         row, runs = row_runs
@@ -150,7 +147,7 @@ def run_suite(
                 if results:
                     document["sweep"][name] = {"key": key, "values": results}
 
-    fill(check)  # every cell's config and evaluation setting is valid before any cell trains
+    fill(partial(run, check_only=True))  # every config of the run is valid before any cell trains
     fill(run)
     return document, missing
 
