@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
@@ -109,6 +110,11 @@ def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_pat
     cut = tiny_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
     assert main(["train", "--config", str(cut), "--data", str(dataset), "--out", str(resumed)]) == 0
     assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
+    # A row past the checkpoint, as a run killed before its next checkpoint leaves: the resume drops it.
+    log = resumed / "log.csv"
+    header = log.read_text().splitlines()[0].split(",")
+    killed = {"time": "9.9", "epoch": "1", "step": "2", "loss": "999.0"}
+    log.write_text(log.read_text() + ",".join(killed.get(name, "") for name in header) + "\r\n")
     assert (
         main(["train", "--config", str(config), "--data", str(dataset), "--out", str(resumed), "--resume"])
         == 0
@@ -117,6 +123,10 @@ def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_pat
     assert a.keys() == b.keys()
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+    with log.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert "999.0" not in {row["loss"] for row in rows}
+    assert [int(row["step"]) for row in rows] == sorted(int(row["step"]) for row in rows)
 
 
 def test_runs_unchanged_under_torchrun_with_two_processes(dataset: Path, tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ the model. ``--resume`` continues from ``last.pt`` at the step where it stopped,
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import random
@@ -32,6 +33,7 @@ from rsdfm.config import RunConfig
 from rsdfm.data import Batch, make_dataset
 from rsdfm.data.config import Task
 from rsdfm.errors import InputError, UsageError
+from rsdfm.files import write_output
 from rsdfm.models import RSDFM, build_model
 from rsdfm.models.checkpoint import load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
@@ -183,6 +185,19 @@ def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig
     return terms
 
 
+def keep_log_until(log_path: Path, step: int) -> None:
+    """Drop the rows of ``log.csv`` past ``step``: a run killed after its last checkpoint logged them,
+    and its resume from that checkpoint logs those steps again."""
+    with log_path.open(newline="") as f:
+        header, *rows = list(csv.reader(f))
+    column = header.index("step")
+    kept = [row for row in rows if int(row[column]) <= step]
+    if len(kept) < len(rows):
+        text = io.StringIO()
+        csv.writer(text).writerows([header, *kept])
+        write_output(log_path, text.getvalue().encode())
+
+
 def train(
     config: RunConfig, data_dir: Path, out_dir: Path, resume: bool = False, progress: bool = True
 ) -> Path:
@@ -249,6 +264,8 @@ def train(
         if not log_path.exists():
             with log_path.open("w", newline="") as f:
                 csv.writer(f).writerow(fields)
+        elif checkpoint is not None:
+            keep_log_until(log_path, step)
 
     def log_row(epoch: int, values: dict[str, Any]) -> None:
         if distributed.is_main:
