@@ -112,7 +112,13 @@ def run_cell(
     prefix = "eval-late-" if late else "eval-"
     suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
     paths = {choice.label: directory / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
-    if read_only and not all(path.is_file() for path in paths.values()):
+
+    def read_back() -> dict[str, dict[str, Any]]:
+        return {label: json.loads(path.read_text()) for label, path in paths.items()}
+
+    if all(path.is_file() for path in paths.values()):
+        return read_back()  # finished: no lock to take
+    if read_only:
         return None
     # One process at a time trains and evaluates a cell: parts run side by side share cells (rsdfm,
     # the ablation's gbg+hlfdc, the default window, the wire choices), and the one that waited reads back.
@@ -126,7 +132,7 @@ def run_cell(
                 path = paths[choice.label]
                 if not path.is_file():
                     write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late, setting))
-        return {label: json.loads(path.read_text()) for label, path in paths.items()}
+        return read_back()
 
 
 def evaluated_config(config: RunConfig, setting: dict[str, Any] | None) -> RunConfig:
