@@ -9,6 +9,7 @@ against messages encoded here.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import shutil
@@ -29,6 +30,8 @@ from rsdfm.config import config_from_dict, load_config
 from rsdfm.files import exclusive
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
+#: Where a cell of the suite below keeps its evaluations: the val split, bounded to one sample.
+EVALUATIONS = "val-1"
 SUITE = {
     "name": "test",
     "config": "tiny-tasks",
@@ -140,11 +143,11 @@ def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, 
         assert result["runs"][0]["cell"] == same[0]["runs"][0]["cell"]
         assert result["bytes_per_message"] == same[0]["bytes_per_message"]
         cell = out / "cells" / result["runs"][0]["cell"]
-        assert (cell / f"eval-f32-model.head.score_threshold={value}.json").is_file()
+        assert (cell / EVALUATIONS / f"eval-f32-model.head.score_threshold={value}.json").is_file()
     # Late collaboration evaluates the model trained alone: its cell, another evaluation.
     late, alone = document["methods"]["late"], document["methods"]["no_collab"]
     assert late["runs"][0]["cell"] == alone["runs"][0]["cell"]
-    assert (out / "cells" / late["runs"][0]["cell"] / "eval-late-f32.json").is_file()
+    assert (out / "cells" / late["runs"][0]["cell"] / EVALUATIONS / "eval-late-f32.json").is_file()
 
 
 def test_a_finished_suite_is_read_back_without_training(
@@ -180,6 +183,26 @@ def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]
     assert (out / "bandwidth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def saved_cell(out: Path, key: str, moved: Path, identity: dict[str, Any]) -> Path:
+    """A copy of cell ``key`` of ``out`` under ``moved`` as an older rsdfm saved it: with ``identity``,
+    under the key that gave it."""
+    older = moved / identity_key(identity)
+    shutil.copytree(out / "cells" / key, older)
+    (older / "cell.json").write_text(json.dumps(identity))
+    return older
+
+
+def read_back_untrained(cell_config: dict[str, Any], out: Path, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """``run_cell`` of the cell with this config into ``out``, which must neither train nor evaluate."""
+
+    def no_training(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the old cell was trained again")
+
+    monkeypatch.setattr(cells, "_train", no_training)
+    monkeypatch.setattr(cells, "_evaluate", no_training)
+    return cells.run_cell(cells.Cell(config_from_dict(cell_config)), FIXTURE, out, SUITE["eval_max_batches"])
+
+
 def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_retrained(
     benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -187,25 +210,79 @@ def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_re
     key = document["methods"]["v2vnet"]["runs"][0]["cell"]
     identity = json.loads((out / "cells" / key / "cell.json").read_text())
     assert identity_key(identity) == key
-    # The same cell as an rsdfm without `train.precision` wrote it (its threads in its identity),
-    # under the key it gave it.
+    # The same cell as an rsdfm without `train.precision` wrote it (its threads in its identity).
     older = json.loads(json.dumps(identity))
     del older["config"]["train"]["precision"]
     older["config"]["train"]["num_threads"] = 1
     moved = tmp_path / "cells"
-    shutil.copytree(out / "cells" / key, moved / identity_key(older))
-    (moved / identity_key(older) / "cell.json").write_text(json.dumps(older))
-
-    def no_training(*args: Any, **kwargs: Any) -> None:
-        raise AssertionError("the old cell was trained again")
-
-    monkeypatch.setattr(cells, "_train", no_training)
-    monkeypatch.setattr(cells, "_evaluate", no_training)
-    cell = cells.Cell(config_from_dict(identity["config"]))
-    results = cells.run_cell(cell, FIXTURE, tmp_path, SUITE["eval_max_batches"])
-    assert results["f32"] == json.loads((out / "cells" / key / "eval-f32.json").read_text())
+    saved_cell(out, key, moved, older)
+    results = read_back_untrained(identity["config"], tmp_path, monkeypatch)
+    assert results["f32"] == json.loads((out / "cells" / key / EVALUATIONS / "eval-f32.json").read_text())
     assert [path.name for path in moved.iterdir()] == [key]
     assert json.loads((moved / key / "cell.json").read_text()) == identity
+
+
+def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_moved_not_retrained(
+    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Before, a cell's identity held its evaluation bound and named its dataset by folder and split
+    file only, and its evaluations lay beside its checkpoints."""
+    out, document = benchmarked
+    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
+    identity = json.loads((out / "cells" / key / "cell.json").read_text())
+    splits = hashlib.sha256((FIXTURE / "splits.json").read_bytes()).hexdigest()
+    older = {
+        "config": identity["config"],
+        "data": {"name": FIXTURE.name, "splits_sha256": splits},
+        "eval": {"split": "val", "max_batches": SUITE["eval_max_batches"]},
+    }
+    moved = tmp_path / "cells"
+    old_cell = saved_cell(out, key, moved, older)
+    for path in (old_cell / EVALUATIONS).iterdir():
+        path.rename(old_cell / path.name)
+    (old_cell / EVALUATIONS).rmdir()
+    results = read_back_untrained(identity["config"], tmp_path, monkeypatch)
+    assert results["f32"] == json.loads((out / "cells" / key / EVALUATIONS / "eval-f32.json").read_text())
+    assert [path.name for path in moved.iterdir()] == [key]
+    assert sorted(path.name for path in (moved / key / EVALUATIONS).iterdir()) == sorted(
+        path.name for path in (out / "cells" / key / EVALUATIONS).iterdir()
+    )
+    # One whose split file is not this dataset's is another cell.
+    older["data"]["splits_sha256"] = "0" * 64
+    saved_cell(out, key, tmp_path / "other" / "cells", older)
+    with pytest.raises(AssertionError, match="trained again"):
+        read_back_untrained(identity["config"], tmp_path / "other", monkeypatch)
+
+
+def test_a_dataset_rewritten_at_the_same_path_is_another_cell(suite_file: Path, tmp_path: Path) -> None:
+    """The key follows the dataset's tables, not only its folder's name and split file."""
+    suite = load_suite(str(suite_file))
+    copy = tmp_path / FIXTURE.name
+    shutil.copytree(FIXTURE / "v1.0-trainval", copy / "v1.0-trainval")
+    shutil.copy(FIXTURE / "splits.json", copy / "splits.json")
+    base = make_cell(suite, {}, 0).key(FIXTURE)
+    assert make_cell(suite, {}, 0).key(copy) == base
+    poses = copy / "v1.0-trainval" / "ego_pose.json"
+    table = json.loads(poses.read_text())
+    table[0]["translation"][2] += 10.0  # another altitude for one UAV
+    poses.write_text(json.dumps(table))
+    assert make_cell(suite, {}, 0).key(copy) != base
+
+
+def test_another_evaluation_bound_evaluates_a_cell_again_without_training_it(
+    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    out, document = benchmarked
+    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
+    part = tmp_path / "part"
+    cell = part / "cells" / key
+    shutil.copytree(out / "cells" / key, cell)
+    checkpoint = (cell / "checkpoints" / "last.pt").read_bytes()
+    config = json.loads((cell / "cell.json").read_text())["config"]
+    results = cells.run_cell(cells.Cell(config_from_dict(config)), FIXTURE, part, 2, progress=False)
+    assert (cell / "checkpoints" / "last.pt").read_bytes() == checkpoint
+    assert results["f32"] == json.loads((cell / "val-2" / "eval-f32.json").read_text())
+    assert (cell / EVALUATIONS / "eval-f32.json").is_file()
 
 
 def test_a_part_run_keeps_the_results_of_the_other_parts(
@@ -267,6 +344,33 @@ def test_a_part_finished_alongside_is_kept(
     assert merged["wire"] == document["wire"] and merged["ablation"] == {}
 
 
+def test_a_cell_that_fails_keeps_the_rows_finished_before_it(
+    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path, monkeypatch
+) -> None:
+    from rsdfm.benchmark import runner
+    from rsdfm.errors import InputError
+
+    out, document = benchmarked
+    part = linked_cells(out, tmp_path / "part")
+    run_alone = runner.run_cell
+
+    def failing_v2vnet(cell: cells.Cell, *args: Any, **kwargs: Any) -> Any:
+        if cell.config.model.collaboration == "v2vnet":
+            raise InputError("checkpoint.pt: truncated")
+        return run_alone(cell, *args, **kwargs)
+
+    monkeypatch.setattr(runner, "run_cell", failing_v2vnet)
+    args = ("--out", part, "--only", "rsdfm", "v2vnet", "--quiet")
+    result = run_rsdfm("benchmark", "--suite", suite_file, *args)
+    stderr = result.stderr.decode()
+    assert result.returncode != 0 and stderr.strip().splitlines() == [
+        "rsdfm benchmark: error: checkpoint.pt: truncated"
+    ], stderr
+    written = json.loads((part / "benchmark.json").read_text())
+    assert set(written["methods"]) == {"rsdfm", "no_collab_withheld"}
+    assert written["methods"]["rsdfm"] == document["methods"]["rsdfm"]
+
+
 def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     benchmarked: tuple[Path, dict[str, Any]], run_rsdfm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -287,8 +391,8 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     assert result.returncode == 0, result.stderr.decode()
     assert json.loads((part / "benchmark.json").read_text()) == document
     loaded = load_suite(str(tmp_path / "suite.yaml"))
-    unfinished = make_cell(loaded, suite["methods"]["v2vnet"]["set"], 1).key(FIXTURE, 1)
-    unevaluated = make_cell(loaded, {}, 0).key(FIXTURE, 1)
+    unfinished = make_cell(loaded, suite["methods"]["v2vnet"]["set"], 1).key(FIXTURE)
+    unevaluated = make_cell(loaded, {}, 0).key(FIXTURE)
     assert result.stderr.decode().splitlines() == [
         f"rsdfm benchmark: warning: not finished, left out: v2vnet seed 1 (cell {unfinished})",
         f"rsdfm benchmark: warning: not finished, left out: wire f16 seed 0 (cell {unevaluated})",
@@ -334,14 +438,13 @@ def test_the_mean_over_seeds() -> None:
 
 def test_a_cell_key_follows_its_config_and_seed(suite_file: Path) -> None:
     suite = load_suite(str(suite_file))
-    base = make_cell(suite, {}, 0).key(FIXTURE, 1)
-    assert make_cell(suite, {}, 0).key(FIXTURE, 1) == base
-    assert make_cell(suite, {}, 1).key(FIXTURE, 1) != base
-    assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(FIXTURE, 1) != base
-    assert make_cell(suite, {}, 0).key(FIXTURE, 2) != base
+    base = make_cell(suite, {}, 0).key(FIXTURE)
+    assert make_cell(suite, {}, 0).key(FIXTURE) == base
+    assert make_cell(suite, {}, 1).key(FIXTURE) != base
+    assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(FIXTURE) != base
     # How many threads train it decides its speed, not its result.
-    assert make_cell(suite, {}, 0, threads=2).key(FIXTURE, 1) == base
-    assert make_cell(suite, {"train.num_threads": 3}, 0).key(FIXTURE, 1) == base
+    assert make_cell(suite, {}, 0, threads=2).key(FIXTURE) == base
+    assert make_cell(suite, {"train.num_threads": 3}, 0).key(FIXTURE) == base
 
 
 @pytest.mark.parametrize(
@@ -474,7 +577,7 @@ def test_one_process_at_a_time_trains_a_cell(
         waiting.start()
         waiting.join(timeout=0.5)
         assert waiting.is_alive() and not results  # blocked on the lock
-        for name in ("cell.json", "eval-f32.json"):  # what the holder wrote
-            shutil.copy(out / "cells" / key / name, cell / name)
+        shutil.copy(out / "cells" / key / "cell.json", cell)  # what the holder wrote
+        shutil.copytree(out / "cells" / key / EVALUATIONS, cell / EVALUATIONS)
     waiting.join()
-    assert results == [{"f32": json.loads((out / "cells" / key / "eval-f32.json").read_text())}]
+    assert results == [{"f32": json.loads((out / "cells" / key / EVALUATIONS / "eval-f32.json").read_text())}]

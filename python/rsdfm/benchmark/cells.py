@@ -1,14 +1,17 @@
 """Cells of a suite: one training run each, evaluated once per wire setting, kept under a hash.
 
 A cell's directory ``OUT/cells/<key>`` is an ``rsdfm train`` run directory (``config.yaml``,
-``log.csv``, ``checkpoints/``) plus its identity ``cell.json`` and its evaluations ``eval-<wire>.json``
-of the last checkpoint on the val split. The key hashes everything that decides the result (the resolved
-run config with its seed, the dataset's split, the evaluation's sample bound), so an interrupted suite
-resumes its cells (``rsdfm train --resume``), a finished cell is read back instead of run again, and a
-changed cell gets a directory of its own. The thread count says how fast a cell runs, not what it
-computes: it is not part of the key, so a cell resumes or is read back under any (``--threads``).
-A newer rsdfm that adds config keys resolves the same cell to another key: the cell whose saved
-identity, read by it, is the same is moved to that key, not retrained.
+``log.csv``, ``checkpoints/``) plus its identity ``cell.json`` and, per evaluation protocol (the split
+and the bound on its samples), a folder ``val-<bound>/`` (``val-all/`` without one) of evaluations
+``eval-<wire>.json`` of the last checkpoint. The key hashes everything that decides the trained model (the
+resolved run config with its seed, and the dataset: its folder's name and a digest of its tables), so an
+interrupted suite resumes its cells (``rsdfm train --resume``), a finished cell is read back instead of
+run again, a changed cell or another dataset written at the same path gets a directory of its own, and a
+new evaluation bound evaluates the cell again without training it. The thread count says how fast a cell
+runs, not what it computes: it is not part of the key, so a cell resumes or is read back under any
+(``--threads``). A newer rsdfm that resolves the same cell to another key (config keys added since, or
+the identity's own layout changed) moves the cell whose saved identity, read by it, is the same to that
+key, not retrained.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from typing import Any
 
 from rsdfm.benchmark.suite import Suite, WireChoice, overrides
 from rsdfm.config import RunConfig, load_config
+from rsdfm.data.dataset import SPLITS_FILE, dataset_digest
 from rsdfm.errors import UsageError
 from rsdfm.files import exclusive, write_json
 
@@ -33,19 +37,24 @@ class Cell:
 
     config: RunConfig
 
-    def identity(self, data: Path, eval_max_batches: int | None) -> dict[str, Any]:
-        """What decides the cell's results: the resolved run config, the dataset's split, the
-        evaluation's sample bound (kept in the cell as ``cell.json``)."""
-        splits = (data / "splits.json").read_bytes() if (data / "splits.json").is_file() else b""
-        return {
-            "config": decisive(self.config.to_dict()),
-            "data": {"name": data.resolve().name, "splits_sha256": hashlib.sha256(splits).hexdigest()},
-            "eval": {"split": SPLIT, "max_batches": eval_max_batches},
-        }
+    def identity(self, data: Path) -> dict[str, Any]:
+        """What decides the trained model: the resolved run config and the dataset (kept in the cell as
+        ``cell.json``)."""
+        return {"config": decisive(self.config.to_dict()), "data": data_identity(data)}
 
-    def key(self, data: Path, eval_max_batches: int | None) -> str:
+    def key(self, data: Path) -> str:
         """12 hex digits of SHA-256 over :meth:`identity`."""
-        return identity_key(self.identity(data, eval_max_batches))
+        return identity_key(self.identity(data))
+
+
+def data_identity(data: Path) -> dict[str, Any]:
+    """The dataset of a cell: its folder's name and :func:`~rsdfm.data.dataset.dataset_digest`."""
+    return {"name": data.resolve().name, "tables_sha256": dataset_digest(data)}
+
+
+def evaluations_dir(directory: Path, eval_max_batches: int | None) -> Path:
+    """The folder of a cell's evaluations on :data:`SPLIT` bounded to ``eval_max_batches`` samples."""
+    return directory / f"{SPLIT}-{'all' if eval_max_batches is None else eval_max_batches}"
 
 
 def decisive(config: dict[str, Any]) -> dict[str, Any]:
@@ -58,26 +67,42 @@ def identity_key(identity: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def adopt_upgraded_cell(cells: Path, identity: dict[str, Any]) -> Path | None:
-    """The cell directory of ``identity`` under ``cells``, moved there from the key an older rsdfm gave
-    it if there is one: a cell whose ``cell.json`` config, resolved by this rsdfm (keys added since
-    take their defaults), is this identity's. None if there is none."""
+def same_data(saved: dict[str, Any], data: Path) -> bool:
+    """Whether a saved cell's dataset identity is ``data``'s. One saved before the tables' digest (name
+    and split file only) is taken to be ``data`` when both match, as its key took it then."""
+    if "tables_sha256" in saved:
+        return saved == data_identity(data)
+    splits = (data / SPLITS_FILE).read_bytes() if (data / SPLITS_FILE).is_file() else b""
+    return saved == {"name": data.resolve().name, "splits_sha256": hashlib.sha256(splits).hexdigest()}
+
+
+def adopt_upgraded_cell(cells: Path, identity: dict[str, Any], data: Path) -> Path | None:
+    """The cell directory of ``identity`` (of a cell on ``data``) under ``cells``, moved there from the
+    key an older rsdfm gave it if there is one: a cell whose ``cell.json`` config, resolved by this rsdfm
+    (keys added since take their defaults), is this identity's, on the same dataset (:func:`same_data`).
+    The evaluations of a cell from before they had folders of their own go into the folder of the bound
+    its identity names. None if there is none."""
     from rsdfm.config import config_from_dict
 
-    key = identity_key(identity)
-    if not cells.is_dir():
+    target = cells / identity_key(identity)
+    if not cells.is_dir() or target.exists():
         return None
     for saved in sorted(cells.glob("*/cell.json")):
         old = json.loads(saved.read_text())
         try:
-            upgraded = {**old, "config": decisive(config_from_dict(old["config"]).to_dict())}
+            config = decisive(config_from_dict(old["config"]).to_dict())
         except UsageError:
             continue  # a config this rsdfm cannot read is not this cell
-        if upgraded == identity and saved.parent.name != key:
-            target = cells / key
-            saved.parent.rename(target)
-            write_json(target / "cell.json", identity)
-            return target
+        if config != identity["config"] or not same_data(old["data"], data):
+            continue
+        saved.parent.rename(target)
+        if "eval" in old:
+            evaluations = evaluations_dir(target, old["eval"]["max_batches"])
+            evaluations.mkdir()
+            for path in target.glob("eval-*.json"):
+                path.rename(evaluations / path.name)
+        write_json(target / "cell.json", identity)
+        return target
     return None
 
 
@@ -105,13 +130,14 @@ def run_cell(
     with these config keys changed at evaluation, into ``eval-<wire>-<key>=<value>.json``); returns
     ``{wire label: eval result}``, each read back if already written. ``read_only``: train and evaluate
     nothing; None unless every result was written before."""
-    identity = cell.identity(data, eval_max_batches)
+    identity = cell.identity(data)
     directory = out / "cells" / identity_key(identity)
     if not directory.is_dir():
-        directory = adopt_upgraded_cell(out / "cells", identity) or directory
+        directory = adopt_upgraded_cell(out / "cells", identity, data) or directory
+    evaluations = evaluations_dir(directory, eval_max_batches)
     prefix = "eval-late-" if late else "eval-"
     suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
-    paths = {choice.label: directory / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
+    paths = {choice.label: evaluations / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
 
     def read_back() -> dict[str, dict[str, Any]]:
         return {label: json.loads(path.read_text()) for label, path in paths.items()}

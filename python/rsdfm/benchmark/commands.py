@@ -79,18 +79,18 @@ def run_benchmark(args: argparse.Namespace) -> int:
         raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
     out = args.out
     check_suite(read_previous(out / "benchmark.json"), suite.name, out)
-    fresh, missing = run_suite(
-        suite, data, out, args.only, not args.quiet, collect=args.collect, threads=args.threads
-    )
+    fresh = run_suite(suite, data, out, args.only, not args.quiet, collect=args.collect, threads=args.threads)
     # Parts of one suite may run side by side: the read, merge and write of the document are one step.
     with exclusive(out / ".benchmark.lock"):
         previous = read_previous(out / "benchmark.json")
         check_suite(previous, suite.name, out)
-        document = merge(previous, fresh)
+        document = merge(previous, fresh.document)
         write_json(out / "benchmark.json", document)
         write_output(out / "benchmark.md", markdown(document).encode())
         bandwidth_figure(document, out / "bandwidth.png")
-    for cell in missing:
+    if fresh.failure is not None:
+        raise fresh.failure
+    for cell in fresh.missing:
         warn(args, f"not finished, left out: {cell}")
     say(args, markdown(document))
     if args.json is not None:

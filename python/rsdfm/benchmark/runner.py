@@ -26,11 +26,12 @@ from __future__ import annotations
 import json
 import statistics
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
 
-from rsdfm.benchmark.cells import Cell, evaluated_config, identity_key, make_cell, run_cell
+from rsdfm.benchmark.cells import SPLIT, Cell, evaluated_config, identity_key, make_cell, run_cell
 from rsdfm.benchmark.suite import Suite, WireChoice
 from rsdfm.errors import UsageError
 
@@ -41,6 +42,17 @@ DEFAULT_WIRE = WireChoice()
 Runs = tuple[dict[str, Any], list[tuple[int, str, dict[str, dict[str, Any]]]]]
 
 
+@dataclass
+class SuiteRun:
+    """What :func:`run_suite` ran: the document of its parts, the cells left out (unfinished, ``"v2xvit
+    seed 1 (cell 0123456789ab)"``; only a ``collect`` leaves any out) and the error that stopped it, if
+    one did (the document then holds the rows finished before it)."""
+
+    document: dict[str, Any]
+    missing: list[str]
+    failure: BaseException | None = None
+
+
 def run_suite(
     suite: Suite,
     data: Path,
@@ -49,13 +61,12 @@ def run_suite(
     progress: bool = True,
     collect: bool = False,
     threads: int | None = None,
-) -> tuple[dict[str, Any], list[str]]:
+) -> SuiteRun:
     """Run (or read back) the cells of ``suite`` named by ``only`` (method names and the sections
     ``ablation``, ``window``, ``wire``, ``sweep``; None: all). ``collect``: train and evaluate nothing,
     read back the cells already evaluated; ``threads``: train with this many (None: the suite's).
-    Returns the document of the parts run (:func:`merge` keeps the others') and the cells left out,
-    unfinished (``"v2xvit seed 1 (cell 0123456789ab)"``; only ``collect`` leaves any out): a result is
-    the mean over the seeds whose cells are there, and one with none is not in the document."""
+    The document holds the parts run (:func:`merge` keeps the others'): a result is the mean over the
+    seeds whose cells are there, and one with none is not in it."""
     names = set(suite.methods) | set(SECTIONS)
     selected = names if only is None else set(only)
     unknown = sorted(selected - names)
@@ -92,7 +103,7 @@ def run_suite(
             if check_only:
                 evaluated_config(cell.config, setting)
                 continue
-            key = cell.key(data, suite.eval_max_batches)
+            key = cell.key(data)
             row = row_identity(cell, data, suite.eval_max_batches, wire, late, setting)
             result = run_cell(
                 cell, data, out, suite.eval_max_batches, wire, progress, late, setting, read_only=collect
@@ -148,8 +159,11 @@ def run_suite(
                     document["sweep"][name] = {"key": key, "values": results}
 
     fill(partial(run, check_only=True))  # every config of the run is valid before any cell trains
-    fill(run)
-    return document, missing
+    try:
+        fill(run)
+    except BaseException as error:  # the rows finished before it still go into the document
+        return SuiteRun(document, missing, error)
+    return SuiteRun(document, missing)
 
 
 def row_identity(
@@ -162,9 +176,15 @@ def row_identity(
 ) -> dict[str, Any]:
     """What the runs of one row share but the scoring mode: their cells' identity without the seed, and
     their evaluation."""
-    identity = cell.identity(data, eval_max_batches)
+    identity = cell.identity(data)
     config = {key: value for key, value in identity["config"].items() if key != "seed"}
-    evaluation = {"wire": [choice.label for choice in wire], "late": late, "setting": setting}
+    evaluation = {
+        "split": SPLIT,
+        "max_batches": eval_max_batches,
+        "wire": [choice.label for choice in wire],
+        "late": late,
+        "setting": setting,
+    }
     return {**identity, "config": config, "evaluation": evaluation}
 
 

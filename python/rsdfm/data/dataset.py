@@ -9,9 +9,11 @@ workers. :func:`make_dataset` builds the dataset a run config describes.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -71,6 +73,26 @@ def read_splits(root: Path) -> dict[str, list[str]]:
     if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
         raise InputError(f"{path}: expected {{split: [scene names]}}")
     return splits
+
+
+def dataset_digest(root: Path) -> str:
+    """SHA-256 over the tables of every ``v1.0-*`` directory of ``root`` and its ``splits.json`` (each
+    named by its path under the root): what tells apart two datasets written at one path, since another
+    simulation rewrites the tables (poses, calibrations, annotations, tokens). The images, named by the
+    tables' tokens, are not read. Computed once per set of files, sizes and modification times."""
+    files = sorted(path for path in [*root.glob("v1.0-*/*.json"), root / SPLITS_FILE] if path.is_file())
+    listing = tuple(
+        (path.relative_to(root).as_posix(), path.stat().st_size, path.stat().st_mtime_ns) for path in files
+    )
+    return _digest_of(root.resolve(), listing)
+
+
+@lru_cache(maxsize=8)
+def _digest_of(root: Path, listing: tuple[tuple[str, int, int], ...]) -> str:
+    digest = hashlib.sha256()
+    for name, _, _ in listing:
+        digest.update(name.encode() + b"\0" + hashlib.sha256((root / name).read_bytes()).digest())
+    return digest.hexdigest()
 
 
 class AirCoDataset:
