@@ -57,6 +57,7 @@ def test_bench_command_writes_every_required_figure(run_rsdfm, tmp_path) -> None
     # torch builds its sampling grid in float32 (maps here reach ~3); test_codec_warp pins the crate to a
     # float64 oracle, so this only checks that both sides warp the same way.
     assert results["checks"]["warp_max_abs_diff_vs_torch"] < 1e-3
+    assert results["checks"]["warp_plan_reused_identical"] is True
     assert "warp_crate_vs_memcpy" in result.stdout.decode()
     # Every row of issue 13's table, at both sizes, in memcpys of its input, and on one thread.
     legacy = ("warp_crate", "memcpy_warp_input", "memcpy_input", "encode_int8", "decode_int8", "encode_f16")

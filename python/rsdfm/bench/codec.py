@@ -165,6 +165,10 @@ class Row:
 #: Every operation against a memcpy of its own input; targets from issue 13 (memcpys, paper sizes).
 ROWS = (
     Row("SE(2) warp", "warp_crate", "memcpy_warp_input", 1.5),
+    # The warp's two halves, for reading its figure: the plan of a pose pair, then its application to a
+    # map into a reused buffer (what a plan serving several maps, or a backward pass, costs per map).
+    Row("SE(2) warp plan", "warp_plan_crate", "memcpy_warp_input"),
+    Row("SE(2) warp, plan reused", "warp_crate_planned", "memcpy_warp_input"),
     Row("int8 encode high+low", "encode_int8", "memcpy_input", 1.0),
     Row("int8 decode", "decode_int8", "memcpy_input", 0.75),
     Row("f16 encode", "encode_f16", "memcpy_input", 1.5),
@@ -262,7 +266,8 @@ def size_workloads(size: Size, rng: np.random.Generator, zstd_level: int) -> Siz
     warp_torch_input = torch.from_numpy(warp_input)[None]
     theta = torch.from_numpy(grid_sample_theta(SRC_POSE, DST_POSE, size.grid)).float()[None]
     copies = {name: np.empty_like(array) for name, array in tensors.items()}
-    warp_copy, warp_doubled = np.empty_like(warp_input), np.empty_like(warp_input)
+    warp_copy, warp_doubled, warped = (np.empty_like(warp_input) for _ in range(3))
+    plan = codec.WarpPlan(SRC_POSE, DST_POSE, size.grid)
     messages = {quant: codec.encode(tensors, header, quant=quant) for quant in ("f32", "f16", "int8")}
     zstd_levels = {"int8+zstd": zstd_level, f"int8+zstd{FAST_ZSTD_LEVEL}": FAST_ZSTD_LEVEL}
     for kind, level in zstd_levels.items():
@@ -279,6 +284,8 @@ def size_workloads(size: Size, rng: np.random.Generator, zstd_level: int) -> Siz
 
     functions: dict[str, Callable[[], Any]] = {
         "warp_crate": lambda: codec.warp(warp_input, SRC_POSE, DST_POSE, size.grid),
+        "warp_plan_crate": lambda: codec.WarpPlan(SRC_POSE, DST_POSE, size.grid),
+        "warp_crate_planned": lambda: plan.apply(warp_input, out=warped),
         "warp_torch_grid_sample": torch_warp,
         # The floor of any out-of-place warp: read the map once, write the output once.
         "memcpy_warp_input": lambda: np.copyto(warp_copy, warp_input),
@@ -340,6 +347,9 @@ def measure(repeats: int, threads: int, progress: bool = True) -> dict[str, Any]
                 "numpy_encode_bytes_identical": numpy_encode(w.tensors, w.header, quant="int8")
                 == w.messages["int8"],
                 "warp_max_abs_diff_vs_torch": float(np.abs(w.functions["warp_crate"]() - torch_warp).max()),
+                "warp_plan_reused_identical": bool(
+                    np.array_equal(w.functions["warp_crate_planned"](), w.functions["warp_crate"]())
+                ),
             },
             "workload": {
                 "message": {tensor: list(array.shape) for tensor, array in w.tensors.items()},
