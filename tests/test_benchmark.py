@@ -12,8 +12,10 @@ import contextlib
 import hashlib
 import io
 import json
+import os
 import shutil
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -192,7 +194,9 @@ def saved_cell(out: Path, key: str, moved: Path, identity: dict[str, Any]) -> Pa
     return older
 
 
-def read_back_untrained(cell_config: dict[str, Any], out: Path, monkeypatch: pytest.MonkeyPatch) -> Any:
+def read_back_untrained(
+    cell_config: dict[str, Any], out: Path, monkeypatch: pytest.MonkeyPatch
+) -> dict[str, dict[str, Any]] | None:
     """``run_cell`` of the cell with this config into ``out``, which must neither train nor evaluate."""
 
     def no_training(*args: Any, **kwargs: Any) -> None:
@@ -222,36 +226,66 @@ def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_re
     assert json.loads((moved / key / "cell.json").read_text()) == identity
 
 
+@pytest.mark.parametrize("old_bound", [SUITE["eval_max_batches"], 5])
 def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_moved_not_retrained(
-    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, old_bound: int
 ) -> None:
     """Before, a cell's identity held its evaluation bound and named its dataset by folder and split
     file only, and its evaluations lay beside its checkpoints."""
     out, document = benchmarked
-    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
+    key = document["methods"]["rsdfm"]["runs"][0]["cell"]  # evaluated with every wire and sweep value
     identity = json.loads((out / "cells" / key / "cell.json").read_text())
     splits = hashlib.sha256((FIXTURE / "splits.json").read_bytes()).hexdigest()
     older = {
         "config": identity["config"],
         "data": {"name": FIXTURE.name, "splits_sha256": splits},
-        "eval": {"split": "val", "max_batches": SUITE["eval_max_batches"]},
+        "eval": {"split": "val", "max_batches": old_bound},
     }
     moved = tmp_path / "cells"
     old_cell = saved_cell(out, key, moved, older)
-    for path in (old_cell / EVALUATIONS).iterdir():
-        path.rename(old_cell / path.name)
-    (old_cell / EVALUATIONS).rmdir()
-    results = read_back_untrained(identity["config"], tmp_path, monkeypatch)
-    assert results["f32"] == json.loads((out / "cells" / key / EVALUATIONS / "eval-f32.json").read_text())
-    assert [path.name for path in moved.iterdir()] == [key]
-    assert sorted(path.name for path in (moved / key / EVALUATIONS).iterdir()) == sorted(
-        path.name for path in (out / "cells" / key / EVALUATIONS).iterdir()
-    )
-    # One whose split file is not this dataset's is another cell.
-    older["data"]["splits_sha256"] = "0" * 64
-    saved_cell(out, key, tmp_path / "other" / "cells", older)
-    with pytest.raises(AssertionError, match="trained again"):
-        read_back_untrained(identity["config"], tmp_path / "other", monkeypatch)
+    evaluations = sorted(path.name for path in (old_cell / EVALUATIONS).iterdir())
+    assert len(evaluations) > 3
+    # The old layout, but for one evaluation already in its folder: a move interrupted half-way.
+    (old_cell / EVALUATIONS).rename(old_cell / f"val-{old_bound}")
+    for name in evaluations[1:]:
+        (old_cell / f"val-{old_bound}" / name).rename(old_cell / name)
+    adopted = cells.adopt_upgraded_cell(moved, identity, FIXTURE, SUITE["eval_max_batches"])
+    assert adopted == moved / key and [path.name for path in moved.iterdir()] == [key]
+    assert sorted(path.name for path in (adopted / f"val-{old_bound}").iterdir()) == evaluations
+    assert not list(adopted.glob("eval-*.json"))
+    assert json.loads((adopted / "cell.json").read_text()) == identity
+    assert json.loads((adopted / "upgraded-from.json").read_text()) == older
+    if old_bound == SUITE["eval_max_batches"]:
+        results = read_back_untrained(identity["config"], tmp_path, monkeypatch)
+        assert results == {"f32": json.loads((adopted / EVALUATIONS / "eval-f32.json").read_text())}
+
+
+def test_a_cell_keyed_before_the_tables_digest_is_not_taken_for_another_dataset(
+    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """Its split file differs, or a table was written after the cell: a dataset simulated again into
+    the same folder (scene names alone do not tell). Nor is a cell another process holds moved."""
+    out, document = benchmarked
+    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
+    identity = json.loads((out / "cells" / key / "cell.json").read_text())
+    data = tmp_path / FIXTURE.name
+    shutil.copytree(FIXTURE / "v1.0-trainval", data / "v1.0-trainval")
+    shutil.copy(FIXTURE / "splits.json", data / "splits.json")
+    splits = hashlib.sha256((data / "splits.json").read_bytes()).hexdigest()
+    older = {"config": identity["config"], "data": {"name": data.name, "splits_sha256": splits}}
+    identity = {**identity, "data": cells.data_identity(data)}
+    for name, saved_data in (("other-splits", {**older["data"], "splits_sha256": "0" * 64}), ("newer", None)):
+        cells_dir = tmp_path / name / "cells"
+        old_cell = saved_cell(out, key, cells_dir, {**older, "data": saved_data or older["data"]})
+        if saved_data is None:
+            os.utime(old_cell / "cell.json", (1.0, 1.0))  # saved before the tables were written
+        assert cells.adopt_upgraded_cell(cells_dir, identity, data, SUITE["eval_max_batches"]) is None
+    # The same cell saved after the tables is taken, unless another process holds it.
+    old_cell = saved_cell(out, key, tmp_path / "taken" / "cells", older)
+    with exclusive(old_cell / ".lock"):
+        assert cells.adopt_upgraded_cell(old_cell.parent, identity, data, SUITE["eval_max_batches"]) is None
+    taken = cells.adopt_upgraded_cell(old_cell.parent, identity, data, SUITE["eval_max_batches"])
+    assert taken == old_cell.parent / identity_key(identity)
 
 
 def test_a_dataset_rewritten_at_the_same_path_is_another_cell(suite_file: Path, tmp_path: Path) -> None:
@@ -277,10 +311,10 @@ def test_another_evaluation_bound_evaluates_a_cell_again_without_training_it(
     part = tmp_path / "part"
     cell = part / "cells" / key
     shutil.copytree(out / "cells" / key, cell)
-    checkpoint = (cell / "checkpoints" / "last.pt").read_bytes()
+    trained = {name: (cell / name).read_bytes() for name in ("checkpoints/last.pt", "log.csv")}
     config = json.loads((cell / "cell.json").read_text())["config"]
     results = cells.run_cell(cells.Cell(config_from_dict(config)), FIXTURE, part, 2, progress=False)
-    assert (cell / "checkpoints" / "last.pt").read_bytes() == checkpoint
+    assert {name: (cell / name).read_bytes() for name in trained} == trained
     assert results["f32"] == json.loads((cell / "val-2" / "eval-f32.json").read_text())
     assert (cell / EVALUATIONS / "eval-f32.json").is_file()
 
@@ -345,7 +379,11 @@ def test_a_part_finished_alongside_is_kept(
 
 
 def test_a_cell_that_fails_keeps_the_rows_finished_before_it(
-    benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path, monkeypatch
+    benchmarked: tuple[Path, dict[str, Any]],
+    suite_file: Path,
+    run_rsdfm: Callable[..., Any],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     from rsdfm.benchmark import runner
     from rsdfm.errors import InputError

@@ -77,3 +77,19 @@ def exclusive(lock: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+@contextmanager
+def unless_locked(lock: Path) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``lock`` (created) for the block if no other process holds one:
+    yields whether it got it, without waiting."""
+    with lock.open("a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -24,8 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "benchmark",
         help="train and evaluate every method of a suite: the paper's Tables I-VI and a bandwidth figure",
         description="Run a benchmark suite into DIR: cells/ (one training run per cell, resumed and skipped "
-        "by a hash of its config), benchmark.json, benchmark.md and bandwidth.png. Run it again to go on "
-        "where it stopped; --only runs some methods or sections and keeps the other results.",
+        "by a hash of its config and dataset), benchmark.json, benchmark.md and bandwidth.png. Run it "
+        "again to go on where it stopped; --only runs some methods or sections and keeps the other results.",
     )
     benchmark.add_argument(
         "--suite",

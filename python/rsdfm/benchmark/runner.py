@@ -46,7 +46,8 @@ Runs = tuple[dict[str, Any], list[tuple[int, str, dict[str, dict[str, Any]]]]]
 class SuiteRun:
     """What :func:`run_suite` ran: the document of its parts, the cells left out (unfinished, ``"v2xvit
     seed 1 (cell 0123456789ab)"``; only a ``collect`` leaves any out) and the error that stopped it, if
-    one did (the document then holds the rows finished before it)."""
+    one did: the document then holds the rows finished before it (a row with all its seeds, a sweep with
+    all its values)."""
 
     document: dict[str, Any]
     missing: list[str]
