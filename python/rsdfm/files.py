@@ -68,24 +68,13 @@ def _umask() -> int:
 
 
 @contextmanager
-def exclusive(lock: Path) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``lock`` (created, with its folder) for the block."""
+def exclusive(lock: Path, wait: bool = True) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``lock`` (created, with its folder) for the block; yields whether
+    it is held: always after waiting for it, or (``wait=False``) only if no other process held it."""
     lock.parent.mkdir(parents=True, exist_ok=True)
     with lock.open("a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
         try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
-@contextmanager
-def unless_locked(lock: Path) -> Iterator[bool]:
-    """Hold an exclusive ``flock`` on ``lock`` (created) for the block if no other process holds one:
-    yields whether it got it, without waiting."""
-    with lock.open("a") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(handle, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             yield False
             return

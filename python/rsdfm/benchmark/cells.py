@@ -26,7 +26,7 @@ from rsdfm.benchmark.suite import Suite, WireChoice, overrides
 from rsdfm.config import RunConfig, load_config
 from rsdfm.data.dataset import SPLITS_FILE, dataset_digest
 from rsdfm.errors import UsageError
-from rsdfm.files import exclusive, unless_locked, write_json
+from rsdfm.files import exclusive, write_json
 
 SPLIT = "val"
 
@@ -112,7 +112,7 @@ def adopt_upgraded_cell(
         for _, old_cell, old in sorted(candidates, key=lambda candidate: candidate[0]):
             if not old_cell.is_dir():
                 continue  # moved to another key by another process meanwhile
-            with unless_locked(old_cell / ".lock") as free:
+            with exclusive(old_cell / ".lock", wait=False) as free:
                 if free:
                     upgrade_in_place(old_cell, old, identity)
                     old_cell.rename(target)
