@@ -1,6 +1,6 @@
 """The wire header as a type, and the format's constants and topic names, all from the crate.
 
-Expected values come from docs/wire-format.md (and DESIGN.md §7 for topics), written out by hand here.
+Expected values come from docs/wire-format.md (and docs/design.md §7 for topics), written out by hand here.
 """
 
 from __future__ import annotations

@@ -82,7 +82,7 @@ def test_pypi_mcap_reads_every_message_channel_and_metadata(tmp_path: Path) -> N
         assert channel.message_encoding == codec.MESSAGE_ENCODING
         schema = summary.schemas[channel.schema_id]
         assert (schema.name, schema.encoding) == ("rsdfm.CollabMessage", "rsdfm-wire-spec")
-        assert schema.data.decode() == SPEC.read_text()  # the schema is the spec (DESIGN.md §7)
+        assert schema.data.decode() == SPEC.read_text()  # the schema is the spec (docs/design.md §7)
     poses = topics["/uav/poses"]
     assert poses.message_encoding == "json"
     assert summary.schemas[poses.schema_id].name == "test.Poses"

@@ -1,4 +1,4 @@
-"""The crate's SE(2) warp (DESIGN.md §5): the torch oracle, exact cases, and its adjoint."""
+"""The crate's SE(2) warp (docs/design.md §5): the torch oracle, exact cases, and its adjoint."""
 
 from __future__ import annotations
 
@@ -108,7 +108,7 @@ def test_adjoint_is_the_transpose_of_the_warp_matrix() -> None:
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_quarter_turn_is_an_exact_index_permutation(rng: np.random.Generator, dtype) -> None:
-    """Worked from DESIGN.md §5 alone, not from relative_se2 or the grid_sample oracle.
+    """Worked from docs/design.md §5 alone, not from relative_se2 or the grid_sample oracle.
 
     T = G_dst⁻¹ ∘ G_src is a rotation by +π/2, so receiver point p = (x, y) samples the sender map at
     T⁻¹ p = (y, −x). On the symmetric 8 × 8 grid (centres at ±0.5 … ±3.5 m) the receiver cell (r, c)

@@ -1,4 +1,4 @@
-"""The import layers of DESIGN.md §9 (and the README's list), checked on every import in the package.
+"""The import layers of docs/design.md §9, checked on every import in the package.
 
 Every ``import``/``from … import`` of an ``rsdfm`` module counts, including the lazy ones inside
 functions: a lazy import is still a dependency, it is only paid for later.
@@ -101,7 +101,7 @@ def violations(path: Path) -> list[str]:
         if target == "commandline":
             problems.append(f"{where}: command-line helpers belong to `commands` modules")
         elif target not in ALLOWED.get(part, set()):
-            problems.append(f"{where}: {part} may not import {target} (DESIGN.md §9)")
+            problems.append(f"{where}: {part} may not import {target} (docs/design.md §9)")
     return problems
 
 

@@ -27,7 +27,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def cell_centre(row: int, col: int) -> tuple[float, float]:
-    """(x, y) metres of a cell centre, written out from DESIGN.md §4."""
+    """(x, y) metres of a cell centre, written out from docs/design.md §4."""
     return -12.0 + (col + 0.5) * 0.75, -6.0 + (row + 0.5) * 0.75
 
 
@@ -165,7 +165,7 @@ def test_instance_colours_depend_on_the_id_alone_and_differ_between_ids() -> Non
 
 def test_instances_keep_their_colour_across_frames_where_the_grid_puts_them(tmp_path: Path) -> None:
     """Instance 3 moves and its neighbours change (it is the lowest id, then the second) between frames;
-    its pixels keep one colour, drawn where DESIGN.md §4 puts its cells (row 0 at y_min), and instance 4
+    its pixels keep one colour, drawn where docs/design.md §4 puts its cells (row 0 at y_min), and instance 4
     has another colour."""
     figure = SessionFigure(GRID, MIN_SCORE)
     first = pixels(figure.write("frame 0", views(0, {3: (2, 25), 4: (18, 4)}), tmp_path / "a.png"))

@@ -141,7 +141,7 @@ class _HeaderFields(TypedDict):
 
 @final
 class Header:
-    """The sender's metadata of one message (DESIGN.md §6); frozen, and valid once made.
+    """The sender's metadata of one message (docs/design.md §6); frozen, and valid once made.
 
     ``sender`` is a u32 and ``seq``, ``stamp_ns`` (capture time, ns) are u64; ``pose`` is the sender's
     ground frame in the world, ``altitude`` its camera height above the ground in metres (both finite);
@@ -338,7 +338,7 @@ class WarpPlan:
         """The exact transpose of :meth:`apply`: receiver-frame ``grad`` → sender frame."""
 
 def collab_topic(sender: int) -> str:
-    """The MCAP topic of a sender's collaboration messages, ``/uav/<sender>/collab`` (DESIGN.md §7)."""
+    """The MCAP topic of a sender's collaboration messages, ``/uav/<sender>/collab`` (docs/design.md §7)."""
 
 def sender_of_topic(topic: str) -> int | None:
     """The sender of a ``/uav/<id>/collab`` topic as :func:`collab_topic` writes it, None for any other."""

@@ -28,7 +28,7 @@ COMMAND_MODULES = (
     "rsdfm.bench.commands",
 )
 
-# Exit statuses (DESIGN.md §8): a usage mistake, and bad input (a missing, corrupt or malformed file).
+# Exit statuses (docs/design.md §17): a usage mistake, and bad input (a missing, corrupt or malformed file).
 EXIT_USAGE, EXIT_INPUT = 2, 3
 
 

@@ -1,7 +1,7 @@
 """User-facing error types shared by every subcommand.
 
 Library code raises these and knows no exit status; the CLI (``rsdfm.cli``) alone turns them into one
-line on stderr and an exit status (DESIGN.md §8): 2 for a usage mistake, 3 for bad input.
+line on stderr and an exit status (docs/design.md §17): 2 for a usage mistake, 3 for bad input.
 """
 
 

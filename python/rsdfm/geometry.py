@@ -1,6 +1,6 @@
 """Frames, grids and the ground-plane depth bound shared by the simulator, the loader and the model.
 
-Conventions (DESIGN.md §3–§4):
+Conventions (docs/design.md §3–§4):
 - World: right-handed, z up, metres; the ground is the plane z = 0.
 - Camera: OpenCV (x right, y down, z forward); ``cam_to_world`` is a 4×4 rigid transform.
 - Pixels: continuous image coordinates (u, v) have pixel *corners* at integers, so pixel (i, j) (row i,

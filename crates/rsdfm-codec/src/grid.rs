@@ -1,4 +1,4 @@
-//! BEV grids and SE(2) poses (DESIGN.md §3–§4).
+//! BEV grids and SE(2) poses (docs/design.md §3–§4).
 
 use crate::error::{CodecError, Result};
 use nalgebra::{Isometry2, Vector2};

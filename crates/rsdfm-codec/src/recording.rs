@@ -1,4 +1,4 @@
-//! MCAP session recordings (DESIGN.md §7).
+//! MCAP session recordings (docs/design.md §7).
 //!
 //! [`Recorder`] writes a chunked, zstd-compressed MCAP file: one channel per sender
 //! (`/uav/<id>/collab`, message encoding [`MESSAGE_ENCODING`], whose schema is the wire format's spec), JSON
@@ -22,7 +22,7 @@ pub const COLLAB_SCHEMA_NAME: &str = "rsdfm.CollabMessage";
 /// Schema encoding of the collaboration channels: the schema data is the spec, as Markdown.
 pub const COLLAB_SCHEMA_ENCODING: &str = "rsdfm-wire-spec";
 /// Schema data of the collaboration channels: the crate's `wire-format.md`, the normative spec of the
-/// messages (DESIGN.md §7: schema = the spec), so a recording carries the description of its own bytes.
+/// messages (docs/design.md §7: schema = the spec), so a recording carries the description of its own bytes.
 pub const COLLAB_SCHEMA_DATA: &str = include_str!("../wire-format.md");
 /// The first bytes of every MCAP file (MCAP spec, "Magic").
 pub const MCAP_MAGIC: &[u8] = mcap::MAGIC;

@@ -1,4 +1,4 @@
-//! SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame (DESIGN.md §5), and its
+//! SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame (docs/design.md §5), and its
 //! exact adjoint.
 //!
 //! `T_src→dst = G_dst⁻¹ ∘ G_src` maps sender ground-frame points into the receiver's. For each receiver

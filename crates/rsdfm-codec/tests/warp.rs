@@ -17,7 +17,7 @@ fn random_map(channels: usize, grid: &Grid, seed: u64) -> Vec<f64> {
     (0..channels * rows * cols).map(|_| rng.range(-1.0, 1.0)).collect()
 }
 
-/// The warp written out cell by cell from DESIGN.md §5, with explicit bounds checks.
+/// The warp written out cell by cell from docs/design.md §5, with explicit bounds checks.
 fn reference_warp(features: &[f64], channels: usize, src: Pose, dst: Pose, grid: &Grid) -> Vec<f64> {
     let (rows, cols) = grid.shape().unwrap();
     let (cs, ss, cd, sd) = (src.yaw.cos(), src.yaw.sin(), dst.yaw.cos(), dst.yaw.sin());

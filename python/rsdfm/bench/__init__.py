@@ -1,1 +1,1 @@
-"""Benchmarks: each prints ratios against baselines measured in the same run (DESIGN.md §8)."""
+"""Benchmarks: each prints ratios against baselines measured in the same run (docs/design.md §8)."""

@@ -33,7 +33,7 @@ import numpy as np
 if TYPE_CHECKING:
     from rsdfm.codec import Header
 
-# Paper-size workload (DESIGN.md §4): long range [-75, 75]² m at 0.75 m, C = 64, HLFDC window M = 4.
+# Paper-size workload (docs/design.md §4): long range [-75, 75]² m at 0.75 m, C = 64, HLFDC window M = 4.
 PAPER_GRID = (-75.0, 75.0, -75.0, 75.0, 0.75)
 # The `cpu` config's grid: the same range at 1.5 m (100 × 100).
 CPU_GRID = (-75.0, 75.0, -75.0, 75.0, 1.5)

@@ -2,7 +2,7 @@
 
 This module re-exports the extension :mod:`rsdfm._codec` (typed in ``rsdfm/_codec.pyi``, which also lists
 which error each bad input raises): the wire format and its :class:`Header`, the quantisers, the SE(2)
-warp and the MCAP recorder are all the crate's, and the crate checks every argument (DESIGN.md §5–§7,
+warp and the MCAP recorder are all the crate's, and the crate checks every argument (docs/design.md §5–§7,
 ``docs/wire-format.md``). What is added here is Python's side of reading a recording: warnings for a cut
 or damaged file, and the CLI's view of a codec error.
 

@@ -2,7 +2,7 @@
 
 Nothing here computes a warp or a quantisation itself: :func:`warp_tensor` calls the crate's warp forward
 and its exact adjoint backward, and :func:`transmit` round-trips tensors through real wire bytes, so that
-training, evaluation and a live session exchange features by the same code (DESIGN.md §1).
+training, evaluation and a live session exchange features by the same code (docs/design.md §1).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """What the dataset yields: one :class:`Sample` per keyframe, seen by N UAV cameras, and its batched form.
 
 Frames: ``world`` is the dataset's world frame (right-handed, z up); each UAV's ground frame is given by
-its ``ground_pose`` (DESIGN.md §3); BEV maps are ``[..., Y, X]`` on the run's long-range grid in that
+its ``ground_pose`` (docs/design.md §3); BEV maps are ``[..., Y, X]`` on the run's long-range grid in that
 UAV's ground frame (row ↔ y, column ↔ x). Box rows are ``x, y, z, w, l, h, yaw, vx, vy`` (metres,
 radians, m/s). Instance ids are sample-local, 1..K, the same for a track at every time step and in every
 UAV's maps; 0 is background.

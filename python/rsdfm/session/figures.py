@@ -57,7 +57,7 @@ class Instances:
     """An instance segmentation and the future centre tracks of its instances, in an ego's ground frame.
 
     Attributes:
-        map: ``[Y, X]`` int on the BEV grid (DESIGN.md §4), 0 background and k > 0 instance k; None when
+        map: ``[Y, X]`` int on the BEV grid (docs/design.md §4), 0 background and k > 0 instance k; None when
             there is no segmentation (the model has no such head).
         tracks: instance id → ``[T_future + 1, 2]`` (x, y) metres of its centre, present first; None when
             there is no prediction (the model has no such head).

@@ -1,4 +1,4 @@
-"""Foxglove-viewable channels of a session recording (DESIGN.md §7).
+"""Foxglove-viewable channels of a session recording (docs/design.md §7).
 
 Messages are JSON with the field names of Foxglove's well-known schemas (`foxglove.Grid`,
 `foxglove.SceneUpdate`, `foxglove.FrameTransform`, `foxglove.CompressedImage`), so Foxglove's 3D and
@@ -10,8 +10,8 @@ frame in the 3D panel, under its boxes and tracks, where an image would only sho
 carries its instance id (INT32) and that instance's colour as separate uint8 ``red``/``green``/``blue``/
 ``alpha`` fields (transparent background), the same colour as in the figures and the tracks.
 
-Frames: ``world`` is the shared world frame; ``uav_<id>`` is UAV ``id``'s ground frame G_i (DESIGN.md §3);
-``uav_<id>/camera`` is its OpenCV camera.
+Frames: ``world`` is the shared world frame; ``uav_<id>`` is UAV ``id``'s ground frame G_i
+(docs/design.md §3); ``uav_<id>/camera`` is its OpenCV camera.
 """
 
 from __future__ import annotations

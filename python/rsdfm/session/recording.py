@@ -1,4 +1,4 @@
-"""One MCAP transcript per collaboration session (DESIGN.md §7).
+"""One MCAP transcript per collaboration session (docs/design.md §7).
 
 Channels:
 - ``/uav/<id>/collab``: every message UAV ``id`` sent, as wire bytes (the codec picks the channel).

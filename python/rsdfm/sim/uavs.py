@@ -3,7 +3,7 @@
 Each UAV looks at the shared area from its own direction: it hovers ``standoff`` metres from the area's
 centre on bearing ``bearing``, heads back towards the centre turned by ``aim_offset`` (so the views cover
 different parts of the area), and pitches its camera so the optical axis meets the ground
-``look_distance`` ahead: pitch = atan(H / look_distance). The ground frame (DESIGN.md §3) is then the
+``look_distance`` ahead: pitch = atan(H / look_distance). The ground frame (docs/design.md §3) is then the
 point under the camera with x along the heading, so the shared area lies ahead of the UAV and well
 inside its [-75, 75]² BEV grid.
 """

@@ -1,4 +1,4 @@
-"""The swarm: one OS process per UAV and a recorder, talking over Zenoh on the loopback (DESIGN.md §12).
+"""The swarm: one OS process per UAV and a recorder, talking over Zenoh on the loopback (docs/design.md §12).
 
 ``rsdfm swarm`` (:mod:`rsdfm.swarm.launcher`) starts, with the ``spawn`` start method, one process per UAV
 (:mod:`rsdfm.swarm.uav`) and one recorder (:mod:`rsdfm.swarm.recorder`), each a Zenoh peer that listens on

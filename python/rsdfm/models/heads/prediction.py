@@ -20,7 +20,7 @@ instances (the instance head's :func:`~rsdfm.models.heads.segmentation.instances
 carried to each future frame t by looking up, for every cell, the id at t − 1 at the cell plus its
 predicted backward flow (nearest cell), kept where the predicted segmentation at t is foreground.
 
-All maps are ``[..., Y, X]`` in the present ego ground frame (row r ↔ y, column c ↔ x, DESIGN.md §4).
+All maps are ``[..., Y, X]`` in the present ego ground frame (row r ↔ y, column c ↔ x, docs/design.md §4).
 """
 
 from __future__ import annotations

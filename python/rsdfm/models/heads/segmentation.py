@@ -1,7 +1,7 @@
 """FIERY-style BEV instance segmentation head on the fused BEV of the present frame.
 
 Outputs per BEV cell (all ``[B, ·, Y, X]`` in the ego's ground frame, row r ↔ y, column c ↔ x as in
-DESIGN.md §4): segmentation logits over background + the segmentation classes, the centerness heat map
+docs/design.md §4): segmentation logits over background + the segmentation classes, the centerness heat map
 (a sigmoid, as FIERY's decoder), and the offset (dx, dy) in cells from the cell to its instance centre.
 Targets are the loader's ``semantic``, ``centerness`` and ``offset`` maps (:mod:`rsdfm.data.targets`).
 
