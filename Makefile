@@ -5,7 +5,7 @@ PY    := $(VENV)/bin/python
 STAMP := .make
 RUST_SOURCES := Cargo.toml Cargo.lock crates/rsdfm-codec/wire-format.md $(shell find crates -name '*.rs' -o -name Cargo.toml 2>/dev/null)
 
-.PHONY: all setup build demo test test-rust test-python lint bench clean
+.PHONY: all setup build demo test test-all test-rust test-python lint bench clean
 
 all: build
 
@@ -32,10 +32,16 @@ demo: build
 test-rust:
 	cargo test -p rsdfm-codec
 
+# The fast tier: every test not marked `slow` (pyproject.toml's addopts deselects them).
 test-python: build
 	$(PY) -m pytest -q
 
 test: test-rust test-python
+
+# Both tiers in one pytest run (`-m ''` selects every test), naming the 15 slowest: an empty tier cannot
+# fail it, and a run that collects nothing fails (pytest's exit status 5).
+test-all: test-rust build
+	$(PY) -m pytest -q -m '' --durations=15
 
 lint: build
 	$(VENV)/bin/ruff check python tests

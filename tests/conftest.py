@@ -20,6 +20,15 @@ SMALL_GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)  # 24 rows × 32 columns
 SMALL_WINDOW = 4
 
 
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """A run whose every collected test was skipped executed nothing: fail it as pytest fails a run that
+    collected nothing (exit status 5), so that `make test-all` (CI) cannot pass without running a test."""
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    executed = reporter is not None and any(reporter.stats.get(k) for k in ("passed", "failed", "error"))
+    if exitstatus == pytest.ExitCode.OK and not session.config.option.collectonly and not executed:
+        session.exitstatus = pytest.ExitCode.NO_TESTS_COLLECTED
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261212)

@@ -57,6 +57,7 @@ def assert_stages_add_up(results: dict, frames: int) -> None:
     assert results["gbg_index_share"] == results["stages"]["gbg_index"]["share"]
 
 
+@pytest.mark.slow
 def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) -> None:
     results = bench(run_rsdfm, tmp_path / "bench.json", "--frames", "2")
     assert set(results["stages"]) == DETECTION_STAGES | TASK_STAGES  # the shipped model has all three

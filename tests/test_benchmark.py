@@ -82,6 +82,7 @@ def benchmarked(suite_file: Path, tmp_path_factory: pytest.TempPathFactory) -> t
     return out, json.loads((out / "benchmark.json").read_text())
 
 
+@pytest.mark.slow
 def test_the_document_has_every_part_shaped_like_eval(benchmarked: tuple[Path, dict[str, Any]]) -> None:
     _, document = benchmarked
     assert set(document["methods"]) == {"rsdfm", "no_collab_withheld", "no_collab", "late", "v2vnet"}
@@ -99,6 +100,7 @@ def test_the_document_has_every_part_shaped_like_eval(benchmarked: tuple[Path, d
             assert result["seeds"] == [0] and len(result["runs"]) == 1 and result["runs"][0]["step"] == 1
 
 
+@pytest.mark.slow
 def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dict[str, Any]]) -> None:
     _, document = benchmarked
     tiny = load_config("tiny-tasks")
@@ -129,6 +131,7 @@ def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dic
     )
 
 
+@pytest.mark.slow
 def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, dict[str, Any]]) -> None:
     out, document = benchmarked
     same = [document["methods"]["rsdfm"], document["ablation"]["gbg+hlfdc"], document["window"]["3"]]
@@ -152,6 +155,7 @@ def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, 
     assert (out / "cells" / late["runs"][0]["cell"] / EVALUATIONS / "eval-late-f32.json").is_file()
 
 
+@pytest.mark.slow
 def test_a_finished_suite_is_read_back_without_training(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -167,6 +171,7 @@ def test_a_finished_suite_is_read_back_without_training(
     assert json.loads((out / "benchmark.json").read_text()) == document
 
 
+@pytest.mark.slow
 def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]]) -> None:
     out, document = benchmarked
     text = (out / "benchmark.md").read_text()
@@ -207,6 +212,7 @@ def read_back_untrained(
     return cells.run_cell(cells.Cell(config_from_dict(cell_config)), FIXTURE, out, SUITE["eval_max_batches"])
 
 
+@pytest.mark.slow
 def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_retrained(
     benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -226,6 +232,7 @@ def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_re
     assert json.loads((moved / key / "cell.json").read_text()) == identity
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("old_bound", [SUITE["eval_max_batches"], 5])
 def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_moved_not_retrained(
     benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, old_bound: int
@@ -260,6 +267,7 @@ def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_mov
         assert results == {"f32": json.loads((adopted / EVALUATIONS / "eval-f32.json").read_text())}
 
 
+@pytest.mark.slow
 def test_a_cell_keyed_before_the_tables_digest_is_not_taken_for_another_dataset(
     benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:
@@ -303,6 +311,7 @@ def test_a_dataset_rewritten_at_the_same_path_is_another_cell(suite_file: Path, 
     assert make_cell(suite, {}, 0).key(copy) != base
 
 
+@pytest.mark.slow
 def test_another_evaluation_bound_evaluates_a_cell_again_without_training_it(
     benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:
@@ -319,6 +328,7 @@ def test_another_evaluation_bound_evaluates_a_cell_again_without_training_it(
     assert (cell / EVALUATIONS / "eval-f32.json").is_file()
 
 
+@pytest.mark.slow
 def test_a_part_run_keeps_the_results_of_the_other_parts(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path
 ) -> None:
@@ -352,6 +362,7 @@ def linked_cells(out: Path, part: Path) -> Path:
     return part
 
 
+@pytest.mark.slow
 def test_a_part_finished_alongside_is_kept(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path, monkeypatch
 ) -> None:
@@ -378,6 +389,7 @@ def test_a_part_finished_alongside_is_kept(
     assert merged["wire"] == document["wire"] and merged["ablation"] == {}
 
 
+@pytest.mark.slow
 def test_a_cell_that_fails_keeps_the_rows_finished_before_it(
     benchmarked: tuple[Path, dict[str, Any]],
     suite_file: Path,
@@ -409,6 +421,7 @@ def test_a_cell_that_fails_keeps_the_rows_finished_before_it(
     assert written["methods"]["rsdfm"] == document["methods"]["rsdfm"]
 
 
+@pytest.mark.slow
 def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     benchmarked: tuple[Path, dict[str, Any]], run_rsdfm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -499,6 +512,7 @@ def test_bad_input_is_one_line(run_rsdfm, tmp_path: Path, args: list[str], statu
     assert result.returncode == status and len(stderr.strip().splitlines()) == 1 and message in stderr, stderr
 
 
+@pytest.mark.slow
 def test_a_run_of_another_seed_adds_it_to_the_row(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path
 ) -> None:
@@ -549,6 +563,7 @@ def test_seeds_replace_the_methods_own(tmp_path: Path) -> None:
     assert load_suite(str(tmp_path / "suite.yaml")).methods["v2vnet"].seeds == (0, 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("collect", [False, True])
 def test_a_section_alone_or_nothing_yet_into_a_new_directory(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path, collect: bool
@@ -590,6 +605,7 @@ def test_a_bad_setting_anywhere_in_the_suite_stops_it_before_any_training(
         assert ("enabld" if part == "ablation" else "score_threshhold") in stderr
 
 
+@pytest.mark.slow
 def test_one_process_at_a_time_trains_a_cell(
     benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch
 ) -> None:

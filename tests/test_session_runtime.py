@@ -423,6 +423,7 @@ def test_recordings_of_every_readable_format_version_pass_the_version_check(
     assert session.checkpoint_sha256 == "0" and session.frames == []
 
 
+@pytest.mark.slow
 def test_killed_session_leaves_a_readable_recording(tiny_checkpoint: Path, tmp_path: Path) -> None:
     config = tmp_path / "long.yaml"
     values = session_config(tiny_checkpoint, frames=10).to_dict()

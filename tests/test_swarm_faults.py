@@ -24,6 +24,10 @@ from rsdfm.session.replay import load_checkpoint_of, read_session, replay
 from rsdfm.swarm.network import Arrival, Presence
 from swarm_helpers import alive, observer, save_tiny_checkpoint, session_config, swarm_run, write_session
 
+# Slow tier: a swarm of processes, each importing torch. Its waits are bounded by swarm_helpers.WAIT_S each,
+# and a run has several, hence a timeout above pytest's default.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
 
 def signer_and_seq(envelope: bytes) -> tuple[int, int]:
     """The envelope header's signer (u32 at 8) and seq (u64 at 12)."""

@@ -43,6 +43,10 @@ from swarm_helpers import (
     write_session,
 )
 
+# Slow tier: a swarm of processes, each importing torch. Its waits are bounded by swarm_helpers.WAIT_S each,
+# and a run has several, hence a timeout above pytest's default.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
 UAVS = 3
 FRAMES = 6
 MAX_MESSAGE_BYTES = 1 << 20

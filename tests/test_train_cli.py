@@ -16,6 +16,8 @@ from rsdfm.cli import main
 from rsdfm.models.checkpoint import model_from_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
+#: Bound on the two-process torchrun training (one epoch of the tiny config, on a loaded machine).
+TORCHRUN_TIMEOUT_S = 300
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +53,7 @@ def straight_run(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
     return out
 
 
+@pytest.mark.slow
 def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
     dataset: Path, straight_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -93,6 +96,7 @@ def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
     assert "rsdfm" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_checkpoints_between_epochs_change_nothing(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
     out = tmp_path / "often"
     config = tiny_config(tmp_path, checkpoint_every_steps=1)
@@ -102,6 +106,7 @@ def test_checkpoints_between_epochs_change_nothing(dataset: Path, straight_run: 
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
 
 
+@pytest.mark.slow
 def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
     resumed = tmp_path / "resumed"
     config = tiny_config(tmp_path)
@@ -129,24 +134,25 @@ def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_pat
     assert [int(row["step"]) for row in rows] == sorted(int(row["step"]) for row in rows)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(TORCHRUN_TIMEOUT_S + 60)  # torchrun's own bound below fails first, with its stderr
 def test_runs_unchanged_under_torchrun_with_two_processes(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "ddp"
     env = {
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(REPO / "python"), os.environ.get("PYTHONPATH", "")]),
     }
-    command = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--nproc_per_node",
-        "2",
-        "--master_port",
-        "29571",
-    ]
+    # --standalone: torchrun's rendezvous store listens on localhost:0 and the workers' store is the agent's
+    # own TCPStore, also opened on port 0, so every port is the one the OS gave a socket that stays bound
+    # (no pick-then-bind race with other runs). Only with store sharing disabled would torchrun pick a free
+    # port and let it go before the workers bind it, hence the variable is dropped.
+    env.pop("TORCH_DISABLE_SHARE_RDZV_TCP_STORE", None)
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
     command += ["-m", "rsdfm.cli", "train", "--config", str(tiny_config(tmp_path, epochs=1))]
     command += ["--data", str(dataset), "--out", str(out)]
-    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300, check=False)
+    done = subprocess.run(
+        command, env=env, capture_output=True, text=True, timeout=TORCHRUN_TIMEOUT_S, check=False
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     checkpoint = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert len(checkpoint["rng"]) == 2  # one RNG state per rank, for an exact resume
@@ -177,6 +183,7 @@ def test_user_mistakes_are_one_line_errors(
     assert len(errors) == 5 and all(line.startswith("rsdfm ") and "error" in line for line in errors)
 
 
+@pytest.mark.slow
 def test_export_keeps_only_what_inference_needs(straight_run: Path, tmp_path: Path) -> None:
     source, target = straight_run / "checkpoints" / "last.pt", tmp_path / "small.pt"
     assert (

@@ -121,6 +121,7 @@ def test_the_ground_truth_itself_scores_one_on_every_segmentation_and_prediction
     assert partial.results("long")["seg"]["PQ"] == pytest.approx(expected_pq)
 
 
+@pytest.mark.slow
 def test_the_log_has_a_column_per_term_and_validation_scores_every_task(straight_run: Path) -> None:
     with (straight_run / "log.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -142,6 +143,7 @@ def test_the_log_has_a_column_per_term_and_validation_scores_every_task(straight
             assert 0 <= float(row[f"val_rsdfm_{key}"]) <= 1 and 0 <= float(row[f"val_no_collab_{key}"]) <= 1
 
 
+@pytest.mark.slow
 def test_eval_json_reports_every_task_in_both_ranges_and_modes(
     straight_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -162,6 +164,7 @@ def test_eval_json_reports_every_task_in_both_ranges_and_modes(
     assert all(word in table for word in ("detection", "segmentation", "prediction", "VPQ", "RQ"))
 
 
+@pytest.mark.slow
 def test_resume_of_a_multi_task_run_continues_bit_for_bit(straight_run: Path, tmp_path: Path) -> None:
     resumed = tmp_path / "resumed"
     cut = tasks_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
