@@ -1,19 +1,35 @@
-"""Shared fixtures: a seeded generator, small BEV messages, and a runner for the `rsdfm` command."""
+"""Shared fixtures and helpers: the repository's fixture paths, a seeded generator, small BEV messages, the
+message a UAV sends, run-config files and checkpoints of the small configs, and runners for the `rsdfm`
+command. Test modules import the helpers (``from conftest import TINY_DATA``): pytest puts tests/ on
+sys.path, as it does for model_helpers.py and swarm_helpers.py."""
 
 from __future__ import annotations
 
 import io
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
 
 if TYPE_CHECKING:
+    import torch
+
     from rsdfm.codec import Header
+
+REPO = Path(__file__).resolve().parents[1]
+#: The committed fixtures (the wheel ships the same folder as python/rsdfm/fixtures).
+FIXTURES = REPO / "fixtures"
+#: The tiny simulated dataset that `rsdfm demo` plays and most tests read.
+TINY_DATA = FIXTURES / "airco-tiny"
+#: The checkpoint `rsdfm demo` runs.
+SHIPPED_CHECKPOINT = FIXTURES / "checkpoints" / "rsdfm-cpu.pt"
+#: Golden wire messages and signed envelopes (docs/wire-format.md).
+WIRE_FIXTURES = FIXTURES / "wire"
 
 # A small grid with X ≠ Y and an off-centre origin, so that a swapped axis or sign cannot pass unnoticed.
 SMALL_GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)  # 24 rows × 32 columns
@@ -60,6 +76,69 @@ def _tensors(rng: np.random.Generator, channels: int = 4) -> dict[str, np.ndarra
     high = (rng.standard_normal((channels, 24, 32)).astype(np.float32) * spread + offset).astype(np.float32)
     low = (rng.standard_normal((channels, 6, 8)).astype(np.float32) * spread + offset).astype(np.float32)
     return {"high": high, "low": low}
+
+
+def peer_message(
+    tensors: Mapping[str, np.ndarray],
+    sender: int,
+    pose: Iterable[float],
+    altitude: float,
+    grid: tuple[float, ...],
+    window: int = 1,
+) -> bytes:
+    """The f32 message UAV ``sender`` sends of ``tensors`` (maps [C, Y, X] on ``grid``, or whatever else a
+    method sends) from its ground pose ``(x, y, yaw)`` (world frame, m and rad; floats or 0-d tensors) at
+    ``altitude`` m, seq and stamp 0: what an exchange charges for it is ``len`` of these bytes."""
+    from rsdfm import codec
+
+    header = codec.Header(
+        sender=sender,
+        seq=0,
+        stamp_ns=0,
+        pose=tuple(float(value) for value in pose),
+        altitude=altitude,
+        grid=grid,
+        window=window,
+    )
+    return codec.encode(dict(tensors), header)
+
+
+def f32_message_bytes(shapes: Mapping[str, tuple[int, ...]], grid: tuple[float, ...], window: int = 1) -> int:
+    """Bytes of one f32 message of tensors of these shapes, encoded here from zeros: an f32 message's size
+    depends on no value, neither the tensors' nor the header's."""
+    tensors = {name: np.zeros(shape, np.float32) for name, shape in shapes.items()}
+    return len(peer_message(tensors, 0, (0.0, 0.0, 0.0), 30.0, grid, window))
+
+
+def run_config_file(directory: Path, base: str, name: str = "run", **train: object) -> Path:
+    """``directory/name.yaml``: a run config inheriting the shipped ``base`` one (``tiny``, ``tiny-tasks``),
+    2 epochs unless ``train`` says otherwise, with these train settings."""
+    path = directory / f"{name}.yaml"
+    overrides = ", ".join(f"{k}: {v}" for k, v in {"epochs": 2, **train}.items())
+    path.write_text(f"base: {base}\ntrain: {{{overrides}}}\n")
+    return path
+
+
+def checkpoint_weights(checkpoint: Path) -> dict[str, torch.Tensor]:
+    """The model's state dict in a checkpoint file."""
+    import torch
+
+    return torch.load(checkpoint, map_location="cpu", weights_only=True)["model"]
+
+
+def save_untrained_checkpoint(path: Path, config_name: str = "tiny") -> Path:
+    """The model of the shipped ``config_name`` config, its weights drawn after ``torch.manual_seed(0)``,
+    saved at ``path`` as a checkpoint (a checkpoint alone rebuilds its model)."""
+    import torch
+
+    from rsdfm.config import load_config
+    from rsdfm.models import build_model
+    from rsdfm.models.checkpoint import save_checkpoint
+
+    config = load_config(config_name)
+    torch.manual_seed(0)
+    save_checkpoint(path, build_model(config).eval(), config)
+    return path
 
 
 @pytest.fixture

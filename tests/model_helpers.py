@@ -1,13 +1,18 @@
-"""Synthetic camera rigs for the model tests: UAVs around a shared area, each looking at a ground point."""
+"""Synthetic camera rigs for the model tests: UAVs around a shared area, each looking at a ground point,
+and a frame of random images from such a rig."""
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from rsdfm.geometry import ground_pose_from_camera
+
+if TYPE_CHECKING:
+    from rsdfm.config import RunConfig
 
 
 def look_at(camera: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -57,3 +62,15 @@ def uav_rig(
         "altitude": torch.tensor(heights, dtype=torch.float32),
         "look_at": torch.tensor(np.stack(targets), dtype=torch.float64),
     }
+
+
+def frame(config: RunConfig, altitudes: tuple[float, ...] = (30.0, 50.0, 70.0), seed: int = 0) -> tuple:
+    """One frame of N UAVs: ``(images [1, N, 3, H, W], intrinsics, cam_to_world, ground_pose)`` and
+    ``altitude [1, N]``."""
+    enc = config.model.encoder
+    rig = uav_rig(enc.image_width, enc.image_height, altitudes=altitudes, seed=seed)
+    images = torch.rand(
+        1, len(altitudes), 3, enc.image_height, enc.image_width, generator=torch.Generator().manual_seed(seed)
+    )
+    inputs = (images, *(rig[k][None] for k in ("intrinsics", "cam_to_world", "ground_pose")))
+    return inputs, rig["altitude"][None]

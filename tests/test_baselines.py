@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from model_helpers import uav_rig
-from rsdfm import codec
+from conftest import SHIPPED_CHECKPOINT, f32_message_bytes, peer_message
+from model_helpers import frame
 from rsdfm.baselines import register_baselines
 from rsdfm.config import RunConfig, config_from_dict, load_config
 from rsdfm.errors import UsageError
@@ -25,7 +25,6 @@ from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler
 
 BASELINES = ("v2vnet", "v2xvit", "when2com", "who2com")
-SHIPPED = Path(__file__).resolve().parents[1] / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -37,30 +36,9 @@ def tiny(collaboration: str, *overrides: str) -> RunConfig:
     return load_config("tiny", (f"model.collaboration={collaboration}", *overrides))
 
 
-def frame(config: RunConfig, altitudes: tuple[float, ...] = (30.0, 50.0, 70.0), seed: int = 0) -> tuple:
-    """One frame of N UAVs: ``(images [1, N, 3, H, W], intrinsics, cam_to_world, ground_pose)`` and
-    ``altitude [1, N]``."""
-    enc = config.model.encoder
-    rig = uav_rig(enc.image_width, enc.image_height, altitudes=altitudes, seed=seed)
-    images = torch.rand(
-        1, len(altitudes), 3, enc.image_height, enc.image_width, generator=torch.Generator().manual_seed(seed)
-    )
-    inputs = (images, *(rig[k][None] for k in ("intrinsics", "cam_to_world", "ground_pose")))
-    return inputs, rig["altitude"][None]
-
-
 def model_of(config: RunConfig, seed: int = 0) -> torch.nn.Module:
     torch.manual_seed(seed)
     return build_model(config).eval()
-
-
-def message_size(name: str, shape: tuple[int, ...], grid: tuple[float, ...]) -> int:
-    """Bytes of one f32 message of one tensor: encoded here, from zeros (the f32 size does not depend
-    on the values, nor on the header's values)."""
-    header = codec.Header(
-        sender=0, seq=0, stamp_ns=0, pose=(0.0, 0.0, 0.0), altitude=30.0, grid=grid, window=1
-    )
-    return len(codec.encode({name: np.zeros(shape, np.float32)}, header))
 
 
 def off_diagonal(uavs: int) -> torch.Tensor:
@@ -115,7 +93,7 @@ def test_v2vnet_sends_one_full_state_map_per_round_on_every_link() -> None:
         with torch.no_grad():
             model(*inputs, modes=("rsdfm",), exchange=exchange)
         charged[rounds] = exchange.link_bytes[0]
-        full = message_size("full", (config.model.channels, *model.grid.shape), model.grid.as_tuple())
+        full = f32_message_bytes({"full": (config.model.channels, *model.grid.shape)}, model.grid.as_tuple())
         torch.testing.assert_close(charged[rounds], rounds * full * off_diagonal(3).long())
         assert exchange.bytes_per_link == rounds * full
     torch.testing.assert_close(charged[3], 3 * charged[1])
@@ -135,17 +113,11 @@ def test_v2xvit_one_uav_at_a_time_through_its_encoded_messages_is_the_batched_pa
             bev = model.encode_view(images[:, i], intrinsics[:, i], cam_to_world[:, i], ground_pose[:, i])
             sent = model.compress(bev)
             assert set(sent) == {"full"} and sent["full"].shape == (1, 8, *model.grid.shape)  # C / 2
-            header = codec.Header(
-                sender=i,
-                seq=0,
-                stamp_ns=0,
-                pose=ground_pose[0, i].double().tolist(),
-                altitude=float(altitude[0, i]),
-                grid=model.grid.as_tuple(),
-                window=1,
-            )
+            full = {"full": sent["full"][0].numpy()}
             bevs.append(bev)
-            messages.append(codec.encode({"full": sent["full"][0].numpy()}, header))
+            messages.append(
+                peer_message(full, i, ground_pose[0, i], float(altitude[0, i]), model.grid.as_tuple())
+            )
         for ego in range(3):
             pose = ground_pose[0, ego].double().tolist()
             received = [receive(messages[(ego + shift) % 3], pose) for shift in (1, 2)]
@@ -186,10 +158,10 @@ def handshake_sizes(
 ) -> dict:
     handshake = getattr(config.model, section)
     return {
-        "query": message_size("query", (handshake.query_size, 1, 1), grid),
-        "key": message_size("key", (handshake.key_size, 1, 1), grid),
-        "request": message_size("request", (1, 1, 1), grid),
-        "full": message_size("full", (config.model.channels, *grid_shape), grid),
+        "query": f32_message_bytes({"query": (handshake.query_size, 1, 1)}, grid),
+        "key": f32_message_bytes({"key": (handshake.key_size, 1, 1)}, grid),
+        "request": f32_message_bytes({"request": (1, 1, 1)}, grid),
+        "full": f32_message_bytes({"full": (config.model.channels, *grid_shape)}, grid),
     }
 
 
@@ -279,7 +251,7 @@ def test_unicast_encodes_and_charges_only_the_links_it_names(rng: np.random.Gene
     exchange = CrateExchange(torch.tensor([[30.0, 50.0, 70.0]]))
     inbox = exchange({"full": maps}, pose, grid, 1, receivers=receivers)
     received = inbox.messages
-    size = message_size("full", (2, rows, cols), grid.as_tuple())
+    size = f32_message_bytes({"full": (2, rows, cols)}, grid.as_tuple())
     assert exchange.message_bytes == [size]
     expected = torch.zeros(3, 3, dtype=torch.int64)
     expected[2, 0] = size
@@ -335,10 +307,10 @@ def test_two_steps_of_rsdfm_train_on_a_baseline_config_and_its_eval(tmp_path: Pa
 def test_the_shipped_checkpoint_gives_what_its_saved_modules_composed_by_hand_give() -> None:
     """RS-DFM's exchange as it was before the seam, from the checkpoint's own HLFDC, upsampler and fusion
     weights (saved under their old names), against the model the checkpoint rebuilds now."""
-    saved = torch.load(SHIPPED, map_location="cpu", weights_only=True)
+    saved = torch.load(SHIPPED_CHECKPOINT, map_location="cpu", weights_only=True)
     config = config_from_dict(saved["config"])
     assert config.model.collaboration == "rsdfm" and config.model.hlfdc.ego_candidate == "bev"
-    model, _, _ = model_from_checkpoint(SHIPPED)
+    model, _, _ = model_from_checkpoint(SHIPPED_CHECKPOINT)
     model.eval()
     weights = {name: value.float() for name, value in saved["model"].items()}
 

@@ -8,8 +8,8 @@ import statistics
 from pathlib import Path
 
 import pytest
-import torch
 
+from conftest import save_untrained_checkpoint
 from rsdfm.bench import session
 from rsdfm.bench.session import StageClock
 
@@ -74,14 +74,7 @@ def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) ->
 
 
 def test_a_model_with_segmentation_and_prediction_heads_times_them_too(run_rsdfm, tmp_path: Path) -> None:
-    from rsdfm.config import load_config
-    from rsdfm.models import build_model
-    from rsdfm.models.checkpoint import save_checkpoint
-
-    config = load_config("tiny-tasks")
-    torch.manual_seed(0)
-    checkpoint = tmp_path / "tiny-tasks.pt"
-    save_checkpoint(checkpoint, build_model(config).eval(), config)
+    checkpoint = save_untrained_checkpoint(tmp_path / "tiny-tasks.pt", "tiny-tasks")
     results = bench(run_rsdfm, tmp_path / "bench.json", "--checkpoint", checkpoint, "--frames", "1")
     assert set(results["stages"]) == DETECTION_STAGES | TASK_STAGES
     assert results["workload"]["tasks"] == ["det", "seg", "pred"]

@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
+from conftest import TINY_DATA
 
 
 def test_the_variants_are_timed_side_by_side_against_the_first(run_rsdfm, tmp_path: Path) -> None:
     out = tmp_path / "step.json"
-    args = ("bench", "step", "--config", "tiny-tasks", "--data", FIXTURE, "--steps", 2, "--rounds", 1)
+    args = ("bench", "step", "--config", "tiny-tasks", "--data", TINY_DATA, "--steps", 2, "--rounds", 1)
     result = run_rsdfm(*args, "--json", out)
     assert result.returncode == 0, result.stderr
     results = json.loads(out.read_text())

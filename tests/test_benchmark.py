@@ -19,11 +19,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import yaml
 
-from rsdfm import codec
+from conftest import TINY_DATA, f32_message_bytes
 from rsdfm.benchmark import cells
 from rsdfm.benchmark.cells import identity_key, make_cell
 from rsdfm.benchmark.runner import PARTS, mean_metrics, merge, summary_of
@@ -31,13 +30,12 @@ from rsdfm.benchmark.suite import load_suite
 from rsdfm.config import config_from_dict, load_config
 from rsdfm.files import exclusive
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 #: Where a cell of the suite below keeps its evaluations: the val split, bounded to one sample.
 EVALUATIONS = "val-1"
 SUITE = {
     "name": "test",
     "config": "tiny-tasks",
-    "data": str(FIXTURE),
+    "data": str(TINY_DATA),
     "set": {"train.max_steps": 1, "train.val_max_batches": 1},
     "eval_max_batches": 1,
     "seeds": [0],
@@ -52,14 +50,6 @@ SUITE = {
     "wire": [{"quant": "f32"}, {"quant": "int8", "zstd_level": 3}],
     "sweeps": {"rsdfm": {"model.head.score_threshold": [0.05, 0.5]}},
 }
-
-
-def f32_message_bytes(shapes: dict[str, tuple[int, ...]], grid: tuple[float, ...], window: int) -> int:
-    """Bytes of one f32 message of these tensors, encoded here (an f32 size depends on no value)."""
-    header = codec.Header(
-        sender=0, seq=0, stamp_ns=0, pose=(0.0, 0.0, 0.0), altitude=30.0, grid=grid, window=window
-    )
-    return len(codec.encode({name: np.zeros(shape, np.float32) for name, shape in shapes.items()}, header))
 
 
 @pytest.fixture(scope="module")
@@ -209,7 +199,9 @@ def read_back_untrained(
 
     monkeypatch.setattr(cells, "_train", no_training)
     monkeypatch.setattr(cells, "_evaluate", no_training)
-    return cells.run_cell(cells.Cell(config_from_dict(cell_config)), FIXTURE, out, SUITE["eval_max_batches"])
+    return cells.run_cell(
+        cells.Cell(config_from_dict(cell_config)), TINY_DATA, out, SUITE["eval_max_batches"]
+    )
 
 
 @pytest.mark.slow
@@ -242,10 +234,10 @@ def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_mov
     out, document = benchmarked
     key = document["methods"]["rsdfm"]["runs"][0]["cell"]  # evaluated with every wire and sweep value
     identity = json.loads((out / "cells" / key / "cell.json").read_text())
-    splits = hashlib.sha256((FIXTURE / "splits.json").read_bytes()).hexdigest()
+    splits = hashlib.sha256((TINY_DATA / "splits.json").read_bytes()).hexdigest()
     older = {
         "config": identity["config"],
-        "data": {"name": FIXTURE.name, "splits_sha256": splits},
+        "data": {"name": TINY_DATA.name, "splits_sha256": splits},
         "eval": {"split": "val", "max_batches": old_bound},
     }
     moved = tmp_path / "cells"
@@ -256,7 +248,7 @@ def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_mov
     (old_cell / EVALUATIONS).rename(old_cell / f"val-{old_bound}")
     for name in evaluations[1:]:
         (old_cell / f"val-{old_bound}" / name).rename(old_cell / name)
-    adopted = cells.adopt_upgraded_cell(moved, identity, FIXTURE, SUITE["eval_max_batches"])
+    adopted = cells.adopt_upgraded_cell(moved, identity, TINY_DATA, SUITE["eval_max_batches"])
     assert adopted == moved / key and [path.name for path in moved.iterdir()] == [key]
     assert sorted(path.name for path in (adopted / f"val-{old_bound}").iterdir()) == evaluations
     assert not list(adopted.glob("eval-*.json"))
@@ -276,9 +268,9 @@ def test_a_cell_keyed_before_the_tables_digest_is_not_taken_for_another_dataset(
     out, document = benchmarked
     key = document["methods"]["v2vnet"]["runs"][0]["cell"]
     identity = json.loads((out / "cells" / key / "cell.json").read_text())
-    data = tmp_path / FIXTURE.name
-    shutil.copytree(FIXTURE / "v1.0-trainval", data / "v1.0-trainval")
-    shutil.copy(FIXTURE / "splits.json", data / "splits.json")
+    data = tmp_path / TINY_DATA.name
+    shutil.copytree(TINY_DATA / "v1.0-trainval", data / "v1.0-trainval")
+    shutil.copy(TINY_DATA / "splits.json", data / "splits.json")
     splits = hashlib.sha256((data / "splits.json").read_bytes()).hexdigest()
     older = {"config": identity["config"], "data": {"name": data.name, "splits_sha256": splits}}
     identity = {**identity, "data": cells.data_identity(data)}
@@ -299,10 +291,10 @@ def test_a_cell_keyed_before_the_tables_digest_is_not_taken_for_another_dataset(
 def test_a_dataset_rewritten_at_the_same_path_is_another_cell(suite_file: Path, tmp_path: Path) -> None:
     """The key follows the dataset's tables, not only its folder's name and split file."""
     suite = load_suite(str(suite_file))
-    copy = tmp_path / FIXTURE.name
-    shutil.copytree(FIXTURE / "v1.0-trainval", copy / "v1.0-trainval")
-    shutil.copy(FIXTURE / "splits.json", copy / "splits.json")
-    base = make_cell(suite, {}, 0).key(FIXTURE)
+    copy = tmp_path / TINY_DATA.name
+    shutil.copytree(TINY_DATA / "v1.0-trainval", copy / "v1.0-trainval")
+    shutil.copy(TINY_DATA / "splits.json", copy / "splits.json")
+    base = make_cell(suite, {}, 0).key(TINY_DATA)
     assert make_cell(suite, {}, 0).key(copy) == base
     poses = copy / "v1.0-trainval" / "ego_pose.json"
     table = json.loads(poses.read_text())
@@ -322,7 +314,7 @@ def test_another_evaluation_bound_evaluates_a_cell_again_without_training_it(
     shutil.copytree(out / "cells" / key, cell)
     trained = {name: (cell / name).read_bytes() for name in ("checkpoints/last.pt", "log.csv")}
     config = json.loads((cell / "cell.json").read_text())["config"]
-    results = cells.run_cell(cells.Cell(config_from_dict(config)), FIXTURE, part, 2, progress=False)
+    results = cells.run_cell(cells.Cell(config_from_dict(config)), TINY_DATA, part, 2, progress=False)
     assert {name: (cell / name).read_bytes() for name in trained} == trained
     assert results["f32"] == json.loads((cell / "val-2" / "eval-f32.json").read_text())
     assert (cell / EVALUATIONS / "eval-f32.json").is_file()
@@ -442,8 +434,8 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     assert result.returncode == 0, result.stderr.decode()
     assert json.loads((part / "benchmark.json").read_text()) == document
     loaded = load_suite(str(tmp_path / "suite.yaml"))
-    unfinished = make_cell(loaded, suite["methods"]["v2vnet"]["set"], 1).key(FIXTURE)
-    unevaluated = make_cell(loaded, {}, 0).key(FIXTURE)
+    unfinished = make_cell(loaded, suite["methods"]["v2vnet"]["set"], 1).key(TINY_DATA)
+    unevaluated = make_cell(loaded, {}, 0).key(TINY_DATA)
     assert result.stderr.decode().splitlines() == [
         f"rsdfm benchmark: warning: not finished, left out: v2vnet seed 1 (cell {unfinished})",
         f"rsdfm benchmark: warning: not finished, left out: wire f16 seed 0 (cell {unevaluated})",
@@ -489,13 +481,13 @@ def test_the_mean_over_seeds() -> None:
 
 def test_a_cell_key_follows_its_config_and_seed(suite_file: Path) -> None:
     suite = load_suite(str(suite_file))
-    base = make_cell(suite, {}, 0).key(FIXTURE)
-    assert make_cell(suite, {}, 0).key(FIXTURE) == base
-    assert make_cell(suite, {}, 1).key(FIXTURE) != base
-    assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(FIXTURE) != base
+    base = make_cell(suite, {}, 0).key(TINY_DATA)
+    assert make_cell(suite, {}, 0).key(TINY_DATA) == base
+    assert make_cell(suite, {}, 1).key(TINY_DATA) != base
+    assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(TINY_DATA) != base
     # How many threads train it decides its speed, not its result.
-    assert make_cell(suite, {}, 0, threads=2).key(FIXTURE) == base
-    assert make_cell(suite, {"train.num_threads": 3}, 0).key(FIXTURE) == base
+    assert make_cell(suite, {}, 0, threads=2).key(TINY_DATA) == base
+    assert make_cell(suite, {"train.num_threads": 3}, 0).key(TINY_DATA) == base
 
 
 @pytest.mark.parametrize(
@@ -625,7 +617,7 @@ def test_one_process_at_a_time_trains_a_cell(
     with exclusive(cell / ".lock"):
         waiting = threading.Thread(
             target=lambda: results.append(
-                cells.run_cell(cells.Cell(config_from_dict(identity["config"])), FIXTURE, tmp_path, 1)
+                cells.run_cell(cells.Cell(config_from_dict(identity["config"])), TINY_DATA, tmp_path, 1)
             )
         )
         waiting.start()

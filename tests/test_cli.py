@@ -11,12 +11,9 @@ from pathlib import Path
 import pytest
 
 import rsdfm
+from conftest import SHIPPED_CHECKPOINT, TINY_DATA, WIRE_FIXTURES
 from rsdfm.cli import build_parser
 from rsdfm.commandline import threads_or_available, write_json
-
-REPO = Path(__file__).resolve().parents[1]
-CHECKPOINT = REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
-FIXTURE = REPO / "fixtures" / "airco-tiny"
 
 
 def test_version(run_rsdfm) -> None:
@@ -32,7 +29,16 @@ def test_the_parser_builds_where_the_os_cannot_tell_the_cpu_affinity(monkeypatch
 
 
 def test_eval_json_to_stdout_carries_the_json_alone(run_rsdfm) -> None:
-    args = ("eval", "--checkpoint", CHECKPOINT, "--data", FIXTURE, "--max-samples", "1", "--no-timing")
+    args = (
+        "eval",
+        "--checkpoint",
+        SHIPPED_CHECKPOINT,
+        "--data",
+        TINY_DATA,
+        "--max-samples",
+        "1",
+        "--no-timing",
+    )
     result = run_rsdfm(*args, "--json", "-")
     assert result.returncode == 0, result.stderr.decode()
     document = json.loads(result.stdout)  # the table went to stderr
@@ -43,7 +49,7 @@ def test_eval_json_to_stdout_carries_the_json_alone(run_rsdfm) -> None:
 
 
 def test_config_overrides_reach_the_run_and_bad_ones_are_usage_errors(run_rsdfm, tmp_path: Path) -> None:
-    common = ("train", "--config", "tiny", "--data", FIXTURE, "--out", tmp_path / "run")
+    common = ("train", "--config", "tiny", "--data", TINY_DATA, "--out", tmp_path / "run")
     result = run_rsdfm(*common, "--set", "model.hlfdc.windw=8")
     assert result.returncode == 2 and b"model.hlfdc.windw" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
@@ -70,7 +76,7 @@ def test_a_failed_write_keeps_the_file_that_was_there(tmp_path: Path) -> None:
 def test_a_closed_pipe_is_not_an_error() -> None:
     # The reader goes away before the command writes (as `| head -c1` does once it has its byte).
     process = subprocess.Popen(
-        [sys.executable, "-m", "rsdfm.cli", "decode", str(REPO / "fixtures" / "wire" / "f32.bin"), "-o", "-"],
+        [sys.executable, "-m", "rsdfm.cli", "decode", str(WIRE_FIXTURES / "f32.bin"), "-o", "-"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import WIRE_FIXTURES
 from rsdfm import codec
 
 
@@ -114,7 +115,7 @@ def test_inspect_recording_json_complete_and_truncated(run_rsdfm, tmp_path: Path
     assert b"TRUNCATED" in result.stdout
 
 
-SIGNED = Path(__file__).resolve().parents[1] / "fixtures" / "wire" / "signed"
+SIGNED = WIRE_FIXTURES / "signed"
 
 
 @pytest.mark.parametrize("verify", [False, True])

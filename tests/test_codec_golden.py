@@ -7,17 +7,16 @@ independent numpy encoder to the committed bytes.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from conftest import WIRE_FIXTURES
 from rsdfm import codec
 from rsdfm.bench.codec import numpy_encode
 
-WIRE = Path(__file__).resolve().parent.parent / "fixtures" / "wire"
-MANIFEST = json.loads((WIRE / "manifest.json").read_text())
+MANIFEST = json.loads((WIRE_FIXTURES / "manifest.json").read_text())
 
 
 def manifest_header() -> codec.Header:
@@ -26,13 +25,14 @@ def manifest_header() -> codec.Header:
 
 def inputs() -> dict[str, np.ndarray]:
     return {
-        name: np.load(WIRE / MANIFEST["inputs"].replace("<tensor>", name)) for name in MANIFEST["tensors"]
+        name: np.load(WIRE_FIXTURES / MANIFEST["inputs"].replace("<tensor>", name))
+        for name in MANIFEST["tensors"]
     }
 
 
 @pytest.mark.parametrize("vector", MANIFEST["vectors"], ids=lambda v: v["file"])
 def test_golden_vector_decodes_to_its_arrays(vector: dict[str, Any]) -> None:
-    data = (WIRE / vector["file"]).read_bytes()
+    data = (WIRE_FIXTURES / vector["file"]).read_bytes()
     message = codec.decode(data)
     # Version-1 messages, still written as such by a version-2 encoder (wire-format.md §10).
     assert message.version == MANIFEST["format_version"] == codec.MIN_FORMAT_VERSION
@@ -41,21 +41,23 @@ def test_golden_vector_decodes_to_its_arrays(vector: dict[str, Any]) -> None:
     assert message.header.as_dict() == expected
     stem = vector["file"].removesuffix(".bin")
     for name in MANIFEST["tensors"]:
-        expected = np.load(WIRE / MANIFEST["decoded"].replace("<stem>", stem).replace("<tensor>", name))
+        expected = np.load(
+            WIRE_FIXTURES / MANIFEST["decoded"].replace("<stem>", stem).replace("<tensor>", name)
+        )
         assert np.array_equal(message.tensors[name], expected), name
     assert {spec[1] for spec in message.tensor_specs} == {vector["quant"]}
 
 
 @pytest.mark.parametrize("vector", MANIFEST["vectors"], ids=lambda v: v["file"])
 def test_golden_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> None:
-    data = (WIRE / vector["file"]).read_bytes()
+    data = (WIRE_FIXTURES / vector["file"]).read_bytes()
     header = manifest_header()
     assert codec.encode(inputs(), header, quant=vector["quant"], zstd_level=vector["zstd_level"]) == data
     if vector["zstd_level"] == 0:
         assert numpy_encode(inputs(), header, quant=vector["quant"]) == data
 
 
-KINDS = WIRE / "kinds"
+KINDS = WIRE_FIXTURES / "kinds"
 KINDS_MANIFEST = json.loads((KINDS / "manifest.json").read_text())
 NUMPY_DTYPES = {"f32": np.float32, "f16": np.float32, "int8": np.float32, "u8": np.uint8, "u32": np.uint32}
 

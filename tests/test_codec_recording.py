@@ -13,15 +13,15 @@ import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
+from conftest import REPO
 from rsdfm import codec
 
 GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)
 SENDERS = (0, 1, 5)
 METADATA = {"config": json.dumps({"uavs": 3, "grid": list(GRID)}), "seed": "7"}
 POSE_SCHEMA = json.dumps({"type": "object", "properties": {"x": {"type": "number"}}})
-ROOT = Path(__file__).resolve().parents[1]
-SPEC = ROOT / "docs" / "wire-format.md"
-CRATE_SPEC = ROOT / "crates" / "rsdfm-codec" / "wire-format.md"  # what the crate ships and embeds
+SPEC = REPO / "docs" / "wire-format.md"
+CRATE_SPEC = REPO / "crates" / "rsdfm-codec" / "wire-format.md"  # what the crate ships and embeds
 
 
 def write_session(

@@ -10,17 +10,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import TINY_DATA
 from rsdfm.data import AirCoDataset, DataConfig
 from rsdfm.data.stats import dataset_statistics
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 RENAMED = {"UAV_1": "UAV_1_1", "UAV_2": "UAV_1_2", "UAV_3": "UAV_1_3", "UAV_4": "UAV_2", "UAV_5": "UAV_3"}
 
 
 @pytest.fixture(scope="module")
 def aircopred_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("aircopred")
-    tables = {p.stem: json.loads(p.read_text()) for p in (FIXTURE / "v1.0-trainval").glob("*.json")}
+    tables = {p.stem: json.loads(p.read_text()) for p in (TINY_DATA / "v1.0-trainval").glob("*.json")}
     for row in tables["sample_annotation"]:
         for extra in ("velocity", "num_views_visible", "view_visibility"):
             del row[extra]
@@ -57,7 +57,7 @@ def aircopred_root(tmp_path_factory) -> Path:
     (root / "v1.0-trainval").mkdir()
     for name, rows in tables.items():
         (root / "v1.0-trainval" / f"{name}.json").write_text(json.dumps(rows))
-    shutil.copytree(FIXTURE / "samples", root / "samples")
+    shutil.copytree(TINY_DATA / "samples", root / "samples")
     return root
 
 
@@ -69,7 +69,7 @@ def test_cameras_are_read_in_natural_order_and_lidar_is_ignored(aircopred_root: 
 
 def test_missing_fields_fall_back_to_finite_differences_and_projection(aircopred_root: Path) -> None:
     config = DataConfig(min_views_visible=0)
-    ours = AirCoDataset(FIXTURE, "all", config)
+    ours = AirCoDataset(TINY_DATA, "all", config)
     theirs = AirCoDataset(aircopred_root, "all", config)
     i = len(ours) // 2
     a, b = ours[i], theirs[i]

@@ -12,26 +12,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import TINY_DATA
 from rsdfm.data import AirCoDataset
 from rsdfm.data.tables import NuScenesTables
 from rsdfm.errors import InputError
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
-
 
 @pytest.fixture(scope="module")
 def tables() -> NuScenesTables:
-    return NuScenesTables(FIXTURE)
+    return NuScenesTables(TINY_DATA)
 
 
 @pytest.fixture
 def broken(tmp_path: Path) -> Path:
     """A copy of the fixture's tables with the images linked, to break in place."""
     root = tmp_path / "airco"
-    shutil.copytree(FIXTURE / "v1.0-trainval", root / "v1.0-trainval")
-    shutil.copy(FIXTURE / "splits.json", root / "splits.json")
+    shutil.copytree(TINY_DATA / "v1.0-trainval", root / "v1.0-trainval")
+    shutil.copy(TINY_DATA / "splits.json", root / "splits.json")
     (root / "samples").mkdir()
-    for camera in (FIXTURE / "samples").iterdir():
+    for camera in (TINY_DATA / "samples").iterdir():
         (root / "samples" / camera.name).mkdir()
         for image in camera.iterdir():
             (root / "samples" / camera.name / image.name).symlink_to(image)
@@ -39,7 +38,7 @@ def broken(tmp_path: Path) -> Path:
 
 
 def test_fixture_loads_and_splits_partition_the_scenes(tables: NuScenesTables) -> None:
-    train, val = AirCoDataset(FIXTURE, "train"), AirCoDataset(FIXTURE, "val")
+    train, val = AirCoDataset(TINY_DATA, "train"), AirCoDataset(TINY_DATA, "val")
     assert len(train) + len(val) == len(tables.tables["sample"])
     assert {s.name for s in train.scenes}.isdisjoint({s.name for s in val.scenes})
 

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_DATA
 from rsdfm.config import load_config
 from rsdfm.data import (
     TASKS,
@@ -24,7 +24,6 @@ from rsdfm.data.targets import backward_flow, rasterise_boxes
 from rsdfm.errors import InputError, UsageError
 from rsdfm.geometry import BevGrid, box_corners_xy, world_to_ground_points
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 GRID = BevGrid(-6.0, 6.0, -3.0, 9.0, 1.0)  # X ≠ Y origin, so swapped axes fail
 
 
@@ -76,7 +75,7 @@ def test_box_corners_are_counter_clockwise_from_front_left_with_length_along_the
 
 @pytest.fixture(scope="module")
 def sample() -> Sample:
-    dataset = AirCoDataset(FIXTURE, "train", tasks=TASKS)
+    dataset = AirCoDataset(TINY_DATA, "train", tasks=TASKS)
     return dataset[len(dataset) // 2]
 
 
@@ -152,7 +151,7 @@ def test_backward_flow_is_unknown_on_an_instance_new_at_t() -> None:
 
 
 def test_a_window_past_the_scenes_ends_is_marked_invalid_and_empty() -> None:
-    dataset = AirCoDataset(FIXTURE, "val", tasks=("det", "pred"))
+    dataset = AirCoDataset(TINY_DATA, "val", tasks=("det", "pred"))
     last_of_first_scene = max(k for k, (s, _) in enumerate(dataset.index) if s == 0)
     for index, valid in (
         (0, [False, False, True, True, True, True, True]),
@@ -170,7 +169,7 @@ def test_a_window_past_the_scenes_ends_is_marked_invalid_and_empty() -> None:
 def test_a_sample_holds_the_targets_of_its_tasks_only(tasks: tuple[str, ...]) -> None:
     config = DataConfig()
     grid = GridConfig(half_extent=30.0, resolution=2.0, short_half_extent=15.0)  # 30 × 30
-    sample = AirCoDataset(FIXTURE, "val", config, grid=grid, image_size=(64, 36), tasks=tasks)[3]
+    sample = AirCoDataset(TINY_DATA, "val", config, grid=grid, image_size=(64, 36), tasks=tasks)[3]
     n, m = 5, len(sample.boxes)
     expected_camera = {
         "images": ((n, 3, 36, 64), torch.float32),
@@ -214,8 +213,8 @@ def test_a_sample_holds_the_targets_of_its_tasks_only(tasks: tuple[str, ...]) ->
 def test_segmentation_targets_do_not_depend_on_prediction_being_on() -> None:
     """Segmentation alone rasterises the present frame only; its maps are those of the full window's
     present step (instance ids may be numbered differently: they are sample-local)."""
-    alone = AirCoDataset(FIXTURE, "val", tasks=("det", "seg"))[4]
-    both = AirCoDataset(FIXTURE, "val", tasks=("det", "seg", "pred"))[4]
+    alone = AirCoDataset(TINY_DATA, "val", tasks=("det", "seg"))[4]
+    both = AirCoDataset(TINY_DATA, "val", tasks=("det", "seg", "pred"))[4]
     assert alone.segmentation is not None and both.segmentation is not None
     for name in ("semantic", "centerness", "offset"):
         assert torch.equal(getattr(alone.segmentation, name), getattr(both.segmentation, name)), name
@@ -228,25 +227,25 @@ def test_segmentation_targets_do_not_depend_on_prediction_being_on() -> None:
 
 def test_unknown_tasks_are_rejected() -> None:
     with pytest.raises(UsageError, match="unknown task 'segm'"):
-        AirCoDataset(FIXTURE, "val", tasks=("det", "segm"))  # type: ignore[arg-type]
+        AirCoDataset(TINY_DATA, "val", tasks=("det", "segm"))  # type: ignore[arg-type]
 
 
 def test_make_dataset_follows_the_run_config() -> None:
     config = load_config("tiny", overrides=("model.tasks=[det, seg]",))
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     sample = dataset[0]
     assert sample.images.shape[-2:] == (64, 112)  # the encoder's image size
     assert sample.segmentation is not None and sample.segmentation.instance.shape[-2:] == (30, 30)
     assert sample.prediction is None
     with pytest.raises(InputError, match="does not exist"):
-        make_dataset(config, FIXTURE / "nowhere", "val")
+        make_dataset(config, TINY_DATA / "nowhere", "val")
 
 
 def test_resizing_scales_intrinsics_and_crops_consistently() -> None:
     config = DataConfig(min_views_visible=0)
-    full = AirCoDataset(FIXTURE, "val", config)[0]
-    half = AirCoDataset(FIXTURE, "val", config, image_size=(176, 99))[0]
-    square = AirCoDataset(FIXTURE, "val", config, image_size=(120, 120))[0]
+    full = AirCoDataset(TINY_DATA, "val", config)[0]
+    half = AirCoDataset(TINY_DATA, "val", config, image_size=(176, 99))[0]
+    square = AirCoDataset(TINY_DATA, "val", config, image_size=(120, 120))[0]
     assert half.images.shape == (5, 3, 99, 176) and square.images.shape == (5, 3, 120, 120)
     np.testing.assert_allclose(half.intrinsics[:, :2].numpy(), full.intrinsics[:, :2].numpy() / 2, rtol=1e-6)
     # A pixel of the stored image lands where the cropped K says: u' = s u − left.
@@ -258,7 +257,7 @@ def test_resizing_scales_intrinsics_and_crops_consistently() -> None:
 
 
 def test_collate_stacks_tensors_and_targets_and_lists_boxes() -> None:
-    dataset = AirCoDataset(FIXTURE, "val", tasks=TASKS)
+    dataset = AirCoDataset(TINY_DATA, "val", tasks=TASKS)
     first, second = dataset[0], dataset[1]
     batch = collate([first, second])
     assert batch.images.shape[:2] == (2, 5) and torch.equal(batch.images[1], second.images)
@@ -273,6 +272,6 @@ def test_collate_stacks_tensors_and_targets_and_lists_boxes() -> None:
     assert torch.equal(batch.box_instance[0], first.box_instance)
     assert batch.sample_token == [first.sample_token, second.sample_token]
     assert batch.timestamp_us == [first.timestamp_us, second.timestamp_us]
-    detection_only = collate([AirCoDataset(FIXTURE, "val")[0]])
+    detection_only = collate([AirCoDataset(TINY_DATA, "val")[0]])
     assert detection_only.segmentation is None and detection_only.prediction is None
     assert detection_only.box_instance is None and detection_only.images.shape[0] == 1

@@ -6,13 +6,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rsdfm import codec
+from conftest import peer_message
+from model_helpers import frame
 from rsdfm.baselines import register_baselines
 from rsdfm.baselines.early import jpeg_decode, jpeg_encode
 from rsdfm.config import load_config
 from rsdfm.models import build_model
 from rsdfm.models.exchange import CrateExchange
-from test_baselines import frame
 
 
 @pytest.fixture(scope="module")
@@ -44,21 +44,14 @@ def test_every_byte_is_the_encoded_image_and_camera(early: tuple) -> None:
     images, intrinsics, cam_to_world, ground_pose = inputs
     uavs = images.shape[1]
     for i, size in enumerate(exchange.message_bytes):
-        header = codec.Header(
-            sender=i,
-            seq=0,
-            stamp_ns=0,
-            pose=tuple(ground_pose[0, i].double().tolist()),
-            altitude=float(altitude[0, i]),
-            grid=model.grid.as_tuple(),
-            window=1,
-        )
         tensors = {
             "image": jpeg_encode(images[0, i]).numpy(),
             "intrinsics": intrinsics[0, i].numpy(),
             "cam_to_world": cam_to_world[0, i].numpy(),
         }
-        assert size == len(codec.encode(tensors, header))
+        assert size == len(
+            peer_message(tensors, i, ground_pose[0, i], float(altitude[0, i]), model.grid.as_tuple())
+        )
     assert len(exchange.message_bytes) == uavs
     assert int(exchange.link_bytes.sum()) == (uavs - 1) * sum(exchange.message_bytes)
 

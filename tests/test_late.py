@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from rsdfm import codec
+from conftest import TINY_DATA, peer_message
 from rsdfm.baselines.late import (
     FOREGROUND,
     LateCollaboration,
@@ -30,7 +30,6 @@ from rsdfm.models.checkpoint import save_checkpoint
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.train.evaluation import frame_inputs
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 SENDER = torch.tensor([10.0, 5.0, 0.3], dtype=torch.float64)
 RECEIVER = torch.tensor([-3.0, 2.0, -1.0], dtype=torch.float64)
 
@@ -40,7 +39,7 @@ def tiny_tasks() -> tuple:
     """An untrained three-task `tiny-tasks` model, its config and the fixture's val split."""
     config = load_config("tiny-tasks")
     torch.manual_seed(0)
-    return build_model(config).eval(), config, make_dataset(config, FIXTURE, "val")
+    return build_model(config).eval(), config, make_dataset(config, TINY_DATA, "val")
 
 
 def test_a_box_moves_like_the_world_point_and_heading_it_stands_for() -> None:
@@ -152,17 +151,9 @@ def test_late_collaboration_sends_encoded_messages_and_keeps_the_alone_mode(tiny
     # One box list and one sparse map message per UAV, each charged on its N - 1 links.
     assert len(exchange.message_bytes) == 2 * uavs
     assert int(exchange.link_bytes.sum()) == (uavs - 1) * sum(exchange.message_bytes)
-    header = codec.Header(
-        sender=0,
-        seq=0,
-        stamp_ns=0,
-        pose=tuple(batch.ground_pose[0, 0].double().tolist()),
-        altitude=float(batch.altitude[0, 0]),
-        grid=model.grid.as_tuple(),
-        window=1,
-    )
-    boxes = pack_detections(alone["no_collab"].detections[0]).numpy()
-    assert exchange.message_bytes[0] == len(codec.encode({"detections": boxes}, header))
+    boxes = {"detections": pack_detections(alone["no_collab"].detections[0]).numpy()}
+    sent = peer_message(boxes, 0, batch.ground_pose[0, 0], float(batch.altitude[0, 0]), model.grid.as_tuple())
+    assert exchange.message_bytes[0] == len(sent)
     rsdfm = perceived["rsdfm"]
     assert len(rsdfm.detections) == uavs
     for own, merged in zip(alone["no_collab"].detections, rsdfm.detections, strict=True):
@@ -190,7 +181,7 @@ def test_rsdfm_eval_late_reports_the_merged_results_and_their_bytes(
     checkpoint = tmp_path / "alone.pt"
     save_checkpoint(checkpoint, model, config)
     out = tmp_path / "late.json"
-    args = ("eval", "--checkpoint", checkpoint, "--data", FIXTURE, "--max-samples", 2, "--quiet")
+    args = ("eval", "--checkpoint", checkpoint, "--data", TINY_DATA, "--max-samples", 2, "--quiet")
     assert run_rsdfm(*args, "--late", "--json", out).returncode == 0
     result = json.loads(out.read_text())
     assert result["collaboration"] == "late" and "inference" not in result

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "python" / "rsdfm"
+from conftest import REPO
+
+PACKAGE = REPO / "python" / "rsdfm"
 
 # What each part of the package may import from rsdfm (besides itself). A stage's `commands` module may
 # use the same, plus the shared command-line helpers; only the CLI imports the `commands` modules.

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import SHIPPED_CHECKPOINT
 from rsdfm.config import load_config
 from rsdfm.errors import InputError
 from rsdfm.models import build_model
@@ -22,8 +23,6 @@ from rsdfm.models.checkpoint import (
     rng_state,
     save_checkpoint,
 )
-
-SHIPPED = Path(__file__).resolve().parents[1] / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
 
 
 class _Payload:
@@ -37,9 +36,9 @@ class _Payload:
 
 
 def test_the_shipped_checkpoint_is_weights_and_plain_data() -> None:
-    checkpoint = torch.load(SHIPPED, map_location="cpu", weights_only=True)
+    checkpoint = torch.load(SHIPPED_CHECKPOINT, map_location="cpu", weights_only=True)
     assert {"config", "model"} <= set(checkpoint)
-    model, config, _ = model_from_checkpoint(SHIPPED)
+    model, config, _ = model_from_checkpoint(SHIPPED_CHECKPOINT)
     assert config.name == "cpu"
     loaded = model.state_dict()
     for name, tensor in checkpoint["model"].items():  # stored as fp16, rebuilt as f32 with the same values

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from conftest import peer_message
 from model_helpers import uav_rig
-from rsdfm import codec
 from rsdfm.config import RunConfig, load_config
 from rsdfm.data import CLASSES
 from rsdfm.models import build_model
@@ -76,20 +76,9 @@ def test_one_uav_at_a_time_through_encoded_bytes_equals_the_batched_path(setup: 
         for i in range(uavs):
             bev = model.encode_view(images[:, i], intrinsics[:, i], cam_to_world[:, i], ground_pose[:, i])
             sent = model.compress(bev)
-            messages.append(
-                codec.encode(
-                    {name: t[0].numpy() for name, t in sent.items()},
-                    codec.Header(
-                        sender=i,
-                        seq=0,
-                        stamp_ns=0,
-                        pose=tuple(ground_pose[0, i].double().tolist()),
-                        altitude=float(altitude[0, i]),
-                        grid=model.grid.as_tuple(),
-                        window=model.window,
-                    ),
-                )
-            )
+            tensors = {name: t[0].numpy() for name, t in sent.items()}
+            pose, height = ground_pose[0, i], float(altitude[0, i])
+            messages.append(peer_message(tensors, i, pose, height, model.grid.as_tuple(), model.window))
             bevs.append(bev)
         for ego in range(uavs):
             received = [

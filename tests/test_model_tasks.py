@@ -4,11 +4,11 @@ exchange without gradients, batches equal their frames, and the session's ring e
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import TINY_DATA
 from rsdfm.config import load_config
 from rsdfm.data import Batch, collate, make_dataset
 from rsdfm.models import build_model
@@ -17,7 +17,6 @@ from rsdfm.models.heads.prediction import temporal_input
 from rsdfm.session.agent import FusedHistory
 from rsdfm.train.evaluation import frame_inputs
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 MODES = ("no_collab", "rsdfm")
 
 
@@ -27,7 +26,7 @@ def setup() -> tuple:
     config = load_config("tiny-tasks", ("data.past_frames=2",))
     torch.manual_seed(0)
     model = build_model(config).eval()
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     return config, model, [dataset[k] for k in range(4)]
 
 

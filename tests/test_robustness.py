@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from rsdfm import codec
+from conftest import TINY_DATA, peer_message
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
 from rsdfm.geometry import BevGrid, relative_se2
@@ -25,8 +25,6 @@ from rsdfm.train.evaluation import evaluate, frame_inputs
 from rsdfm.train.robustness import Condition, capture_indices, capture_of, exchange_maker
 from rsdfm.train.trainer import make_loader
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
-
 
 @pytest.fixture(scope="module")
 def tiny() -> tuple:
@@ -34,7 +32,7 @@ def tiny() -> tuple:
     config = load_config("tiny")
     torch.manual_seed(0)
     model = build_model(config).eval()
-    return model, config, make_dataset(config, FIXTURE, "val")
+    return model, config, make_dataset(config, TINY_DATA, "val")
 
 
 @pytest.fixture(scope="module")
@@ -160,17 +158,13 @@ def test_a_lost_message_is_absent_from_its_receivers_fusion(tiny: tuple) -> None
         bev = model.encode_view(images, intrinsics, cam_to_world, pose)
         sent = model.compress(bev)
         messages = [
-            codec.encode(
+            peer_message(
                 {name: maps[i].numpy() for name, maps in sent.items()},
-                codec.Header(
-                    sender=i,
-                    seq=0,
-                    stamp_ns=0,
-                    pose=tuple(pose[i].double().tolist()),
-                    altitude=float(batch.altitude[0, i]),
-                    grid=model.grid.as_tuple(),
-                    window=model.window,
-                ),
+                i,
+                pose[i],
+                float(batch.altitude[0, i]),
+                model.grid.as_tuple(),
+                model.window,
             )
             for i in range(5)
         ]
@@ -198,7 +192,7 @@ def test_latency_k_captures_the_sample_k_keyframes_back_or_the_scenes_first(
     tiny: tuple, keyframes: int
 ) -> None:
     _, _, dataset = tiny
-    tokens = scene_tokens_by_time(FIXTURE)
+    tokens = scene_tokens_by_time(TINY_DATA)
     for i, j in enumerate(capture_indices(dataset, keyframes)):
         s, f = dataset.index[i]
         scene = tokens[dataset.scenes[s].token]
@@ -223,17 +217,13 @@ def test_latency_fuses_the_peers_messages_of_k_keyframes_back_from_their_poses_t
         bev_then = model.encode_view(then.images, then.intrinsics, then.cam_to_world, then.ground_pose)
         sent = model.compress(bev_then)
         messages = [
-            codec.encode(
+            peer_message(
                 {name: maps[i].numpy() for name, maps in sent.items()},
-                codec.Header(
-                    sender=i,
-                    seq=0,
-                    stamp_ns=0,
-                    pose=tuple(then.ground_pose[i].double().tolist()),
-                    altitude=float(then.altitude[i]),
-                    grid=model.grid.as_tuple(),
-                    window=model.window,
-                ),
+                i,
+                then.ground_pose[i],
+                float(then.altitude[i]),
+                model.grid.as_tuple(),
+                model.window,
             )
             for i in range(5)
         ]
@@ -251,7 +241,7 @@ def test_with_latency_the_predictions_past_keyframes_fuse_their_messages_k_back_
     config = load_config("tiny-tasks")  # one past keyframe
     torch.manual_seed(0)
     model = build_model(config).eval()
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     keyframes, present, ego = 1, 4, 3
     exchange_of = exchange_maker(model, dataset, Condition.at("latency", keyframes), seed=0)
     assert exchange_of is not None
@@ -277,7 +267,7 @@ def test_the_command_writes_the_curves_of_every_factor(
     run_rsdfm, tiny_checkpoint: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "robustness"
-    args = ["robustness", "--checkpoint", tiny_checkpoint, "--data", FIXTURE, "--max-samples", "3"]
+    args = ["robustness", "--checkpoint", tiny_checkpoint, "--data", TINY_DATA, "--max-samples", "3"]
     done = run_rsdfm(*args, "--out", out, "--latency", "0,1", "--loss", "0,1", "--json", "-", "--quiet")
     assert done.returncode == 0, done.stderr.decode()
     document = json.loads((out / "robustness.json").read_text())
@@ -313,7 +303,7 @@ def test_the_command_writes_the_curves_of_every_factor(
 def test_bad_levels_are_a_one_line_usage_error(
     run_rsdfm, tiny_checkpoint: Path, tmp_path: Path, option: str, value: str
 ) -> None:
-    args = ["robustness", "--checkpoint", tiny_checkpoint, "--data", FIXTURE, "--out", tmp_path / "r"]
+    args = ["robustness", "--checkpoint", tiny_checkpoint, "--data", TINY_DATA, "--out", tmp_path / "r"]
     done = run_rsdfm(*args, f"{option}={value}")
     assert done.returncode == 2
     lines = done.stderr.decode().strip().splitlines()
@@ -324,7 +314,10 @@ def test_bad_levels_are_a_one_line_usage_error(
 def test_a_missing_checkpoint_or_dataset_is_a_one_line_input_error(
     run_rsdfm, tiny_checkpoint: Path, tmp_path: Path
 ) -> None:
-    for checkpoint, data in ((tmp_path / "missing.pt", FIXTURE), (tiny_checkpoint, tmp_path / "nowhere")):
+    for checkpoint, data in (
+        (tmp_path / "missing.pt", TINY_DATA),
+        (tiny_checkpoint, tmp_path / "nowhere"),
+    ):
         done = run_rsdfm("robustness", "--checkpoint", checkpoint, "--data", data, "--out", tmp_path / "r")
         assert done.returncode == 3
         lines = done.stderr.decode().strip().splitlines()

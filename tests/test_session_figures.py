@@ -7,19 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import yaml
 from PIL import Image
 
+from conftest import TINY_DATA, save_untrained_checkpoint
 from rsdfm import cli
-from rsdfm.config import load_config
 from rsdfm.geometry import BevGrid
-from rsdfm.models import build_model
 from rsdfm.session.agent import Perception
 from rsdfm.session.figures import Instances, SessionFigure, UavView, instance_colours, instance_image
-from rsdfm.train.trainer import save_checkpoint
 
-REPO = Path(__file__).resolve().parents[1]
 # X ≠ Y and an off-centre origin, so that a swapped axis or a flipped row order cannot pass unnoticed.
 GRID = BevGrid(-12.0, 12.0, -6.0, 12.0, 0.75)  # 24 rows × 32 columns
 MIN_SCORE = 0.3
@@ -207,16 +203,13 @@ def test_bad_instances_are_refused(tmp_path: Path) -> None:
 
 
 def test_demo_without_figures_writes_no_figures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    torch.manual_seed(0)
-    config = load_config("tiny")
-    checkpoint = tmp_path / "tiny.pt"
-    save_checkpoint(checkpoint, build_model(config), config)
+    checkpoint = save_untrained_checkpoint(tmp_path / "tiny.pt")
     session = tmp_path / "session.yaml"
     session.write_text(
         yaml.safe_dump(
             {
                 "session": {
-                    "data": str(REPO / "fixtures" / "airco-tiny"),
+                    "data": str(TINY_DATA),
                     "frames": 1,
                     "checkpoint": str(checkpoint),
                 }

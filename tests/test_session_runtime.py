@@ -25,6 +25,7 @@ from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.reader import NonSeekingReader, make_reader
 
 import rsdfm
+from conftest import REPO, SHIPPED_CHECKPOINT, TINY_DATA, save_untrained_checkpoint
 from rsdfm import codec
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
@@ -40,8 +41,6 @@ from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read
 from rsdfm.session.runner import uav_ids
 from rsdfm.train.evaluation import frame_inputs
 
-REPO = Path(__file__).resolve().parents[1]
-FIXTURE = REPO / "fixtures" / "airco-tiny"
 # The top-level fields of Foxglove's message schemas, written out here independently of our own schemas
 # (rsdfm.session.foxglove), so that a misspelt field cannot hide in both.
 FOXGLOVE_FIELDS = {
@@ -65,17 +64,13 @@ FOXGLOVE_SCHEMA_NAMES = set(FOXGLOVE_FIELDS)
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An untrained `tiny` model saved as a checkpoint (a checkpoint alone rebuilds its model)."""
-    torch.manual_seed(0)
-    config = load_config("tiny")
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    save_checkpoint(path, build_model(config), config)
-    return path
+    """An untrained `tiny` model saved as a checkpoint."""
+    return save_untrained_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
 
 
 def session_config(checkpoint: Path, **overrides: Any) -> SessionConfig:
     values: dict[str, Any] = {
-        "data": str(FIXTURE),
+        "data": str(TINY_DATA),
         "split": "val",
         "frames": 2,
         "checkpoint": str(checkpoint),
@@ -110,8 +105,8 @@ def test_the_demo_defaults_resolve_outside_a_checkout(
     config = load_session_config("demo")
     data, checkpoint = resolve_path(config.data), resolve_path(config.checkpoint)
     assert data == Path(rsdfm.__file__).resolve().parent / "fixtures" / "airco-tiny"
-    assert (data / "splits.json").samefile(FIXTURE / "splits.json")
-    assert checkpoint.samefile(REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt")
+    assert (data / "splits.json").samefile(TINY_DATA / "splits.json")
+    assert checkpoint.samefile(SHIPPED_CHECKPOINT)
     # What exists relative to the working directory wins; an absolute path stays as given.
     (tmp_path / "fixtures" / "airco-tiny").mkdir(parents=True)
     assert resolve_path("fixtures/airco-tiny") == Path("fixtures/airco-tiny")
@@ -320,7 +315,7 @@ def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: 
     run_demo(session_config(tiny_checkpoint, frames=1), tmp_path, progress=False)
     live = json.loads((tmp_path / "detections.json").read_text())["frames"][0]["uavs"]
     model, config = load_checkpoint_of(read_session(tmp_path / "session.mcap")), load_config("tiny")
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     batch = collate([dataset[0]])
     with torch.no_grad():
         heads = model(

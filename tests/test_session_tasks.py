@@ -14,6 +14,7 @@ import pytest
 import torch
 from mcap.reader import make_reader
 
+from conftest import TINY_DATA
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
 from rsdfm.models import build_model
@@ -31,7 +32,6 @@ from rsdfm.session.runner import SessionResult, run_session, uav_ids
 from rsdfm.train.evaluation import frame_inputs
 from rsdfm.train.trainer import training_loss
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 FRAMES = 3  # tiny-tasks sees 1 past keyframe: at the third frame the ring is full and rolls
 
 
@@ -48,7 +48,7 @@ def tasks_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     config = load_config("tiny-tasks")
     torch.manual_seed(0)
     model = build_model(config).train()
-    train_set = make_dataset(config, FIXTURE, "train")
+    train_set = make_dataset(config, TINY_DATA, "train")
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     for k in range(6):
         losses = training_loss(model, model, collate([train_set[k]]), config)
@@ -56,7 +56,7 @@ def tasks_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
         losses["total"].backward()
         optimizer.step()
     model.eval()
-    batch = collate([make_dataset(config, FIXTURE, "val")[2]])
+    batch = collate([make_dataset(config, TINY_DATA, "val")[2]])
     with torch.no_grad():
         outputs = model(*frame_inputs(batch), exchange=CrateExchange(batch.altitude), past=batch.past)[
             "rsdfm"
@@ -76,7 +76,7 @@ def play(checkpoint: Path, out: Path, link: LinkConfig, quant: str) -> tuple[Ses
     from rsdfm.models.checkpoint import model_from_checkpoint
 
     model, config, _ = model_from_checkpoint(checkpoint)
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     samples = [dataset[k] for k in range(FRAMES)]
     recording = out / "session.mcap"
     with SessionRecorder(
@@ -130,7 +130,7 @@ def test_the_session_path_predicts_what_the_batched_eval_path_predicts(
     result, recording = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
     model = load_checkpoint_of(read_session(recording))
     config = load_config("tiny-tasks")
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     grid = model.grid
     compared = 0
     for k, frame in enumerate(result.frames):
@@ -229,7 +229,11 @@ def test_the_session_carries_each_egos_gt_instances_and_tracks(
     each instance over the present and future keyframes, worked out here cell by cell."""
     result, _ = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
     config = load_config("tiny-tasks")
-    dataset, grid, past = make_dataset(config, FIXTURE, "val"), config.grid.long_grid, config.data.past_frames
+    dataset, grid, past = (
+        make_dataset(config, TINY_DATA, "val"),
+        config.grid.long_grid,
+        config.data.past_frames,
+    )
     for k, frame in enumerate(result.frames):
         sample = dataset[k]
         assert frame.instance_truth is not None
@@ -265,7 +269,12 @@ def test_the_demo_of_a_multi_task_model_scores_and_draws_instances(
 
     monkeypatch.setattr(SessionFigure, "write", spy)
     config = SessionConfig(
-        data=str(FIXTURE), split="val", frames=2, checkpoint=str(tasks_checkpoint), quant="f32", zstd_level=0
+        data=str(TINY_DATA),
+        split="val",
+        frames=2,
+        checkpoint=str(tasks_checkpoint),
+        quant="f32",
+        zstd_level=0,
     )
     run_demo(config, tmp_path, progress=False)
     assert len(titles) == 2

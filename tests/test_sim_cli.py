@@ -7,14 +7,14 @@ from pathlib import Path
 
 import pytest
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
+from conftest import TINY_DATA
 
 
 @pytest.mark.parametrize(
     ("args", "message"),
     [
         ((), "--out is required"),
-        (("--out", FIXTURE), "will not overwrite"),
+        (("--out", TINY_DATA), "will not overwrite"),
         (("--out", "unused", "--seed", "-1"), "--seed"),
         (("--out", "unused", "--image-size", "12x9"), "outside 16..8192"),
         (("--out", "unused", "--uav-heights", "30,abc"), "heights"),
@@ -39,7 +39,7 @@ def test_benchmark_times_frames_without_writing(run_rsdfm, tmp_path: Path) -> No
 
 
 def test_dataset_stats_writes_four_charts_and_their_numbers(run_rsdfm, tmp_path: Path) -> None:
-    result = run_rsdfm("dataset-stats", FIXTURE, "--out", tmp_path)
+    result = run_rsdfm("dataset-stats", TINY_DATA, "--out", tmp_path)
     assert result.returncode == 0, result.stderr.decode()
     assert len(list(tmp_path.glob("*.png"))) == 4
     stats = json.loads((tmp_path / "dataset_stats.json").read_text())

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import REPO, checkpoint_weights, run_config_file
 from rsdfm.cli import main
 from rsdfm.models.checkpoint import model_from_checkpoint
 
-REPO = Path(__file__).resolve().parents[1]
 #: Bound on the two-process torchrun training (one epoch of the tiny config, on a loaded machine).
 TORCHRUN_TIMEOUT_S = 300
 
@@ -29,27 +29,13 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def tiny_config(directory: Path, name: str = "run", **train: object) -> Path:
-    """A config file inheriting the shipped `tiny` one, with train settings overridden."""
-    path = directory / f"{name}.yaml"
-    overrides = ", ".join(f"{k}: {v}" for k, v in {"epochs": 2, **train}.items())
-    path.write_text(f"base: tiny\ntrain: {{{overrides}}}\n")
-    return path
-
-
-def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
-    return torch.load(checkpoint, map_location="cpu", weights_only=True)["model"]
-
-
 @pytest.fixture(scope="module")
 def straight_run(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An uninterrupted 2-epoch run of the tiny config."""
     directory = tmp_path_factory.mktemp("straight")
     out = directory / "run"
-    assert (
-        main(["train", "--config", str(tiny_config(directory)), "--data", str(dataset), "--out", str(out)])
-        == 0
-    )
+    config = run_config_file(directory, "tiny")
+    assert main(["train", "--config", str(config), "--data", str(dataset), "--out", str(out)]) == 0
     return out
 
 
@@ -63,7 +49,7 @@ def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
     model, config, _ = model_from_checkpoint(out / "checkpoints" / "last.pt")
     assert config.model.hlfdc.window == 3 and config.train.epochs == 2
     for name, tensor in model.state_dict().items():
-        torch.testing.assert_close(tensor, weights(out / "checkpoints" / "last.pt")[name])
+        torch.testing.assert_close(tensor, checkpoint_weights(out / "checkpoints" / "last.pt")[name])
     best = torch.load(out / "checkpoints" / "best.pt", weights_only=True)  # its eval JSON is plain data
     assert set(best["val"]["methods"]) == {"no_collab", "rsdfm"}
 
@@ -99,9 +85,12 @@ def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
 @pytest.mark.slow
 def test_checkpoints_between_epochs_change_nothing(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
     out = tmp_path / "often"
-    config = tiny_config(tmp_path, checkpoint_every_steps=1)
+    config = run_config_file(tmp_path, "tiny", checkpoint_every_steps=1)
     assert main(["train", "--config", str(config), "--data", str(dataset), "--out", str(out)]) == 0
-    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(out / "checkpoints" / "last.pt")
+    a, b = (
+        checkpoint_weights(straight_run / "checkpoints" / "last.pt"),
+        checkpoint_weights(out / "checkpoints" / "last.pt"),
+    )
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
 
@@ -109,10 +98,10 @@ def test_checkpoints_between_epochs_change_nothing(dataset: Path, straight_run: 
 @pytest.mark.slow
 def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_path: Path) -> None:
     resumed = tmp_path / "resumed"
-    config = tiny_config(tmp_path)
+    config = run_config_file(tmp_path, "tiny")
     # A budget that runs out after the first step stops mid-epoch; resuming with the full config must land on
     # exactly the weights of the uninterrupted run (same order, RNG, optimizer state and schedule).
-    cut = tiny_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
+    cut = run_config_file(tmp_path, "tiny", "cut", time_budget_minutes="1.0e-9")
     assert main(["train", "--config", str(cut), "--data", str(dataset), "--out", str(resumed)]) == 0
     assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
     # A row past the checkpoint, as a run killed before its next checkpoint leaves: the resume drops it.
@@ -124,7 +113,10 @@ def test_resume_continues_bit_for_bit(dataset: Path, straight_run: Path, tmp_pat
         main(["train", "--config", str(config), "--data", str(dataset), "--out", str(resumed), "--resume"])
         == 0
     )
-    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(resumed / "checkpoints" / "last.pt")
+    a, b = (
+        checkpoint_weights(straight_run / "checkpoints" / "last.pt"),
+        checkpoint_weights(resumed / "checkpoints" / "last.pt"),
+    )
     assert a.keys() == b.keys()
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
@@ -148,7 +140,7 @@ def test_runs_unchanged_under_torchrun_with_two_processes(dataset: Path, tmp_pat
     # port and let it go before the workers bind it, hence the variable is dropped.
     env.pop("TORCH_DISABLE_SHARE_RDZV_TCP_STORE", None)
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
-    command += ["-m", "rsdfm.cli", "train", "--config", str(tiny_config(tmp_path, epochs=1))]
+    command += ["-m", "rsdfm.cli", "train", "--config", str(run_config_file(tmp_path, "tiny", epochs=1))]
     command += ["--data", str(dataset), "--out", str(out)]
     done = subprocess.run(
         command, env=env, capture_output=True, text=True, timeout=TORCHRUN_TIMEOUT_S, check=False
@@ -163,7 +155,7 @@ def test_runs_unchanged_under_torchrun_with_two_processes(dataset: Path, tmp_pat
 def test_user_mistakes_are_one_line_errors(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    config = str(tiny_config(tmp_path, epochs=1))
+    config = str(run_config_file(tmp_path, "tiny", epochs=1))
     assert main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(dataset)]) == 3
     assert (
         main(["train", "--config", config, "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")])
@@ -195,5 +187,5 @@ def test_export_keeps_only_what_inference_needs(straight_run: Path, tmp_path: Pa
     assert target.stat().st_size < source.stat().st_size / 2
     model, config, _ = model_from_checkpoint(target)
     assert config.name == "run"
-    for name, tensor in weights(source).items():
+    for name, tensor in checkpoint_weights(source).items():
         torch.testing.assert_close(model.state_dict()[name], tensor.half().to(tensor.dtype), rtol=0, atol=0)

@@ -9,13 +9,12 @@ from pathlib import Path
 import pytest
 import yaml
 
+from conftest import FIXTURES, SHIPPED_CHECKPOINT, TINY_DATA
 from rsdfm.config import CONFIG_DIR, config_from_dict, load_config
 from rsdfm.errors import UsageError
 
 SHIPPED = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
-REPO = Path(__file__).resolve().parents[1]
-SHIPPED_CHECKPOINT = REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
-SCHEMA_1_CONFIG = REPO / "fixtures" / "checkpoints" / "cpu-schema-1-config.json"
+SCHEMA_1_CONFIG = FIXTURES / "checkpoints" / "cpu-schema-1-config.json"
 
 
 def write(directory: Path, text: str, name: str = "run") -> str:
@@ -246,7 +245,7 @@ def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_spli
     from rsdfm.train.trainer import make_loader
 
     model, config, _ = model_from_checkpoint(SHIPPED_CHECKPOINT)
-    loader = make_loader(make_dataset(config, REPO / "fixtures" / "airco-tiny", "val"), config)
+    loader = make_loader(make_dataset(config, TINY_DATA, "val"), config)
     result = evaluate(model.eval(), loader, config, progress=False, max_batches=4)
     expected = {
         ("no_collab", "long"): (0.0804064796358195, 0.09640015157256536, 0.06609480650266149),

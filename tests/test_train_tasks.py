@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import TINY_DATA, checkpoint_weights, run_config_file
 from rsdfm.cli import main
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
@@ -20,30 +21,14 @@ from rsdfm.train.evaluation import TaskScores
 from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
 from rsdfm.train.trainer import LOSS_TERMS, training_loss
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
-
-
-def tasks_config(directory: Path, name: str = "run", **train: object) -> Path:
-    """A config file inheriting the shipped `tiny-tasks` one, with train settings overridden."""
-    path = directory / f"{name}.yaml"
-    overrides = ", ".join(f"{k}: {v}" for k, v in {"epochs": 2, **train}.items())
-    path.write_text(f"base: tiny-tasks\ntrain: {{{overrides}}}\n")
-    return path
-
-
-def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
-    return torch.load(checkpoint, map_location="cpu", weights_only=True)["model"]
-
 
 @pytest.fixture(scope="module")
 def straight_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An uninterrupted 2-epoch run of `tiny-tasks` on the fixture's train scene (10 keyframes)."""
     directory = tmp_path_factory.mktemp("tasks")
     out = directory / "run"
-    assert (
-        main(["train", "--config", str(tasks_config(directory)), "--data", str(FIXTURE), "--out", str(out)])
-        == 0
-    )
+    config = run_config_file(directory, "tiny-tasks")
+    assert main(["train", "--config", str(config), "--data", str(TINY_DATA), "--out", str(out)]) == 0
     return out
 
 
@@ -51,7 +36,7 @@ def test_every_loss_term_is_finite_and_falls_on_a_repeated_batch() -> None:
     config = load_config("tiny-tasks")
     torch.manual_seed(0)
     model = build_model(config).train()
-    batch = collate([make_dataset(config, FIXTURE, "train")[4]])
+    batch = collate([make_dataset(config, TINY_DATA, "train")[4]])
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     history = []
     for _ in range(8):
@@ -73,7 +58,7 @@ def test_task_weights_scale_each_tasks_share_of_the_total() -> None:
     config = load_config("tiny-tasks", ("train.task_weights={det: 0.5, seg: 2.0, pred: 0.0}",))
     torch.manual_seed(0)
     model = build_model(config).eval()
-    losses = training_loss(model, model, collate([make_dataset(config, FIXTURE, "train")[4]]), config)
+    losses = training_loss(model, model, collate([make_dataset(config, TINY_DATA, "train")[4]]), config)
     det = losses["heatmap"] + losses["regression"]
     seg = losses["seg_segmentation"] + losses["seg_centerness"] + losses["seg_offset"]
     torch.testing.assert_close(losses["total"], 0.5 * det + 2.0 * seg)
@@ -83,7 +68,7 @@ def test_the_ground_truth_itself_scores_one_on_every_segmentation_and_prediction
     """The eval's wiring: outputs made from a batch's own targets score 1 in both ranges, however wrong the
     keyframes past the scene's end are (the last val keyframe: both future ones are past it)."""
     config = load_config("tiny-tasks")
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     batch = collate([dataset[len(dataset) - 1], dataset[4]])
     seg, pred = ego_segmentation_targets(batch), ego_prediction_targets(batch, config.data.past_frames)
     assert pred["valid"][:5].tolist() == [[True, False, False]] * 5 and pred["valid"][5:].all()
@@ -149,7 +134,7 @@ def test_eval_json_reports_every_task_in_both_ranges_and_modes(
 ) -> None:
     report = tmp_path / "eval.json"
     checkpoint = straight_run / "checkpoints" / "last.pt"
-    args = ["eval", "--checkpoint", str(checkpoint), "--data", str(FIXTURE), "--json", str(report)]
+    args = ["eval", "--checkpoint", str(checkpoint), "--data", str(TINY_DATA), "--json", str(report)]
     assert main([*args, "--max-samples", "3", "--no-timing"]) == 0
     methods = json.loads(report.read_text())["methods"]
     for mode in ("no_collab", "rsdfm"):
@@ -167,15 +152,18 @@ def test_eval_json_reports_every_task_in_both_ranges_and_modes(
 @pytest.mark.slow
 def test_resume_of_a_multi_task_run_continues_bit_for_bit(straight_run: Path, tmp_path: Path) -> None:
     resumed = tmp_path / "resumed"
-    cut = tasks_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
-    assert main(["train", "--config", str(cut), "--data", str(FIXTURE), "--out", str(resumed)]) == 0
+    cut = run_config_file(tmp_path, "tiny-tasks", "cut", time_budget_minutes="1.0e-9")
+    assert main(["train", "--config", str(cut), "--data", str(TINY_DATA), "--out", str(resumed)]) == 0
     assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
-    config = tasks_config(tmp_path)
+    config = run_config_file(tmp_path, "tiny-tasks")
     assert (
-        main(["train", "--config", str(config), "--data", str(FIXTURE), "--out", str(resumed), "--resume"])
+        main(["train", "--config", str(config), "--data", str(TINY_DATA), "--out", str(resumed), "--resume"])
         == 0
     )
-    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(resumed / "checkpoints" / "last.pt")
+    a, b = (
+        checkpoint_weights(straight_run / "checkpoints" / "last.pt"),
+        checkpoint_weights(resumed / "checkpoints" / "last.pt"),
+    )
     assert a.keys() == b.keys() and any(name.startswith("prediction_head") for name in a)
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_DATA
 from model_helpers import uav_rig
 from rsdfm import codec
 from rsdfm.baselines import register_baselines
@@ -23,7 +24,6 @@ from rsdfm.models import exchange as exchange_module
 from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.models.exchange import CrateExchange, Sent
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 UAVS = 3
 
 
@@ -225,7 +225,7 @@ def test_one_step_of_rsdfm_train_on_the_where2comm_config(tmp_path: Path, run_rs
     budget = "train: {max_steps: 1, val_max_batches: 1}"
     config.write_text(f"base: tiny\nmodel: {{collaboration: where2comm}}\n{budget}\n")
     out = tmp_path / "run"
-    result = run_rsdfm("train", "--config", config, "--data", FIXTURE, "--out", out)
+    result = run_rsdfm("train", "--config", config, "--data", TINY_DATA, "--out", out)
     assert result.returncode == 0, result.stderr.decode()
     model, saved, checkpoint = model_from_checkpoint(out / "checkpoints" / "last.pt")
     assert saved.model.collaboration == "where2comm" and checkpoint["step"] == 1
