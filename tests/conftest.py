@@ -8,7 +8,7 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -85,10 +85,11 @@ def peer_message(
     altitude: float,
     grid: tuple[float, ...],
     window: int = 1,
+    quant: str = "f32",
 ) -> bytes:
-    """The f32 message UAV ``sender`` sends of ``tensors`` (maps [C, Y, X] on ``grid``, or whatever else a
+    """The message UAV ``sender`` sends of ``tensors`` (maps [C, Y, X] on ``grid``, or whatever else a
     method sends) from its ground pose ``(x, y, yaw)`` (world frame, m and rad; floats or 0-d tensors) at
-    ``altitude`` m, seq and stamp 0: what an exchange charges for it is ``len`` of these bytes."""
+    ``altitude`` m, seq and stamp 0, no zstd: what an exchange charges for it is ``len`` of these bytes."""
     from rsdfm import codec
 
     header = codec.Header(
@@ -100,14 +101,16 @@ def peer_message(
         grid=grid,
         window=window,
     )
-    return codec.encode(dict(tensors), header)
+    return codec.encode(dict(tensors), header, quant=quant)
 
 
-def f32_message_bytes(shapes: Mapping[str, tuple[int, ...]], grid: tuple[float, ...], window: int = 1) -> int:
-    """Bytes of one f32 message of tensors of these shapes, encoded here from zeros: an f32 message's size
-    depends on no value, neither the tensors' nor the header's."""
-    tensors = {name: np.zeros(shape, np.float32) for name, shape in shapes.items()}
-    return len(peer_message(tensors, 0, (0.0, 0.0, 0.0), 30.0, grid, window))
+def message_size(
+    shapes: Mapping[str, Sequence[int]], grid: tuple[float, ...], window: int = 1, quant: str = "f32"
+) -> int:
+    """Bytes of one message of tensors of these shapes at ``quant``, encoded here from zeros: without zstd a
+    message's size depends on no value, neither the tensors' nor the header's."""
+    tensors = {name: np.zeros(tuple(shape), np.float32) for name, shape in shapes.items()}
+    return len(peer_message(tensors, 0, (0.0, 0.0, 0.0), 30.0, grid, window, quant))
 
 
 def run_config_file(directory: Path, base: str, name: str = "run", **train: object) -> Path:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import SHIPPED_CHECKPOINT, f32_message_bytes, peer_message
+from conftest import SHIPPED_CHECKPOINT, message_size, peer_message
 from model_helpers import frame
 from rsdfm.baselines import register_baselines
 from rsdfm.config import RunConfig, config_from_dict, load_config
@@ -93,7 +93,7 @@ def test_v2vnet_sends_one_full_state_map_per_round_on_every_link() -> None:
         with torch.no_grad():
             model(*inputs, modes=("rsdfm",), exchange=exchange)
         charged[rounds] = exchange.link_bytes[0]
-        full = f32_message_bytes({"full": (config.model.channels, *model.grid.shape)}, model.grid.as_tuple())
+        full = message_size({"full": (config.model.channels, *model.grid.shape)}, model.grid.as_tuple())
         torch.testing.assert_close(charged[rounds], rounds * full * off_diagonal(3).long())
         assert exchange.bytes_per_link == rounds * full
     torch.testing.assert_close(charged[3], 3 * charged[1])
@@ -158,10 +158,10 @@ def handshake_sizes(
 ) -> dict:
     handshake = getattr(config.model, section)
     return {
-        "query": f32_message_bytes({"query": (handshake.query_size, 1, 1)}, grid),
-        "key": f32_message_bytes({"key": (handshake.key_size, 1, 1)}, grid),
-        "request": f32_message_bytes({"request": (1, 1, 1)}, grid),
-        "full": f32_message_bytes({"full": (config.model.channels, *grid_shape)}, grid),
+        "query": message_size({"query": (handshake.query_size, 1, 1)}, grid),
+        "key": message_size({"key": (handshake.key_size, 1, 1)}, grid),
+        "request": message_size({"request": (1, 1, 1)}, grid),
+        "full": message_size({"full": (config.model.channels, *grid_shape)}, grid),
     }
 
 
@@ -251,7 +251,7 @@ def test_unicast_encodes_and_charges_only_the_links_it_names(rng: np.random.Gene
     exchange = CrateExchange(torch.tensor([[30.0, 50.0, 70.0]]))
     inbox = exchange({"full": maps}, pose, grid, 1, receivers=receivers)
     received = inbox.messages
-    size = f32_message_bytes({"full": (2, rows, cols)}, grid.as_tuple())
+    size = message_size({"full": (2, rows, cols)}, grid.as_tuple())
     assert exchange.message_bytes == [size]
     expected = torch.zeros(3, 3, dtype=torch.int64)
     expected[2, 0] = size

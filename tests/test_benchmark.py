@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 import yaml
 
-from conftest import TINY_DATA, f32_message_bytes
+from conftest import TINY_DATA, message_size
 from rsdfm.benchmark import cells
 from rsdfm.benchmark.cells import identity_key, make_cell
 from rsdfm.benchmark.runner import PARTS, mean_metrics, merge, summary_of
@@ -97,10 +97,10 @@ def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dic
     grid, channels, window = tiny.grid.long_grid, tiny.model.channels, tiny.model.hlfdc.window
     rows, cols = grid.shape
     half = channels // 2
-    hlfdc = f32_message_bytes(
+    hlfdc = message_size(
         {"high": (half, rows, cols), "low": (half, rows // window, cols // window)}, grid.as_tuple(), window
     )
-    full = f32_message_bytes({"full": (channels, rows, cols)}, grid.as_tuple(), 1)
+    full = message_size({"full": (channels, rows, cols)}, grid.as_tuple(), 1)
     methods = document["methods"]
     assert methods["rsdfm"]["bytes_per_message"] == hlfdc
     assert methods["v2vnet"]["bytes_per_message"] == 2 * full  # two rounds of its full state map
@@ -109,11 +109,9 @@ def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dic
     )
     assert document["ablation"]["gbg"]["bytes_per_message"] == full
     # Late: a box list and a sparse map of the foreground cells, two messages with a header each.
-    header_only = f32_message_bytes({}, grid.as_tuple(), 1)
+    header_only = message_size({}, grid.as_tuple(), 1)
     assert 2 * header_only < methods["late"]["bytes_per_message"] < full
-    window_one = f32_message_bytes(
-        {"high": (half, rows, cols), "low": (half, rows, cols)}, grid.as_tuple(), 1
-    )
+    window_one = message_size({"high": (half, rows, cols), "low": (half, rows, cols)}, grid.as_tuple(), 1)
     assert document["window"]["1"]["bytes_per_message"] == window_one
     assert methods["rsdfm"]["transmission_ratio"] == pytest.approx(hlfdc / (4 * channels * rows * cols))
     assert (
