@@ -22,9 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rsdfm.benchmark.dataset_digest import dataset_digest
 from rsdfm.benchmark.suite import Suite, WireChoice, overrides
 from rsdfm.config import RunConfig, load_config
-from rsdfm.data.dataset import SPLITS_FILE, dataset_digest
+from rsdfm.data.dataset import SPLITS_FILE
 from rsdfm.errors import UsageError
 from rsdfm.files import exclusive, write_json
 
@@ -48,7 +49,7 @@ class Cell:
 
 
 def data_identity(data: Path) -> dict[str, Any]:
-    """The dataset of a cell: its folder's name and :func:`~rsdfm.data.dataset.dataset_digest`."""
+    """The dataset of a cell: its folder's name and :func:`~rsdfm.benchmark.dataset_digest.dataset_digest`."""
     return {"name": data.resolve().name, "tables_sha256": dataset_digest(data)}
 
 
