@@ -20,9 +20,10 @@ from rsdfm.errors import UsageError
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.models.collaboration import COLLABORATIONS, build_collaboration
-from rsdfm.models.exchange import CrateExchange, receive
+from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler
+from rsdfm.models.message import receive
 
 BASELINES = ("v2vnet", "v2xvit", "when2com", "who2com")
 SHIPPED = Path(__file__).resolve().parents[1] / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rsdfm import codec
-from rsdfm.models.exchange import check_bev_message
+from rsdfm.models.message import check_bev_message
 
 VERSION_OFFSET = 4
 HEADER_LEN = 124

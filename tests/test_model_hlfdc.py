@@ -102,7 +102,7 @@ def test_the_coarse_grid_of_a_padded_low_map_is_where_its_windows_are() -> None:
     A sender 20 m ahead (in x) of the receiver: its coarse column c lands in the receiver's c + 1."""
     from rsdfm.codec.torch_ops import warp_tensor
     from rsdfm.geometry import BevGrid
-    from rsdfm.models.exchange import tensor_grid
+    from rsdfm.models.message import tensor_grid
 
     grid = BevGrid.square(75.0, 5.0)
     coarse = tensor_grid("low", grid, 4)

@@ -11,7 +11,8 @@ from rsdfm import codec
 from rsdfm.config import RunConfig, load_config
 from rsdfm.data import CLASSES
 from rsdfm.models import build_model
-from rsdfm.models.exchange import CrateExchange, receive
+from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.message import receive
 
 VARIANTS = {
     "tiny": (),

@@ -18,8 +18,9 @@ from rsdfm.data import collate, make_dataset
 from rsdfm.geometry import BevGrid, relative_se2
 from rsdfm.models import MODES, build_model
 from rsdfm.models.checkpoint import save_checkpoint
-from rsdfm.models.exchange import CrateExchange, LinkFaults, receive
+from rsdfm.models.exchange import CrateExchange, LinkFaults
 from rsdfm.models.heads.prediction import temporal_input
+from rsdfm.models.message import receive
 from rsdfm.session.agent import FusedHistory
 from rsdfm.train.evaluation import evaluate, frame_inputs
 from rsdfm.train.robustness import Condition, capture_indices, capture_of, exchange_maker

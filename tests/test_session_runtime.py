@@ -32,12 +32,12 @@ from rsdfm.errors import InputError
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import save_checkpoint
 from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.message import uav_ids
 from rsdfm.session.config import SessionConfig, load_session_config, resolve_path
 from rsdfm.session.demo import run_demo
 from rsdfm.session.foxglove import SCHEMAS
 from rsdfm.session.link import DeliveryStatus, InProcessLink, LinkConfig
 from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read_session, replay
-from rsdfm.session.runner import uav_ids
 from rsdfm.train.evaluation import frame_inputs
 
 REPO = Path(__file__).resolve().parents[1]

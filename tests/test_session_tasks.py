@@ -20,6 +20,7 @@ from rsdfm.models import build_model
 from rsdfm.models.checkpoint import checkpoint_sha256, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.prediction import instance_tracks
+from rsdfm.models.message import uav_ids
 from rsdfm.session.agent import Perception
 from rsdfm.session.config import SessionConfig
 from rsdfm.session.demo import metrics_table, run_demo
@@ -27,7 +28,7 @@ from rsdfm.session.figures import SessionFigure
 from rsdfm.session.link import InProcessLink, LinkConfig
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay, replay_perceptions
-from rsdfm.session.runner import SessionResult, run_session, uav_ids
+from rsdfm.session.runner import SessionResult, run_session
 from rsdfm.train.evaluation import frame_inputs
 from rsdfm.train.trainer import training_loss
 

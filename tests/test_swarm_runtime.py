@@ -25,13 +25,14 @@ from rsdfm import cli, codec
 from rsdfm.codec import auth
 from rsdfm.data import Sample, make_dataset
 from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
+from rsdfm.models.message import uav_ids
 from rsdfm.runtime import set_threads
 from rsdfm.session.config import load_session_config
 from rsdfm.session.demo import metrics_document, scene_indices
 from rsdfm.session.link import InProcessLink
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay
-from rsdfm.session.runner import run_session, uav_ids
+from rsdfm.session.runner import run_session
 from rsdfm.swarm.network import Arrival, Presence
 from swarm_helpers import (
     Observer,

@@ -21,7 +21,8 @@ from rsdfm.config import RunConfig, load_config
 from rsdfm.models import build_model
 from rsdfm.models import exchange as exchange_module
 from rsdfm.models.checkpoint import model_from_checkpoint
-from rsdfm.models.exchange import CrateExchange, Sent
+from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.message import Sent, uav_ids
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 UAVS = 3
@@ -152,10 +153,10 @@ def test_a_uav_sends_exactly_its_confident_cells_and_is_charged_their_encoded_me
     with torch.no_grad():
         model.collaboration(bev, pose, exchange)
     (sent,) = calls
-    assert len(sent.messages) == UAVS
-    for data in sent.messages:
+    # The senders' wire ids are those of a live session: view i is UAV i + 1.
+    assert [codec.decode(data).header.sender for data in sent.messages] == uav_ids(UAVS)
+    for uav, data in enumerate(sent.messages):
         message = codec.decode(data)
-        uav = message.header.sender
         cells = codec.cell_mask(message, "full")
         np.testing.assert_array_equal(cells, expected[uav])
         np.testing.assert_array_equal(codec.scatter_cells(message, "full"), bev[uav].numpy() * cells)

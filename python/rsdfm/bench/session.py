@@ -45,10 +45,11 @@ from rsdfm.codec.torch_ops import warp_tensor
 from rsdfm.data import Sample, make_dataset
 from rsdfm.errors import InputError
 from rsdfm.models.checkpoint import model_from_checkpoint
+from rsdfm.models.message import uav_ids
 from rsdfm.session.agent import UavAgent
 from rsdfm.session.config import SessionConfig, resolve_path
 from rsdfm.session.demo import scene_indices
-from rsdfm.session.runner import stamp_ns_of, uav_ids
+from rsdfm.session.runner import stamp_ns_of
 
 #: Sense + perceive of one agent on one thread must fit this (a keyframe every 500 ms).
 TARGET_MS = 150.0

@@ -1,15 +1,10 @@
-"""The exchange between UAVs: every peer feature a receiver fuses went through the crate.
+"""The batched exchange of training and evaluation: B frames of N UAVs, every UAV an ego in turn.
 
-Sender: its compressed maps (``high`` and ``low``, or ``full`` with HLFDC off) are encoded into one
-wire message by :func:`rsdfm.codec.torch_ops.transmit` (crate encode → bytes → crate decode, with a
-straight-through gradient in training), or (Where2comm's) only some cells of a map, as a sparse map
-that arrives dense with its mask. Receiver: the decoded maps are moved from the sender's ground
-frame into its own with the crate's SE(2) warp (:func:`rsdfm.codec.torch_ops.warp_tensor`, whose backward
-is the crate's adjoint): ``high``/``full`` on the BEV grid, ``low`` on the coarse grid of the same extent
-with resolution × M. The batched training/eval path (:class:`CrateExchange`) and a live session
-(:func:`receive`) both use these functions. The batched path can also model what goes wrong on a link
-(:class:`LinkFaults`: pose errors, lost messages) and fuse earlier keyframes' messages (:class:`Capture`),
-for `rsdfm robustness`.
+Every UAV of a frame sends its maps to the others through the crate, as :mod:`rsdfm.models.message`
+says a message is written and read (its headers, :func:`~rsdfm.models.message.send`, the warp into each
+receiver's ground frame): :class:`CrateExchange` routes a batch's messages and counts the bytes on every
+link. It can also model what goes wrong on a link (:class:`LinkFaults`: pose errors, lost messages) and
+fuse earlier keyframes' messages (:class:`Capture`), for `rsdfm robustness`.
 
 The network (:class:`rsdfm.models.RSDFM`) knows none of what a message says beyond its maps: sender ids,
 altitudes, sequence numbers, stamps, the wire dtype and the bytes sent are the exchange's.
@@ -26,126 +21,18 @@ import torch
 from torch import Tensor
 
 from rsdfm.geometry import BevGrid
-
-RowT = TypeVar("RowT", int, Tensor)
+from rsdfm.models.message import send, uav_id, warp_to_receivers
 
 if TYPE_CHECKING:
-    from rsdfm.codec import Message
     from rsdfm.data.sample import PastFrames
 
-#: Message tensors on the full-resolution grid: HLFDC's ``high``, the whole BEV ``full`` when HLFDC is
-#: off, and a UAV's own ``bev`` (recorded, never sent); ``low`` lives on that grid pooled by the window M.
-FULL_GRID_TENSORS = ("high", "full", "bev")
-COARSE_GRID_TENSORS = ("low",)
-
-
-def tensor_grid(name: str, grid: BevGrid, window: int) -> BevGrid:
-    """The grid a message tensor lives on: ``low`` is ``high`` average-pooled by the window M, over
-    ⌈Y/M⌉ × ⌈X/M⌉ coarse cells from the grid's (x_min, y_min) corner (where M does not divide the grid,
-    the last ones reach past x_max and y_max)."""
-    if name == "low":
-        coarse = grid.resolution * window
-        rows, cols = (-(-cells // window) for cells in grid.shape)
-        return BevGrid(grid.x_min, grid.x_min + cols * coarse, grid.y_min, grid.y_min + rows * coarse, coarse)
-    return grid
+RowT = TypeVar("RowT", int, Tensor)
 
 
 def peer_row(row: RowT, uavs: int, shift: int) -> RowT:
     """The row of UAV (i + shift) mod N of the frame whose UAV i is at ``row`` = b·N + i (an index or a
     tensor of them): ego row's peer ``shift``."""
     return row - row % uavs + (row % uavs + shift) % uavs
-
-
-@dataclass(frozen=True)
-class Sent:
-    """One frame's messages from a batch of senders ``[V]``: wire bytes and the decoded maps."""
-
-    messages: list[bytes]
-    decoded: dict[str, Tensor]  # name → [V, C_k, Y_k, X_k] in each sender's ground frame
-
-
-def check_bev_message(message: Message) -> None:
-    """Check that a decoded message's maps lie on its header's grid, as a receiver needs to warp them.
-
-    ``high``, ``full`` and ``bev`` must be ``[C, Y, X]`` with ``(Y, X)`` the header grid's cells; ``low``
-    must be ``[C, ⌈Y/M⌉, ⌈X/M⌉]`` with M the header's window. Works on ``decode`` and ``decode_header``
-    results alike (it reads ``tensor_specs``). The codec does not call it: the wire format itself carries
-    any named tensors.
-
-    Raises:
-        InvalidMessageError: a tensor of another name, another rank or another spatial shape.
-    """
-    from rsdfm import codec
-
-    header = message.header
-    rows, cols = codec.grid_shape(header.grid)  # a decoded header has a valid grid and a window ≥ 1
-    for name, _, shape, _ in message.tensor_specs:
-        if name in FULL_GRID_TENSORS:
-            cells, where = (rows, cols), f"grid {header.grid}"
-        elif name in COARSE_GRID_TENSORS:
-            cells = (-(-rows // header.window), -(-cols // header.window))  # ⌈Y/M⌉ × ⌈X/M⌉
-            where = f"grid {header.grid} pooled by {header.window}"
-        else:
-            known = ", ".join(repr(n) for n in FULL_GRID_TENSORS + COARSE_GRID_TENSORS)
-            raise codec.InvalidMessageError(f"tensor {name!r} is not a BEV map (expected {known})")
-        if len(shape) != 3 or tuple(shape[1:]) != cells:
-            raise codec.InvalidMessageError(
-                f"tensor {name!r} has shape {list(shape)}, expected [C, {cells[0]}, {cells[1]}] on {where}"
-            )
-
-
-def send(
-    tensors: dict[str, Tensor],
-    *,
-    senders: Sequence[int],
-    ground_pose: Tensor,
-    altitude: Tensor,
-    grid: BevGrid,
-    window: int,
-    seq: int = 0,
-    stamp_ns: int = 0,
-    quant: str = "f32",
-    zstd_level: int = 0,
-    mask: Tensor | None = None,
-) -> Sent:
-    """Encode every sender's maps into a message and decode it back, as the receivers will see it.
-
-    Args:
-        tensors: name → ``[V, C_k, Y_k, X_k]``, one row per sending UAV, in its ground frame.
-        senders: ``[V]`` UAV ids; ``ground_pose``: ``[V, 3]``; ``altitude``: ``[V]``.
-        mask: ``[V, Y, X]`` bool, the cells of ``grid`` each sender sends: its maps (all on ``grid``)
-            travel as sparse maps of those cells, come back dense (zeros at the others) and bring their
-            cells as ``<name>.cells`` ``[V, 1, Y, X]`` (1.0 sent, 0.0 not); None sends them whole.
-    """
-    from rsdfm.codec import CELLS_SUFFIX, Header
-    from rsdfm.codec.torch_ops import transmit
-
-    if not senders:  # no message: the inputs themselves are the empty stacks of what one would hold
-        empty = dict(tensors)
-        if mask is not None:
-            empty |= {name + CELLS_SUFFIX: maps[:, :1] for name, maps in tensors.items()}
-        return Sent(messages=[], decoded=empty)
-    messages: list[bytes] = []
-    decoded: dict[str, list[Tensor]] = {}
-    poses = ground_pose.detach().double().cpu().tolist()
-    heights = altitude.detach().double().cpu().tolist()
-    for v, sender in enumerate(senders):
-        header = Header(
-            sender=sender,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            pose=poses[v],
-            altitude=heights[v],
-            grid=grid.as_tuple(),
-            window=window,
-        )
-        maps = {name: t[v] for name, t in tensors.items()}
-        cells = None if mask is None else mask[v]
-        data, received = transmit(maps, header, quant=quant, zstd_level=zstd_level, cells=cells)
-        messages.append(data)
-        for name, value in received.items():
-            decoded.setdefault(name, []).append(value)
-    return Sent(messages=messages, decoded={name: torch.stack(values) for name, values in decoded.items()})
 
 
 @dataclass
@@ -240,7 +127,8 @@ class CrateExchange:
     """The exchange of a batch of B frames of N UAVs: every UAV sends its maps through the crate to the
     N − 1 other UAVs of its frame (or to those a call names), which warp them into their own ground frames.
 
-    UAV i of frame b (row b·N + i of the maps) sends one message per call with sender id i, carrying its
+    UAV i of frame b (row b·N + i of the maps) sends one message per call with sender id
+    :func:`~rsdfm.models.message.uav_id` (i) = i + 1, as in a live session, carrying its
     ground pose, ``altitude[b, i]``, ``seq`` and ``stamp_ns``; a method of several rounds or a handshake
     calls once per message. Each call appends the size of every message it encoded to ``message_bytes``
     (in row order), adds it to ``link_bytes`` on every link it travelled, and sets ``floats_per_message``.
@@ -326,26 +214,62 @@ class CrateExchange:
         where nothing reached UAV i (not sent to it, or lost), which ``arrived`` marks.
         """
         batch, uavs = ground_pose.shape[:2]
-        sender_pose, receiver_pose, altitude = ground_pose, ground_pose, self.altitude
-        if self.captured is not None and mask is not None:
-            raise ValueError("a capture holds whole maps, not the cells a sender chose to send")
-        if self.captured is not None:
-            if set(maps) != set(self.captured.maps):
-                raise ValueError(
-                    f"the capture holds {sorted(self.captured.maps)}, this exchange sends {sorted(maps)}"
-                )
-            maps = {name: t.flatten(0, 1) for name, t in self.captured.maps.items()}
-            sender_pose, altitude = self.captured.ground_pose, self.captured.altitude
-        errors = None if self.faults is None else self.faults.pose_errors((batch, uavs))
-        if errors is not None:  # UAV i's one belief of its pose in this frame, as sender and as receiver
-            sender_pose, receiver_pose = sender_pose.double() + errors, receiver_pose.double() + errors
-        flat_sender, flat_receiver = sender_pose.reshape(-1, 3), receiver_pose.reshape(-1, 3)
+        maps, sender_pose, altitude = self._what_is_sent(maps, ground_pose, mask)
+        sender_pose, receiver_pose = self._believed_poses(sender_pose, ground_pose)
         links = self._links(receivers, batch, uavs)
+        decoded = self._send(maps, sender_pose, altitude, links, grid, window, mask)
+        received = self._route(decoded, sender_pose, receiver_pose, uavs, (grid, window) if warp else None)
+        arrived = self._arrivals(links)
+        if bool(arrived.all()):
+            return Inbox(received)
+        received = [
+            {name: _keep_rows(values, arrived[:, s]) for name, values in message.items()}
+            for s, message in enumerate(received)
+        ]
+        return Inbox(received, arrived)
+
+    def _what_is_sent(
+        self, maps: dict[str, Tensor], ground_pose: Tensor, mask: Tensor | None
+    ) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """``(maps [B·N, …], sender poses [B, N, 3], altitudes [B, N])`` of what the UAVs send: the present
+        frame's, or with ``captured`` the capture's."""
+        if self.captured is None:
+            return maps, ground_pose, self.altitude
+        if mask is not None:
+            raise ValueError("a capture holds whole maps, not the cells a sender chose to send")
+        if set(maps) != set(self.captured.maps):
+            raise ValueError(
+                f"the capture holds {sorted(self.captured.maps)}, this exchange sends {sorted(maps)}"
+            )
+        captured = {name: t.flatten(0, 1) for name, t in self.captured.maps.items()}
+        return captured, self.captured.ground_pose, self.captured.altitude
+
+    def _believed_poses(self, sender_pose: Tensor, receiver_pose: Tensor) -> tuple[Tensor, Tensor]:
+        """``[B·N, 3]`` the poses the senders write and the receivers warp into: with pose errors, UAV i's
+        one belief of its pose in this frame, as sender and as receiver."""
+        errors = None if self.faults is None else self.faults.pose_errors(tuple(receiver_pose.shape[:2]))
+        if errors is not None:
+            sender_pose, receiver_pose = sender_pose.double() + errors, receiver_pose.double() + errors
+        return sender_pose.reshape(-1, 3), receiver_pose.reshape(-1, 3)
+
+    def _send(
+        self,
+        maps: dict[str, Tensor],
+        sender_pose: Tensor,
+        altitude: Tensor,
+        links: Tensor,
+        grid: BevGrid,
+        window: int,
+        mask: Tensor | None,
+    ) -> dict[str, Tensor]:
+        """Encode the maps of every UAV that sends on some link (``sender_pose [B·N, 3]``) and charge the
+        bytes; returns the decoded maps ``[B·N, …]`` in the senders' frames (zeros for those silent)."""
+        batch, uavs = links.shape[:2]
         rows = links.any(dim=2).flatten().nonzero().flatten()  # the UAVs that send anything
         sent = send(
             {name: tensor[rows] for name, tensor in maps.items()},
-            senders=[int(row) % uavs for row in rows],
-            ground_pose=flat_sender[rows],
+            senders=[uav_id(int(row) % uavs) for row in rows],
+            ground_pose=sender_pose[rows],
             altitude=altitude.reshape(-1)[rows],
             grid=grid,
             window=window,
@@ -360,31 +284,39 @@ class CrateExchange:
         self.link_bytes += links * sizes.view(batch, uavs, 1)
         self.message_bytes += [len(m) for m in sent.messages]
         self.floats_per_message = _floats_sent(maps, mask, rows)
-        decoded = {name: _scatter_rows(values, rows, batch * uavs) for name, values in sent.decoded.items()}
-        received: list[dict[str, Tensor]] = []
-        delivered: list[Tensor] = []
+        return {name: _scatter_rows(values, rows, batch * uavs) for name, values in sent.decoded.items()}
+
+    @staticmethod
+    def _route(
+        decoded: dict[str, Tensor],
+        sender_pose: Tensor,
+        receiver_pose: Tensor,
+        uavs: int,
+        warp_grid: tuple[BevGrid, int] | None,
+    ) -> list[dict[str, Tensor]]:
+        """Entry s − 1: row b·N + i holds what UAV (i + s) mod N of frame b sent, warped from its pose
+        into UAV i's (on ``warp_grid``'s grid and window; None: as decoded)."""
+        egos = torch.arange(len(receiver_pose))
+        received = []
         for shift in range(1, uavs):
-            # Peer `shift` of ego (b, i) is UAV (i + shift) mod N of the same frame.
-            peer = peer_row(torch.arange(batch * uavs), uavs, shift)
-            sent_to_ego = links.flatten()[peer * uavs + torch.arange(batch * uavs) % uavs]
-            delivered.append(sent_to_ego)
+            peer = peer_row(egos, uavs, shift)
             message = {name: values[peer] for name, values in decoded.items()}
-            if warp:
-                message = warp_to_receivers(message, flat_sender[peer], flat_receiver, grid, window)
+            if warp_grid is not None:
+                message = warp_to_receivers(message, sender_pose[peer], receiver_pose, *warp_grid)
             received.append(message)
-        arrived = (
-            torch.stack(delivered, dim=1) if delivered else torch.ones(batch * uavs, 0, dtype=torch.bool)
-        )
-        lost = None if self.faults is None else self.faults.arrivals(batch * uavs, uavs - 1)
-        if lost is not None:
-            arrived = arrived & lost
-        if bool(arrived.all()):
-            return Inbox(received)
-        received = [
-            {name: _keep_rows(values, arrived[:, s]) for name, values in message.items()}
-            for s, message in enumerate(received)
+        return received
+
+    def _arrivals(self, links: Tensor) -> Tensor:
+        """``[B·N, N − 1]`` bool, column s − 1: whether ego b·N + i has what its peer s sent it (sent to
+        it, and not lost)."""
+        batch, uavs = links.shape[:2]
+        egos = torch.arange(batch * uavs)
+        columns = [
+            links.flatten()[peer_row(egos, uavs, shift) * uavs + egos % uavs] for shift in range(1, uavs)
         ]
-        return Inbox(received, arrived)
+        arrived = torch.stack(columns, dim=1) if columns else torch.ones(batch * uavs, 0, dtype=torch.bool)
+        lost = None if self.faults is None else self.faults.arrivals(batch * uavs, uavs - 1)
+        return arrived if lost is None else arrived & lost
 
     def send_lists(
         self, tensors: Sequence[dict[str, Tensor]], ground_pose: Tensor, grid: BevGrid
@@ -409,7 +341,7 @@ class CrateExchange:
         for row, values in enumerate(tensors):
             sent = send(
                 {name: value[None] for name, value in values.items()},
-                senders=[row % uavs],
+                senders=[uav_id(row % uavs)],
                 ground_pose=poses[row : row + 1],
                 altitude=heights[row : row + 1],
                 grid=grid,
@@ -459,35 +391,3 @@ def _keep_rows(values: Tensor, kept: Tensor) -> Tensor:
     if bool(kept.all()):
         return values
     return values * kept.to(values.device, values.dtype).view(-1, *[1] * (values.dim() - 1))
-
-
-def warp_to_receivers(
-    decoded: dict[str, Tensor], sender_pose: Tensor, receiver_pose: Tensor, grid: BevGrid, window: int
-) -> dict[str, Tensor]:
-    """Move decoded maps ``[P, C_k, Y_k, X_k]`` from each sender's frame into its receiver's.
-
-    Row p of every tensor is a message from the UAV at ``sender_pose[p]`` to the one at ``receiver_pose[p]``.
-    """
-    from rsdfm.codec.torch_ops import warp_tensor
-
-    return {
-        name: warp_tensor(maps, sender_pose, receiver_pose, tensor_grid(name, grid, window).as_tuple())
-        for name, maps in decoded.items()
-    }
-
-
-def receive(data: bytes, ego_pose: Sequence[float], device: torch.device | str = "cpu") -> dict[str, Tensor]:
-    """A live receiver's path for one message: crate decode, then the warp into the ego frame.
-
-    Returns name → ``[1, C_k, Y_k, X_k]`` in the ego's ground frame, ready for :meth:`RSDFM.fuse`.
-    """
-    from rsdfm import codec
-
-    message = codec.decode(data)
-    header = message.header
-    grid = BevGrid(*header.grid)
-    decoded = {name: torch.from_numpy(array)[None].to(device) for name, array in message.tensors.items()}
-    sender_pose = torch.tensor(header.pose, dtype=torch.float64)
-    return warp_to_receivers(
-        decoded, sender_pose, torch.as_tensor(ego_pose, dtype=torch.float64), grid, header.window
-    )

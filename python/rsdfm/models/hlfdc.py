@@ -61,7 +61,7 @@ class HlfdcEncoder(nn.Module):
     A grid that M does not divide is padded with zeros to whole windows past its last row and column (as
     Swin pads): ``high`` is cropped back to the grid; ``low`` keeps the partial windows, each the mean of
     the grid's own cells in it, on a coarse grid that reaches past the BEV's far edges by less than M
-    cells (:func:`rsdfm.models.exchange.tensor_grid`).
+    cells (:func:`rsdfm.models.message.tensor_grid`).
     """
 
     def __init__(self, channels: int, config: HlfdcConfig) -> None:

@@ -21,8 +21,9 @@ from torch import Tensor
 from rsdfm import codec
 from rsdfm.data.sample import Sample
 from rsdfm.geometry import BevGrid
-from rsdfm.models import RSDFM, exchange
+from rsdfm.models import RSDFM
 from rsdfm.models.heads.prediction import instance_tracks, temporal_input
+from rsdfm.models.message import bev_header, receive
 
 # Name of the tensor that carries a UAV's own BEV on its local (never transmitted) channel.
 LOCAL_BEV = "bev"
@@ -121,7 +122,7 @@ def perceive(
     ``history`` holds the ego's fused BEVs of its earlier keyframes in this mode; this keyframe's is set
     as its present one. Without it, the prediction sees this keyframe alone (repeated).
     """
-    received = [exchange.receive(data, ego_pose) for data in peer_messages]
+    received = [receive(data, ego_pose) for data in peer_messages]
     fused = model.fuse(bev_ego, received)
     outputs = model.heads(fused)
     pose: Pose = (float(ego_pose[0]), float(ego_pose[1]), float(ego_pose[2]))
@@ -184,13 +185,13 @@ class UavAgent:
         local BEV message)."""
         bev = self.model.encode_view(image[None], intrinsics[None], cam_to_world[None], ground_pose[None])
         pose = tuple(float(v) for v in ground_pose.double())
-        header = codec.Header(
-            sender=self.uav_id,
+        header = bev_header(
+            self.uav_id,
             seq=seq,
             stamp_ns=stamp_ns,
             pose=pose,
             altitude=altitude,
-            grid=self.model.grid.as_tuple(),
+            grid=self.model.grid,
             window=self.model.window,
         )
         compressed = {name: maps[0].numpy() for name, maps in self.model.compress(bev).items()}

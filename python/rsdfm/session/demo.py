@@ -145,10 +145,11 @@ def run_demo(
 
     from rsdfm.data import make_dataset
     from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
+    from rsdfm.models.message import uav_ids
     from rsdfm.runtime import set_threads
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
-    from rsdfm.session.runner import camera_image, run_session, uav_ids
+    from rsdfm.session.runner import camera_image, run_session
 
     if frames is not None:
         config = config.replace(frames=frames)

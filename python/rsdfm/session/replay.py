@@ -21,7 +21,7 @@ import torch
 
 from rsdfm import codec
 from rsdfm.errors import InputError, UsageError
-from rsdfm.models.exchange import check_bev_message
+from rsdfm.models.message import check_bev_message
 from rsdfm.session.agent import LOCAL_BEV, FusedHistory, Perception, perceive
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
 from rsdfm.session.link import FUSED

@@ -21,17 +21,13 @@ from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame
 from rsdfm.models import RSDFM
 from rsdfm.models.heads.prediction import instance_tracks, prediction_targets
+from rsdfm.models.message import uav_ids
 from rsdfm.session import foxglove
 from rsdfm.session.agent import Perception, UavAgent, metric_tracks
 from rsdfm.session.link import FUSED, InProcessLink
 from rsdfm.session.recording import SessionRecorder
 
 MODES = ("no_collab", "rsdfm")
-
-
-def uav_ids(num_uavs: int) -> list[int]:
-    """Wire ids of the UAVs: 1-based, matching the camera channels UAV_1 … UAV_N."""
-    return list(range(1, num_uavs + 1))
 
 
 def stamp_ns_of(sample: Sample) -> int:

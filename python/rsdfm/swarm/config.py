@@ -49,7 +49,7 @@ class SwarmConfig(Section):
 
     @property
     def uav_ids(self) -> tuple[int, ...]:
-        """Wire ids 1 … N, matching the camera channels UAV_1 … UAV_N (as ``rsdfm.session.runner.uav_ids``,
+        """Wire ids 1 … N, matching the camera channels UAV_1 … UAV_N (as ``rsdfm.models.message.uav_ids``,
         which this light module does not import: the launcher stays free of torch)."""
         return tuple(range(1, self.uavs + 1))
 
