@@ -102,7 +102,8 @@ def test_the_clock_gives_each_moment_to_the_innermost_stage(monkeypatch: pytest.
     with clock.stage("outer"):  # 0
         with clock.stage("inner"):  # 10
             pass  # 25
-        clock.timed("inner", lambda: None)()  # 30 → 32
+        with clock.stage("inner"):  # 30
+            pass  # 32
     # 40; nothing is open until 100
     with clock.stage("later"):
         pass  # 101

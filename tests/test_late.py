@@ -3,6 +3,7 @@ the sparse maps lose no decision, every byte is an encoded message, and the alon
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -16,6 +17,7 @@ from rsdfm.baselines.late import (
     FOREGROUND,
     LateCollaboration,
     circle_nms,
+    detection_tensors,
     merge_detections,
     pack_detections,
     relative_pose,
@@ -28,6 +30,7 @@ from rsdfm.geometry import BevGrid, se2_matrix
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import save_checkpoint
 from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.message import bev_header, uav_id
 from rsdfm.train.evaluation import frame_inputs
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
@@ -143,33 +146,37 @@ def test_late_collaboration_sends_encoded_messages_and_keeps_the_alone_mode(tiny
     model, _, dataset = tiny_tasks
     batch = collate([dataset[3]])
     exchange = CrateExchange(batch.altitude)
-    perceived = LateCollaboration(model)(batch, exchange)
+    decoded = LateCollaboration(model)(batch, exchange)
     with torch.no_grad():
-        alone = model.perceive(*frame_inputs(batch), modes=("no_collab",), exchange=None, past=batch.past)
-    for name, maps in alone["no_collab"].outputs.items():
-        assert torch.equal(perceived["no_collab"].outputs[name], maps), name
+        outputs = model(*frame_inputs(batch), modes=("no_collab",), exchange=None, past=batch.past)
+    alone = model.decode(outputs["no_collab"])
+    for ours, expected in zip(decoded["no_collab"], alone, strict=True):  # each UAV alone, decoded
+        for item in dataclasses.fields(expected):
+            np.testing.assert_array_equal(getattr(ours, item.name), getattr(expected, item.name), item.name)
     uavs = batch.ground_pose.shape[1]
     # One box list and one sparse map message per UAV, each charged on its N - 1 links.
     assert len(exchange.message_bytes) == 2 * uavs
     assert int(exchange.link_bytes.sum()) == (uavs - 1) * sum(exchange.message_bytes)
-    header = codec.Header(
-        sender=0,
+    header = bev_header(
+        uav_id(0),
         seq=0,
         stamp_ns=0,
-        pose=tuple(batch.ground_pose[0, 0].double().tolist()),
+        pose=batch.ground_pose[0, 0].double().tolist(),
         altitude=float(batch.altitude[0, 0]),
-        grid=model.grid.as_tuple(),
+        grid=model.grid,
         window=1,
     )
-    boxes = pack_detections(alone["no_collab"].detections[0]).numpy()
+    boxes = pack_detections(detection_tensors(alone[0])).numpy()
     assert exchange.message_bytes[0] == len(codec.encode({"detections": boxes}, header))
-    rsdfm = perceived["rsdfm"]
-    assert len(rsdfm.detections) == uavs
-    for own, merged in zip(alone["no_collab"].detections, rsdfm.detections, strict=True):
-        assert len(merged["boxes"]) >= min(1, len(own["boxes"]))
-        assert bool((merged["scores"][:-1] >= merged["scores"][1:]).all())
-    assert rsdfm.outputs["seg.segmentation"].shape == alone["no_collab"].outputs["seg.segmentation"].shape
-    assert rsdfm.outputs["pred.flow"].shape == alone["no_collab"].outputs["pred.flow"].shape
+    rsdfm = decoded["rsdfm"]
+    assert len(rsdfm) == uavs
+    for own, merged in zip(alone, rsdfm, strict=True):
+        assert len(merged.boxes) >= min(1, len(own.boxes))
+        assert bool((merged.scores[:-1] >= merged.scores[1:]).all())
+        assert merged.instances is not None and merged.future_instances is not None
+        assert own.instances is not None and own.future_instances is not None
+        assert merged.instances.shape == own.instances.shape
+        assert merged.future_instances.shape == own.future_instances.shape
 
 
 def test_late_collaboration_refuses_a_faulty_link(tiny_tasks: tuple) -> None:

@@ -1,4 +1,4 @@
-"""Detection head: targets, losses and max-pool NMS decoding on hand-built maps."""
+"""Detection head: targets, losses, and the post-processor's max-pool NMS decoding on hand-built maps."""
 
 from __future__ import annotations
 
@@ -10,17 +10,22 @@ import torch
 from rsdfm.config import HeadConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.heads.detection import (
-    REGRESSION_HEADS,
     build_targets,
-    decode_detections,
     detection_loss,
     draw_gaussian,
     gaussian_focal_loss,
     gaussian_radius,
 )
+from rsdfm.models.postprocess import REGRESSION_HEADS, Detections, PostProcessor, torch_kernels
 
 GRID = BevGrid.square(20.0, 1.0)  # 40 × 40 cells, cell (c, r) centred at x = -19.5 + c, y = -19.5 + r
 CONFIG = HeadConfig(score_threshold=0.3, max_detections=50)
+
+
+def decode(outputs: dict[str, torch.Tensor]) -> list[Detections]:
+    """The post-processor's detections of head outputs, with torch's functions (as a torch model's)."""
+    postprocessor = PostProcessor(GRID, CONFIG, kernels=torch_kernels())
+    return postprocessor.detections({name: maps.numpy() for name, maps in outputs.items()})
 
 
 def _empty_outputs(num_classes: int = 3) -> dict[str, torch.Tensor]:
@@ -42,10 +47,10 @@ def test_decode_returns_the_built_peaks_with_their_regressions() -> None:
     outputs["rot"][0, :, 10, 25] = torch.tensor([math.sin(0.7), math.cos(0.7)])
     # A pedestrian below the score threshold: dropped.
     outputs["heatmap"][0, 2, 30, 5] = -1.0
-    (result,) = decode_detections(outputs, GRID, CONFIG)
-    assert result["labels"].tolist() == [0]
-    assert result["scores"][0] == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item())
-    x, y, z, w, length, h, yaw, vx, vy = result["boxes"][0].tolist()
+    (result,) = decode(outputs)
+    assert result.labels.tolist() == [0]
+    assert result.scores[0] == torch.sigmoid(torch.tensor(3.0)).item()  # torch's sigmoid, exactly
+    x, y, z, w, length, h, yaw, vx, vy = result.boxes[0].tolist()
     assert (x, y) == pytest.approx((-19.5 + 25.25, -19.5 + 9.5))
     assert (z, w, length, h, yaw, vx, vy) == pytest.approx((0.8, 1.8, 4.5, 1.5, 0.7, 0.0, 0.0), abs=1e-5)
 
@@ -73,10 +78,10 @@ def test_targets_decode_back_to_the_boxes() -> None:
     for name, size in REGRESSION_HEADS.items():
         outputs[name] = flat[:, start : start + size].view(1, size, *GRID.shape)
         start += size
-    (result,) = decode_detections(outputs, GRID, CONFIG)
-    order = torch.argsort(result["labels"])
-    assert result["labels"][order].tolist() == [0, 2]
-    torch.testing.assert_close(result["boxes"][order], boxes, atol=1e-5, rtol=0)
+    (result,) = decode(outputs)
+    order = result.labels.argsort()
+    assert result.labels[order].tolist() == [0, 2]
+    torch.testing.assert_close(torch.from_numpy(result.boxes[order]).float(), boxes, atol=1e-5, rtol=0)
 
 
 def test_gaussian_is_one_at_the_centre_and_clipped_at_the_border() -> None:

@@ -8,17 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from rsdfm.config import HeadConfig, InstanceHeadConfig
 from rsdfm.data.targets import backward_flow, instance_maps, segmentation_targets
+from rsdfm.data.tracks import instance_tracks
 from rsdfm.geometry import BevGrid
-from rsdfm.models.heads.prediction import (
-    PredictionHead,
-    instance_tracks,
-    prediction_targets,
-    propagate_instances,
-    temporal_input,
-    warp_to_present,
-)
-from rsdfm.models.heads.segmentation import instances_from_centres
+from rsdfm.models.heads.prediction import PredictionHead, prediction_targets, temporal_input, warp_to_present
+from rsdfm.models.postprocess import Instances, PostProcessor, instances_from_centres, propagate_instances
 
 GRID = BevGrid(-5.0, 5.0, -4.0, 4.0, 1.0)  # 8 rows × 10 columns: swapped axes fail
 HEIGHT, WIDTH = GRID.shape
@@ -100,29 +95,29 @@ def test_ids_move_along_a_constant_flow_and_leave_the_predicted_background() -> 
     present[7, 8] = 5  # on the last row: the first step takes it off the grid
     # Both move by (+1 col, +1 row) per keyframe: the backward flow is (−1, −1); −0.6 and −1.4 round
     # to it, the nearest cell.
-    flow = torch.zeros(1, 3, 2, HEIGHT, WIDTH)
+    flow = np.zeros((1, 3, 2, HEIGHT, WIDTH), np.float32)
     flow[:, :, 0], flow[:, :, 1] = -0.6, -1.4
-    foreground = torch.ones(1, 3, HEIGHT, WIDTH, dtype=torch.bool)
+    foreground = np.ones((1, 3, HEIGHT, WIDTH), dtype=bool)
     foreground[0, 2, 3, 3] = False
-    ids = propagate_instances(torch.from_numpy(present)[None], foreground, flow)
-    assert ids.shape == (1, 3, HEIGHT, WIDTH) and ids.dtype == torch.int64
+    ids = propagate_instances(present[None], foreground, flow)
+    assert ids.shape == (1, 3, HEIGHT, WIDTH) and ids.dtype == np.int64
     step_one = _shifted(present, 1, 1)  # id 5 leaves the grid
     step_two = _shifted(step_one, 1, 1)
     step_two[3, 3] = 0
-    assert np.array_equal(ids[0, 0].numpy(), present)
-    assert np.array_equal(ids[0, 1].numpy(), step_one)
-    assert np.array_equal(ids[0, 2].numpy(), step_two)
+    assert np.array_equal(ids[0, 0], present)
+    assert np.array_equal(ids[0, 1], step_one)
+    assert np.array_equal(ids[0, 2], step_two)
     assert (ids[0, 2] == 3).sum() == 3
 
 
 def test_instance_tracks_are_mean_cells_per_frame() -> None:
-    ids = torch.zeros(2, 4, 5, dtype=torch.int64)
+    ids = np.zeros((2, 4, 5), dtype=np.int64)
     ids[0, 0, 0] = ids[0, 0, 2] = 2  # id 2: cells (col 0, row 0) and (col 2, row 0) at t = 0, gone at t = 1
     ids[1, 3, 4] = 7
     present, centres = instance_tracks(ids)
     assert present.tolist() == [2, 7]
-    assert centres[0, 0].tolist() == [1.0, 0.0] and centres[0, 1].isnan().all()
-    assert centres[1, 0].isnan().all() and centres[1, 1].tolist() == [4.0, 3.0]
+    assert centres[0, 0].tolist() == [1.0, 0.0] and np.isnan(centres[0, 1]).all()
+    assert np.isnan(centres[1, 0]).all() and centres[1, 1].tolist() == [4.0, 3.0]
 
 
 def _targets() -> dict[str, torch.Tensor]:
@@ -187,9 +182,13 @@ def test_head_shapes_decode_and_a_few_steps_lower_the_loss() -> None:
     outputs = head(frames)
     assert outputs["segmentation"].shape == (1, 3, 2, HEIGHT, WIDTH)
     assert outputs["flow"].shape == (1, 3, 2, HEIGHT, WIDTH)
-    present = targets["instance"][:, 0]
-    ids = head.decode(outputs, present)
-    assert ids.shape == (1, 3, HEIGHT, WIDTH) and torch.equal(ids[:, 0], present)
+    present = targets["instance"][0, 0].numpy()
+    postprocessor = PostProcessor(GRID, HeadConfig(), InstanceHeadConfig(), predicts=True)
+    decoded = {f"pred.{name}": maps.detach().numpy() for name, maps in outputs.items()}
+    ids = postprocessor.future_instances(
+        decoded, [Instances(present, np.zeros(0, np.int64), np.zeros((0, 2), np.int64))]
+    )
+    assert ids.shape == (1, 3, HEIGHT, WIDTH) and np.array_equal(ids[0, 0], present)
     with pytest.raises(ValueError, match="frames"):
         head(torch.randn(1, 3, 3, HEIGHT, WIDTH))
     optimiser = torch.optim.Adam(head.parameters(), lr=1e-2)
@@ -227,12 +226,13 @@ def test_the_loaders_targets_decode_and_propagate_back_into_its_instances() -> N
         }.items()
     }
     present = instances_from_centres(
-        targets["centerness"][0], targets["offset"], targets["semantic"], 0.1, 3, 10
+        targets["centerness"][0].numpy(), targets["offset"].numpy(), targets["semantic"].numpy(), 0.1, 3, 10
     )
-    truth = targets["instance"][1:]  # present and future
+    truth = targets["instance"][1:].numpy()  # present and future
     on = truth[0] > 0
     relabel = dict(zip(present.ids[on].tolist(), truth[0][on].tolist(), strict=True))
     assert sorted(relabel) == [1, 2, 3] and sorted(relabel.values()) == [1, 2, 3]
-    assert torch.equal(present.ids > 0, on)
-    ids = propagate_instances(present.ids[None], (truth > 0)[None], targets["flow"][1:][None])[0]
-    assert torch.equal(ids.apply_(lambda k: relabel.get(k, 0)), truth)
+    assert np.array_equal(present.ids > 0, on)
+    flow = targets["flow"][1:][None].numpy().astype(np.float32)
+    ids = propagate_instances(present.ids[None], (truth > 0)[None], flow)[0]
+    assert np.array_equal(np.vectorize(lambda k: relabel.get(int(k), 0))(ids), truth)

@@ -1,21 +1,27 @@
-"""Instance segmentation head: centre NMS, grouping by offset, losses and an overfit, on hand-built maps."""
+"""Instance segmentation head and its decoding (the post-processor's centre NMS and grouping by offset),
+losses and an overfit, on hand-built maps."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from rsdfm.models.heads.segmentation import (
-    InstanceHead,
-    find_instance_centres,
-    instances_from_centres,
-    regression_loss,
-    segmentation_loss,
-)
+from rsdfm.config import HeadConfig, InstanceHeadConfig
+from rsdfm.geometry import BevGrid
+from rsdfm.models.heads.segmentation import InstanceHead, regression_loss, segmentation_loss
+from rsdfm.models.postprocess import Instances, PostProcessor, find_instance_centres, instances_from_centres
 
 HEIGHT, WIDTH = 8, 10
+
+
+def decode_instances(head_outputs: dict[str, torch.Tensor]) -> list[Instances]:
+    """The post-processor's instances of the instance head's outputs (FIERY's decoding settings)."""
+    postprocessor = PostProcessor(BevGrid(0, WIDTH, 0, HEIGHT, 1.0), HeadConfig(), InstanceHeadConfig())
+    outputs = {f"seg.{name}": maps.detach().numpy() for name, maps in head_outputs.items()}
+    return postprocessor.decode_instances(outputs, postprocessor.semantic(outputs))
 
 
 def _two_instances() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -54,6 +60,7 @@ def test_centres_are_local_maxima_above_the_threshold_strongest_first() -> None:
     heat[5, 5] = 0.9  # the strongest maximum
     heat[5, 1] = 0.05  # a maximum below the threshold
     heat[3, 4] = 0.3  # a maximum: its 3×3 window holds nothing larger
+    heat = heat.numpy()
     centres = find_instance_centres(heat, threshold=0.1, nms_kernel=3, max_instances=10)
     assert centres.tolist() == [[5, 5], [1, 1], [4, 3]]  # (col, row), by score
     assert find_instance_centres(heat, 0.1, 3, max_instances=2).tolist() == [[5, 5], [1, 1]]
@@ -63,8 +70,8 @@ def test_centres_are_local_maxima_above_the_threshold_strongest_first() -> None:
 
 def test_crafted_maps_give_the_expected_instance_map() -> None:
     centerness, offset, classes, expected = _two_instances()
-    instances = instances_from_centres(centerness, offset, classes, 0.1, 3, 100)
-    assert torch.equal(instances.ids, expected)
+    instances = instances_from_centres(centerness.numpy(), offset.numpy(), classes.numpy(), 0.1, 3, 100)
+    np.testing.assert_array_equal(instances.ids, expected.numpy())
     # B holds 9 cells of class 2 and the contested cell of class 1: the majority is class 2.
     assert instances.classes.tolist() == [1, 2]
     assert instances.centres.tolist() == [[2.0, 3.0], [6.0, 3.0]]
@@ -73,18 +80,20 @@ def test_crafted_maps_give_the_expected_instance_map() -> None:
 def test_centres_without_foreground_are_dropped_and_ids_renumbered() -> None:
     centerness, offset, classes, expected = _two_instances()
     centerness[7, 9] = 0.95  # the strongest centre, but no foreground cell goes to it
-    instances = instances_from_centres(centerness, offset, classes, 0.1, 3, 100)
-    assert torch.equal(instances.ids, expected)
-    background = instances_from_centres(centerness, offset, torch.zeros_like(classes), 0.1, 3, 100)
-    assert not background.ids.any() and background.classes.numel() == 0
+    instances = instances_from_centres(centerness.numpy(), offset.numpy(), classes.numpy(), 0.1, 3, 100)
+    np.testing.assert_array_equal(instances.ids, expected.numpy())
+    background = instances_from_centres(
+        centerness.numpy(), offset.numpy(), np.zeros((HEIGHT, WIDTH), np.int64), 0.1, 3, 100
+    )
+    assert not background.ids.any() and background.classes.size == 0
 
 
-def test_head_decode_reads_the_head_outputs() -> None:
+def test_the_post_processor_reads_the_head_outputs() -> None:
     centerness, offset, classes, expected = _two_instances()
     logits = torch.nn.functional.one_hot(classes, 3).permute(2, 0, 1).float()[None] * 10
     outputs = {"segmentation": logits, "centerness": centerness[None, None], "offset": offset[None]}
-    (instances,) = InstanceHead(4, num_classes=2).decode(outputs)
-    assert torch.equal(instances.ids, expected)
+    (instances,) = decode_instances(outputs)
+    np.testing.assert_array_equal(instances.ids, expected.numpy())
 
 
 def test_top_k_cross_entropy_matches_a_hand_computation() -> None:
@@ -169,8 +178,8 @@ def test_outputs_have_the_documented_shapes_and_a_few_steps_lower_the_loss() -> 
     assert outputs["centerness"].shape == (1, 1, HEIGHT, WIDTH)
     assert outputs["offset"].shape == (1, 2, HEIGHT, WIDTH)
     assert outputs["centerness"].min() >= 0 and outputs["centerness"].max() <= 1
-    (instances,) = head.decode(outputs)
-    assert instances.ids.dtype == torch.int64 and instances.ids.shape == (HEIGHT, WIDTH)
+    (instances,) = decode_instances(outputs)
+    assert instances.ids.dtype == np.int64 and instances.ids.shape == (HEIGHT, WIDTH)
     optimiser = torch.optim.Adam(head.parameters(), lr=1e-2)
     first = None
     for _ in range(15):
@@ -185,7 +194,5 @@ def test_outputs_have_the_documented_shapes_and_a_few_steps_lower_the_loss() -> 
 def test_bad_arguments_are_refused() -> None:
     with pytest.raises(ValueError, match="class_weights"):
         InstanceHead(4, num_classes=2, class_weights=(1.0, 2.0))
-    with pytest.raises(ValueError, match="nms_kernel"):
-        InstanceHead(4, nms_kernel=4)
     with pytest.raises(ValueError, match="top_k_ratio"):
         InstanceHead(4, top_k_ratio=0.0)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -56,9 +57,9 @@ def test_outputs_of_every_task_and_their_shapes(setup: tuple) -> None:
     }
     for name, shape in expected.items():
         assert tuple(outputs[name].shape) == shape, name
-    instances = model.decode_instances(outputs)
-    assert len(instances) == 5 and instances[0].ids.shape == (rows, cols)
-    assert model.decode_future(outputs, instances).shape == (5, future, rows, cols)
+    decoded = model.decode(outputs)
+    assert len(decoded) == 5 and decoded[0].instances.shape == (rows, cols)
+    assert decoded[0].future_instances.shape == (future, rows, cols)
 
 
 def test_a_detection_only_model_has_no_other_heads_or_outputs() -> None:
@@ -66,7 +67,7 @@ def test_a_detection_only_model_has_no_other_heads_or_outputs() -> None:
     assert model.instance_head is None and model.prediction_head is None
     assert not any(name.startswith(("instance_head", "prediction_head")) for name in model.state_dict())
     with pytest.raises(ValueError, match="lacks seg"):
-        model.decode_instances({})
+        model.postprocessor.decode_instances({}, np.zeros((0, 1, 1), np.int64))
 
 
 def test_a_batch_equals_its_frames_one_at_a_time_for_every_head(setup: tuple) -> None:

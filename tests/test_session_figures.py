@@ -15,7 +15,7 @@ from rsdfm import cli
 from rsdfm.config import load_config
 from rsdfm.geometry import BevGrid
 from rsdfm.models import build_model
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.figures import Instances, SessionFigure, UavView, instance_colours, instance_image
 from rsdfm.train.trainer import save_checkpoint
 
@@ -31,13 +31,13 @@ def cell_centre(row: int, col: int) -> tuple[float, float]:
     return -12.0 + (col + 0.5) * 0.75, -6.0 + (row + 0.5) * 0.75
 
 
-def perception(seed: int, peers: tuple[int, ...]) -> Perception:
+def perception(seed: int, peers: tuple[int, ...]) -> AgentPerception:
     rng = np.random.default_rng(seed)
     boxes = np.zeros((3, 9))
     boxes[:, :2] = rng.uniform(-5, 5, (3, 2))
     boxes[:, 3:6] = (1.8, 4.5, 1.5)
     boxes[:, 6] = rng.uniform(-np.pi, np.pi, 3)
-    return Perception(
+    return AgentPerception(
         boxes=boxes,
         scores=np.array([0.9, 0.5, 0.1]),
         labels=np.zeros(3, dtype=np.int64),

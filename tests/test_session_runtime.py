@@ -327,12 +327,12 @@ def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: 
             *frame_inputs(batch), modes=("no_collab", "rsdfm"), exchange=CrateExchange(batch.altitude)
         )
     for mode in ("no_collab", "rsdfm"):
-        batched = model.decode_detections(heads[mode])
+        batched = model.decode(heads[mode])
         for view, uav in enumerate(uav_ids(5)):
             ours = live[str(uav)][mode]
-            np.testing.assert_allclose(ours["scores"], batched[view]["scores"].numpy(), atol=1e-5)
-            np.testing.assert_allclose(ours["boxes"], batched[view]["boxes"].numpy(), atol=1e-4)
-            assert ours["labels"] == batched[view]["labels"].tolist()
+            np.testing.assert_allclose(ours["scores"], batched[view].scores, atol=1e-5)
+            np.testing.assert_allclose(ours["boxes"], batched[view].boxes, atol=1e-4)
+            assert ours["labels"] == batched[view].labels.tolist()
 
 
 def test_corrupted_message_is_skipped_with_a_warning(live_session: Path, tmp_path: Path) -> None:

@@ -16,12 +16,12 @@ from mcap.reader import make_reader
 
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
+from rsdfm.data.tracks import instance_tracks
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import checkpoint_sha256, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
-from rsdfm.models.heads.prediction import instance_tracks
 from rsdfm.models.message import uav_ids
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.config import SessionConfig
 from rsdfm.session.demo import metrics_table, run_demo
 from rsdfm.session.figures import SessionFigure
@@ -94,7 +94,7 @@ def play(checkpoint: Path, out: Path, link: LinkConfig, quant: str) -> tuple[Ses
     return result, recording
 
 
-def assert_same_perception(replayed: Perception, live: Perception) -> None:
+def assert_same_perception(replayed: AgentPerception, live: AgentPerception) -> None:
     for name in ("boxes", "scores", "labels", "heatmap", "instances", "future_instances", "track_ids"):
         np.testing.assert_array_equal(getattr(replayed, name), getattr(live, name), err_msg=name)
     np.testing.assert_array_equal(replayed.tracks, live.tracks)  # NaN where absent, in both
@@ -144,19 +144,18 @@ def test_the_session_path_predicts_what_the_batched_eval_path_predicts(
                 past=batch.past,
             )
         for mode in ("no_collab", "rsdfm"):
-            instances = model.decode_instances(heads[mode])
-            future = model.decode_future(heads[mode], instances)
+            decoded = model.decode(heads[mode])
             for view, uav in enumerate(uav_ids(5)):
                 live = frame.perceptions[uav][mode]
-                np.testing.assert_array_equal(live.instances, instances[view].ids.numpy())
-                np.testing.assert_array_equal(live.future_instances, future[view].numpy())
-                ids, centres = instance_tracks(future[view])
-                np.testing.assert_array_equal(live.track_ids, ids.numpy())
+                np.testing.assert_array_equal(live.instances, decoded[view].instances)
+                np.testing.assert_array_equal(live.future_instances, decoded[view].future_instances)
+                ids, centres = instance_tracks(decoded[view].future_instances)
+                np.testing.assert_array_equal(live.track_ids, ids)
                 # Tracks in metres: the mean cell (col, row) → cell centre x = x_min + (col + ½)·res.
                 expected = np.stack(
                     [
-                        grid.x_min + (centres[..., 0].numpy() + 0.5) * grid.resolution,
-                        grid.y_min + (centres[..., 1].numpy() + 0.5) * grid.resolution,
+                        grid.x_min + (centres[..., 0] + 0.5) * grid.resolution,
+                        grid.y_min + (centres[..., 1] + 0.5) * grid.resolution,
                     ],
                     axis=-1,
                 )

@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,7 +16,7 @@ from rsdfm.cli import main
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
 from rsdfm.models import build_model
-from rsdfm.models.heads.segmentation import Instances
+from rsdfm.models.postprocess import DecodedOutputs
 from rsdfm.train.evaluation import TaskScores
 from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
 from rsdfm.train.trainer import LOSS_TERMS, training_loss
@@ -89,31 +90,44 @@ def test_the_ground_truth_itself_scores_one_on_every_segmentation_and_prediction
     assert pred["valid"][:5].tolist() == [[True, False, False]] * 5 and pred["valid"][5:].all()
     assert seg["instance"].any() and pred["instance"][:, 1:].any()
 
-    def logits(classes: torch.Tensor, dim: int) -> torch.Tensor:
-        return torch.nn.functional.one_hot(classes, 2).movedim(-1, dim).float()
-
-    outputs = {
-        "seg.segmentation": logits(seg["semantic"], 1),
-        "pred.segmentation": logits(pred["segmentation"], 2),
-    }
-    instances = [Instances(ids, torch.zeros(0), torch.zeros(0, 2)) for ids in seg["instance"]]
+    # The predicted foreground: the segmentation's at the present, the prediction's at the future.
+    foreground = pred["segmentation"].clone()
+    foreground[:, 0] = (seg["semantic"] > 0).long()
     future = pred["instance"].clone()
     future[~pred["valid"]] = 1  # past the scene's end: void, whatever is predicted
+
+    def decoded(instances: torch.Tensor) -> list[DecodedOutputs]:
+        """Every ego's decoded outputs: ``instances [B·N, Y, X]`` and the GT's other maps."""
+        nothing = (
+            np.zeros((0, 9)),
+            np.zeros(0),
+            np.zeros(0, np.int64),
+            np.zeros(instances.shape[1:], np.float32),
+        )
+        return [
+            DecodedOutputs(
+                *nothing,
+                instances=instances[e].numpy(),
+                semantic=seg["semantic"][e].numpy(),
+                future_instances=future[e].numpy(),
+                future_foreground=foreground[e].numpy(),
+            )
+            for e in range(len(instances))
+        ]
+
     scores = TaskScores(config)
-    scores.add_segmentation(outputs, instances, seg)
-    scores.add_prediction(outputs, future, pred)
+    scores.add_segmentation(decoded(seg["instance"]), seg)
+    scores.add_prediction(decoded(seg["instance"]), pred)
     for scope in ("long", "short"):
         assert scores.results(scope) == {
             "seg": {"IoU": 1.0, "PQ": 1.0, "SQ": 1.0, "RQ": 1.0},
             "pred": {"IoU": 1.0, "VPQ": 1.0},
         }
     # A missed instance in one present frame: PQ falls, by FIERY's pooled count.
-    missed = [
-        Instances(torch.zeros_like(instances[0].ids), torch.zeros(0), torch.zeros(0, 2)),
-        *instances[1:],
-    ]
+    missed = seg["instance"].clone()
+    missed[0] = 0
     partial = TaskScores(config)
-    partial.add_segmentation(outputs, missed, seg)
+    partial.add_segmentation(decoded(missed), seg)
     gt_instances = sum(len(ids.unique()) - 1 for ids in seg["instance"])
     first = len(seg["instance"][0].unique()) - 1
     assert 0 < first < gt_instances

@@ -1,7 +1,8 @@
 """Late collaboration: each UAV perceives alone and sends what it perceived; the ego merges the results.
 
-Every UAV runs the single-agent model (the ``no_collab`` mode of a model trained alone) on its own view
-and sends two messages through the crate to every peer:
+Every UAV runs the single-agent model (the ``no_collab`` mode of a model trained alone) on its own view,
+decodes its outputs with the model's post-processor (:mod:`rsdfm.models.postprocess`), and sends two
+messages through the crate to every peer:
 
 - ``detections [K, 11]`` (f32): its decoded boxes (x, y, z, w, l, h, yaw, vx, vy) in its ground frame,
   score and label. The ego moves them into its own frame (SE(2): centre, yaw, velocity), keeps those on
@@ -13,13 +14,15 @@ and sends two messages through the crate to every peer:
   cell the ego takes the maps of the source (itself or a peer) with the highest foreground probability —
   the max of probabilities, with the vectors of the same source — and the max of the centerness.
 
-Sending the foreground cells only loses nothing: a cell no source sees as foreground (probability ≤ ½
-everywhere) is background whichever source is chosen, since the background then has the largest class
-probability.
+The ego decodes the merged maps with the same post-processor (its instances and their future); its boxes
+are the merged ones. Sending the foreground cells only loses nothing: a cell no source sees as foreground
+(probability ≤ ½ everywhere) is background whichever source is chosen, since the background then has the
+largest class probability.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -29,7 +32,7 @@ from rsdfm.data import Batch
 from rsdfm.geometry import BevGrid, relative_se2
 from rsdfm.models import RSDFM
 from rsdfm.models.exchange import CrateExchange, peer_row
-from rsdfm.models.rsdfm import Perception, task_outputs
+from rsdfm.models.postprocess import DecodedOutputs, task_outputs
 
 #: Probability above which a sender sees a cell as foreground (and sends it).
 FOREGROUND = 0.5
@@ -72,8 +75,18 @@ def circle_nms(boxes: Tensor, scores: Tensor, labels: Tensor) -> Tensor:
     return order[kept]
 
 
+def detection_tensors(decoded: DecodedOutputs) -> dict[str, Tensor]:
+    """One UAV's decoded detections as tensors: ``boxes [K, 9]`` and ``scores [K]`` float32 (the
+    decoding's own precision), ``labels [K]`` int64."""
+    return {
+        "boxes": torch.from_numpy(decoded.boxes).float(),
+        "scores": torch.from_numpy(decoded.scores).float(),
+        "labels": torch.from_numpy(decoded.labels),
+    }
+
+
 def pack_detections(detection: dict[str, Tensor]) -> Tensor:
-    """One UAV's decoded detections as the ``detections [K, 11]`` tensor it sends."""
+    """One UAV's detections (:func:`detection_tensors`) as the ``detections [K, 11]`` tensor it sends."""
     return torch.cat(
         [detection["boxes"], detection["scores"][:, None], detection["labels"][:, None].to(torch.float32)],
         dim=1,
@@ -112,8 +125,9 @@ def rotate_vectors(maps: Tensor, rotation: Tensor) -> Tensor:
 class LateCollaboration:
     """Late collaboration of a model evaluated alone (see the module docstring).
 
-    Calling it on a batch returns both modes' :class:`Perception`: ``no_collab``, each UAV alone, and
-    ``rsdfm``, the merged results (the collaborative mode's name, whichever method runs it).
+    Calling it on a batch returns both modes' decoded outputs of every ego (an evaluation's
+    :data:`~rsdfm.train.evaluation.RunModes`): ``no_collab``, each UAV alone, and ``rsdfm``, the merged
+    results (the collaborative mode's name, whichever method runs it).
     """
 
     def __init__(self, model: RSDFM) -> None:
@@ -149,12 +163,14 @@ class LateCollaboration:
         return torch.cat(parts, dim=1)
 
     @torch.no_grad()
-    def __call__(self, batch: Batch, exchange: CrateExchange) -> dict[str, Perception]:
+    def __call__(self, batch: Batch, exchange: CrateExchange) -> dict[str, list[DecodedOutputs]]:
         model = self.model
         if exchange.faults is not None or exchange.captured is not None:
             raise ValueError("late collaboration is evaluated over an ideal link of the present frame")
         inputs = batch.images, batch.intrinsics, batch.cam_to_world, batch.ground_pose
-        alone = model.perceive(*inputs, modes=("no_collab",), exchange=None, past=batch.past)["no_collab"]
+        outputs = model(*inputs, modes=("no_collab",), exchange=None, past=batch.past)["no_collab"]
+        alone = model.decode(outputs)
+        own = [detection_tensors(decoded) for decoded in alone]
         uavs = batch.ground_pose.shape[1]
         poses = batch.ground_pose.reshape(-1, 3)
         # moves[e][s - 1]: from the frame of ego e's peer s (UAV (i + s) mod N of its frame) into e's.
@@ -164,15 +180,15 @@ class LateCollaboration:
         ]
 
         received = exchange.send_lists(
-            [{"detections": pack_detections(det)} for det in alone.detections], batch.ground_pose, model.grid
+            [{"detections": pack_detections(detection)} for detection in own], batch.ground_pose, model.grid
         )
         detections = [
-            merge_detections(own, [message["detections"] for message in inbox], ego_moves, model.grid)
-            for own, inbox, ego_moves in zip(alone.detections, received, moves, strict=True)
+            merge_detections(detection, [message["detections"] for message in inbox], ego_moves, model.grid)
+            for detection, inbox, ego_moves in zip(own, received, moves, strict=True)
         ]
-        maps = self.sent_maps(alone.outputs)
+        maps = self.sent_maps(outputs)
         if not maps:
-            return {"no_collab": alone, "rsdfm": Perception(alone.outputs, detections)}
+            return {"no_collab": alone, "rsdfm": with_detections(alone, detections)}
         cells = self.foreground(maps).amax(dim=1) > FOREGROUND
         inbox = exchange(maps, batch.ground_pose, model.grid, 1, mask=cells)
         sources = [maps]
@@ -183,7 +199,8 @@ class LateCollaboration:
                 if name in turned:
                     turned[name] = rotate_vectors(turned[name], rotation)
             sources.append(turned)
-        return {"no_collab": alone, "rsdfm": Perception(self.merge_maps(alone.outputs, sources), detections)}
+        merged = model.decode(self.merge_maps(outputs, sources))
+        return {"no_collab": alone, "rsdfm": with_detections(merged, detections)}
 
     def merge_maps(self, outputs: dict[str, Tensor], sources: list[dict[str, Tensor]]) -> dict[str, Tensor]:
         """The ego's outputs with the instance and prediction maps replaced by the per-cell choice among
@@ -214,3 +231,18 @@ class LateCollaboration:
             merged["pred.segmentation"] = logits
             merged["pred.flow"] = pick("pred_flow", first, steps)
         return merged
+
+
+def with_detections(
+    decoded: list[DecodedOutputs], detections: list[dict[str, Tensor]]
+) -> list[DecodedOutputs]:
+    """Every ego's decoded outputs with its boxes replaced by ``detections`` (the merged ones)."""
+    return [
+        dataclasses.replace(
+            ego,
+            boxes=found["boxes"].double().numpy(),
+            scores=found["scores"].double().numpy(),
+            labels=found["labels"].numpy(),
+        )
+        for ego, found in zip(decoded, detections, strict=True)
+    ]

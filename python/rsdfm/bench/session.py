@@ -14,23 +14,21 @@ warm-up.
 
 What runs is the session's own code, ``UavAgent.sense`` and ``UavAgent.perceive``, unchanged: a
 :class:`StageClock` gives every moment of them to the innermost stage running. The stages are the
-model's modules (forward hooks), its stage methods and GBG's index build (on the agent's own copy of the
-model), and the crate's entry points (wherever a module of the package holds them); what is in none of
-them (headers, tensor conversions, the perception's arrays) is the phase's ``other``. So a frame's
-stages add up to its total exactly.
+network's modules (forward hooks on the agent's own copy of the model) and the steps the agent names
+itself (its ``stage``: GBG's index build, the crate's encode, decode and warps, the fusion, the
+post-processor's decodings); what is in none of them (headers, tensor conversions, the perception's
+arrays) is the phase's ``other``. So a frame's stages add up to its total exactly.
 """
 
 from __future__ import annotations
 
-import functools
 import multiprocessing
 import os
 import platform
 import statistics
-import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -40,12 +38,11 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from rsdfm import codec
-from rsdfm.codec.torch_ops import warp_tensor
 from rsdfm.data import Sample, make_dataset
 from rsdfm.errors import InputError
 from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.models.message import uav_ids
+from rsdfm.models.postprocess import untimed
 from rsdfm.session.agent import UavAgent
 from rsdfm.session.config import SessionConfig, resolve_path
 from rsdfm.session.demo import scene_indices
@@ -75,14 +72,14 @@ STAGES = (
     Stage("encode", "sense", "crate encode: message + local BEV"),
     Stage("sense_other", "sense", "headers, tensor conversions"),
     Stage("decode", "perceive", "crate decode of the peers' messages"),
-    Stage("warp", "perceive", "crate warps into the ego frame"),
+    Stage("warp", "perceive", "crate warps into the ego frame: peers', own past"),
     Stage("fuse", "perceive", "low-frequency upsampling + fusion"),
     Stage("det_head", "perceive", "detection head"),
     Stage("seg_head", "perceive", "instance segmentation head"),
     Stage("pred_head", "perceive", "prediction head"),
     Stage("det_decode", "perceive", "boxes from the heat map"),
-    Stage("seg_decode", "perceive", "instances from the centres"),
-    Stage("pred_decode", "perceive", "future instances along the flow"),
+    Stage("seg_decode", "perceive", "classes, instances from the centres"),
+    Stage("pred_decode", "perceive", "future instances along the flow, tracks"),
     Stage("perceive_other", "perceive", "headers, histories, the perception's arrays"),
 )
 PHASES = ("sense", "perceive")
@@ -124,16 +121,6 @@ class StageClock:
         finally:
             self.exit()
 
-    def timed(self, name: str, function: Callable[..., Any]) -> Callable[..., Any]:
-        """``function``, run as stage ``name``."""
-
-        @functools.wraps(function)
-        def run(*args: Any, **kwargs: Any) -> Any:
-            with self.stage(name):
-                return function(*args, **kwargs)
-
-        return run
-
     def take(self) -> tuple[Counter[str], Counter[str]]:
         """``(ns spent, times entered)`` per stage since the last call; starts afresh."""
         taken = self.spent, self.entered
@@ -156,35 +143,8 @@ def _hooked(module: nn.Module, name: str, clock: StageClock) -> Iterator[None]:
         leaving.remove()
 
 
-@contextmanager
-def _shadowed(owner: object, method: str, name: str, clock: StageClock) -> Iterator[None]:
-    """``owner.method`` timed as stage ``name``: an instance attribute over the class's method."""
-    setattr(owner, method, clock.timed(name, getattr(owner, method)))
-    try:
-        yield
-    finally:
-        delattr(owner, method)
-
-
-@contextmanager
-def _rebound(function: Callable[..., Any], name: str, clock: StageClock) -> Iterator[None]:
-    """``function`` timed as stage ``name`` wherever a module of the package holds it (``codec.encode``
-    and ``from … import warp_tensor`` alike): each such module global is rebound for the block."""
-    holders = [
-        (module, attribute)
-        for module in list(sys.modules.values())
-        if getattr(module, "__name__", "").startswith("rsdfm")
-        for attribute, value in list(vars(module).items())
-        if value is function
-    ]
-    replacement = clock.timed(name, function)
-    for module, attribute in holders:
-        setattr(module, attribute, replacement)
-    try:
-        yield
-    finally:
-        for module, attribute in holders:
-            setattr(module, attribute, function)
+#: The steps the agent names itself (its ``stage``), beside its modules' forwards.
+NAMED_STAGES = ("gbg_index", "encode", "decode", "warp", "fuse", "det_decode", "seg_decode", "pred_decode")
 
 
 @contextmanager
@@ -192,8 +152,8 @@ def instrumented(agent: UavAgent, clock: StageClock, peers: int) -> Iterator[set
     """Time ``agent``'s stages on ``clock`` while inside; yields the stages that a frame with messages
     from ``peers`` peers must enter.
 
-    Only the agent's own copy of the model is hooked; the crate's functions are rebound package-wide, so
-    nothing else may run the crate meanwhile (the peers' agents sense outside the block).
+    Only the agent's own copy of the model is hooked, and only its own steps are named: the peers'
+    agents, which sense outside the block, are timed by nothing.
     """
     model = agent.model
     heads = {"seg": model.instance_head, "pred": model.prediction_head}
@@ -205,18 +165,6 @@ def instrumented(agent: UavAgent, clock: StageClock, peers: int) -> Iterator[set
         "seg_head": heads["seg"],
         "pred_head": heads["pred"],
     }
-    methods = {
-        "gbg_index": (model.gbg, "pooling_index_for"),
-        "fuse": (model, "fuse"),
-        "det_decode": (model, "decode_detections"),
-        "seg_decode": (model, "decode_instances"),
-        "pred_decode": (model, "decode_future"),
-    }
-    functions: dict[str, Callable[..., Any]] = {
-        "encode": codec.encode,
-        "decode": codec.decode,
-        "warp": warp_tensor,
-    }
     # The agent decodes instances with a segmentation head, and their future with a prediction head too;
     # it warps the peers' maps, and with a prediction head its own past ones.
     unused = {stage for stage, module in modules.items() if module is None}
@@ -224,15 +172,15 @@ def instrumented(agent: UavAgent, clock: StageClock, peers: int) -> Iterator[set
     unused |= {"pred_decode"} if heads["seg"] is None or heads["pred"] is None else set()
     unused |= {"decode"} if peers == 0 else set()
     unused |= {"warp"} if peers == 0 and heads["pred"] is None else set()
-    with ExitStack() as stack:
-        for stage, module in modules.items():
-            if module is not None:
-                stack.enter_context(_hooked(module, stage, clock))
-        for stage, (owner, method) in methods.items():
-            stack.enter_context(_shadowed(owner, method, stage, clock))
-        for stage, function in functions.items():
-            stack.enter_context(_rebound(function, stage, clock))
-        yield {*modules, *methods, *functions} - unused
+    agent.stage = clock.stage
+    try:
+        with ExitStack() as stack:
+            for stage, module in modules.items():
+                if module is not None:
+                    stack.enter_context(_hooked(module, stage, clock))
+            yield {*modules, *NAMED_STAGES} - unused
+    finally:
+        agent.stage = untimed
 
 
 def sense(agent: UavAgent, sample: Sample, view: int, seq: int) -> bytes:

@@ -248,7 +248,7 @@ def _evaluate(
         progress=progress,
         max_batches=max_batches,
         exchange_of=exchange_of,
-        perceive=LateCollaboration(model) if late else None,
+        run_modes=LateCollaboration(model) if late else None,
     )
     result["wire"] = wire.to_dict()
     if setting:

@@ -3,7 +3,8 @@
 Per UAV: ``encode_view`` (Swin + neck → GBG → F_bev in its ground frame) → the collaboration
 (:mod:`rsdfm.models.collaboration`, ``model.collaboration``): for RS-DFM's own, ``compress`` (HLFDC) →
 the crate (:mod:`rsdfm.models.exchange`) → every peer warps the message into its own frame → ``fuse``
-(the ego's own features with each peer's F_col) → ``heads`` → ``decode_*``. Every UAV is an ego in turn;
+(the ego's own features with each peer's F_col) → ``heads`` → :meth:`RSDFM.decode` (the
+post-processor, :mod:`rsdfm.models.postprocess`). Every UAV is an ego in turn;
 ``no_collab`` is the same network with the peers' messages withheld. A baseline (:mod:`rsdfm.baselines`)
 is the same network with another collaboration module: what it sends, how, and how it fuses.
 
@@ -15,12 +16,10 @@ warped into the present one by the crate (:meth:`RSDFM.predict` on :meth:`RSDFM.
 A model's outputs are one flat mapping of maps ``[B, ·, Y, X]`` (``[B, F + 1, ·, Y, X]`` for ``pred``)
 in each ego's ground frame: the detection head's under its own names (``heatmap``, ``offset``, ``z``,
 ``size``, ``rot``), the instance head's as ``seg.<name>`` and the prediction head's as ``pred.<name>``;
-:func:`task_outputs` gives one head's maps under that head's own names.
+:func:`~rsdfm.models.postprocess.task_outputs` gives one head's maps under that head's own names.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -38,41 +37,23 @@ from rsdfm.models.collaboration import (
 from rsdfm.models.encoder import ImageEncoder
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.gbg import GeneralizedBevGeneration
-from rsdfm.models.heads.detection import CenterHead, decode_detections
+from rsdfm.models.heads.detection import CenterHead
 from rsdfm.models.heads.prediction import PredictionHead, warp_to_present
-from rsdfm.models.heads.segmentation import InstanceHead, Instances
+from rsdfm.models.heads.segmentation import InstanceHead
+from rsdfm.models.postprocess import DecodedOutputs, PostProcessor, Stage, torch_kernels, untimed
 
 # The modes of a forward pass: each ego alone, and with its model's collaboration (RS-DFM's or a
 # baseline's: ``rsdfm`` names the collaborative mode whichever method the model runs).
 MODES = ("no_collab", "rsdfm")
 # Where RS-DFM's exchange modules lived before they moved into ``collaboration`` (the shipped checkpoint).
 LEGACY_COLLABORATION_MODULES = ("hlfdc.", "upsampler.", "fusion.")
-
-
-def task_outputs(outputs: dict[str, Tensor], task: Task) -> dict[str, Tensor]:
-    """The maps of one task's head in a model's outputs, under the head's own names."""
-    if task == "det":
-        return {name: maps for name, maps in outputs.items() if "." not in name}
-    prefix = f"{task}."
-    return {name.removeprefix(prefix): maps for name, maps in outputs.items() if name.startswith(prefix)}
+# The instance head's settings that are the post-processor's, not the network's.
+INSTANCE_DECODING = ("centre_threshold", "nms_kernel", "max_instances")
 
 
 def _under(task: Task, outputs: dict[str, Tensor]) -> dict[str, Tensor]:
     """A head's maps named for a model's outputs (``seg.centerness``, …)."""
     return {f"{task}.{name}": maps for name, maps in outputs.items()}
-
-
-@dataclass(frozen=True)
-class Perception:
-    """What the egos of a batch perceived in one mode.
-
-    Attributes:
-        outputs: the heads' maps, named as a model's outputs (``[B·N, ·, Y, X]`` in each ego's frame).
-        detections: per ego, as :meth:`RSDFM.decode_detections` gives them.
-    """
-
-    outputs: dict[str, Tensor]
-    detections: list[dict[str, Tensor]]
 
 
 class RSDFM(nn.Module):
@@ -94,7 +75,11 @@ class RSDFM(nn.Module):
         self.head = CenterHead(config.channels, len(CLASSES), config.head)
         self.collaboration.attach_detection_head(self.head)
         self.instance_head = (
-            InstanceHead(config.channels, len(data.segmentation_classes), **dict(config.seg))
+            InstanceHead(
+                config.channels,
+                len(data.segmentation_classes),
+                **{key: value for key, value in dict(config.seg).items() if key not in INSTANCE_DECODING},
+            )
             if "seg" in config.tasks
             else None
         )
@@ -103,6 +88,8 @@ class RSDFM(nn.Module):
             if "pred" in config.tasks
             else None
         )
+        # torch's own kernels, so that decoding gives the numbers torch computes.
+        self.postprocessor = PostProcessor.of(config, self.grid, torch_kernels())
 
     @property
     def window(self) -> int:
@@ -173,24 +160,12 @@ class RSDFM(nn.Module):
         ``pred.flow`` ``[B, F + 1, 2, Y, X]`` for the present (index 0) and future keyframes."""
         return _under("pred", self._prediction_head()(frames))
 
-    def decode_detections(self, outputs: dict[str, Tensor]) -> list[dict[str, Tensor]]:
-        """Per batch item ``boxes [K, 9]`` in the ego ground frame, ``scores [K]``, ``labels [K]``
-        (those above ``head.score_threshold``)."""
-        return decode_detections(outputs, self.grid, self.config.head)
-
-    def decode_instances(self, outputs: dict[str, Tensor]) -> list[Instances]:
-        """Per batch item the present keyframe's instances (``ids [Y, X]``, 0 background) in the ego
-        ground frame, from the ``seg.*`` maps."""
-        if self.instance_head is None:
-            raise ValueError("the model has no instance segmentation head (model.tasks lacks seg)")
-        return self.instance_head.decode(task_outputs(outputs, "seg"))
-
-    def decode_future(self, outputs: dict[str, Tensor], instances: list[Instances]) -> Tensor:
-        """``[B, F + 1, Y, X]`` int64 instance ids of the present (``instances``, from
-        :meth:`decode_instances`) and future keyframes, carried along the predicted flow, in the present
-        ego ground frame."""
-        present = torch.stack([found.ids for found in instances])
-        return self._prediction_head().decode(task_outputs(outputs, "pred"), present)
+    def decode(self, outputs: dict[str, Tensor], stage: Stage = untimed) -> list[DecodedOutputs]:
+        """Every batch item's :class:`~rsdfm.models.postprocess.DecodedOutputs` of the heads' ``outputs``
+        (:meth:`PostProcessor.decode` on them as numpy arrays; ``stage`` names its steps)."""
+        return self.postprocessor.decode(
+            {name: maps.detach().cpu().numpy() for name, maps in outputs.items()}, stage
+        )
 
     def _prediction_head(self) -> PredictionHead:
         if self.prediction_head is None:
@@ -229,20 +204,6 @@ class RSDFM(nn.Module):
             for mode, (frames, poses, valid) in history.items():
                 outputs[mode] |= self.predict(self.temporal_input(frames, poses, valid))
         return outputs
-
-    def perceive(
-        self,
-        images: Tensor,
-        intrinsics: Tensor,
-        cam_to_world: Tensor,
-        ground_pose: Tensor,
-        modes: tuple[str, ...],
-        exchange: CrateExchange | None,
-        past: PastFrames | None = None,
-    ) -> dict[str, Perception]:
-        """:meth:`forward` with each mode's detections decoded."""
-        outputs = self(images, intrinsics, cam_to_world, ground_pose, modes, exchange, past)
-        return {mode: Perception(maps, self.decode_detections(maps)) for mode, maps in outputs.items()}
 
     def fuse_views(
         self,

@@ -2,28 +2,33 @@
 
 Per frame an agent *senses* (encoder → GBG → HLFDC, then the crate encodes its message) and, once the
 link has delivered what it could, *perceives* (crate decode → crate warp into its ground frame → fusion
-→ heads → boxes, and with the model's tasks instances and their future). :func:`perceive` is a plain
-function of the ego's BEV, the peer messages and the ego's :class:`FusedHistory`, so a replay rebuilds
-exactly what the live agent computed from the recording alone.
+→ heads → the model's post-processor: boxes, and with the model's tasks instances and their future).
+:func:`fuse_and_decode` is a plain function of the ego's BEV, the peer messages and the ego's
+:class:`FusedHistory`, so a replay rebuilds exactly what the live agent computed from the recording alone.
+
+The steps that are not a module of the network run as named stages (``gbg_index``, ``encode``,
+``decode``, ``warp``, ``fuse``, ``det_decode``, ``seg_decode``, ``pred_decode``) of the agent's
+:data:`~rsdfm.models.postprocess.Stage`: `rsdfm bench session` gives it a clock; by default nothing is
+timed.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from rsdfm import codec
 from rsdfm.data.sample import Sample
-from rsdfm.geometry import BevGrid
 from rsdfm.models import RSDFM
-from rsdfm.models.heads.prediction import instance_tracks, temporal_input
-from rsdfm.models.message import bev_header, receive
+from rsdfm.models.heads.prediction import temporal_input
+from rsdfm.models.message import bev_header, receive_decoded
+from rsdfm.models.postprocess import DecodedOutputs, Stage, untimed
 
 # Name of the tensor that carries a UAV's own BEV on its local (never transmitted) channel.
 LOCAL_BEV = "bev"
@@ -32,38 +37,12 @@ Pose = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
-class Perception:
-    """What one ego concluded for one frame, in its ground frame (row ↔ y, column ↔ x of its grid).
+class AgentPerception(DecodedOutputs):
+    """What one ego concluded for one frame: its decoded outputs (in its ground frame, see
+    :class:`~rsdfm.models.postprocess.DecodedOutputs`) and ``peers``, the senders whose messages it
+    fused."""
 
-    Attributes:
-        boxes: ``[K, 9]`` (x, y, z, w, l, h, yaw, vx, vy); ``scores``: ``[K]``; ``labels``: ``[K]``.
-        heatmap: ``[Y, X]`` max over classes of the detection heat map, in [0, 1].
-        peers: the senders whose messages were fused.
-        instances: with ``seg``, ``[Y, X]`` int64 instance ids of the present keyframe (0 background,
-            1..I), else None.
-        semantic: with ``seg``, ``[Y, X]`` int64 classes of the segmentation head's argmax (0 background),
-            else None.
-        future_instances: with ``pred``, ``[F + 1, Y, X]`` int64 ids of the present (index 0, equal to
-            ``instances``) and the F future keyframes, all in the present ground frame, else None.
-        future_foreground: with ``pred``, ``[F + 1, Y, X]`` int64, 1 on the predicted foreground: the
-            segmentation head's at the present, the prediction head's at the future keyframes, else None.
-        track_ids: with ``pred``, ``[I]`` the ids of ``future_instances`` (ascending), else None.
-        tracks: with ``pred``, ``[I, F + 1, 2]`` float64 (x, y) in metres in the present ground frame:
-            the centre (mean cell) of instance ``track_ids[k]`` at each keyframe, NaN where it has no
-            cell, else None.
-    """
-
-    boxes: np.ndarray
-    scores: np.ndarray
-    labels: np.ndarray
-    heatmap: np.ndarray
-    peers: tuple[int, ...]
-    instances: np.ndarray | None = None
-    semantic: np.ndarray | None = None
-    future_instances: np.ndarray | None = None
-    future_foreground: np.ndarray | None = None
-    track_ids: np.ndarray | None = None
-    tracks: np.ndarray | None = None
+    peers: tuple[int, ...] = ()
 
     def as_json(self) -> dict[str, object]:
         return {
@@ -101,70 +80,52 @@ class FusedHistory:
             self._present = None
 
 
-def metric_tracks(centres: Tensor, grid: BevGrid) -> np.ndarray:
-    """``[I, T, 2]`` centre cells (col, row) → ``[I, T, 2]`` float64 (x, y) in metres on ``grid``."""
-    cells = centres.double().numpy()
-    origin = np.array([grid.x_min, grid.y_min])
-    return origin + (cells + 0.5) * grid.resolution
-
-
 @torch.no_grad()
-def perceive(
+def fuse_and_decode(
     model: RSDFM,
     bev_ego: Tensor,
     ego_pose: Sequence[float],
     peer_messages: Sequence[bytes],
     history: FusedHistory | None = None,
-) -> Perception:
-    """Fuse the ego's ``F_bev [1, C, Y, X]`` with the decoded, warped peer messages, detect, and with the
-    model's tasks segment and predict.
+    stage: Stage = untimed,
+) -> AgentPerception:
+    """Fuse the ego's ``F_bev [1, C, Y, X]`` with the decoded, warped peer messages, run the heads and
+    decode their outputs (boxes, and with the model's tasks instances and their future).
 
     ``history`` holds the ego's fused BEVs of its earlier keyframes in this mode; this keyframe's is set
-    as its present one. Without it, the prediction sees this keyframe alone (repeated).
+    as its present one. Without it, the prediction sees this keyframe alone (repeated). ``stage`` names
+    the steps for a caller that times them.
     """
-    received = [receive(data, ego_pose) for data in peer_messages]
-    fused = model.fuse(bev_ego, received)
+    with stage("decode"):
+        messages = [codec.decode(data) for data in peer_messages]
+    with stage("warp"):
+        received = [receive_decoded(message, ego_pose) for message in messages]
+    with stage("fuse"):
+        fused = model.fuse(bev_ego, received)
     outputs = model.heads(fused)
     pose: Pose = (float(ego_pose[0]), float(ego_pose[1]), float(ego_pose[2]))
     if model.prediction_head is not None:
         window = (history if history is not None else FusedHistory(0)).window(fused, pose)
-        outputs |= model.predict(temporal_input(window, model.past_frames, model.grid))
-    detection = model.decode_detections(outputs)[0]
-    peers = tuple(codec.decode_header(data).header.sender for data in peer_messages)
-    found: dict[str, np.ndarray] = {}
-    if model.instance_head is not None:
-        instances = model.decode_instances(outputs)
-        semantic = outputs["seg.segmentation"][0].argmax(0)
-        found |= {"instances": instances[0].ids.numpy(), "semantic": semantic.numpy()}
-        if model.prediction_head is not None:
-            future = model.decode_future(outputs, instances)[0]
-            ids, centres = instance_tracks(future)
-            foreground = outputs["pred.segmentation"][0].argmax(1) > 0
-            foreground[0] = semantic > 0
-            found |= {
-                "future_instances": future.numpy(),
-                "future_foreground": foreground.long().numpy(),
-                "track_ids": ids.numpy(),
-                "tracks": metric_tracks(centres, model.grid),
-            }
-    return Perception(
-        boxes=detection["boxes"].double().numpy(),
-        scores=detection["scores"].double().numpy(),
-        labels=detection["labels"].numpy(),
-        heatmap=outputs["heatmap"][0].sigmoid().amax(0).numpy(),
-        peers=peers,
-        **found,
-    )
+        with stage("warp"):
+            frames = temporal_input(window, model.past_frames, model.grid)
+        outputs |= model.predict(frames)
+    (decoded,) = model.decode(outputs, stage)
+    fields = {item.name: getattr(decoded, item.name) for item in dataclasses.fields(decoded)}
+    return AgentPerception(**fields, peers=tuple(message.header.sender for message in messages))
 
 
 class UavAgent:
-    """One UAV with a private copy of the network and, per mode, its own :class:`FusedHistory`."""
+    """One UAV with a private copy of the network and, per mode, its own :class:`FusedHistory`; ``stage``
+    names its steps for a caller that times them (see the module docstring)."""
 
-    def __init__(self, uav_id: int, model: RSDFM, quant: str = "f32", zstd_level: int = 0) -> None:
+    def __init__(
+        self, uav_id: int, model: RSDFM, quant: str = "f32", zstd_level: int = 0, stage: Stage = untimed
+    ) -> None:
         self.uav_id = uav_id
         self.model = copy.deepcopy(model).eval()
         self.quant = quant
         self.zstd_level = zstd_level
+        self.stage = stage
         self._bev: Tensor | None = None
         self._pose: tuple[float, float, float] | None = None
         self._histories: dict[str, FusedHistory] = {}
@@ -183,7 +144,12 @@ class UavAgent:
     ) -> tuple[bytes, bytes]:
         """Encode one camera frame ``[3, H, W]`` (the next keyframe): returns (message for the peers,
         local BEV message)."""
-        bev = self.model.encode_view(image[None], intrinsics[None], cam_to_world[None], ground_pose[None])
+        model, stage = self.model, self.stage
+        views = intrinsics[None], cam_to_world[None], ground_pose[None]
+        features = model.encoder(image[None])
+        with stage("gbg_index"):  # built on its own (GBG caches it for the pooling), so that its share shows
+            model.gbg.pooling_index_for(*views, tuple(features.shape[-2:]))
+        bev = model.gbg(features, *views)  # = model.encode_view
         pose = tuple(float(v) for v in ground_pose.double())
         header = bev_header(
             self.uav_id,
@@ -191,13 +157,14 @@ class UavAgent:
             stamp_ns=stamp_ns,
             pose=pose,
             altitude=altitude,
-            grid=self.model.grid,
-            window=self.model.window,
+            grid=model.grid,
+            window=model.window,
         )
-        compressed = {name: maps[0].numpy() for name, maps in self.model.compress(bev).items()}
-        message = codec.encode(compressed, header, quant=self.quant, zstd_level=self.zstd_level)
-        # The local BEV is lossless (f32, window 1): replay must see exactly what the agent fused.
-        local = codec.encode({LOCAL_BEV: bev[0].numpy()}, header.replace(window=1))
+        compressed = {name: maps[0].numpy() for name, maps in model.compress(bev).items()}
+        with stage("encode"):
+            message = codec.encode(compressed, header, quant=self.quant, zstd_level=self.zstd_level)
+            # The local BEV is lossless (f32, window 1): replay must see exactly what the agent fused.
+            local = codec.encode({LOCAL_BEV: bev[0].numpy()}, header.replace(window=1))
         self._bev, self._pose = bev, pose
         for history in self._histories.values():
             history.advance()
@@ -215,11 +182,11 @@ class UavAgent:
             stamp_ns=stamp_ns,
         )
 
-    def perceive(self, peer_messages: Sequence[bytes], mode: str = "rsdfm") -> Perception:
+    def perceive(self, peer_messages: Sequence[bytes], mode: str = "rsdfm") -> AgentPerception:
         """Fuse this frame's delivered peer messages (none: the ego alone), detect, and with the model's
         tasks segment and predict from ``mode``'s history (``no_collab``: the ego's fusions of itself
-        alone; ``rsdfm``: its collaborative ones)."""
+        alone; ``rsdfm``: its collaborative ones): :func:`fuse_and_decode`."""
         if self._bev is None or self._pose is None:
             raise RuntimeError("perceive() before sense(): the agent has no BEV for this frame")
         history = self._histories.setdefault(mode, FusedHistory(self.model.past_frames))
-        return perceive(self.model, self._bev, self._pose, peer_messages, history)
+        return fuse_and_decode(self.model, self._bev, self._pose, peer_messages, history, self.stage)

@@ -28,7 +28,7 @@ from matplotlib.image import AxesImage
 from PIL import Image
 
 from rsdfm.geometry import BevGrid, box_corners_xy
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.foxglove import instance_colours, instance_image
 from rsdfm.session.runner import FrameResult
 
@@ -92,7 +92,7 @@ class UavView:
     """
 
     camera: np.ndarray
-    perceptions: Mapping[str, Perception]
+    perceptions: Mapping[str, AgentPerception]
     gt_boxes: np.ndarray
     instances: Mapping[str, Instances] = field(default_factory=dict)
     gt_instances: Instances | None = None
@@ -179,7 +179,7 @@ class _DetectionPanel(_BevPanel):
             for edge in (GT_EDGE, PREDICTION_EDGE)
         )
 
-    def show(self, title: str, perception: Perception, gt_boxes: np.ndarray, min_score: float) -> None:
+    def show(self, title: str, perception: AgentPerception, gt_boxes: np.ndarray, min_score: float) -> None:
         self.axes.title.set_text(title)
         self.heatmap.set_data(perception.heatmap)
         self.gt.set_verts(_ground_corners(gt_boxes))
@@ -214,7 +214,7 @@ class _InstancePanel(_BevPanel):
         self.present.set_color(colours)
 
 
-def _detection_title(uav: int, mode: str, perception: Perception) -> str:
+def _detection_title(uav: int, mode: str, perception: AgentPerception) -> str:
     title = f"UAV{uav} {SOURCE_NAMES.get(mode, mode)}"
     if mode == SOLO_MODE:
         return title

@@ -2,7 +2,7 @@
 
 A replay needs the recorded messages (``/uav/<id>/collab``), each UAV's own BEV (``/uav/<id>/local``), the
 link outcomes (``/uav/<id>/link``) and the checkpoint named in the metadata, whose SHA-256 must match.
-It runs the same :func:`rsdfm.session.agent.perceive` as the live agents, each ego keeping the same
+It runs the same :func:`rsdfm.session.agent.fuse_and_decode` as the live agents, each ego keeping the same
 history of its own fusions for its prediction, so its outputs are bit-identical to the live session's.
 A corrupted message is skipped with a warning naming its sender and frame; the rest is replayed.
 """
@@ -22,7 +22,7 @@ import torch
 from rsdfm import codec
 from rsdfm.errors import InputError, UsageError
 from rsdfm.models.message import check_bev_message
-from rsdfm.session.agent import LOCAL_BEV, FusedHistory, Perception, perceive
+from rsdfm.session.agent import LOCAL_BEV, AgentPerception, FusedHistory, fuse_and_decode
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
 from rsdfm.session.link import FUSED
 from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
@@ -119,7 +119,7 @@ def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> cod
     """The decoded message, or None (with a warning) for a corrupt one or one that does not fit its grid.
 
     ``header_only`` verifies (the checksum covers the payload too) without dequantising, for messages
-    that :func:`perceive` decodes itself.
+    that :func:`~rsdfm.session.agent.fuse_and_decode` decodes itself.
     """
     try:
         message = codec.decode_header(data) if header_only else codec.decode(data)
@@ -133,7 +133,7 @@ def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> cod
 @torch.no_grad()
 def replay_perceptions(
     session: RecordedSession, model: Any
-) -> list[tuple[dict[str, Any], dict[int, dict[str, Perception]]]]:
+) -> list[tuple[dict[str, Any], dict[int, dict[str, AgentPerception]]]]:
     """Per frame (its ``seq``, ``sample_token``, ``stamp_ns``), every ego's perceptions (``no_collab`` and
     ``rsdfm``) rebuilt from the recording, each mode predicting from its own history of the ego's
     replayed fusions, as the live agent does."""
@@ -144,7 +144,7 @@ def replay_perceptions(
         seq, stamp = frame["seq"], frame["stamp_ns"]
         for history in histories.values():
             history.advance()
-        perceptions: dict[int, dict[str, Perception]] = {}
+        perceptions: dict[int, dict[str, AgentPerception]] = {}
         for (uav, link_stamp), deliveries in sorted(session.links.items()):
             if link_stamp != stamp:
                 continue
@@ -168,8 +168,8 @@ def replay_perceptions(
                 elif _decode_or_warn(data, what, header_only=True) is not None:
                     peers.append(data)
             perceptions[uav] = {
-                "no_collab": perceive(model, bev, own.header.pose, [], histories[(uav, "no_collab")]),
-                "rsdfm": perceive(model, bev, own.header.pose, peers, histories[(uav, "rsdfm")]),
+                "no_collab": fuse_and_decode(model, bev, own.header.pose, [], histories[(uav, "no_collab")]),
+                "rsdfm": fuse_and_decode(model, bev, own.header.pose, peers, histories[(uav, "rsdfm")]),
             }
         frames.append((frame, perceptions))
     return frames

@@ -16,14 +16,13 @@ import numpy as np
 import torch
 
 from rsdfm.data import CLASSES, Sample, collate
-from rsdfm.data.ground_truth import ego_ground_truth
+from rsdfm.data.ground_truth import InstanceTruth, ego_ground_truth, instance_truth
 from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame
 from rsdfm.models import RSDFM
-from rsdfm.models.heads.prediction import instance_tracks, prediction_targets
 from rsdfm.models.message import uav_ids
 from rsdfm.session import foxglove
-from rsdfm.session.agent import Perception, UavAgent, metric_tracks
+from rsdfm.session.agent import AgentPerception, UavAgent
 from rsdfm.session.link import FUSED, InProcessLink
 from rsdfm.session.recording import SessionRecorder
 
@@ -34,59 +33,6 @@ def stamp_ns_of(sample: Sample) -> int:
     return sample.timestamp_us * 1000
 
 
-@dataclass(frozen=True)
-class InstanceTruth:
-    """The GT instances of one ego in one frame, in its ground frame (the dataset's targets).
-
-    Attributes:
-        instances: ``[Y, X]`` int64 instance ids of the present keyframe (0 background).
-        semantic: ``[Y, X]`` int64 classes (0 background, 1 + index in ``data.segmentation_classes``).
-        future_instances: with ``pred``, ``[F + 1, Y, X]`` int64 ids of the present and future keyframes,
-            all in the present ground frame, else None.
-        future_valid: with ``pred``, ``[F + 1]`` bool, False past the scene's end, else None.
-        track_ids: with ``pred``, ``[I]`` the ids of ``future_instances`` (ascending), else None.
-        tracks: with ``pred``, ``[I, F + 1, 2]`` float64 (x, y) metres of their centres (mean cell), NaN
-            where absent, else None.
-    """
-
-    instances: np.ndarray
-    semantic: np.ndarray
-    future_instances: np.ndarray | None = None
-    future_valid: np.ndarray | None = None
-    track_ids: np.ndarray | None = None
-    tracks: np.ndarray | None = None
-
-
-def instance_truth(sample: Sample, grid: BevGrid, past_frames: int) -> list[InstanceTruth] | None:
-    """Per view of ``sample`` its :class:`InstanceTruth`; None when the sample has no segmentation
-    targets (a detection-only model's dataset)."""
-    if sample.segmentation is None:
-        return None
-    present = sample.segmentation
-    if sample.prediction is None:
-        return [
-            InstanceTruth(ids.numpy(), semantic.numpy())
-            for ids, semantic in zip(present.instance, present.semantic, strict=True)
-        ]
-    maps = sample.prediction
-    views = maps.instance.shape[0]
-    future = prediction_targets(maps.instance, maps.flow, maps.time_valid.expand(views, -1), past_frames)
-    truths = []
-    for view in range(views):
-        ids, centres = instance_tracks(future["instance"][view])
-        truths.append(
-            InstanceTruth(
-                present.instance[view].numpy(),
-                present.semantic[view].numpy(),
-                future["instance"][view].numpy(),
-                future["valid"][view].numpy(),
-                ids.numpy(),
-                metric_tracks(centres, grid),
-            )
-        )
-    return truths
-
-
 @dataclass
 class FrameResult:
     """One frame of a session: per UAV id and mode, what the ego detected (and with the model's tasks
@@ -95,7 +41,7 @@ class FrameResult:
     seq: int
     sample_token: str
     stamp_ns: int
-    perceptions: dict[int, dict[str, Perception]]
+    perceptions: dict[int, dict[str, AgentPerception]]
     ground_truth: dict[int, tuple[np.ndarray, np.ndarray]]  # id → (boxes [M, 9], labels [M]) ego frame
     bytes_sent: dict[int, int]
     deliveries: dict[int, dict[int, str]]  # receiver → sender → status (of what was fused, if anything)
@@ -111,7 +57,7 @@ def detections_document(frames: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def frame_detections_json(
-    seq: int, sample_token: str, stamp_ns: int, perceptions: dict[int, dict[str, Perception]]
+    seq: int, sample_token: str, stamp_ns: int, perceptions: dict[int, dict[str, AgentPerception]]
 ) -> dict[str, Any]:
     """One frame of ``detections.json``: per UAV id and mode, boxes in that ego's ground frame."""
     return {
@@ -185,7 +131,7 @@ def run_session(
             )
             recorder.ground_frame(uav, sample.ground_pose[view].tolist(), stamp)
             link.publish(uav, seq, message)
-        perceptions: dict[int, dict[str, Perception]] = {}
+        perceptions: dict[int, dict[str, AgentPerception]] = {}
         deliveries: dict[int, dict[int, str]] = {}
         ground_truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for view, uav in enumerate(ids):
@@ -220,7 +166,7 @@ def run_session(
 def record_outputs(
     recorder: SessionRecorder,
     uav: int,
-    perception: Perception,
+    perception: AgentPerception,
     ground_truth: tuple[np.ndarray, np.ndarray],
     grid: BevGrid,
     min_score: float,

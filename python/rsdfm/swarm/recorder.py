@@ -32,7 +32,7 @@ from rsdfm.codec import auth
 from rsdfm.files import write_json
 from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
 from rsdfm.runtime import set_threads
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.config import resolve_path
 from rsdfm.session.demo import metrics_document
 from rsdfm.session.recording import SessionRecorder
@@ -110,7 +110,7 @@ class Transcript:
         """detections.json's frames: per recorded frame, each UAV's detections in both modes."""
         frames = []
         for seq, (token, stamp) in sorted(self.tokens.items()):
-            perceptions: dict[int, dict[str, Perception]] = {
+            perceptions: dict[int, dict[str, AgentPerception]] = {
                 uav: record.perceptions for (uav, at), record in sorted(self.detections.items()) if at == seq
             }
             frames.append(frame_detections_json(seq, token, stamp, perceptions))

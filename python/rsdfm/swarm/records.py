@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.link import Delivery, DeliveryStatus, Rejection
 
 
@@ -166,23 +166,23 @@ class LinkRecord:
         return _parsed("link", parse)
 
 
-def perception_json(perception: Perception) -> dict[str, Any]:
-    """Every field of a :class:`Perception`, each array exactly (dtype and bytes), None as null."""
+def perception_json(perception: AgentPerception) -> dict[str, Any]:
+    """Every field of an :class:`AgentPerception`, each array exactly (dtype and bytes), None as null."""
     document: dict[str, Any] = {"peers": list(perception.peers)}
-    for item in dataclasses.fields(Perception):
+    for item in dataclasses.fields(AgentPerception):
         value = getattr(perception, item.name)
         if item.name != "peers":
             document[item.name] = None if value is None else array_json(value)
     return document
 
 
-def perception_of(document: dict[str, Any]) -> Perception:
+def perception_of(document: dict[str, Any]) -> AgentPerception:
     arrays = {
         item.name: None if document[item.name] is None else array_of(document[item.name])
-        for item in dataclasses.fields(Perception)
+        for item in dataclasses.fields(AgentPerception)
         if item.name != "peers"
     }
-    return Perception(**arrays, peers=tuple(int(p) for p in document["peers"]))
+    return AgentPerception(**arrays, peers=tuple(int(p) for p in document["peers"]))
 
 
 @dataclass(frozen=True)
@@ -192,7 +192,7 @@ class DetectionsRecord:
 
     seq: int
     stamp_ns: int
-    perceptions: dict[str, Perception]
+    perceptions: dict[str, AgentPerception]
     final: bool
 
     def to_json(self) -> dict[str, Any]:

@@ -150,7 +150,7 @@ def run_eval(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         max_batches=args.max_samples,
         exchange_of=exchange_of,
-        perceive=LateCollaboration(model) if args.late else None,
+        run_modes=LateCollaboration(model) if args.late else None,
     )
     result["collaboration"] = "late" if args.late else config.model.collaboration
     result["wire"] = {"quant": args.quant, "zstd_level": args.zstd}

@@ -3,11 +3,12 @@
 GT of an ego: for detection, the boxes seen by at least one UAV (``num_views_visible ≥ 1``), in the ego's
 ground frame, inside its long-range grid; for segmentation and prediction, the loader's instance maps
 (:mod:`rsdfm.train.targets`). The same GT serves both methods, so their difference is what collaboration
-adds. Each task is scored in the long range (the full grid) and the short range (its central window,
-``grid.short_range``): detection by :mod:`rsdfm.metrics.detection`, segmentation by
-:class:`~rsdfm.metrics.segmentation.SegmentationMetric` (IoU, PQ, SQ, RQ), prediction by
-:class:`~rsdfm.metrics.prediction.PredictionMetric` (IoU, VPQ over the present and future keyframes,
-those past the scene's end left out).
+adds. What a method predicted is its outputs decoded by the model's post-processor
+(:mod:`rsdfm.models.postprocess`), as a live agent decodes them. Each task is scored in the long range
+(the full grid) and the short range (its central window, ``grid.short_range``): detection by
+:mod:`rsdfm.metrics.detection`, segmentation by :class:`~rsdfm.metrics.segmentation.SegmentationMetric`
+(IoU, PQ, SQ, RQ), prediction by :class:`~rsdfm.metrics.prediction.PredictionMetric` (IoU, VPQ over the
+present and future keyframes, those past the scene's end left out).
 """
 
 from __future__ import annotations
@@ -30,11 +31,13 @@ from rsdfm.metrics.prediction import PredictionMetric
 from rsdfm.metrics.segmentation import PooledMetric, SegmentationMetric
 from rsdfm.models import MODES, RSDFM
 from rsdfm.models.exchange import CrateExchange
-from rsdfm.models.heads.segmentation import Instances
-from rsdfm.models.rsdfm import Perception, task_outputs
+from rsdfm.models.postprocess import DecodedOutputs
 from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
 
 SCOPES = ("long", "short")
+
+#: Runs a batch over its exchange in both modes and decodes every ego's outputs: mode → per ego (b·N + i).
+RunModes = Callable[[Batch, CrateExchange], dict[str, list[DecodedOutputs]]]
 
 
 def frame_inputs(batch: Batch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -42,12 +45,10 @@ def frame_inputs(batch: Batch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return batch.images, batch.intrinsics, batch.cam_to_world, batch.ground_pose
 
 
-def _to_numpy(detection: dict[str, Tensor]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    return (
-        detection["boxes"].detach().cpu().double().numpy(),
-        detection["scores"].detach().cpu().double().numpy(),
-        detection["labels"].detach().cpu().numpy(),
-    )
+def decoded_modes(model: RSDFM, batch: Batch, exchange: CrateExchange) -> dict[str, list[DecodedOutputs]]:
+    """The :data:`RunModes` of a model's own collaboration: its forward pass in both modes, decoded."""
+    outputs = model(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
+    return {mode: model.decode(maps) for mode, maps in outputs.items()}
 
 
 class TaskScores:
@@ -71,32 +72,23 @@ class TaskScores:
             else {}
         )
 
-    def add_segmentation(
-        self, outputs: dict[str, Tensor], instances: list[Instances], gt: dict[str, Tensor]
-    ) -> None:
-        """One batch: predicted ``instances`` and semantic classes (the head's argmax) against the GT."""
-        pred_instance = torch.stack([found.ids for found in instances]).cpu().numpy()
-        pred_semantic = task_outputs(outputs, "seg")["segmentation"].argmax(dim=1).cpu().numpy()
+    def add_segmentation(self, egos: list[DecodedOutputs], gt: dict[str, Tensor]) -> None:
+        """One batch: every ego's predicted instances and semantic classes against the GT."""
+        pred_instance = np.stack([ego.instances for ego in egos if ego.instances is not None])
+        pred_semantic = np.stack([ego.semantic for ego in egos if ego.semantic is not None])
         for metric in self.seg.values():
             metric.update(pred_instance, gt["instance"].numpy(), pred_semantic, gt["semantic"].numpy())
 
-    def add_prediction(self, outputs: dict[str, Tensor], future: Tensor, gt: dict[str, Tensor]) -> None:
-        """One batch: the propagated instances ``future [B·N, F + 1, Y, X]`` against the GT sequences.
-
-        The predicted foreground is the prediction head's for the future keyframes and, for the present,
-        the instance head's, from which the present instances (frame 0 of ``future``) come. Keyframes past
-        the scene's end are void: they count for nothing.
-        """
-        foreground = task_outputs(outputs, "pred")["segmentation"].argmax(dim=2) > 0
-        foreground[:, 0] = task_outputs(outputs, "seg")["segmentation"].argmax(dim=1) > 0
+    def add_prediction(self, egos: list[DecodedOutputs], gt: dict[str, Tensor]) -> None:
+        """One batch: every ego's propagated instances ``[F + 1, Y, X]`` and predicted foreground (the
+        instance head's at the present, the prediction head's at the future keyframes) against the GT
+        sequences. Keyframes past the scene's end are void: they count for nothing."""
+        future = np.stack([ego.future_instances for ego in egos if ego.future_instances is not None])
+        foreground = np.stack([ego.future_foreground for ego in egos if ego.future_foreground is not None])
         void = ~gt["valid"][:, :, None, None].expand_as(gt["instance"])
         for metric in self.pred.values():
             metric.update(
-                future.cpu().numpy(),
-                gt["instance"].numpy(),
-                foreground.long().cpu().numpy(),
-                gt["segmentation"].numpy(),
-                void.numpy(),
+                future, gt["instance"].numpy(), foreground, gt["segmentation"].numpy(), void.numpy()
             )
 
     def results(self, scope: str) -> dict[str, Any]:
@@ -113,16 +105,17 @@ def evaluate(
     progress: bool = True,
     max_batches: int | None = None,
     exchange_of: Callable[[Batch], CrateExchange] | None = None,
-    perceive: Callable[[Batch, CrateExchange], dict[str, Perception]] | None = None,
+    run_modes: RunModes | None = None,
 ) -> dict[str, Any]:
     """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape):
     ``methods.<mode>.<long|short>`` holds the detection metrics and, for the model's tasks, ``seg``
     (IoU, PQ, SQ, RQ) and ``pred`` (IoU, VPQ), fractions in [0, 1].
 
     ``exchange_of`` makes each batch's exchange (None: an ideal link, ``CrateExchange(batch.altitude)``);
-    `rsdfm robustness` passes one with faults or earlier keyframes' messages. ``perceive`` runs each batch
-    in both modes (None: the model's own :meth:`~rsdfm.models.RSDFM.perceive`; late collaboration,
-    :class:`~rsdfm.baselines.late.LateCollaboration`, fuses what the models perceived alone)."""
+    `rsdfm robustness` passes one with faults or earlier keyframes' messages. ``run_modes`` runs each batch
+    in both modes and decodes it (None: the model's own collaboration, :func:`decoded_modes`; late
+    collaboration, :class:`~rsdfm.baselines.late.LateCollaboration`, merges what the models decoded
+    alone)."""
     from tqdm import tqdm
 
     was_training = model.training
@@ -139,10 +132,7 @@ def evaluate(
         if max_batches is not None and k >= max_batches:
             break
         exchange = CrateExchange(batch.altitude) if exchange_of is None else exchange_of(batch)
-        if perceive is None:
-            perceived = model.perceive(*frame_inputs(batch), modes=MODES, exchange=exchange, past=batch.past)
-        else:
-            perceived = perceive(batch, exchange)
+        decoded = decoded_modes(model, batch, exchange) if run_modes is None else run_modes(batch, exchange)
         message_bytes += exchange.message_bytes
         link_bytes, links = link_bytes + int(exchange.link_bytes.sum()), links + exchange.links
         if exchange.message_bytes:
@@ -151,18 +141,15 @@ def evaluate(
         seg_gt = ego_segmentation_targets(batch) if "seg" in tasks else {}
         pred_gt = ego_prediction_targets(batch, config.data.past_frames) if "pred" in tasks else {}
         for mode in MODES:
-            outputs = perceived[mode].outputs
-            for det, boxes, labels in zip(perceived[mode].detections, gt_boxes, gt_labels, strict=True):
-                pred_boxes, box_scores, pred_labels = _to_numpy(det)
+            egos = decoded[mode]
+            for ego, boxes, labels in zip(egos, gt_boxes, gt_labels, strict=True):
                 frames[mode].append(
-                    EgoFrame(pred_boxes, box_scores, pred_labels, boxes.double().numpy(), labels.numpy())
+                    EgoFrame(ego.boxes, ego.scores, ego.labels, boxes.double().numpy(), labels.numpy())
                 )
             if "seg" in tasks:
-                instances = model.decode_instances(outputs)
-                scores[mode].add_segmentation(outputs, instances, seg_gt)
+                scores[mode].add_segmentation(egos, seg_gt)
             if "pred" in tasks:
-                future = model.decode_future(outputs, instances)
-                scores[mode].add_prediction(outputs, future, pred_gt)
+                scores[mode].add_prediction(egos, pred_gt)
     model.train(was_training)
     grid = config.grid
     half_extents = {"long": grid.half_extent, "short": grid.short_half_extent}
@@ -187,16 +174,6 @@ def evaluate(
     }
 
 
-def decode(model: RSDFM, outputs: dict[str, Tensor]) -> None:
-    """Every decoding a live ego runs on its outputs: detections, and the instances and their future for
-    the model's tasks (what :func:`time_inference` counts)."""
-    model.decode_detections(outputs)
-    if model.instance_head is not None:
-        instances = model.decode_instances(outputs)
-        if model.prediction_head is not None:
-            model.decode_future(outputs, instances)
-
-
 @torch.no_grad()
 def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, float]:
     """Median seconds for one frame of every UAV (encode, compress, crate exchange, fuse, heads, decode).
@@ -214,7 +191,7 @@ def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, fl
         for mode in MODES:
             start = time.perf_counter()
             heads = model(*inputs, modes=(mode,), exchange=CrateExchange(altitude))
-            decode(model, heads[mode])
+            model.decode(heads[mode])  # every decoding a live ego runs
             if run:
                 timings[mode].append(time.perf_counter() - start)
     model.train(was_training)

@@ -38,7 +38,7 @@ from rsdfm.models import RSDFM, build_model
 from rsdfm.models.checkpoint import load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.detection import detection_loss
-from rsdfm.models.rsdfm import task_outputs
+from rsdfm.models.postprocess import task_outputs
 from rsdfm.runtime import set_threads
 from rsdfm.train.evaluation import evaluate, format_table, frame_inputs
 from rsdfm.train.targets import ego_detection_targets, ego_prediction_targets, ego_segmentation_targets

@@ -3,7 +3,7 @@
 Outputs per BEV cell (all ``[B, ·, Y, X]`` in the ego's ground frame): a heatmap logit per class, the
 sub-cell offset (dx, dy) of the centre in cells, the centre height z (m), log(w, l, h) and (sin, cos) of
 the yaw. Targets are gaussian heatmaps (gaussian focal loss) and the regressions at the centre cells (L1).
-Decoding keeps the local maxima of the heatmap (3×3 max-pool NMS) above a score threshold.
+Decoding the boxes is the post-processor's (:func:`rsdfm.models.postprocess.decode_boxes`).
 """
 
 from __future__ import annotations
@@ -15,9 +15,7 @@ from torch import Tensor, nn
 
 from rsdfm.config import HeadConfig
 from rsdfm.geometry import BevGrid
-
-# Regression channels in the order they are stacked: offset (2), z (1), log size (3), sin/cos yaw (2).
-REGRESSION_HEADS = {"offset": 2, "z": 1, "size": 3, "rot": 2}
+from rsdfm.models.postprocess import REGRESSION_HEADS
 
 
 class CenterHead(nn.Module):
@@ -160,34 +158,3 @@ def detection_loss(
     l1 = ((gathered - targets["regression"]).abs() * mask).sum() / mask.sum().clamp(min=1.0)
     regression = config.regression_weight * l1
     return {"heatmap": heatmap, "regression": regression, "total": heatmap + regression}
-
-
-@torch.no_grad()
-def decode_detections(
-    outputs: dict[str, Tensor], grid: BevGrid, config: HeadConfig
-) -> list[dict[str, Tensor]]:
-    """Boxes from head outputs: per item ``boxes [K, 9]`` (ego ground frame), ``scores [K]``, ``labels [K]``.
-
-    Velocities (the last two box values) are not predicted and are 0.
-    """
-    heat = outputs["heatmap"].sigmoid()
-    peaks = heat * (nn.functional.max_pool2d(heat, 3, stride=1, padding=1) == heat)
-    batch, num_classes, height, width = heat.shape
-    k = min(config.max_detections, num_classes * height * width)
-    scores, flat = peaks.flatten(1).topk(k, dim=1)
-    labels = flat // (height * width)
-    cells = flat % (height * width)
-    regression = _gather(torch.cat([outputs[name] for name in REGRESSION_HEADS], dim=1), cells)
-    rows, cols = (cells // width).double(), (cells % width).double()
-    results = []
-    for b in range(batch):
-        keep = scores[b] > config.score_threshold
-        reg = regression[b][keep].double()
-        x = grid.x_min + (cols[b][keep] + reg[:, 0] + 0.5) * grid.resolution
-        y = grid.y_min + (rows[b][keep] + reg[:, 1] + 0.5) * grid.resolution
-        size = reg[:, 3:6].clamp(max=5.0).exp()
-        yaw = torch.atan2(reg[:, 6], reg[:, 7])
-        zeros = torch.zeros_like(x)
-        boxes = torch.stack([x, y, reg[:, 2], size[:, 0], size[:, 1], size[:, 2], yaw, zeros, zeros], dim=1)
-        results.append({"boxes": boxes.float(), "scores": scores[b][keep], "labels": labels[b][keep]})
-    return results

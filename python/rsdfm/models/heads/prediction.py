@@ -15,10 +15,10 @@ unknown, NaN, for an instance new at t, whose cells the flow loss ignores).
 Losses as PowerBEV's: class-weighted top-k cross-entropy for the segmentation and smooth-L1 (or L1) on
 the foreground flow, both discounted by ``future_discount^t``; frames after the end of a scene do not count.
 
-Future instances by PowerBEV's flow-based ID propagation (:func:`propagate_instances`): the present
-instances (the instance head's :func:`~rsdfm.models.heads.segmentation.instances_from_centres`) are
-carried to each future frame t by looking up, for every cell, the id at t − 1 at the cell plus its
-predicted backward flow (nearest cell), kept where the predicted segmentation at t is foreground.
+Future instances are the post-processor's (PowerBEV's flow-based ID propagation,
+:func:`rsdfm.models.postprocess.propagate_instances`): the present instances are carried to each future
+frame t by looking up, for every cell, the id at t − 1 at the cell plus its predicted backward flow
+(nearest cell), kept where the predicted segmentation at t is foreground.
 
 All maps are ``[..., Y, X]`` in the present ego ground frame (row r ↔ y, column c ↔ x, DESIGN.md §4).
 """
@@ -263,12 +263,6 @@ class PredictionHead(nn.Module):
         weighted = {name: self.loss_weights[name] * value for name, value in terms.items()}
         return {**weighted, "total": sum(weighted.values())}
 
-    @torch.no_grad()
-    def decode(self, outputs: dict[str, Tensor], present: Tensor) -> Tensor:
-        """Instance ids ``[B, F + 1, Y, X]`` int64 of the present and future frames, propagated from the
-        ``present [B, Y, X]`` instance ids along the predicted flow (:func:`propagate_instances`)."""
-        return propagate_instances(present, outputs["segmentation"].argmax(dim=2) > 0, outputs["flow"])
-
 
 def prediction_targets(
     instance: Tensor, flow: Tensor, time_valid: Tensor, past_frames: int
@@ -294,63 +288,3 @@ def prediction_targets(
         "flow": flow[:, present_on],
         "valid": time_valid[:, present_on].bool(),
     }
-
-
-# --- post-processing -------------------------------------------------------------------------------
-
-
-def propagate_instances(present: Tensor, foreground: Tensor, flow: Tensor) -> Tensor:
-    """PowerBEV's flow-based ID propagation.
-
-    Args:
-        present: ``[B, Y, X]`` int64 instance ids of the present frame (0 background).
-        foreground: ``[B, T, Y, X]`` bool predicted foreground; frame 0 (the present) is not used.
-        flow: ``[B, T, 2, Y, X]`` predicted backward flow (dx, dy) in cells.
-
-    Returns:
-        ``[B, T, Y, X]`` int64: frame 0 is ``present``; frame t holds, on its foreground cells, the id at
-        frame t − 1 of the cell nearest to the cell plus its flow (0 where that falls off the grid).
-    """
-    batch, steps, height, width = foreground.shape
-    rows, cols = torch.meshgrid(
-        torch.arange(height, device=flow.device), torch.arange(width, device=flow.device), indexing="ij"
-    )
-    frames = [present.long()]
-    for t in range(1, steps):
-        source_col = torch.round(cols + flow[:, t, 0]).long()
-        source_row = torch.round(rows + flow[:, t, 1]).long()
-        inside = (source_col >= 0) & (source_col < width) & (source_row >= 0) & (source_row < height)
-        cell = (source_row.clamp(0, height - 1) * width + source_col.clamp(0, width - 1)).flatten(1)
-        carried = frames[-1].flatten(1).gather(1, cell).view(batch, height, width)
-        frames.append(torch.where(inside & foreground[:, t], carried, 0))
-    return torch.stack(frames, dim=1)
-
-
-def instance_tracks(ids: Tensor) -> tuple[Tensor, Tensor]:
-    """The centre track of every instance of a sequence of instance maps (for figures and recordings).
-
-    Args:
-        ids: ``[T, Y, X]`` int64 instance ids (0 background).
-
-    Returns:
-        ``(instance ids [K] ascending, centres [K, T, 2])``: the mean cell (col, row) of instance k at
-        frame t, NaN where it has no cell.
-    """
-    steps, height, width = ids.shape
-    rows, cols = torch.meshgrid(
-        torch.arange(height, dtype=torch.float64, device=ids.device),
-        torch.arange(width, dtype=torch.float64, device=ids.device),
-        indexing="ij",
-    )
-    present = torch.unique(ids)
-    present = present[present > 0]
-    size = int(ids.max()) + 1 if ids.numel() else 1
-    centres = torch.full((len(present), steps, 2), float("nan"), dtype=torch.float64, device=ids.device)
-    for t in range(steps):
-        flat = ids[t].flatten()
-        count = torch.bincount(flat, minlength=size).double()
-        sums = torch.stack(
-            [torch.bincount(flat, weights=axis.flatten(), minlength=size) for axis in (cols, rows)], dim=1
-        )
-        centres[:, t] = (sums / count[:, None])[present]  # 0 / 0 = NaN where absent
-    return present, centres

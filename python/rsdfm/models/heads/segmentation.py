@@ -10,17 +10,13 @@ centerness over every cell, L1 on the offset over the foreground cells only. FIE
 learned uncertainty weights; here they are fixed weights, chosen so that the three terms start at a
 similar size (on the fixture at 1.5 m: top-k CE ≈ 0.2, centerness L2 ≈ 0.015, offset L1 ≈ 1.3 cells).
 
-Instances (FIERY's ``get_instance_segmentation_and_centers``): centres are the local maxima of the
-centerness (max-pool NMS) above a threshold, the strongest ``max_instances`` kept; every foreground cell
-joins the centre nearest to the cell plus its predicted offset. :func:`instances_from_centres` is the one
-grouping both this head and the prediction head's present frame use.
-
-Cells are ``(col, row)`` pairs throughout, the order of the ``offset`` channels.
+Instances are the post-processor's (FIERY's ``get_instance_segmentation_and_centers``,
+:func:`rsdfm.models.postprocess.instances_from_centres`). Cells are ``(col, row)`` pairs throughout, the
+order of the ``offset`` channels.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -46,22 +42,6 @@ def default_class_weights(num_classes: int) -> tuple[float, ...]:
     return (1.0,) + (2.0,) * num_classes
 
 
-@dataclass
-class Instances:
-    """Instances of one BEV map in the ego's ground frame.
-
-    Attributes:
-        ids: ``[Y, X]`` int64, 0 on background, 1..K on the cells of instance k (in centre-score order).
-        classes: ``[K]`` int64, the segmentation class (1-based, as the ``semantic`` target) of instance
-            k + 1: the most frequent predicted class over its cells.
-        centres: ``[K, 2]`` float32, the centre cell (col, row) of instance k + 1.
-    """
-
-    ids: Tensor
-    classes: Tensor
-    centres: Tensor
-
-
 class InstanceHead(nn.Module):
     """``F_fused [B, C, Y, X]`` → ``segmentation [B, K + 1, Y, X]`` logits, ``centerness [B, 1, Y, X]`` in
     [0, 1] and ``offset [B, 2, Y, X]`` in cells (dx, dy), all in the ego's ground frame.
@@ -74,9 +54,6 @@ class InstanceHead(nn.Module):
             1 for background, 2 for each class).
         top_k_ratio: the fraction of hardest cells per map the cross-entropy averages (1: all cells).
         segmentation_weight, centerness_weight, offset_weight: weights of the three loss terms.
-        centre_threshold: a centre needs a centerness above this (FIERY: 0.1).
-        nms_kernel: side of the max-pool window a centre must be the maximum of (odd; FIERY: 3).
-        max_instances: at most this many centres per map, the strongest (FIERY: 100).
     """
 
     def __init__(
@@ -89,9 +66,6 @@ class InstanceHead(nn.Module):
         segmentation_weight: float = 1.0,
         centerness_weight: float = 10.0,
         offset_weight: float = 0.2,
-        centre_threshold: float = 0.1,
-        nms_kernel: int = 3,
-        max_instances: int = 100,
     ) -> None:
         super().__init__()
         weights = default_class_weights(num_classes) if class_weights is None else tuple(class_weights)
@@ -101,8 +75,6 @@ class InstanceHead(nn.Module):
             )
         if not 0 < top_k_ratio <= 1:
             raise ValueError(f"top_k_ratio must be in (0, 1], got {top_k_ratio}")
-        if nms_kernel < 1 or nms_kernel % 2 == 0:
-            raise ValueError(f"nms_kernel must be a positive odd number, got {nms_kernel}")
         self.num_classes = num_classes
         self.class_weights = weights
         self.top_k_ratio = top_k_ratio
@@ -111,9 +83,6 @@ class InstanceHead(nn.Module):
             "centerness": centerness_weight,
             "offset": offset_weight,
         }
-        self.centre_threshold = centre_threshold
-        self.nms_kernel = nms_kernel
-        self.max_instances = max_instances
         self.shared = conv_bn_relu(channels, hidden)
         outputs = {"segmentation": num_classes + 1, "centerness": 1, "offset": 2}
         self.branches = nn.ModuleDict(
@@ -159,22 +128,6 @@ class InstanceHead(nn.Module):
         }
         weighted = {name: self.loss_weights[name] * value for name, value in terms.items()}
         return {**weighted, "total": sum(weighted.values())}
-
-    @torch.no_grad()
-    def decode(self, outputs: dict[str, Tensor]) -> list[Instances]:
-        """The instances of every batch item (see :func:`instances_from_centres`)."""
-        classes = outputs["segmentation"].argmax(dim=1)
-        return [
-            instances_from_centres(
-                outputs["centerness"][b, 0],
-                outputs["offset"][b],
-                classes[b],
-                self.centre_threshold,
-                self.nms_kernel,
-                self.max_instances,
-            )
-            for b in range(classes.shape[0])
-        ]
 
 
 # --- losses (shared with the prediction head) ---------------------------------------------------------
@@ -257,75 +210,3 @@ def regression_loss(
         counted = counted & valid.bool()[..., None, None]
     weights = counted.to(cells.dtype)
     return (cells * weights).sum() / weights.sum().clamp(min=1.0)
-
-
-# --- post-processing -------------------------------------------------------------------------------
-
-
-def find_instance_centres(
-    centerness: Tensor, threshold: float, nms_kernel: int, max_instances: int
-) -> Tensor:
-    """Centre cells: the local maxima of ``centerness [Y, X]`` over ``nms_kernel``² windows above
-    ``threshold``, strongest first, at most ``max_instances``.
-
-    Returns:
-        ``[K, 2]`` int64 cells (col, row). Cells of a plateau at a maximum are all kept (as FIERY).
-    """
-    pooled = nn.functional.max_pool2d(centerness[None, None], nms_kernel, stride=1, padding=nms_kernel // 2)[
-        0, 0
-    ]
-    peak = (centerness == pooled) & (centerness > threshold)
-    rows, cols = torch.nonzero(peak, as_tuple=True)
-    order = torch.argsort(centerness[rows, cols], descending=True, stable=True)[:max_instances]
-    return torch.stack([cols[order], rows[order]], dim=1)
-
-
-def group_cells(centres: Tensor, offset: Tensor) -> Tensor:
-    """FIERY's ``group_pixels``: each cell's index (1..K) of the centre nearest to the cell plus its offset.
-
-    Args:
-        centres: ``[K, 2]`` cells (col, row), K ≥ 1.
-        offset: ``[2, Y, X]`` (dx, dy) in cells.
-
-    Returns:
-        ``[Y, X]`` int64 in 1..K (ties go to the earlier centre).
-    """
-    _, height, width = offset.shape
-    rows, cols = torch.meshgrid(
-        torch.arange(height, dtype=offset.dtype, device=offset.device),
-        torch.arange(width, dtype=offset.dtype, device=offset.device),
-        indexing="ij",
-    )
-    pointed = torch.stack([cols + offset[0], rows + offset[1]], dim=-1)  # [Y, X, 2] (col, row)
-    distance = torch.linalg.vector_norm(pointed[None] - centres.to(offset.dtype)[:, None, None], dim=-1)
-    return distance.argmin(dim=0) + 1
-
-
-def instances_from_centres(
-    centerness: Tensor, offset: Tensor, classes: Tensor, threshold: float, nms_kernel: int, max_instances: int
-) -> Instances:
-    """Instances of one map: centres by :func:`find_instance_centres`, every foreground cell grouped to
-    its centre by :func:`group_cells`; instances left without a cell are dropped and the ids renumbered
-    1..K in centre-score order.
-
-    Args:
-        centerness: ``[Y, X]`` in [0, 1]; offset: ``[2, Y, X]`` (dx, dy) in cells.
-        classes: ``[Y, X]`` int64 predicted class per cell (0 background: not part of any instance).
-        threshold, nms_kernel, max_instances: as :func:`find_instance_centres`.
-    """
-    centres = find_instance_centres(centerness, threshold, nms_kernel, max_instances)
-    foreground = classes > 0
-    if len(centres) == 0 or not foreground.any():
-        empty = torch.zeros(0, dtype=torch.int64, device=classes.device)
-        return Instances(torch.zeros_like(classes), empty, torch.zeros(0, 2, device=classes.device))
-    grouped = torch.where(foreground, group_cells(centres, offset), 0)
-    kept = torch.unique(grouped[foreground])  # sorted: centre-score order
-    renumber = torch.zeros(len(centres) + 1, dtype=torch.int64, device=classes.device)
-    renumber[kept] = torch.arange(1, len(kept) + 1, device=classes.device)
-    ids = renumber[grouped]
-    # Each instance's class: the most frequent predicted class over its cells (ties: the lower class).
-    votes = torch.zeros(len(kept) + 1, int(classes.max()) + 1, dtype=torch.int64, device=classes.device)
-    votes.index_put_(
-        (ids[foreground], classes[foreground]), torch.ones_like(ids[foreground]), accumulate=True
-    )
-    return Instances(ids, votes[1:, 1:].argmax(dim=1) + 1, centres[kept - 1].float())
