@@ -127,7 +127,7 @@ class UavAgent:
         self.zstd_level = zstd_level
         self.stage = stage
         self._bev: Tensor | None = None
-        self._pose: tuple[float, float, float] | None = None
+        self._pose: Pose | None = None
         self._histories: dict[str, FusedHistory] = {}
 
     @torch.no_grad()
@@ -150,7 +150,8 @@ class UavAgent:
         with stage("gbg_index"):  # built on its own (GBG caches it for the pooling), so that its share shows
             model.gbg.pooling_index_for(*views, tuple(features.shape[-2:]))
         bev = model.gbg(features, *views)  # = model.encode_view
-        pose = tuple(float(v) for v in ground_pose.double())
+        x, y, yaw = (float(v) for v in ground_pose.double())
+        pose: Pose = (x, y, yaw)
         header = bev_header(
             self.uav_id,
             seq=seq,
