@@ -12,9 +12,11 @@ Pipeline per scene (everything drawn from ``numpy.random.default_rng([seed, scen
 - :mod:`rsdfm.sim.render` — numpy renderer: analytic ground ray casting, z-buffered scan conversion of
   box faces, Lambert shading, haze and sensor noise; depth and per-agent instance buffers give the
   per-view visibility of every annotation.
-- :mod:`rsdfm.sim.nuscenes_writer` — the nuScenes table layout, every UAV a camera of one sample.
+- :mod:`rsdfm.sim.nuscenes_writer` — the nuScenes table layout, every UAV a camera of one sample: ours,
+  or Air-Co-Pred's (``--layout aircopred``: DHD's dataset, 4 UAVs at 50 m on one rig, LIDAR_TOP, sweeps,
+  10⁷ ticks per second, DHD's ``splits.py``).
 
-Commands: ``rsdfm simulate --out DIR --scenes N --frames T --seed S [--image-size WxH]
-[--uav-heights 30,30,30,50,70] [--val-fraction F] [--write-depth]`` writes a dataset;
+Commands: ``rsdfm simulate --out DIR --scenes N --frames T --seed S [--layout rsdfm|aircopred]
+[--image-size WxH] [--uav-heights 30,30,30,50,70] [--val-fraction F] [--write-depth]`` writes a dataset;
 ``rsdfm simulate --benchmark N --image-size WxH`` times N frames without writing anything.
 """

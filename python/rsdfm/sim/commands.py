@@ -50,11 +50,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="image size (default 1600x900)",
     )
     parser.add_argument(
+        "--layout",
+        choices=("rsdfm", "aircopred"),
+        default="rsdfm",
+        help="rsdfm: our layout (5 UAVs, each its own ego pose, µs stamps, splits.json); aircopred: "
+        "Air-Co-Pred's (DHD's dataset): OUT/trainval/ with 4 UAVs at 50 m on one rig, LIDAR_TOP, sweeps, "
+        "10⁷ ticks per second and DHD's splits.py (default rsdfm)",
+    )
+    parser.add_argument(
         "--uav-heights",
         type=_heights,
-        default=(30.0, 30.0, 30.0, 50.0, 70.0),
+        default=None,
         metavar="H,H,...",
-        help="flight height of each UAV in metres (default 30,30,30,50,70)",
+        help="flight height of each UAV in metres (default 30,30,30,50,70; not with --layout aircopred, "
+        "whose rig flies 4 UAVs at 50 m)",
     )
     parser.add_argument(
         "--val-fraction",
@@ -79,7 +88,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from rsdfm.sim.simulate import SimConfig, benchmark_frames, simulate_dataset
+    from rsdfm.sim.nuscenes_writer import LAYOUTS
+    from rsdfm.sim.simulate import AIRCOPRED_HEIGHTS, SimConfig, benchmark_frames, simulate_dataset
+    from rsdfm.sim.uavs import DEFAULT_HEIGHTS
 
     if args.benchmark < 0:
         raise UsageError("--benchmark must be a positive number of frames")
@@ -93,15 +104,22 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError("--val-fraction must be in [0, 1)")
     if not 1 <= args.jpeg_quality <= 100:
         raise UsageError("--jpeg-quality must be in 1..100")
+    layout = LAYOUTS[args.layout]
+    if layout.shared_rig and args.uav_heights is not None:
+        raise UsageError(
+            f"--uav-heights does not apply to --layout {layout.name}: its rig flies 4 UAVs at 50 m"
+        )
+    heights = AIRCOPRED_HEIGHTS if layout.shared_rig else args.uav_heights or DEFAULT_HEIGHTS
     config = SimConfig(
         scenes=args.scenes,
         frames=args.frames,
         seed=args.seed,
         image_size=args.image_size,
-        heights=args.uav_heights,
+        heights=heights,
         val_fraction=args.val_fraction,
         write_depth=args.write_depth,
         jpeg_quality=args.jpeg_quality,
+        layout=layout,
     )
     if args.benchmark:
         timings = benchmark_frames(config, args.benchmark)
@@ -115,9 +133,13 @@ def run_simulate(args: argparse.Namespace) -> int:
         if args.json is not None:
             write_json(args.json, timings, indent=1)
         return 0
-    existing = [name for name in ("v1.0-trainval", "samples") if (args.out / name).exists()]
+    existing = [
+        path
+        for path in (args.out / layout.data_dir / "v1.0-trainval", args.out / layout.data_dir / "samples")
+        if path.exists()
+    ]
     if existing:
-        raise UsageError(f"{args.out / existing[0]} exists: will not overwrite a dataset")
+        raise UsageError(f"{existing[0]} exists: will not overwrite a dataset")
     args.out.mkdir(parents=True, exist_ok=True)
     summary = simulate_dataset(args.out, config, progress=not args.quiet)
     say(args, ", ".join(f"{key} {value}" for key, value in summary.items()))

@@ -1,6 +1,8 @@
 """Writes simulated scenes in the nuScenes table layout, with every UAV as one camera of a shared sample.
 
-Layout under the output directory::
+Two layouts (:class:`Layout`), chosen with ``rsdfm simulate --layout``:
+
+``rsdfm`` (ours), under the output directory::
 
     v1.0-trainval/{scene,sample,sample_data,calibrated_sensor,ego_pose,sensor,sample_annotation,instance,
                    category,attribute,visibility,log,map}.json
@@ -9,15 +11,35 @@ Layout under the output directory::
     maps/<log token>.png              (the scene's ground raster at 0.5 m per pixel, +y up)
     splits.json                       ({"train": [scene names], "val": [scene names]})
 
-Conventions: the ego pose of a UAV camera is the drone body (hover point, yaw only); its calibrated
-sensor is the camera on the body's gimbal (OpenCV axes, pitched down) with the intrinsics of the stored
-image. Boxes are in the world: translation = box centre, size = (w, l, h), rotation = yaw quaternion
-(w, x, y, z). Besides nuScenes' fields every annotation carries ``velocity`` (vx, vy in m/s, the
-simulator's exact value), ``view_visibility`` (entry k for camera k, i.e. channel ``UAV_<k+1>``: the
-visible fraction of the object's pixels in that image, or null when it does not project into it),
-``num_views_visible`` (UAVs that see it) and ``num_lidar_pts`` = the number of visible pixels over all
-views (so tools that drop boxes without points drop the unseen ones). ``visibility_token`` is the
-nuScenes bin of the *largest* per-view fraction, i.e. how well the best-placed UAV sees the object.
+The ego pose of a UAV camera is the drone body (hover point, yaw only); its calibrated sensor is the
+camera on the body's gimbal (OpenCV axes, pitched down) with the intrinsics of the stored image.
+Timestamps are microseconds, keyframes at 2 Hz. Besides nuScenes' fields every annotation carries
+``velocity`` (vx, vy in m/s, the simulator's exact value), ``view_visibility`` (entry k for camera k, i.e.
+channel ``UAV_<k+1>``: the visible fraction of the object's pixels in that image, or null when it does not
+project into it), ``num_views_visible`` (UAVs that see it) and ``num_lidar_pts`` = the number of visible
+pixels over all views (so tools that drop boxes without points drop the unseen ones).
+
+``aircopred`` (Air-Co-Pred's, the dataset of DHD), under the output directory::
+
+    trainval/v1.0-trainval/…json      (the same tables)
+    trainval/samples/{UAV_<k>,LIDAR_TOP}/<scene>__<channel>__<timestamp>.{jpg,pcd.bin}
+    trainval/sweeps/{UAV_<k>,LIDAR_TOP}/…  (one sweep per channel between keyframes)
+    trainval/maps/<log token>.png     (1 m per pixel)
+    trainval/splits.py                (DHD's form: train_detect, train_track, train, val, test = val,
+                                       mini_train, mini_val)
+
+The four UAVs are cameras of one virtual rig: one ego pose per sample, the same for every sample
+(:data:`rsdfm.sim.uavs.RIG_TRANSLATION`, yaw :data:`~rsdfm.sim.uavs.RIG_YAW_DEG`), each UAV's placement
+in ``calibrated_sensor``. Timestamps tick 10⁷ per second (keyframes 5·10⁶ apart, 2 Hz); a camera's stamp
+is its sample's minus 2.3·10⁶, ``LIDAR_TOP``'s 10⁵ before that. A ``LIDAR_TOP`` point cloud (nuScenes'
+float32 x, y, z, intensity, ring in the rig frame; width and height 0 in its row) holds one point at the
+centre of every object a UAV sees, and ``num_lidar_pts`` counts it. Annotations have nuScenes' fields
+only.
+
+In both, boxes are in the world: translation = box centre, size = (w, l, h), rotation = yaw quaternion
+(w, x, y, z); ``visibility_token`` is the nuScenes bin of the *largest* per-view fraction, i.e. how well the
+best-placed UAV sees the object; the categories are nuScenes' names (``vehicle.car``,
+``human.pedestrian.adult``, …).
 """
 
 from __future__ import annotations
@@ -25,6 +47,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +57,7 @@ from PIL import Image
 from rsdfm.data.tables import TABLES
 
 VERSION = "v1.0-trainval"
+LIDAR_CHANNEL = "LIDAR_TOP"
 
 CATEGORIES = {
     "vehicle.car": "Passenger car, SUV.",
@@ -71,20 +95,109 @@ def camera_channel(index: int) -> str:
     return f"UAV_{index + 1}"
 
 
-class NuScenesWriter:
-    """Accumulates table rows scene by scene; ``close()`` writes the JSON tables and the split file."""
+@dataclass(frozen=True)
+class Layout:
+    """What tells the two layouts apart (see the module docstring).
 
-    def __init__(self, root: Path, n_cameras: int, namespace: str) -> None:
-        self.root = root
+    Attributes:
+        name: the ``rsdfm simulate --layout`` name.
+        data_dir: the folder under the output directory that holds the tables and the data ("": itself).
+        ticks_per_second: the timestamp unit.
+        camera_delay, lidar_delay: ticks a keyframe camera's / the lidar's stamp lies before its sample's.
+        lidar: whether there is a ``LIDAR_TOP`` channel.
+        sweep_steps: simulation steps after a keyframe at which every channel records a sweep (None: no
+            sweeps).
+        shared_rig: one ego pose per sample (the rig) with the UAVs' placements in calibrated_sensor, or
+            one per camera (each drone's body).
+        extra_fields: our annotation fields (velocity, view_visibility, num_views_visible).
+        split_file: ``splits.json`` or DHD's ``splits.py``.
+        world_offset: (x, y) added to every world position written (the rig's place in the world).
+        scene_name: the scene names' format, of the 1-based scene number.
+        map_stride: raster cells (0.1 m) per pixel of the map images.
+    """
+
+    name: str
+    data_dir: str
+    ticks_per_second: int
+    camera_delay: int
+    lidar_delay: int
+    lidar: bool
+    sweep_steps: int | None
+    shared_rig: bool
+    extra_fields: bool
+    split_file: str
+    world_offset: tuple[float, float]
+    scene_name: str
+    map_stride: int
+
+    @property
+    def channels_dir(self) -> tuple[str, ...]:
+        """The folders of the channels' files: keyframes, and sweeps where there are any."""
+        return ("samples", "sweeps") if self.sweep_steps is not None else ("samples",)
+
+
+RSDFM_LAYOUT = Layout(
+    name="rsdfm",
+    data_dir="",
+    ticks_per_second=1_000_000,
+    camera_delay=0,
+    lidar_delay=0,
+    lidar=False,
+    sweep_steps=None,
+    shared_rig=False,
+    extra_fields=True,
+    split_file="splits.json",
+    world_offset=(0.0, 0.0),
+    scene_name="scene-{:04d}",
+    map_stride=5,
+)
+AIRCOPRED_LAYOUT = Layout(
+    name="aircopred",
+    data_dir="trainval",
+    ticks_per_second=10_000_000,
+    camera_delay=2_300_000,
+    lidar_delay=2_400_000,
+    lidar=True,
+    sweep_steps=2,
+    shared_rig=True,
+    extra_fields=False,
+    split_file="splits.py",
+    world_offset=(-75.0, -25.0),
+    scene_name="scene-0-{}",
+    map_stride=10,
+)
+LAYOUTS = {layout.name: layout for layout in (RSDFM_LAYOUT, AIRCOPRED_LAYOUT)}
+
+
+class NuScenesWriter:
+    """Accumulates table rows scene by scene; ``close()`` writes the JSON tables and the split file.
+
+    ``root`` is the output directory; the dataset goes into ``root / layout.data_dir``.
+    """
+
+    def __init__(self, root: Path, n_cameras: int, namespace: str, layout: Layout = RSDFM_LAYOUT) -> None:
+        self.layout = layout
+        self.root = root / layout.data_dir
         self.namespace = namespace
         self.tables: dict[str, list[dict]] = {name: [] for name in TABLES}
         self.splits: dict[str, list[str]] = {"train": [], "val": []}
-        (root / VERSION).mkdir(parents=True, exist_ok=True)
-        (root / "maps").mkdir(exist_ok=True)
+        (self.root / VERSION).mkdir(parents=True, exist_ok=True)
+        (self.root / "maps").mkdir(exist_ok=True)
+        channels = [camera_channel(k) for k in range(n_cameras)] + ([LIDAR_CHANNEL] if layout.lidar else [])
+        for folder in layout.channels_dir:
+            for channel in channels:
+                (self.root / folder / channel).mkdir(parents=True, exist_ok=True)
         for k in range(n_cameras):
-            (root / "samples" / camera_channel(k)).mkdir(parents=True, exist_ok=True)
             self.tables["sensor"].append(
                 {"token": token(namespace, "sensor", k), "channel": camera_channel(k), "modality": "camera"}
+            )
+        if layout.lidar:
+            self.tables["sensor"].append(
+                {
+                    "token": token(namespace, "sensor", LIDAR_CHANNEL),
+                    "channel": LIDAR_CHANNEL,
+                    "modality": "lidar",
+                }
             )
         for name, description in CATEGORIES.items():
             self.tables["category"].append(
@@ -104,11 +217,19 @@ class NuScenesWriter:
                 }
             )
 
+    def _world(self, translation: np.ndarray) -> list[float]:
+        """A world position as written: shifted by the layout's world offset (none: as it is)."""
+        if self.layout.world_offset == (0.0, 0.0):
+            return np.asarray(translation, dtype=np.float64).tolist()
+        x, y = self.layout.world_offset
+        return [float(translation[0]) + x, float(translation[1]) + y, float(translation[2])]
+
     # --- per scene ------------------------------------------------------------------------------------
 
     def begin_scene(
         self, name: str, description: str, location: str, ground_preview: np.ndarray, split: str
     ) -> None:
+        """Start scene ``name``; ``ground_preview`` is its map image (row 0 at the smallest y)."""
         self.scene_name = name
         self.log_token = token(self.namespace, "log", name)
         self.tables["log"].append(
@@ -131,18 +252,30 @@ class NuScenesWriter:
             }
         )
         self.samples: list[dict] = []
-        self.prev_sample_data: dict[int, dict] = {}
+        self.prev_sample_data: dict[str, dict] = {}  # channel → its latest sample_data row
         self.annotations: dict[int, list[dict]] = {}  # agent id → its annotations in order
         self.agent_category: dict[int, str] = {}
-        self.calibrated: dict[int, str] = {}
+        self.calibrated: dict[str, str] = {}
         self.splits[split].append(name)
         self.scene_description = description
+        if self.layout.lidar:
+            tok = token(self.namespace, "calibrated_sensor", self.scene_name, LIDAR_CHANNEL)
+            self.calibrated[LIDAR_CHANNEL] = tok
+            self.tables["calibrated_sensor"].append(
+                {
+                    "token": tok,
+                    "sensor_token": token(self.namespace, "sensor", LIDAR_CHANNEL),
+                    "translation": [0.0, 0.0, 0.0],
+                    "rotation": [1.0, 0.0, 0.0, 0.0],
+                    "camera_intrinsic": [],
+                }
+            )
 
     def add_calibration(self, camera: int, camera_to_body: np.ndarray, intrinsics: np.ndarray) -> None:
         from rsdfm.geometry import matrix_to_quaternion
 
         tok = token(self.namespace, "calibrated_sensor", self.scene_name, camera)
-        self.calibrated[camera] = tok
+        self.calibrated[camera_channel(camera)] = tok
         self.tables["calibrated_sensor"].append(
             {
                 "token": tok,
@@ -153,14 +286,14 @@ class NuScenesWriter:
             }
         )
 
-    def add_sample(self, frame: int, timestamp_us: int) -> str:
+    def add_sample(self, frame: int, timestamp: int) -> str:
         tok = token(self.namespace, "sample", self.scene_name, frame)
         if self.samples:
             self.samples[-1]["next"] = tok
         self.samples.append(
             {
                 "token": tok,
-                "timestamp": timestamp_us,
+                "timestamp": timestamp,
                 "prev": self.samples[-1]["token"] if self.samples else "",
                 "next": "",
                 "scene_token": token(self.namespace, "scene", self.scene_name),
@@ -168,56 +301,103 @@ class NuScenesWriter:
         )
         return tok
 
+    def add_ego_pose(self, key: tuple[Any, ...], timestamp: int, body_to_world: np.ndarray) -> str:
+        """An ego pose row (body → world, translation shifted by the world offset); returns its token.
+        ``key`` names it within the scene: (frame, camera) for a drone body, (frame,) for the rig."""
+        from rsdfm.geometry import matrix_to_quaternion
+
+        tok = token(self.namespace, "ego_pose", self.scene_name, *key)
+        self.tables["ego_pose"].append(
+            {
+                "token": tok,
+                "timestamp": timestamp,
+                "translation": self._world(body_to_world[:3, 3]),
+                "rotation": matrix_to_quaternion(body_to_world[:3, :3]).tolist(),
+            }
+        )
+        return tok
+
+    def _add_sample_data(
+        self,
+        key: tuple[Any, ...],
+        channel: str,
+        sample_token: str,
+        ego_token: str,
+        timestamp: int,
+        filename: str,
+        size: tuple[int, int],
+        key_frame: bool,
+    ) -> None:
+        """A sample_data row of ``channel``, chained (prev / next) after the channel's previous one."""
+        fileformat = filename.split(".", 1)[1]
+        row = {
+            "token": token(self.namespace, "sample_data", self.scene_name, *key),
+            "sample_token": sample_token,
+            "ego_pose_token": ego_token,
+            "calibrated_sensor_token": self.calibrated[channel],
+            "timestamp": timestamp,
+            "fileformat": "pcd" if fileformat == "pcd.bin" else fileformat,
+            "is_key_frame": key_frame,
+            "height": size[1],
+            "width": size[0],
+            "filename": filename,
+            "prev": "",
+            "next": "",
+        }
+        previous = self.prev_sample_data.get(channel)
+        if previous is not None:
+            previous["next"], row["prev"] = row["token"], previous["token"]
+        self.prev_sample_data[channel] = row
+        self.tables["sample_data"].append(row)
+
+    def _filename(self, channel: str, timestamp: int, key_frame: bool, extension: str) -> str:
+        folder = "samples" if key_frame else "sweeps"
+        return f"{folder}/{channel}/{self.scene_name}__{channel}__{timestamp}.{extension}"
+
     def add_view(
         self,
         sample_token: str,
         frame: int,
         camera: int,
-        timestamp_us: int,
-        body_to_world: np.ndarray,
+        timestamp: int,
+        ego_token: str,
         image: np.ndarray,
         depth: np.ndarray | None,
         jpeg_quality: int,
+        key_frame: bool = True,
     ) -> None:
-        from rsdfm.geometry import matrix_to_quaternion
-
+        """Camera ``camera``'s image at ``timestamp``: a keyframe of ``sample_token`` or a sweep before it."""
         channel = camera_channel(camera)
-        stem = f"{self.scene_name}__{channel}__{timestamp_us}"
-        filename = f"samples/{channel}/{stem}.jpg"
+        filename = self._filename(channel, timestamp, key_frame, "jpg")
         Image.fromarray(image).save(self.root / filename, quality=jpeg_quality)
         if depth is not None:
             depth_dir = self.root / "depth" / channel
             depth_dir.mkdir(parents=True, exist_ok=True)
             centimetres = np.clip(np.round(depth * 100), 0, 65535).astype(np.uint16)
-            Image.fromarray(centimetres).save(depth_dir / f"{stem}.png")
-        ego_token = token(self.namespace, "ego_pose", self.scene_name, frame, camera)
-        self.tables["ego_pose"].append(
-            {
-                "token": ego_token,
-                "timestamp": timestamp_us,
-                "translation": body_to_world[:3, 3].tolist(),
-                "rotation": matrix_to_quaternion(body_to_world[:3, :3]).tolist(),
-            }
+            Image.fromarray(centimetres).save(depth_dir / f"{Path(filename).stem}.png")
+        key = (frame, camera) if key_frame else (frame, camera, "sweep")
+        size = (int(image.shape[1]), int(image.shape[0]))
+        self._add_sample_data(key, channel, sample_token, ego_token, timestamp, filename, size, key_frame)
+
+    def add_lidar(
+        self,
+        sample_token: str,
+        frame: int,
+        timestamp: int,
+        ego_token: str,
+        points: np.ndarray,
+        key_frame: bool,
+    ) -> None:
+        """``LIDAR_TOP``'s point cloud ``points [K, 3]`` (lidar frame) as nuScenes' float32 x, y, z,
+        intensity, ring; width and height 0 in its row."""
+        filename = self._filename(LIDAR_CHANNEL, timestamp, key_frame, "pcd.bin")
+        cloud = np.zeros((len(points), 5), np.float32)
+        cloud[:, :3] = points
+        cloud.tofile(self.root / filename)
+        key = (frame, LIDAR_CHANNEL) if key_frame else (frame, LIDAR_CHANNEL, "sweep")
+        self._add_sample_data(
+            key, LIDAR_CHANNEL, sample_token, ego_token, timestamp, filename, (0, 0), key_frame
         )
-        row = {
-            "token": token(self.namespace, "sample_data", self.scene_name, frame, camera),
-            "sample_token": sample_token,
-            "ego_pose_token": ego_token,
-            "calibrated_sensor_token": self.calibrated[camera],
-            "timestamp": timestamp_us,
-            "fileformat": "jpg",
-            "is_key_frame": True,
-            "height": int(image.shape[0]),
-            "width": int(image.shape[1]),
-            "filename": filename,
-            "prev": "",
-            "next": "",
-        }
-        previous = self.prev_sample_data.get(camera)
-        if previous is not None:
-            previous["next"], row["prev"] = row["token"], previous["token"]
-        self.prev_sample_data[camera] = row
-        self.tables["sample_data"].append(row)
 
     def add_annotation(
         self,
@@ -228,33 +408,32 @@ class NuScenesWriter:
         box: np.ndarray,
         view_visibility: list[float | None],
         num_views_visible: int,
-        visible_pixels: int,
+        lidar_points: int,
     ) -> None:
-        """``box``: x, y, z (centre), w, l, h, yaw, vx, vy in the world."""
+        """``box``: x, y, z (centre), w, l, h, yaw, vx, vy in the (simulator's) world; ``lidar_points``:
+        what ``num_lidar_pts`` says (see the module docstring)."""
         from rsdfm.geometry import yaw_to_quaternion
 
         seen = [f for f in view_visibility if f is not None]
         tok = token(self.namespace, "sample_annotation", sample_token, agent_id)
         self.agent_category[agent_id] = category
-        self.annotations.setdefault(agent_id, []).append(
-            {
-                "token": tok,
-                "sample_token": sample_token,
-                "instance_token": token(self.namespace, "instance", self.scene_name, agent_id),
-                "visibility_token": visibility_token(max(seen) if seen else 0.0),
-                "attribute_tokens": [token("attribute", attribute)],
-                "translation": box[0:3].tolist(),
-                "size": box[3:6].tolist(),
-                "rotation": yaw_to_quaternion(float(box[6])).tolist(),
-                "velocity": box[7:9].tolist(),
-                "prev": "",
-                "next": "",
-                "num_lidar_pts": int(visible_pixels),
-                "num_radar_pts": 0,
-                "num_views_visible": int(num_views_visible),
-                "view_visibility": [None if f is None else round(float(f), 4) for f in view_visibility],
-            }
-        )
+        row: dict[str, Any] = {
+            "token": tok,
+            "sample_token": sample_token,
+            "instance_token": token(self.namespace, "instance", self.scene_name, agent_id),
+            "visibility_token": visibility_token(max(seen) if seen else 0.0),
+            "attribute_tokens": [token("attribute", attribute)],
+            "translation": self._world(box[0:3]),
+            "size": box[3:6].tolist(),
+            "rotation": yaw_to_quaternion(float(box[6])).tolist(),
+        }
+        if self.layout.extra_fields:
+            row["velocity"] = box[7:9].tolist()
+        row.update({"prev": "", "next": "", "num_lidar_pts": int(lidar_points), "num_radar_pts": 0})
+        if self.layout.extra_fields:
+            row["num_views_visible"] = int(num_views_visible)
+            row["view_visibility"] = [None if f is None else round(float(f), 4) for f in view_visibility]
+        self.annotations.setdefault(agent_id, []).append(row)
 
     def end_scene(self) -> None:
         scene_token = token(self.namespace, "scene", self.scene_name)
@@ -289,5 +468,32 @@ class NuScenesWriter:
         for name, rows in self.tables.items():
             with open(self.root / VERSION / f"{name}.json", "w") as f:
                 json.dump(rows, f, separators=(",", ":"))
-        with open(self.root / "splits.json", "w") as f:
-            json.dump(self.splits, f, indent=1)
+        if self.layout.split_file == "splits.py":
+            (self.root / "splits.py").write_text(dhd_splits_source(self.splits))
+        else:
+            with open(self.root / "splits.json", "w") as f:
+                json.dump(self.splits, f, indent=1)
+
+
+def dhd_splits_source(splits: dict[str, list[str]]) -> str:
+    """A ``splits.py`` in the form DHD ships its split in (train 170 / val 30 / test = val / mini 4 + 2 on
+    Air-Co-Pred): module-level lists, ``train`` the union of ``train_detect`` and ``train_track``."""
+    train, val = splits["train"], splits["val"]
+    lines = [
+        '"""Scene splits in DHD\'s splits.py form (rsdfm reads it as data: it is never run)."""',
+        "",
+        f"train_detect = {train!r}",
+        "",
+        f"train_track = {train!r}",
+        "",
+        "train = list(sorted(set(train_detect + train_track)))",
+        "",
+        f"val = {val!r}",
+        "",
+        f"test = {val!r}",
+        "",
+        f"mini_train = {train[:4]!r}",
+        "",
+        f"mini_val = {val[:2]!r}",
+    ]
+    return "\n".join(lines) + "\n"

@@ -1,7 +1,10 @@
 """One simulated scene, frame by frame: traffic, UAV hover drift, rendering and annotation.
 
 Every scene draws its own random stream from ``(seed, scene index)``, so a scene is the same whatever
-the number of scenes generated with it, and the whole dataset is deterministic for a seed.
+the number of scenes generated with it, and the whole dataset is deterministic for a seed and layout. The
+layout (:class:`~rsdfm.sim.nuscenes_writer.Layout`) says how it is written and how the swarm flies: our
+drones each on its own with hover drift, or Air-Co-Pred's fixed rig (:func:`rsdfm.sim.uavs.rig_calibrations`),
+whose channels also record a sweep between keyframes.
 """
 
 from __future__ import annotations
@@ -15,21 +18,34 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from rsdfm.sim.nuscenes_writer import NuScenesWriter
+from rsdfm.sim.nuscenes_writer import RSDFM_LAYOUT, Layout, NuScenesWriter
 from rsdfm.sim.render import Lighting, RenderedView, Renderer
 from rsdfm.sim.town import SHADOW_LEVEL, BoxMeshes, Town, build_town, draw_shadows
 from rsdfm.sim.traffic import KEYFRAME_DT, SIM_DT, Agent, Traffic, agent_meshes
-from rsdfm.sim.uavs import DEFAULT_HEIGHTS, HoverDrift, UavPlan, camera_pose, intrinsics_for, plan_swarm
+from rsdfm.sim.uavs import (
+    DEFAULT_HEIGHTS,
+    RIG_PLACEMENTS,
+    RIG_TRANSLATION,
+    HoverDrift,
+    camera_pose,
+    intrinsics_for,
+    plan_swarm,
+    rig_calibrations,
+    rig_pose,
+)
 
 # A UAV "sees" an object when at least this many of its pixels and this fraction of them are visible.
 MIN_VISIBLE_PIXELS = 2
 MIN_VISIBLE_FRACTION = 0.1
-FIRST_TIMESTAMP_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z
+FIRST_TIMESTAMP_S = 1_767_225_600  # 2026-01-01T00:00:00Z
+# Air-Co-Pred's swarm: its rig's drones, all at the rig's height.
+AIRCOPRED_HEIGHTS = (RIG_TRANSLATION[2],) * len(RIG_PLACEMENTS)
 
 
 @dataclass
 class SimConfig:
-    """What `rsdfm simulate` generates."""
+    """What `rsdfm simulate` generates (``heights``: one per UAV; with a shared-rig layout, the rig's
+    :data:`AIRCOPRED_HEIGHTS`)."""
 
     scenes: int = 2
     frames: int = 10
@@ -39,18 +55,27 @@ class SimConfig:
     val_fraction: float = 0.15
     write_depth: bool = False
     jpeg_quality: int = 92
+    layout: Layout = RSDFM_LAYOUT
 
 
 @dataclass
-class Frame:
-    """One keyframe of one scene: agent states, camera poses and renders."""
+class Snapshot:
+    """The swarm's renders at one instant: agent states, poses and one render per UAV."""
 
-    index: int
-    timestamp_us: int
     agents: list[Agent]
-    bodies: list[np.ndarray]  # [4, 4] body → world per UAV
+    bodies: list[np.ndarray]  # [4, 4] body → world per UAV (a shared rig: the rig, for every UAV)
     cameras: list[np.ndarray]  # [4, 4] camera → world per UAV
     views: list[RenderedView]
+
+
+@dataclass
+class Frame(Snapshot):
+    """One keyframe of one scene (``timestamp`` in the layout's ticks) and, with a layout that has
+    sweeps, the sweep recorded since the previous keyframe (None for the first)."""
+
+    index: int = 0
+    timestamp: int = 0
+    sweep: Snapshot | None = None
 
 
 class Scene:
@@ -59,16 +84,25 @@ class Scene:
     def __init__(self, config: SimConfig, index: int) -> None:
         self.config, self.index = config, index
         self.rng = np.random.default_rng([config.seed, index])
-        self.plans: list[UavPlan] = plan_swarm(self.rng, tuple(config.heights))
-        self.town: Town = build_town(self.rng, np.array([[p.x, p.y] for p in self.plans]))
+        layout = config.layout
+        if layout.shared_rig:
+            self.rig_to_world: np.ndarray | None = rig_pose()
+            self.camera_to_body = rig_calibrations()
+            ground_xy = np.array([(self.rig_to_world @ c)[:2, 3] for c in self.camera_to_body])
+        else:
+            self.rig_to_world = None
+            self.plans = plan_swarm(self.rng, tuple(config.heights))
+            ground_xy = np.array([[p.x, p.y] for p in self.plans])
+        self.town: Town = build_town(self.rng, ground_xy)
         self.lighting = Lighting.random(self.rng, self.town.sun_direction)
         self.renderer = Renderer(self.town.ground, self.lighting)
         self.traffic = Traffic(self.town, self.rng)
-        self.drift = HoverDrift(self.rng, len(self.plans))
+        if not layout.shared_rig:
+            self.drift = HoverDrift(self.rng, len(self.plans))
+            self.camera_to_body = [camera_pose(p, np.zeros(4))[1] for p in self.plans]
         width, height = config.image_size
         self.intrinsics = intrinsics_for(width, height)
-        self.camera_to_body = [camera_pose(p, np.zeros(4))[1] for p in self.plans]
-        self.name = f"scene-{index + 1:04d}"
+        self.name = layout.scene_name.format(index + 1)
 
     @property
     def description(self) -> str:
@@ -83,34 +117,44 @@ class Scene:
         draw_shadows(mask, meshes, self.town.sun_direction, SHADOW_LEVEL)
         return np.asarray(mask)
 
-    def frames(self) -> Iterator[Frame]:
+    def _snapshot(self) -> Snapshot:
+        """Render every UAV's view of the traffic as it is now (our drones drift a step first)."""
         width, height = self.config.image_size
+        agents = [copy.copy(a) for a in self.traffic.agents]
+        dynamic = agent_meshes(agents)
+        meshes = BoxMeshes.concatenate([self.town.static_meshes, dynamic])
+        shadow = self._shadow_mask(dynamic)
+        if self.rig_to_world is not None:
+            bodies = [self.rig_to_world] * len(self.camera_to_body)
+        else:
+            bodies = [
+                camera_pose(plan, offset)[0]
+                for plan, offset in zip(self.plans, self.drift.step(), strict=True)
+            ]
+        cameras = [body @ cam_to_body for body, cam_to_body in zip(bodies, self.camera_to_body, strict=True)]
+        views = [
+            self.renderer.render(self.intrinsics, cam_to_world, width, height, meshes, shadow, self.rng)
+            for cam_to_world in cameras
+        ]
+        return Snapshot(agents, bodies, cameras, views)
+
+    def frames(self) -> Iterator[Frame]:
         traffic = self.traffic
         while traffic.t < -1e-9:  # warm-up: the junction fills before the first keyframe
             traffic.step()
         steps_per_keyframe = round(KEYFRAME_DT / SIM_DT)
+        sweep_steps = self.config.layout.sweep_steps
+        ticks = self.config.layout.ticks_per_second
         for f in range(self.config.frames):
+            sweep = None
             if f:
-                for _ in range(steps_per_keyframe):
+                for step in range(steps_per_keyframe):
+                    if step == sweep_steps:
+                        sweep = self._snapshot()
                     traffic.step()
-            snapshot = [copy.copy(a) for a in traffic.agents]
-            dynamic = agent_meshes(snapshot)
-            meshes = BoxMeshes.concatenate([self.town.static_meshes, dynamic])
-            shadow = self._shadow_mask(dynamic)
-            offsets = self.drift.step()
-            bodies, cameras, views = [], [], []
-            for plan, offset, cam_to_body in zip(self.plans, offsets, self.camera_to_body, strict=True):
-                body, _ = camera_pose(plan, offset)
-                cam_to_world = body @ cam_to_body
-                views.append(
-                    self.renderer.render(
-                        self.intrinsics, cam_to_world, width, height, meshes, shadow, self.rng
-                    )
-                )
-                bodies.append(body)
-                cameras.append(cam_to_world)
-            timestamp = FIRST_TIMESTAMP_US + self.index * 3_600_000_000 + round(f * KEYFRAME_DT * 1e6)
-            yield Frame(f, timestamp, snapshot, bodies, cameras, views)
+            now = self._snapshot()
+            timestamp = (FIRST_TIMESTAMP_S + self.index * 3600) * ticks + round(f * KEYFRAME_DT * ticks)
+            yield Frame(now.agents, now.bodies, now.cameras, now.views, f, timestamp, sweep)
 
 
 def agent_box(agent: Agent) -> np.ndarray:
@@ -158,27 +202,51 @@ def view_visibility(views: list[RenderedView], agent_id: int) -> tuple[list[floa
 
 def write_scene(scene: Scene, writer: NuScenesWriter, split: str, on_frame=None) -> None:
     """Simulate and render one scene into the writer."""
+    layout = scene.config.layout
     ground = scene.town.ground
-    preview = ground[::5, ::5]  # 0.5 m per pixel
+    preview = ground[:: layout.map_stride, :: layout.map_stride]
     writer.begin_scene(scene.name, scene.description, scene.town.layout, preview, split)
     for k, cam_to_body in enumerate(scene.camera_to_body):
         writer.add_calibration(k, cam_to_body, scene.intrinsics)
+    camera_stamp = None
+    # A sweep is recorded sweep_steps simulation steps after the previous keyframe's images.
+    sweep_delay = round((layout.sweep_steps or 0) * SIM_DT * layout.ticks_per_second)
     for frame in scene.frames():
-        sample = writer.add_sample(frame.index, frame.timestamp_us)
-        for k, view in enumerate(frame.views):
-            depth = view.depth if scene.config.write_depth else None
-            writer.add_view(
-                sample,
-                frame.index,
-                k,
-                frame.timestamp_us,
-                frame.bodies[k],
-                view.image,
-                depth,
-                scene.config.jpeg_quality,
-            )
-        for agent in frame.agents:
-            fractions, seeing, pixels = view_visibility(frame.views, agent.agent_id)
+        sample = writer.add_sample(frame.index, frame.timestamp)
+        rig = (
+            writer.add_ego_pose((frame.index,), frame.timestamp, frame.bodies[0])
+            if layout.shared_rig
+            else None
+        )
+        if frame.sweep is not None and camera_stamp is not None:
+            stamp = camera_stamp + sweep_delay
+            _write_snapshot(scene, writer, frame.sweep, sample, frame.index, stamp, rig, key_frame=False)
+        camera_stamp = frame.timestamp - layout.camera_delay
+        _write_snapshot(scene, writer, frame, sample, frame.index, camera_stamp, rig, key_frame=True)
+        if on_frame is not None:
+            on_frame()
+    writer.end_scene()
+
+
+def _write_snapshot(
+    scene: Scene,
+    writer: NuScenesWriter,
+    snapshot: Snapshot,
+    sample: str,
+    frame: int,
+    camera_stamp: int,
+    rig: str | None,
+    key_frame: bool,
+) -> None:
+    """One instant's images (and, for a keyframe, annotations) into ``sample``: every camera's at
+    ``camera_stamp``, the lidar's ``lidar_delay − camera_delay`` before; ``rig`` is the sample's ego pose
+    (None: one per drone body)."""
+    layout = scene.config.layout
+    seen = []
+    for agent in snapshot.agents:
+        fractions, seeing, pixels = view_visibility(snapshot.views, agent.agent_id)
+        seen.append(seeing > 0)
+        if key_frame:
             writer.add_annotation(
                 sample,
                 agent.agent_id,
@@ -187,22 +255,35 @@ def write_scene(scene: Scene, writer: NuScenesWriter, split: str, on_frame=None)
                 agent_box(agent),
                 fractions,
                 seeing,
-                pixels,
+                int(seeing > 0) if layout.lidar else pixels,
             )
-        if on_frame is not None:
-            on_frame()
-    writer.end_scene()
+    for k, view in enumerate(snapshot.views):
+        depth = view.depth if scene.config.write_depth and key_frame else None
+        ego = rig if rig is not None else writer.add_ego_pose((frame, k), camera_stamp, snapshot.bodies[k])
+        writer.add_view(
+            sample, frame, k, camera_stamp, ego, view.image, depth, scene.config.jpeg_quality, key_frame
+        )
+    if layout.lidar and rig is not None:
+        # One point at the centre of every object a UAV sees, in the rig (= lidar) frame.
+        centres = np.array([agent_box(a)[:3] for a, s in zip(snapshot.agents, seen, strict=True) if s])
+        points = np.linalg.inv(snapshot.bodies[0]) @ np.c_[centres.reshape(-1, 3), np.ones(len(centres))].T
+        stamp = camera_stamp - (layout.lidar_delay - layout.camera_delay)
+        writer.add_lidar(sample, frame, stamp, rig, points[:3].T, key_frame)
 
 
 def simulate_dataset(out: Path, config: SimConfig, progress: bool = True) -> dict:
-    """Generate ``config.scenes`` scenes under ``out``; returns a small summary."""
+    """Generate ``config.scenes`` scenes under ``out`` in ``config.layout``; returns a small summary."""
     from tqdm import tqdm
 
     # The last scenes form the val split; a positive fraction keeps at least one when there are two or more.
     n_val = round(config.scenes * config.val_fraction)
     if config.val_fraction > 0 and config.scenes >= 2:
         n_val = max(n_val, 1)
-    writer = NuScenesWriter(out, len(config.heights), namespace=f"rsdfm-sim-{config.seed}")
+    layout = config.layout
+    namespace = (
+        f"rsdfm-sim-{config.seed}" if layout.name == "rsdfm" else f"rsdfm-sim-{layout.name}-{config.seed}"
+    )
+    writer = NuScenesWriter(out, len(config.heights), namespace, layout)
     bar = tqdm(total=config.scenes * config.frames, unit="frame", desc="simulate", disable=not progress)
     for index in range(config.scenes):
         split = "val" if index >= config.scenes - n_val else "train"
@@ -210,6 +291,7 @@ def simulate_dataset(out: Path, config: SimConfig, progress: bool = True) -> dic
     bar.close()
     writer.close()
     return {
+        "layout": layout.name,
         "scenes": config.scenes,
         "frames": config.frames,
         "samples": len(writer.tables["sample"]),

@@ -6,6 +6,10 @@ different parts of the area), and pitches its camera so the optical axis meets t
 ``look_distance`` ahead: pitch = atan(H / look_distance). The ground frame (DESIGN.md §3) is then the
 point under the camera with x along the heading, so the shared area lies ahead of the UAV and well
 inside its [-75, 75]² BEV grid.
+
+Air-Co-Pred's swarm (``rsdfm simulate --layout aircopred``) is a fixed rig instead: four drones 25 m from
+the rig's origin on its ±x and ±y axes, all at 50 m, each heading to the origin with its camera pitched
+55° down (:func:`rig_calibrations`); the rig itself stands still at one pose for every sample.
 """
 
 from __future__ import annotations
@@ -88,3 +92,29 @@ def camera_pose(plan: UavPlan, drift: np.ndarray) -> tuple[np.ndarray, np.ndarra
     body = rigid_transform(body_rotation, [plan.x + drift[0], plan.y + drift[1], plan.altitude + drift[2]])
     camera = rigid_transform(camera_rotation(0.0, plan.pitch), [0.0, 0.0, 0.0])
     return body, camera
+
+
+# Air-Co-Pred's rig (as its tables have it): the rig's pose in the world (x, y, z metres; yaw in degrees,
+# from its quaternion (w, z) ≈ (0.0448, 0.999)), the drones' placements in the rig frame and their pitch.
+RIG_TRANSLATION = (-75.0, -25.0, 50.0)
+RIG_YAW_DEG = 174.865
+RIG_PLACEMENTS = ((25.0, 0.0), (0.0, -25.0), (-25.0, 0.0), (0.0, 25.0))
+RIG_PITCH_DEG = 55.0
+
+
+def rig_pose(altitude: float = RIG_TRANSLATION[2]) -> np.ndarray:
+    """``[4, 4]`` rig → world of a rig at the world's origin at ``altitude`` with the rig's yaw (the
+    writer's world offset moves it to :data:`RIG_TRANSLATION`)."""
+    yaw = math.radians(RIG_YAW_DEG)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return rigid_transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), [0.0, 0.0, altitude])
+
+
+def rig_calibrations() -> list[np.ndarray]:
+    """``[4, 4]`` camera → rig of each drone: at its placement (z 0: the rig's height), heading to the rig's
+    origin, pitched :data:`RIG_PITCH_DEG` down."""
+    pitch = math.radians(RIG_PITCH_DEG)
+    return [
+        rigid_transform(camera_rotation(math.atan2(-dy, -dx), pitch), [dx, dy, 0.0])
+        for dx, dy in RIG_PLACEMENTS
+    ]
