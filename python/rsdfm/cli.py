@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 from collections.abc import Sequence
@@ -52,9 +53,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _NoticeLines(logging.Handler):
+    """What a stage's logger says at INFO (the data loader: the tables it read, what it inferred) as
+    ``rsdfm COMMAND: line`` on stderr, each distinct line once per command, unless ``--quiet``."""
+
+    def __init__(self, command: str) -> None:
+        super().__init__(logging.INFO)
+        self.command = command
+        self.said: set[str] = set()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        line = record.getMessage()
+        if line not in self.said:
+            self.said.add(line)
+            print(f"rsdfm {self.command}: {line}", file=sys.stderr)
+
+
+# The loggers whose INFO lines a command prints.
+NOTICE_LOGGERS = ("rsdfm.data",)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; user mistakes become one line on stderr and exit 2 or 3."""
     args = build_parser().parse_args(argv)
+    notices = _NoticeLines(args.command)
+    loggers = [logging.getLogger(name) for name in NOTICE_LOGGERS]
+    if not getattr(args, "quiet", False):
+        for logger in loggers:
+            logger.setLevel(logging.INFO)
+            logger.addHandler(notices)
     try:
         status = args.handler(args)
     except BrokenPipeError:
@@ -77,6 +104,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if codec_error is None or not isinstance(exc, codec_error):
             raise
         return _report(args, f"{type(exc).__name__}: {exc}", EXIT_INPUT)
+    finally:
+        for logger in loggers:
+            logger.removeHandler(notices)
     return int(status or 0)
 
 

@@ -1,17 +1,26 @@
 """The multi-UAV dataset: one sample = one keyframe seen by every UAV camera.
 
-:class:`AirCoDataset` reads a nuScenes-layout root (``rsdfm simulate`` output, or Air-Co-Pred's layout
-where the UAVs are the cameras of one sample). Everything static is read once in ``__init__`` into plain
-numpy arrays per scene (poses, intrinsics, image paths, annotations per frame), so ``__getitem__`` only
-decodes images and rasterises the targets its tasks need, and the object pickles cheaply into DataLoader
-workers. :func:`make_dataset` builds the dataset a run config describes.
+:class:`AirCoDataset` reads a nuScenes-layout dataset (``rsdfm simulate`` output, or Air-Co-Pred's layout
+where the UAVs are the cameras of one rig): the folder given may be the one holding ``v1.0-*`` or, as
+Air-Co-Pred's download root, the one above it (:func:`~rsdfm.data.tables.find_table_dir`). Everything
+static is read once in ``__init__`` into plain numpy arrays per scene (poses, intrinsics, image paths,
+annotations per frame) and every image's header is checked, so that a broken dataset fails before a
+command writes anything, ``__getitem__`` only decodes images and rasterises the targets its tasks need,
+and the object pickles cheaply into DataLoader workers. :func:`make_dataset` builds the dataset a run
+config describes.
+
+What it read and inferred (the table folder, the split file, the keyframe interval, the categories the
+config leaves unmapped) goes to the ``rsdfm.data`` logger at INFO, one line each; the CLI prints them.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
+import itertools
+import logging
 import math
+from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -19,30 +28,51 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rsdfm.data.config import TASKS, DataConfig, GridConfig, Task, label_of_category
+from rsdfm.data.config import (
+    KEYFRAME_INTERVAL_RANGE,
+    TASKS,
+    TIMESTAMP_UNITS,
+    DataConfig,
+    GridConfig,
+    Task,
+    map_category,
+)
 from rsdfm.data.sample import PastFrames, PredictionTargets, Sample, SegmentationTargets
+from rsdfm.data.splits import SPLITS_JSON, find_splits, missing_split_message
 from rsdfm.data.tables import NuScenesTables
-from rsdfm.data.targets import backward_flow, boxes_in_ground_frame, instance_maps, segmentation_targets
+from rsdfm.data.targets import (
+    backward_flow,
+    boxes_in_ground_frame,
+    instance_maps,
+    refine_tracks,
+    segmentation_targets,
+)
 from rsdfm.errors import InputError, UsageError
 from rsdfm.geometry import ground_pose_from_camera, quaternion_yaw
 
 if TYPE_CHECKING:
     from rsdfm.config import RunConfig
 
-SPLITS_FILE = "splits.json"
+SPLITS_FILE = SPLITS_JSON
 # `rsdfm simulate`'s default image size: its images are used as stored.
 DEFAULT_IMAGE_SIZE = (352, 198)
+# A DHD visibility token at or above this is an annotation seen (over 40 % of it visible).
+DHD_VISIBLE_TOKEN = 2
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
 class FrameAnnotations:
     """Annotations of one keyframe: ``track`` [K] (scene-local track index), ``boxes`` [K, 9] world,
-    ``labels`` [K], ``num_views`` [K]."""
+    ``labels`` [K], ``num_views`` [K] (−1: unknown), ``visibility`` [K] (the nuScenes visibility token
+    1–4, −1 where the row has none)."""
 
     track: np.ndarray
     boxes: np.ndarray
     labels: np.ndarray
     num_views: np.ndarray
+    visibility: np.ndarray
 
 
 @dataclass
@@ -52,27 +82,14 @@ class SceneRecord:
     name: str
     token: str
     sample_tokens: list[str]
-    timestamps_us: np.ndarray  # [F]
+    timestamps_us: np.ndarray  # [F] microseconds (from the tables' unit)
     image_paths: list[list[Path]]  # [F][N]
+    image_tokens: list[list[str]]  # [F][N] their sample_data rows
     intrinsics: np.ndarray  # [F, N, 3, 3] of the stored images
     image_sizes: np.ndarray  # [F, N, 2] stored (W, H)
     cam_to_world: np.ndarray  # [F, N, 4, 4]
+    rig_to_world: np.ndarray | None  # [F, 4, 4] the shared rig (None: the cameras have no common one)
     annotations: list[FrameAnnotations]
-
-
-def read_splits(root: Path) -> dict[str, list[str]]:
-    """Scene names per split from ``root/splits.json``."""
-    path = root / SPLITS_FILE
-    if not path.is_file():
-        raise InputError(f"{path}: missing split file (use split='all' to read every scene)")
-    try:
-        with open(path) as f:
-            splits = json.load(f)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc.msg})") from None
-    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
-        raise InputError(f"{path}: expected {{split: [scene names]}}")
-    return splits
 
 
 def dataset_digest(root: Path) -> str:
@@ -103,13 +120,21 @@ class AirCoDataset:
     """``dataset[i]`` → a :class:`~rsdfm.data.sample.Sample` (keyframe i of the split, scenes in order).
 
     Args:
-        root: dataset root holding ``v1.0-*/`` tables and the image folders.
-        split: "train", "val" (scene lists from ``splits.json``) or "all".
-        config: horizons, target classes, visibility, cameras.
+        root: the dataset folder (holding ``v1.0-*/``) or a folder holding it (Air-Co-Pred's download
+            root); image file names are relative to the dataset folder (:attr:`root`).
+        split: a split of the dataset's split file (``train``, ``val``, …; see
+            :mod:`rsdfm.data.splits`) or "all" (every scene).
+        config: horizons, target classes, visibility, categories, timestamps, cameras, crop.
         grid: the BEV grid the targets are drawn on.
-        image_size: ``(W, H)`` of the images the model sees; stored images are scaled to cover it and
-            centre-cropped, and K is adjusted to match.
+        image_size: ``(W, H)`` of the images the model sees; stored images are scaled and cropped to it
+            (``config.image_crop``), and K is adjusted to match.
         tasks: which targets to build (see :mod:`rsdfm.data.sample`).
+
+    Attributes:
+        root: the dataset folder; ``table_dir``: its table folder; ``split_file``: where the split came
+            from (None for "all"); ``keyframe_interval_s``: the median keyframe step in seconds;
+        unmapped_categories: annotations per category name that ``config.category_map`` left unmapped
+            (in the split's scenes).
     """
 
     def __init__(
@@ -125,30 +150,99 @@ class AirCoDataset:
         unknown = sorted(set(tasks) - set(TASKS))
         if unknown:
             raise UsageError(f"unknown task {unknown[0]!r} (choose from {', '.join(TASKS)})")
-        self.root = Path(root)
         self.config = config or DataConfig()
         self.grid = grid or GridConfig()
         self.image_size = image_size
         self.tasks = tasks
         self.segmentation_labels = self.config.segmentation_labels
-        tables = NuScenesTables(self.root, self.config.version)
+        tables = NuScenesTables(root, self.config.version)
+        self.root, self.table_dir = tables.root, tables.table_dir
         # Samples never depend on the tables' row order: scenes by name (or the split's order), annotations
         # by token.
         scenes = sorted(tables.tables["scene"], key=lambda scene: (scene["name"], scene["token"]))
+        self.split_file: Path | None = None
         if split != "all":
-            splits = read_splits(self.root)
-            if split not in splits:
-                raise UsageError(f"{self.root / SPLITS_FILE}: no split '{split}' (have {sorted(splits)})")
-            by_name = {s["name"]: s for s in scenes}
-            missing = [n for n in splits[split] if n not in by_name]
-            if missing:
-                raise InputError(
-                    f"{self.root / SPLITS_FILE}: split '{split}' names unknown scene {missing[0]}"
-                )
-            scenes = [by_name[n] for n in splits[split]]
+            scenes = self._split_scenes(Path(root), scenes, split)
         self.cameras = self._camera_channels(tables)
+        self.seconds_per_tick, self.keyframe_interval_s = self._timestamp_unit(tables, scenes)
+        self.unmapped_categories: Counter[str] = Counter()
         self.scenes = [self._read_scene(tables, scene) for scene in scenes]
         self.index = [(s, f) for s, scene in enumerate(self.scenes) for f in range(len(scene.sample_tokens))]
+        for width, height in {
+            tuple(size) for scene in self.scenes for size in scene.image_sizes.reshape(-1, 2)
+        }:
+            self.crop_of(int(width), int(height))  # a crop that does not fit fails here, not in a worker
+        self._report(split)
+
+    def _split_scenes(self, given: Path, scenes: list[dict[str, Any]], split: str) -> list[dict[str, Any]]:
+        """The scenes of ``split``, in the split file's order."""
+        split_file = None if self.config.split_file is None else Path(self.config.split_file)
+        found = find_splits((given, self.root), split_file)
+        if found is None:
+            raise InputError(missing_split_message(given, self.table_dir))
+        self.split_file, splits = found
+        if split not in splits:
+            raise UsageError(f"{self.split_file}: no split '{split}' (have {sorted(splits)})")
+        by_name = {s["name"]: s for s in scenes}
+        missing = [n for n in splits[split] if n not in by_name]
+        if missing:
+            raise InputError(f"{self.split_file}: split '{split}' names unknown scene {missing[0]}")
+        return [by_name[n] for n in splits[split]]
+
+    def _timestamp_unit(self, tables: NuScenesTables, scenes: list[dict[str, Any]]) -> tuple[float, float]:
+        """``(seconds per tick, keyframe interval in seconds)`` of the tables' timestamps: the configured
+        unit, or (``auto``) the first of :data:`TIMESTAMP_UNITS` under which the median keyframe step is
+        a plausible keyframe interval."""
+        steps = [
+            b["timestamp"] - a["timestamp"]
+            for scene in scenes
+            for a, b in itertools.pairwise(tables.scene_samples(scene))
+        ]
+        median = float(np.median(steps)) if steps else 0.0
+        if self.config.timestamp_unit != "auto":
+            tick = TIMESTAMP_UNITS[self.config.timestamp_unit]
+            self._unit_note = f"data.timestamp_unit {self.config.timestamp_unit}"
+            return tick, median * tick
+        if not steps:  # one keyframe per scene: nothing to infer from, nuScenes' microseconds
+            self._unit_note = "no keyframe step to infer from: µs (nuScenes)"
+            return TIMESTAMP_UNITS["us"], 0.0
+        low, high = KEYFRAME_INTERVAL_RANGE
+        for unit, tick in TIMESTAMP_UNITS.items():
+            if low <= median * tick <= high:
+                self._unit_note = f"inferred: {unit} ticks, from a median keyframe step of {median:.0f}"
+                return tick, median * tick
+        raise InputError(
+            f"{tables.table_dir / 'sample.json'}: keyframes are {median:.0f} timestamp units apart, which no "
+            f"unit of {', '.join(TIMESTAMP_UNITS)} makes {low:g}–{high:g} s; set data.timestamp_unit"
+        )
+
+    def _report(self, split: str) -> None:
+        """One line each: what was read, the keyframe interval, the categories left unmapped."""
+        cfg = self.config
+        samples = len(self.index)
+        source = "every scene" if self.split_file is None else f"split '{split}' of {self.split_file}"
+        log.info(
+            f"read {self.table_dir}: {len(self.scenes)} scenes ({source}), {samples} samples, "
+            f"{len(self.cameras)} UAV cameras ({', '.join(self.cameras)})"
+        )
+        dt = self.keyframe_interval_s
+        log.info(
+            f"keyframes every {dt:g} s ({self._unit_note}): {cfg.past_frames} past keyframes = "
+            f"{cfg.past_frames * dt:g} s, {cfg.future_frames} future = {cfg.future_frames * dt:g} s"
+        )
+        if self.unmapped_categories:
+            counts = ", ".join(f"{name} {n}" for name, n in sorted(self.unmapped_categories.items()))
+            log.info(f"categories no data.category_map pattern matches, left out (annotations): {counts}")
+
+    def complete_windows(self) -> list[int]:
+        """Indices of the samples whose whole window (``past_frames`` before, ``future_frames`` after)
+        lies in their scene: the samples DHD evaluates."""
+        past, future = self.config.past_frames, self.config.future_frames
+        return [
+            i
+            for i, (s, f) in enumerate(self.index)
+            if f - past >= 0 and f + future < len(self.scenes[s].sample_tokens)
+        ]
 
     # --- static data ------------------------------------------------------------------------------
 
@@ -173,9 +267,11 @@ class AirCoDataset:
         cam_to_world = np.zeros((n_frames, n_cams, 4, 4))
         sizes = np.zeros((n_frames, n_cams, 2), np.int64)
         paths: list[list[Path]] = []
+        tokens: list[list[str]] = []
+        rigs = [tables.rig_pose(sample["token"]) for sample in samples]
         for i, sample in enumerate(samples):
             views = tables.camera_views(sample["token"])
-            frame_paths = []
+            frame_paths, frame_tokens = [], []
             for k, channel in enumerate(self.cameras):
                 view = views.get(channel)
                 if view is None:
@@ -184,30 +280,59 @@ class AirCoDataset:
                         f"has no {channel} image"
                     )
                 path = self.root / view.sample_data["filename"]
-                if not path.is_file():
-                    raise InputError(f"{path}: missing image of sample_data {view.sample_data['token']}")
                 frame_paths.append(path)
+                frame_tokens.append(view.sample_data["token"])
                 intrinsics[i, k] = view.intrinsics
                 cam_to_world[i, k] = view.cam_to_world
-                sizes[i, k] = view.size
+                sizes[i, k] = self._checked_size(path, view.sample_data["token"], view.size)
             paths.append(frame_paths)
+            tokens.append(frame_tokens)
         annotations = self._read_annotations(tables, samples, sample_index)
         return SceneRecord(
             name=scene["name"],
             token=scene["token"],
             sample_tokens=[s["token"] for s in samples],
-            timestamps_us=np.array([s["timestamp"] for s in samples], np.int64),
+            timestamps_us=np.array([self._microseconds(s["timestamp"]) for s in samples], np.int64),
             image_paths=paths,
+            image_tokens=tokens,
             intrinsics=intrinsics,
             image_sizes=sizes,
             cam_to_world=cam_to_world,
+            rig_to_world=None if any(r is None for r in rigs) else np.stack(rigs),  # type: ignore[arg-type]
             annotations=annotations,
         )
 
+    def _microseconds(self, timestamp: int) -> int:
+        """A timestamp of the tables in microseconds (microsecond stamps exactly as they are)."""
+        if self.seconds_per_tick == TIMESTAMP_UNITS["us"]:
+            return int(timestamp)
+        return round(timestamp * self.seconds_per_tick * 1e6)
+
+    @staticmethod
+    def _checked_size(path: Path, sample_data: str, size: tuple[int, int]) -> tuple[int, int]:
+        """The stored ``(W, H)`` of an image, from its header (which also proves it is there and readable);
+        InputError naming the file and its sample_data row when it is missing, unreadable or not the size
+        its row says."""
+        from PIL import Image
+
+        if not path.is_file():
+            raise InputError(f"{path}: missing image of sample_data {sample_data}")
+        try:
+            with Image.open(path) as image:
+                stored = image.size
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read the image of sample_data {sample_data} ({exc})") from None
+        if size != (0, 0) and tuple(size) != stored:
+            raise InputError(
+                f"{path}: the image is {stored[0]}×{stored[1]}, sample_data {sample_data} says "
+                f"{size[0]}×{size[1]}"
+            )
+        return stored
+
     def _read_annotations(self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]):
-        per_frame: list[list[tuple[int, np.ndarray, int, int]]] = [[] for _ in samples]
+        per_frame: list[list[tuple[int, np.ndarray, int, int, int]]] = [[] for _ in samples]
         tracks: dict[str, int] = {}
-        label_cache: dict[str, int | None] = {}
+        label_cache: dict[str, tuple[str, bool, int | None]] = {}
         timestamps = [s["timestamp"] for s in samples]
         for row in sorted(tables.tables["sample_annotation"], key=lambda annotation: annotation["token"]):
             i = sample_index.get(row["sample_token"])
@@ -216,8 +341,11 @@ class AirCoDataset:
             instance = tables.get("instance", row["instance_token"])
             category = instance["category_token"]
             if category not in label_cache:
-                label_cache[category] = label_of_category(tables.get("category", category)["name"])
-            label = label_cache[category]
+                name = tables.get("category", category)["name"]
+                label_cache[category] = (name, *map_category(name, self.config.category_map))
+            name, mapped, label = label_cache[category]
+            if not mapped:
+                self.unmapped_categories[name] += 1
             if label is None:
                 continue
             track = tracks.setdefault(row["instance_token"], len(tracks))
@@ -229,33 +357,42 @@ class AirCoDataset:
                 [*row["translation"], w, length, h, quaternion_yaw(row["rotation"]), *velocity[:2]]
             )
             views = row.get("num_views_visible", -1)  # −1: unknown, counted from the cameras on use
-            per_frame[i].append((track, box, label, int(views)))
+            visibility = int(row.get("visibility_token") or -1)
+            per_frame[i].append((track, box, label, int(views), visibility))
+        if self.config.visibility == "dhd" and any(v < 0 for rows in per_frame for *_, v in rows):
+            raise InputError(
+                f"{tables.table_dir / 'sample_annotation.json'}: annotations without a visibility_token "
+                "(data.visibility: dhd reads it)"
+            )
         out = []
         for rows in per_frame:
             if rows:
-                track, boxes, labels, views = zip(*rows, strict=True)
-                out.append(
-                    FrameAnnotations(np.array(track), np.stack(boxes), np.array(labels), np.array(views))
-                )
-            else:
+                track, boxes, labels, views, visibility = zip(*rows, strict=True)
                 out.append(
                     FrameAnnotations(
-                        np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+                        np.array(track),
+                        np.stack(boxes),
+                        np.array(labels),
+                        np.array(views),
+                        np.array(visibility),
                     )
                 )
+            else:
+                empty = np.zeros(0, np.int64)
+                out.append(FrameAnnotations(empty, np.zeros((0, 9)), empty, empty, empty))
         return out
 
-    @staticmethod
-    def _finite_difference_velocity(tables: NuScenesTables, row: dict, timestamp_us: int) -> list[float]:
-        """Velocity from the neighbouring annotations of the track (as the nuScenes devkit computes it)."""
+    def _finite_difference_velocity(self, tables: NuScenesTables, row: dict, timestamp: int) -> list[float]:
+        """Velocity from the neighbouring annotations of the track (as the nuScenes devkit computes it,
+        neighbours more than 3 keyframes apart giving none), in m/s at the tables' timestamp unit."""
         prev = tables.get("sample_annotation", row["prev"]) if row.get("prev") else row
         nxt = tables.get("sample_annotation", row["next"]) if row.get("next") else row
         if prev is nxt:
             return [0.0, 0.0]
         t0 = tables.get("sample", prev["sample_token"])["timestamp"]
         t1 = tables.get("sample", nxt["sample_token"])["timestamp"]
-        dt = (t1 - t0) * 1e-6
-        if dt <= 0 or dt > 1.5:
+        dt = (t1 - t0) * self.seconds_per_tick
+        if dt <= 0 or dt > 3 * self.keyframe_interval_s:
             return [0.0, 0.0]
         return [
             (nxt["translation"][0] - prev["translation"][0]) / dt,
@@ -267,14 +404,36 @@ class AirCoDataset:
     def __len__(self) -> int:
         return len(self.index)
 
-    def _visible(self, frame: FrameAnnotations, scene: SceneRecord, f: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(kept, views)``: mask of the annotations kept by ``min_views_visible`` and the number of UAVs
-        that see each (datasets without our field: the cameras whose image holds the box centre)."""
+    def _views(self, frame: FrameAnnotations, scene: SceneRecord, f: int) -> np.ndarray:
+        """The number of UAVs that see each annotation of frame f (datasets without our field: the
+        cameras whose image holds the box centre)."""
         views = frame.num_views.copy()
         unknown = views < 0
         if unknown.any():
             views[unknown] = self._centre_in_views(frame.boxes[unknown], scene, f)
-        return views >= self.config.min_views_visible, views
+        return views
+
+    def _seen(self, scene: SceneRecord, steps: range) -> Iterator[tuple[int, np.ndarray]]:
+        """``(t, seen [K_t])`` for each frame t of ``steps`` in the scene, in order: which annotations of
+        frame t count as seen under ``data.visibility`` (``any_view``: by ``min_views_visible``; ``dhd``:
+        a visibility token of 2–4, or a track seen at an earlier step of ``steps``)."""
+        seen_tracks: set[int] = set()
+        for t in steps:
+            if not 0 <= t < len(scene.sample_tokens):
+                continue
+            ann = scene.annotations[t]
+            if self.config.visibility == "dhd":
+                seen = (ann.visibility >= DHD_VISIBLE_TOKEN) | np.isin(ann.track, list(seen_tracks))
+                seen_tracks.update(ann.track[seen].tolist())
+            else:
+                seen = self._views(ann, scene, t) >= self.config.min_views_visible
+            yield t, seen
+
+    def _present_seen(self, scene: SceneRecord, f: int) -> np.ndarray:
+        """Which annotations of frame f count as seen, over the window's past (``dhd``) or alone."""
+        first = f - self.config.past_frames if self.config.visibility == "dhd" else f
+        *_, (_, seen) = self._seen(scene, range(first, f + 1))
+        return seen
 
     @staticmethod
     def _centre_in_views(boxes: np.ndarray, scene: SceneRecord, f: int) -> np.ndarray:
@@ -286,10 +445,10 @@ class AirCoDataset:
             )
         return count
 
-    def _load_image(self, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    def _load_image(self, path: Path, sample_data: str) -> tuple[np.ndarray, np.ndarray]:
         """``([3, H, W] float32 in [0, 1], A [3, 3])`` with A mapping stored pixel coordinates to output
-        pixel coordinates (the output K is A @ K): the image is scaled to cover the output size, then
-        centre-cropped."""
+        pixel coordinates (the output K is A @ K): the image scaled and cropped to the output size as
+        ``data.image_crop`` says."""
         from PIL import Image
 
         out_w, out_h = self.image_size
@@ -297,41 +456,63 @@ class AirCoDataset:
             with Image.open(path) as image:
                 image = image.convert("RGB")
                 width, height = image.size
-                scale = max(out_w / width, out_h / height)  # cover, then centre-crop
-                new_w, new_h = max(out_w, round(width * scale)), max(out_h, round(height * scale))
+                (new_w, new_h), (left, top) = self.crop_of(width, height)
                 if (new_w, new_h) != (width, height):
                     image = image.resize((new_w, new_h), Image.Resampling.BILINEAR)
-                left, top = (new_w - out_w) // 2, (new_h - out_h) // 2
                 if (left, top, new_w, new_h) != (0, 0, out_w, out_h):
                     image = image.crop((left, top, left + out_w, top + out_h))
                 array = np.asarray(image, dtype=np.float32) / 255.0
         except OSError as exc:
-            raise InputError(f"{path}: cannot read image ({exc})") from None
+            raise InputError(f"{path}: cannot read the image of sample_data {sample_data} ({exc})") from None
         # Pixel corners at integers (rsdfm.geometry): PIL's resize maps u to s·u exactly and the crop
         # shifts by (left, top), so A = [diag(s) | −offset] is exact. K from the OpenCV centre convention
         # (pixel centres at integers, cx ≈ (W − 1)/2) would be off by ½(s − 1) px after the resize.
         adjust = np.array([[new_w / width, 0, -left], [0, new_h / height, -top], [0, 0, 1.0]])
         return np.ascontiguousarray(array.transpose(2, 0, 1)), adjust
 
+    def crop_of(self, width: int, height: int) -> tuple[tuple[int, int], tuple[int, int]]:
+        """``((resized W, H), (left, top))``: how a stored ``width × height`` image becomes the model's
+        input (``data.image_crop``; UsageError where ``crop_top`` leaves too few rows)."""
+        out_w, out_h = self.image_size
+        if self.config.image_crop == "none":
+            return (out_w, out_h), (0, 0)
+        scale = max(out_w / width, out_h / height)  # cover, then crop
+        new_w, new_h = max(out_w, round(width * scale)), max(out_h, round(height * scale))
+        left = (new_w - out_w) // 2
+        if self.config.image_crop == "centre":
+            return (new_w, new_h), (left, (new_h - out_h) // 2)
+        top = new_h - out_h if self.config.crop_top is None else self.config.crop_top
+        if top + out_h > new_h:
+            raise UsageError(
+                f"data.crop_top={top} leaves fewer than {out_h} rows of {width}×{height} images scaled to "
+                f"{new_w}×{new_h} (at most {new_h - out_h})"
+            )
+        return (new_w, new_h), (left, top)
+
     def _temporal_window(self, scene: SceneRecord, f: int, future: int) -> tuple[list[tuple], np.ndarray]:
         """Per step t of the window from ``past_frames`` before frame f to ``future`` after it: ``(tracks
         [K], boxes [K, 9] world, labels [K])`` of the segmentation classes, and ``time_valid`` [T] (False
         before the scene's first or after its last frame). An annotation enters at t once its track has
-        been seen by ``min_views_visible`` UAVs at some step ≤ t of the window (as Fiery: once seen, a
-        track stays while occluded)."""
+        been seen (``data.visibility``) at some step ≤ t of the window (as Fiery: once seen, a track
+        stays while occluded); with ``dhd``, after the present only tracks seen up to it (PowerBEV, DHD).
+        With ``data.refine_tracks``, DHD's repair of the tracks follows (:func:`refine_tracks`)."""
         steps = range(f - self.config.past_frames, f + future + 1)
         time_valid = np.array([0 <= t < len(scene.sample_tokens) for t in steps])
-        window: list[tuple] = []
+        empty = (np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64))
+        window: list[tuple] = [empty] * len(steps)
         seen: set[int] = set()
-        for t, valid in zip(steps, time_valid, strict=True):
-            if not valid:
-                window.append((np.zeros(0, np.int64), np.zeros((0, 9)), np.zeros(0, np.int64)))
-                continue
+        seen_by_present: set[int] = set()
+        for t, visible_t in self._seen(scene, steps):
             ann = scene.annotations[t]
-            visible_t, _ = self._visible(ann, scene, t)
             seen.update(ann.track[visible_t].tolist())
             keep_t = np.isin(ann.track, list(seen)) & np.isin(ann.labels, self.segmentation_labels)
-            window.append((ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t]))
+            if t > f and self.config.visibility == "dhd":
+                keep_t &= np.isin(ann.track, list(seen_by_present))
+            if t == f:
+                seen_by_present = set(seen)
+            window[t - steps.start] = (ann.track[keep_t], ann.boxes[keep_t], ann.labels[keep_t])
+        if self.config.refine_tracks:
+            window = refine_tracks(window, time_valid)
         return window, time_valid
 
     def _camera_inputs(self, scene: SceneRecord, f: int) -> dict[str, np.ndarray]:
@@ -339,7 +520,7 @@ class AirCoDataset:
         and altitudes in float64, as the targets are drawn from them (the tensors are float32)."""
         images, intrinsics = [], []
         for k, path in enumerate(scene.image_paths[f]):
-            image, adjust = self._load_image(path)
+            image, adjust = self._load_image(path, scene.image_tokens[f][k])
             images.append(image)
             intrinsics.append(adjust @ scene.intrinsics[f, k])
         cam_to_world = scene.cam_to_world[f]
@@ -375,7 +556,7 @@ class AirCoDataset:
         scene = self.scenes[s]
         camera = self._camera_inputs(scene, f)
         frame = scene.annotations[f]
-        keep, views = self._visible(frame, scene, f)
+        keep, views = self._present_seen(scene, f), self._views(frame, scene, f)
         instance_targets = (
             self._instance_targets(scene, f, frame.track[keep], camera["ground_pose"])
             if {"seg", "pred"} & set(self.tasks)

@@ -1,10 +1,18 @@
 """Reading nuScenes-layout tables: ours (from `rsdfm simulate`) and Air-Co-Pred's "UAVs as cameras of one
 sample" layout, which use the same tables.
 
-:class:`NuScenesTables` loads every table once, indexes rows by token and checks that every reference
-resolves, so a broken dataset fails at load time with the file and token named, not later in a worker.
+:class:`NuScenesTables` finds the table folder (:func:`find_table_dir`: the folder given may hold the
+``v1.0-*`` folder itself, as ours does, or hold the folder that does, as Air-Co-Pred's download root
+holds ``trainval/``), loads every table once, indexes rows by token and checks that every reference
+resolves, that every camera channel is calibrated and that each channel's chain of records stays in one
+scene, so a broken dataset fails at load time with the file and the row named, not later in a worker.
 It also assembles what the loader and the statistics both need: row poses, the camera channels, the
-keyframe camera views of a sample and whether points project into a view's image.
+keyframe camera views of a sample, the pose of a shared rig and whether points project into a view's
+image.
+
+Camera poses are ``ego_pose ∘ calibrated_sensor`` of each camera's record, which serves both layouts:
+ours has one ego pose per drone body (the calibration: the gimbal), Air-Co-Pred one per sample for the
+whole rig (the calibrations: where each drone is on it).
 """
 
 from __future__ import annotations
@@ -79,28 +87,34 @@ class CameraView:
     size: tuple[int, int]
 
 
-def find_version_dir(root: Path, version: str | None = None) -> Path:
-    """The table directory: ``root/<version>`` or, without a version, the single ``root/v1.0-*``."""
-    if version is not None:
-        path = root / version
-        if not path.is_dir():
-            raise InputError(f"{path}: no such table directory")
-        return path
-    candidates = sorted(p for p in root.glob("v1.0-*") if p.is_dir())
-    if not candidates:
-        raise InputError(f"{root}: no nuScenes table directory (v1.0-*) found")
-    if len(candidates) > 1:
-        names = ", ".join(p.name for p in candidates)
-        raise InputError(f"{root}: several table directories ({names}); choose one with DataConfig.version")
-    return candidates[0]
+def find_table_dir(path: Path, version: str | None = None) -> Path:
+    """The table folder of the dataset at ``path``: ``path/<version>`` or, without a version, its single
+    ``v1.0-*``; where ``path`` holds none, the one a folder of it holds (Air-Co-Pred's download root
+    holds ``trainval/v1.0-trainval``)."""
+    if not path.is_dir():
+        raise InputError(f"{path}: no such dataset directory")
+    pattern = "v1.0-*" if version is None else version
+    found = sorted(p for p in path.glob(pattern) if p.is_dir()) or sorted(
+        p for p in path.glob(f"*/{pattern}") if p.is_dir()
+    )
+    if len(found) > 1:
+        names = ", ".join(p.relative_to(path).as_posix() for p in found)
+        raise InputError(
+            f"{path}: several table directories ({names}); point --data at one or set data.version"
+        )
+    if not found:
+        wanted = "a v1.0-* table directory" if version is None else f"table directory {version}"
+        raise InputError(f"{path}: no {wanted} here or in a folder of it")
+    return found[0]
 
 
 class NuScenesTables:
     """All tables of one nuScenes-layout dataset, indexed by token."""
 
-    def __init__(self, root: Path | str, version: str | None = None) -> None:
-        self.root = Path(root)
-        self.table_dir = find_version_dir(self.root, version)
+    def __init__(self, path: Path | str, version: str | None = None) -> None:
+        self.table_dir = find_table_dir(Path(path), version)
+        #: The dataset folder: the one holding the table folder, which file names are relative to.
+        self.root = self.table_dir.parent
         self.tables: dict[str, list[dict[str, Any]]] = {}
         for name in REQUIRED_TABLES:
             self.tables[name] = self._read(name, required=True)
@@ -116,11 +130,14 @@ class NuScenesTables:
                 index[tok] = row
             self.by_token[name] = index
         self._check_references()
-        # Keyframe camera sample_data rows of each sample (every other modality and sweep left out).
-        self._camera_rows: dict[str, list[dict[str, Any]]] = {}
+        self._check_calibrations()
+        self._check_channel_chains()
+        # Keyframe sample_data rows of each sample by modality (sweeps left out).
+        self._keyframe_rows: dict[str, dict[str, list[dict[str, Any]]]] = {}
         for row in self.tables["sample_data"]:
-            if row.get("is_key_frame", True) and self._sensor_of(row).get("modality", "camera") == "camera":
-                self._camera_rows.setdefault(row["sample_token"], []).append(row)
+            if row.get("is_key_frame", True):
+                modality = self._sensor_of(row).get("modality", "camera")
+                self._keyframe_rows.setdefault(row["sample_token"], {}).setdefault(modality, []).append(row)
 
     def _read(self, name: str, required: bool) -> list[dict[str, Any]]:
         path = self.table_dir / f"{name}.json"
@@ -153,6 +170,56 @@ class NuScenesTables:
                         f"{self.table_dir / (table + '.json')}: {table} {row['token']} refers to "
                         f"{field} {ref}, which is not in {target}.json"
                     )
+
+    def _path(self, table: str) -> Path:
+        return self.table_dir / f"{table}.json"
+
+    def _check_calibrations(self) -> None:
+        """Every camera channel has a calibrated_sensor row, and each of those a 3×3 intrinsic matrix."""
+        cameras = {
+            row["token"]: row["channel"]
+            for row in self.tables["sensor"]
+            if row.get("modality", "camera") == "camera"
+        }
+        calibrated = set()
+        for calib in self.tables["calibrated_sensor"]:
+            channel = cameras.get(calib["sensor_token"])
+            if channel is None:
+                continue
+            calibrated.add(calib["sensor_token"])
+            if np.shape(calib.get("camera_intrinsic") or []) != (3, 3):
+                raise InputError(
+                    f"{self._path('calibrated_sensor')}: calibrated_sensor {calib['token']} of camera "
+                    f"channel {channel} has no 3×3 camera_intrinsic"
+                )
+        for sensor, channel in cameras.items():
+            if sensor not in calibrated:
+                raise InputError(
+                    f"{self._path('calibrated_sensor')}: camera channel {channel} (sensor {sensor} of "
+                    f"{self._path('sensor').name}) has no calibrated_sensor row"
+                )
+
+    def _check_channel_chains(self) -> None:
+        """Each channel's records (keyframes and sweeps, chained by prev / next) stay in one scene: a record
+        whose predecessor belongs to another scene puts a camera of its sample in the wrong scene."""
+        rows = self.by_token["sample_data"]
+        samples = self.by_token["sample"]
+        for row in self.tables["sample_data"]:
+            if not row.get("prev"):
+                continue
+            scene = samples[row["sample_token"]]["scene_token"]
+            previous = rows[row["prev"]]
+            other = samples[previous["sample_token"]]["scene_token"]
+            if other != scene:
+                channel = self._sensor_of(row)["channel"]
+                raise InputError(
+                    f"{self._path('sample_data')}: sample_data {row['token']} ({channel} of sample "
+                    f"{row['sample_token']}, scene {self._scene_name(scene)}) follows sample_data "
+                    f"{previous['token']} of scene {self._scene_name(other)}"
+                )
+
+    def _scene_name(self, scene_token: str) -> str:
+        return str(self.get("scene", scene_token).get("name", scene_token))
 
     def get(self, table: str, tok: str) -> dict[str, Any]:
         """The row of ``table`` with token ``tok`` (InputError naming both when absent)."""
@@ -195,10 +262,23 @@ class NuScenesTables:
         }
         return tuple(sorted(channels, key=channel_sort_key))
 
+    def rig_pose(self, sample_token: str) -> np.ndarray | None:
+        """``[4, 4]`` rig → world of a sample whose cameras are on one rig: the ego pose of its
+        ``LIDAR_TOP`` keyframe (the reference DHD's loader uses), else the one every camera view shares;
+        None where the cameras have ego poses of their own (our layout: one per drone)."""
+        rows = self._keyframe_rows.get(sample_token, {})
+        lidar = [row for row in rows.get("lidar", []) if self._sensor_of(row)["channel"] == "LIDAR_TOP"]
+        poses = {row["ego_pose_token"] for row in lidar} or {
+            row["ego_pose_token"] for row in rows.get("camera", [])
+        }
+        if len(poses) != 1:
+            return None
+        return self.pose(self.get("ego_pose", poses.pop()))
+
     def camera_views(self, sample_token: str) -> dict[str, CameraView]:
         """The keyframe camera views of a sample by channel, in natural channel order."""
         views = {}
-        for row in self._camera_rows.get(sample_token, []):
+        for row in self._keyframe_rows.get(sample_token, {}).get("camera", []):
             calib = self.get("calibrated_sensor", row["calibrated_sensor_token"])
             channel = self._sensor_of(row)["channel"]
             views[channel] = CameraView(

@@ -4,7 +4,8 @@ All maps are ``[..., Y, X]`` on a :class:`~rsdfm.geometry.BevGrid` (row ↔ y, c
 ``min + (i + ½)·res``). Boxes are rows ``x, y, z, w, l, h, yaw, vx, vy`` already in the ground frame.
 :func:`instance_maps` rasterises a window of steps; :func:`segmentation_targets` derives the present
 frame's semantic / centerness / offset maps from it and :func:`backward_flow` the flow over the window
-(the fields of :class:`~rsdfm.data.sample.SegmentationTargets` and ``PredictionTargets``).
+(the fields of :class:`~rsdfm.data.sample.SegmentationTargets` and ``PredictionTargets``);
+:func:`refine_tracks` repairs a window's tracks first, as DHD does.
 """
 
 from __future__ import annotations
@@ -25,6 +26,47 @@ def boxes_in_ground_frame(boxes_world: np.ndarray, ground_pose) -> np.ndarray:
     out[..., 6] = wrap_angle(boxes_world[..., 6] - yaw)
     # Velocities are directions: the rotation alone (the same map with the frame's origin at 0).
     out[..., 7:9] = world_to_ground_points(boxes_world[..., 7:9], (0.0, 0.0, yaw))
+    return out
+
+
+def refine_tracks(
+    window: list[tuple[np.ndarray, np.ndarray, np.ndarray]], valid: np.ndarray, jitter: float = 1.0
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """DHD's repair of the GT tracks of a window (``refine_instance_poly`` of its loader).
+
+    Args:
+        window: per step ``(tracks [K], boxes [K, 9], labels [K])``.
+        valid: ``[T]`` bool, the steps that exist (the others stay as they are, empty).
+        jitter: metres.
+
+    Returns:
+        The window with, from each track's first step on, a step it misses given its previous box (to the
+        window's last valid step: a track that leaves stays where it was last seen), and a box that moved
+        at most ``jitter`` in x and in y from its previous one (as refined) replaced by that one, so that
+        noise in a standing object's annotation does not read as motion. Present tracks keep their order;
+        filled ones follow in the order they first appeared.
+    """
+    previous: dict[int, tuple[np.ndarray, int]] = {}  # track → (its refined box, label) at the last step
+    out = []
+    for (tracks, boxes, labels), exists in zip(window, valid, strict=True):
+        if not exists:
+            out.append((tracks, boxes, labels))
+            continue
+        rows: dict[int, tuple[np.ndarray, int]] = {}
+        for track, box, label in zip(tracks.tolist(), boxes, labels.tolist(), strict=True):
+            before = previous.get(track)
+            still = before is not None and bool(np.all(np.abs(box[:2] - before[0][:2]) <= jitter))
+            rows[track] = (before[0] if still and before is not None else box, label)
+        for track, row in previous.items():
+            rows.setdefault(track, row)
+        previous = rows
+        out.append(
+            (
+                np.array(list(rows), np.int64),
+                np.stack([box for box, _ in rows.values()]) if rows else np.zeros((0, 9)),
+                np.array([label for _, label in rows.values()], np.int64),
+            )
+        )
     return out
 
 
