@@ -61,7 +61,10 @@ def run_dataset_stats(args: argparse.Namespace) -> int:
     per_class = stats["objects_per_class"]["annotations"]
     occ = stats["occlusion_within_single_view"]
     total = max(sum(occ["counts"]), 1)
-    say(args, f"{stats['scenes']} scenes, {stats['samples']} samples, {stats['images']} images")
+    say(
+        args,
+        f"{stats['tables']}: {stats['scenes']} scenes, {stats['samples']} samples, {stats['images']} images",
+    )
     say(args, "annotations per class: " + ", ".join(f"{c} {n}" for c, n in per_class.items()))
     say(
         args,

@@ -48,7 +48,7 @@ from rsdfm.data.targets import (
     segmentation_targets,
 )
 from rsdfm.errors import InputError, UsageError
-from rsdfm.geometry import ground_pose_from_camera, quaternion_yaw
+from rsdfm.geometry import BevGrid, box_corners_xy, ground_pose_from_camera, quaternion_yaw
 
 if TYPE_CHECKING:
     from rsdfm.config import RunConfig
@@ -575,6 +575,67 @@ class AirCoDataset:
             past=self._past_frames(scene, f) if "pred" in self.tasks and self.config.past_frames else None,
             **instance_targets,
         )
+
+    def rig_pose(self, i: int) -> np.ndarray | None:
+        """SE(2) pose ``(x, y, yaw)`` of sample i's rig (its ``LIDAR_TOP`` ego pose, or the ego pose its
+        cameras share), flattened to its yaw as DHD's loader does; None where the cameras have no common
+        one (our layout)."""
+        s, f = self.index[i]
+        rig = self.scenes[s].rig_to_world
+        if rig is None:
+            return None
+        return np.array([rig[f, 0, 3], rig[f, 1, 3], math.atan2(rig[f, 1, 0], rig[f, 0, 0])])
+
+    def rig_targets(self, i: int, grid: BevGrid) -> dict[str, np.ndarray]:
+        """DHD's GT of sample i in its rig frame (:meth:`rig_pose`) on ``grid``.
+
+        The window's tracks as the instance targets have them (``data.visibility``,
+        ``data.refine_tracks``), drawn as DHD's loader draws them: a box only where it lies wholly inside
+        the grid, and after the present only a track drawn at or before it.
+
+        Returns:
+            ``instance [F + 1, Y, X]`` int64 ids (0 background) of the present and future keyframes,
+            ``semantic [Y, X]`` int64 of the present (1 + index in ``data.segmentation_classes``),
+            ``valid [F + 1]`` bool (False past the scene's end) and the rig's ``pose`` (x, y, yaw); maps
+            ``[..., Y, X]`` on ``grid``, rows along the rig's y as every BEV map of rsdfm (DHD's own
+            layout is their transpose).
+        """
+        pose = self.rig_pose(i)
+        if pose is None:
+            raise UsageError(f"{self.table_dir}: its cameras share no rig (a LIDAR_TOP or one ego pose)")
+        s, f = self.index[i]
+        window, time_valid = self._temporal_window(self.scenes[s], f, self.config.future_frames)
+        present = self.config.past_frames
+        drawn: set[int] = set()
+        steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for t, (tracks, boxes, labels) in enumerate(window):
+            rig_boxes = boxes_in_ground_frame(boxes, pose)
+            corners = box_corners_xy(rig_boxes[:, :2], rig_boxes[:, 4], rig_boxes[:, 3], rig_boxes[:, 6])
+            inside = (
+                (corners[..., 0] >= grid.x_min).all(axis=1)
+                & (corners[..., 0] <= grid.x_max).all(axis=1)
+                & (corners[..., 1] >= grid.y_min).all(axis=1)
+                & (corners[..., 1] <= grid.y_max).all(axis=1)
+            )
+            if t > present:
+                inside &= np.isin(tracks, list(drawn))
+            else:
+                drawn.update(tracks[inside].tolist())
+            steps.append((tracks[inside], rig_boxes[inside], labels[inside]))
+        ids = {track: n + 1 for n, track in enumerate(sorted(drawn))}
+        semantic_of_id = np.zeros(len(ids) + 1, np.int64)
+        frames = []
+        for tracks, boxes, labels in steps[present:]:
+            frame_ids = np.array([ids[int(track)] for track in tracks], np.int64)
+            semantic_of_id[frame_ids] = [self.segmentation_labels.index(int(label)) + 1 for label in labels]
+            frames.append((frame_ids, boxes))
+        instance, _ = instance_maps(grid, frames, len(ids) + 1)
+        return {
+            "instance": instance,
+            "semantic": semantic_of_id[instance[0]],
+            "valid": time_valid[present:],
+            "pose": pose,
+        }
 
     def _instance_targets(
         self, scene: SceneRecord, f: int, box_tracks: np.ndarray, ground_pose: np.ndarray

@@ -88,6 +88,7 @@ def dataset_statistics(root: Path | str, version: str | None = None) -> dict[str
     distance_hist, _ = np.histogram(distances, bins=DISTANCE_EDGES)
     return {
         "root": str(root),
+        "tables": str(tables.table_dir),
         "scenes": len(tables.tables["scene"]),
         "samples": len(tables.tables["sample"]),
         "images": sum(len(v) for v in views_of_sample.values()),

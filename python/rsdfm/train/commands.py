@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rsdfm.commandline import (
     add_config,
@@ -20,6 +21,9 @@ from rsdfm.commandline import (
 )
 from rsdfm.train.factors import FACTOR_LABELS, FACTORS
 
+if TYPE_CHECKING:
+    from rsdfm.config import RunConfig
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser(
@@ -29,8 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_config(train, "a config name in rsdfm/configs (paper, cpu, ...) or a YAML path")
     train.add_argument(
-        "--data", required=True, type=Path, help="dataset root (nuScenes layout, from `rsdfm simulate`)"
+        "--data",
+        required=True,
+        type=Path,
+        help="dataset (nuScenes layout: `rsdfm simulate` output, or an Air-Co-Pred download root)",
     )
+    add_split_file(train)
     add_out_dir(train, "run directory")
     add_threads(train, "torch CPU threads (default: the config's train.num_threads)")
     train.add_argument(
@@ -46,6 +54,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--checkpoint", required=True, type=Path)
     evaluate.add_argument("--data", required=True, type=Path, help="dataset root")
     evaluate.add_argument("--split", default="val", help="dataset split (default val)")
+    add_split_file(evaluate)
+    evaluate.add_argument(
+        "--protocol",
+        choices=("rsdfm", "dhd"),
+        default="rsdfm",
+        help="rsdfm: every UAV an ego, scored in its own ground frame (default); dhd: DHD's protocol on "
+        "Air-Co-Pred, segmentation and prediction of the UAVs' fused maps in the rig frame on DHD's grid "
+        "(X/Y [-50, 50] m at 0.5 m), complete windows only",
+    )
     add_json(evaluate, "write the metrics as JSON")
     evaluate.add_argument(
         "--max-samples", type=positive_int, metavar="N", help="evaluate only the first N samples"
@@ -71,6 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     robustness.add_argument("--checkpoint", required=True, type=Path)
     robustness.add_argument("--data", required=True, type=Path, help="dataset root")
     robustness.add_argument("--split", default="val", help="dataset split (default val)")
+    add_split_file(robustness)
     add_out_dir(robustness, "output directory: robustness.json and robustness_<factor>.png")
     robustness.add_argument(
         "--max-samples", type=positive_int, metavar="N", help="evaluate only the first N samples"
@@ -107,11 +125,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.set_defaults(handler=run_export)
 
 
+def add_split_file(parser: argparse.ArgumentParser) -> None:
+    """``--split-file FILE``: the run's ``data.split_file``."""
+    parser.add_argument(
+        "--split-file",
+        type=Path,
+        metavar="FILE",
+        help="the scene splits: a splits.json or DHD's splits.py (default: the one beside the tables)",
+    )
+
+
+def with_split_file(config: RunConfig, split_file: Path | None) -> RunConfig:
+    """``config`` reading its splits from ``split_file`` (None: as it was)."""
+    if split_file is None:
+        return config
+    return config.replace(data=config.data.replace(split_file=str(split_file)))
+
+
 def run_train(args: argparse.Namespace) -> int:
     from rsdfm.config import load_config
     from rsdfm.train.trainer import train
 
-    config = load_config(args.config, args.overrides)
+    config = with_split_file(load_config(args.config, args.overrides), args.split_file)
     if args.threads is not None:
         config = config.replace(train=config.train.replace(num_threads=args.threads))
     last = train(config, args.data, args.out, resume=args.resume)
@@ -131,9 +166,12 @@ def run_eval(args: argparse.Namespace) -> int:
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
+    if args.late and args.protocol == "dhd":
+        raise UsageError("--late does not combine with --protocol dhd")
     model, config, checkpoint = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))
+    config = with_split_file(config, args.split_file)
     set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
@@ -143,15 +181,24 @@ def run_eval(args: argparse.Namespace) -> int:
     def exchange_of(batch: Batch) -> CrateExchange:
         return CrateExchange(batch.altitude, quant=args.quant, zstd_level=args.zstd)
 
-    result = evaluate(
-        model,
-        loader,
-        config,
-        progress=not args.quiet,
-        max_batches=args.max_samples,
-        exchange_of=exchange_of,
-        perceive=LateCollaboration(model) if args.late else None,
-    )
+    if args.protocol == "dhd":
+        from rsdfm.train.dhd_protocol import evaluate_dhd, format_dhd_table
+
+        result = evaluate_dhd(
+            model, dataset, config, not args.quiet, max_samples=args.max_samples, exchange_of=exchange_of
+        )
+        table = format_dhd_table(result)
+    else:
+        result = evaluate(
+            model,
+            loader,
+            config,
+            progress=not args.quiet,
+            max_batches=args.max_samples,
+            exchange_of=exchange_of,
+            perceive=LateCollaboration(model) if args.late else None,
+        )
+        table = format_table(result)
     result["collaboration"] = "late" if args.late else config.model.collaboration
     result["wire"] = {"quant": args.quant, "zstd_level": args.zstd}
     result["checkpoint"] = str(args.checkpoint)
@@ -164,7 +211,7 @@ def run_eval(args: argparse.Namespace) -> int:
     if not (args.no_timing or args.late):
         with torch.no_grad():
             result["inference"] = time_inference(model, next(iter(loader)))
-    say(args, format_table(result))
+    say(args, table)
     if "inference" in result:
         timing = result["inference"]
         say(
@@ -207,7 +254,7 @@ def run_robustness(args: argparse.Namespace) -> int:
         check_levels(factor, values)  # before the checkpoint and the data are read
     model, config, _ = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
-    config = config.replace(train=config.train.replace(num_threads=threads))
+    config = with_split_file(config.replace(train=config.train.replace(num_threads=threads)), args.split_file)
     set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
