@@ -139,26 +139,14 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("aircopred-run")
     (out / "dhd-tiny.yaml").write_text(DHD_SETTINGS)
-    assert (
-        main(
-            [
-                "train",
-                "--config",
-                str(out / "dhd-tiny.yaml"),
-                "--data",
-                str(FIXTURE),
-                "--out",
-                str(out / "run"),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    args = ["train", "--config", out / "dhd-tiny.yaml", "--data", FIXTURE, "--out", out / "run"]
+    assert main([str(arg) for arg in args]) == 0
     return out / "run" / "checkpoints" / "last.pt"
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("data", [FIXTURE, TRAINVAL], ids=["root", "trainval"])
+@pytest.mark.parametrize(
+    "data", [pytest.param(FIXTURE, id="root"), pytest.param(TRAINVAL, id="trainval", marks=pytest.mark.slow)]
+)
 def test_eval_in_both_protocols(run_rsdfm, trained: Path, tmp_path: Path, data: Path) -> None:
     common = ("eval", "--checkpoint", trained, "--data", data, "--no-timing", "--max-samples", "1")
     ours = run_rsdfm(*common, "--json", tmp_path / "ours.json")
@@ -181,8 +169,20 @@ def test_eval_in_both_protocols(run_rsdfm, trained: Path, tmp_path: Path, data: 
     }
     for mode in ("no_collab", "rsdfm"):
         scores = result["methods"][mode]["dhd"]
-        assert set(scores["seg"]) >= {"IoU", "PQ"} and set(scores["pred"]) >= {"IoU", "VPQ"}
+        for task, keys in (("seg", ("IoU", "PQ", "SQ", "RQ")), ("pred", ("IoU", "VPQ"))):
+            assert all(0.0 <= scores[task][key] <= 1.0 for key in keys)
     assert "DHD protocol: 1 complete windows" in dhd.stdout.decode()
+
+
+@pytest.mark.slow
+def test_train_reads_trainval_too(run_rsdfm, tmp_path: Path) -> None:
+    (tmp_path / "dhd-tiny.yaml").write_text(DHD_SETTINGS.replace("max_steps: 2", "max_steps: 1"))
+    result = run_rsdfm(
+        "train", "--config", tmp_path / "dhd-tiny.yaml", "--data", TRAINVAL, "--out", tmp_path / "run"
+    )
+    assert result.returncode == 0, result.stderr.decode()
+    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
+    assert f"read {TRAINVAL / 'v1.0-trainval'}: 1 scenes (split 'train'" in result.stderr.decode()
 
 
 @pytest.mark.slow
