@@ -1,5 +1,7 @@
-"""The loader on Air-Co-Pred's layout: the same tables without our extra annotation fields, a LIDAR_TOP
-sensor beside the cameras, and camera channels named UAV_1_1 … (DHD's names)."""
+"""The loader on tables like Air-Co-Pred's, made from our fixture: the same tables without our extra
+annotation fields, a LIDAR_TOP sensor beside the cameras, and the camera channels renamed UAV_1_1 … (the
+names DHD's early config used; the released data has UAV_1 … UAV_4, as ``fixtures/aircopred-tiny``, which
+``test_data_aircopred_layout.py`` reads): channel names and their count come from the tables."""
 
 from __future__ import annotations
 

@@ -174,6 +174,17 @@ def test_eval_in_both_protocols(run_rsdfm, trained: Path, tmp_path: Path, data: 
     assert "DHD protocol: 1 complete windows" in dhd.stdout.decode()
 
 
+def test_eval_takes_the_split_file_on_the_command_line(run_rsdfm, trained: Path, tmp_path: Path) -> None:
+    root = copy_tables(tmp_path)  # no split beside its tables
+    common = ("eval", "--checkpoint", trained, "--data", root, "--no-timing", "--max-samples", "1", "--quiet")
+    assert run_rsdfm(*common).returncode == 3
+    result = run_rsdfm(*common, "--split-file", TRAINVAL / "splits.py", "--json", tmp_path / "eval.json")
+    assert result.returncode == 0, result.stderr.decode()
+    assert json.loads((tmp_path / "eval.json").read_text())["config"]["data"]["split_file"] == str(
+        TRAINVAL / "splits.py"
+    )
+
+
 @pytest.mark.slow
 def test_train_reads_trainval_too(run_rsdfm, tmp_path: Path) -> None:
     (tmp_path / "dhd-tiny.yaml").write_text(DHD_SETTINGS.replace("max_steps: 2", "max_steps: 1"))

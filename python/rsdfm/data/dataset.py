@@ -164,7 +164,7 @@ class AirCoDataset:
         if split != "all":
             scenes = self._split_scenes(Path(root), scenes, split)
         self.cameras = self._camera_channels(tables)
-        self.seconds_per_tick, self.keyframe_interval_s = self._timestamp_unit(tables, scenes)
+        self.seconds_per_tick, self.keyframe_interval_s, unit = self._timestamp_unit(tables, scenes)
         self.unmapped_categories: Counter[str] = Counter()
         self.scenes = [self._read_scene(tables, scene) for scene in scenes]
         self.index = [(s, f) for s, scene in enumerate(self.scenes) for f in range(len(scene.sample_tokens))]
@@ -172,7 +172,7 @@ class AirCoDataset:
             tuple(size) for scene in self.scenes for size in scene.image_sizes.reshape(-1, 2)
         }:
             self.crop_of(int(width), int(height))  # a crop that does not fit fails here, not in a worker
-        self._report(split)
+        self._report(split, unit)
 
     def _split_scenes(self, given: Path, scenes: list[dict[str, Any]], split: str) -> list[dict[str, Any]]:
         """The scenes of ``split``, in the split file's order."""
@@ -189,10 +189,12 @@ class AirCoDataset:
             raise InputError(f"{self.split_file}: split '{split}' names unknown scene {missing[0]}")
         return [by_name[n] for n in splits[split]]
 
-    def _timestamp_unit(self, tables: NuScenesTables, scenes: list[dict[str, Any]]) -> tuple[float, float]:
-        """``(seconds per tick, keyframe interval in seconds)`` of the tables' timestamps: the configured
-        unit, or (``auto``) the first of :data:`TIMESTAMP_UNITS` under which the median keyframe step is
-        a plausible keyframe interval."""
+    def _timestamp_unit(
+        self, tables: NuScenesTables, scenes: list[dict[str, Any]]
+    ) -> tuple[float, float, str]:
+        """``(seconds per tick, keyframe interval in seconds, where the unit came from)`` of the tables'
+        timestamps: the configured unit, or (``auto``) the first of :data:`TIMESTAMP_UNITS` under which
+        the median keyframe step is a plausible keyframe interval."""
         steps = [
             b["timestamp"] - a["timestamp"]
             for scene in scenes
@@ -201,23 +203,25 @@ class AirCoDataset:
         median = float(np.median(steps)) if steps else 0.0
         if self.config.timestamp_unit != "auto":
             tick = TIMESTAMP_UNITS[self.config.timestamp_unit]
-            self._unit_note = f"data.timestamp_unit {self.config.timestamp_unit}"
-            return tick, median * tick
+            return tick, median * tick, f"data.timestamp_unit {self.config.timestamp_unit}"
         if not steps:  # one keyframe per scene: nothing to infer from, nuScenes' microseconds
-            self._unit_note = "no keyframe step to infer from: µs (nuScenes)"
-            return TIMESTAMP_UNITS["us"], 0.0
+            return TIMESTAMP_UNITS["us"], 0.0, "no keyframe step to infer from: µs, as nuScenes"
         low, high = KEYFRAME_INTERVAL_RANGE
         for unit, tick in TIMESTAMP_UNITS.items():
             if low <= median * tick <= high:
-                self._unit_note = f"inferred: {unit} ticks, from a median keyframe step of {median:.0f}"
-                return tick, median * tick
+                return (
+                    tick,
+                    median * tick,
+                    f"inferred: {unit} ticks, from a median keyframe step of {median:.0f}",
+                )
         raise InputError(
             f"{tables.table_dir / 'sample.json'}: keyframes are {median:.0f} timestamp units apart, which no "
             f"unit of {', '.join(TIMESTAMP_UNITS)} makes {low:g}–{high:g} s; set data.timestamp_unit"
         )
 
-    def _report(self, split: str) -> None:
-        """One line each: what was read, the keyframe interval, the categories left unmapped."""
+    def _report(self, split: str, unit: str) -> None:
+        """One line each: what was read, the keyframe interval (``unit``: where its unit came from), the
+        categories left unmapped."""
         cfg = self.config
         samples = len(self.index)
         source = "every scene" if self.split_file is None else f"split '{split}' of {self.split_file}"
@@ -227,7 +231,7 @@ class AirCoDataset:
         )
         dt = self.keyframe_interval_s
         log.info(
-            f"keyframes every {dt:g} s ({self._unit_note}): {cfg.past_frames} past keyframes = "
+            f"keyframes every {dt:g} s ({unit}): {cfg.past_frames} past keyframes = "
             f"{cfg.past_frames * dt:g} s, {cfg.future_frames} future = {cfg.future_frames * dt:g} s"
         )
         if self.unmapped_categories:

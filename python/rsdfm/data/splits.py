@@ -97,10 +97,10 @@ def find_splits(
     return None
 
 
-def missing_split_message(data: Path, table_root: Path) -> str:
+def missing_split_message(data: Path, table_dir: Path) -> str:
     """The one line that says a dataset has no split, and the three ways out."""
     return (
-        f"{data}: no split file (splits.json or DHD's splits.py beside {table_root.name}/ tables); "
-        f"pass --split-file FILE, put DHD's splits.py into {table_root}, or write splits.json with "
-        f"`rsdfm import-splits FILE --data {data}` (or use --split all)"
+        f"{data}: no splits.json or DHD's splits.py beside {table_dir}; pass --split-file FILE (either "
+        f"kind), copy DHD's splits.py into {table_dir.parent}, or write splits.json with "
+        f"`rsdfm import-splits SPLITS.py --data {data}`"
     )
