@@ -139,15 +139,13 @@ def test_the_gt_of_each_ego_is_the_fixtures_boxes_in_its_frame(val: AirCoDataset
 
 def test_boxes_projected_through_the_loaders_cameras_land_on_the_objects_in_its_cropped_images() -> None:
     from rsdfm.sim.nuscenes_writer import AIRCOPRED_LAYOUT
-    from rsdfm.sim.simulate import AIRCOPRED_HEIGHTS, Scene, SimConfig
+    from rsdfm.sim.simulate import Scene, SimConfig
 
     config = DataConfig(image_crop="top")  # 1600×900 → 240×135, the bottom 112 rows (DHD's top crop)
     dataset = AirCoDataset(FIXTURE, "train", config, image_size=(240, 112))
     sample = dataset[0]
     # The simulator's own render of that keyframe, with the id of the object at every pixel.
-    scene = Scene(
-        SimConfig(scenes=2, frames=1, seed=7, heights=AIRCOPRED_HEIGHTS, layout=AIRCOPRED_LAYOUT), 0
-    )
+    scene = Scene(SimConfig(scenes=2, frames=1, seed=7, layout=AIRCOPRED_LAYOUT), 0)
     frame = next(scene.frames())
     offset = np.array([*AIRCOPRED_LAYOUT.world_offset, 0.0])
     agents = np.array([[a.x, a.y] for a in frame.agents]) + offset[:2]

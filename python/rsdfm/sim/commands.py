@@ -89,7 +89,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     from rsdfm.sim.nuscenes_writer import LAYOUTS
-    from rsdfm.sim.simulate import AIRCOPRED_HEIGHTS, SimConfig, benchmark_frames, simulate_dataset
+    from rsdfm.sim.simulate import SimConfig, benchmark_frames, simulate_dataset
     from rsdfm.sim.uavs import DEFAULT_HEIGHTS
 
     if args.benchmark < 0:
@@ -109,13 +109,12 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--uav-heights does not apply to --layout {layout.name}: its rig flies 4 UAVs at 50 m"
         )
-    heights = AIRCOPRED_HEIGHTS if layout.shared_rig else args.uav_heights or DEFAULT_HEIGHTS
     config = SimConfig(
         scenes=args.scenes,
         frames=args.frames,
         seed=args.seed,
         image_size=args.image_size,
-        heights=heights,
+        heights=args.uav_heights or DEFAULT_HEIGHTS,
         val_fraction=args.val_fraction,
         write_depth=args.write_depth,
         jpeg_quality=args.jpeg_quality,

@@ -55,6 +55,7 @@ import numpy as np
 from PIL import Image
 
 from rsdfm.data.tables import TABLES
+from rsdfm.sim.uavs import RIG_TRANSLATION
 
 VERSION = "v1.0-trainval"
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -162,7 +163,7 @@ AIRCOPRED_LAYOUT = Layout(
     shared_rig=True,
     extra_fields=False,
     split_file="splits.py",
-    world_offset=(-75.0, -25.0),
+    world_offset=RIG_TRANSLATION[:2],
     scene_name="scene-0-{}",
     map_stride=10,
 )

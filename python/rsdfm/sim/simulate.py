@@ -25,7 +25,6 @@ from rsdfm.sim.traffic import KEYFRAME_DT, SIM_DT, Agent, Traffic, agent_meshes
 from rsdfm.sim.uavs import (
     DEFAULT_HEIGHTS,
     RIG_PLACEMENTS,
-    RIG_TRANSLATION,
     HoverDrift,
     camera_pose,
     intrinsics_for,
@@ -38,14 +37,12 @@ from rsdfm.sim.uavs import (
 MIN_VISIBLE_PIXELS = 2
 MIN_VISIBLE_FRACTION = 0.1
 FIRST_TIMESTAMP_S = 1_767_225_600  # 2026-01-01T00:00:00Z
-# Air-Co-Pred's swarm: its rig's drones, all at the rig's height.
-AIRCOPRED_HEIGHTS = (RIG_TRANSLATION[2],) * len(RIG_PLACEMENTS)
 
 
 @dataclass
 class SimConfig:
-    """What `rsdfm simulate` generates (``heights``: one per UAV; with a shared-rig layout, the rig's
-    :data:`AIRCOPRED_HEIGHTS`)."""
+    """What `rsdfm simulate` generates (``heights``: one per UAV; a shared-rig layout flies its rig's
+    drones instead, all at the rig's height)."""
 
     scenes: int = 2
     frames: int = 10
@@ -56,6 +53,11 @@ class SimConfig:
     write_depth: bool = False
     jpeg_quality: int = 92
     layout: Layout = RSDFM_LAYOUT
+
+    @property
+    def uavs(self) -> int:
+        """How many UAVs fly: the rig's with a shared-rig layout, else one per height."""
+        return len(RIG_PLACEMENTS) if self.layout.shared_rig else len(self.heights)
 
 
 @dataclass
@@ -283,7 +285,7 @@ def simulate_dataset(out: Path, config: SimConfig, progress: bool = True) -> dic
     namespace = (
         f"rsdfm-sim-{config.seed}" if layout.name == "rsdfm" else f"rsdfm-sim-{layout.name}-{config.seed}"
     )
-    writer = NuScenesWriter(out, len(config.heights), namespace, layout)
+    writer = NuScenesWriter(out, config.uavs, namespace, layout)
     bar = tqdm(total=config.scenes * config.frames, unit="frame", desc="simulate", disable=not progress)
     for index in range(config.scenes):
         split = "val" if index >= config.scenes - n_val else "train"
@@ -320,7 +322,7 @@ def benchmark_frames(config: SimConfig, frames: int) -> dict:
         cpu.append(time.process_time() - c0)
     return {
         "image_size": list(config.image_size),
-        "uavs": len(config.heights),
+        "uavs": config.uavs,
         "frames_timed": frames,
         "scene_build_s": round(build, 3),
         "frame_wall_s": {"median": round(float(np.median(wall)), 4), "min": round(min(wall), 4)},
