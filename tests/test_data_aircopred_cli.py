@@ -120,6 +120,14 @@ def test_bad_data_is_one_line_exit_3_and_nothing_written(run_rsdfm, tmp_path: Pa
     assert not (tmp_path / "run").exists()
 
 
+def test_dhds_protocol_refuses_a_dataset_without_a_shared_rig(run_rsdfm) -> None:
+    ours = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"  # one ego pose per drone
+    checkpoint = ours.parent / "checkpoints" / "rsdfm-cpu.pt"
+    result = run_rsdfm("eval", "--checkpoint", checkpoint, "--data", ours, "--protocol", "dhd", "--no-timing")
+    lines = result.stderr.decode().strip().splitlines()
+    assert result.returncode == 2 and "share no rig" in lines[-1], lines
+
+
 # --- the whole pipeline (slow) ---------------------------------------------------------------------
 
 DHD_SETTINGS = """base: tiny-tasks
