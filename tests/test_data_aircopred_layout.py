@@ -288,8 +288,47 @@ def test_dhd_targets_hold_no_track_first_seen_after_the_present_and_fiery_does(t
     assert future_only_ids("dhd") == 0  # PowerBEV's and DHD's: only tracks seen by the present
 
 
-def test_the_category_map_keeps_what_it_maps_and_reports_the_rest() -> None:
-    mapped = AirCoDataset(FIXTURE, "val", DataConfig(category_map={"*vehicle*": "vehicle"}))
+def test_dhds_track_refinement_fills_missed_keyframes_and_freezes_jitter() -> None:
+    from rsdfm.data.targets import refine_tracks
+
+    def box(x: float, y: float) -> np.ndarray:
+        return np.array([x, y, 0.8, 1.8, 4.5, 1.5, 0.3, 0.0, 0.0])
+
+    def step(*rows: tuple[int, float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (
+            np.array([r[0] for r in rows], np.int64),
+            np.stack([box(r[1], r[2]) for r in rows]) if rows else np.zeros((0, 9)),
+            np.zeros(len(rows), np.int64),
+        )
+
+    # Track 1 jitters (0.6 m, then 0.9 m in y from the frozen box: still jitter), then moves 3 m; track 2
+    # misses keyframe 2 and is gone after keyframe 3; the last step lies past the scene's end.
+    window = [
+        step((1, 0.0, 0.0)),
+        step((1, 0.6, 0.0), (2, 10.0, 5.0)),
+        step((1, 0.2, 0.9)),
+        step((1, 3.2, 0.9), (2, 14.0, 5.0)),
+        step((1, 6.2, 0.9)),
+        step(),
+    ]
+    valid = np.array([True, True, True, True, True, False])
+    refined = refine_tracks(window, valid)
+    positions = [{int(t): tuple(b[:2]) for t, b in zip(ids, boxes, strict=True)} for ids, boxes, _ in refined]
+    assert [p[1] for p in positions[:5]] == [(0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (3.2, 0.9), (6.2, 0.9)]
+    assert [p.get(2) for p in positions[:5]] == [None, (10.0, 5.0), (10.0, 5.0), (14.0, 5.0), (14.0, 5.0)]
+    assert positions[5] == {}
+
+
+def test_the_category_map_keeps_what_it_maps_and_reports_the_rest(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="rsdfm.data"):
+        mapped = AirCoDataset(FIXTURE, "val", DataConfig(category_map={"*vehicle*": "vehicle"}))
+    reports = [r.getMessage() for r in caplog.records if "category_map" in r.getMessage()]
+    counts = mapped.unmapped_categories
+    assert reports == [
+        "categories no data.category_map pattern matches, left out of split 'val' of "
+        f"{TRAINVAL / 'splits.py'}: human.pedestrian.adult {counts['human.pedestrian.adult']}, "
+        f"human.pedestrian.child {counts['human.pedestrian.child']}"
+    ]
     assert set(mapped.unmapped_categories) == {"human.pedestrian.adult", "human.pedestrian.child"}
     assert all(mapped.unmapped_categories.values())
     assert all((mapped[i].labels == 0).all() for i in range(len(mapped)))

@@ -236,7 +236,7 @@ class AirCoDataset:
         )
         if self.unmapped_categories:
             counts = ", ".join(f"{name} {n}" for name, n in sorted(self.unmapped_categories.items()))
-            log.info(f"categories no data.category_map pattern matches, left out (annotations): {counts}")
+            log.info(f"categories no data.category_map pattern matches, left out of {source}: {counts}")
 
     def complete_windows(self) -> list[int]:
         """Indices of the samples whose whole window (``past_frames`` before, ``future_frames`` after)
