@@ -132,7 +132,7 @@ class Layout:
     map_stride: int
 
     @property
-    def channels_dir(self) -> tuple[str, ...]:
+    def channel_folders(self) -> tuple[str, ...]:
         """The folders of the channels' files: keyframes, and sweeps where there are any."""
         return ("samples", "sweeps") if self.sweep_steps is not None else ("samples",)
 
@@ -185,7 +185,7 @@ class NuScenesWriter:
         (self.root / VERSION).mkdir(parents=True, exist_ok=True)
         (self.root / "maps").mkdir(exist_ok=True)
         channels = [camera_channel(k) for k in range(n_cameras)] + ([LIDAR_CHANNEL] if layout.lidar else [])
-        for folder in layout.channels_dir:
+        for folder in layout.channel_folders:
             for channel in channels:
                 (self.root / folder / channel).mkdir(parents=True, exist_ok=True)
         for k in range(n_cameras):
