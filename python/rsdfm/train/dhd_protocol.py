@@ -17,8 +17,9 @@ module does with it:
   (each in its own ground frame) are warped into the rig frame by the crate's warp
   (:func:`rsdfm.codec.torch_ops.warp_tensor`) and averaged over the UAVs whose grid covers each cell
   (class probabilities; centerness; offset and flow vectors rotated into the rig frame first), then
-  decoded by the model's own instance and flow decoding (:func:`fuse_in_rig`). In ``no_collab`` every UAV
-  ran alone, in ``rsdfm`` with its peers' messages: the fused maps are their late fusion either way.
+  decoded by the model's post-processor (:func:`fuse_in_rig`, then :mod:`rsdfm.models.postprocess`). In
+  ``no_collab`` every UAV ran alone, in ``rsdfm`` with its peers' messages: the fused maps are their late
+  fusion either way.
 - Scores: the present's segmentation (IoU, PQ, SQ, RQ) and, as DHD's ``metric_iou_val`` and
   ``metric_panoptic_val`` over the present and future keyframes, prediction (IoU, VPQ).
 
@@ -185,11 +186,13 @@ def evaluate_dhd(
         void = ~torch.from_numpy(truth["valid"])[None, :, None, None].expand_as(gt_instance)
         for mode in MODES:
             fused = fuse_in_rig(outputs[mode], batch.ground_pose[0], truth["pose"], model.grid)
-            instances = model.decode_instances(fused)
-            future = model.decode_future(fused, instances)
-            foreground = fused["pred.segmentation"].argmax(dim=2) > 0
-            foreground[:, 0] = fused["seg.segmentation"].argmax(dim=1) > 0
-            semantic = fused["seg.segmentation"].argmax(dim=1)
+            maps = {name: value.detach().cpu().numpy() for name, value in fused.items()}
+            decoding = model.postprocessor
+            classes_of_cells = decoding.semantic(maps)
+            instances = decoding.decode_instances(maps, classes_of_cells)
+            future = torch.from_numpy(decoding.future_instances(maps, instances))
+            foreground = torch.from_numpy(decoding.future_foreground(maps, classes_of_cells))
+            semantic = torch.from_numpy(classes_of_cells)
 
             def dhd(maps: Tensor) -> np.ndarray:
                 return dhd_layout(on_grid(maps, model.grid, DHD_GRID)).numpy()
