@@ -1,18 +1,19 @@
 """Files, shared by every layer: atomic output (a result file is written beside its target and renamed,
-so a reader or a failed run never leaves half a file where a good one was; ``-`` means stdout), and the
-paths of the files the package ships (``fixtures/…``)."""
+so a reader or a failed run never leaves half a file where a good one was; ``-`` means stdout), a lock
+between processes (:func:`exclusive`), and the paths of the files the package ships (``fixtures/…``).
+Nothing here is POSIX-only at import: ``fcntl`` is imported where a lock is taken, ``msvcrt`` on Windows."""
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
+import secrets
 import sys
-import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from rsdfm.errors import InputError
 
@@ -45,40 +46,69 @@ def write_output(target: str | Path, data: bytes) -> None:
     path = Path(target)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        tmp, fd = _create_beside(path)
     except OSError as exc:
         raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
     try:
         with os.fdopen(fd, "wb") as file:
             file.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a result file gets the usual mode
         os.replace(tmp, path)
     except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         if isinstance(exc, OSError):
             raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
         raise
 
 
-def _umask() -> int:
-    """The process umask (reading it means setting it, so it is set straight back)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _create_beside(path: Path) -> tuple[Path, int]:
+    """A new hidden file beside ``path`` and its descriptor, open for writing, with the mode a new file
+    gets (0666 less the umask, applied by the system as it creates it)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            return tmp, os.open(tmp, flags, 0o666)
+        except FileExistsError:
+            continue  # another writer's name: draw again
 
 
 @contextmanager
-def exclusive(lock: Path, wait: bool = True) -> Iterator[bool]:
-    """Hold an exclusive ``flock`` on ``lock`` (created, with its folder) for the block; yields whether
-    it is held: always after waiting for it, or (``wait=False``) only if no other process held it."""
+def exclusive(lock: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the file ``lock`` (created, with its folder) for the block, waiting
+    for it while another process holds it: ``flock`` on POSIX, a byte-range lock on Windows."""
     lock.parent.mkdir(parents=True, exist_ok=True)
     with lock.open("a") as handle:
+        _lock(handle)
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            yield False
-            return
-        try:
-            yield True
+            yield
         finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+            _unlock(handle)
+
+
+def _lock(handle: IO[str]) -> None:
+    if sys.platform == "win32":
+        import msvcrt
+
+        handle.seek(0)  # the lock covers the file's first byte, whatever its length
+        while True:
+            try:
+                msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
+                return
+            except OSError:
+                time.sleep(0.05)  # LK_LOCK gives up after 10 s; a cell's lock is held for hours
+    else:
+        import fcntl
+
+        fcntl.flock(handle, fcntl.LOCK_EX)
+
+
+def _unlock(handle: IO[str]) -> None:
+    if sys.platform == "win32":
+        import msvcrt
+
+        handle.seek(0)
+        msvcrt.locking(handle.fileno(), msvcrt.LK_UNLCK, 1)
+    else:
+        import fcntl
+
+        fcntl.flock(handle, fcntl.LOCK_UN)
