@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -283,7 +284,14 @@ def test_the_demo_of_a_multi_task_model_scores_and_draws_instances(
     )
     # The printed summary has every task's long-range score, both modes, per UAV and over all egos.
     header, *rows = metrics_table(metrics).splitlines()
-    assert all(f"{name} (alone" in header for name in ("mAP", "PQ", "VPQ"))
+    titles = list(re.finditer(r"\S+ \(alone → RS-DFM\)", header))
+    assert [title.group() for title in titles] == [
+        f"{name} (alone → RS-DFM)" for name in ("mAP", "PQ", "VPQ")
+    ]
+    # Each column's values end where its title ends, the columns apart.
+    values = list(re.finditer(r"(\d\.\d{3}|n/a) → (\d\.\d{3}|n/a)", rows[-1]))
+    assert [value.end() for value in values] == [title.end() for title in titles]
+    assert all(header[title.start() - 1] == " " for title in titles)
     label, *cells = rows[-1].split()
     printed = [float(cell) for cell in cells if cell != "→"]
     long = {mode: metrics["all"][mode]["long"] for mode in ("no_collab", "rsdfm")}

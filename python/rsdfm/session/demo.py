@@ -116,14 +116,16 @@ def metrics_table(metrics: dict[str, Any]) -> str:
         values = row[mode]["long"]
         return (values if task == "det" else values[task])[name]
 
-    def cells(row: dict[str, Any]) -> str:
-        return "".join(
-            f"{fmt(score(row, 'no_collab', task, name)):>9} → {fmt(score(row, 'rsdfm', task, name)):<5}"
-            for task, name in scores
-        )
+    # Each column two spaces wider than its title, the title and its values flush right.
+    titles = [f"{name} (alone → RS-DFM)" for _, name in scores]
+    widths = [len(title) + 2 for title in titles]
 
-    titles = "".join(f"{name + ' (alone → RS-DFM)':>19}" for _, name in scores)
-    lines = [f"{'UAV':<6}{titles}{'bytes/frame':>13}{'ratio':>8}{'peers':>7}"]
+    def cells(row: dict[str, Any]) -> str:
+        pairs = [f"{fmt(score(row, 'no_collab', *key))} → {fmt(score(row, 'rsdfm', *key))}" for key in scores]
+        return "".join(f"{pair:>{width}}" for pair, width in zip(pairs, widths, strict=True))
+
+    header = "".join(f"{title:>{width}}" for title, width in zip(titles, widths, strict=True))
+    lines = [f"{'UAV':<6}{header}{'bytes/frame':>13}{'ratio':>8}{'peers':>7}"]
     for uav, row in metrics["uavs"].items():
         lines.append(
             f"{'UAV' + uav:<6}{cells(row)}{row['bytes_sent_per_frame']:>13.0f}"
