@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -14,12 +15,20 @@ import torch
 
 from model_helpers import uav_rig
 from rsdfm import codec
-from rsdfm.baselines import register_baselines
-from rsdfm.config import RunConfig, config_from_dict, load_config
+from rsdfm.baselines import V2VNet, V2VNetConfig, Who2com, register_baselines
+from rsdfm.config import (
+    METHODS,
+    CollaborationConfig,
+    RsdfmConfig,
+    RunConfig,
+    config_from_dict,
+    load_config,
+    register_method,
+)
 from rsdfm.errors import UsageError
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import model_from_checkpoint
-from rsdfm.models.collaboration import COLLABORATIONS, build_collaboration
+from rsdfm.models.collaboration import COLLABORATIONS, register_collaboration
 from rsdfm.models.exchange import CrateExchange, receive
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler
@@ -34,7 +43,7 @@ def registered() -> None:
 
 
 def tiny(collaboration: str, *overrides: str) -> RunConfig:
-    return load_config("tiny", (f"model.collaboration={collaboration}", *overrides))
+    return load_config("tiny", (f"model.collaboration.method={collaboration}", *overrides))
 
 
 def frame(config: RunConfig, altitudes: tuple[float, ...] = (30.0, 50.0, 70.0), seed: int = 0) -> tuple:
@@ -108,7 +117,7 @@ def test_no_collab_is_the_ego_alone_and_sends_nothing(name: str) -> None:
 def test_v2vnet_sends_one_full_state_map_per_round_on_every_link() -> None:
     charged = {}
     for rounds in (1, 3):
-        config = tiny("v2vnet", f"model.v2vnet.rounds={rounds}")
+        config = tiny("v2vnet", f"model.collaboration.rounds={rounds}")
         model = model_of(config)
         inputs, altitude = frame(config)
         exchange = CrateExchange(altitude)
@@ -124,7 +133,7 @@ def test_v2vnet_sends_one_full_state_map_per_round_on_every_link() -> None:
 def test_v2xvit_one_uav_at_a_time_through_its_encoded_messages_is_the_batched_path() -> None:
     """V2X-ViT sends one message per frame, so a live UAV runs it: the messages encoded here one UAV at a
     time are the bytes the batched exchange charged, and fusing them decoded gives the batched output."""
-    config = tiny("v2xvit", "model.v2xvit.compression=2", "model.v2xvit.windows=[2, 4]")
+    config = tiny("v2xvit", "model.collaboration.compression=2", "model.collaboration.windows=[2, 4]")
     model = model_of(config)
     (images, intrinsics, cam_to_world, ground_pose), altitude = frame(config)
     exchange = CrateExchange(altitude)
@@ -160,7 +169,7 @@ def test_v2xvit_one_uav_at_a_time_through_its_encoded_messages_is_the_batched_pa
 
 def test_v2xvit_leaves_a_message_that_did_not_arrive_out_of_the_ego_fusion() -> None:
     """A lost peer (``arrived`` False) is attended to by no cell: the ego fuses as if it had one peer less."""
-    config = tiny("v2xvit", "model.v2xvit.windows=[2, 4]")
+    config = tiny("v2xvit", "model.collaboration.windows=[2, 4]")
     fusion = model_of(config).collaboration
     generator = torch.Generator().manual_seed(3)
     rows, cols = config.grid.long_grid.shape
@@ -256,7 +265,7 @@ def test_who2com_asks_exactly_one_partner_per_ego_the_best_scored() -> None:
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_the_order_of_the_peers_does_not_change_what_the_ego_fuses(name: str) -> None:
-    config = tiny(name, "model.v2xvit.windows=[2, 4]")
+    config = tiny(name, "model.collaboration.windows=[2, 4]")
     model = model_of(config)
     inputs, altitude = frame(config, altitudes=(30.0, 40.0, 50.0, 70.0))
     order = torch.tensor([0, 3, 1, 2])  # ego 0 keeps its place, its peers come in another order
@@ -302,11 +311,18 @@ def test_unicast_encodes_and_charges_only_the_links_it_names(rng: np.random.Gene
     assert all(not message["full"].any() for message in nothing.messages)
 
 
-def test_a_collaboration_nobody_registered_is_a_usage_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delitem(COLLABORATIONS, "v2vnet")
-    config = tiny("v2vnet")
-    with pytest.raises(UsageError, match="register_baselines"):
-        build_collaboration(config.model, config.grid.long_grid)
+def test_a_method_is_registered_once_with_its_section_and_module() -> None:
+    register_baselines()  # again: a no-op
+    assert COLLABORATIONS[V2VNetConfig] is V2VNet and METHODS["v2vnet"] is V2VNetConfig
+    with pytest.raises(ValueError, match="'v2vnet' is already registered"):
+        register_collaboration(V2VNetConfig, Who2com)
+
+    class Impostor(CollaborationConfig):
+        method: Literal["v2vnet"] = "v2vnet"
+
+    with pytest.raises(ValueError, match="'v2vnet' is already registered"):
+        register_method(Impostor)
+    assert METHODS["v2vnet"] is V2VNetConfig
 
 
 def test_two_steps_of_rsdfm_train_on_a_baseline_config_and_its_eval(tmp_path: Path, run_rsdfm) -> None:
@@ -314,14 +330,14 @@ def test_two_steps_of_rsdfm_train_on_a_baseline_config_and_its_eval(tmp_path: Pa
     simulate = "simulate --scenes 2 --frames 2 --seed 3 --image-size 176x99 --val-fraction 0.5 --quiet"
     assert run_rsdfm(*simulate.split(), "--out", data).returncode == 0  # one train scene: 2 keyframes
     config = tmp_path / "v2vnet.yaml"
-    config.write_text("base: tiny\nmodel: {collaboration: v2vnet, v2vnet: {rounds: 2}}\n")
+    config.write_text("base: tiny\nmodel: {collaboration: {method: v2vnet, rounds: 2}}\n")
     out = tmp_path / "run"
     result = run_rsdfm("train", "--config", config, "--data", data, "--out", out)
     assert result.returncode == 0, result.stderr.decode()
     steps = [row.split(",")[2] for row in (out / "log.csv").read_text().splitlines()[1:]]
     assert "2" in steps and "3" not in steps
     model, saved, checkpoint = model_from_checkpoint(out / "checkpoints" / "last.pt")
-    assert saved.model.collaboration == "v2vnet" and checkpoint["step"] == 2
+    assert saved.model.collaboration.method == "v2vnet" and checkpoint["step"] == 2
     assert any(name.startswith("collaboration.update.") for name in model.state_dict())
     report = tmp_path / "eval.json"
     last = out / "checkpoints" / "last.pt"
@@ -333,11 +349,12 @@ def test_two_steps_of_rsdfm_train_on_a_baseline_config_and_its_eval(tmp_path: Pa
 
 
 def test_the_shipped_checkpoint_gives_what_its_saved_modules_composed_by_hand_give() -> None:
-    """RS-DFM's exchange as it was before the seam, from the checkpoint's own HLFDC, upsampler and fusion
-    weights (saved under their old names), against the model the checkpoint rebuilds now."""
+    """RS-DFM's exchange composed by hand from the checkpoint's own HLFDC, upsampler and fusion weights,
+    against the model the checkpoint rebuilds."""
     saved = torch.load(SHIPPED, map_location="cpu", weights_only=True)
     config = config_from_dict(saved["config"])
-    assert config.model.collaboration == "rsdfm" and config.model.hlfdc.ego_candidate == "bev"
+    settings = config.model.collaboration
+    assert isinstance(settings, RsdfmConfig) and settings.hlfdc.ego_candidate == "bev"
     model, _, _ = model_from_checkpoint(SHIPPED)
     model.eval()
     weights = {name: value.float() for name, value in saved["model"].items()}
@@ -348,10 +365,10 @@ def test_the_shipped_checkpoint_gives_what_its_saved_modules_composed_by_hand_gi
         )
         return module.eval()
 
-    channels, window = config.model.channels, config.model.hlfdc.window
-    hlfdc = loaded(HlfdcEncoder(channels, config.model.hlfdc), "hlfdc.")
-    upsampler = loaded(LowFrequencyUpsampler(channels // 2, window), "upsampler.")
-    fusion = loaded(PixelWeightedFusion(channels), "fusion.")
+    channels, window = config.model.channels, settings.hlfdc.window
+    hlfdc = loaded(HlfdcEncoder(channels, settings.hlfdc), "collaboration.hlfdc.")
+    upsampler = loaded(LowFrequencyUpsampler(channels // 2, window), "collaboration.upsampler.")
+    fusion = loaded(PixelWeightedFusion(channels), "collaboration.fusion.")
     inputs, altitude = frame(config)
     images, intrinsics, cam_to_world, ground_pose = inputs
     with torch.no_grad():

@@ -9,10 +9,8 @@ against messages encoded here.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import json
-import os
 import shutil
 import threading
 from collections.abc import Callable
@@ -25,7 +23,7 @@ import yaml
 
 from rsdfm import codec
 from rsdfm.benchmark import cells
-from rsdfm.benchmark.cells import identity_key, make_cell
+from rsdfm.benchmark.cells import make_cell
 from rsdfm.benchmark.runner import PARTS, mean_metrics, merge, summary_of
 from rsdfm.benchmark.suite import load_suite
 from rsdfm.config import config_from_dict, load_config
@@ -45,9 +43,9 @@ SUITE = {
         "rsdfm": {"withheld": "no_collab_withheld"},
         "no_collab": {"set": {"train.collaborative": False}, "mode": "no_collab"},
         "late": {"set": {"train.collaborative": False}, "collaboration": "late"},
-        "v2vnet": {"set": {"model.collaboration": "v2vnet"}},
+        "v2vnet": {"set": {"model.collaboration.method": "v2vnet"}},
     },
-    "ablation": {"gbg+hlfdc": {}, "gbg": {"model.hlfdc.enabled": False}},
+    "ablation": {"gbg+hlfdc": {}, "gbg": {"model.collaboration.hlfdc.enabled": False}},
     "windows": [1, 3],
     "wire": [{"quant": "f32"}, {"quant": "int8", "zstd_level": 3}],
     "sweeps": {"rsdfm": {"model.head.score_threshold": [0.05, 0.5]}},
@@ -102,7 +100,7 @@ def test_the_document_has_every_part_shaped_like_eval(benchmarked: tuple[Path, d
 def test_bytes_per_message_are_the_encoded_messages(benchmarked: tuple[Path, dict[str, Any]]) -> None:
     _, document = benchmarked
     tiny = load_config("tiny-tasks")
-    grid, channels, window = tiny.grid.long_grid, tiny.model.channels, tiny.model.hlfdc.window
+    grid, channels, window = tiny.grid.long_grid, tiny.model.channels, tiny.model.collaboration.hlfdc.window
     rows, cols = grid.shape
     half = channels // 2
     hlfdc = f32_message_bytes(
@@ -183,109 +181,6 @@ def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]
     v2vnet_row = next(line for line in text.splitlines() if line.startswith("| v2vnet |"))
     assert f"{document['methods']['v2vnet']['bytes_per_message']:,.0f}" in v2vnet_row
     assert (out / "bandwidth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def saved_cell(out: Path, key: str, moved: Path, identity: dict[str, Any]) -> Path:
-    """A copy of cell ``key`` of ``out`` under ``moved`` as an older rsdfm saved it: with ``identity``,
-    under the key that gave it."""
-    older = moved / identity_key(identity)
-    shutil.copytree(out / "cells" / key, older)
-    (older / "cell.json").write_text(json.dumps(identity))
-    return older
-
-
-def read_back_untrained(
-    cell_config: dict[str, Any], out: Path, monkeypatch: pytest.MonkeyPatch
-) -> dict[str, dict[str, Any]] | None:
-    """``run_cell`` of the cell with this config into ``out``, which must neither train nor evaluate."""
-
-    def no_training(*args: Any, **kwargs: Any) -> None:
-        raise AssertionError("the old cell was trained again")
-
-    monkeypatch.setattr(cells, "_train", no_training)
-    monkeypatch.setattr(cells, "_evaluate", no_training)
-    return cells.run_cell(cells.Cell(config_from_dict(cell_config)), FIXTURE, out, SUITE["eval_max_batches"])
-
-
-def test_a_cell_saved_before_a_config_key_existed_is_moved_to_its_new_key_not_retrained(
-    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    out, document = benchmarked
-    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
-    identity = json.loads((out / "cells" / key / "cell.json").read_text())
-    assert identity_key(identity) == key
-    # The same cell as an rsdfm without `train.precision` wrote it (its threads in its identity).
-    older = json.loads(json.dumps(identity))
-    del older["config"]["train"]["precision"]
-    older["config"]["train"]["num_threads"] = 1
-    moved = tmp_path / "cells"
-    saved_cell(out, key, moved, older)
-    results = read_back_untrained(identity["config"], tmp_path, monkeypatch)
-    assert results["f32"] == json.loads((out / "cells" / key / EVALUATIONS / "eval-f32.json").read_text())
-    assert [path.name for path in moved.iterdir()] == [key]
-    assert json.loads((moved / key / "cell.json").read_text()) == identity
-
-
-@pytest.mark.parametrize("old_bound", [SUITE["eval_max_batches"], 5])
-def test_a_cell_keyed_before_the_tables_digest_and_the_evaluation_folders_is_moved_not_retrained(
-    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, old_bound: int
-) -> None:
-    """Before, a cell's identity held its evaluation bound and named its dataset by folder and split
-    file only, and its evaluations lay beside its checkpoints."""
-    out, document = benchmarked
-    key = document["methods"]["rsdfm"]["runs"][0]["cell"]  # evaluated with every wire and sweep value
-    identity = json.loads((out / "cells" / key / "cell.json").read_text())
-    splits = hashlib.sha256((FIXTURE / "splits.json").read_bytes()).hexdigest()
-    older = {
-        "config": identity["config"],
-        "data": {"name": FIXTURE.name, "splits_sha256": splits},
-        "eval": {"split": "val", "max_batches": old_bound},
-    }
-    moved = tmp_path / "cells"
-    old_cell = saved_cell(out, key, moved, older)
-    evaluations = sorted(path.name for path in (old_cell / EVALUATIONS).iterdir())
-    assert len(evaluations) > 3
-    # The old layout, but for one evaluation already in its folder: a move interrupted half-way.
-    (old_cell / EVALUATIONS).rename(old_cell / f"val-{old_bound}")
-    for name in evaluations[1:]:
-        (old_cell / f"val-{old_bound}" / name).rename(old_cell / name)
-    adopted = cells.adopt_upgraded_cell(moved, identity, FIXTURE, SUITE["eval_max_batches"])
-    assert adopted == moved / key and [path.name for path in moved.iterdir()] == [key]
-    assert sorted(path.name for path in (adopted / f"val-{old_bound}").iterdir()) == evaluations
-    assert not list(adopted.glob("eval-*.json"))
-    assert json.loads((adopted / "cell.json").read_text()) == identity
-    assert json.loads((adopted / "upgraded-from.json").read_text()) == older
-    if old_bound == SUITE["eval_max_batches"]:
-        results = read_back_untrained(identity["config"], tmp_path, monkeypatch)
-        assert results == {"f32": json.loads((adopted / EVALUATIONS / "eval-f32.json").read_text())}
-
-
-def test_a_cell_keyed_before_the_tables_digest_is_not_taken_for_another_dataset(
-    benchmarked: tuple[Path, dict[str, Any]], tmp_path: Path
-) -> None:
-    """Its split file differs, or a table was written after the cell: a dataset simulated again into
-    the same folder (scene names alone do not tell). Nor is a cell another process holds moved."""
-    out, document = benchmarked
-    key = document["methods"]["v2vnet"]["runs"][0]["cell"]
-    identity = json.loads((out / "cells" / key / "cell.json").read_text())
-    data = tmp_path / FIXTURE.name
-    shutil.copytree(FIXTURE / "v1.0-trainval", data / "v1.0-trainval")
-    shutil.copy(FIXTURE / "splits.json", data / "splits.json")
-    splits = hashlib.sha256((data / "splits.json").read_bytes()).hexdigest()
-    older = {"config": identity["config"], "data": {"name": data.name, "splits_sha256": splits}}
-    identity = {**identity, "data": cells.data_identity(data)}
-    for name, saved_data in (("other-splits", {**older["data"], "splits_sha256": "0" * 64}), ("newer", None)):
-        cells_dir = tmp_path / name / "cells"
-        old_cell = saved_cell(out, key, cells_dir, {**older, "data": saved_data or older["data"]})
-        if saved_data is None:
-            os.utime(old_cell / "cell.json", (1.0, 1.0))  # saved before the tables were written
-        assert cells.adopt_upgraded_cell(cells_dir, identity, data, SUITE["eval_max_batches"]) is None
-    # The same cell saved after the tables is taken, unless another process holds it.
-    old_cell = saved_cell(out, key, tmp_path / "taken" / "cells", older)
-    with exclusive(old_cell / ".lock"):
-        assert cells.adopt_upgraded_cell(old_cell.parent, identity, data, SUITE["eval_max_batches"]) is None
-    taken = cells.adopt_upgraded_cell(old_cell.parent, identity, data, SUITE["eval_max_batches"])
-    assert taken == old_cell.parent / identity_key(identity)
 
 
 def test_a_dataset_rewritten_at_the_same_path_is_another_cell(suite_file: Path, tmp_path: Path) -> None:
@@ -393,7 +288,7 @@ def test_a_cell_that_fails_keeps_the_rows_finished_before_it(
     run_alone = runner.run_cell
 
     def failing_v2vnet(cell: cells.Cell, *args: Any, **kwargs: Any) -> Any:
-        if cell.config.model.collaboration == "v2vnet":
+        if cell.config.model.collaboration.method == "v2vnet":
             raise InputError("checkpoint.pt: truncated")
         return run_alone(cell, *args, **kwargs)
 
@@ -479,7 +374,7 @@ def test_a_cell_key_follows_its_config_and_seed(suite_file: Path) -> None:
     base = make_cell(suite, {}, 0).key(FIXTURE)
     assert make_cell(suite, {}, 0).key(FIXTURE) == base
     assert make_cell(suite, {}, 1).key(FIXTURE) != base
-    assert make_cell(suite, {"model.hlfdc.window": 1}, 0).key(FIXTURE) != base
+    assert make_cell(suite, {"model.collaboration.hlfdc.window": 1}, 0).key(FIXTURE) != base
     # How many threads train it decides its speed, not its result.
     assert make_cell(suite, {}, 0, threads=2).key(FIXTURE) == base
     assert make_cell(suite, {"train.num_threads": 3}, 0).key(FIXTURE) == base
@@ -579,7 +474,7 @@ def test_a_bad_setting_anywhere_in_the_suite_stops_it_before_any_training(
 
     monkeypatch.setattr(cells, "_train", no_training)
     for part, bad in (
-        ("ablation", {"ablation": {"gbg": {"model.hlfdc.enabld": False}}}),
+        ("ablation", {"ablation": {"gbg": {"model.collaboration.hlfdc.enabld": False}}}),
         ("sweep", {"sweeps": {"rsdfm": {"model.head.score_threshhold": [0.1]}}}),
     ):
         (tmp_path / "suite.yaml").write_text(yaml.safe_dump({**SUITE, **bad}))

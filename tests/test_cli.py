@@ -44,8 +44,8 @@ def test_eval_json_to_stdout_carries_the_json_alone(run_rsdfm) -> None:
 
 def test_config_overrides_reach_the_run_and_bad_ones_are_usage_errors(run_rsdfm, tmp_path: Path) -> None:
     common = ("train", "--config", "tiny", "--data", FIXTURE, "--out", tmp_path / "run")
-    result = run_rsdfm(*common, "--set", "model.hlfdc.windw=8")
-    assert result.returncode == 2 and b"model.hlfdc.windw" in result.stderr
+    result = run_rsdfm(*common, "--set", "model.collaboration.hlfdc.windw=8")
+    assert result.returncode == 2 and b"model.collaboration.hlfdc.windw" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     result = run_rsdfm(*common, "--set", "train.lr=fast")
     assert result.returncode == 2 and b"train.lr" in result.stderr

@@ -18,7 +18,7 @@ from test_baselines import frame
 @pytest.fixture(scope="module")
 def early() -> tuple:
     register_baselines()
-    config = load_config("tiny", ("model.collaboration=early",))
+    config = load_config("tiny", ("model.collaboration.method=early",))
     torch.manual_seed(0)
     return build_model(config).eval(), config
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 import hashlib
 import pickle
 import random
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from rsdfm.config import load_config
+from rsdfm.config import SCHEMA_VERSION, load_config
 from rsdfm.errors import InputError
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import (
@@ -42,11 +43,10 @@ def test_the_shipped_checkpoint_is_weights_and_plain_data() -> None:
     model, config, _ = model_from_checkpoint(SHIPPED)
     assert config.name == "cpu"
     loaded = model.state_dict()
+    assert list(loaded) == list(checkpoint["model"])  # the model's own names, in its order
     for name, tensor in checkpoint["model"].items():  # stored as fp16, rebuilt as f32 with the same values
-        # Saved before RS-DFM's HLFDC, upsampler and fusion moved into the model's collaboration module.
-        moved = name.split(".")[0] in ("hlfdc", "upsampler", "fusion")
-        assert torch.equal(loaded[f"collaboration.{name}" if moved else name], tensor.float()), name
-    assert len(loaded) == len(checkpoint["model"])
+        assert tensor.dtype in (torch.float16, torch.int64), name
+        assert torch.equal(loaded[name], tensor.float() if tensor.is_floating_point() else tensor), name
 
 
 def test_save_then_load_gives_back_the_config_weights_and_state(tmp_path: Path) -> None:
@@ -76,17 +76,44 @@ def test_a_checkpoint_holding_pickled_code_is_refused_without_running_it(tmp_pat
     assert marker.exists()
 
 
-def test_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "content", [b"", b"ab", b"hello", b'{"splits": []}', bytes(range(256)) * 20], ids=len
+)
+def test_a_file_that_is_not_a_checkpoint_says_what_it_is_not(tmp_path: Path, content: bytes) -> None:
     path = tmp_path / "not-a-checkpoint.pt"
-    path.write_bytes(b"hello")
-    with pytest.raises(InputError, match="cannot be read") as caught:
+    path.write_bytes(content)
+    with pytest.raises(InputError) as caught:
         load_checkpoint(path)
-    assert "\n" not in str(caught.value)
+    assert (
+        str(caught.value) == f"{path} is not a checkpoint: not a torch.save archive (a zip with a data.pkl)"
+    )
+
+
+def test_a_zip_or_torch_file_that_is_not_an_rsdfm_checkpoint_says_so(tmp_path: Path) -> None:
+    path = tmp_path / "archive.pt"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("notes.txt", "a zip, not torch.save's")
+    with pytest.raises(InputError, match=r"not a torch\.save archive"):
+        load_checkpoint(path)
     torch.save({"weights": torch.zeros(1)}, path)
-    with pytest.raises(InputError, match="not an rsdfm checkpoint"):
+    with pytest.raises(
+        InputError, match="is not an rsdfm checkpoint: a torch archive without config and model"
+    ):
         load_checkpoint(path)
     with pytest.raises(InputError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_a_checkpoint_of_a_newer_schema_is_a_clear_input_error(tmp_path: Path) -> None:
+    config = load_config("tiny").to_dict()
+    path = tmp_path / "future.pt"
+    torch.save({"config": {**config, "schema_version": SCHEMA_VERSION + 1}, "model": {}}, path)
+    with pytest.raises(InputError) as caught:
+        load_checkpoint(path)
+    assert str(caught.value) == (
+        f"checkpoint {path}: the saved config is of schema {SCHEMA_VERSION + 1}, newer than the schema "
+        f"{SCHEMA_VERSION} this rsdfm reads: read it with a newer rsdfm"
+    )
 
 
 def test_rng_state_survives_a_weights_only_round_trip_and_restores_every_generator(tmp_path: Path) -> None:

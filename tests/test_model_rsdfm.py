@@ -15,8 +15,8 @@ from rsdfm.models.exchange import CrateExchange, receive
 
 VARIANTS = {
     "tiny": (),
-    "tiny-no-hlfdc": ("model.hlfdc.enabled=false",),
-    "tiny-ego-col": ("model.hlfdc.ego_candidate=col",),
+    "tiny-no-hlfdc": ("model.collaboration.hlfdc.enabled=false",),
+    "tiny-ego-col": ("model.collaboration.hlfdc.ego_candidate=col",),
 }
 
 
@@ -47,10 +47,16 @@ def test_shapes_and_what_went_over_the_wire(setup: tuple) -> None:
     with torch.no_grad():
         heads = model(*inputs, modes=("no_collab", "rsdfm"), exchange=exchange)
     uavs = inputs[0].shape[1]
-    channels, (rows, cols), window = config.model.channels, model.grid.shape, config.model.hlfdc.window
+    channels, (rows, cols), window = (
+        config.model.channels,
+        model.grid.shape,
+        config.model.collaboration.hlfdc.window,
+    )
     # HLFDC: high [C/2, Y, X] + low [C/2, Y/M, X/M]; without it the full [C, Y, X].
     floats = channels // 2 * (rows * cols + rows // window * cols // window)
-    assert exchange.floats_per_message == (floats if config.model.hlfdc.enabled else channels * rows * cols)
+    assert exchange.floats_per_message == (
+        floats if config.model.collaboration.hlfdc.enabled else channels * rows * cols
+    )
     assert len(exchange.message_bytes) == uavs
     # The wire carries the sent floats as f32 plus a small header and tensor table.
     payload = 4 * exchange.floats_per_message
@@ -160,7 +166,7 @@ def test_int8_on_the_wire_changes_values_but_keeps_shapes(setup: tuple) -> None:
 
 
 def test_an_ego_fusing_its_own_f_col_uses_its_decoupled_maps_alone_without_peers() -> None:
-    config = load_config("tiny", ("model.hlfdc.ego_candidate=col",))
+    config = load_config("tiny", ("model.collaboration.hlfdc.ego_candidate=col",))
     torch.manual_seed(0)
     model = build_model(config).eval()
     bev = torch.randn(1, config.model.channels, *model.grid.shape)

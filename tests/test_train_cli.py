@@ -58,7 +58,7 @@ def test_train_writes_a_self_contained_checkpoint_and_eval_reports_both_methods(
     rows = (out / "log.csv").read_text().splitlines()
     assert rows[0].startswith("time,epoch,step,lr,loss") and len(rows) >= 3
     model, config, _ = model_from_checkpoint(out / "checkpoints" / "last.pt")
-    assert config.model.hlfdc.window == 3 and config.train.epochs == 2
+    assert config.model.collaboration.hlfdc.window == 3 and config.train.epochs == 2
     for name, tensor in model.state_dict().items():
         torch.testing.assert_close(tensor, weights(out / "checkpoints" / "last.pt")[name])
     best = torch.load(out / "checkpoints" / "best.pt", weights_only=True)  # its eval JSON is plain data

@@ -1,21 +1,35 @@
 """Run configs: every shipped YAML loads, inherits, round-trips through a checkpoint dict, takes overrides,
-rejects typos and bad values with one line naming the key, and the shipped checkpoint's config still reads."""
+rejects typos and bad values with one line naming the key; the collaboration section is its method's; a
+saved config of another schema is refused, and the shipped checkpoint still scores what it scored."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 import yaml
 
-from rsdfm.config import CONFIG_DIR, config_from_dict, load_config
+from rsdfm.baselines import V2VNetConfig, register_baselines
+from rsdfm.config import (
+    CONFIG_DIR,
+    METHODS,
+    SCHEMA_VERSION,
+    HlfdcConfig,
+    RsdfmConfig,
+    RunConfig,
+    config_from_dict,
+    load_config,
+)
 from rsdfm.errors import UsageError
 
 SHIPPED = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_CHECKPOINT = REPO / "fixtures" / "checkpoints" / "rsdfm-cpu.pt"
-SCHEMA_1_CONFIG = REPO / "fixtures" / "checkpoints" / "cpu-schema-1-config.json"
+
+
+@pytest.fixture(autouse=True)
+def _baselines() -> None:
+    register_baselines()  # the shipped configs name them
 
 
 def write(directory: Path, text: str, name: str = "run") -> str:
@@ -41,7 +55,8 @@ def test_paper_config_is_the_papers_setting() -> None:
     assert (config.grid.half_extent, config.grid.resolution, config.grid.z_max) == (75.0, 0.75, 10.0)
     assert config.grid.long_grid.shape == (200, 200) and config.grid.short_grid.shape == (100, 100)
     assert (model.gbg.depth_bins, model.gbg.num_bins) == ("relative", 100)
-    assert (model.hlfdc.window, model.channels, model.tasks) == (4, 64, ("det", "seg", "pred"))
+    assert model.collaboration == RsdfmConfig(hlfdc={"enabled": True, "window": 4, "num_heads": 4})
+    assert (model.channels, model.tasks) == (64, ("det", "seg", "pred"))
     # PowerBEV's horizons: 2 past keyframes + the present (1 s at 2 Hz), 4 future ones (2 s); vehicles.
     assert (config.data.past_frames, config.data.future_frames) == (2, 4)
     assert config.data.segmentation_classes == ("vehicle",)
@@ -62,12 +77,19 @@ def test_cpu_config_is_the_multi_task_model_on_two_threads() -> None:
     )
 
 
+def hlfdc(config: RunConfig) -> HlfdcConfig:
+    settings = config.model.collaboration
+    assert isinstance(settings, RsdfmConfig)
+    return settings.hlfdc
+
+
 def test_a_config_inherits_from_its_base_and_overrides_only_what_it_names() -> None:
     cpu, no_hlfdc, lss = load_config("cpu"), load_config("cpu-no-hlfdc"), load_config("cpu-lss-no-hlfdc")
-    assert cpu.model.hlfdc.window == 4  # from paper
+    assert hlfdc(cpu).window == 4  # from paper
     assert cpu.model.channels == 32 and cpu.grid.resolution == 1.5 and cpu.grid.half_extent == 75.0
-    assert not no_hlfdc.model.hlfdc.enabled and no_hlfdc.model.encoder == cpu.model.encoder
-    assert lss.model.gbg.depth_bins == "absolute" and not lss.model.hlfdc.enabled
+    assert not hlfdc(no_hlfdc).enabled and no_hlfdc.model.encoder == cpu.model.encoder
+    assert hlfdc(no_hlfdc).window == 4  # merged into the base's section, not replacing it
+    assert lss.model.gbg.depth_bins == "absolute" and not hlfdc(lss).enabled
 
 
 def test_a_base_beside_the_file_wins_over_a_shipped_one(tmp_path: Path) -> None:
@@ -87,17 +109,17 @@ def test_overrides_set_nested_keys_lists_and_sections() -> None:
         "cpu",
         overrides=(
             "train.lr=1e-3",
-            "model.hlfdc.window=5",
+            "model.collaboration.hlfdc.window=5",
             "model.encoder.depths=[1, 1, 2]",
             "model.tasks=[det, seg]",
             "data={past_frames: 1}",
             "data.cameras=[UAV_1, UAV_2]",
-            "model.hlfdc.enabled=false",
+            "model.collaboration.hlfdc.enabled=false",
             "name=other",
         ),
     )
     assert config.train.lr == 1e-3 and isinstance(config.train.lr, float)
-    assert config.model.hlfdc.window == 5 and not config.model.hlfdc.enabled
+    assert hlfdc(config).window == 5 and not hlfdc(config).enabled
     assert config.model.encoder.depths == (1, 1, 2) and config.model.encoder.num_heads == (2, 4, 8)
     assert config.model.tasks == ("det", "seg")
     # A mapping value merges into the section, like a file over its base.
@@ -111,7 +133,8 @@ def test_overrides_set_nested_keys_lists_and_sections() -> None:
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("model.hlfdc.windw=8", "unknown config key model.hlfdc.windw"),
+        ("model.collaboration.hlfdc.windw=8", "unknown config key model.collaboration.hlfdc.windw"),
+        ("model.hlfdc.window=8", "unknown config key model.hlfdc"),  # the layout of schema 2
         ("data.past_frame=1", "unknown config key data.past_frame"),
         ("grid.x=1", "unknown config key grid.x"),
         ("seeds=1", "unknown config key seeds"),
@@ -119,7 +142,7 @@ def test_overrides_set_nested_keys_lists_and_sections() -> None:
         ("model.channels.x=1", "config key model.channels: .*valid integer"),
         ("model.encoder.depths=[2, two]", r"config key model\.encoder\.depths\[1\]"),
         ("model.tasks=[det, track]", r"config key model\.tasks\[1\]: .*'det', 'seg' or 'pred'"),
-        ("model.hlfdc.enabled=maybe", "config key model.hlfdc.enabled"),
+        ("model.collaboration.hlfdc.enabled=maybe", "config key model.collaboration.hlfdc.enabled"),
         ("train.epochs", "must be KEY=VALUE"),
         ("=3", "must be KEY=VALUE"),
         ("train..lr=1", "must be KEY=VALUE"),
@@ -146,12 +169,18 @@ def test_bad_overrides_are_one_line_usage_errors(override: str, message: str) ->
         ("base: cpu\nextra: 1\n", "unknown config key extra"),
         ("base: cpu\nmodel: {gbg: {depth_bins: metric}}\n", "model.gbg.depth_bins: .*'metric'"),
         (
-            "base: cpu\nmodel: {hlfdc: {window: 101}}\n",
-            "window=101 is larger than the BEV",
+            "base: cpu\nmodel: {collaboration: {hlfdc: {window: 101}}}\n",
+            "^config: model.collaboration.hlfdc.window=101 is larger than the BEV",
         ),
-        ("base: cpu\nmodel: {hlfdc: {window: 0}}\n", "model.hlfdc.window: .*greater than or equal to 1"),
+        (
+            "base: cpu\nmodel: {collaboration: {hlfdc: {window: 0}}}\n",
+            "model.collaboration.hlfdc.window: .*greater than or equal to 1",
+        ),
         ("base: cpu\nmodel: {channels: 31}\n", "model.channels: must be even"),
-        ("base: cpu\nmodel: {hlfdc: {num_heads: 3}}\n", "hlfdc.num_heads=3 must divide channels / 2 = 16"),
+        (
+            "base: cpu\nmodel: {collaboration: {hlfdc: {num_heads: 3}}}\n",
+            "model.collaboration.hlfdc.num_heads=3 must divide channels / 2 = 16",
+        ),
         ("base: cpu\nmodel: {tasks: [seg]}\n", "model.tasks: must include det"),
         ("base: cpu\nmodel: {tasks: [det, det]}\n", "model.tasks: names a task twice"),
         ("base: cpu\nmodel: {tasks: [det, seg, pred]}\ndata: {future_frames: 0}\n", "pred.*future_frames"),
@@ -207,33 +236,79 @@ def test_configs_are_frozen_and_replace_validates() -> None:
         config.train.replace(batch_size=0)
 
 
-def test_a_saved_config_of_schema_1_reads_as_the_same_run() -> None:
-    """The detection-only checkpoint shipped until 2026-12-16 was saved with schema 1 (grid in model.bev,
-    model.classes, thresholds fixed in code; its config is kept in fixtures/checkpoints); it must read as
-    the cpu run that trained it, decoding at the thresholds it was evaluated with (0.05; boxes from 0.3)."""
-    saved = json.loads(SCHEMA_1_CONFIG.read_text())
-    assert "schema_version" not in saved and "bev" in saved["model"]  # the old form, unconverted
-    config = config_from_dict(saved)
-    cpu = load_config("cpu")
-    assert config.name == "cpu" and config.seed == 0
-    assert (config.grid, config.model.encoder) == (cpu.grid, cpu.model.encoder)
-    assert config.grid.long_grid.shape == (100, 100) and config.grid.short_half_extent == 37.5
-    assert (config.model.head.score_threshold, config.model.head.display_score_threshold) == (0.05, 0.3)
-    # The cpu model of its day: detection only, trained for 60 min on one thread.
-    assert config.model.tasks == ("det",)
-    for section in ("channels", "gbg", "hlfdc", "head"):
-        assert getattr(config.model, section) == getattr(cpu.model, section), section
-    assert (config.train.time_budget_minutes, config.train.num_threads) == (60, 1)
-    assert config.train.replace(time_budget_minutes=100, num_threads=2) == cpu.train
-    assert (config.data.past_frames, config.data.future_frames) == (0, 0)
-    assert config_from_dict(config.to_dict()) == config  # and it saves in the current form
-
-
-def test_a_saved_config_of_schema_1_with_other_classes_is_rejected() -> None:
-    saved = json.loads(SCHEMA_1_CONFIG.read_text())
-    saved["model"]["classes"] = ["vehicle"]
-    with pytest.raises(UsageError, match=r"model\.classes"):
+@pytest.mark.parametrize(("version", "message"), [(2, "older"), (None, "schema 1, older"), (4, "newer")])
+def test_a_saved_config_of_another_schema_is_refused_saying_which(version: int | None, message: str) -> None:
+    saved = load_config("tiny").to_dict()
+    if version is None:
+        del saved["schema_version"]  # schema 1 had no version
+    else:
+        saved["schema_version"] = version
+    with pytest.raises(UsageError, match=f"{message} than the schema {SCHEMA_VERSION} this rsdfm reads"):
         config_from_dict(saved)
+
+
+def test_a_method_names_its_section_and_switching_method_drops_the_others_settings() -> None:
+    tiny = load_config("tiny")  # RS-DFM's own, its HLFDC at window 3
+    v2vnet = load_config("tiny", ("model.collaboration.method=v2vnet",))
+    assert v2vnet.model.collaboration == V2VNetConfig(rounds=2)
+    saved = v2vnet.to_dict()["model"]
+    assert saved["collaboration"] == {"method": "v2vnet", "rounds": 2}  # no other method's section
+    assert not set(saved) & set(METHODS) and "hlfdc" not in saved
+    assert config_from_dict(v2vnet.to_dict()) == v2vnet
+    three = load_config("tiny", ("model.collaboration={method: v2vnet, rounds: 3}",))
+    assert three.model.collaboration == V2VNetConfig(rounds=3)
+    # A section naming the same method merges into the base's: the window of tiny stays.
+    col = load_config("tiny", ("model.collaboration={method: rsdfm, hlfdc: {ego_candidate: col}}",))
+    assert (hlfdc(col).window, hlfdc(col).ego_candidate) == (hlfdc(tiny).window, "col")
+    assert hlfdc(tiny).window == 3
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            ("model.collaboration.method=v2vnet", "model.collaboration.roundz=3"),
+            "^config key model.collaboration: roundz is not a setting of method v2vnet "
+            r"\(its settings: rounds\)$",
+        ),
+        (  # another method's settings under this one
+            ("model.collaboration.method=v2vnet", "model.collaboration.hlfdc.window=3"),
+            "hlfdc is not a setting of method v2vnet",
+        ),
+        (
+            ("model.collaboration.method=early", "model.collaboration.rounds=2"),
+            r"rounds is not a setting of method early \(its settings: none\)",
+        ),
+        (
+            ("model.collaboration.method=v2vnet", "model.collaboration.rounds=0"),
+            "model.collaboration.rounds: ",
+        ),
+        (("model.v2vnet.rounds=2",), "unknown config key model.v2vnet"),
+        (("model.collaboration.method=v2vnt",), "no collaboration method 'v2vnt' .*v2vnet"),
+        (("model.collaboration=v2vnet",), "model.collaboration: must be a mapping that names its method"),
+        (
+            ("model.collaboration.method=v2xvit", "model.collaboration.num_heads=3"),
+            "model.collaboration.num_heads=3 must divide channels = 16",
+        ),
+        (
+            ("model.collaboration.method=where2comm", "model.collaboration.kernel=4"),
+            "model.collaboration.kernel: must be odd",
+        ),
+    ],
+)
+def test_a_bad_collaboration_section_is_one_line_naming_the_key(
+    overrides: tuple[str, ...], message: str
+) -> None:
+    with pytest.raises(UsageError, match=message) as caught:
+        load_config("tiny", overrides)
+    assert "\n" not in str(caught.value)
+
+
+def test_a_method_this_process_has_not_registered_says_how_to(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delitem(METHODS, "v2xvit")
+    with pytest.raises(UsageError, match=r"'v2xvit'.*register_baselines"):
+        load_config("cpu-v2xvit")
+    assert load_config("cpu-v2vnet").model.collaboration == V2VNetConfig(rounds=2)
 
 
 def test_the_shipped_checkpoint_still_scores_what_it_scored_on_the_tiny_val_split() -> None:

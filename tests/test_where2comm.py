@@ -33,7 +33,9 @@ def registered() -> None:
 
 
 def tiny(threshold: float) -> RunConfig:
-    return load_config("tiny", ("model.collaboration=where2comm", f"model.where2comm.threshold={threshold}"))
+    return load_config(
+        "tiny", ("model.collaboration.method=where2comm", f"model.collaboration.threshold={threshold}")
+    )
 
 
 def rig_of(config: RunConfig) -> dict[str, torch.Tensor]:
@@ -228,6 +230,6 @@ def test_one_step_of_rsdfm_train_on_the_where2comm_config(tmp_path: Path, run_rs
     result = run_rsdfm("train", "--config", config, "--data", FIXTURE, "--out", out)
     assert result.returncode == 0, result.stderr.decode()
     model, saved, checkpoint = model_from_checkpoint(out / "checkpoints" / "last.pt")
-    assert saved.model.collaboration == "where2comm" and checkpoint["step"] == 1
-    assert saved.model.where2comm.threshold == 0.01
+    assert saved.model.collaboration.method == "where2comm" and checkpoint["step"] == 1
+    assert saved.model.collaboration.threshold == 0.01
     assert not any(name.startswith("collaboration.") for name in model.state_dict())  # no weights of its own

@@ -58,16 +58,30 @@ def add_threads(parser: argparse.ArgumentParser, help: str) -> None:
     parser.add_argument("--threads", type=positive_int, metavar="N", help=help)
 
 
-def add_config(parser: argparse.ArgumentParser, help: str, default: str | None = None) -> None:
-    """``--config NAME|PATH`` (required unless a default is given) and repeatable ``--set KEY=VALUE``."""
-    parser.add_argument("--config", default=default, required=default is None, metavar="NAME|PATH", help=help)
+#: The run config of ``rsdfm train`` and ``rsdfm bench step`` without ``--config``: the shipped checkpoint's.
+DEFAULT_RUN_CONFIG = "cpu"
+
+
+def add_config(parser: argparse.ArgumentParser, help: str, default: str) -> None:
+    """``--config NAME|PATH`` (``default`` if not given) and repeatable ``--set KEY=VALUE``."""
+    parser.add_argument("--config", default=default, metavar="NAME|PATH", help=help)
     parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config key, e.g. --set train.lr=1e-3 --set model.hlfdc.window=8 (YAML values)",
+        help="override a config key, e.g. --set train.lr=1e-3 (values read as YAML)",
+    )
+
+
+def add_run_config(parser: argparse.ArgumentParser) -> None:
+    """:func:`add_config` for a run config (:data:`DEFAULT_RUN_CONFIG` if not given)."""
+    add_config(
+        parser,
+        "run config: a name in rsdfm/configs (paper, cpu, tiny, ...) or a YAML path "
+        f"(default {DEFAULT_RUN_CONFIG})",
+        default=DEFAULT_RUN_CONFIG,
     )
 
 

@@ -9,10 +9,14 @@ A config file may name another with ``base: NAME`` and override only what differ
 key by key. Names resolve beside the file first, then to ``python/rsdfm/configs/NAME.yaml``; anything
 with a suffix is read as a path. Command-line overrides (``train.lr=1e-3``) apply on top:
 
-    load_config("cpu", overrides=("train.lr=1e-3", "model.hlfdc.window=8"))
+    load_config("cpu", overrides=("train.lr=1e-3", "model.collaboration.hlfdc.window=8"))
 
-A checkpoint keeps :meth:`RunConfig.to_dict`; :func:`config_from_dict` reads it back, including the
-saved form of earlier schema versions.
+``model.collaboration`` is one method's section, tagged by its ``method`` (:class:`CollaborationConfig`):
+RS-DFM's own (:class:`RsdfmConfig`, built in) or a baseline's, declared beside its module in
+:mod:`rsdfm.baselines` and known once registered (:data:`METHODS`, the one list of method names).
+
+A checkpoint keeps :meth:`RunConfig.to_dict`; :func:`config_from_dict` reads it back (of this
+:data:`SCHEMA_VERSION` only).
 """
 
 from __future__ import annotations
@@ -21,14 +25,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, Self
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, SerializeAsAny, field_validator, model_validator
 
 from rsdfm.config_base import Section, apply_overrides, read_yaml, validate
-from rsdfm.data.config import CLASSES, DataConfig, GridConfig, Task
+from rsdfm.data.config import DataConfig, GridConfig, Task
 from rsdfm.errors import UsageError
 
 CONFIG_DIR = Path(__file__).parent / "configs"
-SCHEMA_VERSION = 2
+#: The layout of a saved run config; 3: ``model.collaboration`` is the method's own tagged section.
+SCHEMA_VERSION = 3
 WireQuant = Literal["f32", "f16", "int8"]
 
 
@@ -152,78 +157,61 @@ class PredictionHeadConfig(Section):
     flow_norm: Literal["l1", "smooth_l1"] = "smooth_l1"
 
 
-class V2VNetConfig(Section):
-    """V2VNet's message passing (``collaboration: v2vnet``, :mod:`rsdfm.baselines.v2vnet`): ``rounds``
-    K of full-map exchange, each one message per UAV (OpenCOOD's ``num_iteration``: 2)."""
+class CollaborationConfig(Section):
+    """The settings of one collaboration method: ``model.collaboration``, tagged by ``method``, its name.
 
-    rounds: int = Field(2, ge=1)
-
-
-class V2XViTConfig(Section):
-    """V2X-ViT's fusion transformer (``collaboration: v2xvit``, :mod:`rsdfm.baselines.v2xvit`).
-
-    ``blocks``: encoder layers, each per-cell multi-agent attention then multi-scale window attention
-    then an MLP; ``num_heads`` heads of each attention; ``windows``: the window sizes (cells) of the
-    multi-scale branches; ``mlp_ratio``: hidden width of the MLP over ``channels``; ``compression``: the
-    sender divides the channels by this before sending (V2X-ViT's channel compressor; 1: none).
+    A method's section subclasses this with ``method: Literal["NAME"] = "NAME"`` and its settings, and
+    :func:`register_method` makes the name known (the models' ``register_collaboration`` does, with the
+    method's module). ``model.collaboration: {method: NAME, ...}`` then validates into that section.
     """
 
-    blocks: int = Field(3, ge=1)
-    num_heads: int = Field(4, ge=1)
-    windows: tuple[int, ...] = Field((4, 8, 16), min_length=1)
-    mlp_ratio: float = Field(2.0, gt=0)
-    compression: int = Field(1, ge=1)
+    method: str
 
-    @field_validator("windows")
     @classmethod
-    def _positive_windows(cls, windows: tuple[int, ...]) -> tuple[int, ...]:
-        if min(windows) < 1:
-            raise ValueError(f"window sizes must be ≥ 1, got {list(windows)}")
-        return windows
+    def name(cls) -> str:
+        """The method this section is the settings of (its ``method`` default)."""
+        name = cls.model_fields["method"].default
+        if not isinstance(name, str):
+            raise TypeError(f"{cls.__name__} declares no method name (method: Literal['NAME'] = 'NAME')")
+        return name
+
+    def check(self, run: RunConfig) -> None:
+        """Raise ValueError where these settings cannot work with the rest of ``run`` (e.g. a head count
+        that does not divide the channels); by default they always can."""
 
 
-class HandshakeConfig(Section):
-    """The query/key handshake of Who2com (``collaboration: who2com``, :mod:`rsdfm.baselines.who2com`):
-    the sizes of the query vector every UAV broadcasts and of the key every UAV answers with (the
-    originals' 32 and 1024)."""
+class RsdfmConfig(CollaborationConfig):
+    """RS-DFM's own collaboration (:class:`~rsdfm.models.collaboration.RsdfmCollaboration`): the HLFDC
+    exchange (``hlfdc``) and pixel-weighted fusion."""
 
-    query_size: int = Field(32, gt=0)
-    key_size: int = Field(1024, gt=0)
+    method: Literal["rsdfm"] = "rsdfm"
+    hlfdc: HlfdcConfig = HlfdcConfig()
 
-
-class When2comConfig(HandshakeConfig):
-    """When2com's handshake (``collaboration: when2com``, :mod:`rsdfm.baselines.when2com`), and the
-    ``threshold`` an attention weight must pass, at evaluation, for its peer's map to be requested
-    (the original's activated inference: 0.2)."""
-
-    threshold: float = Field(0.2, ge=0, lt=1)
-
-
-class Where2commConfig(Section):
-    """Where2comm's spatial confidence (``collaboration: where2comm``, :mod:`rsdfm.baselines.where2comm`).
-
-    Each UAV sends the cells of its BEV whose confidence (the detection heatmap of its own features, max
-    over classes after the sigmoid, smoothed when ``smooth`` by Where2comm's ``kernel`` × ``kernel``
-    Gaussian of σ ``sigma`` cells) is above ``threshold``, in training and evaluation alike (its
-    OpenCOOD code's ``thre``: 0.01; 0 sends every cell, above the kernel's sum none).
-    """
-
-    threshold: float = Field(0.01, ge=0)
-    smooth: bool = True
-    kernel: int = Field(5, ge=1)
-    sigma: float = Field(1.0, gt=0)
-
-    @field_validator("kernel")
-    @classmethod
-    def _odd_kernel(cls, kernel: int) -> int:
-        if kernel % 2 == 0:
-            raise ValueError(f"must be odd (the smoothed map keeps the grid), got {kernel}")
-        return kernel
+    def check(self, run: RunConfig) -> None:
+        if not self.hlfdc.enabled:
+            return
+        half, heads = run.model.channels // 2, self.hlfdc.num_heads
+        if half % heads:
+            raise ValueError(f"model.collaboration.hlfdc.num_heads={heads} must divide channels / 2 = {half}")
+        cells = round(2 * run.grid.half_extent / run.grid.resolution)
+        if self.hlfdc.window > cells:
+            raise ValueError(
+                f"model.collaboration.hlfdc.window={self.hlfdc.window} is larger than the BEV "
+                f"({cells} cells a side)"
+            )
 
 
-#: What a model's UAVs send, how, and how they fuse it: RS-DFM's own HLFDC exchange and pixel-weighted
-#: fusion, or a baseline of :mod:`rsdfm.baselines` on the same encoder, GBG and heads.
-Collaboration = Literal["rsdfm", "v2vnet", "v2xvit", "when2com", "who2com", "where2comm", "early"]
+#: Method name → its settings' section: the methods a run config may name, RS-DFM's own built in, the
+#: baselines' once ``rsdfm.baselines.register_baselines`` has run (``rsdfm train`` and ``eval`` do).
+METHODS: dict[str, type[CollaborationConfig]] = {RsdfmConfig.name(): RsdfmConfig}
+
+
+def register_method(section: type[CollaborationConfig]) -> None:
+    """Make ``model.collaboration: {method: NAME, ...}`` validate into ``section`` (NAME its method)."""
+    name = section.name()
+    if METHODS.get(name, section) is not section:
+        raise ValueError(f"collaboration method {name!r} is already registered")
+    METHODS[name] = section
 
 
 class ModelConfig(Section):
@@ -232,25 +220,43 @@ class ModelConfig(Section):
     instances it carries into the future); the dataset builds the targets of these tasks only. ``head``,
     ``seg``, ``pred``: the settings of each task's head (a disabled task's section is unused).
 
-    ``collaboration``: how the UAVs collaborate (:data:`Collaboration`); ``hlfdc`` configures RS-DFM's
-    own, ``v2vnet``, ``v2xvit``, ``when2com``, ``who2com`` and ``where2comm`` the baselines' (each unused
-    unless chosen; ``early``, which sends the camera images, has no settings).
+    ``collaboration``: how the UAVs collaborate, the section of one method of :data:`METHODS`, named by
+    its ``method`` (``{method: v2vnet, rounds: 2}``); absent, RS-DFM's own with its defaults.
     """
 
     channels: int = Field(64, gt=0)
     tasks: tuple[Task, ...] = ("det",)
-    collaboration: Collaboration = "rsdfm"
     encoder: EncoderConfig = EncoderConfig()
     gbg: GbgConfig = GbgConfig()
-    hlfdc: HlfdcConfig = HlfdcConfig()
-    v2vnet: V2VNetConfig = V2VNetConfig()
-    v2xvit: V2XViTConfig = V2XViTConfig()
-    when2com: When2comConfig = When2comConfig()
-    who2com: HandshakeConfig = HandshakeConfig()
-    where2comm: Where2commConfig = Where2commConfig()
+    # Serialised as the method's section, not as the base class's `method` alone.
+    collaboration: SerializeAsAny[CollaborationConfig] = RsdfmConfig()
     head: HeadConfig = HeadConfig()
     seg: InstanceHeadConfig = InstanceHeadConfig()
     pred: PredictionHeadConfig = PredictionHeadConfig()
+
+    @field_validator("collaboration", mode="before")
+    @classmethod
+    def _method_section(cls, value: Any) -> Any:
+        """A mapping → the section of the method it names (RS-DFM's if none)."""
+        if isinstance(value, CollaborationConfig):
+            return value
+        if not isinstance(value, dict):
+            raise ValueError(
+                f"must be a mapping that names its method ({{method: NAME, ...}}), got {value!r}"
+            )
+        name = value.get("method", RsdfmConfig.name())
+        section = METHODS.get(name) if isinstance(name, str) else None
+        if section is None:
+            raise ValueError(
+                f"no collaboration method {name!r} (known here: {', '.join(METHODS)}; the baselines are "
+                "known once rsdfm.baselines.register_baselines has run, as in rsdfm train and eval)"
+            )
+        settings = [key for key in section.model_fields if key != "method"]
+        stray = [key for key in value if key != "method" and key not in settings]
+        if stray:
+            listed = ", ".join(settings) or "none"
+            raise ValueError(f"{stray[0]} is not a setting of method {name} (its settings: {listed})")
+        return section.model_validate(value)
 
     @field_validator("channels")
     @classmethod
@@ -269,25 +275,6 @@ class ModelConfig(Section):
         if "pred" in tasks and "seg" not in tasks:
             raise ValueError(f"has pred, which needs seg (its present instances), got {list(tasks)}")
         return tasks
-
-    @model_validator(mode="after")
-    def _hlfdc_heads(self) -> Self:
-        if self.hlfdc.enabled and (self.channels // 2) % self.hlfdc.num_heads:
-            raise ValueError(
-                f"hlfdc.num_heads={self.hlfdc.num_heads} must divide channels / 2 = {self.channels // 2}"
-            )
-        return self
-
-    @model_validator(mode="after")
-    def _v2xvit_widths(self) -> Self:
-        if self.collaboration != "v2xvit":
-            return self
-        vit = self.v2xvit
-        if self.channels % vit.num_heads:
-            raise ValueError(f"v2xvit.num_heads={vit.num_heads} must divide channels = {self.channels}")
-        if self.channels % vit.compression:
-            raise ValueError(f"v2xvit.compression={vit.compression} must divide channels = {self.channels}")
-        return self
 
 
 class TaskWeights(Section):
@@ -336,9 +323,9 @@ class TrainConfig(Section):
 
 class RunConfig(Section):
     """One run: the BEV grid, the data, the model and its training. ``schema_version`` numbers the layout
-    of this tree; :func:`config_from_dict` upgrades the saved form of an older one."""
+    of this tree (:data:`SCHEMA_VERSION`)."""
 
-    schema_version: Literal[2] = SCHEMA_VERSION
+    schema_version: Literal[3] = SCHEMA_VERSION
     name: str = "paper"
     seed: int = 0
     grid: GridConfig = GridConfig()
@@ -348,10 +335,7 @@ class RunConfig(Section):
 
     @model_validator(mode="after")
     def _sections_agree(self) -> Self:
-        cells = round(2 * self.grid.half_extent / self.grid.resolution)
-        window = self.model.hlfdc.window
-        if self.model.hlfdc.enabled and window > cells:
-            raise ValueError(f"model.hlfdc.window={window} is larger than the BEV ({cells} cells a side)")
+        self.model.collaboration.check(self)
         if "pred" in self.model.tasks and self.data.future_frames == 0:
             raise ValueError("model.tasks has pred, which needs data.future_frames ≥ 1")
         weights = self.model.seg.class_weights
@@ -374,32 +358,15 @@ def load_config(name_or_path: str, overrides: Sequence[str] = ()) -> RunConfig:
 
 
 def config_from_dict(values: dict[str, Any]) -> RunConfig:
-    """Rebuild a config from its :meth:`~RunConfig.to_dict` form (e.g. the copy saved in a checkpoint),
-    upgrading the saved form of an earlier schema version."""
+    """Rebuild a config from its :meth:`~RunConfig.to_dict` form (e.g. the copy saved in a checkpoint);
+    one of another schema version is a UsageError saying which."""
     if not isinstance(values, dict):
         raise UsageError(f"a saved config must be a mapping, got {type(values).__name__}")
-    if "schema_version" not in values:
-        values = upgrade_from_v1(values)
+    version = values.get("schema_version", 1)  # schema 1 had no version
+    if version != SCHEMA_VERSION:
+        newer = isinstance(version, int) and version > SCHEMA_VERSION
+        raise UsageError(
+            f"the saved config is of schema {version!r}, {'newer' if newer else 'older'} than the "
+            f"schema {SCHEMA_VERSION} this rsdfm reads" + (": read it with a newer rsdfm" if newer else "")
+        )
     return validate(RunConfig, values)
-
-
-def upgrade_from_v1(values: dict[str, Any]) -> dict[str, Any]:
-    """A schema-1 config (checkpoints before schema versions, e.g. the shipped ``rsdfm-cpu.pt``) in the
-    current form, meaning the same run.
-
-    Schema 1 kept the grid in ``model.bev``, listed ``model.classes`` (always CLASSES), decoded with
-    fixed thresholds: 0.05 for evaluation and sessions, 0.3 for display (its ``head.score_threshold``
-    applied only to timing runs), and had the detection head alone (``tasks: [det]``).
-    """
-    model = dict(values.get("model", {}))
-    classes = tuple(model.pop("classes", CLASSES))
-    if classes != CLASSES:
-        raise UsageError(f"saved config model.classes {list(classes)} differ from {list(CLASSES)}")
-    grid = model.pop("bev", {})
-    head = {**model.get("head", {}), "score_threshold": 0.05, "display_score_threshold": 0.3}
-    return {
-        **values,
-        "schema_version": SCHEMA_VERSION,
-        "grid": grid,
-        "model": {**model, "tasks": ["det"], "head": head},
-    }

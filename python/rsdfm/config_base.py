@@ -5,6 +5,11 @@ plain mapping by :func:`read_yaml` (which resolves ``base:`` inheritance), edite
 :func:`apply_overrides` (``KEY=VALUE`` strings, e.g. from ``--set``), and turned into sections by
 :func:`validate`, which reports the first problem as one :class:`~rsdfm.errors.UsageError` line naming
 its key, so that no pydantic traceback reaches a user.
+
+A section may be *tagged*: a mapping whose :data:`TAG` key names which kind of section it is (a run
+config's ``model.collaboration: {method: v2vnet, rounds: 2}``). Layering one that names another kind over
+it replaces it rather than merging into it, so ``--set model.collaboration.method=v2vnet`` over RS-DFM's
+settings gives V2VNet's defaults, not V2VNet with RS-DFM's keys.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from pydantic_core import ErrorDetails
 from rsdfm.errors import UsageError
 
 SectionT = TypeVar("SectionT", bound="Section")
+#: The key that names the kind of a tagged section (see the module docstring).
+TAG = "method"
 
 
 class Section(BaseModel):
@@ -64,14 +71,21 @@ def describe_error(error: ErrorDetails, where: str = "") -> str:
 
 
 def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
-    """``base`` with ``override`` applied key by key: mappings merge recursively, anything else replaces."""
+    """``base`` with ``override`` applied key by key: mappings merge recursively, anything else replaces,
+    and so does a tagged mapping over one that names another kind (:data:`TAG`)."""
     merged = dict(base)
     for key, value in override.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = merge(merged[key], value)
+        old = merged.get(key)
+        if isinstance(value, dict) and isinstance(old, dict) and not _other_kind(old, value):
+            merged[key] = merge(old, value)
         else:
             merged[key] = value
     return merged
+
+
+def _other_kind(base: dict[str, Any], override: dict[str, Any]) -> bool:
+    """Whether both mappings name their kind and the kinds differ."""
+    return TAG in base and TAG in override and base[TAG] != override[TAG]
 
 
 def read_yaml(name_or_path: str, directory: Path, seen: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -105,7 +119,7 @@ def read_yaml(name_or_path: str, directory: Path, seen: tuple[str, ...] = ()) ->
 
 
 def parse_override(override: str) -> dict[str, Any]:
-    """``"model.hlfdc.window=8"`` → ``{"model": {"hlfdc": {"window": 8}}}``; the value is read as YAML
+    """``"model.gbg.num_bins=48"`` → ``{"model": {"gbg": {"num_bins": 48}}}``; the value is read as YAML
     (``1e-3``, ``true``, ``[2, 2, 4]``, ``null``, ``{window: 8}``)."""
     import yaml
 

@@ -2,11 +2,12 @@
 
 Each module is one method's :class:`~rsdfm.models.collaboration.Collaboration`: what its UAVs send, how
 (every message encoded by the crate and charged by its bytes, every round and handshake included), and
-how each ego fuses it. :func:`register_baselines` adds them to the models' registry under their
-``model.collaboration`` names, so that ``build_model`` and checkpoints rebuild them (``rsdfm train`` and
-``rsdfm eval`` call it; the models layer never imports this one).
+how each ego fuses it; beside it, the section of its settings (``model.collaboration: {method: NAME,
+...}``). :func:`register_baselines` adds both to the models' registry, so that run configs name them and
+``build_model`` and checkpoints rebuild them (``rsdfm train`` and ``rsdfm eval`` call it; the models
+layer never imports this one).
 
-| name | module | sends, per frame and link |
+| method | module | sends, per frame and link |
 |---|---|---|
 | ``v2vnet`` | :mod:`~rsdfm.baselines.v2vnet` | K full state maps (K rounds) |
 | ``v2xvit`` | :mod:`~rsdfm.baselines.v2xvit` | one full map (C / r channels) |
@@ -22,31 +23,26 @@ a model run alone on every UAV (``rsdfm eval --late``), sending each UAV's boxes
 from pathlib import Path
 from typing import Any
 
-from rsdfm.baselines.early import EarlyCollaboration
-from rsdfm.baselines.v2vnet import V2VNet
-from rsdfm.baselines.v2xvit import V2XViT
-from rsdfm.baselines.when2com import When2com
-from rsdfm.baselines.where2comm import Where2comm
-from rsdfm.baselines.who2com import Who2com
+from rsdfm.baselines.early import EarlyCollaboration, EarlyConfig
+from rsdfm.baselines.v2vnet import V2VNet, V2VNetConfig
+from rsdfm.baselines.v2xvit import V2XViT, V2XViTConfig
+from rsdfm.baselines.when2com import When2com, When2comConfig
+from rsdfm.baselines.where2comm import Where2comm, Where2commConfig
+from rsdfm.baselines.who2com import Who2com, Who2comConfig
 from rsdfm.config import RunConfig
 from rsdfm.models import RSDFM
 from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.models.collaboration import register_collaboration
 
-BASELINES = {
-    "v2vnet": V2VNet,
-    "v2xvit": V2XViT,
-    "when2com": When2com,
-    "who2com": Who2com,
-    "where2comm": Where2comm,
-    "early": EarlyCollaboration,
-}
-
 
 def register_baselines() -> None:
-    """Make every baseline's ``model.collaboration`` name buildable (again: a no-op)."""
-    for name, module in BASELINES.items():
-        register_collaboration(name, module)
+    """Make every baseline a method that run configs may name and models build (again: a no-op)."""
+    register_collaboration(V2VNetConfig, V2VNet)
+    register_collaboration(V2XViTConfig, V2XViT)
+    register_collaboration(When2comConfig, When2com)
+    register_collaboration(Who2comConfig, Who2com)
+    register_collaboration(Where2commConfig, Where2comm)
+    register_collaboration(EarlyConfig, EarlyCollaboration)
 
 
 def model_from_any_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, Any]]:
@@ -57,13 +53,18 @@ def model_from_any_checkpoint(path: Path) -> tuple[RSDFM, RunConfig, dict[str, A
 
 
 __all__ = [
-    "BASELINES",
     "EarlyCollaboration",
+    "EarlyConfig",
     "V2VNet",
+    "V2VNetConfig",
     "V2XViT",
+    "V2XViTConfig",
     "When2com",
+    "When2comConfig",
     "Where2comm",
+    "Where2commConfig",
     "Who2com",
+    "Who2comConfig",
     "model_from_any_checkpoint",
     "register_baselines",
 ]

@@ -17,12 +17,13 @@ differs by.
 from __future__ import annotations
 
 import io
+from typing import Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from rsdfm.config import ModelConfig
+from rsdfm.config import CollaborationConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import ViewCollaboration, Views
 from rsdfm.models.exchange import CrateExchange, peer_row
@@ -50,10 +51,16 @@ def jpeg_decode(blob: Tensor) -> Tensor:
     return torch.from_numpy(pixels).permute(2, 0, 1).contiguous()
 
 
-class EarlyCollaboration(ViewCollaboration):
-    """``collaboration: early`` (see the module docstring)."""
+class EarlyConfig(CollaborationConfig):
+    """``model.collaboration`` of early collaboration, which has no settings."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    method: Literal["early"] = "early"
+
+
+class EarlyCollaboration(ViewCollaboration):
+    """Early collaboration (see the module docstring)."""
+
+    def __init__(self, settings: EarlyConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
 
     def fuse_views(self, views: Views, ground_pose: Tensor, exchange: CrateExchange) -> Tensor:

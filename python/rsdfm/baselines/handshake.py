@@ -21,15 +21,24 @@ the originals'; no attention scaling, as their code.
 from __future__ import annotations
 
 import torch
+from pydantic import Field
 from torch import Tensor, nn
 
 from rsdfm.baselines.links import peer_links, stack_peers
-from rsdfm.config import HandshakeConfig
+from rsdfm.config import CollaborationConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.exchange import CrateExchange
 
 POOLED = 4  # side of the pooled map the query and key are read from
 HIDDEN = 128  # width of the query and key MLPs
+
+
+class HandshakeConfig(CollaborationConfig):
+    """The settings a handshake method (Who2com, When2com) starts from: the sizes of the query vector
+    every UAV broadcasts and of the key every UAV answers with (the originals' 32 and 1024)."""
+
+    query_size: int = Field(32, gt=0)
+    key_size: int = Field(1024, gt=0)
 
 
 def as_map(vectors: Tensor) -> Tensor:

@@ -2,9 +2,9 @@
 Joint Perception and Prediction", ECCV 2020) as a collaboration on RS-DFM's encoder, GBG and heads.
 
 Faithful: a graph neural network over the UAVs of a frame. Each UAV's node state starts as its own
-``F_bev`` (h⁰); in each of K rounds (``model.v2vnet.rounds``) every UAV broadcasts its full state map
-``full [C, Y, X]`` through the crate (one message per round: K × the bytes of one full map per link),
-every receiver warps it into its frame, averages what its peers sent (mean aggregation, so the order of
+``F_bev`` (h⁰); in each of K rounds (:class:`V2VNetConfig`'s ``rounds``) every UAV broadcasts its full
+state map ``full [C, Y, X]`` through the crate (one message per round: K × the bytes of one full map per
+link), every receiver warps it into its frame, averages what its peers sent (mean aggregation, so the order of
 the peers does not matter), and updates its state with a ConvGRU on ``[mean; h⁰]``. The output is
 ``φ_out([h^K; h⁰])``, as V2VNet reads out the final and the initial state.
 
@@ -16,11 +16,14 @@ mean over no peers is zeros and the K updates see only the ego's own state.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
+from pydantic import Field
 from torch import Tensor, nn
 
 from rsdfm.baselines.links import stack_peers
-from rsdfm.config import ModelConfig
+from rsdfm.config import CollaborationConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import Collaboration
 from rsdfm.models.exchange import CrateExchange
@@ -41,13 +44,20 @@ class ConvGru(nn.Module):
         return (1 - update) * state + update * candidate
 
 
+class V2VNetConfig(CollaborationConfig):
+    """``model.collaboration`` of V2VNet: ``rounds`` K of full-map exchange, each one message per UAV
+    (OpenCOOD's ``num_iteration``: 2)."""
+
+    method: Literal["v2vnet"] = "v2vnet"
+    rounds: int = Field(2, ge=1)
+
+
 class V2VNet(Collaboration):
     """V2VNet: K rounds of full-map message passing, mean aggregation, a ConvGRU node update."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    def __init__(self, settings: V2VNetConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
-        channels = config.channels
-        self.rounds = config.v2vnet.rounds
+        self.rounds = settings.rounds
         self.update = ConvGru(2 * channels, channels)
         self.readout = nn.Conv2d(2 * channels, channels, 1)
 

@@ -3,8 +3,8 @@ Vision Transformer", ECCV 2022) as a collaboration on RS-DFM's encoder, GBG and 
 
 Faithful: one message per UAV per frame, its full BEV map ``full [C, Y, X]`` (optionally through
 V2X-ViT's channel compressor: a convolution to C / r channels before sending and one back to C after
-the warp, ``model.v2xvit.compression`` r), warped into each receiver's frame by the crate. The ego
-stacks its own map and the received ones as agents and runs ``model.v2xvit.blocks`` (3) encoder
+the warp, ``compression`` r of :class:`V2XViTConfig`), warped into each receiver's frame by the crate.
+The ego stacks its own map and the received ones as agents and runs ``blocks`` (3) encoder
 layers, each pre-norm and residual: per-cell multi-agent self-attention (every cell attends across the
 agents' features at that cell), multi-scale window self-attention on every agent's map (one branch per
 window size, 4/8/16 cells as V2X-ViT's MSwin, fused by split attention), then an MLP. The ego's map of
@@ -18,12 +18,50 @@ only agent is the ego: the agent attention attends to itself.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
+from pydantic import Field, field_validator
 from torch import Tensor, nn
 
-from rsdfm.config import ModelConfig, V2XViTConfig
+from rsdfm.config import CollaborationConfig, RunConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import BroadcastCollaboration
+
+
+class V2XViTConfig(CollaborationConfig):
+    """``model.collaboration`` of V2X-ViT.
+
+    ``blocks``: encoder layers, each per-cell multi-agent attention then multi-scale window attention
+    then an MLP; ``num_heads`` heads of each attention; ``windows``: the window sizes (cells) of the
+    multi-scale branches; ``mlp_ratio``: hidden width of the MLP over the channels; ``compression``: the
+    sender divides the channels by this before sending (V2X-ViT's channel compressor; 1: none).
+    """
+
+    method: Literal["v2xvit"] = "v2xvit"
+    blocks: int = Field(3, ge=1)
+    num_heads: int = Field(4, ge=1)
+    windows: tuple[int, ...] = Field((4, 8, 16), min_length=1)
+    mlp_ratio: float = Field(2.0, gt=0)
+    compression: int = Field(1, ge=1)
+
+    @field_validator("windows")
+    @classmethod
+    def _positive_windows(cls, windows: tuple[int, ...]) -> tuple[int, ...]:
+        if min(windows) < 1:
+            raise ValueError(f"window sizes must be ≥ 1, got {list(windows)}")
+        return windows
+
+    def check(self, run: RunConfig) -> None:
+        channels = run.model.channels
+        if channels % self.num_heads:
+            raise ValueError(
+                f"model.collaboration.num_heads={self.num_heads} must divide channels = {channels}"
+            )
+        if channels % self.compression:
+            raise ValueError(
+                f"model.collaboration.compression={self.compression} must divide channels = {channels}"
+            )
 
 
 class SelfAttention(nn.Module):
@@ -112,13 +150,12 @@ class EncoderLayer(nn.Module):
 class V2XViT(BroadcastCollaboration):
     """V2X-ViT: full maps (optionally channel-compressed), fused by the multi-agent transformer."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    def __init__(self, settings: V2XViTConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
-        channels, vit = config.channels, config.v2xvit
-        sent = channels // vit.compression
-        self.compressor = _conv_bn_relu(channels, sent) if vit.compression > 1 else nn.Identity()
-        self.decompressor = _conv_bn_relu(sent, channels) if vit.compression > 1 else nn.Identity()
-        self.layers = nn.ModuleList(EncoderLayer(channels, vit) for _ in range(vit.blocks))
+        sent = channels // settings.compression
+        self.compressor = _conv_bn_relu(channels, sent) if settings.compression > 1 else nn.Identity()
+        self.decompressor = _conv_bn_relu(sent, channels) if settings.compression > 1 else nn.Identity()
+        self.layers = nn.ModuleList(EncoderLayer(channels, settings) for _ in range(settings.blocks))
 
     def compress(self, bev: Tensor) -> dict[str, Tensor]:
         """``F_bev [B, C, Y, X]`` → ``full [B, C / r, Y, X]``, the (compressed) map every peer gets."""

@@ -5,9 +5,9 @@ Faithful: the query/key handshake with the original's general attention ``k_j ·
 agent, the ego itself included (:mod:`rsdfm.baselines.handshake`); softmax weights over the agents;
 ``F_fused = Σ_j a_ij F_j`` with each peer's map warped into the ego frame. Training uses every agent's
 map with its soft weight (every peer whose weight is not zero is asked); evaluation is the original's
-*activated* inference: weights at or below ``model.when2com.threshold`` (0.2) are zeroed, the ego's own
-included, the others not renormalised, and only the peers that pass are asked for their maps, so only
-those are sent and charged. The original's +0.001 on the self weight (a tie-break toward staying
+*activated* inference: weights at or below :class:`When2comConfig`'s ``threshold`` (0.2) are zeroed,
+the ego's own included, the others not renormalised, and only the peers that pass are asked for their
+maps, so only those are sent and charged. The original's +0.001 on the self weight (a tie-break toward staying
 silent) is kept.
 
 Simplified: the query and key generators read a pooled ``F_bev`` (see the handshake); the fused map
@@ -17,11 +17,13 @@ Alone (messages withheld) the only agent is the ego, with weight 1: ``F_fused = 
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
+from pydantic import Field
 from torch import Tensor
 
-from rsdfm.baselines.handshake import Handshake
-from rsdfm.config import ModelConfig
+from rsdfm.baselines.handshake import Handshake, HandshakeConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import Collaboration
 from rsdfm.models.exchange import CrateExchange
@@ -29,13 +31,21 @@ from rsdfm.models.exchange import CrateExchange
 SELF_BIAS = 0.001  # the original's tie-break toward the ego's own map
 
 
+class When2comConfig(HandshakeConfig):
+    """``model.collaboration`` of When2com: its handshake, and the ``threshold`` an attention weight must
+    pass, at evaluation, for its peer's map to be requested (the original's activated inference: 0.2)."""
+
+    method: Literal["when2com"] = "when2com"
+    threshold: float = Field(0.2, ge=0, lt=1)
+
+
 class When2com(Collaboration):
     """When2com: attention over the agents, maps requested from the peers whose weight passes."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    def __init__(self, settings: When2comConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
-        self.handshake = Handshake(config.channels, config.when2com, grid)
-        self.threshold = config.when2com.threshold
+        self.handshake = Handshake(channels, settings, grid)
+        self.threshold = settings.threshold
 
     def weights(self, logits: Tensor) -> Tensor:
         """``[B·N, N]`` agent weights from the handshake's logits (column 0: the ego): the softmax

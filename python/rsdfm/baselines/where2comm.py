@@ -4,17 +4,17 @@ Spatial Confidence Maps", NeurIPS 2022) as a collaboration on RS-DFM's encoder, 
 Faithful: each UAV reads its own ``F_bev`` through the model's detection head (the paper's spatial
 confidence generator is the detection decoder) and takes the max over classes of the sigmoid heatmap,
 smoothed by the code's ``gaussian_smooth`` (a fixed ``k × k`` kernel ``exp(−(x² + y²) / 2σ²) / 2πσ``,
-zero-padded); it sends the cells whose confidence is above ``model.where2comm.threshold`` and only those:
-its ``full [C, Y, X]`` map as a sparse map of those cells (``docs/wire-format.md`` §4.1, bitmap or index
-list by density), one message to every peer, charged by its encoded bytes. Every receiver warps the
-dense map (zeros at the cells not sent) and the sender's mask, which the message carries, into its
-frame; the ego fuses per cell with the code's ``AttenFusion``: parameter-free scaled dot-product
+zero-padded); it sends the cells whose confidence is above :class:`Where2commConfig`'s ``threshold`` and
+only those: its ``full [C, Y, X]`` map as a sparse map of those cells (``docs/wire-format.md`` §4.1,
+bitmap or index list by density), one message to every peer, charged by its encoded bytes. Every receiver
+warps the dense map (zeros at the cells not sent) and the sender's mask, which the message carries, into
+its frame; the ego fuses per cell with the code's ``AttenFusion``: parameter-free scaled dot-product
 attention over the agents at that cell, q = k = v = their features, the ego's row kept. The threshold
 selects in training too, as the OpenCOOD-based release of the code does (``comm_modules/where2comm.py``,
 ``thre``, the same in HEAL); other versions of its ``Communication`` (with ``k_ratio``, "official
 training proxy objective") train on a random top-K of the cells (K = Y·X · U(0, 1)) and threshold at
-evaluation only. :attr:`Where2comm.communication_rate` is the sender-side rate: cells sent over cells
-of the grid, over every sender of the last forward pass.
+evaluation only. :attr:`Where2comm.communication_rate` is the sender-side rate: cells sent over cells of
+the grid, over every sender of the last forward pass.
 
 Corrected for more than two agents: the original overwrites the mask of agents ``[::2]`` with ones to
 keep the ego's own map whole — right for N = 2 (agent 0), wrong for N > 2, where agents 2, 4, … then send
@@ -35,18 +35,43 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Literal
 
 import torch
+from pydantic import Field, field_validator
 from torch import Tensor, nn
 
 from rsdfm.baselines.links import stack_peers
 from rsdfm.codec import CELLS_SUFFIX
-from rsdfm.config import ModelConfig
+from rsdfm.config import CollaborationConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import Collaboration
 from rsdfm.models.exchange import CrateExchange
 
 SENT = "full"  # the name of the sparse map every UAV sends
+
+
+class Where2commConfig(CollaborationConfig):
+    """``model.collaboration`` of Where2comm: its spatial confidence.
+
+    Each UAV sends the cells of its BEV whose confidence (the detection heatmap of its own features, max
+    over classes after the sigmoid, smoothed when ``smooth`` by Where2comm's ``kernel`` × ``kernel``
+    Gaussian of σ ``sigma`` cells) is above ``threshold``, in training and evaluation alike (its
+    OpenCOOD code's ``thre``: 0.01; 0 sends every cell, above the kernel's sum none).
+    """
+
+    method: Literal["where2comm"] = "where2comm"
+    threshold: float = Field(0.01, ge=0)
+    smooth: bool = True
+    kernel: int = Field(5, ge=1)
+    sigma: float = Field(1.0, gt=0)
+
+    @field_validator("kernel")
+    @classmethod
+    def _odd_kernel(cls, kernel: int) -> int:
+        if kernel % 2 == 0:
+            raise ValueError(f"must be odd (the smoothed map keeps the grid), got {kernel}")
+        return kernel
 
 
 def gaussian_kernel(size: int, sigma: float) -> Tensor:
@@ -76,9 +101,8 @@ class AttentionFusion(nn.Module):
 class Where2comm(Collaboration):
     """Where2comm: the cells of confident detections only, fused per cell by attention across agents."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    def __init__(self, settings: Where2commConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
-        settings = config.where2comm
         self.threshold = settings.threshold
         kernel = gaussian_kernel(settings.kernel, settings.sigma)[None, None] if settings.smooth else None
         self.register_buffer("smoothing", kernel, persistent=False)  # fixed by the config, not learned

@@ -15,23 +15,29 @@ zeros.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 from torch import Tensor, nn
 
-from rsdfm.baselines.handshake import Handshake
-from rsdfm.config import ModelConfig
+from rsdfm.baselines.handshake import Handshake, HandshakeConfig
 from rsdfm.geometry import BevGrid
 from rsdfm.models.collaboration import Collaboration
 from rsdfm.models.exchange import CrateExchange
 
 
+class Who2comConfig(HandshakeConfig):
+    """``model.collaboration`` of Who2com: its handshake's sizes."""
+
+    method: Literal["who2com"] = "who2com"
+
+
 class Who2com(Collaboration):
     """Who2com: one partner per ego, chosen by the handshake, its full map fused with the ego's."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    def __init__(self, settings: Who2comConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
-        channels = config.channels
-        self.handshake = Handshake(channels, config.who2com, grid)
+        self.handshake = Handshake(channels, settings, grid)
         self.fusion = nn.Sequential(
             nn.Conv2d(2 * channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),

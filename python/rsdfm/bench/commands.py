@@ -9,6 +9,7 @@ from rsdfm.commandline import (
     add_config,
     add_json,
     add_quiet,
+    add_run_config,
     add_threads,
     positive_int,
     say,
@@ -71,7 +72,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train.precision on the same batches, from the same initial model; medians and the speed of "
         "each over the first.",
     )
-    add_config(step, "run config: a YAML path or a shipped name (default cpu)", default="cpu")
+    add_run_config(step)
     step.add_argument("--data", type=Path, help="dataset root (default: the shipped tiny one)")
     step.add_argument(
         "--precision",
@@ -91,10 +92,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_step_bench(args: argparse.Namespace) -> int:
+    from rsdfm.baselines import register_baselines
     from rsdfm.bench import step
     from rsdfm.config import load_config
     from rsdfm.files import resolve_path
 
+    register_baselines()  # before the config, which may name one
     config = load_config(args.config, args.overrides)
     data = args.data if args.data is not None else resolve_path("fixtures/airco-tiny")
     if not (data / "splits.json").is_file():

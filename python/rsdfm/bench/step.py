@@ -29,14 +29,12 @@ def run(
     threads: int,
 ) -> dict[str, Any]:
     """Time ``steps`` training steps per variant in each of ``rounds`` rounds (plus one warm-up)."""
-    from rsdfm.baselines import register_baselines
     from rsdfm.data import collate, make_dataset
     from rsdfm.models import build_model
     from rsdfm.runtime import set_threads
     from rsdfm.train.trainer import training_loss
 
     set_threads(threads)
-    register_baselines()
     dataset = make_dataset(config, data, "train")
     # Samples with every past keyframe, as nearly all the trainer's are: a scene's first frames have
     # none to fuse, and their step would be the cheaper one (V2X-ViT's half).

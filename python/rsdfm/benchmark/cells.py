@@ -9,9 +9,8 @@ interrupted suite resumes its cells (``rsdfm train --resume``), a finished cell 
 run again, a changed cell or another dataset written at the same path gets a directory of its own, and a
 new evaluation bound evaluates the cell again without training it. The thread count says how fast a cell
 runs, not what it computes: it is not part of the key, so a cell resumes or is read back under any
-(``--threads``). A newer rsdfm that resolves the same cell to another key (config keys added since, or
-the identity's own layout changed) moves the cell whose saved identity, read by it, is the same to that
-key, not retrained.
+(``--threads``). An rsdfm whose run configs resolve differently (a key added, the schema changed) gives
+the same cell another key: it is trained again.
 """
 
 from __future__ import annotations
@@ -24,8 +23,7 @@ from typing import Any
 
 from rsdfm.benchmark.suite import Suite, WireChoice, overrides
 from rsdfm.config import RunConfig, load_config
-from rsdfm.data.dataset import SPLITS_FILE, dataset_digest
-from rsdfm.errors import UsageError
+from rsdfm.data.dataset import dataset_digest
 from rsdfm.files import exclusive, write_json
 
 SPLIT = "val"
@@ -67,76 +65,12 @@ def identity_key(identity: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def same_data(saved_data: dict[str, Any], data: Path, saved_at: float) -> bool:
-    """Whether a saved cell's dataset identity is ``data``'s. One saved before the tables' digest (name
-    and split file only) is taken to be ``data`` when both match, as its key took it then, unless a table
-    of ``data`` was written after the cell was (``saved_at``, its ``cell.json``'s time): a dataset
-    simulated again into the same folder keeps its scene names."""
-    if "tables_sha256" in saved_data:
-        return saved_data == data_identity(data)
-    splits = (data / SPLITS_FILE).read_bytes() if (data / SPLITS_FILE).is_file() else b""
-    if saved_data != {"name": data.resolve().name, "splits_sha256": hashlib.sha256(splits).hexdigest()}:
-        return False
-    return all(path.stat().st_mtime <= saved_at for path in data.glob("v1.0-*/*.json"))
-
-
-def adopt_upgraded_cell(
-    cells: Path, identity: dict[str, Any], data: Path, eval_max_batches: int | None
-) -> Path | None:
-    """The cell directory of ``identity`` (of a cell on ``data``) under ``cells``, moved there from the
-    key an older rsdfm gave it if there is one: a cell whose ``cell.json`` config, resolved by this rsdfm
-    (keys added since take their defaults), is this identity's, on the same dataset (:func:`same_data`),
-    and not in use (its lock free). The evaluations of a cell from before they had folders of their own go
-    into the folder of the bound its identity names; of two such cells, the one evaluated with
-    ``eval_max_batches`` is taken. The cell is rewritten in place and renamed last, so an interrupted move
-    is finished by the next call. None if there is none."""
-    from rsdfm.config import config_from_dict
-
-    target = cells / identity_key(identity)
-    candidates = []
-    for saved in sorted(cells.glob("*/cell.json")):
-        try:
-            old = json.loads(saved.read_text())
-            config = decisive(config_from_dict(old["config"]).to_dict())
-            saved_data = old["data"]
-        except (UsageError, json.JSONDecodeError, KeyError, TypeError):
-            continue  # a cell this rsdfm cannot read is not this cell
-        if config == identity["config"] and same_data(saved_data, data, saved.stat().st_mtime):
-            other_bound = old.get("eval", {}).get("max_batches", eval_max_batches) != eval_max_batches
-            candidates.append((other_bound, saved.parent, old))
-    if not candidates:
-        return None
-    with exclusive(cells.parent / ".adopt.lock"):
-        if target.exists():  # moved by another process meanwhile
-            return target
-        for _, old_cell, old in sorted(candidates, key=lambda candidate: candidate[0]):
-            if not old_cell.is_dir():
-                continue  # moved to another key by another process meanwhile
-            with exclusive(old_cell / ".lock", wait=False) as free:
-                if free:
-                    upgrade_in_place(old_cell, old, identity)
-                    old_cell.rename(target)
-                    return target
-    return None
-
-
-def upgrade_in_place(cell: Path, old: dict[str, Any], identity: dict[str, Any]) -> None:
-    """Rewrites a cell saved with identity ``old`` as one of ``identity``: its evaluations into the
-    folder of their bound if they lay beside its checkpoints, the old identity kept as
-    ``upgraded-from.json``, then ``cell.json``. Each step can be repeated."""
-    if "eval" in old:
-        evaluations = evaluations_dir(cell, old["eval"]["max_batches"])
-        evaluations.mkdir(exist_ok=True)
-        for path in cell.glob("eval-*.json"):
-            path.rename(evaluations / path.name)
-    if old != identity:
-        write_json(cell / "upgraded-from.json", old)
-        write_json(cell / "cell.json", identity)
-
-
 def make_cell(suite: Suite, settings: dict[str, Any], seed: int, threads: int | None = None) -> Cell:
     """The cell of ``suite`` with the method's or ablation's ``settings`` and ``seed`` (the suite's own
     settings first, so a cell can override them), trained with ``threads`` (None: as the settings say)."""
+    from rsdfm.baselines import register_baselines
+
+    register_baselines()  # before the config, which may name one
     speed = [] if threads is None else [f"train.num_threads={threads}"]
     config = load_config(suite.config, [*overrides(suite.set), *overrides(settings), f"seed={seed}", *speed])
     return Cell(config)
@@ -157,12 +91,10 @@ def run_cell(
     with each wire setting into the folder of ``eval_max_batches`` (:func:`evaluations_dir`:
     ``eval-<wire>.json``; ``late``: as late collaboration, ``eval-late-<wire>.json``; ``setting``: with
     these config keys changed at evaluation, ``eval-<wire>-<key>=<value>.json``); returns ``{wire label:
-    eval result}``, each read back if already written. ``read_only``: train and evaluate nothing (a cell
-    an older rsdfm saved is still moved to its key); None unless every result was written before."""
+    eval result}``, each read back if already written. ``read_only``: train and evaluate nothing; None
+    unless every result was written before."""
     identity = cell.identity(data)
     directory = out / "cells" / identity_key(identity)
-    if not directory.is_dir():
-        directory = adopt_upgraded_cell(out / "cells", identity, data, eval_max_batches) or directory
     evaluations = evaluations_dir(directory, eval_max_batches)
     prefix = "eval-late-" if late else "eval-"
     suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())

@@ -137,7 +137,9 @@ def run_suite(
                 put(document["ablation"], name, runs, DEFAULT_WIRE, "rsdfm")
         if "window" in selected:
             for window in suite.windows:
-                runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, first_seed)
+                runs = run(
+                    f"window {window}", {**rsdfm.set, "model.collaboration.hlfdc.window": window}, first_seed
+                )
                 put(document["window"], str(window), runs, DEFAULT_WIRE, "rsdfm")
         if "wire" in selected:
             for choice in suite.wire:

@@ -10,14 +10,14 @@ A suite file (``rsdfm/benchmark/suites/NAME.yaml`` or a path) reads::
     seeds: [0]
     methods:                           # Tables I–III
       rsdfm: {}
-      v2vnet: {set: {model.collaboration: v2vnet}}
+      v2vnet: {set: {model.collaboration.method: v2vnet}}
       no_collab: {set: {train.collaborative: false}, mode: no_collab}
       late: {set: {train.collaborative: false}, collaboration: late}
-    ablation: {gbg+hlfdc: {}, lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}}
-    windows: [1, 3]                    # Table V: model.hlfdc.window
+    ablation: {gbg+hlfdc: {}, lss: {model.gbg.depth_bins: absolute, model.collaboration.hlfdc.enabled: false}}
+    windows: [1, 3]                    # Table V: model.collaboration.hlfdc.window
     wire: [{quant: f32}, {quant: int8, zstd_level: 3}]   # Table VI, on the rsdfm cell
     sweeps:                            # a method's cell evaluated over one setting (the bandwidth curve)
-      where2comm: {model.where2comm.threshold: [0.01, 0.1]}
+      where2comm: {model.collaboration.threshold: [0.01, 0.1]}
 
 Cells with the same resolved config and seed are one cell (``rsdfm`` and the ablation's full model are
 trained once).
@@ -41,7 +41,7 @@ class MethodEntry(Section):
     """One method of Tables I–III.
 
     Attributes:
-        set: config keys that make the method (``model.collaboration: v2vnet``).
+        set: config keys that make the method (``model.collaboration.method: v2vnet``).
         seeds: the seeds it is trained with (None: the suite's).
         mode: which of the evaluation's two modes is the method's result: ``rsdfm`` (its collaboration) or
             ``no_collab`` (a model that works alone).

@@ -3,4 +3,4 @@
 # ego lifts every view into its own ground frame and sum-pools them with its own (a multi-view GBG).
 base: cpu
 model:
-  collaboration: early
+  collaboration: {method: early}

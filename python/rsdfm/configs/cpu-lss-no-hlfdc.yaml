@@ -1,4 +1,4 @@
 # Ablation "GBG ✗, HLFDC ✗": plain LSS depth and full-feature exchange.
 base: cpu-lss
 model:
-  hlfdc: {enabled: false}
+  collaboration: {hlfdc: {enabled: false}}

@@ -1,4 +1,4 @@
 # Ablation "GBG ✓, HLFDC ✗": the cpu model exchanging its full BEV features (transmission ratio 1).
 base: cpu
 model:
-  hlfdc: {enabled: false}
+  collaboration: {hlfdc: {enabled: false}}

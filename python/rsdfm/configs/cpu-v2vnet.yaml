@@ -2,5 +2,4 @@
 # 2 rounds of full-map message passing, so 2 × the full f32 BEV on every link per frame.
 base: cpu
 model:
-  collaboration: v2vnet
-  v2vnet: {rounds: 2}
+  collaboration: {method: v2vnet, rounds: 2}

@@ -2,5 +2,4 @@
 # the full BEV to every peer (no channel compression), 3 layers of agent and 4/8/16-cell window attention.
 base: cpu
 model:
-  collaboration: v2xvit
-  v2xvit: {blocks: 3, num_heads: 4, windows: [4, 8, 16], mlp_ratio: 2.0, compression: 1}
+  collaboration: {method: v2xvit, blocks: 3, num_heads: 4, windows: [4, 8, 16], mlp_ratio: 2.0, compression: 1}

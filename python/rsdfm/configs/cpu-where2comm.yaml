@@ -3,5 +3,4 @@
 # (a sparse map), fused per cell by attention across the agents.
 base: cpu
 model:
-  collaboration: where2comm
-  where2comm: {threshold: 0.01, smooth: true, kernel: 5, sigma: 1.0}
+  collaboration: {method: where2comm, threshold: 0.01, smooth: true, kernel: 5, sigma: 1.0}

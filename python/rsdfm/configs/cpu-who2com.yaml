@@ -2,5 +2,4 @@
 # a 32-float query and a 1024-float key per UAV, then one full map from each ego's chosen partner.
 base: cpu
 model:
-  collaboration: who2com
-  who2com: {query_size: 32, key_size: 1024}
+  collaboration: {method: who2com, query_size: 32, key_size: 1024}

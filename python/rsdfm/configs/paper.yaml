@@ -18,7 +18,7 @@ model:
     neck_stages: [1, 2, 3]
     neck_channels: 128
   gbg: {depth_bins: relative, num_bins: 100, min_depth: 1.0, max_depth: 250.0}
-  hlfdc: {enabled: true, window: 4, num_heads: 4}
+  collaboration: {method: rsdfm, hlfdc: {enabled: true, window: 4, num_heads: 4}}
   head: {head_channels: 64}
 train:
   epochs: 20

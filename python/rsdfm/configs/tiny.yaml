@@ -7,7 +7,7 @@ model:
   tasks: [det]
   encoder: {image_height: 64, image_width: 112, embed_dim: 16, depths: [1, 1, 1], num_heads: [1, 2, 4], neck_channels: 16}
   gbg: {num_bins: 12}
-  hlfdc: {window: 3, num_heads: 2}
+  collaboration: {hlfdc: {window: 3, num_heads: 2}}
   head: {head_channels: 16}
 train:
   epochs: 1

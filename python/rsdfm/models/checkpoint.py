@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import random
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ import torch
 from torch import nn
 
 from rsdfm.config import RunConfig, config_from_dict
-from rsdfm.errors import InputError
+from rsdfm.errors import InputError, UsageError
 from rsdfm.models.rsdfm import RSDFM, build_model
 
 
@@ -38,16 +39,30 @@ def save_checkpoint(path: Path, model: nn.Module, config: RunConfig, **state: An
 
 
 def load_checkpoint(path: Path) -> tuple[dict[str, Any], RunConfig]:
-    """A checkpoint dict and its config; :class:`InputError` for a missing, foreign or unsafe file."""
+    """A checkpoint dict and its config; :class:`InputError` for a missing, foreign or unsafe file, or
+    one whose config this rsdfm cannot read (another schema version, a method it does not know)."""
     if not Path(path).is_file():
         raise InputError(f"checkpoint {path} does not exist")
+    if not _is_torch_archive(path):
+        raise InputError(f"{path} is not a checkpoint: not a torch.save archive (a zip with a data.pkl)")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a file that is not a checkpoint
+    except Exception as exc:  # torch raises several types for an archive it cannot load
         raise InputError(f"checkpoint {path} cannot be read: {_load_failure(exc)}") from None
     if not isinstance(checkpoint, dict) or "config" not in checkpoint or "model" not in checkpoint:
-        raise InputError(f"{path} is not an rsdfm checkpoint (no config/model)")
-    return checkpoint, config_from_dict(checkpoint["config"])
+        raise InputError(f"{path} is not an rsdfm checkpoint: a torch archive without config and model")
+    try:
+        return checkpoint, config_from_dict(checkpoint["config"])
+    except UsageError as exc:
+        raise InputError(f"checkpoint {path}: {exc}") from None
+
+
+def _is_torch_archive(path: Path) -> bool:
+    """Whether ``path`` is a zip archive as ``torch.save`` writes it (``ARCHIVE/data.pkl``)."""
+    if not zipfile.is_zipfile(path):
+        return False
+    with zipfile.ZipFile(path) as archive:
+        return any(name.endswith("/data.pkl") for name in archive.namelist())
 
 
 def _load_failure(exc: Exception) -> str:

@@ -7,9 +7,10 @@ sessions around it are the same whichever method it is. Everything one UAV learn
 Without an exchange the messages are withheld: each ego fuses its own features alone (``no_collab``).
 
 RS-DFM's own (:class:`RsdfmCollaboration`: HLFDC, the crate, pixel-weighted fusion) is built in; the
-baselines of :mod:`rsdfm.baselines` add theirs to :data:`COLLABORATIONS` under the name
-``model.collaboration`` gives them (models never import baselines: ``register_baselines`` registers
-them, and whoever builds their models calls it first, as ``rsdfm.train`` does).
+baselines of :mod:`rsdfm.baselines` add theirs with :func:`register_collaboration`, each module with the
+section of its settings (``model.collaboration: {method: NAME, ...}``; models never import baselines:
+``register_baselines`` registers them, and whoever reads their configs calls it first, as ``rsdfm
+train`` and ``eval`` do).
 
 A method that sends one message per UAV per frame to every peer is a :class:`BroadcastCollaboration`:
 ``compress`` (what is sent) and ``fuse`` (the ego's features with the warped messages). A live session,
@@ -21,13 +22,12 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import torch
 from torch import Tensor, nn
 
-from rsdfm.config import ModelConfig
-from rsdfm.errors import UsageError
+from rsdfm.config import CollaborationConfig, ModelConfig, RsdfmConfig, register_method
 from rsdfm.geometry import BevGrid
 from rsdfm.models.fusion import PixelWeightedFusion
 from rsdfm.models.hlfdc import HlfdcEncoder, LowFrequencyUpsampler, collaborative_features
@@ -133,15 +133,15 @@ class RsdfmCollaboration(BroadcastCollaboration):
     """RS-DFM's: HLFDC's ``high``/``low`` (or the ``full`` BEV with HLFDC off) to every peer, fused
     pixel-wise with the ego's own candidate (paper eqs. 4–11)."""
 
-    def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
+    def __init__(self, settings: RsdfmConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
+        hlfdc = settings.hlfdc
         # The ego fuses its own F_col (computed locally, never sent) instead of its F_bev.
-        self.fuses_own_col = config.hlfdc.enabled and config.hlfdc.ego_candidate == "col"
-        half = config.channels // 2
-        self.hlfdc = HlfdcEncoder(config.channels, config.hlfdc) if config.hlfdc.enabled else None
-        self.upsampler = LowFrequencyUpsampler(half, config.hlfdc.window) if config.hlfdc.enabled else None
-        self.fusion = PixelWeightedFusion(config.channels)
-        self.window = config.hlfdc.window if config.hlfdc.enabled else 1
+        self.fuses_own_col = hlfdc.enabled and hlfdc.ego_candidate == "col"
+        self.hlfdc = HlfdcEncoder(channels, hlfdc) if hlfdc.enabled else None
+        self.upsampler = LowFrequencyUpsampler(channels // 2, hlfdc.window) if hlfdc.enabled else None
+        self.fusion = PixelWeightedFusion(channels)
+        self.window = hlfdc.window if hlfdc.enabled else 1
 
     def compress(self, bev: Tensor) -> dict[str, Tensor]:
         """``F_bev [B, C, Y, X]`` → ``high [B, C/2, Y, X]`` and ``low [B, C/2, ⌈Y/M⌉, ⌈X/M⌉]`` (or
@@ -173,29 +173,24 @@ class RsdfmCollaboration(BroadcastCollaboration):
         return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own), *collaborators], present)
 
 
-#: ``model.collaboration`` name → the factory of its module (from the model config and the BEV grid).
-CollaborationFactory = Callable[[ModelConfig, BevGrid], Collaboration]
-COLLABORATIONS: dict[str, CollaborationFactory] = {"rsdfm": RsdfmCollaboration}
+SettingsT = TypeVar("SettingsT", bound=CollaborationConfig)
+#: A method's module from its settings, the BEV channels C and the grid.
+CollaborationFactory = Callable[[SettingsT, int, BevGrid], Collaboration]
+#: Each method's settings section → the factory of its module (RS-DFM's built in).
+COLLABORATIONS: dict[type[CollaborationConfig], CollaborationFactory[Any]] = {RsdfmConfig: RsdfmCollaboration}
 
 
-def register_collaboration(name: str, factory: CollaborationFactory) -> None:
-    """Make ``model.collaboration: name`` build ``factory(config.model, grid)`` (once per name)."""
-    if COLLABORATIONS.get(name, factory) is not factory:
-        raise ValueError(f"collaboration {name!r} is already registered")
-    COLLABORATIONS[name] = factory
+def register_collaboration(settings: type[SettingsT], factory: CollaborationFactory[SettingsT]) -> None:
+    """Make ``model.collaboration: {method: NAME, ...}`` (NAME: ``settings``' method) validate into
+    ``settings`` and build ``factory(settings, channels, grid)`` (once per method)."""
+    if COLLABORATIONS.get(settings, factory) is not factory:
+        raise ValueError(f"collaboration {settings.name()!r} is already registered")
+    register_method(settings)
+    COLLABORATIONS[settings] = factory
 
 
 def build_collaboration(config: ModelConfig, grid: BevGrid) -> Collaboration:
-    """The collaboration module ``config.collaboration`` names.
-
-    Raises:
-        UsageError: no module registered that name (the baselines are registered by
-            ``rsdfm.baselines.register_baselines``).
-    """
-    factory = COLLABORATIONS.get(config.collaboration)
-    if factory is None:
-        raise UsageError(
-            f"model.collaboration {config.collaboration!r} is a baseline that this process has not "
-            "registered (rsdfm.baselines.register_baselines: rsdfm train and eval do, sessions do not)"
-        )
-    return factory(config, grid)
+    """The collaboration module of ``config.collaboration``'s method (a config names only registered
+    methods: :data:`rsdfm.config.METHODS`)."""
+    settings = config.collaboration
+    return COLLABORATIONS[type(settings)](settings, config.channels, grid)

@@ -45,8 +45,6 @@ from rsdfm.models.heads.segmentation import InstanceHead, Instances
 # The modes of a forward pass: each ego alone, and with its model's collaboration (RS-DFM's or a
 # baseline's: ``rsdfm`` names the collaborative mode whichever method the model runs).
 MODES = ("no_collab", "rsdfm")
-# Where RS-DFM's exchange modules lived before they moved into ``collaboration`` (the shipped checkpoint).
-LEGACY_COLLABORATION_MODULES = ("hlfdc.", "upsampler.", "fusion.")
 
 
 def task_outputs(outputs: dict[str, Tensor], task: Task) -> dict[str, Tensor]:
@@ -90,7 +88,6 @@ class RSDFM(nn.Module):
         )
         # Registered where RS-DFM's HLFDC and fusion were, so that the parameters keep their order.
         self.collaboration = build_collaboration(config, self.grid)
-        self.register_load_state_dict_pre_hook(_move_legacy_collaboration_keys)
         self.head = CenterHead(config.channels, len(CLASSES), config.head)
         self.collaboration.attach_detection_head(self.head)
         self.instance_head = (
@@ -140,8 +137,8 @@ class RSDFM(nn.Module):
         """The collaboration, if it sends one message per UAV per frame (what one UAV at a time runs)."""
         if not isinstance(self.collaboration, BroadcastCollaboration):
             raise UsageError(
-                f"model.collaboration {self.config.collaboration!r} exchanges more than one message per "
-                "frame; it runs on batches of frames (training, evaluation), not one UAV at a time"
+                f"collaboration method {self.config.collaboration.method!r} exchanges more than one message "
+                "per frame; it runs on batches of frames (training, evaluation), not one UAV at a time"
             )
         return self.collaboration
 
@@ -327,17 +324,6 @@ class RSDFM(nn.Module):
             valid = past.valid.repeat_interleave(uavs, dim=0)  # [B·N, P]: ego b·N + i is of frame b
             history[mode] = (frames, poses, torch.cat([valid, valid.new_ones(len(valid), 1)], dim=1))
         return history
-
-
-def _move_legacy_collaboration_keys(
-    module: nn.Module, state_dict: dict[str, Tensor], prefix: str, *_: object
-) -> None:
-    """Load-time hook: a state dict saved before the collaboration modules existed (``hlfdc.*``,
-    ``upsampler.*``, ``fusion.*`` on the model itself) names the same weights ``collaboration.*``."""
-    for key in list(state_dict):
-        local = key[len(prefix) :] if key.startswith(prefix) else ""
-        if local.startswith(LEGACY_COLLABORATION_MODULES):
-            state_dict[f"{prefix}collaboration.{local}"] = state_dict.pop(key)
 
 
 def build_model(config: RunConfig) -> RSDFM:

@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 
 from rsdfm.commandline import (
-    add_config,
     add_json,
     add_out_dir,
     add_quiet,
+    add_run_config,
     add_threads,
     add_wire_options,
     positive_int,
@@ -27,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train RS-DFM on a dataset (also under torchrun, DDP on gloo)",
         description="Train RS-DFM into RUN_DIR: config.yaml, log.csv, checkpoints/{last,best}.pt.",
     )
-    add_config(train, "a config name in rsdfm/configs (paper, cpu, ...) or a YAML path")
+    add_run_config(train)
     train.add_argument(
         "--data", required=True, type=Path, help="dataset root (nuScenes layout, from `rsdfm simulate`)"
     )
@@ -108,9 +108,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from rsdfm.baselines import register_baselines
     from rsdfm.config import load_config
     from rsdfm.train.trainer import train
 
+    register_baselines()  # before the config, which may name one
     config = load_config(args.config, args.overrides)
     if args.threads is not None:
         config = config.replace(train=config.train.replace(num_threads=args.threads))
@@ -152,7 +154,7 @@ def run_eval(args: argparse.Namespace) -> int:
         exchange_of=exchange_of,
         perceive=LateCollaboration(model) if args.late else None,
     )
-    result["collaboration"] = "late" if args.late else config.model.collaboration
+    result["collaboration"] = "late" if args.late else config.model.collaboration.method
     result["wire"] = {"quant": args.quant, "zstd_level": args.zstd}
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)

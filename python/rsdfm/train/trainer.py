@@ -28,7 +28,6 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from rsdfm.baselines import register_baselines
 from rsdfm.config import RunConfig
 from rsdfm.data import Batch, make_dataset
 from rsdfm.data.config import Task
@@ -233,7 +232,6 @@ def train(
         raise InputError(f"{data_dir} has fewer training samples than one batch per process")
     val_loader = make_loader(val_set, config)
 
-    register_baselines()
     core = build_model(config)
     optimizer = torch.optim.AdamW(
         core.parameters(), lr=config.train.lr, weight_decay=config.train.weight_decay

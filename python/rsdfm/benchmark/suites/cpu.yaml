@@ -21,23 +21,23 @@ methods:
   rsdfm: {seeds: [0, 1], withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
   late: {set: {train.collaborative: false}, collaboration: late}
-  early: {set: {model.collaboration: early}}
-  v2vnet: {set: {model.collaboration: v2vnet}}
+  early: {set: {model.collaboration.method: early}}
+  v2vnet: {set: {model.collaboration.method: v2vnet}}
   # V2X-ViT's step is ~10x RS-DFM's here (13.5 vs 1.4 s on two threads: every ego runs the multi-scale
   # window attention over all five agents' maps, 3 blocks, on the present and past keyframes): 400 steps
   # are ~1.5 h of both cores a seed (`--only v2xvit --threads 2`; beside another cell it runs at half that).
   # No time budget: the cosine decay follows whichever is further along, steps or budget, and at 13.5 s a
   # step the 120 minutes would run ahead of the steps from step 100 to 228 (up to 13 % less lr there);
   # the other cells' steps are fast enough that the budget moves their lr by at most 4 %, around step 110.
-  v2xvit: {set: {model.collaboration: v2xvit, train.time_budget_minutes: 0}, seeds: [0, 1]}
-  when2com: {set: {model.collaboration: when2com}}
-  who2com: {set: {model.collaboration: who2com}}
-  where2comm: {set: {model.collaboration: where2comm}, seeds: [0, 1]}
+  v2xvit: {set: {model.collaboration.method: v2xvit, train.time_budget_minutes: 0}, seeds: [0, 1]}
+  when2com: {set: {model.collaboration.method: when2com}}
+  who2com: {set: {model.collaboration.method: who2com}}
+  where2comm: {set: {model.collaboration.method: where2comm}, seeds: [0, 1]}
 ablation:
   gbg+hlfdc: {}
-  gbg: {model.hlfdc.enabled: false}
+  gbg: {model.collaboration.hlfdc.enabled: false}
   lss+hlfdc: {model.gbg.depth_bins: absolute}
-  lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}
+  lss: {model.gbg.depth_bins: absolute, model.collaboration.hlfdc.enabled: false}
 # The paper's Table V; the cpu grid is 100 cells a side, so M = 8, 16, 32 pad it to whole windows.
 windows: [1, 2, 4, 8, 16, 32]
 wire:
@@ -49,4 +49,4 @@ wire:
   - {quant: int8, zstd_level: 3}
 # Where2comm's bandwidth curve: its cell evaluated with each confidence threshold (0.01 trained).
 sweeps:
-  where2comm: {model.where2comm.threshold: [0.001, 0.01, 0.05, 0.2]}
+  where2comm: {model.collaboration.threshold: [0.001, 0.01, 0.05, 0.2]}

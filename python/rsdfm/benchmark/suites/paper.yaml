@@ -6,17 +6,17 @@ methods:
   rsdfm: {withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
   late: {set: {train.collaborative: false}, collaboration: late}
-  early: {set: {model.collaboration: early}}
-  v2vnet: {set: {model.collaboration: v2vnet}}
-  v2xvit: {set: {model.collaboration: v2xvit}}
-  when2com: {set: {model.collaboration: when2com}}
-  who2com: {set: {model.collaboration: who2com}}
-  where2comm: {set: {model.collaboration: where2comm}}
+  early: {set: {model.collaboration.method: early}}
+  v2vnet: {set: {model.collaboration.method: v2vnet}}
+  v2xvit: {set: {model.collaboration.method: v2xvit}}
+  when2com: {set: {model.collaboration.method: when2com}}
+  who2com: {set: {model.collaboration.method: who2com}}
+  where2comm: {set: {model.collaboration.method: where2comm}}
 ablation:
   gbg+hlfdc: {}
-  gbg: {model.hlfdc.enabled: false}
+  gbg: {model.collaboration.hlfdc.enabled: false}
   lss+hlfdc: {model.gbg.depth_bins: absolute}
-  lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}
+  lss: {model.gbg.depth_bins: absolute, model.collaboration.hlfdc.enabled: false}
 windows: [1, 2, 4, 8, 16, 32]
 wire:
   - {quant: f32}
@@ -27,4 +27,4 @@ wire:
   - {quant: int8, zstd_level: 3}
 # Where2comm's bandwidth curve: its cell evaluated with each confidence threshold (0.01 trained).
 sweeps:
-  where2comm: {model.where2comm.threshold: [0.001, 0.01, 0.05, 0.2]}
+  where2comm: {model.collaboration.threshold: [0.001, 0.01, 0.05, 0.2]}

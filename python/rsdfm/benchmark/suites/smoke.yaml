@@ -10,17 +10,17 @@ methods:
   rsdfm: {withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
   late: {set: {train.collaborative: false}, collaboration: late}
-  early: {set: {model.collaboration: early}}
-  v2vnet: {set: {model.collaboration: v2vnet}}
-  v2xvit: {set: {model.collaboration: v2xvit, model.v2xvit.windows: [2, 4]}}
-  when2com: {set: {model.collaboration: when2com}}
-  who2com: {set: {model.collaboration: who2com}}
-  where2comm: {set: {model.collaboration: where2comm}}
+  early: {set: {model.collaboration.method: early}}
+  v2vnet: {set: {model.collaboration.method: v2vnet}}
+  v2xvit: {set: {model.collaboration.method: v2xvit, model.collaboration.windows: [2, 4]}}
+  when2com: {set: {model.collaboration.method: when2com}}
+  who2com: {set: {model.collaboration.method: who2com}}
+  where2comm: {set: {model.collaboration.method: where2comm}}
 ablation:
   gbg+hlfdc: {}
-  gbg: {model.hlfdc.enabled: false}
+  gbg: {model.collaboration.hlfdc.enabled: false}
   lss+hlfdc: {model.gbg.depth_bins: absolute}
-  lss: {model.gbg.depth_bins: absolute, model.hlfdc.enabled: false}
+  lss: {model.gbg.depth_bins: absolute, model.collaboration.hlfdc.enabled: false}
 # The tiny grid is 30 cells a side: M = 4 and 8 pad it to whole windows.
 windows: [1, 2, 3, 4, 8]
 wire:
@@ -31,4 +31,4 @@ wire:
   - {quant: f16, zstd_level: 3}
   - {quant: int8, zstd_level: 3}
 sweeps:
-  where2comm: {model.where2comm.threshold: [0.01, 0.1]}
+  where2comm: {model.collaboration.threshold: [0.01, 0.1]}
