@@ -190,10 +190,8 @@ def test_a_method_of_several_messages_per_frame_does_not_run_one_uav_at_a_time()
         model.compress(bev)
 
 
-def handshake_sizes(
-    config: RunConfig, grid_shape: tuple[int, int], grid: tuple[float, ...], section: str
-) -> dict:
-    handshake = getattr(config.model, section)
+def handshake_sizes(config: RunConfig, grid_shape: tuple[int, int], grid: tuple[float, ...]) -> dict:
+    handshake = config.model.collaboration
     return {
         "query": message_size("query", (handshake.query_size, 1, 1), grid),
         "key": message_size("key", (handshake.key_size, 1, 1), grid),
@@ -234,7 +232,7 @@ def test_when2com_asks_only_the_peers_whose_weight_passes_and_pays_for_the_hands
         model(*inputs, modes=("rsdfm",), exchange=exchange)
     asked = (weights > threshold) & off_diagonal(4)
     assert int(asked.sum()) == len(peers) // 2
-    sizes = handshake_sizes(config, model.grid.shape, model.grid.as_tuple(), "when2com")
+    sizes = handshake_sizes(config, model.grid.shape, model.grid.as_tuple())
     torch.testing.assert_close(exchange.link_bytes[0], expected_link_bytes(sizes, asked))
 
 
@@ -244,7 +242,7 @@ def test_when2com_in_training_asks_every_peer() -> None:
     inputs, altitude = frame(config)
     exchange = CrateExchange(altitude)
     model(*inputs, modes=("rsdfm",), exchange=exchange)
-    sizes = handshake_sizes(config, model.grid.shape, model.grid.as_tuple(), "when2com")
+    sizes = handshake_sizes(config, model.grid.shape, model.grid.as_tuple())
     torch.testing.assert_close(exchange.link_bytes[0], expected_link_bytes(sizes, off_diagonal(3)))
 
 
@@ -257,7 +255,7 @@ def test_who2com_asks_exactly_one_partner_per_ego_the_best_scored() -> None:
     exchange = CrateExchange(altitude)
     with torch.no_grad():
         model(*inputs, modes=("rsdfm",), exchange=exchange)
-    sizes = handshake_sizes(config, model.grid.shape, model.grid.as_tuple(), "who2com")
+    sizes = handshake_sizes(config, model.grid.shape, model.grid.as_tuple())
     torch.testing.assert_close(exchange.link_bytes[0], expected_link_bytes(sizes, asked))
     maps_received = (exchange.link_bytes[0] >= sizes["full"]).sum(dim=0)
     assert maps_received.tolist() == asked.sum(dim=1).tolist() == [1, 1, 1, 1]
@@ -265,7 +263,7 @@ def test_who2com_asks_exactly_one_partner_per_ego_the_best_scored() -> None:
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_the_order_of_the_peers_does_not_change_what_the_ego_fuses(name: str) -> None:
-    config = tiny(name, "model.collaboration.windows=[2, 4]")
+    config = tiny(name, *(["model.collaboration.windows=[2, 4]"] if name == "v2xvit" else []))
     model = model_of(config)
     inputs, altitude = frame(config, altitudes=(30.0, 40.0, 50.0, 70.0))
     order = torch.tensor([0, 3, 1, 2])  # ego 0 keeps its place, its peers come in another order

@@ -225,7 +225,7 @@ def test_no_collab_sends_nothing_and_is_the_ego_alone() -> None:
 def test_one_step_of_rsdfm_train_on_the_where2comm_config(tmp_path: Path, run_rsdfm) -> None:
     config = tmp_path / "where2comm.yaml"
     budget = "train: {max_steps: 1, val_max_batches: 1}"
-    config.write_text(f"base: tiny\nmodel: {{collaboration: where2comm}}\n{budget}\n")
+    config.write_text(f"base: tiny\nmodel: {{collaboration: {{method: where2comm}}}}\n{budget}\n")
     out = tmp_path / "run"
     result = run_rsdfm("train", "--config", config, "--data", FIXTURE, "--out", out)
     assert result.returncode == 0, result.stderr.decode()
