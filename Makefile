@@ -40,6 +40,7 @@ test: test-rust test-python
 lint: build
 	$(VENV)/bin/ruff check python tests
 	$(VENV)/bin/ruff format --check python tests
+	$(PY) -m mypy python/rsdfm
 	$(PY) -m mypy.stubtest rsdfm._codec
 	cargo clippy --workspace --all-targets -- -D warnings
 

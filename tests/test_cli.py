@@ -52,11 +52,37 @@ def test_config_overrides_reach_the_run_and_bad_ones_are_usage_errors(run_rsdfm,
     assert not (tmp_path / "run").exists()
 
 
-def test_written_files_get_the_usual_mode(tmp_path: Path) -> None:
-    write_json(tmp_path / "result.json", {"a": 1})
-    mask = os.umask(0)
-    os.umask(mask)
-    assert (tmp_path / "result.json").stat().st_mode & 0o777 == 0o666 & ~mask
+@pytest.mark.parametrize("mask", [0o022, 0o027, 0o000])
+def test_written_files_get_the_mode_a_new_file_gets_under_the_umask(tmp_path: Path, mask: int) -> None:
+    """Created with that mode by the system, in a process of that umask (setting the umask here would
+    change it for the whole test process)."""
+    target = tmp_path / "result.json"
+    script = (
+        f"import os; os.umask({mask}); from rsdfm.files import write_json; write_json({str(target)!r}, [1])"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask and json.loads(target.read_text()) == [1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]  # no temporary left beside it
+
+
+def test_the_cli_imports_where_there_is_no_fcntl() -> None:
+    """Windows has no fcntl: importing the package and building every subcommand must not need it."""
+    script = "import sys; sys.modules['fcntl'] = None; from rsdfm.cli import build_parser; build_parser()"
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True)
+    assert result.returncode == 0, result.stderr.decode()
+
+
+@pytest.mark.parametrize("command", [("train", "--data", "d", "--out", "o"), ("bench", "step")])
+def test_run_config_commands_default_to_the_same_config(command: tuple[str, ...]) -> None:
+    assert build_parser().parse_args(command).config == "cpu"
+
+
+def test_train_without_a_config_trains_the_cpu_one(run_rsdfm, tmp_path: Path) -> None:
+    # A window the 100 × 100 cells of cpu's BEV cannot hold (tiny's has 30): the error shows which loaded.
+    result = run_rsdfm(
+        "train", "--data", FIXTURE, "--out", tmp_path / "run", "--set", "model.collaboration.hlfdc.window=101"
+    )
+    assert result.returncode == 2 and b"(100 cells a side)" in result.stderr, result.stderr
 
 
 def test_a_failed_write_keeps_the_file_that_was_there(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ functions: a lazy import is still a dependency, it is only paid for later.
 from __future__ import annotations
 
 import ast
+import importlib
 import sys
 from pathlib import Path
 
@@ -139,3 +140,23 @@ def test_the_checker_catches_a_forbidden_import(
     monkeypatch.setattr(sys.modules[__name__], "PACKAGE", package)
     (problem,) = violations(path)
     assert expected in problem
+
+
+def test_the_data_package_types_what_it_loads_lazily() -> None:
+    """``rsdfm.data`` loads its exports on first use (``__getattr__``); its ``TYPE_CHECKING`` imports name
+    the same ones from the same modules, so that a type checker sees what a user gets."""
+    import rsdfm.data
+
+    tree = ast.parse((PACKAGE / "data" / "__init__.py").read_text())
+    (guarded,) = [
+        node for node in tree.body if isinstance(node, ast.If) and ast.unparse(node.test) == "TYPE_CHECKING"
+    ]
+    typed = {
+        alias.name: node.module
+        for node in guarded.body
+        if isinstance(node, ast.ImportFrom)
+        for alias in node.names
+    }
+    assert typed == rsdfm.data._EXPORTS
+    for name in rsdfm.data.__all__:
+        assert getattr(rsdfm.data, name) is getattr(importlib.import_module(typed[name]), name)

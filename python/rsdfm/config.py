@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, Self
+from typing import Any, Final, Literal, Self
 
 from pydantic import Field, SerializeAsAny, field_validator, model_validator
 
@@ -33,7 +33,7 @@ from rsdfm.errors import UsageError
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 #: The layout of a saved run config; 3: ``model.collaboration`` is the method's own tagged section.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION: Final = 3
 WireQuant = Literal["f32", "f16", "int8"]
 
 

@@ -101,6 +101,8 @@ class AttentionFusion(nn.Module):
 class Where2comm(Collaboration):
     """Where2comm: the cells of confident detections only, fused per cell by attention across agents."""
 
+    smoothing: Tensor | None  # a buffer: [1, 1, k, k] Gaussian kernel, None without smoothing
+
     def __init__(self, settings: Where2commConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
         self.threshold = settings.threshold

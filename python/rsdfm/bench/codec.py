@@ -26,6 +26,7 @@ import zlib
 from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -293,14 +294,18 @@ def size_workloads(size: Size, rng: np.random.Generator, zstd_level: int) -> Siz
         "memcpy_input": memcpy,
         "encode_int8_numpy": lambda: numpy_encode(tensors, header, quant="int8"),
     }
+
+    def decoded(data: bytes) -> dict[str, np.ndarray]:
+        return codec.decode(data).tensors
+
     for quant in ("int8", "f16", "f32"):
-        functions[f"encode_{quant}"] = lambda q=quant: codec.encode(tensors, header, quant=q)
-        functions[f"decode_{quant}"] = lambda q=quant: codec.decode(messages[q]).tensors
+        functions[f"encode_{quant}"] = partial(codec.encode, tensors, header, quant=quant)
+        functions[f"decode_{quant}"] = partial(decoded, messages[quant])
     for kind, level in zstd_levels.items():
-        functions[f"encode_{kind.replace('+', '_')}"] = lambda z=level: codec.encode(
-            tensors, header, quant="int8", zstd_level=z
+        functions[f"encode_{kind.replace('+', '_')}"] = partial(
+            codec.encode, tensors, header, quant="int8", zstd_level=level
         )
-    functions["decode_int8_zstd"] = lambda: codec.decode(messages["int8+zstd"]).tensors
+    functions["decode_int8_zstd"] = partial(decoded, messages["int8+zstd"])
     return SizeWorkloads(size, functions, messages, tensors, header, warp_input)
 
 

@@ -199,7 +199,7 @@ def instrumented(agent: UavAgent, clock: StageClock, peers: int) -> Iterator[set
     modules = {
         "encoder": model.encoder,
         "gbg": model.gbg,
-        "hlfdc": model.collaboration.hlfdc,
+        "hlfdc": getattr(model.collaboration, "hlfdc", None),  # RS-DFM's own collaboration's
         "det_head": model.head,
         "seg_head": heads["seg"],
         "pred_head": heads["pred"],

@@ -72,9 +72,12 @@ def run_benchmark(args: argparse.Namespace) -> int:
     from rsdfm.files import exclusive, resolve_path
 
     suite = load_suite(args.suite, args.seeds)
-    if args.data is None and suite.data is None:
+    if args.data is not None:
+        data = args.data
+    elif suite.data is not None:
+        data = resolve_path(suite.data)
+    else:
         raise UsageError(f"suite {suite.name} names no dataset: pass --data")
-    data = args.data if args.data is not None else resolve_path(suite.data)
     if not (data / "splits.json").is_file():
         raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
     out = args.out

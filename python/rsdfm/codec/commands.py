@@ -139,7 +139,10 @@ def message_npz_bytes(message: Message) -> bytes:
     """The .npz form of a decoded message: its tensors and its header fields, as `rsdfm encode` reads."""
     import numpy as np
 
-    arrays = {**message.tensors, **{key: np.asarray(v) for key, v in message.header.as_dict().items()}}
+    arrays: dict[str, Any] = {
+        **message.tensors,
+        **{key: np.asarray(v) for key, v in message.header.as_dict().items()},
+    }
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     return buffer.getvalue()

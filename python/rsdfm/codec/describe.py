@@ -36,12 +36,12 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
     with codec.codec_errors_as_input_errors(name):
         message = codec.decode_header(data)
         rows, cols = codec.grid_shape(message.header.grid)
-    tensors = [
+    tensors: list[dict[str, Any]] = [
         {"name": t_name, "dtype": dtype, "shape": list(shape), "payload_bytes": payload}
         for t_name, dtype, shape, payload in message.tensor_specs
     ]
     dtypes = {tensor["name"]: tensor["dtype"] for tensor in tensors}
-    sparse_maps = [
+    sparse_maps: list[dict[str, Any]] = [
         {
             "name": map_name,
             "channels": channels,
@@ -146,7 +146,8 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
     with codec.codec_errors_as_input_errors(name):
         reader = codec.RecordingReader(path)
         senders: dict[int, dict[str, int]] = {}
-        first = last = None
+        first: int | None = None
+        last: int | None = None
         count = 0
         for topic, log_time_ns, data in reader:
             count += 1
@@ -167,7 +168,7 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
         "messages": count,
         "senders": {str(sender): stats for sender, stats in sorted(senders.items())},
         "time_range_ns": [first, last] if first is not None else None,
-        "duration_s": (last - first) / 1e9 if first is not None else None,
+        "duration_s": (last - first) / 1e9 if first is not None and last is not None else None,
         "metadata": metadata,
         "truncated": reader.truncated,
         "warnings": list(reader.warnings),

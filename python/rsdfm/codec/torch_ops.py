@@ -8,7 +8,7 @@ training, evaluation and a live session exchange features by the same code (DESI
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -146,7 +146,7 @@ def transmit(
     tensors: Mapping[str, torch.Tensor],
     header: codec.Header,
     *,
-    quant: str = "f32",
+    quant: Literal["f32", "f16", "int8"] = "f32",
     zstd_level: int = 0,
     cells: torch.Tensor | None = None,
 ) -> tuple[bytes, dict[str, torch.Tensor]]:

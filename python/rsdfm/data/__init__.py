@@ -16,7 +16,20 @@ long-range maps.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # what `__getattr__` loads, for the type checker (re-exported: `X as X`)
+    from rsdfm.data.config import CLASSES as CLASSES
+    from rsdfm.data.config import TASKS as TASKS
+    from rsdfm.data.config import DataConfig as DataConfig
+    from rsdfm.data.config import GridConfig as GridConfig
+    from rsdfm.data.config import label_of_category as label_of_category
+    from rsdfm.data.dataset import AirCoDataset as AirCoDataset
+    from rsdfm.data.dataset import make_dataset as make_dataset
+    from rsdfm.data.sample import Batch as Batch
+    from rsdfm.data.sample import Sample as Sample
+    from rsdfm.data.sample import collate as collate
+    from rsdfm.data.targets import boxes_in_ground_frame as boxes_in_ground_frame
 
 # Loaded on first use, so that importing `rsdfm.data.commands` (every `rsdfm` run) stays light.
 _EXPORTS = {

@@ -204,7 +204,9 @@ class AirCoDataset:
             annotations=annotations,
         )
 
-    def _read_annotations(self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]):
+    def _read_annotations(
+        self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]
+    ) -> list[FrameAnnotations]:
         per_frame: list[list[tuple[int, np.ndarray, int, int]]] = [[] for _ in samples]
         tracks: dict[str, int] = {}
         label_cache: dict[str, int | None] = {}
@@ -294,8 +296,8 @@ class AirCoDataset:
 
         out_w, out_h = self.image_size
         try:
-            with Image.open(path) as image:
-                image = image.convert("RGB")
+            with Image.open(path) as stored:
+                image = stored.convert("RGB")
                 width, height = image.size
                 scale = max(out_w / width, out_h / height)  # cover, then centre-crop
                 new_w, new_h = max(out_w, round(width * scale)), max(out_h, round(height * scale))
@@ -381,10 +383,11 @@ class AirCoDataset:
             if {"seg", "pred"} & set(self.tasks)
             else {}
         )
+        inputs: dict[str, Any] = {
+            name: torch.from_numpy(value.astype(np.float32, copy=False)) for name, value in camera.items()
+        }
         return Sample(
-            **{
-                name: torch.from_numpy(value.astype(np.float32, copy=False)) for name, value in camera.items()
-            },
+            **inputs,
             boxes=torch.from_numpy(frame.boxes[keep].astype(np.float32)),
             labels=torch.from_numpy(frame.labels[keep].astype(np.int64)),
             num_views_visible=torch.from_numpy(views[keep].astype(np.int64)),

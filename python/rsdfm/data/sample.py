@@ -174,6 +174,7 @@ def collate(samples: list[Sample]) -> Batch:
     def stacked(name: str) -> Tensor:
         return torch.stack([getattr(s, name) for s in samples])
 
+    box_instances = [s.box_instance for s in samples if s.box_instance is not None]
     return Batch(
         images=stacked("images"),
         intrinsics=stacked("intrinsics"),
@@ -186,7 +187,7 @@ def collate(samples: list[Sample]) -> Batch:
         sample_token=[s.sample_token for s in samples],
         scene_token=[s.scene_token for s in samples],
         timestamp_us=[s.timestamp_us for s in samples],
-        box_instance=None if samples[0].box_instance is None else [s.box_instance for s in samples],
+        box_instance=box_instances if len(box_instances) == len(samples) else None,
         segmentation=_stack_targets([s.segmentation for s in samples]),
         prediction=_stack_targets([s.prediction for s in samples]),
         past=_stack_targets([s.past for s in samples]),

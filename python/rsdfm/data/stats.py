@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rsdfm.data.config import CLASSES, label_of_category
 from rsdfm.data.tables import NuScenesTables
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 OCCLUSION_BINS = ("0–20%", "20–40%", "40–60%", "60–80%", "80–100%", "100% (hidden)")
 DISTANCE_EDGES = np.arange(0, 181, 10.0)
@@ -124,7 +127,7 @@ def plot_statistics(stats: dict[str, Any], out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
 
-    def save(fig, name: str) -> None:
+    def save(fig: Figure, name: str) -> None:
         path = out_dir / name
         fig.tight_layout()
         fig.savefig(path, dpi=120)

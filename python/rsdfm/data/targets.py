@@ -10,13 +10,14 @@ frame's semantic / centerness / offset maps from it and :func:`backward_flow` th
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-from rsdfm.geometry import BevGrid, world_to_ground_points, wrap_angle
+from rsdfm.geometry import Array, BevGrid, world_to_ground_points, wrap_angle
 
 
-def boxes_in_ground_frame(boxes_world: np.ndarray, ground_pose) -> np.ndarray:
+def boxes_in_ground_frame(boxes_world: Array, ground_pose: Any) -> Array:
     """World boxes ``[M, 9]`` expressed in a UAV ground frame ``(x, y, yaw)``: positions, headings and
     velocities rotated into it; z and sizes unchanged. Works for numpy arrays and torch tensors."""
     yaw = float(ground_pose[2])

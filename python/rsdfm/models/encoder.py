@@ -23,6 +23,9 @@ class ImageEncoder(nn.Module):
     ``s = 4·2^neck_stages[0]`` is :attr:`stride`.
     """
 
+    mean: Tensor  # [1, 3, 1, 1] buffers: the normalisation of the backbone's inputs
+    std: Tensor
+
     def __init__(self, config: EncoderConfig) -> None:
         super().__init__()
         self.config = config

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, TypeVar
 import torch
 from torch import Tensor
 
+from rsdfm.config import WireQuant
 from rsdfm.geometry import BevGrid
 
 RowT = TypeVar("RowT", int, Tensor)
@@ -104,7 +105,7 @@ def send(
     window: int,
     seq: int = 0,
     stamp_ns: int = 0,
-    quant: str = "f32",
+    quant: WireQuant = "f32",
     zstd_level: int = 0,
     mask: Tensor | None = None,
 ) -> Sent:
@@ -260,7 +261,7 @@ class CrateExchange:
     """
 
     altitude: Tensor
-    quant: str = "f32"
+    quant: WireQuant = "f32"
     zstd_level: int = 0
     seq: int = 0
     stamp_ns: int = 0

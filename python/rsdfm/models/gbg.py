@@ -244,7 +244,8 @@ class GeneralizedBevGeneration(nn.Module):
         out = self.depth_net(features)
         depth_probs = out[:, : self.config.num_bins].softmax(dim=1)
         context = out[:, self.config.num_bins :]
-        index = self.pooling_index_for(intrinsics, cam_to_world, ground_pose, tuple(features.shape[-2:]))
+        rows, cols = features.shape[-2:]
+        index = self.pooling_index_for(intrinsics, cam_to_world, ground_pose, (rows, cols))
         if index.cell.device != features.device:
             index = PoolingIndex(*(t.to(features.device) for t in (index.point, index.pixel, index.cell)))
         return bev_pool(context, depth_probs, index, self.grid)

@@ -257,11 +257,12 @@ class RSDFM(nn.Module):
         bev = self.gbg.bev_encoder(pooled)
         fused: dict[str, Tensor] = {}
         if "rsdfm" in modes:
-            alone = images.shape[1] == 1
-            if not alone and exchange is None:
+            if images.shape[1] == 1:  # one UAV: nothing to exchange
+                fused["rsdfm"] = self.collaboration(bev, ground_pose, None)
+            elif exchange is None:
                 raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
-            if alone or not isinstance(self.collaboration, ViewCollaboration):
-                fused["rsdfm"] = self.collaboration(bev, ground_pose, None if alone else exchange)
+            elif not isinstance(self.collaboration, ViewCollaboration):
+                fused["rsdfm"] = self.collaboration(bev, ground_pose, exchange)
             else:
                 lifting = Views(*views, pooled, self.encoder, self.gbg.pool, self.gbg.bev_encoder)
                 fused["rsdfm"] = self.collaboration.fuse_views(lifting, ground_pose, exchange)
@@ -311,11 +312,12 @@ class RSDFM(nn.Module):
             )
         uavs, steps = ground_pose.shape[1], self.past_frames + 1
         present_pose = ground_pose.flatten(0, 1)[:, None]  # [B·N, 1, 3]
-        has_past = past is not None and bool(past.valid.any())
-        past_fused = self.fuse_past(past, modes, exchange) if has_past else {}
+        if past is not None and not bool(past.valid.any()):
+            past = None  # no ego has a past keyframe: the present stands for each
+        past_fused = self.fuse_past(past, modes, exchange) if past is not None else {}
         history: dict[str, tuple[Tensor, Tensor, Tensor | None]] = {}
         for mode, present in fused.items():
-            if mode not in past_fused:
+            if past is None or mode not in past_fused:
                 frames = present[:, None].expand(-1, steps, *present.shape[1:])
                 history[mode] = (frames, present_pose.expand(-1, steps, -1), None)
                 continue

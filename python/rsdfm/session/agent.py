@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from rsdfm import codec
+from rsdfm.config import WireQuant
 from rsdfm.data.sample import Sample
 from rsdfm.geometry import BevGrid
 from rsdfm.models import RSDFM, exchange
@@ -159,7 +160,7 @@ def perceive(
 class UavAgent:
     """One UAV with a private copy of the network and, per mode, its own :class:`FusedHistory`."""
 
-    def __init__(self, uav_id: int, model: RSDFM, quant: str = "f32", zstd_level: int = 0) -> None:
+    def __init__(self, uav_id: int, model: RSDFM, quant: WireQuant = "f32", zstd_level: int = 0) -> None:
         self.uav_id = uav_id
         self.model = copy.deepcopy(model).eval()
         self.quant = quant
@@ -183,7 +184,8 @@ class UavAgent:
         """Encode one camera frame ``[3, H, W]`` (the next keyframe): returns (message for the peers,
         local BEV message)."""
         bev = self.model.encode_view(image[None], intrinsics[None], cam_to_world[None], ground_pose[None])
-        pose = tuple(float(v) for v in ground_pose.double())
+        x, y, yaw = (float(v) for v in ground_pose.double())
+        pose = (x, y, yaw)
         header = codec.Header(
             sender=self.uav_id,
             seq=seq,

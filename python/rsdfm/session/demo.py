@@ -43,10 +43,14 @@ def task_scores(
             if uav is not None and uav_id != uav:
                 continue
             found, truth = modes[mode], truths[uav_id]
+            # Instance truth is drawn for a model with a segmentation head: its perceptions have maps.
+            assert found.instances is not None and found.semantic is not None
             seg.update(
                 found.instances[None], truth.instances[None], found.semantic[None], truth.semantic[None]
             )
             if found.future_instances is not None and truth.future_instances is not None:
+                # Drawn with the future instances.
+                assert found.future_foreground is not None and truth.future_valid is not None
                 predicts = True
                 void = np.broadcast_to(~truth.future_valid[:, None, None], truth.future_instances.shape)
                 pred.update(

@@ -182,8 +182,8 @@ class _DetectionPanel(_BevPanel):
     def show(self, title: str, perception: Perception, gt_boxes: np.ndarray, min_score: float) -> None:
         self.axes.title.set_text(title)
         self.heatmap.set_data(perception.heatmap)
-        self.gt.set_verts(_ground_corners(gt_boxes))
-        self.detections.set_verts(_ground_corners(perception.boxes[perception.scores >= min_score]))
+        self.gt.set_verts(list(_ground_corners(gt_boxes)))
+        self.detections.set_verts(list(_ground_corners(perception.boxes[perception.scores >= min_score])))
 
 
 class _InstancePanel(_BevPanel):
@@ -209,9 +209,9 @@ class _InstancePanel(_BevPanel):
         tracks = shown.tracks or {}
         colours = instance_colours(np.fromiter(tracks, dtype=np.int64, count=len(tracks)))
         self.tracks.set_segments(list(tracks.values()))
-        self.tracks.set_color(colours)
+        self.tracks.set_color(colours.tolist())
         self.present.set_offsets(np.array([track[0] for track in tracks.values()]).reshape(-1, 2))
-        self.present.set_color(colours)
+        self.present.set_color(colours.tolist())
 
 
 def _detection_title(uav: int, mode: str, perception: Perception) -> str:

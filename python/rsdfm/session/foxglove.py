@@ -281,10 +281,8 @@ def instance_grid(instance_map: np.ndarray, grid: BevGrid, frame_id: str, stamp_
     rgba = instance_image(instance_map)
     for channel, name in enumerate(("red", "green", "blue", "alpha")):
         cells[name] = rgba[..., channel]
-    fields = [
-        (name, INSTANCE_CELL.fields[name][1], INT32 if name == "instance" else UINT8)
-        for name in INSTANCE_CELL.names
-    ]
+    layout: dict[str, Any] = dict(INSTANCE_CELL.fields or {})  # name → (dtype, byte offset), in order
+    fields = [(name, layout[name][1], INT32 if name == "instance" else UINT8) for name in layout]
     return _grid_message(
         cells.tobytes(), instance_map.shape[1], INSTANCE_CELL.itemsize, fields, grid, frame_id, stamp_ns
     )

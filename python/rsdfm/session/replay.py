@@ -159,7 +159,7 @@ def replay_perceptions(
                     continue
                 # A stale message is the one its sender sent for an earlier frame.
                 sent_at = stamp_of_seq.get(delivery.get("from_frame", seq))
-                data = session.collab.get((delivery["sender"], sent_at))
+                data = None if sent_at is None else session.collab.get((delivery["sender"], sent_at))
                 what = f"the message from UAV {delivery['sender']} to UAV {uav} of frame {seq}"
                 if data is None:
                     warnings.warn(

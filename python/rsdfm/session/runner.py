@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rsdfm.config import WireQuant
 from rsdfm.data import CLASSES, Sample, collate
 from rsdfm.data.ground_truth import ego_ground_truth
 from rsdfm.geometry import BevGrid
@@ -159,7 +160,7 @@ def run_session(
     link: InProcessLink,
     recorder: SessionRecorder,
     *,
-    quant: str,
+    quant: WireQuant,
     zstd_level: int,
     on_frame: Callable[[FrameResult], None] | None = None,
 ) -> SessionResult:

@@ -376,7 +376,7 @@ class Renderer:
 
     def _faces(
         self, meshes: BoxMeshes, intrinsics: np.ndarray, cam_to_world: np.ndarray, width: int, height: int
-    ):
+    ) -> FaceBatch | None:
         """Visible faces as screen polygons with inverse-depth planes, shaded colours and object ids."""
         light = self.lighting
         corners = meshes.corners()  # [B, 8, 3]
@@ -396,7 +396,7 @@ class Renderer:
         z = face_cam[..., 2]
         any_front = (z > NEAR).any(axis=-1)
         keep = facing & any_front
-        all_front = (z > NEAR).all(axis=-1)
+        all_front = np.asarray((z > NEAR).all(axis=-1))
         with np.errstate(divide="ignore", invalid="ignore"):
             u = intrinsics[0, 0] * face_cam[..., 0] / z + intrinsics[0, 2]
             v = intrinsics[1, 1] * face_cam[..., 1] / z + intrinsics[1, 2]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -156,7 +156,9 @@ def view_visibility(views: list[RenderedView], agent_id: int) -> tuple[list[floa
     return fractions, seeing, pixels
 
 
-def write_scene(scene: Scene, writer: NuScenesWriter, split: str, on_frame=None) -> None:
+def write_scene(
+    scene: Scene, writer: NuScenesWriter, split: str, on_frame: Callable[[], object] | None = None
+) -> None:
     """Simulate and render one scene into the writer."""
     ground = scene.town.ground
     preview = ground[::5, ::5]  # 0.5 m per pixel

@@ -130,11 +130,11 @@ class _RasterCanvas:
     def to_px(x: float, y: float) -> tuple[float, float]:
         return (x + RASTER_HALF_EXTENT) / RASTER_RESOLUTION, (y + RASTER_HALF_EXTENT) / RASTER_RESOLUTION
 
-    def rect(self, x0: float, y0: float, x1: float, y1: float, fill) -> None:
+    def rect(self, x0: float, y0: float, x1: float, y1: float, fill: int) -> None:
         (a, b), (c, d) = self.to_px(min(x0, x1), min(y0, y1)), self.to_px(max(x0, x1), max(y0, y1))
         self.draw.rectangle([a, b, c, d], fill=fill)
 
-    def polygon(self, points_xy: np.ndarray, fill) -> None:
+    def polygon(self, points_xy: np.ndarray, fill: int) -> None:
         self.draw.polygon([self.to_px(float(x), float(y)) for x, y in points_xy], fill=fill)
 
 
@@ -176,7 +176,7 @@ def _paint_ground(
     for x0, y0, x1, y1 in roads:
         canvas.rect(x0 - 0.25 * (x0 > -ROAD_HALF_LENGTH), y0 - 0.25, x1 + 0.25, y1 + 0.25, 3)
     for x0, y0, x1, y1 in roads:
-        canvas.rect(*[(v + 0.0) for v in (x0, y0, x1, y1)], 4)
+        canvas.rect(x0, y0, x1, y1, 4)
     junction = layout != "straight"
     stop_ew = stop_line_distance(half_ns)  # stop lines on the east–west road
     stop_ns = stop_line_distance(half_ew)
@@ -278,7 +278,7 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
     """Counter-clockwise convex hull of ``[P, 2]`` points (Andrew's monotone chain)."""
     pts = sorted(map(tuple, points))
 
-    def cross(o, a, b) -> float:
+    def cross(o: tuple[float, ...], a: tuple[float, ...], b: tuple[float, ...]) -> float:
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
     lower: list = []

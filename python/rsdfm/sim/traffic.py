@@ -128,8 +128,12 @@ def lane_paths(
     approaches = []
     junction = town.has_junction
     # East–west road: from the west (heading east, angle 0) and from the east (angle π).
-    ew_turns_w = ("straight", "left", "right") if town.layout == "cross" else ("straight", "left")
-    ew_turns_e = ("straight", "left", "right") if town.layout == "cross" else ("straight", "right")
+    ew_turns_w: tuple[str, ...] = (
+        ("straight", "left", "right") if town.layout == "cross" else ("straight", "left")
+    )
+    ew_turns_e: tuple[str, ...] = (
+        ("straight", "left", "right") if town.layout == "cross" else ("straight", "right")
+    )
     if town.layout == "straight":
         ew_turns_w = ew_turns_e = ("straight",)
     approaches.append(Approach(0.0, town.lanes_ew, town.half_ns if junction else 0.0, 0, ew_turns_w))
@@ -313,7 +317,16 @@ class Traffic:
             rng.uniform(3.5, 6.0),
         )
 
-    def _agent(self, label, category, length, width, height, colours, speed) -> Agent:
+    def _agent(
+        self,
+        label: str,
+        category: str,
+        length: float,
+        width: float,
+        height: float,
+        colours: np.ndarray,
+        speed: float,
+    ) -> Agent:
         agent = Agent(
             self.next_id,
             label,
@@ -411,6 +424,7 @@ class Traffic:
     # --- motion ---------------------------------------------------------------------------------------
 
     def _place_on_path(self, agent: Agent) -> None:
+        assert agent.path is not None  # a vehicle's or a bicycle's
         x, y, h = agent.path.pose(agent.s)
         agent.x, agent.y, agent.yaw = float(x), float(y), float(h)
         agent.vx, agent.vy = agent.speed * math.cos(h), agent.speed * math.sin(h)
@@ -453,6 +467,7 @@ class Traffic:
     def _drive(self, agent: Agent, gap: float) -> None:
         """Intelligent Driver Model towards the lower of the desired speed and the path's curve limit."""
         path = agent.path
+        assert path is not None  # a vehicle's or a bicycle's
         v = agent.speed
         v0 = min(agent.desired_speed, float(np.interp(agent.s, path.s, path.speed_limit)))
         a_max, b, s0, headway = 1.6, 2.2, 2.0, 1.3
@@ -478,6 +493,7 @@ class Traffic:
 
     def _walk(self, agent: Agent) -> None:
         waypoints = agent.waypoints
+        assert waypoints is not None  # a pedestrian's
         if agent.standing or agent.segment >= len(waypoints) - 1:
             agent.vx = agent.vy = 0.0
             if agent.segment >= len(waypoints) - 1:
@@ -487,7 +503,7 @@ class Traffic:
         phase = agent.crossings.get(agent.segment)
         position = np.array([agent.x, agent.y])
         at_curb = phase is not None and np.linalg.norm(position - waypoints[agent.segment]) < 0.3
-        if at_curb and self.lights.state(phase, self.t) != "red":
+        if at_curb and phase is not None and self.lights.state(phase, self.t) != "red":
             # Step onto the zebra only while the crossed traffic has red.
             agent.vx = agent.vy = 0.0
             return
@@ -512,7 +528,18 @@ def agent_meshes(agents: list[Agent]) -> BoxMeshes:
     for a in agents:
         c, s = math.cos(a.yaw), math.sin(a.yaw)
 
-        def part(dx, dz0, dz1, length, width, top, side, agent=a, c=c, s=s):
+        def part(
+            dx: float,
+            dz0: float,
+            dz1: float,
+            length: float,
+            width: float,
+            top: np.ndarray,
+            side: np.ndarray,
+            agent: Agent = a,
+            c: float = c,
+            s: float = s,
+        ) -> None:
             rows.append(
                 [
                     agent.x + c * dx,

@@ -71,10 +71,8 @@ def run_swarm(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from rsdfm.session.config import load_session_config
-    from rsdfm.swarm.config import SwarmConfig
-    from rsdfm.swarm.launcher import REPORT_JSON
+    from rsdfm.swarm.config import DETECTIONS_JSON, REPORT_JSON, SwarmConfig
     from rsdfm.swarm.launcher import run_swarm as launch
-    from rsdfm.swarm.recorder import DETECTIONS_JSON
 
     session = load_session_config(args.config)
     if args.frames is not None:

@@ -177,7 +177,7 @@ def perception_json(perception: Perception) -> dict[str, Any]:
 
 
 def perception_of(document: dict[str, Any]) -> Perception:
-    arrays = {
+    arrays: dict[str, Any] = {
         item.name: None if document[item.name] is None else array_of(document[item.name])
         for item in dataclasses.fields(Perception)
         if item.name != "peers"

@@ -21,7 +21,7 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -128,10 +128,10 @@ def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
 def epoch_order(dataset_size: int, epoch: int, seed: int, distributed: Distributed) -> list[int]:
     """This rank's shuffled sample indices for an epoch: a function of (seed, epoch) only, so a resumed
     run sees the same order as an uninterrupted one."""
-    from torch.utils.data import DistributedSampler
+    from torch.utils.data import Dataset, DistributedSampler
 
-    sampler = DistributedSampler(
-        range(dataset_size),
+    sampler: DistributedSampler[int] = DistributedSampler(
+        cast("Dataset[int]", range(dataset_size)),  # only its length is read
         num_replicas=distributed.world_size,
         rank=distributed.rank,
         shuffle=True,

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from rsdfm.config import HeadConfig
 from rsdfm.geometry import BevGrid
+from rsdfm.models.heads.segmentation import output_bias
 
 # Regression channels in the order they are stacked: offset (2), z (1), log size (3), sin/cos yaw (2).
 REGRESSION_HEADS = {"offset": 2, "z": 1, "size": 3, "rot": 2}
@@ -45,7 +46,7 @@ class CenterHead(nn.Module):
             }
         )
         # Start with a ~0.1 foreground prior so the focal loss does not drown in easy negatives.
-        nn.init.constant_(self.branches["heatmap"][-1].bias, -math.log((1 - 0.1) / 0.1))
+        nn.init.constant_(output_bias(self.branches["heatmap"]), -math.log((1 - 0.1) / 0.1))
 
     def forward(self, fused: Tensor) -> dict[str, Tensor]:
         shared = self.shared(fused)

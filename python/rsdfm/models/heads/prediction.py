@@ -26,6 +26,7 @@ All maps are ``[..., Y, X]`` in the present ego ground frame (row r ↔ y, colum
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -221,9 +222,10 @@ class PredictionHead(nn.Module):
         frames_in, frames_out = past_frames + 1, future_frames + 1
         self.segmentation = SpatioTemporalNet(channels, frames_in, frames_out, 2, hidden, depth)
         self.flow = SpatioTemporalNet(channels, frames_in, frames_out, 2, hidden, depth)
-        bias = self.segmentation.out.bias.view(frames_out, 2)
-        nn.init.zeros_(self.segmentation.out.bias)
-        nn.init.constant_(bias[:, 0], BACKGROUND_PRIOR_LOGIT)
+        bias = self.segmentation.out.bias
+        assert bias is not None  # the output convolution has one
+        nn.init.zeros_(bias)
+        nn.init.constant_(bias.view(frames_out, 2)[:, 0], BACKGROUND_PRIOR_LOGIT)
 
     def forward(self, frames: Tensor) -> dict[str, Tensor]:
         if frames.dim() != 5 or frames.shape[1] != self.past_frames + 1:
@@ -261,7 +263,7 @@ class PredictionHead(nn.Module):
             ),
         }
         weighted = {name: self.loss_weights[name] * value for name, value in terms.items()}
-        return {**weighted, "total": sum(weighted.values())}
+        return {**weighted, "total": cast(Tensor, sum(weighted.values()))}
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor], present: Tensor) -> Tensor:

@@ -21,7 +21,7 @@ Cells are ``(col, row)`` pairs throughout, the order of the ``offset`` channels.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from torch import Tensor, nn
@@ -39,6 +39,14 @@ def conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> nn.Seq
         nn.BatchNorm2d(out_channels),
         nn.ReLU(inplace=True),
     )
+
+
+def output_bias(branch: nn.Module) -> Tensor:
+    """The bias of a branch's output layer (its last module, a convolution with a bias), to initialise."""
+    *_, output = branch.children()
+    if not isinstance(output, nn.Conv2d) or output.bias is None:
+        raise TypeError(f"the branch ends in {type(output).__name__}, not a convolution with a bias")
+    return output.bias
 
 
 def default_class_weights(num_classes: int) -> tuple[float, ...]:
@@ -122,7 +130,7 @@ class InstanceHead(nn.Module):
                 for name, size in outputs.items()
             }
         )
-        segmentation_bias = self.branches["segmentation"][-1].bias
+        segmentation_bias = output_bias(self.branches["segmentation"])
         nn.init.zeros_(segmentation_bias)
         nn.init.constant_(segmentation_bias[:1], BACKGROUND_PRIOR_LOGIT)
 
@@ -158,7 +166,7 @@ class InstanceHead(nn.Module):
             ),
         }
         weighted = {name: self.loss_weights[name] * value for name, value in terms.items()}
-        return {**weighted, "total": sum(weighted.values())}
+        return {**weighted, "total": cast(Tensor, sum(weighted.values()))}
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor]) -> list[Instances]:
