@@ -357,6 +357,25 @@ def test_every_shipped_suite_has_every_part_of_the_paper(name: str) -> None:
         assert suite.windows == (1, 2, 4, 8, 16, 32)
 
 
+@pytest.mark.parametrize("name", ["smoke", "cpu", "paper"])
+def test_every_cell_of_a_shipped_suite_resolves_to_the_method_and_setting_it_names(name: str) -> None:
+    suite = load_suite(name)
+    for method, entry in suite.methods.items():
+        settings = make_cell(suite, entry.set, 0).config.model.collaboration
+        named = method if method not in ("no_collab", "late") else "rsdfm"
+        assert settings.method == named, method
+    for ablation, settings in suite.ablation.items():
+        hlfdc = make_cell(suite, settings, 0).config.model.collaboration.hlfdc
+        assert hlfdc.enabled == (ablation.endswith("hlfdc")), ablation
+    for window in suite.windows:
+        cell = make_cell(suite, {"model.collaboration.hlfdc.window": window}, 0)
+        assert cell.config.model.collaboration.hlfdc.window == window
+    ((key, values),) = suite.sweeps["where2comm"].items()
+    cell = make_cell(suite, suite.methods["where2comm"].set, 0)
+    for value in values:
+        assert cells.evaluated_config(cell.config, {key: value}).model.collaboration.threshold == value
+
+
 def test_the_mean_over_seeds() -> None:
     runs = [
         {"mAP": 0.2, "seg": {"PQ": 0.1}, "excluded_classes": ["bicycle"]},
