@@ -34,7 +34,9 @@ def registered() -> None:
 
 
 def tiny(threshold: float) -> RunConfig:
-    return load_config("tiny", ("model.collaboration=where2comm", f"model.where2comm.threshold={threshold}"))
+    return load_config(
+        "tiny", ("model.collaboration.method=where2comm", f"model.collaboration.threshold={threshold}")
+    )
 
 
 def rig_of(config: RunConfig) -> dict[str, torch.Tensor]:
@@ -224,11 +226,11 @@ def test_no_collab_sends_nothing_and_is_the_ego_alone() -> None:
 def test_one_step_of_rsdfm_train_on_the_where2comm_config(tmp_path: Path, run_rsdfm) -> None:
     config = tmp_path / "where2comm.yaml"
     budget = "train: {max_steps: 1, val_max_batches: 1}"
-    config.write_text(f"base: tiny\nmodel: {{collaboration: where2comm}}\n{budget}\n")
+    config.write_text(f"base: tiny\nmodel: {{collaboration: {{method: where2comm}}}}\n{budget}\n")
     out = tmp_path / "run"
     result = run_rsdfm("train", "--config", config, "--data", TINY_DATA, "--out", out)
     assert result.returncode == 0, result.stderr.decode()
     model, saved, checkpoint = model_from_checkpoint(out / "checkpoints" / "last.pt")
-    assert saved.model.collaboration == "where2comm" and checkpoint["step"] == 1
-    assert saved.model.where2comm.threshold == 0.01
+    assert saved.model.collaboration.method == "where2comm" and checkpoint["step"] == 1
+    assert saved.model.collaboration.threshold == 0.01
     assert not any(name.startswith("collaboration.") for name in model.state_dict())  # no weights of its own

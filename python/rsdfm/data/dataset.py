@@ -431,8 +431,8 @@ class AirCoDataset:
 
         out_w, out_h = self.image_size
         try:
-            with Image.open(path) as image:
-                image = image.convert("RGB")
+            with Image.open(path) as stored:
+                image = stored.convert("RGB")
                 width, height = image.size
                 (new_w, new_h), (left, top) = self.crop_of(width, height)
                 if (new_w, new_h) != (width, height):
@@ -540,10 +540,11 @@ class AirCoDataset:
             if {"seg", "pred"} & set(self.tasks)
             else {}
         )
+        inputs: dict[str, Any] = {
+            name: torch.from_numpy(value.astype(np.float32, copy=False)) for name, value in camera.items()
+        }
         return Sample(
-            **{
-                name: torch.from_numpy(value.astype(np.float32, copy=False)) for name, value in camera.items()
-            },
+            **inputs,
             boxes=torch.from_numpy(frame.boxes[keep].astype(np.float32)),
             labels=torch.from_numpy(frame.labels[keep].astype(np.int64)),
             num_views_visible=torch.from_numpy(views[keep].astype(np.int64)),

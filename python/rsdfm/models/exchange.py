@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, TypeVar
 import torch
 from torch import Tensor
 
+from rsdfm.config import WireQuant
 from rsdfm.geometry import BevGrid
 from rsdfm.models.message import send, uav_id, warp_to_receivers
 
@@ -148,7 +149,7 @@ class CrateExchange:
     """
 
     altitude: Tensor
-    quant: str = "f32"
+    quant: WireQuant = "f32"
     zstd_level: int = 0
     seq: int = 0
     stamp_ns: int = 0

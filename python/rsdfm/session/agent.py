@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from rsdfm import codec
+from rsdfm.config import WireQuant
 from rsdfm.data.sample import Sample
 from rsdfm.models import RSDFM
 from rsdfm.models.heads.prediction import temporal_input
@@ -119,7 +120,7 @@ class UavAgent:
     names its steps for a caller that times them (see the module docstring)."""
 
     def __init__(
-        self, uav_id: int, model: RSDFM, quant: str = "f32", zstd_level: int = 0, stage: Stage = untimed
+        self, uav_id: int, model: RSDFM, quant: WireQuant = "f32", zstd_level: int = 0, stage: Stage = untimed
     ) -> None:
         self.uav_id = uav_id
         self.model = copy.deepcopy(model).eval()

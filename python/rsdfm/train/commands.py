@@ -9,10 +9,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rsdfm.commandline import (
-    add_config,
     add_json,
     add_out_dir,
     add_quiet,
+    add_run_config,
     add_threads,
     add_wire_options,
     positive_int,
@@ -31,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train RS-DFM on a dataset (also under torchrun, DDP on gloo)",
         description="Train RS-DFM into RUN_DIR: config.yaml, log.csv, checkpoints/{last,best}.pt.",
     )
-    add_config(train, "a config name in rsdfm/configs (paper, cpu, ...) or a YAML path")
+    add_run_config(train)
     train.add_argument(
         "--data",
         required=True,
@@ -143,9 +143,11 @@ def with_split_file(config: RunConfig, split_file: Path | None) -> RunConfig:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from rsdfm.baselines import register_baselines
     from rsdfm.config import load_config
     from rsdfm.train.trainer import train
 
+    register_baselines()  # before the config, which may name one
     config = with_split_file(load_config(args.config, args.overrides), args.split_file)
     if args.threads is not None:
         config = config.replace(train=config.train.replace(num_threads=args.threads))
@@ -199,7 +201,7 @@ def run_eval(args: argparse.Namespace) -> int:
             run_modes=LateCollaboration(model) if args.late else None,
         )
         table = format_table(result)
-    result["collaboration"] = "late" if args.late else config.model.collaboration
+    result["collaboration"] = "late" if args.late else config.model.collaboration.method
     result["wire"] = {"quant": args.quant, "zstd_level": args.zstd}
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)

@@ -21,14 +21,13 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
 
-from rsdfm.baselines import register_baselines
 from rsdfm.config import RunConfig
 from rsdfm.data import Batch, make_dataset
 from rsdfm.data.config import Task
@@ -129,10 +128,10 @@ def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
 def epoch_order(dataset_size: int, epoch: int, seed: int, distributed: Distributed) -> list[int]:
     """This rank's shuffled sample indices for an epoch: a function of (seed, epoch) only, so a resumed
     run sees the same order as an uninterrupted one."""
-    from torch.utils.data import DistributedSampler
+    from torch.utils.data import Dataset, DistributedSampler
 
-    sampler = DistributedSampler(
-        range(dataset_size),
+    sampler: DistributedSampler[int] = DistributedSampler(
+        cast("Dataset[int]", range(dataset_size)),  # only its length is read
         num_replicas=distributed.world_size,
         rank=distributed.rank,
         shuffle=True,
@@ -233,7 +232,6 @@ def train(
         raise InputError(f"{data_dir} has fewer training samples than one batch per process")
     val_loader = make_loader(val_set, config)
 
-    register_baselines()
     core = build_model(config)
     optimizer = torch.optim.AdamW(
         core.parameters(), lr=config.train.lr, weight_decay=config.train.weight_decay
