@@ -307,7 +307,9 @@ class AirCoDataset:
             )
         return stored
 
-    def _read_annotations(self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]):
+    def _read_annotations(
+        self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]
+    ) -> list[FrameAnnotations]:
         per_frame: list[list[tuple[int, np.ndarray, int, int, int]]] = [[] for _ in samples]
         tracks: dict[str, int] = {}
         label_cache: dict[str, tuple[str, bool, int | None]] = {}

@@ -16,14 +16,18 @@ from __future__ import annotations
 
 import ast
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from rsdfm.errors import InputError
 
 SPLITS_JSON, SPLITS_PY = "splits.json", "splits.py"
 # The calls a splits.py may make over its lists, as data.
-_LIST_FUNCTIONS = {"list": list, "sorted": sorted, "set": lambda items: list(dict.fromkeys(items))}
+_LIST_FUNCTIONS: dict[str, Callable[[Iterable[str]], Iterable[str]]] = {
+    "list": list,
+    "sorted": sorted,
+    "set": lambda items: list(dict.fromkeys(items)),
+}
 
 
 def read_split_file(path: Path) -> dict[str, list[str]]:

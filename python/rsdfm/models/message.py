@@ -31,6 +31,7 @@ from rsdfm.geometry import BevGrid
 
 if TYPE_CHECKING:
     from rsdfm.codec import Header, Message
+    from rsdfm.config import WireQuant
 
 #: Message tensors on the full-resolution grid: HLFDC's ``high``, the whole BEV ``full`` when HLFDC is
 #: off, and a UAV's own ``bev`` (recorded, never sent); ``low`` lives on that grid pooled by the window M.
@@ -134,7 +135,7 @@ def send(
     window: int,
     seq: int = 0,
     stamp_ns: int = 0,
-    quant: str = "f32",
+    quant: WireQuant = "f32",
     zstd_level: int = 0,
     mask: Tensor | None = None,
 ) -> Sent:

@@ -177,7 +177,7 @@ def perception_json(perception: AgentPerception) -> dict[str, Any]:
 
 
 def perception_of(document: dict[str, Any]) -> AgentPerception:
-    arrays = {
+    arrays: dict[str, Any] = {
         item.name: None if document[item.name] is None else array_of(document[item.name])
         for item in dataclasses.fields(AgentPerception)
         if item.name != "peers"
