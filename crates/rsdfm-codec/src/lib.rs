@@ -1,22 +1,30 @@
 //! rsdfm-codec: the only path between UAVs in RS-DFM.
 //!
 //! - [`wire`]: the versioned collaboration message (header, tensor table, payload, CRC-32), specified
-//!   in the crate's `wire-format.md` ([`recording::COLLAB_SCHEMA_DATA`]);
+//!   in the crate's `wire-format.md`;
 //! - [`quant`]: f32 / f16 / per-channel affine int8 tensor encodings;
 //! - [`discrete`]: u8 / u32 / bits tensor encodings (bytes, indices, booleans);
 //! - [`sparse`]: sparse maps, the cells of a BEV map that are sent and their values;
 //! - [`warp`]: the SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame and its
 //!   exact adjoint;
-//! - [`recording`]: MCAP session recordings (writer and a truncation-tolerant linear reader);
-//! - [`auth`]: Ed25519-signed envelopes, rosters of public keys and replay protection.
+//! - `recording` (feature `recording`): MCAP session recordings (writer and a truncation-tolerant
+//!   linear reader);
+//! - `auth` (feature `auth`): Ed25519-signed envelopes, rosters of public keys and replay protection.
+//!
+//! Features, all on by default: `parallel` (the kernels on rayon's global pool; without it they run on
+//! the calling thread and compute the same bits), `recording` and `auth`. A user of the wire format
+//! alone depends on the crate with `default-features = false`.
 //!
 //! The crate knows nothing of Python; `rsdfm-codec-py` wraps it as `rsdfm._codec`.
 
+#[cfg(feature = "auth")]
 pub mod auth;
 pub mod discrete;
 pub mod error;
 pub mod grid;
 pub mod quant;
+mod par;
+#[cfg(feature = "recording")]
 pub mod recording;
 mod simd;
 pub mod sparse;

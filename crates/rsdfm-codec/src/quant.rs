@@ -18,7 +18,7 @@
 use crate::error::{CodecError, Result};
 use crate::simd::{append_written_by, as_uninit, vec_written_by, Isa};
 use half::f16;
-use rayon::prelude::*;
+use crate::par::*;
 use std::cell::RefCell;
 use std::io::Cursor;
 use std::mem::MaybeUninit;
@@ -215,7 +215,8 @@ fn fits_f16(x: f32) -> bool {
 }
 
 /// Encodes `values` into `dst` (`width` bytes per value) in parallel chunks with `kernel`, which writes
-/// every byte of its chunk and tells whether the chunk's values are representable; so does this.
+/// every byte of its chunk and tells whether the chunk's values are representable. Whether all are;
+/// every byte of `dst` is written when they are (on the first chunk that is not, the others may stop).
 fn encode_elementwise(
     values: &[f32],
     dst: &mut [MaybeUninit<u8>],
@@ -223,10 +224,7 @@ fn encode_elementwise(
     kernel: impl Fn(&[f32], &mut [MaybeUninit<u8>]) -> bool + Sync,
 ) -> bool {
     debug_assert_eq!(dst.len(), width * values.len());
-    dst.par_chunks_mut(width * ELEMENT_CHUNK)
-        .zip(values.par_chunks(ELEMENT_CHUNK))
-        .map(|(d, v)| kernel(v, d))
-        .reduce(|| true, |a, b| a && b)
+    dst.par_chunks_mut(width * ELEMENT_CHUNK).zip(values.par_chunks(ELEMENT_CHUNK)).all(|(d, v)| kernel(v, d))
 }
 
 /// Lanes of the vectorised scans: independent accumulators that the compiler maps to SIMD registers.

@@ -13,7 +13,7 @@
 use crate::error::{CodecError, Result};
 use crate::grid::{Grid, Pose};
 use crate::simd::{as_uninit, vec_written_by, Isa};
-use rayon::prelude::*;
+use crate::par::*;
 use std::mem::MaybeUninit;
 use std::ops::{Add, AddAssign, Mul, Range, Sub};
 
@@ -411,7 +411,7 @@ impl<T: Sample> WarpPlan<T> {
         }
         let map = CellMap::new(src, dst, grid, rows, cols);
         // One chunk of rows per thread, built in parallel.
-        let chunk = rows.div_ceil(rayon::current_num_threads()).max(16);
+        let chunk = rows.div_ceil(current_num_threads()).max(16);
         let parts = (0..rows.div_ceil(chunk))
             .into_par_iter()
             .map(|i| map.plan_rows(Isa::detect(), i * chunk..((i + 1) * chunk).min(rows)))

@@ -9,6 +9,7 @@ use common::{
     Sample,
 };
 use proptest::prelude::*;
+#[cfg(feature = "auth")]
 use rsdfm_codec::auth::{open, sign_message, EnvelopeLimits, Expect, Roster, SigningKey};
 use rsdfm_codec::sparse::cells_dtype;
 use rsdfm_codec::wire::HEADER_LEN;
@@ -333,6 +334,7 @@ fn every_truncation_of_every_kind_is_truncated_and_byte_flips_are_typed_errors()
     assert!(checksum_errors > 6_000, "{checksum_errors}");
 }
 
+#[cfg(feature = "auth")]
 #[test]
 fn a_signed_envelope_carries_a_version_2_message() {
     let key = SigningKey::from_seed(&[5; 32]);

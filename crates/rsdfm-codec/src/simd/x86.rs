@@ -10,7 +10,7 @@
 use crate::quant;
 use crate::warp::sealed::Kernels;
 use crate::warp::{cell_coords_portable, split_row, CellCoords, EdgeTap, RowLine, Tap, WarpPlan, SNAP};
-use rayon::prelude::*;
+use crate::par::*;
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 
@@ -101,8 +101,9 @@ impl Avx2 {
         out.par_chunks_mut(BLOCK * plane).zip(features.par_chunks(BLOCK * plane)).for_each(
             |(out_block, in_block)| {
                 f32::with_scratch(BLOCK * plane, |lanes| match self.avx512vl {
-                    // SAFETY: the token proves AVX2, and AVX-512F and VL where it says so.
+                    // SAFETY: the token proves AVX2, and AVX-512F and VL since it says so.
                     true => unsafe { warp_block_avx512vl(plan, in_block, out_block, lanes) },
+                    // SAFETY: the token proves AVX2.
                     false => unsafe { warp_block(plan, in_block, out_block, lanes) },
                 })
             },
