@@ -91,20 +91,28 @@ fn invalid_argument(text: impl Into<String>) -> PyErr {
     })
 }
 
-/// The Python exception of a crate error: one class per variant (the mapping the `.pyi` documents).
+/// The Python exception of a crate error: one class per variant (the mapping the `.pyi` documents), its
+/// message the error's own followed by those of the errors beneath it (an I/O error's, say).
 fn to_py(e: Error) -> PyErr {
-    let text = e.to_string();
+    let mut text = e.to_string();
+    let mut source = std::error::Error::source(&e);
+    while let Some(cause) = source {
+        text = format!("{text}: {cause}");
+        source = cause.source();
+    }
     match e {
-        Error::Truncated(_) => TruncatedError::new_err(text),
+        Error::Truncated { .. } => TruncatedError::new_err(text),
         Error::BadMagic { .. } => BadMagicError::new_err(text),
         Error::UnsupportedVersion { .. } => UnsupportedVersionError::new_err(text),
         Error::ChecksumMismatch { .. } => ChecksumError::new_err(text),
-        Error::LimitExceeded(_) => LimitExceededError::new_err(text),
+        Error::LimitExceeded { .. } => LimitExceededError::new_err(text),
         Error::InvalidMessage(_) => InvalidMessageError::new_err(text),
         Error::Encode(_) => EncodeError::new_err(text),
-        Error::Recording(_) => RecordingError::new_err(text),
+        Error::Recording { .. } => RecordingError::new_err(text),
         Error::InvalidArgument(_) => invalid_argument(text),
         Error::Authentication { reason, .. } => auth::authentication_error(reason, text),
+        // A kind newer than these bindings: the base class, until it has its own.
+        _ => CodecError::new_err(text),
     }
 }
 
@@ -876,7 +884,10 @@ impl PyRecorder {
     ) -> PyResult<T> {
         detach(py, || {
             let mut recorder =
-                self.inner.lock().map_err(|_| Error::Recording("recorder lock poisoned".into()))?;
+                self.inner.lock().map_err(|_| Error::Recording {
+                context: "recorder lock poisoned".into(),
+                source: None,
+            })?;
             f(&mut recorder)
         })
         .map_err(to_py)

@@ -274,11 +274,7 @@ pub fn open<'a>(
     limits: &EnvelopeLimits,
 ) -> Result<Signed<'a>> {
     if data.len() > limits.max_bytes {
-        return Err(CodecError::LimitExceeded(format!(
-            "a {}-byte envelope, the limit is {}",
-            data.len(),
-            limits.max_bytes
-        )));
+        return Err(CodecError::limit(format!("a {}-byte envelope", data.len()), limits.max_bytes));
     }
     let prefix = &data[..data.len().min(SIGNED_MAGIC.len())];
     if !SIGNED_MAGIC.starts_with(prefix) || data.is_empty() {
@@ -290,10 +286,12 @@ pub fn open<'a>(
         return Err(rejected(AuthFailure::Unsigned, format!("{what} ({} bytes)", data.len())));
     }
     if data.len() < ENVELOPE_HEADER_LEN {
-        return Err(CodecError::Truncated(format!(
-            "the envelope header needs {ENVELOPE_HEADER_LEN} bytes, got {}",
-            data.len()
-        )));
+        return Err(CodecError::Truncated {
+            what: "the envelope header".to_string(),
+            offset: 0,
+            needed: ENVELOPE_HEADER_LEN as u64,
+            available: data.len(),
+        });
     }
     let version = u16::from_le_bytes([data[4], data[5]]);
     if version != SIGNED_VERSION {
@@ -315,13 +313,19 @@ pub fn open<'a>(
         .ok()
         .filter(|&n| n <= available)
         .map(|n| ENVELOPE_HEADER_LEN + channel_len + n + SIGNATURE_LEN)
-        .ok_or_else(|| {
-            CodecError::Truncated(format!(
-                "the envelope announces a {body_len}-byte body, {available} bytes follow"
-            ))
+        .ok_or_else(|| CodecError::Truncated {
+            what: "the body the envelope announces".to_string(),
+            offset: ENVELOPE_HEADER_LEN,
+            needed: body_len,
+            available,
         })?;
     if data.len() < total {
-        return Err(CodecError::Truncated(format!("the envelope needs {total} bytes, has {}", data.len())));
+        return Err(CodecError::Truncated {
+            what: "the envelope".to_string(),
+            offset: 0,
+            needed: total as u64,
+            available: data.len(),
+        });
     }
     if data.len() > total {
         return Err(CodecError::InvalidMessage(format!(

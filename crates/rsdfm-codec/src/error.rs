@@ -3,13 +3,21 @@
 
 use thiserror::Error;
 
+/// The error beneath a [`CodecError::Recording`]: the file system's or the MCAP library's.
+pub type RecordingSource = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 /// Every way an operation of this crate can fail. Decoding never panics: it returns one of these.
-#[derive(Debug, Error, Clone, PartialEq, Eq)]
+///
+/// New kinds may be added in a minor release, so a `match` needs a wildcard arm. The messages are one
+/// line, without the [`source`](std::error::Error::source) (only [`CodecError::Recording`] has one).
+#[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum CodecError {
-    /// The input ended before the structure it announces was complete.
-    #[error("truncated message: {0}")]
-    Truncated(String),
-    /// The first bytes are not the format's magic.
+    /// The input ended before the structure it announces was complete: `what`, starting at byte
+    /// `offset`, needs `needed` bytes and only `available` are there from `offset` on.
+    #[error("truncated message: {what} needs {needed} bytes at offset {offset}, only {available} remain")]
+    Truncated { what: String, offset: usize, needed: u64, available: usize },
+    /// The first bytes are not the format's magic: `found` holds up to four of them.
     #[error("bad magic: expected {expected:?}, found {found:?}")]
     BadMagic { expected: [u8; 4], found: Vec<u8> },
     /// A format version this decoder does not implement.
@@ -18,9 +26,10 @@ pub enum CodecError {
     /// The CRC-32 trailer does not match the bytes before it.
     #[error("checksum mismatch: stored {stored:#010x}, computed {computed:#010x}")]
     ChecksumMismatch { stored: u32, computed: u32 },
-    /// A length or count is larger than the configured [`crate::DecodeLimits`].
-    #[error("limit exceeded: {0}")]
-    LimitExceeded(String),
+    /// A length or count (`what`, with its value where it fits in a number) is larger than the
+    /// configured maximum `limit` of [`crate::DecodeLimits`] (or of an envelope).
+    #[error("limit exceeded: {what}, the limit is {limit}")]
+    LimitExceeded { what: String, limit: u64 },
     /// Structurally malformed: inconsistent lengths, unknown codes, invalid values.
     #[error("invalid message: {0}")]
     InvalidMessage(String),
@@ -31,16 +40,35 @@ pub enum CodecError {
     /// match the feature map).
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
-    /// MCAP I/O failed or a recording is malformed.
-    #[error("recording: {0}")]
-    Recording(String),
-    /// A signed envelope was refused by [`crate::auth`]: `reason` says which check failed.
+    /// MCAP I/O failed or a recording is malformed: `context` says what was being done, `source` is the
+    /// I/O or MCAP error that stopped it, if one did.
+    #[error("recording: {context}")]
+    Recording {
+        context: String,
+        #[source]
+        source: Option<RecordingSource>,
+    },
+    /// A signed envelope was refused by the `auth` module: `reason` says which check failed.
     #[error("authentication failed ({}): {detail}", reason.name())]
     Authentication { reason: AuthFailure, detail: String },
 }
 
-/// Why [`crate::auth`] refused an envelope (structural problems are the other [`CodecError`] kinds).
+impl CodecError {
+    /// A [`CodecError::Recording`] with no error beneath it.
+    pub(crate) fn recording(context: impl Into<String>) -> Self {
+        CodecError::Recording { context: context.into(), source: None }
+    }
+
+    /// A [`CodecError::LimitExceeded`] of `what` over `limit`.
+    pub(crate) fn limit(what: impl Into<String>, limit: usize) -> Self {
+        CodecError::LimitExceeded { what: what.into(), limit: limit as u64 }
+    }
+}
+
+/// Why the `auth` module refused an envelope (structural problems are the other [`CodecError`] kinds).
+/// New reasons may be added in a minor release.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
 pub enum AuthFailure {
     /// Not a signed envelope (a plain wire message, or any other bytes).
     Unsigned,

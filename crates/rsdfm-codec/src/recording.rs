@@ -43,8 +43,9 @@ pub fn sender_of_collab_topic(topic: &str) -> Option<u32> {
     id.parse().ok().filter(|&sender| collab_topic(sender) == topic)
 }
 
-fn recording_error(context: &str, e: impl std::fmt::Display) -> CodecError {
-    CodecError::Recording(format!("{context}: {e}"))
+/// A [`CodecError::Recording`] of `context`, with the I/O or MCAP error `source` beneath it.
+fn recording_error(context: &str, source: impl std::error::Error + Send + Sync + 'static) -> CodecError {
+    CodecError::Recording { context: context.to_string(), source: Some(Box::new(source)) }
 }
 
 /// Writer settings.
@@ -97,7 +98,7 @@ impl Recorder {
     }
 
     fn writer(&mut self) -> Result<&mut Writer<BufWriter<File>>> {
-        self.writer.as_mut().ok_or_else(|| CodecError::Recording("the recorder is closed".to_string()))
+        self.writer.as_mut().ok_or_else(|| CodecError::recording("the recorder is closed"))
     }
 
     /// The channel of `topic`, created on first use; a topic keeps the schema it was created with.
@@ -112,7 +113,7 @@ impl Recorder {
     ) -> Result<u16> {
         if let Some((id, name, data)) = self.channels.get(topic) {
             if name != schema_name || data != schema_data {
-                return Err(CodecError::Recording(format!(
+                return Err(CodecError::recording(format!(
                     "topic {topic} was created with schema '{name}', cannot write schema '{schema_name}' to it"
                 )));
             }
@@ -177,10 +178,10 @@ impl Recorder {
         log_time_ns: u64,
     ) -> Result<()> {
         if topic.is_empty() || schema_name.is_empty() {
-            return Err(CodecError::Recording("a JSON channel needs a topic and a schema name".to_string()));
+            return Err(CodecError::recording("a JSON channel needs a topic and a schema name"));
         }
         if std::str::from_utf8(message_json).is_err() {
-            return Err(CodecError::Recording(format!("message on {topic} is not UTF-8 JSON")));
+            return Err(CodecError::recording(format!("message on {topic} is not UTF-8 JSON")));
         }
         let id = self.channel(
             topic,
@@ -204,7 +205,7 @@ impl Recorder {
         if let Some(mut writer) = self.writer.take() {
             writer.finish().map_err(|e| recording_error("cannot finish the MCAP file", e))?;
             let buffered = writer.into_inner();
-            buffered.into_inner().map_err(|e| recording_error("cannot flush the MCAP file", e.error()))?;
+            buffered.into_inner().map_err(|e| recording_error("cannot flush the MCAP file", e.into_error()))?;
         }
         Ok(())
     }
@@ -330,7 +331,7 @@ impl Recording {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let magic_len = mcap::MAGIC.len().min(bytes.len());
         if bytes[..magic_len] != mcap::MAGIC[..magic_len] {
-            return Err(CodecError::Recording("not an MCAP file (bad magic)".to_string()));
+            return Err(CodecError::recording("not an MCAP file (bad magic)"));
         }
         let mut state = ScanState::default();
         let reader = mcap::read::LinearReader::new(bytes).map_err(|e| recording_error("cannot read", e))?;

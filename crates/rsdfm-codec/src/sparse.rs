@@ -43,7 +43,8 @@ pub struct SparseMap {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub(crate) enum Fault {
     Invalid(String),
-    Limit(String),
+    /// `what` is over the decoder's `limit`.
+    Limit { what: String, limit: usize },
 }
 
 /// The cells of a sparse map as sent: a bitmap over the grid, or the flat indices of the cells
@@ -112,10 +113,13 @@ fn sparse_map(
         .map_err(|e| Fault::Invalid(format!("sparse map '{name}' needs the header grid's cells: {e}")))?;
     let grid_cells = grid_shape.0 * grid_shape.1;
     if channels.checked_mul(grid_cells).is_none_or(|n| n > max_elements) {
-        return Err(Fault::Limit(format!(
-            "sparse map '{name}' stands for a [{channels}, {}, {}] map, more than {max_elements} values",
-            grid_shape.0, grid_shape.1
-        )));
+        return Err(Fault::Limit {
+            what: format!(
+                "sparse map '{name}' stands for a [{channels}, {}, {}] map of too many values",
+                grid_shape.0, grid_shape.1
+            ),
+            limit: max_elements,
+        });
     }
     let dtype = cells_dtype(grid_cells, count);
     let shape = match dtype {

@@ -329,7 +329,10 @@ impl<'a> MessageLayout<'a> {
             )));
         }
         let sparse_maps = sparse::sparse_maps(&specs, &header.grid, limits.max_tensor_elements)
-            .map_err(|(Fault::Invalid(e) | Fault::Limit(e))| CodecError::Encode(e))?;
+            .map_err(|fault| match fault {
+                Fault::Invalid(e) => CodecError::Encode(e),
+                Fault::Limit { what, limit } => CodecError::Encode(format!("{what}, the limit is {limit}")),
+            })?;
         for map in &sparse_maps {
             sparse::check_cells(map, tensors[map.cells].data.cells()).map_err(CodecError::Encode)?;
         }
@@ -523,10 +526,12 @@ impl<'a> Reader<'a> {
     fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
         let remaining = self.data.len() - self.pos;
         if n > remaining {
-            return Err(CodecError::Truncated(format!(
-                "{what} needs {n} bytes at offset {}, only {remaining} remain",
-                self.pos
-            )));
+            return Err(CodecError::Truncated {
+                what: what.to_string(),
+                offset: self.pos,
+                needed: n as u64,
+                available: remaining,
+            });
         }
         let bytes = &self.data[self.pos..self.pos + n];
         self.pos += n;
@@ -563,7 +568,7 @@ impl<'a> Reader<'a> {
 fn limit(value: u64, max: usize, what: &str) -> Result<usize> {
     match usize::try_from(value) {
         Ok(v) if v <= max => Ok(v),
-        _ => Err(CodecError::LimitExceeded(format!("{what} is {value}, the limit is {max}"))),
+        _ => Err(CodecError::limit(format!("{what} is {value}"), max)),
     }
 }
 
@@ -589,10 +594,12 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     }
     let flags = r.u16("flags")?;
     if data.len() < HEADER_LEN {
-        return Err(CodecError::Truncated(format!(
-            "header needs {HEADER_LEN} bytes, message has {}",
-            data.len()
-        )));
+        return Err(CodecError::Truncated {
+            what: "the header".to_string(),
+            offset: 0,
+            needed: HEADER_LEN as u64,
+            available: data.len(),
+        });
     }
     if flags & !FLAG_ZSTD != 0 {
         return Err(CodecError::InvalidMessage(format!("unknown flag bits {flags:#06x}")));
@@ -619,10 +626,7 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
         return Err(CodecError::InvalidMessage(format!("reserved header field is {reserved}, must be 0")));
     }
     if tensor_count > limits.max_tensors {
-        return Err(CodecError::LimitExceeded(format!(
-            "{tensor_count} tensors, the limit is {}",
-            limits.max_tensors
-        )));
+        return Err(CodecError::limit(format!("{tensor_count} tensors"), limits.max_tensors));
     }
     let compressed = flags & FLAG_ZSTD != 0;
     if !compressed && stored_len != raw_payload_len {
@@ -674,18 +678,18 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
             .try_fold(1usize, |acc, &d| acc.checked_mul(d))
             .filter(|&n| n <= limits.max_tensor_elements)
             .ok_or_else(|| {
-                CodecError::LimitExceeded(format!(
-                    "tensor '{name}' of shape {shape:?} has more than {} values",
-                    limits.max_tensor_elements
-                ))
+                CodecError::limit(
+                    format!("tensor '{name}' of shape {shape:?} has too many values"),
+                    limits.max_tensor_elements,
+                )
             })?;
         let expected = dtype.encoded_len(shape[0], elements).filter(|&n| n <= limits.max_payload_bytes);
         let payload_bytes = r.u64("tensor payload length")?;
         let Some(expected) = expected else {
-            return Err(CodecError::LimitExceeded(format!(
-                "tensor '{name}' needs more than {} payload bytes",
-                limits.max_payload_bytes
-            )));
+            return Err(CodecError::limit(
+                format!("tensor '{name}' ({} {shape:?}) needs too many payload bytes", dtype.name()),
+                limits.max_payload_bytes,
+            ));
         };
         if payload_bytes != expected as u64 {
             return Err(CodecError::InvalidMessage(format!(
@@ -704,7 +708,12 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     let payload_start = r.pos;
     let total = payload_start + stored_len + CHECKSUM_LEN;
     if data.len() < total {
-        return Err(CodecError::Truncated(format!("message needs {total} bytes, has {}", data.len())));
+        return Err(CodecError::Truncated {
+            what: "the message".to_string(),
+            offset: 0,
+            needed: total as u64,
+            available: data.len(),
+        });
     }
     if data.len() > total {
         return Err(CodecError::InvalidMessage(format!(
@@ -728,7 +737,7 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
         _ => {
             sparse::sparse_maps(&tensors, &grid, limits.max_tensor_elements).map_err(|fault| match fault {
                 Fault::Invalid(e) => CodecError::InvalidMessage(e),
-                Fault::Limit(e) => CodecError::LimitExceeded(e),
+                Fault::Limit { what, limit } => CodecError::limit(what, limit),
             })?
         }
     };

@@ -211,7 +211,7 @@ fn structural_damage_has_its_own_error_kinds() {
     let (_, envelope, roster) = signed_sample();
     for n in 1..envelope.len() {
         let result = open_default(&envelope[..n], &roster);
-        assert!(matches!(result, Err(CodecError::Truncated(_))), "cut at {n}: {result:?}");
+        assert!(matches!(result, Err(CodecError::Truncated { .. })), "cut at {n}: {result:?}");
     }
     let mut trailing = envelope.clone();
     trailing.push(0);
@@ -232,10 +232,10 @@ fn a_huge_announced_body_is_refused_before_any_allocation() {
     let (_, envelope, roster) = signed_sample();
     let mut lying = envelope.clone();
     lying[28..36].copy_from_slice(&u64::MAX.to_le_bytes());
-    assert!(matches!(open_default(&lying, &roster), Err(CodecError::Truncated(_))));
+    assert!(matches!(open_default(&lying, &roster), Err(CodecError::Truncated { .. })));
     let limits = EnvelopeLimits { max_bytes: envelope.len() - 1, ..EnvelopeLimits::default() };
     let result = open(&envelope, &roster, &Expect::default(), &limits);
-    assert!(matches!(result, Err(CodecError::LimitExceeded(_))), "{result:?}");
+    assert!(matches!(result, Err(CodecError::LimitExceeded { .. })), "{result:?}");
 }
 
 #[test]

@@ -116,7 +116,7 @@ fn golden_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
         }
         for n in 0..golden.len() {
             let result = decode(&golden[..n]);
-            assert!(matches!(result, Err(CodecError::Truncated(_))), "{stem} cut at {n}: {result:?}");
+            assert!(matches!(result, Err(CodecError::Truncated { .. })), "{stem} cut at {n}: {result:?}");
         }
         let encoded = encode(&sample_header(), &views(&inputs), EncodeOptions { dtype, zstd_level }).unwrap();
         assert!(encoded == golden, "{stem}: re-encoding the inputs changed the bytes");

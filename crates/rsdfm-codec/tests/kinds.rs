@@ -283,20 +283,20 @@ fn limits_bound_blobs_and_the_dense_maps_sparse_ones_stand_for() {
     let labels_dim = bytes.len() - 4 - (4 * 27 + 4 * 3 + 3) - 8 - 4;
     assert_eq!(bytes[labels_dim..labels_dim + 4], 3u32.to_le_bytes());
     bytes[labels_dim..labels_dim + 4].copy_from_slice(&(1u32 << 30).to_le_bytes());
-    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded(_))));
+    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded { .. })));
     // A sparse map stands for its dense [C, Y, X]: 4 × 8 × 8 = 256 values.
     let sparse = message_of(&sample_header(), &sparse_sample(20), Dtype::F32).unwrap();
     for (max, ok) in [(256, true), (255, false)] {
         let limits = DecodeLimits { max_tensor_elements: max, ..DecodeLimits::default() };
         let result = decode_with_limits(&sparse, &limits);
         assert_eq!(result.is_ok(), ok, "{max}: {result:?}");
-        assert!(ok || matches!(result, Err(CodecError::LimitExceeded(_))));
+        assert!(ok || matches!(result, Err(CodecError::LimitExceeded { .. })));
     }
     // A u8 blob is one value a byte.
     let blob = [("image".to_string(), vec![300], TensorValues::U8(vec![7; 300]))];
     let bytes = message_of(&sample_header(), &blob, Dtype::F32).unwrap();
     let tight = DecodeLimits { max_tensor_elements: 299, ..DecodeLimits::default() };
-    assert!(matches!(decode_with_limits(&bytes, &tight), Err(CodecError::LimitExceeded(_))));
+    assert!(matches!(decode_with_limits(&bytes, &tight), Err(CodecError::LimitExceeded { .. })));
 }
 
 #[test]
@@ -326,7 +326,7 @@ fn every_truncation_of_every_kind_is_truncated_and_byte_flips_are_typed_errors()
         .collect();
     for bytes in &messages {
         for n in 0..bytes.len() {
-            assert!(matches!(decode(&bytes[..n]), Err(CodecError::Truncated(_))), "cut at {n}");
+            assert!(matches!(decode(&bytes[..n]), Err(CodecError::Truncated { .. })), "cut at {n}");
         }
     }
     let checksum_errors = checksum_errors_over_flips(&messages, 21, 10_000);

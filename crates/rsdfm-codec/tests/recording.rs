@@ -147,13 +147,17 @@ fn misuse_is_a_recording_error() {
     let mut recorder =
         Recorder::create(&path, &BTreeMap::new(), "session", RecorderOptions::default()).unwrap();
     recorder.write_json("/t", "a", "{}", b"{}", 1).unwrap();
-    assert!(matches!(recorder.write_json("/t", "b", "{}", b"{}", 2), Err(CodecError::Recording(_))));
-    assert!(matches!(recorder.write_message(b"RSDF", 3), Err(CodecError::Truncated(_))));
+    assert!(matches!(recorder.write_json("/t", "b", "{}", b"{}", 2), Err(CodecError::Recording { .. })));
+    assert!(matches!(recorder.write_message(b"RSDF", 3), Err(CodecError::Truncated { .. })));
     recorder.close().unwrap();
-    assert!(matches!(recorder.write_json("/t", "a", "{}", b"{}", 4), Err(CodecError::Recording(_))));
+    assert!(matches!(recorder.write_json("/t", "a", "{}", b"{}", 4), Err(CodecError::Recording { .. })));
     std::fs::remove_file(&path).unwrap();
-    assert!(matches!(Recording::from_bytes(b"PK\x03\x04 not mcap"), Err(CodecError::Recording(_))));
-    assert!(matches!(Recording::read(&temp_path("missing")), Err(CodecError::Recording(_))));
+    assert!(matches!(Recording::from_bytes(b"PK\x03\x04 not mcap"), Err(CodecError::Recording { .. })));
+    // The file system's error is kept beneath, as the source.
+    let missing = Recording::read(&temp_path("missing")).unwrap_err();
+    assert!(matches!(missing, CodecError::Recording { .. }), "{missing:?}");
+    let io = std::error::Error::source(&missing).and_then(|e| e.downcast_ref::<std::io::Error>());
+    assert_eq!(io.map(std::io::Error::kind), Some(std::io::ErrorKind::NotFound), "{missing:?}");
 }
 
 #[test]

@@ -123,7 +123,7 @@ fn golden_envelopes_verify_and_re_sign_byte_for_byte() {
         }
         for n in 1..golden.len() {
             let result = open(&golden[..n], &roster, &expect, &EnvelopeLimits::default());
-            assert!(matches!(result, Err(CodecError::Truncated(_))), "{file} cut at {n}: {result:?}");
+            assert!(matches!(result, Err(CodecError::Truncated { .. })), "{file} cut at {n}: {result:?}");
         }
         let again = sign(&fields(content, channel), &body(content), &key).unwrap();
         assert!(again == golden, "{file}: signing the body again changed the bytes");

@@ -151,7 +151,7 @@ fn encode_rejects_bad_input() {
     }
     for zstd_level in [0, 1, 22] {
         let expected = EncodeOptions { dtype: Dtype::F16, zstd_level: zstd_level as i32 };
-        assert_eq!(EncodeOptions::new(Dtype::F16, zstd_level), Ok(expected));
+        assert_eq!(EncodeOptions::new(Dtype::F16, zstd_level).unwrap(), expected);
     }
     let mut bad = header;
     bad.pose.yaw = f64::NAN;
@@ -213,12 +213,23 @@ fn every_truncation_is_a_truncated_error() {
             let bytes = sample_message(dtype, zstd_level);
             for n in 0..bytes.len() {
                 match decode(&bytes[..n]) {
-                    Err(CodecError::Truncated(_)) => {}
+                    Err(CodecError::Truncated { .. }) => {}
                     other => panic!("{dtype:?} zstd {zstd_level}, {n} of {} bytes: {other:?}", bytes.len()),
                 }
             }
         }
     }
+    // Where and by how much, as fields: the version field of a 5-byte cut, the header of a 10-byte one,
+    // and the whole message cut in its checksum.
+    let bytes = sample_message(Dtype::F32, 0);
+    let cut = |n: usize| match decode(&bytes[..n]) {
+        Err(CodecError::Truncated { what, offset, needed, available }) => (what, offset, needed, available),
+        other => panic!("{n} bytes: {other:?}"),
+    };
+    assert_eq!(cut(5), ("version".to_string(), 4, 2, 1));
+    assert_eq!(cut(10), ("the header".to_string(), 0, HEADER_LEN as u64, 10));
+    let n = bytes.len() - 1;
+    assert_eq!(cut(n), ("the message".to_string(), 0, bytes.len() as u64, n));
 }
 
 #[test]
@@ -249,18 +260,21 @@ fn huge_tensor_claims_exceed_limits_without_allocating() {
         bytes[dim_at + 4 * d..dim_at + 4 * d + 4].copy_from_slice(&u32::MAX.to_le_bytes());
     }
     // ~8·10²⁸ values: any attempt to allocate them would abort the test process.
-    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded(_))));
-    assert!(matches!(decode(&bytes[..dim_at + 12]), Err(CodecError::LimitExceeded(_))));
+    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded { .. })));
+    assert!(matches!(decode(&bytes[..dim_at + 12]), Err(CodecError::LimitExceeded { .. })));
 
     let mut bytes = sample_message(Dtype::F32, 0);
     bytes[108..116].copy_from_slice(&(u64::MAX / 2).to_le_bytes());
-    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded(_))));
+    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded { .. })));
 
     let tight = DecodeLimits { max_tensor_elements: 100, ..DecodeLimits::default() };
     let bytes = sample_message(Dtype::F32, 0);
-    assert!(matches!(decode_with_limits(&bytes, &tight), Err(CodecError::LimitExceeded(_))));
+    assert!(matches!(decode_with_limits(&bytes, &tight), Err(CodecError::LimitExceeded { .. })));
     let few = DecodeLimits { max_tensors: 1, ..DecodeLimits::default() };
-    assert!(matches!(decode_with_limits(&bytes, &few), Err(CodecError::LimitExceeded(_))));
+    match decode_with_limits(&bytes, &few) {
+        Err(CodecError::LimitExceeded { what, limit: 1 }) => assert_eq!(what, "2 tensors"),
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]

@@ -248,10 +248,10 @@ pub fn checksum_errors_over_flips(messages: &[Vec<u8>], seed: u64, flips: usize)
             Ok(_) => panic!("flip at {at} decoded"),
             Err(CodecError::ChecksumMismatch { .. }) => checksum_errors += 1,
             Err(
-                CodecError::Truncated(_)
+                CodecError::Truncated { .. }
                 | CodecError::BadMagic { .. }
                 | CodecError::UnsupportedVersion { .. }
-                | CodecError::LimitExceeded(_)
+                | CodecError::LimitExceeded { .. }
                 | CodecError::InvalidMessage(_),
             ) => {}
             Err(other) => panic!("flip at {at}: unexpected {other:?}"),
