@@ -6,12 +6,14 @@
 //! ratios to a memcpy timed in the same rounds, next to torch and numpy).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use rsdfm_codec::quant;
 use rsdfm_codec::warp::WarpPlan;
-use rsdfm_codec::{decode, encode, Dtype, EncodeOptions, Grid, Header, Pose, TensorView};
+use rsdfm_codec::{decode, encode, DecodeLimits, Dtype, Grid, Header, Pose, Tensor};
 use std::hint::black_box;
 
-const GRID: Grid = Grid { x_min: -75.0, x_max: 75.0, y_min: -75.0, y_max: 75.0, resolution: 0.75 };
+/// The paper's 200 × 200 BEV grid.
+fn grid() -> Grid {
+    Grid::new(-75.0, 75.0, -75.0, 75.0, 0.75).unwrap()
+}
 
 /// Deterministic values in [0, 1) without an RNG dependency.
 fn values(n: usize, seed: usize) -> Vec<f32> {
@@ -19,17 +21,17 @@ fn values(n: usize, seed: usize) -> Vec<f32> {
 }
 
 fn bench_warp(c: &mut Criterion) {
-    let features = values(64 * 200 * 200, 1);
+    let (features, grid) = (values(64 * 200 * 200, 1), grid());
     let (src, dst) = (Pose { x: 3.0, y: -2.0, yaw: 0.4 }, Pose { x: 0.0, y: 1.0, yaw: -0.2 });
     let mut group = c.benchmark_group("warp 64x200x200 f32");
     group.throughput(Throughput::Bytes((features.len() * 4) as u64));
     let mut out = vec![0.0f32; features.len()];
     group.bench_function("memcpy of the input", |b| b.iter(|| out.copy_from_slice(black_box(&features))));
-    group.bench_function("plan", |b| b.iter(|| WarpPlan::<f32>::new(src, dst, &GRID).unwrap()));
+    group.bench_function("plan", |b| b.iter(|| WarpPlan::<f32>::new(src, dst, &grid).unwrap()));
     group.bench_function("plan + apply", |b| {
-        b.iter(|| WarpPlan::<f32>::new(src, dst, &GRID).unwrap().apply(black_box(&features), 64).unwrap())
+        b.iter(|| WarpPlan::<f32>::new(src, dst, &grid).unwrap().apply(black_box(&features), 64).unwrap())
     });
-    let plan = WarpPlan::<f32>::new(src, dst, &GRID).unwrap();
+    let plan = WarpPlan::<f32>::new(src, dst, &grid).unwrap();
     group.bench_function("apply", |b| b.iter(|| plan.apply(black_box(&features), 64).unwrap()));
     group.bench_function("apply into a reused buffer", |b| {
         b.iter(|| plan.apply_into(black_box(&features), 64, &mut out).unwrap())
@@ -43,17 +45,16 @@ fn bench_warp(c: &mut Criterion) {
 
 fn bench_message(c: &mut Criterion) {
     let (high, low) = (values(32 * 200 * 200, 2), values(32 * 50 * 50, 3));
-    let tensors = [
-        TensorView { name: "high", shape: &[32, 200, 200], values: &high },
-        TensorView { name: "low", shape: &[32, 50, 50], values: &low },
-    ];
+    let tensors = |dtype| {
+        [Tensor::real("high", &[32, 200, 200], &high, dtype), Tensor::real("low", &[32, 50, 50], &low, dtype)]
+    };
     let header = Header {
         sender: 1,
         seq: 0,
         stamp_ns: 0,
         pose: Pose { x: 0.0, y: 0.0, yaw: 0.0 },
         altitude: 60.0,
-        grid: GRID,
+        grid: grid(),
         window: 4,
     };
     let mut group = c.benchmark_group("message high+low");
@@ -68,18 +69,15 @@ fn bench_message(c: &mut Criterion) {
     for (name, dtype, zstd_level) in
         [("int8", Dtype::Int8, 0), ("f16", Dtype::F16, 0), ("int8+zstd3", Dtype::Int8, 3)]
     {
-        let options = EncodeOptions { dtype, zstd_level };
-        let message = encode(&header, &tensors, options).unwrap();
+        let tensors = tensors(dtype);
+        let message = encode(&header, &tensors, zstd_level).unwrap();
         group.bench_function(format!("encode {name}"), |b| {
-            b.iter(|| encode(&header, black_box(&tensors), options).unwrap())
+            b.iter(|| encode(&header, black_box(&tensors), zstd_level).unwrap())
         });
-        group.bench_function(format!("decode {name}"), |b| b.iter(|| decode(black_box(&message)).unwrap()));
+        group.bench_function(format!("decode {name}"), |b| {
+            b.iter(|| decode(black_box(&message), &DecodeLimits::DEFAULT).unwrap())
+        });
     }
-    let mut codes = Vec::new();
-    quant::encode_into(Dtype::Int8, 32, &high, "high", &mut codes).unwrap();
-    group.bench_function("int8 decode of high into a reused buffer", |b| {
-        b.iter(|| quant::decode_into(Dtype::Int8, 32, black_box(&codes), "high", &mut high_copy).unwrap())
-    });
     group.finish();
 }
 

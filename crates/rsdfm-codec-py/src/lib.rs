@@ -22,7 +22,7 @@ use pyo3::sync::PyOnceLock;
 use pyo3::types::{PyBytes, PyDict, PyList, PyMapping, PyTuple, PyType};
 use rsdfm_codec::recording::{self, Recorder, RecorderOptions, Recording};
 use rsdfm_codec::warp::{Sample, WarpPlan};
-use rsdfm_codec::wire::{self, DecodedMessage, Header, MessageInfo, Tensor, TensorData};
+use rsdfm_codec::wire::{self, DecodeLimits, DecodedMessage, Header, MessageInfo, Tensor, TensorData};
 use rsdfm_codec::{sparse, CodecError as Error, Dtype, Grid, Pose, TensorValues};
 use std::borrow::Cow;
 use std::collections::BTreeMap;
@@ -148,7 +148,7 @@ fn pose_of(field: &str, value: &Bound<'_, PyAny>) -> PyResult<Pose> {
 }
 
 fn grid_of(value: &Bound<'_, PyAny>) -> PyResult<Grid> {
-    numbers("grid", value, "(x_min, x_max, y_min, y_max, resolution)").map(Grid::from_array)
+    Grid::from_array(numbers("grid", value, "(x_min, x_max, y_min, y_max, resolution)")?).map_err(to_py)
 }
 
 /// What `value` is, for an error about it: its shape if it has one, else its type.
@@ -249,8 +249,7 @@ impl PyHeader {
     }
     #[getter]
     fn grid(&self) -> (f64, f64, f64, f64, f64) {
-        let g = self.0.grid;
-        (g.x_min, g.x_max, g.y_min, g.y_max, g.resolution)
+        self.0.grid.to_array().into()
     }
     #[getter]
     fn window(&self) -> u32 {
@@ -547,14 +546,14 @@ fn message_of(py: Python<'_>, decoded: DecodedMessage) -> PyResult<Message> {
 /// arrays, u8 / u32 / bits ones as uint8 / uint32 / bool arrays.
 #[pyfunction]
 fn decode(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
-    let decoded = detach(py, || wire::decode(&data)).map_err(to_py)?;
+    let decoded = detach(py, || wire::decode(&data, &DecodeLimits::DEFAULT)).map_err(to_py)?;
     message_of(py, decoded)
 }
 
 /// Verifies a wire message (structure, limits, checksum) and returns its header; `.tensors` is empty.
 #[pyfunction]
 fn decode_header(py: Python<'_>, data: Cow<'_, [u8]>) -> PyResult<Message> {
-    let info = detach(py, || wire::decode_header(&data)).map_err(to_py)?;
+    let info = detach(py, || wire::decode_header(&data, &DecodeLimits::DEFAULT)).map_err(to_py)?;
     Ok(Message { info, tensors: PyDict::new(py).unbind() })
 }
 
@@ -815,8 +814,7 @@ impl PyWarpPlan {
     }
     #[getter]
     fn grid(&self) -> (f64, f64, f64, f64, f64) {
-        let g = self.grid;
-        (g.x_min, g.x_max, g.y_min, g.y_max, g.resolution)
+        self.grid.to_array().into()
     }
     /// `(Y, X)` of the maps the plan warps.
     #[getter]
@@ -883,11 +881,10 @@ impl PyRecorder {
         f: impl FnOnce(&mut Recorder) -> Result<T, Error> + Send,
     ) -> PyResult<T> {
         detach(py, || {
-            let mut recorder =
-                self.inner.lock().map_err(|_| Error::Recording {
-                context: "recorder lock poisoned".into(),
-                source: None,
-            })?;
+            let mut recorder = self
+                .inner
+                .lock()
+                .map_err(|_| Error::Recording { context: "recorder lock poisoned".into(), source: None })?;
             f(&mut recorder)
         })
         .map_err(to_py)

@@ -190,7 +190,7 @@ pub fn sign(fields: &EnvelopeFields<'_>, body: &[u8], key: &SigningKey) -> Resul
         )));
     }
     if fields.content == Content::Message {
-        let header = wire::decode_header(body)
+        let header = wire::decode_header(body, &DecodeLimits::DEFAULT)
             .map_err(|e| CodecError::Encode(format!("the body is not a valid wire message: {e}")))?
             .header;
         if (header.sender, header.seq, header.stamp_ns) != (fields.signer, fields.seq, fields.stamp_ns) {
@@ -219,7 +219,7 @@ pub fn sign(fields: &EnvelopeFields<'_>, body: &[u8], key: &SigningKey) -> Resul
 
 /// Signs a wire message for `channel`: signer, sequence number and stamp are the message header's.
 pub fn sign_message(message: &[u8], channel: &str, key: &SigningKey) -> Result<Vec<u8>> {
-    let header = wire::decode_header(message)
+    let header = wire::decode_header(message, &DecodeLimits::DEFAULT)
         .map_err(|e| CodecError::Encode(format!("the body is not a valid wire message: {e}")))?
         .header;
     let fields = EnvelopeFields {
@@ -252,7 +252,7 @@ pub struct EnvelopeLimits {
 
 impl Default for EnvelopeLimits {
     fn default() -> Self {
-        EnvelopeLimits { max_bytes: DEFAULT_MAX_ENVELOPE_BYTES, message: DecodeLimits::default() }
+        EnvelopeLimits { max_bytes: DEFAULT_MAX_ENVELOPE_BYTES, message: DecodeLimits::DEFAULT }
     }
 }
 
@@ -365,7 +365,7 @@ pub fn open<'a>(
         .map_err(|_| CodecError::InvalidMessage("the envelope's channel is not UTF-8".to_string()))?;
     let body = &data[ENVELOPE_HEADER_LEN + channel_len..signed_len];
     if content == Content::Message {
-        let header = wire::decode_header_with_limits(body, &limits.message)?.header;
+        let header = wire::decode_header(body, &limits.message)?.header;
         if header.sender != signer {
             return Err(rejected(
                 AuthFailure::SenderMismatch,

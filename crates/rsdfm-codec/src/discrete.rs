@@ -46,7 +46,7 @@ impl TensorValues {
 
 /// Writes the u8 encoding of `values`, the bytes themselves, into every byte of `dst` (as long as
 /// `values`; panics otherwise).
-pub fn encode_u8(values: &[u8], dst: &mut [MaybeUninit<u8>]) {
+pub(crate) fn encode_u8(values: &[u8], dst: &mut [MaybeUninit<u8>]) {
     assert_eq!(dst.len(), values.len(), "u8 encoding length");
     for (d, &v) in dst.iter_mut().zip(values) {
         d.write(v);
@@ -55,7 +55,7 @@ pub fn encode_u8(values: &[u8], dst: &mut [MaybeUninit<u8>]) {
 
 /// Writes the u32 encoding of `values`, four little-endian bytes each, into every byte of `dst` (four
 /// times as long as `values`; panics otherwise).
-pub fn encode_u32(values: &[u32], dst: &mut [MaybeUninit<u8>]) {
+pub(crate) fn encode_u32(values: &[u32], dst: &mut [MaybeUninit<u8>]) {
     assert_eq!(dst.len(), 4 * values.len(), "u32 encoding length");
     for (d, v) in dst.chunks_exact_mut(4).zip(values) {
         for (d, b) in d.iter_mut().zip(v.to_le_bytes()) {
@@ -66,7 +66,7 @@ pub fn encode_u32(values: &[u32], dst: &mut [MaybeUninit<u8>]) {
 
 /// Writes the bits encoding of `values`, eight to a byte, least significant bit first, zero padding,
 /// into every byte of `dst` (`⌈len / 8⌉` bytes; panics otherwise).
-pub fn encode_bits(values: &[bool], dst: &mut [MaybeUninit<u8>]) {
+pub(crate) fn encode_bits(values: &[bool], dst: &mut [MaybeUninit<u8>]) {
     assert_eq!(dst.len(), values.len().div_ceil(8), "bits encoding length");
     for (d, byte) in dst.iter_mut().zip(values.chunks(8)) {
         d.write(byte.iter().enumerate().fold(0u8, |acc, (bit, &set)| acc | (u8::from(set) << bit)));
@@ -78,7 +78,7 @@ pub fn encode_bits(values: &[bool], dst: &mut [MaybeUninit<u8>]) {
 ///
 /// Fails with [`CodecError::InvalidMessage`] when a bits tensor's padding bits are not 0, and with
 /// [`CodecError::InvalidArgument`] for a real dtype or a length that does not match.
-pub fn decode(dtype: Dtype, elements: usize, bytes: &[u8], name: &str) -> Result<TensorValues> {
+pub(crate) fn decode(dtype: Dtype, elements: usize, bytes: &[u8], name: &str) -> Result<TensorValues> {
     if dtype.encoded_len(1, elements) != Some(bytes.len()) || dtype.is_real() {
         return Err(CodecError::InvalidArgument(format!(
             "tensor '{name}': {} bytes of {} do not hold {elements} discrete values",

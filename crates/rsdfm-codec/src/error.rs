@@ -55,6 +55,7 @@ pub enum CodecError {
 
 impl CodecError {
     /// A [`CodecError::Recording`] with no error beneath it.
+    #[cfg(feature = "recording")]
     pub(crate) fn recording(context: impl Into<String>) -> Self {
         CodecError::Recording { context: context.into(), source: None }
     }

@@ -2,8 +2,8 @@
 //!
 //! - [`wire`]: the versioned collaboration message (header, tensor table, payload, CRC-32), specified
 //!   in the crate's `wire-format.md`;
-//! - [`quant`]: f32 / f16 / per-channel affine int8 tensor encodings;
-//! - [`discrete`]: u8 / u32 / bits tensor encodings (bytes, indices, booleans);
+//! - [`Dtype`]: how a tensor is stored, f32 / f16 / per-channel affine int8 for real values and u8 /
+//!   u32 / bits for bytes, indices and booleans;
 //! - [`sparse`]: sparse maps, the cells of a BEV map that are sent and their values;
 //! - [`warp`]: the SE(2) bilinear warp of a sender's BEV map into a receiver's ground frame and its
 //!   exact adjoint;
@@ -19,11 +19,11 @@
 
 #[cfg(feature = "auth")]
 pub mod auth;
-pub mod discrete;
-pub mod error;
-pub mod grid;
-pub mod quant;
+mod discrete;
+mod error;
+mod grid;
 mod par;
+mod quant;
 #[cfg(feature = "recording")]
 pub mod recording;
 mod simd;
@@ -32,12 +32,10 @@ pub mod warp;
 pub mod wire;
 
 pub use discrete::TensorValues;
-pub use error::{AuthFailure, CodecError, Result};
-pub use grid::{Grid, Pose};
+pub use error::{AuthFailure, CodecError, RecordingSource, Result};
+pub use grid::{Grid, Pose, MAX_GRID_CELLS};
 pub use quant::Dtype;
-pub use sparse::SparseMap;
 pub use wire::{
-    decode, decode_header, decode_header_with_limits, decode_with_limits, encode, encode_tensors,
-    DecodeLimits, DecodedMessage, DecodedTensor, EncodeOptions, Header, MessageInfo, Tensor, TensorData,
-    TensorSpec, TensorView, FORMAT_VERSION, MAGIC, MAX_ZSTD_LEVEL, MESSAGE_ENCODING, MIN_FORMAT_VERSION,
+    decode, decode_header, encode, DecodeLimits, DecodedMessage, DecodedTensor, Header, MessageInfo, Tensor,
+    TensorData, TensorSpec, FORMAT_VERSION, MAGIC, MAX_ZSTD_LEVEL, MESSAGE_ENCODING, MIN_FORMAT_VERSION,
 };

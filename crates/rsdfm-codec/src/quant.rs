@@ -6,7 +6,7 @@
 //! - [`Dtype::Int8`]: per channel affine, `C` f32 scales, then `C` i8 zero points, then `C·N` i8 codes;
 //!   `x̂ = scale · (q − zero_point)`.
 //!
-//! These are the *real* dtypes; the discrete ones (u8, u32, bits) are [`crate::discrete`]'s.
+//! These are the *real* dtypes; the discrete ones (u8, u32, bits) are `discrete.rs`'s.
 //!
 //! Int8 scheme, for channel values with `lo = min(min x, 0)` and `hi = max(max x, 0)` (the range is
 //! widened to contain 0 so that zero — common in BEV features — is exact):
@@ -16,9 +16,9 @@
 //! Every value then satisfies `|x − x̂| ≤ scale / 2` up to f32 rounding (below `10⁻⁴ · scale`).
 
 use crate::error::{CodecError, Result};
-use crate::simd::{append_written_by, as_uninit, vec_written_by, Isa};
-use half::f16;
 use crate::par::*;
+use crate::simd::{vec_written_by, Isa};
+use half::f16;
 use std::cell::RefCell;
 use std::io::Cursor;
 use std::mem::MaybeUninit;
@@ -26,9 +26,9 @@ use zstd::zstd_safe::{CCtx, CParameter, ErrorCode, ResetDirective};
 
 /// The storage type of one tensor on the wire; the discriminant is the wire code.
 ///
-/// The *real* dtypes (f32, f16, int8) store real values and are this module's; the discrete ones (u8,
-/// u32, bits: bytes, unsigned integers, booleans) are [`crate::discrete`]'s and arrived with format
-/// version 2.
+/// The *real* dtypes (f32, f16, int8) store real values; the discrete ones (u8, u32, bits: bytes,
+/// unsigned integers, booleans) store them losslessly and arrived with format version 2
+/// (`wire-format.md` §4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum Dtype {
@@ -111,28 +111,14 @@ pub(crate) fn append_zstd_frame(payload: &[u8], level: i32, out: &mut Vec<u8>) -
 /// then negligible, and each task's input is still in cache when a second sweep over it runs.
 const ELEMENT_CHUNK: usize = 1 << 16;
 
-/// Appends the encoding of `values` (`channels` equal-length channels, channel-major) to `out`.
+/// Writes the encoding of `values` (`channels` equal-length channels, channel-major) into `dst`, which
+/// must be exactly as long as the encoding ([`Dtype::encoded_len`]): every byte of it when this returns
+/// `Ok`.
 ///
 /// Fails with [`CodecError::Encode`] on a non-finite value, or an f16 value outside the f16 range, and
-/// with [`CodecError::InvalidArgument`] when `values` does not split into `channels` channels; `out` is
-/// then unchanged.
-pub fn encode_into(
-    dtype: Dtype,
-    channels: usize,
-    values: &[f32],
-    name: &str,
-    out: &mut Vec<u8>,
-) -> Result<()> {
-    let len = encoded_len(dtype, channels, values.len(), name)?;
-    // SAFETY: `encode_to` writes every byte of its `len`-byte output when it returns `Ok`.
-    unsafe { append_written_by(out, len, |dst| encode_to(dtype, channels, values, name, dst)) }
-}
-
-/// Writes the encoding of `values` (as [`encode_into`] appends it) into `dst`, which must be exactly
-/// as long as the encoding ([`Dtype::encoded_len`]): every byte of it when this returns `Ok`. Fails as
-/// [`encode_into`] does, and with [`CodecError::InvalidArgument`] for a `dst` of another length; `dst`
-/// may then be partly written.
-pub fn encode_to(
+/// with [`CodecError::InvalidArgument`] when `values` does not split into `channels` channels or `dst`
+/// has another length; `dst` may then be partly written.
+pub(crate) fn encode_to(
     dtype: Dtype,
     channels: usize,
     values: &[f32],
@@ -298,14 +284,8 @@ pub(crate) fn f16_encode_portable(src: &[f32], dst: &mut [MaybeUninit<u8>]) -> b
     fits
 }
 
-/// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for one channel's values,
-/// or `None` if one of them is not finite.
-pub fn int8_params(values: &[f32]) -> Option<(f32, i8)> {
-    let (lo, hi) = range_with_zero(Isa::detect(), values)?;
-    Some(int8_params_of_range(lo, hi))
-}
-
-/// [`int8_params`] of a channel whose values span `[lo, hi]` (`lo ≤ 0 ≤ hi`, both finite).
+/// Per-channel affine parameters `(scale, zero_point)` of the int8 scheme for a channel whose values
+/// span `[lo, hi]` (`lo ≤ 0 ≤ hi`, both finite).
 fn int8_params_of_range(lo: f32, hi: f32) -> (f32, i8) {
     let range = f64::from(hi) - f64::from(lo);
     if range == 0.0 {
@@ -429,7 +409,13 @@ fn encode_int8(isa: Isa, channels: usize, values: &[f32], dst: &mut [MaybeUninit
 ///
 /// Fails with [`CodecError::InvalidMessage`] when an int8 scale is not finite and positive, and with
 /// [`CodecError::InvalidArgument`] when the lengths do not match.
-pub fn decode(dtype: Dtype, channels: usize, elements: usize, bytes: &[u8], name: &str) -> Result<Vec<f32>> {
+pub(crate) fn decode(
+    dtype: Dtype,
+    channels: usize,
+    elements: usize,
+    bytes: &[u8],
+    name: &str,
+) -> Result<Vec<f32>> {
     decode_with(Isa::detect(), dtype, channels, elements, bytes, name)
 }
 
@@ -445,15 +431,6 @@ fn decode_with(
     let scales = checked_scales(dtype, channels, elements, bytes, name)?;
     // SAFETY: `decode_checked` writes every value of its output.
     Ok(unsafe { vec_written_by(elements, |out| decode_checked(isa, dtype, bytes, &scales, out)) })
-}
-
-/// [`decode`] into a caller's buffer of `out.len()` values (e.g. one reused across frames, so that no
-/// fresh pages are faulted in per message).
-pub fn decode_into(dtype: Dtype, channels: usize, bytes: &[u8], name: &str, out: &mut [f32]) -> Result<()> {
-    let scales = checked_scales(dtype, channels, out.len(), bytes, name)?;
-    // SAFETY: `decode_checked` only stores initialised values.
-    decode_checked(Isa::detect(), dtype, bytes, &scales, unsafe { as_uninit(out) });
-    Ok(())
 }
 
 /// Checks that `bytes` holds `elements` values of `dtype` in `channels` channels and returns the int8
@@ -574,6 +551,13 @@ pub(crate) fn dequantise_portable(q: &[u8], out: &mut [MaybeUninit<f32>], scale:
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::append_written_by;
+
+    /// The int8 parameters of one channel's values, or `None` if one of them is not finite.
+    fn int8_params(values: &[f32]) -> Option<(f32, i8)> {
+        let (lo, hi) = range_with_zero(Isa::detect(), values)?;
+        Some(int8_params_of_range(lo, hi))
+    }
 
     #[test]
     fn int8_params_cover_the_range_and_zero() {
@@ -737,6 +721,27 @@ mod tests {
                     assert!(err.contains(&expected), "{isa:?} {dtype:?}: {err}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn a_channel_split_that_does_not_divide_is_refused() {
+        let values: Vec<f32> = (0..50).map(|i| i as f32 / 7.0).collect();
+        for dtype in [Dtype::F32, Dtype::F16, Dtype::Int8] {
+            for channels in [0, 3] {
+                let result = encode_with(Isa::Portable, dtype, channels, &values);
+                assert!(
+                    matches!(result, Err(CodecError::InvalidArgument(_))),
+                    "{dtype:?} {channels}: {result:?}"
+                );
+            }
+            let bytes = encode_with(Isa::detect(), dtype, 2, &values).unwrap();
+            let mut short = vec![MaybeUninit::new(0u8); bytes.len() - 1];
+            let result = encode_to(dtype, 2, &values, "t", &mut short);
+            assert!(matches!(result, Err(CodecError::InvalidArgument(_))), "{dtype:?}: {result:?}");
+            let result = decode(dtype, 2, values.len() + 2, &bytes, "t");
+            assert!(matches!(result, Err(CodecError::InvalidArgument(_))), "{dtype:?}: {result:?}");
+            assert_eq!(decode(dtype, 2, values.len(), &bytes, "t").unwrap().len(), values.len());
         }
     }
 

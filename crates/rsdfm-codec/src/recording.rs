@@ -153,7 +153,7 @@ impl Recorder {
     /// when `topic` is `None`. Other topics carry wire messages that are recorded but never sent, such as
     /// a UAV's own BEV kept so that a replay can rebuild its fusion.
     pub fn write_message_on(&mut self, topic: Option<&str>, data: &[u8], log_time_ns: u64) -> Result<()> {
-        let info = wire::decode_header(data)?;
+        let info = wire::decode_header(data, &wire::DecodeLimits::DEFAULT)?;
         let sender = info.header.sender;
         let channel_metadata = BTreeMap::from([("sender".to_string(), sender.to_string())]);
         let topic = topic.map_or_else(|| collab_topic(sender), str::to_string);
@@ -205,7 +205,9 @@ impl Recorder {
         if let Some(mut writer) = self.writer.take() {
             writer.finish().map_err(|e| recording_error("cannot finish the MCAP file", e))?;
             let buffered = writer.into_inner();
-            buffered.into_inner().map_err(|e| recording_error("cannot flush the MCAP file", e.into_error()))?;
+            buffered
+                .into_inner()
+                .map_err(|e| recording_error("cannot flush the MCAP file", e.into_error()))?;
         }
         Ok(())
     }

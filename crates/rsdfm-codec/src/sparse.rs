@@ -44,7 +44,10 @@ pub struct SparseMap {
 pub(crate) enum Fault {
     Invalid(String),
     /// `what` is over the decoder's `limit`.
-    Limit { what: String, limit: usize },
+    Limit {
+        what: String,
+        limit: usize,
+    },
 }
 
 /// The cells of a sparse map as sent: a bitmap over the grid, or the flat indices of the cells

@@ -12,8 +12,8 @@
 
 use crate::error::{CodecError, Result};
 use crate::grid::{Grid, Pose};
-use crate::simd::{as_uninit, vec_written_by, Isa};
 use crate::par::*;
+use crate::simd::{as_uninit, vec_written_by, Isa};
 use std::mem::MaybeUninit;
 use std::ops::{Add, AddAssign, Mul, Range, Sub};
 
@@ -328,10 +328,11 @@ impl CellMap {
     fn new(src: Pose, dst: Pose, grid: &Grid, rows: usize, cols: usize) -> Self {
         // T⁻¹ = G_src⁻¹ ∘ G_dst: receiver point → sender point, rewritten in cell coordinates.
         let m = (src.isometry().inverse() * dst.isometry()).to_homogeneous();
-        let (centre_x, centre_y) = (grid.x_min + 0.5 * grid.resolution, grid.y_min + 0.5 * grid.resolution);
+        let resolution = grid.resolution();
+        let (centre_x, centre_y) = (grid.x_min() + 0.5 * resolution, grid.y_min() + 0.5 * resolution);
         let translation = |row: usize| {
             (m[(row, 0)] * centre_x + m[(row, 1)] * centre_y + m[(row, 2)] - [centre_x, centre_y][row])
-                / grid.resolution
+                / resolution
         };
         CellMap { m, tu: translation(0), tv: translation(1), rows, cols }
     }
@@ -712,7 +713,7 @@ mod tests {
     #[test]
     fn every_kernel_gives_the_same_bits() {
         // 23 columns and 18 rows: neither is a multiple of the 8-cell groups; yaws from 0 to 3.
-        let grid = Grid { x_min: -11.0, x_max: 12.0, y_min: -8.0, y_max: 10.0, resolution: 1.0 };
+        let grid = Grid::new(-11.0, 12.0, -8.0, 10.0, 1.0).unwrap();
         let poses = [
             (Pose { x: 0.0, y: 0.0, yaw: 0.0 }, Pose { x: 0.0, y: 0.0, yaw: 0.0 }),
             (Pose { x: 2.3, y: -1.1, yaw: 0.4 }, Pose { x: -0.5, y: 0.7, yaw: -0.2 }),
@@ -784,7 +785,7 @@ mod tests {
 
     #[test]
     fn into_variants_overwrite_every_value() {
-        let grid = Grid { x_min: -5.0, x_max: 6.0, y_min: -4.0, y_max: 5.0, resolution: 0.5 };
+        let grid = Grid::new(-5.0, 6.0, -4.0, 5.0, 0.5).unwrap();
         let plan = WarpPlan::<f32>::new(
             Pose { x: 1.2, y: -0.4, yaw: 0.9 },
             Pose { x: -1.0, y: 0.5, yaw: 0.1 },

@@ -39,7 +39,7 @@ pub const FLAG_ZSTD: u16 = 1;
 pub const MAX_NDIM: usize = 4;
 /// Longest tensor name in bytes.
 pub const MAX_NAME_LEN: usize = 255;
-/// Highest zstd level of a payload ([`EncodeOptions::zstd_level`] 0 leaves it raw).
+/// Highest zstd level of a payload (level 0 leaves it raw).
 pub const MAX_ZSTD_LEVEL: i32 = 22;
 
 /// The sender's metadata carried by every message.
@@ -62,18 +62,15 @@ pub struct Header {
 }
 
 impl Header {
-    /// Why this header cannot go on the wire, if it cannot: non-finite pose or altitude, an unusable grid
-    /// ([`Grid::problem`]) or a zero window. [`encode`] reports it as [`CodecError::Encode`], a decoder as
-    /// [`CodecError::InvalidMessage`].
+    /// Why this header cannot go on the wire, if it cannot: a non-finite pose or altitude, or a zero
+    /// window (its grid is valid by construction). [`encode`] reports it as [`CodecError::Encode`], a
+    /// decoder as [`CodecError::InvalidMessage`].
     pub fn problem(&self) -> Option<String> {
         if !self.pose.is_finite() {
             return Some(format!("pose {:?} has non-finite values", self.pose.to_array()));
         }
         if !self.altitude.is_finite() {
             return Some(format!("altitude {} is not finite", self.altitude));
-        }
-        if let Some(problem) = self.grid.problem() {
-            return Some(problem);
         }
         if self.window == 0 {
             return Some("window must be at least 1".to_string());
@@ -82,20 +79,20 @@ impl Header {
     }
 }
 
-/// A real tensor handed to [`encode`]: channel-major f32 values of `shape` (channel axis first).
-#[derive(Debug, Clone, Copy)]
-pub struct TensorView<'a> {
-    pub name: &'a str,
-    pub shape: &'a [usize],
-    pub values: &'a [f32],
-}
-
-/// A tensor handed to [`encode_tensors`]: values of `shape` in C order, and how they are stored.
+/// A tensor handed to [`encode`]: values of `shape` in C order (for a real one, channel axis first),
+/// and how they are stored.
 #[derive(Debug, Clone, Copy)]
 pub struct Tensor<'a> {
     pub name: &'a str,
     pub shape: &'a [usize],
     pub data: TensorData<'a>,
+}
+
+impl<'a> Tensor<'a> {
+    /// A real tensor: channel-major `values` of `shape`, stored as `dtype` (f32, f16 or int8).
+    pub fn real(name: &'a str, shape: &'a [usize], values: &'a [f32], dtype: Dtype) -> Self {
+        Tensor { name, shape, data: TensorData::Real { values, dtype } }
+    }
 }
 
 /// The values of a [`Tensor`], by dtype.
@@ -153,36 +150,14 @@ impl TensorData<'_> {
     }
 }
 
-/// How [`encode`] stores the tensors.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct EncodeOptions {
-    /// Storage type of every tensor.
-    pub dtype: Dtype,
-    /// 0: raw payload; 1..=[`MAX_ZSTD_LEVEL`]: one zstd frame at that level.
-    pub zstd_level: i32,
-}
-
-impl EncodeOptions {
-    /// Options that store every tensor as `dtype` and the payload raw (`zstd_level` 0) or as one zstd
-    /// frame at level 1..=[`MAX_ZSTD_LEVEL`]; any other level is [`CodecError::Encode`].
-    pub fn new(dtype: Dtype, zstd_level: i64) -> Result<Self> {
-        Ok(EncodeOptions { dtype, zstd_level: checked_zstd_level(zstd_level)? })
-    }
-}
-
-/// `zstd_level` if it is 0 (off) or 1..=[`MAX_ZSTD_LEVEL`], else [`CodecError::Encode`].
+/// `zstd_level` as [`encode`] takes it, if it is 0 (off) or 1..=[`MAX_ZSTD_LEVEL`], else
+/// [`CodecError::Encode`] (for a caller holding a wider integer, such as a Python int).
 pub fn checked_zstd_level(zstd_level: i64) -> Result<i32> {
     match i32::try_from(zstd_level) {
         Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => Ok(level),
         _ => Err(CodecError::Encode(format!(
             "zstd level must be 0 (off) or 1..={MAX_ZSTD_LEVEL}, got {zstd_level}"
         ))),
-    }
-}
-
-impl Default for EncodeOptions {
-    fn default() -> Self {
-        EncodeOptions { dtype: Dtype::F32, zstd_level: 0 }
     }
 }
 
@@ -197,10 +172,17 @@ pub struct DecodeLimits {
     pub max_payload_bytes: usize,
 }
 
+impl DecodeLimits {
+    /// 64 tensors, 2²⁶ values per tensor, 256 MiB of payload: ~50× the paper-size f32 message. What
+    /// every encoder checks its messages against.
+    pub const DEFAULT: DecodeLimits =
+        DecodeLimits { max_tensors: 64, max_tensor_elements: 1 << 26, max_payload_bytes: 256 << 20 };
+}
+
 impl Default for DecodeLimits {
-    /// 64 tensors, 2²⁶ values per tensor, 256 MiB of payload: ~50× the paper-size f32 message.
+    /// [`DecodeLimits::DEFAULT`].
     fn default() -> Self {
-        DecodeLimits { max_tensors: 64, max_tensor_elements: 1 << 26, max_payload_bytes: 256 << 20 }
+        DecodeLimits::DEFAULT
     }
 }
 
@@ -259,34 +241,20 @@ pub struct DecodedMessage {
     pub tensors: Vec<DecodedTensor>,
 }
 
-/// Encodes one message of real tensors, every one stored as `options.dtype` ([`encode_tensors`] with
-/// [`TensorData::Real`]).
-pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOptions) -> Result<Vec<u8>> {
-    let tensors: Vec<Tensor<'_>> = tensors
-        .iter()
-        .map(|t| Tensor {
-            name: t.name,
-            shape: t.shape,
-            data: TensorData::Real { values: t.values, dtype: options.dtype },
-        })
-        .collect();
-    encode_tensors(header, &tensors, options.zstd_level)
-}
-
 /// Encodes one message, labelled with the lowest version whose rules it meets (§10), its payload raw
 /// (`zstd_level` 0) or one zstd frame at level 1..=[`MAX_ZSTD_LEVEL`].
 ///
-/// Fails with [`CodecError::Encode`] on bad input: non-finite values or header fields, an unusable
-/// grid, empty/duplicate/overlong names, shapes that do not match the values, more than [`MAX_NDIM`]
-/// dimensions, a real tensor of a discrete dtype, malformed sparse maps ([`crate::sparse`]), tensors the
-/// default [`DecodeLimits`] would reject, or a zstd level outside 0..=[`MAX_ZSTD_LEVEL`].
-pub fn encode_tensors(header: &Header, tensors: &[Tensor<'_>], zstd_level: i32) -> Result<Vec<u8>> {
+/// Fails with [`CodecError::Encode`] on bad input: non-finite values or header fields,
+/// empty/duplicate/overlong names, shapes that do not match the values, more than [`MAX_NDIM`]
+/// dimensions, a real tensor of a discrete dtype, malformed sparse maps ([`crate::sparse`]), tensors
+/// [`DecodeLimits::DEFAULT`] would reject, or a zstd level outside 0..=[`MAX_ZSTD_LEVEL`].
+pub fn encode(header: &Header, tensors: &[Tensor<'_>], zstd_level: i32) -> Result<Vec<u8>> {
     MessageLayout::new(header, tensors, zstd_level)?.to_vec()
 }
 
-/// A message checked and laid out before its payload is encoded: [`encode_tensors`] in two steps, so
-/// that a raw message, whose length is then known, can be written straight into memory the caller
-/// provides (the Python bindings write into a new `bytes` object instead of copying a `Vec` into one).
+/// A message checked and laid out before its payload is encoded: [`encode`] in two steps, so that a raw
+/// message, whose length is then known, can be written straight into memory the caller provides (the
+/// Python bindings write into a new `bytes` object instead of copying a `Vec` into one).
 #[derive(Debug)]
 pub struct MessageLayout<'a> {
     tensors: &'a [Tensor<'a>],
@@ -298,10 +266,10 @@ pub struct MessageLayout<'a> {
 }
 
 impl<'a> MessageLayout<'a> {
-    /// Checks `header`, `tensors` and `zstd_level` as [`encode_tensors`] does (all but the values, which
-    /// are checked while they are encoded) and lays out the message.
+    /// Checks `header`, `tensors` and `zstd_level` as [`encode`] does (all but the values, which are
+    /// checked while they are encoded) and lays out the message.
     pub fn new(header: &Header, tensors: &'a [Tensor<'a>], zstd_level: i32) -> Result<Self> {
-        let limits = DecodeLimits::default();
+        let limits = DecodeLimits::DEFAULT;
         if let Some(problem) = header.problem() {
             return Err(CodecError::Encode(problem));
         }
@@ -328,11 +296,12 @@ impl<'a> MessageLayout<'a> {
                 limits.max_payload_bytes
             )));
         }
-        let sparse_maps = sparse::sparse_maps(&specs, &header.grid, limits.max_tensor_elements)
-            .map_err(|fault| match fault {
+        let sparse_maps = sparse::sparse_maps(&specs, &header.grid, limits.max_tensor_elements).map_err(
+            |fault| match fault {
                 Fault::Invalid(e) => CodecError::Encode(e),
                 Fault::Limit { what, limit } => CodecError::Encode(format!("{what}, the limit is {limit}")),
-            })?;
+            },
+        )?;
         for map in &sparse_maps {
             sparse::check_cells(map, tensors[map.cells].data.cells()).map_err(CodecError::Encode)?;
         }
@@ -359,7 +328,7 @@ impl<'a> MessageLayout<'a> {
     }
 
     /// Writes the raw message into `out`, every byte of it when this returns `Ok`: `out` must be
-    /// [`Self::raw_message_len`] bytes long. Fails as [`encode_tensors`] does on the tensors' values, and
+    /// [`Self::raw_message_len`] bytes long. Fails as [`encode`] does on the tensors' values, and
     /// with [`CodecError::InvalidArgument`] for a zstd layout or an `out` of another length.
     pub fn write_raw(&self, out: &mut [MaybeUninit<u8>]) -> Result<()> {
         let Some(len) = self.raw_message_len() else {
@@ -572,14 +541,9 @@ fn limit(value: u64, max: usize, what: &str) -> Result<usize> {
     }
 }
 
-/// Parses and verifies a message (structure, limits, checksum, header values) without touching the
-/// payload, using the default [`DecodeLimits`].
-pub fn decode_header(data: &[u8]) -> Result<MessageInfo> {
-    decode_header_with_limits(data, &DecodeLimits::default())
-}
-
-/// [`decode_header`] with explicit limits.
-pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> {
+/// Parses and verifies a message (structure, `limits`, checksum, header values) without touching the
+/// payload: [`decode`] without the tensors' values.
+pub fn decode_header(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> {
     let mut r = Reader { data, pos: 0 };
     let magic = r.array::<4>("magic").map_err(|e| match data.len() {
         n if n > 0 && !MAGIC.starts_with(data) => bad_magic(data),
@@ -609,13 +573,13 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     let stamp_ns = r.u64("stamp_ns")?;
     let pose = Pose { x: r.f64("pose x")?, y: r.f64("pose y")?, yaw: r.f64("pose yaw")? };
     let altitude = r.f64("altitude")?;
-    let grid = Grid {
-        x_min: r.f64("grid x_min")?,
-        x_max: r.f64("grid x_max")?,
-        y_min: r.f64("grid y_min")?,
-        y_max: r.f64("grid y_max")?,
-        resolution: r.f64("grid resolution")?,
-    };
+    let grid = [
+        r.f64("grid x_min")?,
+        r.f64("grid x_max")?,
+        r.f64("grid y_min")?,
+        r.f64("grid y_max")?,
+        r.f64("grid resolution")?,
+    ];
     let window = r.u32("window")?;
     let tensor_count = usize::from(r.u16("tensor count")?);
     let reserved = r.u16("reserved")?;
@@ -727,6 +691,7 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     if stored_crc != computed {
         return Err(CodecError::ChecksumMismatch { stored: stored_crc, computed });
     }
+    let grid = Grid::checked(grid).map_err(CodecError::InvalidMessage)?;
     let header = Header { sender, seq, stamp_ns, pose, altitude, grid, window };
     if let Some(problem) = header.problem() {
         return Err(CodecError::InvalidMessage(problem));
@@ -757,14 +722,10 @@ fn bad_magic(data: &[u8]) -> CodecError {
     CodecError::BadMagic { expected: MAGIC, found: data[..data.len().min(4)].to_vec() }
 }
 
-/// Decodes and dequantises a message with the default [`DecodeLimits`].
-pub fn decode(data: &[u8]) -> Result<DecodedMessage> {
-    decode_with_limits(data, &DecodeLimits::default())
-}
-
-/// [`decode`] with explicit limits.
-pub fn decode_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<DecodedMessage> {
-    let info = decode_header_with_limits(data, limits)?;
+/// Verifies a message against `limits` ([`DecodeLimits::DEFAULT`] are those of every encoder), then
+/// decodes and dequantises its tensors.
+pub fn decode(data: &[u8], limits: &DecodeLimits) -> Result<DecodedMessage> {
+    let info = decode_header(data, limits)?;
     let stored = &data[info.payload_range.0..info.payload_range.1];
     let decompressed;
     let payload: &[u8] = if info.compressed {

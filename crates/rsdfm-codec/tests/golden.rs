@@ -10,8 +10,8 @@
 
 mod common;
 
-use common::{npy_bytes, parse_npy, sample_header, sample_tensors, views};
-use rsdfm_codec::{decode, encode, CodecError, Dtype, EncodeOptions};
+use common::{npy_bytes, parse_npy, reals, sample_header, sample_tensors};
+use rsdfm_codec::{decode, encode, CodecError, DecodeLimits, Dtype};
 use std::path::PathBuf;
 
 /// The version the vectors carry.
@@ -68,8 +68,8 @@ fn regenerate() {
         std::fs::write(dir.join(format!("input.{name}.npy")), npy_bytes(shape, values)).unwrap();
     }
     for (stem, dtype, zstd_level) in CASES {
-        let bytes = encode(&sample_header(), &views(&tensors), EncodeOptions { dtype, zstd_level }).unwrap();
-        for tensor in decode(&bytes).unwrap().tensors {
+        let bytes = encode(&sample_header(), &reals(&tensors, dtype), zstd_level).unwrap();
+        for tensor in decode(&bytes, &DecodeLimits::DEFAULT).unwrap().tensors {
             std::fs::write(
                 dir.join(format!("{stem}.{}.npy", tensor.name)),
                 npy_bytes(&tensor.shape, tensor.values.real().unwrap()),
@@ -103,7 +103,7 @@ fn golden_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
     for (stem, dtype, zstd_level) in CASES {
         let golden = read(&format!("{stem}.bin"));
         assert!(golden.len() < 4096, "{stem}: keep golden vectors small");
-        let message = decode(&golden).unwrap();
+        let message = decode(&golden, &DecodeLimits::DEFAULT).unwrap();
         assert_eq!(message.info.header, sample_header(), "{stem}");
         assert_eq!(message.info.version, VERSION, "{stem}");
         assert_eq!(message.info.compressed, zstd_level > 0, "{stem}");
@@ -115,10 +115,10 @@ fn golden_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
             assert!(same_bits, "{stem}.{}: decoded values differ from the fixture", tensor.name);
         }
         for n in 0..golden.len() {
-            let result = decode(&golden[..n]);
+            let result = decode(&golden[..n], &DecodeLimits::DEFAULT);
             assert!(matches!(result, Err(CodecError::Truncated { .. })), "{stem} cut at {n}: {result:?}");
         }
-        let encoded = encode(&sample_header(), &views(&inputs), EncodeOptions { dtype, zstd_level }).unwrap();
+        let encoded = encode(&sample_header(), &reals(&inputs, dtype), zstd_level).unwrap();
         assert!(encoded == golden, "{stem}: re-encoding the inputs changed the bytes");
     }
 }

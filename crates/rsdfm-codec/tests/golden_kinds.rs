@@ -9,7 +9,7 @@
 mod common;
 
 use common::{kind_samples, npy_of, parse_npy_of, sample_header, tensors_of, Sample};
-use rsdfm_codec::{decode, encode_tensors, CodecError, Dtype, TensorValues};
+use rsdfm_codec::{decode, encode, CodecError, DecodeLimits, Dtype, TensorValues};
 use std::path::PathBuf;
 
 fn fixtures() -> PathBuf {
@@ -28,7 +28,7 @@ fn stored_dtype(values: &TensorValues, quant: Dtype) -> Dtype {
 
 /// The message of one sample.
 fn encoded(quant: Dtype, zstd_level: i32, samples: &[Sample]) -> Vec<u8> {
-    encode_tensors(&sample_header(), &tensors_of(samples, quant), zstd_level).unwrap()
+    encode(&sample_header(), &tensors_of(samples, quant), zstd_level).unwrap()
 }
 
 fn manifest() -> String {
@@ -36,7 +36,8 @@ fn manifest() -> String {
     let vectors: Vec<String> = kind_samples()
         .iter()
         .map(|(stem, quant, zstd_level, samples)| {
-            let version = decode(&encoded(*quant, *zstd_level, samples)).unwrap().info.version;
+            let version =
+                decode(&encoded(*quant, *zstd_level, samples), &DecodeLimits::DEFAULT).unwrap().info.version;
             let tensors: Vec<String> = samples
                 .iter()
                 .map(|(name, shape, values)| {
@@ -78,7 +79,7 @@ fn regenerate() {
         for (name, shape, values) in &samples {
             std::fs::write(dir.join(format!("{stem}.input.{name}.npy")), npy_of(shape, values)).unwrap();
         }
-        for tensor in decode(&bytes).unwrap().tensors {
+        for tensor in decode(&bytes, &DecodeLimits::DEFAULT).unwrap().tensors {
             std::fs::write(
                 dir.join(format!("{stem}.{}.npy", tensor.name)),
                 npy_of(&tensor.shape, &tensor.values),
@@ -122,7 +123,7 @@ fn kind_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
         assert_eq!(inputs, samples, "{stem}: committed inputs differ from the generator");
         let golden = read(&format!("{stem}.bin"));
         assert!(golden.len() < 4096, "{stem}: keep golden vectors small");
-        let message = decode(&golden).unwrap();
+        let message = decode(&golden, &DecodeLimits::DEFAULT).unwrap();
         assert_eq!(message.info.header, sample_header(), "{stem}");
         assert_eq!(message.info.compressed, zstd_level > 0, "{stem}");
         for tensor in &message.tensors {
@@ -131,7 +132,7 @@ fn kind_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
             assert!(same_bits(&tensor.values, &values), "{stem}.{}: decoded values differ", tensor.name);
         }
         for n in 0..golden.len() {
-            let result = decode(&golden[..n]);
+            let result = decode(&golden[..n], &DecodeLimits::DEFAULT);
             assert!(matches!(result, Err(CodecError::Truncated { .. })), "{stem} cut at {n}: {result:?}");
         }
         assert!(
@@ -145,7 +146,8 @@ fn kind_vectors_decode_to_the_committed_arrays_and_re_encode_byte_for_byte() {
 fn every_kind_but_the_handshake_needs_version_2() {
     // A version-1 decoder reads a handshake of non-empty f16 tensors, so it is labelled version 1.
     for (stem, quant, zstd_level, samples) in kind_samples() {
-        let version = decode(&encoded(quant, zstd_level, &samples)).unwrap().info.version;
+        let version =
+            decode(&encoded(quant, zstd_level, &samples), &DecodeLimits::DEFAULT).unwrap().info.version;
         assert_eq!(version, if stem == "handshake" { 1 } else { 2 }, "{stem}");
     }
 }

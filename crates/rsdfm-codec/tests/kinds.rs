@@ -14,8 +14,8 @@ use rsdfm_codec::auth::{open, sign_message, EnvelopeLimits, Expect, Roster, Sign
 use rsdfm_codec::sparse::cells_dtype;
 use rsdfm_codec::wire::HEADER_LEN;
 use rsdfm_codec::{
-    decode, decode_header, decode_with_limits, encode_tensors, CodecError, DecodeLimits, Dtype, Grid, Header,
-    Tensor, TensorData, TensorValues,
+    decode, decode_header, encode, CodecError, DecodeLimits, Dtype, Grid, Header, Tensor, TensorData,
+    TensorValues,
 };
 
 /// Rewrites the CRC trailer after a deliberate edit, so the edit itself is what the decoder sees.
@@ -27,21 +27,25 @@ fn reseal(message: &mut [u8]) {
 
 /// The message of `samples` on `header`, real tensors as `quant`, raw payload.
 fn message_of(header: &Header, samples: &[Sample], quant: Dtype) -> Result<Vec<u8>, CodecError> {
-    encode_tensors(header, &tensors_of(samples, quant), 0)
+    encode(header, &tensors_of(samples, quant), 0)
 }
 
 /// Offset of the raw payload of an uncompressed message: it ends 4 bytes before the end.
 fn payload_start(message: &[u8]) -> usize {
-    message.len() - 4 - decode_header(message).unwrap().tensors.iter().map(|t| t.payload_bytes).sum::<usize>()
+    message.len()
+        - 4
+        - decode_header(message, &DecodeLimits::DEFAULT)
+            .unwrap()
+            .tensors
+            .iter()
+            .map(|t| t.payload_bytes)
+            .sum::<usize>()
 }
 
 /// The sample header with a square grid of `side × side` cells (1.5 m each).
 fn header_with_side(side: usize) -> Header {
     let half = 0.75 * side as f64;
-    Header {
-        grid: Grid { x_min: -half, x_max: half, y_min: -half, y_max: half, resolution: 1.5 },
-        ..sample_header()
-    }
+    Header { grid: Grid::new(-half, half, -half, half, 1.5).unwrap(), ..sample_header() }
 }
 
 /// A sparse map `name` of `dense` `[C, Y, X]` at the cells of `mask` `[Y, X]`, the cells in the form
@@ -76,9 +80,9 @@ fn is_encode_error(result: Result<Vec<u8>, CodecError>) -> bool {
 #[test]
 fn every_kind_round_trips_and_lossless_values_come_back_exactly() {
     for (stem, quant, zstd_level, samples) in kind_samples() {
-        let bytes = encode_tensors(&sample_header(), &tensors_of(&samples, quant), zstd_level).unwrap();
-        let message = decode(&bytes).unwrap();
-        assert_eq!(decode_header(&bytes).unwrap(), message.info, "{stem}");
+        let bytes = encode(&sample_header(), &tensors_of(&samples, quant), zstd_level).unwrap();
+        let message = decode(&bytes, &DecodeLimits::DEFAULT).unwrap();
+        assert_eq!(decode_header(&bytes, &DecodeLimits::DEFAULT).unwrap(), message.info, "{stem}");
         assert_eq!(message.tensors.len(), samples.len(), "{stem}");
         for ((name, shape, values), decoded) in samples.iter().zip(&message.tensors) {
             assert_eq!((&decoded.name, &decoded.shape), (name, shape), "{stem}");
@@ -143,14 +147,14 @@ fn version_1_messages_keep_to_version_1_rules() {
     let mut bytes = message_of(&sample_header(), boxes, Dtype::F32).unwrap();
     bytes[4..6].copy_from_slice(&1u16.to_le_bytes());
     reseal(&mut bytes);
-    assert!(is_invalid(decode(&bytes)));
+    assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)));
     // An empty f32 list labelled version 1: a zero dimension is version 2's.
     let empty = [("boxes".to_string(), vec![0, 9], TensorValues::Real(vec![]))];
     let mut bytes = message_of(&sample_header(), &empty, Dtype::F32).unwrap();
-    assert_eq!(decode(&bytes).unwrap().info.version, 2);
+    assert_eq!(decode(&bytes, &DecodeLimits::DEFAULT).unwrap().info.version, 2);
     bytes[4..6].copy_from_slice(&1u16.to_le_bytes());
     reseal(&mut bytes);
-    assert!(is_invalid(decode(&bytes)));
+    assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)));
     // Version 1 had no sparse maps: an unpaired "x.values" is only a name there.
     let lone = [("x.valuez".to_string(), vec![1, 2], TensorValues::Real(vec![1.0, 2.0]))];
     let mut bytes = message_of(&sample_header(), &lone, Dtype::F32).unwrap();
@@ -158,16 +162,16 @@ fn version_1_messages_keep_to_version_1_rules() {
     assert_eq!(bytes[z], b'z');
     bytes[z] = b's';
     reseal(&mut bytes);
-    assert_eq!(decode(&bytes).unwrap().tensors[0].name, "x.values");
+    assert_eq!(decode(&bytes, &DecodeLimits::DEFAULT).unwrap().tensors[0].name, "x.values");
     bytes[4..6].copy_from_slice(&2u16.to_le_bytes());
     reseal(&mut bytes);
-    assert!(is_invalid(decode(&bytes)), "in version 2 it needs its x.cells");
+    assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)), "in version 2 it needs its x.cells");
     // Versions 0 and 3 are unknown.
     for version in [0u16, 3] {
         bytes[4..6].copy_from_slice(&version.to_le_bytes());
         reseal(&mut bytes);
         assert!(
-            matches!(decode(&bytes), Err(CodecError::UnsupportedVersion { found, supported: 2 }) if found == version)
+            matches!(decode(&bytes, &DecodeLimits::DEFAULT), Err(CodecError::UnsupportedVersion { found, supported: 2 }) if found == version)
         );
     }
 }
@@ -181,8 +185,8 @@ fn sparse_map_payload_rules_are_checked_by_the_decoder() {
         let mut bytes = bitmap.clone();
         bytes[at] ^= 1 << bit;
         reseal(&mut bytes);
-        assert!(is_invalid(decode(&bytes)), "bit {bit}");
-        decode_header(&bytes).unwrap(); // the count is a payload check
+        assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)), "bit {bit}");
+        decode_header(&bytes, &DecodeLimits::DEFAULT).unwrap(); // the count is a payload check
     }
     // Padding bits of a 3 × 3 bitmap (9 cells in 2 bytes, 7 bits of padding).
     let mask = [true, false, false, false, true, false, false, false, true];
@@ -190,11 +194,11 @@ fn sparse_map_payload_rules_are_checked_by_the_decoder() {
     let good = message_of(&header_with_side(3), &sparse, Dtype::F32).unwrap();
     let at = payload_start(&good);
     assert_eq!(&good[at..at + 2], &[0b0001_0001, 0b0000_0001]);
-    decode(&good).unwrap();
+    decode(&good, &DecodeLimits::DEFAULT).unwrap();
     let mut bytes = good.clone();
     bytes[at + 1] |= 0b0100_0000;
     reseal(&mut bytes);
-    assert!(is_invalid(decode(&bytes)));
+    assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)));
     // Index lists out of order, repeated, or beyond the grid (16 × 16 = 256 cells, up to 7 indices).
     let mut mask = vec![false; 256];
     for i in [3, 40, 41, 255] {
@@ -202,13 +206,13 @@ fn sparse_map_payload_rules_are_checked_by_the_decoder() {
     }
     let sparse = gathered("m", &feature_values(&[1, 16, 16], 4), 1, (16, 16), &mask);
     let good = message_of(&header_with_side(16), &sparse, Dtype::F32).unwrap();
-    decode(&good).unwrap();
+    decode(&good, &DecodeLimits::DEFAULT).unwrap();
     let at = payload_start(&good);
     for (index, value) in [(1, 3u32), (1, 2), (3, 256), (3, u32::MAX)] {
         let mut bytes = good.clone();
         bytes[at + 4 * index..at + 4 * index + 4].copy_from_slice(&value.to_le_bytes());
         reseal(&mut bytes);
-        assert!(is_invalid(decode(&bytes)), "index {index} = {value}");
+        assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)), "index {index} = {value}");
     }
 }
 
@@ -271,8 +275,8 @@ fn sparse_map_table_rules_are_checked_by_encoder_and_decoder() {
     bytes[116..124].copy_from_slice(&(raw as u64).to_le_bytes());
     reseal(&mut bytes);
     // K = 10 values with 20 cells set: the table is consistent, the payload is not.
-    decode_header(&bytes).unwrap();
-    assert!(is_invalid(decode(&bytes)));
+    decode_header(&bytes, &DecodeLimits::DEFAULT).unwrap();
+    assert!(is_invalid(decode(&bytes, &DecodeLimits::DEFAULT)));
 }
 
 #[test]
@@ -283,12 +287,12 @@ fn limits_bound_blobs_and_the_dense_maps_sparse_ones_stand_for() {
     let labels_dim = bytes.len() - 4 - (4 * 27 + 4 * 3 + 3) - 8 - 4;
     assert_eq!(bytes[labels_dim..labels_dim + 4], 3u32.to_le_bytes());
     bytes[labels_dim..labels_dim + 4].copy_from_slice(&(1u32 << 30).to_le_bytes());
-    assert!(matches!(decode(&bytes), Err(CodecError::LimitExceeded { .. })));
+    assert!(matches!(decode(&bytes, &DecodeLimits::DEFAULT), Err(CodecError::LimitExceeded { .. })));
     // A sparse map stands for its dense [C, Y, X]: 4 × 8 × 8 = 256 values.
     let sparse = message_of(&sample_header(), &sparse_sample(20), Dtype::F32).unwrap();
     for (max, ok) in [(256, true), (255, false)] {
         let limits = DecodeLimits { max_tensor_elements: max, ..DecodeLimits::default() };
-        let result = decode_with_limits(&sparse, &limits);
+        let result = decode(&sparse, &limits);
         assert_eq!(result.is_ok(), ok, "{max}: {result:?}");
         assert!(ok || matches!(result, Err(CodecError::LimitExceeded { .. })));
     }
@@ -296,7 +300,7 @@ fn limits_bound_blobs_and_the_dense_maps_sparse_ones_stand_for() {
     let blob = [("image".to_string(), vec![300], TensorValues::U8(vec![7; 300]))];
     let bytes = message_of(&sample_header(), &blob, Dtype::F32).unwrap();
     let tight = DecodeLimits { max_tensor_elements: 299, ..DecodeLimits::default() };
-    assert!(matches!(decode_with_limits(&bytes, &tight), Err(CodecError::LimitExceeded { .. })));
+    assert!(matches!(decode(&bytes, &tight), Err(CodecError::LimitExceeded { .. })));
 }
 
 #[test]
@@ -305,14 +309,14 @@ fn encode_rejects_discrete_dtypes_for_real_values_and_mismatched_lengths() {
     let values = [1.0f32, 2.0];
     for dtype in [Dtype::U8, Dtype::U32, Dtype::Bits] {
         let tensor = Tensor { name: "t", shape: &[2], data: TensorData::Real { values: &values, dtype } };
-        assert!(is_encode_error(encode_tensors(&header, &[tensor], 0)), "{dtype:?}");
+        assert!(is_encode_error(encode(&header, &[tensor], 0)), "{dtype:?}");
     }
     let short = Tensor { name: "t", shape: &[3], data: TensorData::U8(&[1, 2]) };
-    assert!(is_encode_error(encode_tensors(&header, &[short], 0)));
+    assert!(is_encode_error(encode(&header, &[short], 0)));
     let bits = Tensor { name: "t", shape: &[2, 2], data: TensorData::Bits(&[true; 3]) };
-    assert!(is_encode_error(encode_tensors(&header, &[bits], 0)));
+    assert!(is_encode_error(encode(&header, &[bits], 0)));
     let empty = Tensor { name: "t", shape: &[0, 0, 0, 0], data: TensorData::U32(&[]) };
-    let message = decode(&encode_tensors(&header, &[empty], 0).unwrap()).unwrap();
+    let message = decode(&encode(&header, &[empty], 0).unwrap(), &DecodeLimits::DEFAULT).unwrap();
     assert_eq!((message.tensors[0].shape.as_slice(), message.info.version), (&[0, 0, 0, 0][..], 2));
 }
 
@@ -321,12 +325,15 @@ fn every_truncation_of_every_kind_is_truncated_and_byte_flips_are_typed_errors()
     let messages: Vec<Vec<u8>> = kind_samples()
         .iter()
         .map(|(_, quant, zstd_level, samples)| {
-            encode_tensors(&sample_header(), &tensors_of(samples, *quant), *zstd_level).unwrap()
+            encode(&sample_header(), &tensors_of(samples, *quant), *zstd_level).unwrap()
         })
         .collect();
     for bytes in &messages {
         for n in 0..bytes.len() {
-            assert!(matches!(decode(&bytes[..n]), Err(CodecError::Truncated { .. })), "cut at {n}");
+            assert!(
+                matches!(decode(&bytes[..n], &DecodeLimits::DEFAULT), Err(CodecError::Truncated { .. })),
+                "cut at {n}"
+            );
         }
     }
     let checksum_errors = checksum_errors_over_flips(&messages, 21, 10_000);
@@ -344,7 +351,7 @@ fn a_signed_envelope_carries_a_version_2_message() {
     let envelope = sign_message(&message, "uav/3/collab", &key).unwrap();
     let signed = open(&envelope, &roster, &Expect::default(), &EnvelopeLimits::default()).unwrap();
     assert_eq!(signed.body, message.as_slice());
-    assert_eq!(decode(signed.body).unwrap().info.version, 2);
+    assert_eq!(decode(signed.body, &DecodeLimits::DEFAULT).unwrap().info.version, 2);
 }
 
 /// 4096 cases per property unless `PROPTEST_CASES` asks for more (or fewer).
@@ -375,8 +382,8 @@ proptest! {
         let dtype = Dtype::from_code(code).unwrap();
         let values = discrete_values(dtype, shape.iter().product(), seed);
         let samples = [("t".to_string(), shape.clone(), values.clone())];
-        let bytes = encode_tensors(&sample_header(), &tensors_of(&samples, Dtype::F32), if zstd { 3 } else { 0 }).unwrap();
-        let message = decode(&bytes).unwrap();
+        let bytes = encode(&sample_header(), &tensors_of(&samples, Dtype::F32), if zstd { 3 } else { 0 }).unwrap();
+        let message = decode(&bytes, &DecodeLimits::DEFAULT).unwrap();
         prop_assert_eq!(message.info.version, 2);
         prop_assert_eq!(&message.tensors[0].shape, &shape);
         prop_assert_eq!(&message.tensors[0].values, &values);
@@ -397,12 +404,12 @@ proptest! {
         let dense = feature_values(&[channels, rows, cols], seed);
         let half = |n: usize| 0.75 * n as f64;
         let header = Header {
-            grid: Grid { x_min: -half(cols), x_max: half(cols), y_min: -half(rows), y_max: half(rows), resolution: 1.5 },
+            grid: Grid::new(-half(cols), half(cols), -half(rows), half(rows), 1.5).unwrap(),
             ..sample_header()
         };
         let sparse = gathered("m", &dense, channels, (rows, cols), &mask);
         let bytes = message_of(&header, &sparse, Dtype::F32).unwrap();
-        let message = decode(&bytes).unwrap();
+        let message = decode(&bytes, &DecodeLimits::DEFAULT).unwrap();
         let count = mask.iter().filter(|&&m| m).count();
         let cells_spec = &message.info.tensors[0];
         prop_assert_eq!(cells_spec.payload_bytes, (4 * count).min(cells.div_ceil(8)));
@@ -431,7 +438,7 @@ proptest! {
     ) {
         let samples = kind_samples();
         let (_, quant, zstd_level, tensors) = &samples[which.index(samples.len())];
-        let mut bytes = encode_tensors(&sample_header(), &tensors_of(tensors, *quant), *zstd_level).unwrap();
+        let mut bytes = encode(&sample_header(), &tensors_of(tensors, *quant), *zstd_level).unwrap();
         for (at, value) in &edits {
             let i = at.index(bytes.len());
             bytes[i] = *value;
@@ -440,7 +447,7 @@ proptest! {
             reseal(&mut bytes);
         }
         let n = cut.index(bytes.len() + 1);
-        let _ = decode(&bytes[..n]);
-        let _ = decode(&bytes);
+        let _ = decode(&bytes[..n], &DecodeLimits::DEFAULT);
+        let _ = decode(&bytes, &DecodeLimits::DEFAULT);
     }
 }

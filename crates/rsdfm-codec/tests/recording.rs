@@ -2,12 +2,12 @@
 
 mod common;
 
-use common::{sample_header, views, Rng};
+use common::{reals, sample_header, Rng};
 use rsdfm_codec::recording::{
     collab_topic, sender_of_collab_topic, Recorder, RecorderOptions, Recording, COLLAB_SCHEMA_ENCODING,
     COLLAB_SCHEMA_NAME,
 };
-use rsdfm_codec::{encode, CodecError, Dtype, EncodeOptions, FORMAT_VERSION, MESSAGE_ENCODING};
+use rsdfm_codec::{encode, CodecError, Dtype, FORMAT_VERSION, MESSAGE_ENCODING};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -23,7 +23,7 @@ fn message(sender: u32, seq: u64, rng: &mut Rng) -> Vec<u8> {
     let values: Vec<f32> = (0..2 * 6 * 6).map(|_| rng.range(-1.0, 1.0) as f32).collect();
     let tensors = vec![("high".to_string(), vec![2, 6, 6], values)];
     let header = rsdfm_codec::Header { sender, seq, ..sample_header() };
-    encode(&header, &views(&tensors), EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap()
+    encode(&header, &reals(&tensors, Dtype::Int8), 0).unwrap()
 }
 
 /// Writes a session of two senders plus a JSON channel with ~300-byte chunks; returns the expected

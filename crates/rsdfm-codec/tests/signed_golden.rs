@@ -9,7 +9,7 @@ mod common;
 
 use common::sample_message;
 use rsdfm_codec::auth::{open, sign, Content, EnvelopeFields, EnvelopeLimits, Expect, Roster, SigningKey};
-use rsdfm_codec::{decode, CodecError, Dtype};
+use rsdfm_codec::{decode, CodecError, DecodeLimits, Dtype};
 use std::path::PathBuf;
 
 /// The RFC 8032 §7.1 TEST 1 seed: a published test key, never a swarm's.
@@ -119,7 +119,7 @@ fn golden_envelopes_verify_and_re_sign_byte_for_byte() {
         assert_eq!(signed.content, content, "{file}");
         assert_eq!(signed.body, &body(content)[..], "{file}");
         if content == Content::Message {
-            decode(signed.body).unwrap();
+            decode(signed.body, &DecodeLimits::DEFAULT).unwrap();
         }
         for n in 1..golden.len() {
             let result = open(&golden[..n], &roster, &expect, &EnvelopeLimits::default());

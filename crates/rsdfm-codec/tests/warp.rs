@@ -7,7 +7,7 @@ use rsdfm_codec::warp::{warp, warp_adjoint, WarpPlan};
 use rsdfm_codec::{CodecError, Grid, Pose};
 
 fn grid() -> Grid {
-    Grid { x_min: -10.0, x_max: 14.0, y_min: -8.0, y_max: 10.0, resolution: 1.0 }
+    Grid::new(-10.0, 14.0, -8.0, 10.0, 1.0).unwrap()
     // 18 × 24 cells
 }
 
@@ -26,13 +26,13 @@ fn reference_warp(features: &[f64], channels: usize, src: Pose, dst: Pose, grid:
         for r in 0..rows {
             for c in 0..cols {
                 // Receiver cell centre → world → sender frame.
-                let px = grid.x_min + (c as f64 + 0.5) * grid.resolution;
-                let py = grid.y_min + (r as f64 + 0.5) * grid.resolution;
+                let px = grid.x_min() + (c as f64 + 0.5) * grid.resolution();
+                let py = grid.y_min() + (r as f64 + 0.5) * grid.resolution();
                 let (wx, wy) = (dst.x + cd * px - sd * py, dst.y + sd * px + cd * py);
                 let (dx, dy) = (wx - src.x, wy - src.y);
                 let (qx, qy) = (cs * dx + ss * dy, -ss * dx + cs * dy);
-                let u = (qx - grid.x_min) / grid.resolution - 0.5;
-                let v = (qy - grid.y_min) / grid.resolution - 0.5;
+                let u = (qx - grid.x_min()) / grid.resolution() - 0.5;
+                let v = (qy - grid.y_min()) / grid.resolution() - 0.5;
                 let (x0, y0) = (u.floor(), v.floor());
                 let (fx, fy) = (u - x0, v - y0);
                 let mut sum = 0.0;
@@ -76,7 +76,7 @@ fn matches_the_reference_for_random_poses() {
 
 #[test]
 fn identity_is_exact() {
-    let g = Grid { x_min: -7.5, x_max: 7.5, y_min: -3.0, y_max: 3.0, resolution: 0.3 };
+    let g = Grid::new(-7.5, 7.5, -3.0, 3.0, 0.3).unwrap();
     let features = random_map(2, &g, 1);
     let pose = Pose { x: 3.7, y: -120.2, yaw: 2.1 };
     assert_eq!(warp(&features, 2, pose, pose, &g).unwrap(), features);
@@ -89,7 +89,7 @@ fn one_cell_translations_shift_exactly() {
     let features = random_map(2, &g, 2);
     let origin = Pose { x: 0.0, y: 0.0, yaw: 0.0 };
     // The sender sits one cell ahead along x: its cell c lands on the receiver's cell c + 1.
-    let ahead = Pose { x: g.resolution, ..origin };
+    let ahead = Pose { x: g.resolution(), ..origin };
     let out = warp(&features, 2, ahead, origin, &g).unwrap();
     for ch in 0..2 {
         for r in 0..rows {
@@ -103,7 +103,7 @@ fn one_cell_translations_shift_exactly() {
     let yaw = std::f64::consts::FRAC_PI_2;
     let dst = Pose { x: 5.0, y: -2.0, yaw };
     // Sender's +y (in the receiver frame) is world −x for a receiver yawed by 90°.
-    let src = Pose { x: dst.x - g.resolution, y: dst.y, yaw };
+    let src = Pose { x: dst.x - g.resolution(), y: dst.y, yaw };
     let out = warp(&features, 2, src, dst, &g).unwrap();
     for r in 0..rows {
         for c in 0..cols {
@@ -143,7 +143,7 @@ fn adjoint_satisfies_the_dot_product_identity() {
 #[test]
 fn adjoint_is_the_transpose_entry_by_entry() {
     // Columns of the warp matrix (warps of unit maps) against rows of the adjoint (adjoints of unit maps).
-    let g = Grid { x_min: 0.0, x_max: 5.0, y_min: 0.0, y_max: 4.0, resolution: 1.0 };
+    let g = Grid::new(0.0, 5.0, 0.0, 4.0, 1.0).unwrap();
     let plan =
         WarpPlan::<f64>::new(Pose { x: 0.4, y: -0.3, yaw: 0.5 }, Pose { x: 0.0, y: 0.2, yaw: 0.1 }, &g)
             .unwrap();
@@ -166,9 +166,8 @@ fn bad_arguments_are_rejected() {
     assert!(matches!(warp(&features[1..], 2, origin, origin, &g), Err(CodecError::InvalidArgument(_))));
     let nan = Pose { x: f64::NAN, ..origin };
     assert!(matches!(warp(&features, 2, nan, origin, &g), Err(CodecError::InvalidArgument(_))));
-    let empty = Grid { resolution: -1.0, ..g };
-    assert!(matches!(warp(&features, 2, origin, origin, &empty), Err(CodecError::InvalidArgument(_))));
-    let huge = Grid { resolution: 1e-6, ..g };
+    let [x_min, x_max, y_min, y_max, _] = g.to_array();
+    let huge = Grid::new(x_min, x_max, y_min, y_max, 1e-6).unwrap();
     assert!(matches!(warp(&features, 2, origin, origin, &huge), Err(CodecError::InvalidArgument(_))));
 }
 
@@ -176,7 +175,7 @@ fn bad_arguments_are_rejected() {
 fn f32_blocks_of_every_width_match_the_reference() {
     // 19 channels: two full blocks of the 8-channel kernels and a short one (and four 4-channel ones
     // and a short one for the portable kernels), on a grid whose width is no multiple of 8.
-    let g = Grid { x_min: -9.5, x_max: 13.0, y_min: -7.0, y_max: 10.5, resolution: 0.5 };
+    let g = Grid::new(-9.5, 13.0, -7.0, 10.5, 0.5).unwrap();
     let (channels, mut rng) = (19, Rng::new(21));
     let features = random_map(channels, &g, 8);
     let features32: Vec<f32> = features.iter().map(|&v| v as f32).collect();
@@ -199,7 +198,7 @@ fn f32_blocks_of_every_width_match_the_reference() {
 
 #[test]
 fn f32_adjoint_satisfies_the_dot_product_identity() {
-    let g = Grid { x_min: -9.5, x_max: 13.0, y_min: -7.0, y_max: 10.5, resolution: 0.5 };
+    let g = Grid::new(-9.5, 13.0, -7.0, 10.5, 0.5).unwrap();
     let (channels, mut rng) = (11, Rng::new(5));
     for seed in 0..4 {
         let (src, dst) = (random_pose(&mut rng), random_pose(&mut rng));

@@ -7,10 +7,10 @@
 //! is inlined and vectorised 8 lanes wide); the f16 conversions use the F16C instructions, which round to
 //! nearest-even as the software conversion does.
 
+use crate::par::*;
 use crate::quant;
 use crate::warp::sealed::Kernels;
 use crate::warp::{cell_coords_portable, split_row, CellCoords, EdgeTap, RowLine, Tap, WarpPlan, SNAP};
-use crate::par::*;
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 

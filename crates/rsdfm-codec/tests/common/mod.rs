@@ -2,8 +2,7 @@
 #![allow(dead_code)] // each test binary uses a different subset
 
 use rsdfm_codec::{
-    decode, CodecError, Dtype, EncodeOptions, Grid, Header, Pose, Tensor, TensorData, TensorValues,
-    TensorView,
+    decode, CodecError, DecodeLimits, Dtype, Grid, Header, Pose, Tensor, TensorData, TensorValues,
 };
 
 /// xorshift64*: a tiny deterministic generator, so fixtures and tests need no RNG crate.
@@ -45,7 +44,7 @@ pub fn sample_header() -> Header {
         stamp_ns: 1_700_000_000_123_456_789,
         pose: Pose { x: 12.5, y: -3.25, yaw: 0.7 },
         altitude: 60.0,
-        grid: Grid { x_min: -6.0, x_max: 6.0, y_min: -6.0, y_max: 6.0, resolution: 1.5 },
+        grid: Grid::new(-6.0, 6.0, -6.0, 6.0, 1.5).unwrap(),
         window: 4,
     }
 }
@@ -75,14 +74,15 @@ pub fn sample_tensors() -> Vec<(String, Vec<usize>, Vec<f32>)> {
     ]
 }
 
-pub fn views(tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Vec<TensorView<'_>> {
-    tensors.iter().map(|(name, shape, values)| TensorView { name, shape, values }).collect()
+/// `tensors` as encoder input, every one stored as `dtype`.
+pub fn reals(tensors: &[(String, Vec<usize>, Vec<f32>)], dtype: Dtype) -> Vec<Tensor<'_>> {
+    tensors.iter().map(|(name, shape, values)| Tensor::real(name, shape, values, dtype)).collect()
 }
 
 /// The sample message encoded with `dtype` and `zstd_level`.
 pub fn sample_message(dtype: Dtype, zstd_level: i32) -> Vec<u8> {
     let tensors = sample_tensors();
-    rsdfm_codec::encode(&sample_header(), &views(&tensors), EncodeOptions { dtype, zstd_level }).unwrap()
+    rsdfm_codec::encode(&sample_header(), &reals(&tensors, dtype), zstd_level).unwrap()
 }
 
 /// A little-endian float32 `.npy` (format 1.0) of `values` with `shape`.
@@ -244,7 +244,7 @@ pub fn checksum_errors_over_flips(messages: &[Vec<u8>], seed: u64, flips: usize)
         let mut bytes = messages[i % messages.len()].clone();
         let at = rng.below(bytes.len());
         bytes[at] ^= 1 + rng.below(255) as u8;
-        match decode(&bytes) {
+        match decode(&bytes, &DecodeLimits::DEFAULT) {
             Ok(_) => panic!("flip at {at} decoded"),
             Err(CodecError::ChecksumMismatch { .. }) => checksum_errors += 1,
             Err(
