@@ -174,7 +174,7 @@ const PORTABLE_BLOCK: usize = 4;
 /// Sampling taps for one (sender pose, receiver pose, grid), reusable across channels, tensors and
 /// calls: build it once per pose pair and apply it to every map sent between that pair.
 ///
-/// Receiver cells whose four taps lie inside the sender grid form one run per row (see [`RowSpan`]), so
+/// Receiver cells whose four taps lie inside the sender grid form one run per row (see `RowSpan`), so
 /// the hot loops need neither per-tap bounds logic nor a zero-padded copy of the input, and write each
 /// run's outputs contiguously; the few cells on the sender grid's edge are kept apart in `edges` with
 /// their in-grid taps only. Cells whose taps all fall outside carry no tap and are written as zeros.
