@@ -543,8 +543,128 @@ fn limit(value: u64, max: usize, what: &str) -> Result<usize> {
 
 /// Parses and verifies a message (structure, `limits`, checksum, header values) without touching the
 /// payload: [`decode`] without the tensors' values.
+///
+/// In the order of the spec's checks (§8): the magic, version and flags; the fixed header's lengths;
+/// the tensor table; the message's length and its checksum; then, its bytes verified, the header's
+/// values and the sparse maps.
 pub fn decode_header(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> {
     let mut r = Reader { data, pos: 0 };
+    let fixed = FixedHeader::read(&mut r, limits)?;
+    let tensors = read_table(&mut r, &fixed, limits)?;
+    let payload_range = (r.pos, r.pos + fixed.stored_len);
+    let nbytes = check_frame(data, payload_range.1)?;
+    let header = fixed.header()?;
+    let sparse_maps = sparse_maps_of(&tensors, &header.grid, fixed.version, limits)?;
+    Ok(MessageInfo {
+        header,
+        version: fixed.version,
+        compressed: fixed.compressed,
+        nbytes,
+        tensors,
+        sparse_maps,
+        payload_range,
+        raw_payload_len: fixed.raw_payload_len,
+    })
+}
+
+/// The fixed header (§2) as read: its lengths within the limits, its values not yet checked (they are
+/// once the checksum has verified their bytes).
+struct FixedHeader {
+    version: u16,
+    compressed: bool,
+    sender: u32,
+    seq: u64,
+    stamp_ns: u64,
+    pose: Pose,
+    altitude: f64,
+    /// `[x_min, x_max, y_min, y_max, resolution]`.
+    grid: [f64; 5],
+    window: u32,
+    tensor_count: usize,
+    /// Bytes of the payload once decompressed.
+    raw_payload_len: usize,
+    /// Bytes of the payload on the wire.
+    stored_len: usize,
+}
+
+impl FixedHeader {
+    /// Reads the fixed header: its preamble ([`read_preamble`]), then its fields; checks the reserved
+    /// field, the tensor count and payload lengths against `limits`, and that a raw payload's two lengths
+    /// agree.
+    fn read(r: &mut Reader<'_>, limits: &DecodeLimits) -> Result<Self> {
+        let (version, flags) = read_preamble(r)?;
+        let sender = r.u32("sender")?;
+        let seq = r.u64("seq")?;
+        let stamp_ns = r.u64("stamp_ns")?;
+        let pose = Pose { x: r.f64("pose x")?, y: r.f64("pose y")?, yaw: r.f64("pose yaw")? };
+        let altitude = r.f64("altitude")?;
+        let grid = [
+            r.f64("grid x_min")?,
+            r.f64("grid x_max")?,
+            r.f64("grid y_min")?,
+            r.f64("grid y_max")?,
+            r.f64("grid resolution")?,
+        ];
+        let window = r.u32("window")?;
+        let tensor_count = usize::from(r.u16("tensor count")?);
+        let reserved = r.u16("reserved")?;
+        let raw_payload_len =
+            limit(r.u64("raw payload length")?, limits.max_payload_bytes, "raw payload length")?;
+        let stored_len = limit(r.u64("payload length")?, limits.max_payload_bytes, "payload length")?;
+        if reserved != 0 {
+            return Err(CodecError::InvalidMessage(format!(
+                "reserved header field is {reserved}, must be 0"
+            )));
+        }
+        if tensor_count > limits.max_tensors {
+            return Err(CodecError::limit(format!("{tensor_count} tensors"), limits.max_tensors));
+        }
+        let compressed = flags & FLAG_ZSTD != 0;
+        if !compressed && stored_len != raw_payload_len {
+            return Err(CodecError::InvalidMessage(format!(
+                "uncompressed payload of {stored_len} bytes but raw length {raw_payload_len}"
+            )));
+        }
+        Ok(FixedHeader {
+            version,
+            compressed,
+            sender,
+            seq,
+            stamp_ns,
+            pose,
+            altitude,
+            grid,
+            window,
+            tensor_count,
+            raw_payload_len,
+            stored_len,
+        })
+    }
+
+    /// The header these fields make, valid: its grid ([`Grid::new`]'s rules) and [`Header::problem`].
+    fn header(&self) -> Result<Header> {
+        let grid = Grid::checked(self.grid).map_err(CodecError::InvalidMessage)?;
+        let header = Header {
+            sender: self.sender,
+            seq: self.seq,
+            stamp_ns: self.stamp_ns,
+            pose: self.pose,
+            altitude: self.altitude,
+            grid,
+            window: self.window,
+        };
+        match header.problem() {
+            Some(problem) => Err(CodecError::InvalidMessage(problem)),
+            None => Ok(header),
+        }
+    }
+}
+
+/// Reads the magic, the version and the flags, `(version, flags)`, and requires the whole fixed header to
+/// be there: other bytes, a version this decoder does not read and a cut header are told apart first. A
+/// prefix of the magic is a cut message, anything else bad magic.
+fn read_preamble(r: &mut Reader<'_>) -> Result<(u16, u16)> {
+    let data = r.data;
     let magic = r.array::<4>("magic").map_err(|e| match data.len() {
         n if n > 0 && !MAGIC.starts_with(data) => bad_magic(data),
         _ => e,
@@ -568,109 +688,104 @@ pub fn decode_header(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> 
     if flags & !FLAG_ZSTD != 0 {
         return Err(CodecError::InvalidMessage(format!("unknown flag bits {flags:#06x}")));
     }
-    let sender = r.u32("sender")?;
-    let seq = r.u64("seq")?;
-    let stamp_ns = r.u64("stamp_ns")?;
-    let pose = Pose { x: r.f64("pose x")?, y: r.f64("pose y")?, yaw: r.f64("pose yaw")? };
-    let altitude = r.f64("altitude")?;
-    let grid = [
-        r.f64("grid x_min")?,
-        r.f64("grid x_max")?,
-        r.f64("grid y_min")?,
-        r.f64("grid y_max")?,
-        r.f64("grid resolution")?,
-    ];
-    let window = r.u32("window")?;
-    let tensor_count = usize::from(r.u16("tensor count")?);
-    let reserved = r.u16("reserved")?;
-    let raw_payload_len =
-        limit(r.u64("raw payload length")?, limits.max_payload_bytes, "raw payload length")?;
-    let stored_len = limit(r.u64("payload length")?, limits.max_payload_bytes, "payload length")?;
-    if reserved != 0 {
-        return Err(CodecError::InvalidMessage(format!("reserved header field is {reserved}, must be 0")));
-    }
-    if tensor_count > limits.max_tensors {
-        return Err(CodecError::limit(format!("{tensor_count} tensors"), limits.max_tensors));
-    }
-    let compressed = flags & FLAG_ZSTD != 0;
-    if !compressed && stored_len != raw_payload_len {
-        return Err(CodecError::InvalidMessage(format!(
-            "uncompressed payload of {stored_len} bytes but raw length {raw_payload_len}"
-        )));
-    }
+    Ok((version, flags))
+}
 
-    let mut tensors: Vec<TensorSpec> = Vec::with_capacity(tensor_count);
-    let mut tensor_bytes = 0usize;
-    for index in 0..tensor_count {
-        let name_len = usize::from(r.u8("tensor name length")?);
-        let name = std::str::from_utf8(r.take(name_len, "tensor name")?)
-            .map_err(|_| CodecError::InvalidMessage(format!("tensor {index} has a name that is not UTF-8")))?
-            .to_string();
-        if name.is_empty() {
-            return Err(CodecError::InvalidMessage(format!("tensor {index} has an empty name")));
-        }
-        if tensors.iter().any(|t| t.name == name) {
-            return Err(CodecError::InvalidMessage(format!("duplicate tensor name '{name}'")));
-        }
-        let code = r.u8("tensor dtype")?;
-        let dtype = Dtype::from_code(code).ok_or_else(|| {
-            CodecError::InvalidMessage(format!("tensor '{name}' has unknown dtype code {code}"))
-        })?;
-        let ndim = usize::from(r.u8("tensor ndim")?);
-        if ndim == 0 || ndim > MAX_NDIM {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has {ndim} dimensions (1..={MAX_NDIM} allowed)"
-            )));
-        }
-        let mut shape = Vec::with_capacity(ndim);
-        for _ in 0..ndim {
-            shape.push(r.u32("tensor dimension")? as usize);
-        }
-        if version == 1 && !dtype.is_real() {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has dtype {}, which needs format version 2",
-                dtype.name()
-            )));
-        }
-        if version == 1 && shape.contains(&0) {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has shape {shape:?} with a zero, which needs format version 2"
-            )));
-        }
-        let elements = shape
-            .iter()
-            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
-            .filter(|&n| n <= limits.max_tensor_elements)
-            .ok_or_else(|| {
-                CodecError::limit(
-                    format!("tensor '{name}' of shape {shape:?} has too many values"),
-                    limits.max_tensor_elements,
-                )
-            })?;
-        let expected = dtype.encoded_len(shape[0], elements).filter(|&n| n <= limits.max_payload_bytes);
-        let payload_bytes = r.u64("tensor payload length")?;
-        let Some(expected) = expected else {
-            return Err(CodecError::limit(
-                format!("tensor '{name}' ({} {shape:?}) needs too many payload bytes", dtype.name()),
-                limits.max_payload_bytes,
-            ));
-        };
-        if payload_bytes != expected as u64 {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' ({} {shape:?}) claims {payload_bytes} payload bytes, its encoding takes {expected}",
-                dtype.name()
-            )));
-        }
-        tensor_bytes += expected;
-        tensors.push(TensorSpec { name, dtype, shape, payload_bytes: expected });
+/// Reads the tensor table (§3) of the count `fixed` states, entry by entry ([`read_entry`]); together
+/// the entries must take the raw payload length it states.
+fn read_table(r: &mut Reader<'_>, fixed: &FixedHeader, limits: &DecodeLimits) -> Result<Vec<TensorSpec>> {
+    let mut tensors: Vec<TensorSpec> = Vec::with_capacity(fixed.tensor_count);
+    for index in 0..fixed.tensor_count {
+        let spec = read_entry(r, index, &tensors, fixed.version, limits)?;
+        tensors.push(spec);
     }
-    if tensor_bytes != raw_payload_len {
+    let tensor_bytes: usize = tensors.iter().map(|t| t.payload_bytes).sum();
+    if tensor_bytes != fixed.raw_payload_len {
         return Err(CodecError::InvalidMessage(format!(
-            "tensors take {tensor_bytes} payload bytes, the header says {raw_payload_len}"
+            "tensors take {tensor_bytes} payload bytes, the header says {}",
+            fixed.raw_payload_len
         )));
     }
-    let payload_start = r.pos;
-    let total = payload_start + stored_len + CHECKSUM_LEN;
+    Ok(tensors)
+}
+
+/// Reads table entry `index`, after the entries `earlier`: a non-empty UTF-8 name of its own, a known
+/// dtype, 1..=[`MAX_NDIM`] dimensions, what `version` allows (discrete dtypes and zero dimensions
+/// arrived with version 2), values and payload bytes within `limits`, and the payload length its
+/// encoding takes.
+fn read_entry(
+    r: &mut Reader<'_>,
+    index: usize,
+    earlier: &[TensorSpec],
+    version: u16,
+    limits: &DecodeLimits,
+) -> Result<TensorSpec> {
+    let name_len = usize::from(r.u8("tensor name length")?);
+    let name = std::str::from_utf8(r.take(name_len, "tensor name")?)
+        .map_err(|_| CodecError::InvalidMessage(format!("tensor {index} has a name that is not UTF-8")))?
+        .to_string();
+    if name.is_empty() {
+        return Err(CodecError::InvalidMessage(format!("tensor {index} has an empty name")));
+    }
+    if earlier.iter().any(|t| t.name == name) {
+        return Err(CodecError::InvalidMessage(format!("duplicate tensor name '{name}'")));
+    }
+    let code = r.u8("tensor dtype")?;
+    let dtype = Dtype::from_code(code).ok_or_else(|| {
+        CodecError::InvalidMessage(format!("tensor '{name}' has unknown dtype code {code}"))
+    })?;
+    let ndim = usize::from(r.u8("tensor ndim")?);
+    if ndim == 0 || ndim > MAX_NDIM {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' has {ndim} dimensions (1..={MAX_NDIM} allowed)"
+        )));
+    }
+    let mut shape = Vec::with_capacity(ndim);
+    for _ in 0..ndim {
+        shape.push(r.u32("tensor dimension")? as usize);
+    }
+    if version == 1 && !dtype.is_real() {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' has dtype {}, which needs format version 2",
+            dtype.name()
+        )));
+    }
+    if version == 1 && shape.contains(&0) {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' has shape {shape:?} with a zero, which needs format version 2"
+        )));
+    }
+    let elements = shape
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .filter(|&n| n <= limits.max_tensor_elements)
+        .ok_or_else(|| {
+            CodecError::limit(
+                format!("tensor '{name}' of shape {shape:?} has too many values"),
+                limits.max_tensor_elements,
+            )
+        })?;
+    let expected = dtype.encoded_len(shape[0], elements).filter(|&n| n <= limits.max_payload_bytes);
+    let payload_bytes = r.u64("tensor payload length")?;
+    let Some(expected) = expected else {
+        return Err(CodecError::limit(
+            format!("tensor '{name}' ({} {shape:?}) needs too many payload bytes", dtype.name()),
+            limits.max_payload_bytes,
+        ));
+    };
+    if payload_bytes != expected as u64 {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' ({} {shape:?}) claims {payload_bytes} payload bytes, its encoding takes {expected}",
+            dtype.name()
+        )));
+    }
+    Ok(TensorSpec { name, dtype, shape, payload_bytes: expected })
+}
+
+/// The length of a message whose payload ends at `payload_end`: `data` must be exactly that long (no
+/// more, no less) and end in the CRC-32 of every byte before the trailer.
+fn check_frame(data: &[u8], payload_end: usize) -> Result<usize> {
+    let total = payload_end + CHECKSUM_LEN;
     if data.len() < total {
         return Err(CodecError::Truncated {
             what: "the message".to_string(),
@@ -685,36 +800,29 @@ pub fn decode_header(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> 
             data.len() - total
         )));
     }
-    let body = &data[..total - CHECKSUM_LEN];
-    let stored_crc = u32::from_le_bytes([data[total - 4], data[total - 3], data[total - 2], data[total - 1]]);
+    let (body, trailer) = data.split_at(payload_end);
+    let stored = u32::from_le_bytes([trailer[0], trailer[1], trailer[2], trailer[3]]);
     let computed = crc32fast::hash(body);
-    if stored_crc != computed {
-        return Err(CodecError::ChecksumMismatch { stored: stored_crc, computed });
+    if stored != computed {
+        return Err(CodecError::ChecksumMismatch { stored, computed });
     }
-    let grid = Grid::checked(grid).map_err(CodecError::InvalidMessage)?;
-    let header = Header { sender, seq, stamp_ns, pose, altitude, grid, window };
-    if let Some(problem) = header.problem() {
-        return Err(CodecError::InvalidMessage(problem));
+    Ok(total)
+}
+
+/// The sparse maps of a verified table on `grid` (§4.1); version 1 knew none, so its names are only
+/// names.
+fn sparse_maps_of(
+    tensors: &[TensorSpec],
+    grid: &Grid,
+    version: u16,
+    limits: &DecodeLimits,
+) -> Result<Vec<SparseMap>> {
+    if version == 1 {
+        return Ok(Vec::new());
     }
-    // Version 1 knew no sparse maps: its names are only names.
-    let sparse_maps = match version {
-        1 => Vec::new(),
-        _ => {
-            sparse::sparse_maps(&tensors, &grid, limits.max_tensor_elements).map_err(|fault| match fault {
-                Fault::Invalid(e) => CodecError::InvalidMessage(e),
-                Fault::Limit { what, limit } => CodecError::limit(what, limit),
-            })?
-        }
-    };
-    Ok(MessageInfo {
-        header,
-        version,
-        compressed,
-        nbytes: total,
-        tensors,
-        sparse_maps,
-        payload_range: (payload_start, payload_start + stored_len),
-        raw_payload_len,
+    sparse::sparse_maps(tensors, grid, limits.max_tensor_elements).map_err(|fault| match fault {
+        Fault::Invalid(e) => CodecError::InvalidMessage(e),
+        Fault::Limit { what, limit } => CodecError::limit(what, limit),
     })
 }
 
