@@ -157,7 +157,7 @@ def test_inspect_of_a_forged_or_cut_envelope_is_one_line_and_exit_3(run_rsdfm, t
     assert "signature" in stderr
     cut = tmp_path / "cut.bin"
     cut.write_bytes(bytes(data[:-10]))
-    assert "signed envelope of" in assert_one_line_error(run_rsdfm("inspect", cut), 3)
+    assert "truncated message: the envelope needs" in assert_one_line_error(run_rsdfm("inspect", cut), 3)
 
 
 def test_corrupt_message_is_one_line_and_exit_3(run_rsdfm, tmp_path: Path, npz_path: Path) -> None:

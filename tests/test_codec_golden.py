@@ -89,3 +89,34 @@ def test_kind_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> None:
     inputs = kind_arrays(vector, KINDS_MANIFEST["inputs"])
     data = codec.encode(inputs, header, quant=vector["quant"], zstd_level=vector["zstd_level"])
     assert data == (KINDS / vector["file"]).read_bytes()
+
+
+SIGNED = WIRE / "signed"
+SIGNED_MANIFEST = json.loads((SIGNED / "manifest.json").read_text())
+
+
+@pytest.mark.parametrize("vector", SIGNED_MANIFEST["vectors"], ids=lambda v: v["file"])
+def test_signed_vector_fields_as_the_crate_reads_them_unverified(vector: dict[str, Any]) -> None:
+    """The fields the golden envelope's bytes state, read without a roster, are the manifest's; its body
+    is the golden int8 message or the record."""
+    data = (SIGNED / vector["file"]).read_bytes()
+    fields = codec.envelope_fields(data)
+    message, record = (WIRE / "int8.bin").read_bytes(), SIGNED_MANIFEST["record_body"].encode()
+    assert fields == {
+        "content": vector["content"],
+        "channel": vector["channel"],
+        "signer": SIGNED_MANIFEST["signer"],
+        "seq": SIGNED_MANIFEST["seq"],
+        "stamp_ns": SIGNED_MANIFEST["stamp_ns"],
+        "body": message if vector["content"] == "message" else record,
+    }
+    forged = bytearray(data)
+    forged[-1] ^= 0x01  # in the signature: unverified, it reads the same
+    assert codec.envelope_fields(bytes(forged)) == fields
+    with pytest.raises(codec.TruncatedError, match="the envelope needs"):
+        codec.envelope_fields(data[:-1])
+    with pytest.raises(codec.LimitExceededError):
+        codec.envelope_fields(data, max_bytes=len(data) - 1)
+    with pytest.raises(codec.AuthenticationError) as refused:
+        codec.envelope_fields(message)
+    assert refused.value.reason == "unsigned"

@@ -407,6 +407,7 @@ __all__ += [
     "Signed",
     "SigningKey",
     "Verifier",
+    "envelope_fields",
     "open_signed",
     "sign_message",
     "sign_record",
@@ -493,6 +494,20 @@ def open_signed(
     max_bytes: int = ...,
 ) -> Signed:
     """Verifies one envelope (no replay state); ``channel``/``sender``: what it must be signed for/by."""
+
+class _EnvelopeFields(TypedDict):
+    content: Literal["message", "record"]
+    channel: str
+    signer: int
+    seq: int
+    stamp_ns: int
+    body: bytes
+
+def envelope_fields(data: bytes, *, max_bytes: int = ...) -> _EnvelopeFields:
+    """The fields and body of an envelope as its bytes state them, its signature NOT verified (what a tool
+    shows of an envelope it has no roster for): the crate checks its size, magic, version and layout as
+    ``open_signed`` does (a wire message raises ``AuthenticationError`` with reason ``unsigned``, damage
+    the structural kinds) and nothing else. Trust nothing in it; ``open_signed`` is what a receiver calls."""
 
 @final
 class Verifier:

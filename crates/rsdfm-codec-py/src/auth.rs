@@ -4,7 +4,7 @@
 use crate::{detach, to_py, CodecError};
 use pyo3::create_exception;
 use pyo3::prelude::*;
-use pyo3::types::PyBytes;
+use pyo3::types::{PyBytes, PyDict};
 use rsdfm_codec::auth::{self, Content, EnvelopeFields, EnvelopeLimits, Expect, Roster, Signed};
 use rsdfm_codec::{AuthFailure, CodecError as Error};
 use std::collections::BTreeMap;
@@ -211,6 +211,22 @@ fn open_signed(
     Ok(PySigned::of(py, &signed))
 }
 
+/// The fields and body of an envelope as its bytes state them, nothing verified but its layout:
+/// `{"content", "channel", "signer", "seq", "stamp_ns", "body"}`.
+#[pyfunction]
+#[pyo3(signature = (data, *, max_bytes = auth::DEFAULT_MAX_ENVELOPE_BYTES))]
+fn envelope_fields<'py>(py: Python<'py>, data: &[u8], max_bytes: usize) -> PyResult<Bound<'py, PyDict>> {
+    let (fields, body) = auth::read_unverified(data, max_bytes).map_err(to_py)?;
+    let dict = PyDict::new(py);
+    dict.set_item("content", fields.content.name())?;
+    dict.set_item("channel", fields.channel)?;
+    dict.set_item("signer", fields.signer)?;
+    dict.set_item("seq", fields.seq)?;
+    dict.set_item("stamp_ns", fields.stamp_ns)?;
+    dict.set_item("body", PyBytes::new(py, body))?;
+    Ok(dict)
+}
+
 /// A receiver's authentication state for one stream: roster, freshness window, last accepted per signer.
 #[pyclass(frozen, module = "rsdfm._codec", name = "Verifier")]
 struct PyVerifier {
@@ -264,6 +280,7 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sign_message, m)?)?;
     m.add_function(wrap_pyfunction!(sign_record, m)?)?;
     m.add_function(wrap_pyfunction!(open_signed, m)?)?;
+    m.add_function(wrap_pyfunction!(envelope_fields, m)?)?;
     m.add("AuthenticationError", py.get_type::<AuthenticationError>())?;
     m.add("SIGNED_MAGIC", PyBytes::new(py, &auth::SIGNED_MAGIC))?;
     m.add("SIGNED_VERSION", auth::SIGNED_VERSION)?;

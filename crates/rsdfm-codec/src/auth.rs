@@ -262,19 +262,25 @@ fn le_u64(bytes: &[u8]) -> u64 {
     u64::from_le_bytes(word)
 }
 
-/// Verifies one envelope against `roster` and returns its fields and body. Checks, in order: the size
-/// limit; the magic (anything else, a plain wire message included, is [`AuthFailure::Unsigned`]), the
-/// version and the structure; the signer is in the roster; the expected sender and channel; the
-/// signature over every byte before it; for a message body, the wire message itself and that its header
-/// matches the envelope. Nothing of the body is read before the signature has been verified.
-pub fn open<'a>(
-    data: &'a [u8],
-    roster: &Roster,
-    expect: &Expect<'_>,
-    limits: &EnvelopeLimits,
-) -> Result<Signed<'a>> {
-    if data.len() > limits.max_bytes {
-        return Err(CodecError::limit(format!("a {}-byte envelope", data.len()), limits.max_bytes));
+/// An envelope split along its layout, nothing of it verified: the fields as its bytes state them.
+struct Frame<'a> {
+    content: Content,
+    /// The channel's bytes (UTF-8 is checked after the signature, as the body is).
+    channel: &'a [u8],
+    signer: u32,
+    seq: u64,
+    stamp_ns: u64,
+    body: &'a [u8],
+    /// Every byte before the signature: what it covers.
+    signed: &'a [u8],
+    signature: [u8; SIGNATURE_LEN],
+}
+
+/// Checks the size limit `max_bytes`, the magic (anything else, a plain wire message included, is
+/// [`AuthFailure::Unsigned`]), the version and the layout of an envelope, and splits it.
+fn frame(data: &[u8], max_bytes: usize) -> Result<Frame<'_>> {
+    if data.len() > max_bytes {
+        return Err(CodecError::limit(format!("a {}-byte envelope", data.len()), max_bytes));
     }
     let prefix = &data[..data.len().min(SIGNED_MAGIC.len())];
     if !SIGNED_MAGIC.starts_with(prefix) || data.is_empty() {
@@ -333,6 +339,31 @@ pub fn open<'a>(
             data.len() - total
         )));
     }
+    let (signed, signature) = data.split_at(total - SIGNATURE_LEN);
+    let (channel, body) = signed[ENVELOPE_HEADER_LEN..].split_at(channel_len);
+    let signature = signature.try_into().expect("the last SIGNATURE_LEN bytes");
+    Ok(Frame { content, channel, signer, seq, stamp_ns, body, signed, signature })
+}
+
+/// The envelope's channel as text.
+fn channel_text(channel: &[u8]) -> Result<&str> {
+    std::str::from_utf8(channel)
+        .map_err(|_| CodecError::InvalidMessage("the envelope's channel is not UTF-8".to_string()))
+}
+
+/// Verifies one envelope against `roster` and returns its fields and body. Checks, in order: the size
+/// limit; the magic (anything else, a plain wire message included, is [`AuthFailure::Unsigned`]), the
+/// version and the structure; the signer is in the roster; the expected sender and channel; the
+/// signature over every byte before it; for a message body, the wire message itself and that its header
+/// matches the envelope. Nothing of the body is read before the signature has been verified.
+pub fn open<'a>(
+    data: &'a [u8],
+    roster: &Roster,
+    expect: &Expect<'_>,
+    limits: &EnvelopeLimits,
+) -> Result<Signed<'a>> {
+    let Frame { content, channel, signer, seq, stamp_ns, body, signed, signature } =
+        frame(data, limits.max_bytes)?;
     let key = roster.keys.get(&signer).ok_or_else(|| {
         rejected(AuthFailure::UnknownSigner, format!("sender {signer} is not in the roster"))
     })?;
@@ -342,28 +373,19 @@ pub fn open<'a>(
             format!("signed by sender {signer}, received as sender {expected}'s"),
         ));
     }
-    let channel_bytes = &data[ENVELOPE_HEADER_LEN..ENVELOPE_HEADER_LEN + channel_len];
-    if let Some(expected) = expect.channel.filter(|&c| c.as_bytes() != channel_bytes) {
+    if let Some(expected) = expect.channel.filter(|&c| c.as_bytes() != channel) {
         return Err(rejected(
             AuthFailure::WrongChannel,
-            format!(
-                "signed for channel '{}', received on '{expected}'",
-                String::from_utf8_lossy(channel_bytes)
-            ),
+            format!("signed for channel '{}', received on '{expected}'", String::from_utf8_lossy(channel)),
         ));
     }
-    let signed_len = total - SIGNATURE_LEN;
-    let mut signature = [0u8; SIGNATURE_LEN];
-    signature.copy_from_slice(&data[signed_len..]);
-    key.verify_strict(&data[..signed_len], &Signature::from_bytes(&signature)).map_err(|_| {
+    key.verify_strict(signed, &Signature::from_bytes(&signature)).map_err(|_| {
         rejected(
             AuthFailure::BadSignature,
             format!("the signature does not verify with sender {signer}'s key"),
         )
     })?;
-    let channel = std::str::from_utf8(channel_bytes)
-        .map_err(|_| CodecError::InvalidMessage("the envelope's channel is not UTF-8".to_string()))?;
-    let body = &data[ENVELOPE_HEADER_LEN + channel_len..signed_len];
+    let channel = channel_text(channel)?;
     if content == Content::Message {
         let header = wire::decode_header(body, &limits.message)?.header;
         if header.sender != signer {
@@ -379,7 +401,16 @@ pub fn open<'a>(
             )));
         }
     }
-    Ok(Signed { content, channel, signer, seq, stamp_ns, body, nbytes: total })
+    Ok(Signed { content, channel, signer, seq, stamp_ns, body, nbytes: data.len() })
+}
+
+/// The fields and body of an envelope as its bytes state them, with nothing verified but its layout
+/// (the checks of [`open`] up to the structure, and a UTF-8 channel): what a tool shows of an envelope
+/// it has no roster for. Nothing in it is to be trusted; [`open`] is what a receiver calls.
+pub fn read_unverified(data: &[u8], max_bytes: usize) -> Result<(EnvelopeFields<'_>, &[u8])> {
+    let Frame { content, channel, signer, seq, stamp_ns, body, .. } = frame(data, max_bytes)?;
+    let fields = EnvelopeFields { content, channel: channel_text(channel)?, signer, seq, stamp_ns };
+    Ok((fields, body))
 }
 
 /// A receiver's authentication state for one stream: the roster, the freshness window and, per signer,

@@ -142,6 +142,41 @@ fn a_forger_without_the_key_is_refused() {
 }
 
 #[test]
+fn an_unverified_read_states_the_fields_and_checks_only_the_layout() {
+    let (message, envelope, _) = signed_sample();
+    let (fields, body) = auth::read_unverified(&envelope, auth::DEFAULT_MAX_ENVELOPE_BYTES).unwrap();
+    let header = sample_header();
+    let expected = EnvelopeFields {
+        content: Content::Message,
+        channel: CHANNEL,
+        signer: header.sender,
+        seq: header.seq,
+        stamp_ns: header.stamp_ns,
+    };
+    assert_eq!((fields, body), (expected, message.as_slice()));
+    // A forged signature still reads (nothing is verified), and says the same.
+    let mut forged = envelope.clone();
+    *forged.last_mut().unwrap() ^= 1;
+    assert_eq!(auth::read_unverified(&forged, auth::DEFAULT_MAX_ENVELOPE_BYTES).unwrap().0, expected);
+    // The layout is checked as `open` checks it.
+    let cut = &envelope[..envelope.len() - 1];
+    assert!(matches!(
+        auth::read_unverified(cut, auth::DEFAULT_MAX_ENVELOPE_BYTES),
+        Err(CodecError::Truncated { .. })
+    ));
+    let small = envelope.len() - 1;
+    assert!(matches!(auth::read_unverified(&envelope, small), Err(CodecError::LimitExceeded { .. })));
+    assert_eq!(
+        reason(auth::read_unverified(&message, auth::DEFAULT_MAX_ENVELOPE_BYTES)),
+        AuthFailure::Unsigned
+    );
+    let mut latin1 = envelope.clone();
+    latin1[ENVELOPE_HEADER_LEN] = 0xE9;
+    let result = auth::read_unverified(&latin1, auth::DEFAULT_MAX_ENVELOPE_BYTES);
+    assert!(matches!(result, Err(CodecError::InvalidMessage(ref e)) if e.contains("UTF-8")), "{result:?}");
+}
+
+#[test]
 fn the_expected_sender_and_channel_are_checked() {
     let (_, envelope, roster) = signed_sample();
     let limits = EnvelopeLimits::default();

@@ -10,7 +10,6 @@ Higher layers add their own parts (a session recording's link outcomes) to these
 from __future__ import annotations
 
 import contextlib
-import struct
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,7 +35,7 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
     with codec.codec_errors_as_input_errors(name):
         message = codec.decode_header(data)
         rows, cols = codec.grid_shape(message.header.grid)
-    tensors = [
+    tensors: list[dict[str, Any]] = [
         {"name": t_name, "dtype": dtype, "shape": list(shape), "payload_bytes": payload}
         for t_name, dtype, shape, payload in message.tensor_specs
     ]
@@ -53,7 +52,7 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
         for map_name, channels, count in message.sparse_maps
     ]
     map_channels = sum(t["shape"][0] for t in tensors if len(t["shape"]) == 3)
-    map_channels += sum(sparse_map["channels"] for sparse_map in sparse_maps)
+    map_channels += sum(channels for _, channels, _ in message.sparse_maps)
     full_bev_bytes = 4 * map_channels * rows * cols or None
     return {
         "kind": "message",
@@ -69,60 +68,24 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
     }
 
 
-#: The fixed part of an envelope (§11): magic, version, content, channel_len, signer, seq, stamp_ns,
-#: body_len; then the channel, the body and the 64-byte signature.
-_ENVELOPE_HEADER = struct.Struct("<4sHBBIQQQ")
-_SIGNATURE_BYTES = 64
-_CONTENTS = {1: "message", 2: "record"}
-
-
-def _envelope_fields(data: bytes, name: str) -> dict[str, Any]:
-    """The fields of an envelope as its bytes state them, its layout checked, its signature not.
-
-    Raises:
-        InputError: too short for its header, another version or content code, or a length that does not
-            match the bytes present.
-    """
-    if len(data) < _ENVELOPE_HEADER.size:
-        raise InputError(f"{name}: truncated signed envelope ({len(data)} bytes)")
-    _, version, content, channel_len, signer, seq, stamp_ns, body_len = _ENVELOPE_HEADER.unpack_from(data)
-    if version != 1 or content not in _CONTENTS or channel_len == 0:
-        raise InputError(f"{name}: signed envelope of version {version}, content {content}: not readable")
-    start = _ENVELOPE_HEADER.size + channel_len
-    total = start + body_len + _SIGNATURE_BYTES
-    if len(data) != total:
-        raise InputError(f"{name}: signed envelope of {len(data)} bytes, its lengths say {total}")
-    try:
-        channel = data[_ENVELOPE_HEADER.size : start].decode()
-    except UnicodeDecodeError:
-        raise InputError(f"{name}: signed envelope whose channel is not UTF-8") from None
-    return {
-        "content": _CONTENTS[content],
-        "channel": channel,
-        "signer": signer,
-        "seq": seq,
-        "stamp_ns": stamp_ns,
-        "body": data[start : start + body_len],
-    }
-
-
 def describe_envelope(data: bytes, name: str, roster: Roster | None = None) -> dict[str, Any]:
     """Signer, channel, seq, stamp and content of a signed envelope, and what it carries: for a message
     its :func:`describe_message`, for a record its size.
 
     With ``roster`` the crate verifies the envelope first (signature, signer, body) and the fields are the
-    verified ones; without, they are what the bytes say and ``verified`` is False.
+    verified ones; without, they are what the bytes say (the crate checks their layout only) and
+    ``verified`` is False.
     """
     from rsdfm import codec
 
-    if roster is not None:
-        with codec.codec_errors_as_input_errors(name):
+    fields: dict[str, Any]
+    with codec.codec_errors_as_input_errors(name):
+        if roster is not None:
             signed = codec.auth.open_signed(data, roster)
-        fields = {
-            key: getattr(signed, key) for key in ("content", "channel", "signer", "seq", "stamp_ns", "body")
-        }
-    else:
-        fields = _envelope_fields(data, name)
+            keys = ("content", "channel", "signer", "seq", "stamp_ns", "body")
+            fields = {key: getattr(signed, key) for key in keys}
+        else:
+            fields = dict(codec.envelope_fields(data))
     body = fields.pop("body")
     inner = (
         describe_message(body, f"{name} (body)")
@@ -167,7 +130,7 @@ def describe_recording(path: str, name: str) -> dict[str, Any]:
         "messages": count,
         "senders": {str(sender): stats for sender, stats in sorted(senders.items())},
         "time_range_ns": [first, last] if first is not None else None,
-        "duration_s": (last - first) / 1e9 if first is not None else None,
+        "duration_s": (last - first) / 1e9 if first is not None and last is not None else None,
         "metadata": metadata,
         "truncated": reader.truncated,
         "warnings": list(reader.warnings),
