@@ -52,18 +52,22 @@ impl Grid {
         [self.x_min, self.x_max, self.y_min, self.y_max, self.resolution]
     }
 
+    /// Lower bound of x, metres: the outer edge of column 0.
     pub fn x_min(&self) -> f64 {
         self.x_min
     }
 
+    /// Upper bound of x, metres.
     pub fn x_max(&self) -> f64 {
         self.x_max
     }
 
+    /// Lower bound of y, metres: the outer edge of row 0.
     pub fn y_min(&self) -> f64 {
         self.y_min
     }
 
+    /// Upper bound of y, metres.
     pub fn y_max(&self) -> f64 {
         self.y_max
     }
