@@ -17,8 +17,9 @@ pub enum CodecError {
     /// `offset`, needs `needed` bytes and only `available` are there from `offset` on.
     #[error("truncated message: {what} needs {needed} bytes at offset {offset}, only {available} remain")]
     Truncated { what: String, offset: usize, needed: u64, available: usize },
-    /// The first bytes are not the format's magic: `found` holds up to four of them.
-    #[error("bad magic: expected {expected:?}, found {found:?}")]
+    /// The first bytes are not the format's magic: `found` holds up to four of them. Shown as text, bytes
+    /// outside printable ASCII escaped (`"vm\n"`, `"PK\x03\x04"`).
+    #[error("bad magic: expected \"{}\", found \"{}\"", .expected.escape_ascii(), .found.escape_ascii())]
     BadMagic { expected: [u8; 4], found: Vec<u8> },
     /// A format version this decoder does not implement.
     #[error("unsupported wire format version {found} (this decoder reads versions up to {supported})")]

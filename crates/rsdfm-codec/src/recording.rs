@@ -333,7 +333,11 @@ impl Recording {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let magic_len = mcap::MAGIC.len().min(bytes.len());
         if bytes[..magic_len] != mcap::MAGIC[..magic_len] {
-            return Err(CodecError::recording("not an MCAP file (bad magic)"));
+            return Err(CodecError::recording(format!(
+                "not an MCAP file: it starts with \"{}\", not \"{}\"",
+                bytes[..magic_len].escape_ascii(),
+                mcap::MAGIC.escape_ascii()
+            )));
         }
         let mut state = ScanState::default();
         let reader = mcap::read::LinearReader::new(bytes).map_err(|e| recording_error("cannot read", e))?;

@@ -152,7 +152,11 @@ fn misuse_is_a_recording_error() {
     recorder.close().unwrap();
     assert!(matches!(recorder.write_json("/t", "a", "{}", b"{}", 4), Err(CodecError::Recording { .. })));
     std::fs::remove_file(&path).unwrap();
-    assert!(matches!(Recording::from_bytes(b"PK\x03\x04 not mcap"), Err(CodecError::Recording { .. })));
+    let zip = Recording::from_bytes(b"PK\x03\x04 not mcap").unwrap_err();
+    assert_eq!(
+        zip.to_string(),
+        r#"recording: not an MCAP file: it starts with "PK\x03\x04 not", not "\x89MCAP0\r\n""#
+    );
     // The file system's error is kept beneath, as the source.
     let missing = Recording::read(&temp_path("missing")).unwrap_err();
     assert!(matches!(missing, CodecError::Recording { .. }), "{missing:?}");

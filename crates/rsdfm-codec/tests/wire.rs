@@ -256,6 +256,11 @@ fn wrong_magic_and_unknown_version() {
     bytes[0] = b'X';
     assert!(matches!(decode(&bytes, &DecodeLimits::DEFAULT), Err(CodecError::BadMagic { .. })));
     assert!(matches!(decode(b"PK\x03", &DecodeLimits::DEFAULT), Err(CodecError::BadMagic { .. })));
+    // Shown as text (what `rsdfm decode` of a text file prints), not as lists of numbers.
+    let text = decode(b"vm\n", &DecodeLimits::DEFAULT).unwrap_err().to_string();
+    assert_eq!(text, r#"bad magic: expected "RSDF", found "vm\n""#);
+    let binary = decode(b"PK\x03\x04rest", &DecodeLimits::DEFAULT).unwrap_err().to_string();
+    assert_eq!(binary, r#"bad magic: expected "RSDF", found "PK\x03\x04""#);
     let mut bytes = sample_message(Dtype::Int8, 0);
     bytes[4..6].copy_from_slice(&3u16.to_le_bytes());
     reseal(&mut bytes);
