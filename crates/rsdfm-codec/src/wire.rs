@@ -39,7 +39,7 @@ pub const FLAG_ZSTD: u16 = 1;
 pub const MAX_NDIM: usize = 4;
 /// Longest tensor name in bytes.
 pub const MAX_NAME_LEN: usize = 255;
-/// Highest zstd level of a payload ([`EncodeOptions::zstd_level`] 0 leaves it raw).
+/// Highest zstd level of a payload (level 0 leaves it raw).
 pub const MAX_ZSTD_LEVEL: i32 = 22;
 
 /// The sender's metadata carried by every message.
@@ -62,18 +62,15 @@ pub struct Header {
 }
 
 impl Header {
-    /// Why this header cannot go on the wire, if it cannot: non-finite pose or altitude, an unusable grid
-    /// ([`Grid::problem`]) or a zero window. [`encode`] reports it as [`CodecError::Encode`], a decoder as
-    /// [`CodecError::InvalidMessage`].
+    /// Why this header cannot go on the wire, if it cannot: a non-finite pose or altitude, or a zero
+    /// window (its grid is valid by construction). [`encode`] reports it as [`CodecError::Encode`], a
+    /// decoder as [`CodecError::InvalidMessage`].
     pub fn problem(&self) -> Option<String> {
         if !self.pose.is_finite() {
             return Some(format!("pose {:?} has non-finite values", self.pose.to_array()));
         }
         if !self.altitude.is_finite() {
             return Some(format!("altitude {} is not finite", self.altitude));
-        }
-        if let Some(problem) = self.grid.problem() {
-            return Some(problem);
         }
         if self.window == 0 {
             return Some("window must be at least 1".to_string());
@@ -82,20 +79,20 @@ impl Header {
     }
 }
 
-/// A real tensor handed to [`encode`]: channel-major f32 values of `shape` (channel axis first).
-#[derive(Debug, Clone, Copy)]
-pub struct TensorView<'a> {
-    pub name: &'a str,
-    pub shape: &'a [usize],
-    pub values: &'a [f32],
-}
-
-/// A tensor handed to [`encode_tensors`]: values of `shape` in C order, and how they are stored.
+/// A tensor handed to [`encode`]: values of `shape` in C order (for a real one, channel axis first),
+/// and how they are stored.
 #[derive(Debug, Clone, Copy)]
 pub struct Tensor<'a> {
     pub name: &'a str,
     pub shape: &'a [usize],
     pub data: TensorData<'a>,
+}
+
+impl<'a> Tensor<'a> {
+    /// A real tensor: channel-major `values` of `shape`, stored as `dtype` (f32, f16 or int8).
+    pub fn real(name: &'a str, shape: &'a [usize], values: &'a [f32], dtype: Dtype) -> Self {
+        Tensor { name, shape, data: TensorData::Real { values, dtype } }
+    }
 }
 
 /// The values of a [`Tensor`], by dtype.
@@ -153,36 +150,14 @@ impl TensorData<'_> {
     }
 }
 
-/// How [`encode`] stores the tensors.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct EncodeOptions {
-    /// Storage type of every tensor.
-    pub dtype: Dtype,
-    /// 0: raw payload; 1..=[`MAX_ZSTD_LEVEL`]: one zstd frame at that level.
-    pub zstd_level: i32,
-}
-
-impl EncodeOptions {
-    /// Options that store every tensor as `dtype` and the payload raw (`zstd_level` 0) or as one zstd
-    /// frame at level 1..=[`MAX_ZSTD_LEVEL`]; any other level is [`CodecError::Encode`].
-    pub fn new(dtype: Dtype, zstd_level: i64) -> Result<Self> {
-        Ok(EncodeOptions { dtype, zstd_level: checked_zstd_level(zstd_level)? })
-    }
-}
-
-/// `zstd_level` if it is 0 (off) or 1..=[`MAX_ZSTD_LEVEL`], else [`CodecError::Encode`].
+/// `zstd_level` as [`encode`] takes it, if it is 0 (off) or 1..=[`MAX_ZSTD_LEVEL`], else
+/// [`CodecError::Encode`] (for a caller holding a wider integer, such as a Python int).
 pub fn checked_zstd_level(zstd_level: i64) -> Result<i32> {
     match i32::try_from(zstd_level) {
         Ok(level) if (0..=MAX_ZSTD_LEVEL).contains(&level) => Ok(level),
         _ => Err(CodecError::Encode(format!(
             "zstd level must be 0 (off) or 1..={MAX_ZSTD_LEVEL}, got {zstd_level}"
         ))),
-    }
-}
-
-impl Default for EncodeOptions {
-    fn default() -> Self {
-        EncodeOptions { dtype: Dtype::F32, zstd_level: 0 }
     }
 }
 
@@ -197,10 +172,17 @@ pub struct DecodeLimits {
     pub max_payload_bytes: usize,
 }
 
+impl DecodeLimits {
+    /// 64 tensors, 2²⁶ values per tensor, 256 MiB of payload: ~50× the paper-size f32 message. What
+    /// every encoder checks its messages against.
+    pub const DEFAULT: DecodeLimits =
+        DecodeLimits { max_tensors: 64, max_tensor_elements: 1 << 26, max_payload_bytes: 256 << 20 };
+}
+
 impl Default for DecodeLimits {
-    /// 64 tensors, 2²⁶ values per tensor, 256 MiB of payload: ~50× the paper-size f32 message.
+    /// [`DecodeLimits::DEFAULT`].
     fn default() -> Self {
-        DecodeLimits { max_tensors: 64, max_tensor_elements: 1 << 26, max_payload_bytes: 256 << 20 }
+        DecodeLimits::DEFAULT
     }
 }
 
@@ -259,34 +241,20 @@ pub struct DecodedMessage {
     pub tensors: Vec<DecodedTensor>,
 }
 
-/// Encodes one message of real tensors, every one stored as `options.dtype` ([`encode_tensors`] with
-/// [`TensorData::Real`]).
-pub fn encode(header: &Header, tensors: &[TensorView<'_>], options: EncodeOptions) -> Result<Vec<u8>> {
-    let tensors: Vec<Tensor<'_>> = tensors
-        .iter()
-        .map(|t| Tensor {
-            name: t.name,
-            shape: t.shape,
-            data: TensorData::Real { values: t.values, dtype: options.dtype },
-        })
-        .collect();
-    encode_tensors(header, &tensors, options.zstd_level)
-}
-
 /// Encodes one message, labelled with the lowest version whose rules it meets (§10), its payload raw
 /// (`zstd_level` 0) or one zstd frame at level 1..=[`MAX_ZSTD_LEVEL`].
 ///
-/// Fails with [`CodecError::Encode`] on bad input: non-finite values or header fields, an unusable
-/// grid, empty/duplicate/overlong names, shapes that do not match the values, more than [`MAX_NDIM`]
-/// dimensions, a real tensor of a discrete dtype, malformed sparse maps ([`crate::sparse`]), tensors the
-/// default [`DecodeLimits`] would reject, or a zstd level outside 0..=[`MAX_ZSTD_LEVEL`].
-pub fn encode_tensors(header: &Header, tensors: &[Tensor<'_>], zstd_level: i32) -> Result<Vec<u8>> {
+/// Fails with [`CodecError::Encode`] on bad input: non-finite values or header fields,
+/// empty/duplicate/overlong names, shapes that do not match the values, more than [`MAX_NDIM`]
+/// dimensions, a real tensor of a discrete dtype, malformed sparse maps ([`crate::sparse`]), tensors
+/// [`DecodeLimits::DEFAULT`] would reject, or a zstd level outside 0..=[`MAX_ZSTD_LEVEL`].
+pub fn encode(header: &Header, tensors: &[Tensor<'_>], zstd_level: i32) -> Result<Vec<u8>> {
     MessageLayout::new(header, tensors, zstd_level)?.to_vec()
 }
 
-/// A message checked and laid out before its payload is encoded: [`encode_tensors`] in two steps, so
-/// that a raw message, whose length is then known, can be written straight into memory the caller
-/// provides (the Python bindings write into a new `bytes` object instead of copying a `Vec` into one).
+/// A message checked and laid out before its payload is encoded: [`encode`] in two steps, so that a raw
+/// message, whose length is then known, can be written straight into memory the caller provides (the
+/// Python bindings write into a new `bytes` object instead of copying a `Vec` into one).
 #[derive(Debug)]
 pub struct MessageLayout<'a> {
     tensors: &'a [Tensor<'a>],
@@ -298,10 +266,10 @@ pub struct MessageLayout<'a> {
 }
 
 impl<'a> MessageLayout<'a> {
-    /// Checks `header`, `tensors` and `zstd_level` as [`encode_tensors`] does (all but the values, which
-    /// are checked while they are encoded) and lays out the message.
+    /// Checks `header`, `tensors` and `zstd_level` as [`encode`] does (all but the values, which are
+    /// checked while they are encoded) and lays out the message.
     pub fn new(header: &Header, tensors: &'a [Tensor<'a>], zstd_level: i32) -> Result<Self> {
-        let limits = DecodeLimits::default();
+        let limits = DecodeLimits::DEFAULT;
         if let Some(problem) = header.problem() {
             return Err(CodecError::Encode(problem));
         }
@@ -328,8 +296,12 @@ impl<'a> MessageLayout<'a> {
                 limits.max_payload_bytes
             )));
         }
-        let sparse_maps = sparse::sparse_maps(&specs, &header.grid, limits.max_tensor_elements)
-            .map_err(|(Fault::Invalid(e) | Fault::Limit(e))| CodecError::Encode(e))?;
+        let sparse_maps = sparse::sparse_maps(&specs, &header.grid, limits.max_tensor_elements).map_err(
+            |fault| match fault {
+                Fault::Invalid(e) => CodecError::Encode(e),
+                Fault::Limit { what, limit } => CodecError::Encode(format!("{what}, the limit is {limit}")),
+            },
+        )?;
         for map in &sparse_maps {
             sparse::check_cells(map, tensors[map.cells].data.cells()).map_err(CodecError::Encode)?;
         }
@@ -356,7 +328,7 @@ impl<'a> MessageLayout<'a> {
     }
 
     /// Writes the raw message into `out`, every byte of it when this returns `Ok`: `out` must be
-    /// [`Self::raw_message_len`] bytes long. Fails as [`encode_tensors`] does on the tensors' values, and
+    /// [`Self::raw_message_len`] bytes long. Fails as [`encode`] does on the tensors' values, and
     /// with [`CodecError::InvalidArgument`] for a zstd layout or an `out` of another length.
     pub fn write_raw(&self, out: &mut [MaybeUninit<u8>]) -> Result<()> {
         let Some(len) = self.raw_message_len() else {
@@ -523,10 +495,12 @@ impl<'a> Reader<'a> {
     fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
         let remaining = self.data.len() - self.pos;
         if n > remaining {
-            return Err(CodecError::Truncated(format!(
-                "{what} needs {n} bytes at offset {}, only {remaining} remain",
-                self.pos
-            )));
+            return Err(CodecError::Truncated {
+                what: what.to_string(),
+                offset: self.pos,
+                needed: n as u64,
+                available: remaining,
+            });
         }
         let bytes = &self.data[self.pos..self.pos + n];
         self.pos += n;
@@ -563,19 +537,134 @@ impl<'a> Reader<'a> {
 fn limit(value: u64, max: usize, what: &str) -> Result<usize> {
     match usize::try_from(value) {
         Ok(v) if v <= max => Ok(v),
-        _ => Err(CodecError::LimitExceeded(format!("{what} is {value}, the limit is {max}"))),
+        _ => Err(CodecError::limit(format!("{what} is {value}"), max)),
     }
 }
 
-/// Parses and verifies a message (structure, limits, checksum, header values) without touching the
-/// payload, using the default [`DecodeLimits`].
-pub fn decode_header(data: &[u8]) -> Result<MessageInfo> {
-    decode_header_with_limits(data, &DecodeLimits::default())
+/// Parses and verifies a message (structure, `limits`, checksum, header values) without touching the
+/// payload: [`decode`] without the tensors' values.
+///
+/// In the order of the spec's checks (§8): the magic, version and flags; the fixed header's lengths;
+/// the tensor table; the message's length and its checksum; then, its bytes verified, the header's
+/// values and the sparse maps.
+pub fn decode_header(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> {
+    let mut r = Reader { data, pos: 0 };
+    let fixed = FixedHeader::read(&mut r, limits)?;
+    let tensors = read_table(&mut r, &fixed, limits)?;
+    let payload_range = (r.pos, r.pos + fixed.stored_len);
+    let nbytes = check_frame(data, payload_range.1)?;
+    let header = fixed.header()?;
+    let sparse_maps = sparse_maps_of(&tensors, &header.grid, fixed.version, limits)?;
+    Ok(MessageInfo {
+        header,
+        version: fixed.version,
+        compressed: fixed.compressed,
+        nbytes,
+        tensors,
+        sparse_maps,
+        payload_range,
+        raw_payload_len: fixed.raw_payload_len,
+    })
 }
 
-/// [`decode_header`] with explicit limits.
-pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<MessageInfo> {
-    let mut r = Reader { data, pos: 0 };
+/// The fixed header (§2) as read: its lengths within the limits, its values not yet checked (they are
+/// once the checksum has verified their bytes).
+struct FixedHeader {
+    version: u16,
+    compressed: bool,
+    sender: u32,
+    seq: u64,
+    stamp_ns: u64,
+    pose: Pose,
+    altitude: f64,
+    /// `[x_min, x_max, y_min, y_max, resolution]`.
+    grid: [f64; 5],
+    window: u32,
+    tensor_count: usize,
+    /// Bytes of the payload once decompressed.
+    raw_payload_len: usize,
+    /// Bytes of the payload on the wire.
+    stored_len: usize,
+}
+
+impl FixedHeader {
+    /// Reads the fixed header: its preamble ([`read_preamble`]), then its fields; checks the reserved
+    /// field, the tensor count and payload lengths against `limits`, and that a raw payload's two lengths
+    /// agree.
+    fn read(r: &mut Reader<'_>, limits: &DecodeLimits) -> Result<Self> {
+        let (version, flags) = read_preamble(r)?;
+        let sender = r.u32("sender")?;
+        let seq = r.u64("seq")?;
+        let stamp_ns = r.u64("stamp_ns")?;
+        let pose = Pose { x: r.f64("pose x")?, y: r.f64("pose y")?, yaw: r.f64("pose yaw")? };
+        let altitude = r.f64("altitude")?;
+        let grid = [
+            r.f64("grid x_min")?,
+            r.f64("grid x_max")?,
+            r.f64("grid y_min")?,
+            r.f64("grid y_max")?,
+            r.f64("grid resolution")?,
+        ];
+        let window = r.u32("window")?;
+        let tensor_count = usize::from(r.u16("tensor count")?);
+        let reserved = r.u16("reserved")?;
+        let raw_payload_len =
+            limit(r.u64("raw payload length")?, limits.max_payload_bytes, "raw payload length")?;
+        let stored_len = limit(r.u64("payload length")?, limits.max_payload_bytes, "payload length")?;
+        if reserved != 0 {
+            return Err(CodecError::InvalidMessage(format!(
+                "reserved header field is {reserved}, must be 0"
+            )));
+        }
+        if tensor_count > limits.max_tensors {
+            return Err(CodecError::limit(format!("{tensor_count} tensors"), limits.max_tensors));
+        }
+        let compressed = flags & FLAG_ZSTD != 0;
+        if !compressed && stored_len != raw_payload_len {
+            return Err(CodecError::InvalidMessage(format!(
+                "uncompressed payload of {stored_len} bytes but raw length {raw_payload_len}"
+            )));
+        }
+        Ok(FixedHeader {
+            version,
+            compressed,
+            sender,
+            seq,
+            stamp_ns,
+            pose,
+            altitude,
+            grid,
+            window,
+            tensor_count,
+            raw_payload_len,
+            stored_len,
+        })
+    }
+
+    /// The header these fields make, valid: its grid ([`Grid::new`]'s rules) and [`Header::problem`].
+    fn header(&self) -> Result<Header> {
+        let grid = Grid::checked(self.grid).map_err(CodecError::InvalidMessage)?;
+        let header = Header {
+            sender: self.sender,
+            seq: self.seq,
+            stamp_ns: self.stamp_ns,
+            pose: self.pose,
+            altitude: self.altitude,
+            grid,
+            window: self.window,
+        };
+        match header.problem() {
+            Some(problem) => Err(CodecError::InvalidMessage(problem)),
+            None => Ok(header),
+        }
+    }
+}
+
+/// Reads the magic, the version and the flags, `(version, flags)`, and requires the whole fixed header to
+/// be there: other bytes, a version this decoder does not read and a cut header are told apart first. A
+/// prefix of the magic is a cut message, anything else bad magic.
+fn read_preamble(r: &mut Reader<'_>) -> Result<(u16, u16)> {
+    let data = r.data;
     let magic = r.array::<4>("magic").map_err(|e| match data.len() {
         n if n > 0 && !MAGIC.starts_with(data) => bad_magic(data),
         _ => e,
@@ -589,122 +678,121 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
     }
     let flags = r.u16("flags")?;
     if data.len() < HEADER_LEN {
-        return Err(CodecError::Truncated(format!(
-            "header needs {HEADER_LEN} bytes, message has {}",
-            data.len()
-        )));
+        return Err(CodecError::Truncated {
+            what: "the header".to_string(),
+            offset: 0,
+            needed: HEADER_LEN as u64,
+            available: data.len(),
+        });
     }
     if flags & !FLAG_ZSTD != 0 {
         return Err(CodecError::InvalidMessage(format!("unknown flag bits {flags:#06x}")));
     }
-    let sender = r.u32("sender")?;
-    let seq = r.u64("seq")?;
-    let stamp_ns = r.u64("stamp_ns")?;
-    let pose = Pose { x: r.f64("pose x")?, y: r.f64("pose y")?, yaw: r.f64("pose yaw")? };
-    let altitude = r.f64("altitude")?;
-    let grid = Grid {
-        x_min: r.f64("grid x_min")?,
-        x_max: r.f64("grid x_max")?,
-        y_min: r.f64("grid y_min")?,
-        y_max: r.f64("grid y_max")?,
-        resolution: r.f64("grid resolution")?,
-    };
-    let window = r.u32("window")?;
-    let tensor_count = usize::from(r.u16("tensor count")?);
-    let reserved = r.u16("reserved")?;
-    let raw_payload_len =
-        limit(r.u64("raw payload length")?, limits.max_payload_bytes, "raw payload length")?;
-    let stored_len = limit(r.u64("payload length")?, limits.max_payload_bytes, "payload length")?;
-    if reserved != 0 {
-        return Err(CodecError::InvalidMessage(format!("reserved header field is {reserved}, must be 0")));
-    }
-    if tensor_count > limits.max_tensors {
-        return Err(CodecError::LimitExceeded(format!(
-            "{tensor_count} tensors, the limit is {}",
-            limits.max_tensors
-        )));
-    }
-    let compressed = flags & FLAG_ZSTD != 0;
-    if !compressed && stored_len != raw_payload_len {
-        return Err(CodecError::InvalidMessage(format!(
-            "uncompressed payload of {stored_len} bytes but raw length {raw_payload_len}"
-        )));
-    }
+    Ok((version, flags))
+}
 
-    let mut tensors: Vec<TensorSpec> = Vec::with_capacity(tensor_count);
-    let mut tensor_bytes = 0usize;
-    for index in 0..tensor_count {
-        let name_len = usize::from(r.u8("tensor name length")?);
-        let name = std::str::from_utf8(r.take(name_len, "tensor name")?)
-            .map_err(|_| CodecError::InvalidMessage(format!("tensor {index} has a name that is not UTF-8")))?
-            .to_string();
-        if name.is_empty() {
-            return Err(CodecError::InvalidMessage(format!("tensor {index} has an empty name")));
-        }
-        if tensors.iter().any(|t| t.name == name) {
-            return Err(CodecError::InvalidMessage(format!("duplicate tensor name '{name}'")));
-        }
-        let code = r.u8("tensor dtype")?;
-        let dtype = Dtype::from_code(code).ok_or_else(|| {
-            CodecError::InvalidMessage(format!("tensor '{name}' has unknown dtype code {code}"))
-        })?;
-        let ndim = usize::from(r.u8("tensor ndim")?);
-        if ndim == 0 || ndim > MAX_NDIM {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has {ndim} dimensions (1..={MAX_NDIM} allowed)"
-            )));
-        }
-        let mut shape = Vec::with_capacity(ndim);
-        for _ in 0..ndim {
-            shape.push(r.u32("tensor dimension")? as usize);
-        }
-        if version == 1 && !dtype.is_real() {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has dtype {}, which needs format version 2",
-                dtype.name()
-            )));
-        }
-        if version == 1 && shape.contains(&0) {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' has shape {shape:?} with a zero, which needs format version 2"
-            )));
-        }
-        let elements = shape
-            .iter()
-            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
-            .filter(|&n| n <= limits.max_tensor_elements)
-            .ok_or_else(|| {
-                CodecError::LimitExceeded(format!(
-                    "tensor '{name}' of shape {shape:?} has more than {} values",
-                    limits.max_tensor_elements
-                ))
-            })?;
-        let expected = dtype.encoded_len(shape[0], elements).filter(|&n| n <= limits.max_payload_bytes);
-        let payload_bytes = r.u64("tensor payload length")?;
-        let Some(expected) = expected else {
-            return Err(CodecError::LimitExceeded(format!(
-                "tensor '{name}' needs more than {} payload bytes",
-                limits.max_payload_bytes
-            )));
-        };
-        if payload_bytes != expected as u64 {
-            return Err(CodecError::InvalidMessage(format!(
-                "tensor '{name}' ({} {shape:?}) claims {payload_bytes} payload bytes, its encoding takes {expected}",
-                dtype.name()
-            )));
-        }
-        tensor_bytes += expected;
-        tensors.push(TensorSpec { name, dtype, shape, payload_bytes: expected });
+/// Reads the tensor table (§3) of the count `fixed` states, entry by entry ([`read_entry`]); together
+/// the entries must take the raw payload length it states.
+fn read_table(r: &mut Reader<'_>, fixed: &FixedHeader, limits: &DecodeLimits) -> Result<Vec<TensorSpec>> {
+    let mut tensors: Vec<TensorSpec> = Vec::with_capacity(fixed.tensor_count);
+    for index in 0..fixed.tensor_count {
+        let spec = read_entry(r, index, &tensors, fixed.version, limits)?;
+        tensors.push(spec);
     }
-    if tensor_bytes != raw_payload_len {
+    let tensor_bytes: usize = tensors.iter().map(|t| t.payload_bytes).sum();
+    if tensor_bytes != fixed.raw_payload_len {
         return Err(CodecError::InvalidMessage(format!(
-            "tensors take {tensor_bytes} payload bytes, the header says {raw_payload_len}"
+            "tensors take {tensor_bytes} payload bytes, the header says {}",
+            fixed.raw_payload_len
         )));
     }
-    let payload_start = r.pos;
-    let total = payload_start + stored_len + CHECKSUM_LEN;
+    Ok(tensors)
+}
+
+/// Reads table entry `index`, after the entries `earlier`: a non-empty UTF-8 name of its own, a known
+/// dtype, 1..=[`MAX_NDIM`] dimensions, what `version` allows (discrete dtypes and zero dimensions
+/// arrived with version 2), values and payload bytes within `limits`, and the payload length its
+/// encoding takes.
+fn read_entry(
+    r: &mut Reader<'_>,
+    index: usize,
+    earlier: &[TensorSpec],
+    version: u16,
+    limits: &DecodeLimits,
+) -> Result<TensorSpec> {
+    let name_len = usize::from(r.u8("tensor name length")?);
+    let name = std::str::from_utf8(r.take(name_len, "tensor name")?)
+        .map_err(|_| CodecError::InvalidMessage(format!("tensor {index} has a name that is not UTF-8")))?
+        .to_string();
+    if name.is_empty() {
+        return Err(CodecError::InvalidMessage(format!("tensor {index} has an empty name")));
+    }
+    if earlier.iter().any(|t| t.name == name) {
+        return Err(CodecError::InvalidMessage(format!("duplicate tensor name '{name}'")));
+    }
+    let code = r.u8("tensor dtype")?;
+    let dtype = Dtype::from_code(code).ok_or_else(|| {
+        CodecError::InvalidMessage(format!("tensor '{name}' has unknown dtype code {code}"))
+    })?;
+    let ndim = usize::from(r.u8("tensor ndim")?);
+    if ndim == 0 || ndim > MAX_NDIM {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' has {ndim} dimensions (1..={MAX_NDIM} allowed)"
+        )));
+    }
+    let mut shape = Vec::with_capacity(ndim);
+    for _ in 0..ndim {
+        shape.push(r.u32("tensor dimension")? as usize);
+    }
+    if version == 1 && !dtype.is_real() {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' has dtype {}, which needs format version 2",
+            dtype.name()
+        )));
+    }
+    if version == 1 && shape.contains(&0) {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' has shape {shape:?} with a zero, which needs format version 2"
+        )));
+    }
+    let elements = shape
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .filter(|&n| n <= limits.max_tensor_elements)
+        .ok_or_else(|| {
+            CodecError::limit(
+                format!("tensor '{name}' of shape {shape:?} has too many values"),
+                limits.max_tensor_elements,
+            )
+        })?;
+    let expected = dtype.encoded_len(shape[0], elements).filter(|&n| n <= limits.max_payload_bytes);
+    let payload_bytes = r.u64("tensor payload length")?;
+    let Some(expected) = expected else {
+        return Err(CodecError::limit(
+            format!("tensor '{name}' ({} {shape:?}) needs too many payload bytes", dtype.name()),
+            limits.max_payload_bytes,
+        ));
+    };
+    if payload_bytes != expected as u64 {
+        return Err(CodecError::InvalidMessage(format!(
+            "tensor '{name}' ({} {shape:?}) claims {payload_bytes} payload bytes, its encoding takes {expected}",
+            dtype.name()
+        )));
+    }
+    Ok(TensorSpec { name, dtype, shape, payload_bytes: expected })
+}
+
+/// The length of a message whose payload ends at `payload_end`: `data` must be exactly that long (no
+/// more, no less) and end in the CRC-32 of every byte before the trailer.
+fn check_frame(data: &[u8], payload_end: usize) -> Result<usize> {
+    let total = payload_end + CHECKSUM_LEN;
     if data.len() < total {
-        return Err(CodecError::Truncated(format!("message needs {total} bytes, has {}", data.len())));
+        return Err(CodecError::Truncated {
+            what: "the message".to_string(),
+            offset: 0,
+            needed: total as u64,
+            available: data.len(),
+        });
     }
     if data.len() > total {
         return Err(CodecError::InvalidMessage(format!(
@@ -712,35 +800,29 @@ pub fn decode_header_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<M
             data.len() - total
         )));
     }
-    let body = &data[..total - CHECKSUM_LEN];
-    let stored_crc = u32::from_le_bytes([data[total - 4], data[total - 3], data[total - 2], data[total - 1]]);
+    let (body, trailer) = data.split_at(payload_end);
+    let stored = u32::from_le_bytes([trailer[0], trailer[1], trailer[2], trailer[3]]);
     let computed = crc32fast::hash(body);
-    if stored_crc != computed {
-        return Err(CodecError::ChecksumMismatch { stored: stored_crc, computed });
+    if stored != computed {
+        return Err(CodecError::ChecksumMismatch { stored, computed });
     }
-    let header = Header { sender, seq, stamp_ns, pose, altitude, grid, window };
-    if let Some(problem) = header.problem() {
-        return Err(CodecError::InvalidMessage(problem));
+    Ok(total)
+}
+
+/// The sparse maps of a verified table on `grid` (§4.1); version 1 knew none, so its names are only
+/// names.
+fn sparse_maps_of(
+    tensors: &[TensorSpec],
+    grid: &Grid,
+    version: u16,
+    limits: &DecodeLimits,
+) -> Result<Vec<SparseMap>> {
+    if version == 1 {
+        return Ok(Vec::new());
     }
-    // Version 1 knew no sparse maps: its names are only names.
-    let sparse_maps = match version {
-        1 => Vec::new(),
-        _ => {
-            sparse::sparse_maps(&tensors, &grid, limits.max_tensor_elements).map_err(|fault| match fault {
-                Fault::Invalid(e) => CodecError::InvalidMessage(e),
-                Fault::Limit(e) => CodecError::LimitExceeded(e),
-            })?
-        }
-    };
-    Ok(MessageInfo {
-        header,
-        version,
-        compressed,
-        nbytes: total,
-        tensors,
-        sparse_maps,
-        payload_range: (payload_start, payload_start + stored_len),
-        raw_payload_len,
+    sparse::sparse_maps(tensors, grid, limits.max_tensor_elements).map_err(|fault| match fault {
+        Fault::Invalid(e) => CodecError::InvalidMessage(e),
+        Fault::Limit { what, limit } => CodecError::limit(what, limit),
     })
 }
 
@@ -748,14 +830,10 @@ fn bad_magic(data: &[u8]) -> CodecError {
     CodecError::BadMagic { expected: MAGIC, found: data[..data.len().min(4)].to_vec() }
 }
 
-/// Decodes and dequantises a message with the default [`DecodeLimits`].
-pub fn decode(data: &[u8]) -> Result<DecodedMessage> {
-    decode_with_limits(data, &DecodeLimits::default())
-}
-
-/// [`decode`] with explicit limits.
-pub fn decode_with_limits(data: &[u8], limits: &DecodeLimits) -> Result<DecodedMessage> {
-    let info = decode_header_with_limits(data, limits)?;
+/// Verifies a message against `limits` ([`DecodeLimits::DEFAULT`] are those of every encoder), then
+/// decodes and dequantises its tensors.
+pub fn decode(data: &[u8], limits: &DecodeLimits) -> Result<DecodedMessage> {
+    let info = decode_header(data, limits)?;
     let stored = &data[info.payload_range.0..info.payload_range.1];
     let decompressed;
     let payload: &[u8] = if info.compressed {

@@ -142,6 +142,41 @@ fn a_forger_without_the_key_is_refused() {
 }
 
 #[test]
+fn an_unverified_read_states_the_fields_and_checks_only_the_layout() {
+    let (message, envelope, _) = signed_sample();
+    let (fields, body) = auth::read_unverified(&envelope, auth::DEFAULT_MAX_ENVELOPE_BYTES).unwrap();
+    let header = sample_header();
+    let expected = EnvelopeFields {
+        content: Content::Message,
+        channel: CHANNEL,
+        signer: header.sender,
+        seq: header.seq,
+        stamp_ns: header.stamp_ns,
+    };
+    assert_eq!((fields, body), (expected, message.as_slice()));
+    // A forged signature still reads (nothing is verified), and says the same.
+    let mut forged = envelope.clone();
+    *forged.last_mut().unwrap() ^= 1;
+    assert_eq!(auth::read_unverified(&forged, auth::DEFAULT_MAX_ENVELOPE_BYTES).unwrap().0, expected);
+    // The layout is checked as `open` checks it.
+    let cut = &envelope[..envelope.len() - 1];
+    assert!(matches!(
+        auth::read_unverified(cut, auth::DEFAULT_MAX_ENVELOPE_BYTES),
+        Err(CodecError::Truncated { .. })
+    ));
+    let small = envelope.len() - 1;
+    assert!(matches!(auth::read_unverified(&envelope, small), Err(CodecError::LimitExceeded { .. })));
+    assert_eq!(
+        reason(auth::read_unverified(&message, auth::DEFAULT_MAX_ENVELOPE_BYTES)),
+        AuthFailure::Unsigned
+    );
+    let mut latin1 = envelope.clone();
+    latin1[ENVELOPE_HEADER_LEN] = 0xE9;
+    let result = auth::read_unverified(&latin1, auth::DEFAULT_MAX_ENVELOPE_BYTES);
+    assert!(matches!(result, Err(CodecError::InvalidMessage(ref e)) if e.contains("UTF-8")), "{result:?}");
+}
+
+#[test]
 fn the_expected_sender_and_channel_are_checked() {
     let (_, envelope, roster) = signed_sample();
     let limits = EnvelopeLimits::default();
@@ -211,7 +246,7 @@ fn structural_damage_has_its_own_error_kinds() {
     let (_, envelope, roster) = signed_sample();
     for n in 1..envelope.len() {
         let result = open_default(&envelope[..n], &roster);
-        assert!(matches!(result, Err(CodecError::Truncated(_))), "cut at {n}: {result:?}");
+        assert!(matches!(result, Err(CodecError::Truncated { .. })), "cut at {n}: {result:?}");
     }
     let mut trailing = envelope.clone();
     trailing.push(0);
@@ -232,10 +267,10 @@ fn a_huge_announced_body_is_refused_before_any_allocation() {
     let (_, envelope, roster) = signed_sample();
     let mut lying = envelope.clone();
     lying[28..36].copy_from_slice(&u64::MAX.to_le_bytes());
-    assert!(matches!(open_default(&lying, &roster), Err(CodecError::Truncated(_))));
+    assert!(matches!(open_default(&lying, &roster), Err(CodecError::Truncated { .. })));
     let limits = EnvelopeLimits { max_bytes: envelope.len() - 1, ..EnvelopeLimits::default() };
     let result = open(&envelope, &roster, &Expect::default(), &limits);
-    assert!(matches!(result, Err(CodecError::LimitExceeded(_))), "{result:?}");
+    assert!(matches!(result, Err(CodecError::LimitExceeded { .. })), "{result:?}");
 }
 
 #[test]
