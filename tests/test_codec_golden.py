@@ -93,7 +93,7 @@ def test_kind_vector_is_reencoded_byte_for_byte(vector: dict[str, Any]) -> None:
     assert data == (KINDS / vector["file"]).read_bytes()
 
 
-SIGNED = WIRE / "signed"
+SIGNED = WIRE_FIXTURES / "signed"
 SIGNED_MANIFEST = json.loads((SIGNED / "manifest.json").read_text())
 
 
@@ -103,7 +103,7 @@ def test_signed_vector_fields_as_the_crate_reads_them_unverified(vector: dict[st
     is the golden int8 message or the record."""
     data = (SIGNED / vector["file"]).read_bytes()
     fields = codec.envelope_fields(data)
-    message, record = (WIRE / "int8.bin").read_bytes(), SIGNED_MANIFEST["record_body"].encode()
+    message, record = (WIRE_FIXTURES / "int8.bin").read_bytes(), SIGNED_MANIFEST["record_body"].encode()
     assert fields == {
         "content": vector["content"],
         "channel": vector["channel"],

@@ -56,7 +56,7 @@ def test_random_byte_flips_raise_a_specific_codec_error(make_message, quant: str
 
 def test_wrong_magic_and_trailing_bytes(make_message) -> None:
     data, _, _ = make_message()
-    with pytest.raises(codec.BadMagicError, match='^bad magic: expected "RSDF", found "XSDF"$'):
+    with pytest.raises(codec.BadMagicError, match=r'^bad magic: expected "RSDF", found "XSDF"$'):
         codec.decode(b"XSDF" + data[4:])
     # Bytes outside printable ASCII are escaped, as in a bytes literal: the text stays one line.
     with pytest.raises(codec.BadMagicError, match=r'found "\\x89MCA"$'):
