@@ -31,7 +31,10 @@ from rsdfm.swarm.network import Arrival, Node, Presence, loopback_config
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "fixtures" / "airco-tiny"
-#: Bound on any one wait of a test for the swarm (startup on a loaded 2-core machine included).
+#: Bound on the wait for every process of a swarm to be ready (swarm.json): each imports torch and loads
+#: its model, which on a loaded machine takes what it takes. Only a hang guard: nothing waits on a clock.
+STARTUP_S = 900.0
+#: Bound on any other wait of a test for a swarm that is up.
 WAIT_S = 120.0
 #: The swarm's settings in these tests: a generous deadline, so that in realtime a slow frame is never
 #: late and the detections stay exactly those of the in-process session.
@@ -83,9 +86,10 @@ class SwarmRun:
     out: Path
 
     def runtime(self) -> dict[str, Any]:
-        """``swarm.json``: endpoints and pids, once the launcher has written it."""
+        """``swarm.json``: endpoints, pids and the recorder's key, once every process is ready."""
         path = self.out / "swarm.json"
-        return json.loads(wait_until(lambda: path.is_file() and path.read_text(), "swarm.json"))
+        text = wait_until(lambda: path.is_file() and path.read_text(), "swarm.json", STARTUP_S)
+        return json.loads(text)
 
     def pids(self) -> dict[str, int]:
         runtime = self.runtime()

@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,8 @@ from rsdfm.codec import auth
 from rsdfm.session.link import DeliveryStatus, LinkConfig
 from rsdfm.swarm.config import SwarmConfig
 from rsdfm.swarm.link import FrameClock, SwarmLink, rejection_reason, verdict_for
-from rsdfm.swarm.network import RECORDER_ALIVE, Node, free_ports, loopback_config
+from rsdfm.swarm.membership import Beacon, Heartbeats, Status
+from rsdfm.swarm.network import RECORDER, Node, free_ports, loopback_config
 
 UAVS = (1, 2, 3)
 FIRST_STAMP = 1_767_229_200_000_000_000
@@ -37,29 +40,60 @@ def bare_message(sender: int, frame: int) -> bytes:
     return codec.encode({"high": maps, "low": maps[:, :2, :2]}, header)
 
 
+@dataclass
+class Trio:
+    """The links of UAVs 1..3; ``processes[uav]`` holds what UAV ``uav`` runs (its node and heartbeats)."""
+
+    links: dict[int, SwarmLink]
+    processes: dict[int, contextlib.ExitStack]
+
+    def silence(self, uav: int) -> None:
+        """UAV ``uav`` stops: no heartbeat, no message, its Zenoh session closed."""
+        self.processes[uav].close()
+
+
 @contextlib.contextmanager
-def three_links(tmp_path: Path, link: LinkConfig) -> Iterator[dict[int, SwarmLink]]:
-    """Links of UAVs 1..3 plus a node that only holds the recorder's token (they wait for it)."""
+def three_links(tmp_path: Path, link: LinkConfig) -> Iterator[Trio]:
+    """Links of UAVs 1..3, each with its heartbeats, plus a node that only sends the heartbeats of a
+    recorder that hears everybody (they wait for it); the swarm has assembled when this yields."""
     auth.write_keys(tmp_path, UAVS)
     roster = auth.load_roster(auth.roster_path(tmp_path))
+    recorder_key = codec.SigningKey.generate()
     ports = free_ports(len(UAVS) + 1)
-    swarm = SwarmConfig(uavs=len(UAVS), peer_timeout_s=30.0, startup_timeout_s=60.0)
+    swarm = SwarmConfig(uavs=len(UAVS), peer_timeout_s=30.0)
     with contextlib.ExitStack() as stack:
-        nodes = [
-            stack.enter_context(Node(loopback_config(port, [p for p in ports if p != port]), 5.0))
-            for port in ports
-        ]
-        nodes[-1].announce(RECORDER_ALIVE)
+        processes = {member: stack.enter_context(contextlib.ExitStack()) for member in (*UAVS, RECORDER)}
+        nodes = {
+            member: processes[member].enter_context(
+                Node(loopback_config(port, [p for p in ports if p != port]), 5.0)
+            )
+            for member, port in zip((*UAVS, RECORDER), ports, strict=True)
+        }
+        recorder = Heartbeats(nodes[RECORDER], RECORDER, recorder_key)
+        processes[RECORDER].enter_context(Beacon(lambda: Status(UAVS), recorder.send))
         links = {}
-        for uav, node in zip(UAVS, nodes, strict=False):
+        for uav in UAVS:
             key = auth.load_signing_key(auth.key_path(tmp_path, uav))
             links[uav] = SwarmLink(
-                node, uav, UAVS, key, roster, link, swarm, FrameClock(realtime=False), threading.Event()
+                nodes[uav],
+                uav,
+                UAVS,
+                key,
+                roster,
+                recorder_key.public_key,
+                link,
+                swarm,
+                FrameClock(realtime=False),
+                threading.Event(),
             )
-            node.announce(f"rsdfm/uav/{uav}/alive")
-        for each in links.values():
-            each.wait_for_swarm()
-        yield links
+            nodes[uav].announce(f"rsdfm/uav/{uav}/alive")
+            heartbeats = Heartbeats(nodes[uav], uav, key)
+            processes[uav].enter_context(Beacon(links[uav].membership.status, heartbeats.send))
+        # Each waits on its own thread, as each UAV in its process: a link hears only while it waits.
+        with ThreadPoolExecutor(len(UAVS)) as pool:
+            starts = list(pool.map(SwarmLink.wait_for_swarm, links.values(), timeout=60))
+        assert len(set(starts)) == 1  # one agreed start, computed by each from the same signed values
+        yield Trio(links, processes)
 
 
 def play_frame(links: dict[int, SwarmLink], frame: int) -> dict[int, list]:
@@ -71,7 +105,8 @@ def play_frame(links: dict[int, SwarmLink], frame: int) -> dict[int, list]:
 def test_each_receiver_gets_the_senders_verdict_and_only_delivered_messages(tmp_path: Path) -> None:
     config = LinkConfig(loss_probability=0.5, seed=11)
     statuses = []
-    with three_links(tmp_path, config) as links:
+    with three_links(tmp_path, config) as trio:
+        links = trio.links
         for frame in range(6):
             collected = play_frame(links, frame)
             for receiver, deliveries in collected.items():
@@ -92,16 +127,18 @@ def test_each_receiver_gets_the_senders_verdict_and_only_delivered_messages(tmp_
 
 def test_a_message_slower_than_the_deadline_is_late_and_not_handed_over(tmp_path: Path) -> None:
     # 1 kB/s: a message of a few hundred bytes takes longer than the 0.1 s deadline.
-    with three_links(tmp_path, LinkConfig(bandwidth_bytes_per_s=1000.0, deadline_s=0.1)) as links:
+    with three_links(tmp_path, LinkConfig(bandwidth_bytes_per_s=1000.0, deadline_s=0.1)) as trio:
+        links = trio.links
         for deliveries in play_frame(links, 0).values():
             assert [(d.status, d.data) for d in deliveries] == [(DeliveryStatus.LATE, None)] * 2
             assert all(d.delay_s == pytest.approx(d.nbytes / 1000.0) for d in deliveries)
 
 
 def test_a_peer_whose_token_is_gone_is_not_waited_for(tmp_path: Path) -> None:
-    with three_links(tmp_path, LinkConfig()) as links:
+    with three_links(tmp_path, LinkConfig()) as trio:
+        links = trio.links
         play_frame(links, 0)
-        links[3].node.close()
+        trio.silence(3)
         survivors = {uav: links[uav] for uav in (1, 2)}
         collected = play_frame(survivors, 1)
         for uav, deliveries in collected.items():
@@ -111,7 +148,8 @@ def test_a_peer_whose_token_is_gone_is_not_waited_for(tmp_path: Path) -> None:
 
 
 def test_refused_messages_are_never_handed_over(tmp_path: Path) -> None:
-    with three_links(tmp_path, LinkConfig()) as links:
+    with three_links(tmp_path, LinkConfig()) as trio:
+        links = trio.links
         play_frame(links, 0)
         rogue = links[3].node
         stolen = auth.sign_message(bare_message(1, 1), "uav/1/collab", codec.SigningKey.generate())

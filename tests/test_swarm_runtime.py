@@ -32,6 +32,7 @@ from rsdfm.session.link import InProcessLink
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay
 from rsdfm.session.runner import run_session, uav_ids
+from rsdfm.swarm.membership import Status
 from rsdfm.swarm.network import Arrival, Presence
 from swarm_helpers import (
     Observer,
@@ -57,6 +58,7 @@ class RogueRun:
     keys: Path
     result: subprocess.CompletedProcess[str]
     tokens: set[str]
+    heartbeats: dict[int, codec.Signed]
     sockets: dict[str, list[tuple[str, str]]]
     faults: int
 
@@ -106,22 +108,40 @@ def rogue_run(tmp_path_factory: pytest.TempPathFactory) -> RogueRun:
     roster = auth.write_keys(keys, uav_ids(UAVS))
     flags = ["--uavs", str(UAVS), "--keys", str(keys), "--realtime", "on", "--quiet"]
     with swarm_run(root / "out", config, *flags, "--max-message-bytes", str(MAX_MESSAGE_BYTES)) as run:
-        keys_of_tokens = ["rsdfm/uav/*/alive", "rsdfm/recorder/alive"]
-        with observer(
-            run.endpoints(), ["rsdfm/uav/*/collab", "rsdfm/uav/*/detections"], keys_of_tokens
-        ) as rogue:
+        members = codec.Roster(
+            {
+                **{uav: key for uav in uav_ids(UAVS) if (key := roster.public_key(uav)) is not None},
+                0: bytes.fromhex(run.runtime()["recorder"]["public_key"]),
+            }
+        )
+        streams = [
+            "rsdfm/uav/*/collab",
+            "rsdfm/uav/*/detections",
+            "rsdfm/uav/*/status",
+            "rsdfm/recorder/status",
+        ]
+        with observer(run.endpoints(), streams, ["rsdfm/uav/*/alive"]) as rogue:
             tokens: set[str] = set()
+            beating: set[str] = set()  # keys heartbeats came on (verified below)
 
-            def everyone_up(item: Arrival | Presence) -> bool:
+            def everyone_heard(item: Arrival | Presence) -> bool:
                 if isinstance(item, Presence) and item.alive:
                     tokens.add(item.key)
-                return len(tokens) == UAVS + 1
+                elif isinstance(item, Arrival) and item.key.endswith("/status"):
+                    beating.add(item.key)
+                return len(tokens) == UAVS and len(beating) == UAVS + 1
 
-            rogue.wait_for(everyone_up, "every process's liveliness token")
+            rogue.wait_for(everyone_heard, "every UAV's liveliness token and every process's heartbeat")
             sockets = {name: bound_sockets(pid) for name, pid in run.pids().items()}
             faults = inject_faults(rogue, roster)
+            # The latest heartbeat of each member heard by the time the swarm had fused a frame.
+            heartbeats: dict[int, codec.Signed] = {}
+            for item in rogue.seen:
+                if isinstance(item, Arrival) and item.key.endswith("/status"):
+                    signed = codec.open_signed(item.payload, members, channel=item.key.removeprefix("rsdfm/"))
+                    heartbeats[signed.signer] = signed
         result = run.finish()
-    return RogueRun(root / "out", config, keys, result, tokens, sockets, faults)
+    return RogueRun(root / "out", config, keys, result, tokens, heartbeats, sockets, faults)
 
 
 def first_views(sample: Sample, count: int) -> Sample:
@@ -277,13 +297,23 @@ def test_every_process_listens_on_the_loopback_only(rogue_run: RogueRun) -> None
         )
 
 
-def test_each_uav_and_the_recorder_hold_a_liveliness_token(rogue_run: RogueRun) -> None:
-    assert rogue_run.tokens == {
-        "rsdfm/uav/1/alive",
-        "rsdfm/uav/2/alive",
-        "rsdfm/uav/3/alive",
-        "rsdfm/recorder/alive",
+def test_each_uav_holds_a_liveliness_token(rogue_run: RogueRun) -> None:
+    assert rogue_run.tokens == {"rsdfm/uav/1/alive", "rsdfm/uav/2/alive", "rsdfm/uav/3/alive"}
+
+
+def test_every_process_sends_signed_heartbeats_of_whom_it_hears(rogue_run: RogueRun) -> None:
+    """Each UAV signs with its key, the recorder (member 0) with the key its launcher made for the run
+    (swarm.json's); once the swarm flies, everybody hears everybody else."""
+    assert sorted(rogue_run.heartbeats) == [0, 1, 2, 3]
+    for member, signed in rogue_run.heartbeats.items():
+        assert signed.content == "record"
+        assert signed.channel == ("recorder/status" if member == 0 else f"uav/{member}/status")
+    statuses = {member: Status.from_bytes(signed.body) for member, signed in rogue_run.heartbeats.items()}
+    assert {member: set(status.hears) for member, status in statuses.items()} == {
+        member: {0, 1, 2, 3} - {member} for member in statuses
     }
+    # Each said since when it was ready (heard by all the others).
+    assert all(status.ready_at_ns is not None for status in statuses.values())
 
 
 # What each receiver must have answered to the six faults, worked out from the checks' order

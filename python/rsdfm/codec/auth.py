@@ -56,6 +56,7 @@ __all__ = [
     "sign_message",
     "sign_record",
     "write_keys",
+    "write_signing_key",
 ]
 
 ROSTER_FORMAT = "rsdfm-roster/1"
@@ -93,17 +94,19 @@ def write_keys(directory: Path, senders: Iterable[int]) -> Roster:
     if existing:
         raise UsageError(f"{existing[0]} already exists; keys are never overwritten")
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
-    public = {}
-    for sender in senders:
-        key = SigningKey.generate()
-        # Created with mode 0600 in one step: the key is never readable by others, not even briefly.
-        fd = os.open(key_path(directory, sender), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as file:
-            file.write(key.to_pem())
-        public[sender] = key.public_key
-    roster = Roster(public)
+    roster = Roster({sender: write_signing_key(key_path(directory, sender)).public_key for sender in senders})
     roster_path(directory).write_text(json.dumps(roster_document(roster), indent=2) + "\n")
     return roster
+
+
+def write_signing_key(path: Path) -> SigningKey:
+    """A fresh key, written to ``path`` (which must not exist) as PKCS#8 PEM with mode 0600."""
+    key = SigningKey.generate()
+    # Created with mode 0600 in one step: the key is never readable by others, not even briefly.
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as file:
+        file.write(key.to_pem())
+    return key
 
 
 def load_signing_key(path: Path) -> SigningKey:

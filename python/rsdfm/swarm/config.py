@@ -32,7 +32,8 @@ class SwarmConfig(Section):
             live peer's message (at most ``peer_timeout_s``).
         replay_window_s: a message whose stamp is further than this from the receiver's clock is stale.
         peer_timeout_s: with ``realtime`` off, the longest a receiver waits for a live peer's message.
-        startup_timeout_s: the longest every process waits for all the others to come up.
+        startup_timeout_s: the longest the swarm may take to assemble (every member hearing every other)
+            once every process is up: what each takes to import and load its model is not counted.
         max_message_bytes: the largest envelope a receiver reads; a larger one is refused unread.
         recorder_chunk_bytes: MCAP chunk size of the recording (a killed recorder loses at most one).
         close_timeout_s: the longest each Zenoh undeclare or close may take at shutdown.
@@ -56,7 +57,8 @@ class SwarmConfig(Section):
 
 @dataclass(frozen=True)
 class UavSpec:
-    """What a UAV process is told: who it is, what to play, where everybody listens, where its key is."""
+    """What a UAV process is told: who it is, what to play, where everybody listens, where its key is,
+    and the public key of the recorder's heartbeats (made for this run)."""
 
     uav: int
     session: SessionConfig
@@ -64,15 +66,17 @@ class UavSpec:
     ports: dict[int, int]  # UAV id → its listening port
     recorder_port: int
     keys: Path
+    recorder_key: bytes
 
 
 @dataclass(frozen=True)
 class RecorderSpec:
-    """What the recorder process is told."""
+    """What the recorder process is told; ``key`` is its private key, made for this run."""
 
     session: SessionConfig
     swarm: SwarmConfig
     port: int
     uav_ports: tuple[int, ...]
     keys: Path
+    key: Path
     out: Path

@@ -1,11 +1,12 @@
-"""The swarm's keys: a directory as `rsdfm keygen` writes it, or a fresh one for a single run."""
+"""The swarm's keys: a directory as `rsdfm keygen` writes it (or a fresh one for a single run), and the key
+the recorder signs its heartbeats with, made for each run."""
 
 from __future__ import annotations
 
 import contextlib
-import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from rsdfm import codec
@@ -31,19 +32,29 @@ def uav_key(directory: Path, uav: int) -> codec.SigningKey:
     return auth.load_signing_key(auth.key_path(directory, uav))
 
 
+@dataclass(frozen=True)
+class RunKeys:
+    """The keys of one run: the UAVs' key directory, and the recorder's private key file and public key."""
+
+    directory: Path
+    recorder_key: Path
+    recorder_public: bytes
+
+
 @contextlib.contextmanager
-def key_directory(given: Path | None, uav_ids: Sequence[int]) -> Iterator[Path]:
-    """``given`` after checking that it holds every UAV's key and the roster; None: a private temporary
-    directory (0700) with fresh keys for this run only, removed afterwards."""
+def run_keys(given: Path | None, uav_ids: Sequence[int]) -> Iterator[RunKeys]:
+    """The UAVs' keys of ``given`` after checking that it holds every UAV's key and the roster (None: fresh
+    keys for this run only), and a fresh recorder key; both in a private temporary directory (0700),
+    removed afterwards (``given`` itself is left as it is)."""
     if given is not None:
         swarm_roster(given, uav_ids)
         for uav in uav_ids:
             uav_key(given, uav)
-        yield given
-        return
-    directory = Path(tempfile.mkdtemp(prefix="rsdfm-swarm-keys-"))
-    try:
-        auth.write_keys(directory, uav_ids)
-        yield directory
-    finally:
-        shutil.rmtree(directory, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix="rsdfm-swarm-", ignore_cleanup_errors=True) as temporary:
+        run = Path(temporary)
+        directory = given
+        if directory is None:
+            directory = run / "keys"
+            auth.write_keys(directory, uav_ids)
+        recorder = auth.write_signing_key(run / "recorder.key")
+        yield RunKeys(directory, run / "recorder.key", recorder.public_key)

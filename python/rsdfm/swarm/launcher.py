@@ -1,10 +1,12 @@
 """`rsdfm swarm`: start the recorder and one process per UAV, watch them, stop them, write the report.
 
 Processes use the ``spawn`` start method (a Zenoh session does not survive ``fork``) and each gets a free
-loopback port. The launcher itself joins no Zenoh session: it hears from its children over their pipes.
-It writes into the output directory:
+loopback port. The launcher itself joins no Zenoh session: it hears from its children over their pipes
+(``ready``: loaded, subscribed and sending heartbeats; for a UAV, ``flying``: the swarm has assembled,
+:mod:`rsdfm.swarm.membership`). It gives the swarm ``startup_timeout_s`` to assemble from the moment every
+process is ready, however long each took to get there. It writes into the output directory:
 
-- ``swarm.json`` once everything is started: the endpoints and process ids (to watch or test a live swarm);
+- ``swarm.json`` once every process is ready: the endpoints and process ids (to watch or test a live swarm);
 - ``session.mcap`` and ``detections.json`` (the recorder's);
 - ``report.json`` at the end: per UAV how it ended, the frames it completed and from which frame it was
   missing, what it refused (per reason) and when it saw peers go down; the recorder's outcome likewise.
@@ -32,7 +34,7 @@ from rsdfm.errors import UsageError
 from rsdfm.session.config import SessionConfig
 from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, UavSpec
 from rsdfm.swarm.entry import recorder_process, uav_process
-from rsdfm.swarm.keys import key_directory
+from rsdfm.swarm.keys import run_keys
 from rsdfm.swarm.link import SwarmError
 from rsdfm.swarm.network import endpoint, free_ports
 
@@ -48,6 +50,7 @@ class Child:
     process: BaseProcess
     conn: Connection
     ready: bool = False
+    flying: bool = False
     frames_completed: int = 0
     summary: dict[str, Any] | None = None
     error: str | None = None
@@ -59,6 +62,8 @@ class Child:
                 kind, *rest = self.conn.recv()
                 if kind == "ready":
                     self.ready = True
+                elif kind == "flying":
+                    self.flying = True
                 elif kind == "frame":
                     self.frames_completed = rest[0] + 1
                 elif kind == "done":
@@ -160,11 +165,13 @@ def run_swarm(
     ids = swarm.uav_ids
     out.mkdir(parents=True, exist_ok=True)
     grace_s = 4 * swarm.close_timeout_s + 10
-    with key_directory(keys, ids) as key_dir:
+    with run_keys(keys, ids) as run:
         *ports, recorder_port = free_ports(len(ids) + 1)
         uav_ports = dict(zip(ids, ports, strict=True))
         context = multiprocessing.get_context("spawn")
-        recorder_spec = RecorderSpec(session, swarm, recorder_port, tuple(ports), key_dir, out)
+        recorder_spec = RecorderSpec(
+            session, swarm, recorder_port, tuple(ports), run.directory, run.recorder_key, out
+        )
         children = Processes(
             recorder=start(context, "recorder", recorder_process, recorder_spec),
             uavs={
@@ -172,16 +179,17 @@ def run_swarm(
                     context,
                     f"UAV {uav_id}",
                     uav_process,
-                    UavSpec(uav_id, session, swarm, uav_ports, recorder_port, key_dir),
+                    UavSpec(
+                        uav_id, session, swarm, uav_ports, recorder_port, run.directory, run.recorder_public
+                    ),
                 )
                 for uav_id in ids
             },
         )
-        runtime = runtime_document(children, uav_ports, recorder_port)
+        runtime = runtime_document(children, uav_ports, recorder_port, run.recorder_public)
         interrupted, failure = False, None
         try:
-            write_json(out / RUNTIME_JSON, runtime)
-            watch(children, on_progress, grace_s)
+            watch(children, swarm, lambda: write_json(out / RUNTIME_JSON, runtime), on_progress, grace_s)
         except KeyboardInterrupt:
             interrupted = True
         except SwarmError as error:
@@ -219,16 +227,36 @@ def run_swarm(
     return report
 
 
-def watch(children: Processes, on_progress: Callable[[int], None] | None, grace_s: float) -> None:
+def watch(
+    children: Processes,
+    swarm: SwarmConfig,
+    on_ready: Callable[[], None],
+    on_progress: Callable[[int], None] | None,
+    grace_s: float,
+) -> None:
     """Follow the children until every UAV has exited and the recorder has finished (or ``grace_s``
-    after the UAVs). A child failing before the swarm is up ends everything at once."""
+    after the UAVs); ``on_ready`` is called once every child is ready. A child failing before it started
+    (a UAV before it flies, the recorder before it is ready), or a swarm that has not assembled within
+    ``startup_timeout_s`` of every child being ready, ends everything at once."""
+    assemble_by: float | None = None
     while any(child.alive for child in children.uavs.values()):
         children.poll(POLL_S)
         if on_progress is not None:
             on_progress(sum(child.frames_completed for child in children.uavs.values()))
-        failed = [child for child in children.children if child.error is not None and not child.ready]
+        recorder = children.recorder
+        failed = [uav for uav in children.uavs.values() if uav.error is not None and not uav.flying]
+        failed += [recorder] if recorder.error is not None and not recorder.ready else []
         if failed:
             raise SwarmError(f"{failed[0].name} failed to start: {failed[0].error}")
+        if assemble_by is None and all(child.ready for child in children.children):
+            assemble_by = time.monotonic() + swarm.startup_timeout_s
+            on_ready()
+        grounded = [child.name for child in children.uavs.values() if not child.flying]
+        if grounded and assemble_by is not None and time.monotonic() > assemble_by:
+            raise SwarmError(
+                f"{', '.join(grounded)} did not hear every member within {swarm.startup_timeout_s:g} s "
+                "of every process being ready (report.json says whom each waited for)"
+            )
     deadline = time.monotonic() + grace_s
     while children.recorder.alive and time.monotonic() < deadline:
         children.poll(POLL_S)
@@ -236,11 +264,18 @@ def watch(children: Processes, on_progress: Callable[[int], None] | None, grace_
         children.events.append(f"the recorder did not finish within {grace_s:g} s of the last UAV")
 
 
-def runtime_document(children: Processes, uav_ports: dict[int, int], recorder_port: int) -> dict[str, Any]:
-    """Where the running swarm listens and which processes it is (``swarm.json``)."""
+def runtime_document(
+    children: Processes, uav_ports: dict[int, int], recorder_port: int, recorder_key: bytes
+) -> dict[str, Any]:
+    """Where the running swarm listens, which processes it is, and the public key the recorder signs its
+    heartbeats with (``swarm.json``)."""
     return {
         "launcher_pid": os.getpid(),
-        "recorder": {"endpoint": endpoint(recorder_port), "pid": children.recorder.process.pid},
+        "recorder": {
+            "endpoint": endpoint(recorder_port),
+            "pid": children.recorder.process.pid,
+            "public_key": recorder_key.hex(),
+        },
         "uavs": {
             str(uav_id): {"endpoint": endpoint(uav_ports[uav_id]), "pid": child.process.pid}
             for uav_id, child in children.uavs.items()
@@ -268,6 +303,7 @@ def swarm_report(
             "rejected": summary.get("rejected", {}),
             "peers_down_since": summary.get("peers_down_since", {}),
             "after_deadline": summary.get("after_deadline", 0),
+            "waiting_for": summary.get("waiting_for", []),
         }
     return {
         "complete": not interrupted and bool(recorded.get("complete")),

@@ -15,6 +15,10 @@ becomes a :class:`~rsdfm.session.link.Rejection` and nothing of it is decoded. F
 :meth:`SwarmLink.collect` waits until every peer that is up has delivered its message of that frame, or
 until the deadline (realtime: capture + the link's ``deadline_s`` in wall time; otherwise
 ``peer_timeout_s``); a peer whose liveliness token is gone is not waited for.
+
+**Starting.** The link also hears the other members' signed heartbeats (:mod:`rsdfm.swarm.membership`):
+:meth:`SwarmLink.wait_for_swarm` returns once every other member hears this UAV and every UAV is ready,
+with the swarm's agreed start, which :class:`FrameClock` schedules the frames from.
 """
 
 from __future__ import annotations
@@ -33,15 +37,17 @@ from rsdfm.codec import auth
 from rsdfm.errors import RsdfmError
 from rsdfm.session.link import Delivery, DeliveryStatus, LinkConfig, Rejection
 from rsdfm.swarm.config import SwarmConfig
+from rsdfm.swarm.membership import Membership, Status, StatusError
 from rsdfm.swarm.network import (
     COLLAB,
     PREFIX,
-    RECORDER_ALIVE,
+    RECORDER,
+    STATUS,
     Arrival,
     Node,
     Presence,
     key_of,
-    parse_uav_key,
+    parse_key,
 )
 
 #: How long one wait on the inbox lasts before the stop flag is looked at again.
@@ -74,18 +80,22 @@ def verdict_for(attachment: bytes | None, receiver: int) -> DeliveryStatus:
 
 @dataclass
 class FrameClock:
-    """When frames are captured: with ``realtime``, a frame's capture is its stamp's offset from the first
-    frame's, in monotonic seconds from the first call; without, every frame is captured when asked."""
+    """When frames are captured: with ``realtime``, at the swarm's agreed start plus their stamp's offset
+    from the first frame's (the same schedule in every UAV); without, every frame when asked."""
 
     realtime: bool
     _origin: tuple[float, int] | None = None  # (monotonic s, stamp ns) of the first frame
+
+    def start(self, start_ns: int, first_stamp_ns: int) -> None:
+        """The first frame, of ``first_stamp_ns``, is captured at wall-clock ``start_ns``."""
+        self._origin = (time.monotonic() + (start_ns - time.time_ns()) / 1e9, first_stamp_ns)
 
     def capture_time(self, stamp_ns: int) -> float:
         """Monotonic seconds at which the frame of ``stamp_ns`` is captured (realtime) or now."""
         if not self.realtime:
             return time.monotonic()
         if self._origin is None:
-            self._origin = (time.monotonic(), stamp_ns)
+            raise RuntimeError("the frame clock has not been started")
         start, first = self._origin
         return start + (stamp_ns - first) / 1e9
 
@@ -112,7 +122,10 @@ class Arrived:
 class SwarmLink:
     """UAV ``uav``'s link to its peers over ``node``; implements :class:`rsdfm.session.link.Link`.
 
+    ``recorder_key`` is the public key the recorder signs its heartbeats with (made for the run).
+
     Attributes:
+        membership: whom this UAV has heard, from the members' signed heartbeats.
         rejections: per reason, how many messages this receiver refused in the whole session.
         down_since: peer → the frame during which its liveliness token went away.
         after_deadline: verified peer messages that came after their frame had been fused.
@@ -123,6 +136,7 @@ class SwarmLink:
     uav_ids: Sequence[int]
     signing_key: codec.SigningKey
     roster: codec.Roster
+    recorder_key: bytes
     link_config: LinkConfig
     swarm: SwarmConfig
     clock: FrameClock
@@ -135,22 +149,28 @@ class SwarmLink:
         self._peers = [uav for uav in self.uav_ids if uav != self.uav]
         # A UAV hears only from its peers: a message signed as itself is an impostor's or a reflection.
         peer_keys = {peer: key for peer in self._peers if (key := self.roster.public_key(peer)) is not None}
+        window_ns = round(self.swarm.replay_window_s * 1e9)
         self._verifier = codec.Verifier(
-            codec.Roster(peer_keys),
-            window_ns=round(self.swarm.replay_window_s * 1e9),
+            codec.Roster(peer_keys), window_ns=window_ns, max_bytes=self.swarm.max_message_bytes
+        )
+        self._status_verifier = codec.Verifier(
+            codec.Roster({**peer_keys, RECORDER: self.recorder_key}),
+            window_ns=window_ns,
             max_bytes=self.swarm.max_message_bytes,
         )
+        self.membership = Membership(self.uav, self.uav_ids)
         self._arrived: dict[tuple[int, int], Arrived] = {}
-        self._alive: set[int] = set()
-        self._recorder_alive = False
         self._frame = 0
         self._collected = -1  # the last frame collected
         self._stamp_ns: int | None = None
         self._rejected: list[Rejection] = []
         self._absent: list[int] = []
+        # The collaboration messages before the heartbeats: a member that hears this UAV's heartbeats
+        # reaches its collaboration subscription too (declarations arrive in the order they were made).
         self.node.subscribe(f"{PREFIX}/uav/*/{COLLAB}")
+        self.node.subscribe(f"{PREFIX}/uav/*/{STATUS}")
+        self.node.subscribe(key_of(f"recorder/{STATUS}"))
         self.node.watch(f"{PREFIX}/uav/*/alive")
-        self.node.watch(RECORDER_ALIVE)
 
     # --- the Link protocol ---------------------------------------------------------------------------
 
@@ -217,20 +237,15 @@ class SwarmLink:
         rejected, self._rejected = self._rejected, []
         return rejected
 
-    def wait_for_swarm(self) -> None:
-        """Return once every peer and the recorder are up; SwarmError after ``startup_timeout_s``."""
-        deadline = time.monotonic() + self.swarm.startup_timeout_s
-        while (missing := self._missing()) and (remaining := deadline - time.monotonic()) > 0:
-            self._drain(block_s=min(remaining, POLL_S))
-        if missing:
-            waited = self.swarm.startup_timeout_s
-            raise SwarmError(f"UAV {self.uav}: {', '.join(missing)} did not come up within {waited:g} s")
+    def wait_for_swarm(self) -> int:
+        """Block until every other member hears this UAV and every UAV is ready (their signed heartbeats
+        say so); returns the swarm's agreed start, wall-clock ns. No deadline of its own: how long the
+        processes take to load is not this UAV's to judge (the launcher watches the assembly)."""
+        while (start_ns := self.membership.start_ns()) is None:
+            self._drain(block_s=POLL_S)
+        return start_ns
 
     # --- inbox ----------------------------------------------------------------------------------------
-
-    def _missing(self) -> list[str]:
-        missing = [f"UAV {peer}" for peer in self._peers if peer not in self._alive]
-        return missing + ([] if self._recorder_alive else ["the recorder"])
 
     def _deadline(self, stamp_ns: int) -> float:
         if self.swarm.realtime:
@@ -259,21 +274,16 @@ class SwarmLink:
             self._receive(item)
 
     def _presence(self, presence: Presence) -> None:
-        if presence.key == RECORDER_ALIVE:
-            self._recorder_alive = presence.alive
-            return
-        key = parse_uav_key(presence.key)
-        if key is None or key.sender is None:
-            return
-        if presence.alive:
-            self._alive.add(key.sender)
-        else:
-            self._alive.discard(key.sender)
+        key = parse_key(presence.key)
+        if key is not None and key.sender is not None and not presence.alive:
             self.down_since.setdefault(key.sender, self._frame)
 
     def _receive(self, arrival: Arrival) -> None:
-        key = parse_uav_key(arrival.key)
+        key = parse_key(arrival.key)
         channel, sender = (key.channel, key.sender) if key is not None else (arrival.key, None)
+        if key is not None and key.stream == STATUS:
+            self._status(arrival.payload, channel, sender)
+            return
         try:
             signed = self._verifier.admit(arrival.payload, self._stamp_ns, channel=channel, sender=sender)
             if signed.content != "message":
@@ -286,6 +296,17 @@ class SwarmLink:
             return
         status = verdict_for(arrival.attachment, self.uav)
         self._arrived[(signed.signer, signed.seq)] = Arrived(status, len(arrival.payload), signed.body)
+
+    def _status(self, payload: bytes, channel: str, sender: int | None) -> None:
+        try:
+            signed = self._status_verifier.admit(payload, None, channel=channel, sender=sender)
+            if signed.content != "record":
+                raise codec.InvalidMessageError(f"a {signed.content} on a status channel")
+            self.membership.heard(signed.signer, Status.from_bytes(signed.body))
+        except codec.CodecError as error:
+            self._refuse(Rejection(sender, rejection_reason(error), len(payload)))
+        except StatusError:
+            self._refuse(Rejection(sender, "invalid_record", len(payload)))
 
     def _refuse(self, rejection: Rejection) -> None:
         self._rejected.append(rejection)

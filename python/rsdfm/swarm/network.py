@@ -7,7 +7,9 @@ Key space (the channel ``uav/<id>/<stream>`` of an envelope is the key ``rsdfm/u
 - ``rsdfm/uav/<id>/sensor``: a record of its frame: camera image, poses, the dataset's ground truth;
 - ``rsdfm/uav/<id>/link``: a record of what reached it for the frame and what it refused;
 - ``rsdfm/uav/<id>/detections``: a record of its detections (with and without collaboration);
-- liveliness tokens ``rsdfm/uav/<id>/alive`` and ``rsdfm/recorder/alive``.
+- ``rsdfm/uav/<id>/status`` and ``rsdfm/recorder/status``: each process's signed heartbeats
+  (:mod:`rsdfm.swarm.membership`); the recorder signs as member :data:`RECORDER`;
+- liveliness tokens ``rsdfm/uav/<id>/alive``.
 
 Zenoh callbacks run on Zenoh's threads: they copy the bytes into :attr:`Node.inbox` and return. Decoding,
 verification and fusion happen on the process's own thread, which drains the inbox.
@@ -31,10 +33,14 @@ log = logging.getLogger(__name__)
 
 PREFIX = "rsdfm"
 LOOPBACK = "127.0.0.1"
-COLLAB, LOCAL, SENSOR, LINK, DETECTIONS = "collab", "local", "sensor", "link", "detections"
-#: Every stream a UAV publishes, in the order it publishes them within a frame.
-STREAMS = (SENSOR, COLLAB, LOCAL, LINK, DETECTIONS)
-RECORDER_ALIVE = f"{PREFIX}/recorder/alive"
+COLLAB, LOCAL, SENSOR, LINK, DETECTIONS, STATUS = "collab", "local", "sensor", "link", "detections", "status"
+#: The recorder's member id on the network (UAV ids start at 1).
+RECORDER = 0
+
+
+def channel_of(member: int, stream: str) -> str:
+    """The channel of one of a member's streams: ``uav/3/collab``, or ``recorder/status`` for the recorder."""
+    return f"recorder/{stream}" if member == RECORDER else f"uav/{member}/{stream}"
 
 
 def key_of(channel: str) -> str:
@@ -47,21 +53,24 @@ def alive_key(uav: int) -> str:
 
 
 @dataclass(frozen=True)
-class UavKey:
-    """What a key ``rsdfm/uav/<id>/<stream>`` names; ``sender`` is None when ``<id>`` is no number."""
+class StreamKey:
+    """What a key ``rsdfm/uav/<id>/<stream>`` or ``rsdfm/recorder/<stream>`` names; ``sender`` is None
+    when ``<id>`` is no number."""
 
     channel: str
     sender: int | None
     stream: str
 
 
-def parse_uav_key(key: str) -> UavKey | None:
-    """The parts of a UAV's key, or None for any other key."""
+def parse_key(key: str) -> StreamKey | None:
+    """The parts of a member's key, or None for any other key."""
     parts = key.split("/")
+    if len(parts) == 3 and parts[:2] == [PREFIX, "recorder"]:
+        return StreamKey("/".join(parts[1:]), RECORDER, parts[2])
     if len(parts) != 4 or parts[0] != PREFIX or parts[1] != "uav":
         return None
     sender = int(parts[2]) if parts[2].isdecimal() else None
-    return UavKey("/".join(parts[1:]), sender, parts[3])
+    return StreamKey("/".join(parts[1:]), sender, parts[3])
 
 
 def free_ports(count: int) -> list[int]:

@@ -46,20 +46,21 @@ from rsdfm.session.runner import (
 from rsdfm.swarm.config import DETECTIONS_JSON, METRICS_JSON, RECORDING, RecorderSpec
 from rsdfm.swarm.keys import swarm_roster
 from rsdfm.swarm.link import POLL_S, rejection_reason
+from rsdfm.swarm.membership import Beacon, Heartbeats, Membership, Status, StatusError
 from rsdfm.swarm.network import (
     COLLAB,
     DETECTIONS,
     LINK,
     LOCAL,
     PREFIX,
-    RECORDER_ALIVE,
+    RECORDER,
     SENSOR,
-    STREAMS,
+    STATUS,
     Arrival,
     Node,
     Presence,
     loopback_config,
-    parse_uav_key,
+    parse_key,
 )
 from rsdfm.swarm.process import Report
 from rsdfm.swarm.records import (
@@ -74,7 +75,14 @@ SWARM_METADATA = "rsdfm.swarm"
 #: How long the recorder still listens to a UAV whose token went away.
 DOWN_GRACE_S = 1.0
 #: What each stream's envelopes carry.
-CONTENT = {SENSOR: "record", COLLAB: "message", LOCAL: "message", LINK: "record", DETECTIONS: "record"}
+CONTENT = {
+    SENSOR: "record",
+    COLLAB: "message",
+    LOCAL: "message",
+    LINK: "record",
+    DETECTIONS: "record",
+    STATUS: "record",
+}
 
 
 @dataclass
@@ -150,8 +158,9 @@ class SwarmRecorder:
         window_ns = round(spec.swarm.replay_window_s * 1e9)
         self.verifiers = {
             stream: codec.Verifier(roster, window_ns=window_ns, max_bytes=spec.swarm.max_message_bytes)
-            for stream in STREAMS
+            for stream in CONTENT
         }
+        self.membership = Membership(RECORDER, spec.swarm.uav_ids)
         self.recorder = recorder
         self.grid = run_config.grid.long_grid
         self.shown_score = run_config.model.head.display_score_threshold
@@ -163,12 +172,12 @@ class SwarmRecorder:
 
     def handle(self, item: Arrival | Presence) -> None:
         if isinstance(item, Presence):
-            key = parse_uav_key(item.key)
+            key = parse_key(item.key)
             if key is not None and key.sender is not None and not item.alive:
                 self.transcript.down.setdefault(key.sender, time.monotonic())
             return
-        key = parse_uav_key(item.key)
-        if key is None or key.stream not in CONTENT:
+        key = parse_key(item.key)
+        if key is None or key.sender == RECORDER or key.stream not in CONTENT:
             self._refuse("unknown_stream")
             return
         try:
@@ -180,7 +189,7 @@ class SwarmRecorder:
             self._write(key.stream, signed)
         except codec.CodecError as error:
             self._refuse(rejection_reason(error))
-        except RecordError:
+        except (RecordError, StatusError):
             self._refuse("invalid_record")
 
     def _refuse(self, reason: str) -> None:
@@ -188,7 +197,9 @@ class SwarmRecorder:
 
     def _write(self, stream: str, signed: codec.Signed) -> None:
         uav, stamp = signed.signer, signed.stamp_ns
-        if stream == COLLAB:
+        if stream == STATUS:
+            self.membership.heard(uav, Status.from_bytes(signed.body))
+        elif stream == COLLAB:
             self.recorder.sent_message(signed.body, stamp)
             self.transcript.bytes_sent[(uav, signed.seq)] = len(signed.body)
         elif stream == LOCAL:
@@ -258,19 +269,20 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
         swarm_recorder = SwarmRecorder(spec, recorder, run_config)
         node.subscribe(f"{PREFIX}/uav/*/*")
         node.watch(f"{PREFIX}/uav/*/alive")
-        node.announce(RECORDER_ALIVE)
-        report("ready")
         transcript = swarm_recorder.transcript
-        while not transcript.done(spec.swarm.uav_ids) and not stop.is_set():
-            with contextlib.suppress(queue.Empty):
-                swarm_recorder.handle(node.inbox.get(timeout=POLL_S))
-        # Asked to stop: what has arrived is still recorded (for at most the close timeout).
-        drain_until = time.monotonic() + spec.swarm.close_timeout_s
-        while stop.is_set() and time.monotonic() < drain_until:
-            try:
-                swarm_recorder.handle(node.inbox.get_nowait())
-            except queue.Empty:
-                break
+        heartbeats = Heartbeats(node, RECORDER, auth.load_signing_key(spec.key))
+        with Beacon(swarm_recorder.membership.status, heartbeats.send):
+            report("ready")
+            while not transcript.done(spec.swarm.uav_ids) and not stop.is_set():
+                with contextlib.suppress(queue.Empty):
+                    swarm_recorder.handle(node.inbox.get(timeout=POLL_S))
+            # Asked to stop: what has arrived is still recorded (for at most the close timeout).
+            drain_until = time.monotonic() + spec.swarm.close_timeout_s
+            while stop.is_set() and time.monotonic() < drain_until:
+                try:
+                    swarm_recorder.handle(node.inbox.get_nowait())
+                except queue.Empty:
+                    break
     complete = transcript.done(spec.swarm.uav_ids)
     recording = spec.out / RECORDING if complete else partial
     if complete:

@@ -26,6 +26,7 @@ from rsdfm.session.runner import camera_image, stamp_ns_of
 from rsdfm.swarm.config import UavSpec
 from rsdfm.swarm.keys import swarm_roster, uav_key
 from rsdfm.swarm.link import FrameClock, Stopped, SwarmError, SwarmLink
+from rsdfm.swarm.membership import Beacon, Heartbeats
 from rsdfm.swarm.network import DETECTIONS, LINK, LOCAL, SENSOR, Node, alive_key, key_of, loopback_config
 from rsdfm.swarm.process import Report
 from rsdfm.swarm.records import DetectionsRecord, LinkRecord, SensorRecord, encode_record
@@ -100,7 +101,8 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     set_threads(run_config.train.num_threads)  # as `rsdfm demo`: float sums depend on the thread count
     dataset = make_dataset(run_config, resolve_path(session.data), session.split)
     indices = scene_indices(dataset, session)
-    cameras = dataset[indices[0]].images.shape[0]
+    first = dataset[indices[0]]
+    cameras = first.images.shape[0]
     if uav > cameras:
         raise SwarmError(
             f"UAV {uav} has no camera: the dataset has {cameras} (use --uavs {cameras} or fewer)"
@@ -111,22 +113,33 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     completed = 0
     with Node(loopback_config(spec.ports[uav], peers), spec.swarm.close_timeout_s) as node:
         link = SwarmLink(
-            node, uav, spec.swarm.uav_ids, signing_key, roster, session.link, spec.swarm, clock, stop
+            node,
+            uav,
+            spec.swarm.uav_ids,
+            signing_key,
+            roster,
+            spec.recorder_key,
+            session.link,
+            spec.swarm,
+            clock,
+            stop,
         )
         flight = Flight(agent, uav - 1, link, Uplink(node, uav, signing_key))
         # Announced after subscribing: whoever sees this UAV up already reaches its subscriptions.
         node.announce(alive_key(uav))
-        try:
-            link.wait_for_swarm()
+        with Beacon(link.membership.status, Heartbeats(node, uav, signing_key).send):
             report("ready")
-            for seq, index in enumerate(indices):
-                sample = dataset[index]
-                clock.wait_for(stamp_ns_of(sample), stop)
-                flight.frame(seq, sample, final=seq == len(indices) - 1)
-                completed += 1
-                report("frame", seq)
-        except Stopped:
-            pass
+            try:
+                clock.start(link.wait_for_swarm(), stamp_ns_of(first))
+                report("flying")
+                for seq, index in enumerate(indices):
+                    sample = dataset[index]
+                    clock.wait_for(stamp_ns_of(sample), stop)
+                    flight.frame(seq, sample, final=seq == len(indices) - 1)
+                    completed += 1
+                    report("frame", seq)
+            except Stopped:
+                pass
     return {
         "frames_completed": completed,
         "frames": len(indices),
@@ -134,4 +147,5 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
         "rejected": dict(sorted(link.rejections.items())),
         "peers_down_since": {str(peer): frame for peer, frame in sorted(link.down_since.items())},
         "after_deadline": link.after_deadline,
+        "waiting_for": link.membership.waiting_for(),
     }
