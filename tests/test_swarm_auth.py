@@ -32,15 +32,20 @@ def test_golden_envelopes_verify_with_the_committed_roster() -> None:
     assert golden_roster().public_key(3) == bytes.fromhex(RFC8032_PUBLIC_KEY)
     for vector in manifest["vectors"]:
         data = (SIGNED / vector["file"]).read_bytes()
+        session = bytes.fromhex(manifest["session"])
         signed = codec.open_signed(
-            data, golden_roster(), channel=vector["channel"], sender=manifest["signer"]
+            data, golden_roster(), channel=vector["channel"], sender=manifest["signer"], session=session
         )
-        assert (signed.content, signed.signer, signed.seq, signed.stamp_ns) == (
+        assert (signed.content, signed.signer, signed.seq, signed.stamp_ns, signed.session) == (
             vector["content"],
             manifest["signer"],
             manifest["seq"],
             manifest["stamp_ns"],
+            b"rsdfm-golden-run",
         )
+        with pytest.raises(codec.AuthenticationError) as refused:
+            codec.open_signed(data, golden_roster(), session=auth.NO_SESSION)
+        assert refused.value.reason == "wrong_session"
         assert signed.nbytes == len(data)
     message = (SIGNED / "message.signed.bin").read_bytes()
     bare = (SIGNED.parent / "int8.bin").read_bytes()
@@ -73,6 +78,7 @@ def test_every_reason_is_a_reason_of_the_crate() -> None:
         "unknown_signer",
         "sender_mismatch",
         "wrong_channel",
+        "wrong_session",
         "bad_signature",
         "replay",
         "stale",
@@ -160,6 +166,84 @@ def test_a_malformed_roster_is_an_input_error(tmp_path: Path, content: str, comp
         auth.load_roster(path)
 
 
+def roster_text(entries: str) -> str:
+    """A roster document whose "keys" object is ``entries`` written out as JSON text (so that it can hold
+    what a dict cannot: a key twice)."""
+    return '{"format": "rsdfm-roster/1", "algorithm": "ed25519", "keys": {' + entries + "}}"
+
+
+KEY_A, KEY_B = (codec.SigningKey.generate().public_key.hex() for _ in range(2))
+DEEP = "[" * 200_000 + "]" * 200_000
+
+
+@pytest.mark.parametrize(
+    ("content", "complaint"),
+    [
+        # One id twice: json.loads would keep the last key, silently replacing the first.
+        (roster_text(f'"1": "{KEY_A}", "1": "{KEY_B}"'), "'1' appears twice"),
+        ('{"format": "x", ' + roster_text(f'"1": "{KEY_A}"')[1:], "'format' appears twice"),
+        # Aliases of sender 1, each of which int() would take for 1.
+        *(
+            (roster_text(f'"1": "{KEY_A}", "{alias}": "{KEY_B}"'), "not a canonical integer")
+            for alias in ("01", " 1", "+1", "1 ", "1_0", "\u0661")
+        ),
+        (roster_text(f'"0": "{KEY_A}"'), "not a canonical integer"),
+        (roster_text('"1": 5'), "not a hex string"),
+        # One key for two UAVs.
+        (roster_text(f'"1": "{KEY_A}", "2": "{KEY_A}"'), "the key of sender 1"),
+        (roster_text(f'"4294967296": "{KEY_A}"'), "bad roster entry"),
+        # Nested far deeper than any roster (json would recurse until it overflows), and larger than any.
+        (roster_text(f'"1": "{KEY_A}", "x": {DEEP}'), "nested more than 2 deep"),
+        (roster_text(f'"1": "{KEY_A}"') + " " * (2 << 20), "more than 1048576 bytes"),
+    ],
+)
+def test_a_roster_that_aliases_or_nests_is_refused(tmp_path: Path, content: str, complaint: str) -> None:
+    path = tmp_path / "roster.json"
+    path.write_text(content)
+    with pytest.raises(InputError, match=complaint) as refused:
+        auth.load_roster(path)
+    assert "\n" not in str(refused.value)
+
+
+def test_cli_refuses_an_aliasing_roster_in_one_line(run_rsdfm, tmp_path: Path) -> None:
+    path = tmp_path / "roster.json"
+    for content, complaint in [
+        (roster_text(f'"3": "{KEY_A}", "03": "{KEY_B}"'), "not a canonical integer"),
+        (roster_text(f'"3": "{KEY_A}", "x": {DEEP}'), "nested"),
+    ]:
+        path.write_text(content)
+        refused = run_rsdfm(
+            "decode", SIGNED / "message.signed.bin", "--verify", path, "-o", tmp_path / "a.npz"
+        )
+        assert complaint in one_line_error(refused, 3)
+
+
+def test_decode_verify_checks_the_channel(run_rsdfm, tmp_path: Path) -> None:
+    """A message signed for another channel of its sender (its own-BEV stream) is refused unless the
+    channel asked for is that one; without --channel, the sender's collaboration channel is expected."""
+    key_file = tmp_path / "golden.key"
+    key_file.write_bytes((SIGNED / "golden.key").read_bytes())
+    key_file.chmod(0o600)
+    bare = (SIGNED.parent / "int8.bin").read_bytes()
+    local = tmp_path / "local.signed"
+    local.write_bytes(codec.sign_message(bare, "uav/3/local", auth.load_signing_key(key_file)))
+    roster = SIGNED / "roster.json"
+    for channel in ((), ("--channel", "uav/3/collab")):
+        refused = run_rsdfm("decode", local, "--verify", roster, *channel, "-o", tmp_path / "a.npz")
+        assert "wrong_channel" in one_line_error(refused, 3)
+        assert not (tmp_path / "a.npz").exists()
+    accepted = run_rsdfm(
+        "decode", local, "--verify", roster, "--channel", "uav/3/local", "-o", tmp_path / "c.npz"
+    )
+    assert accepted.returncode == 0, accepted.stderr.decode()
+    golden = run_rsdfm("decode", SIGNED / "message.signed.bin", "--verify", roster, "-o", tmp_path / "d.npz")
+    assert golden.returncode == 0, golden.stderr.decode()
+    usage = run_rsdfm(
+        "decode", SIGNED / "message.signed.bin", "--channel", "uav/3/collab", "-o", tmp_path / "e.npz"
+    )
+    assert "--verify" in one_line_error(usage, 2)
+
+
 def one_line_error(result: subprocess.CompletedProcess[bytes], status: int) -> str:
     stderr = result.stderr.decode()
     assert result.returncode == status, stderr
@@ -198,7 +282,7 @@ def test_the_golden_key_file_signs_the_golden_message_again_to_the_same_bytes(tm
     key.write_bytes((SIGNED / "golden.key").read_bytes())
     key.chmod(0o600)
     bare = (SIGNED.parent / "int8.bin").read_bytes()
-    again = codec.sign_message(bare, "uav/3/collab", auth.load_signing_key(key))
+    again = codec.sign_message(bare, "uav/3/collab", auth.load_signing_key(key), session=b"rsdfm-golden-run")
     assert again == (SIGNED / "message.signed.bin").read_bytes()
 
 

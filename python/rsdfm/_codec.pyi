@@ -400,6 +400,7 @@ class RecordingReader:
 
 __all__ += [
     "AUTH_REASONS",
+    "SESSION_LEN",
     "SIGNED_MAGIC",
     "SIGNED_VERSION",
     "AuthenticationError",
@@ -416,12 +417,22 @@ __all__ += [
 SIGNED_MAGIC: Final[bytes]
 #: The envelope version this build writes and reads.
 SIGNED_VERSION: Final[int]
+#: Bytes of a session (run) id; sixteen zero bytes are an envelope bound to no run.
+SESSION_LEN: Final[int]
 #: Every ``AuthenticationError.reason``, in the order of the checks.
 AUTH_REASONS: Final[list[str]]
 
 _Reason = Literal[
-    "unsigned", "unknown_signer", "sender_mismatch", "wrong_channel", "bad_signature", "replay", "stale"
+    "unsigned",
+    "unknown_signer",
+    "sender_mismatch",
+    "wrong_channel",
+    "wrong_session",
+    "bad_signature",
+    "replay",
+    "stale",
 ]
+_Content = Literal["message", "record"]
 
 class AuthenticationError(CodecError):
     """A signed envelope was refused; ``reason`` names the check that failed (one of ``AUTH_REASONS``)."""
@@ -446,7 +457,8 @@ class SigningKey:
 
 @final
 class Roster:
-    """The public keys a receiver trusts, by sender id; refuses non-points and weak keys."""
+    """The public keys a receiver trusts, by sender id; refuses non-points, weak keys and one key for two
+    senders."""
 
     def __new__(cls, keys: Mapping[int, bytes]) -> Self: ...
     @property
@@ -461,7 +473,7 @@ class Signed:
     """A verified envelope."""
 
     @property
-    def content(self) -> Literal["message", "record"]: ...
+    def content(self) -> _Content: ...
     @property
     def channel(self) -> str:
         """The stream it was signed for, e.g. ``uav/3/collab``."""
@@ -475,13 +487,19 @@ class Signed:
     def nbytes(self) -> int:
         """Size of the whole envelope."""
     @property
+    def session(self) -> bytes:
+        """The 16-byte session (run id) it was signed for."""
+    @property
     def body(self) -> bytes:
         """A complete, verified wire message (content ``"message"``) or the record's bytes."""
 
-def sign_message(message: bytes, channel: str, key: SigningKey) -> bytes:
-    """The envelope of a wire message signed for ``channel``; signer, seq and stamp are its header's."""
+def sign_message(message: bytes, channel: str, key: SigningKey, *, session: bytes = ...) -> bytes:
+    """The envelope of a wire message signed for ``channel`` of ``session`` (default: no run); signer, seq
+    and stamp are its header's."""
 
-def sign_record(body: bytes, *, channel: str, signer: int, seq: int, stamp_ns: int, key: SigningKey) -> bytes:
+def sign_record(
+    body: bytes, *, channel: str, signer: int, seq: int, stamp_ns: int, key: SigningKey, session: bytes = ...
+) -> bytes:
     """The envelope of opaque record bytes."""
 
 def open_signed(
@@ -490,19 +508,42 @@ def open_signed(
     *,
     channel: str | None = None,
     sender: int | None = None,
+    session: bytes | None = None,
+    content: _Content | None = None,
     max_bytes: int = ...,
 ) -> Signed:
-    """Verifies one envelope (no replay state); ``channel``/``sender``: what it must be signed for/by."""
+    """Verifies one envelope (no replay state); ``channel``/``sender``/``session``/``content``: what it must
+    be signed for, by, in, and carry."""
 
 @final
 class Verifier:
-    """A receiver's authentication state for one stream: rejects replays and stale stamps, per signer."""
+    """A receiver's authentication state for one stream (of one session, when given): rejects other
+    sessions, replays and stale stamps, per signer; its state moves only for an accepted envelope."""
 
-    def __new__(cls, roster: Roster, *, window_ns: int, max_bytes: int = ...) -> Self: ...
+    def __new__(
+        cls, roster: Roster, *, window_ns: int, max_bytes: int = ..., session: bytes | None = None
+    ) -> Self: ...
     def admit(
-        self, data: bytes, now_ns: int | None = None, *, channel: str | None = None, sender: int | None = None
+        self,
+        data: bytes,
+        now_ns: int | None = None,
+        *,
+        channel: str | None = None,
+        sender: int | None = None,
+        content: _Content | None = None,
     ) -> Signed:
-        """``open_signed``, then requires seq and stamp newer than the signer's last, and the stamp within the
-        window of ``now_ns`` (None, for a receiver without a clock: no older than the window before the
-        newest stamp accepted so far)."""
+        """``check``, then ``commit``."""
+    def check(
+        self,
+        data: bytes,
+        now_ns: int | None = None,
+        *,
+        channel: str | None = None,
+        sender: int | None = None,
+        content: _Content | None = None,
+    ) -> Signed:
+        """``open_signed`` (in this verifier's session), then requires seq and stamp newer than the signer's
+        last and, with a clock ``now_ns``, the stamp within the window of it. Changes nothing."""
+    def commit(self, signed: Signed) -> None:
+        """Makes a checked envelope its signer's last (``replay`` if a newer one came in between)."""
     def last_accepted(self, signer: int) -> tuple[int, int] | None: ...

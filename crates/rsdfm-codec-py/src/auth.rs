@@ -128,7 +128,9 @@ struct PySigned {
     stamp_ns: u64,
     #[pyo3(get)]
     nbytes: usize,
+    session: [u8; auth::SESSION_LEN],
     body: Py<PyBytes>,
+    content_kind: Content,
 }
 
 impl PySigned {
@@ -140,7 +142,9 @@ impl PySigned {
             seq: signed.seq,
             stamp_ns: signed.stamp_ns,
             nbytes: signed.nbytes,
+            session: signed.session,
             body: PyBytes::new(py, signed.body).unbind(),
+            content_kind: signed.content,
         }
     }
 }
@@ -153,6 +157,12 @@ impl PySigned {
         self.body.clone_ref(py)
     }
 
+    /// The 16-byte session (run id) the envelope was signed for.
+    #[getter]
+    fn session<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        PyBytes::new(py, &self.session)
+    }
+
     fn __repr__(&self) -> String {
         format!(
             "Signed(content={}, channel={}, signer={}, seq={}, stamp_ns={}, nbytes={})",
@@ -161,21 +171,48 @@ impl PySigned {
     }
 }
 
-/// Signs a wire message for `channel` with its sender's key; returns the envelope.
+/// A session id from Python bytes: exactly [`auth::SESSION_LEN`] of them.
+fn session_of(session: &[u8]) -> PyResult<[u8; auth::SESSION_LEN]> {
+    session.try_into().map_err(|_| {
+        to_py(Error::InvalidArgument(format!(
+            "a session id has {} bytes, got {}",
+            auth::SESSION_LEN,
+            session.len()
+        )))
+    })
+}
+
+/// `"message"` or `"record"` as the crate's content kind.
+fn content_of(name: &str) -> PyResult<Content> {
+    match name {
+        "message" => Ok(Content::Message),
+        "record" => Ok(Content::Record),
+        other => {
+            Err(to_py(Error::InvalidArgument(format!("content is 'message' or 'record', got '{other}'"))))
+        }
+    }
+}
+
+/// Signs a wire message for `channel` of `session` with its sender's key; returns the envelope.
 #[pyfunction]
+#[pyo3(signature = (message, channel, key, *, session = &auth::NO_SESSION[..]))]
 fn sign_message<'py>(
     py: Python<'py>,
     message: &[u8],
     channel: &str,
     key: &PySigningKey,
+    session: &[u8],
 ) -> PyResult<Bound<'py, PyBytes>> {
-    let envelope = detach(py, || auth::sign_message(message, channel, &key.key)).map_err(to_py)?;
+    let session = session_of(session)?;
+    let envelope = detach(py, || auth::sign_message(message, channel, &session, &key.key)).map_err(to_py)?;
     Ok(PyBytes::new(py, &envelope))
 }
 
-/// Signs opaque record bytes for `channel` as `signer`'s `(seq, stamp_ns)`; returns the envelope.
+/// Signs opaque record bytes for `channel` of `session` as `signer`'s `(seq, stamp_ns)`; returns the
+/// envelope.
 #[pyfunction]
-#[pyo3(signature = (body, *, channel, signer, seq, stamp_ns, key))]
+#[pyo3(signature = (body, *, channel, signer, seq, stamp_ns, key, session = &auth::NO_SESSION[..]))]
+#[allow(clippy::too_many_arguments)] // the envelope's fields, each a keyword in Python
 fn sign_record<'py>(
     py: Python<'py>,
     body: &[u8],
@@ -184,8 +221,10 @@ fn sign_record<'py>(
     seq: u64,
     stamp_ns: u64,
     key: &PySigningKey,
+    session: &[u8],
 ) -> PyResult<Bound<'py, PyBytes>> {
-    let fields = EnvelopeFields { content: Content::Record, channel, signer, seq, stamp_ns };
+    let session = session_of(session)?;
+    let fields = EnvelopeFields { content: Content::Record, channel, signer, seq, stamp_ns, session };
     let envelope = detach(py, || auth::sign(&fields, body, &key.key)).map_err(to_py)?;
     Ok(PyBytes::new(py, &envelope))
 }
@@ -196,16 +235,24 @@ fn limits(max_bytes: usize) -> EnvelopeLimits {
 
 /// Verifies one envelope against `roster` (no replay state).
 #[pyfunction]
-#[pyo3(signature = (data, roster, *, channel = None, sender = None, max_bytes = auth::DEFAULT_MAX_ENVELOPE_BYTES))]
+#[pyo3(signature = (
+    data, roster, *, channel = None, sender = None, session = None, content = None,
+    max_bytes = auth::DEFAULT_MAX_ENVELOPE_BYTES
+))]
+#[allow(clippy::too_many_arguments)] // what is expected of the envelope, each a keyword in Python
 fn open_signed(
     py: Python<'_>,
     data: &[u8],
     roster: &PyRoster,
     channel: Option<&str>,
     sender: Option<u32>,
+    session: Option<&[u8]>,
+    content: Option<&str>,
     max_bytes: usize,
 ) -> PyResult<PySigned> {
-    let expect = Expect { channel, sender };
+    let session = session.map(session_of).transpose()?;
+    let content = content.map(content_of).transpose()?;
+    let expect = Expect { channel, sender, session: session.as_ref(), content };
     let signed =
         detach(py, || auth::open(data, &roster.roster, &expect, &limits(max_bytes))).map_err(to_py)?;
     Ok(PySigned::of(py, &signed))
@@ -217,18 +264,38 @@ struct PyVerifier {
     inner: Mutex<auth::Verifier>,
 }
 
+impl PyVerifier {
+    /// Runs `step` on the verifier with the GIL released.
+    fn with<T: Send>(
+        &self,
+        py: Python<'_>,
+        step: impl FnOnce(&mut auth::Verifier) -> rsdfm_codec::Result<T> + Send,
+    ) -> PyResult<T> {
+        detach(py, || {
+            let mut verifier =
+                self.inner.lock().map_err(|_| Error::InvalidArgument("verifier lock poisoned".into()))?;
+            step(&mut verifier)
+        })
+        .map_err(to_py)
+    }
+}
+
 #[pymethods]
 impl PyVerifier {
     #[new]
-    #[pyo3(signature = (roster, *, window_ns, max_bytes = auth::DEFAULT_MAX_ENVELOPE_BYTES))]
-    fn new(roster: &PyRoster, window_ns: u64, max_bytes: usize) -> Self {
+    #[pyo3(signature = (roster, *, window_ns, max_bytes = auth::DEFAULT_MAX_ENVELOPE_BYTES, session = None))]
+    fn new(roster: &PyRoster, window_ns: u64, max_bytes: usize, session: Option<&[u8]>) -> PyResult<Self> {
         let verifier = auth::Verifier::new(roster.roster.clone(), window_ns, limits(max_bytes));
-        PyVerifier { inner: Mutex::new(verifier) }
+        let verifier = match session {
+            Some(session) => verifier.for_session(session_of(session)?),
+            None => verifier,
+        };
+        Ok(PyVerifier { inner: Mutex::new(verifier) })
     }
 
-    /// Verifies `data` and rejects replays and stale stamps (around `now_ns`, or, without a clock, behind
-    /// the newest accepted stamp).
-    #[pyo3(signature = (data, now_ns = None, *, channel = None, sender = None))]
+    /// Verifies `data` and rejects replays and stale stamps around `now_ns` (without a clock: checks the
+    /// order per signer only), then makes it its signer's last.
+    #[pyo3(signature = (data, now_ns = None, *, channel = None, sender = None, content = None))]
     fn admit(
         &self,
         py: Python<'_>,
@@ -236,15 +303,45 @@ impl PyVerifier {
         now_ns: Option<u64>,
         channel: Option<&str>,
         sender: Option<u32>,
+        content: Option<&str>,
     ) -> PyResult<PySigned> {
-        let expect = Expect { channel, sender };
-        let signed = detach(py, || {
-            let mut verifier =
-                self.inner.lock().map_err(|_| Error::InvalidArgument("verifier lock poisoned".into()))?;
-            verifier.admit(data, now_ns, &expect)
-        })
-        .map_err(to_py)?;
+        let content = content.map(content_of).transpose()?;
+        let expect = Expect { channel, sender, session: None, content };
+        let signed = self.with(py, |verifier| verifier.admit(data, now_ns, &expect))?;
         Ok(PySigned::of(py, &signed))
+    }
+
+    /// What `admit` checks, changing nothing: `commit` the envelope once the receiver's own checks of
+    /// its body passed too.
+    #[pyo3(signature = (data, now_ns = None, *, channel = None, sender = None, content = None))]
+    fn check(
+        &self,
+        py: Python<'_>,
+        data: &[u8],
+        now_ns: Option<u64>,
+        channel: Option<&str>,
+        sender: Option<u32>,
+        content: Option<&str>,
+    ) -> PyResult<PySigned> {
+        let content = content.map(content_of).transpose()?;
+        let expect = Expect { channel, sender, session: None, content };
+        let signed = self.with(py, |verifier| verifier.check(data, now_ns, &expect))?;
+        Ok(PySigned::of(py, &signed))
+    }
+
+    /// Makes a checked envelope its signer's last (refused as a replay if a newer one came in between).
+    fn commit(&self, py: Python<'_>, signed: &PySigned) -> PyResult<()> {
+        let view = Signed {
+            content: signed.content_kind,
+            channel: &signed.channel,
+            signer: signed.signer,
+            seq: signed.seq,
+            stamp_ns: signed.stamp_ns,
+            session: signed.session,
+            body: &[],
+            nbytes: signed.nbytes,
+        };
+        self.with(py, |verifier| verifier.commit(&view))
     }
 
     /// `(seq, stamp_ns)` last accepted from `signer`, or None.
@@ -267,6 +364,7 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("AuthenticationError", py.get_type::<AuthenticationError>())?;
     m.add("SIGNED_MAGIC", PyBytes::new(py, &auth::SIGNED_MAGIC))?;
     m.add("SIGNED_VERSION", auth::SIGNED_VERSION)?;
+    m.add("SESSION_LEN", auth::SESSION_LEN)?;
     m.add("AUTH_REASONS", AuthFailure::ALL.map(AuthFailure::name).to_vec())?;
     Ok(())
 }

@@ -2,13 +2,15 @@
 //! public keys before anything inside is decoded (the crate's `wire-format.md`, §11 "Signed envelope").
 //!
 //! ```text
-//! envelope header (36 B) | channel (1..=255 B) | body (a wire message or an opaque record) | signature (64 B)
+//! envelope header (52 B) | channel (1..=255 B) | body (a wire message or an opaque record) | signature (64 B)
 //! ```
 //! The signature (RFC 8032 Ed25519, checked with `verify_strict`) covers every byte before it, so the
-//! signer, the channel, the sequence number, the stamp and the body are all bound to the key. The channel
-//! names the stream the envelope was signed for (`uav/3/collab`), so a message cannot be moved from one
-//! stream to another. [`open`] verifies one envelope without state; a [`Verifier`] also rejects replays
-//! and stale stamps, per signer.
+//! signer, the channel, the sequence number, the stamp, the session and the body are all bound to the
+//! key. The channel names the stream the envelope was signed for (`uav/3/collab`), so a message cannot be
+//! moved from one stream to another; the session names the run (a swarm's random run id), so an envelope
+//! of another run is refused whatever its stamp. [`open`] verifies one envelope without state; a
+//! [`Verifier`] also rejects replays and stale stamps, per signer, and moves its state only for an
+//! envelope that passed every check.
 
 use crate::error::{AuthFailure, CodecError, Result};
 use crate::wire::{self, DecodeLimits};
@@ -19,10 +21,14 @@ use std::collections::{BTreeMap, HashMap};
 
 /// The first four bytes of every signed envelope.
 pub const SIGNED_MAGIC: [u8; 4] = *b"RSDS";
-/// The envelope version this crate writes and reads.
-pub const SIGNED_VERSION: u16 = 1;
+/// The envelope version this crate writes and reads (version 1 had no session).
+pub const SIGNED_VERSION: u16 = 2;
 /// Length of the fixed envelope header.
-pub const ENVELOPE_HEADER_LEN: usize = 36;
+pub const ENVELOPE_HEADER_LEN: usize = 52;
+/// Length of a session id.
+pub const SESSION_LEN: usize = 16;
+/// The session of an envelope bound to no run (what offline tools sign with).
+pub const NO_SESSION: [u8; SESSION_LEN] = [0; SESSION_LEN];
 /// Length of an Ed25519 signature.
 pub const SIGNATURE_LEN: usize = 64;
 /// Length of an Ed25519 public key.
@@ -118,7 +124,8 @@ impl Roster {
     }
 
     /// Trusts `public_key` for `sender`. Rejects (as [`CodecError::InvalidArgument`]) bytes that are not
-    /// a point of the curve, a weak (small-order) key, and a second key for the same sender.
+    /// a point of the curve, a weak (small-order) key, a second key for the same sender, and a key that
+    /// is already another sender's (one key per sender: a key shared by two could speak as either).
     pub fn insert(&mut self, sender: u32, public_key: &[u8; PUBLIC_KEY_LEN]) -> Result<()> {
         let key = VerifyingKey::from_bytes(public_key).map_err(|_| {
             CodecError::InvalidArgument(format!("sender {sender}: not an Ed25519 public key"))
@@ -128,9 +135,15 @@ impl Roster {
                 "sender {sender}: weak (small-order) public key"
             )));
         }
-        if self.keys.insert(sender, key).is_some() {
+        if self.keys.contains_key(&sender) {
             return Err(CodecError::InvalidArgument(format!("sender {sender} has two keys in the roster")));
         }
+        if let Some((other, _)) = self.keys.iter().find(|(_, known)| **known == key) {
+            return Err(CodecError::InvalidArgument(format!(
+                "sender {sender} has the key of sender {other}: one key per sender"
+            )));
+        }
+        self.keys.insert(sender, key);
         Ok(())
     }
 
@@ -155,6 +168,8 @@ pub struct EnvelopeFields<'a> {
     pub signer: u32,
     pub seq: u64,
     pub stamp_ns: u64,
+    /// The run the envelope belongs to ([`NO_SESSION`]: none).
+    pub session: [u8; SESSION_LEN],
 }
 
 /// A verified envelope: its fields and its body.
@@ -165,6 +180,7 @@ pub struct Signed<'a> {
     pub signer: u32,
     pub seq: u64,
     pub stamp_ns: u64,
+    pub session: [u8; SESSION_LEN],
     /// The body: for [`Content::Message`] a complete wire message, already verified by
     /// [`wire::decode_header`].
     pub body: &'a [u8],
@@ -209,6 +225,7 @@ pub fn sign(fields: &EnvelopeFields<'_>, body: &[u8], key: &SigningKey) -> Resul
     out.extend_from_slice(&fields.seq.to_le_bytes());
     out.extend_from_slice(&fields.stamp_ns.to_le_bytes());
     out.extend_from_slice(&(body.len() as u64).to_le_bytes());
+    out.extend_from_slice(&fields.session);
     debug_assert_eq!(out.len(), ENVELOPE_HEADER_LEN);
     out.extend_from_slice(channel);
     out.extend_from_slice(body);
@@ -217,8 +234,14 @@ pub fn sign(fields: &EnvelopeFields<'_>, body: &[u8], key: &SigningKey) -> Resul
     Ok(out)
 }
 
-/// Signs a wire message for `channel`: signer, sequence number and stamp are the message header's.
-pub fn sign_message(message: &[u8], channel: &str, key: &SigningKey) -> Result<Vec<u8>> {
+/// Signs a wire message for `channel` of `session`: signer, sequence number and stamp are the message
+/// header's.
+pub fn sign_message(
+    message: &[u8],
+    channel: &str,
+    session: &[u8; SESSION_LEN],
+    key: &SigningKey,
+) -> Result<Vec<u8>> {
     let header = wire::decode_header(message)
         .map_err(|e| CodecError::Encode(format!("the body is not a valid wire message: {e}")))?
         .header;
@@ -228,17 +251,22 @@ pub fn sign_message(message: &[u8], channel: &str, key: &SigningKey) -> Result<V
         signer: header.sender,
         seq: header.seq,
         stamp_ns: header.stamp_ns,
+        session: *session,
     };
     sign(&fields, message, key)
 }
 
-/// What a receiver requires of an envelope besides a valid signature.
+/// What a receiver requires of an envelope besides a valid signature; `None` accepts any.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Expect<'a> {
-    /// The channel it was received on; `None` accepts any.
+    /// The channel it was received on.
     pub channel: Option<&'a str>,
-    /// The sender it was received from (e.g. named by the transport's key); `None` accepts any.
+    /// The sender it was received from (e.g. named by the transport's key).
     pub sender: Option<u32>,
+    /// The run it must belong to.
+    pub session: Option<&'a [u8; SESSION_LEN]>,
+    /// What it must carry (what the channel carries).
+    pub content: Option<Content>,
 }
 
 /// The limits [`open`] enforces before it reads anything.
@@ -262,11 +290,16 @@ fn le_u64(bytes: &[u8]) -> u64 {
     u64::from_le_bytes(word)
 }
 
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// Verifies one envelope against `roster` and returns its fields and body. Checks, in order: the size
 /// limit; the magic (anything else, a plain wire message included, is [`AuthFailure::Unsigned`]), the
-/// version and the structure; the signer is in the roster; the expected sender and channel; the
-/// signature over every byte before it; for a message body, the wire message itself and that its header
-/// matches the envelope. Nothing of the body is read before the signature has been verified.
+/// version and the structure; the signer is in the roster; the expected sender, channel, session and
+/// content; the signature over every byte before it; for a message body, the wire message itself and
+/// that its header matches the envelope. Nothing of the body is read before the signature has been
+/// verified.
 pub fn open<'a>(
     data: &'a [u8],
     roster: &Roster,
@@ -309,6 +342,8 @@ pub fn open<'a>(
     let seq = le_u64(&data[12..]);
     let stamp_ns = le_u64(&data[20..]);
     let body_len = le_u64(&data[28..]);
+    let mut session = [0u8; SESSION_LEN];
+    session.copy_from_slice(&data[36..ENVELOPE_HEADER_LEN]);
     // Every length is bounded by the bytes present (themselves under `max_bytes`): no overflow below.
     let available = data.len() - ENVELOPE_HEADER_LEN;
     let total = usize::try_from(body_len)
@@ -348,6 +383,19 @@ pub fn open<'a>(
             ),
         ));
     }
+    if let Some(expected) = expect.session.filter(|&s| *s != session) {
+        return Err(rejected(
+            AuthFailure::WrongSession,
+            format!("signed for session {}, this is session {}", hex(&session), hex(expected)),
+        ));
+    }
+    if let Some(expected) = expect.content.filter(|&c| c != content) {
+        return Err(CodecError::InvalidMessage(format!(
+            "a {} envelope where a {} is expected",
+            content.name(),
+            expected.name()
+        )));
+    }
     let signed_len = total - SIGNATURE_LEN;
     let mut signature = [0u8; SIGNATURE_LEN];
     signature.copy_from_slice(&data[signed_len..]);
@@ -375,69 +423,91 @@ pub fn open<'a>(
             )));
         }
     }
-    Ok(Signed { content, channel, signer, seq, stamp_ns, body, nbytes: total })
+    Ok(Signed { content, channel, signer, seq, stamp_ns, session, body, nbytes: total })
 }
 
-/// A receiver's authentication state for one stream: the roster, the freshness window and, per signer,
-/// the `(seq, stamp_ns)` of the last envelope it accepted.
+/// A receiver's authentication state for one stream: the roster, the freshness window, the session it
+/// belongs to and, per signer, the `(seq, stamp_ns)` of the last envelope it accepted. Nothing is shared
+/// between signers: what one signer sends can never make another's envelopes refused.
 #[derive(Debug, Clone)]
 pub struct Verifier {
     roster: Roster,
     window_ns: u64,
     limits: EnvelopeLimits,
+    session: Option<[u8; SESSION_LEN]>,
     last: HashMap<u32, (u64, u64)>,
-    /// The newest stamp accepted from any signer: the clock of a receiver that has none of its own.
-    newest_ns: Option<u64>,
 }
 
 impl Verifier {
-    /// A verifier whose freshness window is `window_ns` wide on either side of the receiver's clock.
+    /// A verifier whose freshness window is `window_ns` wide on either side of the receiver's clock,
+    /// accepting envelopes of any session.
     pub fn new(roster: Roster, window_ns: u64, limits: EnvelopeLimits) -> Self {
-        Verifier { roster, window_ns, limits, last: HashMap::new(), newest_ns: None }
+        Verifier { roster, window_ns, limits, session: None, last: HashMap::new() }
     }
 
-    /// [`open`]s `data`, then rejects it unless both its sequence number and its stamp are greater than
-    /// those of the last envelope accepted from its signer ([`AuthFailure::Replay`]) and its stamp is
-    /// fresh ([`AuthFailure::Stale`]): within the window of `now_ns` when the receiver has a clock, else
-    /// no older than the window before the newest stamp accepted so far (a recorder follows its senders'
-    /// clock; an envelope can move it forward only, so a replayed old one cannot hold it back). An
-    /// accepted envelope becomes its signer's last; a rejected one leaves the state as it was.
+    /// The same verifier, accepting envelopes of `session` only ([`AuthFailure::WrongSession`] else).
+    pub fn for_session(self, session: [u8; SESSION_LEN]) -> Self {
+        Verifier { session: Some(session), ..self }
+    }
+
+    /// [`open`]s `data` (with this verifier's session), then rejects it unless both its sequence number
+    /// and its stamp are greater than those of the last envelope accepted from its signer
+    /// ([`AuthFailure::Replay`]) and, when the receiver has a clock, its stamp is within the window of
+    /// `now_ns` ([`AuthFailure::Stale`]). A receiver without a clock checks the order per signer only:
+    /// the session is what ties its envelopes to now. Changes nothing: [`commit`] does.
+    ///
+    /// [`commit`]: Verifier::commit
+    pub fn check<'a>(&self, data: &'a [u8], now_ns: Option<u64>, expect: &Expect<'_>) -> Result<Signed<'a>> {
+        let expect = Expect { session: self.session.as_ref().or(expect.session), ..*expect };
+        let signed = open(data, &self.roster, &expect, &self.limits)?;
+        self.check_order(&signed)?;
+        if let Some(now) = now_ns.filter(|&now| signed.stamp_ns.abs_diff(now) > self.window_ns) {
+            return Err(rejected(
+                AuthFailure::Stale,
+                format!(
+                    "stamp {} is more than {} ns from the receiver's clock {now}",
+                    signed.stamp_ns, self.window_ns
+                ),
+            ));
+        }
+        Ok(signed)
+    }
+
+    fn check_order(&self, signed: &Signed<'_>) -> Result<()> {
+        match self.last.get(&signed.signer) {
+            Some(&(seq, stamp_ns)) if signed.seq <= seq || signed.stamp_ns <= stamp_ns => Err(rejected(
+                AuthFailure::Replay,
+                format!(
+                    "sender {} (seq {}, stamp {}) is not newer than the last accepted (seq {seq}, stamp {stamp_ns})",
+                    signed.signer, signed.seq, signed.stamp_ns
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// Makes a [`check`]ed envelope its signer's last, once the receiver has accepted it too (its own
+    /// checks of the body passed); [`AuthFailure::Replay`] if a newer one was committed in between.
+    ///
+    /// [`check`]: Verifier::check
+    pub fn commit(&mut self, signed: &Signed<'_>) -> Result<()> {
+        self.check_order(signed)?;
+        self.last.insert(signed.signer, (signed.seq, signed.stamp_ns));
+        Ok(())
+    }
+
+    /// [`check`] then [`commit`]: for a receiver that has no checks of its own after the crate's.
+    ///
+    /// [`check`]: Verifier::check
+    /// [`commit`]: Verifier::commit
     pub fn admit<'a>(
         &mut self,
         data: &'a [u8],
         now_ns: Option<u64>,
         expect: &Expect<'_>,
     ) -> Result<Signed<'a>> {
-        let signed = open(data, &self.roster, expect, &self.limits)?;
-        if let Some(&(seq, stamp_ns)) = self.last.get(&signed.signer) {
-            if signed.seq <= seq || signed.stamp_ns <= stamp_ns {
-                return Err(rejected(
-                    AuthFailure::Replay,
-                    format!(
-                        "sender {} (seq {}, stamp {}) is not newer than the last accepted (seq {seq}, stamp {stamp_ns})",
-                        signed.signer, signed.seq, signed.stamp_ns
-                    ),
-                ));
-            }
-        }
-        let stale = match now_ns {
-            Some(now) => signed.stamp_ns.abs_diff(now) > self.window_ns,
-            None => {
-                self.newest_ns.is_some_and(|newest| signed.stamp_ns.saturating_add(self.window_ns) < newest)
-            }
-        };
-        if stale {
-            let clock = now_ns.map_or_else(
-                || format!("the newest accepted stamp {}", self.newest_ns.unwrap_or(0)),
-                |now| format!("the receiver's clock {now}"),
-            );
-            return Err(rejected(
-                AuthFailure::Stale,
-                format!("stamp {} is more than {} ns from {clock}", signed.stamp_ns, self.window_ns),
-            ));
-        }
-        self.last.insert(signed.signer, (signed.seq, signed.stamp_ns));
-        self.newest_ns = self.newest_ns.max(Some(signed.stamp_ns));
+        let signed = self.check(data, now_ns, expect)?;
+        self.commit(&signed)?;
         Ok(signed)
     }
 

@@ -50,6 +50,8 @@ pub enum AuthFailure {
     SenderMismatch,
     /// The envelope was signed for another channel than the one it was received on.
     WrongChannel,
+    /// The envelope belongs to another session (run) than the receiver's.
+    WrongSession,
     /// The signature does not verify with the signer's key: forged, or a byte changed.
     BadSignature,
     /// Not newer (seq and stamp) than the last envelope accepted from the signer.
@@ -60,11 +62,12 @@ pub enum AuthFailure {
 
 impl AuthFailure {
     /// Every reason, in the order of the checks.
-    pub const ALL: [AuthFailure; 7] = [
+    pub const ALL: [AuthFailure; 8] = [
         AuthFailure::Unsigned,
         AuthFailure::UnknownSigner,
         AuthFailure::SenderMismatch,
         AuthFailure::WrongChannel,
+        AuthFailure::WrongSession,
         AuthFailure::BadSignature,
         AuthFailure::Replay,
         AuthFailure::Stale,
@@ -77,6 +80,7 @@ impl AuthFailure {
             AuthFailure::UnknownSigner => "unknown_signer",
             AuthFailure::SenderMismatch => "sender_mismatch",
             AuthFailure::WrongChannel => "wrong_channel",
+            AuthFailure::WrongSession => "wrong_session",
             AuthFailure::BadSignature => "bad_signature",
             AuthFailure::Replay => "replay",
             AuthFailure::Stale => "stale",

@@ -15,6 +15,8 @@ use rsdfm_codec::{AuthFailure, CodecError, Dtype};
 const SEED: [u8; 32] = [7; 32];
 const OTHER_SEED: [u8; 32] = [9; 32];
 const CHANNEL: &str = "uav/3/collab";
+/// The run the test envelopes belong to.
+const SESSION: [u8; 16] = *b"rsdfm-test-run-1";
 
 fn roster_of(entries: &[(u32, &SigningKey)]) -> Roster {
     let mut roster = Roster::new();
@@ -28,7 +30,7 @@ fn roster_of(entries: &[(u32, &SigningKey)]) -> Roster {
 fn signed_sample() -> (Vec<u8>, Vec<u8>, Roster) {
     let key = SigningKey::from_seed(&SEED);
     let message = sample_message(Dtype::Int8, 0);
-    let envelope = sign_message(&message, CHANNEL, &key).unwrap();
+    let envelope = sign_message(&message, CHANNEL, &SESSION, &key).unwrap();
     (message, envelope, roster_of(&[(3, &key)]))
 }
 
@@ -67,13 +69,14 @@ fn envelope_bytes_are_the_documented_layout_and_the_signature_covers_them() {
     let h = sample_header();
     // Assembled by hand from docs/wire-format.md, "Signed envelope".
     let mut expected = b"RSDS".to_vec();
-    expected.extend_from_slice(&1u16.to_le_bytes());
+    expected.extend_from_slice(&2u16.to_le_bytes());
     expected.push(1); // content: message
     expected.push(CHANNEL.len() as u8);
     expected.extend_from_slice(&h.sender.to_le_bytes());
     expected.extend_from_slice(&h.seq.to_le_bytes());
     expected.extend_from_slice(&h.stamp_ns.to_le_bytes());
     expected.extend_from_slice(&(message.len() as u64).to_le_bytes());
+    expected.extend_from_slice(&SESSION);
     expected.extend_from_slice(CHANNEL.as_bytes());
     expected.extend_from_slice(&message);
     assert_eq!(expected.len(), ENVELOPE_HEADER_LEN + CHANNEL.len() + message.len());
@@ -88,7 +91,7 @@ fn open_returns_the_fields_and_the_message() {
     let signed = open(
         &envelope,
         &roster,
-        &Expect { channel: Some(CHANNEL), sender: Some(3) },
+        &Expect { channel: Some(CHANNEL), sender: Some(3), ..Expect::default() },
         &EnvelopeLimits::default(),
     )
     .unwrap();
@@ -102,8 +105,14 @@ fn open_returns_the_fields_and_the_message() {
 #[test]
 fn records_carry_opaque_bytes() {
     let key = SigningKey::from_seed(&SEED);
-    let fields =
-        EnvelopeFields { content: Content::Record, channel: "uav/5/link", signer: 5, seq: 0, stamp_ns: 1 };
+    let fields = EnvelopeFields {
+        content: Content::Record,
+        channel: "uav/5/link",
+        signer: 5,
+        seq: 0,
+        stamp_ns: 1,
+        session: SESSION,
+    };
     for body in [&b""[..], b"{\"frame\": 0}", &[0xff; 300]] {
         let envelope = sign(&fields, body, &key).unwrap();
         let signed = open_default(&envelope, &roster_of(&[(5, &key)])).unwrap();
@@ -137,7 +146,7 @@ fn the_roster_decides_who_may_sign() {
 fn a_forger_without_the_key_is_refused() {
     let (message, _, roster) = signed_sample();
     // A rogue signs sender 3's message with its own key, claiming to be sender 3.
-    let forged = sign_message(&message, CHANNEL, &SigningKey::from_seed(&OTHER_SEED)).unwrap();
+    let forged = sign_message(&message, CHANNEL, &SESSION, &SigningKey::from_seed(&OTHER_SEED)).unwrap();
     assert_eq!(reason(open_default(&forged, &roster)), AuthFailure::BadSignature);
 }
 
@@ -145,21 +154,22 @@ fn a_forger_without_the_key_is_refused() {
 fn the_expected_sender_and_channel_are_checked() {
     let (_, envelope, roster) = signed_sample();
     let limits = EnvelopeLimits::default();
-    let as_other = Expect { channel: None, sender: Some(2) };
+    let as_other = Expect { sender: Some(2), ..Expect::default() };
     assert_eq!(reason(open(&envelope, &roster, &as_other, &limits)), AuthFailure::SenderMismatch);
-    let elsewhere = Expect { channel: Some("uav/3/local"), sender: Some(3) };
+    let elsewhere = Expect { channel: Some("uav/3/local"), sender: Some(3), ..Expect::default() };
     assert_eq!(reason(open(&envelope, &roster, &elsewhere, &limits)), AuthFailure::WrongChannel);
 }
 
 /// An envelope for `message` whose header claims `signer`, signed correctly by `seed`'s key.
 fn hand_signed(seed: &[u8; 32], signer: u32, seq: u64, stamp_ns: u64, message: &[u8]) -> Vec<u8> {
     let mut out = b"RSDS".to_vec();
-    out.extend_from_slice(&1u16.to_le_bytes());
+    out.extend_from_slice(&2u16.to_le_bytes());
     out.extend_from_slice(&[1, CHANNEL.len() as u8]);
     out.extend_from_slice(&signer.to_le_bytes());
     out.extend_from_slice(&seq.to_le_bytes());
     out.extend_from_slice(&stamp_ns.to_le_bytes());
     out.extend_from_slice(&(message.len() as u64).to_le_bytes());
+    out.extend_from_slice(&SESSION);
     out.extend_from_slice(CHANNEL.as_bytes());
     out.extend_from_slice(message);
     let signature = raw_signature(seed, &out);
@@ -195,6 +205,7 @@ fn sign_refuses_what_open_would_refuse() {
         signer,
         seq: h.seq,
         stamp_ns: h.stamp_ns,
+        session: SESSION,
     };
     for (channel, signer, body) in [
         ("", 3, &message[..]),
@@ -216,12 +227,15 @@ fn structural_damage_has_its_own_error_kinds() {
     let mut trailing = envelope.clone();
     trailing.push(0);
     assert!(matches!(open_default(&trailing, &roster), Err(CodecError::InvalidMessage(_))));
-    let mut version = envelope.clone();
-    version[4] = 2;
-    assert!(matches!(
-        open_default(&version, &roster),
-        Err(CodecError::UnsupportedVersion { found: 2, supported: 1 })
-    ));
+    // Version 1 (no session) and any later version are refused, not guessed at.
+    for found in [1u16, 3] {
+        let mut version = envelope.clone();
+        version[4..6].copy_from_slice(&found.to_le_bytes());
+        assert!(matches!(
+            open_default(&version, &roster),
+            Err(CodecError::UnsupportedVersion { found: f, supported: 2 }) if f == found
+        ));
+    }
     let mut content = envelope.clone();
     content[6] = 9;
     assert!(matches!(open_default(&content, &roster), Err(CodecError::InvalidMessage(_))));
@@ -244,6 +258,9 @@ fn the_roster_rejects_keys_that_cannot_be_trusted() {
     let key = SigningKey::from_seed(&SEED).public_key();
     roster.insert(1, &key).unwrap();
     assert!(matches!(roster.insert(1, &key), Err(CodecError::InvalidArgument(_))));
+    // One key for two senders: either could speak as the other.
+    let shared = roster.insert(4, &key);
+    assert!(matches!(&shared, Err(CodecError::InvalidArgument(m)) if m.contains("sender 1")), "{shared:?}");
     // The identity point (small order), and y = 2, for which (y² − 1) / (d·y² + 1) has no square root.
     let mut identity = [0u8; 32];
     identity[0] = 1;
@@ -267,7 +284,14 @@ fn pem_keys_round_trip() {
 /// Sender 3's envelope of the sample message with `seq` and `stamp_ns`.
 fn envelope_at(seq: u64, stamp_ns: u64) -> Vec<u8> {
     let key = SigningKey::from_seed(&SEED);
-    let fields = EnvelopeFields { content: Content::Record, channel: CHANNEL, signer: 3, seq, stamp_ns };
+    let fields = EnvelopeFields {
+        content: Content::Record,
+        channel: CHANNEL,
+        signer: 3,
+        seq,
+        stamp_ns,
+        session: SESSION,
+    };
     sign(&fields, b"frame", &key).unwrap()
 }
 
@@ -310,29 +334,106 @@ fn the_verifier_rejects_stamps_outside_its_window_on_either_side() {
 }
 
 #[test]
-fn a_receiver_without_a_clock_follows_the_newest_accepted_stamp() {
-    let roster = roster_of(&[(3, &SigningKey::from_seed(&SEED))]);
-    let mut verifier = Verifier::new(roster, 2 * SECOND, EnvelopeLimits::default());
-    // Anything goes first; later stamps may run ahead freely but not fall behind by more than the window.
+fn a_receiver_without_a_clock_checks_the_order_per_signer_only() {
+    let three = SigningKey::from_seed(&SEED);
+    let four = SigningKey::from_seed(&OTHER_SEED);
+    let mut verifier =
+        Verifier::new(roster_of(&[(3, &three), (4, &four)]), 2 * SECOND, EnvelopeLimits::default());
+    // Signer 3 runs far ahead of signer 4: 4's envelopes are not refused for it (no shared clock).
     verifier.admit(&envelope_at(1, 100 * SECOND), None, &Expect::default()).unwrap();
     verifier.admit(&envelope_at(2, 500 * SECOND), None, &Expect::default()).unwrap();
-    let four = SigningKey::from_seed(&OTHER_SEED);
-    let mut two_senders = Verifier::new(
-        roster_of(&[(3, &SigningKey::from_seed(&SEED)), (4, &four)]),
-        2 * SECOND,
-        EnvelopeLimits::default(),
-    );
-    two_senders.admit(&envelope_at(1, 100 * SECOND), None, &Expect::default()).unwrap();
-    let record = |stamp_ns| {
-        let fields =
-            EnvelopeFields { content: Content::Record, channel: CHANNEL, signer: 4, seq: 1, stamp_ns };
+    let record = |seq, stamp_ns| {
+        let fields = EnvelopeFields {
+            content: Content::Record,
+            channel: CHANNEL,
+            signer: 4,
+            seq,
+            stamp_ns,
+            session: SESSION,
+        };
         sign(&fields, b"x", &four).unwrap()
     };
+    verifier.admit(&record(1, 98 * SECOND - 1), None, &Expect::default()).unwrap();
+    verifier.admit(&record(2, 98 * SECOND), None, &Expect::default()).unwrap();
     assert_eq!(
-        reason(two_senders.admit(&record(98 * SECOND - 1), None, &Expect::default())),
-        AuthFailure::Stale
+        reason(verifier.admit(&record(3, 98 * SECOND), None, &Expect::default())),
+        AuthFailure::Replay
     );
-    two_senders.admit(&record(98 * SECOND), None, &Expect::default()).unwrap();
+    assert_eq!(verifier.last_accepted(3), Some((2, 500 * SECOND)));
+}
+
+/// Sender 3's record of `session` at `(seq, stamp_ns)`.
+fn record_of_session(session: [u8; 16], seq: u64, stamp_ns: u64) -> Vec<u8> {
+    let fields =
+        EnvelopeFields { content: Content::Record, channel: CHANNEL, signer: 3, seq, stamp_ns, session };
+    sign(&fields, b"frame", &SigningKey::from_seed(&SEED)).unwrap()
+}
+
+#[test]
+fn an_envelope_of_another_session_is_refused_and_changes_nothing() {
+    let roster = roster_of(&[(3, &SigningKey::from_seed(&SEED))]);
+    let mut verifier =
+        Verifier::new(roster.clone(), 2 * SECOND, EnvelopeLimits::default()).for_session(SESSION);
+    let now = 100 * SECOND;
+    // A genuine envelope of an earlier run with the same keys, at a perfectly fresh stamp and a later seq.
+    let earlier_run = record_of_session(*b"an-earlier-run-0", 9, now);
+    assert_eq!(
+        reason(verifier.admit(&earlier_run, Some(now), &Expect::default())),
+        AuthFailure::WrongSession
+    );
+    assert_eq!(reason(verifier.admit(&earlier_run, None, &Expect::default())), AuthFailure::WrongSession);
+    let unbound = record_of_session(auth::NO_SESSION, 9, now);
+    assert_eq!(reason(verifier.admit(&unbound, Some(now), &Expect::default())), AuthFailure::WrongSession);
+    assert_eq!(verifier.last_accepted(3), None);
+    verifier.admit(&record_of_session(SESSION, 1, now), Some(now), &Expect::default()).unwrap();
+    // Stateless, the session is checked when it is asked for, and reported on the envelope.
+    let expect = Expect { session: Some(&SESSION), ..Expect::default() };
+    let limits = EnvelopeLimits::default();
+    assert_eq!(reason(open(&earlier_run, &roster, &expect, &limits)), AuthFailure::WrongSession);
+    assert_eq!(open_default(&earlier_run, &roster).unwrap().session, *b"an-earlier-run-0");
+}
+
+#[test]
+fn a_refused_content_kind_moves_no_replay_counter() {
+    let key = SigningKey::from_seed(&SEED);
+    let roster = roster_of(&[(3, &key)]);
+    let mut verifier = Verifier::new(roster, 2 * SECOND, EnvelopeLimits::default());
+    let h = sample_header();
+    // Sender 3's own record, signed for its collaboration channel with a later seq than its next message.
+    let record = sign(
+        &EnvelopeFields {
+            content: Content::Record,
+            channel: CHANNEL,
+            signer: 3,
+            seq: h.seq + 5,
+            stamp_ns: h.stamp_ns + 5,
+            session: SESSION,
+        },
+        b"not a message",
+        &key,
+    )
+    .unwrap();
+    let messages = Expect { content: Some(Content::Message), ..Expect::default() };
+    let refused = verifier.admit(&record, Some(h.stamp_ns), &messages);
+    assert!(matches!(refused, Err(CodecError::InvalidMessage(_))), "{refused:?}");
+    assert_eq!(verifier.last_accepted(3), None);
+    let (_, envelope, _) = signed_sample();
+    assert_eq!(verifier.admit(&envelope, Some(h.stamp_ns), &messages).unwrap().seq, h.seq);
+}
+
+#[test]
+fn check_changes_nothing_and_commit_accepts_once() {
+    let roster = roster_of(&[(3, &SigningKey::from_seed(&SEED))]);
+    let mut verifier = Verifier::new(roster, 2 * SECOND, EnvelopeLimits::default());
+    let now = 100 * SECOND;
+    let first = envelope_at(1, now);
+    let checked = verifier.check(&first, Some(now), &Expect::default()).unwrap();
+    assert_eq!(verifier.last_accepted(3), None);
+    verifier.check(&first, Some(now), &Expect::default()).unwrap();
+    verifier.commit(&checked).unwrap();
+    assert_eq!(verifier.last_accepted(3), Some((1, now)));
+    assert_eq!(reason(verifier.commit(&checked)), AuthFailure::Replay);
+    assert_eq!(reason(verifier.check(&first, Some(now), &Expect::default())), AuthFailure::Replay);
 }
 
 #[test]
@@ -342,8 +443,14 @@ fn replay_state_is_per_signer_and_survives_refusals() {
     let mut verifier =
         Verifier::new(roster_of(&[(3, &three), (4, &four)]), SECOND, EnvelopeLimits::default());
     let record = |signer, key: &SigningKey, seq| {
-        let fields =
-            EnvelopeFields { content: Content::Record, channel: CHANNEL, signer, seq, stamp_ns: seq };
+        let fields = EnvelopeFields {
+            content: Content::Record,
+            channel: CHANNEL,
+            signer,
+            seq,
+            stamp_ns: seq,
+            session: SESSION,
+        };
         sign(&fields, b"x", key).unwrap()
     };
     verifier.admit(&record(3, &three, 10), Some(10), &Expect::default()).unwrap();
@@ -373,7 +480,7 @@ fn random_bytes_behind_the_magic_never_verify() {
     let (_, _, roster) = signed_sample();
     let mut rng = Rng::new(17);
     for _ in 0..2000 {
-        let mut data = b"RSDS\x01\x00".to_vec();
+        let mut data = b"RSDS\x02\x00".to_vec();
         let n = rng.below(300);
         data.extend((0..n).map(|_| rng.next_u64() as u8));
         assert!(open_default(&data, &roster).is_err());
@@ -400,6 +507,6 @@ proptest! {
         spliced.extend_from_slice(&data);
         prop_assert!(open_default(&spliced, &roster).is_err() || spliced == envelope);
         let mut verifier = Verifier::new(roster, u64::MAX, EnvelopeLimits::default());
-        let _ = verifier.admit(&data, Some(0), &Expect { channel: Some(CHANNEL), sender: Some(3) });
+        let _ = verifier.admit(&data, Some(0), &Expect { channel: Some(CHANNEL), sender: Some(3), ..Expect::default() });
     }
 }

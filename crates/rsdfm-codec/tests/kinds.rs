@@ -9,7 +9,7 @@ use common::{
     Sample,
 };
 use proptest::prelude::*;
-use rsdfm_codec::auth::{open, sign_message, EnvelopeLimits, Expect, Roster, SigningKey};
+use rsdfm_codec::auth::{self, open, sign_message, EnvelopeLimits, Expect, Roster, SigningKey};
 use rsdfm_codec::sparse::cells_dtype;
 use rsdfm_codec::wire::HEADER_LEN;
 use rsdfm_codec::{
@@ -339,7 +339,7 @@ fn a_signed_envelope_carries_a_version_2_message() {
     let mut roster = Roster::new();
     roster.insert(3, &key.public_key()).unwrap();
     let message = message_of(&sample_header(), &sparse_sample(20), Dtype::F16).unwrap();
-    let envelope = sign_message(&message, "uav/3/collab", &key).unwrap();
+    let envelope = sign_message(&message, "uav/3/collab", &auth::NO_SESSION, &key).unwrap();
     let signed = open(&envelope, &roster, &Expect::default(), &EnvelopeLimits::default()).unwrap();
     assert_eq!(signed.body, message.as_slice());
     assert_eq!(decode(signed.body).unwrap().info.version, 2);

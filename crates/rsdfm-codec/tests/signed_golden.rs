@@ -15,6 +15,8 @@ use std::path::PathBuf;
 /// The RFC 8032 §7.1 TEST 1 seed: a published test key, never a swarm's.
 const SEED_HEX: &str = "9d61b19deffd5a60ba844af492ec2cc44449c5697b326919703bac031cae7f60";
 const RECORD_BODY: &[u8] = b"{\"receiver\": 3, \"frame\": 42, \"deliveries\": []}";
+/// The session (run id) both golden envelopes are signed for.
+const SESSION: [u8; 16] = *b"rsdfm-golden-run";
 
 /// `(file, content, channel)` of every golden envelope; both are signed by sender 3 at the sample
 /// header's seq and stamp.
@@ -46,7 +48,14 @@ fn body(content: Content) -> Vec<u8> {
 
 fn fields(content: Content, channel: &str) -> EnvelopeFields<'_> {
     let header = common::sample_header();
-    EnvelopeFields { content, channel, signer: header.sender, seq: header.seq, stamp_ns: header.stamp_ns }
+    EnvelopeFields {
+        content,
+        channel,
+        signer: header.sender,
+        seq: header.seq,
+        stamp_ns: header.stamp_ns,
+        session: SESSION,
+    }
 }
 
 /// The roster file (rsdfm-roster/1, as `rsdfm keygen` writes it) trusting the test key for sender 3.
@@ -68,6 +77,7 @@ fn manifest() -> String {
         .collect();
     format!(
         "{{\n  \"envelope_version\": {},\n  \"signer\": {},\n  \"seq\": {},\n  \"stamp_ns\": {},\n  \
+         \"session\": \"{}\",\n  \
          \"key\": \"golden.key (RFC 8032 TEST 1 seed: a published test key)\",\n  \"roster\": \"roster.json\",\n  \
          \"message_body\": \"the wire message of fixtures/wire/int8.bin\",\n  \"record_body\": {:?},\n  \
          \"vectors\": [\n{}\n  ]\n}}\n",
@@ -75,6 +85,7 @@ fn manifest() -> String {
         header.sender,
         header.seq,
         header.stamp_ns,
+        hex(&SESSION),
         String::from_utf8(RECORD_BODY.to_vec()).unwrap(),
         cases.join(",\n")
     )
@@ -114,9 +125,14 @@ fn golden_envelopes_verify_and_re_sign_byte_for_byte() {
     for (file, content, channel) in CASES {
         let golden = read(file);
         assert!(golden.len() < 4096, "{file}: keep golden vectors small");
-        let expect = Expect { channel: Some(channel), sender: Some(3) };
+        let expect = Expect {
+            channel: Some(channel),
+            sender: Some(3),
+            session: Some(&SESSION),
+            content: Some(content),
+        };
         let signed = open(&golden, &roster, &expect, &EnvelopeLimits::default()).unwrap();
-        assert_eq!(signed.content, content, "{file}");
+        assert_eq!((signed.content, signed.session), (content, SESSION), "{file}");
         assert_eq!(signed.body, &body(content)[..], "{file}");
         if content == Content::Message {
             decode(signed.body).unwrap();

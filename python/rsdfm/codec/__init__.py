@@ -156,15 +156,18 @@ def encode(
     return sign_message(message, auth.channel(header.sender, "collab"), signing_key)
 
 
-def decode(data: bytes | bytearray, roster: Roster | None = None) -> Message:
-    """:func:`rsdfm._codec.decode`; with a ``roster``, ``data`` must be a signed envelope whose signature
-    verifies with its sender's key in the roster, checked before anything of the message is decoded
-    (``AuthenticationError`` otherwise). Without one, a bare message (an envelope is a ``BadMagicError``)."""
+def decode(data: bytes | bytearray, roster: Roster | None = None, *, channel: str | None = None) -> Message:
+    """:func:`rsdfm._codec.decode`; with a ``roster``, ``data`` must be a signed envelope of a wire message
+    whose signature verifies with its sender's key in the roster, signed for ``channel`` (None: its
+    signer's collaboration channel, ``uav/<signer>/collab``), checked before anything of the message is
+    decoded (``AuthenticationError`` otherwise). Without one, a bare message (an envelope is a
+    ``BadMagicError``)."""
     if roster is None:
         return _codec.decode(data)
-    signed = open_signed(bytes(data), roster)
-    if signed.content != "message":
-        raise InvalidMessageError(f"the envelope carries a {signed.content}, not a wire message")
+    signed = open_signed(bytes(data), roster, channel=channel, content="message")
+    if channel is None and signed.channel != auth.channel(signed.signer, "collab"):
+        # Verified, but for another of its signer's streams: what the crate says of a channel it was told.
+        open_signed(bytes(data), roster, channel=auth.channel(signed.signer, "collab"))
     return _codec.decode(signed.body)
 
 

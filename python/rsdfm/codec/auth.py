@@ -6,7 +6,8 @@ names of the channels, the key files and the roster file:
 - ``DIR/uav_<id>.key``: UAV ``id``'s private key, PKCS#8 PEM, mode 0600 (a key readable by anybody else
   is refused, as ssh refuses one);
 - ``DIR/roster.json``: every UAV's public key, ``{"format": "rsdfm-roster/1", "algorithm": "ed25519",
-  "keys": {"<id>": "<64 hex digits>"}}``.
+  "keys": {"<id>": "<64 hex digits>"}}``: ids are canonical decimal integers (``"3"``, never ``"03"``,
+  ``"+3"`` or ``" 3"``), no key of the document appears twice, and no public key is two UAVs'.
 
 A channel names the stream an envelope was signed for, ``uav/<id>/<stream>``: the swarm's Zenoh key is
 ``rsdfm/`` + channel, a recording's topic ``/`` + channel.
@@ -16,12 +17,15 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 from rsdfm._codec import (
     AUTH_REASONS,
+    SESSION_LEN,
     SIGNED_MAGIC,
     SIGNED_VERSION,
     AuthenticationError,
@@ -38,7 +42,9 @@ from rsdfm.errors import InputError, UsageError
 
 __all__ = [
     "AUTH_REASONS",
+    "NO_SESSION",
     "ROSTER_FORMAT",
+    "SESSION_LEN",
     "SIGNED_MAGIC",
     "SIGNED_VERSION",
     "AuthenticationError",
@@ -61,6 +67,13 @@ __all__ = [
 
 ROSTER_FORMAT = "rsdfm-roster/1"
 ALGORITHM = "ed25519"
+#: The session of an envelope bound to no run: what ``rsdfm encode --sign`` writes.
+NO_SESSION = bytes(SESSION_LEN)
+#: A roster file is a few hundred bytes per UAV: anything larger, or nested deeper, is no roster.
+MAX_ROSTER_BYTES = 1 << 20
+MAX_ROSTER_DEPTH = 2
+#: A sender id as a roster writes it: a canonical decimal integer from 1 (no sign, zero or space first).
+_CANONICAL_ID = re.compile(r"[1-9][0-9]*")
 
 
 def channel(sender: int, stream: str) -> str:
@@ -132,25 +145,87 @@ def load_signing_key(path: Path) -> SigningKey:
         raise InputError(f"{path}: {exc}") from None
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _without_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's pairs as a dict, refusing a key that appears twice (json would keep the last)."""
+    document: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in document:
+            raise _DuplicateKey(key)
+        document[key] = value
+    return document
+
+
+def _depth(text: str) -> int:
+    """How deeply the JSON ``text`` nests arrays and objects (strings skipped), in one pass without
+    recursion: json's own parser recurses and would overflow on a hostile document first."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for char in text:
+        if in_string:
+            escaped, in_string = (False, True) if escaped else (char == "\\", char != '"')
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif char in "]}":
+            depth -= 1
+    return deepest
+
+
+def _roster_keys(document: dict[str, Any], path: Path) -> dict[int, bytes]:
+    """``keys`` of a roster document as sender → public key bytes."""
+    keys = {}
+    for sender, key in document["keys"].items():
+        if not _CANONICAL_ID.fullmatch(sender):
+            raise InputError(f"{path}: sender id {sender!r} is not a canonical integer (1, 2, ...)")
+        if not isinstance(key, str):
+            raise InputError(f"{path}: the key of sender {sender} is not a hex string")
+        try:
+            keys[int(sender)] = bytes.fromhex(key)
+        except ValueError:
+            raise InputError(f"{path}: the key of sender {sender} is not hex") from None
+    return keys
+
+
 def load_roster(path: Path) -> Roster:
-    """A roster file (``rsdfm-roster/1``).
+    """A roster file (``rsdfm-roster/1``), checked before anything of it is trusted: at most
+    :data:`MAX_ROSTER_BYTES` and :data:`MAX_ROSTER_DEPTH` deep, no duplicate key, canonical ids, one key
+    per UAV and a key per UAV that the crate accepts.
 
     Raises:
-        InputError: missing, not JSON of that format, or holding a key that is not an Ed25519 public key.
+        InputError: any of that, in one line.
     """
     try:
-        document = json.loads(path.read_text())
+        with path.open("rb") as file:
+            data = file.read(MAX_ROSTER_BYTES + 1)
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    if len(data) > MAX_ROSTER_BYTES:
+        raise InputError(f"{path}: more than {MAX_ROSTER_BYTES} bytes: not a roster")
+    try:
+        text = data.decode()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not UTF-8 text") from None
+    if _depth(text) > MAX_ROSTER_DEPTH:
+        raise InputError(f"{path}: nested more than {MAX_ROSTER_DEPTH} deep: not a roster")
+    try:
+        document = json.loads(text, object_pairs_hook=_without_duplicates)
+    except _DuplicateKey as exc:
+        raise InputError(f"{path}: the key {exc.args[0]!r} appears twice") from None
+    except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not JSON ({exc})") from None
     if not isinstance(document, dict) or document.get("format") != ROSTER_FORMAT:
         raise InputError(f'{path}: not a roster (expected "format": "{ROSTER_FORMAT}")')
     if document.get("algorithm") != ALGORITHM or not isinstance(document.get("keys"), dict):
         raise InputError(f'{path}: a roster needs "algorithm": "{ALGORITHM}" and a "keys" object')
+    keys = _roster_keys(document, path)
     try:
-        keys = {int(sender): bytes.fromhex(key) for sender, key in document["keys"].items()}
         return Roster(keys)
-    except (TypeError, ValueError, OverflowError, CodecError) as exc:
-        # Not an id or not hex, an id beyond u32, or a key the crate refuses (no curve point, weak).
+    except (OverflowError, CodecError) as exc:
+        # An id beyond u32, or a key the crate refuses (no curve point, weak, another sender's).
         raise InputError(f"{path}: bad roster entry ({exc})") from None

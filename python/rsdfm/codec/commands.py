@@ -64,6 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="ROSTER",
         help="IN is a signed envelope: verify it against this roster (rsdfm keygen) before decoding",
     )
+    decode.add_argument(
+        "--channel",
+        metavar="CH",
+        help="with --verify: the channel the envelope must be signed for, e.g. uav/3/collab "
+        "(default: its signer's collaboration channel, what encode --sign writes)",
+    )
     decode.set_defaults(handler=run_decode)
 
 
@@ -149,11 +155,13 @@ def run_decode(args: argparse.Namespace) -> int:
     from rsdfm import codec
 
     name = _name(args.input)
+    if args.channel is not None and args.verify is None:
+        raise UsageError("--channel is what --verify checks: pass --verify ROSTER too")
     roster = None if args.verify is None else codec.auth.load_roster(args.verify)
     data = read_input(args.input)
     if roster is None and data.startswith(codec.auth.SIGNED_MAGIC):
         raise UsageError(f"{name} is a signed envelope: pass --verify ROSTER to check and decode it")
     with codec.codec_errors_as_input_errors(name):
-        message = codec.decode(data, roster=roster)
+        message = codec.decode(data, roster=roster, channel=args.channel)
     write_binary_output(args.output, message_npz_bytes(message))
     return 0

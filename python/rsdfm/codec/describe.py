@@ -70,8 +70,8 @@ def describe_message(data: bytes, name: str) -> dict[str, Any]:
 
 
 #: The fixed part of an envelope (§11): magic, version, content, channel_len, signer, seq, stamp_ns,
-#: body_len; then the channel, the body and the 64-byte signature.
-_ENVELOPE_HEADER = struct.Struct("<4sHBBIQQQ")
+#: body_len, session; then the channel, the body and the 64-byte signature.
+_ENVELOPE_HEADER = struct.Struct("<4sHBBIQQQ16s")
 _SIGNATURE_BYTES = 64
 _CONTENTS = {1: "message", 2: "record"}
 
@@ -85,8 +85,10 @@ def _envelope_fields(data: bytes, name: str) -> dict[str, Any]:
     """
     if len(data) < _ENVELOPE_HEADER.size:
         raise InputError(f"{name}: truncated signed envelope ({len(data)} bytes)")
-    _, version, content, channel_len, signer, seq, stamp_ns, body_len = _ENVELOPE_HEADER.unpack_from(data)
-    if version != 1 or content not in _CONTENTS or channel_len == 0:
+    _, version, content, channel_len, signer, seq, stamp_ns, body_len, session = _ENVELOPE_HEADER.unpack_from(
+        data
+    )
+    if version != 2 or content not in _CONTENTS or channel_len == 0:
         raise InputError(f"{name}: signed envelope of version {version}, content {content}: not readable")
     start = _ENVELOPE_HEADER.size + channel_len
     total = start + body_len + _SIGNATURE_BYTES
@@ -102,6 +104,7 @@ def _envelope_fields(data: bytes, name: str) -> dict[str, Any]:
         "signer": signer,
         "seq": seq,
         "stamp_ns": stamp_ns,
+        "session": session,
         "body": data[start : start + body_len],
     }
 
@@ -119,11 +122,13 @@ def describe_envelope(data: bytes, name: str, roster: Roster | None = None) -> d
         with codec.codec_errors_as_input_errors(name):
             signed = codec.auth.open_signed(data, roster)
         fields = {
-            key: getattr(signed, key) for key in ("content", "channel", "signer", "seq", "stamp_ns", "body")
+            key: getattr(signed, key)
+            for key in ("content", "channel", "signer", "seq", "stamp_ns", "session", "body")
         }
     else:
         fields = _envelope_fields(data, name)
     body = fields.pop("body")
+    fields["session"] = fields["session"].hex()
     inner = (
         describe_message(body, f"{name} (body)")
         if fields["content"] == "message"
