@@ -27,7 +27,7 @@ from rsdfm.models import build_model
 from rsdfm.models.checkpoint import save_checkpoint
 from rsdfm.session.config import SessionConfig
 from rsdfm.session.link import LinkConfig
-from rsdfm.swarm.network import Arrival, Node, Presence, loopback_config
+from rsdfm.swarm.network import Arrival, Inbox, Node, loopback_config
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "fixtures" / "airco-tiny"
@@ -85,19 +85,27 @@ class SwarmRun:
     process: subprocess.Popen[str]
     out: Path
 
-    def runtime(self) -> dict[str, Any]:
-        """``swarm.json``: endpoints, pids and the recorder's key, once every process is ready."""
+    def runtime(self, state: str = "ready") -> dict[str, Any]:
+        """``swarm.json``: run id, endpoints, pids and the recorder's key, once the launcher has written it
+        in ``state``: ``starting`` (the processes are started) or ``ready`` (every one is ready)."""
         path = self.out / "swarm.json"
-        text = wait_until(lambda: path.is_file() and path.read_text(), "swarm.json", STARTUP_S)
-        return json.loads(text)
+
+        def written() -> dict[str, Any] | None:
+            with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+                document = json.loads(path.read_text())
+                if state == "starting" or document["state"] == state:
+                    return document
+            return None
+
+        return wait_until(written, f"swarm.json ({state})", STARTUP_S)
 
     def pids(self) -> dict[str, int]:
         runtime = self.runtime()
         pids = {f"UAV {uav}": entry["pid"] for uav, entry in runtime["uavs"].items()}
         return {**pids, "recorder": runtime["recorder"]["pid"]}
 
-    def endpoints(self) -> list[str]:
-        runtime = self.runtime()
+    def endpoints(self, state: str = "ready") -> list[str]:
+        runtime = self.runtime(state)
         return [runtime["recorder"]["endpoint"], *(entry["endpoint"] for entry in runtime["uavs"].values())]
 
     def finish(self, timeout_s: float = WAIT_S) -> subprocess.CompletedProcess[str]:
@@ -144,23 +152,26 @@ def alive(pid: int) -> bool:
 @dataclass
 class Observer:
     """A Zenoh peer of the test that listens nowhere and connects to the swarm: it sees what any process
-    on the network would, and can publish as a rogue would. Items land in ``inbox`` (network.Node's)."""
+    on the network would, and can publish as a rogue would. Samples land in its node's inbox, unbounded."""
 
     node: Node
-    seen: list[Arrival | Presence] = field(default_factory=list)
+    seen: list[Arrival] = field(default_factory=list)
 
-    def next(self, timeout_s: float = WAIT_S) -> Arrival | Presence:
-        try:
-            return self.node.inbox.get(timeout=timeout_s)
-        except queue.Empty:
-            raise AssertionError(f"the observer heard nothing for {timeout_s:g} s") from None
+    def next(self, timeout_s: float = WAIT_S) -> Arrival:
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            with contextlib.suppress(queue.Empty):
+                item = self.node.inbox.get(timeout=remaining)
+                assert isinstance(item, Arrival)
+                return item
+        raise AssertionError(f"the observer heard nothing for {timeout_s:g} s")
 
-    def wait_for(self, matches: Callable[[Arrival | Presence], bool], what: str) -> Arrival | Presence:
-        """The first item, among those heard so far and then new ones, that ``matches``."""
+    def wait_for(self, matches: Callable[[Arrival], bool], what: str, timeout_s: float = WAIT_S) -> Arrival:
+        """The first sample, among those heard so far and then new ones, that ``matches``."""
         for item in self.seen:
             if matches(item):
                 return item
-        deadline = time.monotonic() + WAIT_S
+        deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             item = self.next(max(deadline - time.monotonic(), 0.01))
             self.seen.append(item)
@@ -169,14 +180,17 @@ class Observer:
         raise AssertionError(f"timed out waiting for {what}")
 
 
+def everything() -> Inbox:
+    """An inbox that takes every sample of any size (a test's observer is no receiver to protect)."""
+    return Inbox((), capacity=1 << 30, limits={}, default_limit=1 << 40)
+
+
 @contextlib.contextmanager
-def observer(endpoints: list[str], subscriptions: list[str], watches: list[str]) -> Iterator[Observer]:
+def observer(endpoints: list[str], subscriptions: list[str]) -> Iterator[Observer]:
     ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in endpoints]
-    with Node(loopback_config(None, ports), close_timeout_s=5.0) as node:
+    with Node(loopback_config(None, ports), 5.0, everything()) as node:
         for key_expr in subscriptions:
             node.subscribe(key_expr)
-        for key_expr in watches:
-            node.watch(key_expr)
         yield Observer(node)
 
 

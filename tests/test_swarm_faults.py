@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 
 from rsdfm import codec
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay
-from rsdfm.swarm.network import Arrival, Presence
+from rsdfm.swarm.network import Arrival
 from swarm_helpers import alive, observer, save_tiny_checkpoint, session_config, swarm_run, write_session
 
 
@@ -31,8 +31,8 @@ def signer_and_seq(envelope: bytes) -> tuple[int, int]:
 
 
 def detections_of(uav: int, at_least: int):
-    def matches(item: Arrival | Presence) -> bool:
-        if not isinstance(item, Arrival) or not item.key.endswith("/detections"):
+    def matches(item: Arrival) -> bool:
+        if not item.key.endswith("/detections"):
             return False
         signer, seq = signer_and_seq(item.payload)
         return signer == uav and seq >= at_least
@@ -48,18 +48,16 @@ def test_a_killed_uav_is_fused_without_then_ctrl_c_stops_everything(tmp_path: Pa
     out = tmp_path / "out"
     with swarm_run(out, config, "--uavs", "3", "--realtime", "on", "--quiet") as run:
         pids = run.pids()
-        with observer(run.endpoints(), ["rsdfm/uav/*/detections"], ["rsdfm/uav/*/alive"]) as watcher:
+        with observer(run.endpoints(), ["rsdfm/uav/*/detections"]) as watcher:
             # Frame 2: by then, UAV 2's frames 0 and 1 have long left it for every peer.
             watcher.wait_for(detections_of(2, at_least=2), "UAV 2's detections of frame 2")
             os.kill(pids["UAV 2"], signal.SIGKILL)
-            gone = watcher.wait_for(lambda i: isinstance(i, Presence) and not i.alive, "a token going away")
-            assert gone.key == "rsdfm/uav/2/alive"
             last_seen = max(
                 signer_and_seq(item.payload)[1]
                 for item in watcher.seen
-                if isinstance(item, Arrival) and signer_and_seq(item.payload)[0] == 2
+                if signer_and_seq(item.payload)[0] == 2
             )
-            # The others go on: two more frames each after UAV 2 was gone.
+            # The others go on once UAV 2 has been silent for peer_down_s: two more frames each.
             for survivor in (1, 3):
                 watcher.wait_for(detections_of(survivor, at_least=last_seen + 3), f"UAV {survivor} going on")
         run.interrupt()
@@ -114,6 +112,34 @@ def test_a_killed_uav_is_fused_without_then_ctrl_c_stops_everything(tmp_path: Pa
     assert links and all((link["absent"], link["down"]) == ([2], [2]) for _, link in links)
 
 
+def test_a_session_that_lost_a_uav_is_not_complete_and_exits_non_zero(tmp_path: Path) -> None:
+    """UAV 3 killed mid-session, the others fly to the end: the recorder ends on its own (UAV 3 silent),
+    the recording is closed, and report.json and the exit status say the session is not complete."""
+    frames = 6
+    config = write_session(
+        tmp_path / "s.yaml", session_config(save_tiny_checkpoint(tmp_path / "t.pt"), frames)
+    )
+    out = tmp_path / "out"
+    with swarm_run(out, config, "--uavs", "3", "--realtime", "on", "--quiet") as run:
+        pids = run.pids()
+        with observer(run.endpoints(), ["rsdfm/uav/*/detections"]) as watcher:
+            watcher.wait_for(detections_of(3, at_least=1), "UAV 3's detections of frame 1")
+            os.kill(pids["UAV 3"], signal.SIGKILL)
+        result = run.finish()
+    assert result.returncode == 3, result.stderr
+    assert "the session is not complete: UAV 3 from frame" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    report = run.report()
+    assert not report["complete"] and not report["interrupted"]
+    assert report["recorder"]["ending"] == "ok" and not report["recorder"]["complete"]
+    assert {uav: row["frames_completed"] for uav, row in report["uavs"].items() if uav != "3"} == {
+        "1": frames,
+        "2": frames,
+    }
+    assert report["uavs"]["3"]["ending"] == "killed by SIGKILL" and report["uavs"]["3"]["missing_from"] >= 2
+    assert (out / "session.mcap").is_file()
+
+
 def test_a_killed_recorder_leaves_every_complete_chunk_readable(tmp_path: Path) -> None:
     frames = 6
     config = write_session(
@@ -123,7 +149,7 @@ def test_a_killed_recorder_leaves_every_complete_chunk_readable(tmp_path: Path) 
     flags = ("--uavs", "3", "--realtime", "on", "--quiet", "--chunk-bytes", str(32 * 1024))
     with swarm_run(out, config, *flags) as run:
         pids = run.pids()
-        with observer(run.endpoints(), ["rsdfm/uav/*/detections"], []) as watcher:
+        with observer(run.endpoints(), ["rsdfm/uav/*/detections"]) as watcher:
             for uav in (1, 2, 3):
                 watcher.wait_for(detections_of(uav, at_least=2), f"UAV {uav}'s detections of frame 2")
             os.kill(pids["recorder"], signal.SIGKILL)

@@ -17,16 +17,19 @@ from rsdfm import codec
 from rsdfm.codec import auth
 from rsdfm.session.link import DeliveryStatus, LinkConfig
 from rsdfm.swarm.config import SwarmConfig
+from rsdfm.swarm.keys import Trust
 from rsdfm.swarm.link import FrameClock, SwarmLink, rejection_reason, verdict_for
 from rsdfm.swarm.membership import Beacon, Heartbeats, Status
-from rsdfm.swarm.network import RECORDER, Node, free_ports, loopback_config
+from rsdfm.swarm.network import RECORDER, STATUS_BYTES, Inbox, Node, free_ports, loopback_config
+from swarm_helpers import wait_until
 
 UAVS = (1, 2, 3)
 FIRST_STAMP = 1_767_229_200_000_000_000
 FRAME_NS = 500_000_000
 
 
-def bare_message(sender: int, frame: int) -> bytes:
+def bare_message(sender: int, frame: int, value: float | None = None) -> bytes:
+    """Sender's message of ``frame``; its maps hold ``value`` (default: ``100 · sender + frame``)."""
     header = codec.Header(
         sender=sender,
         seq=frame,
@@ -36,64 +39,92 @@ def bare_message(sender: int, frame: int) -> bytes:
         grid=(-6.0, 6.0, -6.0, 6.0, 1.5),
         window=4,
     )
-    maps = np.full((2, 8, 8), float(sender * 100 + frame), np.float32)
+    maps = np.full((2, 8, 8), float(sender * 100 + frame) if value is None else value, np.float32)
     return codec.encode({"high": maps, "low": maps[:, :2, :2]}, header)
+
+
+RUN = b"test-run-of-link"
 
 
 @dataclass
 class Trio:
-    """The links of UAVs 1..3; ``processes[uav]`` holds what UAV ``uav`` runs (its node and heartbeats)."""
+    """The links of UAVs 1..3; ``nodes[uav]`` and ``heartbeats[uav]`` what UAV ``uav`` runs, its beacon
+    in ``beacons[uav]`` (a stack: closing it silences the UAV, :meth:`beat` starts it again)."""
 
     links: dict[int, SwarmLink]
-    processes: dict[int, contextlib.ExitStack]
+    keys: dict[int, codec.SigningKey]
+    heartbeats: dict[int, Heartbeats]
+    beacons: dict[int, contextlib.ExitStack]
 
     def silence(self, uav: int) -> None:
-        """UAV ``uav`` stops: no heartbeat, no message, its Zenoh session closed."""
-        self.processes[uav].close()
+        """UAV ``uav`` stops sending heartbeats (as a process that hangs, or whose link is cut)."""
+        self.beacons[uav].close()
+
+    def beat(self, uav: int) -> None:
+        """UAV ``uav`` sends heartbeats again, in the same sequence."""
+        beacon = Beacon(self.links[uav].membership.status, self.heartbeats[uav].send)
+        self.beacons[uav].enter_context(beacon)
+
+
+def link_inbox(max_message_bytes: int = 1 << 16) -> Inbox:
+    return Inbox((*UAVS, RECORDER), 64, {"collab": max_message_bytes, "status": STATUS_BYTES}, STATUS_BYTES)
 
 
 @contextlib.contextmanager
-def three_links(tmp_path: Path, link: LinkConfig) -> Iterator[Trio]:
+def three_links(tmp_path: Path, link: LinkConfig, peer_down_s: float = 30.0) -> Iterator[Trio]:
     """Links of UAVs 1..3, each with its heartbeats, plus a node that only sends the heartbeats of a
     recorder that hears everybody (they wait for it); the swarm has assembled when this yields."""
     auth.write_keys(tmp_path, UAVS)
     roster = auth.load_roster(auth.roster_path(tmp_path))
     recorder_key = codec.SigningKey.generate()
+    trust = Trust(roster, recorder_key.public_key, RUN)
     ports = free_ports(len(UAVS) + 1)
-    swarm = SwarmConfig(uavs=len(UAVS), peer_timeout_s=30.0)
+    swarm = SwarmConfig(uavs=len(UAVS), peer_timeout_s=30.0, peer_down_s=peer_down_s)
     with contextlib.ExitStack() as stack:
-        processes = {member: stack.enter_context(contextlib.ExitStack()) for member in (*UAVS, RECORDER)}
         nodes = {
-            member: processes[member].enter_context(
-                Node(loopback_config(port, [p for p in ports if p != port]), 5.0)
+            member: stack.enter_context(
+                Node(loopback_config(port, [p for p in ports if p != port]), 5.0, link_inbox())
             )
             for member, port in zip((*UAVS, RECORDER), ports, strict=True)
         }
-        recorder = Heartbeats(nodes[RECORDER], RECORDER, recorder_key)
-        processes[RECORDER].enter_context(Beacon(lambda: Status(UAVS), recorder.send))
-        links = {}
-        for uav in UAVS:
-            key = auth.load_signing_key(auth.key_path(tmp_path, uav))
-            links[uav] = SwarmLink(
+        recorder = Heartbeats(nodes[RECORDER], RECORDER, recorder_key, RUN)
+        stack.enter_context(Beacon(lambda: Status(UAVS), recorder.send))
+        keys = {uav: auth.load_signing_key(auth.key_path(tmp_path, uav)) for uav in UAVS}
+        links = {
+            uav: SwarmLink(
                 nodes[uav],
                 uav,
                 UAVS,
-                key,
-                roster,
-                recorder_key.public_key,
+                keys[uav],
+                trust,
                 link,
                 swarm,
                 FrameClock(realtime=False),
                 threading.Event(),
+                first_stamp_ns=FIRST_STAMP,
+                max_message_bytes=1 << 16,
             )
-            nodes[uav].announce(f"rsdfm/uav/{uav}/alive")
-            heartbeats = Heartbeats(nodes[uav], uav, key)
-            processes[uav].enter_context(Beacon(links[uav].membership.status, heartbeats.send))
+            for uav in UAVS
+        }
+        trio = Trio(
+            links,
+            keys,
+            {uav: Heartbeats(nodes[uav], uav, keys[uav], RUN) for uav in UAVS},
+            {uav: stack.enter_context(contextlib.ExitStack()) for uav in UAVS},
+        )
+        for uav in UAVS:
+            trio.beat(uav)
         # Each waits on its own thread, as each UAV in its process: a link hears only while it waits.
         with ThreadPoolExecutor(len(UAVS)) as pool:
             starts = list(pool.map(SwarmLink.wait_for_swarm, links.values(), timeout=60))
         assert len(set(starts)) == 1  # one agreed start, computed by each from the same signed values
-        yield Trio(links, processes)
+        yield trio
+
+
+def drained(link: SwarmLink) -> SwarmLink:
+    """``link`` once it has handled what its inbox holds (waiting for an assembled swarm returns at once)."""
+    link.wait_for_swarm()
+    return link
 
 
 def play_frame(links: dict[int, SwarmLink], frame: int) -> dict[int, list]:
@@ -134,17 +165,100 @@ def test_a_message_slower_than_the_deadline_is_late_and_not_handed_over(tmp_path
             assert all(d.delay_s == pytest.approx(d.nbytes / 1000.0) for d in deliveries)
 
 
-def test_a_peer_whose_token_is_gone_is_not_waited_for(tmp_path: Path) -> None:
-    with three_links(tmp_path, LinkConfig()) as trio:
+def test_a_silent_peer_is_down_until_it_is_heard_again(tmp_path: Path) -> None:
+    with three_links(tmp_path, LinkConfig(), peer_down_s=1.0) as trio:
         links = trio.links
         play_frame(links, 0)
         trio.silence(3)
         survivors = {uav: links[uav] for uav in (1, 2)}
-        collected = play_frame(survivors, 1)
-        for uav, deliveries in collected.items():
+        for uav, deliveries in play_frame(survivors, 1).items():
             assert [d.sender for d in deliveries] == [3 - uav]
             assert survivors[uav].absent() == [3] and survivors[uav].down() == [3]
             assert survivors[uav].down_since == {3: 1}
+        # UAV 3 is heard again: it is waited for, and fused, from its next frame on.
+        trio.beat(3)
+        wait_until(lambda: not any(drained(links[uav]).down() for uav in (1, 2)), "UAV 3 heard again")
+        for uav, deliveries in play_frame(links, 2).items():
+            assert [d.sender for d in deliveries] == [u for u in UAVS if u != uav]
+            assert links[uav].absent() == [] and links[uav].down() == []
+
+
+def test_a_peer_that_leaves_is_not_waited_for(tmp_path: Path) -> None:
+    # Silence alone would take 30 s to count, and the wait 30 s to run out: only the signed leave counts.
+    with three_links(tmp_path, LinkConfig()) as trio:
+        links = trio.links
+        play_frame(links, 0)
+        trio.silence(3)
+        trio.heartbeats[3].send(links[3].membership.status(leaving=True))
+        survivors = {uav: links[uav] for uav in (1, 2)}
+        for uav, deliveries in play_frame(survivors, 1).items():
+            assert [d.sender for d in deliveries] == [3 - uav]
+            assert survivors[uav].down_since == {3: 1}
+
+
+def test_a_forged_leave_or_heartbeat_changes_nobodys_view(tmp_path: Path) -> None:
+    """A rogue's "UAV 3 leaves" (its own key, or UAV 3's key of another run) is refused: UAV 3 is still
+    waited for and fused."""
+    with three_links(tmp_path, LinkConfig()) as trio:
+        links, rogue = trio.links, trio.links[3].node
+        play_frame(links, 0)
+        leaving = Status((1, 2, RECORDER), None, leaving=True).to_bytes()
+        for key, run in ((codec.SigningKey.generate(), RUN), (trio.keys[3], b"an-earlier-run-0")):
+            forged = codec.sign_record(
+                leaving, channel="uav/3/status", signer=3, seq=10**6, stamp_ns=2**62, key=key, session=run
+            )
+            rogue.put("rsdfm/uav/3/status", forged)
+        for uav, deliveries in play_frame(links, 1).items():
+            assert [d.sender for d in deliveries] == [u for u in UAVS if u != uav]
+            assert links[uav].down() == []
+        for uav in (1, 2):
+            assert links[uav].rejections == {"bad_signature": 1, "wrong_session": 1}
+
+
+def test_a_refused_record_on_a_collaboration_key_moves_no_replay_counter(tmp_path: Path) -> None:
+    """UAV 1's own record (its key, this run), signed for its collaboration channel ahead of its next
+    message: refused before the replay counter moves, so the genuine message of frame 1 is fused."""
+    with three_links(tmp_path, LinkConfig()) as trio:
+        links = trio.links
+        play_frame(links, 0)
+        record = codec.sign_record(
+            b"{}",
+            channel="uav/1/collab",
+            signer=1,
+            seq=5,
+            stamp_ns=FIRST_STAMP + 5 * FRAME_NS,
+            key=trio.keys[1],
+            session=RUN,
+        )
+        links[3].node.put("rsdfm/uav/1/collab", record)
+        for uav, deliveries in play_frame(links, 1).items():
+            assert [d.sender for d in deliveries] == [u for u in UAVS if u != uav]
+        assert links[2].rejections == {"invalid_message": 1} and links[1].rejections == {"unknown_signer": 1}
+
+
+def test_an_earlier_runs_genuine_message_is_refused_before_and_after_the_first_frame(tmp_path: Path) -> None:
+    """UAV 1's genuine messages of another run with the same keys, at this run's very frames and stamps
+    (other features): one before the first frame, one mid-run; each is refused as ``wrong_session``
+    and changes nothing: the real frames are fused."""
+    with three_links(tmp_path, LinkConfig()) as trio:
+        links, rogue = trio.links, trio.links[3].node
+
+        def earlier(frame: int) -> bytes:
+            other_run = bare_message(1, frame, value=-1.0)
+            return codec.sign_message(other_run, "uav/1/collab", trio.keys[1], session=b"an-earlier-run-0")
+
+        rogue.put("rsdfm/uav/1/collab", earlier(0))
+        # UAV 2 hears it before its first frame (waiting for the swarm drains its inbox).
+        wait_until(lambda: drained(links[2]).rejections, "UAV 2 refusing it")
+        for frame in (0, 1):
+            if frame:
+                rogue.put("rsdfm/uav/1/collab", earlier(frame))
+            deliveries = play_frame(links, frame)[2]
+            assert [(d.sender, d.data) for d in deliveries] == [
+                (1, bare_message(1, frame)),
+                (3, bare_message(3, frame)),
+            ]
+        assert links[2].rejections == {"wrong_session": 2}
 
 
 def test_refused_messages_are_never_handed_over(tmp_path: Path) -> None:
@@ -152,7 +266,9 @@ def test_refused_messages_are_never_handed_over(tmp_path: Path) -> None:
         links = trio.links
         play_frame(links, 0)
         rogue = links[3].node
-        stolen = auth.sign_message(bare_message(1, 1), "uav/1/collab", codec.SigningKey.generate())
+        stolen = auth.sign_message(
+            bare_message(1, 1), "uav/1/collab", codec.SigningKey.generate(), session=RUN
+        )
         # The forger claims the message was delivered: the attachment never decides what is fused.
         rogue.put("rsdfm/uav/1/collab", stolen, attachment=b'{"2": "delivered"}')
         rogue.put("rsdfm/uav/1/collab", b"\x00" * 100)

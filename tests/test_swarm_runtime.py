@@ -1,24 +1,32 @@
 """A real swarm (3 UAV processes and a recorder over Zenoh) with a rogue on its network.
 
-One run serves every test here: during it, a rogue peer (this test process) publishes forged, replayed,
-altered, misattributed, garbage and oversize messages on the UAVs' collaboration keys. The swarm must
-refuse every one (each counted per receiver and reason, on `/uav/<id>/link` and in report.json), fuse
-none, and still compute exactly the detections of the in-process session on the same frames.
+One run serves every test here. While the swarm starts (its recorder held stopped, so that nobody can
+fly yet), a rogue peer (this test process) declares and undeclares every process's liveliness token and
+publishes a genuine message of another run signed with UAV 1's key (the keys are the same); mid-run it
+publishes forged, replayed, altered, misattributed, garbage and oversize messages, another run's
+messages and heartbeats, forged "UAV 2 is leaving" heartbeats and a record on a collaboration key. The
+swarm must refuse every one (each counted per receiver and reason, on `/uav/<id>/link` and in
+report.json), fuse none, and still compute exactly the detections of the in-process session on the same
+frames, with report.json saying the session is complete.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 from collections import Counter, defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
+import zenoh
 from mcap.reader import make_reader
 
 from rsdfm import cli, codec
@@ -26,14 +34,15 @@ from rsdfm.codec import auth
 from rsdfm.data import Sample, make_dataset
 from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
 from rsdfm.runtime import set_threads
+from rsdfm.session.agent import UavAgent
 from rsdfm.session.config import load_session_config
 from rsdfm.session.demo import metrics_document, scene_indices
 from rsdfm.session.link import InProcessLink
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay
-from rsdfm.session.runner import run_session, uav_ids
+from rsdfm.session.runner import run_session, stamp_ns_of, uav_ids
 from rsdfm.swarm.membership import Status
-from rsdfm.swarm.network import Arrival, Presence
+from rsdfm.swarm.network import Arrival, loopback_config
 from swarm_helpers import (
     Observer,
     bound_sockets,
@@ -49,6 +58,10 @@ FRAMES = 6
 MAX_MESSAGE_BYTES = 1 << 20
 #: The fields of a Sample with one entry per UAV camera.
 VIEWS = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
+#: The session id of "another run" with the same keys.
+EARLIER_RUN = b"an-earlier-run-0"
+ALL_DELIVERED = b'{"1": "delivered", "2": "delivered", "3": "delivered"}'
+STREAMS = ["rsdfm/uav/*/collab", "rsdfm/uav/*/detections", "rsdfm/uav/*/status", "rsdfm/recorder/status"]
 
 
 @dataclass
@@ -57,22 +70,55 @@ class RogueRun:
     config: Path
     keys: Path
     result: subprocess.CompletedProcess[str]
-    tokens: set[str]
     heartbeats: dict[int, codec.Signed]
     sockets: dict[str, list[tuple[str, str]]]
-    faults: int
 
 
-def inject_faults(rogue: Observer, roster: codec.Roster) -> int:
+def earlier_run_messages(config: Path, frames: list[int]) -> dict[int, bytes]:
+    """UAV 1's messages of ``frames`` as another run would have made them: this run's model, headers
+    (sender, seq, stamp) of these frames, but the camera of other frames (what another scene would give)."""
+    session = load_session_config(str(config))
+    model, run_config, _ = model_from_checkpoint(Path(session.checkpoint))
+    dataset = make_dataset(run_config, session.data, session.split)
+    indices = scene_indices(dataset, session)
+    agent = UavAgent(1, model.eval(), quant=session.quant, zstd_level=session.zstd_level)
+    messages = {}
+    for frame in frames:
+        other = dataset[indices[len(indices) - 1 - frame]]
+        stamp = stamp_ns_of(dataset[indices[frame]])
+        messages[frame] = agent.sense_sample(other, 0, seq=frame, stamp_ns=stamp)[0]
+    return messages
+
+
+@contextlib.contextmanager
+def forged_tokens(endpoints: list[str], keys: list[str]) -> Iterator[None]:
+    """Liveliness tokens ``keys`` declared by a rogue session for as long as this lasts, then undeclared."""
+    ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in endpoints]
+    session = zenoh.open(loopback_config(None, ports))
+    try:
+        tokens = [session.liveliness().declare_token(key) for key in keys]
+        yield
+        for token in tokens:
+            token.undeclare()
+    finally:
+        session.close()
+
+
+def heard(rogue: Observer, member: int, roster: codec.Roster) -> Arrival:
+    """The first heartbeat of ``member`` the rogue hears: its routes to the member are up from then on."""
+    key = "rsdfm/recorder/status" if member == 0 else f"rsdfm/uav/{member}/status"
+    return rogue.wait_for(lambda item: item.key == key, f"member {member}'s heartbeat")
+
+
+def inject_faults(rogue: Observer, roster: codec.Roster, keys: Path, run: bytes, earlier: bytes) -> None:
     """Capture UAV 1's first message, wait until every UAV has fused that frame (its detections of that
-    frame or a later one), then publish the faults on the collaboration keys; returns how many."""
-    captured = rogue.wait_for(lambda i: isinstance(i, Arrival) and i.key == "rsdfm/uav/1/collab", "UAV 1")
-    assert isinstance(captured, Arrival)
+    frame or a later one), then publish the faults on the collaboration and status keys."""
+    captured = rogue.wait_for(lambda item: item.key == "rsdfm/uav/1/collab", "UAV 1's message")
     frame = codec.open_signed(captured.payload, roster).seq
     done: set[int] = set()
 
-    def fused(item: Arrival | Presence) -> bool:
-        if isinstance(item, Arrival) and item.key.endswith("/detections"):
+    def fused(item: Arrival) -> bool:
+        if item.key.endswith("/detections"):
             signed = codec.open_signed(item.payload, roster)
             if signed.seq >= frame:
                 done.add(signed.signer)
@@ -83,20 +129,57 @@ def inject_faults(rogue: Observer, roster: codec.Roster) -> int:
     bare = codec.open_signed(envelope, roster).body
     flipped = bytearray(envelope)
     flipped[len(flipped) // 2] ^= 0x01  # a byte of the payload
+    one, two = (auth.load_signing_key(auth.key_path(keys, uav)) for uav in (1, 2))
+    leaving = Status((0, 1, 3), None, leaving=True).to_bytes()
+    heartbeat_of_two = heard(rogue, 2, roster).payload  # an early one: older than UAV 2's latest
     faults = [
+        # wrong key
         (
             "rsdfm/uav/1/collab",
-            auth.sign_message(bare, "uav/1/collab", codec.SigningKey.generate()),
-        ),  # wrong key
+            auth.sign_message(bare, "uav/1/collab", codec.SigningKey.generate(), session=run),
+        ),
         ("rsdfm/uav/1/collab", envelope),  # a valid message replayed
         ("rsdfm/uav/1/collab", bytes(flipped)),  # one byte changed
         ("rsdfm/uav/3/collab", envelope),  # UAV 1's message, sent as UAV 3's
         ("rsdfm/uav/2/collab", os.urandom(2000)),  # garbage
         ("rsdfm/uav/2/collab", bytes(MAX_MESSAGE_BYTES + 1)),  # oversize
+        ("rsdfm/uav/1/collab", earlier),  # UAV 1's genuine message of another run, at a later frame
+        # UAV 1's own record (this run, its key) on its collaboration key, ahead of its next message
+        (
+            "rsdfm/uav/1/collab",
+            codec.sign_record(
+                b"{}", channel="uav/1/collab", signer=1, seq=frame + 2, stamp_ns=2**62, key=one, session=run
+            ),
+        ),
+        # "UAV 2 is leaving": a rogue's key, then UAV 2's key of another run; an old heartbeat of UAV 2
+        (
+            "rsdfm/uav/2/status",
+            codec.sign_record(
+                leaving,
+                channel="uav/2/status",
+                signer=2,
+                seq=2**40,
+                stamp_ns=2**62,
+                key=codec.SigningKey.generate(),
+                session=run,
+            ),
+        ),
+        (
+            "rsdfm/uav/2/status",
+            codec.sign_record(
+                leaving,
+                channel="uav/2/status",
+                signer=2,
+                seq=2**40,
+                stamp_ns=2**62,
+                key=two,
+                session=EARLIER_RUN,
+            ),
+        ),
+        ("rsdfm/uav/2/status", heartbeat_of_two),
     ]
     for key, payload in faults:
-        rogue.node.put(key, payload, attachment=b'{"1": "delivered", "2": "delivered", "3": "delivered"}')
-    return len(faults)
+        rogue.node.put(key, payload, attachment=ALL_DELIVERED)
 
 
 @pytest.fixture(scope="module")
@@ -106,42 +189,47 @@ def rogue_run(tmp_path_factory: pytest.TempPathFactory) -> RogueRun:
     config = write_session(root / "session.yaml", session_config(checkpoint, FRAMES))
     keys = root / "keys"
     roster = auth.write_keys(keys, uav_ids(UAVS))
+    one = auth.load_signing_key(auth.key_path(keys, 1))
+    earlier = {
+        frame: codec.sign_message(message, "uav/1/collab", one, session=EARLIER_RUN)
+        for frame, message in earlier_run_messages(config, [0, FRAMES - 1]).items()
+    }
     flags = ["--uavs", str(UAVS), "--keys", str(keys), "--realtime", "on", "--quiet"]
     with swarm_run(root / "out", config, *flags, "--max-message-bytes", str(MAX_MESSAGE_BYTES)) as run:
-        members = codec.Roster(
-            {
-                **{uav: key for uav in uav_ids(UAVS) if (key := roster.public_key(uav)) is not None},
-                0: bytes.fromhex(run.runtime()["recorder"]["public_key"]),
-            }
-        )
-        streams = [
-            "rsdfm/uav/*/collab",
-            "rsdfm/uav/*/detections",
-            "rsdfm/uav/*/status",
-            "rsdfm/recorder/status",
-        ]
-        with observer(run.endpoints(), streams, ["rsdfm/uav/*/alive"]) as rogue:
-            tokens: set[str] = set()
-            beating: set[str] = set()  # keys heartbeats came on (verified below)
-
-            def everyone_heard(item: Arrival | Presence) -> bool:
-                if isinstance(item, Presence) and item.alive:
-                    tokens.add(item.key)
-                elif isinstance(item, Arrival) and item.key.endswith("/status"):
-                    beating.add(item.key)
-                return len(tokens) == UAVS and len(beating) == UAVS + 1
-
-            rogue.wait_for(everyone_heard, "every UAV's liveliness token and every process's heartbeat")
-            sockets = {name: bound_sockets(pid) for name, pid in run.pids().items()}
-            faults = inject_faults(rogue, roster)
-            # The latest heartbeat of each member heard by the time the swarm had fused a frame.
-            heartbeats: dict[int, codec.Signed] = {}
-            for item in rogue.seen:
-                if isinstance(item, Arrival) and item.key.endswith("/status"):
-                    signed = codec.open_signed(item.payload, members, channel=item.key.removeprefix("rsdfm/"))
-                    heartbeats[signed.signer] = signed
+        # Nobody flies while the recorder is held: the rogue's startup faults land before the first frame.
+        starting = run.runtime("starting")
+        os.kill(starting["recorder"]["pid"], signal.SIGSTOP)
+        try:
+            with observer(run.endpoints("starting"), STREAMS) as rogue:
+                for uav in uav_ids(UAVS):
+                    heard(rogue, uav, roster)
+                everybody = [f"rsdfm/uav/{uav}/alive" for uav in uav_ids(UAVS)] + ["rsdfm/recorder/alive"]
+                with forged_tokens(run.endpoints("starting"), everybody):
+                    rogue.node.put("rsdfm/uav/1/collab", earlier[0], attachment=ALL_DELIVERED)
+                os.kill(starting["recorder"]["pid"], signal.SIGCONT)
+                sockets = {name: bound_sockets(pid) for name, pid in run.pids().items()}
+                with forged_tokens(run.endpoints(), ["rsdfm/uav/2/alive"]):
+                    inject_faults(
+                        rogue, roster, keys, bytes.fromhex(run.runtime()["run"]), earlier[FRAMES - 1]
+                    )
+                members = codec.Roster(
+                    {
+                        **{uav: key for uav in uav_ids(UAVS) if (key := roster.public_key(uav)) is not None},
+                        0: bytes.fromhex(run.runtime()["recorder"]["public_key"]),
+                    }
+                )
+                # The latest heartbeat of each member heard by the time the swarm had fused a frame.
+                heartbeats: dict[int, codec.Signed] = {}
+                for item in rogue.seen:
+                    if item.key.endswith("/status"):
+                        channel = item.key.removeprefix("rsdfm/")
+                        signed = codec.open_signed(item.payload, members, channel=channel)
+                        heartbeats[signed.signer] = signed
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(starting["recorder"]["pid"], signal.SIGCONT)
         result = run.finish()
-    return RogueRun(root / "out", config, keys, result, tokens, heartbeats, sockets, faults)
+    return RogueRun(root / "out", config, keys, result, heartbeats, sockets)
 
 
 def first_views(sample: Sample, count: int) -> Sample:
@@ -297,10 +385,6 @@ def test_every_process_listens_on_the_loopback_only(rogue_run: RogueRun) -> None
         )
 
 
-def test_each_uav_holds_a_liveliness_token(rogue_run: RogueRun) -> None:
-    assert rogue_run.tokens == {"rsdfm/uav/1/alive", "rsdfm/uav/2/alive", "rsdfm/uav/3/alive"}
-
-
 def test_every_process_sends_signed_heartbeats_of_whom_it_hears(rogue_run: RogueRun) -> None:
     """Each UAV signs with its key, the recorder (member 0) with the key its launcher made for the run
     (swarm.json's); once the swarm flies, everybody hears everybody else."""
@@ -316,32 +400,80 @@ def test_every_process_sends_signed_heartbeats_of_whom_it_hears(rogue_run: Rogue
     assert all(status.ready_at_ns is not None for status in statuses.values())
 
 
-# What each receiver must have answered to the six faults, worked out from the checks' order
-# (docs/wire-format.md §11): size, magic, signer in the receiver's roster, expected sender, signature,
-# replay. A UAV trusts only its peers' keys, so to UAV 1 everything signed as UAV 1 has an unknown signer.
+# What each receiver must have answered to the rogue, worked out from the checks' order
+# (docs/wire-format.md §11): size, magic, signer in the receiver's roster, expected sender, channel,
+# session, content, signature, replay. A UAV trusts only its peers' keys, so to UAV 1 everything signed as
+# UAV 1 has an unknown signer (and to UAV 2 everything signed as UAV 2). The recorder was held stopped
+# while the startup message of another run was sent: it had not subscribed yet.
 EXPECTED_REFUSALS = {
-    "1": {"unknown_signer": 4, "unsigned": 1, "limit_exceeded": 1},
-    "2": {"bad_signature": 2, "replay": 1, "sender_mismatch": 1, "unsigned": 1, "limit_exceeded": 1},
-    "3": {"bad_signature": 2, "replay": 1, "sender_mismatch": 1, "unsigned": 1, "limit_exceeded": 1},
+    "1": {
+        "unknown_signer": 7,
+        "unsigned": 1,
+        "limit_exceeded": 1,
+        "bad_signature": 1,
+        "wrong_session": 1,
+        "replay": 1,
+    },
+    "2": {
+        "bad_signature": 2,
+        "replay": 1,
+        "sender_mismatch": 1,
+        "unsigned": 1,
+        "limit_exceeded": 1,
+        "wrong_session": 2,
+        "invalid_message": 1,
+        "unknown_signer": 3,
+    },
+    "3": {
+        "bad_signature": 3,
+        "replay": 2,
+        "sender_mismatch": 1,
+        "unsigned": 1,
+        "limit_exceeded": 1,
+        "wrong_session": 3,
+        "invalid_message": 1,
+    },
+}
+EXPECTED_AT_THE_RECORDER = {
+    "bad_signature": 3,
+    "replay": 2,
+    "sender_mismatch": 1,
+    "unsigned": 1,
+    "limit_exceeded": 1,
+    "wrong_session": 2,
+    "invalid_message": 1,
 }
 
 
 def test_every_rogue_message_is_refused_counted_and_recorded(rogue_run: RogueRun) -> None:
-    assert sum(EXPECTED_REFUSALS["1"].values()) == rogue_run.faults
     report = json.loads((rogue_run.out / "report.json").read_text())
     assert {uav: row["rejected"] for uav, row in report["uavs"].items()} == EXPECTED_REFUSALS
-    assert report["recorder"]["rejected"] == EXPECTED_REFUSALS["2"]
+    assert report["recorder"]["rejected"] == EXPECTED_AT_THE_RECORDER
     recorded: dict[str, Counter[str]] = {uav: Counter() for uav in EXPECTED_REFUSALS}
+    before_the_first_frame: dict[str, Counter[str]] = {uav: Counter() for uav in EXPECTED_REFUSALS}
     with open(rogue_run.out / "session.mcap", "rb") as file:
-        from mcap.reader import make_reader
-
         for _, channel, message in make_reader(file).iter_messages(
             topics=[f"/uav/{u}/link" for u in (1, 2, 3)]
         ):
-            receiver = channel.topic.split("/")[2]
-            for rejection in json.loads(message.data)["rejected"]:
+            receiver, link = channel.topic.split("/")[2], json.loads(message.data)
+            for rejection in link["rejected"]:
                 recorded[receiver][rejection["reason"]] += 1
+                if link["frame"] == 0:
+                    before_the_first_frame[receiver][rejection["reason"]] += 1
     assert {uav: dict(counts) for uav, counts in recorded.items()} == EXPECTED_REFUSALS
+    # The other run's message sent while nobody could fly is among what frame 0 refused.
+    assert before_the_first_frame["2"]["wrong_session"] == before_the_first_frame["3"]["wrong_session"] == 1
+    assert before_the_first_frame["1"]["unknown_signer"] == 1
+
+
+def test_the_run_id_is_the_recordings_and_signs_every_envelope(rogue_run: RogueRun) -> None:
+    report = json.loads((rogue_run.out / "report.json").read_text())
+    run = bytes.fromhex(report["run"])
+    assert len(run) == auth.SESSION_LEN and run != auth.NO_SESSION
+    reader = codec.RecordingReader(rogue_run.out / "session.mcap")
+    assert reader.metadata["rsdfm.swarm"]["run"] == report["run"]
+    for signed in rogue_run.heartbeats.values():
+        assert signed.session == run
 
 
 def test_no_rogue_message_was_fused(rogue_run: RogueRun) -> None:

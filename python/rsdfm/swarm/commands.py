@@ -39,9 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     swarm.add_argument(
         "--max-message-bytes",
         type=positive_int,
-        default=64 << 20,
         metavar="B",
-        help="largest message a receiver reads (64 MiB); larger ones are refused unread",
+        help="largest collaboration message a receiver reads (default: 4× the session's message); "
+        "larger ones are refused unread",
     )
     swarm.add_argument(
         "--peer-timeout", type=float, default=60.0, metavar="S", help="longest wait for a live peer's message"

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 
 from rsdfm.config_base import Section
+from rsdfm.errors import RsdfmError
 from rsdfm.session.config import SessionConfig
+
+
+class SwarmError(RsdfmError):
+    """A swarm could not start, a process of it failed, or its session did not complete."""
+
 
 #: The files a swarm writes into its output directory: the recording (``.partial`` until the session is
 #: complete), detections and metrics (the recorder's), the report (the launcher's, at the end) and, while
@@ -30,21 +37,33 @@ class SwarmConfig(Section):
         realtime: pace frames at their keyframe stamps and fuse at capture + the link's deadline, in wall
             time; off: every frame as soon as the previous one is done, each receiver waiting for every
             live peer's message (at most ``peer_timeout_s``).
+        transport: ``tcp``, or ``tls``: mutual TLS between the processes, each with a certificate of the
+            swarm's CA (``rsdfm keygen``), so that a peer without one cannot connect at all.
         replay_window_s: a message whose stamp is further than this from the receiver's clock is stale.
         peer_timeout_s: with ``realtime`` off, the longest a receiver waits for a live peer's message.
+        peer_down_s: a member of which nothing signed has arrived for this long is down (not waited for)
+            until it is heard again.
         startup_timeout_s: the longest the swarm may take to assemble (every member hearing every other)
             once every process is up: what each takes to import and load its model is not counted.
-        max_message_bytes: the largest envelope a receiver reads; a larger one is refused unread.
+        max_message_bytes: the largest collaboration message a receiver reads (None: 4× the size of the
+            session's message); a larger one is refused unread.
+        max_record_bytes: the largest record (sensor, link, detections) the recorder reads (None: 4× what
+            the session's largest record holds: its camera image, or its detections' dense maps).
+        inbox_capacity: the most samples a receiver holds per sender before it drops (and counts) more.
         recorder_chunk_bytes: MCAP chunk size of the recording (a killed recorder loses at most one).
         close_timeout_s: the longest each Zenoh undeclare or close may take at shutdown.
     """
 
     uavs: int = Field(5, ge=1)
     realtime: bool = False
+    transport: Literal["tcp", "tls"] = "tcp"
     replay_window_s: float = Field(5.0, gt=0)
     peer_timeout_s: float = Field(60.0, gt=0)
+    peer_down_s: float = Field(3.0, gt=0)
     startup_timeout_s: float = Field(120.0, gt=0)
-    max_message_bytes: int = Field(64 << 20, ge=1024)
+    max_message_bytes: int | None = Field(None, ge=1024)
+    max_record_bytes: int | None = Field(None, ge=1024)
+    inbox_capacity: int = Field(64, ge=1)
     recorder_chunk_bytes: int = Field(1 << 20, ge=4096)
     close_timeout_s: float = Field(5.0, gt=0)
 
@@ -58,7 +77,7 @@ class SwarmConfig(Section):
 @dataclass(frozen=True)
 class UavSpec:
     """What a UAV process is told: who it is, what to play, where everybody listens, where its key is,
-    and the public key of the recorder's heartbeats (made for this run)."""
+    the public key of the recorder's heartbeats and the run id (both made for this run)."""
 
     uav: int
     session: SessionConfig
@@ -67,6 +86,7 @@ class UavSpec:
     recorder_port: int
     keys: Path
     recorder_key: bytes
+    run: bytes  # the run id every envelope of this run is signed for
 
 
 @dataclass(frozen=True)
@@ -79,4 +99,5 @@ class RecorderSpec:
     uav_ports: tuple[int, ...]
     keys: Path
     key: Path
+    run: bytes
     out: Path

@@ -12,6 +12,7 @@ from pathlib import Path
 from rsdfm import codec
 from rsdfm.codec import auth
 from rsdfm.errors import InputError
+from rsdfm.swarm.network import RECORDER
 
 
 def swarm_roster(directory: Path, uav_ids: Sequence[int]) -> codec.Roster:
@@ -30,6 +31,24 @@ def swarm_roster(directory: Path, uav_ids: Sequence[int]) -> codec.Roster:
 def uav_key(directory: Path, uav: int) -> codec.SigningKey:
     """UAV ``uav``'s private key from ``directory`` (InputError if missing or readable by others)."""
     return auth.load_signing_key(auth.key_path(directory, uav))
+
+
+@dataclass(frozen=True)
+class Trust:
+    """Who may speak in one run: the UAVs' public keys, the recorder's (member 0, made for the run), and
+    the run id every envelope of the run is signed for."""
+
+    roster: codec.Roster
+    recorder_key: bytes
+    run: bytes
+
+    def roster_of(self, members: Sequence[int]) -> codec.Roster:
+        """The keys of ``members`` only (the recorder is member 0): a receiver trusts nobody else."""
+        keys = {
+            **{uav: self.roster.public_key(uav) for uav in self.roster.senders},
+            RECORDER: self.recorder_key,
+        }
+        return codec.Roster({member: key for member in members if (key := keys.get(member)) is not None})
 
 
 @dataclass(frozen=True)

@@ -6,10 +6,14 @@ loopback port. The launcher itself joins no Zenoh session: it hears from its chi
 :mod:`rsdfm.swarm.membership`). It gives the swarm ``startup_timeout_s`` to assemble from the moment every
 process is ready, however long each took to get there. It writes into the output directory:
 
-- ``swarm.json`` once every process is ready: the endpoints and process ids (to watch or test a live swarm);
+- ``swarm.json``: the run id, the endpoints, the process ids and the recorder's public key, at once with
+  ``"state": "starting"`` and again with ``"ready"`` once every process is ready (to watch or test a live
+  swarm);
 - ``session.mcap`` and ``detections.json`` (the recorder's);
-- ``report.json`` at the end: per UAV how it ended, the frames it completed and from which frame it was
-  missing, what it refused (per reason) and when it saw peers go down; the recorder's outcome likewise.
+- ``report.json`` at the end: whether the session is complete (every UAV's every frame recorded: else
+  the exit status is not 0), per UAV how it ended, the frames it completed and from which frame it was
+  missing, what it refused (per reason), what its inbox dropped, and which peers it saw down; the
+  recorder's outcome likewise.
 
 Ctrl-C (SIGINT to the launcher, or to its whole process group as a terminal sends it) stops every child:
 each finishes its step and closes its Zenoh session and, for the recorder, the recording; a child that
@@ -21,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import secrets
 import signal
 import time
 from collections.abc import Callable
@@ -30,13 +35,13 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
+from rsdfm.codec.auth import SESSION_LEN
 from rsdfm.errors import UsageError
 from rsdfm.session.config import SessionConfig
-from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, UavSpec
+from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, SwarmError, UavSpec
 from rsdfm.swarm.entry import recorder_process, uav_process
 from rsdfm.swarm.keys import run_keys
-from rsdfm.swarm.link import SwarmError
-from rsdfm.swarm.network import endpoint, free_ports
+from rsdfm.swarm.network import DROP_POLICY, endpoint, free_ports
 
 #: How often the launcher looks at its children when none has anything to say.
 POLL_S = 0.2
@@ -157,7 +162,8 @@ def run_swarm(
 
     Raises:
         UsageError: a link that fuses late messages (``late_messages: fuse_latest``, in-process only).
-        SwarmError: a process failed to start or crashed, or the recorder died (report.json says more).
+        SwarmError: a process failed to start or crashed, the recorder died, or the session is not
+            complete (report.json says more).
         KeyboardInterrupt: after every child was stopped and the report written.
     """
     if session.link.late_messages != "drop":
@@ -165,12 +171,14 @@ def run_swarm(
     ids = swarm.uav_ids
     out.mkdir(parents=True, exist_ok=True)
     grace_s = 4 * swarm.close_timeout_s + 10
-    with run_keys(keys, ids) as run:
+    # A fresh run id: every envelope of this run is signed for it, and refused by any other run.
+    run_id = secrets.token_bytes(SESSION_LEN)
+    with run_keys(keys, ids) as keyring:
         *ports, recorder_port = free_ports(len(ids) + 1)
         uav_ports = dict(zip(ids, ports, strict=True))
         context = multiprocessing.get_context("spawn")
         recorder_spec = RecorderSpec(
-            session, swarm, recorder_port, tuple(ports), run.directory, run.recorder_key, out
+            session, swarm, recorder_port, tuple(ports), keyring.directory, keyring.recorder_key, run_id, out
         )
         children = Processes(
             recorder=start(context, "recorder", recorder_process, recorder_spec),
@@ -180,16 +188,25 @@ def run_swarm(
                     f"UAV {uav_id}",
                     uav_process,
                     UavSpec(
-                        uav_id, session, swarm, uav_ports, recorder_port, run.directory, run.recorder_public
+                        uav_id,
+                        session,
+                        swarm,
+                        uav_ports,
+                        recorder_port,
+                        keyring.directory,
+                        keyring.recorder_public,
+                        run_id,
                     ),
                 )
                 for uav_id in ids
             },
         )
-        runtime = runtime_document(children, uav_ports, recorder_port, run.recorder_public)
+        runtime = runtime_document(children, uav_ports, recorder_port, keyring.recorder_public, run_id)
         interrupted, failure = False, None
         try:
-            watch(children, swarm, lambda: write_json(out / RUNTIME_JSON, runtime), on_progress, grace_s)
+            write_json(out / RUNTIME_JSON, runtime)
+            ready = {**runtime, "state": "ready"}
+            watch(children, swarm, lambda: write_json(out / RUNTIME_JSON, ready), on_progress, grace_s)
         except KeyboardInterrupt:
             interrupted = True
         except SwarmError as error:
@@ -224,6 +241,14 @@ def run_swarm(
     ]
     if problems:
         raise SwarmError(f"{'; '.join(problems)} (see {out / REPORT_JSON})")
+    if not report["complete"]:
+        missing = [
+            f"UAV {uav} from frame {row['missing_from']}"
+            for uav, row in report["uavs"].items()
+            if row["missing_from"] is not None
+        ]
+        what = ", ".join(missing) or "frames of some UAV"
+        raise SwarmError(f"the session is not complete: {what} missing (see {out / REPORT_JSON})")
     return report
 
 
@@ -265,11 +290,13 @@ def watch(
 
 
 def runtime_document(
-    children: Processes, uav_ports: dict[int, int], recorder_port: int, recorder_key: bytes
+    children: Processes, uav_ports: dict[int, int], recorder_port: int, recorder_key: bytes, run_id: bytes
 ) -> dict[str, Any]:
-    """Where the running swarm listens, which processes it is, and the public key the recorder signs its
-    heartbeats with (``swarm.json``)."""
+    """The run id, where the running swarm listens, which processes it is, and the public key the recorder
+    signs its heartbeats with (``swarm.json``, while it starts)."""
     return {
+        "state": "starting",
+        "run": run_id.hex(),
         "launcher_pid": os.getpid(),
         "recorder": {
             "endpoint": endpoint(recorder_port),
@@ -304,13 +331,16 @@ def swarm_report(
             "peers_down_since": summary.get("peers_down_since", {}),
             "after_deadline": summary.get("after_deadline", 0),
             "waiting_for": summary.get("waiting_for", []),
+            "inbox_dropped": summary.get("inbox_dropped", {}),
         }
     return {
         "complete": not interrupted and bool(recorded.get("complete")),
         "interrupted": interrupted,
+        "run": runtime["run"],
+        "inbox_drop_policy": DROP_POLICY,
         "frames": played,
         "uavs": uavs,
         "recorder": {"ending": children.recorder.ending(), **recorded},
-        "processes": runtime,
+        "processes": {key: value for key, value in runtime.items() if key not in ("state", "run")},
         "events": children.events,
     }

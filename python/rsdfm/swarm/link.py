@@ -8,17 +8,19 @@ sends the verdicts along as the sample's attachment. The attachment is outside t
 the simulated channel, never what is fused. Each receiver treats a message the verdict calls lost or late
 as the in-process link does: recorded, not fused.
 
-**Receiving.** Every sample is verified first (:class:`rsdfm.codec.Verifier` with the peers' keys: a
-message signed as the receiver itself is an impostor's; then channel, sender, signature, replay, and
-freshness against the receiver's clock, the capture stamp of its own current frame); a refused one
-becomes a :class:`~rsdfm.session.link.Rejection` and nothing of it is decoded. For a frame,
+**Receiving.** Every sample is verified first (:class:`rsdfm.codec.Verifier` with the peers' keys, for
+this run only: a message signed as the receiver itself is an impostor's; then channel, session, content,
+sender, signature, replay, and freshness against the receiver's clock, the capture stamp of its current
+frame, or before its first frame that of its first); a refused one becomes a
+:class:`~rsdfm.session.link.Rejection`, nothing of it is decoded and no state moves. For a frame,
 :meth:`SwarmLink.collect` waits until every peer that is up has delivered its message of that frame, or
 until the deadline (realtime: capture + the link's ``deadline_s`` in wall time; otherwise
-``peer_timeout_s``); a peer whose liveliness token is gone is not waited for.
+``peer_timeout_s``); a peer that is down (:mod:`rsdfm.swarm.membership`: it left, or has been silent
+for ``peer_down_s``) is not waited for, until it is heard again.
 
-**Starting.** The link also hears the other members' signed heartbeats (:mod:`rsdfm.swarm.membership`):
-:meth:`SwarmLink.wait_for_swarm` returns once every other member hears this UAV and every UAV is ready,
-with the swarm's agreed start, which :class:`FrameClock` schedules the frames from.
+**Starting.** The link also hears the other members' signed heartbeats: :meth:`SwarmLink.wait_for_swarm`
+returns once every other member hears this UAV and every UAV is ready, with the swarm's agreed start,
+which :class:`FrameClock` schedules the frames from.
 """
 
 from __future__ import annotations
@@ -34,28 +36,26 @@ from dataclasses import dataclass, field
 
 from rsdfm import codec
 from rsdfm.codec import auth
-from rsdfm.errors import RsdfmError
 from rsdfm.session.link import Delivery, DeliveryStatus, LinkConfig, Rejection
 from rsdfm.swarm.config import SwarmConfig
+from rsdfm.swarm.keys import Trust
 from rsdfm.swarm.membership import Membership, Status, StatusError
 from rsdfm.swarm.network import (
     COLLAB,
     PREFIX,
     RECORDER,
     STATUS,
+    STATUS_BYTES,
     Arrival,
     Node,
-    Presence,
+    Oversize,
+    channel_of,
     key_of,
     parse_key,
 )
 
 #: How long one wait on the inbox lasts before the stop flag is looked at again.
 POLL_S = 0.05
-
-
-class SwarmError(RsdfmError):
-    """A swarm could not start or a process of it failed."""
 
 
 class Stopped(Exception):
@@ -122,12 +122,14 @@ class Arrived:
 class SwarmLink:
     """UAV ``uav``'s link to its peers over ``node``; implements :class:`rsdfm.session.link.Link`.
 
-    ``recorder_key`` is the public key the recorder signs its heartbeats with (made for the run).
+    ``trust`` says who may speak in this run (the peers' and the recorder's keys, the run id);
+    ``first_stamp_ns`` is the receiver's clock until its first frame; ``max_message_bytes`` the largest
+    collaboration message it reads.
 
     Attributes:
         membership: whom this UAV has heard, from the members' signed heartbeats.
         rejections: per reason, how many messages this receiver refused in the whole session.
-        down_since: peer → the frame during which its liveliness token went away.
+        down_since: peer → the frame during which it went down, for the peers down now.
         after_deadline: verified peer messages that came after their frame had been fused.
     """
 
@@ -135,12 +137,13 @@ class SwarmLink:
     uav: int
     uav_ids: Sequence[int]
     signing_key: codec.SigningKey
-    roster: codec.Roster
-    recorder_key: bytes
+    trust: Trust
     link_config: LinkConfig
     swarm: SwarmConfig
     clock: FrameClock
     stop: threading.Event
+    first_stamp_ns: int
+    max_message_bytes: int
     rejections: dict[str, int] = field(default_factory=dict)
     down_since: dict[int, int] = field(default_factory=dict)
     after_deadline: int = 0
@@ -148,29 +151,31 @@ class SwarmLink:
     def __post_init__(self) -> None:
         self._peers = [uav for uav in self.uav_ids if uav != self.uav]
         # A UAV hears only from its peers: a message signed as itself is an impostor's or a reflection.
-        peer_keys = {peer: key for peer in self._peers if (key := self.roster.public_key(peer)) is not None}
         window_ns = round(self.swarm.replay_window_s * 1e9)
         self._verifier = codec.Verifier(
-            codec.Roster(peer_keys), window_ns=window_ns, max_bytes=self.swarm.max_message_bytes
+            self.trust.roster_of(self._peers),
+            window_ns=window_ns,
+            max_bytes=self.max_message_bytes,
+            session=self.trust.run,
         )
         self._status_verifier = codec.Verifier(
-            codec.Roster({**peer_keys, RECORDER: self.recorder_key}),
+            self.trust.roster_of([*self._peers, RECORDER]),
             window_ns=window_ns,
-            max_bytes=self.swarm.max_message_bytes,
+            max_bytes=STATUS_BYTES,
+            session=self.trust.run,
         )
-        self.membership = Membership(self.uav, self.uav_ids)
+        self.membership = Membership(self.uav, self.uav_ids, self.swarm.peer_down_s)
         self._arrived: dict[tuple[int, int], Arrived] = {}
         self._frame = 0
         self._collected = -1  # the last frame collected
-        self._stamp_ns: int | None = None
+        self._stamp_ns = self.first_stamp_ns
         self._rejected: list[Rejection] = []
         self._absent: list[int] = []
         # The collaboration messages before the heartbeats: a member that hears this UAV's heartbeats
         # reaches its collaboration subscription too (declarations arrive in the order they were made).
         self.node.subscribe(f"{PREFIX}/uav/*/{COLLAB}")
         self.node.subscribe(f"{PREFIX}/uav/*/{STATUS}")
-        self.node.subscribe(key_of(f"recorder/{STATUS}"))
-        self.node.watch(f"{PREFIX}/uav/*/alive")
+        self.node.subscribe(key_of(channel_of(RECORDER, STATUS)))
 
     # --- the Link protocol ---------------------------------------------------------------------------
 
@@ -179,7 +184,7 @@ class SwarmLink:
         self._frame = frame
         self._stamp_ns = codec.decode_header(data).header.stamp_ns
         channel = auth.channel(sender, COLLAB)
-        envelope = codec.sign_message(data, channel, self.signing_key)
+        envelope = codec.sign_message(data, channel, self.signing_key, session=self.trust.run)
         verdicts = {
             str(peer): status.value for peer, status in self.fates(sender, frame, len(envelope)).items()
         }
@@ -188,8 +193,6 @@ class SwarmLink:
     def collect(self, receiver: int, frame: int) -> list[Delivery]:
         """The peers' messages of ``frame`` in sender order, once every live peer's has come or the frame's
         deadline has passed; a peer that sent nothing in time is in :meth:`absent`, not here."""
-        if self._stamp_ns is None:
-            raise RuntimeError("collect() before publish(): the receiver has no clock for this frame")
         deadline = self._deadline(self._stamp_ns)
         self._drain(block_s=0.0)
         while self._waiting_for(frame) and (remaining := deadline - time.monotonic()) > 0:
@@ -229,7 +232,7 @@ class SwarmLink:
         return list(self._absent)
 
     def down(self) -> list[int]:
-        """Peers whose liveliness token has gone."""
+        """Peers down now (left, or silent for ``peer_down_s``)."""
         return sorted(self.down_since)
 
     def take_rejected(self) -> list[Rejection]:
@@ -241,6 +244,7 @@ class SwarmLink:
         """Block until every other member hears this UAV and every UAV is ready (their signed heartbeats
         say so); returns the swarm's agreed start, wall-clock ns. No deadline of its own: how long the
         processes take to load is not this UAV's to judge (the launcher watches the assembly)."""
+        self._drain(block_s=0.0)
         while (start_ns := self.membership.start_ns()) is None:
             self._drain(block_s=POLL_S)
         return start_ns
@@ -256,57 +260,61 @@ class SwarmLink:
         return any((peer, frame) not in self._arrived and peer not in self.down_since for peer in self._peers)
 
     def _drain(self, block_s: float) -> None:
-        """Handle every queued item, waiting up to ``block_s`` for the first; raises Stopped if asked."""
+        """Handle every queued item, waiting up to ``block_s`` for the first, then bring the peers that
+        are down up to date; raises Stopped if asked."""
         try:
             item = self.node.inbox.get(timeout=block_s) if block_s > 0 else self.node.inbox.get_nowait()
             while True:
-                self._handle(item)
+                self._receive(item)
                 item = self.node.inbox.get_nowait()
         except queue.Empty:
             pass
+        down = self.membership.down(time.monotonic())
+        self.down_since = {
+            peer: self.down_since.get(peer, self._frame) for peer in self._peers if peer in down
+        }
         if self.stop.is_set():
             raise Stopped
 
-    def _handle(self, item: Arrival | Presence) -> None:
-        if isinstance(item, Presence):
-            self._presence(item)
+    def _receive(self, item: Arrival | Oversize) -> None:
+        key = parse_key(item.key)
+        channel, sender = (key.channel, key.sender) if key is not None else (item.key, None)
+        if isinstance(item, Oversize):
+            self._refuse(Rejection(sender, "limit_exceeded", item.nbytes))
+        elif key is not None and key.stream == STATUS:
+            self._status(item, channel, sender)
         else:
-            self._receive(item)
+            self._message(item, channel, sender)
 
-    def _presence(self, presence: Presence) -> None:
-        key = parse_key(presence.key)
-        if key is not None and key.sender is not None and not presence.alive:
-            self.down_since.setdefault(key.sender, self._frame)
-
-    def _receive(self, arrival: Arrival) -> None:
-        key = parse_key(arrival.key)
-        channel, sender = (key.channel, key.sender) if key is not None else (arrival.key, None)
-        if key is not None and key.stream == STATUS:
-            self._status(arrival.payload, channel, sender)
-            return
+    def _message(self, arrival: Arrival, channel: str, sender: int | None) -> None:
         try:
-            signed = self._verifier.admit(arrival.payload, self._stamp_ns, channel=channel, sender=sender)
-            if signed.content != "message":
-                raise codec.InvalidMessageError(f"a {signed.content} on a collaboration channel")
+            signed = self._verifier.admit(
+                arrival.payload, self._stamp_ns, channel=channel, sender=sender, content="message"
+            )
         except codec.CodecError as error:
             self._refuse(Rejection(sender, rejection_reason(error), len(arrival.payload)))
             return
+        self.membership.heard(signed.signer, arrival.received)
         if signed.seq <= self._collected:
             self.after_deadline += 1
             return
         status = verdict_for(arrival.attachment, self.uav)
         self._arrived[(signed.signer, signed.seq)] = Arrived(status, len(arrival.payload), signed.body)
 
-    def _status(self, payload: bytes, channel: str, sender: int | None) -> None:
+    def _status(self, arrival: Arrival, channel: str, sender: int | None) -> None:
         try:
-            signed = self._status_verifier.admit(payload, None, channel=channel, sender=sender)
-            if signed.content != "record":
-                raise codec.InvalidMessageError(f"a {signed.content} on a status channel")
-            self.membership.heard(signed.signer, Status.from_bytes(signed.body))
+            signed = self._status_verifier.check(
+                arrival.payload, None, channel=channel, sender=sender, content="record"
+            )
+            status = Status.from_bytes(signed.body)
+            self._status_verifier.commit(signed)
         except codec.CodecError as error:
-            self._refuse(Rejection(sender, rejection_reason(error), len(payload)))
+            self._refuse(Rejection(sender, rejection_reason(error), len(arrival.payload)))
+            return
         except StatusError:
-            self._refuse(Rejection(sender, "invalid_record", len(payload)))
+            self._refuse(Rejection(sender, "invalid_record", len(arrival.payload)))
+            return
+        self.membership.heard(signed.signer, arrival.received, status)
 
     def _refuse(self, rejection: Rejection) -> None:
         self._rejected.append(rejection)

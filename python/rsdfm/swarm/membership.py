@@ -19,6 +19,12 @@ their frames on one schedule. A UAV that learns it late starts late and catches 
 
 The recorder is a member too (signer :data:`RECORDER`, with a key its launcher makes for the run): the
 UAVs wait until it hears them, so that it records every frame from the first.
+
+**Who is down.** A member whose last heartbeat said it is leaving (it sends that after its final frame,
+or when asked to stop), or of which nothing signed has come for ``peer_down_s`` (it crashed, or its link
+did), is down: nobody waits for it. It is up again as soon as a signed message of it arrives. Every
+heartbeat is signed for this run (its session), so none of this can be forged or replayed from another
+run; Zenoh's liveliness tokens, which anybody may declare or undeclare, decide nothing.
 """
 
 from __future__ import annotations
@@ -44,54 +50,66 @@ class StatusError(ValueError):
 
 @dataclass(frozen=True)
 class Status:
-    """One heartbeat: the members its sender has heard, and since when (wall-clock ns) it is ready."""
+    """One heartbeat: the members its sender has heard, since when (wall-clock ns) it is ready, and
+    whether this is its last word (``leaving``: it is closing, its final frame done or asked to stop)."""
 
     hears: tuple[int, ...]
     ready_at_ns: int | None = None
+    leaving: bool = False
 
     def to_bytes(self) -> bytes:
-        return json.dumps({"hears": list(self.hears), "ready_at_ns": self.ready_at_ns}).encode()
+        document = {"hears": list(self.hears), "ready_at_ns": self.ready_at_ns, "leaving": self.leaving}
+        return json.dumps(document).encode()
 
     @staticmethod
     def from_bytes(body: bytes) -> Status:
         try:
             document = json.loads(body)
             hears = tuple(sorted({int(member) for member in document["hears"]}))
-            ready = document["ready_at_ns"]
-            return Status(hears, None if ready is None else int(ready))
+            ready, leaving = document["ready_at_ns"], document["leaving"]
+            if not isinstance(leaving, bool):
+                raise TypeError(f"leaving is {leaving!r}")
+            return Status(hears, None if ready is None else int(ready), leaving)
         except (UnicodeDecodeError, ValueError, TypeError, KeyError) as exc:
             raise StatusError(f"malformed status record: {exc!r}") from None
 
 
 class Membership:
-    """One process's view of the swarm, from the verified heartbeats it has handed to :meth:`heard`.
+    """One process's view of the swarm, from the verified messages handed to :meth:`heard`.
 
     ``me`` is this process's id (a UAV's, or :data:`RECORDER`), ``uavs`` every UAV of the swarm; the
-    other members are the other UAVs and the recorder. Thread-safe: the beacon reads :meth:`status`
-    while the process's own thread updates it.
+    other members are the other UAVs and the recorder. A member is *down* once its last word was
+    ``leaving`` or nothing signed of it has arrived for ``down_after_s``, and up again as soon as
+    something does. Thread-safe: the beacon reads :meth:`status` while the process's own thread updates it.
     """
 
-    def __init__(self, me: int, uavs: Sequence[int]) -> None:
+    def __init__(self, me: int, uavs: Sequence[int], down_after_s: float) -> None:
         self.me = me
         self.uavs = tuple(uavs)
         self.others = tuple(member for member in (RECORDER, *self.uavs) if member != me)
+        self._down_after_s = down_after_s
         self._lock = threading.Lock()
         self._said: dict[int, Status] = {}  # member → its latest heartbeat
+        self._heard_at: dict[int, float] = {}  # member → when (monotonic s) its latest signed message came
         self._ready_at_ns: int | None = None
 
-    def heard(self, member: int, status: Status) -> None:
-        """Take a verified heartbeat of ``member``; this process is ready once every other member hears it."""
+    def heard(self, member: int, at: float, status: Status | None = None) -> None:
+        """A verified message of ``member`` that arrived at monotonic ``at``, with its heartbeat if it is
+        one. This process is ready once every other member's heartbeat lists it."""
         with self._lock:
             if member not in self.others:
+                return
+            self._heard_at[member] = max(at, self._heard_at.get(member, at))
+            if status is None:
                 return
             self._said[member] = status
             if self._ready_at_ns is None and not self._unheard():
                 self._ready_at_ns = time.time_ns()
 
-    def status(self) -> Status:
-        """What this process's next heartbeat says."""
+    def status(self, leaving: bool = False) -> Status:
+        """What this process's next heartbeat says (``leaving``: its last)."""
         with self._lock:
-            return Status(tuple(sorted(self._said)), self._ready_at_ns)
+            return Status(tuple(sorted(self._said)), self._ready_at_ns, leaving)
 
     def waiting_for(self) -> list[int]:
         """The members not yet heard, or not yet hearing this process."""
@@ -100,6 +118,15 @@ class Membership:
 
     def _unheard(self) -> list[int]:
         return [m for m in self.others if m not in self._said or self.me not in self._said[m].hears]
+
+    def down(self, now: float) -> set[int]:
+        """The members heard at least once that are down at monotonic ``now``."""
+        with self._lock:
+            return {
+                member
+                for member, at in self._heard_at.items()
+                if now - at > self._down_after_s or (member in self._said and self._said[member].leaving)
+            }
 
     def start_ns(self) -> int | None:
         """The swarm's agreed start (wall-clock ns) once this UAV is ready and every other UAV has said
@@ -118,8 +145,8 @@ class Membership:
 class Heartbeats:
     """Signs and sends a member's status messages (one sequence for its heartbeats and its last word)."""
 
-    def __init__(self, node: Node, member: int, key: codec.SigningKey) -> None:
-        self._node, self._member, self._key = node, member, key
+    def __init__(self, node: Node, member: int, key: codec.SigningKey, session: bytes) -> None:
+        self._node, self._member, self._key, self._session = node, member, key, session
         self._channel = channel_of(member, STATUS)
         self._lock = threading.Lock()
         self._seq, self._stamp_ns = 0, 0
@@ -136,6 +163,7 @@ class Heartbeats:
                 seq=seq,
                 stamp_ns=self._stamp_ns,
                 key=self._key,
+                session=self._session,
             )
             self._node.put(key_of(self._channel), envelope)
 

@@ -8,11 +8,14 @@ Key space (the channel ``uav/<id>/<stream>`` of an envelope is the key ``rsdfm/u
 - ``rsdfm/uav/<id>/link``: a record of what reached it for the frame and what it refused;
 - ``rsdfm/uav/<id>/detections``: a record of its detections (with and without collaboration);
 - ``rsdfm/uav/<id>/status`` and ``rsdfm/recorder/status``: each process's signed heartbeats
-  (:mod:`rsdfm.swarm.membership`); the recorder signs as member :data:`RECORDER`;
-- liveliness tokens ``rsdfm/uav/<id>/alive``.
+  (:mod:`rsdfm.swarm.membership`); the recorder signs as member :data:`RECORDER`.
 
-Zenoh callbacks run on Zenoh's threads: they copy the bytes into :attr:`Node.inbox` and return. Decoding,
-verification and fusion happen on the process's own thread, which drains the inbox.
+Nothing else decides anything: Zenoh's liveliness tokens are not used, since anybody on the network can
+declare and undeclare them.
+
+Zenoh callbacks run on Zenoh's threads and hand each sample to the process's :class:`Inbox`, which reads
+its size first and copies it only if it is within its stream's limit and its sender's queue has room.
+Decoding, verification and fusion happen on the process's own thread, which drains the inbox.
 """
 
 from __future__ import annotations
@@ -22,7 +25,9 @@ import logging
 import queue
 import socket
 import threading
-from collections.abc import Callable, Sequence
+import time
+from collections import deque
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -36,6 +41,8 @@ LOOPBACK = "127.0.0.1"
 COLLAB, LOCAL, SENSOR, LINK, DETECTIONS, STATUS = "collab", "local", "sensor", "link", "detections", "status"
 #: The recorder's member id on the network (UAV ids start at 1).
 RECORDER = 0
+#: The largest heartbeat a member reads (a few ids and numbers, signed).
+STATUS_BYTES = 4096
 
 
 def channel_of(member: int, stream: str) -> str:
@@ -46,10 +53,6 @@ def channel_of(member: int, stream: str) -> str:
 def key_of(channel: str) -> str:
     """The Zenoh key of an envelope channel: ``uav/3/collab`` → ``rsdfm/uav/3/collab``."""
     return f"{PREFIX}/{channel}"
-
-
-def alive_key(uav: int) -> str:
-    return f"{PREFIX}/uav/{uav}/alive"
 
 
 @dataclass(frozen=True)
@@ -111,19 +114,76 @@ def loopback_config(listen_port: int | None, connect_ports: Sequence[int]) -> ze
 
 @dataclass(frozen=True)
 class Arrival:
-    """A sample as a callback saw it: its key, payload and attachment bytes."""
+    """A sample as a callback saw it: its key, payload and attachment bytes, and when it arrived
+    (monotonic seconds: a sender is heard when its bytes came, not when this process got to them)."""
 
     key: str
     payload: bytes
     attachment: bytes | None
+    received: float
 
 
 @dataclass(frozen=True)
-class Presence:
-    """A liveliness change: the token ``key`` appeared (``alive``) or went away."""
+class Oversize:
+    """A sample larger than its stream's limit: refused unread (nothing of it was copied)."""
 
     key: str
-    alive: bool
+    nbytes: int
+    received: float
+
+
+#: What a sample that finds its sender's queue full meets: it is dropped on arrival (tail drop) and
+#: counted in :attr:`Inbox.dropped`, so a flood costs its own sender's queue, never memory.
+DROP_POLICY = "tail drop per sender"
+OTHERS = "others"
+
+
+class Inbox:
+    """Bounded queues between Zenoh's threads and the process's own: one per member (``members``) and one
+    for every other key, each of at most ``capacity`` items; a stream's samples larger than its limit
+    (``limits[stream]``, else ``default_limit``; payload and attachment together) become an
+    :class:`Oversize` without being copied. Items leave in the order they came."""
+
+    def __init__(
+        self, members: Collection[int], capacity: int, limits: Mapping[str, int], default_limit: int
+    ) -> None:
+        self._members = frozenset(members)
+        self._capacity = capacity
+        self._limits = dict(limits)
+        self._default_limit = default_limit
+        self._ready = threading.Condition()
+        self._queues: dict[int | str, deque[Arrival | Oversize]] = {}
+        self._order: deque[int | str] = deque()  # whose queue holds the next item, in arrival order
+        #: per queue (a member's id, or :data:`OTHERS`), samples dropped because it was full.
+        self.dropped: dict[int | str, int] = {}
+
+    def offer(self, key: str, nbytes: int, copy: Callable[[], Arrival]) -> None:
+        """A sample of ``nbytes`` on ``key``: ``copy()`` it into its sender's queue if it fits."""
+        parsed = parse_key(key)
+        sender = parsed.sender if parsed is not None and parsed.sender in self._members else None
+        queue_id: int | str = OTHERS if sender is None else sender
+        stream = parsed.stream if parsed is not None else ""
+        with self._ready:
+            items = self._queues.setdefault(queue_id, deque())
+            if len(items) >= self._capacity:
+                self.dropped[queue_id] = self.dropped.get(queue_id, 0) + 1
+                return
+            limit = self._limits.get(stream, self._default_limit)
+            items.append(copy() if nbytes <= limit else Oversize(key, nbytes, time.monotonic()))
+            self._order.append(queue_id)
+            self._ready.notify()
+
+    def get(self, timeout: float | None = None) -> Arrival | Oversize:
+        """The next item, waiting up to ``timeout`` (None: none at all); ``queue.Empty`` if none came."""
+        with self._ready:
+            if not self._order and timeout is not None and timeout > 0:
+                self._ready.wait(timeout)
+            if not self._order:
+                raise queue.Empty
+            return self._queues[self._order.popleft()].popleft()
+
+    def get_nowait(self) -> Arrival | Oversize:
+        return self.get(None)
 
 
 def bounded(action: Callable[[], object], timeout_s: float, what: str) -> bool:
@@ -151,14 +211,14 @@ def bounded(action: Callable[[], object], timeout_s: float, what: str) -> bool:
 
 
 class Node:
-    """One process's Zenoh session and everything it declared; a context manager.
+    """One process's Zenoh session, its inbox and everything it declared; a context manager.
 
-    ``close`` (also on ``__exit__``) undeclares every token and subscriber, then closes the session, each
-    step bounded by ``close_timeout_s``.
+    ``close`` (also on ``__exit__``) undeclares every subscriber, then closes the session, each step
+    bounded by ``close_timeout_s``.
     """
 
-    def __init__(self, config: zenoh.Config, close_timeout_s: float) -> None:
-        self.inbox: queue.Queue[Arrival | Presence] = queue.Queue()
+    def __init__(self, config: zenoh.Config, close_timeout_s: float, inbox: Inbox) -> None:
+        self.inbox = inbox
         self._close_timeout_s = close_timeout_s
         self._declared: list[Any] = []
         self._session = zenoh.open(config)
@@ -172,28 +232,26 @@ class Node:
         self.close()
 
     def subscribe(self, key_expr: str) -> None:
-        """Enqueue every sample another process puts on ``key_expr`` (our own are not delivered)."""
+        """Hand every sample another process puts on ``key_expr`` to the inbox (our own are not
+        delivered): its size is read first, its bytes copied only if the inbox takes it."""
 
         def enqueue(sample: zenoh.Sample) -> None:
-            attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-            self.inbox.put(Arrival(str(sample.key_expr), sample.payload.to_bytes(), attachment))
+            attachment = sample.attachment
+            nbytes = len(sample.payload) + (0 if attachment is None else len(attachment))
+
+            def copy() -> Arrival:
+                return Arrival(
+                    str(sample.key_expr),
+                    sample.payload.to_bytes(),
+                    None if attachment is None else attachment.to_bytes(),
+                    time.monotonic(),
+                )
+
+            self.inbox.offer(str(sample.key_expr), nbytes, copy)
 
         self._declared.append(
             self._session.declare_subscriber(key_expr, enqueue, allowed_origin=zenoh.Locality.REMOTE)
         )
-
-    def watch(self, key_expr: str) -> None:
-        """Enqueue every appearance and disappearance of a liveliness token on ``key_expr``, those that
-        exist already included."""
-
-        def enqueue(sample: zenoh.Sample) -> None:
-            self.inbox.put(Presence(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-
-        self._declared.append(self._session.liveliness().declare_subscriber(key_expr, enqueue, history=True))
-
-    def announce(self, key: str) -> None:
-        """Declare a liveliness token: ``key`` is up while this session is."""
-        self._declared.append(self._session.liveliness().declare_token(key))
 
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         """Publish reliably: a full queue blocks the sender rather than dropping the sample."""
@@ -202,7 +260,7 @@ class Node:
         )
 
     def close(self) -> None:
-        # Tokens and subscribers first (latest first), then the session: each bounded.
+        # Subscribers first (latest first), then the session: each bounded.
         while self._declared:
             entity = self._declared.pop()
             bounded(entity.undeclare, self._close_timeout_s, f"undeclaring {type(entity).__name__}")

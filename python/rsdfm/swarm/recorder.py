@@ -1,16 +1,20 @@
 """The recorder's process: every UAV's streams in, one session recording, ``detections.json`` and
 ``metrics.json`` out.
 
-It subscribes to every UAV key, verifies each envelope against the roster (one
-:class:`rsdfm.codec.Verifier` per stream; it has no clock of its own, so freshness follows the newest
-stamp it accepted) and writes what it accepted with the in-process session's
+It subscribes to every UAV key, verifies each envelope against the roster for this run (one
+:class:`rsdfm.codec.Verifier` per stream; it has no clock of its own, so it checks each signer's order and
+the run id) and writes what it accepted with the in-process session's
 :class:`~rsdfm.session.recording.SessionRecorder`: the same channels as ``rsdfm demo``, so ``rsdfm replay``
 and ``rsdfm inspect`` read a swarm's recording unchanged. Messages are recorded bare (the envelope was
-verified here; the recording is not a network), and the roster goes into the metadata.
+verified here; the recording is not a network), and the roster and the run id go into the metadata. A
+record is parsed before its signer's replay state moves: a refused one changes nothing.
 
-The file is ``session.mcap.partial`` while the session runs and is renamed to ``session.mcap`` once every
-UAV has recorded its final frame or gone down. Stopped early (Ctrl-C), the file is still closed properly
-but keeps its ``.partial`` name; killed, it keeps every complete chunk.
+It ends on its own signed criteria: once every UAV has recorded its final frame, or is down
+(:mod:`rsdfm.swarm.membership`: its last heartbeat said it was leaving, or it has been silent for
+``peer_down_s``). The session is *complete* when every UAV recorded every frame up to the same final one
+(:meth:`Transcript.complete`). The file is ``session.mcap.partial`` while the session runs and is renamed
+to ``session.mcap`` once the recorder has ended on those criteria. Stopped early (Ctrl-C), the file is
+still closed properly but keeps its ``.partial`` name; killed, it keeps every complete chunk.
 """
 
 from __future__ import annotations
@@ -23,14 +27,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from rsdfm import codec
 from rsdfm.codec import auth
 from rsdfm.files import write_json
-from rsdfm.models.checkpoint import checkpoint_sha256, load_checkpoint
+from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
 from rsdfm.runtime import set_threads
 from rsdfm.session.agent import Perception
 from rsdfm.session.config import resolve_path
@@ -45,6 +49,7 @@ from rsdfm.session.runner import (
 )
 from rsdfm.swarm.config import DETECTIONS_JSON, METRICS_JSON, RECORDING, RecorderSpec
 from rsdfm.swarm.keys import swarm_roster
+from rsdfm.swarm.limits import StreamLimits, stream_limits
 from rsdfm.swarm.link import POLL_S, rejection_reason
 from rsdfm.swarm.membership import Beacon, Heartbeats, Membership, Status, StatusError
 from rsdfm.swarm.network import (
@@ -56,9 +61,11 @@ from rsdfm.swarm.network import (
     RECORDER,
     SENSOR,
     STATUS,
+    STATUS_BYTES,
     Arrival,
+    Inbox,
     Node,
-    Presence,
+    Oversize,
     loopback_config,
     parse_key,
 )
@@ -72,10 +79,8 @@ from rsdfm.swarm.records import (
 )
 
 SWARM_METADATA = "rsdfm.swarm"
-#: How long the recorder still listens to a UAV whose token went away.
-DOWN_GRACE_S = 1.0
 #: What each stream's envelopes carry.
-CONTENT = {
+CONTENT: dict[str, Literal["message", "record"]] = {
     SENSOR: "record",
     COLLAB: "message",
     LOCAL: "message",
@@ -96,16 +101,30 @@ class Transcript:
     detections: dict[tuple[int, int], DetectionsRecord] = field(default_factory=dict)
     bytes_sent: dict[tuple[int, int], int] = field(default_factory=dict)  # (uav, seq) → its message's size
     deliveries: dict[tuple[int, int], dict[int, str]] = field(default_factory=dict)  # → sender → status
-    finished: set[int] = field(default_factory=set)  # UAVs whose final frame is recorded
-    down: dict[int, float] = field(default_factory=dict)  # UAV → monotonic time its token went away
+    local: set[tuple[int, int]] = field(default_factory=set)  # (uav, seq) of the own BEVs recorded
+    finished: dict[int, int] = field(default_factory=dict)  # UAV → the seq of its final frame, recorded
     rejected: dict[str, int] = field(default_factory=dict)
 
-    def done(self, uav_ids: tuple[int, ...]) -> bool:
-        """Every UAV has recorded its final frame, or went down at least :data:`DOWN_GRACE_S` ago:
-        liveliness travels at a higher priority than data, so a UAV's last records may still be on
-        their way when its token is gone."""
-        now = time.monotonic()
-        return all(uav in self.finished or now - self.down.get(uav, now) >= DOWN_GRACE_S for uav in uav_ids)
+    def done(self, uav_ids: tuple[int, ...], down: set[int]) -> bool:
+        """Every UAV has recorded its final frame or is ``down``. A UAV's records travel on its one
+        session, in order, before its last heartbeat: when it says it is leaving, all of it is here."""
+        return all(uav in self.finished or uav in down for uav in uav_ids)
+
+    def accounted(self, uav: int, seq: int) -> bool:
+        """Everything of ``uav``'s frame ``seq`` is recorded: camera and ground truth, message, own BEV,
+        link outcomes and detections."""
+        key = (uav, seq)
+        parts = (self.ground_truth, self.bytes_sent, self.local, self.deliveries, self.detections)
+        return all(key in part for part in parts)
+
+    def complete(self, uav_ids: tuple[int, ...]) -> bool:
+        """Every UAV recorded its final frame, the same for all, and every frame up to it entirely."""
+        finals = {self.finished.get(uav) for uav in uav_ids}
+        if len(finals) != 1 or None in finals:
+            return False
+        (final,) = finals
+        assert final is not None
+        return all(self.accounted(uav, seq) for uav in uav_ids for seq in range(final + 1))
 
     def frames_recorded(self, uav: int) -> int:
         """How many frames from the first on have ``uav``'s detections: the frame it is missing from."""
@@ -153,73 +172,102 @@ class Transcript:
 class SwarmRecorder:
     """Verifies and writes one arrival at a time (on the recorder's own thread)."""
 
-    def __init__(self, spec: RecorderSpec, recorder: SessionRecorder, run_config: Any) -> None:
+    def __init__(
+        self, spec: RecorderSpec, recorder: SessionRecorder, run_config: Any, limits: StreamLimits
+    ) -> None:
         roster = swarm_roster(spec.keys, spec.swarm.uav_ids)
         window_ns = round(spec.swarm.replay_window_s * 1e9)
         self.verifiers = {
-            stream: codec.Verifier(roster, window_ns=window_ns, max_bytes=spec.swarm.max_message_bytes)
-            for stream in CONTENT
+            stream: codec.Verifier(roster, window_ns=window_ns, max_bytes=limit, session=spec.run)
+            for stream, limit in limits.by_stream().items()
         }
-        self.membership = Membership(RECORDER, spec.swarm.uav_ids)
+        self.membership = Membership(RECORDER, spec.swarm.uav_ids, spec.swarm.peer_down_s)
         self.recorder = recorder
         self.grid = run_config.grid.long_grid
         self.shown_score = run_config.model.head.display_score_threshold
         self.transcript = Transcript()
         recorder.add_metadata(
             SWARM_METADATA,
-            {"swarm": json.dumps(spec.swarm.to_dict()), "roster": json.dumps(auth.roster_document(roster))},
+            {
+                "swarm": json.dumps(spec.swarm.to_dict()),
+                "roster": json.dumps(auth.roster_document(roster)),
+                "run": spec.run.hex(),
+            },
         )
 
-    def handle(self, item: Arrival | Presence) -> None:
-        if isinstance(item, Presence):
-            key = parse_key(item.key)
-            if key is not None and key.sender is not None and not item.alive:
-                self.transcript.down.setdefault(key.sender, time.monotonic())
-            return
+    def handle(self, item: Arrival | Oversize) -> None:
         key = parse_key(item.key)
         if key is None or key.sender == RECORDER or key.stream not in CONTENT:
             self._refuse("unknown_stream")
             return
+        if isinstance(item, Oversize):
+            self._refuse("limit_exceeded")
+            return
+        verifier = self.verifiers[key.stream]
         try:
-            signed = self.verifiers[key.stream].admit(
-                item.payload, None, channel=key.channel, sender=key.sender
+            signed = verifier.check(
+                item.payload, None, channel=key.channel, sender=key.sender, content=CONTENT[key.stream]
             )
-            if signed.content != CONTENT[key.stream]:
-                raise codec.InvalidMessageError(f"a {signed.content} on the {key.stream} stream")
-            self._write(key.stream, signed)
+            record = self._parse(key.stream, signed)
+            verifier.commit(signed)
         except codec.CodecError as error:
             self._refuse(rejection_reason(error))
+            return
         except (RecordError, StatusError):
             self._refuse("invalid_record")
+            return
+        self.membership.heard(signed.signer, item.received, record if isinstance(record, Status) else None)
+        self._write(key.stream, signed, record)
 
     def _refuse(self, reason: str) -> None:
         self.transcript.rejected[reason] = self.transcript.rejected.get(reason, 0) + 1
 
-    def _write(self, stream: str, signed: codec.Signed) -> None:
-        uav, stamp = signed.signer, signed.stamp_ns
+    @staticmethod
+    def _parse(
+        stream: str, signed: codec.Signed
+    ) -> SensorRecord | LinkRecord | DetectionsRecord | Status | None:
+        """The record a verified envelope carries (None for a message): RecordError or StatusError if
+        it is no record of its stream."""
         if stream == STATUS:
-            self.membership.heard(uav, Status.from_bytes(signed.body))
-        elif stream == COLLAB:
+            return Status.from_bytes(signed.body)
+        if stream == SENSOR:
+            return SensorRecord.from_json(decode_record(signed.body))
+        if stream == LINK:
+            return LinkRecord.from_json(decode_record(signed.body))
+        if stream == DETECTIONS:
+            return DetectionsRecord.from_json(decode_record(signed.body))
+        return None
+
+    def _write(
+        self,
+        stream: str,
+        signed: codec.Signed,
+        record: SensorRecord | LinkRecord | DetectionsRecord | Status | None,
+    ) -> None:
+        uav, stamp = signed.signer, signed.stamp_ns
+        if stream == COLLAB:
             self.recorder.sent_message(signed.body, stamp)
             self.transcript.bytes_sent[(uav, signed.seq)] = len(signed.body)
         elif stream == LOCAL:
             self.recorder.local_bev(signed.body, uav, stamp)
-        elif stream == SENSOR:
-            self._sensor(uav, SensorRecord.from_json(decode_record(signed.body)))
-        elif stream == LINK:
-            link = LinkRecord.from_json(decode_record(signed.body))
+            self.transcript.local.add((uav, signed.seq))
+        elif isinstance(record, SensorRecord):
+            self._sensor(uav, record)
+        elif isinstance(record, LinkRecord):
             self.recorder.deliveries(
                 uav,
-                link.seq,
-                link.deliveries,
+                record.seq,
+                record.deliveries,
                 stamp,
-                absent=link.absent,
-                down=link.down,
-                rejected=link.rejected,
+                absent=record.absent,
+                down=record.down,
+                rejected=record.rejected,
             )
-            self.transcript.deliveries[(uav, link.seq)] = {d.sender: d.status.value for d in link.deliveries}
-        else:
-            self._detections(uav, DetectionsRecord.from_json(decode_record(signed.body)))
+            self.transcript.deliveries[(uav, record.seq)] = {
+                d.sender: d.status.value for d in record.deliveries
+            }
+        elif isinstance(record, DetectionsRecord):
+            self._detections(uav, record)
 
     def _sensor(self, uav: int, sensor: SensorRecord) -> None:
         if sensor.seq not in self.transcript.tokens:
@@ -233,7 +281,7 @@ class SwarmRecorder:
     def _detections(self, uav: int, detections: DetectionsRecord) -> None:
         self.transcript.detections[(uav, detections.seq)] = detections
         if detections.final:
-            self.transcript.finished.add(uav)
+            self.transcript.finished[uav] = detections.seq
         self._views(uav, detections.seq)
 
     def _views(self, uav: int, seq: int) -> None:
@@ -252,12 +300,15 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     """Record the swarm until every UAV is finished or down, or until asked to stop."""
     started = time.perf_counter()
     checkpoint = resolve_path(spec.session.checkpoint)
-    _, run_config = load_checkpoint(checkpoint)
+    model, run_config, _ = model_from_checkpoint(checkpoint)
     # The recording keeps torch's thread count for replay: the UAVs' count, not this process's default.
     set_threads(run_config.train.num_threads)
+    limits = stream_limits(model, spec.session, spec.swarm)
+    uav_ids = spec.swarm.uav_ids
+    inbox = Inbox(uav_ids, spec.swarm.inbox_capacity, limits.by_stream(), default_limit=STATUS_BYTES)
     partial = spec.out / f"{RECORDING}.partial"
     with (
-        Node(loopback_config(spec.port, spec.uav_ports), spec.swarm.close_timeout_s) as node,
+        Node(loopback_config(spec.port, spec.uav_ports), spec.swarm.close_timeout_s, inbox) as node,
         SessionRecorder(
             partial,
             spec.session.to_dict(),
@@ -266,26 +317,25 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
             chunk_size=spec.swarm.recorder_chunk_bytes,
         ) as recorder,
     ):
-        swarm_recorder = SwarmRecorder(spec, recorder, run_config)
+        swarm_recorder = SwarmRecorder(spec, recorder, run_config, limits)
+        membership, transcript = swarm_recorder.membership, swarm_recorder.transcript
         node.subscribe(f"{PREFIX}/uav/*/*")
-        node.watch(f"{PREFIX}/uav/*/alive")
-        transcript = swarm_recorder.transcript
-        heartbeats = Heartbeats(node, RECORDER, auth.load_signing_key(spec.key))
-        with Beacon(swarm_recorder.membership.status, heartbeats.send):
+        heartbeats = Heartbeats(node, RECORDER, auth.load_signing_key(spec.key), spec.run)
+        with Beacon(membership.status, heartbeats.send):
             report("ready")
-            while not transcript.done(spec.swarm.uav_ids) and not stop.is_set():
+            while not stop.is_set() and not transcript.done(uav_ids, membership.down(time.monotonic())):
                 with contextlib.suppress(queue.Empty):
-                    swarm_recorder.handle(node.inbox.get(timeout=POLL_S))
+                    swarm_recorder.handle(inbox.get(timeout=POLL_S))
             # Asked to stop: what has arrived is still recorded (for at most the close timeout).
             drain_until = time.monotonic() + spec.swarm.close_timeout_s
             while stop.is_set() and time.monotonic() < drain_until:
                 try:
-                    swarm_recorder.handle(node.inbox.get_nowait())
+                    swarm_recorder.handle(inbox.get_nowait())
                 except queue.Empty:
                     break
-    complete = transcript.done(spec.swarm.uav_ids)
-    recording = spec.out / RECORDING if complete else partial
-    if complete:
+    ended = not stop.is_set()
+    recording = spec.out / RECORDING if ended else partial
+    if ended:
         os.replace(partial, recording)
     frames = transcript.detections_frames()
     write_json(spec.out / DETECTIONS_JSON, detections_document(frames), indent=1)
@@ -296,9 +346,10 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
         write_json(spec.out / METRICS_JSON, metrics, indent=1)
     return {
         "recording": str(recording),
-        "complete": complete,
+        "complete": transcript.complete(uav_ids),
         "stopped": stop.is_set(),
         "frames": len(frames),
-        "frames_recorded": {str(uav): transcript.frames_recorded(uav) for uav in spec.swarm.uav_ids},
+        "frames_recorded": {str(uav): transcript.frames_recorded(uav) for uav in uav_ids},
         "rejected": dict(sorted(transcript.rejected.items())),
+        "inbox_dropped": {str(queue): count for queue, count in sorted(inbox.dropped.items(), key=str)},
     }

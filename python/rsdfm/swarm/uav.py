@@ -23,11 +23,25 @@ from rsdfm.session.config import resolve_path
 from rsdfm.session.demo import scene_indices
 from rsdfm.session.link import DeliveryStatus
 from rsdfm.session.runner import camera_image, stamp_ns_of
-from rsdfm.swarm.config import UavSpec
-from rsdfm.swarm.keys import swarm_roster, uav_key
-from rsdfm.swarm.link import FrameClock, Stopped, SwarmError, SwarmLink
+from rsdfm.swarm.config import SwarmError, UavSpec
+from rsdfm.swarm.keys import Trust, swarm_roster, uav_key
+from rsdfm.swarm.limits import stream_limits
+from rsdfm.swarm.link import FrameClock, Stopped, SwarmLink
 from rsdfm.swarm.membership import Beacon, Heartbeats
-from rsdfm.swarm.network import DETECTIONS, LINK, LOCAL, SENSOR, Node, alive_key, key_of, loopback_config
+from rsdfm.swarm.network import (
+    COLLAB,
+    DETECTIONS,
+    LINK,
+    LOCAL,
+    RECORDER,
+    SENSOR,
+    STATUS,
+    STATUS_BYTES,
+    Inbox,
+    Node,
+    key_of,
+    loopback_config,
+)
 from rsdfm.swarm.process import Report
 from rsdfm.swarm.records import DetectionsRecord, LinkRecord, SensorRecord, encode_record
 
@@ -39,16 +53,23 @@ class Uplink:
     node: Node
     uav: int
     signing_key: codec.SigningKey
+    run: bytes
 
     def message(self, stream: str, data: bytes) -> None:
         channel = auth.channel(self.uav, stream)
-        self.node.put(key_of(channel), codec.sign_message(data, channel, self.signing_key))
+        envelope = codec.sign_message(data, channel, self.signing_key, session=self.run)
+        self.node.put(key_of(channel), envelope)
 
     def record(self, stream: str, seq: int, stamp_ns: int, document: dict[str, Any]) -> None:
         channel = auth.channel(self.uav, stream)
-        body = encode_record(document)
         envelope = codec.sign_record(
-            body, channel=channel, signer=self.uav, seq=seq, stamp_ns=stamp_ns, key=self.signing_key
+            encode_record(document),
+            channel=channel,
+            signer=self.uav,
+            seq=seq,
+            stamp_ns=stamp_ns,
+            key=self.signing_key,
+            session=self.run,
         )
         self.node.put(key_of(channel), envelope)
 
@@ -95,8 +116,9 @@ class Flight:
 
 def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     """Play the session's frames as UAV ``spec.uav``; returns its summary for the launcher."""
-    session, uav = spec.session, spec.uav
-    signing_key, roster = uav_key(spec.keys, uav), swarm_roster(spec.keys, spec.swarm.uav_ids)
+    session, swarm, uav = spec.session, spec.swarm, spec.uav
+    signing_key = uav_key(spec.keys, uav)
+    trust = Trust(swarm_roster(spec.keys, swarm.uav_ids), spec.recorder_key, spec.run)
     model, run_config, _ = model_from_checkpoint(resolve_path(session.checkpoint))
     set_threads(run_config.train.num_threads)  # as `rsdfm demo`: float sums depend on the thread count
     dataset = make_dataset(run_config, resolve_path(session.data), session.split)
@@ -108,26 +130,33 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
             f"UAV {uav} has no camera: the dataset has {cameras} (use --uavs {cameras} or fewer)"
         )
     agent = UavAgent(uav, model.eval(), quant=session.quant, zstd_level=session.zstd_level)
-    clock = FrameClock(spec.swarm.realtime)
+    limits = stream_limits(model, session, swarm)
+    clock = FrameClock(swarm.realtime)
     peers = [port for other, port in spec.ports.items() if other != uav] + [spec.recorder_port]
+    inbox = Inbox(
+        (*swarm.uav_ids, RECORDER),
+        swarm.inbox_capacity,
+        {COLLAB: limits.message, STATUS: STATUS_BYTES},
+        default_limit=STATUS_BYTES,
+    )
     completed = 0
-    with Node(loopback_config(spec.ports[uav], peers), spec.swarm.close_timeout_s) as node:
+    with Node(loopback_config(spec.ports[uav], peers), swarm.close_timeout_s, inbox) as node:
         link = SwarmLink(
             node,
             uav,
-            spec.swarm.uav_ids,
+            swarm.uav_ids,
             signing_key,
-            roster,
-            spec.recorder_key,
+            trust,
             session.link,
-            spec.swarm,
+            swarm,
             clock,
             stop,
+            first_stamp_ns=stamp_ns_of(first),
+            max_message_bytes=limits.message,
         )
-        flight = Flight(agent, uav - 1, link, Uplink(node, uav, signing_key))
-        # Announced after subscribing: whoever sees this UAV up already reaches its subscriptions.
-        node.announce(alive_key(uav))
-        with Beacon(link.membership.status, Heartbeats(node, uav, signing_key).send):
+        flight = Flight(agent, uav - 1, link, Uplink(node, uav, signing_key, spec.run))
+        heartbeats = Heartbeats(node, uav, signing_key, spec.run)
+        with Beacon(link.membership.status, heartbeats.send):
             report("ready")
             try:
                 clock.start(link.wait_for_swarm(), stamp_ns_of(first))
@@ -140,6 +169,8 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
                     report("frame", seq)
             except Stopped:
                 pass
+        # The last word, after everything else this UAV sent: nobody waits for it any more.
+        heartbeats.send(link.membership.status(leaving=True))
     return {
         "frames_completed": completed,
         "frames": len(indices),
@@ -148,4 +179,5 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
         "peers_down_since": {str(peer): frame for peer, frame in sorted(link.down_since.items())},
         "after_deadline": link.after_deadline,
         "waiting_for": link.membership.waiting_for(),
+        "inbox_dropped": {str(queue): count for queue, count in sorted(inbox.dropped.items(), key=str)},
     }
