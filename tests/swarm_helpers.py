@@ -7,6 +7,7 @@ Every wait here is bounded; a swarm left running by a failing test is killed wit
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import queue
@@ -23,10 +24,15 @@ import torch
 import yaml
 
 from rsdfm.config import load_config
+from rsdfm.data import Sample, make_dataset
 from rsdfm.models import build_model
-from rsdfm.models.checkpoint import save_checkpoint
-from rsdfm.session.config import SessionConfig
-from rsdfm.session.link import LinkConfig
+from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint, save_checkpoint
+from rsdfm.runtime import set_threads
+from rsdfm.session.config import SessionConfig, load_session_config
+from rsdfm.session.demo import scene_indices
+from rsdfm.session.link import InProcessLink, LinkConfig
+from rsdfm.session.recording import SessionRecorder
+from rsdfm.session.runner import SessionResult, run_session, uav_ids
 from rsdfm.swarm.network import Arrival, Inbox, Node, loopback_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,6 +66,50 @@ def session_config(checkpoint: Path, frames: int, link: LinkConfig = GENEROUS) -
         zstd_level=0,
         link=link,
     )
+
+
+#: The fields of a Sample with one entry per UAV camera.
+VIEWS = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
+
+
+def first_views(sample: Sample, count: int) -> Sample:
+    """The sample as seen by the first ``count`` UAVs only: camera tensors and per-view targets."""
+
+    def per_view(record: Any, shared: tuple[str, ...] = ()) -> Any:
+        names = [f.name for f in dataclasses.fields(record) if f.name not in shared]
+        return dataclasses.replace(record, **{name: getattr(record, name)[:count] for name in names})
+
+    views = per_view(sample, shared=tuple(f.name for f in dataclasses.fields(sample) if f.name not in VIEWS))
+    targets = {
+        name: per_view(getattr(sample, name), shared=("time_valid",))
+        for name in ("segmentation", "prediction")
+        if getattr(sample, name) is not None
+    }
+    return dataclasses.replace(views, **targets)
+
+
+def in_process_session(
+    config_path: Path, uavs: int, recording: Path
+) -> tuple[SessionResult, Any, SessionConfig]:
+    """The session of ``config_path`` played by the in-process runner (`rsdfm demo`'s) with the first
+    ``uavs`` UAVs and recorded to ``recording``, at the checkpoint's thread count (this process's restored
+    after); returns the result, the run config and the session config."""
+    config = load_session_config(str(config_path))
+    checkpoint = Path(config.checkpoint)
+    model, run_config, _ = model_from_checkpoint(checkpoint)
+    threads = torch.get_num_threads()
+    set_threads(run_config.train.num_threads)
+    try:
+        dataset = make_dataset(run_config, config.data, config.split)
+        samples = [first_views(dataset[i], uavs) for i in scene_indices(dataset, config)]
+        link = InProcessLink(uav_ids(uavs), config.link)
+        with SessionRecorder(recording, config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)) as rec:
+            result = run_session(
+                model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
+            )
+    finally:
+        torch.set_num_threads(threads)
+    return result, run_config, config
 
 
 def write_session(path: Path, config: SessionConfig) -> Path:

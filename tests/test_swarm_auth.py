@@ -255,7 +255,9 @@ def test_cli_keygen_then_sign_and_verify(run_rsdfm, tmp_path: Path, bev_tensors,
     keys = tmp_path / "keys"
     result = run_rsdfm("keygen", "--out", keys, "--uavs", "3")
     assert result.returncode == 0, result.stderr.decode()
-    assert sorted(p.name for p in keys.iterdir()) == ["roster.json", "uav_1.key", "uav_2.key", "uav_3.key"]
+    assert {"roster.json", "uav_1.key", "uav_2.key", "uav_3.key", "ca.pem"} <= {
+        p.name for p in keys.iterdir()
+    }
     npz = tmp_path / "m.npz"
     np.savez(npz, **bev_tensors, **{k: np.asarray(v) for k, v in message_header.as_dict().items()})
     signed = run_rsdfm(

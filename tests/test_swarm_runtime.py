@@ -13,7 +13,6 @@ frames, with report.json saying the session is complete.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import signal
@@ -25,27 +24,24 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 import zenoh
 from mcap.reader import make_reader
 
 from rsdfm import cli, codec
 from rsdfm.codec import auth
-from rsdfm.data import Sample, make_dataset
-from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
-from rsdfm.runtime import set_threads
+from rsdfm.data import make_dataset
+from rsdfm.models.checkpoint import model_from_checkpoint
 from rsdfm.session.agent import UavAgent
 from rsdfm.session.config import load_session_config
 from rsdfm.session.demo import metrics_document, scene_indices
-from rsdfm.session.link import InProcessLink
-from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay
-from rsdfm.session.runner import run_session, stamp_ns_of, uav_ids
+from rsdfm.session.runner import stamp_ns_of, uav_ids
 from rsdfm.swarm.membership import Status
 from rsdfm.swarm.network import Arrival, loopback_config
 from swarm_helpers import (
     Observer,
     bound_sockets,
+    in_process_session,
     observer,
     save_tiny_checkpoint,
     session_config,
@@ -56,8 +52,6 @@ from swarm_helpers import (
 UAVS = 3
 FRAMES = 6
 MAX_MESSAGE_BYTES = 1 << 20
-#: The fields of a Sample with one entry per UAV camera.
-VIEWS = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
 #: The session id of "another run" with the same keys.
 EARLIER_RUN = b"an-earlier-run-0"
 ALL_DELIVERED = b'{"1": "delivered", "2": "delivered", "3": "delivered"}'
@@ -232,22 +226,6 @@ def rogue_run(tmp_path_factory: pytest.TempPathFactory) -> RogueRun:
     return RogueRun(root / "out", config, keys, result, heartbeats, sockets)
 
 
-def first_views(sample: Sample, count: int) -> Sample:
-    """The sample as seen by the first ``count`` UAVs only: camera tensors and per-view targets."""
-
-    def per_view(record: Any, shared: tuple[str, ...] = ()) -> Any:
-        names = [f.name for f in dataclasses.fields(record) if f.name not in shared]
-        return dataclasses.replace(record, **{name: getattr(record, name)[:count] for name in names})
-
-    views = per_view(sample, shared=tuple(f.name for f in dataclasses.fields(sample) if f.name not in VIEWS))
-    targets = {
-        name: per_view(getattr(sample, name), shared=("time_valid",))
-        for name in ("segmentation", "prediction")
-        if getattr(sample, name) is not None
-    }
-    return dataclasses.replace(views, **targets)
-
-
 @dataclass
 class InProcess:
     detections: dict[str, Any]
@@ -258,22 +236,8 @@ class InProcess:
 @pytest.fixture(scope="module")
 def in_process(rogue_run: RogueRun, tmp_path_factory: pytest.TempPathFactory) -> InProcess:
     """The same session played by the in-process runner (`rsdfm demo`'s) with the same UAVs."""
-    config = load_session_config(str(rogue_run.config))
-    checkpoint = Path(config.checkpoint)
-    model, run_config, _ = model_from_checkpoint(checkpoint)
     recording = tmp_path_factory.mktemp("in-process") / "session.mcap"
-    threads = torch.get_num_threads()
-    set_threads(run_config.train.num_threads)
-    try:
-        dataset = make_dataset(run_config, config.data, config.split)
-        samples = [first_views(dataset[i], UAVS) for i in scene_indices(dataset, config)]
-        link = InProcessLink(uav_ids(UAVS), config.link)
-        with SessionRecorder(recording, config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)) as rec:
-            result = run_session(
-                model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
-            )
-    finally:
-        torch.set_num_threads(threads)
+    result, run_config, config = in_process_session(rogue_run.config, UAVS, recording)
     metrics = metrics_document(result, run_config, config, seconds=0.0)
     return InProcess(
         json.loads(json.dumps(result.detections_json())), recording, json.loads(json.dumps(metrics))

@@ -37,6 +37,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "off (default): as fast as the swarm goes",
     )
     swarm.add_argument(
+        "--transport",
+        choices=("tcp", "tls"),
+        default="tcp",
+        help="tls: mutual TLS with the certificates of `rsdfm keygen` (a peer without one from the "
+        "swarm's CA cannot connect, and nothing travels in the clear); tcp (default): plain TCP",
+    )
+    swarm.add_argument(
         "--max-message-bytes",
         type=positive_int,
         metavar="B",
@@ -58,9 +65,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     keygen = subparsers.add_parser(
         "keygen",
-        help="generate a swarm's Ed25519 keys and roster",
+        help="generate a swarm's Ed25519 keys and roster, and its TLS CA and certificates",
         description="Write DIR/uav_<id>.key (private, mode 0600) for UAVs 1..N and DIR/roster.json (their "
-        "public keys). Existing keys are never overwritten.",
+        "public keys), and for --transport tls the swarm's CA (DIR/ca.pem, DIR/ca.key) and a certificate "
+        "per UAV and for the recorder (DIR/<uav_id|recorder>.pem and .tls.key). Existing files are never "
+        "overwritten.",
     )
     add_out_dir(keygen, "key directory (created with mode 0700)")
     keygen.add_argument("--uavs", type=positive_int, required=True, metavar="N", help="number of UAVs")
@@ -82,6 +91,7 @@ def run_swarm(args: argparse.Namespace) -> int:
     swarm = SwarmConfig(
         uavs=args.uavs,
         realtime=args.realtime == "on",
+        transport=args.transport,
         max_message_bytes=args.max_message_bytes,
         peer_timeout_s=args.peer_timeout,
         recorder_chunk_bytes=args.chunk_bytes,
@@ -111,8 +121,10 @@ def run_swarm(args: argparse.Namespace) -> int:
 def run_keygen(args: argparse.Namespace) -> int:
     from rsdfm.codec import auth
     from rsdfm.swarm.config import SwarmConfig
+    from rsdfm.swarm.keys import write_swarm_keys
 
-    auth.write_keys(args.out, SwarmConfig(uavs=args.uavs).uav_ids)
+    write_swarm_keys(args.out, SwarmConfig(uavs=args.uavs).uav_ids)
     say(args, f"keys        {args.out}/uav_<1..{args.uavs}>.key (private: keep them on their UAVs)")
     say(args, f"roster      {auth.roster_path(args.out)}")
+    say(args, f"TLS         {args.out}/ca.pem, a certificate per member (ca.key: keep it where it is)")
     return 0

@@ -12,7 +12,7 @@ from pathlib import Path
 from rsdfm import codec
 from rsdfm.codec import auth
 from rsdfm.errors import InputError
-from rsdfm.swarm.network import RECORDER
+from rsdfm.swarm.network import RECORDER, TlsFiles
 
 
 def swarm_roster(directory: Path, uav_ids: Sequence[int]) -> codec.Roster:
@@ -60,20 +60,33 @@ class RunKeys:
     recorder_public: bytes
 
 
+def write_swarm_keys(directory: Path, uav_ids: Sequence[int]) -> None:
+    """What ``rsdfm keygen`` writes: every UAV's signing key and the roster, the swarm's CA and a TLS
+    certificate for each UAV and the recorder."""
+    from rsdfm.swarm.certificates import write_certificates
+
+    auth.write_keys(directory, uav_ids)
+    write_certificates(directory, (RECORDER, *uav_ids))
+
+
 @contextlib.contextmanager
-def run_keys(given: Path | None, uav_ids: Sequence[int]) -> Iterator[RunKeys]:
-    """The UAVs' keys of ``given`` after checking that it holds every UAV's key and the roster (None: fresh
-    keys for this run only), and a fresh recorder key; both in a private temporary directory (0700),
-    removed afterwards (``given`` itself is left as it is)."""
+def run_keys(given: Path | None, uav_ids: Sequence[int], tls: bool) -> Iterator[RunKeys]:
+    """The UAVs' keys of ``given`` after checking that it holds every UAV's key and the roster, and with
+    ``tls`` every member's certificate (None: fresh keys and certificates for this run only), and a fresh
+    recorder signing key; in a private temporary directory (0700), removed afterwards (``given`` itself
+    is left as it is)."""
     if given is not None:
         swarm_roster(given, uav_ids)
         for uav in uav_ids:
             uav_key(given, uav)
+        if tls:
+            for member in (RECORDER, *uav_ids):
+                TlsFiles.of(given, member)
     with tempfile.TemporaryDirectory(prefix="rsdfm-swarm-", ignore_cleanup_errors=True) as temporary:
         run = Path(temporary)
         directory = given
         if directory is None:
             directory = run / "keys"
-            auth.write_keys(directory, uav_ids)
+            write_swarm_keys(directory, uav_ids)
         recorder = auth.write_signing_key(run / "recorder.key")
         yield RunKeys(directory, run / "recorder.key", recorder.public_key)

@@ -173,7 +173,8 @@ def run_swarm(
     grace_s = 4 * swarm.close_timeout_s + 10
     # A fresh run id: every envelope of this run is signed for it, and refused by any other run.
     run_id = secrets.token_bytes(SESSION_LEN)
-    with run_keys(keys, ids) as keyring:
+    tls = swarm.transport == "tls"
+    with run_keys(keys, ids, tls) as keyring:
         *ports, recorder_port = free_ports(len(ids) + 1)
         uav_ports = dict(zip(ids, ports, strict=True))
         context = multiprocessing.get_context("spawn")
@@ -201,7 +202,7 @@ def run_swarm(
                 for uav_id in ids
             },
         )
-        runtime = runtime_document(children, uav_ports, recorder_port, keyring.recorder_public, run_id)
+        runtime = runtime_document(children, uav_ports, recorder_port, keyring.recorder_public, run_id, tls)
         interrupted, failure = False, None
         try:
             write_json(out / RUNTIME_JSON, runtime)
@@ -290,7 +291,12 @@ def watch(
 
 
 def runtime_document(
-    children: Processes, uav_ports: dict[int, int], recorder_port: int, recorder_key: bytes, run_id: bytes
+    children: Processes,
+    uav_ports: dict[int, int],
+    recorder_port: int,
+    recorder_key: bytes,
+    run_id: bytes,
+    tls: bool,
 ) -> dict[str, Any]:
     """The run id, where the running swarm listens, which processes it is, and the public key the recorder
     signs its heartbeats with (``swarm.json``, while it starts)."""
@@ -299,12 +305,12 @@ def runtime_document(
         "run": run_id.hex(),
         "launcher_pid": os.getpid(),
         "recorder": {
-            "endpoint": endpoint(recorder_port),
+            "endpoint": endpoint(recorder_port, tls),
             "pid": children.recorder.process.pid,
             "public_key": recorder_key.hex(),
         },
         "uavs": {
-            str(uav_id): {"endpoint": endpoint(uav_ports[uav_id]), "pid": child.process.pid}
+            str(uav_id): {"endpoint": endpoint(uav_ports[uav_id], tls), "pid": child.process.pid}
             for uav_id, child in children.uavs.items()
         },
     }

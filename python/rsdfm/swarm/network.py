@@ -24,15 +24,19 @@ import json
 import logging
 import queue
 import socket
+import stat
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import zenoh
+
+from rsdfm.errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -88,20 +92,65 @@ def free_ports(count: int) -> list[int]:
             sock.close()
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/{LOOPBACK}:{port}"
+def member_name(member: int) -> str:
+    """``uav_<id>``, or ``recorder``: the stem of a member's certificate files."""
+    return "recorder" if member == RECORDER else f"uav_{member}"
 
 
-def loopback_config(listen_port: int | None, connect_ports: Sequence[int]) -> zenoh.Config:
+@dataclass(frozen=True)
+class TlsFiles:
+    """What a member presents and trusts with ``--transport tls``: the swarm's CA certificate, its own
+    certificate and its key (:mod:`rsdfm.swarm.certificates` writes them)."""
+
+    ca: Path
+    certificate: Path
+    key: Path
+
+    @staticmethod
+    def of(directory: Path, member: int) -> TlsFiles:
+        """Member ``member``'s files in ``directory``, checked: present, and the key readable by its owner
+        only (InputError otherwise)."""
+        stem = directory / member_name(member)
+        files = TlsFiles(directory / "ca.pem", stem.with_suffix(".pem"), stem.with_suffix(".tls.key"))
+        for path in (files.ca, files.certificate, files.key):
+            if not path.is_file():
+                raise InputError(f"{path} is missing: --transport tls needs the certificates of rsdfm keygen")
+        mode = files.key.stat().st_mode
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise InputError(
+                f"{files.key} is accessible by other users (mode {stat.filemode(mode)}); chmod 600 it"
+            )
+        return files
+
+
+def endpoint(port: int, tls: bool = False) -> str:
+    return f"{'tls' if tls else 'tcp'}/{LOOPBACK}:{port}"
+
+
+def loopback_config(
+    listen_port: int | None, connect_ports: Sequence[int], tls: TlsFiles | None = None
+) -> zenoh.Config:
     """A peer-mode session that listens on ``127.0.0.1:listen_port`` only (None: listens nowhere) and
     connects to the given loopback ports; no multicast scouting and no gossip, so it neither announces
-    itself nor learns of anybody it was not told about."""
+    itself nor learns of anybody it was not told about. With ``tls``, over mutual TLS: it presents its
+    certificate and accepts only peers whose certificate the swarm's CA issued, both ways."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps("peer"))
-    config.insert_json5(
-        "listen/endpoints", json.dumps([] if listen_port is None else [endpoint(listen_port)])
-    )
-    config.insert_json5("connect/endpoints", json.dumps([endpoint(port) for port in connect_ports]))
+    secure = tls is not None
+    listen = [] if listen_port is None else [endpoint(listen_port, secure)]
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("connect/endpoints", json.dumps([endpoint(port, secure) for port in connect_ports]))
+    if tls is not None:
+        files = {
+            "root_ca_certificate": str(tls.ca),
+            "listen_certificate": str(tls.certificate),
+            "listen_private_key": str(tls.key),
+            "connect_certificate": str(tls.certificate),
+            "connect_private_key": str(tls.key),
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+        }
+        config.insert_json5("transport/link/tls", json.dumps(files))
     # The processes start at different times: retry often, so the swarm assembles as soon as all listen.
     retry = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
     config.insert_json5("connect/retry", json.dumps(retry))

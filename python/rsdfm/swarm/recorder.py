@@ -66,6 +66,7 @@ from rsdfm.swarm.network import (
     Inbox,
     Node,
     Oversize,
+    TlsFiles,
     loopback_config,
     parse_key,
 )
@@ -307,8 +308,9 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     uav_ids = spec.swarm.uav_ids
     inbox = Inbox(uav_ids, spec.swarm.inbox_capacity, limits.by_stream(), default_limit=STATUS_BYTES)
     partial = spec.out / f"{RECORDING}.partial"
+    tls = TlsFiles.of(spec.keys, RECORDER) if spec.swarm.transport == "tls" else None
     with (
-        Node(loopback_config(spec.port, spec.uav_ports), spec.swarm.close_timeout_s, inbox) as node,
+        Node(loopback_config(spec.port, spec.uav_ports, tls), spec.swarm.close_timeout_s, inbox) as node,
         SessionRecorder(
             partial,
             spec.session.to_dict(),

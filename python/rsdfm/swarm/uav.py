@@ -39,6 +39,7 @@ from rsdfm.swarm.network import (
     STATUS_BYTES,
     Inbox,
     Node,
+    TlsFiles,
     key_of,
     loopback_config,
 )
@@ -140,7 +141,8 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
         default_limit=STATUS_BYTES,
     )
     completed = 0
-    with Node(loopback_config(spec.ports[uav], peers), swarm.close_timeout_s, inbox) as node:
+    tls = TlsFiles.of(spec.keys, uav) if swarm.transport == "tls" else None
+    with Node(loopback_config(spec.ports[uav], peers, tls), swarm.close_timeout_s, inbox) as node:
         link = SwarmLink(
             node,
             uav,
