@@ -1,8 +1,9 @@
 """What every process of a swarm does around its work: stop on SIGINT/SIGTERM, and report to the launcher.
 
 A child talks to the launcher over its own pipe (never a shared queue: a process killed while writing
-to a shared queue would corrupt it for the others). Messages: ``("ready",)`` once it is up, ``("frame",
-seq)`` after each frame, then ``("done", summary)`` or ``("error", text)``.
+to a shared queue would corrupt it for the others). Messages: ``("ready",)`` once it is up (loaded,
+subscribed, sending heartbeats), for a UAV ``("flying",)`` once the swarm has assembled, ``("frame", seq)``
+after each frame, then ``("done", summary)`` or ``("error", text)``.
 """
 
 from __future__ import annotations
