@@ -7,6 +7,7 @@ Every wait here is bounded; a swarm left running by a failing test is killed wit
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import queue
@@ -23,15 +24,23 @@ import torch
 import yaml
 
 from rsdfm.config import load_config
+from rsdfm.data import Sample, make_dataset
 from rsdfm.models import build_model
-from rsdfm.models.checkpoint import save_checkpoint
-from rsdfm.session.config import SessionConfig
-from rsdfm.session.link import LinkConfig
-from rsdfm.swarm.network import Arrival, Node, Presence, loopback_config
+from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint, save_checkpoint
+from rsdfm.runtime import set_threads
+from rsdfm.session.config import SessionConfig, load_session_config
+from rsdfm.session.demo import scene_indices
+from rsdfm.session.link import InProcessLink, LinkConfig
+from rsdfm.session.recording import SessionRecorder
+from rsdfm.session.runner import SessionResult, run_session, uav_ids
+from rsdfm.swarm.network import Arrival, Inbox, Node, loopback_config
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "fixtures" / "airco-tiny"
-#: Bound on any one wait of a test for the swarm (startup on a loaded 2-core machine included).
+#: Bound on the wait for every process of a swarm to be ready (swarm.json): each imports torch and loads
+#: its model, which on a loaded machine takes what it takes. Only a hang guard: nothing waits on a clock.
+STARTUP_S = 900.0
+#: Bound on any other wait of a test for a swarm that is up.
 WAIT_S = 120.0
 #: The swarm's settings in these tests: a generous deadline, so that in realtime a slow frame is never
 #: late and the detections stay exactly those of the in-process session.
@@ -59,6 +68,50 @@ def session_config(checkpoint: Path, frames: int, link: LinkConfig = GENEROUS) -
     )
 
 
+#: The fields of a Sample with one entry per UAV camera.
+VIEWS = ("images", "intrinsics", "cam_to_world", "ground_pose", "altitude")
+
+
+def first_views(sample: Sample, count: int) -> Sample:
+    """The sample as seen by the first ``count`` UAVs only: camera tensors and per-view targets."""
+
+    def per_view(record: Any, shared: tuple[str, ...] = ()) -> Any:
+        names = [f.name for f in dataclasses.fields(record) if f.name not in shared]
+        return dataclasses.replace(record, **{name: getattr(record, name)[:count] for name in names})
+
+    views = per_view(sample, shared=tuple(f.name for f in dataclasses.fields(sample) if f.name not in VIEWS))
+    targets = {
+        name: per_view(getattr(sample, name), shared=("time_valid",))
+        for name in ("segmentation", "prediction")
+        if getattr(sample, name) is not None
+    }
+    return dataclasses.replace(views, **targets)
+
+
+def in_process_session(
+    config_path: Path, uavs: int, recording: Path
+) -> tuple[SessionResult, Any, SessionConfig]:
+    """The session of ``config_path`` played by the in-process runner (`rsdfm demo`'s) with the first
+    ``uavs`` UAVs and recorded to ``recording``, at the checkpoint's thread count (this process's restored
+    after); returns the result, the run config and the session config."""
+    config = load_session_config(str(config_path))
+    checkpoint = Path(config.checkpoint)
+    model, run_config, _ = model_from_checkpoint(checkpoint)
+    threads = torch.get_num_threads()
+    set_threads(run_config.train.num_threads)
+    try:
+        dataset = make_dataset(run_config, config.data, config.split)
+        samples = [first_views(dataset[i], uavs) for i in scene_indices(dataset, config)]
+        link = InProcessLink(uav_ids(uavs), config.link)
+        with SessionRecorder(recording, config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)) as rec:
+            result = run_session(
+                model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
+            )
+    finally:
+        torch.set_num_threads(threads)
+    return result, run_config, config
+
+
 def write_session(path: Path, config: SessionConfig) -> Path:
     path.write_text(yaml.safe_dump({"session": config.to_dict()}))
     return path
@@ -82,18 +135,27 @@ class SwarmRun:
     process: subprocess.Popen[str]
     out: Path
 
-    def runtime(self) -> dict[str, Any]:
-        """``swarm.json``: endpoints and pids, once the launcher has written it."""
+    def runtime(self, state: str = "ready") -> dict[str, Any]:
+        """``swarm.json``: run id, endpoints, pids and the recorder's key, once the launcher has written it
+        in ``state``: ``starting`` (the processes are started) or ``ready`` (every one is ready)."""
         path = self.out / "swarm.json"
-        return json.loads(wait_until(lambda: path.is_file() and path.read_text(), "swarm.json"))
+
+        def written() -> dict[str, Any] | None:
+            with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+                document = json.loads(path.read_text())
+                if state == "starting" or document["state"] == state:
+                    return document
+            return None
+
+        return wait_until(written, f"swarm.json ({state})", STARTUP_S)
 
     def pids(self) -> dict[str, int]:
         runtime = self.runtime()
         pids = {f"UAV {uav}": entry["pid"] for uav, entry in runtime["uavs"].items()}
         return {**pids, "recorder": runtime["recorder"]["pid"]}
 
-    def endpoints(self) -> list[str]:
-        runtime = self.runtime()
+    def endpoints(self, state: str = "ready") -> list[str]:
+        runtime = self.runtime(state)
         return [runtime["recorder"]["endpoint"], *(entry["endpoint"] for entry in runtime["uavs"].values())]
 
     def finish(self, timeout_s: float = WAIT_S) -> subprocess.CompletedProcess[str]:
@@ -140,23 +202,26 @@ def alive(pid: int) -> bool:
 @dataclass
 class Observer:
     """A Zenoh peer of the test that listens nowhere and connects to the swarm: it sees what any process
-    on the network would, and can publish as a rogue would. Items land in ``inbox`` (network.Node's)."""
+    on the network would, and can publish as a rogue would. Samples land in its node's inbox, unbounded."""
 
     node: Node
-    seen: list[Arrival | Presence] = field(default_factory=list)
+    seen: list[Arrival] = field(default_factory=list)
 
-    def next(self, timeout_s: float = WAIT_S) -> Arrival | Presence:
-        try:
-            return self.node.inbox.get(timeout=timeout_s)
-        except queue.Empty:
-            raise AssertionError(f"the observer heard nothing for {timeout_s:g} s") from None
+    def next(self, timeout_s: float = WAIT_S) -> Arrival:
+        deadline = time.monotonic() + timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            with contextlib.suppress(queue.Empty):
+                item = self.node.inbox.get(timeout=remaining)
+                assert isinstance(item, Arrival)
+                return item
+        raise AssertionError(f"the observer heard nothing for {timeout_s:g} s")
 
-    def wait_for(self, matches: Callable[[Arrival | Presence], bool], what: str) -> Arrival | Presence:
-        """The first item, among those heard so far and then new ones, that ``matches``."""
+    def wait_for(self, matches: Callable[[Arrival], bool], what: str, timeout_s: float = WAIT_S) -> Arrival:
+        """The first sample, among those heard so far and then new ones, that ``matches``."""
         for item in self.seen:
             if matches(item):
                 return item
-        deadline = time.monotonic() + WAIT_S
+        deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             item = self.next(max(deadline - time.monotonic(), 0.01))
             self.seen.append(item)
@@ -165,14 +230,17 @@ class Observer:
         raise AssertionError(f"timed out waiting for {what}")
 
 
+def everything() -> Inbox:
+    """An inbox that takes every sample of any size (a test's observer is no receiver to protect)."""
+    return Inbox((), capacity=1 << 30, limits={}, default_limit=1 << 40)
+
+
 @contextlib.contextmanager
-def observer(endpoints: list[str], subscriptions: list[str], watches: list[str]) -> Iterator[Observer]:
+def observer(endpoints: list[str], subscriptions: list[str]) -> Iterator[Observer]:
     ports = [int(endpoint.rsplit(":", 1)[1]) for endpoint in endpoints]
-    with Node(loopback_config(None, ports), close_timeout_s=5.0) as node:
+    with Node(loopback_config(None, ports), 5.0, everything()) as node:
         for key_expr in subscriptions:
             node.subscribe(key_expr)
-        for key_expr in watches:
-            node.watch(key_expr)
         yield Observer(node)
 
 

@@ -82,11 +82,12 @@ def describe_envelope(data: bytes, name: str, roster: Roster | None = None) -> d
     with codec.codec_errors_as_input_errors(name):
         if roster is not None:
             signed = codec.auth.open_signed(data, roster)
-            keys = ("content", "channel", "signer", "seq", "stamp_ns", "body")
+            keys = ("content", "channel", "signer", "seq", "stamp_ns", "session", "body")
             fields = {key: getattr(signed, key) for key in keys}
         else:
             fields = dict(codec.envelope_fields(data))
     body = fields.pop("body")
+    fields["session"] = fields["session"].hex()
     inner = (
         describe_message(body, f"{name} (body)")
         if fields["content"] == "message"

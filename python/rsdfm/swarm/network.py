@@ -7,10 +7,15 @@ Key space (the channel ``uav/<id>/<stream>`` of an envelope is the key ``rsdfm/u
 - ``rsdfm/uav/<id>/sensor``: a record of its frame: camera image, poses, the dataset's ground truth;
 - ``rsdfm/uav/<id>/link``: a record of what reached it for the frame and what it refused;
 - ``rsdfm/uav/<id>/detections``: a record of its detections (with and without collaboration);
-- liveliness tokens ``rsdfm/uav/<id>/alive`` and ``rsdfm/recorder/alive``.
+- ``rsdfm/uav/<id>/status`` and ``rsdfm/recorder/status``: each process's signed heartbeats
+  (:mod:`rsdfm.swarm.membership`); the recorder signs as member :data:`RECORDER`.
 
-Zenoh callbacks run on Zenoh's threads: they copy the bytes into :attr:`Node.inbox` and return. Decoding,
-verification and fusion happen on the process's own thread, which drains the inbox.
+Nothing else decides anything: Zenoh's liveliness tokens are not used, since anybody on the network can
+declare and undeclare them.
+
+Zenoh callbacks run on Zenoh's threads and hand each sample to the process's :class:`Inbox`, which reads
+its size first and copies it only if it is within its stream's limit and its sender's queue has room.
+Decoding, verification and fusion happen on the process's own thread, which drains the inbox.
 """
 
 from __future__ import annotations
@@ -19,22 +24,34 @@ import json
 import logging
 import queue
 import socket
+import stat
 import threading
-from collections.abc import Callable, Sequence
+import time
+from collections import deque
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import zenoh
 
+from rsdfm.errors import InputError
+
 log = logging.getLogger(__name__)
 
 PREFIX = "rsdfm"
 LOOPBACK = "127.0.0.1"
-COLLAB, LOCAL, SENSOR, LINK, DETECTIONS = "collab", "local", "sensor", "link", "detections"
-#: Every stream a UAV publishes, in the order it publishes them within a frame.
-STREAMS = (SENSOR, COLLAB, LOCAL, LINK, DETECTIONS)
-RECORDER_ALIVE = f"{PREFIX}/recorder/alive"
+COLLAB, LOCAL, SENSOR, LINK, DETECTIONS, STATUS = "collab", "local", "sensor", "link", "detections", "status"
+#: The recorder's member id on the network (UAV ids start at 1).
+RECORDER = 0
+#: The largest heartbeat a member reads (a few ids and numbers, signed).
+STATUS_BYTES = 4096
+
+
+def channel_of(member: int, stream: str) -> str:
+    """The channel of one of a member's streams: ``uav/3/collab``, or ``recorder/status`` for the recorder."""
+    return f"recorder/{stream}" if member == RECORDER else f"uav/{member}/{stream}"
 
 
 def key_of(channel: str) -> str:
@@ -42,26 +59,25 @@ def key_of(channel: str) -> str:
     return f"{PREFIX}/{channel}"
 
 
-def alive_key(uav: int) -> str:
-    return f"{PREFIX}/uav/{uav}/alive"
-
-
 @dataclass(frozen=True)
-class UavKey:
-    """What a key ``rsdfm/uav/<id>/<stream>`` names; ``sender`` is None when ``<id>`` is no number."""
+class StreamKey:
+    """What a key ``rsdfm/uav/<id>/<stream>`` or ``rsdfm/recorder/<stream>`` names; ``sender`` is None
+    when ``<id>`` is no number."""
 
     channel: str
     sender: int | None
     stream: str
 
 
-def parse_uav_key(key: str) -> UavKey | None:
-    """The parts of a UAV's key, or None for any other key."""
+def parse_key(key: str) -> StreamKey | None:
+    """The parts of a member's key, or None for any other key."""
     parts = key.split("/")
+    if len(parts) == 3 and parts[:2] == [PREFIX, "recorder"]:
+        return StreamKey("/".join(parts[1:]), RECORDER, parts[2])
     if len(parts) != 4 or parts[0] != PREFIX or parts[1] != "uav":
         return None
     sender = int(parts[2]) if parts[2].isdecimal() else None
-    return UavKey("/".join(parts[1:]), sender, parts[3])
+    return StreamKey("/".join(parts[1:]), sender, parts[3])
 
 
 def free_ports(count: int) -> list[int]:
@@ -76,20 +92,65 @@ def free_ports(count: int) -> list[int]:
             sock.close()
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/{LOOPBACK}:{port}"
+def member_name(member: int) -> str:
+    """``uav_<id>``, or ``recorder``: the stem of a member's certificate files."""
+    return "recorder" if member == RECORDER else f"uav_{member}"
 
 
-def loopback_config(listen_port: int | None, connect_ports: Sequence[int]) -> zenoh.Config:
+@dataclass(frozen=True)
+class TlsFiles:
+    """What a member presents and trusts with ``--transport tls``: the swarm's CA certificate, its own
+    certificate and its key (:mod:`rsdfm.swarm.certificates` writes them)."""
+
+    ca: Path
+    certificate: Path
+    key: Path
+
+    @staticmethod
+    def of(directory: Path, member: int) -> TlsFiles:
+        """Member ``member``'s files in ``directory``, checked: present, and the key readable by its owner
+        only (InputError otherwise)."""
+        stem = directory / member_name(member)
+        files = TlsFiles(directory / "ca.pem", stem.with_suffix(".pem"), stem.with_suffix(".tls.key"))
+        for path in (files.ca, files.certificate, files.key):
+            if not path.is_file():
+                raise InputError(f"{path} is missing: --transport tls needs the certificates of rsdfm keygen")
+        mode = files.key.stat().st_mode
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise InputError(
+                f"{files.key} is accessible by other users (mode {stat.filemode(mode)}); chmod 600 it"
+            )
+        return files
+
+
+def endpoint(port: int, tls: bool = False) -> str:
+    return f"{'tls' if tls else 'tcp'}/{LOOPBACK}:{port}"
+
+
+def loopback_config(
+    listen_port: int | None, connect_ports: Sequence[int], tls: TlsFiles | None = None
+) -> zenoh.Config:
     """A peer-mode session that listens on ``127.0.0.1:listen_port`` only (None: listens nowhere) and
     connects to the given loopback ports; no multicast scouting and no gossip, so it neither announces
-    itself nor learns of anybody it was not told about."""
+    itself nor learns of anybody it was not told about. With ``tls``, over mutual TLS: it presents its
+    certificate and accepts only peers whose certificate the swarm's CA issued, both ways."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps("peer"))
-    config.insert_json5(
-        "listen/endpoints", json.dumps([] if listen_port is None else [endpoint(listen_port)])
-    )
-    config.insert_json5("connect/endpoints", json.dumps([endpoint(port) for port in connect_ports]))
+    secure = tls is not None
+    listen = [] if listen_port is None else [endpoint(listen_port, secure)]
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("connect/endpoints", json.dumps([endpoint(port, secure) for port in connect_ports]))
+    if tls is not None:
+        files = {
+            "root_ca_certificate": str(tls.ca),
+            "listen_certificate": str(tls.certificate),
+            "listen_private_key": str(tls.key),
+            "connect_certificate": str(tls.certificate),
+            "connect_private_key": str(tls.key),
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+        }
+        config.insert_json5("transport/link/tls", json.dumps(files))
     # The processes start at different times: retry often, so the swarm assembles as soon as all listen.
     retry = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
     config.insert_json5("connect/retry", json.dumps(retry))
@@ -102,19 +163,76 @@ def loopback_config(listen_port: int | None, connect_ports: Sequence[int]) -> ze
 
 @dataclass(frozen=True)
 class Arrival:
-    """A sample as a callback saw it: its key, payload and attachment bytes."""
+    """A sample as a callback saw it: its key, payload and attachment bytes, and when it arrived
+    (monotonic seconds: a sender is heard when its bytes came, not when this process got to them)."""
 
     key: str
     payload: bytes
     attachment: bytes | None
+    received: float
 
 
 @dataclass(frozen=True)
-class Presence:
-    """A liveliness change: the token ``key`` appeared (``alive``) or went away."""
+class Oversize:
+    """A sample larger than its stream's limit: refused unread (nothing of it was copied)."""
 
     key: str
-    alive: bool
+    nbytes: int
+    received: float
+
+
+#: What a sample that finds its sender's queue full meets: it is dropped on arrival (tail drop) and
+#: counted in :attr:`Inbox.dropped`, so a flood costs its own sender's queue, never memory.
+DROP_POLICY = "tail drop per sender"
+OTHERS = "others"
+
+
+class Inbox:
+    """Bounded queues between Zenoh's threads and the process's own: one per member (``members``) and one
+    for every other key, each of at most ``capacity`` items; a stream's samples larger than its limit
+    (``limits[stream]``, else ``default_limit``; payload and attachment together) become an
+    :class:`Oversize` without being copied. Items leave in the order they came."""
+
+    def __init__(
+        self, members: Collection[int], capacity: int, limits: Mapping[str, int], default_limit: int
+    ) -> None:
+        self._members = frozenset(members)
+        self._capacity = capacity
+        self._limits = dict(limits)
+        self._default_limit = default_limit
+        self._ready = threading.Condition()
+        self._queues: dict[int | str, deque[Arrival | Oversize]] = {}
+        self._order: deque[int | str] = deque()  # whose queue holds the next item, in arrival order
+        #: per queue (a member's id, or :data:`OTHERS`), samples dropped because it was full.
+        self.dropped: dict[int | str, int] = {}
+
+    def offer(self, key: str, nbytes: int, copy: Callable[[], Arrival]) -> None:
+        """A sample of ``nbytes`` on ``key``: ``copy()`` it into its sender's queue if it fits."""
+        parsed = parse_key(key)
+        sender = parsed.sender if parsed is not None and parsed.sender in self._members else None
+        queue_id: int | str = OTHERS if sender is None else sender
+        stream = parsed.stream if parsed is not None else ""
+        with self._ready:
+            items = self._queues.setdefault(queue_id, deque())
+            if len(items) >= self._capacity:
+                self.dropped[queue_id] = self.dropped.get(queue_id, 0) + 1
+                return
+            limit = self._limits.get(stream, self._default_limit)
+            items.append(copy() if nbytes <= limit else Oversize(key, nbytes, time.monotonic()))
+            self._order.append(queue_id)
+            self._ready.notify()
+
+    def get(self, timeout: float | None = None) -> Arrival | Oversize:
+        """The next item, waiting up to ``timeout`` (None: none at all); ``queue.Empty`` if none came."""
+        with self._ready:
+            if not self._order and timeout is not None and timeout > 0:
+                self._ready.wait(timeout)
+            if not self._order:
+                raise queue.Empty
+            return self._queues[self._order.popleft()].popleft()
+
+    def get_nowait(self) -> Arrival | Oversize:
+        return self.get(None)
 
 
 def bounded(action: Callable[[], object], timeout_s: float, what: str) -> bool:
@@ -142,14 +260,14 @@ def bounded(action: Callable[[], object], timeout_s: float, what: str) -> bool:
 
 
 class Node:
-    """One process's Zenoh session and everything it declared; a context manager.
+    """One process's Zenoh session, its inbox and everything it declared; a context manager.
 
-    ``close`` (also on ``__exit__``) undeclares every token and subscriber, then closes the session, each
-    step bounded by ``close_timeout_s``.
+    ``close`` (also on ``__exit__``) undeclares every subscriber, then closes the session, each step
+    bounded by ``close_timeout_s``.
     """
 
-    def __init__(self, config: zenoh.Config, close_timeout_s: float) -> None:
-        self.inbox: queue.Queue[Arrival | Presence] = queue.Queue()
+    def __init__(self, config: zenoh.Config, close_timeout_s: float, inbox: Inbox) -> None:
+        self.inbox = inbox
         self._close_timeout_s = close_timeout_s
         self._declared: list[Any] = []
         self._session = zenoh.open(config)
@@ -163,28 +281,26 @@ class Node:
         self.close()
 
     def subscribe(self, key_expr: str) -> None:
-        """Enqueue every sample another process puts on ``key_expr`` (our own are not delivered)."""
+        """Hand every sample another process puts on ``key_expr`` to the inbox (our own are not
+        delivered): its size is read first, its bytes copied only if the inbox takes it."""
 
         def enqueue(sample: zenoh.Sample) -> None:
-            attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-            self.inbox.put(Arrival(str(sample.key_expr), sample.payload.to_bytes(), attachment))
+            attachment = sample.attachment
+            nbytes = len(sample.payload) + (0 if attachment is None else len(attachment))
+
+            def copy() -> Arrival:
+                return Arrival(
+                    str(sample.key_expr),
+                    sample.payload.to_bytes(),
+                    None if attachment is None else attachment.to_bytes(),
+                    time.monotonic(),
+                )
+
+            self.inbox.offer(str(sample.key_expr), nbytes, copy)
 
         self._declared.append(
             self._session.declare_subscriber(key_expr, enqueue, allowed_origin=zenoh.Locality.REMOTE)
         )
-
-    def watch(self, key_expr: str) -> None:
-        """Enqueue every appearance and disappearance of a liveliness token on ``key_expr``, those that
-        exist already included."""
-
-        def enqueue(sample: zenoh.Sample) -> None:
-            self.inbox.put(Presence(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-
-        self._declared.append(self._session.liveliness().declare_subscriber(key_expr, enqueue, history=True))
-
-    def announce(self, key: str) -> None:
-        """Declare a liveliness token: ``key`` is up while this session is."""
-        self._declared.append(self._session.liveliness().declare_token(key))
 
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         """Publish reliably: a full queue blocks the sender rather than dropping the sample."""
@@ -193,7 +309,7 @@ class Node:
         )
 
     def close(self) -> None:
-        # Tokens and subscribers first (latest first), then the session: each bounded.
+        # Subscribers first (latest first), then the session: each bounded.
         while self._declared:
             entity = self._declared.pop()
             bounded(entity.undeclare, self._close_timeout_s, f"undeclaring {type(entity).__name__}")
