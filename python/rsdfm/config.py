@@ -17,6 +17,7 @@ saved form of earlier schema versions.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, Self
@@ -320,6 +321,9 @@ class TrainConfig(Section):
     num_workers: int = Field(0, ge=0)
     # Intra-op CPU threads for torch; 0 keeps torch's default (one per core).
     num_threads: int = Field(0, ge=0)
+    # Where train, eval, benchmark and robustness run the model: "auto" (CUDA when available, else the
+    # CPU), "cpu", "cuda" or "cuda:N" (under torchrun "cuda"/"auto" take the rank's LOCAL_RANK device).
+    device: str = "auto"
     log_every_steps: int = Field(10, ge=1)
     # Also write checkpoints/last.pt every this many steps (0: only at the end of each epoch), so that a
     # run stopped from outside loses at most that much work; `--resume` continues from it exactly.
@@ -332,6 +336,13 @@ class TrainConfig(Section):
     precision: Literal["fp32", "bf16"] = "fp32"
     # The training loss is the sum over the model's tasks of weight × that head's loss.
     task_weights: TaskWeights = TaskWeights()
+
+    @field_validator("device")
+    @classmethod
+    def _known_device(cls, value: str) -> str:
+        if re.fullmatch(r"auto|cpu|cuda(:\d+)?", value) is None:
+            raise ValueError(f"must be auto, cpu, cuda or cuda:N, got {value!r}")
+        return value
 
 
 class RunConfig(Section):

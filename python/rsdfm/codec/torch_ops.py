@@ -3,6 +3,12 @@
 Nothing here computes a warp or a quantisation itself: :func:`warp_tensor` calls the crate's warp forward
 and its exact adjoint backward, and :func:`transmit` round-trips tensors through real wire bytes, so that
 training, evaluation and a live session exchange features by the same code (docs/design.md §1).
+
+The crate reads and writes host memory, so maps on a GPU make a host round trip (:func:`to_host`,
+:func:`to_device`): the device-to-host copies of a call are all queued before one wait, into page-locked
+buffers; the results go back by asynchronous copies from page-locked buffers, which overlap the host's
+next crate call. On the CPU both are no-ops (the tensors' own memory). The crate's share of a step is the
+time inside :data:`HOST_ROUND_TRIP` profiler ranges (`rsdfm bench step`).
 """
 
 from __future__ import annotations
@@ -17,6 +23,10 @@ from rsdfm import codec
 from rsdfm.geometry import BevGrid, relative_se2
 
 PoseLike = Sequence[float] | np.ndarray | torch.Tensor
+
+#: The profiler range around every crate call of the exchange with its host round trip (from the copies
+#: to the host to the copies back queued), not the wait for the maps' own kernels before it.
+HOST_ROUND_TRIP = "rsdfm.crate_round_trip"
 Pose = tuple[float, float, float]  # (x, y, yaw)
 Poses = list[Pose]  # one per batch element
 
@@ -43,24 +53,67 @@ def _plans(src: Poses, dst: Poses, grid: tuple[float, ...]) -> list[codec.WarpPl
     return [built[pair] for pair in zip(src, dst, strict=True)]
 
 
+def wait_until_computed(tensors: Sequence[torch.Tensor]) -> None:
+    """Wait for the kernels that compute ``tensors`` when some are on a GPU (nothing to wait for on the
+    CPU), so that the :data:`HOST_ROUND_TRIP` range after it times the exchange, not the model."""
+    for device in {t.device for t in tensors if t.device.type == "cuda"}:
+        torch.cuda.current_stream(device).synchronize()
+
+
+def to_host(tensors: Sequence[torch.Tensor]) -> list[np.ndarray]:
+    """The values of ``tensors`` as host arrays for the crate, same shapes and dtypes: a CPU tensor's own
+    memory (no copy); a GPU tensor copied into a page-locked buffer, every copy queued before one wait."""
+    staged = []
+    for tensor in tensors:
+        tensor = tensor.detach()
+        if tensor.device.type == "cuda":
+            tensor = host_empty(tensor.shape, tensor.dtype, tensor.device).copy_(tensor, non_blocking=True)
+        staged.append(tensor)
+    wait_until_computed([t for t in tensors if t.device.type == "cuda"])
+    return [t.numpy() for t in staged]
+
+
+def host_empty(shape: Sequence[int], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """An uninitialised host tensor for a result bound for ``device``: page-locked for a GPU (its copy
+    there is asynchronous); numpy's memory for the CPU, which backs large arrays with huge pages and
+    reuses freed ones, so that a call faults in far fewer fresh pages than a ``torch.empty`` of the same
+    size does (measured, issue 13)."""
+    if device.type == "cuda":
+        return torch.empty(tuple(shape), dtype=dtype, pin_memory=True)
+    return torch.from_numpy(np.empty(tuple(shape), torch.empty(0, dtype=dtype).numpy().dtype))
+
+
+def to_device(host: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A host tensor on ``device``: itself for the CPU; for a GPU an asynchronous copy from page-locked
+    memory (staged there first if ``host`` is not), which the host's next work overlaps."""
+    if device.type != "cuda":
+        return host
+    if not host.is_pinned():
+        host = host_empty(host.shape, host.dtype, device).copy_(host)
+    return host.to(device, non_blocking=True)
+
+
 def _apply(plans: list[codec.WarpPlan], maps: torch.Tensor, adjoint: bool) -> torch.Tensor:
     """``plans[b]`` (or its adjoint) over element b of ``[B, C, Y, X]`` maps; same dtype and device.
 
-    The crate writes every element straight into one output array, which the returned tensor shares: one
-    allocation per call, however many elements. It is numpy's: numpy backs large arrays with huge pages
-    and reuses freed ones, so that a call faults in far fewer fresh pages than a ``torch.empty`` of the
-    same size does (measured, issue 13).
+    The crate writes every element straight into one output array (:func:`host_empty`), which the
+    returned tensor shares on the CPU: one allocation per call, however many elements.
     """
-    inputs = maps.detach().cpu().numpy()
-    out = np.empty(inputs.shape, inputs.dtype)
-    if all(plan is plans[0] for plan in plans):
-        # One pose pair for the whole batch: a single call over B·C channels shares the taps.
-        work = [(plans[0], inputs.reshape(-1, *inputs.shape[2:]), out.reshape(-1, *out.shape[2:]))]
-    else:
-        work = list(zip(plans, inputs, out, strict=True))
-    for plan, element, into in work:
-        (plan.apply_adjoint if adjoint else plan.apply)(element, out=into)
-    return torch.from_numpy(out).to(maps.device)
+    wait_until_computed([maps])
+    with torch.profiler.record_function(HOST_ROUND_TRIP):
+        (inputs,) = to_host([maps])
+        out = host_empty(inputs.shape, maps.dtype, maps.device)
+        outputs = out.numpy()
+        if all(plan is plans[0] for plan in plans):
+            # One pose pair for the whole batch: a single call over B·C channels shares the taps.
+            work = [
+                (plans[0], inputs.reshape(-1, *inputs.shape[2:]), outputs.reshape(-1, *outputs.shape[2:]))
+            ]
+        else:
+            work = list(zip(plans, inputs, outputs, strict=True))
+        for plan, element, into in work:
+            (plan.apply_adjoint if adjoint else plan.apply)(element, out=into)
+        return to_device(out, maps.device)
 
 
 class _WarpFunction(torch.autograd.Function):
@@ -165,15 +218,25 @@ def transmit(
         not sent (where its gradient is zero too), and ``<name>.cells`` ``[1, Y, X]`` is the mask the
         message says was sent (1.0 sent, 0.0 not).
     """
+    wait_until_computed([*tensors.values(), *([] if cells is None else [cells])])
+    with torch.profiler.record_function(HOST_ROUND_TRIP):
+        return _transmit(tensors, header, quant, zstd_level, cells)
+
+
+def _transmit(
+    tensors: Mapping[str, torch.Tensor],
+    header: codec.Header,
+    quant: str,
+    zstd_level: int,
+    cells: torch.Tensor | None,
+) -> tuple[bytes, dict[str, torch.Tensor]]:
+    """:func:`transmit`'s host round trip."""
     # Bytes (an image blob) and masks keep their dtype (u8, bits on the wire); everything else is f32.
-    arrays = {
-        name: tensor.detach().cpu().numpy()
-        if tensor.dtype in (torch.uint8, torch.bool)
-        else tensor.detach().cpu().float().numpy()
-        for name, tensor in tensors.items()
-    }
+    wire = [t if t.dtype in (torch.uint8, torch.bool) else t.detach().float() for t in tensors.values()]
+    host = to_host(wire if cells is None else [*wire, cells])
+    arrays = dict(zip(tensors, host[: len(wire)], strict=True))
     if cells is not None:
-        sent_cells = cells.detach().cpu().numpy()
+        sent_cells = host[-1]
         arrays = {
             part: values
             for name, maps in arrays.items()
@@ -188,9 +251,10 @@ def transmit(
             value = torch.from_numpy(decoded[name])
         else:
             value = torch.from_numpy(codec.scatter_cells(message, name))
-            mask = torch.from_numpy(codec.cell_mask(message, name))[None].to(sent.device, sent.dtype)
+            mask = to_device(torch.from_numpy(codec.cell_mask(message, name))[None], sent.device)
+            mask = mask.to(sent.dtype)
             received[name + codec.CELLS_SUFFIX] = mask
             sent = sent * mask  # what was not sent has no gradient to give back
-        value = value.to(device=sent.device, dtype=sent.dtype)
+        value = to_device(value, sent.device).to(sent.dtype)
         received[name] = _StraightThrough.apply(sent, value) if sent.requires_grad else value
     return data, received

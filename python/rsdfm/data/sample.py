@@ -17,12 +17,15 @@ model builds the fused BEVs its prediction head sees.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, TypeVar
 
 if TYPE_CHECKING:
+    import torch
     from torch import Tensor
 
+T = TypeVar("T")
 TargetsT = TypeVar("TargetsT", "SegmentationTargets", "PredictionTargets", "PastFrames")
 
 
@@ -149,6 +152,34 @@ class Batch:
     segmentation: SegmentationTargets | None = None
     prediction: PredictionTargets | None = None
     past: PastFrames | None = None
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
+        """The batch with every tensor (camera inputs, box lists, targets, past inputs) on ``device``;
+        ``non_blocking`` copies from pinned host memory asynchronously. The identifiers stay as they are;
+        tensors already on ``device`` are the same tensors."""
+        return _map_tensors(self, lambda t: t.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> Batch:
+        """The batch in page-locked host memory (what a ``DataLoader(pin_memory=True)`` calls), from
+        which :meth:`to` a GPU copies asynchronously."""
+        return _map_tensors(self, lambda t: t.pin_memory())
+
+
+def _map_tensors(value: T, move: Callable[[Tensor], Tensor]) -> T:
+    """``value`` with ``move`` applied to every tensor in it (itself, in a list, in a dataclass's
+    fields, nested); anything else unchanged."""
+    import torch
+
+    if isinstance(value, torch.Tensor):
+        return move(value)  # type: ignore[return-value]
+    if isinstance(value, list):
+        return [_map_tensors(item, move) for item in value]  # type: ignore[return-value]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        changes = {
+            field.name: _map_tensors(getattr(value, field.name), move) for field in dataclasses.fields(value)
+        }
+        return dataclasses.replace(value, **changes)  # type: ignore[type-var]
+    return value
 
 
 def _stack_targets(targets: list[TargetsT | None]) -> TargetsT | None:

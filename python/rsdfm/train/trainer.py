@@ -1,9 +1,10 @@
-"""Training loop: AdamW, warmup + cosine schedule, periodic validation, checkpoints, CSV log, DDP on gloo.
+"""Training loop: AdamW, warmup + cosine schedule, periodic validation, checkpoints, CSV log, DDP.
 
-Runs as one process, or unchanged under ``torchrun --nproc_per_node K`` (each rank takes a shard of every
-epoch; gradients are averaged by DistributedDataParallel on the gloo backend; rank 0 logs, validates and
-writes checkpoints). Deterministic for a seed: the model is initialised from the seed, the epoch order
-is a function of (seed, epoch), and the RNG state travels in the checkpoint.
+Runs on ``train.device`` (:func:`~rsdfm.train.device.resolve_device`), as one process or unchanged under
+``torchrun --nproc_per_node K`` (each rank takes a shard of every epoch and, on GPUs, its own GPU;
+gradients are averaged by DistributedDataParallel, over NCCL on GPUs and gloo on the CPU; rank 0 logs,
+validates and writes checkpoints). Deterministic for a seed: the model is initialised from the seed, the
+epoch order is a function of (seed, epoch), and the RNG state travels in the checkpoint.
 
 A run directory holds ``config.yaml`` (the resolved config), ``log.csv`` (every loss term of the model's
 tasks, and their long-range val scores: mAP, PQ, VPQ per mode), and ``checkpoints/last.pt`` and
@@ -40,6 +41,7 @@ from rsdfm.models.exchange import CrateExchange
 from rsdfm.models.heads.detection import detection_loss
 from rsdfm.models.postprocess import task_outputs
 from rsdfm.runtime import set_threads
+from rsdfm.train.device import process_group_backend, resolve_device
 from rsdfm.train.evaluation import evaluate, format_table, frame_inputs
 from rsdfm.train.targets import ego_detection_targets, ego_prediction_targets, ego_segmentation_targets
 
@@ -75,24 +77,26 @@ def val_scores(result: dict[str, Any], tasks: tuple[Task, ...]) -> dict[str, flo
 class Distributed:
     rank: int
     world_size: int
+    device: torch.device
 
     @property
     def is_main(self) -> bool:
         return self.rank == 0
 
     @classmethod
-    def from_environment(cls) -> Distributed:
-        """Join the torchrun process group (gloo) if launched by torchrun, else a single process."""
+    def from_environment(cls, device: torch.device) -> Distributed:
+        """Join the torchrun process group (NCCL for a GPU ``device``, else gloo) if launched by
+        torchrun, else a single process."""
         world_size = int(os.environ.get("WORLD_SIZE", "1"))
         if world_size > 1 and not dist.is_initialized():
-            dist.init_process_group(backend="gloo")
-        return cls(rank=int(os.environ.get("RANK", "0")), world_size=world_size)
+            dist.init_process_group(backend=process_group_backend(device))
+        return cls(rank=int(os.environ.get("RANK", "0")), world_size=world_size, device=device)
 
     def agree(self, flag: bool) -> bool:
         """True on every rank if it is true on any (e.g. a time budget reached on rank 0)."""
         if self.world_size == 1:
             return flag
-        value = torch.tensor([1.0 if flag else 0.0])
+        value = torch.tensor([1.0 if flag else 0.0], device=self.device)  # NCCL reduces GPU tensors
         dist.all_reduce(value, op=dist.ReduceOp.MAX)
         return bool(value.item())
 
@@ -108,7 +112,9 @@ def seed_everything(seed: int) -> None:
 
 
 def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
-    """Batches of collated samples, in ``order`` (a list of indices) or the dataset's order."""
+    """Batches of collated samples on the host, in ``order`` (a list of indices) or the dataset's order;
+    in page-locked memory when the run computes on a GPU, so that :meth:`Batch.to` copies them
+    asynchronously."""
     from torch.utils.data import DataLoader
 
     from rsdfm.data import collate
@@ -120,6 +126,7 @@ def make_loader(dataset: Any, config: RunConfig, order: Any = None) -> Any:
         num_workers=config.train.num_workers,
         collate_fn=collate,
         drop_last=order is not None,
+        pin_memory=resolve_device(config).type == "cuda",
         # Its own generator: creating an iterator would otherwise draw from the global RNG, and an epoch
         # resumed mid-way would then see different dropout/drop-path draws than an uninterrupted one.
         generator=torch.Generator().manual_seed(config.seed),
@@ -157,18 +164,23 @@ def lr_factor(step: int, warmup: int, total: int, time_progress: float = 0.0) ->
 def training_loss(model: nn.Module, core: RSDFM, batch: Batch, config: RunConfig) -> dict[str, torch.Tensor]:
     """The loss terms of every task of the model on every ego of a batch (each ego fusing its peers'
     messages through the crate; with ``pred``, its past keyframes too) and their ``total``, the sum over
-    tasks of ``train.task_weights`` × that head's total."""
+    tasks of ``train.task_weights`` × that head's total.
+
+    ``batch`` comes from the loader, on the host; it and the targets are moved to the model's device (the
+    detection targets are drawn box by box on the host, then moved at once, as OpenCOOD's collate does).
+    """
+    device = next(core.parameters()).device
+    detection_targets = {
+        name: target.to(device, non_blocking=True)
+        for name, target in ego_detection_targets(batch, config).items()
+    }
+    batch = batch.to(device, non_blocking=True)
     exchange = CrateExchange(batch.altitude, quant=config.train.wire_quant)
     mode = "rsdfm" if config.train.collaborative else "no_collab"
-    device = next(core.parameters()).device.type
-    with torch.autocast(device, dtype=torch.bfloat16, enabled=config.train.precision == "bf16"):
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.train.precision == "bf16"):
         heads = model(*frame_inputs(batch), modes=(mode,), exchange=exchange, past=batch.past)[mode]
     heads = {name: maps.float() for name, maps in heads.items()}  # the losses in float32
-    losses = {
-        "det": detection_loss(
-            task_outputs(heads, "det"), ego_detection_targets(batch, config), config.model.head
-        )
-    }
+    losses = {"det": detection_loss(task_outputs(heads, "det"), detection_targets, config.model.head)}
     if core.instance_head is not None:
         losses["seg"] = core.instance_head.loss(task_outputs(heads, "seg"), ego_segmentation_targets(batch))
     if core.prediction_head is not None:
@@ -210,7 +222,10 @@ def train(
     import yaml
     from tqdm import tqdm
 
-    distributed = Distributed.from_environment()
+    device = resolve_device(config)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # NCCL and the object collectives use the current device
+    distributed = Distributed.from_environment(device)
     out_dir = Path(out_dir)
     last_path, best_path = out_dir / "checkpoints" / "last.pt", out_dir / "checkpoints" / "best.pt"
     checkpoint = None
@@ -234,7 +249,7 @@ def train(
     val_loader = make_loader(val_set, config)
 
     register_baselines()
-    core = build_model(config)
+    core = build_model(config).to(device)
     optimizer = torch.optim.AdamW(
         core.parameters(), lr=config.train.lr, weight_decay=config.train.weight_decay
     )
@@ -254,7 +269,9 @@ def train(
         )
     model: nn.Module = core
     if distributed.world_size > 1:
-        model = nn.parallel.DistributedDataParallel(core)
+        model = nn.parallel.DistributedDataParallel(
+            core, device_ids=None if device.type == "cpu" else [device.index]
+        )
 
     log_path = out_dir / "log.csv"
     fields = log_fields(config.model.tasks)
