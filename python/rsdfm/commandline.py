@@ -58,6 +58,11 @@ def add_threads(parser: argparse.ArgumentParser, help: str) -> None:
     parser.add_argument("--threads", type=positive_int, metavar="N", help=help)
 
 
+def add_device(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--device auto|cpu|cuda|cuda:N``: the run's ``train.device`` (None when not given)."""
+    parser.add_argument("--device", metavar="auto|cpu|cuda[:N]", help=help)
+
+
 def add_config(parser: argparse.ArgumentParser, help: str, default: str | None = None) -> None:
     """``--config NAME|PATH`` (required unless a default is given) and repeatable ``--set KEY=VALUE``."""
     parser.add_argument("--config", default=default, required=default is None, metavar="NAME|PATH", help=help)

@@ -59,8 +59,9 @@ def evaluations_dir(directory: Path, eval_max_batches: int | None) -> Path:
 
 
 def decisive(config: dict[str, Any]) -> dict[str, Any]:
-    """A run config's dict without what only decides its speed (``train.num_threads``)."""
-    train = {key: value for key, value in config["train"].items() if key != "num_threads"}
+    """A run config's dict without what only decides its speed and place (``train.num_threads``,
+    ``train.device``)."""
+    train = {key: value for key, value in config["train"].items() if key not in ("num_threads", "device")}
     return {**config, "train": train}
 
 
@@ -225,6 +226,7 @@ def _evaluate(
     from rsdfm.data import Batch, make_dataset
     from rsdfm.models import build_model
     from rsdfm.models.exchange import CrateExchange
+    from rsdfm.train.device import resolve_device
     from rsdfm.train.evaluation import evaluate
     from rsdfm.train.trainer import make_loader
 
@@ -234,6 +236,7 @@ def _evaluate(
         weights = model.state_dict()
         model = build_model(config).eval()
         model.load_state_dict(weights)
+    model = model.to(resolve_device(config))
     loader = make_loader(
         make_dataset(config, data, SPLIT), config.replace(train=config.train.replace(batch_size=1))
     )

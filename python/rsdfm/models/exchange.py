@@ -249,6 +249,7 @@ class CrateExchange:
         one belief of its pose in this frame, as sender and as receiver."""
         errors = None if self.faults is None else self.faults.pose_errors(tuple(receiver_pose.shape[:2]))
         if errors is not None:
+            errors = errors.to(sender_pose.device)  # drawn on the host generator, whatever the device
             sender_pose, receiver_pose = sender_pose.double() + errors, receiver_pose.double() + errors
         return sender_pose.reshape(-1, 3), receiver_pose.reshape(-1, 3)
 

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from rsdfm.commandline import (
     add_config,
+    add_device,
     add_json,
     add_out_dir,
     add_quiet,
@@ -41,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_split_file(train)
     add_out_dir(train, "run directory")
     add_threads(train, "torch CPU threads (default: the config's train.num_threads)")
+    add_device(train, "where to train (default: the config's train.device; auto: CUDA when available)")
     train.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
     )
@@ -76,6 +78,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
     add_threads(evaluate, "torch CPU threads (default: the config's train.num_threads)")
+    add_device(evaluate, "where to run the model (default auto: CUDA when available, not the checkpoint's)")
     add_quiet(evaluate)
     evaluate.set_defaults(handler=run_eval)
 
@@ -106,6 +109,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         )
     add_json(robustness, "also write robustness.json here")
     add_threads(robustness, "torch CPU threads (default: the config's train.num_threads)")
+    add_device(robustness, "where to run the model (default auto: CUDA when available, not the checkpoint's)")
     add_quiet(robustness)
     robustness.set_defaults(handler=run_robustness)
 
@@ -142,11 +146,19 @@ def with_split_file(config: RunConfig, split_file: Path | None) -> RunConfig:
     return config.replace(data=config.data.replace(split_file=str(split_file)))
 
 
+def with_device(config: RunConfig, device: str | None) -> RunConfig:
+    """``config`` computing on ``device`` (``train.device``; None: as it was)."""
+    if device is None:
+        return config
+    return config.replace(train=config.train.replace(device=device))
+
+
 def run_train(args: argparse.Namespace) -> int:
     from rsdfm.config import load_config
     from rsdfm.train.trainer import train
 
     config = with_split_file(load_config(args.config, args.overrides), args.split_file)
+    config = with_device(config, args.device)
     if args.threads is not None:
         config = config.replace(train=config.train.replace(num_threads=args.threads))
     last = train(config, args.data, args.out, resume=args.resume)
@@ -163,6 +175,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from rsdfm.errors import UsageError
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.runtime import set_threads
+    from rsdfm.train.device import resolve_device
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
@@ -171,7 +184,8 @@ def run_eval(args: argparse.Namespace) -> int:
     model, config, checkpoint = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))
-    config = with_split_file(config, args.split_file)
+    config = with_device(with_split_file(config, args.split_file), args.device or "auto")
+    model = model.to(resolve_device(config))
     set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
@@ -246,6 +260,7 @@ def run_robustness(args: argparse.Namespace) -> int:
     from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
     from rsdfm.runtime import set_threads
+    from rsdfm.train.device import resolve_device
     from rsdfm.train.factors import check_levels
     from rsdfm.train.robustness import gain_table, plot_curves, sweep
 
@@ -255,6 +270,8 @@ def run_robustness(args: argparse.Namespace) -> int:
     model, config, _ = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = with_split_file(config.replace(train=config.train.replace(num_threads=threads)), args.split_file)
+    config = with_device(config, args.device or "auto")
+    model = model.to(resolve_device(config))
     set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:

@@ -177,9 +177,19 @@ def evaluate_dhd(
         windows, tqdm(loader, total=len(windows), desc="eval dhd", disable=not progress), strict=True
     ):
         exchange = CrateExchange(batch.altitude) if exchange_of is None else exchange_of(batch)
+        inputs = batch.to(next(model.parameters()).device)
         outputs = model(
-            batch.images, batch.intrinsics, batch.cam_to_world, batch.ground_pose, MODES, exchange, batch.past
+            inputs.images,
+            inputs.intrinsics,
+            inputs.cam_to_world,
+            inputs.ground_pose,
+            MODES,
+            exchange,
+            inputs.past,
         )
+        outputs = {
+            mode: {name: maps.cpu() for name, maps in heads.items()} for mode, heads in outputs.items()
+        }
         truth = dataset.rig_targets(i, DHD_GRID)
         gt_instance = dhd_layout(torch.from_numpy(truth["instance"]))[None]  # [1, F + 1, X, Y]
         gt_semantic = dhd_layout(torch.from_numpy(truth["semantic"]))[None]

@@ -120,6 +120,7 @@ def evaluate(
 
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     tasks = config.model.tasks
     frames: dict[str, list[EgoFrame]] = {mode: [] for mode in MODES}
     scores = {mode: TaskScores(config) for mode in MODES}
@@ -132,7 +133,8 @@ def evaluate(
         if max_batches is not None and k >= max_batches:
             break
         exchange = CrateExchange(batch.altitude) if exchange_of is None else exchange_of(batch)
-        decoded = decoded_modes(model, batch, exchange) if run_modes is None else run_modes(batch, exchange)
+        inputs = batch.to(device)  # the GT below is read from the host batch
+        decoded = decoded_modes(model, inputs, exchange) if run_modes is None else run_modes(inputs, exchange)
         message_bytes += exchange.message_bytes
         link_bytes, links = link_bytes + int(exchange.link_bytes.sum()), links + exchange.links
         if exchange.message_bytes:
@@ -184,6 +186,7 @@ def time_inference(model: RSDFM, batch: Batch, repeats: int = 5) -> dict[str, fl
     """
     was_training = model.training
     model.eval()
+    batch = batch.to(next(model.parameters()).device)
     inputs = tuple(t[:1] for t in frame_inputs(batch))
     altitude = batch.altitude[:1]
     timings: dict[str, list[float]] = {mode: [] for mode in MODES}

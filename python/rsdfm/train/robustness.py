@@ -73,7 +73,8 @@ def capture_indices(dataset: AirCoDataset, keyframes: int) -> list[int]:
 @torch.no_grad()
 def capture_of(model: RSDFM, batch: Batch) -> Capture:
     """What every UAV of ``batch`` sends at its keyframe: its maps from its own camera inputs, its pose and
-    altitude; with past keyframes in the batch, the same for each of them."""
+    altitude; with past keyframes in the batch, the same for each of them (on the model's device)."""
+    batch = batch.to(next(model.parameters()).device)
 
     def sent(inputs: tuple[torch.Tensor, ...], lead: tuple[int, ...]) -> dict[str, torch.Tensor]:
         """The maps of camera inputs ``[*lead, …]`` (``[B, N]`` or ``[B, P, N]``) as the UAVs send them."""
