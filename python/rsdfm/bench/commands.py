@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rsdfm.commandline import (
     add_config,
+    add_device,
     add_json,
     add_quiet,
     add_threads,
@@ -66,10 +67,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     step = benches.add_parser(
         "step",
-        help="the training step of a run config in fp32 and bf16, side by side",
+        help="the training step of a run config in fp32 and bf16, side by side (CPU or CUDA)",
         description="Alternate rounds of training steps (forward, backward, AdamW) of each "
-        "train.precision on the same batches, from the same initial model; medians and the speed of "
-        "each over the first.",
+        "train.precision on the same batches, from the same initial model; medians, the speed of "
+        "each over the first, the crate exchange's share of a step and (CUDA) the peak GPU memory.",
     )
     add_config(step, "run config: a YAML path or a shipped name (default cpu)", default="cpu")
     step.add_argument("--data", type=Path, help="dataset root (default: the shipped tiny one)")
@@ -85,6 +86,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     step.add_argument("--rounds", type=positive_int, default=3, metavar="N", help="timed rounds (default 3)")
     add_threads(step, "torch threads (default 1)")
+    add_device(step, "where to step (default: the config's train.device; auto: CUDA when available)")
     add_json(step, "also write the results as JSON")
     add_quiet(step)
     step.set_defaults(handler=run_step_bench)
@@ -94,8 +96,10 @@ def run_step_bench(args: argparse.Namespace) -> int:
     from rsdfm.bench import step
     from rsdfm.config import load_config
     from rsdfm.files import resolve_path
+    from rsdfm.train.device import with_device
 
     config = load_config(args.config, args.overrides)
+    config = with_device(config, args.device)
     data = args.data if args.data is not None else resolve_path("fixtures/airco-tiny")
     if not (data / "splits.json").is_file():
         raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")

@@ -1,10 +1,13 @@
 """`rsdfm bench step`: the training step of a run config under each arithmetic, side by side.
 
-Each variant (a ``train.precision``) gets its own copy of the same initial model and optimiser; the
-rounds alternate the variants over the same batches (forward with every task and collaboration, backward,
-clip, AdamW step: what ``rsdfm train`` does per step), so that a machine whose load drifts slows them alike.
-The first round warms up and is not counted. Reported: median seconds per step, steps per hour, and each
-variant's speed over the first one's.
+Each variant (a ``train.precision``) gets its own copy of the same initial model and optimiser on
+``train.device``; the rounds alternate the variants over the same batches (forward with every task and
+collaboration, backward, clip, AdamW step: what ``rsdfm train`` does per step, batches moved from the
+host to the device as there), so that a machine whose load drifts slows them alike. The first round warms
+up and is not counted. Reported: median seconds per step, steps per hour, each variant's speed over the
+first one's, the exchange's share of a step (the time inside the crate's host round trips,
+:data:`~rsdfm.codec.torch_ops.HOST_ROUND_TRIP`, over one more round under the profiler) and, on CUDA, the
+peak GPU memory of a step.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import copy
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -28,14 +32,17 @@ def run(
     rounds: int,
     threads: int,
 ) -> dict[str, Any]:
-    """Time ``steps`` training steps per variant in each of ``rounds`` rounds (plus one warm-up)."""
+    """Time ``steps`` training steps per variant in each of ``rounds`` rounds (plus one warm-up), then
+    profile one more round per variant for the exchange's share."""
     from rsdfm.baselines import register_baselines
     from rsdfm.data import collate, make_dataset
     from rsdfm.models import build_model
     from rsdfm.runtime import set_threads
+    from rsdfm.train.device import resolve_device
     from rsdfm.train.trainer import training_loss
 
     set_threads(threads)
+    device = resolve_device(config)
     register_baselines()
     dataset = make_dataset(config, data, "train")
     # Samples with every past keyframe, as nearly all the trainer's are: a scene's first frames have
@@ -44,55 +51,101 @@ def run(
     samples = whole or list(range(len(dataset)))
     stride = max(1, len(samples) // steps)
     batches = [collate([dataset[samples[(k * stride) % len(samples)]]]) for k in range(steps)]
+    if device.type == "cuda":
+        batches = [batch.pin_memory() for batch in batches]  # as the trainer's loader pins them
     torch.manual_seed(config.seed)
     initial = build_model(config).train()
     variants = {}
     for precision in precisions:
-        model = copy.deepcopy(initial)
+        model = copy.deepcopy(initial).to(device)
         optimizer = torch.optim.AdamW(model.parameters(), lr=config.train.lr)
         variants[precision] = (
             model,
             optimizer,
             config.replace(train=config.train.replace(precision=precision)),
         )
+
+    def step(
+        model: torch.nn.Module, optimizer: torch.optim.Optimizer, variant: RunConfig, batch: Any
+    ) -> float:
+        """One training step's seconds, the device's work included."""
+        started = time.perf_counter()
+        losses = training_loss(model, model, batch, variant)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), variant.train.grad_clip)
+        optimizer.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return time.perf_counter() - started
+
     seconds: dict[str, list[float]] = {precision: [] for precision in precisions}
+    peak_bytes: dict[str, int] = {}
     for round_index in range(rounds + 1):
         for precision, (model, optimizer, variant) in variants.items():
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats(device)
             for batch in batches:
-                started = time.perf_counter()
-                losses = training_loss(model, model, batch, variant)
-                optimizer.zero_grad(set_to_none=True)
-                losses["total"].backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), variant.train.grad_clip)
-                optimizer.step()
+                elapsed = step(model, optimizer, variant, batch)
                 if round_index > 0:
-                    seconds[precision].append(time.perf_counter() - started)
+                    seconds[precision].append(elapsed)
+            if device.type == "cuda":
+                peak_bytes[precision] = max(
+                    peak_bytes.get(precision, 0), torch.cuda.max_memory_allocated(device)
+                )
+    shares = {precision: exchange_share(step, variant, batches) for precision, variant in variants.items()}
     medians = {precision: statistics.median(values) for precision, values in seconds.items()}
     baseline = medians[precisions[0]]
-    return {
+    results: dict[str, Any] = {
         "config": config.name,
         "data": str(data),
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "threads": threads,
         "steps_per_round": steps,
         "rounds": rounds,
         "seconds_per_step": medians,
         "steps_per_hour": {precision: 3600 / median for precision, median in medians.items()},
         "speedup": {precision: baseline / median for precision, median in medians.items()},
+        "exchange_share": shares,
         "times_s": seconds,
     }
+    if peak_bytes:
+        results["peak_gpu_memory_bytes"] = peak_bytes
+    return results
+
+
+def exchange_share(step: Callable[..., float], variant: tuple[Any, ...], batches: list[Any]) -> float:
+    """The fraction of the wall time of ``step(*variant, batch)`` over ``batches`` spent in the crate's
+    host round trips, measured under the CPU profiler (forward's and backward's ranges alike)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from rsdfm.codec.torch_ops import HOST_ROUND_TRIP
+
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        started = time.perf_counter()
+        for batch in batches:
+            step(*variant, batch)
+        wall = time.perf_counter() - started
+    inside = sum(event.cpu_time_total for event in profiler.key_averages() if event.key == HOST_ROUND_TRIP)
+    return inside / 1e6 / wall
 
 
 def format_table(results: dict[str, Any]) -> str:
     """The results as a table, one row per variant."""
     first = next(iter(results["seconds_per_step"]))
+    peaks = results.get("peak_gpu_memory_bytes", {})
     lines = [
-        f"training step of `{results['config']}` on {results['threads']} thread(s), "
+        f"training step of `{results['config']}` on {results['device_name']} ({results['device']}, "
+        f"{results['threads']} CPU thread(s)), "
         f"median of {results['rounds']} × {results['steps_per_round']} steps",
-        f"{'precision':<10} {'s/step':>8} {'steps/h':>9} {'vs ' + first:>9}",
+        f"{'precision':<10} {'s/step':>8} {'steps/h':>9} {'vs ' + first:>9} {'exchange':>9}"
+        + (f" {'peak GiB':>9}" if peaks else ""),
     ]
     for precision, median in results["seconds_per_step"].items():
         lines.append(
             f"{precision:<10} {median:>8.3f} {results['steps_per_hour'][precision]:>9.0f} "
-            f"{results['speedup'][precision]:>8.2f}×"
+            f"{results['speedup'][precision]:>8.2f}× {results['exchange_share'][precision]:>8.1%}"
+            + (f" {peaks[precision] / 2**30:>9.2f}" if peaks else "")
         )
     return "\n".join(lines)

@@ -146,15 +146,9 @@ def with_split_file(config: RunConfig, split_file: Path | None) -> RunConfig:
     return config.replace(data=config.data.replace(split_file=str(split_file)))
 
 
-def with_device(config: RunConfig, device: str | None) -> RunConfig:
-    """``config`` computing on ``device`` (``train.device``; None: as it was)."""
-    if device is None:
-        return config
-    return config.replace(train=config.train.replace(device=device))
-
-
 def run_train(args: argparse.Namespace) -> int:
     from rsdfm.config import load_config
+    from rsdfm.train.device import with_device
     from rsdfm.train.trainer import train
 
     config = with_split_file(load_config(args.config, args.overrides), args.split_file)
@@ -175,7 +169,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from rsdfm.errors import UsageError
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.runtime import set_threads
-    from rsdfm.train.device import resolve_device
+    from rsdfm.train.device import resolve_device, with_device
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
@@ -260,7 +254,7 @@ def run_robustness(args: argparse.Namespace) -> int:
     from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
     from rsdfm.runtime import set_threads
-    from rsdfm.train.device import resolve_device
+    from rsdfm.train.device import resolve_device, with_device
     from rsdfm.train.factors import check_levels
     from rsdfm.train.robustness import gain_table, plot_curves, sweep
 

@@ -13,7 +13,18 @@ import os
 import torch
 
 from rsdfm.config import RunConfig
+from rsdfm.config_base import validate
 from rsdfm.errors import UsageError
+
+
+def with_device(config: RunConfig, device: str | None) -> RunConfig:
+    """``config`` computing on ``device`` (a ``--device``; None: as it was), an unknown one a one-line
+    :class:`~rsdfm.errors.UsageError` naming ``train.device``."""
+    if device is None:
+        return config
+    return config.replace(
+        train=validate(type(config.train), {**dict(config.train), "device": device}, "train")
+    )
 
 
 def resolve_device(config: RunConfig) -> torch.device:
