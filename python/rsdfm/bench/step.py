@@ -17,11 +17,15 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from rsdfm.config import RunConfig
+
+if TYPE_CHECKING:
+    from rsdfm.data import Batch
+    from rsdfm.models import RSDFM
 
 
 def run(
@@ -65,9 +69,7 @@ def run(
             config.replace(train=config.train.replace(precision=precision)),
         )
 
-    def step(
-        model: torch.nn.Module, optimizer: torch.optim.Optimizer, variant: RunConfig, batch: Any
-    ) -> float:
+    def step(model: RSDFM, optimizer: torch.optim.Optimizer, variant: RunConfig, batch: Batch) -> float:
         """One training step's seconds, the device's work included."""
         started = time.perf_counter()
         losses = training_loss(model, model, batch, variant)
