@@ -17,7 +17,6 @@ import pytest
 import torch
 
 from conftest import TINY_DATA
-from rsdfm.bench.step import exchange_share
 from rsdfm.codec import torch_ops
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
@@ -123,21 +122,21 @@ def test_the_host_round_trip_is_a_no_op_on_the_cpu() -> None:
     assert out.dtype == torch.float32 and out.shape == (2, 3) and not out.is_pinned()
 
 
-def test_the_exchange_share_counts_the_crates_round_trips_only(message_header) -> None:
+def test_the_round_trip_clock_counts_the_crates_calls_forward_and_backward(message_header) -> None:
     maps = {"high": torch.randn(4, 32, 32, requires_grad=True)}
-
-    def exchanging(scale: float, batch: int) -> float:
-        _, received = torch_ops.transmit(maps, message_header)
-        (received["high"] * scale).sum().backward()
-        return 0.0
-
-    def computing(scale: float, batch: int) -> float:
-        torch.randn(256, 256) @ torch.randn(256, 256)
-        return 0.0
-
-    share = exchange_share(exchanging, (2.0,), [0, 1, 2])
-    assert 0 < share <= 1
-    assert exchange_share(computing, (2.0,), [0, 1]) == 0
+    plans = torch_ops._plans([(0.0, 0.0, 0.3)], [(1.0, 0.0, 0.0)], (-8.0, 8.0, -8.0, 8.0, 0.5))
+    before = torch_ops.ROUND_TRIPS.seconds
+    torch.randn(256, 256) @ torch.randn(256, 256)  # the model's work: not counted
+    assert torch_ops.ROUND_TRIPS.seconds == before
+    _, received = torch_ops.transmit(maps, message_header)
+    after_transmit = torch_ops.ROUND_TRIPS.seconds
+    assert after_transmit > before
+    warped = torch_ops._WarpFunction.apply(received["high"][None], plans)
+    after_warp = torch_ops.ROUND_TRIPS.seconds
+    assert after_warp > after_transmit
+    warped.sum().backward()  # the adjoint warp is a round trip too
+    assert torch_ops.ROUND_TRIPS.seconds > after_warp
+    assert maps["high"].grad is not None
 
 
 def test_bench_step_reports_the_device_and_the_exchange_share(run_rsdfm, tmp_path: Path) -> None:

@@ -5,9 +5,9 @@ Each variant (a ``train.precision``) gets its own copy of the same initial model
 collaboration, backward, clip, AdamW step: what ``rsdfm train`` does per step, batches moved from the
 host to the device as there), so that a machine whose load drifts slows them alike. The first round warms
 up and is not counted. Reported: median seconds per step, steps per hour, each variant's speed over the
-first one's, the exchange's share of a step (the time inside the crate's host round trips,
-:data:`~rsdfm.codec.torch_ops.HOST_ROUND_TRIP`, over one more round under the profiler) and, on CUDA, the
-peak GPU memory of a step.
+first one's, the exchange's share of a step (the time in the crate's host round trips over the time of
+the timed steps, :data:`~rsdfm.codec.torch_ops.ROUND_TRIPS`) and, on CUDA, the peak GPU memory of a
+step.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import copy
 import statistics
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -36,9 +35,9 @@ def run(
     rounds: int,
     threads: int,
 ) -> dict[str, Any]:
-    """Time ``steps`` training steps per variant in each of ``rounds`` rounds (plus one warm-up), then
-    profile one more round per variant for the exchange's share."""
+    """Time ``steps`` training steps per variant in each of ``rounds`` rounds (plus one warm-up)."""
     from rsdfm.baselines import register_baselines
+    from rsdfm.codec.torch_ops import ROUND_TRIPS
     from rsdfm.data import collate, make_dataset
     from rsdfm.models import build_model
     from rsdfm.runtime import set_threads
@@ -69,9 +68,11 @@ def run(
             config.replace(train=config.train.replace(precision=precision)),
         )
 
-    def step(model: RSDFM, optimizer: torch.optim.Optimizer, variant: RunConfig, batch: Batch) -> float:
-        """One training step's seconds, the device's work included."""
-        started = time.perf_counter()
+    def step(
+        model: RSDFM, optimizer: torch.optim.Optimizer, variant: RunConfig, batch: Batch
+    ) -> tuple[float, float]:
+        """One training step's seconds, the device's work included, and those of its exchange."""
+        started, exchanged = time.perf_counter(), ROUND_TRIPS.seconds
         losses = training_loss(model, model, batch, variant)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
@@ -79,23 +80,24 @@ def run(
         optimizer.step()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        return time.perf_counter() - started
+        return time.perf_counter() - started, ROUND_TRIPS.seconds - exchanged
 
     seconds: dict[str, list[float]] = {precision: [] for precision in precisions}
+    exchange_seconds = dict.fromkeys(precisions, 0.0)
     peak_bytes: dict[str, int] = {}
     for round_index in range(rounds + 1):
         for precision, (model, optimizer, variant) in variants.items():
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
             for batch in batches:
-                elapsed = step(model, optimizer, variant, batch)
+                elapsed, exchanged = step(model, optimizer, variant, batch)
                 if round_index > 0:
                     seconds[precision].append(elapsed)
+                    exchange_seconds[precision] += exchanged
             if device.type == "cuda":
                 peak_bytes[precision] = max(
                     peak_bytes.get(precision, 0), torch.cuda.max_memory_allocated(device)
                 )
-    shares = {precision: exchange_share(step, variant, batches) for precision, variant in variants.items()}
     medians = {precision: statistics.median(values) for precision, values in seconds.items()}
     baseline = medians[precisions[0]]
     results: dict[str, Any] = {
@@ -109,28 +111,14 @@ def run(
         "seconds_per_step": medians,
         "steps_per_hour": {precision: 3600 / median for precision, median in medians.items()},
         "speedup": {precision: baseline / median for precision, median in medians.items()},
-        "exchange_share": shares,
+        "exchange_share": {
+            precision: exchange_seconds[precision] / sum(values) for precision, values in seconds.items()
+        },
         "times_s": seconds,
     }
     if peak_bytes:
         results["peak_gpu_memory_bytes"] = peak_bytes
     return results
-
-
-def exchange_share(step: Callable[..., float], variant: tuple[Any, ...], batches: list[Any]) -> float:
-    """The fraction of the wall time of ``step(*variant, batch)`` over ``batches`` spent in the crate's
-    host round trips, measured under the CPU profiler (forward's and backward's ranges alike)."""
-    from torch.profiler import ProfilerActivity, profile
-
-    from rsdfm.codec.torch_ops import HOST_ROUND_TRIP
-
-    with profile(activities=[ProfilerActivity.CPU]) as profiler:
-        started = time.perf_counter()
-        for batch in batches:
-            step(*variant, batch)
-        wall = time.perf_counter() - started
-    inside = sum(event.cpu_time_total for event in profiler.key_averages() if event.key == HOST_ROUND_TRIP)
-    return inside / 1e6 / wall
 
 
 def format_table(results: dict[str, Any]) -> str:

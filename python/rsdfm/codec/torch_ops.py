@@ -7,13 +7,15 @@ training, evaluation and a live session exchange features by the same code (docs
 The crate reads and writes host memory, so maps on a GPU make a host round trip (:func:`to_host`,
 :func:`to_device`): the device-to-host copies of a call are all queued before one wait, into page-locked
 buffers; the results go back by asynchronous copies from page-locked buffers, which overlap the host's
-next crate call. On the CPU both are no-ops (the tensors' own memory). The crate's share of a step is the
-time inside :data:`HOST_ROUND_TRIP` profiler ranges (`rsdfm bench step`).
+next crate call. On the CPU both are no-ops (the tensors' own memory). :data:`ROUND_TRIPS` adds up the
+time of every round trip, for the exchange's share of a training step (`rsdfm bench step`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -23,12 +25,30 @@ from rsdfm import codec
 from rsdfm.geometry import BevGrid, relative_se2
 
 PoseLike = Sequence[float] | np.ndarray | torch.Tensor
-
-#: The profiler range around every crate call of the exchange with its host round trip (from the copies
-#: to the host to the copies back queued), not the wait for the maps' own kernels before it.
-HOST_ROUND_TRIP = "rsdfm.crate_round_trip"
 Pose = tuple[float, float, float]  # (x, y, yaw)
 Poses = list[Pose]  # one per batch element
+
+
+class RoundTripClock:
+    """The seconds this process spent in the crate's host round trips (forward and backward alike): from
+    the copies to the host to the copies back queued, not the wait for the maps' own kernels before."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    @contextmanager
+    def timing(self, tensors: Sequence[torch.Tensor]) -> Iterator[None]:
+        """Time the round trip of ``tensors`` in the ``with`` block, once their kernels are done."""
+        wait_until_computed(tensors)
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds += time.perf_counter() - started
+
+
+#: Every round trip of this process; read it before and after the work to time.
+ROUND_TRIPS = RoundTripClock()
 
 
 def _poses(name: str, pose: PoseLike, batch: int | None) -> Poses:
@@ -55,7 +75,7 @@ def _plans(src: Poses, dst: Poses, grid: tuple[float, ...]) -> list[codec.WarpPl
 
 def wait_until_computed(tensors: Sequence[torch.Tensor]) -> None:
     """Wait for the kernels that compute ``tensors`` when some are on a GPU (nothing to wait for on the
-    CPU), so that the :data:`HOST_ROUND_TRIP` range after it times the exchange, not the model."""
+    CPU), so that :data:`ROUND_TRIPS` times the exchange, not the model."""
     for device in {t.device for t in tensors if t.device.type == "cuda"}:
         torch.cuda.current_stream(device).synchronize()
 
@@ -80,7 +100,8 @@ def host_empty(shape: Sequence[int], dtype: torch.dtype, device: torch.device) -
     size does (measured, issue 13)."""
     if device.type == "cuda":
         return torch.empty(tuple(shape), dtype=dtype, pin_memory=True)
-    return torch.from_numpy(np.empty(tuple(shape), torch.empty(0, dtype=dtype).numpy().dtype))
+    numpy_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+    return torch.from_numpy(np.empty(tuple(shape), numpy_dtype))
 
 
 def to_device(host: torch.Tensor, device: torch.device) -> torch.Tensor:
@@ -99,8 +120,7 @@ def _apply(plans: list[codec.WarpPlan], maps: torch.Tensor, adjoint: bool) -> to
     The crate writes every element straight into one output array (:func:`host_empty`), which the
     returned tensor shares on the CPU: one allocation per call, however many elements.
     """
-    wait_until_computed([maps])
-    with torch.profiler.record_function(HOST_ROUND_TRIP):
+    with ROUND_TRIPS.timing([maps]):
         (inputs,) = to_host([maps])
         out = host_empty(inputs.shape, maps.dtype, maps.device)
         outputs = out.numpy()
@@ -218,8 +238,7 @@ def transmit(
         not sent (where its gradient is zero too), and ``<name>.cells`` ``[1, Y, X]`` is the mask the
         message says was sent (1.0 sent, 0.0 not).
     """
-    wait_until_computed([*tensors.values(), *([] if cells is None else [cells])])
-    with torch.profiler.record_function(HOST_ROUND_TRIP):
+    with ROUND_TRIPS.timing([*tensors.values(), *([] if cells is None else [cells])]):
         return _transmit(tensors, header, quant, zstd_level, cells)
 
 

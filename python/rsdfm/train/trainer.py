@@ -9,7 +9,9 @@ epoch order is a function of (seed, epoch), and the RNG state travels in the che
 A run directory holds ``config.yaml`` (the resolved config), ``log.csv`` (every loss term of the model's
 tasks, and their long-range val scores: mAP, PQ, VPQ per mode), and ``checkpoints/last.pt`` and
 ``best.pt`` (highest long-range RS-DFM val mAP). Each checkpoint holds the full config, so it alone rebuilds
-the model. ``--resume`` continues from ``last.pt`` at the step where it stopped, bit for bit.
+the model. ``--resume`` continues from ``last.pt`` at the step where it stopped, bit for bit on the CPU
+(on a GPU the same order and schedule, not the same bits: the checkpoint holds no CUDA generator state,
+and some CUDA kernels, e.g. atomic scatter-adds, are not deterministic).
 """
 
 from __future__ import annotations
