@@ -187,7 +187,7 @@ def evaluate_dhd(
             exchange,
             inputs.past,
         )
-        outputs = {
+        outputs = {  # the rig-frame fusion below warps with the crate, on the host
             mode: {name: maps.cpu() for name, maps in heads.items()} for mode, heads in outputs.items()
         }
         truth = dataset.rig_targets(i, DHD_GRID)
