@@ -62,6 +62,11 @@ def add_threads(parser: argparse.ArgumentParser, help: str) -> None:
 DEFAULT_RUN_CONFIG = "cpu"
 
 
+def add_device(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--device auto|cpu|cuda|cuda:N``: the run's ``train.device`` (None when not given)."""
+    parser.add_argument("--device", metavar="auto|cpu|cuda[:N]", help=help)
+
+
 def add_config(parser: argparse.ArgumentParser, help: str, default: str) -> None:
     """``--config NAME|PATH`` (``default`` if not given) and repeatable ``--set KEY=VALUE``."""
     parser.add_argument("--config", default=default, metavar="NAME|PATH", help=help)
