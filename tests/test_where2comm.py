@@ -33,8 +33,9 @@ def registered() -> None:
     register_baselines()
 
 
-def tiny(threshold: float) -> RunConfig:
-    return load_config("tiny", ("model.collaboration=where2comm", f"model.where2comm.threshold={threshold}"))
+def tiny(threshold: float, *overrides: str) -> RunConfig:
+    settings = ("model.collaboration=where2comm", f"model.where2comm.threshold={threshold}", *overrides)
+    return load_config("tiny", settings)
 
 
 def rig_of(config: RunConfig) -> dict[str, torch.Tensor]:
@@ -231,4 +232,50 @@ def test_one_step_of_rsdfm_train_on_the_where2comm_config(tmp_path: Path, run_rs
     model, saved, checkpoint = model_from_checkpoint(out / "checkpoints" / "last.pt")
     assert saved.model.collaboration == "where2comm" and checkpoint["step"] == 1
     assert saved.model.where2comm.threshold == 0.01
-    assert not any(name.startswith("collaboration.") for name in model.state_dict())  # no weights of its own
+    assert not any(name.startswith("collaboration.") for name, _ in model.named_parameters())  # no weights
+
+
+def test_the_confidence_reads_the_head_in_eval_mode_and_leaves_its_batch_norm_statistics_alone() -> None:
+    model, bev, _, _ = model_and_bev(0.0)
+    model.train()
+    norms = [m for m in model.head.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    before = [(m.running_mean.clone(), m.running_var.clone(), int(m.num_batches_tracked)) for m in norms]
+    confidence = model.collaboration.confidence(bev * 3.0 + 1.0)  # far from the statistics so far
+    for norm, (mean, var, tracked) in zip(norms, before, strict=True):
+        torch.testing.assert_close(norm.running_mean, mean)
+        torch.testing.assert_close(norm.running_var, var)
+        assert int(norm.num_batches_tracked) == tracked
+    assert all(m.training for m in model.head.modules())  # each back in its own mode
+    model.head.eval()
+    expected = torch.from_numpy(oracle_confidence(model, bev * 3.0 + 1.0)).float()
+    torch.testing.assert_close(confidence, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_the_threshold_is_calibrated_on_training_batches_to_the_target_rate_and_kept_for_evaluation() -> None:
+    config = tiny(0.01, "model.where2comm.target_rate=0.25", "model.where2comm.calibration_momentum=0.5")
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    rig = rig_of(config)
+    rows, cols = model.grid.shape
+    shape = (UAVS, config.model.channels, rows, cols)
+    batches = [torch.randn(shape, generator=torch.Generator().manual_seed(seed)) for seed in (1, 2, 3)]
+    quantiles = []
+    for bev in batches:
+        confidence = model.collaboration.confidence(bev).flatten().double()
+        quantiles.append(float(torch.quantile(confidence, 0.75)))
+        with torch.no_grad():
+            model.collaboration(bev, rig["ground_pose"][None], CrateExchange(rig["altitude"][None]))
+    # The mean of the first 1 / momentum = 2 batches' quantiles, then halfway to the third's.
+    expected = ((quantiles[0] + quantiles[1]) / 2 + quantiles[2]) / 2
+    assert quantiles[0] != quantiles[1]  # the batches differ, so the mean is a real one
+    assert model.collaboration.threshold == pytest.approx(expected, rel=1e-5)
+    assert model.collaboration.threshold > 0.1  # the heatmap's prior: 0.01 would send every cell
+    assert 0.15 < model.collaboration.communication_rate < 0.35
+    saved = model.state_dict()["collaboration.calibrated_threshold"]
+    assert float(saved) == pytest.approx(expected, rel=1e-5)
+    model.eval()  # evaluation keeps the calibrated threshold
+    with torch.no_grad():
+        model.collaboration(batches[0], rig["ground_pose"][None], CrateExchange(rig["altitude"][None]))
+    assert model.collaboration.threshold == pytest.approx(expected, rel=1e-5)
+    sent = model.collaboration.confidence(batches[0]) > expected
+    assert model.collaboration.communication_rate == pytest.approx(float(sent.double().mean()))

@@ -206,9 +206,17 @@ class Where2commConfig(Section):
     over classes after the sigmoid, smoothed when ``smooth`` by Where2comm's ``kernel`` × ``kernel``
     Gaussian of σ ``sigma`` cells) is above ``threshold``, in training and evaluation alike (its
     OpenCOOD code's ``thre``: 0.01; 0 sends every cell, above the kernel's sum none).
+
+    ``target_rate``: when set, the threshold is calibrated on the training data instead: the running
+    (1 − ``target_rate``)-quantile of the senders' confidences over the training batches (a mean over
+    the first 1 / ``calibration_momentum`` batches, then an exponential average by it), saved with the
+    model and used at evaluation; ``threshold`` is then only its starting value. An anchor head's 0.01
+    means nothing to a CenterPoint heatmap whose prior is 0.1 (every cell passes it).
     """
 
     threshold: float = Field(0.01, ge=0)
+    target_rate: float | None = Field(None, gt=0, le=1)
+    calibration_momentum: float = Field(0.1, gt=0, le=1)
     smooth: bool = True
     kernel: int = Field(5, ge=1)
     sigma: float = Field(1.0, gt=0)

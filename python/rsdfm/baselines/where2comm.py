@@ -16,6 +16,13 @@ training proxy objective") train on a random top-K of the cells (K = Y·X · U(0
 evaluation only. :attr:`Where2comm.communication_rate` is the sender-side rate: cells sent over cells
 of the grid, over every sender of the last forward pass.
 
+The confidence generator runs in eval mode: the original's is a batch-norm-free convolution
+(``cls_head``), ours is the CenterPoint head, whose batch norm would otherwise normalise by and update
+its statistics with the unfused maps every step. ``model.where2comm.target_rate`` calibrates the
+threshold on the training data to a target communication rate (a running quantile, saved with the
+model): the original's 0.01 is an anchor head's, under which every cell of a heatmap whose prior is 0.1
+passes.
+
 Corrected for more than two agents: the original overwrites the mask of agents ``[::2]`` with ones to
 keep the ego's own map whole — right for N = 2 (agent 0), wrong for N > 2, where agents 2, 4, … then send
 everything. Here, as in OpenCOOD's rewrite (``mask[0] = 1``, the rate over the collaborators only), only
@@ -27,14 +34,14 @@ Simplified: one scale (our BEV), not the original's multi-scale backbone fusion,
 (Where2comm's round 1: each UAV sends by its own confidence alone). Where the original attends over the
 zeros of a cell a peer did not send, a peer that sent nothing at a cell (or whose field of view or
 message does not reach it) is masked out of that cell's attention. A UAV that selects no cell sends no
-message. The detection head's batch norm sees the UAVs' own maps as well as the fused ones in training.
-Alone (messages withheld) the ego attends to itself: ``F_fused = F_bev``.
+message. Alone (messages withheld) the ego attends to itself: ``F_fused = F_bev``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
@@ -73,41 +80,95 @@ class AttentionFusion(nn.Module):
         return fused.view(egos, rows, cols, channels).permute(0, 3, 1, 2)
 
 
+@contextmanager
+def evaluating(module: nn.Module) -> Iterator[None]:
+    """``module`` and its children in eval mode for the block, each back in its own mode after it (batch
+    norm normalises by its running statistics and does not update them)."""
+    modes = [(child, child.training) for child in module.modules()]
+    module.eval()
+    try:
+        yield
+    finally:
+        for child, training in modes:
+            child.training = training
+
+
 class Where2comm(Collaboration):
-    """Where2comm: the cells of confident detections only, fused per cell by attention across agents."""
+    """Where2comm: the cells of confident detections only, fused per cell by attention across agents.
+
+    Attributes:
+        threshold: the confidence a cell must pass to be sent: ``model.where2comm.threshold``, or with
+            ``target_rate`` the calibrated one (:attr:`calibrated_threshold`).
+        calibrated_threshold: ``[]`` buffer (saved with the model), with ``target_rate`` the running
+            (1 − ``target_rate``)-quantile of the senders' confidences over the training batches
+            (``calibration_batches`` of them so far).
+        communication_rate: cells sent over cells of the grid, over every sender of the last forward.
+    """
+
+    smoothing: Tensor | None
+    calibrated_threshold: Tensor
+    calibration_batches: Tensor
 
     def __init__(self, config: ModelConfig, grid: BevGrid) -> None:
         super().__init__(grid)
         settings = config.where2comm
-        self.threshold = settings.threshold
+        self.fixed_threshold = settings.threshold
+        self.target_rate = settings.target_rate
+        self.momentum = settings.calibration_momentum
         kernel = gaussian_kernel(settings.kernel, settings.sigma)[None, None] if settings.smooth else None
         self.register_buffer("smoothing", kernel, persistent=False)  # fixed by the config, not learned
+        self.register_buffer("calibrated_threshold", torch.tensor(float(settings.threshold)))
+        self.register_buffer("calibration_batches", torch.tensor(0))
         self.fusion = AttentionFusion()
-        self.detect: Callable[[Tensor], dict[str, Tensor]] | None = None
+        # In a tuple, not an attribute: its weights stay the model's ``head.*``, saved once.
+        self.detection_head: tuple[nn.Module, ...] = ()
         self.communication_rate = 0.0
 
+    @property
+    def threshold(self) -> float:
+        return float(self.calibrated_threshold) if self.target_rate is not None else self.fixed_threshold
+
+    @threshold.setter
+    def threshold(self, value: float) -> None:
+        self.fixed_threshold = value
+        self.calibrated_threshold.fill_(value)
+
     def attach_detection_head(self, head: nn.Module) -> None:
-        # Its call, not the module: its weights stay the model's ``head.*``, saved once.
-        self.detect = head.__call__
+        self.detection_head = (head,)
 
     def confidence(self, bev: Tensor) -> Tensor:
         """``F_bev [B·N, C, Y, X]`` → ``[B·N, Y, X]`` each UAV's spatial confidence in its ground frame:
-        the detection head's max class probability on its own map, smoothed. No gradient flows through it
-        (the threshold would stop it)."""
-        if self.detect is None:
+        the detection head's max class probability on its own map, smoothed. The head runs in eval mode
+        (the original's confidence head is a batch-norm-free convolution: here the head's batch norm
+        neither sees nor is updated by the unfused maps). No gradient flows through it (the threshold
+        would stop it)."""
+        if not self.detection_head:
             raise RuntimeError("Where2comm reads the model's detection head: build it with build_model")
-        with torch.no_grad():
-            confidence = self.detect(bev)["heatmap"].sigmoid().amax(dim=1, keepdim=True)
+        (head,) = self.detection_head
+        with torch.no_grad(), evaluating(head):
+            confidence = head(bev)["heatmap"].sigmoid().amax(dim=1, keepdim=True)
             if self.smoothing is not None:
                 padding = self.smoothing.shape[-1] // 2  # zero-padded: the grid keeps its shape
                 confidence = nn.functional.conv2d(confidence, self.smoothing, padding=padding)
         return confidence[:, 0]
 
+    def calibrate(self, confidence: Tensor, rate: float) -> None:
+        """One training batch's step of the running threshold toward the (1 − ``rate``)-quantile of
+        ``confidence [B·N, Y, X]`` (every sender's cells): their mean over the first 1 / momentum
+        batches, then an exponential average by ``calibration_momentum`` (as batch norm's statistics)."""
+        quantile = torch.quantile(confidence.flatten().double(), 1.0 - rate).float()
+        self.calibration_batches += 1
+        weight = max(self.momentum, 1.0 / float(self.calibration_batches))
+        self.calibrated_threshold.lerp_(quantile, weight)
+
     def forward(self, bev: Tensor, ground_pose: Tensor, exchange: CrateExchange | None) -> Tensor:
         if exchange is None:
             return bev  # the attention over the ego alone is the ego
         batch, uavs = ground_pose.shape[:2]
-        mask = self.confidence(bev) > self.threshold  # [B·N, Y, X] the cells each UAV sends
+        confidence = self.confidence(bev)
+        if self.training and self.target_rate is not None:
+            self.calibrate(confidence, self.target_rate)
+        mask = confidence > self.threshold  # [B·N, Y, X] the cells each UAV sends
         self.communication_rate = float(mask.float().mean())
         sends = mask.flatten(1).any(dim=1).cpu().view(batch, uavs, 1).expand(batch, uavs, uavs)
         inbox = exchange({SENT: bev}, ground_pose, self.grid, self.window, receivers=sends, mask=mask)
