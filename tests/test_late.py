@@ -17,12 +17,14 @@ from rsdfm import codec
 from rsdfm.baselines.late import (
     FOREGROUND,
     LateCollaboration,
-    circle_nms,
     detection_tensors,
+    match_instances,
     merge_detections,
     pack_detections,
     relative_pose,
     rotate_vectors,
+    rotated_iou,
+    rotated_nms,
     transform_boxes,
 )
 from rsdfm.config import load_config
@@ -68,14 +70,45 @@ def test_vectors_of_a_map_turn_with_the_frames() -> None:
     assert turned[0, :, 0, 0].tolist() == pytest.approx([0.0, 1.0, -2.0, 0.0])
 
 
-def test_circle_nms_merges_a_class_s_duplicates_only() -> None:
-    boxes = torch.zeros(4, 9)
-    boxes[:, 3:5] = torch.tensor([2.0, 4.0])  # footprint radius 2 m
-    boxes[:, 0] = torch.tensor([0.0, 1.5, 1.5, 5.0])
-    scores = torch.tensor([0.9, 0.8, 0.7, 0.6])
-    labels = torch.tensor([0, 0, 1, 0])
-    # Box 1 is 1.5 m from box 0 of its class: dropped; box 2 is another class; box 3 is 5 m away.
-    assert circle_nms(boxes, scores, labels).tolist() == [0, 2, 3]
+def boxes_of(*footprints: tuple[float, float, float, float, float]) -> torch.Tensor:
+    """``[K, 9]`` boxes of footprints (x, y, w, l, yaw)."""
+    boxes = torch.zeros(len(footprints), 9)
+    boxes[:, [0, 1, 3, 4, 6]] = torch.tensor(footprints)
+    return boxes
+
+
+def test_the_rotated_iou_is_that_of_the_footprints() -> None:
+    first = boxes_of((0, 0, 2, 2, 0), (0, 0, 2, 2, 0), (0, 0, 1, 1, 0), (0, 0, 2, 2, 0), (3, 1, 2, 4, 0.3))
+    second = boxes_of(
+        (1, 0, 2, 2, 0),  # half overlaps: 2 / 6
+        (0, 0, 2, 2, math.pi / 4),  # the regular octagon of inradius 1 over the union
+        (0, 0, 3, 3, 0.2),  # inside: 1 / 9
+        (5, 0, 2, 2, 0),  # apart
+        (3, 1, 2, 4, 0.3 + math.pi),  # the same footprint, heading back
+    )
+    octagon = 8 * math.tan(math.pi / 8)
+    expected = [1 / 3, octagon / (8 - octagon), 1 / 9, 0.0, 1.0]
+    assert rotated_iou(first, second).tolist() == pytest.approx(expected, abs=1e-6)
+    # A car and the same car turned 90° about its centre: a 2 × 2 cross-section of 9 + 9 − 4.
+    car = boxes_of((1, -2, 2, 4.5, 0.4), (1, -2, 2, 4.5, 0.4 + math.pi / 2))
+    assert float(rotated_iou(car[:1], car[1:])) == pytest.approx(4 / 14, abs=1e-6)
+
+
+def test_rotated_nms_merges_a_class_s_overlapping_duplicates_only() -> None:
+    # Pedestrians (0.6 m) seen by two UAVs 0.35 m apart overlap by IoU 0.26: one of them is dropped
+    # (a circle of radius max(w, l) / 2 = 0.3 m did not reach the other); a car beside another (no
+    # overlap) and a box of another class on the first stay.
+    boxes = boxes_of(
+        (0, 0, 0.6, 0.6, 0),
+        (0.35, 0, 0.6, 0.6, 0.1),
+        (10, 0, 2, 4.5, 0),
+        (14.6, 0, 2, 4.5, 0),  # 0.1 m behind the car before it
+        (0, 0, 0.6, 0.6, 0),
+    )
+    scores = torch.tensor([0.9, 0.8, 0.7, 0.6, 0.5])
+    labels = torch.tensor([2, 2, 0, 0, 1])
+    assert rotated_nms(boxes, scores, labels).tolist() == [0, 2, 3, 4]
+    assert rotated_nms(boxes, scores.flip(0), labels).tolist() == [4, 3, 2, 1]  # the better one kept
 
 
 def test_merged_detections_are_the_ego_s_and_its_peers_in_its_frame_on_its_grid() -> None:
@@ -115,31 +148,95 @@ def random_sources(
     return sources
 
 
-def test_sending_only_the_foreground_cells_changes_no_decision(tiny_tasks: tuple) -> None:
-    model = tiny_tasks[0]
+def test_sending_only_the_foreground_cells_changes_no_cell_s_class(tiny_tasks: tuple) -> None:
+    model, _, dataset = tiny_tasks
     late = LateCollaboration(model)
-    sources = random_sources(3, (12, 12), steps=3, seed=1)
+    batch = collate([dataset[0]])
+    with torch.no_grad():
+        outputs = model(*frame_inputs(batch), modes=("no_collab",), exchange=None, past=batch.past)
+    uavs = batch.ground_pose.shape[1]
+    sources = random_sources(3, model.grid.shape, steps=3, seed=1)
+    sources = [{name: maps.expand(uavs, *maps.shape[1:]) for name, maps in s.items()} for s in sources]
     sparse = [sources[0]]
     for source in sources[1:]:
         sent = (late.foreground(source).amax(dim=1, keepdim=True) > FOREGROUND).float()
         sparse.append({name: maps * sent for name, maps in source.items()})
     assert 0 < float(sent.mean()) < 1
-    dense_maps, sparse_maps = late.merge_maps({}, sources), late.merge_maps({}, sparse)
-    for name in ("seg.segmentation", "pred.segmentation"):
-        dim = 1 if name.startswith("seg") else 2
-        assert torch.equal(dense_maps[name].argmax(dim=dim), sparse_maps[name].argmax(dim=dim)), name
+    dense, partial = (
+        late.decode_sources(outputs["no_collab"], sources),
+        late.decode_sources(outputs["no_collab"], sparse),
+    )
+    for dense_source, sparse_source in zip(dense, partial, strict=True):
+        for ours, expected in zip(sparse_source, dense_source, strict=True):
+            np.testing.assert_array_equal(ours.semantic, expected.semantic)
+            np.testing.assert_array_equal(ours.future_foreground, expected.future_foreground)
 
 
-def test_each_cell_takes_the_maps_of_its_most_confident_source(tiny_tasks: tuple) -> None:
-    late = LateCollaboration(tiny_tasks[0])
-    own, peer = random_sources(2, (4, 4), steps=2, seed=2)
-    own["seg_probability"][0, :, 1, 2] = torch.tensor([0.8, 0.1, 0.1])  # the ego: background here
-    peer["seg_probability"][0, :, 1, 2] = torch.tensor([0.05, 0.9, 0.05])  # the peer: class 1
-    merged = late.merge_maps({}, [own, peer])
-    assert merged["seg.segmentation"][0, :, 1, 2].argmax() == 1
-    assert merged["seg.offset"][0, :, 1, 2].tolist() == peer["seg_offset"][0, :, 1, 2].tolist()
-    centerness = torch.maximum(own["seg_centerness"], peer["seg_centerness"])
-    assert torch.equal(merged["seg.centerness"], centerness)
+def test_instances_are_matched_across_sources_one_to_one_by_mask_iou() -> None:
+    ego, peer, third = np.zeros((3, 6, 12), dtype=np.int64)
+    ego[1:5, 0:6], ego[1:5, 8:10] = 1, 2
+    peer[1:5, 2:8] = 3  # ego's 1 shifted by 2 cells: IoU 16 / 32; touches ego's 2 by no cell
+    third[1:5, 1:7] = 1  # overlaps both ego's 1 and peer's 3: one instance of all three
+    third[0, 8:10] = 2  # 2 cells of ego's 2 (8 cells): IoU 0 (no shared cell)
+    merged = match_instances(np.stack([ego, peer, third]))
+    assert merged[0, 1] == merged[1, 3] == merged[2, 1]
+    assert len({merged[0, 1], merged[0, 2], merged[2, 2]}) == 3 and (merged[:, 0] == 0).all()
+    # Two instances of one source are never made one, even where a peer's spans both.
+    one, two = np.zeros((2, 4, 8), dtype=np.int64)
+    one[:, 0:4], one[:, 4:8] = 1, 2
+    two[:, 1:7] = 1
+    merged = match_instances(np.stack([one, two]))
+    assert merged[0, 1] != merged[0, 2] and merged[1, 1] in (merged[0, 1], merged[0, 2])
+
+
+def object_seen_by_two(outputs: dict[str, torch.Tensor], shift: int) -> dict[str, torch.Tensor]:
+    """``outputs`` of every UAV with seg / pred maps where UAVs 0 and 1 see one static object, UAV 1's
+    mask and centre ``shift`` cells right of UAV 0's, and the others see nothing."""
+    crafted = dict(outputs)
+    uavs, classes, rows, cols = outputs["seg.segmentation"].shape
+    row_grid, col_grid = torch.meshgrid(torch.arange(rows), torch.arange(cols), indexing="ij")
+    logits = torch.zeros(uavs, classes, rows, cols)
+    logits[:, 0] = 8.0
+    centerness = torch.zeros(uavs, 1, rows, cols)
+    offset = torch.zeros(uavs, 2, rows, cols)
+    foreground = torch.zeros(uavs, rows, cols, dtype=torch.bool)
+    for uav, (left, centre) in enumerate([(10, 12), (10 + shift, 12 + shift)]):
+        foreground[uav, 10:14, left : left + 6] = True
+        centerness[uav, 0] = torch.exp(-((col_grid - centre) ** 2 + (row_grid - 11) ** 2) / 2.0)
+        offset[uav, 0], offset[uav, 1] = centre - col_grid, 11 - row_grid
+    logits[:, 1] = torch.where(foreground, 16.0, 0.0)
+    frames = outputs["pred.segmentation"].shape[1]
+    moving = torch.stack([~foreground, foreground], dim=1).float() * 8.0  # [N, 2, Y, X] logits
+    crafted |= {
+        "seg.segmentation": logits,
+        "seg.centerness": centerness,
+        "seg.offset": offset,
+        "pred.segmentation": moving[:, None].expand(-1, frames, -1, -1, -1).clone(),
+        "pred.flow": torch.zeros(uavs, frames, 2, rows, cols),
+    }
+    return crafted
+
+
+def test_one_object_two_uavs_see_a_little_apart_is_one_merged_instance_and_track(
+    tiny_tasks: tuple, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model, _, dataset = tiny_tasks
+    batch = collate([dataset[0]])
+    batch = dataclasses.replace(batch, ground_pose=torch.zeros_like(batch.ground_pose))  # one frame for all
+    with torch.no_grad():
+        outputs = model(*frame_inputs(batch), modes=("no_collab",), exchange=None, past=batch.past)
+    crafted = object_seen_by_two(outputs["no_collab"], shift=2)
+    monkeypatch.setattr(model, "forward", lambda *args, **kwargs: {"no_collab": crafted})
+    decoded = LateCollaboration(model)(batch, CrateExchange(batch.altitude))
+    alone, merged = decoded["no_collab"][0], decoded["rsdfm"][0]
+    assert alone.instances is not None and set(np.unique(alone.instances)) == {0, 1}
+    assert merged.instances is not None and merged.future_instances is not None
+    union = np.zeros_like(merged.instances, dtype=bool)
+    union[10:14, 10:18] = True
+    assert (merged.instances[union] == 1).all() and not merged.instances[~union].any()
+    for frame in merged.future_instances:  # the same one instance at every keyframe
+        np.testing.assert_array_equal(frame, merged.instances)
+    assert merged.track_ids is not None and merged.track_ids.tolist() == [1]
 
 
 def test_late_collaboration_sends_encoded_messages_and_keeps_the_alone_mode(tiny_tasks: tuple) -> None:
