@@ -165,12 +165,15 @@ class V2XViTConfig(Section):
     ``blocks``: encoder layers, each per-cell multi-agent attention then multi-scale window attention
     then an MLP; ``num_heads`` heads of each attention; ``windows``: the window sizes (cells) of the
     multi-scale branches; ``mlp_ratio``: hidden width of the MLP over ``channels``; ``compression``: the
-    sender divides the channels by this before sending (V2X-ViT's channel compressor; 1: none).
+    sender divides the channels by this before sending (V2X-ViT's channel compressor; 1: none);
+    ``window_heads``: the heads of each window branch, one per window (V2X-ViT's ``[16, 8, 4]`` for
+    4/8/16; None: ``num_heads`` each).
     """
 
     blocks: int = Field(3, ge=1)
     num_heads: int = Field(4, ge=1)
     windows: tuple[int, ...] = Field((4, 8, 16), min_length=1)
+    window_heads: tuple[int, ...] | None = None
     mlp_ratio: float = Field(2.0, gt=0)
     compression: int = Field(1, ge=1)
 
@@ -295,6 +298,12 @@ class ModelConfig(Section):
             raise ValueError(f"v2xvit.num_heads={vit.num_heads} must divide channels = {self.channels}")
         if self.channels % vit.compression:
             raise ValueError(f"v2xvit.compression={vit.compression} must divide channels = {self.channels}")
+        heads = vit.window_heads
+        if heads is not None and (len(heads) != len(vit.windows) or any(self.channels % h for h in heads)):
+            raise ValueError(
+                f"v2xvit.window_heads={list(heads)} must give one count per window ({len(vit.windows)}), "
+                f"each dividing channels = {self.channels}"
+            )
         return self
 
 
