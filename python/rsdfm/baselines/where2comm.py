@@ -138,11 +138,9 @@ class Where2comm(Collaboration):
         communication_rate: cells sent over cells of the grid, over every sender of the last forward.
     """
 
-    smoothing: Tensor | None
+    smoothing: Tensor | None  # a buffer: [1, 1, k, k] Gaussian kernel, None without smoothing
     calibrated_threshold: Tensor
     calibration_batches: Tensor
-
-    smoothing: Tensor | None  # a buffer: [1, 1, k, k] Gaussian kernel, None without smoothing
 
     def __init__(self, settings: Where2commConfig, channels: int, grid: BevGrid) -> None:
         super().__init__(grid)
