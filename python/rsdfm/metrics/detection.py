@@ -107,42 +107,97 @@ def score_order(scores: np.ndarray) -> np.ndarray:
     return np.argsort(scores, kind="stable")[::-1]
 
 
+@dataclass(frozen=True)
+class ClassMatches:
+    """One class's predictions over some frames, in score order (:func:`score_order` over the frames in
+    order, boxes in order within a frame), each matched to the GT of its own frame.
+
+    The greedy matching never crosses frames, so whether a prediction is a true positive depends only on
+    its frame: the matches of a set of frames are the concatenation of theirs, re-sorted
+    (:meth:`concatenate`), which is what lets :mod:`rsdfm.benchmark.statistics` recompute the pooled AP
+    over a resampled set of scenes.
+    """
+
+    scores: np.ndarray  # [K] descending
+    is_tp: np.ndarray  # [T, K] bool: a true positive at each distance threshold
+    errors: np.ndarray  # [K, 3] ATE, ASE, AOE at the error threshold (NaN where no TP there)
+    num_gt: int
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[ClassMatches], n_thresholds: int) -> ClassMatches:
+        """The matches of the frames of ``parts`` together, in score order (ties: the later part first)."""
+        if not parts:
+            return cls(np.zeros(0), np.zeros((n_thresholds, 0), bool), np.zeros((0, 3)), 0)
+        scores = np.concatenate([part.scores for part in parts])
+        # Ties as score_order over the frames' original order: the later part first, each part's own
+        # order kept (its ties already from its last prediction to its first).
+        part = np.repeat(np.arange(len(parts)), [len(p.scores) for p in parts])
+        position = np.concatenate([np.arange(len(p.scores)) for p in parts])
+        order = np.lexsort((position, -part, -scores))
+        return cls(
+            scores[order],
+            np.concatenate([part.is_tp for part in parts], axis=1)[:, order],
+            np.concatenate([part.errors for part in parts])[order],
+            sum(part.num_gt for part in parts),
+        )
+
+    def repeated(self, copies: np.ndarray, num_gt: int) -> ClassMatches:
+        """Each prediction ``copies[k]`` times ``[K]`` (copies adjacent, so still in score order), with
+        ``num_gt`` GT: the matches of a multiset of frames."""
+        return ClassMatches(
+            np.repeat(self.scores, copies),
+            np.repeat(self.is_tp, copies, axis=1),
+            np.repeat(self.errors, copies, axis=0),
+            num_gt,
+        )
+
+    def at(self, threshold: int) -> _Matching:
+        """Cumulative precision and recall at the ``threshold``-th distance threshold."""
+        is_tp = self.is_tp[threshold]
+        tp = np.cumsum(is_tp)
+        fp = np.cumsum(~is_tp)
+        precision = tp / np.maximum(tp + fp, 1)
+        recall = tp / max(self.num_gt, 1)
+        return _Matching(precision, recall, self.scores, is_tp, self.errors[is_tp])
+
+
+def match_frame(
+    frame: EgoFrame, label: int, thresholds: Sequence[float], error_threshold: float = TP_THRESHOLD
+) -> ClassMatches:
+    """Greedy matching of one class in one frame at each distance threshold: in score order, each
+    prediction takes the nearest still-unmatched GT if its centre distance is below the threshold; the TP
+    errors are those at ``error_threshold`` (NaN rows if it is not one of ``thresholds``)."""
+    gt = frame.gt_boxes[frame.gt_labels == label]
+    mine = frame.pred_labels == label
+    order = score_order(frame.pred_scores[mine])
+    boxes, scores = frame.pred_boxes[mine][order], frame.pred_scores[mine][order].astype(float)
+    is_tp = np.zeros((len(thresholds), len(boxes)), dtype=bool)
+    errors = np.full((len(boxes), 3), np.nan)
+    for t, threshold in enumerate(thresholds):
+        taken = np.zeros(len(gt), dtype=bool)
+        for k, box in enumerate(boxes):
+            if len(gt) == 0:
+                break
+            dist = np.hypot(gt[:, 0] - box[0], gt[:, 1] - box[1])
+            dist[taken] = np.inf
+            best = int(np.argmin(dist))  # the first of equally near GT, as the devkit
+            if dist[best] < threshold:
+                taken[best] = True
+                is_tp[t, k] = True
+                if threshold == error_threshold:
+                    match = gt[best]
+                    errors[k] = (
+                        float(dist[best]),
+                        1.0 - aligned_iou(box[3:6], match[3:6]),
+                        yaw_difference(box[6], match[6]),
+                    )
+    return ClassMatches(scores, is_tp, errors, len(gt))
+
+
 def match_class(frames: Sequence[EgoFrame], label: int, threshold: float) -> _Matching:
     """Greedy matching of one class at one distance threshold over all frames."""
-    gts = [f.gt_boxes[f.gt_labels == label] for f in frames]
-    num_gt = sum(len(g) for g in gts)
-    preds = [
-        (float(score), frame, box)
-        for frame, f in enumerate(frames)
-        for score, box in zip(
-            f.pred_scores[f.pred_labels == label], f.pred_boxes[f.pred_labels == label], strict=True
-        )
-    ]
-    scores = np.array([p[0] for p in preds], dtype=float)
-    order = score_order(scores)
-    taken = [np.zeros(len(g), dtype=bool) for g in gts]
-    is_tp = np.zeros(len(order), dtype=bool)
-    errors = []
-    for k, index in enumerate(order):
-        _, frame, box = preds[index]
-        gt = gts[frame]
-        if len(gt) == 0:
-            continue
-        dist = np.hypot(gt[:, 0] - box[0], gt[:, 1] - box[1])
-        dist[taken[frame]] = np.inf
-        best = int(np.argmin(dist))  # the first of equally near GT, as the devkit
-        if dist[best] < threshold:
-            taken[frame][best] = True
-            is_tp[k] = True
-            match = gt[best]
-            errors.append(
-                (float(dist[best]), 1.0 - aligned_iou(box[3:6], match[3:6]), yaw_difference(box[6], match[6]))
-            )
-    tp = np.cumsum(is_tp)
-    fp = np.cumsum(~is_tp)
-    precision = tp / np.maximum(tp + fp, 1)
-    recall = tp / max(num_gt, 1)
-    return _Matching(precision, recall, scores[order], is_tp, np.array(errors, dtype=float).reshape(-1, 3))
+    parts = [match_frame(f, label, (threshold,), threshold) for f in frames]
+    return ClassMatches.concatenate(parts, 1).at(0)
 
 
 def tp_errors(matching: _Matching) -> np.ndarray:
@@ -179,19 +234,66 @@ def evaluate_detections(
 
     Returns a JSON-ready dict; the means are ``None`` when no class has GT in the scope.
     """
+    return detection_scores(pooled_matches(frame_matches(frames, classes, half_extent, thresholds)), thresholds)
+
+
+def frame_matches(
+    frames: Sequence[EgoFrame],
+    classes: Sequence[str],
+    half_extent: float | None = None,
+    thresholds: Sequence[float] = THRESHOLDS,
+) -> list[dict[str, ClassMatches]]:
+    """Each frame's matches per class (:func:`match_frame`), optionally in a centred scope."""
     if half_extent is not None:
         frames = [f.in_scope(half_extent) for f in frames]
+    return [{name: match_frame(f, label, thresholds) for label, name in enumerate(classes)} for f in frames]
+
+
+def pooled_matches(
+    matches: Sequence[dict[str, ClassMatches]], n_thresholds: int = len(THRESHOLDS)
+) -> dict[str, ClassMatches]:
+    """Per class, the matches of frames (or scenes) ``matches`` together (:meth:`ClassMatches.concatenate`);
+    empty for none."""
+    names = list(matches[0]) if matches else []
+    return {name: ClassMatches.concatenate([m[name] for m in matches], n_thresholds) for name in names}
+
+
+def matches_record(matches: ClassMatches, digits: int = 6) -> dict:
+    """The JSON record of one class's matches at :data:`THRESHOLDS`: ``num_gt``, the ``scores``
+    (rounded to ``digits``, so still descending), ``tp`` (per prediction a bit mask, bit ``t`` set for a
+    TP at the ``t``-th threshold) and the ``errors`` (ATE, ASE, AOE) of the TPs at :data:`TP_THRESHOLD`."""
+    bits = (matches.is_tp * (1 << np.arange(len(matches.is_tp)))[:, None]).sum(axis=0)
+    errors = matches.errors[matches.is_tp[THRESHOLDS.index(TP_THRESHOLD)]]
+    return {
+        "num_gt": matches.num_gt,
+        "scores": np.round(matches.scores, digits).tolist(),
+        "tp": bits.astype(int).tolist(),
+        "errors": np.round(errors, digits).tolist(),
+    }
+
+
+def matches_of_record(record: dict) -> ClassMatches:
+    """The :class:`ClassMatches` (at :data:`THRESHOLDS`) of a :func:`matches_record`."""
+    bits = np.asarray(record["tp"], dtype=np.int64)
+    is_tp = (bits[None, :] >> np.arange(len(THRESHOLDS))[:, None]) & 1 == 1
+    errors = np.full((len(bits), 3), np.nan)
+    errors[is_tp[THRESHOLDS.index(TP_THRESHOLD)]] = np.asarray(record["errors"], float).reshape(-1, 3)
+    return ClassMatches(np.asarray(record["scores"], float), is_tp, errors, int(record["num_gt"]))
+
+
+def detection_scores(matches: dict[str, ClassMatches], thresholds: Sequence[float] = THRESHOLDS) -> dict:
+    """The result of :func:`evaluate_detections` from each class's pooled matches (class order kept):
+    a class without GT is excluded."""
     per_class: dict[str, dict] = {}
     excluded = []
-    for label, name in enumerate(classes):
-        num_gt = int(sum((f.gt_labels == label).sum() for f in frames))
-        if num_gt == 0:
+    for name, pooled in matches.items():
+        if pooled.num_gt == 0:
             excluded.append(name)
             continue
-        entry: dict = {"num_gt": num_gt}
+        entry: dict = {"num_gt": pooled.num_gt}
         aps = []
-        for threshold in thresholds:
-            matching = match_class(frames, label, threshold)
+        for t, threshold in enumerate(thresholds):
+            matching = pooled.at(t)
             ap = average_precision(matching.precision, matching.recall)
             entry[f"AP@{threshold:g}"] = ap
             aps.append(ap)

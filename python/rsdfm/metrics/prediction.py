@@ -40,4 +40,4 @@ class PredictionMetric(PooledMetric):
         for sequence in range(n_sequences):
             id_mapping: dict[int, int] = {}  # GT id → the predicted id it last matched, within one sequence
             for t in range(n_frames):
-                self.counts.add_frame(maps.cells((sequence, t)), id_mapping)
+                self.add_frame(sequence, maps.cells((sequence, t)), id_mapping)

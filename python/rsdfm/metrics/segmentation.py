@@ -202,6 +202,48 @@ def ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
     return np.divide(numerator, denominator, out=np.zeros_like(numerator), where=denominator > 0)
 
 
+@dataclass(frozen=True)
+class FrameTally:
+    """What one frame adds to :class:`PanopticCounts`: per-class ``[C]`` cell intersection/union and FP/FN
+    counts, and the true positives as ``(class, IoU)`` in match order."""
+
+    intersection: np.ndarray
+    union: np.ndarray
+    false_positive: np.ndarray
+    false_negative: np.ndarray
+    matched: list[tuple[int, float]]
+
+    @classmethod
+    def of(
+        cls,
+        cells: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        n_classes: int,
+        id_mapping: dict[int, int] | None = None,
+    ) -> FrameTally:
+        """The tally of one frame's non-void cells ``(pred_instance, gt_instance, pred_semantic,
+        gt_semantic)``.
+
+        With ``id_mapping`` (GT id → the predicted id it last matched, carried across the frames of one
+        sequence and updated here), a match to a different predicted id than before is an ID switch: one FN
+        and one FP instead of a TP (FIERY's ``temporally_consistent``).
+        """
+        pred_instance, gt_instance, pred_semantic, gt_semantic = cells
+        intersection, union = semantic_overlap(pred_semantic, gt_semantic, n_classes)
+        matching = match_instances(pred_instance, gt_instance, pred_semantic, gt_semantic, n_classes)
+        false_negative = np.bincount(matching.missed, minlength=n_classes)
+        false_positive = np.bincount(matching.spurious, minlength=n_classes)
+        matched = []
+        for gt_id, pred_id, c, iou in matching.matches:
+            if id_mapping is not None and id_mapping.get(gt_id, pred_id) != pred_id:
+                false_negative[c] += 1
+                false_positive[c] += 1
+            else:
+                matched.append((c, iou))
+            if id_mapping is not None:
+                id_mapping[gt_id] = pred_id
+        return cls(intersection, union, false_positive, false_negative, matched)
+
+
 @dataclass
 class PanopticCounts:
     """Per-class counts ``[C]`` pooled over frames: pixel intersection/union and instance TP/FP/FN/ΣIoU."""
@@ -224,28 +266,32 @@ class PanopticCounts:
         cells: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         id_mapping: dict[int, int] | None = None,
     ) -> None:
-        """Counts one frame's non-void cells ``(pred_instance, gt_instance, pred_semantic, gt_semantic)``.
+        """Counts one frame's non-void cells ``(pred_instance, gt_instance, pred_semantic, gt_semantic)``
+        (:meth:`FrameTally.of`)."""
+        self.add(FrameTally.of(cells, self.n_classes, id_mapping))
 
-        With ``id_mapping`` (GT id → the predicted id it last matched, carried across the frames of one
-        sequence and updated here), a match to a different predicted id than before is an ID switch: one FN
-        and one FP instead of a TP (FIERY's ``temporally_consistent``).
-        """
-        pred_instance, gt_instance, pred_semantic, gt_semantic = cells
-        intersection, union = semantic_overlap(pred_semantic, gt_semantic, self.n_classes)
-        self.intersection += intersection
-        self.union += union
-        matching = match_instances(pred_instance, gt_instance, pred_semantic, gt_semantic, self.n_classes)
-        for gt_id, pred_id, cls, iou in matching.matches:
-            if id_mapping is not None and id_mapping.get(gt_id, pred_id) != pred_id:
-                self.false_negative[cls] += 1
-                self.false_positive[cls] += 1
-            else:
-                self.true_positive[cls] += 1
-                self.iou_sum[cls] += iou
-            if id_mapping is not None:
-                id_mapping[gt_id] = pred_id
-        np.add.at(self.false_negative, matching.missed, 1)
-        np.add.at(self.false_positive, matching.spurious, 1)
+    def add(self, tally: FrameTally) -> None:
+        """Adds one frame's tally."""
+        self.intersection += tally.intersection
+        self.union += tally.union
+        for cls, iou in tally.matched:  # one at a time, in match order: the same float sums however pooled
+            self.true_positive[cls] += 1
+            self.iou_sum[cls] += iou
+        self.false_negative += tally.false_negative
+        self.false_positive += tally.false_positive
+
+    FIELDS: ClassVar[tuple[str, ...]] = (
+        "intersection",
+        "union",
+        "true_positive",
+        "false_positive",
+        "false_negative",
+        "iou_sum",
+    )
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """The counts as JSON lists ``[C]`` (the per-scene record of :mod:`rsdfm.benchmark.statistics`)."""
+        return {name: getattr(self, name).tolist() for name in self.FIELDS}
 
     def scores(self) -> dict[str, np.ndarray]:
         """Per-class ``{"IoU", "PQ", "SQ", "RQ"}`` ``[C]`` from the pooled counts."""
@@ -273,6 +319,8 @@ class PooledMetric(ABC):
         self.classes = tuple(classes)
         self.crop = crop
         self.counts = PanopticCounts(len(self.classes))
+        self.scene_counts: dict[str, PanopticCounts] = {}  # the same counts per scene, where given
+        self._scenes: Sequence[str] | None = None  # the scene of each unit of the update being counted
 
     def update(
         self,
@@ -281,9 +329,11 @@ class PooledMetric(ABC):
         pred_semantic: np.ndarray | None = None,
         gt_semantic: np.ndarray | None = None,
         void: np.ndarray | None = None,
+        scenes: Sequence[str] | None = None,
     ) -> None:
         """Adds integer maps ``[..., *unit]`` (values as in the module docstring), every leading index one
-        unit; ``void`` is a boolean mask of the same shape (cells not to count)."""
+        unit; ``void`` is a boolean mask of the same shape (cells not to count). ``scenes``: the scene of
+        each unit (leading indices flattened), whose counts are also kept per scene in ``scene_counts``."""
         maps = LabelledMaps.of(
             pred_instance,
             gt_instance,
@@ -294,11 +344,27 @@ class PooledMetric(ABC):
             frame_dims=self.FRAME_DIMS,
             crop=self.crop,
         )
+        if scenes is not None and len(scenes) != len(maps.gt_instance):
+            raise ValueError(f"{len(scenes)} scenes for {len(maps.gt_instance)} units")
+        self._scenes = scenes
         self.count(maps)
 
     @abstractmethod
     def count(self, maps: LabelledMaps) -> None:
-        """Adds the units of validated maps to ``counts``."""
+        """Adds the units of validated maps with :meth:`add_frame`."""
+
+    def add_frame(
+        self,
+        unit: int,
+        cells: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        id_mapping: dict[int, int] | None = None,
+    ) -> None:
+        """Counts one frame of the ``unit``-th unit (:meth:`FrameTally.of`) into ``counts`` and its scene's."""
+        tally = FrameTally.of(cells, len(self.classes), id_mapping)
+        self.counts.add(tally)
+        if self._scenes is not None:
+            scene = self._scenes[unit]
+            self.scene_counts.setdefault(scene, PanopticCounts(len(self.classes))).add(tally)
 
     def per_class(self) -> dict[str, dict[str, float]]:
         """``{class: {key: value}}`` from the pooled counts, fractions in [0, 1]."""
@@ -325,4 +391,4 @@ class SegmentationMetric(PooledMetric):
 
     def count(self, maps: LabelledMaps) -> None:
         for frame in range(len(maps.gt_instance)):
-            self.counts.add_frame(maps.cells(frame))
+            self.add_frame(frame, maps.cells(frame))
