@@ -158,7 +158,8 @@ def run_cell(
     with each wire setting into the folder of ``eval_max_batches`` (:func:`evaluations_dir`:
     ``eval-<wire>.json``; ``late``: as late collaboration, ``eval-late-<wire>.json``; ``setting``: with
     these config keys changed at evaluation, ``eval-<wire>-<key>=<value>.json``); returns ``{wire label:
-    eval result}``, each read back if already written. ``read_only``: train and evaluate nothing (a cell
+    eval result}``, each read back if already written, with its file's path relative to ``out`` under
+    ``"file"`` (where :mod:`rsdfm.benchmark.statistics` reads its per-scene records). ``read_only``: train and evaluate nothing (a cell
     an older rsdfm saved is still moved to its key); None unless every result was written before."""
     identity = cell.identity(data)
     directory = out / "cells" / identity_key(identity)
@@ -170,7 +171,10 @@ def run_cell(
     paths = {choice.label: evaluations / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
 
     def read_back() -> dict[str, dict[str, Any]]:
-        return {label: json.loads(path.read_text()) for label, path in paths.items()}
+        return {
+            label: {**json.loads(path.read_text()), "file": str(path.relative_to(out))}
+            for label, path in paths.items()
+        }
 
     if all(path.is_file() for path in paths.values()):
         return read_back()  # finished: no lock to take
@@ -249,6 +253,7 @@ def _evaluate(
         max_batches=max_batches,
         exchange_of=exchange_of,
         run_modes=LateCollaboration(model) if late else None,
+        per_scene=True,
     )
     result["wire"] = wire.to_dict()
     if setting:

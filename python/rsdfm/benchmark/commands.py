@@ -46,8 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         nargs="+",
         type=int,
         metavar="SEED",
-        help="run these seeds of every row in place of the suite's and the methods' own; a row of "
-        "benchmark.json keeps its other seeds",
+        help="add these seeds to the suite's, for every row and section (a suite declares its own, at "
+        "least 3, the same for every row)",
     )
     benchmark.add_argument(
         "--collect",
@@ -71,7 +71,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     from rsdfm.benchmark.suite import load_suite
     from rsdfm.files import exclusive, resolve_path
 
-    suite = load_suite(args.suite, args.seeds)
+    suite = load_suite(args.suite, args.seeds or ())
     if args.data is None and suite.data is None:
         raise UsageError(f"suite {suite.name} names no dataset: pass --data")
     data = args.data if args.data is not None else resolve_path(suite.data)

@@ -11,10 +11,15 @@
 
     RESULT = {"row", "bytes_per_message", "transmission_ratio", "full_bev_fp32_bytes",
               "long": {...}, "short": {...}, "seeds": [...],
-              "runs": [{"seed", "cell", "step", "train_seconds", "bytes_per_message", "long", "short"}]}
+              "runs": [{"seed", "cell", "step", "train_seconds", "bytes_per_message", "evaluation", "mode",
+                        "long", "short"}],
+              # added by rsdfm.benchmark.statistics.add_statistics, beside the means:
+              "sd": {...}, "ci95": {...}, "paired_vs_rsdfm": {...}}
 
 ``long``/``short`` are shaped like ``rsdfm eval``'s (``mAP``, ``mATE``, ``mASE``, ``mAOE``, ``seg``,
-``pred``), the mean over the seeds. ``bytes_per_message`` is the mean encoded bytes one sender puts on one
+``pred``), the mean over the seeds; each run's ``evaluation`` is its eval JSON (relative to the benchmark
+directory, with the per-scene records the statistics read) and ``mode`` the mode it is scored in.
+``bytes_per_message`` is the mean encoded bytes one sender puts on one
 link per frame (every round and handshake included; 0 for a model that works alone) and
 ``transmission_ratio`` that over the fp32 full BEV's bytes. ``row`` hashes what the row's runs share (their
 cells' identity but for the seed, and how they are evaluated): a part run that brings other seeds of the
@@ -125,23 +130,22 @@ def run_suite(
         rsdfm = suite.methods["rsdfm"]
         for name, entry in suite.methods.items():
             if name in selected:
-                runs = run(name, entry.set, entry.seeds or suite.seeds, late=entry.collaboration == "late")
+                runs = run(name, entry.set, suite.seeds, late=entry.collaboration == "late")
                 put(document["methods"], name, runs, DEFAULT_WIRE, entry.mode)
                 if entry.withheld:
                     put(document["methods"], entry.withheld, runs, DEFAULT_WIRE, "no_collab")
-        # The sections vary the RS-DFM cell, on its first seed.
-        first_seed = (rsdfm.seeds or suite.seeds)[:1]
+        # The sections vary the RS-DFM cell, on the same seeds as every row.
         if "ablation" in selected:
             for name, settings in suite.ablation.items():
-                runs = run(f"ablation {name}", {**rsdfm.set, **settings}, first_seed)
+                runs = run(f"ablation {name}", {**rsdfm.set, **settings}, suite.seeds)
                 put(document["ablation"], name, runs, DEFAULT_WIRE, "rsdfm")
         if "window" in selected:
             for window in suite.windows:
-                runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, first_seed)
+                runs = run(f"window {window}", {**rsdfm.set, "model.hlfdc.window": window}, suite.seeds)
                 put(document["window"], str(window), runs, DEFAULT_WIRE, "rsdfm")
         if "wire" in selected:
             for choice in suite.wire:
-                runs = run(f"wire {choice.label}", rsdfm.set, first_seed, (choice,))
+                runs = run(f"wire {choice.label}", rsdfm.set, suite.seeds, (choice,))
                 put(document["wire"], choice.label, runs, choice, "rsdfm")
         if "sweep" in selected:
             for name, settings in suite.sweeps.items():
@@ -152,7 +156,7 @@ def run_suite(
                     runs = run(
                         f"sweep {name} {key}={value}",
                         entry.set,
-                        (entry.seeds or suite.seeds)[:1],
+                        suite.seeds,
                         setting={key: value},
                     )
                     put(results, str(value), runs, DEFAULT_WIRE, entry.mode)
@@ -205,8 +209,10 @@ def merge(previous: dict[str, Any] | None, document: dict[str, Any]) -> dict[str
             return fresh
         return {**fresh, "values": merged(fresh["values"], old["values"], merged_result)}
 
+    seeds = list(dict.fromkeys([*previous.get("seeds", []), *document["seeds"]]))
     return {
         **document,
+        "seeds": seeds,
         **{
             part: merged(document[part], previous.get(part, {}), sweep if part == "sweep" else merged_result)
             for part in PARTS
@@ -235,6 +241,8 @@ def summarise(
             "cell": key,
             **result.get("training", {}),
             "bytes_per_message": 0.0 if alone else result["bytes_per_message"] or 0.0,
+            "evaluation": result["file"],
+            "mode": mode,
             "long": result["methods"][mode]["long"],
             "short": result["methods"][mode]["short"],
         }

@@ -7,7 +7,7 @@ A suite file (``rsdfm/benchmark/suites/NAME.yaml`` or a path) reads::
     data: fixtures/airco-tiny          # the default --data
     set: {train.max_steps: 2}          # the budget and anything else every cell shares
     eval_max_batches: 2                # None: the whole split
-    seeds: [0]
+    seeds: [0, 1, 2]                   # every row and section, declared before any cell runs (≥ 3)
     methods:                           # Tables I–III
       rsdfm: {}
       v2vnet: {set: {model.collaboration: v2vnet}}
@@ -20,7 +20,9 @@ A suite file (``rsdfm/benchmark/suites/NAME.yaml`` or a path) reads::
       where2comm: {model.where2comm.threshold: [0.01, 0.1]}
 
 Cells with the same resolved config and seed are one cell (``rsdfm`` and the ablation's full model are
-trained once).
+trained once). Every row of every table is trained with the suite's seeds, at least :data:`MIN_SEEDS`, so
+that each row has a spread and each comparison with RS-DFM is paired seed by seed
+(:mod:`rsdfm.benchmark.statistics`); ``--seeds`` adds seeds to every row (:func:`load_suite`).
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ from rsdfm.config import WireQuant
 from rsdfm.config_base import Section, read_yaml, validate
 
 SUITE_DIR = Path(__file__).parent / "suites"
+#: The fewest seeds a suite declares: a mean ± sd and a bootstrap over seeds need more than two.
+MIN_SEEDS = 3
 
 
 class MethodEntry(Section):
@@ -42,7 +46,6 @@ class MethodEntry(Section):
 
     Attributes:
         set: config keys that make the method (``model.collaboration: v2vnet``).
-        seeds: the seeds it is trained with (None: the suite's).
         mode: which of the evaluation's two modes is the method's result: ``rsdfm`` (its collaboration) or
             ``no_collab`` (a model that works alone).
         withheld: also report this cell's ``no_collab`` mode under that name (RS-DFM with its peers'
@@ -53,7 +56,6 @@ class MethodEntry(Section):
     """
 
     set: dict[str, Any] = Field(default_factory=dict)
-    seeds: tuple[int, ...] | None = None
     mode: Literal["rsdfm", "no_collab"] = "rsdfm"
     withheld: str | None = None
     collaboration: Literal["model", "late"] = "model"
@@ -82,7 +84,7 @@ class Suite(Section):
     data: str | None = None
     set: dict[str, Any] = Field(default_factory=dict)
     eval_max_batches: int | None = Field(None, ge=1)
-    seeds: tuple[int, ...] = (0,)
+    seeds: tuple[int, ...]
     methods: dict[str, MethodEntry]
     ablation: dict[str, dict[str, Any]] = Field(default_factory=dict)
     windows: tuple[int, ...] = ()
@@ -123,9 +125,11 @@ class Suite(Section):
 
     @field_validator("seeds")
     @classmethod
-    def _some_seed(cls, seeds: tuple[int, ...]) -> tuple[int, ...]:
-        if not seeds:
-            raise ValueError("needs at least one seed")
+    def _enough_seeds(cls, seeds: tuple[int, ...]) -> tuple[int, ...]:
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds repeat: {list(seeds)}")
+        if len(seeds) < MIN_SEEDS:
+            raise ValueError(f"needs at least {MIN_SEEDS} seeds (the same for every row), got {list(seeds)}")
         return seeds
 
 
@@ -137,11 +141,10 @@ def overrides(values: dict[str, Any]) -> list[str]:
     return [f"{key}={json.dumps(value)}" for key, value in values.items()]
 
 
-def load_suite(name_or_path: str, seeds: Sequence[int] | None = None) -> Suite:
-    """The suite named ``name_or_path`` (a file in ``rsdfm/benchmark/suites`` or a YAML path), with its
-    seeds and every method's own replaced by ``seeds`` if given; a bad file is a one-line UsageError."""
+def load_suite(name_or_path: str, seeds: Sequence[int] = ()) -> Suite:
+    """The suite named ``name_or_path`` (a file in ``rsdfm/benchmark/suites`` or a YAML path), with
+    ``seeds`` added after its own (those it declares already are not repeated): every row gets them; a
+    bad file is a one-line UsageError."""
     suite = validate(Suite, read_yaml(name_or_path, SUITE_DIR))
-    if seeds is None:
-        return suite
-    methods = {name: entry.model_copy(update={"seeds": None}) for name, entry in suite.methods.items()}
-    return suite.model_copy(update={"seeds": tuple(seeds), "methods": methods})
+    added = tuple(dict.fromkeys(seed for seed in seeds if seed not in suite.seeds))
+    return suite.model_copy(update={"seeds": suite.seeds + added})

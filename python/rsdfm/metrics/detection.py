@@ -234,7 +234,9 @@ def evaluate_detections(
 
     Returns a JSON-ready dict; the means are ``None`` when no class has GT in the scope.
     """
-    return detection_scores(pooled_matches(frame_matches(frames, classes, half_extent, thresholds)), thresholds)
+    return detection_scores(
+        pooled_matches(frame_matches(frames, classes, half_extent, thresholds)), thresholds
+    )
 
 
 def frame_matches(

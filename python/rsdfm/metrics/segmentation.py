@@ -261,15 +261,6 @@ class PanopticCounts:
             setattr(self, name, np.zeros(self.n_classes, np.int64))
         self.iou_sum = np.zeros(self.n_classes)
 
-    def add_frame(
-        self,
-        cells: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-        id_mapping: dict[int, int] | None = None,
-    ) -> None:
-        """Counts one frame's non-void cells ``(pred_instance, gt_instance, pred_semantic, gt_semantic)``
-        (:meth:`FrameTally.of`)."""
-        self.add(FrameTally.of(cells, self.n_classes, id_mapping))
-
     def add(self, tally: FrameTally) -> None:
         """Adds one frame's tally."""
         self.intersection += tally.intersection
@@ -359,7 +350,8 @@ class PooledMetric(ABC):
         cells: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         id_mapping: dict[int, int] | None = None,
     ) -> None:
-        """Counts one frame of the ``unit``-th unit (:meth:`FrameTally.of`) into ``counts`` and its scene's."""
+        """Counts one frame of the ``unit``-th unit (:meth:`FrameTally.of`) into ``counts`` and its
+        scene's."""
         tally = FrameTally.of(cells, len(self.classes), id_mapping)
         self.counts.add(tally)
         if self._scenes is not None:

@@ -26,7 +26,7 @@ from rsdfm.config import RunConfig
 from rsdfm.data import Batch
 from rsdfm.data.config import CLASSES
 from rsdfm.data.ground_truth import ego_ground_truth
-from rsdfm.metrics.detection import EgoFrame, evaluate_detections
+from rsdfm.metrics.detection import EgoFrame, detection_scores, frame_matches, matches_record, pooled_matches
 from rsdfm.metrics.prediction import PredictionMetric
 from rsdfm.metrics.segmentation import PooledMetric, SegmentationMetric
 from rsdfm.models import MODES, RSDFM
@@ -72,14 +72,17 @@ class TaskScores:
             else {}
         )
 
-    def add_segmentation(self, egos: list[DecodedOutputs], gt: dict[str, Tensor]) -> None:
-        """One batch: every ego's predicted instances and semantic classes against the GT."""
+    def add_segmentation(self, egos: list[DecodedOutputs], gt: dict[str, Tensor], scenes: list[str]) -> None:
+        """One batch: every ego's predicted instances and semantic classes against the GT (``scenes``: each
+        ego's scene, whose counts are also kept apart)."""
         pred_instance = np.stack([ego.instances for ego in egos if ego.instances is not None])
         pred_semantic = np.stack([ego.semantic for ego in egos if ego.semantic is not None])
         for metric in self.seg.values():
-            metric.update(pred_instance, gt["instance"].numpy(), pred_semantic, gt["semantic"].numpy())
+            metric.update(
+                pred_instance, gt["instance"].numpy(), pred_semantic, gt["semantic"].numpy(), scenes=scenes
+            )
 
-    def add_prediction(self, egos: list[DecodedOutputs], gt: dict[str, Tensor]) -> None:
+    def add_prediction(self, egos: list[DecodedOutputs], gt: dict[str, Tensor], scenes: list[str]) -> None:
         """One batch: every ego's propagated instances ``[F + 1, Y, X]`` and predicted foreground (the
         instance head's at the present, the prediction head's at the future keyframes) against the GT
         sequences. Keyframes past the scene's end are void: they count for nothing."""
@@ -88,13 +91,27 @@ class TaskScores:
         void = ~gt["valid"][:, :, None, None].expand_as(gt["instance"])
         for metric in self.pred.values():
             metric.update(
-                future, gt["instance"].numpy(), foreground, gt["segmentation"].numpy(), void.numpy()
+                future,
+                gt["instance"].numpy(),
+                foreground,
+                gt["segmentation"].numpy(),
+                void.numpy(),
+                scenes=scenes,
             )
 
     def results(self, scope: str) -> dict[str, Any]:
         """``{"seg": {...}, "pred": {...}}`` of one range, for the tasks evaluated."""
         found = {"seg": self.seg, "pred": self.pred}
         return {task: metrics[scope].compute() for task, metrics in found.items() if metrics}
+
+    def scene_counts(self, scope: str) -> dict[str, dict[str, dict[str, list[float]]]]:
+        """``{scene: {"seg" | "pred": PanopticCounts.to_dict()}}`` of one range, for the tasks evaluated."""
+        found = {"seg": self.seg, "pred": self.pred}
+        by_scene: dict[str, dict[str, dict[str, list[float]]]] = {}
+        for task, metrics in found.items():
+            for scene, counts in metrics[scope].scene_counts.items() if metrics else ():
+                by_scene.setdefault(scene, {})[task] = counts.to_dict()
+        return by_scene
 
 
 @torch.no_grad()
@@ -106,6 +123,7 @@ def evaluate(
     max_batches: int | None = None,
     exchange_of: Callable[[Batch], CrateExchange] | None = None,
     run_modes: RunModes | None = None,
+    per_scene: bool = False,
 ) -> dict[str, Any]:
     """Metrics of ``no_collab`` and ``rsdfm`` over a loader of collated batches (the eval JSON shape):
     ``methods.<mode>.<long|short>`` holds the detection metrics and, for the model's tasks, ``seg``
@@ -115,13 +133,16 @@ def evaluate(
     `rsdfm robustness` passes one with faults or earlier keyframes' messages. ``run_modes`` runs each batch
     in both modes and decodes it (None: the model's own collaboration, :func:`decoded_modes`; late
     collaboration, :class:`~rsdfm.baselines.late.LateCollaboration`, merges what the models decoded
-    alone)."""
+    alone). ``per_scene``: also ``per_scene.<mode>.<long|short>.<scene>``, each scene's metric state
+    (:func:`scene_records`), from which :mod:`rsdfm.benchmark.statistics` recomputes the pooled metrics
+    over a resampled set of scenes."""
     from tqdm import tqdm
 
     was_training = model.training
     model.eval()
     tasks = config.model.tasks
     frames: dict[str, list[EgoFrame]] = {mode: [] for mode in MODES}
+    frame_scenes: list[str] = []  # the scene of each ego frame, as frames[mode]
     scores = {mode: TaskScores(config) for mode in MODES}
     message_bytes: list[int] = []
     link_bytes, links = 0, 0  # every byte on every directed link, rounds and handshakes included
@@ -140,6 +161,8 @@ def evaluate(
         gt_boxes, gt_labels = ego_ground_truth(batch, model.grid)
         seg_gt = ego_segmentation_targets(batch) if "seg" in tasks else {}
         pred_gt = ego_prediction_targets(batch, config.data.past_frames) if "pred" in tasks else {}
+        scenes = [scene for scene in batch.scene_token for _ in range(batch.images.shape[1])]  # b·N + i
+        frame_scenes += scenes
         for mode in MODES:
             egos = decoded[mode]
             for ego, boxes, labels in zip(egos, gt_boxes, gt_labels, strict=True):
@@ -147,22 +170,37 @@ def evaluate(
                     EgoFrame(ego.boxes, ego.scores, ego.labels, boxes.double().numpy(), labels.numpy())
                 )
             if "seg" in tasks:
-                scores[mode].add_segmentation(egos, seg_gt)
+                scores[mode].add_segmentation(egos, seg_gt, scenes)
             if "pred" in tasks:
-                scores[mode].add_prediction(egos, pred_gt)
+                scores[mode].add_prediction(egos, pred_gt, scenes)
     model.train(was_training)
     grid = config.grid
     half_extents = {"long": grid.half_extent, "short": grid.short_half_extent}
+    matches = {
+        (mode, scope): frame_matches(frames[mode], CLASSES, half_extents[scope])
+        for mode in MODES
+        for scope in SCOPES
+    }
     methods = {
         mode: {
-            scope: {
-                **evaluate_detections(frames[mode], CLASSES, half_extents[scope]),
-                **scores[mode].results(scope),
-            }
+            scope: {**detection_scores(pooled_matches(matches[mode, scope])), **scores[mode].results(scope)}
             for scope in SCOPES
         }
         for mode in MODES
     }
+    records = (
+        {
+            "per_scene": {
+                mode: {
+                    scope: scene_records(matches[mode, scope], frame_scenes, scores[mode].scene_counts(scope))
+                    for scope in SCOPES
+                }
+                for mode in MODES
+            }
+        }
+        if per_scene
+        else {}
+    )
     return {
         "methods": methods,
         "transmission_ratio": statistics.fmean(ratios) if ratios else None,
@@ -171,6 +209,25 @@ def evaluate(
         "bytes_per_message": link_bytes / links if links else None,
         "full_bev_fp32_bytes": 4 * full_bev_floats,
         "num_ego_frames": len(frames["rsdfm"]),
+        **records,
+    }
+
+
+def scene_records(
+    matches: list[dict[str, Any]], frame_scenes: list[str], counts: dict[str, dict[str, Any]]
+) -> dict[str, dict[str, Any]]:
+    """``{scene: {"det": {class: matches_record}, "seg": counts, "pred": counts}}``: the detection matches
+    of each scene's ego frames ``matches`` (per frame, ``frame_scenes`` their scenes) pooled, beside its
+    panoptic ``counts`` (:meth:`TaskScores.scene_counts`)."""
+    by_scene: dict[str, list[dict[str, Any]]] = {}
+    for frame, scene in zip(matches, frame_scenes, strict=True):
+        by_scene.setdefault(scene, []).append(frame)
+    return {
+        scene: {
+            "det": {name: matches_record(m) for name, m in pooled_matches(frames).items()},
+            **counts.get(scene, {}),
+        }
+        for scene, frames in by_scene.items()
     }
 
 
