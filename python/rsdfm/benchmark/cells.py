@@ -159,7 +159,8 @@ def run_cell(
     ``eval-<wire>.json``; ``late``: as late collaboration, ``eval-late-<wire>.json``; ``setting``: with
     these config keys changed at evaluation, ``eval-<wire>-<key>=<value>.json``); returns ``{wire label:
     eval result}``, each read back if already written, with its file's path relative to ``out`` under
-    ``"file"`` (where :mod:`rsdfm.benchmark.statistics` reads its per-scene records). ``read_only``: train and evaluate nothing (a cell
+    ``"file"`` (where :mod:`rsdfm.benchmark.statistics` reads its per-scene records). ``read_only``:
+    train and evaluate nothing (a cell
     an older rsdfm saved is still moved to its key); None unless every result was written before."""
     identity = cell.identity(data)
     directory = out / "cells" / identity_key(identity)

@@ -128,14 +128,9 @@ class ClassMatches:
         """The matches of the frames of ``parts`` together, in score order (ties: the later part first)."""
         if not parts:
             return cls(np.zeros(0), np.zeros((n_thresholds, 0), bool), np.zeros((0, 3)), 0)
-        scores = np.concatenate([part.scores for part in parts])
-        # Ties as score_order over the frames' original order: the later part first, each part's own
-        # order kept (its ties already from its last prediction to its first).
-        part = np.repeat(np.arange(len(parts)), [len(p.scores) for p in parts])
-        position = np.concatenate([np.arange(len(p.scores)) for p in parts])
-        order = np.lexsort((position, -part, -scores))
+        order = concatenation_order(parts)
         return cls(
-            scores[order],
+            np.concatenate([part.scores for part in parts])[order],
             np.concatenate([part.is_tp for part in parts], axis=1)[:, order],
             np.concatenate([part.errors for part in parts])[order],
             sum(part.num_gt for part in parts),
@@ -159,6 +154,16 @@ class ClassMatches:
         precision = tp / np.maximum(tp + fp, 1)
         recall = tp / max(self.num_gt, 1)
         return _Matching(precision, recall, self.scores, is_tp, self.errors[is_tp])
+
+
+def concatenation_order(parts: Sequence[ClassMatches]) -> np.ndarray:
+    """The order ``[K]`` of the concatenated predictions of ``parts`` that :meth:`ClassMatches.concatenate`
+    keeps: by descending score, ties as :func:`score_order` over the frames' original order (the later part
+    first, each part's own order kept: its ties already run from its last prediction to its first)."""
+    scores = np.concatenate([part.scores for part in parts]) if parts else np.zeros(0)
+    part = np.repeat(np.arange(len(parts)), [len(p.scores) for p in parts])
+    position = np.concatenate([np.arange(len(p.scores)) for p in parts]) if parts else np.zeros(0, int)
+    return np.lexsort((position, -part, -scores))
 
 
 def match_frame(
