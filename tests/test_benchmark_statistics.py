@@ -21,7 +21,7 @@ from rsdfm.benchmark.statistics import (
     verdict,
 )
 from rsdfm.data.config import CLASSES
-from rsdfm.metrics.detection import EgoFrame, evaluate_detections, frame_matches
+from rsdfm.metrics.detection import THRESHOLDS, EgoFrame, evaluate_detections, frame_matches
 from rsdfm.metrics.segmentation import PanopticCounts
 from rsdfm.train.evaluation import scene_records
 
@@ -39,7 +39,7 @@ def counts(tp: int, iou_sum: float, fp: int = 0, fn: int = 0) -> dict[str, list[
 
 
 def no_detections() -> dict[str, dict[str, Any]]:
-    return {name: {"num_gt": 0, "scores": [], "tp": [], "errors": []} for name in CLASSES}
+    return {name: {"num_gt": 0, "bins": [], "count": [], "tp": [[]] * len(THRESHOLDS)} for name in CLASSES}
 
 
 def test_the_bootstrap_pools_counts_and_does_not_average_per_scene_ratios() -> None:
@@ -51,11 +51,10 @@ def test_the_bootstrap_pools_counts_and_does_not_average_per_scene_ratios() -> N
             "b": {"det": no_detections(), "seg": counts(9, 4.5)},
         }
     )
-    assert state.scores(np.array([1, 1]))["seg", "PQ"] == pytest.approx(0.54)
-    # b drawn twice, a not: 9.0 / 18.
-    assert state.scores(np.array([0, 2]))["seg", "PQ"] == pytest.approx(0.5)
-    # a drawn twice beside b: 6.3 / 11, again not the mean of the drawn scenes' ratios (0.767).
-    assert state.scores(np.array([2, 1]))["seg", "PQ"] == pytest.approx(6.3 / 11)
+    # Each row of copies one draw: both once; b twice, a not (9.0 / 18); a twice beside b (6.3 / 11, again
+    # not the mean of the drawn scenes' ratios, 0.767).
+    pq = state.scores(np.array([[1, 1], [0, 2], [2, 1]]))["seg", "PQ"]
+    assert pq == pytest.approx([0.54, 0.5, 6.3 / 11])
 
 
 def random_frames(rng: np.random.Generator, n: int) -> list[EgoFrame]:
@@ -89,15 +88,11 @@ def test_scene_records_reproduce_the_pooled_detection_metrics_and_their_resampli
     state = SceneState.of(records)
     every = figures(evaluate_detections(frames, CLASSES))
     assert every["det", "mAP"] is not None and 0.05 < every["det", "mAP"] < 0.95
-    found = state.scores(np.ones(3, int))
-    for key in ("mAP", "mATE", "mASE", "mAOE"):
-        assert found["det", key] == pytest.approx(every["det", key], abs=1e-5)
-    # s0 twice and s2 once: the pooled metric of those frames, copies included.
+    # Each scene once, then s0 twice and s2 once: the pooled metric of those frames, copies included.
+    found = state.scores(np.array([[1, 1, 1], [2, 0, 1]]))["det", "mAP"]
     drawn = figures(evaluate_detections(scenes["s0"] * 2 + scenes["s2"], CLASSES))
-    resampled = state.scores(np.array([2, 0, 1]))
-    assert resampled["det", "mAP"] != pytest.approx(found["det", "mAP"], abs=1e-3)
-    for key in ("mAP", "mATE", "mASE", "mAOE"):
-        assert resampled["det", key] == pytest.approx(drawn["det", key], abs=1e-5)
+    assert found == pytest.approx([every["det", "mAP"], drawn["det", "mAP"]], abs=1e-3)
+    assert abs(found[1] - found[0]) > 0.01
 
 
 def write_row(

@@ -5,12 +5,15 @@ scenes × seeds, the paired difference of every row with RS-DFM, and each cell's
 - ``ci95``: the 2.5 and 97.5 percentiles of :data:`REPLICATES` bootstrap replicates. A replicate draws
   the val scenes with replacement (as many as there are) and the row's seeds with replacement; its value
   is the mean over the drawn seeds of the *pooled* metric recomputed over the drawn scenes, copies
-  counted as often as drawn: detection concatenates the drawn scenes' matches
-  (:class:`~rsdfm.metrics.detection.ClassMatches`, whose greedy matching never crosses frames) and
-  recomputes AP and the TP errors; segmentation and prediction add the drawn scenes' panoptic counts and
-  divide once. Not a mean of per-scene scores, which would weigh a scene with two objects as one with
-  fifty. The scene records are those of each run's eval JSON (``per_scene``, written by
-  :func:`rsdfm.train.evaluation.evaluate`); a run without them leaves its row's interval None.
+  counted as often as drawn. Not a mean of per-scene scores, which would weigh a scene with two objects
+  as one with fifty. Segmentation and prediction add the drawn scenes' panoptic counts and divide once
+  (exactly the evaluation's pooling). Detection adds the drawn scenes' predictions and true positives per
+  score bin (:func:`~rsdfm.metrics.detection.binned_record`: the greedy matching never crosses frames, so
+  a scene's TPs are its own) and recomputes each class's AP from the pooled curve and mAP over the
+  classes with GT in the draw: the evaluation's mAP up to ties within a score bin (within 1e-3 on the
+  test data; the row's point estimate stays the evaluation's exact number). The TP errors (mATE, mASE,
+  mAOE) get an ``sd`` only. The scene records are those of each run's eval JSON (``per_scene``, written
+  by :func:`rsdfm.train.evaluation.evaluate`); a run without them leaves its row's interval None.
 - ``paired_vs_rsdfm``: per score, ``mean`` (the mean over the seeds both rows have of the row's score
   minus RS-DFM's, seed by seed) and ``ci95``, from the same replicates: in each, the same seeds and the
   same scenes for both rows, so what the two share (a hard scene, a lucky seed) cancels. An interval that
@@ -32,13 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rsdfm.metrics.detection import (
-    THRESHOLDS,
-    ClassMatches,
-    concatenation_order,
-    detection_scores,
-    matches_of_record,
-)
+from rsdfm.metrics.detection import THRESHOLDS, binned_average_precision
 from rsdfm.metrics.segmentation import PanopticCounts
 
 #: The replicates of every bootstrap, and the seed of their draws (the document is reproducible).
@@ -90,15 +87,14 @@ class SceneState:
     """One run's per-scene metric state in one scope, over the scenes ``scenes`` (sorted).
 
     Attributes:
-        detections: per class, the scenes' matches together in score order, and the scene ``[K]`` (an
-            index into ``scenes``) of each prediction.
-        num_gt: per class, the GT of each scene ``[S]``.
+        detections: per class, ``(count [S, bins], tp [T, S, bins], num_gt [S])``: each scene's
+            predictions and true positives (per threshold) per score bin, the bins every scene of the run
+            occupies, from the highest score down.
         counts: per task (``seg``, ``pred``), each :class:`PanopticCounts` field stacked ``[S, C]``.
     """
 
     scenes: tuple[str, ...]
-    detections: dict[str, tuple[ClassMatches, np.ndarray]]
-    num_gt: dict[str, np.ndarray]
+    detections: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
     counts: dict[str, dict[str, np.ndarray]]
 
     @classmethod
@@ -106,13 +102,18 @@ class SceneState:
         """From ``per_scene.<mode>.<scope>`` of an eval JSON: ``{scene: {"det", "seg", "pred"}}``."""
         scenes = tuple(sorted(records))
         classes = list(records[scenes[0]]["det"]) if scenes else []
-        detections, num_gt = {}, {}
+        detections = {}
         for name in classes:
-            parts = [matches_of_record(records[scene]["det"][name]) for scene in scenes]
-            order = concatenation_order(parts)
-            scene_of = np.repeat(np.arange(len(scenes)), [len(part.scores) for part in parts])[order]
-            detections[name] = (ClassMatches.concatenate(parts, len(THRESHOLDS)), scene_of)
-            num_gt[name] = np.array([part.num_gt for part in parts])
+            scene_records = [records[scene]["det"][name] for scene in scenes]
+            bins = np.unique(np.concatenate([np.asarray(r["bins"], np.int64) for r in scene_records]))[::-1]
+            count = np.zeros((len(scenes), len(bins)))
+            tp = np.zeros((len(THRESHOLDS), len(scenes), len(bins)))
+            for s, record in enumerate(scene_records):
+                columns = len(bins) - 1 - np.searchsorted(bins[::-1], np.asarray(record["bins"], np.int64))
+                count[s, columns] = record["count"]
+                tp[:, s, columns] = np.asarray(record["tp"], float).reshape(len(THRESHOLDS), -1)
+            num_gt = np.array([record["num_gt"] for record in scene_records], float)
+            detections[name] = (count, tp, num_gt)
         tasks = [task for task in ("seg", "pred") if scenes and task in records[scenes[0]]]
         counts = {
             task: {
@@ -121,26 +122,33 @@ class SceneState:
             }
             for task in tasks
         }
-        return cls(scenes, detections, num_gt, counts)
+        return cls(scenes, detections, counts)
 
-    def scores(self, copies: np.ndarray) -> Scores:
-        """The pooled figures over the multiset of scenes that holds scene ``s`` ``copies[s]`` times."""
-        matches = {
-            name: pooled.repeated(copies[scene_of], int(copies @ self.num_gt[name]))
-            for name, (pooled, scene_of) in self.detections.items()
-        }
-        found = figures(detection_scores(matches))
+    def scores(self, copies: np.ndarray) -> dict[Figure, np.ndarray]:
+        """The pooled figures ``[R]`` over each of ``R`` multisets of scenes, the ``r``-th holding scene
+        ``s`` ``copies[r, s]`` times: ``mAP`` (classes without GT in a multiset left out; NaN if none
+        has any), and the panoptic figures of ``seg`` and ``pred``."""
+        copies = np.asarray(copies, float)
+        found: dict[Figure, np.ndarray] = {}
+        if self.detections:
+            aps = np.full((len(self.detections), len(copies)), np.nan)
+            for c, (count, tp, num_gt) in enumerate(self.detections.values()):
+                drawn_count, drawn_tp, drawn_gt = copies @ count, copies @ tp, copies @ num_gt
+                for r in np.nonzero(drawn_gt > 0)[0]:
+                    aps[c, r] = np.mean(
+                        [binned_average_precision(drawn_count[r], row[r], drawn_gt[r]) for row in drawn_tp]
+                    )
+            defined = ~np.isnan(aps).all(axis=0)
+            mean_ap = np.full(len(copies), np.nan)
+            mean_ap[defined] = np.nanmean(aps[:, defined], axis=0)
+            found["det", "mAP"] = mean_ap
         for task, fields in self.counts.items():
             counts = PanopticCounts(fields["intersection"].shape[1])
             for field, stacked in fields.items():
                 setattr(counts, field, copies @ stacked)
             panoptic = counts.scores()
-            found.update(
-                {
-                    (task, key): float(panoptic["PQ" if key == "VPQ" else key].mean())
-                    for key in STATISTIC_KEYS[task]
-                }
-            )
+            for key in STATISTIC_KEYS[task]:
+                found[task, key] = panoptic["PQ" if key == "VPQ" else key].mean(axis=-1)
         return found
 
 
@@ -193,18 +201,8 @@ def replicate_scores(row: RowState, copies: np.ndarray) -> ReplicateScores:
     seeds = sorted(row.runs)
     found: ReplicateScores = {}
     for scope in SCOPES:
-        per_replicate = [[row.runs[seed][scope].scores(draw) for draw in copies] for seed in seeds]
-        keys = list(per_replicate[0][0]) if per_replicate and per_replicate[0] else []
-        found[scope] = {
-            key: np.array(
-                [
-                    [np.nan if scores[key] is None else scores[key] for scores in runs]
-                    for runs in per_replicate
-                ],
-                float,
-            )
-            for key in keys
-        }
+        per_seed = [row.runs[seed][scope].scores(copies) for seed in seeds]
+        found[scope] = {key: np.stack([scores[key] for scores in per_seed]) for key in per_seed[0]}
     return found
 
 

@@ -39,6 +39,8 @@ MIN_PRECISION = 0.1
 RECALL_POINTS = 101
 RECALL_GRID = np.linspace(0.0, 1.0, RECALL_POINTS)
 FIRST_POINT = round((RECALL_POINTS - 1) * MIN_RECALL) + 1  # the first recall point strictly above MIN_RECALL
+SCORE_BINS = 2000
+LOGIT_RANGE = (-7.0, 9.0)
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,7 @@ class ClassMatches:
     The greedy matching never crosses frames, so whether a prediction is a true positive depends only on
     its frame: the matches of a set of frames are the concatenation of theirs, re-sorted
     (:meth:`concatenate`), which is what lets :mod:`rsdfm.benchmark.statistics` recompute the pooled AP
-    over a resampled set of scenes.
+    over a resampled set of scenes (from each scene's :func:`binned_record`).
     """
 
     scores: np.ndarray  # [K] descending
@@ -128,22 +130,17 @@ class ClassMatches:
         """The matches of the frames of ``parts`` together, in score order (ties: the later part first)."""
         if not parts:
             return cls(np.zeros(0), np.zeros((n_thresholds, 0), bool), np.zeros((0, 3)), 0)
-        order = concatenation_order(parts)
+        scores = np.concatenate([part.scores for part in parts])
+        # Ties as score_order over the frames' original order: the later part first, each part's own
+        # order kept (its ties already run from its last prediction to its first).
+        part = np.repeat(np.arange(len(parts)), [len(p.scores) for p in parts])
+        position = np.concatenate([np.arange(len(p.scores)) for p in parts])
+        order = np.lexsort((position, -part, -scores))
         return cls(
-            np.concatenate([part.scores for part in parts])[order],
+            scores[order],
             np.concatenate([part.is_tp for part in parts], axis=1)[:, order],
             np.concatenate([part.errors for part in parts])[order],
             sum(part.num_gt for part in parts),
-        )
-
-    def repeated(self, copies: np.ndarray, num_gt: int) -> ClassMatches:
-        """Each prediction ``copies[k]`` times ``[K]`` (copies adjacent, so still in score order), with
-        ``num_gt`` GT: the matches of a multiset of frames."""
-        return ClassMatches(
-            np.repeat(self.scores, copies),
-            np.repeat(self.is_tp, copies, axis=1),
-            np.repeat(self.errors, copies, axis=0),
-            num_gt,
         )
 
     def at(self, threshold: int) -> _Matching:
@@ -154,16 +151,6 @@ class ClassMatches:
         precision = tp / np.maximum(tp + fp, 1)
         recall = tp / max(self.num_gt, 1)
         return _Matching(precision, recall, self.scores, is_tp, self.errors[is_tp])
-
-
-def concatenation_order(parts: Sequence[ClassMatches]) -> np.ndarray:
-    """The order ``[K]`` of the concatenated predictions of ``parts`` that :meth:`ClassMatches.concatenate`
-    keeps: by descending score, ties as :func:`score_order` over the frames' original order (the later part
-    first, each part's own order kept: its ties already run from its last prediction to its first)."""
-    scores = np.concatenate([part.scores for part in parts]) if parts else np.zeros(0)
-    part = np.repeat(np.arange(len(parts)), [len(p.scores) for p in parts])
-    position = np.concatenate([np.arange(len(p.scores)) for p in parts]) if parts else np.zeros(0, int)
-    return np.lexsort((position, -part, -scores))
 
 
 def match_frame(
@@ -265,27 +252,36 @@ def pooled_matches(
     return {name: ClassMatches.concatenate([m[name] for m in matches], n_thresholds) for name in names}
 
 
-def matches_record(matches: ClassMatches, digits: int = 6) -> dict:
-    """The JSON record of one class's matches at :data:`THRESHOLDS`: ``num_gt``, the ``scores``
-    (rounded to ``digits``, so still descending), ``tp`` (per prediction a bit mask, bit ``t`` set for a
-    TP at the ``t``-th threshold) and the ``errors`` (ATE, ASE, AOE) of the TPs at :data:`TP_THRESHOLD`."""
-    bits = (matches.is_tp * (1 << np.arange(len(matches.is_tp)))[:, None]).sum(axis=0)
-    errors = matches.errors[matches.is_tp[THRESHOLDS.index(TP_THRESHOLD)]]
+def score_bins(scores: np.ndarray) -> np.ndarray:
+    """The bin ``[K]`` of each score: :data:`SCORE_BINS` bins uniform in logit over :data:`LOGIT_RANGE`,
+    the end bins open (a step of ~0.0006 in score around 0.1, ~0.002 around 0.5)."""
+    low, high = LOGIT_RANGE
+    clipped = np.clip(np.asarray(scores, float), 1e-12, 1 - 1e-12)
+    logit = np.log(clipped) - np.log1p(-clipped)
+    return np.clip(np.floor((logit - low) / (high - low) * SCORE_BINS), 0, SCORE_BINS - 1).astype(np.int64)
+
+
+def binned_record(matches: ClassMatches) -> dict:
+    """One class's matches as the compact JSON record of a scene: ``num_gt``, and per occupied score bin
+    (:func:`score_bins`, from the highest down) the predictions ``count`` and the true positives ``tp``
+    at each of the thresholds (``[T][bins]``). A scene's AP needs no more, up to ties within a bin."""
+    bins, inverse = np.unique(score_bins(matches.scores), return_inverse=True)
+    count = np.bincount(inverse, minlength=len(bins))
+    tp = [np.bincount(inverse, weights=row, minlength=len(bins)) for row in matches.is_tp]
     return {
         "num_gt": matches.num_gt,
-        "scores": np.round(matches.scores, digits).tolist(),
-        "tp": bits.astype(int).tolist(),
-        "errors": np.round(errors, digits).tolist(),
+        "bins": bins[::-1].tolist(),
+        "count": count[::-1].tolist(),
+        "tp": [row[::-1].astype(int).tolist() for row in tp],
     }
 
 
-def matches_of_record(record: dict) -> ClassMatches:
-    """The :class:`ClassMatches` (at :data:`THRESHOLDS`) of a :func:`matches_record`."""
-    bits = np.asarray(record["tp"], dtype=np.int64)
-    is_tp = (bits[None, :] >> np.arange(len(THRESHOLDS))[:, None]) & 1 == 1
-    errors = np.full((len(bits), 3), np.nan)
-    errors[is_tp[THRESHOLDS.index(TP_THRESHOLD)]] = np.asarray(record["errors"], float).reshape(-1, 3)
-    return ClassMatches(np.asarray(record["scores"], float), is_tp, errors, int(record["num_gt"]))
+def binned_average_precision(count: np.ndarray, tp: np.ndarray, num_gt: float) -> float:
+    """AP from the predictions ``count`` and true positives ``tp`` per score bin ``[bins]`` (from the
+    highest score down) of ``num_gt`` GT: each bin's predictions a block of tied ones."""
+    occupied = count > 0
+    cumulative_tp, cumulative = np.cumsum(tp[occupied]), np.cumsum(count[occupied])
+    return average_precision(cumulative_tp / cumulative, cumulative_tp / num_gt)
 
 
 def detection_scores(matches: dict[str, ClassMatches], thresholds: Sequence[float] = THRESHOLDS) -> dict:

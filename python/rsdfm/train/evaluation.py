@@ -26,7 +26,7 @@ from rsdfm.config import RunConfig
 from rsdfm.data import Batch
 from rsdfm.data.config import CLASSES
 from rsdfm.data.ground_truth import ego_ground_truth
-from rsdfm.metrics.detection import EgoFrame, detection_scores, frame_matches, matches_record, pooled_matches
+from rsdfm.metrics.detection import EgoFrame, binned_record, detection_scores, frame_matches, pooled_matches
 from rsdfm.metrics.prediction import PredictionMetric
 from rsdfm.metrics.segmentation import PooledMetric, SegmentationMetric
 from rsdfm.models import MODES, RSDFM
@@ -216,7 +216,7 @@ def evaluate(
 def scene_records(
     matches: list[dict[str, Any]], frame_scenes: list[str], counts: dict[str, dict[str, Any]]
 ) -> dict[str, dict[str, Any]]:
-    """``{scene: {"det": {class: matches_record}, "seg": counts, "pred": counts}}``: the detection matches
+    """``{scene: {"det": {class: binned_record}, "seg": counts, "pred": counts}}``: the detection matches
     of each scene's ego frames ``matches`` (per frame, ``frame_scenes`` their scenes) pooled, beside its
     panoptic ``counts`` (:meth:`TaskScores.scene_counts`)."""
     by_scene: dict[str, list[dict[str, Any]]] = {}
@@ -224,7 +224,7 @@ def scene_records(
         by_scene.setdefault(scene, []).append(frame)
     return {
         scene: {
-            "det": {name: matches_record(m) for name, m in pooled_matches(frames).items()},
+            "det": {name: binned_record(m) for name, m in pooled_matches(frames).items()},
             **counts.get(scene, {}),
         }
         for scene, frames in by_scene.items()
