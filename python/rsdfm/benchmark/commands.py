@@ -68,6 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_benchmark(args: argparse.Namespace) -> int:
     from rsdfm.benchmark.report import bandwidth_figure, markdown
     from rsdfm.benchmark.runner import merge, read_previous, run_suite
+    from rsdfm.benchmark.statistics import add_statistics
     from rsdfm.benchmark.suite import load_suite
     from rsdfm.files import exclusive, resolve_path
 
@@ -84,7 +85,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     with exclusive(out / ".benchmark.lock"):
         previous = read_previous(out / "benchmark.json")
         check_suite(previous, suite.name, out)
-        document = merge(previous, fresh.document)
+        document = add_statistics(merge(previous, fresh.document), out)
         write_json(out / "benchmark.json", document)
         write_output(out / "benchmark.md", markdown(document).encode())
         bandwidth_figure(document, out / "bandwidth.png")

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rsdfm.metrics.detection import THRESHOLDS, binned_average_precision
+from rsdfm.metrics.detection import THRESHOLDS, binned_average_precisions
 from rsdfm.metrics.segmentation import PanopticCounts
 
 #: The replicates of every bootstrap, and the seed of their draws (the document is reproducible).
@@ -131,13 +131,18 @@ class SceneState:
         copies = np.asarray(copies, float)
         found: dict[Figure, np.ndarray] = {}
         if self.detections:
-            aps = np.full((len(self.detections), len(copies)), np.nan)
-            for c, (count, tp, num_gt) in enumerate(self.detections.values()):
-                drawn_count, drawn_tp, drawn_gt = copies @ count, copies @ tp, copies @ num_gt
-                for r in np.nonzero(drawn_gt > 0)[0]:
-                    aps[c, r] = np.mean(
-                        [binned_average_precision(drawn_count[r], row[r], drawn_gt[r]) for row in drawn_tp]
+            aps = np.stack(
+                [
+                    np.mean(
+                        [
+                            binned_average_precisions(copies @ count, copies @ row, copies @ num_gt)
+                            for row in tp
+                        ],
+                        axis=0,
                     )
+                    for count, tp, num_gt in self.detections.values()
+                ]
+            )  # [classes, R], NaN for a class without GT in a draw
             defined = ~np.isnan(aps).all(axis=0)
             mean_ap = np.full(len(copies), np.nan)
             mean_ap[defined] = np.nanmean(aps[:, defined], axis=0)
@@ -337,7 +342,9 @@ def results_of(document: dict[str, Any]) -> list[dict[str, Any]]:
 def add_statistics(document: dict[str, Any], out: Path) -> dict[str, Any]:
     """``document`` (of the benchmark directory ``out``) with ``sd``, ``ci95`` and ``paired_vs_rsdfm``
     beside every result's means (the row ``methods.rsdfm`` has no paired difference; a row whose runs
-    have no per-scene records has None for both) and each run's ``convergence`` from its cell's log."""
+    have no per-scene records has None for both) and each run's ``convergence`` from its cell's log. A
+    result whose ``bootstrap`` (its runs' and RS-DFM's evaluations, the replicates) is unchanged keeps
+    its intervals: a part run recomputes only the rows it changed."""
     document = json.loads(json.dumps(document))  # a copy: the caller's stays as it was
     reference = document.get("methods", {}).get("rsdfm")
     states: dict[int, tuple[RowState, ReplicateScores]] = {}
@@ -350,13 +357,24 @@ def add_statistics(document: dict[str, Any], out: Path) -> dict[str, Any]:
             states[id(result)] = (row, replicate_scores(row, scene_draws(len(row.scenes))))
         return states[id(result)]
 
-    theirs = state_of(reference) if reference is not None else None
+    def drawn_from(result: dict[str, Any] | None) -> list[str | None]:
+        return [run.get("evaluation") for run in result["runs"]] if result else []
+
+    reference_runs = drawn_from(reference)
+    theirs = None
     for result in results_of(document):
         result["sd"] = spread(result)
         for run in result["runs"]:
             run["convergence"] = convergence(
                 out / "cells" / run["cell"] / "log.csv", run.get("mode", "rsdfm")
             )
+        # What the intervals were drawn from: the same evaluations and replicates keep theirs.
+        drawn = {"replicates": REPLICATES, "runs": drawn_from(result), "reference": reference_runs}
+        if result.get("bootstrap") == drawn and "ci95" in result:
+            continue
+        result["bootstrap"] = drawn
+        if theirs is None and reference is not None:
+            theirs = state_of(reference)
         mine = state_of(result)
         if mine is None:
             result["ci95"] = result["paired_vs_rsdfm"] = None

@@ -39,8 +39,8 @@ MIN_PRECISION = 0.1
 RECALL_POINTS = 101
 RECALL_GRID = np.linspace(0.0, 1.0, RECALL_POINTS)
 FIRST_POINT = round((RECALL_POINTS - 1) * MIN_RECALL) + 1  # the first recall point strictly above MIN_RECALL
-SCORE_BINS = 2000
-LOGIT_RANGE = (-7.0, 9.0)
+SCORE_BINS = 1000
+LOGIT_RANGE = (-3.0, 7.0)  # scores 0.047 to 0.999: the decoder keeps none below 0.05 by default
 
 
 @dataclass(frozen=True)
@@ -254,7 +254,7 @@ def pooled_matches(
 
 def score_bins(scores: np.ndarray) -> np.ndarray:
     """The bin ``[K]`` of each score: :data:`SCORE_BINS` bins uniform in logit over :data:`LOGIT_RANGE`,
-    the end bins open (a step of ~0.0006 in score around 0.1, ~0.002 around 0.5)."""
+    the end bins open (a step of ~0.001 in score around 0.1, ~0.0025 around 0.5)."""
     low, high = LOGIT_RANGE
     clipped = np.clip(np.asarray(scores, float), 1e-12, 1 - 1e-12)
     logit = np.log(clipped) - np.log1p(-clipped)
@@ -276,12 +276,29 @@ def binned_record(matches: ClassMatches) -> dict:
     }
 
 
-def binned_average_precision(count: np.ndarray, tp: np.ndarray, num_gt: float) -> float:
-    """AP from the predictions ``count`` and true positives ``tp`` per score bin ``[bins]`` (from the
-    highest score down) of ``num_gt`` GT: each bin's predictions a block of tied ones."""
-    occupied = count > 0
-    cumulative_tp, cumulative = np.cumsum(tp[occupied]), np.cumsum(count[occupied])
-    return average_precision(cumulative_tp / cumulative, cumulative_tp / num_gt)
+def binned_average_precisions(count: np.ndarray, tp: np.ndarray, num_gt: np.ndarray) -> np.ndarray:
+    """AP ``[R]`` of ``R`` pooled curves at once, as :func:`average_precision` computes it, from the
+    predictions ``count`` and true positives ``tp`` ``[R, bins]`` per score bin (from the highest score
+    down; each bin's predictions a block of tied ones) of ``num_gt`` ``[R]`` GT; NaN where there is none.
+
+    The curves are interpolated in one ``np.interp``: curve ``r`` shifted to recall ``2r + [0, 1]``.
+    """
+    n_curves = len(count)
+    if count.shape[1] == 0:  # no prediction in any curve
+        return np.where(num_gt > 0, 0.0, np.nan)
+    cumulative, cumulative_tp = np.cumsum(count, axis=1), np.cumsum(tp, axis=1)
+    recall = cumulative_tp / np.where(num_gt > 0, num_gt, 1)[:, None]
+    precision = np.divide(cumulative_tp, cumulative, out=np.zeros_like(recall), where=cumulative > 0)
+    # Up to a curve's first prediction its first precision: np.interp's value left of the curve.
+    first = precision[np.arange(n_curves), np.argmax(cumulative > 0, axis=1)][:, None]
+    precision = np.concatenate([first, np.where(cumulative > 0, precision, first)], axis=1)
+    recall = np.concatenate([np.zeros((n_curves, 1)), recall], axis=1)
+    offset = 2.0 * np.arange(n_curves)[:, None]
+    grid = RECALL_GRID[None, :] + offset
+    interpolated = np.interp(grid.ravel(), (recall + offset).ravel(), precision.ravel()).reshape(grid.shape)
+    interpolated[RECALL_GRID[None, :] > recall[:, -1:]] = 0.0  # beyond the highest recall reached
+    above = np.clip(interpolated[:, FIRST_POINT:] - MIN_PRECISION, 0.0, None)
+    return np.where(num_gt > 0, above.mean(axis=1) / (1.0 - MIN_PRECISION), np.nan)
 
 
 def detection_scores(matches: dict[str, ClassMatches], thresholds: Sequence[float] = THRESHOLDS) -> dict:
