@@ -24,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "benchmark",
         help="train and evaluate every method of a suite: the paper's Tables I-VI and a bandwidth figure",
         description="Run a benchmark suite into DIR: cells/ (one training run per cell, resumed and skipped "
-        "by a hash of its config and dataset), benchmark.json, benchmark.md and bandwidth.png. Run it "
+        "by a hash of its config and dataset), benchmark.json, benchmark.md, bandwidth.png and the "
+        "learning curves learning-<task>.png. Run it "
         "again to go on where it stopped; --only runs some methods or sections and keeps the other results.",
     )
     benchmark.add_argument(
@@ -66,7 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    from rsdfm.benchmark.report import bandwidth_figure, markdown
+    from rsdfm.benchmark.report import bandwidth_figure, learning_curves, markdown
     from rsdfm.benchmark.runner import merge, read_previous, run_suite
     from rsdfm.benchmark.statistics import add_statistics
     from rsdfm.benchmark.suite import load_suite
@@ -89,6 +90,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         write_json(out / "benchmark.json", document)
         write_output(out / "benchmark.md", markdown(document).encode())
         bandwidth_figure(document, out / "bandwidth.png")
+        learning_curves(document, out)
     if fresh.failure is not None:
         raise fresh.failure
     for cell in fresh.missing:

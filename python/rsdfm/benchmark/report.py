@@ -1,4 +1,10 @@
-"""``benchmark.md`` (the paper's Tables I–VI from ``benchmark.json``) and ``bandwidth.png``."""
+"""``benchmark.md`` (the paper's Tables I–VI from ``benchmark.json``, with their intervals, paired
+differences, convergence, reading and targets), ``bandwidth.png`` and the learning curves
+``learning-<task>.png``.
+
+A document from before the statistics (no ``sd``, ``ci95``, ``paired_vs_rsdfm``, ``convergence``) is
+still read: its tables show the means alone and its intervals and verdicts ``n/a``.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +12,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from rsdfm.benchmark.statistics import PLATEAU_POINTS, PLATEAU_TOLERANCE, verdict
+
 # The long-range score of each task in the bandwidth figure and the ablation tables.
 SCORES = (("det", "mAP"), ("seg", "PQ"), ("pred", "VPQ"))
+#: The intermediate-collaboration rows a target compares RS-DFM with (those of a document).
+INTERMEDIATE = ("v2vnet", "v2xvit", "when2com", "who2com", "where2comm", "full_bev")
 
 
 def score(scope: dict[str, Any], task: str, name: str) -> float | None:
@@ -32,6 +42,34 @@ def evaluated_scores(results: list[dict[str, Any]]) -> list[tuple[str, str]]:
 
 def _cell(value: float | None, digits: int = 4) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def _mean_sd(result: dict[str, Any], scope: str, task: str, key: str) -> str:
+    """``mean ± sd`` of one figure of a row (the mean alone where it has no sd)."""
+    mean = score(result[scope], task, key)
+    sd = score(result["sd"][scope], task, key) if result.get("sd") else None
+    return _cell(mean) if mean is None or sd is None else f"{mean:.4f} ± {sd:.4f}"
+
+
+def _interval(values: list[float] | None) -> str:
+    return "n/a" if values is None else f"[{values[0]:.4f}, {values[1]:.4f}]"
+
+
+def interval_of(result: dict[str, Any], scope: str, task: str, key: str) -> list[float] | None:
+    """A row's 95 % bootstrap interval of one figure (None where it has none)."""
+    return score(result["ci95"][scope], task, key) if result.get("ci95") else None  # type: ignore[return-value]
+
+
+def paired_of(result: dict[str, Any], scope: str, task: str, key: str) -> dict[str, Any] | None:
+    """A row's paired difference with RS-DFM (``{"mean", "ci95"}``) of one figure, or None."""
+    paired = result.get("paired_vs_rsdfm")
+    return score(paired[scope], task, key) if paired else None  # type: ignore[return-value]
+
+
+def _converged(result: dict[str, Any]) -> str:
+    """``k/n``: how many of a row's runs end on a plateau (n/a where none was judged)."""
+    judged = [run["convergence"] for run in result["runs"] if run.get("convergence")]
+    return f"{sum(c['converged'] for c in judged)}/{len(result['runs'])}" if judged else "n/a"
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -59,7 +97,7 @@ def _rows(
         [
             label(name),
             *_traffic(result),
-            *(_cell(score(result[scope], task, key)) for scope, task, key in columns),
+            *(_mean_sd(result, scope, task, key) for scope, task, key in columns),
         ]
         for name, result in results.items()
     ]
@@ -76,9 +114,11 @@ def markdown(document: dict[str, Any]) -> str:
         "",
         f"Run config `{document['config']}` with {decisive_settings}, data `{document['data']}` (val split"
         + (f", first {document['eval_max_batches']} samples" if document["eval_max_batches"] else "")
-        + f"), suite seeds {document['seeds']} (a row's own in its column). Bytes: mean encoded bytes one "
+        + f"), suite seeds {document['seeds']} (each row's in its column). Bytes: mean encoded bytes one "
         "sender puts on one link per frame "
-        "(every round and handshake); ratio: over the fp32 full BEV. Scores are the mean over a row's seeds.",
+        "(every round and handshake); ratio: over the fp32 full BEV. Scores are the mean ± sd (n − 1) over a "
+        "row's seeds; intervals are 95 % bootstraps over val scenes × seeds of the pooled metric, and "
+        "Δ is a row minus RS-DFM paired by seed and scenes (`rsdfm.benchmark.statistics`).",
     ]
     traffic = ["seeds", "bytes/msg", "ratio"]
     tables = [
@@ -130,7 +170,224 @@ def markdown(document: dict[str, Any]) -> str:
         header = [sweep["key"], *traffic, *summary_header]
         title = f"VII. {method} over `{sweep['key']}` at evaluation"
         lines += ["", f"## {title}", "", *_table(header, _rows(sweep["values"], summary))]
+    lines += statistics_section(document)
+    lines += reading(document)
+    lines += targets(document)
+    lines += [
+        f"![learning curves, {task}]({LEARNING_FIGURE.format(task=task)})"
+        for task, _ in learned_scores(document)
+    ]
     return "\n".join(lines) + "\n"
+
+
+def _signed(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:+.4f}"
+
+
+def _difference(paired: dict[str, Any] | None) -> str:
+    return "—" if paired is None else f"{_signed(paired['mean'])} {_interval(paired.get('ci95'))}"
+
+
+def statistics_section(document: dict[str, Any]) -> list[str]:
+    """The long-range intervals and paired differences of every row, and how many of its runs converged
+    (their last validation points within the plateau's tolerance)."""
+    shown = evaluated_scores(all_results(document))
+    rows = [
+        (f"{part} {name}" if part != "methods" else name, result)
+        for part, name, result in _labelled(document)
+    ]
+    if not rows or not shown:
+        return []
+    header = ["row", "seeds", "converged"]
+    for _, key in shown:
+        header += [f"{key} ci95", f"Δ{key} vs RS-DFM [ci95]", "verdict"]
+    table = []
+    for name, result in rows:
+        row = [name, ", ".join(map(str, result["seeds"])), _converged(result)]
+        for task, key in shown:
+            paired = paired_of(result, "long", task, key)
+            row += [
+                _interval(interval_of(result, "long", task, key)),
+                _difference(paired),
+                "—" if paired is None else verdict(paired),
+            ]
+        table.append(row)
+    return [
+        "",
+        "## Intervals, paired differences and convergence (long range)",
+        "",
+        f"converged: runs whose last {PLATEAU_POINTS} validation points of every score lie within "
+        f"±{PLATEAU_TOLERANCE:.0%} of their mean (each run's spread and slope in `benchmark.json`); "
+        "verdict: the paired interval above 0 (higher than RS-DFM), below 0 (lower) or holding 0 "
+        "(not distinguishable).",
+        "",
+        *_table(header, table),
+    ]
+
+
+def _labelled(document: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """``(part, name, result)`` of every row (a sweep's as ``method key=value``)."""
+    rows = [
+        (part, name, result)
+        for part in ("methods", "ablation", "window", "wire")
+        for name, result in document.get(part, {}).items()
+    ]
+    for method, sweep in document.get("sweep", {}).items():
+        rows += [("sweep", f"{method} {sweep['key']}={value}", r) for value, r in sweep["values"].items()]
+    return rows
+
+
+def reading(document: dict[str, Any]) -> list[str]:
+    """What the paired intervals support, method by method: higher, lower or not distinguishable from
+    RS-DFM on each long-range score (nothing is said of a row without an interval)."""
+    shown = evaluated_scores(list(document["methods"].values()))
+    lines = []
+    for name, result in document["methods"].items():
+        claims = [
+            f"{key} {verdict(paired)} ({_difference(paired)})"
+            for task, key in shown
+            if (paired := paired_of(result, "long", task, key)) is not None and paired.get("ci95") is not None
+        ]
+        if claims:
+            lines.append(f"- `{name}` against RS-DFM: " + "; ".join(claims) + ".")
+    if not lines:
+        return []
+    return ["", "## Reading", "", "Only what the paired 95 % intervals support:", "", *lines]
+
+
+def _status(paired: dict[str, Any] | None, rsdfm_should_be: str) -> str:
+    """A target's status from a paired difference (row − RS-DFM): ``met`` where the interval lies on the
+    side the target asks of RS-DFM (``"higher"``: the row below RS-DFM), ``missed`` on the other,
+    ``not distinguishable`` where it holds 0, ``n/a`` without one."""
+    found = verdict(paired)
+    if found in ("n/a", "not distinguishable"):
+        return found
+    row_below = found == "lower"
+    return "met" if row_below == (rsdfm_should_be == "higher") else "missed"
+
+
+def targets(document: dict[str, Any]) -> list[str]:
+    """Each target of the comparison, met / missed / not distinguishable, with its interval."""
+    methods = document["methods"]
+    rsdfm = methods.get("rsdfm")
+    if rsdfm is None:
+        return []
+    shown = evaluated_scores([rsdfm])
+    lines = []
+
+    def compared(name: str, result: dict[str, Any], what: str) -> None:
+        at = "≤" if rsdfm["bytes_per_message"] <= result["bytes_per_message"] else ">"
+        found = [
+            f"{key} **{_status(paired, 'higher')}** {_difference(paired)}"
+            for task, key in shown
+            for paired in [paired_of(result, "long", task, key)]
+        ]
+        lines.append(
+            f"- RS-DFM ≥ `{name}` ({what}; RS-DFM at {at} its bytes, {rsdfm['bytes_per_message']:,.0f} vs "
+            f"{result['bytes_per_message']:,.0f}), long range, Δ({name} − RS-DFM): " + "; ".join(found)
+        )
+
+    for name in INTERMEDIATE:
+        if name in methods:
+            compared(name, methods[name], "intermediate")
+    for name in ("early", "late"):
+        if name in methods:
+            compared(name, methods[name], "at matched bytes")
+    alone = methods.get("no_collab")
+    if alone is not None:
+        for task, key in shown:
+            mine, theirs = interval_of(rsdfm, "long", task, key), interval_of(alone, "long", task, key)
+            status, doubled = "n/a", None if theirs is None else [2 * value for value in theirs]
+            if mine is not None and theirs is not None:
+                status = (
+                    "met"
+                    if mine[0] >= 2 * theirs[1]
+                    else "missed"
+                    if mine[1] < 2 * theirs[0]
+                    else "not distinguishable"
+                )
+            lines.append(
+                f"- collaboration ≥ 2× no collaboration on long {key}: **{status}**, "
+                f"RS-DFM {_interval(mine)} vs 2 × no_collab {_interval(doubled)}"
+            )
+    full_bev = document.get("ablation", {}).get("gbg")
+    if full_bev is not None:
+        share = (
+            rsdfm["bytes_per_message"] / full_bev["bytes_per_message"]
+            if full_bev["bytes_per_message"]
+            else None
+        )
+        for task, key in shown:
+            paired = paired_of(full_bev, "long", task, key)
+            found = verdict(paired)
+            status = (
+                "met"
+                if found in ("not distinguishable", "lower")
+                else "missed"
+                if found == "higher"
+                else "n/a"
+            )
+            lines.append(
+                f"- HLFDC vs full BEV (ablation `gbg`) within the interval on long {key}, at "
+                f"{_cell(share, 2)}× the bytes: **{status}**, Δ(full BEV − RS-DFM) {_difference(paired)}"
+            )
+    if not lines:
+        return []
+    return ["", "## Targets", "", *lines]
+
+
+LEARNING_FIGURE = "learning-{task}.png"
+#: The task of each validation score of ``log.csv``.
+VAL_TASKS = {"mAP": "det", "PQ": "seg", "VPQ": "pred"}
+
+
+def learned_scores(document: dict[str, Any]) -> list[tuple[str, str]]:
+    """The ``(task, validation score)`` some method's run has a validation curve of."""
+    curves = [
+        run["convergence"]["curve"]
+        for result in document["methods"].values()
+        for run in result["runs"]
+        if run.get("convergence")
+    ]
+    return [(task, key) for key, task in VAL_TASKS.items() if any(curve.get(key) for curve in curves)]
+
+
+def learning_curves(document: dict[str, Any], directory: Path) -> None:
+    """``learning-<task>.png``: the long-range validation score against the step, a line per method and
+    seed (one colour a method); nothing for a task no run has a curve of."""
+    found = learned_scores(document)
+    if not found:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for task, key in found:
+        figure, ax = plt.subplots(figsize=(6.4, 4.2))
+        for index, (name, result) in enumerate(document["methods"].items()):
+            colour = f"C{index % 10}"
+            for k, run in enumerate(r for r in result["runs"] if r.get("convergence")):
+                curve = run["convergence"]["curve"]
+                if curve.get(key):
+                    ax.plot(
+                        curve["step"],
+                        curve[key],
+                        "o-",
+                        color=colour,
+                        linewidth=1,
+                        markersize=3,
+                        label=name if k == 0 else None,
+                    )
+        ax.set_xlabel("training step")
+        ax.set_ylabel(f"long-range val {key}")
+        ax.grid(True, linewidth=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+        ax.set_title(f"Learning curves ({task}), suite {document['suite']}")
+        figure.tight_layout()
+        figure.savefig(directory / LEARNING_FIGURE.format(task=task), dpi=120)
+        plt.close(figure)
 
 
 def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
