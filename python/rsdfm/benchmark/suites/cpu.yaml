@@ -1,10 +1,10 @@
 # The comparison at the cpu model's size on the 72-scene dataset of docs/results.md, every cell under
 # the same budget of 400 steps (batch 1, a third of an epoch; ~7-10 min of both cores, V2X-ViT 1.5 h) on
-# the same data and seed (RS-DFM, V2X-ViT and Where2comm with two seeds). A step budget, not minutes, so
+# the same data and the same three seeds for every row and section. A step budget, not minutes, so
 # a cell's result hardly depends on what else the machine runs or on its threads (`--threads`, not part
 # of a cell): the 120-minute cap guards a stuck run, and its only other effect is through the lr decay,
 # which follows the budget where it is further along than the steps: at 7.5 s a step (a cell beside four
-# others) that is 3-4 % less lr around step 110, nothing from step 130 on. About 20 cells: run it in
+# others) that is 3-4 % less lr around step 110, nothing from step 130 on. About 50 cells (16 trained configurations × 3 seeds): run it in
 # parts (`--only`), it resumes and skips finished cells.
 name: cpu
 config: cpu
@@ -16,9 +16,9 @@ set:
   train.val_max_batches: 24
   train.checkpoint_every_steps: 100
 eval_max_batches: 120
-seeds: [0]
+seeds: [0, 1, 2]
 methods:
-  rsdfm: {seeds: [0, 1], withheld: no_collab_withheld}
+  rsdfm: {withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
   late: {set: {train.collaborative: false}, collaboration: late}
   early: {set: {model.collaboration: early}}
@@ -29,10 +29,10 @@ methods:
   # No time budget: the cosine decay follows whichever is further along, steps or budget, and at 13.5 s a
   # step the 120 minutes would run ahead of the steps from step 100 to 228 (up to 13 % less lr there);
   # the other cells' steps are fast enough that the budget moves their lr by at most 4 %, around step 110.
-  v2xvit: {set: {model.collaboration: v2xvit, train.time_budget_minutes: 0}, seeds: [0, 1]}
+  v2xvit: {set: {model.collaboration: v2xvit, train.time_budget_minutes: 0}}
   when2com: {set: {model.collaboration: when2com}}
   who2com: {set: {model.collaboration: who2com}}
-  where2comm: {set: {model.collaboration: where2comm}, seeds: [0, 1]}
+  where2comm: {set: {model.collaboration: where2comm}}
 ablation:
   gbg+hlfdc: {}
   gbg: {model.hlfdc.enabled: false}

@@ -1,7 +1,7 @@
 # The paper's setup (Swin-T, 200 × 200 at 0.75 m, 20 epochs): a suite for a GPU machine.
 name: paper
 config: paper
-seeds: [0, 1]
+seeds: [0, 1, 2]
 methods:
   rsdfm: {withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}

@@ -1,11 +1,12 @@
-# Every method and section for two steps on the shipped tiny dataset: minutes on a CPU. Its numbers
+# Every method and section for two steps on the shipped tiny dataset, with the three seeds every suite
+# declares at least: minutes on a CPU. Its numbers
 # mean nothing; its structure and its bytes (real encoded messages) are those of the cpu suite.
 name: smoke
 config: tiny-tasks
 data: fixtures/airco-tiny
 set: {train.max_steps: 2, train.val_max_batches: 1, train.num_threads: 1}
 eval_max_batches: 2
-seeds: [0]
+seeds: [0, 1, 2]
 methods:
   rsdfm: {withheld: no_collab_withheld}
   no_collab: {set: {train.collaborative: false}, mode: no_collab}
