@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -28,6 +29,7 @@ from rsdfm.benchmark.cells import identity_key, make_cell
 from rsdfm.benchmark.runner import PARTS, mean_metrics, merge, summary_of
 from rsdfm.benchmark.suite import load_suite
 from rsdfm.config import config_from_dict, load_config
+from rsdfm.errors import UsageError
 from rsdfm.files import exclusive
 
 #: Where a cell of the suite below keeps its evaluations: the val split, bounded to one sample.
@@ -38,7 +40,7 @@ SUITE = {
     "data": str(TINY_DATA),
     "set": {"train.max_steps": 1, "train.val_max_batches": 1},
     "eval_max_batches": 1,
-    "seeds": [0],
+    "seeds": [0, 1, 2],
     "methods": {
         "rsdfm": {"withheld": "no_collab_withheld"},
         "no_collab": {"set": {"train.collaborative": False}, "mode": "no_collab"},
@@ -87,7 +89,38 @@ def test_the_document_has_every_part_shaped_like_eval(benchmarked: tuple[Path, d
                     "IoU",
                     "VPQ",
                 }
-            assert result["seeds"] == [0] and len(result["runs"]) == 1 and result["runs"][0]["step"] == 1
+            assert result["seeds"] == [0, 1, 2] and [run["step"] for run in result["runs"]] == [1, 1, 1]
+
+
+@pytest.mark.slow
+def test_every_row_has_its_spread_intervals_and_paired_difference(
+    benchmarked: tuple[Path, dict[str, Any]],
+) -> None:
+    out, document = benchmarked
+    rsdfm = document["methods"]["rsdfm"]
+    assert rsdfm["paired_vs_rsdfm"] is None
+    for part in ("methods", "ablation", "window", "wire"):
+        for name, result in document[part].items():
+            assert {"bytes_per_message", "transmission_ratio", "long", "short"} <= set(result)
+            runs = [run["long"]["seg"]["PQ"] for run in result["runs"]]
+            assert result["sd"]["long"]["seg"]["PQ"] == pytest.approx(float(np.std(runs, ddof=1)))
+            low, high = result["ci95"]["long"]["seg"]["PQ"]
+            assert min(runs) - 1e-9 <= low <= high <= max(runs) + 1e-9  # one val scene: the seeds' spread
+            for run in result["runs"]:
+                per_scene = json.loads((out / run["evaluation"]).read_text())["per_scene"]
+                assert set(per_scene[run["mode"]]["long"]) == {"scene-0000"}
+                assert run["convergence"]["points"] == 1 and not run["convergence"]["converged"]
+            if result is rsdfm:
+                continue
+            paired = result["paired_vs_rsdfm"]
+            assert paired["seeds"] == [0, 1, 2]
+            differences = [
+                mine["long"]["seg"]["PQ"] - theirs["long"]["seg"]["PQ"]
+                for mine, theirs in zip(result["runs"], rsdfm["runs"], strict=True)
+            ]
+            assert paired["long"]["seg"]["PQ"]["mean"] == pytest.approx(float(np.mean(differences)))
+            if result["runs"][0]["cell"] == rsdfm["runs"][0]["cell"] and result["long"] == rsdfm["long"]:
+                assert paired["long"]["seg"]["PQ"]["ci95"] == [0.0, 0.0], name  # the same cells and scores
 
 
 @pytest.mark.slow
@@ -125,8 +158,8 @@ def test_one_config_is_one_cell_whatever_part_names_it(benchmarked: tuple[Path, 
     same = [document["methods"]["rsdfm"], document["ablation"]["gbg+hlfdc"], document["window"]["3"]]
     assert len({result["runs"][0]["cell"] for result in same}) == 1
     assert same[0]["long"] == same[1]["long"] == same[2]["long"]
-    # rsdfm, no_collab, v2vnet, the full-BEV ablation and M = 1: five trainings.
-    assert len(list((out / "cells").iterdir())) == 5
+    # rsdfm, no_collab, v2vnet, the full-BEV ablation and M = 1, each with the three seeds.
+    assert len(list((out / "cells").iterdir())) == 5 * 3
     # The withheld figure is the rsdfm cell's no-collaboration mode, not another model.
     assert document["methods"]["no_collab_withheld"]["runs"][0]["cell"] == same[0]["runs"][0]["cell"]
     # A sweep evaluates its method's cell with the setting changed: no training of its own.
@@ -176,6 +209,14 @@ def test_tables_and_the_bandwidth_figure(benchmarked: tuple[Path, dict[str, Any]
     v2vnet_row = next(line for line in text.splitlines() if line.startswith("| v2vnet |"))
     assert f"{document['methods']['v2vnet']['bytes_per_message']:,.0f}" in v2vnet_row
     assert (out / "bandwidth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for section in ("Intervals, paired differences and convergence", "Reading", "Targets"):
+        assert f"## {section}" in text
+    rsdfm_row = next(line for line in text.splitlines() if line.startswith("| rsdfm | 0, 1, 2 | 0/3 |"))
+    low, high = document["methods"]["rsdfm"]["ci95"]["long"]["mAP"]
+    assert f"[{low:.4f}, {high:.4f}]" in rsdfm_row
+    for task in ("det", "seg", "pred"):
+        assert (out / f"learning-{task}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"(learning-{task}.png)" in text
 
 
 def saved_cell(out: Path, key: str, moved: Path, identity: dict[str, Any]) -> Path:
@@ -417,9 +458,9 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
 ) -> None:
     out, document = benchmarked
     part = linked_cells(out, tmp_path / "part")
-    # The suite with a second V2VNet seed, never trained, and a wire choice never evaluated.
+    # The suite with a method never trained, and a wire choice never evaluated.
     suite = json.loads(json.dumps(SUITE))
-    suite["methods"]["v2vnet"]["seeds"] = [0, 1]
+    suite["methods"]["who2com"] = {"set": {"model.collaboration": "who2com"}}
     suite["wire"].append({"quant": "f16"})
     (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
 
@@ -432,13 +473,18 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     assert result.returncode == 0, result.stderr.decode()
     assert json.loads((part / "benchmark.json").read_text()) == document
     loaded = load_suite(str(tmp_path / "suite.yaml"))
-    unfinished = make_cell(loaded, suite["methods"]["v2vnet"]["set"], 1).key(TINY_DATA)
-    unevaluated = make_cell(loaded, {}, 0).key(TINY_DATA)
-    assert result.stderr.decode().splitlines() == [
-        f"rsdfm benchmark: warning: not finished, left out: v2vnet seed 1 (cell {unfinished})",
-        f"rsdfm benchmark: warning: not finished, left out: wire f16 seed 0 (cell {unevaluated})",
+    warning = "rsdfm benchmark: warning: not finished, left out:"
+    unfinished = [
+        make_cell(loaded, suite["methods"]["who2com"]["set"], seed).key(TINY_DATA) for seed in range(3)
     ]
-    assert any(line.startswith("| v2vnet | 0 |") for line in (part / "benchmark.md").read_text().splitlines())
+    unevaluated = [make_cell(loaded, {}, seed).key(TINY_DATA) for seed in range(3)]
+    assert result.stderr.decode().splitlines() == [
+        *(f"{warning} who2com seed {seed} (cell {key})" for seed, key in enumerate(unfinished)),
+        *(f"{warning} wire f16 seed {seed} (cell {key})" for seed, key in enumerate(unevaluated)),
+    ]
+    assert any(
+        line.startswith("| v2vnet | 0, 1, 2 |") for line in (part / "benchmark.md").read_text().splitlines()
+    )
 
 
 @pytest.mark.parametrize("name", ["smoke", "cpu", "paper"])
@@ -506,16 +552,17 @@ def test_bad_input_is_one_line(run_rsdfm, tmp_path: Path, args: list[str], statu
 def test_a_run_of_another_seed_adds_it_to_the_row(
     benchmarked: tuple[Path, dict[str, Any]], suite_file: Path, run_rsdfm, tmp_path: Path
 ) -> None:
-    """``--seeds 1 --only no_collab``: the row keeps its seed 0 and becomes the mean over both."""
+    """``--seeds 3 --only no_collab``: the row keeps its seeds 0-2 and becomes the mean over the four."""
     out, document = benchmarked
     part = linked_cells(out, tmp_path / "part")
     shutil.copy(out / "benchmark.json", part / "benchmark.json")
-    args = ("--out", part, "--only", "no_collab", "--seeds", "1", "--quiet")
+    args = ("--out", part, "--only", "no_collab", "--seeds", "3", "--quiet")
     result = run_rsdfm("benchmark", "--suite", suite_file, *args)
     assert result.returncode == 0, result.stderr.decode()
     merged = json.loads((part / "benchmark.json").read_text())
     row, before = merged["methods"]["no_collab"], document["methods"]["no_collab"]
-    assert row["seeds"] == [0, 1] and row["runs"][0] == before["runs"][0]
+    assert row["seeds"] == [0, 1, 2, 3] and row["runs"][:3] == before["runs"]
+    assert merged["seeds"] == [0, 1, 2, 3] and row["sd"]["long"]["mAP"] != before["sd"]["long"]["mAP"]
     assert row["long"] == mean_metrics([run["long"] for run in row["runs"]])
     assert merged["methods"]["v2vnet"] == document["methods"]["v2vnet"]
 
@@ -544,13 +591,22 @@ def test_merge_adds_seeds_to_the_same_row_and_replaces_a_changed_one() -> None:
     assert merged["sweep"]["m"]["values"]["1"]["long"]["mAP"] == pytest.approx(0.2)
 
 
-def test_seeds_replace_the_methods_own(tmp_path: Path) -> None:
-    suite = json.loads(json.dumps(SUITE))
-    suite["methods"]["v2vnet"]["seeds"] = [0, 1]
-    (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
-    loaded = load_suite(str(tmp_path / "suite.yaml"), [2])
-    assert loaded.seeds == (2,) and all(entry.seeds is None for entry in loaded.methods.values())
-    assert load_suite(str(tmp_path / "suite.yaml")).methods["v2vnet"].seeds == (0, 1)
+def test_a_suite_declares_three_seeds_for_every_row_and_seeds_add_to_them(tmp_path: Path) -> None:
+    path = tmp_path / "suite.yaml"
+    path.write_text(yaml.safe_dump(SUITE))
+    assert load_suite(str(path), [5, 0, 5]).seeds == (0, 1, 2, 5)  # added after, never repeated
+    for change, key in (
+        ({"seeds": [0, 1]}, "seeds"),
+        ({"seeds": [0, 1, 1]}, "seeds"),
+        ({"methods": {**SUITE["methods"], "v2vnet": {"seeds": [0, 1, 2, 3]}}}, "methods.v2vnet.seeds"),
+    ):
+        path.write_text(yaml.safe_dump({**SUITE, **change}))
+        with pytest.raises(UsageError, match=key.replace(".", r"\.")):
+            load_suite(str(path))
+    no_seeds = {name: value for name, value in SUITE.items() if name != "seeds"}
+    path.write_text(yaml.safe_dump(no_seeds))
+    with pytest.raises(UsageError, match="seeds"):
+        load_suite(str(path))
 
 
 @pytest.mark.slow
