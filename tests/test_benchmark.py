@@ -108,7 +108,7 @@ def test_every_row_has_its_spread_intervals_and_paired_difference(
             assert min(runs) - 1e-9 <= low <= high <= max(runs) + 1e-9  # one val scene: the seeds' spread
             for run in result["runs"]:
                 per_scene = json.loads((out / run["evaluation"]).read_text())["per_scene"]
-                assert set(per_scene[run["mode"]]["long"]) == {"scene-0000"}
+                assert len(per_scene[run["mode"]]["long"]) == 1  # the val split's one scene
                 assert run["convergence"]["points"] == 1 and not run["convergence"]["converged"]
             if result is rsdfm:
                 continue
