@@ -152,7 +152,7 @@ def markdown(document: dict[str, Any]) -> str:
     # The sections' columns: every task some result has (a part run may hold no method yet).
     summary = [("long", task, key) for task, key in evaluated_scores(all_results(document))]
     summary_header = [f"{key} long" for _, _, key in summary]
-    sections = [
+    sections: list[tuple[str, str, str, Callable[[str], str]]] = [
         ("ablation", "IV. Module ablation (GBG × HLFDC)", "cell", str),
         (
             "window",

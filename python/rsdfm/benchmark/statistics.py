@@ -114,7 +114,7 @@ class SceneState:
                 tp[:, s, columns] = np.asarray(record["tp"], float).reshape(len(THRESHOLDS), -1)
             num_gt = np.array([record["num_gt"] for record in scene_records], float)
             detections[name] = (count, tp, num_gt)
-        tasks = [task for task in ("seg", "pred") if scenes and task in records[scenes[0]]]
+        tasks: list[str] = [task for task in ("seg", "pred") if scenes and task in records[scenes[0]]]
         counts = {
             task: {
                 field: np.array([records[scene][task][field] for scene in scenes], float)
