@@ -32,6 +32,10 @@ from rsdfm.config import config_from_dict, load_config
 from rsdfm.errors import UsageError
 from rsdfm.files import exclusive
 
+# The module's suite trains its fifteen one-step cells (five configurations × three seeds) in the first
+# test that asks for it: minutes on a loaded machine.
+pytestmark = pytest.mark.timeout(900)
+
 #: Where a cell of the suite below keeps its evaluations: the val split, bounded to one sample.
 EVALUATIONS = "val-1"
 SUITE = {
