@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from rsdfm.benchmark.statistics import PLATEAU_POINTS, PLATEAU_TOLERANCE, verdict
+from rsdfm.benchmark.statistics import PLATEAU_POINTS, PLATEAU_TOLERANCE, results_of, verdict
 
 # The long-range score of each task in the bandwidth figure and the ablation tables.
 SCORES = (("det", "mAP"), ("seg", "PQ"), ("pred", "VPQ"))
@@ -24,13 +24,6 @@ def score(scope: dict[str, Any], task: str, name: str) -> float | None:
     """One figure of a ``long``/``short`` object (None where the task was not evaluated)."""
     values = scope if task == "det" else scope.get(task)
     return None if values is None else values.get(name)
-
-
-def all_results(document: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every RESULT of a ``benchmark.json`` document: methods, ablation, windows, wire and sweeps."""
-    sweeps = [result for sweep in document.get("sweep", {}).values() for result in sweep["values"].values()]
-    parts = ("methods", "ablation", "window", "wire")
-    return [result for part in parts for result in document.get(part, {}).values()] + sweeps
 
 
 def evaluated_scores(results: list[dict[str, Any]]) -> list[tuple[str, str]]:
@@ -150,7 +143,7 @@ def markdown(document: dict[str, Any]) -> str:
         header = ["method", *traffic, *(f"{key} {scope}" for scope, _, key in columns)]
         lines += ["", f"## {title}", "", *_table(header, _rows(methods, columns))]
     # The sections' columns: every task some result has (a part run may hold no method yet).
-    summary = [("long", task, key) for task, key in evaluated_scores(all_results(document))]
+    summary = [("long", task, key) for task, key in evaluated_scores(results_of(document))]
     summary_header = [f"{key} long" for _, _, key in summary]
     sections: list[tuple[str, str, str, Callable[[str], str]]] = [
         ("ablation", "IV. Module ablation (GBG × HLFDC)", "cell", str),
@@ -191,7 +184,7 @@ def _difference(paired: dict[str, Any] | None) -> str:
 def statistics_section(document: dict[str, Any]) -> list[str]:
     """The long-range intervals and paired differences of every row, and how many of its runs converged
     (their last validation points within the plateau's tolerance)."""
-    shown = evaluated_scores(all_results(document))
+    shown = evaluated_scores(results_of(document))
     rows = [
         (f"{part} {name}" if part != "methods" else name, result)
         for part, name, result in _labelled(document)
@@ -395,7 +388,7 @@ def bandwidth_figure(document: dict[str, Any], path: Path) -> None:
     method, RS-DFM's curves over the window M and the wire choices, a curve per sweep (Where2comm over
     its threshold); methods that send nothing are horizontal lines. Writes nothing while the document
     has no result."""
-    panels = evaluated_scores(all_results(document))
+    panels = evaluated_scores(results_of(document))
     if not panels:
         return
     import matplotlib
