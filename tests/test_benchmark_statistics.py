@@ -207,3 +207,40 @@ def test_a_curve_is_converged_when_its_last_three_points_are_within_five_percent
     # The row's own mode: the no_collab curve is flat at 0.01.
     alone = convergence(tmp_path / "rising.csv", "no_collab")
     assert alone is not None and alone["converged"]
+
+
+def test_an_evaluation_s_scene_records_give_back_its_pooled_numbers() -> None:
+    """An untrained three-task model on the tiny val split: the records of ``evaluate(per_scene=True)``
+    pooled over every scene once are its segmentation and prediction figures exactly and its mAP up to
+    ties within a score bin; asking for them changes no number."""
+    import torch
+
+    from conftest import TINY_DATA
+    from rsdfm.config import load_config
+    from rsdfm.data import make_dataset
+    from rsdfm.models import build_model
+    from rsdfm.train.evaluation import evaluate
+    from rsdfm.train.trainer import make_loader
+
+    config = load_config("tiny-tasks")
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    loader = make_loader(make_dataset(config, TINY_DATA, "val"), config)
+    result = evaluate(model, loader, config, progress=False, max_batches=2, per_scene=True)
+    plain = evaluate(model, loader, config, progress=False, max_batches=2)
+    assert plain["methods"] == result["methods"] and "per_scene" not in plain
+    records = json.loads(json.dumps(result["per_scene"]))
+    for mode, scopes in records.items():
+        for scope, by_scene in scopes.items():
+            state = SceneState.of(by_scene)
+            pooled = {
+                key: float(value[0]) for key, value in state.scores(np.ones((1, len(state.scenes)))).items()
+            }
+            expected = figures(result["methods"][mode][scope])
+            for task, key in pooled:
+                tolerance = 1e-3 if task == "det" else 1e-12
+                assert pooled[task, key] == pytest.approx(expected[task, key] or 0.0, abs=tolerance), (
+                    mode,
+                    scope,
+                    key,
+                )

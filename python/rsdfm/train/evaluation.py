@@ -72,7 +72,9 @@ class TaskScores:
             else {}
         )
 
-    def add_segmentation(self, egos: list[DecodedOutputs], gt: dict[str, Tensor], scenes: list[str]) -> None:
+    def add_segmentation(
+        self, egos: list[DecodedOutputs], gt: dict[str, Tensor], scenes: list[str] | None = None
+    ) -> None:
         """One batch: every ego's predicted instances and semantic classes against the GT (``scenes``: each
         ego's scene, whose counts are also kept apart)."""
         pred_instance = np.stack([ego.instances for ego in egos if ego.instances is not None])
@@ -82,7 +84,9 @@ class TaskScores:
                 pred_instance, gt["instance"].numpy(), pred_semantic, gt["semantic"].numpy(), scenes=scenes
             )
 
-    def add_prediction(self, egos: list[DecodedOutputs], gt: dict[str, Tensor], scenes: list[str]) -> None:
+    def add_prediction(
+        self, egos: list[DecodedOutputs], gt: dict[str, Tensor], scenes: list[str] | None = None
+    ) -> None:
         """One batch: every ego's propagated instances ``[F + 1, Y, X]`` and predicted foreground (the
         instance head's at the present, the prediction head's at the future keyframes) against the GT
         sequences. Keyframes past the scene's end are void: they count for nothing."""
