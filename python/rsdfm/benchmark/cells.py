@@ -158,24 +158,16 @@ def run_cell(
     with each wire setting into the folder of ``eval_max_batches`` (:func:`evaluations_dir`:
     ``eval-<wire>.json``; ``late``: as late collaboration, ``eval-late-<wire>.json``; ``setting``: with
     these config keys changed at evaluation, ``eval-<wire>-<key>=<value>.json``); returns ``{wire label:
-    eval result}``, each read back if already written, with its file's path relative to ``out`` under
-    ``"file"`` (where :mod:`rsdfm.benchmark.statistics` reads its per-scene records). ``read_only``:
-    train and evaluate nothing (a cell
+    eval result}``, each read back if already written. ``read_only``: train and evaluate nothing (a cell
     an older rsdfm saved is still moved to its key); None unless every result was written before."""
     identity = cell.identity(data)
     directory = out / "cells" / identity_key(identity)
     if not directory.is_dir():
         directory = adopt_upgraded_cell(out / "cells", identity, data, eval_max_batches) or directory
-    evaluations = evaluations_dir(directory, eval_max_batches)
-    prefix = "eval-late-" if late else "eval-"
-    suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
-    paths = {choice.label: evaluations / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
+    paths = evaluation_files(directory, eval_max_batches, wire, late, setting)
 
     def read_back() -> dict[str, dict[str, Any]]:
-        return {
-            label: {**json.loads(path.read_text()), "file": str(path.relative_to(out))}
-            for label, path in paths.items()
-        }
+        return {label: json.loads(path.read_text()) for label, path in paths.items()}
 
     if all(path.is_file() for path in paths.values()):
         return read_back()  # finished: no lock to take
@@ -194,6 +186,21 @@ def run_cell(
                 if not path.is_file():
                     write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late, setting))
         return read_back()
+
+
+def evaluation_files(
+    directory: Path,
+    eval_max_batches: int | None,
+    wire: tuple[WireChoice, ...],
+    late: bool,
+    setting: dict[str, Any] | None,
+) -> dict[str, Path]:
+    """``{wire label: path}`` of the eval JSONs of the cell in ``directory`` that :func:`run_cell` writes
+    for these arguments."""
+    evaluations = evaluations_dir(directory, eval_max_batches)
+    prefix = "eval-late-" if late else "eval-"
+    suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
+    return {choice.label: evaluations / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
 
 
 def evaluated_config(config: RunConfig, setting: dict[str, Any] | None) -> RunConfig:

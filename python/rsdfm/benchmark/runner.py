@@ -36,7 +36,15 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from rsdfm.benchmark.cells import SPLIT, Cell, evaluated_config, identity_key, make_cell, run_cell
+from rsdfm.benchmark.cells import (
+    SPLIT,
+    Cell,
+    evaluated_config,
+    evaluation_files,
+    identity_key,
+    make_cell,
+    run_cell,
+)
 from rsdfm.benchmark.suite import Suite, WireChoice
 from rsdfm.errors import UsageError
 
@@ -117,7 +125,13 @@ def run_suite(
             if result is None:
                 missing.append(f"{what} seed {seed} (cell {key})")
             else:
-                runs.append((seed, key, result))
+                # Each evaluation names its file, where the statistics read its per-scene records.
+                files = evaluation_files(out / "cells" / key, suite.eval_max_batches, wire, late, setting)
+                named = {
+                    label: {**found, "file": str(files[label].relative_to(out))}
+                    for label, found in result.items()
+                }
+                runs.append((seed, key, named))
         return row, runs
 
     def put(part: dict[str, Any], name: str, row_runs: Runs, wire: WireChoice, mode: str) -> None:
