@@ -347,15 +347,16 @@ def add_statistics(document: dict[str, Any], out: Path) -> dict[str, Any]:
     its intervals: a part run recomputes only the rows it changed."""
     document = json.loads(json.dumps(document))  # a copy: the caller's stays as it was
     reference = document.get("methods", {}).get("rsdfm")
-    states: dict[int, tuple[RowState, ReplicateScores]] = {}
+    # Rows scored from the same evaluations in the same mode (rsdfm, the ablation's full model, the
+    # default window, the f32 wire) share their replicates.
+    states: dict[str, tuple[RowState, ReplicateScores] | None] = {}
 
     def state_of(result: dict[str, Any]) -> tuple[RowState, ReplicateScores] | None:
-        if id(result) not in states:
+        key = json.dumps([(run.get("evaluation"), run.get("mode")) for run in result["runs"]])
+        if key not in states:
             row = RowState.read(result, out)
-            if row is None:
-                return None
-            states[id(result)] = (row, replicate_scores(row, scene_draws(len(row.scenes))))
-        return states[id(result)]
+            states[key] = None if row is None else (row, replicate_scores(row, scene_draws(len(row.scenes))))
+        return states[key]
 
     def drawn_from(result: dict[str, Any] | None) -> list[str | None]:
         return [run.get("evaluation") for run in result["runs"]] if result else []
