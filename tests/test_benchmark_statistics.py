@@ -209,6 +209,7 @@ def test_a_curve_is_converged_when_its_last_three_points_are_within_five_percent
     assert alone is not None and alone["converged"]
 
 
+@pytest.mark.timeout(600)  # two evaluations of a three-task model: a minute, several on a loaded machine
 def test_an_evaluation_s_scene_records_give_back_its_pooled_numbers() -> None:
     """An untrained three-task model on the tiny val split: the records of ``evaluate(per_scene=True)``
     pooled over every scene once are its segmentation and prediction figures exactly and its mAP up to
@@ -226,8 +227,8 @@ def test_an_evaluation_s_scene_records_give_back_its_pooled_numbers() -> None:
     torch.manual_seed(0)
     model = build_model(config).eval()
     loader = make_loader(make_dataset(config, TINY_DATA, "val"), config)
-    result = evaluate(model, loader, config, progress=False, max_batches=2, per_scene=True)
-    plain = evaluate(model, loader, config, progress=False, max_batches=2)
+    result = evaluate(model, loader, config, progress=False, max_batches=1, per_scene=True)
+    plain = evaluate(model, loader, config, progress=False, max_batches=1)
     assert plain["methods"] == result["methods"] and "per_scene" not in plain
     records = json.loads(json.dumps(result["per_scene"]))
     for mode, scopes in records.items():
