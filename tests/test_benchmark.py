@@ -420,7 +420,13 @@ def test_a_part_finished_alongside_is_kept(
     assert result.returncode == 0, result.stderr.decode()
     merged = json.loads((part / "benchmark.json").read_text())
     assert set(merged["methods"]) == {"v2vnet", "no_collab"}
-    assert merged["methods"]["no_collab"] == document["methods"]["no_collab"]
+    # Without an RS-DFM row in this document there is nothing to pair with; the rest is the row's.
+    relative = ("paired_vs_rsdfm", "bootstrap")
+    row, before = merged["methods"]["no_collab"], document["methods"]["no_collab"]
+    assert row["paired_vs_rsdfm"] is None and before["paired_vs_rsdfm"] is not None
+    assert {k: v for k, v in row.items() if k not in relative} == {
+        k: v for k, v in before.items() if k not in relative
+    }
     assert merged["wire"] == document["wire"] and merged["ablation"] == {}
 
 
@@ -566,7 +572,7 @@ def test_a_run_of_another_seed_adds_it_to_the_row(
     merged = json.loads((part / "benchmark.json").read_text())
     row, before = merged["methods"]["no_collab"], document["methods"]["no_collab"]
     assert row["seeds"] == [0, 1, 2, 3] and row["runs"][:3] == before["runs"]
-    assert merged["seeds"] == [0, 1, 2, 3] and row["sd"]["long"]["mAP"] != before["sd"]["long"]["mAP"]
+    assert merged["seeds"] == [0, 1, 2, 3] and len(row["bootstrap"]["runs"]) == len(row["ci95"]) + 2 == 4
     assert row["long"] == mean_metrics([run["long"] for run in row["runs"]])
     assert merged["methods"]["v2vnet"] == document["methods"]["v2vnet"]
 

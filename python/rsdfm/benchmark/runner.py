@@ -223,7 +223,7 @@ def merge(previous: dict[str, Any] | None, document: dict[str, Any]) -> dict[str
             return fresh
         return {**fresh, "values": merged(fresh["values"], old["values"], merged_result)}
 
-    seeds = list(dict.fromkeys([*previous.get("seeds", []), *document["seeds"]]))
+    seeds = list(dict.fromkeys([*previous.get("seeds", []), *document.get("seeds", [])]))
     return {
         **document,
         "seeds": seeds,
