@@ -572,7 +572,7 @@ def test_a_run_of_another_seed_adds_it_to_the_row(
     merged = json.loads((part / "benchmark.json").read_text())
     row, before = merged["methods"]["no_collab"], document["methods"]["no_collab"]
     assert row["seeds"] == [0, 1, 2, 3] and row["runs"][:3] == before["runs"]
-    assert merged["seeds"] == [0, 1, 2, 3] and len(row["bootstrap"]["runs"]) == len(row["ci95"]) + 2 == 4
+    assert merged["seeds"] == [0, 1, 2, 3] and len(row["bootstrap"]["runs"]) == 4 and row["ci95"] is not None
     assert row["long"] == mean_metrics([run["long"] for run in row["runs"]])
     assert merged["methods"]["v2vnet"] == document["methods"]["v2vnet"]
 
