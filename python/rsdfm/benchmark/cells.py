@@ -96,10 +96,7 @@ def run_cell(
     unless every result was written before."""
     identity = cell.identity(data)
     directory = out / "cells" / identity_key(identity)
-    evaluations = evaluations_dir(directory, eval_max_batches)
-    prefix = "eval-late-" if late else "eval-"
-    suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
-    paths = {choice.label: evaluations / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
+    paths = evaluation_files(directory, eval_max_batches, wire, late, setting)
 
     def read_back() -> dict[str, dict[str, Any]]:
         return {label: json.loads(path.read_text()) for label, path in paths.items()}
@@ -121,6 +118,21 @@ def run_cell(
                 if not path.is_file():
                     write_json(path, _evaluate(last, data, eval_max_batches, choice, progress, late, setting))
         return read_back()
+
+
+def evaluation_files(
+    directory: Path,
+    eval_max_batches: int | None,
+    wire: tuple[WireChoice, ...],
+    late: bool,
+    setting: dict[str, Any] | None,
+) -> dict[str, Path]:
+    """``{wire label: path}`` of the eval JSONs of the cell in ``directory`` that :func:`run_cell` writes
+    for these arguments."""
+    evaluations = evaluations_dir(directory, eval_max_batches)
+    prefix = "eval-late-" if late else "eval-"
+    suffix = "".join(f"-{key}={value}" for key, value in (setting or {}).items())
+    return {choice.label: evaluations / f"{prefix}{choice.label}{suffix}.json" for choice in wire}
 
 
 def evaluated_config(config: RunConfig, setting: dict[str, Any] | None) -> RunConfig:
@@ -183,6 +195,7 @@ def _evaluate(
         max_batches=max_batches,
         exchange_of=exchange_of,
         run_modes=LateCollaboration(model) if late else None,
+        per_scene=True,
     )
     result["wire"] = wire.to_dict()
     if setting:
