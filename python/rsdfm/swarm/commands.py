@@ -21,7 +21,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     swarm.add_argument(
         "--config", default="demo", help="session config: a YAML path or a shipped name (demo)"
     )
-    swarm.add_argument("--uavs", type=positive_int, default=5, metavar="N", help="number of UAVs (5)")
+    swarm.add_argument(
+        "--uavs",
+        type=positive_int,
+        metavar="N",
+        help="number of UAVs (default: one per camera of the session's dataset, as its tables name them)",
+    )
     swarm.add_argument("--frames", type=positive_int, metavar="F", help="keyframes to play (the config's)")
     swarm.add_argument(
         "--keys",
@@ -86,15 +91,16 @@ def run_swarm(args: argparse.Namespace) -> int:
     session = load_session_config(args.config)
     if args.frames is not None:
         session = session.replace(frames=args.frames)
+    uavs = args.uavs if args.uavs is not None else len(dataset_cameras(session.data))
     swarm = SwarmConfig(
-        uavs=args.uavs,
+        uavs=uavs,
         realtime=args.realtime == "on",
         transport=args.transport,
         max_message_bytes=args.max_message_bytes,
         peer_timeout_s=args.peer_timeout,
         recorder_chunk_bytes=args.chunk_bytes,
     )
-    bar = tqdm(total=session.frames * args.uavs, desc="swarm", unit="frame", disable=args.quiet)
+    bar = tqdm(total=session.frames * uavs, desc="swarm", unit="frame", disable=args.quiet)
 
     def progress(done: int) -> None:
         if done > bar.n:
@@ -126,3 +132,11 @@ def run_keygen(args: argparse.Namespace) -> int:
     say(args, f"roster      {auth.roster_path(args.out)}")
     say(args, f"TLS         {args.out}/ca.pem, a certificate per member (ca.key: keep it where it is)")
     return 0
+
+
+def dataset_cameras(data: str) -> tuple[str, ...]:
+    """The camera channels of the dataset a session names (``UAV_1`` …): one UAV each."""
+    from rsdfm.data.tables import NuScenesTables
+    from rsdfm.files import resolve_path
+
+    return NuScenesTables(resolve_path(data)).camera_channels()
