@@ -420,14 +420,17 @@ def test_a_part_finished_alongside_is_kept(
     assert result.returncode == 0, result.stderr.decode()
     merged = json.loads((part / "benchmark.json").read_text())
     assert set(merged["methods"]) == {"v2vnet", "no_collab"}
-    # Without an RS-DFM row in this document there is nothing to pair with; the rest is the row's.
-    relative = ("paired_vs_rsdfm", "bootstrap")
+
+    # Without an RS-DFM row in this document there is nothing to pair with; the rest is the rows'.
+    def unpaired(result: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in result.items() if k not in ("paired_vs_rsdfm", "bootstrap")}
+
     row, before = merged["methods"]["no_collab"], document["methods"]["no_collab"]
     assert row["paired_vs_rsdfm"] is None and before["paired_vs_rsdfm"] is not None
-    assert {k: v for k, v in row.items() if k not in relative} == {
-        k: v for k, v in before.items() if k not in relative
+    assert unpaired(row) == unpaired(before) and merged["ablation"] == {}
+    assert {k: unpaired(r) for k, r in merged["wire"].items()} == {
+        k: unpaired(r) for k, r in document["wire"].items()
     }
-    assert merged["wire"] == document["wire"] and merged["ablation"] == {}
 
 
 @pytest.mark.slow
