@@ -110,6 +110,7 @@ def test_signed_vector_fields_as_the_crate_reads_them_unverified(vector: dict[st
         "signer": SIGNED_MANIFEST["signer"],
         "seq": SIGNED_MANIFEST["seq"],
         "stamp_ns": SIGNED_MANIFEST["stamp_ns"],
+        "session": bytes.fromhex(SIGNED_MANIFEST["session"]),
         "body": message if vector["content"] == "message" else record,
     }
     forged = bytearray(data)
