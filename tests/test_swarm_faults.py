@@ -87,8 +87,13 @@ def test_a_killed_uav_is_fused_without_then_ctrl_c_stops_everything(tmp_path: Pa
     gone_for_good = last_seen + 2
     after = [frame for frame in detections if frame["seq"] >= gone_for_good]
     assert after, "no frame was fused after UAV 2 was gone"
-    for frame in after:
-        assert set(frame["uavs"]) == {"1", "3"}
+    # The interrupt may land inside a frame that has begun (its sample recorded) before either survivor's
+    # detections of it arrived: that last frame holds what arrived, possibly nothing.
+    both = [frame for frame in after if set(frame["uavs"]) == {"1", "3"}]
+    assert all(set(frame["uavs"]) <= {"1", "3"} for frame in after)
+    assert len(both) >= min(len(after), last_seen + 3 - gone_for_good), [f["seq"] for f in both]
+    assert [frame["seq"] for frame in both] == [frame["seq"] for frame in after][: len(both)]
+    for frame in both:
         assert frame["uavs"]["1"]["rsdfm"]["peers"] == [3] and frame["uavs"]["3"]["rsdfm"]["peers"] == [1]
     # metrics.json scores each UAV over the frames it perceived: UAV 2 over those before it died.
     metrics = json.loads((out / "metrics.json").read_text())
