@@ -363,7 +363,7 @@ def test_collect_gathers_the_evaluated_cells_and_names_the_others(
     part = linked_cells(out, tmp_path / "part")
     # The suite with a method never trained, and a wire choice never evaluated.
     suite = json.loads(json.dumps(SUITE))
-    suite["methods"]["who2com"] = {"set": {"model.collaboration": "who2com"}}
+    suite["methods"]["who2com"] = {"set": {"model.collaboration.method": "who2com"}}
     suite["wire"].append({"quant": "f16"})
     (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
 
