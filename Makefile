@@ -9,7 +9,7 @@ RUST_SOURCES := Cargo.toml Cargo.lock crates/rsdfm-codec/wire-format.md $(shell 
 
 all: build
 
-$(STAMP)/venv: requirements/dev.txt
+$(STAMP)/venv: requirements/dev.txt requirements/deploy.txt
 	@mkdir -p $(STAMP)
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip

@@ -52,6 +52,8 @@ ALLOWED: dict[str, set[str]] = {
         "baselines",
     },
     "swarm": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
+    # The ONNX export of a model and the onnxruntime model beside it (neither imports torch's users).
+    "deploy": BASE | {"geometry", "config", "data", "codec", "models", "runtime"},
 }
 TOP = {"cli", "commandline"}
 

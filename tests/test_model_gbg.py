@@ -1,4 +1,5 @@
-"""GBG: ground-bounded depth bins, frustum geometry, and the BEV pooling against a naive loop."""
+"""GBG: ground-bounded depth bins, frustum geometry (numpy, rsdfm.models.frustum), and the BEV pooling
+against a naive loop."""
 
 from __future__ import annotations
 
@@ -9,14 +10,14 @@ from model_helpers import uav_rig
 from rsdfm.config import GbgConfig
 from rsdfm.data import GridConfig
 from rsdfm.geometry import BevGrid
-from rsdfm.models.gbg import (
-    GeneralizedBevGeneration,
-    bev_pool,
+from rsdfm.models.frustum import (
+    PoolingIndex,
     bin_depths,
     feature_pixel_centres,
     frustum_points,
     pooling_index,
 )
+from rsdfm.models.gbg import GeneralizedBevGeneration, bev_pool
 
 WIDTH, HEIGHT, STRIDE = 96, 54, 6
 FEATURES = (HEIGHT // STRIDE, WIDTH // STRIDE)
@@ -29,12 +30,12 @@ def _points(kind: str, fractions: torch.Tensor | None = None) -> tuple[torch.Ten
     points = frustum_points(
         config, BEV, rig["intrinsics"], rig["cam_to_world"], rig["ground_pose"], FEATURES, STRIDE, fractions
     )
-    return points, rig
+    return torch.from_numpy(points), rig
 
 
 def _below_horizon(rig: dict) -> torch.Tensor:
     """[B, P] mask of feature pixels whose ray goes down (the rig's cameras all see the horizon above)."""
-    pixels = feature_pixel_centres(FEATURES, STRIDE)
+    pixels = torch.from_numpy(feature_pixel_centres(FEATURES, STRIDE))
     rays = torch.linalg.solve(
         rig["intrinsics"].double(), torch.cat([pixels, torch.ones(len(pixels), 1, dtype=torch.float64)], 1).T
     )
@@ -44,11 +45,11 @@ def _below_horizon(rig: dict) -> torch.Tensor:
 def test_feature_cells_are_centred_on_the_image_pixels_they_pool() -> None:
     # Pixel corners sit at integers (rsdfm.geometry), so image pixel (i, j) is centred at (j + ½, i + ½)
     # and a feature cell at the centre of its stride × stride block of them.
-    centres = feature_pixel_centres(FEATURES, STRIDE).view(*FEATURES, 2)
+    centres = torch.from_numpy(feature_pixel_centres(FEATURES, STRIDE)).view(*FEATURES, 2)
     pixel_centres = torch.arange(WIDTH, dtype=torch.float64) + 0.5
     block = pixel_centres[STRIDE : 2 * STRIDE].mean()
     assert centres[0, 1, 0] == block and centres[1, 0, 1] == block
-    assert torch.equal(feature_pixel_centres((2, 3), 1)[:, 0], torch.tensor([0.5, 1.5, 2.5] * 2).double())
+    assert feature_pixel_centres((2, 3), 1)[:, 0].tolist() == [0.5, 1.5, 2.5] * 2
 
 
 def test_the_middle_feature_cell_sees_the_ground_point_its_camera_looks_at() -> None:
@@ -64,7 +65,7 @@ def test_the_middle_feature_cell_sees_the_ground_point_its_camera_looks_at() -> 
         rig["ground_pose"],
         (height // stride, width // stride),
         stride,
-        torch.tensor([1.0], dtype=torch.float64),
+        [1.0],
     )
     x, y, yaw = rig["ground_pose"].double().unbind(1)
     dx, dy = rig["look_at"][:, 0] - x, rig["look_at"][:, 1] - y
@@ -72,7 +73,7 @@ def test_the_middle_feature_cell_sees_the_ground_point_its_camera_looks_at() -> 
     expected = torch.stack(
         [yaw.cos() * dx + yaw.sin() * dy, -yaw.sin() * dx + yaw.cos() * dy, torch.zeros_like(dx)], dim=1
     )
-    torch.testing.assert_close(points[:, 0, 4, 7], expected, atol=1e-3, rtol=0)
+    torch.testing.assert_close(torch.from_numpy(points[:, 0, 4, 7]), expected, atol=1e-3, rtol=0)
 
 
 def test_relative_depth_one_lands_on_the_ground_and_bins_lie_between_camera_and_ground() -> None:
@@ -102,13 +103,11 @@ def test_height_bins_sit_at_their_heights_above_ground() -> None:
 
 def test_bin_depths_of_each_kind_at_one_pixel() -> None:
     # A pixel whose ray meets the ground at D = 100 m, from a camera 50 m above it; bin centre t = 0.5.
-    bound, height, fraction = torch.tensor([[100.0]]), torch.tensor([50.0]), torch.tensor([0.5])
+    bound, height, fraction = [[100.0]], [50.0], [0.5]
     depth = {
-        kind: float(
-            bin_depths(
-                GbgConfig(depth_bins=kind, min_depth=1.0, max_depth=401.0), BEV, bound, height, fraction
-            )
-        )
+        kind: bin_depths(
+            GbgConfig(depth_bins=kind, min_depth=1.0, max_depth=401.0), BEV, bound, height, fraction
+        ).item()
         for kind in ("relative", "height", "absolute")
     }
     assert depth["relative"] == pytest.approx(50.0)  # half-way to the ground
@@ -124,7 +123,8 @@ def test_bev_pool_equals_a_naive_loop_over_frustum_points() -> None:
     channels = 5
     features = torch.randn(batch, channels, *FEATURES, dtype=torch.float64)
     probs = torch.rand(batch, bins, *FEATURES, dtype=torch.float64)
-    index = pooling_index(points, grid, (BEV.z_min, BEV.z_max))
+    found = pooling_index(points.numpy(), grid, (BEV.z_min, BEV.z_max))
+    index = PoolingIndex(*(torch.from_numpy(t) for t in (found.point, found.pixel, found.cell)))
     pooled = bev_pool(features, probs, index, grid)
 
     expected = torch.zeros(batch, channels, *grid.shape, dtype=torch.float64)

@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "rsdfm.sim.commands",
     "rsdfm.data.commands",
     "rsdfm.train.commands",
+    "rsdfm.deploy.commands",
     "rsdfm.session.commands",
     "rsdfm.swarm.commands",
     "rsdfm.benchmark.commands",

@@ -163,12 +163,23 @@ class RsdfmCollaboration(BroadcastCollaboration):
         own: dict[str, Tensor] | None = None,
         arrived: Tensor | None = None,
     ) -> Tensor:
-        present = None
         if arrived is not None:
             reached = arrived.any(dim=0)  # a message no ego has is left out altogether
             received = [message for message, kept in zip(received, reached.tolist(), strict=True) if kept]
             arrived = arrived[:, reached]
-            present = torch.cat([arrived.new_ones(len(arrived), 1), arrived], dim=1)
+        return self.fuse_arrived(bev_ego, received, arrived, own)
+
+    def fuse_arrived(
+        self,
+        bev_ego: Tensor,
+        received: list[dict[str, Tensor]],
+        arrived: Tensor | None,
+        own: dict[str, Tensor] | None = None,
+    ) -> Tensor:
+        """:meth:`fuse` of every entry of ``received``, those that did not arrive with weight exactly 0:
+        the same fusion as without them, by a fixed number of candidates (what an exported graph runs,
+        one slot per peer)."""
+        present = None if arrived is None else torch.cat([arrived.new_ones(len(arrived), 1), arrived], dim=1)
         collaborators = [collaborative_features(message, self.upsampler) for message in received]
         return self.fusion(bev_ego, [self.ego_candidate(bev_ego, own), *collaborators], present)
 

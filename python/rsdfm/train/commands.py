@@ -1,5 +1,4 @@
-"""`rsdfm train`, `rsdfm eval`, `rsdfm robustness` and `rsdfm export` (heavy imports happen inside the
-handlers)."""
+"""`rsdfm train`, `rsdfm eval` and `rsdfm robustness` (heavy imports happen inside the handlers)."""
 
 from __future__ import annotations
 
@@ -90,21 +89,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_threads(robustness, "torch CPU threads (default: the config's train.num_threads)")
     add_quiet(robustness)
     robustness.set_defaults(handler=run_robustness)
-
-    export = subparsers.add_parser(
-        "export",
-        help="write a small inference checkpoint (weights + config + provenance, no optimizer state)",
-        description="Strip a training checkpoint to what inference needs; weights optionally stored as fp16.",
-    )
-    export.add_argument("checkpoint", type=Path, help="a checkpoint from `rsdfm train`")
-    export.add_argument(
-        "-o", "--output", required=True, type=Path, metavar="FILE", help="the exported checkpoint"
-    )
-    export.add_argument(
-        "--half", action="store_true", help="store float weights as fp16 (loaded back as fp32)"
-    )
-    export.add_argument("--data-command", help="the command that generated the training data, for the record")
-    export.set_defaults(handler=run_export)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -229,12 +213,4 @@ def run_robustness(args: argparse.Namespace) -> int:
         write_json(args.json, document)
     say(args, gain_table(document))
     say(args, f"wrote {args.out / 'robustness.json'} and {', '.join(path.name for path in figures)}")
-    return 0
-
-
-def run_export(args: argparse.Namespace) -> int:
-    from rsdfm.models.checkpoint import export_checkpoint
-
-    export_checkpoint(args.checkpoint, args.output, half=args.half, data_command=args.data_command)
-    print(f"wrote {args.output} ({args.output.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return 0

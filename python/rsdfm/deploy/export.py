@@ -1,0 +1,162 @@
+"""``rsdfm export --onnx``: a checkpoint's two per-keyframe graphs as ONNX files and their ``model.json``.
+
+Both graphs (:mod:`rsdfm.deploy.graphs`) are traced by torch's exporter (``torch.export``, written through
+onnxscript) at opset :data:`OPSET` on an example keyframe: a fixed random image seen by a camera 50 m
+above the ground, pitched 45° down, and a swarm whose every other peer's message arrived. Every axis is
+fixed but the pooling index's length (``points``, which the camera's geometry sets). Each graph is then
+run by onnxruntime on the same example and compared with torch: the largest difference, relative to each
+output's largest magnitude, goes into ``model.json`` (``verified``), and an export that differs by more
+than :data:`TOLERANCE` fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from rsdfm.deploy import require_extra
+from rsdfm.deploy.graphs import ARRIVED, PEER_PREFIX, POOLING_INPUTS, PerceiveGraph, SenseGraph
+from rsdfm.deploy.manifest import Graphs, GraphSpec, ModelManifest, TensorDtype, TensorSpec, write_manifest
+from rsdfm.errors import InputError
+from rsdfm.files import write_output
+from rsdfm.geometry import camera_rotation, ground_pose_from_camera, rigid_transform
+from rsdfm.models import RSDFM
+from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
+
+#: The ai.onnx opset of the graphs: onnxruntime ≥ 1.14 and TensorRT ≥ 8.6 run it.
+OPSET = 18
+#: The largest relative difference of onnxruntime from torch an export accepts (float32 throughout).
+TOLERANCE = 1e-4
+GRAPH_FILES = {"sense": "sense.onnx", "perceive": "perceive.onnx"}
+POINTS_AXIS = "points"
+DTYPES: dict[torch.dtype, TensorDtype] = {torch.float32: "float32", torch.int64: "int64", torch.bool: "bool"}
+
+
+def export_onnx(checkpoint: Path, directory: Path, uavs: int) -> ModelManifest:
+    """Write ``sense.onnx``, ``perceive.onnx`` and ``model.json`` of ``checkpoint`` into ``directory``,
+    the perceive graph with peer slots for a swarm of ``uavs``; returns the manifest written."""
+    onnx = require_extra("onnx", "rsdfm export --onnx")
+    require_extra("onnxscript", "rsdfm export --onnx")
+    ort = require_extra("onnxruntime", "rsdfm export --onnx")
+    model, config, _ = model_from_checkpoint(checkpoint)
+    model.eval()
+    sense = SenseGraph(model).eval()
+    sense_inputs = example_sense_inputs(model)
+    with torch.no_grad():
+        sent = sense(*sense_inputs.values())
+    message = tuple(name for name in sent if name != "bev")
+    perceive = PerceiveGraph(model, message, uavs - 1).eval()
+    perceive_inputs = example_perceive_inputs(perceive, sent)
+    specs, verified = {}, {}
+    for name, graph, inputs in (("sense", sense, sense_inputs), ("perceive", perceive, perceive_inputs)):
+        with torch.no_grad():
+            reference = graph(*inputs.values())
+        data = _trace(graph, inputs, list(reference))
+        onnx.checker.check_model(onnx.load_from_string(data))
+        verified[name] = _difference(ort, data, inputs, reference)
+        if verified[name] > TOLERANCE:
+            raise InputError(
+                f"the exported {name} graph differs from torch by {verified[name]:.2e} (relative) on the "
+                f"example, more than {TOLERANCE:g}"
+            )
+        write_output(directory / GRAPH_FILES[name], data)
+        specs[name] = GraphSpec(
+            file=GRAPH_FILES[name],
+            inputs=tuple(_spec(key, value) for key, value in inputs.items()),
+            outputs=tuple(_spec(key, value) for key, value in reference.items()),
+        )
+    encoder = model.encoder.config
+    manifest = ModelManifest(
+        opset=OPSET,
+        uavs=uavs,
+        image_shape=(3, encoder.image_height, encoder.image_width),
+        feature_shape=model.encoder.feature_shape(encoder.image_height, encoder.image_width),
+        stride=model.encoder.stride,
+        message=message,
+        config=config.to_dict(),
+        checkpoint={"path": str(checkpoint), "sha256": checkpoint_sha256(checkpoint)},
+        graphs=Graphs(**specs),
+        verified=verified,
+        versions={"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": ort.__version__},
+    )
+    write_manifest(directory, manifest)
+    return manifest
+
+
+def example_sense_inputs(model: RSDFM) -> dict[str, Tensor]:
+    """The sense graph's example: a fixed random image and the pooling index of a camera 50 m above its
+    ground frame's origin, looking along x pitched 45° down (K of a 70° horizontal field of view)."""
+    config = model.encoder.config
+    height, width = config.image_height, config.image_width
+    focal = (width / 2) / math.tan(math.radians(70.0) / 2)
+    intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
+    cam_to_world = rigid_transform(camera_rotation(0.0, math.radians(45.0)), [0.0, 0.0, 50.0])
+    ground_pose, _ = ground_pose_from_camera(cam_to_world)
+    k, pose, ground = (torch.from_numpy(a)[None] for a in (intrinsics, cam_to_world, ground_pose))
+    index = model.gbg.pooling_index_for(k, pose, ground, model.encoder.feature_shape(height, width))
+    image = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
+    return {"image": image, **dict(zip(POOLING_INPUTS, (index.point, index.pixel, index.cell), strict=True))}
+
+
+def example_perceive_inputs(graph: PerceiveGraph, sent: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The perceive graph's example from the sense graph's outputs: peer slot s holds the sent maps
+    rolled by s + 1 cells along x (a peer beside this UAV), every other slot's message arrived, and the
+    past keyframes are the BEV rolled along y (the first of them missing)."""
+    slots = range(graph.peers)
+    inputs = {"bev": sent["bev"]}
+    for name in graph.message:
+        inputs[PEER_PREFIX + name] = torch.cat([sent[name].roll(s + 1, dims=-1) for s in slots])
+    inputs[ARRIVED] = torch.tensor([s % 2 == 0 for s in slots])
+    if graph.has_past:
+        past = graph.model.past_frames
+        inputs["past"] = torch.cat([sent["bev"].roll(p + 1, dims=-2) for p in range(past)])
+        inputs["past.valid"] = torch.arange(past) > 0
+    return inputs
+
+
+def _trace(graph: nn.Module, inputs: dict[str, Tensor], outputs: list[str]) -> bytes:
+    """The ONNX model of ``graph`` traced on ``inputs`` (the pooling index of variable length), serialised."""
+    points = torch.export.Dim(POINTS_AXIS, min=2)
+    shapes = [{0: points} if name in POOLING_INPUTS else None for name in inputs]
+    # The exporter reports its steps on stdout, and that the three index inputs share their one axis.
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*shares the same shape constraints")
+        program = torch.onnx.export(
+            graph,
+            tuple(inputs.values()),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=list(inputs),
+            output_names=outputs,
+            dynamic_shapes=shapes if any(shapes) else None,
+            verbose=False,
+        )
+    assert program is not None  # the dynamo exporter returns its program
+    return program.model_proto.SerializeToString()
+
+
+def _difference(ort: Any, data: bytes, inputs: dict[str, Tensor], reference: dict[str, Tensor]) -> float:
+    """Largest ``|onnxruntime − torch|`` over each output's largest ``|torch|``, over every output."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+    found = session.run(list(reference), {name: value.numpy() for name, value in inputs.items()})
+    worst = 0.0
+    for value, expected in zip(found, reference.values(), strict=True):
+        scale = float(expected.abs().max()) or 1.0
+        worst = max(worst, float(np.abs(value - expected.numpy()).max()) / scale)
+    return worst
+
+
+def _spec(name: str, value: Tensor) -> TensorSpec:
+    """The manifest entry of one example tensor (the pooling index's variable axis by its name)."""
+    shape = (POINTS_AXIS, *value.shape[1:]) if name in POOLING_INPUTS else tuple(value.shape)
+    return TensorSpec(name=name, dtype=DTYPES[value.dtype], shape=shape)
