@@ -217,8 +217,10 @@ def _assert_decoded_alike(
     config = model.config.head
     full = len(want["scores"]) == config.max_detections
     cut = float(want["scores"].min()) if full else config.score_threshold
-    want, got = (_by_place(detections, cut + SCORE_TOLERANCE) for detections in (want, got))
+    want, got = (_above(detections, cut + SCORE_TOLERANCE) for detections in (want, got))
     assert len(want["scores"]) > 0
+    assert len(got["scores"]) == len(want["scores"])
+    got = {name: values[_nearest(got, want)] for name, values in got.items()}
     assert torch.equal(got["labels"], want["labels"])
     torch.testing.assert_close(got["scores"], want["scores"], atol=SCORE_TOLERANCE, rtol=0)
     np.testing.assert_allclose(_box_points(got["boxes"]), _box_points(want["boxes"]), atol=0.01, rtol=0)
@@ -229,13 +231,18 @@ def _assert_decoded_alike(
     assert torch.equal(model.decode_future(found, got_instances), future)
 
 
-def _by_place(detections: dict[str, torch.Tensor], above: float) -> dict[str, torch.Tensor]:
-    """The detections scoring above ``above``, by class, then x, then y (not by score: nearly equal
-    scores may swap ranks)."""
-    kept = {name: values[detections["scores"] > above] for name, values in detections.items()}
-    boxes = kept["boxes"].double().numpy()
-    order = torch.from_numpy(np.lexsort((boxes[:, 1], boxes[:, 0], kept["labels"].numpy())))
-    return {name: values[order] for name, values in kept.items()}
+def _above(detections: dict[str, torch.Tensor], score: float) -> dict[str, torch.Tensor]:
+    return {name: values[detections["scores"] > score] for name, values in detections.items()}
+
+
+def _nearest(found: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> torch.Tensor:
+    """For each expected detection the index of the found one of its class with the nearest centre, each
+    found one chosen once (the order of nearly equal scores is not compared)."""
+    distance = torch.cdist(expected["boxes"][:, :2].double(), found["boxes"][:, :2].double())
+    distance[expected["labels"][:, None] != found["labels"][None, :]] = float("inf")
+    nearest = distance.argmin(dim=1)
+    assert len(set(nearest.tolist())) == len(nearest), "two detections matched the same one"
+    return nearest
 
 
 def _box_points(boxes: torch.Tensor) -> np.ndarray:

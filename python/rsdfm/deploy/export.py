@@ -23,8 +23,20 @@ import torch
 from torch import Tensor, nn
 
 from rsdfm.deploy import require_extra
-from rsdfm.deploy.graphs import ARRIVED, PEER_PREFIX, POOLING_INPUTS, PerceiveGraph, SenseGraph
-from rsdfm.deploy.manifest import Graphs, GraphSpec, ModelManifest, TensorDtype, TensorSpec, write_manifest
+from rsdfm.deploy.graphs import PerceiveGraph, SenseGraph
+from rsdfm.deploy.manifest import (
+    ARRIVED,
+    PAST,
+    PAST_VALID,
+    PEER_PREFIX,
+    POOLING_INPUTS,
+    Graphs,
+    GraphSpec,
+    ModelManifest,
+    TensorDtype,
+    TensorSpec,
+    write_manifest,
+)
 from rsdfm.errors import InputError
 from rsdfm.files import write_output
 from rsdfm.geometry import camera_rotation, ground_pose_from_camera, rigid_transform
@@ -117,8 +129,8 @@ def example_perceive_inputs(graph: PerceiveGraph, sent: dict[str, Tensor]) -> di
     inputs[ARRIVED] = torch.tensor([s % 2 == 0 for s in slots])
     if graph.has_past:
         past = graph.model.past_frames
-        inputs["past"] = torch.cat([sent["bev"].roll(p + 1, dims=-2) for p in range(past)])
-        inputs["past.valid"] = torch.arange(past) > 0
+        inputs[PAST] = torch.cat([sent["bev"].roll(p + 1, dims=-2) for p in range(past)])
+        inputs[PAST_VALID] = torch.arange(past) > 0
     return inputs
 
 

@@ -28,15 +28,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from rsdfm.deploy.manifest import ARRIVED, PAST, PAST_VALID, PEER_PREFIX, POOLING_INPUTS
 from rsdfm.errors import UsageError
 from rsdfm.models import RSDFM
 from rsdfm.models.collaboration import RsdfmCollaboration
 from rsdfm.models.frustum import PoolingIndex
-
-#: GBG's pooling index as the sense graph takes it (the fields of :class:`PoolingIndex`).
-POOLING_INPUTS = ("gbg.point", "gbg.pixel", "gbg.cell")
-PEER_PREFIX = "peer."
-ARRIVED = "peer.arrived"
 
 
 class SenseGraph(nn.Module):
@@ -77,7 +73,7 @@ class PerceiveGraph(nn.Module):
         self.message = message
         self.peers = peers
         self.has_past = model.prediction_head is not None and model.past_frames > 0
-        past = ("past", "past.valid") if self.has_past else ()
+        past = (PAST, PAST_VALID) if self.has_past else ()
         self.inputs = ("bev", *(PEER_PREFIX + name for name in message), ARRIVED, *past)
 
     def forward(self, *tensors: Tensor) -> dict[str, Tensor]:
@@ -91,8 +87,8 @@ class PerceiveGraph(nn.Module):
         outputs = {"fused": fused, **self.model.heads(fused)}
         if self.model.prediction_head is not None:
             if self.has_past:
-                valid = given["past.valid"].view(-1, 1, 1, 1)
-                past = given["past"].where(valid, fused)  # [P, C, Y, X]
+                valid = given[PAST_VALID].view(-1, 1, 1, 1)
+                past = given[PAST].where(valid, fused)  # [P, C, Y, X]
                 frames = torch.cat([past, fused])[None]
             else:
                 frames = fused[None]

@@ -21,6 +21,13 @@ from rsdfm.config_base import Section, validate
 from rsdfm.errors import InputError, UsageError
 
 MANIFEST = "model.json"
+#: The graphs' input names that are not the model's (:mod:`rsdfm.deploy.graphs`): GBG's pooling index
+#: (the fields of :class:`~rsdfm.models.frustum.PoolingIndex`), the peers' maps (``peer.<map name>``)
+#: and which arrived, the past fused BEVs and which exist.
+POOLING_INPUTS = ("gbg.point", "gbg.pixel", "gbg.cell")
+PEER_PREFIX = "peer."
+ARRIVED = "peer.arrived"
+PAST, PAST_VALID = "past", "past.valid"
 TensorDtype = Literal["float32", "int64", "bool"]
 
 

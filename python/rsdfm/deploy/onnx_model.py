@@ -17,8 +17,17 @@ import numpy.typing as npt
 
 from rsdfm.config import RunConfig
 from rsdfm.deploy import require_extra
-from rsdfm.deploy.graphs import ARRIVED, PEER_PREFIX, POOLING_INPUTS
-from rsdfm.deploy.manifest import GraphSpec, ModelManifest, TensorSpec, read_manifest
+from rsdfm.deploy.manifest import (
+    ARRIVED,
+    PAST,
+    PAST_VALID,
+    PEER_PREFIX,
+    POOLING_INPUTS,
+    GraphSpec,
+    ModelManifest,
+    TensorSpec,
+    read_manifest,
+)
 from rsdfm.errors import InputError
 from rsdfm.geometry import BevGrid
 from rsdfm.models.frustum import camera_pooling_index
@@ -57,7 +66,7 @@ class OnnxModel:
             name: _fixed(graphs.perceive.input(PEER_PREFIX + name))[1:] for name in self.manifest.message
         }
         names = {spec.name for spec in graphs.perceive.inputs}
-        self._past = _fixed(graphs.perceive.input("past")) if "past" in names else None
+        self._past = _fixed(graphs.perceive.input(PAST)) if PAST in names else None
 
     @property
     def peers(self) -> int:
@@ -125,7 +134,7 @@ class OnnxModel:
             feeds[PEER_PREFIX + name] = slots
         feeds[ARRIVED] = np.arange(self.peers) < len(received)
         if self._past is not None:
-            feeds["past"], feeds["past.valid"] = self._history(past)
+            feeds[PAST], feeds[PAST_VALID] = self._history(past)
         found = self._perceive.run(self._perceive_outputs, feeds)  # type: ignore[attr-defined]
         return {name: value[0] for name, value in zip(self._perceive_outputs, found, strict=True)}
 
