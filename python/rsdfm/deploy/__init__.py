@@ -16,7 +16,8 @@ and most accelerators' compilers want, and one graph for every pattern of arriva
 ``rsdfm export --onnx DIR`` (:mod:`rsdfm.deploy.export`, torch) writes ``sense.onnx``, ``perceive.onnx``
 and ``model.json`` (:mod:`rsdfm.deploy.manifest`: the opset, every input's and output's name, dtype and
 shape, and what the geometry outside the graphs needs); :mod:`rsdfm.deploy.onnx_model` runs them with
-onnxruntime and imports neither torch nor timm. Both need the ``deploy`` extra (:func:`require_extra`).
+onnxruntime and imports neither torch nor timm; :mod:`rsdfm.deploy.live` serves a running session's
+topics to Foxglove. All need the ``deploy`` extra (:func:`require_extra`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from types import ModuleType
 from rsdfm.errors import UsageError
 
 #: What ``pip`` installs for the ``deploy`` extra (pinned in requirements/deploy.txt).
-EXTRA_INSTALL = "pip install 'rsdfm[deploy]' (onnx, onnxscript, onnxruntime)"
+EXTRA_INSTALL = "pip install 'rsdfm[deploy]' (onnx, onnxscript, onnxruntime, foxglove-sdk)"
 
 
 def require_extra(module: str, what: str) -> ModuleType:

@@ -1,0 +1,83 @@
+"""The live view: a Foxglove WebSocket server on 127.0.0.1 that a client subscribes to and receives each
+topic's messages from, with their schemas, log times and bytes."""
+
+from __future__ import annotations
+
+import json
+import socket
+import sys
+
+import pytest
+
+pytest.importorskip("foxglove")
+pytest.importorskip("websockets")
+
+from live_helpers import LiveClient
+from rsdfm.deploy.live import HOST, LiveView
+from rsdfm.errors import UsageError
+
+GRID_SCHEMA = json.dumps({"title": "foxglove.Grid", "type": "object"})
+
+
+def test_a_client_receives_each_topic_with_its_schema_and_bytes() -> None:
+    with LiveView("rsdfm test", port=0) as view, LiveClient(view.url) as client:
+        # A topic's first message advertises it; what is published once a client subscribed reaches it.
+        view.json("/uav/2/bev", "foxglove.Grid", GRID_SCHEMA, b'{"frame": 0}', 10)
+        view.binary(
+            "/uav/2/collab", "rsdfm-collab/2", ("rsdfm.CollabMessage", "spec", b"# spec"), b"\x00RS", 11
+        )
+        client.wait_for_channels(2)
+        sent = [
+            ("/uav/2/bev", 1_000_000_001, b'{"frame": 1}'),
+            ("/uav/2/collab", 1_000_000_002, b"RSDF\x00\xff" * 100),
+            ("/uav/2/bev", 1_000_000_003, b'{"frame": 2}'),
+        ]
+        for topic, stamp, payload in sent:
+            if topic.endswith("bev"):
+                view.json(topic, "foxglove.Grid", GRID_SCHEMA, payload, stamp)
+            else:
+                view.binary(
+                    topic, "rsdfm-collab/2", ("rsdfm.CollabMessage", "spec", b"# spec"), payload, stamp
+                )
+        client.wait_for(len(sent))
+    assert [m for m in client.messages if m[1] > 100] == sent
+    bev, collab = client.channels["/uav/2/bev"], client.channels["/uav/2/collab"]
+    assert (bev.encoding, bev.schema_name, bev.schema_encoding, bev.schema) == (
+        "json",
+        "foxglove.Grid",
+        "jsonschema",
+        GRID_SCHEMA,
+    )
+    assert (collab.encoding, collab.schema_name, collab.schema_encoding) == (
+        "rsdfm-collab/2",
+        "rsdfm.CollabMessage",
+        "spec",
+    )
+
+
+def test_the_view_listens_on_the_loopback_interface_only() -> None:
+    with LiveView("rsdfm test", port=0) as view:
+        assert view.url == f"ws://127.0.0.1:{view.port}" and HOST == "127.0.0.1"
+        outward = _outward_address()
+        if outward is None:
+            pytest.skip("this machine has no address but the loopback one")
+        with socket.socket() as probe:
+            probe.settimeout(2)
+            assert probe.connect_ex((outward, view.port)) != 0
+
+
+def test_without_foxglove_sdk_the_view_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "foxglove", None)
+    with pytest.raises(UsageError, match=r"the live view \(--live\) needs the deploy extra.*rsdfm\[deploy\]"):
+        LiveView("rsdfm test", port=0)
+
+
+def _outward_address() -> str | None:
+    """An address of this machine other than 127.0.0.1 (the one a route outwards would leave by)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("192.0.2.1", 9))  # TEST-NET-1: nothing is sent, only a route is chosen
+        except OSError:
+            return None
+        address = probe.getsockname()[0]
+    return None if address.startswith("127.") else address
