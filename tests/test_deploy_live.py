@@ -13,6 +13,7 @@ pytest.importorskip("foxglove")
 pytest.importorskip("websockets")
 
 from live_helpers import LiveClient
+from rsdfm import codec
 from rsdfm.deploy.live import HOST, LiveView
 from rsdfm.errors import UsageError
 
@@ -23,9 +24,7 @@ def test_a_client_receives_each_topic_with_its_schema_and_bytes() -> None:
     with LiveView("rsdfm test", port=0) as view, LiveClient(view.url) as client:
         # A topic's first message advertises it; what is published once a client subscribed reaches it.
         view.json("/uav/2/bev", "foxglove.Grid", GRID_SCHEMA, b'{"frame": 0}', 10)
-        view.binary(
-            "/uav/2/collab", "rsdfm-collab/2", ("rsdfm.CollabMessage", "spec", b"# spec"), b"\x00RS", 11
-        )
+        view.wire("/uav/2/collab", b"\x00RS", 11)
         client.wait_for_channels(2)
         sent = [
             ("/uav/2/bev", 1_000_000_001, b'{"frame": 1}'),
@@ -36,9 +35,7 @@ def test_a_client_receives_each_topic_with_its_schema_and_bytes() -> None:
             if topic.endswith("bev"):
                 view.json(topic, "foxglove.Grid", GRID_SCHEMA, payload, stamp)
             else:
-                view.binary(
-                    topic, "rsdfm-collab/2", ("rsdfm.CollabMessage", "spec", b"# spec"), payload, stamp
-                )
+                view.wire(topic, payload, stamp)
         client.wait_for(len(sent))
     assert [m for m in client.messages if m[1] > 100] == sent
     bev, collab = client.channels["/uav/2/bev"], client.channels["/uav/2/collab"]
@@ -49,10 +46,11 @@ def test_a_client_receives_each_topic_with_its_schema_and_bytes() -> None:
         GRID_SCHEMA,
     )
     assert (collab.encoding, collab.schema_name, collab.schema_encoding) == (
-        "rsdfm-collab/2",
+        codec.MESSAGE_ENCODING,
         "rsdfm.CollabMessage",
-        "spec",
+        "rsdfm-wire-spec",
     )
+    assert collab.schema == codec.COLLAB_SCHEMA_DATA
 
 
 def test_the_view_listens_on_the_loopback_interface_only() -> None:

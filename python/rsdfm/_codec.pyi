@@ -37,6 +37,9 @@ import numpy.typing as npt
 
 __all__ = [
     "CELLS_SUFFIX",
+    "COLLAB_SCHEMA_DATA",
+    "COLLAB_SCHEMA_ENCODING",
+    "COLLAB_SCHEMA_NAME",
     "DTYPES",
     "FORMAT_VERSION",
     "MAGIC",
@@ -87,6 +90,11 @@ MIN_FORMAT_VERSION: Final[int]
 MAGIC: Final[bytes]
 #: The MCAP ``message_encoding`` of recorded messages: the format's name and version.
 MESSAGE_ENCODING: Final[str]
+#: The schema of a recording's wire-message channels: its name, its encoding, and its data (the wire
+#: format's spec, ``wire-format.md``, so that a recording describes its own bytes).
+COLLAB_SCHEMA_NAME: Final[str]
+COLLAB_SCHEMA_ENCODING: Final[str]
+COLLAB_SCHEMA_DATA: Final[str]
 #: Highest zstd level of a payload; ``zstd_level`` 0 leaves it raw.
 MAX_ZSTD_LEVEL: Final[int]
 #: Names of the real tensor encodings (``quant=``), in wire-code order: ``("f32", "f16", "int8")``.

@@ -1114,6 +1114,9 @@ fn _codec(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CELLS_SUFFIX", sparse::CELLS_SUFFIX)?;
     m.add("VALUES_SUFFIX", sparse::VALUES_SUFFIX)?;
     m.add("MCAP_MAGIC", PyBytes::new(py, recording::MCAP_MAGIC))?;
+    m.add("COLLAB_SCHEMA_NAME", recording::COLLAB_SCHEMA_NAME)?;
+    m.add("COLLAB_SCHEMA_ENCODING", recording::COLLAB_SCHEMA_ENCODING)?;
+    m.add("COLLAB_SCHEMA_DATA", recording::COLLAB_SCHEMA_DATA)?;
     auth::register(m)?;
     Ok(())
 }

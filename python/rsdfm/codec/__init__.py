@@ -37,6 +37,9 @@ import numpy as np
 from rsdfm import _codec
 from rsdfm._codec import (
     CELLS_SUFFIX,
+    COLLAB_SCHEMA_DATA,
+    COLLAB_SCHEMA_ENCODING,
+    COLLAB_SCHEMA_NAME,
     DTYPES,
     FORMAT_VERSION,
     MAGIC,
@@ -87,6 +90,9 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CELLS_SUFFIX",
+    "COLLAB_SCHEMA_DATA",
+    "COLLAB_SCHEMA_ENCODING",
+    "COLLAB_SCHEMA_NAME",
     "DTYPES",
     "FORMAT_VERSION",
     "MAGIC",

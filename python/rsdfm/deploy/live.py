@@ -5,15 +5,16 @@
 bytes it records, and a connected Foxglove app ("Open connection", ``ws://127.0.0.1:PORT``) shows them as
 they happen; the recording is unchanged. JSON channels carry their ``jsonschema`` schema (Foxglove's
 well-known ``foxglove.*`` names, which its panels key on); wire-message channels carry the recording's
-message encoding. A channel is advertised when its first message is published, and a client receives
-what is published after it subscribed (a live view, not a replay: ``rsdfm replay`` and the MCAP file are
-for that).
+message encoding and schema (the wire format's spec). A channel is advertised when its first message
+is published, and a client receives what is published after it subscribed (a live view, not a replay:
+``rsdfm replay`` and the MCAP file are for that).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from rsdfm import codec
 from rsdfm.deploy import require_extra
 
 #: The only interface the server listens on: a view of a swarm is for this machine alone.
@@ -65,16 +66,10 @@ class LiveView:
         schema = (schema_name, JSONSCHEMA_ENCODING, schema_json.encode())
         self._channel(topic, JSON_ENCODING, schema).log(payload, log_time=log_time_ns)
 
-    def binary(
-        self,
-        topic: str,
-        message_encoding: str,
-        schema: tuple[str, str, bytes],
-        payload: bytes,
-        log_time_ns: int,
-    ) -> None:
-        """A message of another encoding on ``topic``; ``schema`` is its (name, encoding, data)."""
-        self._channel(topic, message_encoding, schema).log(payload, log_time=log_time_ns)
+    def wire(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """A wire message on ``topic``, with the recording's message encoding and schema (the spec)."""
+        schema = (codec.COLLAB_SCHEMA_NAME, codec.COLLAB_SCHEMA_ENCODING, codec.COLLAB_SCHEMA_DATA.encode())
+        self._channel(topic, codec.MESSAGE_ENCODING, schema).log(data, log_time=log_time_ns)
 
     def _channel(self, topic: str, message_encoding: str, schema: tuple[str, str, bytes]) -> Any:
         channel = self._channels.get(topic)
