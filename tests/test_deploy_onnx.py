@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 
+import rsdfm
 from rsdfm import codec
 from rsdfm.cli import main
 from rsdfm.config import RunConfig, load_config
@@ -32,7 +33,8 @@ from rsdfm.session.demo import scene_indices
 onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
-from rsdfm.deploy.manifest import read_manifest  # noqa: E402 (after the extra is known to be there)
+from rsdfm.deploy.export import NAME_SCOPES  # noqa: E402 (after the extra is known to be there)
+from rsdfm.deploy.manifest import read_manifest  # noqa: E402
 from rsdfm.deploy.onnx_model import OnnxModel  # noqa: E402
 
 UAVS = 5
@@ -81,6 +83,9 @@ def test_the_export_holds_two_graphs_that_model_json_describes(tiny: Exported) -
     }
     for spec in (manifest.graphs.sense, manifest.graphs.perceive):
         graph = onnx.load(tiny.directory / spec.file)
+        # Each node names its module (a profile's stages) and nothing of the checkout that exported it.
+        assert {entry.key for node in graph.graph.node for entry in node.metadata_props} == {NAME_SCOPES}
+        assert str(Path(rsdfm.__file__).parent).encode() not in (tiny.directory / spec.file).read_bytes()
         assert {entry.domain: entry.version for entry in graph.opset_import}[""] == manifest.opset >= 17
         for declared, values in ((spec.inputs, graph.graph.input), (spec.outputs, graph.graph.output)):
             found = [

@@ -49,6 +49,8 @@ OPSET = 18
 TOLERANCE = 1e-4
 GRAPH_FILES = {"sense": "sense.onnx", "perceive": "perceive.onnx"}
 POINTS_AXIS = "points"
+#: The node metadata that names the module path of a node (``['', 'model.encoder', …]``).
+NAME_SCOPES = "pkg.torch.onnx.name_scopes"
 DTYPES: dict[torch.dtype, TensorDtype] = {torch.float32: "float32", torch.int64: "int64", torch.bool: "bool"}
 
 
@@ -152,7 +154,13 @@ def _trace(graph: nn.Module, inputs: dict[str, Tensor], outputs: list[str]) -> b
             verbose=False,
         )
     assert program is not None  # the dynamo exporter returns its program
-    return program.model_proto.SerializeToString()
+    model = program.model_proto
+    for node in model.graph.node:
+        # Keep which module each node is of (a profile's stages), not the exporting checkout's stack traces.
+        kept = [entry for entry in node.metadata_props if entry.key == NAME_SCOPES]
+        del node.metadata_props[:]
+        node.metadata_props.extend(kept)
+    return model.SerializeToString()
 
 
 def _difference(ort: Any, data: bytes, inputs: dict[str, Tensor], reference: dict[str, Tensor]) -> float:
