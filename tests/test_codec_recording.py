@@ -13,15 +13,15 @@ import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
+from conftest import REPO
 from rsdfm import codec
 
 GRID = (-12.0, 12.0, -6.0, 12.0, 0.75)
 SENDERS = (0, 1, 5)
 METADATA = {"config": json.dumps({"uavs": 3, "grid": list(GRID)}), "seed": "7"}
 POSE_SCHEMA = json.dumps({"type": "object", "properties": {"x": {"type": "number"}}})
-ROOT = Path(__file__).resolve().parents[1]
-SPEC = ROOT / "docs" / "wire-format.md"
-CRATE_SPEC = ROOT / "crates" / "rsdfm-codec" / "wire-format.md"  # what the crate ships and embeds
+SPEC = REPO / "docs" / "wire-format.md"
+CRATE_SPEC = REPO / "crates" / "rsdfm-codec" / "wire-format.md"  # what the crate ships and embeds
 
 
 def write_session(
@@ -82,7 +82,7 @@ def test_pypi_mcap_reads_every_message_channel_and_metadata(tmp_path: Path) -> N
         assert channel.message_encoding == codec.MESSAGE_ENCODING
         schema = summary.schemas[channel.schema_id]
         assert (schema.name, schema.encoding) == ("rsdfm.CollabMessage", "rsdfm-wire-spec")
-        assert schema.data.decode() == SPEC.read_text()  # the schema is the spec (DESIGN.md §7)
+        assert schema.data.decode() == SPEC.read_text()  # the schema is the spec (docs/design.md §7)
     poses = topics["/uav/poses"]
     assert poses.message_encoding == "json"
     assert summary.schemas[poses.schema_id].name == "test.Poses"

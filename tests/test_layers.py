@@ -1,4 +1,4 @@
-"""The import layers of DESIGN.md §9 (and the README's list), checked on every import in the package.
+"""The import layers of docs/design.md §9, checked on every import in the package.
 
 Every ``import``/``from … import`` of an ``rsdfm`` module counts, including the lazy ones inside
 functions: a lazy import is still a dependency, it is only paid for later.
@@ -12,7 +12,9 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "python" / "rsdfm"
+from conftest import REPO
+
+PACKAGE = REPO / "python" / "rsdfm"
 
 # What each part of the package may import from rsdfm (besides itself). A stage's `commands` module may
 # use the same, plus the shared command-line helpers; only the CLI imports the `commands` modules.
@@ -103,7 +105,7 @@ def violations(path: Path) -> list[str]:
         if target == "commandline":
             problems.append(f"{where}: command-line helpers belong to `commands` modules")
         elif target not in ALLOWED.get(part, set()):
-            problems.append(f"{where}: {part} may not import {target} (DESIGN.md §9)")
+            problems.append(f"{where}: {part} may not import {target} (docs/design.md §9)")
     return problems
 
 

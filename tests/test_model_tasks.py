@@ -4,11 +4,12 @@ exchange without gradients, batches equal their frames, and the session's ring e
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_DATA
 from rsdfm.config import load_config
 from rsdfm.data import Batch, collate, make_dataset
 from rsdfm.models import build_model
@@ -17,7 +18,6 @@ from rsdfm.models.heads.prediction import temporal_input
 from rsdfm.session.agent import FusedHistory
 from rsdfm.train.evaluation import frame_inputs
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 MODES = ("no_collab", "rsdfm")
 
 
@@ -27,7 +27,7 @@ def setup() -> tuple:
     config = load_config("tiny-tasks", ("data.past_frames=2",))
     torch.manual_seed(0)
     model = build_model(config).eval()
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     return config, model, [dataset[k] for k in range(4)]
 
 
@@ -56,9 +56,9 @@ def test_outputs_of_every_task_and_their_shapes(setup: tuple) -> None:
     }
     for name, shape in expected.items():
         assert tuple(outputs[name].shape) == shape, name
-    instances = model.decode_instances(outputs)
-    assert len(instances) == 5 and instances[0].ids.shape == (rows, cols)
-    assert model.decode_future(outputs, instances).shape == (5, future, rows, cols)
+    decoded = model.decode(outputs)
+    assert len(decoded) == 5 and decoded[0].instances.shape == (rows, cols)
+    assert decoded[0].future_instances.shape == (future, rows, cols)
 
 
 def test_a_detection_only_model_has_no_other_heads_or_outputs() -> None:
@@ -66,7 +66,7 @@ def test_a_detection_only_model_has_no_other_heads_or_outputs() -> None:
     assert model.instance_head is None and model.prediction_head is None
     assert not any(name.startswith(("instance_head", "prediction_head")) for name in model.state_dict())
     with pytest.raises(ValueError, match="lacks seg"):
-        model.decode_instances({})
+        model.postprocessor.decode_instances({}, np.zeros((0, 1, 1), np.int64))
 
 
 def test_a_batch_equals_its_frames_one_at_a_time_for_every_head(setup: tuple) -> None:

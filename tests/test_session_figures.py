@@ -7,19 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import yaml
 from PIL import Image
 
+from conftest import TINY_DATA, save_untrained_checkpoint
 from rsdfm import cli
-from rsdfm.config import load_config
 from rsdfm.geometry import BevGrid
-from rsdfm.models import build_model
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.figures import Instances, SessionFigure, UavView, instance_colours, instance_image
-from rsdfm.train.trainer import save_checkpoint
 
-REPO = Path(__file__).resolve().parents[1]
 # X ≠ Y and an off-centre origin, so that a swapped axis or a flipped row order cannot pass unnoticed.
 GRID = BevGrid(-12.0, 12.0, -6.0, 12.0, 0.75)  # 24 rows × 32 columns
 MIN_SCORE = 0.3
@@ -27,17 +23,17 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def cell_centre(row: int, col: int) -> tuple[float, float]:
-    """(x, y) metres of a cell centre, written out from DESIGN.md §4."""
+    """(x, y) metres of a cell centre, written out from docs/design.md §4."""
     return -12.0 + (col + 0.5) * 0.75, -6.0 + (row + 0.5) * 0.75
 
 
-def perception(seed: int, peers: tuple[int, ...]) -> Perception:
+def perception(seed: int, peers: tuple[int, ...]) -> AgentPerception:
     rng = np.random.default_rng(seed)
     boxes = np.zeros((3, 9))
     boxes[:, :2] = rng.uniform(-5, 5, (3, 2))
     boxes[:, 3:6] = (1.8, 4.5, 1.5)
     boxes[:, 6] = rng.uniform(-np.pi, np.pi, 3)
-    return Perception(
+    return AgentPerception(
         boxes=boxes,
         scores=np.array([0.9, 0.5, 0.1]),
         labels=np.zeros(3, dtype=np.int64),
@@ -165,7 +161,7 @@ def test_instance_colours_depend_on_the_id_alone_and_differ_between_ids() -> Non
 
 def test_instances_keep_their_colour_across_frames_where_the_grid_puts_them(tmp_path: Path) -> None:
     """Instance 3 moves and its neighbours change (it is the lowest id, then the second) between frames;
-    its pixels keep one colour, drawn where DESIGN.md §4 puts its cells (row 0 at y_min), and instance 4
+    its pixels keep one colour, drawn where docs/design.md §4 puts its cells (row 0 at y_min), and instance 4
     has another colour."""
     figure = SessionFigure(GRID, MIN_SCORE)
     first = pixels(figure.write("frame 0", views(0, {3: (2, 25), 4: (18, 4)}), tmp_path / "a.png"))
@@ -207,16 +203,13 @@ def test_bad_instances_are_refused(tmp_path: Path) -> None:
 
 
 def test_demo_without_figures_writes_no_figures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    torch.manual_seed(0)
-    config = load_config("tiny")
-    checkpoint = tmp_path / "tiny.pt"
-    save_checkpoint(checkpoint, build_model(config), config)
+    checkpoint = save_untrained_checkpoint(tmp_path / "tiny.pt")
     session = tmp_path / "session.yaml"
     session.write_text(
         yaml.safe_dump(
             {
                 "session": {
-                    "data": str(REPO / "fixtures" / "airco-tiny"),
+                    "data": str(TINY_DATA),
                     "frames": 1,
                     "checkpoint": str(checkpoint),
                 }

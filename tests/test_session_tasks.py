@@ -14,24 +14,25 @@ import pytest
 import torch
 from mcap.reader import make_reader
 
+from conftest import TINY_DATA
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
+from rsdfm.data.tracks import instance_tracks
 from rsdfm.models import build_model
 from rsdfm.models.checkpoint import checkpoint_sha256, save_checkpoint
 from rsdfm.models.exchange import CrateExchange
-from rsdfm.models.heads.prediction import instance_tracks
-from rsdfm.session.agent import Perception
+from rsdfm.models.message import uav_ids
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.config import SessionConfig
 from rsdfm.session.demo import metrics_table, run_demo
 from rsdfm.session.figures import SessionFigure
 from rsdfm.session.link import InProcessLink, LinkConfig
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.replay import load_checkpoint_of, read_session, replay, replay_perceptions
-from rsdfm.session.runner import SessionResult, run_session, uav_ids
+from rsdfm.session.runner import SessionResult, run_session
 from rsdfm.train.evaluation import frame_inputs
 from rsdfm.train.trainer import training_loss
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 FRAMES = 3  # tiny-tasks sees 1 past keyframe: at the third frame the ring is full and rolls
 
 
@@ -48,7 +49,7 @@ def tasks_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     config = load_config("tiny-tasks")
     torch.manual_seed(0)
     model = build_model(config).train()
-    train_set = make_dataset(config, FIXTURE, "train")
+    train_set = make_dataset(config, TINY_DATA, "train")
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     for k in range(6):
         losses = training_loss(model, model, collate([train_set[k]]), config)
@@ -56,7 +57,7 @@ def tasks_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
         losses["total"].backward()
         optimizer.step()
     model.eval()
-    batch = collate([make_dataset(config, FIXTURE, "val")[2]])
+    batch = collate([make_dataset(config, TINY_DATA, "val")[2]])
     with torch.no_grad():
         outputs = model(*frame_inputs(batch), exchange=CrateExchange(batch.altitude), past=batch.past)[
             "rsdfm"
@@ -76,7 +77,7 @@ def play(checkpoint: Path, out: Path, link: LinkConfig, quant: str) -> tuple[Ses
     from rsdfm.models.checkpoint import model_from_checkpoint
 
     model, config, _ = model_from_checkpoint(checkpoint)
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     samples = [dataset[k] for k in range(FRAMES)]
     recording = out / "session.mcap"
     with SessionRecorder(
@@ -93,7 +94,7 @@ def play(checkpoint: Path, out: Path, link: LinkConfig, quant: str) -> tuple[Ses
     return result, recording
 
 
-def assert_same_perception(replayed: Perception, live: Perception) -> None:
+def assert_same_perception(replayed: AgentPerception, live: AgentPerception) -> None:
     for name in ("boxes", "scores", "labels", "heatmap", "instances", "future_instances", "track_ids"):
         np.testing.assert_array_equal(getattr(replayed, name), getattr(live, name), err_msg=name)
     np.testing.assert_array_equal(replayed.tracks, live.tracks)  # NaN where absent, in both
@@ -130,7 +131,7 @@ def test_the_session_path_predicts_what_the_batched_eval_path_predicts(
     result, recording = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
     model = load_checkpoint_of(read_session(recording))
     config = load_config("tiny-tasks")
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     grid = model.grid
     compared = 0
     for k, frame in enumerate(result.frames):
@@ -143,19 +144,18 @@ def test_the_session_path_predicts_what_the_batched_eval_path_predicts(
                 past=batch.past,
             )
         for mode in ("no_collab", "rsdfm"):
-            instances = model.decode_instances(heads[mode])
-            future = model.decode_future(heads[mode], instances)
+            decoded = model.decode(heads[mode])
             for view, uav in enumerate(uav_ids(5)):
                 live = frame.perceptions[uav][mode]
-                np.testing.assert_array_equal(live.instances, instances[view].ids.numpy())
-                np.testing.assert_array_equal(live.future_instances, future[view].numpy())
-                ids, centres = instance_tracks(future[view])
-                np.testing.assert_array_equal(live.track_ids, ids.numpy())
+                np.testing.assert_array_equal(live.instances, decoded[view].instances)
+                np.testing.assert_array_equal(live.future_instances, decoded[view].future_instances)
+                ids, centres = instance_tracks(decoded[view].future_instances)
+                np.testing.assert_array_equal(live.track_ids, ids)
                 # Tracks in metres: the mean cell (col, row) → cell centre x = x_min + (col + ½)·res.
                 expected = np.stack(
                     [
-                        grid.x_min + (centres[..., 0].numpy() + 0.5) * grid.resolution,
-                        grid.y_min + (centres[..., 1].numpy() + 0.5) * grid.resolution,
+                        grid.x_min + (centres[..., 0] + 0.5) * grid.resolution,
+                        grid.y_min + (centres[..., 1] + 0.5) * grid.resolution,
                     ],
                     axis=-1,
                 )
@@ -229,7 +229,11 @@ def test_the_session_carries_each_egos_gt_instances_and_tracks(
     each instance over the present and future keyframes, worked out here cell by cell."""
     result, _ = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
     config = load_config("tiny-tasks")
-    dataset, grid, past = make_dataset(config, FIXTURE, "val"), config.grid.long_grid, config.data.past_frames
+    dataset, grid, past = (
+        make_dataset(config, TINY_DATA, "val"),
+        config.grid.long_grid,
+        config.data.past_frames,
+    )
     for k, frame in enumerate(result.frames):
         sample = dataset[k]
         assert frame.instance_truth is not None
@@ -265,7 +269,12 @@ def test_the_demo_of_a_multi_task_model_scores_and_draws_instances(
 
     monkeypatch.setattr(SessionFigure, "write", spy)
     config = SessionConfig(
-        data=str(FIXTURE), split="val", frames=2, checkpoint=str(tasks_checkpoint), quant="f32", zstd_level=0
+        data=str(TINY_DATA),
+        split="val",
+        frames=2,
+        checkpoint=str(tasks_checkpoint),
+        quant="f32",
+        zstd_level=0,
     )
     run_demo(config, tmp_path, progress=False)
     assert len(titles) == 2

@@ -8,31 +8,19 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_DATA, checkpoint_weights, run_config_file
 from rsdfm.cli import main
 from rsdfm.config import load_config
 from rsdfm.data import collate, make_dataset
 from rsdfm.models import build_model
-from rsdfm.models.heads.segmentation import Instances
+from rsdfm.models.postprocess import DecodedOutputs
 from rsdfm.train.evaluation import TaskScores
 from rsdfm.train.targets import ego_prediction_targets, ego_segmentation_targets
 from rsdfm.train.trainer import LOSS_TERMS, training_loss
-
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
-
-
-def tasks_config(directory: Path, name: str = "run", **train: object) -> Path:
-    """A config file inheriting the shipped `tiny-tasks` one, with train settings overridden."""
-    path = directory / f"{name}.yaml"
-    overrides = ", ".join(f"{k}: {v}" for k, v in {"epochs": 2, **train}.items())
-    path.write_text(f"base: tiny-tasks\ntrain: {{{overrides}}}\n")
-    return path
-
-
-def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
-    return torch.load(checkpoint, map_location="cpu", weights_only=True)["model"]
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +28,8 @@ def straight_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An uninterrupted 2-epoch run of `tiny-tasks` on the fixture's train scene (10 keyframes)."""
     directory = tmp_path_factory.mktemp("tasks")
     out = directory / "run"
-    assert (
-        main(["train", "--config", str(tasks_config(directory)), "--data", str(FIXTURE), "--out", str(out)])
-        == 0
-    )
+    config = run_config_file(directory, "tiny-tasks")
+    assert main(["train", "--config", str(config), "--data", str(TINY_DATA), "--out", str(out)]) == 0
     return out
 
 
@@ -51,7 +37,7 @@ def test_every_loss_term_is_finite_and_falls_on_a_repeated_batch() -> None:
     config = load_config("tiny-tasks")
     torch.manual_seed(0)
     model = build_model(config).train()
-    batch = collate([make_dataset(config, FIXTURE, "train")[4]])
+    batch = collate([make_dataset(config, TINY_DATA, "train")[4]])
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     history = []
     for _ in range(8):
@@ -73,7 +59,7 @@ def test_task_weights_scale_each_tasks_share_of_the_total() -> None:
     config = load_config("tiny-tasks", ("train.task_weights={det: 0.5, seg: 2.0, pred: 0.0}",))
     torch.manual_seed(0)
     model = build_model(config).eval()
-    losses = training_loss(model, model, collate([make_dataset(config, FIXTURE, "train")[4]]), config)
+    losses = training_loss(model, model, collate([make_dataset(config, TINY_DATA, "train")[4]]), config)
     det = losses["heatmap"] + losses["regression"]
     seg = losses["seg_segmentation"] + losses["seg_centerness"] + losses["seg_offset"]
     torch.testing.assert_close(losses["total"], 0.5 * det + 2.0 * seg)
@@ -83,37 +69,50 @@ def test_the_ground_truth_itself_scores_one_on_every_segmentation_and_prediction
     """The eval's wiring: outputs made from a batch's own targets score 1 in both ranges, however wrong the
     keyframes past the scene's end are (the last val keyframe: both future ones are past it)."""
     config = load_config("tiny-tasks")
-    dataset = make_dataset(config, FIXTURE, "val")
+    dataset = make_dataset(config, TINY_DATA, "val")
     batch = collate([dataset[len(dataset) - 1], dataset[4]])
     seg, pred = ego_segmentation_targets(batch), ego_prediction_targets(batch, config.data.past_frames)
     assert pred["valid"][:5].tolist() == [[True, False, False]] * 5 and pred["valid"][5:].all()
     assert seg["instance"].any() and pred["instance"][:, 1:].any()
 
-    def logits(classes: torch.Tensor, dim: int) -> torch.Tensor:
-        return torch.nn.functional.one_hot(classes, 2).movedim(-1, dim).float()
-
-    outputs = {
-        "seg.segmentation": logits(seg["semantic"], 1),
-        "pred.segmentation": logits(pred["segmentation"], 2),
-    }
-    instances = [Instances(ids, torch.zeros(0), torch.zeros(0, 2)) for ids in seg["instance"]]
+    # The predicted foreground: the segmentation's at the present, the prediction's at the future.
+    foreground = pred["segmentation"].clone()
+    foreground[:, 0] = (seg["semantic"] > 0).long()
     future = pred["instance"].clone()
     future[~pred["valid"]] = 1  # past the scene's end: void, whatever is predicted
+
+    def decoded(instances: torch.Tensor) -> list[DecodedOutputs]:
+        """Every ego's decoded outputs: ``instances [B·N, Y, X]`` and the GT's other maps."""
+        nothing = (
+            np.zeros((0, 9)),
+            np.zeros(0),
+            np.zeros(0, np.int64),
+            np.zeros(instances.shape[1:], np.float32),
+        )
+        return [
+            DecodedOutputs(
+                *nothing,
+                instances=instances[e].numpy(),
+                semantic=seg["semantic"][e].numpy(),
+                future_instances=future[e].numpy(),
+                future_foreground=foreground[e].numpy(),
+            )
+            for e in range(len(instances))
+        ]
+
     scores = TaskScores(config)
-    scores.add_segmentation(outputs, instances, seg)
-    scores.add_prediction(outputs, future, pred)
+    scores.add_segmentation(decoded(seg["instance"]), seg)
+    scores.add_prediction(decoded(seg["instance"]), pred)
     for scope in ("long", "short"):
         assert scores.results(scope) == {
             "seg": {"IoU": 1.0, "PQ": 1.0, "SQ": 1.0, "RQ": 1.0},
             "pred": {"IoU": 1.0, "VPQ": 1.0},
         }
     # A missed instance in one present frame: PQ falls, by FIERY's pooled count.
-    missed = [
-        Instances(torch.zeros_like(instances[0].ids), torch.zeros(0), torch.zeros(0, 2)),
-        *instances[1:],
-    ]
+    missed = seg["instance"].clone()
+    missed[0] = 0
     partial = TaskScores(config)
-    partial.add_segmentation(outputs, missed, seg)
+    partial.add_segmentation(decoded(missed), seg)
     gt_instances = sum(len(ids.unique()) - 1 for ids in seg["instance"])
     first = len(seg["instance"][0].unique()) - 1
     assert 0 < first < gt_instances
@@ -121,6 +120,7 @@ def test_the_ground_truth_itself_scores_one_on_every_segmentation_and_prediction
     assert partial.results("long")["seg"]["PQ"] == pytest.approx(expected_pq)
 
 
+@pytest.mark.slow
 def test_the_log_has_a_column_per_term_and_validation_scores_every_task(straight_run: Path) -> None:
     with (straight_run / "log.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -142,12 +142,13 @@ def test_the_log_has_a_column_per_term_and_validation_scores_every_task(straight
             assert 0 <= float(row[f"val_rsdfm_{key}"]) <= 1 and 0 <= float(row[f"val_no_collab_{key}"]) <= 1
 
 
+@pytest.mark.slow
 def test_eval_json_reports_every_task_in_both_ranges_and_modes(
     straight_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     report = tmp_path / "eval.json"
     checkpoint = straight_run / "checkpoints" / "last.pt"
-    args = ["eval", "--checkpoint", str(checkpoint), "--data", str(FIXTURE), "--json", str(report)]
+    args = ["eval", "--checkpoint", str(checkpoint), "--data", str(TINY_DATA), "--json", str(report)]
     assert main([*args, "--max-samples", "3", "--no-timing"]) == 0
     methods = json.loads(report.read_text())["methods"]
     for mode in ("no_collab", "rsdfm"):
@@ -162,17 +163,21 @@ def test_eval_json_reports_every_task_in_both_ranges_and_modes(
     assert all(word in table for word in ("detection", "segmentation", "prediction", "VPQ", "RQ"))
 
 
+@pytest.mark.slow
 def test_resume_of_a_multi_task_run_continues_bit_for_bit(straight_run: Path, tmp_path: Path) -> None:
     resumed = tmp_path / "resumed"
-    cut = tasks_config(tmp_path, "cut", time_budget_minutes="1.0e-9")
-    assert main(["train", "--config", str(cut), "--data", str(FIXTURE), "--out", str(resumed)]) == 0
+    cut = run_config_file(tmp_path, "tiny-tasks", "cut", time_budget_minutes="1.0e-9")
+    assert main(["train", "--config", str(cut), "--data", str(TINY_DATA), "--out", str(resumed)]) == 0
     assert torch.load(resumed / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
-    config = tasks_config(tmp_path)
+    config = run_config_file(tmp_path, "tiny-tasks")
     assert (
-        main(["train", "--config", str(config), "--data", str(FIXTURE), "--out", str(resumed), "--resume"])
+        main(["train", "--config", str(config), "--data", str(TINY_DATA), "--out", str(resumed), "--resume"])
         == 0
     )
-    a, b = weights(straight_run / "checkpoints" / "last.pt"), weights(resumed / "checkpoints" / "last.pt")
+    a, b = (
+        checkpoint_weights(straight_run / "checkpoints" / "last.pt"),
+        checkpoint_weights(resumed / "checkpoints" / "last.pt"),
+    )
     assert a.keys() == b.keys() and any(name.startswith("prediction_head") for name in a)
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)

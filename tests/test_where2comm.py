@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_DATA
 from model_helpers import uav_rig
 from rsdfm import codec
 from rsdfm.baselines import register_baselines
@@ -21,9 +22,9 @@ from rsdfm.config import RunConfig, load_config
 from rsdfm.models import build_model
 from rsdfm.models import exchange as exchange_module
 from rsdfm.models.checkpoint import model_from_checkpoint
-from rsdfm.models.exchange import CrateExchange, Sent
+from rsdfm.models.exchange import CrateExchange
+from rsdfm.models.message import Sent, uav_ids
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "airco-tiny"
 UAVS = 3
 
 
@@ -152,10 +153,10 @@ def test_a_uav_sends_exactly_its_confident_cells_and_is_charged_their_encoded_me
     with torch.no_grad():
         model.collaboration(bev, pose, exchange)
     (sent,) = calls
-    assert len(sent.messages) == UAVS
-    for data in sent.messages:
+    # The senders' wire ids are those of a live session: view i is UAV i + 1.
+    assert [codec.decode(data).header.sender for data in sent.messages] == uav_ids(UAVS)
+    for uav, data in enumerate(sent.messages):
         message = codec.decode(data)
-        uav = message.header.sender
         cells = codec.cell_mask(message, "full")
         np.testing.assert_array_equal(cells, expected[uav])
         np.testing.assert_array_equal(codec.scatter_cells(message, "full"), bev[uav].numpy() * cells)
@@ -225,7 +226,7 @@ def test_one_step_of_rsdfm_train_on_the_where2comm_config(tmp_path: Path, run_rs
     budget = "train: {max_steps: 1, val_max_batches: 1}"
     config.write_text(f"base: tiny\nmodel: {{collaboration: where2comm}}\n{budget}\n")
     out = tmp_path / "run"
-    result = run_rsdfm("train", "--config", config, "--data", FIXTURE, "--out", out)
+    result = run_rsdfm("train", "--config", config, "--data", TINY_DATA, "--out", out)
     assert result.returncode == 0, result.stderr.decode()
     model, saved, checkpoint = model_from_checkpoint(out / "checkpoints" / "last.pt")
     assert saved.model.collaboration == "where2comm" and checkpoint["step"] == 1

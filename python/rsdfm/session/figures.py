@@ -28,7 +28,7 @@ from matplotlib.image import AxesImage
 from PIL import Image
 
 from rsdfm.geometry import BevGrid, box_corners_xy
-from rsdfm.session.agent import Perception
+from rsdfm.session.agent import AgentPerception
 from rsdfm.session.foxglove import instance_colours, instance_image
 from rsdfm.session.runner import FrameResult
 
@@ -57,7 +57,7 @@ class Instances:
     """An instance segmentation and the future centre tracks of its instances, in an ego's ground frame.
 
     Attributes:
-        map: ``[Y, X]`` int on the BEV grid (DESIGN.md §4), 0 background and k > 0 instance k; None when
+        map: ``[Y, X]`` int on the BEV grid (docs/design.md §4), 0 background and k > 0 instance k; None when
             there is no segmentation (the model has no such head).
         tracks: instance id → ``[T_future + 1, 2]`` (x, y) metres of its centre, present first; None when
             there is no prediction (the model has no such head).
@@ -92,7 +92,7 @@ class UavView:
     """
 
     camera: np.ndarray
-    perceptions: Mapping[str, Perception]
+    perceptions: Mapping[str, AgentPerception]
     gt_boxes: np.ndarray
     instances: Mapping[str, Instances] = field(default_factory=dict)
     gt_instances: Instances | None = None
@@ -179,7 +179,7 @@ class _DetectionPanel(_BevPanel):
             for edge in (GT_EDGE, PREDICTION_EDGE)
         )
 
-    def show(self, title: str, perception: Perception, gt_boxes: np.ndarray, min_score: float) -> None:
+    def show(self, title: str, perception: AgentPerception, gt_boxes: np.ndarray, min_score: float) -> None:
         self.axes.title.set_text(title)
         self.heatmap.set_data(perception.heatmap)
         self.gt.set_verts(_ground_corners(gt_boxes))
@@ -214,7 +214,7 @@ class _InstancePanel(_BevPanel):
         self.present.set_color(colours)
 
 
-def _detection_title(uav: int, mode: str, perception: Perception) -> str:
+def _detection_title(uav: int, mode: str, perception: AgentPerception) -> str:
     title = f"UAV{uav} {SOURCE_NAMES.get(mode, mode)}"
     if mode == SOLO_MODE:
         return title
