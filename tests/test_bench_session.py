@@ -1,5 +1,5 @@
-"""`rsdfm bench session`: one agent's frame by stage; the stages add up to the frame (no wall-clock figure is
-asserted)."""
+"""`rsdfm bench session`: one agent's frame by stage, on each backend in a process of its own; the stages add
+up to the frame (no wall-clock figure is asserted)."""
 
 from __future__ import annotations
 
@@ -28,6 +28,20 @@ DETECTION_STAGES = {
     "perceive_other",
 }
 TASK_STAGES = {"seg_head", "pred_head", "seg_decode", "pred_decode"}
+#: The onnx backend's: its two graphs instead of the modules.
+ONNX_STAGES = {
+    "gbg_index",
+    "sense_graph",
+    "encode",
+    "sense_other",
+    "decode",
+    "warp",
+    "perceive_graph",
+    "det_decode",
+    "seg_decode",
+    "pred_decode",
+    "perceive_other",
+}
 
 
 def bench(run_rsdfm, out: Path, *args: object) -> dict:
@@ -60,15 +74,18 @@ def assert_stages_add_up(results: dict, frames: int) -> None:
 @pytest.mark.slow
 def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) -> None:
     results = bench(run_rsdfm, tmp_path / "bench.json", "--frames", "2")
-    assert set(results["stages"]) == DETECTION_STAGES | TASK_STAGES  # the shipped model has all three
-    assert_stages_add_up(results, frames=2)
-    tokens = [frame["sample_token"] for frame in results["frames"]]
+    assert list(results["backends"]) == ["torch"]  # no export given: torch alone
+    torch = results["backends"]["torch"]
+    assert set(torch["stages"]) == DETECTION_STAGES | TASK_STAGES  # the shipped model has all three
+    assert_stages_add_up(torch, frames=2)
+    tokens = [frame["sample_token"] for frame in torch["frames"]]
     assert len(set(tokens)) == 2  # each timed frame a keyframe of its own
     workload = results["workload"]
     assert (workload["config"], workload["uav"], workload["peers"]) == ("cpu", 1, 4)
     assert (workload["quant"], workload["zstd_level"]) == ("int8", 1)  # the demo session's wire
-    assert results["threads"] == {"torch": 1, "rayon": 1}
-    assert [name for name in results["stages"]] == [
+    assert torch["threads"] == {"network": 1, "rayon": 1}
+    assert torch["frameworks"] == ["timm", "torch"]
+    assert [name for name in torch["stages"]] == [
         stage.name for stage in session.STAGES if stage.name in DETECTION_STAGES | TASK_STAGES
     ]
 
@@ -76,14 +93,42 @@ def test_the_shipped_models_frame_on_new_keyframes(run_rsdfm, tmp_path: Path) ->
 def test_a_model_with_segmentation_and_prediction_heads_times_them_too(run_rsdfm, tmp_path: Path) -> None:
     checkpoint = save_untrained_checkpoint(tmp_path / "tiny-tasks.pt", "tiny-tasks")
     results = bench(run_rsdfm, tmp_path / "bench.json", "--checkpoint", checkpoint, "--frames", "1")
-    assert set(results["stages"]) == DETECTION_STAGES | TASK_STAGES
+    torch = results["backends"]["torch"]
+    assert set(torch["stages"]) == DETECTION_STAGES | TASK_STAGES
     assert results["workload"]["tasks"] == ["det", "seg", "pred"]
-    assert_stages_add_up(results, frames=1)
+    assert_stages_add_up(torch, frames=1)
+    assert torch["start_to_first_frame_s"] > 0 and torch["peak_rss_mb"] > 0
+
+
+@pytest.mark.slow
+def test_both_backends_side_by_side_the_onnx_one_without_torch(run_rsdfm, tmp_path: Path) -> None:
+    checkpoint = save_untrained_checkpoint(tmp_path / "tiny-tasks.pt", "tiny-tasks")
+    assert run_rsdfm("export", checkpoint, "--onnx", tmp_path / "onnx", "--quiet").returncode == 0
+    results = bench(
+        run_rsdfm,
+        tmp_path / "bench.json",
+        "--checkpoint",
+        checkpoint,
+        "--onnx",
+        tmp_path / "onnx",
+        "--frames",
+        "1",
+    )
+    assert list(results["backends"]) == ["torch", "onnx"]
+    onnx = results["backends"]["onnx"]
+    assert set(onnx["stages"]) == ONNX_STAGES
+    assert_stages_add_up(onnx, frames=1)
+    assert onnx["frameworks"] == ["onnxruntime"]
+    assert [frame["sample_token"] for frame in onnx["frames"]] == [
+        frame["sample_token"] for frame in results["backends"]["torch"]["frames"]
+    ]
 
 
 def test_bad_checkpoint_or_too_few_keyframes_is_bad_input(run_rsdfm, tmp_path: Path) -> None:
     missing = run_rsdfm("bench", "session", "--checkpoint", tmp_path / "none.pt")
     assert missing.returncode == 3 and b"does not exist" in missing.stderr
+    no_export = run_rsdfm("bench", "session", "--backend", "onnx", "--quiet")
+    assert no_export.returncode == 2 and b"--onnx DIR" in no_export.stderr
     # The demo's scene has 10 keyframes: 10 timed ones and the warm-up do not fit.
     short = run_rsdfm("bench", "session", "--frames", "10", "--quiet")
     assert short.returncode == 3 and b"has 10 keyframes" in short.stderr

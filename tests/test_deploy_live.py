@@ -6,16 +6,21 @@ from __future__ import annotations
 import json
 import socket
 import sys
+from pathlib import Path
 
 import pytest
 
 pytest.importorskip("foxglove")
 pytest.importorskip("websockets")
 
+from conftest import save_untrained_checkpoint
 from live_helpers import LiveClient
 from rsdfm import codec
 from rsdfm.deploy.live import HOST, LiveView
 from rsdfm.errors import UsageError
+from rsdfm.session.config import load_session_config
+from rsdfm.session.demo import run_demo
+from swarm_helpers import wait_until
 
 GRID_SCHEMA = json.dumps({"title": "foxglove.Grid", "type": "object"})
 
@@ -79,3 +84,31 @@ def _outward_address() -> str | None:
             return None
         address = probe.getsockname()[0]
     return None if address.startswith("127.") else address
+
+
+def test_a_live_demo_serves_every_topic_of_its_recording_with_its_bytes(tmp_path: Path) -> None:
+    """`rsdfm demo --live`'s view: every channel of the recording is advertised with its schema name and
+    encoding, and a client subscribed from the start receives every message of the frames after the first
+    (a channel is advertised by its first message, which a client subscribes after) with the recording's
+    bytes and log times, and nothing the recording lacks."""
+    checkpoint = save_untrained_checkpoint(tmp_path / "tiny-tasks.pt", "tiny-tasks")
+    config = load_session_config("demo").replace(checkpoint=str(checkpoint), frames=3)
+    with LiveView("rsdfm test", port=0) as view, LiveClient(view.url) as client:
+        paths = run_demo(config, tmp_path / "demo", progress=False, figures=False, live=view)
+        reader = codec.RecordingReader(str(paths["recording"]))
+        recorded = set(reader)
+        first_frame = min(stamp for topic, stamp, _ in recorded if topic == "/session/frame")
+        later = {message for message in recorded if message[1] > first_frame}
+        wait_until(lambda: later <= set(client.messages), "the live view's messages of frames 1 and 2")
+    received = set(client.messages)
+    assert received <= recorded and later <= received
+    assert {"/uav/1/collab", "/uav/1/local", "/uav/1/instances", "/uav/1/tracks", "/tf"} <= {
+        topic for topic, _, _ in later
+    }
+    channels = {channel["topic"]: channel for channel in reader.channels}
+    assert set(client.channels) == set(channels)
+    for topic, advertised in client.channels.items():
+        assert (advertised.schema_name, advertised.encoding) == (
+            channels[topic]["schema_name"],
+            channels[topic]["message_encoding"],
+        ), topic

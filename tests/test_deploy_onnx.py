@@ -9,8 +9,11 @@ from the maps too (an untrained model's heat and centerness maps are flat: which
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,14 +24,23 @@ import torch
 import rsdfm
 from rsdfm import codec
 from rsdfm.cli import main
-from rsdfm.config import RunConfig, load_config
+from rsdfm.config import HeadConfig, RunConfig, load_config
 from rsdfm.data import Sample, make_dataset
+from rsdfm.files import file_sha256
 from rsdfm.geometry import box_corners_xy
-from rsdfm.models import RSDFM, build_model, exchange
+from rsdfm.models import RSDFM, build_model
 from rsdfm.models.checkpoint import model_from_checkpoint, save_checkpoint
 from rsdfm.models.heads.prediction import temporal_input
-from rsdfm.session.config import load_session_config, resolve_path
+from rsdfm.models.message import bev_header, receive, uav_id, uav_ids
+from rsdfm.models.postprocess import DecodedOutputs, PostProcessor
+from rsdfm.session.agent import load_network
+from rsdfm.session.config import SessionConfig, load_session_config, resolve_path
 from rsdfm.session.demo import scene_indices
+from rsdfm.session.link import InProcessLink
+from rsdfm.session.recording import SessionRecorder
+from rsdfm.session.replay import load_network_of, read_session, replay, replay_perceptions
+from rsdfm.session.runner import SessionResult, run_session
+from swarm_helpers import GENEROUS, swarm_run, write_session
 
 onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
@@ -117,12 +129,16 @@ def test_onnxruntime_computes_the_maps_of_the_demo_scene_as_torch_does(tiny: Exp
     _assert_parity(tiny, decoded=False)
 
 
-@pytest.mark.slow
-def test_the_shipped_checkpoint_exported_perceives_the_demo_scene_as_torch_does(
-    tmp_path: Path,
-) -> None:
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory: pytest.TempPathFactory) -> Exported:
+    """The shipped checkpoint (the demo's), exported."""
     checkpoint = resolve_path(load_session_config("demo").checkpoint)
-    _assert_parity(_export(checkpoint, tmp_path / "onnx"), decoded=True)
+    return _export(checkpoint, tmp_path_factory.mktemp("shipped-export") / "onnx")
+
+
+@pytest.mark.slow
+def test_the_shipped_checkpoint_exported_perceives_the_demo_scene_as_torch_does(shipped: Exported) -> None:
+    _assert_parity(shipped, decoded=True)
 
 
 # --- the parity run ----------------------------------------------------------------------------------
@@ -155,17 +171,18 @@ def _assert_parity(exported: Exported, decoded: bool) -> None:
                 cam_to_world, pose = sample.cam_to_world[uav], sample.ground_pose[uav]
                 bev = model.encode_view(image[None], intrinsics[None], cam_to_world[None], pose[None])
                 sent = model.compress(bev)
-                found = runtime.sense(image.numpy(), intrinsics.numpy(), cam_to_world.numpy(), pose.numpy())
+                index = runtime.pooling_index(intrinsics.numpy(), cam_to_world.numpy(), pose.numpy())
+                found = runtime.sense(image.numpy(), index)
                 assert set(found) == {"bev", *sent}
                 for name, value in {"bev": bev, **sent}.items():
                     assert _relative(found[name], value[0]) < MAP_TOLERANCE, (keyframe, uav, name)
-                header = codec.Header(
-                    sender=uav + 1,
+                header = bev_header(
+                    uav_id(uav),
                     seq=keyframe,
                     stamp_ns=sample.timestamp_us * 1000,
-                    pose=tuple(pose.double().tolist()),
+                    pose=pose.double().tolist(),
                     altitude=float(sample.altitude[uav]),
-                    grid=model.grid.as_tuple(),
+                    grid=model.grid,
                     window=model.window,
                 )
                 maps = {name: value[0].numpy() for name, value in sent.items()}
@@ -175,7 +192,7 @@ def _assert_parity(exported: Exported, decoded: bool) -> None:
             for ego in range(UAVS):
                 pose = tuple(sample.ground_pose[ego].double().tolist())
                 peers = [p for p in range(UAVS) if p not in (ego, lost)]
-                received = [exchange.receive(messages[p], pose) for p in peers]
+                received = [receive(messages[p], pose) for p in peers]
                 history = histories.setdefault(ego, [])
                 _assert_perceived_alike(model, runtime, bevs[ego], pose, received, history, decoded)
 
@@ -205,53 +222,191 @@ def _assert_perceived_alike(
         assert _relative(found[name], maps[0]) < MAP_TOLERANCE, name
     history.append((fused, found["fused"], pose))
     if decoded:
-        _assert_decoded_alike(model, expected, {name: torch.from_numpy(v)[None] for name, v in found.items()})
+        onnx_decoding = PostProcessor.of(model.config, model.grid)  # numpy's kernels, as the onnx backend's
+        (want,) = model.decode(expected)
+        (got,) = onnx_decoding.decode({name: value[None] for name, value in found.items()})
+        assert_decoded_alike(want, got, model.config.head)
 
 
-def _assert_decoded_alike(
-    model: RSDFM, expected: dict[str, torch.Tensor], found: dict[str, torch.Tensor]
-) -> None:
+def assert_decoded_alike(want: DecodedOutputs, got: DecodedOutputs, head: HeadConfig) -> None:
     """Every detection's score within 1e-4 and box (corners, bottom and top) within 1 cm; instance and
-    future maps identical.
+    future maps, and the tracks, identical.
 
     A detection within the score tolerance of where the decoding cuts (the score threshold, or the
     lowest score kept when ``max_detections`` is reached) may be kept by one backend and not the other:
     those are not compared; every other must be in both.
     """
-    (want,), (got,) = model.decode_detections(expected), model.decode_detections(found)
-    config = model.config.head
-    full = len(want["scores"]) == config.max_detections
-    cut = float(want["scores"].min()) if full else config.score_threshold
-    want, got = (_above(detections, cut + SCORE_TOLERANCE) for detections in (want, got))
-    assert len(want["scores"]) > 0
-    assert len(got["scores"]) == len(want["scores"])
-    got = {name: values[_nearest(got, want)] for name, values in got.items()}
-    assert torch.equal(got["labels"], want["labels"])
-    torch.testing.assert_close(got["scores"], want["scores"], atol=SCORE_TOLERANCE, rtol=0)
-    np.testing.assert_allclose(_box_points(got["boxes"]), _box_points(want["boxes"]), atol=0.01, rtol=0)
-    want_instances, got_instances = model.decode_instances(expected), model.decode_instances(found)
-    assert int(want_instances[0].ids.max()) > 0
-    assert torch.equal(got_instances[0].ids, want_instances[0].ids)
-    future = model.decode_future(expected, want_instances)
-    assert torch.equal(model.decode_future(found, got_instances), future)
+    cut = float(want.scores.min()) if len(want.scores) == head.max_detections else head.score_threshold
+    (want_boxes, want_scores, want_labels), (got_boxes, got_scores, got_labels) = (
+        _above(found, cut + SCORE_TOLERANCE) for found in (want, got)
+    )
+    assert len(want_scores) > 0
+    assert len(got_scores) == len(want_scores)
+    order = _nearest(got_boxes, got_labels, want_boxes, want_labels)
+    np.testing.assert_array_equal(got_labels[order], want_labels)
+    np.testing.assert_allclose(got_scores[order], want_scores, atol=SCORE_TOLERANCE, rtol=0)
+    np.testing.assert_allclose(_box_points(got_boxes[order]), _box_points(want_boxes), atol=0.01, rtol=0)
+    assert want.instances is not None and int(want.instances.max()) > 0
+    for name in ("instances", "semantic", "future_instances", "future_foreground", "track_ids", "tracks"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
 
 
-def _above(detections: dict[str, torch.Tensor], score: float) -> dict[str, torch.Tensor]:
-    return {name: values[detections["scores"] > score] for name, values in detections.items()}
+def _above(decoded: DecodedOutputs, score: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    kept = decoded.scores > score
+    return decoded.boxes[kept], decoded.scores[kept], decoded.labels[kept]
 
 
-def _nearest(found: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> torch.Tensor:
+def _nearest(
+    boxes: np.ndarray, labels: np.ndarray, expected_boxes: np.ndarray, expected_labels: np.ndarray
+) -> np.ndarray:
     """For each expected detection the index of the found one of its class with the nearest centre, each
     found one chosen once (the order of nearly equal scores is not compared)."""
-    distance = torch.cdist(expected["boxes"][:, :2].double(), found["boxes"][:, :2].double())
-    distance[expected["labels"][:, None] != found["labels"][None, :]] = float("inf")
-    nearest = distance.argmin(dim=1)
+    distance = np.linalg.norm(expected_boxes[:, None, :2] - boxes[None, :, :2], axis=-1)
+    distance[expected_labels[:, None] != labels[None, :]] = np.inf
+    nearest = distance.argmin(axis=1)
     assert len(set(nearest.tolist())) == len(nearest), "two detections matched the same one"
     return nearest
 
 
-def _box_points(boxes: torch.Tensor) -> np.ndarray:
+def _box_points(boxes: np.ndarray) -> np.ndarray:
     """``[K, 10]`` the ground corners (x, y) of boxes ``[K, 9]`` and their bottom and top heights."""
-    b = boxes.double().numpy()
-    corners = box_corners_xy(b[:, :2], b[:, 4], b[:, 3], b[:, 6]).reshape(len(b), 8)
-    return np.concatenate([corners, b[:, 2:3] - b[:, 5:6] / 2, b[:, 2:3] + b[:, 5:6] / 2], axis=1)
+    corners = box_corners_xy(boxes[:, :2], boxes[:, 4], boxes[:, 3], boxes[:, 6]).reshape(len(boxes), 8)
+    return np.concatenate(
+        [corners, boxes[:, 2:3] - boxes[:, 5:6] / 2, boxes[:, 2:3] + boxes[:, 5:6] / 2], axis=1
+    )
+
+
+# --- the onnx backend of a session ---------------------------------------------------------------------
+
+#: A UAV's work of two keyframes on the onnx backend, in a fresh interpreter: sense its camera of the
+#: dataset's keyframes, perceive its peer's message, its ground truth and camera image as the swarm's UAV
+#: process records them; then which frameworks the process holds.
+UAV_WITHOUT_TORCH = """
+import json, sys
+from rsdfm.data import make_dataset
+from rsdfm.data.ground_truth import view_ground_truth
+from rsdfm.session.agent import UavAgent, load_network
+from rsdfm.session.config import resolve_path, session_config_from_dict
+from rsdfm.session.demo import scene_indices
+from rsdfm.session.runner import camera_image, stamp_ns_of
+import rsdfm.swarm.uav  # the UAV process's own module, and all it imports
+
+session = session_config_from_dict(json.loads(sys.argv[1]))
+network = load_network(session)
+dataset = make_dataset(network.config, resolve_path(session.data), session.split)
+agents = [UavAgent(uav, network, quant=session.quant) for uav in (1, 2)]
+detected = []
+for seq, index in enumerate(scene_indices(dataset, session)):
+    keyframe = dataset.keyframe(index)
+    sent = [agent.sense_sample(keyframe, view, seq=seq, stamp_ns=stamp_ns_of(keyframe))[0]
+            for view, agent in enumerate(agents)]
+    for view, agent in enumerate(agents):
+        found = agent.perceive([sent[1 - view]])
+        view_ground_truth(keyframe.boxes, keyframe.labels, keyframe.num_views_visible,
+                          keyframe.ground_pose[view], agent.grid)
+        camera_image(keyframe.images[view])
+        detected.append(len(found.scores))
+print(json.dumps({"modules": sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "timm")),
+                  "onnxruntime": "onnxruntime" in sys.modules, "detected": detected}))
+"""
+
+
+def _session(exported: Exported, backend: str, **changes: object) -> SessionConfig:
+    """The demo's scene and wire (int8 + zstd) over a lossy link, on ``backend``."""
+    demo = load_session_config("demo")
+    values = {
+        "frames": KEYFRAMES,
+        "checkpoint": str(exported.checkpoint),
+        "backend": backend,
+        "onnx": str(exported.directory),
+        "link": demo.link.replace(loss_probability=0.3, seed=3),
+    }
+    return demo.replace(**(values | changes))
+
+
+def test_a_uav_on_the_onnx_backend_imports_neither_torch_nor_timm(tiny: Exported) -> None:
+    session = _session(tiny, "onnx", frames=2)
+    ran = subprocess.run(
+        [sys.executable, "-c", UAV_WITHOUT_TORCH, json.dumps(session.to_dict())],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    found = json.loads(ran.stdout)
+    assert found["modules"] == [] and found["onnxruntime"]
+    assert len(found["detected"]) == 4 and min(found["detected"]) > 0
+
+
+def _play(session: SessionConfig, out: Path) -> tuple[SessionResult, Path]:
+    """The session through the in-process runner, recorded to ``out/session.mcap``."""
+    network = load_network(session)
+    dataset = make_dataset(network.config, resolve_path(session.data), session.split)
+    samples = [dataset[index] for index in scene_indices(dataset, session)]
+    checkpoint = resolve_path(session.checkpoint)
+    recording = out / "session.mcap"
+    with SessionRecorder(recording, session.to_dict(), checkpoint, file_sha256(checkpoint)) as recorder:
+        link = InProcessLink(uav_ids(UAVS), session.link)
+        result = run_session(
+            network, samples, link, recorder, quant=session.quant, zstd_level=session.zstd_level
+        )
+    return result, recording
+
+
+def test_the_onnx_backend_perceives_as_the_torch_backend_and_replays_bit_for_bit(
+    tiny: Exported, tmp_path: Path
+) -> None:
+    """The same session on both backends: the same messages lost, every heat map alike; a replay of the
+    onnx session (which loads its export) rebuilds every perception exactly."""
+    torch_result, _ = _play(_session(tiny, "torch"), tmp_path / "torch")
+    onnx_result, recording = _play(_session(tiny, "onnx"), tmp_path / "onnx")
+    for torch_frame, onnx_frame in zip(torch_result.frames, onnx_result.frames, strict=True):
+        assert onnx_frame.deliveries == torch_frame.deliveries
+        for uav, modes in torch_frame.perceptions.items():
+            for mode, want in modes.items():
+                got = onnx_frame.perceptions[uav][mode]
+                assert got.peers == want.peers
+                assert _relative(got.heatmap, torch.from_numpy(want.heatmap)) < MAP_TOLERANCE
+    assert any(len(p.peers) < UAVS - 1 for f in onnx_result.frames for p in f.perceptions[1].values())
+    session = read_session(recording)
+    assert session.config.backend == "onnx"
+    replayed_frames = replay_perceptions(session, load_network_of(session))
+    for (_, replayed), live in zip(replayed_frames, onnx_result.frames, strict=True):
+        for uav, modes in live.perceptions.items():
+            for mode, perception in modes.items():
+                for item in dataclasses.fields(perception):
+                    want, got = getattr(perception, item.name), getattr(replayed[uav][mode], item.name)
+                    np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=item.name)
+
+
+@pytest.mark.slow
+def test_the_shipped_checkpoint_on_the_onnx_backend_detects_as_on_torch(
+    shipped: Exported, tmp_path: Path
+) -> None:
+    """The demo's session on both backends (its wire, messages lost): every ego's detections, instances,
+    futures and tracks alike in both modes."""
+    torch_result, _ = _play(_session(shipped, "torch"), tmp_path / "torch")
+    onnx_result, _ = _play(_session(shipped, "onnx"), tmp_path / "onnx")
+    head = shipped.config.model.head
+    for torch_frame, onnx_frame in zip(torch_result.frames, onnx_result.frames, strict=True):
+        assert onnx_frame.deliveries == torch_frame.deliveries
+        for uav, modes in torch_frame.perceptions.items():
+            for mode, want in modes.items():
+                assert onnx_frame.perceptions[uav][mode].peers == want.peers
+                assert_decoded_alike(want, onnx_frame.perceptions[uav][mode], head)
+
+
+@pytest.mark.slow
+def test_a_swarm_on_the_onnx_backend_runs_without_torch_and_replays(tiny: Exported, tmp_path: Path) -> None:
+    config = write_session(tmp_path / "session.yaml", _session(tiny, "onnx", frames=2, link=GENEROUS))
+    with swarm_run(tmp_path / "out", config, "--uavs", "3", "--quiet") as run:
+        result = run.finish()
+    assert result.returncode == 0, result.stderr
+    report = run.report()
+    assert report["complete"], report
+    assert {uav: row["frameworks"] for uav, row in report["uavs"].items()} == {
+        str(uav): ["onnxruntime"] for uav in uav_ids(3)
+    }
+    detections = json.loads((run.out / "detections.json").read_text())["frames"]
+    session = read_session(run.out / "session.mcap")
+    assert json.loads(json.dumps(replay(session, load_network_of(session)))) == detections

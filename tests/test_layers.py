@@ -38,7 +38,7 @@ ALLOWED: dict[str, set[str]] = {
     "baselines": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
     "benchmark": BASE
     | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "baselines", "train"},
-    "session": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime"},
+    "session": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "deploy"},
     # `rsdfm bench step` times the trainer's step, of any collaboration.
     "bench": BASE
     | {
@@ -49,11 +49,13 @@ ALLOWED: dict[str, set[str]] = {
         "metrics",
         "models",
         "runtime",
+        "deploy",
         "session",
         "train",
         "baselines",
     },
-    "swarm": BASE | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "session"},
+    "swarm": BASE
+    | {"geometry", "config", "data", "codec", "metrics", "models", "runtime", "deploy", "session"},
     # The ONNX export of a model and the onnxruntime model beside it (neither imports torch's users).
     "deploy": BASE | {"geometry", "config", "data", "codec", "models", "runtime"},
 }

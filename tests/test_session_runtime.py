@@ -38,7 +38,7 @@ from rsdfm.session.config import SessionConfig, load_session_config, resolve_pat
 from rsdfm.session.demo import run_demo
 from rsdfm.session.foxglove import SCHEMAS
 from rsdfm.session.link import DeliveryStatus, InProcessLink, LinkConfig
-from rsdfm.session.replay import CorruptMessageWarning, load_checkpoint_of, read_session, replay
+from rsdfm.session.replay import CorruptMessageWarning, load_network_of, read_session, replay
 from rsdfm.train.evaluation import frame_inputs
 
 # The top-level fields of Foxglove's message schemas, written out here independently of our own schemas
@@ -147,7 +147,7 @@ def test_demo_writes_every_output(live_session: Path) -> None:
 
 def test_replay_is_bit_identical_to_live(live_session: Path) -> None:
     session = read_session(live_session / "session.mcap")
-    frames = replay(session, load_checkpoint_of(session))
+    frames = replay(session, load_network_of(session))
     live = json.loads((live_session / "detections.json").read_text())["frames"]
     assert json.loads(json.dumps(frames)) == live
 
@@ -159,7 +159,7 @@ def test_replay_runs_with_the_live_thread_count(live_session: Path) -> None:
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(session.torch_threads + 1)
-        load_checkpoint_of(session)
+        load_network_of(session)
         assert torch.get_num_threads() == session.torch_threads
     finally:
         torch.set_num_threads(before)
@@ -214,7 +214,7 @@ def test_late_messages_are_recorded_and_not_fused(tiny_checkpoint: Path, tmp_pat
     for modes in frame["uavs"].values():
         assert modes["rsdfm"]["peers"] == []
         assert modes["rsdfm"] == modes["no_collab"]
-    assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == [frame]
+    assert json.loads(json.dumps(replay(session, load_network_of(session)))) == [frame]
 
 
 @pytest.mark.parametrize(("latency_s", "back"), [(0.7, 1), (1.2, 2)])
@@ -265,7 +265,7 @@ def test_a_session_fusing_late_messages_records_their_frames_and_replays_bit_ide
             [(p, seq - 1) for p in peers] if seq else []
         )
         assert live[seq]["uavs"][str(receiver)]["rsdfm"]["peers"] == (peers if seq else [])
-    assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == live
+    assert json.loads(json.dumps(replay(session, load_network_of(session)))) == live
 
 
 def test_recording_reads_in_pypi_mcap_and_foxglove_messages_validate(live_session: Path) -> None:
@@ -314,7 +314,7 @@ def test_session_path_equals_batched_eval_path(tiny_checkpoint: Path, tmp_path: 
     """Per-UAV agents (one crate message per link) give the batched `rsdfm eval` path's outputs."""
     run_demo(session_config(tiny_checkpoint, frames=1), tmp_path, progress=False)
     live = json.loads((tmp_path / "detections.json").read_text())["frames"][0]["uavs"]
-    model, config = load_checkpoint_of(read_session(tmp_path / "session.mcap")), load_config("tiny")
+    model, config = load_network_of(read_session(tmp_path / "session.mcap")).model, load_config("tiny")
     dataset = make_dataset(config, TINY_DATA, "val")
     batch = collate([dataset[0]])
     with torch.no_grad():
@@ -338,7 +338,7 @@ def test_corrupted_message_is_skipped_with_a_warning(live_session: Path, tmp_pat
     session.collab[(sender, stamp)] = bytes(broken)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        frames = replay(session, load_checkpoint_of(session))
+        frames = replay(session, load_network_of(session))
     messages = [str(w.message) for w in caught if issubclass(w.category, CorruptMessageWarning)]
     assert messages and all(f"from UAV {sender}" in m and "frame 0" in m for m in messages)
     for receiver, modes in frames[0]["uavs"].items():
@@ -349,12 +349,12 @@ def test_corrupted_message_is_skipped_with_a_warning(live_session: Path, tmp_pat
 def test_replay_rejects_a_changed_or_missing_checkpoint(live_session: Path, tmp_path: Path) -> None:
     session = read_session(live_session / "session.mcap")
     with pytest.raises(InputError, match="does not exist"):
-        load_checkpoint_of(session, tmp_path / "missing.pt")
+        load_network_of(session, tmp_path / "missing.pt")
     other = tmp_path / "other.pt"
     config = load_config("tiny")
     save_checkpoint(other, build_model(config), config, note="different weights")
     with pytest.raises(InputError, match="SHA-256"):
-        load_checkpoint_of(session, other)
+        load_network_of(session, other)
 
 
 def test_cli_replay_and_inspect_of_a_session(run_rsdfm, live_session: Path, tmp_path: Path) -> None:

@@ -28,8 +28,9 @@ from rsdfm.session.demo import metrics_table, run_demo
 from rsdfm.session.figures import SessionFigure
 from rsdfm.session.link import InProcessLink, LinkConfig
 from rsdfm.session.recording import SessionRecorder
-from rsdfm.session.replay import load_checkpoint_of, read_session, replay, replay_perceptions
+from rsdfm.session.replay import load_network_of, read_session, replay, replay_perceptions
 from rsdfm.session.runner import SessionResult, run_session
+from rsdfm.session.torch_network import TorchNetwork
 from rsdfm.train.evaluation import frame_inputs
 from rsdfm.train.trainer import training_loss
 
@@ -84,7 +85,7 @@ def play(checkpoint: Path, out: Path, link: LinkConfig, quant: str) -> tuple[Ses
         recording, {"frames": FRAMES}, checkpoint, checkpoint_sha256(checkpoint)
     ) as recorder:
         result = run_session(
-            model.eval(),
+            TorchNetwork(model, config),
             samples,
             InProcessLink(uav_ids(5), link),
             recorder,
@@ -105,7 +106,7 @@ def test_a_replay_rebuilds_instances_and_futures_bit_for_bit(tasks_checkpoint: P
     lossy = LinkConfig(loss_probability=0.3, seed=3)
     result, recording = play(tasks_checkpoint, tmp_path, lossy, "int8")
     session = read_session(recording)
-    model = load_checkpoint_of(session)
+    model = load_network_of(session)
     replayed = replay_perceptions(session, model)
     assert [frame["seq"] for frame, _ in replayed] == list(range(FRAMES))
     fused_peers = set()
@@ -129,7 +130,7 @@ def test_the_session_path_predicts_what_the_batched_eval_path_predicts(
     """Per-UAV agents, each with its own ring of fused BEVs, equal `rsdfm eval`'s batched path, whose past
     keyframes come from the dataset, for every keyframe of the scene's start."""
     result, recording = play(tasks_checkpoint, tmp_path, LinkConfig(), "f32")
-    model = load_checkpoint_of(read_session(recording))
+    model = load_network_of(read_session(recording)).model
     config = load_config("tiny-tasks")
     dataset = make_dataset(config, TINY_DATA, "val")
     grid = model.grid

@@ -20,7 +20,7 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
 from rsdfm import codec
-from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+from rsdfm.session.replay import load_network_of, read_session, replay
 from rsdfm.swarm.network import Arrival, Presence
 from swarm_helpers import alive, observer, save_tiny_checkpoint, session_config, swarm_run, write_session
 
@@ -106,7 +106,7 @@ def test_a_killed_uav_is_fused_without_then_ctrl_c_stops_everything(tmp_path: Pa
     reader = codec.RecordingReader(partial)
     assert not reader.truncated and not reader.warnings
     session = read_session(partial)
-    assert json.loads(json.dumps(replay(session, load_checkpoint_of(session)))) == detections
+    assert json.loads(json.dumps(replay(session, load_network_of(session)))) == detections
     # What each survivor recorded on its link channel once UAV 2 was gone: absent, and known to be down.
     seq_of = {frame["stamp_ns"]: frame["seq"] for frame in detections}
     with open(partial, "rb") as file:

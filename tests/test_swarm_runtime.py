@@ -31,8 +31,9 @@ from rsdfm.session.config import load_session_config
 from rsdfm.session.demo import metrics_document, scene_indices
 from rsdfm.session.link import InProcessLink
 from rsdfm.session.recording import SessionRecorder
-from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+from rsdfm.session.replay import load_network_of, read_session, replay
 from rsdfm.session.runner import run_session
+from rsdfm.session.torch_network import TorchNetwork
 from rsdfm.swarm.network import Arrival, Presence
 from swarm_helpers import (
     Observer,
@@ -166,8 +167,9 @@ def in_process(rogue_run: RogueRun, tmp_path_factory: pytest.TempPathFactory) ->
         samples = [first_views(dataset[i], UAVS) for i in scene_indices(dataset, config)]
         link = InProcessLink(uav_ids(UAVS), config.link)
         with SessionRecorder(recording, config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)) as rec:
+            network = TorchNetwork(model, run_config)
             result = run_session(
-                model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
+                network, samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
             )
     finally:
         torch.set_num_threads(threads)
@@ -257,7 +259,7 @@ def test_the_swarm_recording_is_the_in_process_sessions_byte_for_byte(
 
 def test_replaying_the_swarm_recording_reproduces_its_detections(rogue_run: RogueRun) -> None:
     session = read_session(rogue_run.out / "session.mcap")
-    frames = replay(session, load_checkpoint_of(session))
+    frames = replay(session, load_network_of(session))
     assert (
         json.loads(json.dumps(frames))
         == json.loads((rogue_run.out / "detections.json").read_text())["frames"]

@@ -71,6 +71,35 @@ def add_config(parser: argparse.ArgumentParser, help: str, default: str | None =
     )
 
 
+#: Foxglove's default WebSocket port ("Open connection" suggests ws://localhost:8765).
+LIVE_PORT = 8765
+
+
+def add_live(parser: argparse.ArgumentParser) -> None:
+    """``--live [PORT]``: serve the session's topics to Foxglove on 127.0.0.1 (PORT default 8765, 0: any
+    free one); None when not given."""
+    parser.add_argument(
+        "--live",
+        nargs="?",
+        type=port_number,
+        const=LIVE_PORT,
+        metavar="PORT",
+        help=f"also serve the session's topics live over the Foxglove WebSocket protocol on 127.0.0.1:PORT "
+        f"(default {LIVE_PORT}; Foxglove → Open connection); the recording is unchanged",
+    )
+
+
+def port_number(text: str) -> int:
+    """An argparse type: a TCP port, 0 (any free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0..65535, got {value}")
+    return value
+
+
 def add_wire_options(parser: argparse.ArgumentParser, quant_help: str = "tensor encoding") -> None:
     """``--quant f32|f16|int8`` (default f32) and ``--zstd LEVEL`` (default 0: uncompressed)."""
     parser.add_argument("--quant", choices=("f32", "f16", "int8"), default="f32", help=quant_help)

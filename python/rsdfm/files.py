@@ -5,6 +5,7 @@ paths of the files the package ships (``fixtures/…``)."""
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import sys
@@ -26,6 +27,16 @@ def resolve_path(value: str) -> Path:
     if path.exists() or path.is_absolute():
         return path
     return PACKAGE_DIR / path
+
+
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (a checkpoint's: a recording and an ONNX export pin the exact
+    weights)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def write_json(target: str | Path, document: Any, indent: int | None = 2) -> None:

@@ -44,14 +44,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     session = benches.add_parser(
         "session",
-        help="one UAV agent's frame, stage by stage, against the 150 ms real-time target",
-        description="Play a scene with one agent per UAV as `rsdfm demo` does and time the first UAV's "
-        "frame on new keyframes: sense (encoder, GBG, HLFDC, encode) and perceive (decode every peer's "
-        "message, warp, fuse, heads, decode), by stage, against 150 ms on one thread (a keyframe every "
-        "500 ms).",
+        help="one UAV agent's frame, stage by stage, on torch and onnxruntime side by side, against 150 ms",
+        description="Play a scene as `rsdfm demo` does and time the first UAV's frame on new keyframes, "
+        "each backend in a fresh process of its own: sense (encoder, GBG, HLFDC, encode) and perceive "
+        "(decode every peer's message, warp, fuse, heads, decode), by stage, against 150 ms on one thread "
+        "(a keyframe every 500 ms); and each process's start to its first frame and its peak memory.",
     )
     add_config(session, "session config: a YAML path or a shipped name (default demo)", default="demo")
     session.add_argument("--checkpoint", type=Path, help="the model every UAV runs (default: the config's)")
+    session.add_argument(
+        "--onnx", type=Path, metavar="DIR", help="its export (`rsdfm export --onnx`; default: the config's)"
+    )
+    session.add_argument(
+        "--backend",
+        action="append",
+        choices=("torch", "onnx"),
+        help="a backend to time, repeatable (default: torch, and onnx when there is an export)",
+    )
     session.add_argument("--data", type=Path, help="dataset root (default: the config's)")
     session.add_argument(
         "--frames",
@@ -59,7 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="keyframes to time, after one warm-up (default: the config's frames, less the warm-up)",
     )
-    add_threads(session, "torch and rayon threads (default 1: a drone's one small computer)")
+    add_threads(session, "the network's and rayon's threads (default 1: a drone's one small computer)")
     add_json(session, "also write the results as JSON")
     add_quiet(session)
     session.set_defaults(handler=run_session_bench)
@@ -124,13 +133,16 @@ def run_session_bench(args: argparse.Namespace) -> int:
     from rsdfm.session.config import load_session_config, resolve_path
 
     config = load_session_config(args.config, args.overrides)
-    changes = {"checkpoint": args.checkpoint, "data": args.data}
+    changes = {"checkpoint": args.checkpoint, "data": args.data, "onnx": args.onnx}
     config = config.replace(**{key: str(value) for key, value in changes.items() if value is not None})
     if args.frames is not None:
         config = config.replace(frames=args.frames + session.WARMUP_FRAMES)
     if not resolve_path(config.checkpoint).is_file():
         raise InputError(f"checkpoint {config.checkpoint} does not exist")
-    results = session.run(config, threads=args.threads or 1, progress=not args.quiet)
+    backends = args.backend or (["torch"] if config.onnx is None else list(session.BACKENDS))
+    results = session.run(
+        config, list(dict.fromkeys(backends)), threads=args.threads or 1, progress=not args.quiet
+    )
     say(args, session.format_table(results))
     if args.json is not None:
         write_json(args.json, results)

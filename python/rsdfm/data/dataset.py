@@ -35,7 +35,14 @@ from rsdfm.data.config import (
     Task,
     map_category,
 )
-from rsdfm.data.sample import PastFrames, PredictionTargets, Sample, SegmentationTargets
+from rsdfm.data.sample import (
+    KEYFRAME_ARRAYS,
+    Keyframe,
+    PastFrames,
+    PredictionTargets,
+    Sample,
+    SegmentationTargets,
+)
 from rsdfm.data.splits import SPLITS_JSON, find_splits, missing_split_message
 from rsdfm.data.tables import NuScenesTables
 from rsdfm.data.targets import (
@@ -527,29 +534,49 @@ class AirCoDataset:
             valid=torch.tensor([t >= 0 for t in wanted]),
         )
 
+    def keyframe(self, i: int) -> Keyframe:
+        """Sample i's camera inputs and annotations as numpy arrays, without its targets (no torch)."""
+        s, f = self.index[i]
+        scene = self.scenes[s]
+        return self._keyframe(scene, f, self._camera_inputs(scene, f), self._present_seen(scene, f))
+
+    def _keyframe(
+        self, scene: SceneRecord, f: int, camera: dict[str, np.ndarray], keep: np.ndarray
+    ) -> Keyframe:
+        """The :class:`Keyframe` of frame f from its camera inputs and its annotations that are seen
+        (``keep``)."""
+        frame = scene.annotations[f]
+        return Keyframe(
+            **{name: value.astype(np.float32, copy=False) for name, value in camera.items()},
+            boxes=frame.boxes[keep].astype(np.float32),
+            labels=frame.labels[keep].astype(np.int64),
+            num_views_visible=self._views(frame, scene, f)[keep].astype(np.int64),
+            sample_token=scene.sample_tokens[f],
+            scene_token=scene.token,
+            timestamp_us=int(scene.timestamps_us[f]),
+        )
+
     def __getitem__(self, i: int) -> Sample:
         import torch
 
         s, f = self.index[i]
         scene = self.scenes[s]
         camera = self._camera_inputs(scene, f)
-        frame = scene.annotations[f]
-        keep, views = self._present_seen(scene, f), self._views(frame, scene, f)
+        keep = self._present_seen(scene, f)
+        keyframe = self._keyframe(scene, f, camera, keep)
         instance_targets = (
-            self._instance_targets(scene, f, frame.track[keep], camera["ground_pose"])
+            self._instance_targets(scene, f, scene.annotations[f].track[keep], camera["ground_pose"])
             if {"seg", "pred"} & set(self.tasks)
             else {}
         )
+        tensors: dict[str, Any] = {
+            name: torch.from_numpy(getattr(keyframe, name)) for name in KEYFRAME_ARRAYS
+        }
         return Sample(
-            **{
-                name: torch.from_numpy(value.astype(np.float32, copy=False)) for name, value in camera.items()
-            },
-            boxes=torch.from_numpy(frame.boxes[keep].astype(np.float32)),
-            labels=torch.from_numpy(frame.labels[keep].astype(np.int64)),
-            num_views_visible=torch.from_numpy(views[keep].astype(np.int64)),
-            sample_token=scene.sample_tokens[f],
-            scene_token=scene.token,
-            timestamp_us=int(scene.timestamps_us[f]),
+            **tensors,
+            sample_token=keyframe.sample_token,
+            scene_token=keyframe.scene_token,
+            timestamp_us=keyframe.timestamp_us,
             past=self._past_frames(scene, f) if "pred" in self.tasks and self.config.past_frames else None,
             **instance_targets,
         )

@@ -10,35 +10,53 @@ collaboration adds.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from rsdfm.data.sample import Batch, Sample
 from rsdfm.data.targets import boxes_in_ground_frame
 from rsdfm.data.tracks import instance_tracks, metric_tracks
 from rsdfm.geometry import BevGrid
 
+if TYPE_CHECKING:
+    from torch import Tensor
+
+
+def view_ground_truth(
+    boxes: np.ndarray,
+    labels: np.ndarray,
+    num_views_visible: np.ndarray,
+    ground_pose: np.ndarray,
+    grid: BevGrid,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GT of one ego: of a keyframe's world ``boxes [M, 9]`` (float32), ``labels [M]`` and
+    ``num_views_visible [M]``, those seen by a UAV and inside ``grid`` in the ego's ground frame at
+    ``ground_pose [3]``, as ``(boxes [K, 9] float32 in that frame, labels [K])``."""
+    ego = boxes_in_ground_frame(boxes.reshape(-1, 9), ground_pose).astype(np.float32, copy=False)
+    inside = (
+        (num_views_visible >= 1)
+        & (ego[:, 0] >= grid.x_min)
+        & (ego[:, 0] < grid.x_max)
+        & (ego[:, 1] >= grid.y_min)
+        & (ego[:, 1] < grid.y_max)
+    )
+    return ego[inside], labels[inside]
+
 
 def ego_ground_truth(batch: Batch, grid: BevGrid) -> tuple[list[Tensor], list[Tensor]]:
-    """GT boxes ``[M, 9]`` and labels ``[M]`` of every ego of a collated batch, in ego order (b·N + i)."""
+    """GT boxes ``[M, 9]`` and labels ``[M]`` of every ego of a collated batch, in ego order (b·N + i)
+    (:func:`view_ground_truth` of each)."""
+    import torch
+
     boxes, labels = [], []
-    poses = batch.ground_pose
+    poses = batch.ground_pose.numpy()
     for b in range(poses.shape[0]):
-        world = torch.as_tensor(batch.boxes[b]).reshape(-1, 9)
-        visible = torch.as_tensor(batch.num_views_visible[b]) >= 1
+        world, seen = batch.boxes[b].numpy(), batch.num_views_visible[b].numpy()
         for i in range(poses.shape[1]):
-            ego = torch.as_tensor(boxes_in_ground_frame(world, poses[b, i])).float().reshape(-1, 9)
-            inside = (
-                visible
-                & (ego[:, 0] >= grid.x_min)
-                & (ego[:, 0] < grid.x_max)
-                & (ego[:, 1] >= grid.y_min)
-                & (ego[:, 1] < grid.y_max)
-            )
-            boxes.append(ego[inside])
-            labels.append(torch.as_tensor(batch.labels[b])[inside])
+            ego, kinds = view_ground_truth(world, batch.labels[b].numpy(), seen, poses[b, i], grid)
+            boxes.append(torch.from_numpy(ego))
+            labels.append(torch.from_numpy(kinds))
     return boxes, labels
 
 

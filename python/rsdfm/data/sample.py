@@ -20,6 +20,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, TypeVar
 
+import numpy as np
+
 if TYPE_CHECKING:
     from torch import Tensor
 
@@ -86,6 +88,43 @@ class PastFrames:
     ground_pose: Tensor
     altitude: Tensor
     valid: Tensor
+
+
+#: The array fields of a :class:`Keyframe` (tensors of the same names in a :class:`Sample`).
+KEYFRAME_ARRAYS = (
+    "images",
+    "intrinsics",
+    "cam_to_world",
+    "ground_pose",
+    "altitude",
+    "boxes",
+    "labels",
+    "num_views_visible",
+)
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """A :class:`Sample`'s camera inputs and annotations as numpy arrays (the same values, float32 as its
+    tensors): what a process that does not import torch reads of a dataset (a UAV running its ONNX
+    export).
+
+    Attributes:
+        images, intrinsics, cam_to_world, ground_pose, altitude, boxes, labels, num_views_visible,
+        sample_token, scene_token, timestamp_us: as :class:`Sample`'s.
+    """
+
+    images: np.ndarray
+    intrinsics: np.ndarray
+    cam_to_world: np.ndarray
+    ground_pose: np.ndarray
+    altitude: np.ndarray
+    boxes: np.ndarray
+    labels: np.ndarray
+    num_views_visible: np.ndarray
+    sample_token: str
+    scene_token: str
+    timestamp_us: int
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,6 @@ from rsdfm.deploy import require_extra
 
 #: The only interface the server listens on: a view of a swarm is for this machine alone.
 HOST = "127.0.0.1"
-#: Foxglove's default port ("Open connection" suggests ws://localhost:8765).
-DEFAULT_PORT = 8765
 JSON_ENCODING, JSONSCHEMA_ENCODING = "json", "jsonschema"
 
 
@@ -35,7 +33,7 @@ class LiveView:
         UsageError: ``foxglove-sdk`` is not installed (one line saying what to install).
     """
 
-    def __init__(self, name: str, port: int = DEFAULT_PORT) -> None:
+    def __init__(self, name: str, port: int) -> None:
         foxglove = require_extra("foxglove", "the live view (--live)")
         self._foxglove = foxglove
         self._context = foxglove.Context()  # this view's channels only, whatever else logs in the process

@@ -30,7 +30,7 @@ from rsdfm.deploy.manifest import (
 )
 from rsdfm.errors import InputError
 from rsdfm.geometry import BevGrid
-from rsdfm.models.frustum import camera_pooling_index
+from rsdfm.models.frustum import PoolingIndex, camera_pooling_index
 
 
 class OnnxModel:
@@ -78,21 +78,14 @@ class OnnxModel:
         """P, the past keyframes the perceive graph takes (0 without a prediction head)."""
         return 0 if self._past is None else self._past[0]
 
-    def sense(
-        self,
-        image: npt.ArrayLike,
-        intrinsics: npt.ArrayLike,
-        cam_to_world: npt.ArrayLike,
-        ground_pose: npt.ArrayLike,
-    ) -> dict[str, np.ndarray]:
-        """One camera frame → ``bev [C, Y, X]`` and the maps to send (``high``, ``low``; or ``full``).
-
-        Args:
-            image: ``[3, H, W]`` RGB in [0, 1]; intrinsics: ``[3, 3]`` K; cam_to_world: ``[4, 4]``;
-                ground_pose: ``[3]`` the UAV ground frame's (x, y, yaw) its BEV is expressed in.
-        """
+    def pooling_index(
+        self, intrinsics: npt.ArrayLike, cam_to_world: npt.ArrayLike, ground_pose: npt.ArrayLike
+    ) -> PoolingIndex[np.ndarray]:
+        """GBG's pooling index of one camera (K ``[3, 3]``, ``cam_to_world [4, 4]``, the ground pose
+        ``[3]`` its BEV is expressed in): :func:`~rsdfm.models.frustum.camera_pooling_index`, the torch
+        model's."""
         manifest = self.manifest
-        index = camera_pooling_index(
+        return camera_pooling_index(
             self.config.model.gbg,
             self.config.grid,
             np.asarray(intrinsics, dtype=np.float64)[None],
@@ -101,6 +94,10 @@ class OnnxModel:
             manifest.feature_shape,
             manifest.stride,
         )
+
+    def sense(self, image: npt.ArrayLike, index: PoolingIndex[np.ndarray]) -> dict[str, np.ndarray]:
+        """One camera frame (``image [3, H, W]`` RGB in [0, 1], its :meth:`pooling_index`) → ``bev [C, Y,
+        X]`` and the maps to send (``high``, ``low``; or ``full``)."""
         feeds: dict[str, np.ndarray] = {"image": np.asarray(image, dtype=np.float32)[None]}
         feeds |= dict(zip(POOLING_INPUTS, (index.point, index.pixel, index.cell), strict=True))
         found = self._sense.run(self._sense_outputs, feeds)  # type: ignore[attr-defined]

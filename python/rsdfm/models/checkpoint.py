@@ -13,7 +13,6 @@ per rank), and ``best.pt`` the eval JSON under ``val``; an exported one (``rsdfm
 
 from __future__ import annotations
 
-import hashlib
 import random
 import re
 from pathlib import Path
@@ -25,6 +24,7 @@ from torch import nn
 
 from rsdfm.config import RunConfig, config_from_dict
 from rsdfm.errors import InputError
+from rsdfm.files import file_sha256
 from rsdfm.models.rsdfm import RSDFM, build_model
 
 
@@ -90,13 +90,8 @@ def export_checkpoint(
     )
 
 
-def checkpoint_sha256(path: Path) -> str:
-    """Hex SHA-256 of a checkpoint file: a recording pins the exact weights it ran with."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+#: Hex SHA-256 of a checkpoint file: a recording and an ONNX export pin the exact weights.
+checkpoint_sha256 = file_sha256
 
 
 def rng_state() -> dict[str, Any]:

@@ -9,7 +9,9 @@ Sender: :func:`send` encodes every sender's maps with the crate and decodes them
 will see them (:func:`rsdfm.codec.torch_ops.transmit`, with a straight-through gradient in training).
 Receiver: :func:`warp_to_receivers` moves decoded maps from the sender's ground frame into its own with
 the crate's SE(2) warp (:func:`rsdfm.codec.torch_ops.warp_tensor`, whose backward is the crate's adjoint);
-:func:`receive` is a live receiver's whole path for one message's bytes. A live session
+:func:`receive` is a live receiver's whole path for one message's bytes, and :func:`receive_maps` its warp
+in numpy (the crate's warp plan; what an agent without torch runs, and what :func:`receive_decoded`
+wraps in tensors). The module imports torch only inside the functions that need it. A live session
 (:mod:`rsdfm.session.agent`) and the batched exchange of training and evaluation
 (:mod:`rsdfm.models.exchange`) both go through these functions, so that they write the same headers and
 read the same maps.
@@ -24,12 +26,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import torch
-from torch import Tensor
+import numpy as np
 
 from rsdfm.geometry import BevGrid
 
 if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
+
     from rsdfm.codec import Header, Message
 
 #: Message tensors on the full-resolution grid: HLFDC's ``high``, the whole BEV ``full`` when HLFDC is
@@ -147,6 +151,8 @@ def send(
             travel as sparse maps of those cells, come back dense (zeros at the others) and bring their
             cells as ``<name>.cells`` ``[V, 1, Y, X]`` (1.0 sent, 0.0 not); None sends them whole.
     """
+    import torch
+
     from rsdfm.codec import CELLS_SUFFIX
     from rsdfm.codec.torch_ops import transmit
 
@@ -187,21 +193,31 @@ def warp_to_receivers(
     }
 
 
+def receive_maps(message: Message, ego_pose: Sequence[float]) -> dict[str, np.ndarray]:
+    """A live receiver's warp of one decoded message into the ego frame, in numpy: name → ``[C_k, Y_k,
+    X_k]`` float32 in the ego's ground frame (each map on its :func:`tensor_grid`, the crate's plan of
+    the sender's and the ego's poses)."""
+    from rsdfm import codec
+
+    header = message.header
+    grid, ego = BevGrid(*header.grid), tuple(float(value) for value in ego_pose)
+    return {
+        name: codec.WarpPlan(header.pose, ego, tensor_grid(name, grid, header.window).as_tuple()).apply(maps)
+        for name, maps in message.tensors.items()
+    }
+
+
 def receive_decoded(
     message: Message, ego_pose: Sequence[float], device: torch.device | str = "cpu"
 ) -> dict[str, Tensor]:
-    """A live receiver's warp of one decoded message into the ego frame: name → ``[1, C_k, Y_k, X_k]``
-    in the ego's ground frame, ready for :meth:`RSDFM.fuse`."""
-    header = message.header
-    decoded = {name: torch.from_numpy(array)[None].to(device) for name, array in message.tensors.items()}
-    sender_pose = torch.tensor(header.pose, dtype=torch.float64)
-    return warp_to_receivers(
-        decoded,
-        sender_pose,
-        torch.as_tensor(ego_pose, dtype=torch.float64),
-        BevGrid(*header.grid),
-        header.window,
-    )
+    """:func:`receive_maps` as tensors: name → ``[1, C_k, Y_k, X_k]`` in the ego's ground frame, ready for
+    :meth:`RSDFM.fuse`."""
+    import torch
+
+    return {
+        name: torch.from_numpy(maps)[None].to(device)
+        for name, maps in receive_maps(message, ego_pose).items()
+    }
 
 
 def receive(data: bytes, ego_pose: Sequence[float], device: torch.device | str = "cpu") -> dict[str, Tensor]:

@@ -8,6 +8,7 @@ Only that last part imports torch and the model.
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,7 @@ from rsdfm.commandline import (
     STDIO,
     add_config,
     add_json,
+    add_live,
     add_out_dir,
     add_quiet,
     positive_int,
@@ -40,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_config(demo, "session config: a YAML path or a shipped name (default demo)", default="demo")
     add_quiet(demo)
     demo.add_argument("--no-figures", action="store_true", help="write no per-frame PNG figures")
+    add_live(demo)
     demo.set_defaults(handler=run_demo)
 
     replay = subparsers.add_parser(
@@ -84,7 +87,16 @@ def run_demo(args: argparse.Namespace) -> int:
     from rsdfm.session.demo import run_demo as play
 
     config = load_session_config(args.config, args.overrides)
-    paths = play(config, args.out, args.frames, progress=not args.quiet, figures=not args.no_figures)
+    with contextlib.ExitStack() as stack:
+        live = None
+        if args.live is not None:
+            from rsdfm.deploy.live import LiveView
+
+            live = stack.enter_context(LiveView("rsdfm demo", args.live))
+            say(args, f"live view   {live.url}  (Foxglove → Open connection)")
+        paths = play(
+            config, args.out, args.frames, progress=not args.quiet, figures=not args.no_figures, live=live
+        )
     say(args, metrics_table(json.loads(paths["metrics"].read_text())))
     say(args, f"recording   {paths['recording']}  (open in Foxglove)")
     say(args, f"detections  {paths['detections']}")
@@ -96,7 +108,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def run_replay(args: argparse.Namespace) -> int:
     from rsdfm.errors import InputError
-    from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+    from rsdfm.session.replay import load_network_of, read_session, replay
     from rsdfm.session.runner import detections_document
 
     if not args.recording.is_file():
@@ -104,7 +116,7 @@ def run_replay(args: argparse.Namespace) -> int:
     session = read_session(args.recording)
     for warning in session.warnings:  # a cut-off file or a damaged chunk: replay what is intact
         warn(args, f"{args.recording}: {warning}")
-    frames = replay(session, load_checkpoint_of(session, args.checkpoint))
+    frames = replay(session, load_network_of(session, args.checkpoint))
     write_json(args.json, detections_document(frames), indent=1)
     if args.json != STDIO:
         say(args, f"detections  {args.json}  ({len(frames)} frames)")

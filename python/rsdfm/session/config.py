@@ -11,9 +11,9 @@ for the demo's dataset and checkpoint, see ``[tool.maturin] include``), so the d
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal, Self
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from rsdfm.config import CONFIG_DIR, WireQuant
 from rsdfm.config_base import Section, apply_overrides, read_yaml, validate
@@ -33,6 +33,10 @@ class SessionConfig(Section):
         scene: scene name to play instead of the split's first.
         frames: number of keyframes to play (from the scene's start).
         checkpoint: the model every UAV runs (each its own instance).
+        backend: what runs it: ``torch`` (the checkpoint itself) or ``onnx`` (its export ``onnx``, run by
+            onnxruntime: a swarm's UAV processes then import neither torch nor timm).
+        onnx: with backend ``onnx``, the directory ``rsdfm export CHECKPOINT --onnx DIR`` wrote of
+            ``checkpoint`` (its ``model.json`` must name the checkpoint's SHA-256).
         quant: wire dtype of ``high``/``low`` (f32, f16, int8).
         zstd_level: zstd level over the payload (0: none; 1, the default, is as small as 3 on int8 BEV
             messages and faster).
@@ -44,9 +48,19 @@ class SessionConfig(Section):
     scene: str | None = None
     frames: int = Field(10, ge=1)
     checkpoint: str = "fixtures/checkpoints/rsdfm-cpu.pt"
+    backend: Literal["torch", "onnx"] = "torch"
+    onnx: str | None = None
     quant: WireQuant = "int8"
     zstd_level: int = 1
     link: LinkConfig = LinkConfig()
+
+    @model_validator(mode="after")
+    def _export_for_onnx(self) -> Self:
+        if self.backend == "onnx" and self.onnx is None:
+            raise ValueError(
+                "backend onnx needs session.onnx, a directory of `rsdfm export CHECKPOINT --onnx`"
+            )
+        return self
 
 
 def load_session_config(name_or_path: str, overrides: Sequence[str] = ()) -> SessionConfig:

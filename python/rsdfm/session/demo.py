@@ -10,7 +10,7 @@ import os
 import statistics
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from rsdfm.files import write_json
 from rsdfm.session.config import SessionConfig, resolve_path
 from rsdfm.session.link import FUSED
 from rsdfm.session.runner import MODES, SessionResult
+
+if TYPE_CHECKING:
+    from rsdfm.deploy.live import LiveView
 
 
 def task_scores(
@@ -139,14 +142,17 @@ def run_demo(
     frames: int | None = None,
     progress: bool = True,
     figures: bool = True,
+    live: LiveView | None = None,
 ) -> dict[str, Path]:
-    """Play the configured session and write every output (figures optional); returns the paths written."""
+    """Play the configured session and write every output (figures optional); returns the paths written.
+    ``live``: a view that serves every recorded message as it is written."""
     from tqdm import tqdm
 
     from rsdfm.data import make_dataset
-    from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
+    from rsdfm.files import file_sha256
     from rsdfm.models.message import uav_ids
     from rsdfm.runtime import set_threads
+    from rsdfm.session.agent import load_network
     from rsdfm.session.link import InProcessLink
     from rsdfm.session.recording import SessionRecorder
     from rsdfm.session.runner import camera_image, run_session
@@ -154,10 +160,8 @@ def run_demo(
     if frames is not None:
         config = config.replace(frames=frames)
     checkpoint = resolve_path(config.checkpoint)
-    if not checkpoint.is_file():
-        raise InputError(f"checkpoint {checkpoint} does not exist")
-    model, run_config, _ = model_from_checkpoint(checkpoint)
-    model.eval()
+    network = load_network(config, checkpoint)
+    run_config = network.config
     set_threads(run_config.train.num_threads)
     dataset = make_dataset(run_config, resolve_path(config.data), config.split)
     indices = scene_indices(dataset, config)
@@ -172,7 +176,7 @@ def run_demo(
         from rsdfm.session.figures import SessionFigure, uav_views
 
         paths["figures"] = out_dir / "figures"
-        figure = SessionFigure(model.grid, run_config.model.head.display_score_threshold)
+        figure = SessionFigure(network.grid, run_config.model.head.display_score_threshold)
     samples = [dataset[i] for i in indices]
     link = InProcessLink(uav_ids(samples[0].images.shape[0]), config.link)
     bar = tqdm(total=len(samples), desc="session", unit="frame", disable=not progress)
@@ -195,10 +199,10 @@ def run_demo(
     # checkout or installation resolves it too; its SHA-256 pins the exact weights.
     recording_tmp = paths["recording"].with_suffix(".mcap.partial")
     with SessionRecorder(
-        recording_tmp, config.to_dict(), Path(config.checkpoint), checkpoint_sha256(checkpoint)
+        recording_tmp, config.to_dict(), Path(config.checkpoint), file_sha256(checkpoint), live=live
     ) as recorder:
         result = run_session(
-            model,
+            network,
             samples,
             link,
             recorder,

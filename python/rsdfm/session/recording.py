@@ -15,6 +15,9 @@ Channels:
   tracks as line strips).
 - ``/session/frame``: the start of each frame (sequence number, dataset sample token).
 - Metadata ``rsdfm.session``: the run config (JSON), the checkpoint path and its SHA-256.
+
+With a live view (:class:`~rsdfm.deploy.live.LiveView`, ``--live``) every message recorded is also served
+to Foxglove as it is written, on the same topic with the same schema and bytes; the file is the same.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import io
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from PIL import Image
@@ -32,6 +35,9 @@ from rsdfm import codec
 from rsdfm.geometry import BevGrid
 from rsdfm.session import foxglove
 from rsdfm.session.link import Delivery, Rejection
+
+if TYPE_CHECKING:
+    from rsdfm.deploy.live import LiveView
 
 SESSION_METADATA = "rsdfm.session"
 LINK_SCHEMA_NAME = "rsdfm.LinkEvents"
@@ -103,9 +109,10 @@ class SessionRecorder:
         checkpoint: Path,
         checkpoint_sha256: str,
         chunk_size: int = 1 << 20,
+        live: LiveView | None = None,
     ) -> None:
         """``chunk_size``: uncompressed bytes per MCAP chunk; a writer killed mid-session loses at most
-        the open chunk."""
+        the open chunk. ``live``: a view that serves every message too."""
         import torch  # here, not above: `rsdfm inspect` reads SESSION_METADATA without importing torch
 
         self._recorder = codec.Recorder(
@@ -121,6 +128,7 @@ class SessionRecorder:
             name=SESSION_METADATA,
             chunk_size=chunk_size,
         )
+        self._live = live
 
     def __enter__(self) -> SessionRecorder:
         return self
@@ -138,7 +146,10 @@ class SessionRecorder:
     def _json(
         self, topic: str, schema_name: str, schema: str, message: dict[str, Any], stamp_ns: int
     ) -> None:
-        self._recorder.write_json(topic, schema_name, schema, foxglove.encode(message), stamp_ns)
+        payload = foxglove.encode(message)
+        self._recorder.write_json(topic, schema_name, schema, payload, stamp_ns)
+        if self._live is not None:
+            self._live.json(topic, schema_name, schema, payload, stamp_ns)
 
     def _foxglove(self, topic: str, schema_name: str, message: dict[str, Any], stamp_ns: int) -> None:
         self._json(topic, schema_name, foxglove.schema_json(schema_name), message, stamp_ns)
@@ -151,10 +162,14 @@ class SessionRecorder:
     def sent_message(self, data: bytes, stamp_ns: int) -> None:
         """A wire message as it left its sender (on its ``/uav/<id>/collab`` channel)."""
         self._recorder.write(data, stamp_ns)
+        if self._live is not None:
+            self._live.wire(codec.collab_topic(codec.decode_header(data).header.sender), data, stamp_ns)
 
     def local_bev(self, data: bytes, uav_id: int, stamp_ns: int) -> None:
         """The receiver-side state (own BEV) as a wire message, on the UAV's local channel."""
         self._recorder.write(data, stamp_ns, topic=local_topic(uav_id))
+        if self._live is not None:
+            self._live.wire(local_topic(uav_id), data, stamp_ns)
 
     def deliveries(
         self,

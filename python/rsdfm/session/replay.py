@@ -1,9 +1,11 @@
 """Read a session recording back: rebuild every receiver's fusion and heads from the recording alone.
 
 A replay needs the recorded messages (``/uav/<id>/collab``), each UAV's own BEV (``/uav/<id>/local``), the
-link outcomes (``/uav/<id>/link``) and the checkpoint named in the metadata, whose SHA-256 must match.
-It runs the same :func:`rsdfm.session.agent.fuse_and_decode` as the live agents, each ego keeping the same
-history of its own fusions for its prediction, so its outputs are bit-identical to the live session's.
+link outcomes (``/uav/<id>/link``) and the checkpoint named in the metadata, whose SHA-256 must match
+(and, for a session run by the onnx backend, the export of it the session names). It runs the same
+:meth:`~rsdfm.session.agent.Network.fuse_and_decode` of the same backend as the live agents, each ego
+keeping the same history of its own fusions for its prediction, so its outputs are bit-identical to the
+live session's.
 A corrupted message is skipped with a warning naming its sender and frame; the rest is replayed.
 """
 
@@ -17,12 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from rsdfm import codec
 from rsdfm.errors import InputError, UsageError
 from rsdfm.models.message import check_bev_message
-from rsdfm.session.agent import LOCAL_BEV, AgentPerception, FusedHistory, fuse_and_decode
+from rsdfm.models.postprocess import untimed
+from rsdfm.session.agent import LOCAL_BEV, AgentPerception, FusedHistory, Network, load_network
 from rsdfm.session.config import SessionConfig, resolve_path, session_config_from_dict
 from rsdfm.session.link import FUSED
 from rsdfm.session.recording import FRAME_TOPIC, SESSION_METADATA
@@ -95,31 +96,33 @@ def read_session(path: Path) -> RecordedSession:
     return session
 
 
-def load_checkpoint_of(session: RecordedSession, override: Path | None = None) -> Any:
-    """The model the session ran, after checking the checkpoint's SHA-256 against the recording; also sets
-    torch's thread count to the live session's."""
-    from rsdfm.models.checkpoint import checkpoint_sha256, model_from_checkpoint
+def load_network_of(session: RecordedSession, override: Path | None = None) -> Network[Any]:
+    """The network the session ran (its backend, :func:`~rsdfm.session.agent.load_network`), after
+    checking the checkpoint's SHA-256 against the recording; a torch network runs on the live session's
+    thread count."""
+    from rsdfm.files import file_sha256
+    from rsdfm.runtime import set_threads
 
     path = override or resolve_path(str(session.checkpoint))
     if not path.is_file():
         raise InputError(f"checkpoint {path} named by {session.path} does not exist (pass --checkpoint)")
-    digest = checkpoint_sha256(path)
+    digest = file_sha256(path)
     if digest != session.checkpoint_sha256:
         raise InputError(
             f"checkpoint {path} has SHA-256 {digest[:12]}…, but {session.path} was recorded with "
             f"{session.checkpoint_sha256[:12]}…"
         )
-    model, _, _ = model_from_checkpoint(path)
-    if session.torch_threads is not None:
-        torch.set_num_threads(session.torch_threads)  # bit-identical sums need the live thread count
-    return model.eval()
+    network = load_network(session.config, path)
+    if session.config.backend == "torch" and session.torch_threads is not None:
+        set_threads(session.torch_threads)  # bit-identical sums need the live thread count
+    return network
 
 
 def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> codec.Message | None:
     """The decoded message, or None (with a warning) for a corrupt one or one that does not fit its grid.
 
     ``header_only`` verifies (the checksum covers the payload too) without dequantising, for messages
-    that :func:`~rsdfm.session.agent.fuse_and_decode` decodes itself.
+    that :meth:`~rsdfm.session.agent.Network.fuse_and_decode` decodes itself.
     """
     try:
         message = codec.decode_header(data) if header_only else codec.decode(data)
@@ -130,14 +133,15 @@ def _decode_or_warn(data: bytes, what: str, *, header_only: bool = False) -> cod
         return None
 
 
-@torch.no_grad()
 def replay_perceptions(
-    session: RecordedSession, model: Any
+    session: RecordedSession, network: Network[Any]
 ) -> list[tuple[dict[str, Any], dict[int, dict[str, AgentPerception]]]]:
     """Per frame (its ``seq``, ``sample_token``, ``stamp_ns``), every ego's perceptions (``no_collab`` and
     ``rsdfm``) rebuilt from the recording, each mode predicting from its own history of the ego's
     replayed fusions, as the live agent does."""
-    histories: dict[tuple[int, str], FusedHistory] = defaultdict(lambda: FusedHistory(model.past_frames))
+    histories: dict[tuple[int, str], FusedHistory[Any]] = defaultdict(
+        lambda: FusedHistory(network.past_frames)
+    )
     stamp_of_seq = {frame["seq"]: frame["stamp_ns"] for frame in session.frames}
     frames = []
     for frame in session.frames:
@@ -152,7 +156,7 @@ def replay_perceptions(
             own = None if local is None else _decode_or_warn(local, f"UAV {uav}'s own BEV of frame {seq}")
             if own is None:
                 continue
-            bev = torch.from_numpy(own.tensors[LOCAL_BEV])[None]
+            bev = network.bev_of(own.tensors[LOCAL_BEV])
             peers = []
             for delivery in deliveries:
                 if delivery["status"] not in FUSED:
@@ -167,22 +171,23 @@ def replay_perceptions(
                     )
                 elif _decode_or_warn(data, what, header_only=True) is not None:
                     peers.append(data)
+            pose = own.header.pose
             perceptions[uav] = {
-                "no_collab": fuse_and_decode(model, bev, own.header.pose, [], histories[(uav, "no_collab")]),
-                "rsdfm": fuse_and_decode(model, bev, own.header.pose, peers, histories[(uav, "rsdfm")]),
+                mode: network.fuse_and_decode(bev, pose, messages, histories[(uav, mode)], untimed)
+                for mode, messages in (("no_collab", []), ("rsdfm", peers))
             }
         frames.append((frame, perceptions))
     return frames
 
 
-def replay(session: RecordedSession, model: Any) -> list[dict[str, Any]]:
+def replay(session: RecordedSession, network: Network[Any]) -> list[dict[str, Any]]:
     """Per frame, every ego's detections (``no_collab`` and ``rsdfm``) rebuilt from the recording,
     in the format of the live session's ``detections.json`` frames."""
     from rsdfm.session.runner import frame_detections_json
 
     return [
         frame_detections_json(frame["seq"], frame["sample_token"], frame["stamp_ns"], perceptions)
-        for frame, perceptions in replay_perceptions(session, model)
+        for frame, perceptions in replay_perceptions(session, network)
     ]
 
 

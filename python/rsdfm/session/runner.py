@@ -13,23 +13,23 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
+import numpy.typing as npt
 
 from rsdfm.data import CLASSES, Sample, collate
 from rsdfm.data.ground_truth import InstanceTruth, ego_ground_truth, instance_truth
+from rsdfm.data.sample import Keyframe
 from rsdfm.geometry import BevGrid
 from rsdfm.metrics.detection import EgoFrame
-from rsdfm.models import RSDFM
 from rsdfm.models.message import uav_ids
 from rsdfm.session import foxglove
-from rsdfm.session.agent import AgentPerception, UavAgent
+from rsdfm.session.agent import AgentPerception, Network, UavAgent
 from rsdfm.session.link import FUSED, InProcessLink
 from rsdfm.session.recording import SessionRecorder
 
 MODES = ("no_collab", "rsdfm")
 
 
-def stamp_ns_of(sample: Sample) -> int:
+def stamp_ns_of(sample: Sample | Keyframe) -> int:
     return sample.timestamp_us * 1000
 
 
@@ -90,13 +90,14 @@ class SessionResult:
         return frames
 
 
-def camera_image(image: torch.Tensor) -> np.ndarray:
-    """``[3, H, W]`` in [0, 1] → ``[H, W, 3]`` uint8."""
-    return (image.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+def camera_image(image: npt.ArrayLike) -> np.ndarray:
+    """``[3, H, W]`` float32 in [0, 1] (an array or a CPU tensor) → ``[H, W, 3]`` uint8."""
+    pixels = np.asarray(image, dtype=np.float32).transpose(1, 2, 0)
+    return np.round(np.clip(pixels, 0, 1) * 255).astype(np.uint8)
 
 
 def run_session(
-    model: RSDFM,
+    network: Network[Any],
     samples: list[Sample],
     link: InProcessLink,
     recorder: SessionRecorder,
@@ -105,18 +106,19 @@ def run_session(
     zstd_level: int,
     on_frame: Callable[[FrameResult], None] | None = None,
 ) -> SessionResult:
-    """Play ``samples`` (dataset samples of consecutive keyframes) through one agent per UAV."""
-    grid: BevGrid = model.grid
-    shown_score = model.config.head.display_score_threshold
+    """Play ``samples`` (dataset samples of consecutive keyframes) through one agent per UAV, each running
+    its own ``network`` (:meth:`~rsdfm.session.agent.Network.for_agent`)."""
+    grid: BevGrid = network.grid
+    shown_score = network.config.model.head.display_score_threshold
     num_uavs = samples[0].images.shape[0]
     ids = uav_ids(num_uavs)
-    agents = {uav: UavAgent(uav, model, quant=quant, zstd_level=zstd_level) for uav in ids}
+    agents = {uav: UavAgent(uav, network, quant=quant, zstd_level=zstd_level) for uav in ids}
     result = SessionResult()
     for seq, sample in enumerate(samples):
         stamp = stamp_ns_of(sample)
         recorder.frame(seq, sample.sample_token, stamp)
         gt_boxes, gt_labels = ego_ground_truth(collate([sample]), grid)
-        truths = instance_truth(sample, grid, model.past_frames)
+        truths = instance_truth(sample, grid, network.config.data.past_frames)
         bytes_sent: dict[int, int] = {}
         for view, uav in enumerate(ids):
             message, local = agents[uav].sense_sample(sample, view, seq=seq, stamp_ns=stamp)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rsdfm.commandline import add_out_dir, add_quiet, positive_int, say, write_json
+from rsdfm.commandline import add_live, add_out_dir, add_quiet, positive_int, say, write_json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -53,6 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="B",
         help="MCAP chunk size of the recording: a killed recorder loses at most one chunk (1 MiB)",
     )
+    add_live(swarm)
     add_quiet(swarm)
     swarm.set_defaults(handler=run_swarm)
 
@@ -85,7 +86,10 @@ def run_swarm(args: argparse.Namespace) -> int:
         max_message_bytes=args.max_message_bytes,
         peer_timeout_s=args.peer_timeout,
         recorder_chunk_bytes=args.chunk_bytes,
+        live_port=args.live,
     )
+    if args.live is not None:
+        say(args, f"live view   ws://127.0.0.1:{args.live}  (Foxglove → Open connection)")
     bar = tqdm(total=session.frames * args.uavs, desc="swarm", unit="frame", disable=args.quiet)
 
     def progress(done: int) -> None:

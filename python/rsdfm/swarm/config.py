@@ -36,6 +36,8 @@ class SwarmConfig(Section):
         max_message_bytes: the largest envelope a receiver reads; a larger one is refused unread.
         recorder_chunk_bytes: MCAP chunk size of the recording (a killed recorder loses at most one).
         close_timeout_s: the longest each Zenoh undeclare or close may take at shutdown.
+        live_port: the recorder also serves every message it records to Foxglove, on 127.0.0.1 at this
+            port (:class:`~rsdfm.deploy.live.LiveView`); None: no live view.
     """
 
     uavs: int = Field(5, ge=1)
@@ -46,6 +48,7 @@ class SwarmConfig(Section):
     max_message_bytes: int = Field(64 << 20, ge=1024)
     recorder_chunk_bytes: int = Field(1 << 20, ge=4096)
     close_timeout_s: float = Field(5.0, gt=0)
+    live_port: int | None = Field(None, ge=0, le=65535)
 
     @property
     def uav_ids(self) -> tuple[int, ...]:

@@ -6,8 +6,9 @@ It writes into the output directory:
 
 - ``swarm.json`` once everything is started: the endpoints and process ids (to watch or test a live swarm);
 - ``session.mcap`` and ``detections.json`` (the recorder's);
-- ``report.json`` at the end: per UAV how it ended, the frames it completed and from which frame it was
-  missing, what it refused (per reason) and when it saw peers go down; the recorder's outcome likewise.
+- ``report.json`` at the end: per UAV how it ended, the frameworks it imported (torch and timm, or
+  onnxruntime alone), the frames it completed and from which frame it was missing, what it refused (per
+  reason) and when it saw peers go down; the recorder's outcome likewise.
 
 Ctrl-C (SIGINT to the launcher, or to its whole process group as a terminal sends it) stops every child:
 each finishes its step and closes its Zenoh session and, for the recorder, the recording; a child that
@@ -268,6 +269,7 @@ def swarm_report(
             "rejected": summary.get("rejected", {}),
             "peers_down_since": summary.get("peers_down_since", {}),
             "after_deadline": summary.get("after_deadline", 0),
+            "frameworks": summary.get("frameworks", []),
         }
     return {
         "complete": not interrupted and bool(recorded.get("complete")),

@@ -245,16 +245,25 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     # The recording keeps torch's thread count for replay: the UAVs' count, not this process's default.
     set_threads(run_config.train.num_threads)
     partial = spec.out / f"{RECORDING}.partial"
-    with (
-        Node(loopback_config(spec.port, spec.uav_ports), spec.swarm.close_timeout_s) as node,
-        SessionRecorder(
-            partial,
-            spec.session.to_dict(),
-            Path(spec.session.checkpoint),
-            checkpoint_sha256(checkpoint),
-            chunk_size=spec.swarm.recorder_chunk_bytes,
-        ) as recorder,
-    ):
+    with contextlib.ExitStack() as stack:
+        live = None
+        if spec.swarm.live_port is not None:
+            from rsdfm.deploy.live import LiveView
+
+            live = stack.enter_context(LiveView("rsdfm swarm", spec.swarm.live_port))
+        node = stack.enter_context(
+            Node(loopback_config(spec.port, spec.uav_ports), spec.swarm.close_timeout_s)
+        )
+        recorder = stack.enter_context(
+            SessionRecorder(
+                partial,
+                spec.session.to_dict(),
+                Path(spec.session.checkpoint),
+                checkpoint_sha256(checkpoint),
+                chunk_size=spec.swarm.recorder_chunk_bytes,
+                live=live,
+            )
+        )
         swarm_recorder = SwarmRecorder(spec, recorder, run_config)
         node.subscribe(f"{PREFIX}/uav/*/*")
         node.watch(f"{PREFIX}/uav/*/alive")

@@ -1,24 +1,29 @@
-"""One UAV's process: its camera of the dataset, its own model, its end of the swarm network.
+"""One UAV's process: its camera of the dataset, its own network, its end of the swarm network.
 
 Per frame it does the in-process runner's steps for one agent (:func:`rsdfm.session.runner.run_session`):
 sense its camera image, send its message to the peers and its own BEV, camera and ground truth to the
 recorder, collect what its link delivered, perceive with and without collaboration, and publish what
-reached it and what it detected.
+reached it and what it detected. It reads the dataset's keyframes as numpy arrays
+(:meth:`~rsdfm.data.dataset.AirCoDataset.keyframe`): with ``session.backend: onnx`` the process imports
+neither torch nor timm.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from rsdfm import codec
 from rsdfm.codec import auth
-from rsdfm.data import Sample, collate, make_dataset
-from rsdfm.data.ground_truth import ego_ground_truth
-from rsdfm.models.checkpoint import model_from_checkpoint
+from rsdfm.data import make_dataset
+from rsdfm.data.ground_truth import view_ground_truth
+from rsdfm.data.sample import Keyframe
 from rsdfm.runtime import set_threads
-from rsdfm.session.agent import UavAgent
+from rsdfm.session.agent import UavAgent, load_network
 from rsdfm.session.config import resolve_path
 from rsdfm.session.demo import scene_indices
 from rsdfm.session.link import DeliveryStatus
@@ -29,6 +34,9 @@ from rsdfm.swarm.link import FrameClock, Stopped, SwarmError, SwarmLink
 from rsdfm.swarm.network import DETECTIONS, LINK, LOCAL, SENSOR, Node, alive_key, key_of, loopback_config
 from rsdfm.swarm.process import Report
 from rsdfm.swarm.records import DetectionsRecord, LinkRecord, SensorRecord, encode_record
+
+#: The frameworks a UAV's summary names if its process imported them (on the onnx backend: onnxruntime).
+FRAMEWORKS = ("onnxruntime", "timm", "torch")
 
 
 @dataclass
@@ -61,20 +69,26 @@ class Flight:
     link: SwarmLink
     uplink: Uplink
 
-    def frame(self, seq: int, sample: Sample, final: bool) -> None:
+    def frame(self, seq: int, keyframe: Keyframe, final: bool) -> None:
         """Sense, exchange and perceive one frame; everything it produced goes on the network."""
-        uav, view, stamp = self.agent.uav_id, self.view, stamp_ns_of(sample)
-        message, local = self.agent.sense_sample(sample, view, seq=seq, stamp_ns=stamp)
-        gt_boxes, gt_labels = ego_ground_truth(collate([sample]), self.agent.model.grid)
+        uav, view, stamp = self.agent.uav_id, self.view, stamp_ns_of(keyframe)
+        message, local = self.agent.sense_sample(keyframe, view, seq=seq, stamp_ns=stamp)
+        gt_boxes, gt_labels = view_ground_truth(
+            keyframe.boxes,
+            keyframe.labels,
+            keyframe.num_views_visible,
+            keyframe.ground_pose[view],
+            self.agent.grid,
+        )
         sensor = SensorRecord(
             seq,
             stamp,
-            sample.sample_token,
-            camera_image(sample.images[view]),
-            sample.cam_to_world[view].double().numpy(),
-            sample.ground_pose[view].tolist(),
-            gt_boxes[view].double().numpy(),
-            gt_labels[view].numpy(),
+            keyframe.sample_token,
+            camera_image(keyframe.images[view]),
+            keyframe.cam_to_world[view].astype(np.float64),
+            keyframe.ground_pose[view].tolist(),
+            gt_boxes.astype(np.float64),
+            gt_labels,
         )
         self.uplink.record(SENSOR, seq, stamp, sensor.to_json())
         self.link.publish(uav, seq, message)
@@ -96,16 +110,17 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
     """Play the session's frames as UAV ``spec.uav``; returns its summary for the launcher."""
     session, uav = spec.session, spec.uav
     signing_key, roster = uav_key(spec.keys, uav), swarm_roster(spec.keys, spec.swarm.uav_ids)
-    model, run_config, _ = model_from_checkpoint(resolve_path(session.checkpoint))
-    set_threads(run_config.train.num_threads)  # as `rsdfm demo`: float sums depend on the thread count
-    dataset = make_dataset(run_config, resolve_path(session.data), session.split)
+    network = load_network(session)
+    if session.backend == "torch":  # onnx sessions take the run config's threads themselves
+        set_threads(network.config.train.num_threads)  # as `rsdfm demo`: float sums depend on the count
+    dataset = make_dataset(network.config, resolve_path(session.data), session.split)
     indices = scene_indices(dataset, session)
-    cameras = dataset[indices[0]].images.shape[0]
+    cameras = dataset.keyframe(indices[0]).images.shape[0]
     if uav > cameras:
         raise SwarmError(
             f"UAV {uav} has no camera: the dataset has {cameras} (use --uavs {cameras} or fewer)"
         )
-    agent = UavAgent(uav, model.eval(), quant=session.quant, zstd_level=session.zstd_level)
+    agent = UavAgent(uav, network, quant=session.quant, zstd_level=session.zstd_level)
     clock = FrameClock(spec.swarm.realtime)
     peers = [port for other, port in spec.ports.items() if other != uav] + [spec.recorder_port]
     completed = 0
@@ -120,14 +135,15 @@ def fly(spec: UavSpec, stop: threading.Event, report: Report) -> dict[str, Any]:
             link.wait_for_swarm()
             report("ready")
             for seq, index in enumerate(indices):
-                sample = dataset[index]
-                clock.wait_for(stamp_ns_of(sample), stop)
-                flight.frame(seq, sample, final=seq == len(indices) - 1)
+                keyframe = dataset.keyframe(index)
+                clock.wait_for(stamp_ns_of(keyframe), stop)
+                flight.frame(seq, keyframe, final=seq == len(indices) - 1)
                 completed += 1
                 report("frame", seq)
         except Stopped:
             pass
     return {
+        "frameworks": [name for name in FRAMEWORKS if name in sys.modules],
         "frames_completed": completed,
         "frames": len(indices),
         "stopped": stop.is_set(),
