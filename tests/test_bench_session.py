@@ -101,6 +101,7 @@ def test_a_model_with_segmentation_and_prediction_heads_times_them_too(run_rsdfm
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_both_backends_side_by_side_the_onnx_one_without_torch(run_rsdfm, tmp_path: Path) -> None:
     checkpoint = save_untrained_checkpoint(tmp_path / "tiny-tasks.pt", "tiny-tasks")
     assert run_rsdfm("export", checkpoint, "--onnx", tmp_path / "onnx", "--quiet").returncode == 0

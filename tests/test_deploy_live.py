@@ -86,6 +86,7 @@ def _outward_address() -> str | None:
     return None if address.startswith("127.") else address
 
 
+@pytest.mark.timeout(600)
 def test_a_live_demo_serves_every_topic_of_its_recording_with_its_bytes(tmp_path: Path) -> None:
     """`rsdfm demo --live`'s view: every channel of the recording is advertised with its schema name and
     encoding, and a client subscribed from the start receives every message of the frames after the first

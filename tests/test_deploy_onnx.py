@@ -49,6 +49,9 @@ from rsdfm.deploy.export import NAME_SCOPES  # noqa: E402 (after the extra is kn
 from rsdfm.deploy.manifest import read_manifest  # noqa: E402
 from rsdfm.deploy.onnx_model import OnnxModel  # noqa: E402
 
+# An export traces the model (minutes on a loaded machine); the fixtures export once per module.
+pytestmark = pytest.mark.timeout(1200)
+
 UAVS = 5
 KEYFRAMES = 3
 # Relative difference allowed between onnxruntime and torch: of a map, max |onnx − torch| / max |torch|.
@@ -344,6 +347,7 @@ def _play(session: SessionConfig, out: Path) -> tuple[SessionResult, Path]:
     dataset = make_dataset(network.config, resolve_path(session.data), session.split)
     samples = [dataset[index] for index in scene_indices(dataset, session)]
     checkpoint = resolve_path(session.checkpoint)
+    out.mkdir()
     recording = out / "session.mcap"
     with SessionRecorder(recording, session.to_dict(), checkpoint, file_sha256(checkpoint)) as recorder:
         link = InProcessLink(uav_ids(UAVS), session.link)

@@ -36,10 +36,10 @@ def hooked_modules(
     """Time every forward of ``network``'s modules as their stages (``enter(name)`` … ``leave()``) while
     inside; yields the stages of the modules the model has."""
     model = network.model
-    modules = {
+    modules: dict[str, nn.Module | None] = {
         "encoder": model.encoder,
         "gbg": model.gbg,
-        "hlfdc": model.collaboration.hlfdc,
+        "hlfdc": getattr(model.collaboration, "hlfdc", None),
         "det_head": model.head,
         "seg_head": model.instance_head,
         "pred_head": model.prediction_head,
