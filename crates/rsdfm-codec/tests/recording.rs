@@ -2,12 +2,12 @@
 
 mod common;
 
-use common::{sample_header, views, Rng};
+use common::{reals, sample_header, Rng};
 use rsdfm_codec::recording::{
     collab_topic, sender_of_collab_topic, Recorder, RecorderOptions, Recording, COLLAB_SCHEMA_ENCODING,
     COLLAB_SCHEMA_NAME,
 };
-use rsdfm_codec::{encode, CodecError, Dtype, EncodeOptions, FORMAT_VERSION, MESSAGE_ENCODING};
+use rsdfm_codec::{encode, CodecError, Dtype, FORMAT_VERSION, MESSAGE_ENCODING};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -23,7 +23,7 @@ fn message(sender: u32, seq: u64, rng: &mut Rng) -> Vec<u8> {
     let values: Vec<f32> = (0..2 * 6 * 6).map(|_| rng.range(-1.0, 1.0) as f32).collect();
     let tensors = vec![("high".to_string(), vec![2, 6, 6], values)];
     let header = rsdfm_codec::Header { sender, seq, ..sample_header() };
-    encode(&header, &views(&tensors), EncodeOptions { dtype: Dtype::Int8, zstd_level: 0 }).unwrap()
+    encode(&header, &reals(&tensors, Dtype::Int8), 0).unwrap()
 }
 
 /// Writes a session of two senders plus a JSON channel with ~300-byte chunks; returns the expected
@@ -147,13 +147,21 @@ fn misuse_is_a_recording_error() {
     let mut recorder =
         Recorder::create(&path, &BTreeMap::new(), "session", RecorderOptions::default()).unwrap();
     recorder.write_json("/t", "a", "{}", b"{}", 1).unwrap();
-    assert!(matches!(recorder.write_json("/t", "b", "{}", b"{}", 2), Err(CodecError::Recording(_))));
-    assert!(matches!(recorder.write_message(b"RSDF", 3), Err(CodecError::Truncated(_))));
+    assert!(matches!(recorder.write_json("/t", "b", "{}", b"{}", 2), Err(CodecError::Recording { .. })));
+    assert!(matches!(recorder.write_message(b"RSDF", 3), Err(CodecError::Truncated { .. })));
     recorder.close().unwrap();
-    assert!(matches!(recorder.write_json("/t", "a", "{}", b"{}", 4), Err(CodecError::Recording(_))));
+    assert!(matches!(recorder.write_json("/t", "a", "{}", b"{}", 4), Err(CodecError::Recording { .. })));
     std::fs::remove_file(&path).unwrap();
-    assert!(matches!(Recording::from_bytes(b"PK\x03\x04 not mcap"), Err(CodecError::Recording(_))));
-    assert!(matches!(Recording::read(&temp_path("missing")), Err(CodecError::Recording(_))));
+    let zip = Recording::from_bytes(b"PK\x03\x04 not mcap").unwrap_err();
+    assert_eq!(
+        zip.to_string(),
+        r#"recording: not an MCAP file: it starts with "PK\x03\x04 not", not "\x89MCAP0\r\n""#
+    );
+    // The file system's error is kept beneath, as the source.
+    let missing = Recording::read(&temp_path("missing")).unwrap_err();
+    assert!(matches!(missing, CodecError::Recording { .. }), "{missing:?}");
+    let io = std::error::Error::source(&missing).and_then(|e| e.downcast_ref::<std::io::Error>());
+    assert_eq!(io.map(std::io::Error::kind), Some(std::io::ErrorKind::NotFound), "{missing:?}");
 }
 
 #[test]

@@ -24,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "benchmark",
         help="train and evaluate every method of a suite: the paper's Tables I-VI and a bandwidth figure",
         description="Run a benchmark suite into DIR: cells/ (one training run per cell, resumed and skipped "
-        "by a hash of its config and dataset), benchmark.json, benchmark.md and bandwidth.png. Run it "
+        "by a hash of its config and dataset), benchmark.json, benchmark.md, bandwidth.png and the "
+        "learning curves learning-<task>.png. Run it "
         "again to go on where it stopped; --only runs some methods or sections and keeps the other results.",
     )
     benchmark.add_argument(
@@ -46,8 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         nargs="+",
         type=int,
         metavar="SEED",
-        help="run these seeds of every row in place of the suite's and the methods' own; a row of "
-        "benchmark.json keeps its other seeds",
+        help="add these seeds to the suite's, for every row and section (a suite declares its own, at "
+        "least 3, the same for every row)",
     )
     benchmark.add_argument(
         "--collect",
@@ -66,15 +67,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    from rsdfm.benchmark.report import bandwidth_figure, markdown
+    from rsdfm.benchmark.report import bandwidth_figure, learning_curves, markdown
     from rsdfm.benchmark.runner import merge, read_previous, run_suite
+    from rsdfm.benchmark.statistics import add_statistics
     from rsdfm.benchmark.suite import load_suite
     from rsdfm.files import exclusive, resolve_path
 
-    suite = load_suite(args.suite, args.seeds)
-    if args.data is None and suite.data is None:
+    suite = load_suite(args.suite, args.seeds or ())
+    if args.data is not None:
+        data = args.data
+    elif suite.data is not None:
+        data = resolve_path(suite.data)
+    else:
         raise UsageError(f"suite {suite.name} names no dataset: pass --data")
-    data = args.data if args.data is not None else resolve_path(suite.data)
     if not (data / "splits.json").is_file():
         raise InputError(f"{data} is not an rsdfm dataset (no splits.json; see `rsdfm simulate`)")
     out = args.out
@@ -84,10 +89,11 @@ def run_benchmark(args: argparse.Namespace) -> int:
     with exclusive(out / ".benchmark.lock"):
         previous = read_previous(out / "benchmark.json")
         check_suite(previous, suite.name, out)
-        document = merge(previous, fresh.document)
+        document = add_statistics(merge(previous, fresh.document), out)
         write_json(out / "benchmark.json", document)
         write_output(out / "benchmark.md", markdown(document).encode())
         bandwidth_figure(document, out / "bandwidth.png")
+        learning_curves(document, out)
     if fresh.failure is not None:
         raise fresh.failure
     for cell in fresh.missing:

@@ -64,6 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="ROSTER",
         help="IN is a signed envelope: verify it against this roster (rsdfm keygen) before decoding",
     )
+    decode.add_argument(
+        "--channel",
+        metavar="CH",
+        help="with --verify: the channel the envelope must be signed for, e.g. uav/3/collab "
+        "(default: its signer's collaboration channel, what encode --sign writes)",
+    )
     decode.set_defaults(handler=run_decode)
 
 
@@ -139,7 +145,10 @@ def message_npz_bytes(message: Message) -> bytes:
     """The .npz form of a decoded message: its tensors and its header fields, as `rsdfm encode` reads."""
     import numpy as np
 
-    arrays = {**message.tensors, **{key: np.asarray(v) for key, v in message.header.as_dict().items()}}
+    arrays: dict[str, Any] = {
+        **message.tensors,
+        **{key: np.asarray(v) for key, v in message.header.as_dict().items()},
+    }
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     return buffer.getvalue()
@@ -149,11 +158,13 @@ def run_decode(args: argparse.Namespace) -> int:
     from rsdfm import codec
 
     name = _name(args.input)
+    if args.channel is not None and args.verify is None:
+        raise UsageError("--channel is what --verify checks: pass --verify ROSTER too")
     roster = None if args.verify is None else codec.auth.load_roster(args.verify)
     data = read_input(args.input)
     if roster is None and data.startswith(codec.auth.SIGNED_MAGIC):
         raise UsageError(f"{name} is a signed envelope: pass --verify ROSTER to check and decode it")
     with codec.codec_errors_as_input_errors(name):
-        message = codec.decode(data, roster=roster)
+        message = codec.decode(data, roster=roster, channel=args.channel)
     write_binary_output(args.output, message_npz_bytes(message))
     return 0

@@ -314,7 +314,9 @@ class AirCoDataset:
             )
         return stored
 
-    def _read_annotations(self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]):
+    def _read_annotations(
+        self, tables: NuScenesTables, samples: list[dict], sample_index: dict[str, int]
+    ) -> list[FrameAnnotations]:
         per_frame: list[list[tuple[int, np.ndarray, int, int, int]]] = [[] for _ in samples]
         tracks: dict[str, int] = {}
         label_cache: dict[str, tuple[str, bool, int | None]] = {}
@@ -438,8 +440,8 @@ class AirCoDataset:
 
         out_w, out_h = self.image_size
         try:
-            with Image.open(path) as image:
-                image = image.convert("RGB")
+            with Image.open(path) as stored:
+                image = stored.convert("RGB")
                 width, height = image.size
                 (new_w, new_h), (left, top) = self.crop_of(width, height)
                 if (new_w, new_h) != (width, height):

@@ -17,14 +17,17 @@ model builds the fused BEVs its prediction head sees.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
 if TYPE_CHECKING:
+    import torch
     from torch import Tensor
 
+T = TypeVar("T")
 TargetsT = TypeVar("TargetsT", "SegmentationTargets", "PredictionTargets", "PastFrames")
 
 
@@ -189,6 +192,34 @@ class Batch:
     prediction: PredictionTargets | None = None
     past: PastFrames | None = None
 
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
+        """The batch with every tensor (camera inputs, box lists, targets, past inputs) on ``device``;
+        ``non_blocking`` copies from pinned host memory asynchronously. The identifiers stay as they are;
+        tensors already on ``device`` are the same tensors."""
+        return _map_tensors(self, lambda t: t.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> Batch:
+        """The batch in page-locked host memory (what a ``DataLoader(pin_memory=True)`` calls), from
+        which :meth:`to` a GPU copies asynchronously."""
+        return _map_tensors(self, lambda t: t.pin_memory())
+
+
+def _map_tensors(value: T, move: Callable[[Tensor], Tensor]) -> T:
+    """``value`` with ``move`` applied to every tensor in it (itself, in a list, in a dataclass's
+    fields, nested); anything else unchanged."""
+    import torch
+
+    if isinstance(value, torch.Tensor):
+        return move(value)  # type: ignore[return-value]
+    if isinstance(value, list):
+        return [_map_tensors(item, move) for item in value]  # type: ignore[return-value]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        changes = {
+            field.name: _map_tensors(getattr(value, field.name), move) for field in dataclasses.fields(value)
+        }
+        return dataclasses.replace(value, **changes)
+    return value
+
 
 def _stack_targets(targets: list[TargetsT | None]) -> TargetsT | None:
     """Every tensor of a list of target sets (or past inputs) stacked along a new batch dimension (None
@@ -213,6 +244,7 @@ def collate(samples: list[Sample]) -> Batch:
     def stacked(name: str) -> Tensor:
         return torch.stack([getattr(s, name) for s in samples])
 
+    box_instances = [s.box_instance for s in samples if s.box_instance is not None]
     return Batch(
         images=stacked("images"),
         intrinsics=stacked("intrinsics"),
@@ -225,7 +257,7 @@ def collate(samples: list[Sample]) -> Batch:
         sample_token=[s.sample_token for s in samples],
         scene_token=[s.scene_token for s in samples],
         timestamp_us=[s.timestamp_us for s in samples],
-        box_instance=None if samples[0].box_instance is None else [s.box_instance for s in samples],
+        box_instance=box_instances if len(box_instances) == len(samples) else None,
         segmentation=_stack_targets([s.segmentation for s in samples]),
         prediction=_stack_targets([s.prediction for s in samples]),
         past=_stack_targets([s.past for s in samples]),

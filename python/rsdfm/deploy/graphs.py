@@ -63,8 +63,8 @@ class PerceiveGraph(nn.Module):
         super().__init__()
         if not isinstance(model.collaboration, RsdfmCollaboration):
             raise UsageError(
-                f"model.collaboration {model.config.collaboration!r} is not exported to ONNX (only RS-DFM's "
-                "own collaboration is)"
+                f"model.collaboration.method {model.config.collaboration.method!r} is not exported to ONNX "
+                "(only RS-DFM's own collaboration is)"
             )
         if peers < 1:
             raise UsageError(f"a perceive graph needs at least one peer slot (a swarm of 2), got {peers}")

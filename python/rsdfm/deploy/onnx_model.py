@@ -62,7 +62,7 @@ class OnnxModel:
         self._sense, self._perceive = session(graphs.sense), session(graphs.perceive)
         self._sense_outputs = [spec.name for spec in graphs.sense.outputs]
         self._perceive_outputs = [spec.name for spec in graphs.perceive.outputs]
-        self._peer_shapes = {
+        self.message_shapes = {
             name: _fixed(graphs.perceive.input(PEER_PREFIX + name))[1:] for name in self.manifest.message
         }
         names = {spec.name for spec in graphs.perceive.inputs}
@@ -124,7 +124,7 @@ class OnnxModel:
         if len(received) > self.peers:
             raise ValueError(f"{len(received)} peers' messages for a graph of {self.peers} peer slots")
         feeds: dict[str, np.ndarray] = {"bev": np.asarray(bev, dtype=np.float32)[None]}
-        for name, shape in self._peer_shapes.items():
+        for name, shape in self.message_shapes.items():
             slots = np.zeros((self.peers, *shape), dtype=np.float32)
             for slot, message in enumerate(received):
                 slots[slot] = message[name]

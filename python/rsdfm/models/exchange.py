@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, TypeVar
 import torch
 from torch import Tensor
 
+from rsdfm.config import WireQuant
 from rsdfm.geometry import BevGrid
 from rsdfm.models.message import send, uav_id, warp_to_receivers
 
@@ -148,7 +149,7 @@ class CrateExchange:
     """
 
     altitude: Tensor
-    quant: str = "f32"
+    quant: WireQuant = "f32"
     zstd_level: int = 0
     seq: int = 0
     stamp_ns: int = 0
@@ -249,6 +250,7 @@ class CrateExchange:
         one belief of its pose in this frame, as sender and as receiver."""
         errors = None if self.faults is None else self.faults.pose_errors(tuple(receiver_pose.shape[:2]))
         if errors is not None:
+            errors = errors.to(sender_pose.device)  # drawn on the host generator, whatever the device
             sender_pose, receiver_pose = sender_pose.double() + errors, receiver_pose.double() + errors
         return sender_pose.reshape(-1, 3), receiver_pose.reshape(-1, 3)
 

@@ -45,8 +45,6 @@ from rsdfm.models.postprocess import DecodedOutputs, PostProcessor, Stage, torch
 # The modes of a forward pass: each ego alone, and with its model's collaboration (RS-DFM's or a
 # baseline's: ``rsdfm`` names the collaborative mode whichever method the model runs).
 MODES = ("no_collab", "rsdfm")
-# Where RS-DFM's exchange modules lived before they moved into ``collaboration`` (the shipped checkpoint).
-LEGACY_COLLABORATION_MODULES = ("hlfdc.", "upsampler.", "fusion.")
 # The instance head's settings that are the post-processor's, not the network's.
 INSTANCE_DECODING = ("centre_threshold", "nms_kernel", "max_instances")
 
@@ -71,7 +69,6 @@ class RSDFM(nn.Module):
         )
         # Registered where RS-DFM's HLFDC and fusion were, so that the parameters keep their order.
         self.collaboration = build_collaboration(config, self.grid)
-        self.register_load_state_dict_pre_hook(_move_legacy_collaboration_keys)
         self.head = CenterHead(config.channels, len(CLASSES), config.head)
         self.collaboration.attach_detection_head(self.head)
         self.instance_head = (
@@ -127,8 +124,8 @@ class RSDFM(nn.Module):
         """The collaboration, if it sends one message per UAV per frame (what one UAV at a time runs)."""
         if not isinstance(self.collaboration, BroadcastCollaboration):
             raise UsageError(
-                f"model.collaboration {self.config.collaboration!r} exchanges more than one message per "
-                "frame; it runs on batches of frames (training, evaluation), not one UAV at a time"
+                f"collaboration method {self.config.collaboration.method!r} exchanges more than one message "
+                "per frame; it runs on batches of frames (training, evaluation), not one UAV at a time"
             )
         return self.collaboration
 
@@ -221,11 +218,12 @@ class RSDFM(nn.Module):
         bev = self.gbg.bev_encoder(pooled)
         fused: dict[str, Tensor] = {}
         if "rsdfm" in modes:
-            alone = images.shape[1] == 1
-            if not alone and exchange is None:
+            if images.shape[1] == 1:  # one UAV: nothing to exchange
+                fused["rsdfm"] = self.collaboration(bev, ground_pose, None)
+            elif exchange is None:
                 raise ValueError("mode 'rsdfm' with several UAVs needs an exchange to send their maps")
-            if alone or not isinstance(self.collaboration, ViewCollaboration):
-                fused["rsdfm"] = self.collaboration(bev, ground_pose, None if alone else exchange)
+            elif not isinstance(self.collaboration, ViewCollaboration):
+                fused["rsdfm"] = self.collaboration(bev, ground_pose, exchange)
             else:
                 lifting = Views(*views, pooled, self.encoder, self.gbg.pool, self.gbg.bev_encoder)
                 fused["rsdfm"] = self.collaboration.fuse_views(lifting, ground_pose, exchange)
@@ -275,11 +273,12 @@ class RSDFM(nn.Module):
             )
         uavs, steps = ground_pose.shape[1], self.past_frames + 1
         present_pose = ground_pose.flatten(0, 1)[:, None]  # [B·N, 1, 3]
-        has_past = past is not None and bool(past.valid.any())
-        past_fused = self.fuse_past(past, modes, exchange) if has_past else {}
+        if past is not None and not bool(past.valid.any()):
+            past = None  # no ego has a past keyframe: the present stands for each
+        past_fused = self.fuse_past(past, modes, exchange) if past is not None else {}
         history: dict[str, tuple[Tensor, Tensor, Tensor | None]] = {}
         for mode, present in fused.items():
-            if mode not in past_fused:
+            if past is None or mode not in past_fused:
                 frames = present[:, None].expand(-1, steps, *present.shape[1:])
                 history[mode] = (frames, present_pose.expand(-1, steps, -1), None)
                 continue
@@ -288,17 +287,6 @@ class RSDFM(nn.Module):
             valid = past.valid.repeat_interleave(uavs, dim=0)  # [B·N, P]: ego b·N + i is of frame b
             history[mode] = (frames, poses, torch.cat([valid, valid.new_ones(len(valid), 1)], dim=1))
         return history
-
-
-def _move_legacy_collaboration_keys(
-    module: nn.Module, state_dict: dict[str, Tensor], prefix: str, *_: object
-) -> None:
-    """Load-time hook: a state dict saved before the collaboration modules existed (``hlfdc.*``,
-    ``upsampler.*``, ``fusion.*`` on the model itself) names the same weights ``collaboration.*``."""
-    for key in list(state_dict):
-        local = key[len(prefix) :] if key.startswith(prefix) else ""
-        if local.startswith(LEGACY_COLLABORATION_MODULES):
-            state_dict[f"{prefix}collaboration.{local}"] = state_dict.pop(key)
 
 
 def build_model(config: RunConfig) -> RSDFM:

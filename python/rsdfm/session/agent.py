@@ -102,12 +102,14 @@ class Network(Protocol[MapT]):
     Attributes:
         config: the run config of the model (its grid, tasks, decoding thresholds).
         grid: the BEV grid of every map; window: the HLFDC window M of the messages;
+        message_shapes: name → ``[C_k, Y_k, X_k]`` of each map a message carries (a swarm's size limits);
         past_frames: the keyframes before the present the prediction head sees (0 without one).
     """
 
     config: RunConfig
     grid: BevGrid
     window: int
+    message_shapes: dict[str, tuple[int, ...]]
     past_frames: int
 
     def for_agent(self) -> Network[MapT]:

@@ -19,9 +19,10 @@ import numpy as np
 import numpy.typing as npt
 
 from rsdfm import codec
-from rsdfm.config import RunConfig
+from rsdfm.config import RsdfmConfig, RunConfig
 from rsdfm.deploy.manifest import read_manifest
 from rsdfm.deploy.onnx_model import OnnxModel
+from rsdfm.errors import InputError
 from rsdfm.geometry import BevGrid
 from rsdfm.models.message import receive_maps
 from rsdfm.models.postprocess import PostProcessor, Stage
@@ -37,7 +38,13 @@ class OnnxNetwork(Network[np.ndarray]):
         self.model = model
         self.config: RunConfig = model.config
         self.grid: BevGrid = model.grid
-        self.window = self.config.model.hlfdc.window if self.config.model.hlfdc.enabled else 1
+        collaboration = self.config.model.collaboration
+        if not isinstance(collaboration, RsdfmConfig):  # an export refuses any other method
+            raise InputError(
+                f"model.collaboration.method {collaboration.method!r} has no ONNX backend (RS-DFM's own has)"
+            )
+        self.window = collaboration.hlfdc.window if collaboration.hlfdc.enabled else 1
+        self.message_shapes = model.message_shapes
         self.past_frames = model.past_frames
         self.postprocessor = PostProcessor.of(self.config.model, self.grid)
 

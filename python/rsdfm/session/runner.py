@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from rsdfm.config import WireQuant
 from rsdfm.data import CLASSES, Sample, collate
 from rsdfm.data.ground_truth import InstanceTruth, ego_ground_truth, instance_truth
 from rsdfm.data.sample import Keyframe
@@ -102,7 +103,7 @@ def run_session(
     link: InProcessLink,
     recorder: SessionRecorder,
     *,
-    quant: str,
+    quant: WireQuant,
     zstd_level: int,
     on_frame: Callable[[FrameResult], None] | None = None,
 ) -> SessionResult:

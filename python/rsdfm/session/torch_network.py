@@ -30,6 +30,9 @@ class TorchNetwork(Network[Tensor]):
         self.config = config
         self.grid: BevGrid = model.grid
         self.window = model.window
+        with torch.no_grad():
+            maps = model.compress(torch.zeros(1, config.model.channels, *model.grid.shape))
+        self.message_shapes = {name: tuple(m.shape[1:]) for name, m in maps.items()}
         self.past_frames = model.past_frames if model.prediction_head is not None else 0
 
     def for_agent(self) -> TorchNetwork:

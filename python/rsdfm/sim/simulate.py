@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -202,7 +202,9 @@ def view_visibility(views: list[RenderedView], agent_id: int) -> tuple[list[floa
     return fractions, seeing, pixels
 
 
-def write_scene(scene: Scene, writer: NuScenesWriter, split: str, on_frame=None) -> None:
+def write_scene(
+    scene: Scene, writer: NuScenesWriter, split: str, on_frame: Callable[[], object] | None = None
+) -> None:
     """Simulate and render one scene into the writer."""
     layout = scene.config.layout
     ground = scene.town.ground

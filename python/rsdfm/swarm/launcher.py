@@ -1,14 +1,19 @@
 """`rsdfm swarm`: start the recorder and one process per UAV, watch them, stop them, write the report.
 
 Processes use the ``spawn`` start method (a Zenoh session does not survive ``fork``) and each gets a free
-loopback port. The launcher itself joins no Zenoh session: it hears from its children over their pipes.
-It writes into the output directory:
+loopback port. The launcher itself joins no Zenoh session: it hears from its children over their pipes
+(``ready``: loaded, subscribed and sending heartbeats; for a UAV, ``flying``: the swarm has assembled,
+:mod:`rsdfm.swarm.membership`). It gives the swarm ``startup_timeout_s`` to assemble from the moment every
+process is ready, however long each took to get there. It writes into the output directory:
 
-- ``swarm.json`` once everything is started: the endpoints and process ids (to watch or test a live swarm);
+- ``swarm.json``: the run id, the endpoints, the process ids and the recorder's public key, at once with
+  ``"state": "starting"`` and again with ``"ready"`` once every process is ready (to watch or test a live
+  swarm);
 - ``session.mcap`` and ``detections.json`` (the recorder's);
-- ``report.json`` at the end: per UAV how it ended, the frameworks it imported (torch and timm, or
+- ``report.json`` at the end: whether the session is complete (every UAV's every frame recorded: else
+  the exit status is not 0), per UAV how it ended, the frameworks it imported (torch and timm, or
   onnxruntime alone), the frames it completed and from which frame it was missing, what it refused (per
-  reason) and when it saw peers go down; the recorder's outcome likewise.
+  reason), what its inbox dropped, and which peers it saw down; the recorder's outcome likewise.
 
 Ctrl-C (SIGINT to the launcher, or to its whole process group as a terminal sends it) stops every child:
 each finishes its step and closes its Zenoh session and, for the recorder, the recording; a child that
@@ -20,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import secrets
 import signal
 import time
 from collections.abc import Callable
@@ -29,13 +35,13 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
+from rsdfm.codec.auth import SESSION_LEN
 from rsdfm.errors import UsageError
 from rsdfm.session.config import SessionConfig
-from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, UavSpec
+from rsdfm.swarm.config import REPORT_JSON, RUNTIME_JSON, RecorderSpec, SwarmConfig, SwarmError, UavSpec
 from rsdfm.swarm.entry import recorder_process, uav_process
-from rsdfm.swarm.keys import key_directory
-from rsdfm.swarm.link import SwarmError
-from rsdfm.swarm.network import endpoint, free_ports
+from rsdfm.swarm.keys import run_keys
+from rsdfm.swarm.network import DROP_POLICY, endpoint, free_ports
 
 #: How often the launcher looks at its children when none has anything to say.
 POLL_S = 0.2
@@ -49,6 +55,7 @@ class Child:
     process: BaseProcess
     conn: Connection
     ready: bool = False
+    flying: bool = False
     frames_completed: int = 0
     summary: dict[str, Any] | None = None
     error: str | None = None
@@ -60,6 +67,8 @@ class Child:
                 kind, *rest = self.conn.recv()
                 if kind == "ready":
                     self.ready = True
+                elif kind == "flying":
+                    self.flying = True
                 elif kind == "frame":
                     self.frames_completed = rest[0] + 1
                 elif kind == "done":
@@ -153,7 +162,8 @@ def run_swarm(
 
     Raises:
         UsageError: a link that fuses late messages (``late_messages: fuse_latest``, in-process only).
-        SwarmError: a process failed to start or crashed, or the recorder died (report.json says more).
+        SwarmError: a process failed to start or crashed, the recorder died, or the session is not
+            complete (report.json says more).
         KeyboardInterrupt: after every child was stopped and the report written.
     """
     if session.link.late_messages != "drop":
@@ -161,11 +171,16 @@ def run_swarm(
     ids = swarm.uav_ids
     out.mkdir(parents=True, exist_ok=True)
     grace_s = 4 * swarm.close_timeout_s + 10
-    with key_directory(keys, ids) as key_dir:
+    # A fresh run id: every envelope of this run is signed for it, and refused by any other run.
+    run_id = secrets.token_bytes(SESSION_LEN)
+    tls = swarm.transport == "tls"
+    with run_keys(keys, ids, tls) as keyring:
         *ports, recorder_port = free_ports(len(ids) + 1)
         uav_ports = dict(zip(ids, ports, strict=True))
         context = multiprocessing.get_context("spawn")
-        recorder_spec = RecorderSpec(session, swarm, recorder_port, tuple(ports), key_dir, out)
+        recorder_spec = RecorderSpec(
+            session, swarm, recorder_port, tuple(ports), keyring.directory, keyring.recorder_key, run_id, out
+        )
         children = Processes(
             recorder=start(context, "recorder", recorder_process, recorder_spec),
             uavs={
@@ -173,16 +188,26 @@ def run_swarm(
                     context,
                     f"UAV {uav_id}",
                     uav_process,
-                    UavSpec(uav_id, session, swarm, uav_ports, recorder_port, key_dir),
+                    UavSpec(
+                        uav_id,
+                        session,
+                        swarm,
+                        uav_ports,
+                        recorder_port,
+                        keyring.directory,
+                        keyring.recorder_public,
+                        run_id,
+                    ),
                 )
                 for uav_id in ids
             },
         )
-        runtime = runtime_document(children, uav_ports, recorder_port)
+        runtime = runtime_document(children, uav_ports, recorder_port, keyring.recorder_public, run_id, tls)
         interrupted, failure = False, None
         try:
             write_json(out / RUNTIME_JSON, runtime)
-            watch(children, on_progress, grace_s)
+            ready = {**runtime, "state": "ready"}
+            watch(children, swarm, lambda: write_json(out / RUNTIME_JSON, ready), on_progress, grace_s)
         except KeyboardInterrupt:
             interrupted = True
         except SwarmError as error:
@@ -217,19 +242,47 @@ def run_swarm(
     ]
     if problems:
         raise SwarmError(f"{'; '.join(problems)} (see {out / REPORT_JSON})")
+    if not report["complete"]:
+        missing = [
+            f"UAV {uav} from frame {row['missing_from']}"
+            for uav, row in report["uavs"].items()
+            if row["missing_from"] is not None
+        ]
+        what = ", ".join(missing) or "frames of some UAV"
+        raise SwarmError(f"the session is not complete: {what} missing (see {out / REPORT_JSON})")
     return report
 
 
-def watch(children: Processes, on_progress: Callable[[int], None] | None, grace_s: float) -> None:
+def watch(
+    children: Processes,
+    swarm: SwarmConfig,
+    on_ready: Callable[[], None],
+    on_progress: Callable[[int], None] | None,
+    grace_s: float,
+) -> None:
     """Follow the children until every UAV has exited and the recorder has finished (or ``grace_s``
-    after the UAVs). A child failing before the swarm is up ends everything at once."""
+    after the UAVs); ``on_ready`` is called once every child is ready. A child failing before it started
+    (a UAV before it flies, the recorder before it is ready), or a swarm that has not assembled within
+    ``startup_timeout_s`` of every child being ready, ends everything at once."""
+    assemble_by: float | None = None
     while any(child.alive for child in children.uavs.values()):
         children.poll(POLL_S)
         if on_progress is not None:
             on_progress(sum(child.frames_completed for child in children.uavs.values()))
-        failed = [child for child in children.children if child.error is not None and not child.ready]
+        recorder = children.recorder
+        failed = [uav for uav in children.uavs.values() if uav.error is not None and not uav.flying]
+        failed += [recorder] if recorder.error is not None and not recorder.ready else []
         if failed:
             raise SwarmError(f"{failed[0].name} failed to start: {failed[0].error}")
+        if assemble_by is None and all(child.ready for child in children.children):
+            assemble_by = time.monotonic() + swarm.startup_timeout_s
+            on_ready()
+        grounded = [child.name for child in children.uavs.values() if not child.flying]
+        if grounded and assemble_by is not None and time.monotonic() > assemble_by:
+            raise SwarmError(
+                f"{', '.join(grounded)} did not hear every member within {swarm.startup_timeout_s:g} s "
+                "of every process being ready (report.json says whom each waited for)"
+            )
     deadline = time.monotonic() + grace_s
     while children.recorder.alive and time.monotonic() < deadline:
         children.poll(POLL_S)
@@ -237,13 +290,27 @@ def watch(children: Processes, on_progress: Callable[[int], None] | None, grace_
         children.events.append(f"the recorder did not finish within {grace_s:g} s of the last UAV")
 
 
-def runtime_document(children: Processes, uav_ports: dict[int, int], recorder_port: int) -> dict[str, Any]:
-    """Where the running swarm listens and which processes it is (``swarm.json``)."""
+def runtime_document(
+    children: Processes,
+    uav_ports: dict[int, int],
+    recorder_port: int,
+    recorder_key: bytes,
+    run_id: bytes,
+    tls: bool,
+) -> dict[str, Any]:
+    """The run id, where the running swarm listens, which processes it is, and the public key the recorder
+    signs its heartbeats with (``swarm.json``, while it starts)."""
     return {
+        "state": "starting",
+        "run": run_id.hex(),
         "launcher_pid": os.getpid(),
-        "recorder": {"endpoint": endpoint(recorder_port), "pid": children.recorder.process.pid},
+        "recorder": {
+            "endpoint": endpoint(recorder_port, tls),
+            "pid": children.recorder.process.pid,
+            "public_key": recorder_key.hex(),
+        },
         "uavs": {
-            str(uav_id): {"endpoint": endpoint(uav_ports[uav_id]), "pid": child.process.pid}
+            str(uav_id): {"endpoint": endpoint(uav_ports[uav_id], tls), "pid": child.process.pid}
             for uav_id, child in children.uavs.items()
         },
     }
@@ -269,14 +336,18 @@ def swarm_report(
             "rejected": summary.get("rejected", {}),
             "peers_down_since": summary.get("peers_down_since", {}),
             "after_deadline": summary.get("after_deadline", 0),
+            "waiting_for": summary.get("waiting_for", []),
+            "inbox_dropped": summary.get("inbox_dropped", {}),
             "frameworks": summary.get("frameworks", []),
         }
     return {
         "complete": not interrupted and bool(recorded.get("complete")),
         "interrupted": interrupted,
+        "run": runtime["run"],
+        "inbox_drop_policy": DROP_POLICY,
         "frames": played,
         "uavs": uavs,
         "recorder": {"ending": children.recorder.ending(), **recorded},
-        "processes": runtime,
+        "processes": {key: value for key, value in runtime.items() if key not in ("state", "run")},
         "events": children.events,
     }

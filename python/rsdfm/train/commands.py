@@ -8,10 +8,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rsdfm.commandline import (
-    add_config,
+    add_device,
     add_json,
     add_out_dir,
     add_quiet,
+    add_run_config,
     add_threads,
     add_wire_options,
     positive_int,
@@ -30,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train RS-DFM on a dataset (also under torchrun, DDP on gloo)",
         description="Train RS-DFM into RUN_DIR: config.yaml, log.csv, checkpoints/{last,best}.pt.",
     )
-    add_config(train, "a config name in rsdfm/configs (paper, cpu, ...) or a YAML path")
+    add_run_config(train)
     train.add_argument(
         "--data",
         required=True,
@@ -40,6 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_split_file(train)
     add_out_dir(train, "run directory")
     add_threads(train, "torch CPU threads (default: the config's train.num_threads)")
+    add_device(train, "where to train (default: the config's train.device; auto: CUDA when available)")
     train.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
     )
@@ -75,6 +77,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("--no-timing", action="store_true", help="skip the inference-time benchmark")
     add_threads(evaluate, "torch CPU threads (default: the config's train.num_threads)")
+    add_device(evaluate, "where to run the model (default auto: CUDA when available, not the checkpoint's)")
     add_quiet(evaluate)
     evaluate.set_defaults(handler=run_eval)
 
@@ -105,6 +108,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         )
     add_json(robustness, "also write robustness.json here")
     add_threads(robustness, "torch CPU threads (default: the config's train.num_threads)")
+    add_device(robustness, "where to run the model (default auto: CUDA when available, not the checkpoint's)")
     add_quiet(robustness)
     robustness.set_defaults(handler=run_robustness)
 
@@ -127,10 +131,14 @@ def with_split_file(config: RunConfig, split_file: Path | None) -> RunConfig:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from rsdfm.baselines import register_baselines
     from rsdfm.config import load_config
+    from rsdfm.train.device import with_device
     from rsdfm.train.trainer import train
 
+    register_baselines()  # before the config, which may name one
     config = with_split_file(load_config(args.config, args.overrides), args.split_file)
+    config = with_device(config, args.device)
     if args.threads is not None:
         config = config.replace(train=config.train.replace(num_threads=args.threads))
     last = train(config, args.data, args.out, resume=args.resume)
@@ -147,6 +155,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from rsdfm.errors import UsageError
     from rsdfm.models.exchange import CrateExchange
     from rsdfm.runtime import set_threads
+    from rsdfm.train.device import resolve_device, with_device
     from rsdfm.train.evaluation import evaluate, format_table, time_inference
     from rsdfm.train.trainer import make_loader
 
@@ -155,7 +164,8 @@ def run_eval(args: argparse.Namespace) -> int:
     model, config, checkpoint = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = config.replace(train=config.train.replace(num_threads=threads, batch_size=1))
-    config = with_split_file(config, args.split_file)
+    config = with_device(with_split_file(config, args.split_file), args.device or "auto")
+    model = model.to(resolve_device(config))
     set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:
@@ -183,7 +193,7 @@ def run_eval(args: argparse.Namespace) -> int:
             run_modes=LateCollaboration(model) if args.late else None,
         )
         table = format_table(result)
-    result["collaboration"] = "late" if args.late else config.model.collaboration
+    result["collaboration"] = "late" if args.late else config.model.collaboration.method
     result["wire"] = {"quant": args.quant, "zstd_level": args.zstd}
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
@@ -230,6 +240,7 @@ def run_robustness(args: argparse.Namespace) -> int:
     from rsdfm.data import make_dataset
     from rsdfm.errors import UsageError
     from rsdfm.runtime import set_threads
+    from rsdfm.train.device import resolve_device, with_device
     from rsdfm.train.factors import check_levels
     from rsdfm.train.robustness import gain_table, plot_curves, sweep
 
@@ -239,6 +250,8 @@ def run_robustness(args: argparse.Namespace) -> int:
     model, config, _ = model_from_any_checkpoint(args.checkpoint)
     threads = config.train.num_threads if args.threads is None else args.threads
     config = with_split_file(config.replace(train=config.train.replace(num_threads=threads)), args.split_file)
+    config = with_device(config, args.device or "auto")
+    model = model.to(resolve_device(config))
     set_threads(threads)
     dataset = make_dataset(config, args.data, args.split)
     if len(dataset) == 0:

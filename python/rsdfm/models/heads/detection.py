@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from rsdfm.config import HeadConfig
 from rsdfm.geometry import BevGrid
+from rsdfm.models.heads.segmentation import output_bias
 from rsdfm.models.postprocess import REGRESSION_HEADS
 
 
@@ -43,7 +44,7 @@ class CenterHead(nn.Module):
             }
         )
         # Start with a ~0.1 foreground prior so the focal loss does not drown in easy negatives.
-        nn.init.constant_(self.branches["heatmap"][-1].bias, -math.log((1 - 0.1) / 0.1))
+        nn.init.constant_(output_bias(self.branches["heatmap"]), -math.log((1 - 0.1) / 0.1))
 
     def forward(self, fused: Tensor) -> dict[str, Tensor]:
         shared = self.shared(fused)

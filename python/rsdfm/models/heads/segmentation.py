@@ -17,7 +17,7 @@ order of the ``offset`` channels.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from torch import Tensor, nn
@@ -35,6 +35,14 @@ def conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> nn.Seq
         nn.BatchNorm2d(out_channels),
         nn.ReLU(inplace=True),
     )
+
+
+def output_bias(branch: nn.Module) -> Tensor:
+    """The bias of a branch's output layer (its last module, a convolution with a bias), to initialise."""
+    *_, output = branch.children()
+    if not isinstance(output, nn.Conv2d) or output.bias is None:
+        raise TypeError(f"the branch ends in {type(output).__name__}, not a convolution with a bias")
+    return output.bias
 
 
 def default_class_weights(num_classes: int) -> tuple[float, ...]:
@@ -91,7 +99,7 @@ class InstanceHead(nn.Module):
                 for name, size in outputs.items()
             }
         )
-        segmentation_bias = self.branches["segmentation"][-1].bias
+        segmentation_bias = output_bias(self.branches["segmentation"])
         nn.init.zeros_(segmentation_bias)
         nn.init.constant_(segmentation_bias[:1], BACKGROUND_PRIOR_LOGIT)
 
@@ -127,7 +135,7 @@ class InstanceHead(nn.Module):
             ),
         }
         weighted = {name: self.loss_weights[name] * value for name, value in terms.items()}
-        return {**weighted, "total": sum(weighted.values())}
+        return {**weighted, "total": cast(Tensor, sum(weighted.values()))}
 
 
 # --- losses (shared with the prediction head) ---------------------------------------------------------
