@@ -33,6 +33,7 @@ from rsdfm.session.demo import scene_indices
 from rsdfm.session.link import InProcessLink, LinkConfig
 from rsdfm.session.recording import SessionRecorder
 from rsdfm.session.runner import SessionResult, run_session, uav_ids
+from rsdfm.session.torch_network import TorchNetwork
 from rsdfm.swarm.network import Arrival, Inbox, Node, loopback_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -104,8 +105,9 @@ def in_process_session(
         samples = [first_views(dataset[i], uavs) for i in scene_indices(dataset, config)]
         link = InProcessLink(uav_ids(uavs), config.link)
         with SessionRecorder(recording, config.to_dict(), checkpoint, checkpoint_sha256(checkpoint)) as rec:
+            network = TorchNetwork(model, run_config)
             result = run_session(
-                model.eval(), samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
+                network, samples, link, rec, quant=config.quant, zstd_level=config.zstd_level
             )
     finally:
         torch.set_num_threads(threads)

@@ -35,8 +35,9 @@ from rsdfm.models.message import uav_ids
 from rsdfm.session.agent import UavAgent
 from rsdfm.session.config import load_session_config
 from rsdfm.session.demo import metrics_document, scene_indices
-from rsdfm.session.replay import load_checkpoint_of, read_session, replay
+from rsdfm.session.replay import load_network_of, read_session, replay
 from rsdfm.session.runner import stamp_ns_of
+from rsdfm.session.torch_network import TorchNetwork
 from rsdfm.swarm.membership import Status
 from rsdfm.swarm.network import Arrival, loopback_config
 from swarm_helpers import (
@@ -80,7 +81,8 @@ def earlier_run_messages(config: Path, frames: list[int]) -> dict[int, bytes]:
     model, run_config, _ = model_from_checkpoint(Path(session.checkpoint))
     dataset = make_dataset(run_config, session.data, session.split)
     indices = scene_indices(dataset, session)
-    agent = UavAgent(1, model.eval(), quant=session.quant, zstd_level=session.zstd_level)
+    network = TorchNetwork(model, run_config)
+    agent = UavAgent(1, network, quant=session.quant, zstd_level=session.zstd_level)
     messages = {}
     for frame in frames:
         other = dataset[indices[len(indices) - 1 - frame]]
@@ -329,7 +331,7 @@ def test_the_swarm_recording_is_the_in_process_sessions_byte_for_byte(
 
 def test_replaying_the_swarm_recording_reproduces_its_detections(rogue_run: RogueRun) -> None:
     session = read_session(rogue_run.out / "session.mcap")
-    frames = replay(session, load_checkpoint_of(session))
+    frames = replay(session, load_network_of(session))
     assert (
         json.loads(json.dumps(frames))
         == json.loads((rogue_run.out / "detections.json").read_text())["frames"]

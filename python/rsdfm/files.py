@@ -5,6 +5,7 @@ Nothing here is POSIX-only at import: ``fcntl`` is imported where a lock is take
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -27,6 +28,16 @@ def resolve_path(value: str) -> Path:
     if path.exists() or path.is_absolute():
         return path
     return PACKAGE_DIR / path
+
+
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (a checkpoint's: a recording and an ONNX export pin the exact
+    weights)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def write_json(target: str | Path, document: Any, indent: int | None = 2) -> None:

@@ -197,12 +197,16 @@ impl RecordingIter {
     }
 }
 
-/// Adds the recording classes, the topic functions and `MCAP_MAGIC` to the module.
+/// Adds the recording classes, the topic functions, `MCAP_MAGIC` and the wire-message channels' schema
+/// (`COLLAB_SCHEMA_*`) to the module.
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(collab_topic, m)?)?;
     m.add_function(wrap_pyfunction!(sender_of_topic, m)?)?;
     m.add_class::<PyRecorder>()?;
     m.add_class::<PyRecordingReader>()?;
     m.add("MCAP_MAGIC", PyBytes::new(m.py(), recording::MCAP_MAGIC))?;
+    m.add("COLLAB_SCHEMA_NAME", recording::COLLAB_SCHEMA_NAME)?;
+    m.add("COLLAB_SCHEMA_ENCODING", recording::COLLAB_SCHEMA_ENCODING)?;
+    m.add("COLLAB_SCHEMA_DATA", recording::COLLAB_SCHEMA_DATA)?;
     Ok(())
 }

@@ -11,9 +11,9 @@ process is ready, however long each took to get there. It writes into the output
   swarm);
 - ``session.mcap`` and ``detections.json`` (the recorder's);
 - ``report.json`` at the end: whether the session is complete (every UAV's every frame recorded: else
-  the exit status is not 0), per UAV how it ended, the frames it completed and from which frame it was
-  missing, what it refused (per reason), what its inbox dropped, and which peers it saw down; the
-  recorder's outcome likewise.
+  the exit status is not 0), per UAV how it ended, the frameworks it imported (torch and timm, or
+  onnxruntime alone), the frames it completed and from which frame it was missing, what it refused (per
+  reason), what its inbox dropped, and which peers it saw down; the recorder's outcome likewise.
 
 Ctrl-C (SIGINT to the launcher, or to its whole process group as a terminal sends it) stops every child:
 each finishes its step and closes its Zenoh session and, for the recorder, the recording; a child that
@@ -338,6 +338,7 @@ def swarm_report(
             "after_deadline": summary.get("after_deadline", 0),
             "waiting_for": summary.get("waiting_for", []),
             "inbox_dropped": summary.get("inbox_dropped", {}),
+            "frameworks": summary.get("frameworks", []),
         }
     return {
         "complete": not interrupted and bool(recorded.get("complete")),

@@ -1,11 +1,12 @@
 """How large a sample of each stream a swarm process reads: a few times what the session sends, not the
 wire format's 256 MiB, so that a receiver's memory is bounded by what its swarm needs.
 
-Every limit is :data:`MARGIN` × the expected size of the stream's envelope, computed from the model and
-the session before anything arrives:
+Every limit is :data:`MARGIN` × the expected size of the stream's envelope, computed from the UAVs' network
+(:class:`~rsdfm.session.agent.Network`, either backend: nothing here needs torch) and the session before
+anything arrives:
 
-- ``collab``: the session's message (the model's :meth:`compress` output of a BEV, in the session's
-  quantisation, uncompressed: zstd only makes it smaller, but for a few bytes of framing);
+- ``collab``: the session's message (the maps the network sends, :attr:`Network.message_shapes`, in the
+  session's quantisation, uncompressed: zstd only makes it smaller, but for a few bytes of framing);
 - ``local``: the lossless own-BEV message (f32 ``[C, Y, X]``);
 - ``sensor``, ``link``, ``detections``: the largest thing a frame's record holds, the camera image or the
   dense maps of its detections (per mode: the heat map, and with the model's tasks the instance, semantic
@@ -16,13 +17,12 @@ the session before anything arrives:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-import torch
 
 from rsdfm import codec
-from rsdfm.models.rsdfm import RSDFM
-from rsdfm.session.agent import LOCAL_BEV
+from rsdfm.session.agent import LOCAL_BEV, Network
 from rsdfm.session.config import SessionConfig
 from rsdfm.swarm.config import SwarmConfig
 from rsdfm.swarm.network import COLLAB, DETECTIONS, LINK, LOCAL, SENSOR, STATUS, STATUS_BYTES
@@ -56,31 +56,31 @@ class StreamLimits:
         }
 
 
-def stream_limits(model: RSDFM, session: SessionConfig, swarm: SwarmConfig) -> StreamLimits:
-    """The limits of a swarm playing ``session`` with ``model`` (whose camera images the UAVs record);
+def stream_limits(network: Network[Any], session: SessionConfig, swarm: SwarmConfig) -> StreamLimits:
+    """The limits of a swarm playing ``session`` with ``network`` (whose camera images the UAVs record);
     ``swarm.max_message_bytes`` and ``max_record_bytes``, when set, win."""
-    channels = model.config.channels
-    height, width = model.grid.shape
+    config = network.config.model
+    channels = config.channels
+    height, width = network.grid.shape
     header = codec.Header(
         sender=1,
         seq=0,
         stamp_ns=0,
         pose=(0.0, 0.0, 0.0),
         altitude=0.0,
-        grid=model.grid.as_tuple(),
-        window=model.window,
+        grid=network.grid.as_tuple(),
+        window=network.window,
     )
-    with torch.no_grad():
-        maps = model.compress(torch.zeros(1, channels, height, width))
-    message = codec.encode({name: m[0].numpy() for name, m in maps.items()}, header, quant=session.quant)
+    maps = {name: np.zeros(shape, np.float32) for name, shape in network.message_shapes.items()}
+    message = codec.encode(maps, header, quant=session.quant)
     local = codec.encode(
         {LOCAL_BEV: np.zeros((channels, height, width), np.float32)}, header.replace(window=1)
     )
-    tasks = model.config.tasks
-    future = model.prediction_head.future_frames if model.prediction_head is not None else 0
+    tasks = config.tasks
+    future = network.config.data.future_frames if "pred" in tasks else 0
     # Bytes per cell of a mode's dense maps: heat map f32; instances and semantics int64; future maps int64.
     per_cell = 4 + (16 if "seg" in tasks else 0) + (16 * (future + 1) if "pred" in tasks else 0)
-    image_width, image_height = model.config.encoder.image_size
+    image_width, image_height = config.encoder.image_size
     largest = max(image_width * image_height * 3, MODES * per_cell * height * width)
     record = largest * 4 // 3 + RECORD_SLACK_BYTES  # base64
     return StreamLimits(

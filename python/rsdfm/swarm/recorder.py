@@ -47,6 +47,7 @@ from rsdfm.session.runner import (
     frame_detections_json,
     record_outputs,
 )
+from rsdfm.session.torch_network import TorchNetwork
 from rsdfm.swarm.config import DETECTIONS_JSON, METRICS_JSON, RECORDING, RecorderSpec
 from rsdfm.swarm.keys import swarm_roster
 from rsdfm.swarm.limits import StreamLimits, stream_limits
@@ -304,21 +305,30 @@ def record(spec: RecorderSpec, stop: threading.Event, report: Report) -> dict[st
     model, run_config, _ = model_from_checkpoint(checkpoint)
     # The recording keeps torch's thread count for replay: the UAVs' count, not this process's default.
     set_threads(run_config.train.num_threads)
-    limits = stream_limits(model, spec.session, spec.swarm)
+    limits = stream_limits(TorchNetwork(model, run_config), spec.session, spec.swarm)
     uav_ids = spec.swarm.uav_ids
     inbox = Inbox(uav_ids, spec.swarm.inbox_capacity, limits.by_stream(), default_limit=STATUS_BYTES)
     partial = spec.out / f"{RECORDING}.partial"
     tls = TlsFiles.of(spec.keys, RECORDER) if spec.swarm.transport == "tls" else None
-    with (
-        Node(loopback_config(spec.port, spec.uav_ports, tls), spec.swarm.close_timeout_s, inbox) as node,
-        SessionRecorder(
-            partial,
-            spec.session.to_dict(),
-            Path(spec.session.checkpoint),
-            checkpoint_sha256(checkpoint),
-            chunk_size=spec.swarm.recorder_chunk_bytes,
-        ) as recorder,
-    ):
+    with contextlib.ExitStack() as stack:
+        live = None
+        if spec.swarm.live_port is not None:
+            from rsdfm.deploy.live import LiveView
+
+            live = stack.enter_context(LiveView("rsdfm swarm", spec.swarm.live_port))
+        node = stack.enter_context(
+            Node(loopback_config(spec.port, spec.uav_ports, tls), spec.swarm.close_timeout_s, inbox)
+        )
+        recorder = stack.enter_context(
+            SessionRecorder(
+                partial,
+                spec.session.to_dict(),
+                Path(spec.session.checkpoint),
+                checkpoint_sha256(checkpoint),
+                chunk_size=spec.swarm.recorder_chunk_bytes,
+                live=live,
+            )
+        )
         swarm_recorder = SwarmRecorder(spec, recorder, run_config, limits)
         membership, transcript = swarm_recorder.membership, swarm_recorder.transcript
         node.subscribe(f"{PREFIX}/uav/*/*")
