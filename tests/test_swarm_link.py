@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -196,6 +197,15 @@ def test_a_peer_that_leaves_is_not_waited_for(tmp_path: Path) -> None:
             assert survivors[uav].down_since == {3: 1}
 
 
+def counted(link: SwarmLink, expected: dict[str, int]) -> bool:
+    """Whether ``link`` counts ``expected`` refusals once its inbox is drained: a rogue's messages travel
+    apart from the frame's genuine ones and may arrive after them (bounded wait)."""
+    deadline = time.monotonic() + 30.0
+    while link.rejections != expected and time.monotonic() < deadline:
+        link._drain(block_s=0.05)
+    return link.rejections == expected
+
+
 def test_a_forged_leave_or_heartbeat_changes_nobodys_view(tmp_path: Path) -> None:
     """A rogue's "UAV 3 leaves" (its own key, or UAV 3's key of another run) is refused: UAV 3 is still
     waited for and fused."""
@@ -212,7 +222,8 @@ def test_a_forged_leave_or_heartbeat_changes_nobodys_view(tmp_path: Path) -> Non
             assert [d.sender for d in deliveries] == [u for u in UAVS if u != uav]
             assert links[uav].down() == []
         for uav in (1, 2):
-            assert links[uav].rejections == {"bad_signature": 1, "wrong_session": 1}
+            assert counted(links[uav], {"bad_signature": 1, "wrong_session": 1})
+            assert links[uav].down() == []
 
 
 def test_a_refused_record_on_a_collaboration_key_moves_no_replay_counter(tmp_path: Path) -> None:
@@ -233,7 +244,7 @@ def test_a_refused_record_on_a_collaboration_key_moves_no_replay_counter(tmp_pat
         links[3].node.put("rsdfm/uav/1/collab", record)
         for uav, deliveries in play_frame(links, 1).items():
             assert [d.sender for d in deliveries] == [u for u in UAVS if u != uav]
-        assert links[2].rejections == {"invalid_message": 1} and links[1].rejections == {"unknown_signer": 1}
+        assert counted(links[2], {"invalid_message": 1}) and counted(links[1], {"unknown_signer": 1})
 
 
 def test_an_earlier_runs_genuine_message_is_refused_before_and_after_the_first_frame(tmp_path: Path) -> None:
