@@ -404,7 +404,7 @@ def test_the_shipped_checkpoint_on_the_onnx_backend_detects_as_on_torch(
 def test_a_swarm_on_the_onnx_backend_runs_without_torch_and_replays(tiny: Exported, tmp_path: Path) -> None:
     config = write_session(tmp_path / "session.yaml", _session(tiny, "onnx", frames=2, link=GENEROUS))
     with swarm_run(tmp_path / "out", config, "--uavs", "3", "--quiet") as run:
-        result = run.finish()
+        result = run.finish(timeout_s=900)  # four processes start on a loaded machine
     assert result.returncode == 0, result.stderr
     report = run.report()
     assert report["complete"], report

@@ -45,7 +45,7 @@ from typing import Any
 from rsdfm.data import make_dataset
 from rsdfm.data.sample import Keyframe
 from rsdfm.errors import InputError, UsageError
-from rsdfm.models.message import uav_ids
+from rsdfm.models.message import uav_id, uav_ids
 from rsdfm.models.postprocess import untimed
 from rsdfm.session.agent import Network, UavAgent, load_network
 from rsdfm.session.config import SessionConfig, resolve_path
@@ -262,7 +262,7 @@ def measure(
         set_threads(threads)
     dataset = make_dataset(network.config, resolve_path(config.data), config.split)
     indices = _indices(dataset, config)
-    agent = UavAgent(uav_ids(1)[0], network, quant=config.quant, zstd_level=config.zstd_level)
+    agent = UavAgent(uav_id(0), network, quant=config.quant, zstd_level=config.zstd_level)
     clock = StageClock()
     frames = []
     first_frame_s = 0.0
@@ -366,7 +366,7 @@ def run(
             "data": config.data,
             "split": config.split,
             "scene": dataset.scenes[dataset.index[indices[0]][0]].name,
-            "uav": uav_ids(1)[0],
+            "uav": uav_id(0),
             "peers": len(messages[0]),
             "quant": config.quant,
             "zstd_level": config.zstd_level,
