@@ -244,7 +244,8 @@ print(statuses, sorted({name.split(".")[0] for name in sys.modules} & {"torch", 
 
 def test_inspect_imports_torch_only_for_a_session_recording(tmp_path: Path, make_message) -> None:
     """A message or a plain recording is described by the codec alone; a recording with session metadata
-    is handed to the session layer, which loads torch (here to reject its malformed metadata)."""
+    is handed to the session layer, which rejects its malformed metadata without loading torch or timm
+    (a model is loaded only to replay one)."""
     data, _, _ = make_message()
     message = tmp_path / "m.bin"
     message.write_bytes(data)
@@ -260,4 +261,4 @@ def test_inspect_imports_torch_only_for_a_session_recording(tmp_path: Path, make
         return result.stdout.decode().splitlines()[-1]
 
     assert imports_after_inspecting(message, plain) == "[0, 0] []"
-    assert imports_after_inspecting(session) == "[3] ['timm', 'torch']"
+    assert imports_after_inspecting(session) == "[3] []"

@@ -89,18 +89,21 @@ def _outward_address() -> str | None:
 @pytest.mark.timeout(600)
 def test_a_live_demo_serves_every_topic_of_its_recording_with_its_bytes(tmp_path: Path) -> None:
     """`rsdfm demo --live`'s view: every channel of the recording is advertised with its schema name and
-    encoding, and a client subscribed from the start receives every message of the frames after the first
+    encoding, and a client subscribed from the start receives every message of the frames from the third
     (a channel is advertised by its first message, which a client subscribes after) with the recording's
     bytes and log times, and nothing the recording lacks."""
     checkpoint = save_untrained_checkpoint(tmp_path / "tiny-tasks.pt", "tiny-tasks")
-    config = load_session_config("demo").replace(checkpoint=str(checkpoint), frames=3)
+    config = load_session_config("demo").replace(checkpoint=str(checkpoint), frames=4)
     with LiveView("rsdfm test", port=0) as view, LiveClient(view.url) as client:
         paths = run_demo(config, tmp_path / "demo", progress=False, figures=False, live=view)
         reader = codec.RecordingReader(str(paths["recording"]))
         recorded = set(reader)
-        first_frame = min(stamp for topic, stamp, _ in recorded if topic == "/session/frame")
-        later = {message for message in recorded if message[1] > first_frame}
-        wait_until(lambda: later <= set(client.messages), "the live view's messages of frames 1 and 2")
+        # A channel is advertised with its first message and the client subscribes once it hears of it;
+        # frame 1 can be logged before that subscription lands (a race of the client, not of the view),
+        # so the frames from 2 on are the ones every subscribed client must receive whole.
+        frames = sorted(stamp for topic, stamp, _ in recorded if topic == "/session/frame")
+        later = {message for message in recorded if message[1] > frames[1]}
+        wait_until(lambda: later <= set(client.messages), "the live view's messages of frames 2 and 3")
     received = set(client.messages)
     assert received <= recorded and later <= received
     assert {"/uav/1/collab", "/uav/1/local", "/uav/1/instances", "/uav/1/tracks", "/tf"} <= {
