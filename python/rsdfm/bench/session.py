@@ -31,7 +31,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 import platform
-import resource
 import statistics
 import sys
 import time
@@ -281,7 +280,7 @@ def measure(
     return {
         **summarise(frames),
         "start_to_first_frame_s": first_frame_s,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mb": peak_rss_mb(),
         "frameworks": [name for name in FRAMEWORKS if name in sys.modules],
         "threads": {"network": threads, "rayon": threads},
         "load_average_1min": [load_before, load_after],
@@ -381,6 +380,15 @@ def run(
         },
         "versions": {"python": platform.python_version(), **_versions(backends)},
     }
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory in MiB: the kernel's high-water mark of its address space
+    (``VmHWM``), which starts afresh at ``exec`` (``getrusage``'s ``ru_maxrss`` would keep the spawning
+    parent's)."""
+    with open("/proc/self/status") as status:
+        kib = next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+    return kib / 1024
 
 
 def _versions(backends: Sequence[str]) -> dict[str, str]:
