@@ -2,7 +2,7 @@
 
 `rsdfm inspect` lives here because this layer knows both kinds of recording: the codec describes any
 message or recording, and a session recording (told apart by its metadata) also gets what its links did.
-Only that last part imports torch and the model.
+Neither imports torch (only a replay loads the model).
 """
 
 from __future__ import annotations
